@@ -1,0 +1,293 @@
+"""The plant and the flight controller composed into one discrete-time CasADi step.
+
+One step is one FC period: the FC reads the plant's angles and rates, forms motor commands,
+and the plant (rigid body + motors, optional command delay) is integrated over the period with
+RK4 substeps and the commands held. Rollouts are ``mapaccum`` of the step; all functions are
+differentiable with respect to the physical parameters, the gains and the FC settings.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from . import dynamics as dyn
+from .compile import compiled as compile_function
+from .controller import CONTROLLER_STATES, FC_NAMES, GAIN_NAMES, FCConfig, Gains, fc_update
+from .errors import InputError
+from .params import N_MOTORS, PARAM_NAMES, PhysicalParams
+
+__all__ = ["ModelOptions", "ClosedLoop", "Plant", "OUTPUT_NAMES", "SETPOINT_NAMES"]
+
+SETPOINT_NAMES = ("roll_sp", "pitch_sp", "yaw_sp", "throttle")
+"""Closed-loop inputs: desired roll, pitch, yaw [rad] and total thrust command [N]."""
+
+OUTPUT_NAMES = (("roll", "pitch", "yaw", "p", "q", "r", "p_sp", "q_sp", "r_sp")
+                + tuple(f"thrust_{i}" for i in range(1, N_MOTORS + 1))
+                + tuple(f"cmd_{i}" for i in range(1, N_MOTORS + 1))
+                + ("x", "y", "z", "torque_roll", "torque_pitch", "torque_yaw"))
+"""Closed-loop outputs per step (SI units, radians), taken at the start of the step."""
+
+
+@dataclass(frozen=True)
+class ModelOptions:
+    """Structural choices of the model (everything numeric is a parameter instead).
+
+    Attributes
+    ----------
+    rotational : {"paper", "newton_euler"}
+        Form of the rotational dynamics (:mod:`model.dynamics`).
+    loop_rate_hz : float
+        FC loop rate = rate of the discrete model [Hz].
+    n_substeps : int
+        RK4 substeps of the plant per FC period.
+    delay_steps : int
+        Length of the command delay buffer [FC periods]; the parameter ``delay`` [s] is
+        interpolated linearly within it (0: no transport delay).
+    saturation : {"hard", "smooth"}
+        Exact limits (simulation, checks) or smooth ones (optimisation).
+    smooth_width : float
+        Width of the smooth limits [N] (torque and rate limits use proportional widths).
+    translation : bool
+        Integrate position and velocity (False: attitude only, as on the stand).
+    """
+
+    rotational: str = "paper"
+    loop_rate_hz: float = 500.0
+    n_substeps: int = 1
+    delay_steps: int = 0
+    saturation: str = "hard"
+    smooth_width: float = 0.05
+    translation: bool = True
+
+    def __post_init__(self):
+        if self.rotational not in dyn.ROTATIONAL_FORMS:
+            raise InputError(f"expected one of {dyn.ROTATIONAL_FORMS}, got {self.rotational!r}",
+                             field="rotational")
+        if self.saturation not in ("hard", "smooth"):
+            raise InputError(f"expected 'hard' or 'smooth', got {self.saturation!r}",
+                             field="saturation")
+        if not (self.loop_rate_hz > 0):
+            raise InputError(f"expected > 0 Hz, got {self.loop_rate_hz}", field="loop_rate_hz")
+        if int(self.n_substeps) != self.n_substeps or self.n_substeps < 1:
+            raise InputError(f"expected an integer >= 1, got {self.n_substeps}", field="n_substeps")
+        if int(self.delay_steps) != self.delay_steps or self.delay_steps < 0:
+            raise InputError(f"expected an integer >= 0, got {self.delay_steps}", field="delay_steps")
+
+    @property
+    def dt(self) -> float:
+        """FC period [s]."""
+        return 1.0 / self.loop_rate_hz
+
+    @property
+    def width(self):
+        """Smoothing width, or None for hard limits."""
+        return self.smooth_width if self.saturation == "smooth" else None
+
+
+class Plant:
+    """Open-loop plant: rigid body with motors, driven by thrust targets or measured thrusts.
+
+    Attributes
+    ----------
+    step : casadi.Function
+        ``(x[16], target[4], p) -> x_next``: one period with the motor thrust targets [N] held
+        (limited to the thrust range, then the motor lag).
+    replay_step : casadi.Function
+        ``(x[12], thrust[4], p) -> x_next``: the rigid body alone driven by measured thrusts [N].
+    """
+
+    def __init__(self, options: ModelOptions = ModelOptions()):
+        self.options = options
+        o = options
+        x = ca.SX.sym("x", len(dyn.PLANT_STATES))
+        target = ca.SX.sym("target", N_MOTORS)
+        p = ca.SX.sym("p", len(PARAM_NAMES))
+        pv = dyn.ParamView(p)
+        target_lim = dyn.clip(target, pv.thrust_min, pv.thrust_max, o.width)
+        f = lambda xx, uu: plant_rhs(xx, uu, pv, o)  # noqa: E731
+        self.step = ca.Function("plant_step", [x, target, p],
+                                [dyn.rk4(f, x, target_lim, o.dt, o.n_substeps)],
+                                ["x", "target", "p"], ["x_next"], {"cse": True})
+        xr = ca.SX.sym("x", len(dyn.RIGID_BODY_STATES))
+        thrust = ca.SX.sym("thrust", N_MOTORS)
+        g = lambda xx, uu: dyn.rigid_body_rhs(xx, uu, pv, o.rotational, o.translation)  # noqa: E731
+        self.replay_step = ca.Function("replay_step", [xr, thrust, p],
+                                       [dyn.rk4(g, xr, thrust, o.dt, o.n_substeps)],
+                                       ["x", "thrust", "p"], ["x_next"], {"cse": True})
+
+    def simulate(self, params: PhysicalParams, targets, x0=None) -> np.ndarray:
+        """States at every FC period for a sequence of thrust targets.
+
+        Parameters
+        ----------
+        params : PhysicalParams
+        targets : array_like, shape (N, 4)
+            Motor thrust targets [N] per period.
+        x0 : array_like of 16, optional
+            Initial plant state (default: at rest, level, motors at the first targets).
+
+        Returns
+        -------
+        numpy.ndarray, shape (N + 1, 16)
+            States (:data:`model.dynamics.PLANT_STATES`) from ``x0`` on.
+        """
+        targets = np.atleast_2d(np.asarray(targets, dtype=float))
+        if x0 is None:
+            x0 = np.zeros(len(dyn.PLANT_STATES))
+            x0[12:16] = np.clip(targets[0], params.thrust_min, params.thrust_max)
+        roll = self.step.mapaccum(targets.shape[0])
+        xs = np.asarray(roll(x0, targets.T, params.to_vector()))
+        return np.column_stack([np.asarray(x0, dtype=float), xs]).T
+
+
+def plant_rhs(x, target, p: dyn.ParamView, o: ModelOptions):
+    """Derivative of the plant state: rigid body driven by the thrust states, motor lag."""
+    thrust = x[12:16]
+    return ca.vertcat(dyn.rigid_body_rhs(x[:12], thrust, p, o.rotational, o.translation),
+                      dyn.motor_rhs(thrust, target, p))
+
+
+class ClosedLoop:
+    """The plant in closed loop with the FC's cascaded PID loop.
+
+    Parameters
+    ----------
+    options : ModelOptions
+
+    Attributes
+    ----------
+    state_names : tuple of str
+        Plant states, delay buffer, controller states.
+    step : casadi.Function
+        ``(x, sp[4], p, gains[18], fc[24]) -> (x_next, y)`` with ``y`` as :data:`OUTPUT_NAMES`.
+
+    Examples
+    --------
+    >>> loop = ClosedLoop()
+    >>> res = loop.simulate(params, gains, fc, setpoints)        # doctest: +SKIP
+    """
+
+    def __init__(self, options: ModelOptions = ModelOptions()):
+        self.options = o = options
+        nd = o.delay_steps
+        self.state_names = (dyn.PLANT_STATES
+                            + tuple(f"buf_{k}_{i}" for k in range(1, nd + 1) for i in range(1, 5))
+                            + CONTROLLER_STATES)
+        n_plant = len(dyn.PLANT_STATES)
+        x = ca.SX.sym("x", len(self.state_names))
+        sp = ca.SX.sym("sp", len(SETPOINT_NAMES))
+        p = ca.SX.sym("p", len(PARAM_NAMES))
+        gains = ca.SX.sym("gains", len(GAIN_NAMES))
+        fc = ca.SX.sym("fc", len(FC_NAMES))
+        pv = dyn.ParamView(p)
+
+        xp = x[:n_plant]
+        buf = x[n_plant:n_plant + 4 * nd]
+        xc = x[n_plant + 4 * nd:]
+        xc_next, thrust_sp, rate_sp, torque = fc_update(
+            xc, xp[6:9], xp[9:12], sp, gains, fc, o.dt, o.width)
+        t_min_fc, t_max_fc = fc[16], fc[17]
+        cmd = (thrust_sp - t_min_fc) / (t_max_fc - t_min_fc)
+
+        if nd:
+            taps = [cmd] + [buf[4 * k:4 * k + 4] for k in range(nd)]
+            s = dyn.clip(pv.delay / o.dt, 0, nd)
+            cmd_delayed = sum(ca.fmax(0, 1 - ca.fabs(s - k)) * tap for k, tap in enumerate(taps))
+            buf_next = ca.vertcat(cmd, buf[:4 * (nd - 1)])
+        else:
+            cmd_delayed = cmd
+            buf_next = ca.SX(0, 1)
+
+        target = (pv.motor("gain") * (pv.thrust_min + cmd_delayed * (pv.thrust_max - pv.thrust_min))
+                  + pv.motor("offset"))
+        target = dyn.clip(target, pv.thrust_min, pv.thrust_max, o.width)
+        f = lambda xx, uu: plant_rhs(xx, uu, pv, o)  # noqa: E731
+        xp_next = dyn.rk4(f, xp, target, o.dt, o.n_substeps)
+        y = ca.vertcat(xp[6:12], rate_sp, xp[12:16], cmd, xp[0:3], torque)
+        self.step = ca.Function(
+            "closed_loop_step", [x, sp, p, gains, fc], [ca.vertcat(xp_next, buf_next, xc_next), y],
+            ["x", "sp", "p", "gains", "fc"], ["x_next", "y"], {"cse": True})
+        self._rollouts = {}
+
+    @property
+    def n_states(self) -> int:
+        """Number of states."""
+        return len(self.state_names)
+
+    def rollout(self, n_steps: int, compiled: bool = False) -> ca.Function:
+        """``(x0, sp[4 x N], p, gains, fc) -> (X[nx x N], Y[ny x N])`` over ``n_steps`` periods.
+
+        Column ``k`` of ``X`` is the state after step ``k``; column ``k`` of ``Y`` the outputs at
+        the start of step ``k`` (time ``k dt``). Parameters, gains and FC settings are held over
+        the rollout.
+
+        Parameters
+        ----------
+        n_steps : int
+        compiled : bool
+            Generate C, compile and load it (cached on disk; falls back to the plain function
+            without a compiler).
+        """
+        key = (int(n_steps), bool(compiled))
+        if key not in self._rollouts:
+            n = int(n_steps)
+            ins = [ca.MX.sym(name, self.step.size1_in(i), n if name == "sp" else 1)
+                   for i, name in enumerate(self.step.name_in())]
+            xs, ys = self.step.mapaccum(n)(*ins)
+            f = ca.Function(f"closed_loop_rollout_{n}", ins, [xs, ys],
+                            ["x0", "sp", "p", "gains", "fc"], ["X", "Y"])
+            self._rollouts[key] = compile_function(f) if compiled else f
+        return self._rollouts[key]
+
+    def initial_state(self, params: PhysicalParams, thrust=None) -> np.ndarray:
+        """Level, at rest, motors at ``thrust`` (default the hover thrust), controller at zero."""
+        x0 = np.zeros(self.n_states)
+        x0[12:16] = params.hover_thrust() if thrust is None else thrust
+        nd = self.options.delay_steps
+        if nd:
+            cmd = (x0[12:16] - params.thrust_min) / (params.thrust_max - params.thrust_min)
+            x0[16:16 + 4 * nd] = np.tile(cmd, nd)
+        return x0
+
+    def simulate(self, params: PhysicalParams, gains: Gains, fc: FCConfig, setpoints, x0=None,
+                 compiled: bool = False) -> dict:
+        """Closed-loop simulation.
+
+        Parameters
+        ----------
+        params : PhysicalParams
+            The plant ("truth").
+        gains : Gains
+        fc : FCConfig
+            Must have the loop rate of the model options.
+        setpoints : array_like, shape (N, 4)
+            Desired roll, pitch, yaw [rad] and total thrust [N] per period.
+        x0 : array_like, optional
+            Initial state (default :meth:`initial_state`).
+        compiled : bool
+            Use the compiled rollout.
+
+        Returns
+        -------
+        dict
+            ``t`` (N,) [s]; ``y`` (N, len(OUTPUT_NAMES)) outputs at each ``t``; ``x`` (N + 1, nx)
+            states from ``x0`` on; ``output_names``; ``state_names``.
+        """
+        if abs(fc.loop_rate_hz - self.options.loop_rate_hz) > 1e-9:
+            raise InputError(f"FC loop rate {fc.loop_rate_hz} Hz differs from the model's "
+                             f"{self.options.loop_rate_hz} Hz", field="fc.loop_rate_hz")
+        sp = np.atleast_2d(np.asarray(setpoints, dtype=float))
+        if sp.shape[1] != len(SETPOINT_NAMES):
+            raise InputError(f"setpoints need {len(SETPOINT_NAMES)} columns {SETPOINT_NAMES}, "
+                             f"got {sp.shape[1]}", field="setpoints")
+        x0 = self.initial_state(params) if x0 is None else np.asarray(x0, dtype=float)
+        n = sp.shape[0]
+        xs, ys = self.rollout(n, compiled)(x0, sp.T, params.to_vector(), gains.to_vector(),
+                                           fc.to_vector())
+        xs, ys = np.asarray(xs), np.asarray(ys)
+        return {"t": np.arange(n) * self.options.dt, "y": ys.T,
+                "x": np.column_stack([x0, xs]).T, "output_names": OUTPUT_NAMES,
+                "state_names": self.state_names}

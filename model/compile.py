@@ -1,0 +1,92 @@
+"""Compiled (C code generation + gcc) variants of CasADi functions, cached on disk.
+
+``compiled(f)`` generates C for ``f``, compiles it into a shared library in the cache folder
+(``$QUADTUNE_CACHE`` or ``~/.cache/quadtune``) and loads it with ``casadi.external``. The key is
+a hash of the generated source and the compiler flags, so a changed model recompiles and an
+unchanged one loads in milliseconds. Without a working compiler it warns once and returns ``f``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import warnings
+from pathlib import Path
+
+import casadi as ca
+
+__all__ = ["compiled", "cache_dir", "compiler_available"]
+
+DEFAULT_FLAGS = ("-O3", "-march=native", "-ffast-math", "-fPIC", "-shared")
+_warned = set()
+
+
+def cache_dir() -> Path:
+    """Folder of the compiled functions."""
+    root = os.environ.get("QUADTUNE_CACHE")
+    return Path(root) if root else Path.home() / ".cache" / "quadtune"
+
+
+def compiler_available(cc: str | None = None) -> bool:
+    """Whether the C compiler (``$CC`` or ``gcc``) is on the PATH."""
+    return shutil.which(cc or os.environ.get("CC", "gcc")) is not None
+
+
+def compiled(f: ca.Function, flags=DEFAULT_FLAGS, cc: str | None = None) -> ca.Function:
+    """A compiled equivalent of ``f``, or ``f`` itself when no compiler works.
+
+    Parameters
+    ----------
+    f : casadi.Function
+    flags : sequence of str
+        Compiler flags.
+    cc : str, optional
+        Compiler command (default ``$CC`` or ``gcc``).
+
+    Returns
+    -------
+    casadi.Function
+        Same inputs and outputs as ``f``.
+    """
+    cc = cc or os.environ.get("CC", "gcc")
+    if not compiler_available(cc):
+        _warn_once(f"no C compiler '{cc}' found; using the uncompiled CasADi function")
+        return f
+    name = f.name()
+    with tempfile.TemporaryDirectory(prefix="quadtune_cg_") as tmp:
+        src_name = f"{name}.c"
+        cg = ca.CodeGenerator(src_name, {"with_header": False})
+        cg.add(f)
+        cwd = os.getcwd()
+        try:
+            os.chdir(tmp)
+            cg.generate()
+        finally:
+            os.chdir(cwd)
+        src = Path(tmp) / src_name
+        code = src.read_bytes()
+        key = hashlib.sha256(code + " ".join(flags).encode() + ca.__version__.encode()).hexdigest()[:16]
+        out_dir = cache_dir()
+        lib = out_dir / f"{name}_{key}.so"
+        if not lib.exists():
+            out_dir.mkdir(parents=True, exist_ok=True)
+            tmp_lib = Path(tmp) / "f.so"
+            proc = subprocess.run([cc, *flags, str(src), "-o", str(tmp_lib), "-lm"],
+                                  capture_output=True, text=True)
+            if proc.returncode != 0:
+                _warn_once(f"compiling {name} failed ({proc.stderr.strip()[:200]}); "
+                           "using the uncompiled CasADi function")
+                return f
+            partial = out_dir / f".{lib.name}.{os.getpid()}"
+            shutil.copyfile(tmp_lib, partial)
+            os.replace(partial, lib)
+    return ca.external(name, str(lib))
+
+
+def _warn_once(msg: str) -> None:
+    if msg not in _warned:
+        _warned.add(msg)
+        warnings.warn(msg, RuntimeWarning, stacklevel=3)

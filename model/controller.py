@@ -1,0 +1,295 @@
+"""The flight controller's cascaded attitude loop, in physical units.
+
+Per axis (roll, pitch, yaw), at the FC loop rate ``dt``:
+
+1. angle P: ``w_sp = clip(K_angle * e_angle, -w_max, w_max)`` (yaw error wrapped to +-pi);
+2. rate PID with D on the measurement through a first-order low-pass (cutoff ``f_c``, the
+   discrete PT1 ``y += a (x - y)`` with ``a = w / (w + 1)``, ``w = 2 pi f_c dt``, as Betaflight):
+   ``tau = K_p (w_sp - w) + I + K_ff w_sp - K_d * d/dt LPF(w)``, with the integrator
+   ``I <- clip(I + K_i (w_sp - w) dt, -I_max, I_max)`` (clamped against windup, updated after
+   the output is formed);
+3. mixer: motor thrust setpoints from the total-thrust command and the torques, saturated with
+   attitude first, then collective thrust (see :func:`mix`);
+4. motor commands ``cmd = (T_sp - T_min) / (T_max - T_min)`` in ``[0, 1]``.
+
+Gains in physical units: angle P [1/s], rate P [N m s/rad], rate I [N m/rad],
+rate D [N m s^2/rad], D cutoff [Hz], rate feed-forward [N m s/rad].
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields, replace
+
+import casadi as ca
+import numpy as np
+
+from .dynamics import clip, smooth_max, smooth_min
+from .errors import InputError
+
+__all__ = ["AxisGains", "Gains", "FCConfig", "GAIN_NAMES", "AXES", "CONTROLLER_STATES",
+           "FC_NAMES", "fc_update", "mix"]
+
+AXES = ("roll", "pitch", "yaw")
+_AXIS_FIELDS = ("angle_p", "rate_p", "rate_i", "rate_d", "d_cutoff_hz", "rate_ff")
+GAIN_NAMES = tuple(f"{a}.{f}" for a in AXES for f in _AXIS_FIELDS)
+"""Names of the entries of the gain vector, in order."""
+
+CONTROLLER_STATES = ("int_roll", "int_pitch", "int_yaw", "lpf_p", "lpf_q", "lpf_r")
+"""Controller states: rate integrators [N m] and low-passed rates for the D term [rad/s]."""
+
+
+@dataclass(frozen=True)
+class AxisGains:
+    """Gains of one axis, physical units.
+
+    Attributes
+    ----------
+    angle_p : float
+        Rate setpoint per angle error [1/s].
+    rate_p : float
+        Torque per rate error [N m s/rad].
+    rate_i : float
+        Torque per integrated rate error [N m/rad].
+    rate_d : float
+        Torque per rate derivative [N m s^2/rad] (on the measurement).
+    d_cutoff_hz : float
+        Cutoff of the first-order low-pass before the derivative [Hz].
+    rate_ff : float
+        Torque per rate setpoint [N m s/rad].
+    """
+
+    angle_p: float
+    rate_p: float
+    rate_i: float = 0.0
+    rate_d: float = 0.0
+    d_cutoff_hz: float = 50.0
+    rate_ff: float = 0.0
+
+    def __post_init__(self):
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise InputError(f"expected a finite number >= 0, got {v!r}", field=f.name)
+        if self.d_cutoff_hz <= 0:
+            raise InputError(f"expected a cutoff > 0 Hz, got {self.d_cutoff_hz}", field="d_cutoff_hz")
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Gains of the three axes; flattens to the CasADi gain vector (:data:`GAIN_NAMES`)."""
+
+    roll: AxisGains
+    pitch: AxisGains
+    yaw: AxisGains
+
+    def to_vector(self) -> np.ndarray:
+        """Flat vector ordered as :data:`GAIN_NAMES`."""
+        return np.array([getattr(getattr(self, a), f) for a in AXES for f in _AXIS_FIELDS], float)
+
+    @classmethod
+    def from_vector(cls, v) -> "Gains":
+        """Inverse of :meth:`to_vector`."""
+        v = np.asarray(v, dtype=float).ravel()
+        if v.size != len(GAIN_NAMES):
+            raise InputError(f"expected {len(GAIN_NAMES)} gains, got {v.size}", field="gains")
+        n = len(_AXIS_FIELDS)
+        return cls(*[AxisGains(*map(float, v[i * n:(i + 1) * n])) for i in range(3)])
+
+    def to_dict(self) -> dict:
+        """``{"roll": {"angle_p": ..., ...}, "pitch": ..., "yaw": ...}``."""
+        return {a: {f: float(getattr(getattr(self, a), f)) for f in _AXIS_FIELDS} for a in AXES}
+
+    @classmethod
+    def from_dict(cls, data: dict, path=None, prefix: str = "gains") -> "Gains":
+        """Read ``{"roll": {...}, "pitch": {...}, "yaw": {...}}`` (e.g. a TOML ``[fc.gains]`` table)."""
+        axes = []
+        for a in AXES:
+            if a not in data or not isinstance(data[a], dict):
+                raise InputError(f"missing table for the {a} axis", path=path, field=f"{prefix}.{a}")
+            unknown = set(data[a]) - set(_AXIS_FIELDS)
+            if unknown:
+                raise InputError(f"unknown gain(s) {sorted(unknown)}, expected {list(_AXIS_FIELDS)}",
+                                 path=path, field=f"{prefix}.{a}")
+            try:
+                axes.append(AxisGains(**data[a]))
+            except TypeError as exc:
+                raise InputError(str(exc), path=path, field=f"{prefix}.{a}") from None
+            except InputError as exc:
+                raise InputError(exc.message, path=path, field=f"{prefix}.{a}.{exc.field}") from None
+        return cls(*axes)
+
+    def replace_axis(self, axis: str, **changes) -> "Gains":
+        """A copy with some gains of one axis changed."""
+        return replace(self, **{axis: replace(getattr(self, axis), **changes)})
+
+
+@dataclass(frozen=True)
+class FCConfig:
+    """Flight-controller settings other than the gains.
+
+    Attributes
+    ----------
+    loop_rate_hz : float
+        Attitude/rate loop rate [Hz].
+    mixer : numpy.ndarray, shape (4, 4)
+        Motor thrusts [N] per (total thrust [N], roll, pitch, yaw torque [N m]), as the FC is
+        configured (the nominal vehicle's mixer).
+    thrust_min, thrust_max : float
+        Motor thrust that the FC's command range 0..1 maps to [N].
+    rate_max : tuple of 3 floats
+        Rate setpoint limits (roll, pitch, yaw) [rad/s].
+    i_limit : tuple of 3 floats
+        Integrator clamps (roll, pitch, yaw) [N m].
+    """
+
+    loop_rate_hz: float
+    mixer: np.ndarray
+    thrust_min: float
+    thrust_max: float
+    rate_max: tuple = (math.radians(220.0), math.radians(220.0), math.radians(200.0))
+    i_limit: tuple = (0.3, 0.3, 0.15)
+
+    def __post_init__(self):
+        object.__setattr__(self, "mixer", np.asarray(self.mixer, dtype=float).reshape(4, 4))
+        if not (self.loop_rate_hz > 0 and math.isfinite(self.loop_rate_hz)):
+            raise InputError(f"expected a loop rate > 0 Hz, got {self.loop_rate_hz}",
+                             field="fc.loop_rate_hz")
+        if not self.thrust_max > self.thrust_min:
+            raise InputError("thrust_max must exceed thrust_min", field="fc.thrust_max")
+
+    @property
+    def dt(self) -> float:
+        """Loop period [s]."""
+        return 1.0 / self.loop_rate_hz
+
+    def to_vector(self) -> np.ndarray:
+        """Flat vector ordered as :data:`FC_NAMES`."""
+        return np.concatenate([self.mixer.ravel(), [self.thrust_min, self.thrust_max],
+                               self.rate_max, self.i_limit])
+
+    @classmethod
+    def from_vehicle(cls, vehicle, settings: dict | None = None, payload=None) -> "FCConfig":
+        """FC settings for ``vehicle``: its mixer and motor range, ``settings`` from a TOML ``[fc]``.
+
+        Recognised keys of ``settings``: ``loop_rate_hz``, ``rate_max_deg_s`` (3 numbers),
+        ``i_limit_nm`` (3 numbers). The mixer is computed from the vehicle without ``payload``
+        unless one is given (an FC knows its configured geometry, not the payload).
+        """
+        from .geometry import mixer_matrix
+
+        s = dict(vehicle.fc if settings is None else settings)
+        params = vehicle.physical_params(payload)
+        rate = s.get("loop_rate_hz", 500.0)
+        rate_max = tuple(math.radians(v) for v in s.get("rate_max_deg_s", (220.0, 220.0, 200.0)))
+        i_limit = tuple(s.get("i_limit_nm", (0.3, 0.3, 0.15)))
+        if len(rate_max) != 3 or len(i_limit) != 3:
+            raise InputError("rate_max_deg_s and i_limit_nm take 3 numbers (roll, pitch, yaw)",
+                             field="fc")
+        return cls(float(rate), mixer_matrix(params.allocation()), params.thrust_min,
+                   params.thrust_max, rate_max, i_limit)
+
+
+FC_NAMES = (tuple(f"mixer_{i}{j}" for i in range(1, 5) for j in range(1, 5))
+            + ("fc_thrust_min", "fc_thrust_max", "rate_max_roll", "rate_max_pitch", "rate_max_yaw",
+               "i_limit_roll", "i_limit_pitch", "i_limit_yaw"))
+"""Names of the entries of the FC settings vector, in order."""
+
+
+def _max(v, w):
+    out = v[0]
+    for i in range(1, v.numel()):
+        out = ca.fmax(out, v[i]) if w is None else smooth_max(out, v[i], w)
+    return out
+
+
+def _min(v, w):
+    out = v[0]
+    for i in range(1, v.numel()):
+        out = ca.fmin(out, v[i]) if w is None else smooth_min(out, v[i], w)
+    return out
+
+
+def mix(mixer, throttle, torque, t_min, t_max, smooth_width=None):
+    """Motor thrust setpoints with attitude authority first, then collective thrust.
+
+    The attitude part ``d = M[:, 1:] tau`` is scaled down uniformly when its spread exceeds the
+    motors' range ``t_max - t_min``; then the collective ``M[:, 0] * throttle`` is shifted (the
+    throttle clipped) so that every motor lies within ``[t_min, t_max]``.
+
+    Parameters
+    ----------
+    mixer : casadi matrix (4, 4)
+    throttle : scalar
+        Total thrust command [N].
+    torque : 3-vector
+        Roll, pitch, yaw torque commands [N m].
+    t_min, t_max : scalar
+        Motor thrust range [N].
+    smooth_width : float or None
+        None for exact ``min``/``max``; a width [N] for smooth versions (for optimisation).
+    """
+    d = mixer[:, 1:] @ torque
+    m0 = mixer[:, 0]
+    span = _max(d, smooth_width) - _min(d, smooth_width)
+    room = t_max - t_min
+    if smooth_width is None:
+        scale = ca.fmin(1, room / ca.fmax(span, 1e-12))
+    else:
+        scale = room / smooth_max(span, room, smooth_width)
+    d = scale * d
+    lo = _max((t_min - d) / m0, smooth_width)
+    hi = _min((t_max - d) / m0, smooth_width)
+    collective = clip(throttle, lo, hi, smooth_width)
+    return clip(d + m0 * collective, t_min, t_max, smooth_width)
+
+
+def fc_update(state, angles, rates, setpoint, gains, fc, dt, smooth_width=None):
+    """One FC period of the cascaded loop (symbolic).
+
+    Parameters
+    ----------
+    state : 6-vector
+        :data:`CONTROLLER_STATES`.
+    angles : 3-vector
+        Measured roll, pitch, yaw [rad].
+    rates : 3-vector
+        Measured rates [rad/s].
+    setpoint : 4-vector
+        Desired roll, pitch, yaw [rad] and total thrust [N].
+    gains : 18-vector
+        :data:`GAIN_NAMES`.
+    fc : vector
+        :data:`FC_NAMES`.
+    dt : float
+        Loop period [s].
+    smooth_width : float or None
+        Smooth saturations for optimisation (width in N, scaled for the other limits).
+
+    Returns
+    -------
+    state_next, thrust_sp (4), rate_sp (3), torque (3)
+    """
+    g = ca.reshape(gains, len(_AXIS_FIELDS), 3)  # column per axis
+    k_ang, k_p, k_i, k_d, f_c, k_ff = (g[i, :].T for i in range(len(_AXIS_FIELDS)))
+    mixer = ca.reshape(fc[:16], 4, 4).T
+    t_min, t_max = fc[16], fc[17]
+    rate_max, i_lim = fc[18:21], fc[21:24]
+    w_rate = None if smooth_width is None else 0.02 * smooth_width
+    w_torque = None if smooth_width is None else 0.01 * smooth_width
+
+    err = setpoint[:3] - angles
+    yaw_err = err[2] - 2 * ca.pi * ca.floor((err[2] + ca.pi) / (2 * ca.pi))
+    err = ca.vertcat(err[0], err[1], yaw_err)
+    rate_sp = clip(k_ang * err, -rate_max, rate_max, w_rate)
+
+    integ, lpf = state[:3], state[3:6]
+    omega = 2 * ca.pi * f_c * dt
+    alpha = omega / (omega + 1)
+    lpf_next = lpf + alpha * (rates - lpf)
+    d_rate = (lpf_next - lpf) * (1.0 / dt)
+    rate_err = rate_sp - rates
+    torque = k_p * rate_err + integ + k_ff * rate_sp - k_d * d_rate
+    integ_next = clip(integ + k_i * rate_err * dt, -i_lim, i_lim, w_torque)
+    thrust_sp = mix(mixer, setpoint[3], torque, t_min, t_max, smooth_width)
+    return ca.vertcat(integ_next, lpf_next), thrust_sp, rate_sp, torque

@@ -1,0 +1,48 @@
+"""Error types shared by every part of quadtune.
+
+The CLI turns any :class:`QuadtuneError` into a one-line message and a non-zero exit code;
+everything else is a bug and keeps its traceback.
+"""
+
+from __future__ import annotations
+
+
+class QuadtuneError(Exception):
+    """Base class of the errors quadtune reports to its users."""
+
+
+class InputError(QuadtuneError, ValueError):
+    """Bad input: a file, a field or a value that is not what was expected.
+
+    Parameters
+    ----------
+    message : str
+        What was expected and what was found.
+    path : str or os.PathLike, optional
+        The file the value came from.
+    field : str, optional
+        The field, column or option concerned (dotted for nested TOML tables).
+    row : int, optional
+        The data row (1-based, as a spreadsheet shows it) where the problem was found.
+    """
+
+    def __init__(self, message, *, path=None, field=None, row=None):
+        self.path = None if path is None else str(path)
+        self.field = field
+        self.row = row
+        self.message = message
+        super().__init__(self._format())
+
+    def _format(self) -> str:
+        where = []
+        if self.path:
+            where.append(self.path)
+        if self.field:
+            where.append(f"field '{self.field}'")
+        if self.row is not None:
+            where.append(f"row {self.row}")
+        return (": ".join([", ".join(where), self.message]) if where else self.message)
+
+
+class NumericalError(QuadtuneError, RuntimeError):
+    """A solver did not converge, a simulation diverged or a result failed its checks."""
