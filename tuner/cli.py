@@ -1,0 +1,160 @@
+"""The ``quadtune`` command line: thin wrappers over library calls.
+
+Every command's errors of type :class:`model.QuadtuneError` print one line on stderr and exit
+with status 2 (bad input) or 3 (numerical failure); nothing is half-written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from model import InputError, NumericalError, Payload, QuadtuneError, load_vehicle
+
+__all__ = ["main"]
+
+
+def _payload(args) -> Payload | None:
+    if args.payload_mass is None:
+        if args.payload_offset is not None:
+            raise InputError("--payload-offset needs --payload-mass", field="--payload-offset")
+        return None
+    offset = (0.0, 0.0, 0.0)
+    if args.payload_offset is not None:
+        try:
+            offset = tuple(float(v) for v in args.payload_offset.split(","))
+        except ValueError:
+            offset = ()
+        if len(offset) != 3:
+            raise InputError(f"expected X,Y,Z in metres, got '{args.payload_offset}'",
+                             field="--payload-offset")
+    return Payload(args.payload_mass, offset)
+
+
+def _add_payload_args(p):
+    p.add_argument("--payload-mass", type=float, metavar="KG", help="payload mass [kg]")
+    p.add_argument("--payload-offset", metavar="X,Y,Z",
+                   help="payload position from the frame centre [m], x forward, y right, z down")
+
+
+def cmd_vehicle(args) -> int:
+    vehicle = load_vehicle(args.file)
+    summary = vehicle.summary(_payload(args))
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        import numpy as np
+
+        np.set_printoptions(precision=6, suppress=True)
+        print(f"{summary['name']} ({summary['layout']}, inertia model {summary['inertia_model']})")
+        print(f"mass {summary['mass']:.6g} kg, hover thrust "
+              f"{', '.join(f'{v:.4g}' for v in summary['hover_thrust'])} N")
+        for key in ("inertia", "allocation", "mixer"):
+            print(f"{key}:\n{np.array(summary[key])}")
+    return 0
+
+
+def cmd_simulate(args) -> int:
+    from .simulate import parse_setpoints, simulate_manoeuvre, simulate_setpoints
+
+    vehicle = load_vehicle(args.vehicle)
+    payload = _payload(args)
+    if args.setpoint:
+        if args.manoeuvre:
+            raise InputError("give either --manoeuvre or --setpoint, not both", field="--setpoint")
+        result = simulate_setpoints(vehicle, parse_setpoints(args.setpoint), args.duration,
+                                    payload=payload)
+    else:
+        result = simulate_manoeuvre(vehicle, args.manoeuvre or "hover", args.duration,
+                                    payload=payload)
+    out = Path(args.out)
+    if out.suffix.lower() != ".csv":
+        raise InputError(f"expected an output file ending in .csv, got '{out}'", field="--out")
+    result.to_csv(out)
+    result.plot(out.with_suffix(".png"))
+    print(f"wrote {out} and {out.with_suffix('.png')}")
+    return 0
+
+
+def cmd_import(args) -> int:
+    from .importers import import_log
+
+    written = import_log(args.file, args.out)
+    for path in written:
+        print(f"wrote {path}")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from .simulate import MANOEUVRES, simulate_manoeuvre, simulate_setpoints
+
+    vehicle = load_vehicle(args.vehicle)
+    out = Path(args.out)
+    for name in MANOEUVRES:
+        res = simulate_manoeuvre(vehicle, name, 2.0)
+        res.to_csv(out / f"{name}.csv")
+        res.plot(out / f"{name}.png")
+    res = simulate_setpoints(vehicle, {"pitch": 12.0}, 4.0)
+    res.to_csv(out / "pitch-step-12.csv")
+    res.plot(out / "pitch-step-12.png")
+    print(f"wrote {len(MANOEUVRES) + 1} simulations (CSV + PNG) into {out}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of the ``quadtune`` command."""
+    parser = argparse.ArgumentParser(
+        prog="quadtune",
+        description="Tune quadcopter flight-controller PID gains from stand recordings and logs.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("vehicle", help="print what the model derives from a vehicle file")
+    p.add_argument("file", help="vehicle TOML file")
+    p.add_argument("--json", action="store_true", help="JSON output")
+    _add_payload_args(p)
+    p.set_defaults(func=cmd_vehicle)
+
+    p = sub.add_parser("simulate", help="simulate an open-loop manoeuvre or a closed-loop step")
+    p.add_argument("--vehicle", required=True, help="vehicle TOML file")
+    p.add_argument("--manoeuvre", help="hover, climb, roll-left, roll-right, pitch-forward, "
+                   "pitch-back, yaw-left, yaw-right (open loop)")
+    p.add_argument("--setpoint", action="append", metavar="AXIS=DEG",
+                   help="closed-loop step, e.g. pitch=12 (repeatable)")
+    p.add_argument("--duration", type=float, default=4.0, metavar="S", help="seconds (default 4)")
+    p.add_argument("--out", required=True, metavar="FILE.csv", help="output CSV (PNG beside it)")
+    _add_payload_args(p)
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("import", help="convert a PX4 ULog, Betaflight blackbox or stand CSV")
+    p.add_argument("file", help="log file")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.set_defaults(func=cmd_import)
+
+    p = sub.add_parser("demo", help="simulate the paper's checks and a pitch step into a folder")
+    p.add_argument("--vehicle", default="datasets/vehicles/paper_x.toml")
+    p.add_argument("--out", default="reports/demo", metavar="DIR")
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv=None) -> int:
+    """Run the ``quadtune`` command; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except InputError as exc:
+        print(f"quadtune {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except NumericalError as exc:
+        print(f"quadtune {args.command}: numerical failure: {exc}", file=sys.stderr)
+        return 3
+    except QuadtuneError as exc:
+        print(f"quadtune {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
