@@ -1,0 +1,6 @@
+"""quadtune: tune quadcopter flight-controller PID gains from stand recordings and flight logs.
+
+``tuner`` reads data, builds problems from the symbolic model in :mod:`model`, solves them and
+writes reports. The recording format lives in :mod:`tuner.recording`, the importers of real logs
+in :mod:`tuner.importers`.
+"""
