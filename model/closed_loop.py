@@ -28,7 +28,8 @@ OUTPUT_NAMES = (("roll", "pitch", "yaw", "p", "q", "r", "p_sp", "q_sp", "r_sp")
                 + tuple(f"thrust_{i}" for i in range(1, N_MOTORS + 1))
                 + tuple(f"cmd_{i}" for i in range(1, N_MOTORS + 1))
                 + ("x", "y", "z", "torque_roll", "torque_pitch", "torque_yaw"))
-"""Closed-loop outputs per step (SI units, radians), taken at the start of the step."""
+"""Closed-loop outputs per step (SI units, radians), taken at the start of the step. With
+``thrust_filter="tema"`` the ``thrust_i`` are the filtered (measured) thrusts."""
 
 
 @dataclass(frozen=True)
@@ -45,13 +46,18 @@ class ModelOptions:
         RK4 substeps of the plant per FC period.
     delay_steps : int
         Length of the command delay buffer [FC periods]; the parameter ``delay`` [s] is
-        interpolated linearly within it (0: no transport delay).
+        interpolated linearly within it (0: no transport delay, ``delay`` is ignored; symbolic
+        delays beyond the buffer are cut to its length, :meth:`ClosedLoop.simulate` refuses them).
     saturation : {"hard", "smooth"}
         Exact limits (simulation, checks) or smooth ones (optimisation).
     smooth_width : float
         Width of the smooth limits [N] (torque and rate limits use proportional widths).
     translation : bool
         Integrate position and velocity (False: attitude only, as on the stand).
+    thrust_filter : {"none", "tema"}
+        ``"tema"``: the rigid body is driven by the motor thrusts as the paper's stand measures
+        them, sampled once per FC period and TEMA-filtered (parameter ``tema_alpha``), instead
+        of the motors' thrust itself; the filter adds 12 states.
     """
 
     rotational: str = "paper"
@@ -61,6 +67,7 @@ class ModelOptions:
     saturation: str = "hard"
     smooth_width: float = 0.05
     translation: bool = True
+    thrust_filter: str = "none"
 
     def __post_init__(self):
         if self.rotational not in dyn.ROTATIONAL_FORMS:
@@ -69,6 +76,9 @@ class ModelOptions:
         if self.saturation not in ("hard", "smooth"):
             raise InputError(f"expected 'hard' or 'smooth', got {self.saturation!r}",
                              field="saturation")
+        if self.thrust_filter not in ("none", "tema"):
+            raise InputError(f"expected 'none' or 'tema', got {self.thrust_filter!r}",
+                             field="thrust_filter")
         if not (self.loop_rate_hz > 0):
             raise InputError(f"expected > 0 Hz, got {self.loop_rate_hz}", field="loop_rate_hz")
         if int(self.n_substeps) != self.n_substeps or self.n_substeps < 1:
@@ -143,10 +153,15 @@ class Plant:
         return np.column_stack([np.asarray(x0, dtype=float), xs]).T
 
 
-def plant_rhs(x, target, p: dyn.ParamView, o: ModelOptions):
-    """Derivative of the plant state: rigid body driven by the thrust states, motor lag."""
+def plant_rhs(x, target, p: dyn.ParamView, o: ModelOptions, drive=None):
+    """Derivative of the plant state: motor lag, rigid body driven by the thrust states.
+
+    ``drive`` (4 thrusts [N], held) replaces the thrust states as the rigid body's input, for
+    the stand's filtered thrust measurement.
+    """
     thrust = x[12:16]
-    return ca.vertcat(dyn.rigid_body_rhs(x[:12], thrust, p, o.rotational, o.translation),
+    return ca.vertcat(dyn.rigid_body_rhs(x[:12], thrust if drive is None else drive, p,
+                                         o.rotational, o.translation),
                       dyn.motor_rhs(thrust, target, p))
 
 
@@ -156,6 +171,12 @@ class ClosedLoop:
     Parameters
     ----------
     options : ModelOptions
+
+    Notes
+    -----
+    The FC reads the rate states as its gyro: body rates with ``rotational="newton_euler"``,
+    Euler-angle rates with ``"paper"`` (equal at small angles, as that form assumes); the
+    ``p, q, r`` outputs mean the same in each case.
 
     Attributes
     ----------
@@ -173,8 +194,10 @@ class ClosedLoop:
     def __init__(self, options: ModelOptions = ModelOptions()):
         self.options = o = options
         nd = o.delay_steps
+        nf = 12 if o.thrust_filter == "tema" else 0
         self.state_names = (dyn.PLANT_STATES
                             + tuple(f"buf_{k}_{i}" for k in range(1, nd + 1) for i in range(1, 5))
+                            + tuple(f"tema{j}_{i}" for j in range(1, nf // 4 + 1) for i in range(1, 5))
                             + CONTROLLER_STATES)
         n_plant = len(dyn.PLANT_STATES)
         x = ca.SX.sym("x", len(self.state_names))
@@ -186,7 +209,8 @@ class ClosedLoop:
 
         xp = x[:n_plant]
         buf = x[n_plant:n_plant + 4 * nd]
-        xc = x[n_plant + 4 * nd:]
+        xf = x[n_plant + 4 * nd:n_plant + 4 * nd + nf]
+        xc = x[n_plant + 4 * nd + nf:]
         xc_next, thrust_sp, rate_sp, torque = fc_update(
             xc, xp[6:9], xp[9:12], sp, gains, fc, o.dt, o.width)
         t_min_fc, t_max_fc = fc[16], fc[17]
@@ -204,13 +228,21 @@ class ClosedLoop:
         target = (pv.motor("gain") * (pv.thrust_min + cmd_delayed * (pv.thrust_max - pv.thrust_min))
                   + pv.motor("offset"))
         target = dyn.clip(target, pv.thrust_min, pv.thrust_max, o.width)
-        f = lambda xx, uu: plant_rhs(xx, uu, pv, o)  # noqa: E731
+        if nf:
+            xf_next, measured = self._tema(xf, xp[12:16], pv.tema_alpha)
+            f = lambda xx, uu: plant_rhs(xx, uu, pv, o, measured)  # noqa: E731
+        else:
+            xf_next, measured = ca.SX(0, 1), xp[12:16]
+            f = lambda xx, uu: plant_rhs(xx, uu, pv, o)  # noqa: E731
         xp_next = dyn.rk4(f, xp, target, o.dt, o.n_substeps)
-        y = ca.vertcat(xp[6:12], rate_sp, xp[12:16], cmd, xp[0:3], torque)
+        y = ca.vertcat(xp[6:12], rate_sp, measured, cmd, xp[0:3], torque)
         self.step = ca.Function(
-            "closed_loop_step", [x, sp, p, gains, fc], [ca.vertcat(xp_next, buf_next, xc_next), y],
+            "closed_loop_step", [x, sp, p, gains, fc],
+            [ca.vertcat(xp_next, buf_next, xf_next, xc_next), y],
             ["x", "sp", "p", "gains", "fc"], ["x_next", "y"], {"cse": True})
         self._rollouts = {}
+
+    _tema = staticmethod(dyn.tema_function(N_MOTORS))
 
     @property
     def n_states(self) -> int:
@@ -247,9 +279,13 @@ class ClosedLoop:
         x0 = np.zeros(self.n_states)
         x0[12:16] = params.hover_thrust() if thrust is None else thrust
         nd = self.options.delay_steps
-        if nd:
-            cmd = (x0[12:16] - params.thrust_min) / (params.thrust_max - params.thrust_min)
+        if nd:  # the commands that hold the motors where they are (inverse of the calibration)
+            cmd = (((x0[12:16] - params.motor_offset) / params.motor_gain - params.thrust_min)
+                   / (params.thrust_max - params.thrust_min))
             x0[16:16 + 4 * nd] = np.tile(cmd, nd)
+        if self.options.thrust_filter == "tema":
+            k = 16 + 4 * nd
+            x0[k:k + 12] = np.tile(x0[12:16], 3)
         return x0
 
     def simulate(self, params: PhysicalParams, gains: Gains, fc: FCConfig, setpoints, x0=None,
@@ -283,6 +319,10 @@ class ClosedLoop:
         if sp.shape[1] != len(SETPOINT_NAMES):
             raise InputError(f"setpoints need {len(SETPOINT_NAMES)} columns {SETPOINT_NAMES}, "
                              f"got {sp.shape[1]}", field="setpoints")
+        if params.delay > self.options.delay_steps * self.options.dt + 1e-12:
+            raise InputError(f"delay {params.delay} s exceeds the model's delay buffer of "
+                             f"{self.options.delay_steps} periods ({self.options.delay_steps * self.options.dt} s); "
+                             "raise ModelOptions.delay_steps", field="delay")
         x0 = self.initial_state(params) if x0 is None else np.asarray(x0, dtype=float)
         n = sp.shape[0]
         xs, ys = self.rollout(n, compiled)(x0, sp.T, params.to_vector(), gains.to_vector(),

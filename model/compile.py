@@ -68,7 +68,8 @@ def compiled(f: ca.Function, flags=DEFAULT_FLAGS, cc: str | None = None) -> ca.F
             os.chdir(cwd)
         src = Path(tmp) / src_name
         code = src.read_bytes()
-        key = hashlib.sha256(code + " ".join(flags).encode() + ca.__version__.encode()).hexdigest()[:16]
+        key = hashlib.sha256(code + " ".join(flags).encode() + ca.__version__.encode()
+                             + _cpu_id().encode()).hexdigest()[:16]
         out_dir = cache_dir()
         lib = out_dir / f"{name}_{key}.so"
         if not lib.exists():
@@ -84,6 +85,18 @@ def compiled(f: ca.Function, flags=DEFAULT_FLAGS, cc: str | None = None) -> ca.F
             shutil.copyfile(tmp_lib, partial)
             os.replace(partial, lib)
     return ca.external(name, str(lib))
+
+
+def _cpu_id() -> str:
+    """The processor model and features: libraries built with -march=native are CPU-specific."""
+    import platform
+
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+        keep = [ln for ln in lines if ln.startswith(("model name", "flags", "Features"))][:2]
+    except OSError:
+        keep = []
+    return platform.machine() + platform.processor() + "".join(keep)
 
 
 def _warn_once(msg: str) -> None:

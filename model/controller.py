@@ -215,7 +215,9 @@ def mix(mixer, throttle, torque, t_min, t_max, smooth_width=None):
 
     The attitude part ``d = M[:, 1:] tau`` is scaled down uniformly when its spread exceeds the
     motors' range ``t_max - t_min``; then the collective ``M[:, 0] * throttle`` is shifted (the
-    throttle clipped) so that every motor lies within ``[t_min, t_max]``.
+    throttle clipped) so that every motor lies within ``[t_min, t_max]``. A last per-motor clip
+    to ``[t_min, t_max]`` guards the case where no throttle fits (an uneven thrust column of the
+    mixer, e.g. a CG offset).
 
     Parameters
     ----------

@@ -109,8 +109,9 @@ def wrench(thrust, p: ParamView):
 def rotor_momentum(thrust, p: ParamView):
     """Body-z angular momentum of the rotors ``h_z = J Omega`` [kg m^2/s].
 
-    ``Omega = -sum(spin_i w_i)`` with ``w_i = sqrt(T_i / C)``: a counter-clockwise rotor (seen
-    from above) spins about body -z.
+    ``Omega = -sum(spin_i w_i)`` with ``w_i = sqrt(T_i / C + 1e-9)``: a counter-clockwise rotor
+    (seen from above) spins about body -z. The 1e-9 rad^2/s^2 keeps the derivative finite at
+    zero thrust (slope ~3e4 there: scale gradients accordingly when a motor sits at 0 N).
     """
     w = ca.sqrt(ca.fmax(thrust, 0) * p.inv("k_thrust") + 1e-9)
     return -p.j_rotor * ca.dot(p.motor("spin"), w)

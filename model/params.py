@@ -25,7 +25,7 @@ def _names():
     names += [f"ry_{i}" for i in range(1, N_MOTORS + 1)]
     names += [f"spin_{i}" for i in range(1, N_MOTORS + 1)]
     names += ["c_m", "tau_motor", "delay", "thrust_min", "thrust_max", "k_thrust",
-              "j_rotor", "drag", "g"]
+              "j_rotor", "drag", "g", "tema_alpha"]
     names += [f"gain_{i}" for i in range(1, N_MOTORS + 1)]
     names += [f"offset_{i}" for i in range(1, N_MOTORS + 1)]
     return tuple(names)
@@ -65,6 +65,9 @@ class PhysicalParams:
         Linear translational drag [N s/m].
     g : float
         Gravity [m/s^2].
+    tema_alpha : float
+        Smoothing factor of the stand's TEMA thrust filter per FC period, in (0, 1]; 1 is no
+        filtering (used when the model's ``thrust_filter`` is ``"tema"``).
     motor_gain, motor_offset : numpy.ndarray, shape (4,)
         Per-motor thrust gain [-] and offset [N] on the commanded thrust (calibration errors).
     """
@@ -82,6 +85,7 @@ class PhysicalParams:
     j_rotor: float = 3.0e-5
     drag: float = 0.0
     g: float = GRAVITY
+    tema_alpha: float = 1.0
     motor_gain: np.ndarray = field(default_factory=lambda: np.ones(N_MOTORS))
     motor_offset: np.ndarray = field(default_factory=lambda: np.zeros(N_MOTORS))
 
@@ -103,6 +107,8 @@ class PhysicalParams:
             value = getattr(self, name)
             if not np.isfinite(value) or value < 0:
                 raise InputError(f"must be a finite number >= 0, got {value}", field=name)
+        if not (0 < self.tema_alpha <= 1):
+            raise InputError(f"must lie in (0, 1], got {self.tema_alpha}", field="tema_alpha")
         if self.thrust_min >= self.thrust_max:
             raise InputError(f"thrust_min ({self.thrust_min} N) must be below thrust_max "
                              f"({self.thrust_max} N)", field="thrust_min")
@@ -122,7 +128,7 @@ class PhysicalParams:
         v = [self.mass, i[0, 0], i[1, 1], i[2, 2], i[0, 1], i[0, 2], i[1, 2]]
         v += list(self.rotor_xy[:, 0]) + list(self.rotor_xy[:, 1]) + list(self.spins)
         v += [self.c_m, self.tau_motor, self.delay, self.thrust_min, self.thrust_max,
-              self.k_thrust, self.j_rotor, self.drag, self.g]
+              self.k_thrust, self.j_rotor, self.drag, self.g, self.tema_alpha]
         v += list(self.motor_gain) + list(self.motor_offset)
         return np.asarray(v, dtype=float)
 
@@ -144,6 +150,7 @@ class PhysicalParams:
             spins=[d[f"spin_{i}"] for i in idx], c_m=d["c_m"], tau_motor=d["tau_motor"],
             delay=d["delay"], thrust_min=d["thrust_min"], thrust_max=d["thrust_max"],
             k_thrust=d["k_thrust"], j_rotor=d["j_rotor"], drag=d["drag"], g=d["g"],
+            tema_alpha=d["tema_alpha"],
             motor_gain=[d[f"gain_{i}"] for i in idx], motor_offset=[d[f"offset_{i}"] for i in idx])
 
     @staticmethod
