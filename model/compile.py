@@ -20,7 +20,9 @@ import casadi as ca
 
 __all__ = ["compiled", "cache_dir", "compiler_available"]
 
-DEFAULT_FLAGS = ("-O3", "-march=native", "-ffast-math", "-fPIC", "-shared")
+DEFAULT_FLAGS = ("-O3", "-march=native", "-ffast-math", "-fPIC")
+"""Compile flags. Linking is a separate step without -ffast-math, so that gcc does not add the
+start-up code that switches the whole process to flush-to-zero arithmetic."""
 _warned = set()
 
 
@@ -75,8 +77,12 @@ def compiled(f: ca.Function, flags=DEFAULT_FLAGS, cc: str | None = None) -> ca.F
         if not lib.exists():
             out_dir.mkdir(parents=True, exist_ok=True)
             tmp_lib = Path(tmp) / "f.so"
-            proc = subprocess.run([cc, *flags, str(src), "-o", str(tmp_lib), "-lm"],
+            obj = Path(tmp) / "f.o"
+            proc = subprocess.run([cc, *flags, "-c", str(src), "-o", str(obj)],
                                   capture_output=True, text=True)
+            if proc.returncode == 0:
+                proc = subprocess.run([cc, "-shared", str(obj), "-o", str(tmp_lib), "-lm"],
+                                      capture_output=True, text=True)
             if proc.returncode != 0:
                 _warn_once(f"compiling {name} failed ({proc.stderr.strip()[:200]}); "
                            "using the uncompiled CasADi function")

@@ -120,6 +120,9 @@ def test_compiled_equals_plain_and_falls_back(paper_vehicle, monkeypatch):
     plain = loop.simulate(p, g, fc, sp)
     comp = loop.simulate(p, g, fc, sp, compiled=True)
     assert np.abs(plain["y"] - comp["y"]).max() < 1e-9
+    # loading the library must not switch the process to flush-to-zero (subnormals survive)
+    tiny = float(np.float64(5e-324)) * 2.0
+    assert tiny != 0.0
     monkeypatch.setenv("CC", "no-such-compiler-quadtune")
     fallback = ClosedLoop()
     with pytest.warns(RuntimeWarning, match="no C compiler"):

@@ -87,6 +87,72 @@ def cmd_import(args) -> int:
     return 0
 
 
+def cmd_generate(args) -> int:
+    from .emulator import generate_datasets
+
+    vehicle = load_vehicle(args.vehicle)
+    for path in generate_datasets(vehicle, args.vehicle, args.out, args.name):
+        print(f"wrote {path}")
+    return 0
+
+
+def _load_recordings(paths):
+    from .recording import load_recording
+
+    if not paths:
+        raise InputError("no recordings given", field="DATASET")
+    return [load_recording(p) for p in paths]
+
+
+def _vehicle_arg(args):
+    return load_vehicle(args.vehicle) if getattr(args, "vehicle", None) else None
+
+
+def cmd_replay(args) -> int:
+    from .replay import replay
+
+    rec = _load_recordings([args.dataset])[0]
+    result = replay(rec, _vehicle_arg(args), rotational=args.rotational)
+    paths = result.save(args.out)
+    for axis, m in result.fidelity.items():
+        print(f"{axis:5s} modelled vs recorded: MAE {m['mae']:.4f} deg, max {m['max']:.4f} deg")
+    print(f"wrote {', '.join(str(p) for p in paths.values())}")
+    return 0
+
+
+def _parse_fixed(items) -> dict:
+    out = {}
+    for item in items or ():
+        key, sep, value = item.partition("=")
+        try:
+            out[key.strip()] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep:
+            raise InputError(f"expected NAME=VALUE (SI units), got '{item}'", field="--fix")
+    return out
+
+
+def cmd_fit(args) -> int:
+    from .fit import fit
+
+    recs = _load_recordings(args.dataset)
+    free = [n.strip() for n in args.free.split(",") if n.strip()]
+    result = fit(recs, _vehicle_arg(args), free, mode=args.mode, fixed=_parse_fixed(args.fix),
+                 validation_fraction=args.validation, rotational=args.rotational)
+    paths = result.save(args.out)
+    table = result.to_pandas()
+    print(table.to_string(float_format=lambda v: f"{v:.6g}"))
+    for w in result.warnings_:
+        print(f"warning: {w}", file=sys.stderr)
+    print(f"wrote {', '.join(str(p) for p in paths.values())}")
+    if not result.converged:
+        print(f"quadtune fit: numerical failure: {result.status_['message']} (results written, "
+              "marked unconverged)", file=sys.stderr)
+        return 3
+    return 0
+
+
 def cmd_demo(args) -> int:
     from .simulate import MANOEUVRES, simulate_manoeuvre, simulate_setpoints
 
@@ -131,6 +197,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("file", help="log file")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.set_defaults(func=cmd_import)
+
+    p = sub.add_parser("replay", help="drive the model with a recording's thrusts; paper metrics")
+    p.add_argument("dataset", help="recording (CSV + TOML sidecar)")
+    p.add_argument("--vehicle", help="vehicle TOML (default: the sidecar's)")
+    p.add_argument("--rotational", default="paper", choices=("paper", "newton_euler"))
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.set_defaults(func=cmd_replay)
+
+    p = sub.add_parser("fit", help="fit physical parameters to recordings")
+    p.add_argument("dataset", nargs="+", help="recordings of one vehicle")
+    p.add_argument("--free", default="ixx,iyy,izz,tau_motor,delay",
+                   help="comma-separated: ixx, iyy, izz, inertia_scale, c_m, tau_motor, delay, "
+                        "tema_alpha, gain_1..4, offset_1..4 (default %(default)s)")
+    p.add_argument("--fix", action="append", metavar="NAME=VALUE",
+                   help="set a parameter that is not free, e.g. c_m=0.0145 (repeatable)")
+    p.add_argument("--mode", default="closed_loop", choices=("closed_loop", "open_loop"))
+    p.add_argument("--validation", type=float, default=0.25, metavar="FRACTION",
+                   help="final fraction held out (default 0.25)")
+    p.add_argument("--vehicle", help="nominal vehicle TOML (default: the sidecar's)")
+    p.add_argument("--rotational", default="paper", choices=("paper", "newton_euler"))
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.set_defaults(func=cmd_fit)
+
+    p = sub.add_parser("generate", help="write the emulated stand recordings (paper's manoeuvres)")
+    p.add_argument("--vehicle", default="datasets/vehicles/paper_x.toml", help="nominal vehicle")
+    p.add_argument("--name", action="append", help="only these datasets (repeatable)")
+    p.add_argument("--out", default="datasets/generated", metavar="DIR")
+    p.set_defaults(func=cmd_generate)
 
     p = sub.add_parser("demo", help="simulate the paper's checks and a pitch step into a folder")
     p.add_argument("--vehicle", default="datasets/vehicles/paper_x.toml")

@@ -1,0 +1,394 @@
+"""Betaflight / Cleanflight blackbox logs (``.bbl``, ``.bfl``) -> recordings (via orangebox).
+
+Every log session in a file becomes its own :class:`~tuner.recording.Recording`; sessions that
+do not decode are reported in :attr:`BlackboxImport.skipped`, not raised.
+
+Fields used and conversions:
+
+===========================  =============================  ===================================
+columns                      blackbox field                 conversion
+===========================  =============================  ===================================
+``t``                        ``time``                       us -> s from the first kept frame
+``p q r``                    ``gyroADC[0..2]``              deg/s; pitch and yaw sign flipped
+``p_sp q_sp r_sp``           ``setpoint[0..2]``             deg/s; pitch and yaw sign flipped
+``cmd_1 .. cmd_4``           ``motor[0..3]``                ``(m - low) / (high - low)`` with
+                                                            the header ``motorOutput``, clipped
+                                                            to 0..1
+``rc_throttle``              ``setpoint[3]``                0..1000 -> 0..1
+``term_{p,i,d,f}_<axis>``    ``axisP/I/D/F[0..2]``          Betaflight PID-sum units, FRD signs
+===========================  =============================  ===================================
+
+Betaflight's body axes are x forward, y left, z up: a positive pitch rate is nose down and a
+positive yaw rate is nose left. The recording uses the FRD body frame of the model (x forward,
+y right, z down), so pitch and yaw rates, setpoints and PID terms change sign. Motor ``motor[k]``
+is motor ``k + 1`` of the ``betaflight_quad_x`` layout (1 rear-right, 2 front-right, 3 rear-left,
+4 front-left).
+
+Decoder artefacts (frames with negative motor values or desynchronised time, as orangebox
+produces around frame errors) are dropped: each session keeps its longest run of frames with a
+regular time step, minus frames with negative motor values; the counts go into the sidecar.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass
+from operator import itemgetter
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from model.errors import InputError
+from tuner.recording import GAP_FACTOR, Recording, validate_recording
+
+__all__ = ["BLACKBOX_MAGIC", "BlackboxImport", "SkippedSession", "native_gains", "read_blackbox"]
+
+BLACKBOX_MAGIC = b"H Product:Blackbox flight data recorder"
+"""First bytes of every blackbox log session."""
+
+_AXES = ("roll", "pitch", "yaw")
+_FRD_SIGN = (1.0, -1.0, -1.0)       # Betaflight (x fwd, y left, z up) -> FRD per axis
+_NEEDED = ["time", "gyroADC[0]", "gyroADC[1]", "gyroADC[2]", "setpoint[0]", "setpoint[1]",
+           "setpoint[2]", "motor[0]", "motor[1]", "motor[2]", "motor[3]"]
+_TERMS = {"p": "axisP", "i": "axisI", "d": "axisD", "f": "axisF"}
+
+# [fc.native] key -> header names that hold it (Betaflight renamed some across versions)
+_SCALAR_HEADERS = {
+    "looptime": ["looptime"],
+    "pid_process_denom": ["pid_process_denom"],
+    "gyro_sync_denom": ["gyro_sync_denom"],
+    "d_min_gain": ["d_min_gain"],
+    "d_min_advance": ["d_min_advance"],
+    "ff_boost": ["ff_boost", "feedforward_boost"],
+    "ff_transition": ["feedforward_transition", "ff_transition"],
+    "dterm_lowpass_hz": ["dterm_lowpass_hz", "dterm_lpf1_static_hz"],
+    "dterm_lowpass2_hz": ["dterm_lowpass2_hz", "dterm_lpf2_static_hz"],
+    "dterm_filter_type": ["dterm_filter_type", "dterm_lpf1_type"],
+    "dterm_filter2_type": ["dterm_filter2_type", "dterm_lpf2_type"],
+    "gyro_lowpass_hz": ["gyro_lowpass_hz", "gyro_lpf1_static_hz"],
+    "gyro_lowpass2_hz": ["gyro_lowpass2_hz", "gyro_lpf2_static_hz"],
+    "yaw_lowpass_hz": ["yaw_lowpass_hz"],
+    "iterm_relax_cutoff": ["iterm_relax_cutoff"],
+    "tpa_rate": ["tpa_rate"],
+    "tpa_breakpoint": ["tpa_breakpoint"],
+    "pidsum_limit": ["pidsum_limit"],
+    "pidsum_limit_yaw": ["pidsum_limit_yaw"],
+    "motor_pwm_protocol": ["motor_pwm_protocol"],
+    "rates_type": ["rates_type"],
+}
+_PAIR_HEADERS = {                   # [min, max] lists
+    "dterm_lowpass_dyn": ["dterm_lowpass_dyn_hz", "dterm_lpf1_dyn_hz"],
+    "gyro_lowpass_dyn": ["gyro_lowpass_dyn_hz", "gyro_lpf1_dyn_hz"],
+}
+_AXIS_HEADERS = {                   # per-axis lists [roll, pitch, yaw]
+    "f": ["feedforward_weight", "ff_weight"],
+    "d_min": ["d_min"],
+    "d_max": ["d_max"],
+    "rc_rate": ["rc_rates"],
+    "rate": ["rates"],
+    "rc_expo": ["rc_expo"],
+}
+
+
+@dataclass(frozen=True)
+class SkippedSession:
+    """A log session that was not imported.
+
+    Attributes
+    ----------
+    index : int
+        1-based session number within the file.
+    reason : str
+        Why it was skipped.
+    """
+
+    index: int
+    reason: str
+
+
+@dataclass(frozen=True)
+class BlackboxImport:
+    """Result of :func:`read_blackbox`: the decoded sessions and the skipped ones.
+
+    Iterating over it, ``len()`` and indexing act on :attr:`recordings`.
+
+    Attributes
+    ----------
+    path : pathlib.Path
+        The log file.
+    session_count : int
+        Sessions found in the file.
+    recordings : tuple of Recording
+        One per decoded session, in file order (``meta["recording"]["session"]`` is its number).
+    skipped : tuple of SkippedSession
+        The sessions that did not decode, with the reason.
+    """
+
+    path: Path
+    session_count: int
+    recordings: tuple[Recording, ...]
+    skipped: tuple[SkippedSession, ...]
+
+    def __iter__(self) -> Iterator[Recording]:
+        return iter(self.recordings)
+
+    def __len__(self) -> int:
+        return len(self.recordings)
+
+    def __getitem__(self, index: int) -> Recording:
+        return self.recordings[index]
+
+    def report(self) -> str:
+        """One line per session: decoded (duration, rows) or skipped (reason)."""
+        lines = [f"{self.path.name}: {self.session_count} session(s), {len(self.recordings)} "
+                 f"decoded, {len(self.skipped)} skipped"]
+        for rec in self.recordings:
+            info = rec.meta["recording"]
+            lines.append(f"  session {info['session']}: {rec.duration:.2f} s, "
+                         f"{len(rec.data)} frames")
+        for skip in self.skipped:
+            lines.append(f"  session {skip.index}: skipped ({skip.reason})")
+        return "\n".join(lines)
+
+
+def read_blackbox(path: str | os.PathLike, *, min_frames: int = 50) -> BlackboxImport:
+    """Decode every session of a Betaflight blackbox log.
+
+    Parameters
+    ----------
+    path : path-like
+        A ``.bbl`` / ``.bfl`` file (one or more sessions).
+    min_frames : int
+        Sessions with fewer usable frames are skipped.
+
+    Returns
+    -------
+    BlackboxImport
+        The recordings (columns as in the module docstring; ``meta`` with ``[recording]``,
+        ``[vehicle] layout = "betaflight_quad_x"``, ``[fc]`` with the loop rate and
+        ``[fc.native]`` gains from the header) and the skipped sessions.
+
+    Raises
+    ------
+    InputError
+        If orangebox is not installed, the file is missing, or it is not a blackbox log. Damaged
+        sessions are not errors: they are listed in ``skipped``.
+    """
+    path = Path(path)
+    parser_class = _orangebox_parser()
+    if not path.is_file():
+        raise InputError("file not found", path=path)
+    with open(path, "rb") as handle:
+        head = handle.read(len(BLACKBOX_MAGIC))
+    if head != BLACKBOX_MAGIC:
+        raise InputError(f"not a blackbox log: expected it to start with {BLACKBOX_MAGIC!r}, "
+                         f"found {head!r}", path=path)
+    recordings, skipped = [], []
+    with _quiet_orangebox():
+        try:
+            parser = parser_class.load(str(path))
+        except Exception as exc:                          # orangebox raises many types
+            raise InputError(f"orangebox cannot read the log ({type(exc).__name__}: {exc})",
+                             path=path) from None
+        count = parser.reader.log_count
+        for index in range(1, count + 1):
+            try:
+                rec = _read_session(parser, index, path, count, min_frames)
+            except _SessionSkipped as skip:
+                skipped.append(SkippedSession(index, str(skip)))
+                continue
+            recordings.append(rec)
+    for rec in recordings:
+        rec.meta["recording"]["skipped_sessions"] = [s.index for s in skipped]
+    return BlackboxImport(path, count, tuple(recordings), tuple(skipped))
+
+
+def native_gains(headers: dict) -> dict:
+    """The ``[fc.native]`` table from a blackbox header (Betaflight CLI names).
+
+    ``rollPID = [35, 75, 35]`` becomes ``p_roll = 35, i_roll = 75, d_roll = 35``; per-axis lists
+    (``feedforward_weight``, ``d_min``, rates) become ``<name>_<axis>``; filter cut-offs [Hz],
+    ``looptime`` [us] and ``pid_process_denom`` are copied.
+    """
+    native: dict[str, float | int] = {}
+    for axis in _AXES:
+        gains = headers.get(f"{axis}PID")
+        if isinstance(gains, list):
+            for term, value in zip(("p", "i", "d"), gains):
+                native[f"{term}_{axis}"] = value
+    for key, names in _AXIS_HEADERS.items():
+        values = _first_header(headers, names)
+        if isinstance(values, list):
+            for axis, value in zip(_AXES, values):
+                native[f"{key}_{axis}"] = value
+    for key, names in _SCALAR_HEADERS.items():
+        value = _first_header(headers, names)
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            native[key] = value
+    for key, names in _PAIR_HEADERS.items():
+        value = _first_header(headers, names)
+        if isinstance(value, list) and len(value) == 2:
+            native[f"{key}_min_hz"], native[f"{key}_max_hz"] = value
+    output = headers.get("motorOutput")
+    if isinstance(output, list) and len(output) == 2:
+        native["motor_output_low"], native["motor_output_high"] = output
+    return native
+
+
+# --------------------------------------------------------------------------------------------
+
+class _SessionSkipped(Exception):
+    """Internal: the session cannot be imported; the message says why."""
+
+
+def _orangebox_parser():
+    try:
+        from orangebox import Parser
+    except ImportError:
+        raise InputError("reading Betaflight blackbox logs needs the orangebox package; see "
+                         "datasets/README.md for the install command") from None
+    return Parser
+
+
+@contextlib.contextmanager
+def _quiet_orangebox():
+    """orangebox logs every frame error as a warning; keep them out of the user's terminal."""
+    logger = logging.getLogger("orangebox")
+    level = logger.level
+    logger.setLevel(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
+
+
+def _read_session(parser, index: int, path: Path, count: int, min_frames: int) -> Recording:
+    try:
+        parser.set_log_index(index)
+    except ValueError as exc:
+        if "non-negative" in str(exc):
+            raise _SessionSkipped("no frame data after the header (orangebox cannot size "
+                                  f"the session: {exc})") from None
+        raise _SessionSkipped(f"header does not decode ({exc})") from None
+    except Exception as exc:
+        raise _SessionSkipped(f"header does not decode ({type(exc).__name__}: {exc})") from None
+    headers = parser.headers
+    names = parser.field_names
+    absent = [n for n in _NEEDED if n not in names]
+    if absent:
+        raise _SessionSkipped(f"fields missing from the header: {', '.join(absent)}")
+    term_names = [f"{field}[{k}]" for field in _TERMS.values() for k in range(3)
+                  if f"{field}[{k}]" in names]
+    wanted = _NEEDED + (["setpoint[3]"] if "setpoint[3]" in names else []) + term_names
+    pick = itemgetter(*[names.index(n) for n in wanted])
+    rows, stop_reason = [], None
+    try:
+        for frame in parser.frames():
+            rows.append(pick(frame.data))
+    except Exception as exc:                             # truncated or corrupt tail
+        stop_reason = f"decoding stopped after {len(rows)} frames ({type(exc).__name__}: {exc})"
+    if len(rows) < min_frames:
+        raise _SessionSkipped(f"{len(rows)} frame(s) decoded, fewer than {min_frames}"
+                              + (f"; {stop_reason}" if stop_reason else ""))
+    try:
+        table = np.array(rows, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise _SessionSkipped(f"frames hold non-numeric values ({exc})") from None
+    column = {name: k for k, name in enumerate(wanted)}
+    keep, notes = _regular_run(table[:, column["time"]])
+    motors = table[:, [column[f"motor[{k}]"] for k in range(4)]]
+    negative = (motors < 0).any(axis=1) & keep
+    keep &= ~negative
+    notes["frames_negative_motor"] = int(negative.sum())
+    table = table[keep]
+    if len(table) < min_frames:
+        raise _SessionSkipped(f"only {len(table)} usable frame(s) after dropping decoder "
+                              f"artefacts, fewer than {min_frames}")
+
+    low, high = _motor_range(headers)
+    frame = {"t": (table[:, column["time"]] - table[0, column["time"]]) / 1e6}
+    for k, (rate, rate_sp) in enumerate((("p", "p_sp"), ("q", "q_sp"), ("r", "r_sp"))):
+        frame[rate] = _to_frd(k, table[:, column[f"gyroADC[{k}]"]])
+        frame[rate_sp] = _to_frd(k, table[:, column[f"setpoint[{k}]"]])
+    raw_cmd = (table[:, [column[f"motor[{k}]"] for k in range(4)]] - low) / (high - low)
+    notes["cmd_samples_clipped"] = int(((raw_cmd < 0) | (raw_cmd > 1)).sum())
+    for k in range(4):
+        frame[f"cmd_{k + 1}"] = np.clip(raw_cmd[:, k], 0.0, 1.0)
+    if "setpoint[3]" in column:
+        frame["rc_throttle"] = np.clip(table[:, column["setpoint[3]"]] / 1000.0, 0.0, 1.0)
+    for term, field in _TERMS.items():
+        for k, axis in enumerate(_AXES):
+            if f"{field}[{k}]" in column:
+                frame[f"term_{term}_{axis}"] = _to_frd(k, table[:, column[f"{field}[{k}]"]])
+
+    log_rate = 1.0 / float(np.median(np.diff(frame["t"])))
+    fc = {"firmware": "betaflight"}
+    looptime, denom = headers.get("looptime"), headers.get("pid_process_denom", 1)
+    if isinstance(looptime, (int, float)) and looptime > 0 and isinstance(denom, (int, float)) \
+            and denom > 0:
+        fc["loop_rate_hz"] = 1e6 / (looptime * denom)   # gyro period [us] x PID denominator
+    if isinstance(headers.get("Firmware revision"), str):
+        fc["firmware_version"] = headers["Firmware revision"]
+    fc["native"] = native_gains(headers)
+    recording = {
+        "source": "betaflight_blackbox",
+        "origin": f"{path.name}, session {index} of {count}"
+                  + (f", craft '{headers['Craft name']}'" if headers.get("Craft name") else ""),
+        "licence": "unknown: the terms of the source log apply",
+        "description": (f"Betaflight blackbox session imported by quadtune; logged at "
+                        f"{log_rate:.4g} Hz; t = 0 at log time "
+                        f"{int(table[0, column['time']])} us"),
+        "session": index,
+        "sessions_in_file": count,
+        "log_rate_hz": float(f"{log_rate:.6g}"),
+        "frames_decoded": len(rows),
+        "frames_kept": len(table),
+        **notes,
+    }
+    if stop_reason:
+        recording["truncated"] = stop_reason
+    meta = {"recording": recording, "vehicle": {"layout": "betaflight_quad_x"}, "fc": fc}
+    try:
+        return validate_recording(Recording(pd.DataFrame(frame), meta, None), allow_gaps=True)
+    except InputError as exc:
+        raise _SessionSkipped(f"decoded values fail validation ({exc.message})") from None
+
+
+def _to_frd(axis: int, values: np.ndarray) -> np.ndarray:
+    """Betaflight axis ``axis`` (0 roll, 1 pitch, 2 yaw) in the FRD frame (+ 0.0: no -0.0)."""
+    return _FRD_SIGN[axis] * values + 0.0
+
+
+def _regular_run(time_us: np.ndarray) -> tuple[np.ndarray, dict]:
+    """Mask of the longest run of frames whose time steps are within GAP_FACTOR of the median."""
+    steps = np.diff(time_us)
+    keep = np.zeros(time_us.size, dtype=bool)
+    positive = steps[steps > 0]
+    if positive.size == 0:
+        return keep, {"frames_irregular_time": int(time_us.size)}
+    median = float(np.median(positive))
+    broken = (steps <= 0) | (steps > GAP_FACTOR * median) | (steps < median / GAP_FACTOR)
+    bounds = np.r_[0, np.flatnonzero(broken) + 1, time_us.size]
+    lengths = np.diff(bounds)
+    best = int(np.argmax(lengths))
+    keep[bounds[best]:bounds[best + 1]] = True
+    return keep, {"frames_irregular_time": int(time_us.size - lengths[best]),
+                  "runs_of_regular_time": int(lengths.size)}
+
+
+def _motor_range(headers: dict) -> tuple[float, float]:
+    output = headers.get("motorOutput")
+    if isinstance(output, list) and len(output) == 2 and output[1] > output[0]:
+        return float(output[0]), float(output[1])
+    raise _SessionSkipped(f"header motorOutput must be [low, high], found {output!r}")
+
+
+def _first_header(headers: dict, names: list[str]):
+    for name in names:
+        if name in headers:
+            return headers[name]
+    return None

@@ -1,0 +1,146 @@
+"""From a recording and its sidecar to the model's inputs: vehicle, FC, setpoints, measurements."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from model import (FCConfig, Gains, InputError, ModelOptions, Payload, PhysicalParams, Vehicle,
+                   load_vehicle, vehicle_from_dict)
+
+from .recording import Recording
+
+__all__ = ["StandRun", "stand_run", "vehicle_of", "payload_of"]
+
+
+def vehicle_of(rec: Recording, vehicle: Vehicle | None = None) -> Vehicle:
+    """The recording's vehicle: ``vehicle`` if given, else its sidecar's file or inline table."""
+    if vehicle is not None:
+        return vehicle
+    path = rec.vehicle_path()
+    if path is not None:
+        return load_vehicle(path)
+    inline = rec.vehicle_inline()
+    if inline is not None:
+        return vehicle_from_dict(inline, path=rec.sidecar_path)
+    raise InputError("needs a vehicle: give one, or [vehicle].file / [vehicle.inline] in the sidecar",
+                     path=rec.sidecar_path or rec.path, field="vehicle.file")
+
+
+def payload_of(rec: Recording) -> Payload | None:
+    """The sidecar's ``[payload]``, or None."""
+    table = rec.meta.get("payload")
+    if not table or not table.get("mass_kg"):
+        return None
+    return Payload(float(table["mass_kg"]), tuple(table.get("offset_m", (0.0, 0.0, 0.0))))
+
+
+@dataclass(frozen=True)
+class StandRun:
+    """A recording as the model sees it (SI units, radians).
+
+    Attributes
+    ----------
+    recording : Recording
+    vehicle : Vehicle
+        Nominal vehicle (without payload).
+    payload : Payload or None
+    params : PhysicalParams
+        Nominal parameters of the vehicle with the payload (and the stand's TEMA factor).
+    gains : Gains or None
+        The FC's gains in physical units, when the sidecar has them.
+    fc : FCConfig
+    options : ModelOptions
+        Loop rate of the recording, TEMA thrust filter when the thrust columns are filtered.
+    t : numpy.ndarray (N,)
+    setpoints : numpy.ndarray (N, 4)
+        Desired roll, pitch, yaw [rad], throttle [N] (nominal hover if not recorded).
+    angles : numpy.ndarray (N, 3) or None
+        Recorded roll, pitch, yaw [rad].
+    thrust : numpy.ndarray (N, 4) or None
+        Recorded thrusts [N].
+    """
+
+    recording: Recording
+    vehicle: Vehicle
+    payload: Payload | None
+    params: PhysicalParams
+    gains: Gains | None
+    fc: FCConfig
+    options: ModelOptions
+    t: np.ndarray
+    setpoints: np.ndarray
+    angles: np.ndarray | None
+    thrust: np.ndarray | None
+
+    @property
+    def n(self) -> int:
+        """Number of samples."""
+        return self.t.size
+
+    def require_gains(self, purpose: str) -> Gains:
+        """The gains, or an error naming the sidecar field."""
+        if self.gains is None:
+            raise InputError(f"{purpose} needs the FC gains in physical units ([fc.gains.roll] ...)",
+                             path=self.recording.sidecar_path or self.recording.path,
+                             field="fc.gains")
+        return self.gains
+
+
+def stand_run(rec: Recording, vehicle: Vehicle | None = None, *, rotational: str = "paper",
+              max_delay_s: float = 0.02) -> StandRun:
+    """Interpret ``rec`` for the model.
+
+    Parameters
+    ----------
+    rec : Recording
+        Uniformly sampled at the FC loop rate (resample it first otherwise).
+    vehicle : Vehicle, optional
+        Overrides the sidecar's vehicle.
+    rotational : str
+        Form of the rotational dynamics.
+    max_delay_s : float
+        Length of the model's delay buffer [s].
+    """
+    vehicle = vehicle_of(rec, vehicle)
+    payload = payload_of(rec)
+    fc_meta = dict(vehicle.fc)
+    fc_meta.update({k: v for k, v in rec.meta.get("fc", {}).items()
+                    if k in ("loop_rate_hz", "rate_max_deg_s", "i_limit_nm")})
+    fc = FCConfig.from_vehicle(vehicle, fc_meta)
+    dt = rec.dt
+    where = rec.sidecar_path or rec.path
+    if abs(dt * fc.loop_rate_hz - 1) > 1e-3:
+        raise InputError(f"sample period {dt:.6g} s does not match the FC loop rate "
+                         f"{fc.loop_rate_hz:g} Hz; resample the recording to the loop rate",
+                         path=where, field="fc.loop_rate_hz")
+    stand = rec.meta.get("stand", {})
+    filtered = "tema_alpha" in stand and stand.get("thrust_columns", "TEMA-filtered") == "TEMA-filtered"
+    options = ModelOptions(rotational=rotational, loop_rate_hz=fc.loop_rate_hz,
+                           delay_steps=int(math.ceil(max_delay_s * fc.loop_rate_hz)),
+                           thrust_filter="tema" if filtered else "none", translation=False)
+    params = vehicle.physical_params(payload)
+    if filtered:
+        params = params.replace(tema_alpha=float(stand["tema_alpha"]))
+    gains = None
+    if "gains" in rec.meta.get("fc", {}):
+        gains = Gains.from_dict(rec.meta["fc"]["gains"], path=where, prefix="fc.gains")
+    elif "gains" in vehicle.fc:
+        gains = Gains.from_dict(vehicle.fc["gains"], path=vehicle.path, prefix="fc.gains")
+    data = rec.data
+    n = len(data)
+    sp = np.zeros((n, 4))
+    for i, axis in enumerate(("roll", "pitch", "yaw")):
+        if f"{axis}_sp" in data:
+            sp[:, i] = np.radians(data[f"{axis}_sp"].to_numpy(float))
+    sp[:, 3] = data["throttle"].to_numpy(float) if "throttle" in data else vehicle.mass * params.g
+    angles = None
+    if all(a in data for a in ("roll", "pitch", "yaw")):
+        angles = np.radians(np.column_stack([data[a].to_numpy(float) for a in ("roll", "pitch", "yaw")]))
+    thrust = None
+    if all(f"thrust_{i}" in data for i in range(1, 5)):
+        thrust = np.column_stack([data[f"thrust_{i}"].to_numpy(float) for i in range(1, 5)])
+    return StandRun(rec, vehicle, payload, params, gains, fc, options, rec.t - rec.t[0], sp,
+                    angles, thrust)
