@@ -118,6 +118,9 @@ PROFILES = {
     "ident_chirp": (20.0, lambda t: {"roll": _chirp(t, 0.2, 4.0, 5.0),
                                      "pitch": _chirp(t, 0.25, 4.5, 5.0, t0=1.3),
                                      "yaw": _chirp(t, 0.1, 1.5, 1.5, t0=1.6)}),
+    "ident_chirp_60s": (60.0, lambda t: {"roll": _chirp(t, 0.2, 4.0, 5.0),
+                                         "pitch": _chirp(t, 0.25, 4.5, 5.0, t0=1.3),
+                                         "yaw": _chirp(t, 0.1, 1.5, 1.5, t0=1.6)}),
 }
 """Operator inputs: duration [s] and desired angles [deg] as functions of time [s]."""
 

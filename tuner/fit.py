@@ -110,40 +110,101 @@ def _nominal_theta(run: StandRun, names, d, scales) -> np.ndarray:
 
 
 class _ClosedLoopProblem:
-    """Residuals and Jacobian of the closed-loop fit of one recording (built once per shape)."""
+    """Residuals and Jacobian of the closed-loop fit, by chunks of a fixed length.
+
+    One chunk function (``chunk`` FC periods) is built, and compiled when a C compiler is
+    there, once per model structure and number of free parameters; a recording of any length is
+    evaluated chunk after chunk, carrying the state and its sensitivity to the parameters
+    forward (a padded last chunk has zero weights). Building therefore costs the same for a 4 s
+    and a 10 min recording, and the compiled code is reused across recordings and runs.
+    """
 
     _cache: dict = {}
+    CHUNK = 1000
 
     @classmethod
     def get(cls, n: int, options: ModelOptions, n_free: int):
-        key = (n, options, n_free)
+        key = (options, n_free)
         if key not in cls._cache:
-            cls._cache[key] = cls(n, options, n_free)
+            cls._cache[key] = cls(options, n_free)
         return cls._cache[key]
 
-    def __init__(self, n, options, n_free):
+    def __init__(self, options, n_free):
+        from model.compile import compiled
+
         self.loop = ClosedLoop(options)
-        f = self.loop.rollout(n)
+        L = self.CHUNK
+        f = self.loop.rollout(L)
+        nx = self.loop.n_states
         theta = ca.MX.sym("theta", n_free)
         theta_nom = ca.MX.sym("theta_nom", n_free)
-        x0 = ca.MX.sym("x0", self.loop.n_states)
-        sp = ca.MX.sym("sp", 4, n)
+        x0 = ca.MX.sym("x0", nx)
+        s0 = ca.MX.sym("S0", nx, n_free)
+        sp = ca.MX.sym("sp", 4, L)
         p_nom = ca.MX.sym("p_nom", len(PARAM_NAMES))
         dmat = ca.MX.sym("D", len(PARAM_NAMES), n_free)
         gains = ca.MX.sym("gains", 18)
         fc = ca.MX.sym("fc", f.size1_in(4))
-        meas = ca.MX.sym("meas", 7, n)
-        weight = ca.MX.sym("weight", 7, n)
+        meas = ca.MX.sym("meas", 7, L)
+        weight = ca.MX.sym("weight", 7, L)
         p = p_nom + ca.mtimes(dmat, theta - theta_nom)
-        _, y = f(x0, sp, p, gains, fc)
+        xs, y = f(x0, sp, p, gains, fc)
         sel = ca.vertcat(y[_ANGLE_ROWS, :], y[_THRUST_ROWS, :])
         r = ca.vec(weight * (sel - meas))
-        ins = [theta, theta_nom, x0, sp, p_nom, dmat, gains, fc, meas, weight]
-        names = ["theta", "theta_nom", "x0", "sp", "p_nom", "D", "gains", "fc", "meas", "weight"]
-        self.residual = ca.Function("fit_residual", ins, [r], names, ["r"])
-        self.jacobian = ca.Function("fit_jacobian", ins, [r, ca.jacobian(r, theta)], names,
-                                    ["r", "J"])
-        self.outputs = ca.Function("fit_outputs", ins, [sel], names, ["y"])
+        x_end = xs[:, -1]
+        z = ca.vertcat(theta, x0)
+        seed = ca.vertcat(ca.MX.eye(n_free), s0)
+        jac = ca.jtimes(r, z, seed)
+        s_end = ca.jtimes(x_end, z, seed)
+        ins = [theta, theta_nom, x0, s0, sp, p_nom, dmat, gains, fc, meas, weight]
+        names = ["theta", "theta_nom", "x0", "S0", "sp", "p_nom", "D", "gains", "fc", "meas",
+                 "weight"]
+        self.n_free = n_free
+        self.chunk_rj = compiled(ca.Function(f"fit_chunk_{n_free}", ins, [r, jac, x_end, s_end, sel],
+                                             names, ["r", "J", "x_end", "S_end", "y"]))
+
+    def _chunks(self, args):
+        """Split the per-sample data (sp, meas, weight) into padded chunks."""
+        theta_nom, x0, sp, p_nom, dmat, gains, fc, meas, weight = args
+        n = sp.shape[1]
+        L = self.CHUNK
+        for k0 in range(0, n, L):
+            k1 = min(n, k0 + L)
+            pad = L - (k1 - k0)
+            def cut(a, fill_last=False):
+                piece = a[:, k0:k1]
+                if pad:
+                    tail = np.repeat(piece[:, -1:], pad, axis=1) if fill_last else np.zeros((a.shape[0], pad))
+                    piece = np.hstack([piece, tail])
+                return piece
+            yield k1 - k0, cut(sp, True), cut(meas), cut(weight)
+
+    def jacobian(self, theta, *args):
+        """Residuals (7 N) and their Jacobian (7 N x n_free) over the whole recording."""
+        theta_nom, x0, _, p_nom, dmat, gains, fc, _, _ = args
+        x = np.asarray(x0, float)
+        sens = np.zeros((x.size, self.n_free))
+        rs, js = [], []
+        for used, sp, meas, weight in self._chunks(args):
+            r, jac, x, sens, _ = self.chunk_rj(theta, theta_nom, x, sens, sp, p_nom, dmat, gains,
+                                               fc, meas, weight)
+            rs.append(np.asarray(r).ravel()[:7 * used])
+            js.append(np.asarray(jac)[:7 * used])
+            x, sens = np.asarray(x).ravel(), np.asarray(sens)
+        return np.concatenate(rs), np.vstack(js)
+
+    def outputs(self, theta, *args):
+        """Modelled angles [rad] and thrusts [N], (7, N)."""
+        theta_nom, x0, _, p_nom, dmat, gains, fc, _, _ = args
+        x = np.asarray(x0, float)
+        sens = np.zeros((x.size, self.n_free))
+        ys = []
+        for used, sp, meas, weight in self._chunks(args):
+            _, _, x, sens, y = self.chunk_rj(theta, theta_nom, x, sens, sp, p_nom, dmat, gains,
+                                             fc, meas, weight)
+            ys.append(np.asarray(y)[:, :used])
+            x, sens = np.asarray(x).ravel(), np.asarray(sens)
+        return np.hstack(ys)
 
 
 @dataclass

@@ -90,7 +90,7 @@ class StandRun:
 
 
 def stand_run(rec: Recording, vehicle: Vehicle | None = None, *, rotational: str = "paper",
-              max_delay_s: float = 0.02) -> StandRun:
+              max_delay_s: float = 0.012) -> StandRun:
     """Interpret ``rec`` for the model.
 
     Parameters
