@@ -199,12 +199,29 @@ class ClosedLoop:
                             + tuple(f"buf_{k}_{i}" for k in range(1, nd + 1) for i in range(1, 5))
                             + tuple(f"tema{j}_{i}" for j in range(1, nf // 4 + 1) for i in range(1, 5))
                             + CONTROLLER_STATES)
+        self.step = self._build(with_delta=False)
+        self._rollouts = {}
+        self._loop_break = None
+
+    def loop_break_step(self) -> ca.Function:
+        """``(x, sp, p, gains, fc, delta[3]) -> (x_next, y)`` with ``delta`` [N m] added to the
+        FC's torque commands before the mixer (``y`` still reports the FC's own torques): the
+        loop opened at the plant input, for margins."""
+        if self._loop_break is None:
+            self._loop_break = self._build(with_delta=True)
+        return self._loop_break
+
+    def _build(self, with_delta: bool) -> ca.Function:
+        o = self.options
+        nd = o.delay_steps
+        nf = 12 if o.thrust_filter == "tema" else 0
         n_plant = len(dyn.PLANT_STATES)
         x = ca.SX.sym("x", len(self.state_names))
         sp = ca.SX.sym("sp", len(SETPOINT_NAMES))
         p = ca.SX.sym("p", len(PARAM_NAMES))
         gains = ca.SX.sym("gains", len(GAIN_NAMES))
         fc = ca.SX.sym("fc", len(FC_NAMES))
+        delta = ca.SX.sym("delta", 3)
         pv = dyn.ParamView(p)
 
         xp = x[:n_plant]
@@ -212,7 +229,8 @@ class ClosedLoop:
         xf = x[n_plant + 4 * nd:n_plant + 4 * nd + nf]
         xc = x[n_plant + 4 * nd + nf:]
         xc_next, thrust_sp, rate_sp, torque = fc_update(
-            xc, xp[6:9], xp[9:12], sp, gains, fc, o.dt, o.width)
+            xc, xp[6:9], xp[9:12], sp, gains, fc, o.dt, o.width,
+            torque_offset=delta if with_delta else None)
         t_min_fc, t_max_fc = fc[16], fc[17]
         cmd = (thrust_sp - t_min_fc) / (t_max_fc - t_min_fc)
 
@@ -236,11 +254,12 @@ class ClosedLoop:
             f = lambda xx, uu: plant_rhs(xx, uu, pv, o)  # noqa: E731
         xp_next = dyn.rk4(f, xp, target, o.dt, o.n_substeps)
         y = ca.vertcat(xp[6:12], rate_sp, measured, cmd, xp[0:3], torque)
-        self.step = ca.Function(
-            "closed_loop_step", [x, sp, p, gains, fc],
-            [ca.vertcat(xp_next, buf_next, xf_next, xc_next), y],
-            ["x", "sp", "p", "gains", "fc"], ["x_next", "y"], {"cse": True})
-        self._rollouts = {}
+        ins, names = [x, sp, p, gains, fc], ["x", "sp", "p", "gains", "fc"]
+        if with_delta:
+            ins, names = ins + [delta], names + ["delta"]
+        return ca.Function("closed_loop_break_step" if with_delta else "closed_loop_step", ins,
+                           [ca.vertcat(xp_next, buf_next, xf_next, xc_next), y], names,
+                           ["x_next", "y"], {"cse": True})
 
     _tema = staticmethod(dyn.tema_function(N_MOTORS))
 

@@ -37,7 +37,8 @@ def compiler_available(cc: str | None = None) -> bool:
     return shutil.which(cc or os.environ.get("CC", "gcc")) is not None
 
 
-def compiled(f: ca.Function, flags=DEFAULT_FLAGS, cc: str | None = None) -> ca.Function:
+def compiled(f: ca.Function, flags=DEFAULT_FLAGS, cc: str | None = None,
+             with_jacobian: bool = False) -> ca.Function:
     """A compiled equivalent of ``f``, or ``f`` itself when no compiler works.
 
     Parameters
@@ -47,6 +48,9 @@ def compiled(f: ca.Function, flags=DEFAULT_FLAGS, cc: str | None = None) -> ca.F
         Compiler flags.
     cc : str, optional
         Compiler command (default ``$CC`` or ``gcc``).
+    with_jacobian : bool
+        Also compile ``f.jacobian()``, so that the loaded function can be differentiated
+        (e.g. inside an NLP) without leaving compiled code.
 
     Returns
     -------
@@ -62,6 +66,8 @@ def compiled(f: ca.Function, flags=DEFAULT_FLAGS, cc: str | None = None) -> ca.F
         src_name = f"{name}.c"
         cg = ca.CodeGenerator(src_name, {"with_header": False})
         cg.add(f)
+        if with_jacobian:
+            cg.add(f.jacobian())
         cwd = os.getcwd()
         try:
             os.chdir(tmp)

@@ -246,7 +246,8 @@ def mix(mixer, throttle, torque, t_min, t_max, smooth_width=None):
     return clip(d + m0 * collective, t_min, t_max, smooth_width)
 
 
-def fc_update(state, angles, rates, setpoint, gains, fc, dt, smooth_width=None):
+def fc_update(state, angles, rates, setpoint, gains, fc, dt, smooth_width=None,
+              torque_offset=None):
     """One FC period of the cascaded loop (symbolic).
 
     Parameters
@@ -267,6 +268,9 @@ def fc_update(state, angles, rates, setpoint, gains, fc, dt, smooth_width=None):
         Loop period [s].
     smooth_width : float or None
         Smooth saturations for optimisation (width in N, scaled for the other limits).
+    torque_offset : 3-vector, optional
+        Added to the torque commands before the mixer (the loop opened for margins); the
+        returned ``torque`` is the FC's own.
 
     Returns
     -------
@@ -293,5 +297,6 @@ def fc_update(state, angles, rates, setpoint, gains, fc, dt, smooth_width=None):
     rate_err = rate_sp - rates
     torque = k_p * rate_err + integ + k_ff * rate_sp - k_d * d_rate
     integ_next = clip(integ + k_i * rate_err * dt, -i_lim, i_lim, w_torque)
-    thrust_sp = mix(mixer, setpoint[3], torque, t_min, t_max, smooth_width)
+    applied = torque if torque_offset is None else torque + torque_offset
+    thrust_sp = mix(mixer, setpoint[3], applied, t_min, t_max, smooth_width)
     return ca.vertcat(integ_next, lpf_next), thrust_sp, rate_sp, torque

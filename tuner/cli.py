@@ -13,6 +13,8 @@ from pathlib import Path
 
 from model import InputError, NumericalError, Payload, QuadtuneError, load_vehicle
 
+from .atomic import atomic_path, write_text
+
 __all__ = ["main"]
 
 
@@ -81,7 +83,7 @@ def cmd_simulate(args) -> int:
 def cmd_import(args) -> int:
     from .importers import import_log
 
-    written = import_log(args.file, args.out)
+    written = import_log(args.file, args.out, kind=args.kind, overwrite=args.force)
     for path in written:
         print(f"wrote {path}")
     return 0
@@ -153,6 +155,33 @@ def cmd_fit(args) -> int:
     return 0
 
 
+def cmd_fit_rate(args) -> int:
+    from .importers import read_blackbox, read_ulog
+    from .recording import load_recording
+    from .rate_fit import fit_rate_loop
+
+    path = Path(args.log)
+    suffix = path.suffix.lower()
+    if suffix in (".bbl", ".bfl"):
+        logs = list(read_blackbox(path))
+        if not logs:
+            raise InputError("no decodable flight session", path=path)
+        rec = max(logs, key=lambda r: len(r.data))
+    elif suffix == ".ulg":
+        rec = read_ulog(path)
+    else:
+        rec = load_recording(path)
+    result = fit_rate_loop(rec, horizon_s=args.horizon)
+    out = Path(args.out)
+    write_text(out / "rate_fit.json", json.dumps(result.to_dict(), indent=2, default=str))
+    with atomic_path(out / "rate_fit.csv") as tmp:
+        result.to_pandas().to_csv(tmp)
+    result.plot(out / "rate_fit.png")
+    print(result.to_pandas().to_string())
+    print(f"wrote {out / 'rate_fit.json'}, {out / 'rate_fit.csv'}, {out / 'rate_fit.png'}")
+    return 0
+
+
 def cmd_demo(args) -> int:
     from .simulate import MANOEUVRES, simulate_manoeuvre, simulate_setpoints
 
@@ -196,6 +225,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("import", help="convert a PX4 ULog, Betaflight blackbox or stand CSV")
     p.add_argument("file", help="log file")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--kind", choices=("px4", "betaflight", "rcbench"),
+                   help="format (default: from the file's content and name)")
+    p.add_argument("--force", action="store_true", help="replace existing outputs")
     p.set_defaults(func=cmd_import)
 
     p = sub.add_parser("replay", help="drive the model with a recording's thrusts; paper metrics")
@@ -220,6 +252,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="DIR")
     p.set_defaults(func=cmd_fit)
 
+    p = sub.add_parser("fit-rate", help="identify the rate loop from a flight log (BF, PX4)")
+    p.add_argument("log", help="Betaflight .bbl/.bfl, PX4 .ulg or a recording CSV")
+    p.add_argument("--horizon", type=float, default=0.05, metavar="S",
+                   help="prediction horizon of the windows [s] (default 0.05)")
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.set_defaults(func=cmd_fit_rate)
+
     p = sub.add_parser("generate", help="write the emulated stand recordings (paper's manoeuvres)")
     p.add_argument("--vehicle", default="datasets/vehicles/paper_x.toml", help="nominal vehicle")
     p.add_argument("--name", action="append", help="only these datasets (repeatable)")
@@ -235,6 +274,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     """Run the ``quadtune`` command; returns the exit status."""
+    import logging
+
+    logging.basicConfig(level=logging.WARNING, format="quadtune: %(message)s")
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -1,0 +1,827 @@
+"""Tuning: an NLP over the PID gains, worst case over scenarios, with hard constraints.
+
+The model is the closed loop of :mod:`model` with smooth saturations (exact derivatives, IPOPT
+with a limited-memory Hessian); every candidate is then checked on the hard-limited model and on
+the stability margins of each loop linearised at hover (:mod:`tuner.margins`), a verified outer
+loop: a proposal that violates anything is pulled back towards the current gains, and if nothing
+safe is better the current gains are proposed and the result says so.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+import tomllib
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from model import (AXES, GAIN_NAMES, OUTPUT_NAMES, ClosedLoop, FCConfig, Gains, InputError,
+                   ModelOptions, Payload, PhysicalParams, Vehicle)
+from model.compile import compiled
+
+from .atomic import write_text
+from .margins import loop_margins
+
+__all__ = ["Scenario", "TuneSpec", "TuneResult", "tune", "simc_gains", "step_metrics"]
+
+_FIELDS = ("angle_p", "rate_p", "rate_i", "rate_d", "d_cutoff_hz", "rate_ff")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A vehicle variant the gains must work for.
+
+    Attributes
+    ----------
+    name : str
+    payload : Payload or None
+        Added to the (fitted) vehicle.
+    inertia_scale : float
+        Factor on the inertia (uncertainty).
+    thrust_scale : float
+        Factor on every motor's thrust gain (uncertainty).
+    """
+
+    name: str
+    payload: Payload | None = None
+    inertia_scale: float = 1.0
+    thrust_scale: float = 1.0
+
+
+@dataclass(frozen=True)
+class TuneSpec:
+    """What to tune for (TOML file or Python object). Units: degrees, seconds, fractions.
+
+    Attributes
+    ----------
+    scenarios : tuple of Scenario
+        Empty: nominal only (the CLI adds the payload scenario).
+    payload_range_kg : tuple or None
+        ``(min, max, n)``: n payload masses sampled at ``payload_offset_m``.
+    payload_offset_m : tuple of 3 floats
+    step_deg : dict
+        Standard step per axis [deg] (the reference).
+    duration_s : float
+        Length of each step response [s].
+    objective : {"itae", "ise"}
+        Angle tracking error measure, normalised by the step size.
+    axis_weights : dict
+    effort_weight : float
+        Weight on the squared motor command changes.
+    aggregate : {"worst", "mean"}
+        Over scenarios: worst case (epigraph) or mean.
+    headroom : float
+        Motor commands must stay within ``[headroom, 1 - headroom]``.
+    overshoot_max : float
+        Largest overshoot (fraction of the step).
+    settling_time_s : float or None
+        Within 2 % of the step after this time [s].
+    phase_margin_deg, gain_margin_db : float
+        Required margins of every loop (checked on each scenario).
+    trust_factor : float
+        Each gain stays within ``[current / f, current * f]``.
+    variables : tuple of str
+        Tuned gains per axis (of ``angle_p, rate_p, rate_i, rate_d, d_cutoff_hz, rate_ff``).
+    tie_roll_pitch : bool
+        Roll and pitch share their gains.
+    multistart : int
+        Random starts besides the current gains and the classical rule.
+    de_baseline : bool
+        Run scipy's differential evolution on the same objective as a baseline.
+    de_maxiter : int
+    max_iter : int
+        IPOPT iterations per start.
+    seed : int
+    """
+
+    scenarios: tuple = ()
+    payload_range_kg: tuple | None = None
+    payload_offset_m: tuple = (0.0, 0.0, 0.05)
+    step_deg: dict = field(default_factory=lambda: {"roll": 10.0, "pitch": 10.0, "yaw": 5.0})
+    duration_s: float = 1.5
+    objective: str = "itae"
+    axis_weights: dict = field(default_factory=lambda: {"roll": 1.0, "pitch": 1.0, "yaw": 1.0})
+    effort_weight: float = 0.0
+    aggregate: str = "worst"
+    headroom: float = 0.05
+    overshoot_max: float = 0.05
+    settling_time_s: float | None = None
+    phase_margin_deg: float = 45.0
+    gain_margin_db: float = 6.0
+    trust_factor: float = 4.0
+    variables: tuple = ("angle_p", "rate_p", "rate_i", "rate_d")
+    tie_roll_pitch: bool = False
+    multistart: int = 2
+    de_baseline: bool = True
+    de_maxiter: int = 12
+    max_iter: int = 150
+    seed: int = 0
+
+    def __post_init__(self):
+        bad = [v for v in self.variables if v not in _FIELDS]
+        if bad:
+            raise InputError(f"unknown gain(s) {bad}, expected some of {list(_FIELDS)}",
+                             field="tune.variables")
+        if self.objective not in ("itae", "ise"):
+            raise InputError(f"expected 'itae' or 'ise', got '{self.objective}'", field="objective")
+        if self.aggregate not in ("worst", "mean"):
+            raise InputError(f"expected 'worst' or 'mean', got '{self.aggregate}'", field="aggregate")
+        if not 0 <= self.headroom < 0.5:
+            raise InputError(f"expected 0 <= headroom < 0.5, got {self.headroom}", field="headroom")
+        if self.trust_factor <= 1:
+            raise InputError(f"expected a trust factor > 1, got {self.trust_factor}", field="trust_factor")
+
+    @classmethod
+    def from_toml(cls, path) -> "TuneSpec":
+        """Read a tuning specification (see ``datasets/tune_spec.toml``)."""
+        path = Path(path)
+        try:
+            data = tomllib.loads(path.read_text(encoding="utf-8"))
+        except OSError as exc:
+            raise InputError(f"cannot read: {exc.strerror}", path=path) from None
+        except tomllib.TOMLDecodeError as exc:
+            raise InputError(f"not valid TOML: {exc}", path=path) from None
+        kwargs = {}
+        known = {f for f in cls.__dataclass_fields__}
+        for key, value in data.items():
+            if key == "scenarios":
+                sc = []
+                for k, item in enumerate(value):
+                    p = item.get("payload_mass_kg")
+                    payload = (Payload(float(p), tuple(item.get("payload_offset_m", (0, 0, 0))))
+                               if p else None)
+                    sc.append(Scenario(item.get("name", f"scenario {k + 1}"), payload,
+                                       float(item.get("inertia_scale", 1.0)),
+                                       float(item.get("thrust_scale", 1.0))))
+                kwargs["scenarios"] = tuple(sc)
+            elif key in known:
+                kwargs[key] = tuple(value) if isinstance(value, list) else value
+            else:
+                raise InputError(f"unknown setting, expected one of {sorted(known)}", path=path,
+                                 field=key)
+        try:
+            return cls(**kwargs)
+        except InputError as exc:
+            raise InputError(exc.message, path=path, field=exc.field) from None
+
+    def with_payload(self, payload: Payload | None) -> "TuneSpec":
+        """The spec with a payload scenario added (the CLI's ``--payload-mass``)."""
+        if payload is None:
+            return self
+        name = f"payload +{payload.mass * 1000:g} g"
+        return replace(self, scenarios=tuple(self.scenarios) + (Scenario(name, payload),))
+
+    def all_scenarios(self) -> list:
+        """Nominal first, then the given scenarios and the sampled payload range."""
+        out = [Scenario("nominal")]
+        out += [s for s in self.scenarios if s.name != "nominal"]
+        if self.payload_range_kg:
+            lo, hi, n = self.payload_range_kg
+            for m in np.linspace(lo, hi, int(n)):
+                if m > 0:
+                    out.append(Scenario(f"payload {m * 1000:g} g", Payload(float(m), tuple(self.payload_offset_m))))
+        return out
+
+
+def scenario_params(vehicle: Vehicle, base: PhysicalParams, scenario: Scenario) -> PhysicalParams:
+    """The plant of a scenario: the fitted parameters with the payload (Steiner) and factors."""
+    p = base
+    if scenario.payload is not None and scenario.payload.mass > 0:
+        nominal = vehicle.physical_params()
+        with_payload = vehicle.physical_params(scenario.payload)
+        # the payload's changes on top of the fitted parameters
+        p = p.replace(mass=p.mass + scenario.payload.mass,
+                      inertia=p.inertia + (with_payload.inertia - nominal.inertia),
+                      rotor_xy=p.rotor_xy + (with_payload.rotor_xy - nominal.rotor_xy))
+    if scenario.inertia_scale != 1.0:
+        p = p.replace(inertia=p.inertia * scenario.inertia_scale)
+    if scenario.thrust_scale != 1.0:
+        p = p.replace(motor_gain=p.motor_gain * scenario.thrust_scale)
+    return p
+
+
+def simc_gains(params: PhysicalParams, fc: FCConfig, current: Gains) -> Gains:
+    """A classical rule on the fitted model: SIMC for an integrating process with lag and delay.
+
+    Rate loop per axis: ``G = (1/I) e^{-theta s} / (s (tau_m s + 1))`` with ``theta`` the
+    transport delay plus 1.5 FC periods; SIMC series PID ``Kc = I / (tau_c + theta)``,
+    ``tau_I = 4 (tau_c + theta)``, ``tau_D = tau_m``, with ``tau_c = 1.5 max(theta, tau_m)``
+    (``4 x`` on yaw, whose authority is small); angle loop ``angle_p = 1 / (3 (tau_c + theta))``.
+    """
+    theta = params.delay + 1.5 * fc.dt
+    tau_m = params.tau_motor
+    axes = []
+    for i, axis in enumerate(AXES):
+        inertia = params.inertia[i, i]
+        tau_c = 1.5 * max(theta, tau_m) * (4.0 if axis == "yaw" else 1.0)
+        kc = inertia / (tau_c + theta)
+        tau_i = 4 * (tau_c + theta)
+        tau_d = tau_m
+        cur = getattr(current, axis)
+        axes.append(replace(cur, angle_p=1.0 / (3 * (tau_c + theta)), rate_p=kc * (1 + tau_d / tau_i),
+                            rate_i=kc / tau_i, rate_d=kc * tau_d if axis != "yaw" else 0.0))
+    return Gains(*axes)
+
+
+def step_metrics(t, y, r, settle_band=0.02) -> dict:
+    """ITAE, ISE (normalised by the step), overshoot [%], rise time 10-90 % and settling time [s]."""
+    e = (r - y) / r
+    dt = t[1] - t[0]
+    yn = y / r
+    over = max(0.0, float(yn.max() - 1.0)) * 100
+    rise = float("nan")
+    try:
+        t10 = t[np.nonzero(yn >= 0.1)[0][0]]
+        t90 = t[np.nonzero(yn >= 0.9)[0][0]]
+        rise = float(t90 - t10)
+    except IndexError:
+        pass
+    outside = np.nonzero(np.abs(yn - 1) > settle_band)[0]
+    settle = float(t[outside[-1] + 1]) if outside.size and outside[-1] + 1 < t.size else (
+        0.0 if not outside.size else float("nan"))
+    return {"itae": float(np.sum(t * np.abs(e)) * dt), "ise": float(np.sum(e ** 2) * dt),
+            "overshoot_pct": over, "rise_time_s": rise, "settling_time_s": settle}
+
+
+def _c(re, im=0):
+    return (re, im)
+
+
+def _cmul(a, b):
+    return (a[0] * b[0] - a[1] * b[1], a[0] * b[1] + a[1] * b[0])
+
+
+def _cdiv(a, b):
+    d = b[0] ** 2 + b[1] ** 2
+    return ((a[0] * b[0] + a[1] * b[1]) / d, (a[1] * b[0] - a[0] * b[1]) / d)
+
+
+def _cadd(*terms):
+    return (sum(t[0] for t in terms), sum(t[1] for t in terms))
+
+
+def _cscale(k, a):
+    return (k * a[0], k * a[1])
+
+
+def torque_effectiveness(params: PhysicalParams, fc: FCConfig) -> np.ndarray:
+    """Torque delivered per unit of commanded torque on each axis (true allocation x FC mixer)."""
+    return np.diag(params.allocation() @ fc.mixer)[1:]
+
+
+def axis_sensitivity(p, gains, kappa, zc, zs, dt):
+    """``|1 + L_i(e^{j w dt})|^2`` of each axis on a frequency grid (symbolic, per-axis model).
+
+    A per-axis approximation of the loop opened at the plant input, for the NLP: the motor's
+    discrete first-order lag behind the interpolated command delay, trapezoidal integration of
+    torque to rate and of rate to angle, and the FC's discrete angle P, rate PID (integrator
+    ``K_i dt / (z - 1)``, D on the PT1-filtered rate) and feed-forward. The verified margins are
+    computed on the exact linearisation afterwards (:mod:`tuner.margins`).
+    """
+    from model.params import PARAM_NAMES
+
+    pv = {n: p[PARAM_NAMES.index(n)] for n in ("ixx", "iyy", "izz", "tau_motor", "delay")}
+    a = ca.exp(-dt / pv["tau_motor"])
+    s = pv["delay"] / dt
+    k0 = ca.floor(s)
+    w = s - k0
+    out = []
+    for i, axis in enumerate(AXES):
+        base = 6 * i
+        k_ang, k_p, k_i, k_d, f_c, k_ff = (gains[base + j] for j in range(6))
+        omega_c = 2 * ca.pi * f_c * dt
+        alpha = omega_c / (omega_c + 1)
+        inertia = pv[("ixx", "iyy", "izz")[i]]
+        vals = []
+        for f in range(zc.numel()):
+            z = _c(zc[f], zs[f])
+            # z^-k0 and z^-(k0+1) on the unit circle: angle -k0 w dt
+            zd0 = _c(ca.cos(k0 * ca.atan2(zs[f], zc[f])), -ca.sin(k0 * ca.atan2(zs[f], zc[f])))
+            zd1 = _cdiv(zd0, z)
+            delay = _cadd(_cscale(1 - w, zd0), _cscale(w, zd1))
+            motor = _cmul(_cdiv(_c(1 - a), _cadd(z, _c(-a))), delay)
+            trap = _cdiv(_cscale(dt / 2, _cadd(z, _c(1))), _cadd(z, _c(-1)))
+            p_rate = _cmul(_cscale(kappa[i] / inertia, trap), motor)
+            p_angle = _cmul(trap, p_rate)
+            rate_sp = _cscale(-k_ang, p_angle)
+            err = _cadd(rate_sp, _cscale(-1, p_rate))
+            pi_gain = _cadd(_c(k_p), _cdiv(_c(k_i * dt), _cadd(z, _c(-1))))
+            d_term = _cmul(_cdiv(_cscale(k_d * alpha / dt, _cadd(z, _c(-1))), _cadd(z, _c(alpha - 1))), p_rate)
+            torque = _cadd(_cmul(pi_gain, err), _cscale(k_ff, rate_sp), _cscale(-1, d_term))
+            one_plus_l = _cadd(_c(1), _cscale(-1, torque))
+            vals.append(one_plus_l[0] ** 2 + one_plus_l[1] ** 2)
+        out.append(ca.vertcat(*vals))
+    return ca.vertcat(*out)
+
+
+def spec_g(problem) -> float:
+    """Gravity of the problem's plants [m/s^2]."""
+    return float(problem.scen_params[0].g)
+
+
+class _Problem:
+    """The NLP for a set of scenarios: step-response costs, time-domain constraints and a
+    sensitivity bound on every loop at hover, one compiled function with its Jacobian."""
+
+    N_FREQ = 40
+    SUBSAMPLE = 10
+
+    def __init__(self, spec: TuneSpec, scen_params: list, fc: FCConfig, current: Gains):
+        self.spec, self.fc, self.current = spec, fc, current
+        self.scen_params = scen_params
+        dt = fc.dt
+        n = int(round(spec.duration_s / dt))
+        self.n = n
+        nd = max(int(math.ceil(max(p.delay for p in scen_params) / dt - 1e-9)), 0)
+        self.smooth_opts = ModelOptions(loop_rate_hz=fc.loop_rate_hz, translation=False,
+                                        saturation="smooth", delay_steps=nd)
+        self.hard_opts = replace(self.smooth_opts, saturation="hard")
+        self.t = np.arange(n) * dt
+        # decision variables
+        g0 = current.to_vector()
+        self.var_index = []  # list of lists of gain-vector indices per variable
+        self.var_names = []
+        axes = ("roll", "yaw") if spec.tie_roll_pitch else AXES
+        for axis in axes:
+            for f in spec.variables:
+                idx = [GAIN_NAMES.index(f"{axis}.{f}")]
+                if spec.tie_roll_pitch and axis == "roll":
+                    idx.append(GAIN_NAMES.index(f"pitch.{f}"))
+                self.var_index.append(idx)
+                self.var_names.append(f"{'roll+pitch' if len(idx) > 1 else axis}.{f}")
+        nv = len(self.var_index)
+        typical = {"angle_p": 4.0, "d_cutoff_hz": 50.0}
+        self.scale = np.empty(nv)
+        self.lo, self.hi = np.empty(nv), np.empty(nv)
+        for j, idx in enumerate(self.var_index):
+            cur = float(np.mean(g0[idx]))
+            field_name = self.var_names[j].split(".")[1]
+            axis = self.var_names[j].split(".")[0].split("+")[0]
+            rate_p = g0[GAIN_NAMES.index(f"{axis}.rate_p")]
+            guess = {"rate_i": rate_p, "rate_d": 0.02 * rate_p, "rate_ff": 0.1 * rate_p,
+                     "rate_p": 0.5}.get(field_name, typical.get(field_name, 1.0))
+            self.scale[j] = cur if cur > 0 else guess
+            lo_f = 1.0 / spec.trust_factor if cur > 0 else 0.0
+            self.lo[j], self.hi[j] = lo_f, spec.trust_factor
+        self.v_current = np.array([np.mean(g0[idx]) for idx in self.var_index]) / self.scale
+        self.g0 = g0
+        # |S| = |1 + T| <= Ms at the plant input guarantees PM >= 2 asin(1/(2 Ms)) and
+        # GM >= Ms / (Ms - 1); take the Ms that gives both required margins
+        gm = 10 ** (spec.gain_margin_db / 20)
+        self.ms_max = min(1 / (2 * math.sin(math.radians(spec.phase_margin_deg) / 2)),
+                          gm / (gm - 1) if gm > 1 else np.inf)
+        self._build()
+
+    def gains_of(self, v) -> Gains:
+        g = self.g0.copy()
+        for j, idx in enumerate(self.var_index):
+            g[idx] = v[j] * self.scale[j]
+        return Gains.from_vector(g)
+
+    def _build(self):
+        """One function of the gains and the data (compiled once per problem shape)."""
+        spec = self.spec
+        loop = ClosedLoop(self.smooth_opts)
+        hard = ClosedLoop(self.hard_opts)
+        roll = loop.rollout(self.n)
+        nx, ns, nv = loop.n_states, len(self.scen_params), len(self.var_index)
+        n_freq = self.N_FREQ
+        v = ca.MX.sym("v", nv)
+        g_fixed = ca.MX.sym("g_fixed", len(GAIN_NAMES))
+        emap = ca.MX.sym("E", len(GAIN_NAMES), nv)
+        scale = ca.MX.sym("scale", nv)
+        fcv = ca.MX.sym("fc", self.fc.to_vector().size)
+        x0s = ca.MX.sym("x0s", nx, ns)
+        ps = ca.MX.sym("ps", len(self.scen_params[0].to_vector()), ns)
+        steps = ca.MX.sym("steps", 3)
+        tw = ca.MX.sym("tw", 1, self.n)  # t_k dt (ITAE) or dt (ISE)
+        zc = ca.MX.sym("zc", n_freq)
+        zs = ca.MX.sym("zs", n_freq)
+        gains = g_fixed + ca.mtimes(emap, scale * v)
+        row_angle = [OUTPUT_NAMES.index(a) for a in AXES]
+        rows_cmd = [OUTPUT_NAMES.index(f"cmd_{i}") for i in range(1, 5)]
+        rows_torque = [OUTPUT_NAMES.index(f"torque_{a}") for a in AXES]
+        sub = slice(0, self.n, self.SUBSAMPLE)
+
+        costs, cons, ms = [], [], []
+        kappa = ca.MX.sym("kappa", 3, ns)
+        for k in range(ns):
+            p, x0 = ps[:, k], x0s[:, k]
+            weight = p[0] * spec_g(self)  # mass * g: hover throttle
+            total = 0
+            for i, axis in enumerate(AXES):
+                r = steps[i]
+                sp = ca.vertcat(*[r if j == i else 0 for j in range(3)], weight)
+                _, y = roll(x0, ca.repmat(sp, 1, self.n), p, gains, fcv)
+                e = (r - y[row_angle[i], :]) / r
+                if spec.objective == "itae":
+                    j_axis = ca.sum2(tw * ca.sqrt(e ** 2 + 1e-6))
+                else:
+                    j_axis = ca.sum2(tw * e ** 2)
+                if spec.effort_weight:
+                    j_axis += spec.effort_weight * ca.sumsqr(ca.diff(y[rows_cmd, :], 1, 1))
+                total += spec.axis_weights.get(axis, 1.0) * j_axis
+                cons.append(ca.vec(y[row_angle[i], sub] / r))
+                cons.append(ca.vec(y[rows_cmd, sub]))
+                if spec.settling_time_s is not None:
+                    k0 = int(round(spec.settling_time_s / self.fc.dt))
+                    cons.append(ca.vec(y[row_angle[i], k0::self.SUBSAMPLE] / r))
+            costs.append(total)
+            ms.append(axis_sensitivity(p, gains, kappa[:, k], zc, zs, self.fc.dt))
+        out = ca.vertcat(*costs, *cons, *ms)
+        data = [g_fixed, emap, scale, fcv, x0s, ps, steps, tw, zc, zs, kappa]
+        self.evaluator = compiled(ca.Function(
+            f"tune_problem_{ns}_{nv}_{self.n}_{nx}", [v] + data, [out],
+            ["v", "g_fixed", "E", "scale", "fc", "x0s", "ps", "steps", "tw", "zc", "zs", "kappa"],
+            ["out"]), with_jacobian=True)
+        self.n_costs = ns
+        # bounds of the outputs after the costs
+        lb, ub = [], []
+        for _ in range(ns):
+            for _ in AXES:
+                n_sub = len(range(0, self.n, self.SUBSAMPLE))
+                lb.append(np.full(n_sub, -np.inf))
+                ub.append(np.full(n_sub, 1 + spec.overshoot_max))
+                lb.append(np.full(4 * n_sub, spec.headroom))
+                ub.append(np.full(4 * n_sub, 1 - spec.headroom))
+                if spec.settling_time_s is not None:
+                    n_late = len(range(int(round(spec.settling_time_s / self.fc.dt)), self.n, self.SUBSAMPLE))
+                    lb.append(np.full(n_late, 0.98))
+                    ub.append(np.full(n_late, 1.02))
+        lb.append(np.full(ns * n_freq * 3, 1.0 / self.ms_max ** 2))  # |1 + L|^2 >= 1 / Ms^2
+        ub.append(np.full(ns * n_freq * 3, np.inf))
+        self.lbg, self.ubg = np.concatenate(lb), np.concatenate(ub)
+
+        # data
+        g_fix = self.g0.copy()
+        e = np.zeros((len(GAIN_NAMES), nv))
+        for j, idx in enumerate(self.var_index):
+            g_fix[idx] = 0.0
+            e[idx, j] = 1.0
+        dt = self.fc.dt
+        weights = self.t * dt if spec.objective == "itae" else np.full(self.n, dt)
+        omega = np.logspace(math.log10(2 * math.pi * 0.3), math.log10(0.95 * math.pi / dt), n_freq)
+        self.data = [g_fix, e, self.scale, self.fc.to_vector(),
+                     np.column_stack([loop.initial_state(p) for p in self.scen_params]),
+                     np.column_stack([p.to_vector() for p in self.scen_params]),
+                     np.radians([spec.step_deg[a] for a in AXES]), weights.reshape(1, -1),
+                     np.cos(omega * dt), np.sin(omega * dt),
+                     np.column_stack([torque_effectiveness(p, self.fc) for p in self.scen_params])]
+        vx = ca.MX.sym("v", nv)
+        z = ca.MX.sym("z")
+        outx = self.evaluator(vx, *[ca.DM(d) for d in self.data])
+        cost_x, g_x = outx[:ns], outx[ns:]
+        if spec.aggregate == "worst":
+            x, f = ca.vertcat(vx, z), z
+            g = ca.vertcat(cost_x - z, g_x)
+            self.lbg_nlp = np.concatenate([np.full(ns, -np.inf), self.lbg])
+            self.ubg_nlp = np.concatenate([np.zeros(ns), self.ubg])
+        else:
+            x, f, g = vx, ca.sum1(cost_x) / ns, g_x
+            self.lbg_nlp, self.ubg_nlp = self.lbg, self.ubg
+        self.solver = ca.nlpsol("tune", "ipopt", {"x": x, "f": f, "g": g}, {
+            "ipopt.hessian_approximation": "limited-memory", "ipopt.max_iter": spec.max_iter,
+            "ipopt.tol": 1e-6, "ipopt.acceptable_tol": 1e-4, "ipopt.acceptable_iter": 5,
+            "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes"})
+
+    def numeric(self, v):
+        """(costs per scenario, constraint values) for gains ``v``."""
+        out = np.asarray(self.evaluator(v, *self.data)).ravel()
+        return out[:self.n_costs], out[self.n_costs:]
+
+    def aggregate(self, costs) -> float:
+        costs = np.asarray(costs, float).ravel()
+        return float(costs.max() if self.spec.aggregate == "worst" else costs.mean())
+
+    def solve(self, v0):
+        """IPOPT from ``v0``; returns (v, stats)."""
+        costs0 = self.numeric(v0)[0]
+        if self.spec.aggregate == "worst":
+            x0 = np.concatenate([v0, [costs0.max()]])
+            lbx = np.concatenate([self.lo, [-np.inf]])
+            ubx = np.concatenate([self.hi, [np.inf]])
+        else:
+            x0, lbx, ubx = v0, self.lo, self.hi
+        sol = self.solver(x0=x0, lbx=lbx, ubx=ubx, lbg=self.lbg_nlp, ubg=self.ubg_nlp)
+        st = self.solver.stats()
+        v = np.asarray(sol["x"]).ravel()[:len(self.var_index)]
+        return np.clip(v, self.lo, self.hi), {"status": st["return_status"],
+                                               "success": bool(st["success"]),
+                                               "iterations": int(st["iter_count"])}
+
+    def penalised(self, v) -> float:
+        """Objective plus a penalty on constraint violation (the derivative-free baseline's)."""
+        costs, g = self.numeric(v)
+        viol = np.maximum(g - self.ubg, 0).sum() + np.maximum(self.lbg - g, 0).sum()
+        return self.aggregate(costs) + 100.0 * viol
+
+
+@dataclass
+class TuneResult:
+    """A tuning run: proposal, baselines, per-scenario checks.
+
+    Attributes
+    ----------
+    before, after : Gains
+        Current and proposed gains (physical units).
+    improved : bool
+        The proposal differs from the current gains and is better.
+    safe : bool
+        Every constraint holds in every scenario for the proposal.
+    status : str
+        What happened, in words (also when the current gains are proposed).
+    scenarios : list of dict
+        Per scenario: metrics before and after and the constraint checks.
+    baselines : dict
+        Objective and feasibility of the current gains, the classical rule and the
+        derivative-free search.
+    solver : dict
+        IPOPT status, iterations, starts, wall time.
+    """
+
+    before: Gains
+    after: Gains
+    improved: bool
+    safe: bool
+    status: str
+    objective_before: float
+    objective_after: float
+    scenarios: list
+    baselines: dict
+    solver: dict
+    spec: TuneSpec
+    loop_rate_hz: float
+    vehicle: Vehicle | None = None
+    traces: dict = field(default_factory=dict, repr=False)
+
+    def gains_dict(self) -> dict:
+        """``gains.json``: ``{"before": G, "after": G, "loop_rate_hz": ...}``."""
+        return {"before": self.before.to_dict(), "after": self.after.to_dict(),
+                "loop_rate_hz": self.loop_rate_hz,
+                "units": {"angle_p": "1/s", "rate_p": "N m s/rad", "rate_i": "N m/rad",
+                          "rate_d": "N m s^2/rad", "d_cutoff_hz": "Hz", "rate_ff": "N m s/rad"}}
+
+    def to_dict(self) -> dict:
+        """``result.json``."""
+        return {"status": self.status, "improved": self.improved, "safe": self.safe,
+                "objective": {"measure": self.spec.objective, "aggregate": self.spec.aggregate,
+                              "before": self.objective_before, "after": self.objective_after,
+                              "ratio": self.objective_after / self.objective_before
+                              if self.objective_before else None},
+                "scenarios": self.scenarios, "baselines": self.baselines, "solver": self.solver,
+                "spec": _spec_dict(self.spec)}
+
+    def to_pandas(self):
+        """Per scenario and axis: metrics before and after."""
+        import pandas as pd
+
+        rows = []
+        for sc in self.scenarios:
+            for axis in AXES:
+                for when in ("before", "after"):
+                    rows.append(dict(scenario=sc["name"], axis=axis, gains=when,
+                                     **sc[when]["axes"][axis]))
+        return pd.DataFrame(rows)
+
+    def plot(self, path=None):
+        """Step responses before/after per scenario and axis; PNG if ``path``."""
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        from .atomic import atomic_path
+
+        names = list(self.traces)
+        fig, ax = plt.subplots(len(names), 3, figsize=(11, 2.6 * len(names)), squeeze=False,
+                               sharex=True)
+        for i, name in enumerate(names):
+            for j, axis in enumerate(AXES):
+                t, r, yb, ya = self.traces[name][axis]
+                a = ax[i, j]
+                a.plot(t, np.full_like(t, r), "k--", lw=1, label="desired")
+                a.plot(t, yb, color="C3", lw=1.2, label="before")
+                a.plot(t, ya, color="C0", lw=1.2, label="after")
+                a.set_title(f"{name}: {axis}", fontsize=9)
+                a.set_ylabel("deg")
+        ax[0, 0].legend(fontsize=8)
+        for a in ax[-1]:
+            a.set_xlabel("time [s]")
+        fig.tight_layout()
+        if path is not None:
+            with atomic_path(path) as tmp:
+                fig.savefig(tmp, dpi=110, format="png")
+            plt.close(fig)
+        return fig
+
+    def save(self, out_dir) -> dict:
+        """``gains.json``, ``result.json``, FC parameter files and ``steps.png`` into ``out_dir``."""
+        from .fcformats import write_formats
+
+        out = Path(out_dir)
+        paths = {"gains": write_text(out / "gains.json", json.dumps(self.gains_dict(), indent=2)),
+                 "result": write_text(out / "result.json", json.dumps(self.to_dict(), indent=2,
+                                                                      default=_json_default))}
+        if self.vehicle is not None:
+            paths.update(write_formats(self.after, self.vehicle, out,
+                                       note=f"status: {self.status}"))
+        self.plot(out / "steps.png")
+        paths["plot"] = out / "steps.png"
+        return paths
+
+
+def _json_default(o):
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, Payload):
+        return asdict(o)
+    return str(o)
+
+
+def _spec_dict(spec: TuneSpec) -> dict:
+    d = asdict(spec)
+    d["scenarios"] = [asdict(s) for s in spec.scenarios]
+    return d
+
+
+def _evaluate(problem: _Problem, gains: Gains, scen_names) -> list:
+    """Hard-model metrics and constraint checks of ``gains`` in every scenario."""
+    spec = problem.spec
+    loop = ClosedLoop(problem.hard_opts)
+    roll = loop.rollout(problem.n, compiled=True)
+    out = []
+    for name, p in zip(scen_names, problem.scen_params):
+        x0 = loop.initial_state(p)
+        axes, traces, peak, low = {}, {}, -np.inf, np.inf
+        sat = False
+        for i, axis in enumerate(AXES):
+            r = math.radians(spec.step_deg[axis])
+            sp = np.zeros((4, problem.n))
+            sp[i] = r
+            sp[3] = p.mass * p.g
+            _, y = roll(x0, sp, p.to_vector(), gains.to_vector(), problem.fc.to_vector())
+            y = np.asarray(y)
+            ang = y[OUTPUT_NAMES.index(axis)]
+            m = step_metrics(problem.t, ang, r)
+            cmd = y[[OUTPUT_NAMES.index(f"cmd_{k}") for k in range(1, 5)]]
+            thrust = y[[OUTPUT_NAMES.index(f"thrust_{k}") for k in range(1, 5)]]
+            m["peak_thrust_n"], m["min_thrust_n"] = float(thrust.max()), float(thrust.min())
+            m["max_cmd"], m["min_cmd"] = float(cmd.max()), float(cmd.min())
+            peak, low = max(peak, m["peak_thrust_n"]), min(low, m["min_thrust_n"])
+            sat = sat or m["max_cmd"] > 1 - spec.headroom + 1e-6 or m["min_cmd"] < spec.headroom - 1e-6
+            axes[axis] = m
+            traces[axis] = (problem.t, spec.step_deg[axis], np.degrees(ang))
+        margins = loop_margins(p, gains, problem.fc, problem.hard_opts)
+        for axis in AXES:
+            axes[axis].update({"gain_margin_db": margins[axis].gain_margin_db,
+                               "phase_margin_deg": margins[axis].phase_margin_deg,
+                               "crossover_hz": margins[axis].crossover_hz,
+                               "disk_margin": margins[axis].disk_margin})
+        checks = {
+            "no_motor_saturation": not sat,
+            "overshoot": all(axes[a]["overshoot_pct"] <= 100 * spec.overshoot_max + 0.05 for a in AXES),
+            "phase_margin": all(margins[a].phase_margin_deg >= spec.phase_margin_deg for a in AXES),
+            "gain_margin": all(margins[a].gain_margin_db >= spec.gain_margin_db for a in AXES),
+            "stable": all(margins[a].stable for a in AXES),
+        }
+        if spec.settling_time_s is not None:
+            checks["settling_time"] = all(
+                np.isfinite(axes[a]["settling_time_s"]) and axes[a]["settling_time_s"] <= spec.settling_time_s
+                for a in AXES)
+        weights = spec.axis_weights
+        key = "itae" if spec.objective == "itae" else "ise"
+        objective = sum(weights.get(a, 1.0) * axes[a][key] for a in AXES)
+        out.append({"name": name, "axes": axes, "checks": checks, "ok": all(checks.values()),
+                    "objective": objective, "peak_thrust_n": peak, "min_thrust_n": low,
+                    "traces": traces})
+    return out
+
+
+def _aggregate(spec, evals) -> float:
+    vals = [e["objective"] for e in evals]
+    return float(max(vals) if spec.aggregate == "worst" else np.mean(vals))
+
+
+def _in_bounds(problem: _Problem, gains: Gains) -> Gains:
+    """``gains`` with the tuned entries clipped into the problem's bounds."""
+    g = gains.to_vector()
+    v = np.array([np.mean(g[idx]) for idx in problem.var_index]) / problem.scale
+    return problem.gains_of(np.clip(v, problem.lo, problem.hi))
+
+
+def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig | None = None,
+         spec: TuneSpec = TuneSpec()) -> TuneResult:
+    """Propose PID gains for ``params`` (a fitted vehicle) and the spec's scenarios.
+
+    Parameters
+    ----------
+    vehicle : Vehicle
+        Nominal vehicle (geometry for payloads, mixer, FC formats).
+    params : PhysicalParams
+        The fitted plant (without payload).
+    current : Gains
+        The FC's current gains (the warm start and the fallback).
+    fc : FCConfig, optional
+        Default: from the vehicle.
+    spec : TuneSpec
+
+    Returns
+    -------
+    TuneResult
+        ``safe`` and ``improved`` say whether the proposal satisfies every constraint in every
+        scenario and beats the current gains; otherwise ``after`` is the current gains.
+    """
+    t_start = time.perf_counter()
+    fc = fc or FCConfig.from_vehicle(vehicle)
+    scenarios = spec.all_scenarios()
+    scen_params = [scenario_params(vehicle, params, s) for s in scenarios]
+    names = [s.name for s in scenarios]
+    problem = _Problem(spec, scen_params, fc, current)
+    build_s = time.perf_counter() - t_start
+
+    before_eval = _evaluate(problem, current, names)
+    obj_before = _aggregate(spec, before_eval)
+    rng = np.random.default_rng(spec.seed)
+    simc = _in_bounds(problem, simc_gains(params, fc, current))
+    g_simc = simc.to_vector()
+    v_simc = np.array([np.mean(g_simc[idx]) for idx in problem.var_index]) / problem.scale
+    starts = [("current", problem.v_current), ("classical rule", v_simc)]
+    for k in range(spec.multistart):
+        starts.append((f"random {k + 1}", np.exp(rng.uniform(np.log(np.maximum(problem.lo, 0.25)),
+                                                              np.log(np.minimum(problem.hi, 3.0))))))
+    runs, solver_stats = [], []
+    t_nlp = time.perf_counter()
+    for label, v0 in starts:
+        v, st = problem.solve(np.clip(v0, problem.lo, problem.hi))
+        st["start"] = label
+        st["objective_smooth"] = problem.aggregate(problem.numeric(v)[0])
+        solver_stats.append(st)
+        runs.append(v)
+    nlp_s = time.perf_counter() - t_nlp
+
+    # verified outer loop: check candidates on the hard model and the margins; pull back
+    order = np.argsort([s["objective_smooth"] for s in solver_stats])
+    chosen, chosen_eval, how = None, None, ""
+    for k in order:
+        cand = problem.gains_of(runs[k])
+        for alpha in (1.0, 0.8, 0.6, 0.4, 0.2):
+            g = problem.gains_of(problem.v_current + alpha * (runs[k] - problem.v_current))
+            ev = _evaluate(problem, g, names)
+            if all(e["ok"] for e in ev) and _aggregate(spec, ev) < obj_before * (1 - 1e-3):
+                chosen, chosen_eval = g, ev
+                how = (f"IPOPT from the {solver_stats[k]['start']} start"
+                       + ("" if alpha == 1.0 else f", pulled back to {alpha:.0%} of its step to "
+                          "meet every constraint"))
+                break
+        if chosen is not None:
+            break
+        del cand
+    if chosen is None:
+        chosen, chosen_eval = current, before_eval
+        current_ok = all(e["ok"] for e in before_eval)
+        status = ("no safe improvement found: the current gains are proposed"
+                  + ("" if current_ok else " (they violate constraints too, see scenarios)"))
+        improved, safe = False, current_ok
+    else:
+        status = f"improved and every constraint holds in every scenario ({how})"
+        improved, safe = True, True
+    obj_after = _aggregate(spec, chosen_eval)
+
+    baselines = {"current": _baseline_entry(spec, before_eval),
+                 "classical_rule": _baseline_entry(spec, _evaluate(problem, simc, names), simc)}
+    if spec.de_baseline:
+        from scipy.optimize import differential_evolution
+
+        t_de = time.perf_counter()
+        de = differential_evolution(problem.penalised, list(zip(problem.lo, problem.hi)),
+                                    maxiter=spec.de_maxiter, popsize=10, seed=spec.seed, tol=1e-8,
+                                    polish=False)
+        g_de = problem.gains_of(de.x)
+        entry = _baseline_entry(spec, _evaluate(problem, g_de, names), g_de)
+        entry.update({"wall_time_s": time.perf_counter() - t_de, "evaluations": int(de.nfev)})
+        baselines["differential_evolution"] = entry
+    traces = {e["name"]: {a: (e["traces"][a][0], e["traces"][a][1], e["traces"][a][2],
+                              c["traces"][a][2]) for a in AXES}
+              for e, c in zip(before_eval, chosen_eval)}
+    scen_out = [{"name": b["name"], "before": _strip(b), "after": _strip(a)}
+                for b, a in zip(before_eval, chosen_eval)]
+    solver = {"starts": solver_stats, "build_s": build_s, "nlp_s": nlp_s,
+              "wall_time_s": time.perf_counter() - t_start, "variables": problem.var_names}
+    return TuneResult(current, chosen, improved, safe, status, obj_before, obj_after, scen_out,
+                      baselines, solver, spec, fc.loop_rate_hz, vehicle, traces)
+
+
+def _strip(ev) -> dict:
+    return {k: v for k, v in ev.items() if k not in ("traces", "name")}
+
+
+def _baseline_entry(spec, evals, gains: Gains | None = None) -> dict:
+    out = {"objective": _aggregate(spec, evals), "safe": all(e["ok"] for e in evals),
+           "failed_checks": sorted({k for e in evals for k, ok in e["checks"].items() if not ok})}
+    if gains is not None:
+        out["gains"] = gains.to_dict()
+    return out
