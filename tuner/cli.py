@@ -182,6 +182,34 @@ def cmd_fit_rate(args) -> int:
     return 0
 
 
+def cmd_tune(args) -> int:
+    from .pipeline import tune_recordings
+    from .tune import TuneSpec
+
+    spec = TuneSpec.from_toml(args.spec) if args.spec else TuneSpec()
+    if args.no_de:
+        from dataclasses import replace
+
+        spec = replace(spec, de_baseline=False)
+    free = [n.strip() for n in args.free.split(",") if n.strip()]
+    run = tune_recordings(_load_recordings(args.dataset), vehicle=_vehicle_arg(args), spec=spec,
+                          payload=_payload(args), free=free, fixed=_parse_fixed(args.fix),
+                          do_fit=not args.no_fit)
+    paths = run.save(args.out)
+    res = run.tune
+    print(f"objective ({spec.objective}, {spec.aggregate} over {len(res.scenarios)} scenarios): "
+          f"{res.objective_before:.4g} -> {res.objective_after:.4g}")
+    for sc in res.scenarios:
+        failed = [k for k, ok in sc["after"]["checks"].items() if not ok]
+        print(f"  {sc['name']}: {'all constraints hold' if not failed else 'FAILS ' + ', '.join(failed)}")
+    print(res.status)
+    print(f"wrote {args.out}: {', '.join(sorted(Path(p).name for p in paths.values()))}")
+    if not res.safe or not res.improved:
+        print("quadtune tune: no safe improvement; the current gains are proposed", file=sys.stderr)
+        return 3
+    return 0
+
+
 def cmd_demo(args) -> int:
     from .simulate import MANOEUVRES, simulate_manoeuvre, simulate_setpoints
 
@@ -258,6 +286,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="prediction horizon of the windows [s] (default 0.05)")
     p.add_argument("--out", required=True, metavar="DIR")
     p.set_defaults(func=cmd_fit_rate)
+
+    p = sub.add_parser("tune", help="fit the vehicle to recordings, then tune its PID gains")
+    p.add_argument("dataset", nargs="+", help="recordings of one vehicle (the first one's FC gains "
+                   "are the current gains)")
+    p.add_argument("--spec", help="tuning specification TOML (see datasets/tune_spec.toml)")
+    _add_payload_args(p)
+    p.add_argument("--vehicle", help="nominal vehicle TOML (default: the sidecar's)")
+    p.add_argument("--free", default="ixx,iyy,izz,tau_motor,delay", help="the fit's free parameters")
+    p.add_argument("--fix", action="append", metavar="NAME=VALUE", help="the fit's fixed values")
+    p.add_argument("--no-fit", action="store_true", help="tune the vehicle file as it is")
+    p.add_argument("--no-de", action="store_true", help="skip the differential-evolution baseline")
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.set_defaults(func=cmd_tune)
 
     p = sub.add_parser("generate", help="write the emulated stand recordings (paper's manoeuvres)")
     p.add_argument("--vehicle", default="datasets/vehicles/paper_x.toml", help="nominal vehicle")

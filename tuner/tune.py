@@ -261,7 +261,10 @@ def _cdiv(a, b):
 
 
 def _cadd(*terms):
-    return (sum(t[0] for t in terms), sum(t[1] for t in terms))
+    re, im = terms[0]
+    for t in terms[1:]:
+        re, im = re + t[0], im + t[1]
+    return (re, im)
 
 
 def _cscale(k, a):
@@ -296,26 +299,32 @@ def axis_sensitivity(p, gains, kappa, zc, zs, dt):
         omega_c = 2 * ca.pi * f_c * dt
         alpha = omega_c / (omega_c + 1)
         inertia = pv[("ixx", "iyy", "izz")[i]]
-        vals = []
-        for f in range(zc.numel()):
-            z = _c(zc[f], zs[f])
-            # z^-k0 and z^-(k0+1) on the unit circle: angle -k0 w dt
-            zd0 = _c(ca.cos(k0 * ca.atan2(zs[f], zc[f])), -ca.sin(k0 * ca.atan2(zs[f], zc[f])))
-            zd1 = _cdiv(zd0, z)
-            delay = _cadd(_cscale(1 - w, zd0), _cscale(w, zd1))
-            motor = _cmul(_cdiv(_c(1 - a), _cadd(z, _c(-a))), delay)
-            trap = _cdiv(_cscale(dt / 2, _cadd(z, _c(1))), _cadd(z, _c(-1)))
-            p_rate = _cmul(_cscale(kappa[i] / inertia, trap), motor)
-            p_angle = _cmul(trap, p_rate)
-            rate_sp = _cscale(-k_ang, p_angle)
-            err = _cadd(rate_sp, _cscale(-1, p_rate))
-            pi_gain = _cadd(_c(k_p), _cdiv(_c(k_i * dt), _cadd(z, _c(-1))))
-            d_term = _cmul(_cdiv(_cscale(k_d * alpha / dt, _cadd(z, _c(-1))), _cadd(z, _c(alpha - 1))), p_rate)
-            torque = _cadd(_cmul(pi_gain, err), _cscale(k_ff, rate_sp), _cscale(-1, d_term))
-            one_plus_l = _cadd(_c(1), _cscale(-1, torque))
-            vals.append(one_plus_l[0] ** 2 + one_plus_l[1] ** 2)
-        out.append(ca.vertcat(*vals))
+        z = _c(zc, zs)  # the whole frequency grid at once (element-wise)
+        phase = ca.atan2(zs, zc)
+        zd0 = _c(ca.cos(k0 * phase), -ca.sin(k0 * phase))  # z^-k0
+        zd1 = _cdiv(zd0, z)
+        delay = _cadd(_cscale(1 - w, zd0), _cscale(w, zd1))
+        motor = _cmul(_cdiv(_c(1 - a), _cadd(z, _c(-a))), delay)
+        trap = _cdiv(_cscale(dt / 2, _cadd(z, _c(1))), _cadd(z, _c(-1)))
+        p_rate = _cmul(_cscale(kappa[i] / inertia, trap), motor)
+        p_angle = _cmul(trap, p_rate)
+        rate_sp = _cscale(-k_ang, p_angle)
+        err = _cadd(rate_sp, _cscale(-1, p_rate))
+        pi_gain = _cadd(_c(k_p), _cdiv(_c(k_i * dt), _cadd(z, _c(-1))))
+        d_term = _cmul(_cdiv(_cscale(k_d * alpha / dt, _cadd(z, _c(-1))), _cadd(z, _c(alpha - 1))),
+                       p_rate)
+        torque = _cadd(_cmul(pi_gain, err), _cscale(k_ff, rate_sp), _cscale(-1, d_term))
+        one_plus_l = _cadd(_c(1), _cscale(-1, torque))
+        vals = one_plus_l[0] ** 2 + one_plus_l[1] ** 2
+        out.append(vals)
     return ca.vertcat(*out)
+
+
+def _smooth_max(x, beta):
+    """Log-sum-exp maximum of the entries of ``x``: above the true maximum by at most
+    ``log(n) / beta``, so constraints on it are conservative."""
+    m = ca.mmax(x)
+    return m + ca.log(ca.sum1(ca.exp(beta * (ca.vec(x) - m)))) / beta
 
 
 def spec_g(problem) -> float:
@@ -425,13 +434,19 @@ class _Problem:
                 if spec.effort_weight:
                     j_axis += spec.effort_weight * ca.sumsqr(ca.diff(y[rows_cmd, :], 1, 1))
                 total += spec.axis_weights.get(axis, 1.0) * j_axis
-                cons.append(ca.vec(y[row_angle[i], sub] / r))
-                cons.append(ca.vec(y[rows_cmd, sub]))
+                yn = y[row_angle[i], sub] / r
+                cmd = ca.vec(y[rows_cmd, sub])
+                cons.append(_smooth_max(yn, 500.0))          # overshoot
+                cons.append(_smooth_max(cmd, 500.0))         # highest motor command
+                cons.append(_smooth_max(-cmd, 500.0))        # minus the lowest
                 if spec.settling_time_s is not None:
                     k0 = int(round(spec.settling_time_s / self.fc.dt))
-                    cons.append(ca.vec(y[row_angle[i], k0::self.SUBSAMPLE] / r))
+                    late = y[row_angle[i], k0::self.SUBSAMPLE] / r - 1
+                    cons.append(_smooth_max(ca.sqrt(late ** 2 + 1e-8), 500.0))
             costs.append(total)
-            ms.append(axis_sensitivity(p, gains, kappa[:, k], zc, zs, self.fc.dt))
+            sens = axis_sensitivity(p, gains, kappa[:, k], zc, zs, self.fc.dt)
+            for i in range(3):  # smallest |1 + L|^2 of each loop (a smooth minimum)
+                ms.append(-_smooth_max(-sens[i * n_freq:(i + 1) * n_freq], 200.0))
         out = ca.vertcat(*costs, *cons, *ms)
         data = [g_fixed, emap, scale, fcv, x0s, ps, steps, tw, zc, zs, kappa]
         self.evaluator = compiled(ca.Function(
@@ -439,22 +454,18 @@ class _Problem:
             ["v", "g_fixed", "E", "scale", "fc", "x0s", "ps", "steps", "tw", "zc", "zs", "kappa"],
             ["out"]), with_jacobian=True)
         self.n_costs = ns
-        # bounds of the outputs after the costs
+        # bounds of the outputs after the costs (smooth maxima are conservative)
         lb, ub = [], []
         for _ in range(ns):
             for _ in AXES:
-                n_sub = len(range(0, self.n, self.SUBSAMPLE))
-                lb.append(np.full(n_sub, -np.inf))
-                ub.append(np.full(n_sub, 1 + spec.overshoot_max))
-                lb.append(np.full(4 * n_sub, spec.headroom))
-                ub.append(np.full(4 * n_sub, 1 - spec.headroom))
+                lb += [-np.inf, -np.inf, -np.inf]
+                ub += [1 + spec.overshoot_max, 1 - spec.headroom, -spec.headroom]
                 if spec.settling_time_s is not None:
-                    n_late = len(range(int(round(spec.settling_time_s / self.fc.dt)), self.n, self.SUBSAMPLE))
-                    lb.append(np.full(n_late, 0.98))
-                    ub.append(np.full(n_late, 1.02))
-        lb.append(np.full(ns * n_freq * 3, 1.0 / self.ms_max ** 2))  # |1 + L|^2 >= 1 / Ms^2
-        ub.append(np.full(ns * n_freq * 3, np.inf))
-        self.lbg, self.ubg = np.concatenate(lb), np.concatenate(ub)
+                    lb.append(-np.inf)
+                    ub.append(0.02)
+        lb += [1.0 / self.ms_max ** 2] * (3 * ns)  # |1 + L|^2 >= 1 / Ms^2
+        ub += [np.inf] * (3 * ns)
+        self.lbg, self.ubg = np.array(lb), np.array(ub)
 
         # data
         g_fix = self.g0.copy()

@@ -1,0 +1,137 @@
+"""Tuning: the acceptance case of the paper's vehicle with +100 g, safe fallbacks, the spec."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from model import (AXES, OUTPUT_NAMES, ClosedLoop, FCConfig, Gains, InputError, ModelOptions,
+                   Payload)
+from tuner.cli import main
+from tuner.margins import loop_margins
+from tuner.pipeline import tune_recordings
+from tuner.tune import TuneSpec, scenario_params, simc_gains, tune
+
+from conftest import ROOT
+
+GEN = ROOT / "datasets" / "generated"
+PAYLOAD = Payload(0.1, (0.0, 0.0, 0.05))
+
+
+@pytest.fixture(scope="module")
+def run():
+    return tune_recordings([GEN / "paper_pitch_fig16.csv", GEN / "paper_ident_chirp.csv"],
+                           payload=PAYLOAD)
+
+
+def test_acceptance_worst_case_itae_and_constraints(run):
+    res = run.tune
+    assert res.improved and res.safe
+    assert [s["name"] for s in res.scenarios] == ["nominal", "payload +100 g"]
+    worst_before = max(s["before"]["objective"] for s in res.scenarios)
+    worst_after = max(s["after"]["objective"] for s in res.scenarios)
+    assert worst_after <= 0.7 * worst_before
+    for sc in res.scenarios:
+        assert all(sc["after"]["checks"].values()), sc["after"]["checks"]
+        for axis in AXES:
+            m = sc["after"]["axes"][axis]
+            assert m["overshoot_pct"] <= 5.0 + 0.05
+            assert m["phase_margin_deg"] >= 45.0 and m["gain_margin_db"] >= 6.0
+            assert 0.0 < m["min_thrust_n"] and m["peak_thrust_n"] < 8.0
+
+
+def test_proposal_checked_independently_on_the_truth(run):
+    """Simulate the proposal on the emulator's true vehicle (+100 g) with the hard model."""
+    from model import PhysicalParams
+    from tuner.recording import load_recording
+
+    rec = load_recording(GEN / "paper_pitch_fig17_payload100g.csv")
+    truth = PhysicalParams.from_vector(list(rec.meta["truth"]["params"].values())).replace(tema_alpha=1.0)
+    fc = FCConfig.from_vehicle(run.vehicle)
+    loop = ClosedLoop(ModelOptions(translation=False, delay_steps=3))
+    for gains, label in ((run.tune.before, "before"), (run.tune.after, "after")):
+        sp = np.zeros((1000, 4))
+        sp[:, 3] = truth.mass * truth.g
+        sp[50:, 1] = math.radians(12.0)
+        y = loop.simulate(truth, gains, fc, sp)["y"]
+        pitch = np.degrees(y[:, OUTPUT_NAMES.index("pitch")])
+        if label == "before":
+            over_before = pitch.max() / 12 - 1
+        else:
+            assert pitch.max() / 12 - 1 < 0.05 < over_before
+            assert abs(pitch[-1] - 12) < 0.1
+    margins = loop_margins(truth, run.tune.after, fc)
+    assert all(m.stable and m.phase_margin_deg >= 45 for m in margins.values())
+
+
+def test_outputs_written(run, tmp_path):
+    paths = run.save(tmp_path)
+    gains = json.loads((tmp_path / "gains.json").read_text())
+    assert set(gains) >= {"before", "after", "loop_rate_hz"}
+    assert set(gains["after"]["roll"]) == {"angle_p", "rate_p", "rate_i", "rate_d", "d_cutoff_hz", "rate_ff"}
+    result = json.loads((tmp_path / "result.json").read_text())
+    sc = result["scenarios"][1]
+    for key in ("itae", "ise", "overshoot_pct", "rise_time_s", "settling_time_s", "peak_thrust_n",
+                "min_thrust_n", "gain_margin_db", "phase_margin_deg"):
+        assert key in sc["after"]["axes"]["pitch"]
+    assert result["baselines"]["differential_evolution"]["evaluations"] > 0
+    assert "classical_rule" in result["baselines"] and result["solver"]["starts"]
+    for name in ("px4.params", "betaflight_cli.txt", "ardupilot.param", "steps.png",
+                 "fit/fitted_vehicle.toml"):
+        assert (tmp_path / name).stat().st_size > 0
+
+
+def test_impossible_spec_proposes_current_gains(run):
+    spec = TuneSpec(overshoot_max=0.0, phase_margin_deg=88.0, de_baseline=False, multistart=0)
+    res = tune(run.vehicle, run.params, run.tune.before, FCConfig.from_vehicle(run.vehicle), spec)
+    assert not res.improved
+    assert res.after == res.before
+    assert "current gains are proposed" in res.status
+    assert res.objective_after == res.objective_before
+
+
+def test_classical_rule_formula(paper_vehicle):
+    p = paper_vehicle.physical_params().with_values(tau_motor=0.03, delay=0.004)
+    fc = FCConfig.from_vehicle(paper_vehicle)
+    g = simc_gains(p, fc, Gains.from_dict(paper_vehicle.fc["gains"]))
+    theta = 0.004 + 1.5 * 0.002
+    tau_c = 1.5 * 0.03
+    kc = p.inertia[0, 0] / (tau_c + theta)
+    assert g.roll.rate_i == pytest.approx(kc / (4 * (tau_c + theta)))
+    assert g.roll.rate_d == pytest.approx(kc * 0.03)
+    assert g.yaw.rate_p < p.inertia[2, 2] / (tau_c + theta)  # yaw detuned for its small authority
+
+
+def test_payload_scenario_adds_steiner_terms(paper_vehicle):
+    base = paper_vehicle.physical_params().with_values(ixx=0.02)
+    from tuner.tune import Scenario
+
+    p = scenario_params(paper_vehicle, base, Scenario("x", PAYLOAD))
+    assert p.mass == pytest.approx(base.mass + 0.1)
+    added = paper_vehicle.physical_params(PAYLOAD).inertia - paper_vehicle.physical_params().inertia
+    assert np.allclose(p.inertia, base.inertia + added)
+
+
+def test_spec_file(tmp_path):
+    spec = TuneSpec.from_toml(ROOT / "datasets" / "tune_spec.toml")
+    assert spec.scenarios[0].payload.mass == 0.1
+    assert [s.name for s in spec.all_scenarios()] == ["nominal", "payload +100 g"]
+    bad = tmp_path / "s.toml"
+    bad.write_text("overshoot = 0.1\n")
+    with pytest.raises(InputError, match="unknown setting") as err:
+        TuneSpec.from_toml(bad)
+    assert err.value.field == "overshoot"
+    bad.write_text('objective = "iae"\n')
+    with pytest.raises(InputError, match="itae"):
+        TuneSpec.from_toml(bad)
+    bad.write_text('variables = ["kp"]\n')
+    with pytest.raises(InputError, match="unknown gain"):
+        TuneSpec.from_toml(bad)
+
+
+def test_cli_tune_bad_input(tmp_path, capsys):
+    assert main(["tune", str(tmp_path / "none.csv"), "--out", str(tmp_path / "o")]) == 2
+    assert "none.csv" in capsys.readouterr().err
+    assert main(["tune", str(GEN / "paper_yaw_steps.csv"), "--spec", str(tmp_path / "no.toml"),
+                 "--out", str(tmp_path / "o")]) == 2

@@ -1,0 +1,84 @@
+"""End to end for one vehicle: recordings -> fit -> tune -> outputs (the library's short path)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+from model import Gains, InputError, PhysicalParams, Vehicle
+
+from .atomic import write_text
+from .fit import DEFAULT_FREE, FitResult, fit
+from .recording import Recording, load_recording
+from .stand import payload_of, stand_run, vehicle_of
+from .tune import TuneResult, TuneSpec, tune
+
+__all__ = ["fitted_params", "tune_recordings", "RunResult"]
+
+
+def fitted_params(vehicle: Vehicle, result: FitResult) -> PhysicalParams:
+    """The vehicle without payload with the fitted values, as flown (no stand filter)."""
+    p = vehicle.physical_params()
+    values = {k: v for k, v in result.values_.items() if k != "inertia_scale"}
+    if "inertia_scale" in result.values_:
+        p = p.replace(inertia=p.inertia * result.values_["inertia_scale"])
+    values.pop("tema_alpha", None)
+    return p.with_values(**values).replace(tema_alpha=1.0)
+
+
+@dataclass
+class RunResult:
+    """A fit and a tuning of one vehicle's recordings."""
+
+    fit: FitResult | None
+    tune: TuneResult
+    params: PhysicalParams
+    vehicle: Vehicle
+
+    def to_dict(self) -> dict:
+        """Summary of both steps."""
+        return {"fit": None if self.fit is None else self.fit.to_dict(), "tune": self.tune.to_dict()}
+
+    def save(self, out_dir) -> dict:
+        """Fit outputs into ``out_dir/fit``, tuning outputs into ``out_dir``."""
+        out = Path(out_dir)
+        paths = {}
+        if self.fit is not None:
+            paths.update({f"fit_{k}": v for k, v in self.fit.save(out / "fit").items()})
+        paths.update(self.tune.save(out))
+        paths["params"] = write_text(out / "tuned_for_params.json",
+                                     json.dumps(self.params.to_dict(), indent=2))
+        return paths
+
+
+def tune_recordings(recordings, *, vehicle: Vehicle | None = None, spec: TuneSpec = TuneSpec(),
+                    payload=None, free=DEFAULT_FREE, fixed=None, do_fit: bool = True) -> RunResult:
+    """Fit the vehicle to its recordings, then tune its gains for the spec's scenarios.
+
+    Parameters
+    ----------
+    recordings : sequence of Recording or paths
+    vehicle : Vehicle, optional
+        Default: the first recording's.
+    spec : TuneSpec
+    payload : Payload, optional
+        Adds a payload scenario; default: the payload of any recording that has one.
+    free, fixed :
+        The fit's free and fixed parameters (:func:`tuner.fit.fit`).
+    do_fit : bool
+        False: tune the nominal vehicle file as it is.
+    """
+    recs = [r if isinstance(r, Recording) else load_recording(r) for r in recordings]
+    if not recs:
+        raise InputError("no recordings given", field="DATASET")
+    vehicle = vehicle_of(recs[0], vehicle)
+    run = stand_run(recs[0], vehicle)
+    current = run.require_gains("tuning")
+    fit_result = fit(recs, vehicle, free, fixed=fixed) if do_fit else None
+    params = fitted_params(vehicle, fit_result) if fit_result else vehicle.physical_params()
+    if payload is None:
+        payload = next((payload_of(r) for r in recs if payload_of(r) is not None), None)
+    spec = spec.with_payload(payload) if payload is not None else spec
+    result = tune(vehicle, params, current, run.fc, spec)
+    return RunResult(fit_result, result, params, vehicle)
