@@ -4,3 +4,5 @@
 writes reports. The recording format lives in :mod:`tuner.recording`, the importers of real logs
 in :mod:`tuner.importers`.
 """
+
+__version__ = "0.1.0"

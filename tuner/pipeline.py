@@ -49,7 +49,36 @@ class RunResult:
         paths.update(self.tune.save(out))
         paths["params"] = write_text(out / "tuned_for_params.json",
                                      json.dumps(self.params.to_dict(), indent=2))
+        paths["run"] = write_text(out / "run.json", json.dumps(self.manifest(), indent=2))
         return paths
+
+    def manifest(self) -> dict:
+        """What the run used: vehicle file, recordings, versions (for reports and provenance)."""
+        import hashlib
+        import platform
+
+        from . import __version__ as qt_version
+
+        def sha(path):
+            try:
+                return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+            except (OSError, TypeError):
+                return None
+
+        import casadi
+        import control
+        import numpy
+        import scipy
+
+        recs = [str(p) for p in (self.fit.recordings if self.fit else [])]
+        return {"quadtune": qt_version, "python": platform.python_version(),
+                "versions": {"casadi": casadi.__version__, "numpy": numpy.__version__,
+                             "scipy": scipy.__version__, "control": control.__version__},
+                "vehicle_file": str(self.vehicle.path) if self.vehicle.path else None,
+                "vehicle_sha256": sha(self.vehicle.path) if self.vehicle.path else None,
+                "recordings": [{"path": r, "sha256": sha(r)} for r in recs],
+                "loop_rate_hz": self.tune.loop_rate_hz,
+                "scenarios": [{"name": s["name"]} for s in self.tune.scenarios]}
 
 
 def tune_recordings(recordings, *, vehicle: Vehicle | None = None, spec: TuneSpec = TuneSpec(),

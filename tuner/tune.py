@@ -642,7 +642,23 @@ class TuneResult:
                                        note=f"status: {self.status}"))
         self.plot(out / "steps.png")
         paths["plot"] = out / "steps.png"
+        paths["steps"] = self._write_traces(out / "steps.csv")
         return paths
+
+    def _write_traces(self, path) -> Path:
+        """Step responses before/after as a long table: scenario, axis, t, desired, before, after [deg]."""
+        import pandas as pd
+
+        from .atomic import atomic_path
+
+        frames = []
+        for name, axes in self.traces.items():
+            for axis, (t, r, yb, ya) in axes.items():
+                frames.append(pd.DataFrame({"scenario": name, "axis": axis, "t": t,
+                                            "desired": r, "before": yb, "after": ya}))
+        with atomic_path(path) as tmp:
+            pd.concat(frames).to_csv(tmp, index=False, float_format="%.6g")
+        return Path(path)
 
 
 def _json_default(o):
