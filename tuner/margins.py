@@ -94,7 +94,7 @@ def _drop_frozen(a, b, c):
 
 
 def loop_margins(params: PhysicalParams, gains: Gains, fc: FCConfig,
-                 options: ModelOptions | None = None, n_freq: int = 3000) -> dict:
+                 options: ModelOptions | None = None, n_freq: int = 1200) -> dict:
     """:class:`LoopMargins` of the roll, pitch and yaw loops at hover.
 
     The attitude loops are conditionally stable (an integrator in the plant and one in the

@@ -115,7 +115,7 @@ class TuneSpec:
     trust_factor: float = 4.0
     variables: tuple = ("angle_p", "rate_p", "rate_i", "rate_d")
     tie_roll_pitch: bool = False
-    multistart: int = 2
+    multistart: int = 1
     de_baseline: bool = True
     de_maxiter: int = 12
     max_iter: int = 150
