@@ -19,7 +19,7 @@ rate D [N m s^2/rad], D cutoff [Hz], rate feed-forward [N m s/rad].
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, fields, replace
 
 import casadi as ca
 import numpy as np

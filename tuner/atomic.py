@@ -7,7 +7,7 @@ import tempfile
 from contextlib import contextmanager
 from pathlib import Path
 
-__all__ = ["atomic_path", "write_text", "write_bytes"]
+__all__ = ["atomic_path", "write_text", "write_bytes", "save_figure"]
 
 
 @contextmanager
@@ -51,3 +51,18 @@ def write_bytes(target, data: bytes) -> Path:
     with atomic_path(target) as tmp:
         tmp.write_bytes(data)
     return Path(target)
+
+
+def save_figure(fig, path=None, dpi: int = 110):
+    """Tight layout; write ``fig`` as PNG atomically when ``path`` is given (then close it).
+
+    Returns the figure.
+    """
+    fig.tight_layout()
+    if path is not None:
+        import matplotlib.pyplot as plt
+
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=dpi, format="png")
+        plt.close(fig)
+    return fig

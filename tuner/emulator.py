@@ -11,7 +11,7 @@ nominal vehicle file, so that fitting has something to find; it is written to th
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import casadi as ca

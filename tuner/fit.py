@@ -34,7 +34,7 @@ import numpy as np
 from scipy.optimize import lsq_linear
 
 from model import (OUTPUT_NAMES, PARAM_NAMES, ClosedLoop, InputError, ModelOptions,
-                   NumericalError, PhysicalParams, Plant)
+                   NumericalError, PhysicalParams)
 
 from .atomic import write_text
 from .recording import Recording
@@ -381,7 +381,7 @@ class FitResult:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        from .atomic import atomic_path
+        from .atomic import save_figure
 
         t, rec, nom, fit_y, mask = self._traces[0]
         rows = 4 if rec.shape[0] == 7 else 3
@@ -402,12 +402,7 @@ class FitResult:
         axes[0].legend(fontsize=8, loc="best")
         axes[-1].set_xlabel("time [s] (grey: validation part)")
         fig.suptitle(f"identification ({self.mode}): {', '.join(self.names)}")
-        fig.tight_layout()
-        if path is not None:
-            with atomic_path(path) as tmp:
-                fig.savefig(tmp, dpi=110, format="png")
-            plt.close(fig)
-        return fig
+        return save_figure(fig, path)
 
     def vehicle_toml(self) -> str:
         """The fitted vehicle as a vehicle TOML file (the nominal file with the fitted values)."""

@@ -6,7 +6,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from model import Gains, InputError, PhysicalParams, Vehicle
+from model import InputError, PhysicalParams, Vehicle
 
 from .atomic import write_text
 from .fit import DEFAULT_FREE, FitResult, fit

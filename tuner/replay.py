@@ -14,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from model import InputError, PhysicalParams, Plant, Vehicle
+from model import PhysicalParams, Plant, Vehicle
 
-from .atomic import atomic_path, write_text
+from .atomic import atomic_path, save_figure, write_text
 from .recording import Recording
 from .stand import stand_run
 
@@ -170,12 +170,7 @@ class ReplayResult:
             bottom.set_ylabel("modelled - desired [deg]")
         ax[-1, 0].set_xlabel("time [s]")
         fig.suptitle(f"replay of {Path(self.source).name if self.source else 'recording'}")
-        fig.tight_layout()
-        if path is not None:
-            with atomic_path(path) as tmp:
-                fig.savefig(tmp, dpi=110, format="png")
-            plt.close(fig)
-        return fig
+        return save_figure(fig, path)
 
     def save(self, out_dir) -> dict:
         """Write ``replay.json``, ``replay.csv``, ``segments.csv`` and ``replay.png``."""

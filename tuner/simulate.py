@@ -12,7 +12,7 @@ from model import (ClosedLoop, FCConfig, Gains, InputError, ModelOptions, Payloa
                    Vehicle, mixer_matrix)
 from model.dynamics import PLANT_STATES
 
-from .atomic import atomic_path
+from .atomic import atomic_path, save_figure
 
 __all__ = ["MANOEUVRES", "SimulationResult", "manoeuvre_targets", "simulate_manoeuvre",
            "simulate_setpoints", "parse_setpoints"]
@@ -98,12 +98,7 @@ class SimulationResult:
         axes[2].set_ylabel("height -z [m]")
         axes[2].set_xlabel("time [s]")
         fig.suptitle(self.meta.get("title", "quadtune simulation"))
-        fig.tight_layout()
-        if path is not None:
-            with atomic_path(path) as tmp:
-                fig.savefig(tmp, dpi=110, format="png")
-            plt.close(fig)
-        return fig
+        return save_figure(fig, path)
 
 
 def manoeuvre_targets(vehicle: Vehicle, name: str, payload: Payload | None = None,

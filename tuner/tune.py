@@ -395,7 +395,6 @@ class _Problem:
         """One function of the gains and the data (compiled once per problem shape)."""
         spec = self.spec
         loop = ClosedLoop(self.smooth_opts)
-        hard = ClosedLoop(self.hard_opts)
         roll = loop.rollout(self.n)
         nx, ns, nv = loop.n_states, len(self.scen_params), len(self.var_index)
         n_freq = self.N_FREQ
@@ -413,7 +412,6 @@ class _Problem:
         gains = g_fixed + ca.mtimes(emap, scale * v)
         row_angle = [OUTPUT_NAMES.index(a) for a in AXES]
         rows_cmd = [OUTPUT_NAMES.index(f"cmd_{i}") for i in range(1, 5)]
-        rows_torque = [OUTPUT_NAMES.index(f"torque_{a}") for a in AXES]
         sub = slice(0, self.n, self.SUBSAMPLE)
 
         costs, cons, ms = [], [], []
@@ -605,7 +603,7 @@ class TuneResult:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        from .atomic import atomic_path
+        from .atomic import save_figure
 
         names = list(self.traces)
         fig, ax = plt.subplots(len(names), 3, figsize=(11, 2.6 * len(names)), squeeze=False,
@@ -622,12 +620,7 @@ class TuneResult:
         ax[0, 0].legend(fontsize=8)
         for a in ax[-1]:
             a.set_xlabel("time [s]")
-        fig.tight_layout()
-        if path is not None:
-            with atomic_path(path) as tmp:
-                fig.savefig(tmp, dpi=110, format="png")
-            plt.close(fig)
-        return fig
+        return save_figure(fig, path)
 
     def save(self, out_dir) -> dict:
         """``gains.json``, ``result.json``, FC parameter files and ``steps.png`` into ``out_dir``."""
