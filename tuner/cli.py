@@ -196,6 +196,10 @@ def cmd_tune(args) -> int:
                           payload=_payload(args), free=free, fixed=_parse_fixed(args.fix),
                           do_fit=not args.no_fit)
     paths = run.save(args.out)
+    if not args.no_report:
+        from .report import write_report
+
+        paths.update(write_report(args.out))
     res = run.tune
     print(f"objective ({spec.objective}, {spec.aggregate} over {len(res.scenarios)} scenarios): "
           f"{res.objective_before:.4g} -> {res.objective_after:.4g}")
@@ -203,10 +207,20 @@ def cmd_tune(args) -> int:
         failed = [k for k, ok in sc["after"]["checks"].items() if not ok]
         print(f"  {sc['name']}: {'all constraints hold' if not failed else 'FAILS ' + ', '.join(failed)}")
     print(res.status)
-    print(f"wrote {args.out}: {', '.join(sorted(Path(p).name for p in paths.values()))}")
+    print(f"wrote {args.out} ({len(paths)} files; report: {Path(args.out) / 'report' / 'report.html'})")
     if not res.safe or not res.improved:
         print("quadtune tune: no safe improvement; the current gains are proposed", file=sys.stderr)
         return 3
+    return 0
+
+
+def cmd_report(args) -> int:
+    from .report import write_report
+
+    paths = write_report(args.run_dir, pdf=not args.no_pdf)
+    for key in ("html", "pdf", "md", "json"):
+        if key in paths:
+            print(f"wrote {paths[key]}")
     return 0
 
 
@@ -297,8 +311,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fix", action="append", metavar="NAME=VALUE", help="the fit's fixed values")
     p.add_argument("--no-fit", action="store_true", help="tune the vehicle file as it is")
     p.add_argument("--no-de", action="store_true", help="skip the differential-evolution baseline")
+    p.add_argument("--no-report", action="store_true", help="do not write report/")
     p.add_argument("--out", required=True, metavar="DIR")
     p.set_defaults(func=cmd_tune)
+
+    p = sub.add_parser("report", help="write the report of a tuning run folder")
+    p.add_argument("run_dir", help="a folder written by quadtune tune")
+    p.add_argument("--no-pdf", action="store_true", help="HTML, Markdown and JSON only")
+    p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("generate", help="write the emulated stand recordings (paper's manoeuvres)")
     p.add_argument("--vehicle", default="datasets/vehicles/paper_x.toml", help="nominal vehicle")

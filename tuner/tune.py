@@ -84,6 +84,9 @@ class TuneSpec:
         Required margins of every loop (checked on each scenario).
     trust_factor : float
         Each gain stays within ``[current / f, current * f]``.
+    rate_i_min_fraction : float
+        The rate I gains stay at or above this fraction of the current ones: step responses
+        without disturbances do not measure disturbance rejection, which needs integral action.
     variables : tuple of str
         Tuned gains per axis (of ``angle_p, rate_p, rate_i, rate_d, d_cutoff_hz, rate_ff``).
     tie_roll_pitch : bool
@@ -113,6 +116,7 @@ class TuneSpec:
     phase_margin_deg: float = 45.0
     gain_margin_db: float = 6.0
     trust_factor: float = 4.0
+    rate_i_min_fraction: float = 0.5
     variables: tuple = ("angle_p", "rate_p", "rate_i", "rate_d")
     tie_roll_pitch: bool = False
     multistart: int = 1
@@ -375,6 +379,8 @@ class _Problem:
                      "rate_p": 0.5}.get(field_name, typical.get(field_name, 1.0))
             self.scale[j] = cur if cur > 0 else guess
             lo_f = 1.0 / spec.trust_factor if cur > 0 else 0.0
+            if field_name == "rate_i" and cur > 0:
+                lo_f = max(lo_f, spec.rate_i_min_fraction)
             self.lo[j], self.hi[j] = lo_f, spec.trust_factor
         self.v_current = np.array([np.mean(g0[idx]) for idx in self.var_index]) / self.scale
         self.g0 = g0
