@@ -4,4 +4,4 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 . .venv/bin/activate
-quadtune demo --vehicle datasets/vehicles/paper_x.toml --out reports/demo
+quadtune batch datasets/ --out reports/ --no-progress

@@ -224,6 +224,27 @@ def cmd_report(args) -> int:
     return 0
 
 
+def cmd_batch(args) -> int:
+    from .batch import batch
+    from .tune import TuneSpec
+
+    spec = TuneSpec.from_toml(args.spec) if args.spec else TuneSpec()
+    if args.no_de:
+        from dataclasses import replace
+
+        spec = replace(spec, de_baseline=False)
+    summary = batch(args.in_dir, args.out, jobs=args.jobs, scheduler=args.scheduler,
+                    strict=args.strict, spec=spec, payload=_payload(args),
+                    progress=not args.no_progress, force=args.force,
+                    report=not args.no_report, report_pdf=not args.no_pdf)
+    print(summary.table())
+    print(f"wrote {summary.paths['index']}, {summary.paths['summary_csv'].name}, "
+          f"{summary.paths['summary_json'].name} and {len(summary.groups)} group folder(s)")
+    if summary.exit_status:
+        print(f"quadtune batch: {len(summary.failures)} failure(s) (--strict)", file=sys.stderr)
+    return summary.exit_status
+
+
 def cmd_demo(args) -> int:
     from .simulate import MANOEUVRES, simulate_manoeuvre, simulate_setpoints
 
@@ -246,6 +267,27 @@ def build_parser() -> argparse.ArgumentParser:
         prog="quadtune",
         description="Tune quadcopter flight-controller PID gains from stand recordings and logs.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("batch", help="fit and tune every vehicle's recordings under a folder")
+    p.add_argument("in_dir", metavar="DIR",
+                   help="folder searched recursively for recordings (table + TOML sidecar)")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="one run folder per group, summary.csv, summary.json, index.html")
+    p.add_argument("--jobs", type=int, metavar="N",
+                   help="local worker processes (default: the number of CPUs)")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run on this Dask scheduler (e.g. tcp://host:8786) instead")
+    p.add_argument("--spec", help="tuning specification TOML (see datasets/tune_spec.toml)")
+    _add_payload_args(p)
+    p.add_argument("--no-de", action="store_true", help="skip the differential-evolution baseline")
+    p.add_argument("--strict", action="store_true",
+                   help="exit with status 1 when any recording or group failed")
+    p.add_argument("--force", action="store_true",
+                   help="redo also the groups whose inputs and spec are unchanged")
+    p.add_argument("--no-report", action="store_true", help="no report per group")
+    p.add_argument("--no-pdf", action="store_true", help="reports without the PDF")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_batch)
 
     p = sub.add_parser("vehicle", help="print what the model derives from a vehicle file")
     p.add_argument("file", help="vehicle TOML file")
