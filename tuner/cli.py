@@ -182,15 +182,20 @@ def cmd_fit_rate(args) -> int:
     return 0
 
 
-def cmd_tune(args) -> int:
-    from .pipeline import tune_recordings
+def _spec_arg(args):
+    """The tuning spec of ``--spec`` (or the defaults), without DE when ``--no-de``."""
+    from dataclasses import replace
+
     from .tune import TuneSpec
 
     spec = TuneSpec.from_toml(args.spec) if args.spec else TuneSpec()
-    if args.no_de:
-        from dataclasses import replace
+    return replace(spec, de_baseline=False) if args.no_de else spec
 
-        spec = replace(spec, de_baseline=False)
+
+def cmd_tune(args) -> int:
+    from .pipeline import tune_recordings
+
+    spec = _spec_arg(args)
     free = [n.strip() for n in args.free.split(",") if n.strip()]
     run = tune_recordings(_load_recordings(args.dataset), vehicle=_vehicle_arg(args), spec=spec,
                           payload=_payload(args), free=free, fixed=_parse_fixed(args.fix),
@@ -226,13 +231,8 @@ def cmd_report(args) -> int:
 
 def cmd_batch(args) -> int:
     from .batch import batch
-    from .tune import TuneSpec
 
-    spec = TuneSpec.from_toml(args.spec) if args.spec else TuneSpec()
-    if args.no_de:
-        from dataclasses import replace
-
-        spec = replace(spec, de_baseline=False)
+    spec = _spec_arg(args)
     summary = batch(args.in_dir, args.out, jobs=args.jobs, scheduler=args.scheduler,
                     strict=args.strict, spec=spec, payload=_payload(args),
                     progress=not args.no_progress, force=args.force,
