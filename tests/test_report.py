@@ -267,3 +267,23 @@ def test_chromium_loads_every_image(report, tmp_path):
     total = re.search(r'data-images-total="(\d+)"', body.group(0))
     assert loaded and total, body.group(0)
     assert int(loaded.group(1)) == int(total.group(1)) == len(FIGURES)
+
+
+def test_identification_report(tmp_path):
+    """A flight log that can only be identified still gets a self-contained report."""
+    import json as _json
+
+    from tuner.report import write_identification_report
+
+    folder = tmp_path / "bf"
+    folder.mkdir()
+    (folder / "rate_fit.json").write_text(_json.dumps({"axes": {"roll": {
+        "parameters": {"b": {"value": 16430.8}, "tau": {"value": 0.0149}, "d": {"value": 0.0082}},
+        "fit_percent": 58.6, "zero_order_percent": 65.0, "warnings": ["does not beat zero-order"]}}}))
+    paths = write_identification_report(folder, title="bf", reason="no physical gains")
+    page = paths["html"].read_text()
+    assert "Not tuned" in page and "no physical gains" in page
+    assert "1.643e+04" in page or "16430" in page
+    assert "does not beat zero-order" in page and "http" not in page
+    with pytest.raises(InputError, match="rate_fit.json"):
+        write_identification_report(tmp_path)

@@ -1076,6 +1076,13 @@ def _single(task: dict, folder: Path) -> GroupOutcome:
     import matplotlib.pyplot as plt
 
     plt.close("all")
+    try:
+        from .report import write_identification_report
+
+        write_identification_report(folder, title=task["name"],
+                                    reason=f"{cannot}; rate-loop identification only")
+    except ImportError:
+        pass
     return GroupOutcome(task["name"], "identified", rel,
                         reason=f"rate-loop identification only ({cannot})",
                         notes=[f"rate fit: {w}" for w in result.warnings])

@@ -1451,3 +1451,65 @@ def _pdf(path: Path, run: _Run, data: dict, tables: list, figures: list) -> Path
                 f.text(0.5, 0.985, fig.title, ha="center", va="top", size=11, weight="bold")
             pdf.savefig(f)
     return path
+
+
+def write_identification_report(folder, *, title: str = "", reason: str = "") -> dict[str, Path]:
+    """Report of a flight log that could only be identified (``rate_fit.json`` + ``.png``).
+
+    Writes ``folder/report/report.html`` (self-contained), ``report.md`` and ``report.json``:
+    why no tuning was possible, and the rate-loop model per axis with its held-out fit against
+    the zero-order prediction.
+
+    Raises
+    ------
+    InputError
+        The folder has no ``rate_fit.json``.
+    """
+    folder = Path(folder)
+    summary = folder / "rate_fit.json"
+    if not summary.is_file():
+        raise InputError("missing rate_fit.json: not a rate-loop identification folder",
+                         path=folder)
+    data = json.loads(summary.read_text(encoding="utf-8"))
+    axes = data.get("axes", {})
+    rows, md_rows = [], []
+    keys = ["b", "tau", "d", "fit_percent", "zero_order_percent"]
+    for axis, a in (axes.items() if isinstance(axes, dict) else []):
+        params = a.get("parameters", {})
+        values = [params[k]["value"] if k in params else a.get(k) for k in keys]
+        rows.append("<tr><td>" + html.escape(str(axis)) + "</td>"
+                    + "".join(f"<td>{html.escape(_fmt(v))}</td>" for v in values) + "</tr>")
+        md_rows.append("| " + " | ".join([str(axis)] + [_fmt(v) for v in values]) + " |")
+    warns = [f"{axis}: {w}" for axis, a in (axes.items() if isinstance(axes, dict) else [])
+             for w in a.get("warnings", [])]
+    warn_html = ("<h2>Warnings</h2><ul>" + "".join(f"<li>{html.escape(w)}</li>" for w in warns)
+                 + "</ul>") if warns else ""
+    head = "".join(f"<th>{k}</th>" for k in ["axis"] + keys)
+    img = ""
+    png = folder / "rate_fit.png"
+    if png.is_file():
+        img = ('<img alt="measured vs predicted gyro" src="data:image/png;base64,'
+               + base64.b64encode(png.read_bytes()).decode("ascii") + '">')
+    heading = html.escape(title or folder.name)
+    page = f"""<!DOCTYPE html><html><head><meta charset="utf-8"><title>{heading}</title>
+<style>body{{font-family:sans-serif;max-width:1100px;margin:2em auto}}td,th{{border:1px solid #bbb;
+padding:3px 8px}}table{{border-collapse:collapse}}img{{max-width:100%}}
+.box{{border:2px solid #c90;background:#fff8e6;padding:1em}}</style></head><body>
+<h1>quadtune: rate-loop identification of {heading}</h1>
+<div class="box"><b>Not tuned.</b> {html.escape(reason or "no physical FC gains or vehicle to tune from")}.
+The rate loop of each axis was identified from the log (torque per unit command b
+[deg/s^2], motor lag tau [s], delay d [s]); fit % is the held-out 50 ms-ahead prediction,
+against holding the measured rate (zero-order).</div>
+<h2>Rate-loop model per axis</h2><table><tr>{head}</tr>{''.join(rows)}</table>{warn_html}
+<h2>Measured vs predicted gyro (held-out part)</h2>{img}
+<script>window.addEventListener("load",function(){{var i=document.images,n=0;for(var k=0;k<i.length;k++)
+{{if(i[k].complete&&i[k].naturalWidth>0)n++;}}document.body.dataset.imagesLoaded=n;
+document.body.dataset.imagesTotal=i.length;}});</script></body></html>"""
+    out = folder / REPORT_DIR
+    md = "\n".join([f"# Rate-loop identification of {title or folder.name}", "",
+                    f"Not tuned: {reason or 'no physical FC gains or vehicle to tune from'}.", "",
+                    "| " + " | ".join(["axis"] + keys) + " |",
+                    "|" + "---|" * (len(keys) + 1), *md_rows, "", "![rate fit](../rate_fit.png)", ""])
+    return {"html": write_text(out / "report.html", page), "md": write_text(out / "report.md", md),
+            "json": write_text(out / "report.json", json.dumps({"kind": "rate_fit", "reason": reason,
+                                                                "rate_fit": data}, indent=2))}
