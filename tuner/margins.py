@@ -9,6 +9,7 @@ transfer is ``L = -T / (1 + T)``. Gain and phase margins come from
 
 from __future__ import annotations
 
+import functools
 import math
 import warnings
 from dataclasses import dataclass
@@ -17,7 +18,9 @@ import casadi as ca
 import control
 import numpy as np
 
-from model import AXES, ClosedLoop, FCConfig, Gains, ModelOptions, PhysicalParams
+from model import (AXES, GAIN_NAMES, PARAM_NAMES, ClosedLoop, FCConfig, Gains, ModelOptions,
+                   PhysicalParams)
+from model.controller import FC_NAMES
 
 __all__ = ["LoopMargins", "loop_transfer", "loop_margins"]
 
@@ -59,25 +62,38 @@ def _hover_state(loop: ClosedLoop, params: PhysicalParams, fc: FCConfig):
     return x0, sp
 
 
+@functools.lru_cache(maxsize=16)
+def _linearisation(options: ModelOptions):
+    """Built once per model structure: ``(x, sp, p, gains, fc) -> (A, B[3], C[3], A_closed)``
+    at a given state with the loop opened at each axis' plant input."""
+    from model import OUTPUT_NAMES
+
+    loop = ClosedLoop(options)
+    step = loop.loop_break_step()
+    x = ca.SX.sym("x", loop.n_states)
+    d = ca.SX.sym("d", 3)
+    sp = ca.SX.sym("sp", 4)
+    p = ca.SX.sym("p", len(PARAM_NAMES))
+    g = ca.SX.sym("g", len(GAIN_NAMES))
+    f = ca.SX.sym("fc", len(FC_NAMES))
+    x_next, y = step(x, sp, p, g, f, d)
+    taus = ca.vertcat(*[y[OUTPUT_NAMES.index(f"torque_{a}")] for a in AXES])
+    zero = ca.DM.zeros(3)
+    outs = [ca.jacobian(x_next, x), ca.jacobian(x_next, d), ca.jacobian(taus, x), ca.jacobian(taus, d)]
+    fun = ca.Function("hover_linearisation", [x, sp, p, g, f, d], outs)
+    return loop, lambda *args: [np.asarray(m) for m in fun(*args, zero)]
+
+
 def loop_transfer(params: PhysicalParams, gains: Gains, fc: FCConfig, axis: str,
                   options: ModelOptions | None = None) -> control.StateSpace:
     """Discrete loop transfer ``L(z)`` of ``axis`` at hover (opened at the plant input)."""
     options = options or _options(params, fc)
-    loop = ClosedLoop(options)
-    step = loop.loop_break_step()
+    loop, lin = _linearisation(options)
     i = AXES.index(axis)
-    x = ca.SX.sym("x", loop.n_states)
-    d = ca.SX.sym("d", 3)
     x0, sp = _hover_state(loop, params, fc)
-    x_next, y = step(x, sp, params.to_vector(), gains.to_vector(), fc.to_vector(), d)
-    from model import OUTPUT_NAMES
-
-    tau = y[OUTPUT_NAMES.index(f"torque_{axis}")]
-    jac = ca.Function("lin", [x, d], [ca.jacobian(x_next, x), ca.jacobian(x_next, d[i]),
-                                      ca.jacobian(tau, x), ca.jacobian(tau, d[i])])
-    a, b, c, dd = (np.asarray(m) for m in jac(x0, np.zeros(3)))
-    a, b, c = _drop_frozen(a, b, c)
-    t = control.ss(a, b, c, dd, fc.dt)
+    a, b, c, dd = lin(x0, sp, params.to_vector(), gains.to_vector(), fc.to_vector())
+    a, b, c = _drop_frozen(a, b[:, i:i + 1], c[i:i + 1, :])
+    t = control.ss(a, b, c, dd[i:i + 1, i:i + 1], fc.dt)
     return control.feedback(-t, -1)
 
 
@@ -106,6 +122,8 @@ def loop_margins(params: PhysicalParams, gains: Gains, fc: FCConfig,
     """
     out = {}
     omega = np.logspace(-1, math.log10(0.999 * math.pi / fc.dt), n_freq)
+    stable = bool(np.max(np.abs(np.linalg.eigvals(_closed_loop_a(params, gains, fc, options))))
+                  < 1 - 1e-9)
     for axis in AXES:
         lt = loop_transfer(params, gains, fc, axis, options)
         resp = control.frequency_response(lt, omega)
@@ -136,7 +154,6 @@ def loop_margins(params: PhysicalParams, gains: Gains, fc: FCConfig,
                 dm = float(np.min(control.disk_margins(lt, omega[::10])[0]))
         except Exception:  # noqa: BLE001 (python-control raises several types for degenerate loops)
             dm = float("nan")
-        stable = bool(np.max(np.abs(np.linalg.eigvals(_closed_loop_a(params, gains, fc, options)))) < 1 - 1e-9)
         out[axis] = LoopMargins(axis, gm_db, float(pm), float(wgc / (2 * math.pi)) if np.isfinite(wgc) else float("nan"),
                                 dm, stable)
     return out
@@ -145,11 +162,9 @@ def loop_margins(params: PhysicalParams, gains: Gains, fc: FCConfig,
 def _closed_loop_a(params, gains, fc, options=None) -> np.ndarray:
     """State matrix of the linearised closed loop at hover (frozen states removed)."""
     options = options or _options(params, fc)
-    loop = ClosedLoop(options)
-    x = ca.SX.sym("x", loop.n_states)
+    loop, lin = _linearisation(options)
     x0, sp = _hover_state(loop, params, fc)
-    x_next, _ = loop.step(x, sp, params.to_vector(), gains.to_vector(), fc.to_vector())
-    a = np.asarray(ca.Function("a", [x], [ca.jacobian(x_next, x)])(x0))
+    a = lin(x0, sp, params.to_vector(), gains.to_vector(), fc.to_vector())[0]
     a, _, _ = _drop_frozen(a, np.zeros((a.shape[0], 1)), np.zeros((1, a.shape[0])))
     return a
 

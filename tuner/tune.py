@@ -508,6 +508,13 @@ class _Problem:
         out = np.asarray(self.evaluator(v, *self.data)).ravel()
         return out[:self.n_costs], out[self.n_costs:]
 
+    def hard_rollout(self):
+        """The hard-limited model and its compiled rollout (built on first use)."""
+        if not hasattr(self, "_hard"):
+            loop = ClosedLoop(self.hard_opts)
+            self._hard = (loop, loop.rollout(self.n, compiled=True))
+        return self._hard
+
     def aggregate(self, costs) -> float:
         costs = np.asarray(costs, float).ravel()
         return float(costs.max() if self.spec.aggregate == "worst" else costs.mean())
@@ -677,8 +684,7 @@ def _spec_dict(spec: TuneSpec) -> dict:
 def _evaluate(problem: _Problem, gains: Gains, scen_names) -> list:
     """Hard-model metrics and constraint checks of ``gains`` in every scenario."""
     spec = problem.spec
-    loop = ClosedLoop(problem.hard_opts)
-    roll = loop.rollout(problem.n, compiled=True)
+    loop, roll = problem.hard_rollout()
     out = []
     for name, p in zip(scen_names, problem.scen_params):
         x0 = loop.initial_state(p)
