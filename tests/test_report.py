@@ -287,3 +287,17 @@ def test_identification_report(tmp_path):
     assert "does not beat zero-order" in page and "http" not in page
     with pytest.raises(InputError, match="rate_fit.json"):
         write_identification_report(tmp_path)
+
+
+def test_failure_report_explains_and_shows_the_recording(tmp_path):
+    from tuner.report import write_failure_report
+
+    real = ROOT / "datasets" / "real" / "px4_sample_hand_roll" / "px4_sample_hand_roll.csv"
+    if not real.exists():
+        pytest.skip("no datasets/real")
+    paths = write_failure_report(tmp_path, [real, tmp_path / "gone.csv"], "no physical gains",
+                                 title="px4")
+    page = paths["html"].read_text()
+    assert "was not tuned" in page and "no physical gains" in page
+    assert page.count("data:image/png;base64,") == 1 and "83.3 Hz" in page
+    assert "gone.csv" in page and "does not load" in page

@@ -962,6 +962,12 @@ def _compute(task: dict, folder: Path) -> GroupOutcome:
         return _single(task, folder)
     except QuadtuneError as exc:
         _write_error(folder, exc)
+        try:
+            from .report import write_failure_report
+
+            write_failure_report(folder, task["recordings"], str(exc), title=name)
+        except Exception as report_exc:  # noqa: BLE001 - the failure itself is what matters
+            _write_error(folder / "report", report_exc)
         return GroupOutcome(name, "failed", rel, reason=str(exc))
     except Exception as exc:  # noqa: BLE001 - a bug or a crash of a library: report, retry later
         _write_error(folder, exc)

@@ -1513,3 +1513,73 @@ document.body.dataset.imagesTotal=i.length;}});</script></body></html>"""
     return {"html": write_text(out / "report.html", page), "md": write_text(out / "report.md", md),
             "json": write_text(out / "report.json", json.dumps({"kind": "rate_fit", "reason": reason,
                                                                 "rate_fit": data}, indent=2))}
+
+
+def write_failure_report(folder, recordings, reason: str, *, title: str = "") -> dict[str, Path]:
+    """Report of a recording that could not be fitted or tuned: why, and what it contains.
+
+    Writes ``folder/report/report.html`` (self-contained), ``report.md`` and ``report.json``:
+    the reason, each recording's duration, sample rate and columns, and an overview plot of its
+    angles, rates and motor commands when it loads.
+    """
+    from matplotlib.figure import Figure
+
+    from .recording import load_recording
+
+    folder = Path(folder)
+    parts, md, info = [], [], []
+    for path in recordings:
+        entry = {"recording": Path(path).name}
+        try:
+            rec = load_recording(path, check_angle_units=False, allow_gaps=True)
+        except InputError as exc:
+            entry["error"] = str(exc)
+            info.append(entry)
+            parts.append(f"<h2>{html.escape(Path(path).name)}</h2><p>does not load: "
+                         f"{html.escape(str(exc))}</p>")
+            continue
+        d = rec.data
+        entry.update({"duration_s": float(rec.t[-1] - rec.t[0]) if len(d) > 1 else 0.0,
+                      "rate_hz": float(1 / rec.dt) if rec.dt > 0 else None,
+                      "rows": int(len(d)), "columns": list(map(str, d.columns))})
+        info.append(entry)
+        groups = [("angles [deg]", ["roll", "pitch", "yaw", "roll_sp", "pitch_sp", "yaw_sp"]),
+                  ("rates [deg/s]", ["p", "q", "r"]), ("motor commands", [f"cmd_{i}" for i in range(1, 5)])]
+        groups = [(label, [c for c in cols if c in d]) for label, cols in groups]
+        groups = [g for g in groups if g[1]]
+        img = ""
+        if groups:
+            fig = Figure(figsize=(9, 2.4 * len(groups)))
+            axes = fig.subplots(len(groups), 1, squeeze=False, sharex=True)[:, 0]
+            for ax, (label, cols) in zip(axes, groups):
+                for c in cols:
+                    ax.plot(rec.t, d[c].to_numpy(float), lw=0.8, label=c,
+                            ls="--" if c.endswith("_sp") else "-")
+                ax.set_ylabel(label)
+                ax.legend(fontsize=7, ncol=6, loc="upper right")
+            axes[-1].set_xlabel("time [s]")
+            fig.tight_layout()
+            buf = io.BytesIO()
+            fig.savefig(buf, format="png", dpi=90)
+            img = ('<img alt="recorded signals" src="data:image/png;base64,'
+                   + base64.b64encode(buf.getvalue()).decode("ascii") + '">')
+        parts.append(f"<h2>{html.escape(Path(path).name)}</h2><p>{entry['rows']} samples, "
+                     f"{_fmt(entry['duration_s'])} s at {_fmt(entry['rate_hz'])} Hz; columns: "
+                     f"{html.escape(', '.join(entry['columns']))}</p>{img}")
+        md.append(f"- {entry['recording']}: {entry['rows']} samples, {_fmt(entry['duration_s'])} s "
+                  f"at {_fmt(entry['rate_hz'])} Hz")
+    heading = html.escape(title or folder.name)
+    page = f"""<!DOCTYPE html><html><head><meta charset="utf-8"><title>{heading}</title>
+<style>body{{font-family:sans-serif;max-width:1100px;margin:2em auto}}img{{max-width:100%}}
+.box{{border:2px solid #c33;background:#fdecec;padding:1em}}</style></head><body>
+<h1>quadtune: {heading} was not tuned</h1>
+<div class="box"><b>Not tuned, not identified.</b> {html.escape(reason)}</div>
+{''.join(parts)}
+<script>window.addEventListener("load",function(){{var i=document.images,n=0;for(var k=0;k<i.length;k++)
+{{if(i[k].complete&&i[k].naturalWidth>0)n++;}}document.body.dataset.imagesLoaded=n;
+document.body.dataset.imagesTotal=i.length;}});</script></body></html>"""
+    out = folder / REPORT_DIR
+    text = "\n".join([f"# {title or folder.name} was not tuned", "", reason, "", *md, ""])
+    return {"html": write_text(out / "report.html", page), "md": write_text(out / "report.md", text),
+            "json": write_text(out / "report.json", json.dumps({"kind": "failure", "reason": reason,
+                                                                "recordings": info}, indent=2))}
