@@ -1453,6 +1453,21 @@ def _pdf(path: Path, run: _Run, data: dict, tables: list, figures: list) -> Path
     return path
 
 
+def _simple_page(heading: str, border: str, background: str, box: str, body: str) -> str:
+    """A self-contained one-page report: heading, a coloured verdict box, the body; the same
+    image-loaded marker as the full report (for the browser test)."""
+    return f"""<!DOCTYPE html><html><head><meta charset="utf-8"><title>{heading}</title>
+<style>body{{font-family:sans-serif;max-width:1100px;margin:2em auto}}td,th{{border:1px solid #bbb;
+padding:3px 8px}}table{{border-collapse:collapse}}img{{max-width:100%}}
+.box{{border:2px solid {border};background:{background};padding:1em}}</style></head><body>
+<h1>quadtune: {heading}</h1>
+<div class="box">{box}</div>
+{body}
+<script>window.addEventListener("load",function(){{var i=document.images,n=0;for(var k=0;k<i.length;k++)
+{{if(i[k].complete&&i[k].naturalWidth>0)n++;}}document.body.dataset.imagesLoaded=n;
+document.body.dataset.imagesTotal=i.length;}});</script></body></html>"""
+
+
 def write_identification_report(folder, *, title: str = "", reason: str = "") -> dict[str, Path]:
     """Report of a flight log that could only be identified (``rate_fit.json`` + ``.png``).
 
@@ -1491,20 +1506,13 @@ def write_identification_report(folder, *, title: str = "", reason: str = "") ->
         img = ('<img alt="measured vs predicted gyro" src="data:image/png;base64,'
                + base64.b64encode(png.read_bytes()).decode("ascii") + '">')
     heading = html.escape(title or folder.name)
-    page = f"""<!DOCTYPE html><html><head><meta charset="utf-8"><title>{heading}</title>
-<style>body{{font-family:sans-serif;max-width:1100px;margin:2em auto}}td,th{{border:1px solid #bbb;
-padding:3px 8px}}table{{border-collapse:collapse}}img{{max-width:100%}}
-.box{{border:2px solid #c90;background:#fff8e6;padding:1em}}</style></head><body>
-<h1>quadtune: rate-loop identification of {heading}</h1>
-<div class="box"><b>Not tuned.</b> {html.escape(reason or "no physical FC gains or vehicle to tune from")}.
+    page = _simple_page(f"rate-loop identification of {heading}", "#c90", "#fff8e6", f"""
+<b>Not tuned.</b> {html.escape(reason or "no physical FC gains or vehicle to tune from")}.
 The rate loop of each axis was identified from the log (torque per unit command b
 [deg/s^2], motor lag tau [s], delay d [s]); fit % is the held-out 50 ms-ahead prediction,
-against holding the measured rate (zero-order).</div>
+against holding the measured rate (zero-order).""", f"""
 <h2>Rate-loop model per axis</h2><table><tr>{head}</tr>{''.join(rows)}</table>{warn_html}
-<h2>Measured vs predicted gyro (held-out part)</h2>{img}
-<script>window.addEventListener("load",function(){{var i=document.images,n=0;for(var k=0;k<i.length;k++)
-{{if(i[k].complete&&i[k].naturalWidth>0)n++;}}document.body.dataset.imagesLoaded=n;
-document.body.dataset.imagesTotal=i.length;}});</script></body></html>"""
+<h2>Measured vs predicted gyro (held-out part)</h2>{img}""")
     out = folder / REPORT_DIR
     md = "\n".join([f"# Rate-loop identification of {title or folder.name}", "",
                     f"Not tuned: {reason or 'no physical FC gains or vehicle to tune from'}.", "",
@@ -1569,15 +1577,8 @@ def write_failure_report(folder, recordings, reason: str, *, title: str = "") ->
         md.append(f"- {entry['recording']}: {entry['rows']} samples, {_fmt(entry['duration_s'])} s "
                   f"at {_fmt(entry['rate_hz'])} Hz")
     heading = html.escape(title or folder.name)
-    page = f"""<!DOCTYPE html><html><head><meta charset="utf-8"><title>{heading}</title>
-<style>body{{font-family:sans-serif;max-width:1100px;margin:2em auto}}img{{max-width:100%}}
-.box{{border:2px solid #c33;background:#fdecec;padding:1em}}</style></head><body>
-<h1>quadtune: {heading} was not tuned</h1>
-<div class="box"><b>Not tuned, not identified.</b> {html.escape(reason)}</div>
-{''.join(parts)}
-<script>window.addEventListener("load",function(){{var i=document.images,n=0;for(var k=0;k<i.length;k++)
-{{if(i[k].complete&&i[k].naturalWidth>0)n++;}}document.body.dataset.imagesLoaded=n;
-document.body.dataset.imagesTotal=i.length;}});</script></body></html>"""
+    page = _simple_page(f"{heading} was not tuned", "#c33", "#fdecec",
+                        f"<b>Not tuned, not identified.</b> {html.escape(reason)}", "".join(parts))
     out = folder / REPORT_DIR
     text = "\n".join([f"# {title or folder.name} was not tuned", "", reason, "", *md, ""])
     return {"html": write_text(out / "report.html", page), "md": write_text(out / "report.md", text),
