@@ -53,7 +53,7 @@ __all__ = [
     "ANGLE_COLUMNS", "CANONICAL_UNITS", "CMD_COLUMNS", "FIRMWARES", "G_PER_BIT", "GAP_FACTOR",
     "GRAMS_FORCE_TO_N", "LOAD_COLUMNS", "RATE_COLUMNS", "Recording", "SOURCES", "THRUST_COLUMNS",
     "find_gaps", "load_recording", "loads_to_thrust", "replace_meta", "sidecar_path",
-    "stand_settings", "tema", "validate_recording", "with_stand_thrust", "write_atomic",
+    "stand_settings", "tema", "validate_recording", "with_stand_thrust",
 ]
 
 ANGLE_COLUMNS = ("roll_sp", "pitch_sp", "yaw_sp", "roll", "pitch", "yaw")
@@ -1006,14 +1006,6 @@ def _umask() -> int:
 
 def _same_file_key(path: Path):
     return os.path.normcase(os.path.abspath(os.path.realpath(path)))
-
-
-def write_atomic(path: str | os.PathLike, payload: bytes) -> Path:
-    """Write ``payload`` to ``path`` atomically (temporary file in the same folder, then
-    :func:`os.replace`); return the path."""
-    final = Path(path)
-    os.replace(_write_temp(final, payload), final)
-    return final
 
 
 def _write_temp(final: Path, payload: bytes) -> Path:

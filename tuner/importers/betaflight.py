@@ -43,6 +43,7 @@ import numpy as np
 import pandas as pd
 
 from model.errors import InputError
+from tuner.importers._magic import require_magic
 from tuner.recording import GAP_FACTOR, Recording, validate_recording
 
 __all__ = ["BLACKBOX_MAGIC", "BlackboxImport", "SkippedSession", "native_gains", "read_blackbox"]
@@ -180,13 +181,7 @@ def read_blackbox(path: str | os.PathLike, *, min_frames: int = 50) -> BlackboxI
     """
     path = Path(path)
     parser_class = _orangebox_parser()
-    if not path.is_file():
-        raise InputError("file not found", path=path)
-    with open(path, "rb") as handle:
-        head = handle.read(len(BLACKBOX_MAGIC))
-    if head != BLACKBOX_MAGIC:
-        raise InputError(f"not a blackbox log: expected it to start with {BLACKBOX_MAGIC!r}, "
-                         f"found {head!r}", path=path)
+    require_magic(path, BLACKBOX_MAGIC, "blackbox log")
     recordings, skipped = [], []
     with _quiet_orangebox():
         try:

@@ -31,6 +31,7 @@ import numpy as np
 import pandas as pd
 
 from model.errors import InputError
+from tuner.importers._magic import require_magic
 from tuner.recording import Recording, validate_recording
 
 __all__ = ["ULOG_MAGIC", "NATIVE_PARAMETERS", "read_ulog", "quaternion_to_euler_deg"]
@@ -189,13 +190,7 @@ def quaternion_to_euler_deg(q: np.ndarray) -> np.ndarray:
 def _open_ulog(path: Path):
     from pyulog import ULog                              # imported here: only this reader needs it
 
-    if not path.is_file():
-        raise InputError("file not found", path=path)
-    with open(path, "rb") as handle:
-        head = handle.read(len(ULOG_MAGIC))
-    if head != ULOG_MAGIC:
-        raise InputError(f"not a ULog file: expected it to start with {ULOG_MAGIC!r}, found "
-                         f"{head!r}", path=path)
+    require_magic(path, ULOG_MAGIC, "ULog file")
     try:
         return ULog(str(path), _TOPICS)
     except Exception as exc:                             # pyulog raises several types

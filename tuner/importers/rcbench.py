@@ -23,7 +23,8 @@ import pandas as pd
 import tomli_w
 
 from model.errors import InputError
-from tuner.recording import sidecar_path, write_atomic
+from tuner.atomic import write_bytes
+from tuner.recording import sidecar_path
 
 __all__ = ["MOTOR_CURVE_COLUMNS", "MotorCurveTable", "ThrustCurveFit", "is_rcbench_csv",
            "read_rcbench", "thrust_curve_fit"]
@@ -94,8 +95,8 @@ class MotorCurveTable:
         if fit is not None:
             meta["motor_curve"] = {k: v for k, v in fit.to_dict().items() if v is not None}
         target.parent.mkdir(parents=True, exist_ok=True)
-        write_atomic(target, self.data.to_csv(index=False, lineterminator="\n").encode("utf-8"))
-        write_atomic(side, tomli_w.dumps(meta).encode("utf-8"))
+        write_bytes(target, self.data.to_csv(index=False, lineterminator="\n").encode("utf-8"))
+        write_bytes(side, tomli_w.dumps(meta).encode("utf-8"))
         return target
 
 
