@@ -557,21 +557,8 @@ def fit(recordings, vehicle=None, free=DEFAULT_FREE, *, mode: str = "closed_loop
     cov_white = np.linalg.pinv(jtj) * float(r @ r) / max(n_used - len(names), 1)
     se_raw = np.sqrt(np.maximum(np.maximum(np.diag(cov), np.diag(cov_white)), 0))
     se = CLOSED_LOOP_SE_FACTOR * se_raw
-    values, nominal, stderr, ci = {}, {}, {}, {}
-    for j, name in enumerate(names):
-        values[name] = float(theta[j] * scales[j])
-        nominal[name] = float(theta0[j] * scales[j])
-        stderr[name] = float(se[j] * scales[j])
-        ci[name] = (values[name] - 1.96 * stderr[name], values[name] + 1.96 * stderr[name])
-        if stderr[name] * 1.96 > abs(values[name]) and abs(values[name]) > 0:
-            warnings_.append(f"{name}: the 95 % interval is wider than the value")
-    at_bound = [n for j, n in enumerate(names) if min(theta[j] - lo[j], hi[j] - theta[j]) < 1e-6 * max(1.0, abs(theta[j]))]
-    if at_bound:
-        warnings_.append(f"at a bound, not determined by these data: {', '.join(at_bound)}")
-    if not info["converged"]:
-        warnings_.append(f"solver did not converge: {info['message']}")
-    sd = np.sqrt(np.maximum(np.diag(cov), 1e-300))
-    corr = cov / np.outer(sd, sd)
+    values, nominal, stderr, ci, corr = _summarise(names, theta, theta0, scales, se, cov, lo, hi,
+                                                    info, warnings_)
 
     params, traces, rms_before, rms_after, valid = [], [], [], [], []
     for dd, (dmat, *_rest) in zip(data, dirs):
@@ -593,6 +580,26 @@ def fit(recordings, vehicle=None, free=DEFAULT_FREE, *, mode: str = "closed_loop
                      {"before": rms_before, "after": rms_after},
                      {"fraction": validation_fraction, "per_recording": valid}, warnings_, status,
                      [rec.path for rec in recordings], runs, traces)
+
+
+def _summarise(names, theta, theta0, scales, se, cov, lo, hi, info, warnings_):
+    """Values, nominal values, standard errors and 95 % intervals in physical units, the
+    correlation matrix; appends the warnings (wide intervals, bounds, convergence)."""
+    values = {n: float(theta[j] * scales[j]) for j, n in enumerate(names)}
+    nominal = {n: float(theta0[j] * scales[j]) for j, n in enumerate(names)}
+    stderr = {n: float(se[j] * scales[j]) for j, n in enumerate(names)}
+    ci = {n: (values[n] - 1.96 * stderr[n], values[n] + 1.96 * stderr[n]) for n in names}
+    for n in names:
+        if 1.96 * stderr[n] > abs(values[n]) and abs(values[n]) > 0:
+            warnings_.append(f"{n}: the 95 % interval is wider than the value")
+    at_bound = [n for j, n in enumerate(names)
+                if min(theta[j] - lo[j], hi[j] - theta[j]) < 1e-6 * max(1.0, abs(theta[j]))]
+    if at_bound:
+        warnings_.append(f"at a bound, not determined by these data: {', '.join(at_bound)}")
+    if not info["converged"]:
+        warnings_.append(f"solver did not converge: {info['message']}")
+    sd = np.sqrt(np.maximum(np.diag(cov), 1e-300))
+    return values, nominal, stderr, ci, cov / np.outer(sd, sd)
 
 
 def _rms(y, meas, mask, channels) -> dict:

@@ -14,7 +14,8 @@ import numpy as np
 
 from model import PARAM_NAMES, InputError, NumericalError, PhysicalParams, Plant
 
-from .fit import (FitResult, _directions, _gauss_newton, _nominal_theta, _with_fixed)
+from .fit import (FitResult, _directions, _gauss_newton, _nominal_theta, _summarise,
+                  _with_fixed)
 from .recording import Recording
 from .stand import stand_run
 
@@ -181,17 +182,8 @@ def fit_open_loop(recordings, vehicle=None, free=("ixx", "iyy", "izz"), *, windo
     if cond > 1e6:
         warnings_.append(f"not identifiable from these data: {', '.join(names)} "
                          f"(condition number {cond:.2g})")
-    values = {n: float(theta[j] * scales[j]) for j, n in enumerate(names)}
-    nominal = {n: float(theta0[j] * scales[j]) for j, n in enumerate(names)}
-    stderr = {n: float(se[j] * scales[j]) for j, n in enumerate(names)}
-    ci = {n: (values[n] - 1.96 * stderr[n], values[n] + 1.96 * stderr[n]) for n in names}
-    for n in names:
-        if 1.96 * stderr[n] > abs(values[n]):
-            warnings_.append(f"{n}: the 95 % interval is wider than the value")
-    if not info["converged"]:
-        warnings_.append(f"solver did not converge: {info['message']}")
-    sd = np.sqrt(np.maximum(np.diag(cov), 1e-300))
-    corr = cov / np.outer(sd, sd)
+    values, nominal, stderr, ci, corr = _summarise(names, theta, theta0, scales, se, cov,
+                                                    lo[:nf], hi[:nf], info, warnings_)
 
     params, traces, before, after, valid = [], [], [], [], []
     _, zs = split(w)
