@@ -1,12 +1,21 @@
 """Tuning speed: 12 gains (3 axes), two scenarios (nominal, +100 g), against differential evolution.
 
-Measured in one run on the emulator's true vehicle: quadtune's ``tune`` (IPOPT from the current
-gains, the classical rule and random starts, then the hard-model and margin checks) cold (the
-problem's C code compiled into an empty cache) and warm (cache reused); scipy
-``differential_evolution`` on the same penalised objective and bounds, run until it matches
-quadtune's objective (within 0.5 %) or spends 20 times quadtune's warm time. Prints JSON.
+Measured in one run on the emulator's true vehicle:
 
-    python benchmarks/tune.py [--repeats N]
+- quadtune's ``tune`` (IPOPT from a screened random start, the current gains and the classical
+  rule, then the hard-model and margin checks): cold (the problem's C code compiled into an
+  empty cache), new process (compiled code on disk, symbolic problem rebuilt), warm (median of
+  repeats in one process), each on 1 thread and on the default threads (the cores);
+- scipy ``differential_evolution`` on the same penalised objective and bounds: once with
+  scipy's defaults (its own stopping rule and polish), where it ends; and once run until it
+  matches quadtune's objective within 0.5 % (or 25x quadtune's time), with scipy's population
+  (15 per variable) and a smaller one (10), on 1 worker against quadtune on 1 thread and on as
+  many workers as quadtune's threads against quadtune's default.
+  A match is also checked like quadtune's answer (hard model, margins).
+
+Prints JSON.
+
+    python benchmarks/tune.py [--repeats N] [--quick]
 """
 
 from __future__ import annotations
@@ -18,6 +27,7 @@ import statistics
 import sys
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
@@ -29,13 +39,14 @@ sys.path.insert(0, str(ROOT))
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--quick", action="store_true", help="skip the DE runs to a match")
     args = ap.parse_args(argv)
     os.environ["QUADTUNE_CACHE"] = tempfile.mkdtemp(prefix="quadtune_bench_")
     from scipy.optimize import differential_evolution
 
     from model import FCConfig, Gains, Payload, PhysicalParams, load_vehicle
-    from tuner import tune as tune_module
+    from tuner import tune as tm
     from tuner.recording import load_recording
 
     vehicle = load_vehicle(ROOT / "datasets" / "vehicles" / "paper_x.toml")
@@ -45,55 +56,88 @@ def main(argv=None):
                                              delay=truth.delay, c_m=truth.c_m)
     current = Gains.from_dict(vehicle.fc["gains"])
     fc = FCConfig.from_vehicle(vehicle)
-    spec = replace(tune_module.TuneSpec(), de_baseline=False).with_payload(Payload(0.1, (0, 0, 0.05)))
+    spec = replace(tm.TuneSpec(), de_baseline=False).with_payload(Payload(0.1, (0, 0, 0.05)))
+    cores = tm._default_threads()
 
-    t0 = time.perf_counter()
-    res = tune_module.tune(vehicle, base, current, fc, spec)
-    cold = time.perf_counter() - t0
-    warm = []
-    for _ in range(args.repeats):
+    def timed(threads):
         t0 = time.perf_counter()
-        res = tune_module.tune(vehicle, base, current, fc, spec)
-        warm.append(time.perf_counter() - t0)
-    warm_s = statistics.median(warm)
+        res = tm.tune(vehicle, base, current, fc, spec, threads=threads)
+        return time.perf_counter() - t0, res
+
+    cold, res = timed(cores)
+    seconds = {"quadtune_cold": cold}
+    for label, threads in (("1_thread", 1), (f"{cores}_threads", cores)):
+        tm._Built._cache.clear()
+        seconds[f"quadtune_new_process_{label}"] = timed(threads)[0]
+        warm = [timed(threads) for _ in range(args.repeats)]
+        seconds[f"quadtune_warm_median_{label}"] = statistics.median(w[0] for w in warm)
+        res = warm[-1][1]
+    seconds["quadtune_nlp_only"] = res.solver["nlp_s"]
 
     # the same problem for the derivative-free search
-    scen = [tune_module.scenario_params(vehicle, base, s) for s in spec.all_scenarios()]
-    problem = tune_module._Problem(spec, scen, fc, current)
+    scen = [tm.scenario_params(vehicle, base, s) for s in spec.all_scenarios()]
+    names = [s.name for s in spec.all_scenarios()]
+    problem = tm._Problem(spec, scen, fc, current)
+    bounds = list(zip(problem.lo, problem.hi))
     g = res.after.to_vector()
-    v_q = np.array([np.mean(g[idx]) for idx in problem.var_index]) / problem.scale
-    target = problem.penalised(v_q)
-    budget = 20 * warm_s
-    best = {"f": np.inf, "t_match": None}
-    t_de = time.perf_counter()
+    target = problem.penalised(np.array([np.mean(g[idx]) for idx in problem.var_index]) / problem.scale)
 
-    def objective(v):
-        f = problem.penalised(v)
-        if f < best["f"]:
-            best["f"] = f
-            if best["t_match"] is None and f <= target * 1.005:
-                best["t_match"] = time.perf_counter() - t_de
-        return f
+    def checked(v):
+        ev = tm._evaluate(problem, problem.gains_of(v), names)
+        return {"safe": all(e["ok"] for e in ev), "objective_hard_model": tm._aggregate(spec, ev)}
 
-    def stop(*_args, **_kw):
-        return best["t_match"] is not None or time.perf_counter() - t_de > budget
+    t0 = time.perf_counter()
+    de = differential_evolution(problem.penalised, bounds, seed=0)
+    default_run = {"settings": "scipy defaults (popsize 15, tol 0.01, polish, 1 worker)",
+                   "seconds": time.perf_counter() - t0, "penalised_objective": float(de.fun),
+                   "ratio_to_quadtune": float(de.fun / target), "evaluations": int(de.nfev),
+                   "ends_worse": bool(de.fun > target * 1.005), **checked(de.x)}
 
-    de = differential_evolution(objective, list(zip(problem.lo, problem.hi)), popsize=10, seed=0,
-                                maxiter=100000, tol=0, polish=False, callback=stop)
-    de_s = time.perf_counter() - t_de
-    out = {"benchmark": "tune_12_gains_2_scenarios",
-           "seconds": {"quadtune_cold": cold, "quadtune_warm_median": warm_s,
-                       "quadtune_nlp_only": res.solver["nlp_s"], "differential_evolution": de_s},
+    def to_match(workers, quadtune_s, popsize):
+        budget = 25 * quadtune_s
+        best = {"f": np.inf, "t": None, "x": None}
+        t_de = time.perf_counter()
+
+        def stop(intermediate_result):
+            f = float(intermediate_result.fun)
+            if f < best["f"]:
+                best.update(f=f, x=np.array(intermediate_result.x))
+                if best["t"] is None and f <= target * 1.005:
+                    best["t"] = time.perf_counter() - t_de
+            return best["t"] is not None or time.perf_counter() - t_de > budget
+
+        with ThreadPoolExecutor(workers) as pool:
+            out = differential_evolution(problem.penalised, bounds, seed=0, maxiter=100000, tol=0,
+                                         popsize=popsize, polish=False, callback=stop,
+                                         updating="deferred" if workers > 1 else "immediate",
+                                         workers=pool.map if workers > 1 else 1)
+        entry = {"workers": workers, "popsize": popsize, "seconds": time.perf_counter() - t_de, "budget_s": budget,
+                 "matched_within_0.5pct": best["t"] is not None, "time_to_match_s": best["t"],
+                 "best_penalised_objective": best["f"], "evaluations": int(out.nfev),
+                 "times_quadtune": (best["t"] or np.inf) / quadtune_s}
+        if best["x"] is not None:
+            entry.update(checked(best["x"]))
+        return entry
+
+    runs = []
+    if not args.quick:
+        for popsize in (15, 10):  # scipy's default, and the smaller population that matched first
+            runs.append(to_match(1, seconds["quadtune_warm_median_1_thread"], popsize))
+            if cores > 1:
+                runs.append(to_match(cores, seconds[f"quadtune_warm_median_{cores}_threads"], popsize))
+    warm_default = seconds[f"quadtune_warm_median_{cores}_threads"]
+    out = {"benchmark": "tune_12_gains_2_scenarios", "cores": cores, "seconds": seconds,
            "quadtune": {"objective_before": res.objective_before, "objective_after": res.objective_after,
                         "ratio": res.objective_after / res.objective_before, "safe": res.safe,
-                        "penalised_objective": target},
-           "differential_evolution": {"best_penalised_objective": best["f"],
-                                      "matched_within_0.5pct": best["t_match"] is not None,
-                                      "time_to_match_s": best["t_match"], "evaluations": int(de.nfev),
-                                      "budget_s": budget},
-           "targets": {"quadtune_warm_under_10s": warm_s < 10.0,
-                       "de_worse_or_20x_slower": best["t_match"] is None or best["t_match"] >= 20 * warm_s}}
-    print(json.dumps(out, indent=2))
+                        "penalised_objective": target,
+                        "starts": [{k: s[k] for k in ("start", "iterations", "status", "wall_time_s")}
+                                   for s in res.solver["starts"]]},
+           "differential_evolution_defaults": default_run,
+           "differential_evolution_to_match": runs,
+           "targets": {"quadtune_warm_under_10s": warm_default < 10.0,
+                       "de_defaults_end_worse": default_run["ends_worse"],
+                       "de_needs_20x_to_match": bool(runs) and all(r["times_quadtune"] >= 20 for r in runs)}}
+    print(json.dumps(out, indent=2, default=float))
     return 0
 
 

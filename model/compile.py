@@ -68,12 +68,7 @@ def compiled(f: ca.Function, flags=DEFAULT_FLAGS, cc: str | None = None,
         cg.add(f)
         if with_jacobian:
             cg.add(f.jacobian())
-        cwd = os.getcwd()
-        try:
-            os.chdir(tmp)
-            cg.generate()
-        finally:
-            os.chdir(cwd)
+        cg.generate(str(Path(tmp)) + os.sep)  # no chdir: other threads may be compiling too
         src = Path(tmp) / src_name
         code = src.read_bytes()
         key = hashlib.sha256(code + " ".join(flags).encode() + ca.__version__.encode()

@@ -798,7 +798,12 @@ def _run_local(tasks, n_workers: int, outcomes: dict, progress: bool) -> None:
     methods = mp.get_all_start_methods()
     ctx = mp.get_context("forkserver" if "forkserver" in methods else "spawn")
     bar = _progress_bar(len(tasks), progress)
-    pool = ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx)
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:
+        cores = os.cpu_count() or 1
+    pool = ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx, initializer=_set_threads,
+                               initargs=(max(1, cores // n_workers),))
     try:
         futures = {pool.submit(_run_group, task): task for task in tasks}
         for fut in as_completed(futures):
@@ -815,6 +820,11 @@ def _run_local(tasks, n_workers: int, outcomes: dict, progress: bool) -> None:
     finally:
         if bar is not None:
             bar.close()
+
+
+def _set_threads(n: int) -> None:
+    """Worker start-up: the tuner's IPOPT starts share the cores with the other workers."""
+    os.environ.setdefault("QUADTUNE_THREADS", str(n))
 
 
 def _run_dask(tasks, scheduler, outcomes: dict, progress: bool) -> str:

@@ -182,6 +182,12 @@ def cmd_fit_rate(args) -> int:
     return 0
 
 
+def _add_reference_arg(p) -> None:
+    p.add_argument("--reference", choices=("steps", "doublets", "recorded"),
+                   help="what the objective tracks: standard steps, doublets, or the recordings' "
+                        "desired angles (overrides the spec's reference)")
+
+
 def _spec_arg(args):
     """The tuning spec of ``--spec`` (or the defaults), without DE when ``--no-de``."""
     from dataclasses import replace
@@ -189,6 +195,8 @@ def _spec_arg(args):
     from .tune import TuneSpec
 
     spec = TuneSpec.from_toml(args.spec) if args.spec else TuneSpec()
+    if getattr(args, "reference", None):
+        spec = replace(spec, reference=args.reference)
     return replace(spec, de_baseline=False) if args.no_de else spec
 
 
@@ -278,6 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scheduler", metavar="ADDRESS",
                    help="run on this Dask scheduler (e.g. tcp://host:8786) instead")
     p.add_argument("--spec", help="tuning specification TOML (see datasets/tune_spec.toml)")
+    _add_reference_arg(p)
     _add_payload_args(p)
     p.add_argument("--no-de", action="store_true", help="skip the differential-evolution baseline")
     p.add_argument("--strict", action="store_true",
@@ -347,6 +356,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dataset", nargs="+", help="recordings of one vehicle (the first one's FC gains "
                    "are the current gains)")
     p.add_argument("--spec", help="tuning specification TOML (see datasets/tune_spec.toml)")
+    _add_reference_arg(p)
     _add_payload_args(p)
     p.add_argument("--vehicle", help="nominal vehicle TOML (default: the sidecar's)")
     p.add_argument("--free", default="ixx,iyy,izz,tau_motor,delay", help="the fit's free parameters")

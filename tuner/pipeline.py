@@ -12,7 +12,7 @@ from .atomic import write_text
 from .fit import DEFAULT_FREE, FitResult, fit
 from .recording import Recording, load_recording
 from .stand import payload_of, stand_run, vehicle_of
-from .tune import TuneResult, TuneSpec, tune
+from .tune import Reference, TuneResult, TuneSpec, tune
 
 __all__ = ["fitted_params", "tune_recordings", "RunResult"]
 
@@ -109,5 +109,13 @@ def tune_recordings(recordings, *, vehicle: Vehicle | None = None, spec: TuneSpe
     if payload is None:
         payload = next((payload_of(r) for r in recs if payload_of(r) is not None), None)
     spec = spec.with_payload(payload) if payload is not None else spec
-    result = tune(vehicle, params, current, run.fc, spec)
+    references = []
+    if spec.reference == "recorded":
+        references = [ref for r in recs
+                      if (ref := Reference.from_run(stand_run(r, vehicle), spec.reference_window_s))]
+        if not references:
+            raise InputError("reference = 'recorded': the desired angles of these recordings never "
+                             "move (columns roll_sp, pitch_sp, yaw_sp)",
+                             path=recs[0].path, field="roll_sp")
+    result = tune(vehicle, params, current, run.fc, spec, references=references)
     return RunResult(fit_result, result, params, vehicle)

@@ -159,6 +159,7 @@ class _Run:
     params: PhysicalParams | None = None
     fit: dict | None = None
     fit_png: bytes | None = None
+    reference_png: bytes | None = None
     steps: object | None = None  # pandas.DataFrame
     fc_files: dict = field(default_factory=dict)
     vehicle: Vehicle | None = None
@@ -228,6 +229,8 @@ def _load_run(run_dir: Path) -> _Run:
         run.notes.append("fit/fit.json is missing: the run tuned the vehicle file without a fit")
     if (run_dir / "fit" / "fit.png").is_file():
         run.fit_png = (run_dir / "fit" / "fit.png").read_bytes()
+    if (run_dir / "reference.png").is_file():
+        run.reference_png = (run_dir / "reference.png").read_bytes()
     if (run_dir / "steps.csv").is_file():
         import pandas as pd
 
@@ -646,6 +649,8 @@ def _verdict(run: _Run, data: dict) -> dict:
     pm_req, gm_req = _num(spec.get("phase_margin_deg", 45.0)), _num(spec.get("gain_margin_db", 6.0))
     same = np.allclose(run.before.to_vector(), run.after.to_vector(), rtol=1e-9, atol=0)
     measure = str(obj.get("measure", "itae")).upper()
+    if obj.get("reference", "steps") != "steps":
+        measure += f" of the {obj['reference']} reference"
     agg = "worst-case" if obj.get("aggregate", "worst") == "worst" else "mean"
     n_checks = sum(1 for c in checks if c["after_ok"] is not None)
     reasons, caveats = [], []
@@ -1029,6 +1034,12 @@ def _figures(run: _Run, data: dict) -> list:
             if any(f.key == fig.key for f in figs):  # two names with one slug
                 fig.key, fig.file = f"{fig.key}_{k + 1}", f"{fig.key}_{k + 1}.png"
             figs.append(fig)
+    if run.reference_png is not None:
+        kind = run.spec.get("reference", "steps")
+        figs.append(_Figure("reference", "reference.png", f"The objective's references ({kind})",
+                            "reference.png of the run: desired angles of the objective and the "
+                            "modelled response, current gains (red) and proposal (blue); data in "
+                            "reference.csv.", run.reference_png))
     if run.fit_png is not None:
         figs.append(_Figure("fit", "fit.png", "Fitted model against the recordings",
                             "fit/fit.png of the run: recorded and fitted signals.", run.fit_png))

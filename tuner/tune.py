@@ -9,9 +9,14 @@ safe is better the current gains are proposed and the result says so.
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import json
 import math
+import os
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 import tomllib
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -26,7 +31,7 @@ from model.compile import compiled
 from .atomic import write_text
 from .margins import loop_margins
 
-__all__ = ["Scenario", "TuneSpec", "TuneResult", "tune", "simc_gains", "step_metrics"]
+__all__ = ["Scenario", "Reference", "TuneSpec", "TuneResult", "tune", "simc_gains", "step_metrics"]
 
 _FIELDS = ("angle_p", "rate_p", "rate_i", "rate_d", "d_cutoff_hz", "rate_ff")
 
@@ -64,11 +69,24 @@ class TuneSpec:
         ``(min, max, n)``: n payload masses sampled at ``payload_offset_m``.
     payload_offset_m : tuple of 3 floats
     step_deg : dict
-        Standard step per axis [deg] (the reference).
+        Standard step per axis [deg]: the reference of the constraints (overshoot, settling,
+        saturation) and of the reported step metrics.
     duration_s : float
         Length of each step response [s].
+    reference : {"steps", "doublets", "recorded"}
+        What the objective tracks: the standard steps; a doublet per axis (``+step`` for
+        ``doublet_s``, ``-step`` for ``doublet_s``, then zero); or the recordings' desired
+        angles over ``reference_window_s`` (errors normalised by each axis' largest desired
+        angle, at least 1 deg). Saturation is constrained on every reference.
+    doublet_s : float
+        Length of each half of a doublet [s].
+    reference_window_s : float
+        Length of each recording's reference [s], from just before its desired angles move.
     objective : {"itae", "ise"}
         Angle tracking error measure, normalised by the step size.
+    rate_weight : float
+        Weight of the rate loop's error (setpoint minus gyro) in the objective, normalised by
+        the reference's rate demand under the current angle P (0: angles only).
     axis_weights : dict
     effort_weight : float
         Weight on the squared motor command changes.
@@ -106,7 +124,11 @@ class TuneSpec:
     payload_offset_m: tuple = (0.0, 0.0, 0.05)
     step_deg: dict = field(default_factory=lambda: {"roll": 10.0, "pitch": 10.0, "yaw": 5.0})
     duration_s: float = 1.5
+    reference: str = "steps"
+    doublet_s: float = 0.3
+    reference_window_s: float = 4.0
     objective: str = "itae"
+    rate_weight: float = 0.0
     axis_weights: dict = field(default_factory=lambda: {"roll": 1.0, "pitch": 1.0, "yaw": 1.0})
     effort_weight: float = 0.0
     aggregate: str = "worst"
@@ -132,6 +154,18 @@ class TuneSpec:
                              field="tune.variables")
         if self.objective not in ("itae", "ise"):
             raise InputError(f"expected 'itae' or 'ise', got '{self.objective}'", field="objective")
+        if self.reference not in ("steps", "doublets", "recorded"):
+            raise InputError(f"expected 'steps', 'doublets' or 'recorded', got '{self.reference}'",
+                             field="reference")
+        if self.reference == "doublets" and not 0 < 2 * self.doublet_s < self.duration_s:
+            raise InputError(f"a doublet of 2 x {self.doublet_s} s does not fit in duration_s = "
+                             f"{self.duration_s} s", field="doublet_s")
+        if self.reference_window_s <= 0 or self.duration_s <= 0:
+            raise InputError("expected positive durations", field="reference_window_s"
+                             if self.reference_window_s <= 0 else "duration_s")
+        if self.rate_weight < 0 or self.effort_weight < 0:
+            raise InputError("expected a weight >= 0", field="rate_weight" if self.rate_weight < 0
+                             else "effort_weight")
         if self.aggregate not in ("worst", "mean"):
             raise InputError(f"expected 'worst' or 'mean', got '{self.aggregate}'", field="aggregate")
         if not 0 <= self.headroom < 0.5:
@@ -336,24 +370,192 @@ def spec_g(problem) -> float:
     return float(problem.scen_params[0].g)
 
 
+@dataclass(frozen=True)
+class Reference:
+    """A recorded reference for the objective: desired angles at the FC rate.
+
+    Attributes
+    ----------
+    name : str
+        Where it comes from (a recording's file name).
+    angles : numpy.ndarray (N, 3)
+        Desired roll, pitch, yaw [rad], sample ``k`` at ``k / loop_rate``.
+    """
+
+    name: str
+    angles: np.ndarray
+
+    @classmethod
+    def from_run(cls, run, window_s: float, lead_s: float = 0.25) -> "Reference | None":
+        """The recording's desired angles over ``window_s`` from just before they first move.
+
+        Parameters
+        ----------
+        run : tuner.stand.StandRun
+        window_s : float
+            Length [s].
+        lead_s : float
+            Time kept before the first change [s].
+
+        Returns
+        -------
+        Reference or None
+            None when the desired angles never move.
+        """
+        sp = np.asarray(run.setpoints[:, :3], float)
+        moving = np.nonzero(np.any(np.abs(sp - sp[0]) > math.radians(0.05), axis=1))[0]
+        if not moving.size:
+            return None
+        dt = 1.0 / run.fc.loop_rate_hz
+        k0 = max(int(moving[0] - round(lead_s / dt)), 0)
+        n = min(int(round(window_s / dt)), sp.shape[0] - k0)
+        return cls(Path(str(run.recording.path)).name, sp[k0:k0 + n])
+
+
+@dataclass(frozen=True)
+class _Trajectory:
+    """One rollout of the problem per scenario: a reference and what it is used for.
+
+    ``weights`` are the axis weights of the cost (zeros: constraints only), ``scale`` the
+    normalisation of each axis' error [rad]; ``step_axis`` is the axis whose overshoot and
+    settling are constrained (standard steps), None for other references.
+    """
+
+    name: str
+    angles: np.ndarray      # (3, n) desired [rad]
+    weights: np.ndarray     # (3,)
+    scale: np.ndarray       # (3,) [rad]
+    step_axis: int | None
+
+    @property
+    def n(self) -> int:
+        return self.angles.shape[1]
+
+    @property
+    def is_cost(self) -> bool:
+        return bool(np.any(self.weights > 0))
+
+    def time_weights(self, objective: str, dt: float) -> np.ndarray:
+        """Weights of the error samples [s^2 for ITAE, s for ISE].
+
+        ITAE weighs each sample by the time since the reference last changed (from zero before
+        the start), so every manoeuvre of a reference counts like a step response; a reference
+        that moves most of the time (a chirp, stick inputs) is weighed by the time since its start.
+        """
+        if objective != "itae":
+            return np.full(self.n, dt)
+        prev = np.concatenate([np.zeros((3, 1)), self.angles[:, :-1]], axis=1)
+        changed = np.any(np.abs(self.angles - prev) > math.radians(0.01), axis=0)
+        k = np.arange(self.n)
+        if changed.mean() > 0.5:
+            last = np.zeros(self.n)
+        else:
+            last = np.maximum.accumulate(np.where(changed, k, 0))
+        return (k - last) * dt * dt
+
+
+def _trajectories(spec: "TuneSpec", dt: float, references=()) -> list:
+    """The standard steps (constraints, and the cost for ``reference="steps"``) and the
+    objective's doublets or recorded references."""
+    n = int(round(spec.duration_s / dt))
+    steps = np.radians([spec.step_deg[a] for a in AXES])
+    aw = np.array([spec.axis_weights.get(a, 1.0) for a in AXES], float)
+    out = []
+    for i, axis in enumerate(AXES):
+        ang = np.zeros((3, n))
+        ang[i] = steps[i]
+        w = np.where(np.arange(3) == i, aw, 0.0) if spec.reference == "steps" else np.zeros(3)
+        out.append(_Trajectory(f"{axis} step", ang, w, np.full(3, steps[i]), i))
+    if spec.reference == "doublets":
+        nd = int(round(spec.doublet_s / dt))
+        for i, axis in enumerate(AXES):
+            ang = np.zeros((3, n))
+            ang[i, :nd] = steps[i]
+            ang[i, nd:2 * nd] = -steps[i]
+            out.append(_Trajectory(f"{axis} doublet", ang, np.where(np.arange(3) == i, aw, 0.0),
+                                   np.full(3, steps[i]), None))
+    elif spec.reference == "recorded":
+        for ref in references:
+            ang = np.asarray(ref.angles, float).T
+            scale = np.maximum(np.max(np.abs(ang), axis=1), math.radians(1.0))
+            out.append(_Trajectory(f"recorded: {ref.name}", ang, aw, scale, None))
+    return out
+
+
+def _smooth_abs(x):
+    return ca.sqrt(x ** 2 + 1e-6)
+
+
+class _Built:
+    """The symbolic problem of one structure, compiled once per process: the evaluator
+    ``(v, data...) -> [costs; constraints]`` with its Jacobian, and IPOPT solvers on it (one
+    per thread: a CasADi solver is not re-entrant)."""
+
+    _cache: dict = {}
+    _lock = threading.Lock()
+
+    def __init__(self, key, build):
+        self.key = key
+        self.evaluator, self.shapes = build()
+        self._free: list = []
+
+    @classmethod
+    def get(cls, key, build) -> "_Built":
+        with cls._lock:
+            if key not in cls._cache:
+                cls._cache[key] = cls(key, build)
+            return cls._cache[key]
+
+    def nlp(self, ns: int, nv: int, aggregate: str, max_iter: int):
+        """An IPOPT solver ``(x0, p, bounds) -> x`` (reused when free)."""
+        with self._lock:
+            for k, (tag, s) in enumerate(self._free):
+                if tag == (aggregate, max_iter):
+                    return self._free.pop(k)
+        vx = ca.MX.sym("v", nv)
+        p = ca.MX.sym("p", sum(r * c for r, c in self.shapes))
+        pieces, o = [], 0
+        for r, c in self.shapes:
+            pieces.append(ca.reshape(p[o:o + r * c], r, c))
+            o += r * c
+        out = self.evaluator(vx, *pieces)
+        cost, g = out[:ns], out[ns:]
+        if aggregate == "worst":
+            z = ca.MX.sym("z")
+            x, f, g = ca.vertcat(vx, z), z, ca.vertcat(cost - z, g)
+        else:
+            x, f = vx, ca.sum1(cost) / ns
+        solver = ca.nlpsol("tune", "ipopt", {"x": x, "f": f, "g": g, "p": p}, {
+            "ipopt.hessian_approximation": "limited-memory", "ipopt.max_iter": max_iter,
+            "ipopt.tol": 1e-5, "ipopt.acceptable_tol": 1e-4, "ipopt.acceptable_iter": 3,
+            "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes"})
+        return ((aggregate, max_iter), solver)
+
+    def release(self, item) -> None:
+        with self._lock:
+            self._free.append(item)
+
+
 class _Problem:
-    """The NLP for a set of scenarios: step-response costs, time-domain constraints and a
-    sensitivity bound on every loop at hover, one compiled function with its Jacobian."""
+    """The NLP for a set of scenarios: reference-tracking costs, time-domain constraints on the
+    standard steps and a sensitivity bound on every loop at hover, one compiled function with
+    its Jacobian (built once per problem structure and process)."""
 
     N_FREQ = 40
     SUBSAMPLE = 10
 
-    def __init__(self, spec: TuneSpec, scen_params: list, fc: FCConfig, current: Gains):
+    def __init__(self, spec: TuneSpec, scen_params: list, fc: FCConfig, current: Gains,
+                 references=()):
         self.spec, self.fc, self.current = spec, fc, current
         self.scen_params = scen_params
         dt = fc.dt
-        n = int(round(spec.duration_s / dt))
-        self.n = n
+        self.trajectories = _trajectories(spec, dt, references)
+        self.n = self.trajectories[0].n
         nd = max(int(math.ceil(max(p.delay for p in scen_params) / dt - 1e-9)), 0)
         self.smooth_opts = ModelOptions(loop_rate_hz=fc.loop_rate_hz, translation=False,
                                         saturation="smooth", delay_steps=nd)
         self.hard_opts = replace(self.smooth_opts, saturation="hard")
-        self.t = np.arange(n) * dt
+        self.t = np.arange(self.n) * dt
         # decision variables
         g0 = current.to_vector()
         self.var_index = []  # list of lists of gain-vector indices per variable
@@ -389,7 +591,18 @@ class _Problem:
         gm = 10 ** (spec.gain_margin_db / 20)
         self.ms_max = min(1 / (2 * math.sin(math.radians(spec.phase_margin_deg) / 2)),
                           gm / (gm - 1) if gm > 1 else np.inf)
-        self._build()
+        self.settle_k = (None if spec.settling_time_s is None
+                         else int(round(spec.settling_time_s / dt)))
+        structure = (len(scen_params), nv, tuple((tr.n, tr.step_axis, tr.is_cost)
+                                                 for tr in self.trajectories),
+                     spec.objective, spec.effort_weight > 0, spec.rate_weight > 0, self.settle_k,
+                     self.smooth_opts, self.N_FREQ, self.SUBSAMPLE)
+        self.built = _Built.get(structure, lambda: self._build(structure))
+        self.evaluator = self.built.evaluator
+        self.n_costs = len(scen_params)
+        self._bounds()
+        self.data = self._data()
+        self.p_value = np.concatenate([np.asarray(d, float).ravel(order="F") for d in self.data])
 
     def gains_of(self, v) -> Gains:
         g = self.g0.copy()
@@ -397,130 +610,134 @@ class _Problem:
             g[idx] = v[j] * self.scale[j]
         return Gains.from_vector(g)
 
-    def _build(self):
-        """One function of the gains and the data (compiled once per problem shape)."""
+    def _build(self, structure):
+        """The symbolic problem: ``(v, data...) -> [cost per scenario; constraints]``."""
         spec = self.spec
         loop = ClosedLoop(self.smooth_opts)
-        roll = loop.rollout(self.n)
         nx, ns, nv = loop.n_states, len(self.scen_params), len(self.var_index)
         n_freq = self.N_FREQ
-        v = ca.MX.sym("v", nv)
-        g_fixed = ca.MX.sym("g_fixed", len(GAIN_NAMES))
-        emap = ca.MX.sym("E", len(GAIN_NAMES), nv)
-        scale = ca.MX.sym("scale", nv)
-        fcv = ca.MX.sym("fc", self.fc.to_vector().size)
-        x0s = ca.MX.sym("x0s", nx, ns)
-        ps = ca.MX.sym("ps", len(self.scen_params[0].to_vector()), ns)
-        steps = ca.MX.sym("steps", 3)
-        tw = ca.MX.sym("tw", 1, self.n)  # t_k dt (ITAE) or dt (ISE)
-        zc = ca.MX.sym("zc", n_freq)
-        zs = ca.MX.sym("zs", n_freq)
-        gains = g_fixed + ca.mtimes(emap, scale * v)
-        row_angle = [OUTPUT_NAMES.index(a) for a in AXES]
-        rows_cmd = [OUTPUT_NAMES.index(f"cmd_{i}") for i in range(1, 5)]
-        sub = slice(0, self.n, self.SUBSAMPLE)
+        sym = {}
 
+        def arg(name, rows, cols=1):
+            sym[name] = ca.MX.sym(name, rows, cols)
+            return sym[name]
+
+        v = ca.MX.sym("v", nv)
+        g_fixed, emap, scale = arg("g_fixed", len(GAIN_NAMES)), arg("E", len(GAIN_NAMES), nv), arg("scale", nv)
+        fcv, x0s = arg("fc", self.fc.to_vector().size), arg("x0s", nx, ns)
+        ps = arg("ps", len(self.scen_params[0].to_vector()), ns)
+        zc, zs, kappa = arg("zc", n_freq), arg("zs", n_freq), arg("kappa", 3, ns)
+        effort, rate_norm = arg("effort_weight", 1), arg("rate_norm", 3)
+        traj = [(arg(f"ref{j}", 3, tr.n), arg(f"tw{j}", 1, tr.n), arg(f"w{j}", 3), arg(f"s{j}", 3))
+                for j, tr in enumerate(self.trajectories)]
+        gains = g_fixed + ca.mtimes(emap, scale * v)
+        rows_angle = [OUTPUT_NAMES.index(a) for a in AXES]
+        rows_rate = [OUTPUT_NAMES.index(a) for a in ("p", "q", "r")]
+        rows_rate_sp = [OUTPUT_NAMES.index(a) for a in ("p_sp", "q_sp", "r_sp")]
+        rows_cmd = [OUTPUT_NAMES.index(f"cmd_{i}") for i in range(1, 5)]
         costs, cons, ms = [], [], []
-        kappa = ca.MX.sym("kappa", 3, ns)
+        measure = _smooth_abs if spec.objective == "itae" else (lambda x: x ** 2)
         for k in range(ns):
             p, x0 = ps[:, k], x0s[:, k]
-            weight = p[0] * spec_g(self)  # mass * g: hover throttle
+            thrust = p[0] * spec_g(self)  # mass * g: hover
             total = 0
-            for i, axis in enumerate(AXES):
-                r = steps[i]
-                sp = ca.vertcat(*[r if j == i else 0 for j in range(3)], weight)
-                _, y = roll(x0, ca.repmat(sp, 1, self.n), p, gains, fcv)
-                e = (r - y[row_angle[i], :]) / r
-                if spec.objective == "itae":
-                    j_axis = ca.sum2(tw * ca.sqrt(e ** 2 + 1e-6))
-                else:
-                    j_axis = ca.sum2(tw * e ** 2)
-                if spec.effort_weight:
-                    j_axis += spec.effort_weight * ca.sumsqr(ca.diff(y[rows_cmd, :], 1, 1))
-                total += spec.axis_weights.get(axis, 1.0) * j_axis
-                yn = y[row_angle[i], sub] / r
+            for tr, (ref, tw, w, s) in zip(self.trajectories, traj):
+                _, y = loop.rollout(tr.n)(x0, ca.vertcat(ref, ca.repmat(thrust, 1, tr.n)), p,
+                                          gains, fcv)
+                if tr.is_cost:
+                    err = measure((ref - y[rows_angle, :]) / ca.repmat(s, 1, tr.n))
+                    if spec.rate_weight > 0:
+                        er = (y[rows_rate_sp, :] - y[rows_rate, :]) / ca.repmat(s * rate_norm, 1, tr.n)
+                        err = err + spec.rate_weight * measure(er)
+                    total += ca.dot(w, ca.mtimes(err, tw.T))
+                    if spec.effort_weight > 0:
+                        total += effort * ca.sumsqr(ca.diff(y[rows_cmd, :], 1, 1))
+                sub = slice(0, tr.n, self.SUBSAMPLE)
                 cmd = ca.vec(y[rows_cmd, sub])
-                cons.append(_smooth_max(yn, 500.0))          # overshoot
+                if tr.step_axis is not None:
+                    i = tr.step_axis
+                    cons.append(_smooth_max(y[rows_angle[i], sub] / s[i], 500.0))  # overshoot
                 cons.append(_smooth_max(cmd, 500.0))         # highest motor command
                 cons.append(_smooth_max(-cmd, 500.0))        # minus the lowest
-                if spec.settling_time_s is not None:
-                    k0 = int(round(spec.settling_time_s / self.fc.dt))
-                    late = y[row_angle[i], k0::self.SUBSAMPLE] / r - 1
-                    cons.append(_smooth_max(ca.sqrt(late ** 2 + 1e-8), 500.0))
+                if tr.step_axis is not None and self.settle_k is not None:
+                    d = y[rows_angle[tr.step_axis], self.settle_k::self.SUBSAMPLE] / s[tr.step_axis] - 1
+                    cons.append(_smooth_max(ca.sqrt(d ** 2 + 1e-8), 500.0))
             costs.append(total)
             sens = axis_sensitivity(p, gains, kappa[:, k], zc, zs, self.fc.dt)
             for i in range(3):  # smallest |1 + L|^2 of each loop (a smooth minimum)
                 ms.append(-_smooth_max(-sens[i * n_freq:(i + 1) * n_freq], 200.0))
         out = ca.vertcat(*costs, *cons, *ms)
-        data = [g_fixed, emap, scale, fcv, x0s, ps, steps, tw, zc, zs, kappa]
-        self.evaluator = compiled(ca.Function(
-            f"tune_problem_{ns}_{nv}_{self.n}_{nx}", [v] + data, [out],
-            ["v", "g_fixed", "E", "scale", "fc", "x0s", "ps", "steps", "tw", "zc", "zs", "kappa"],
-            ["out"]), with_jacobian=True)
-        self.n_costs = ns
-        # bounds of the outputs after the costs (smooth maxima are conservative)
+        names = list(sym)
+        data = [sym[n] for n in names]
+        tag = hashlib.sha256(repr(structure).encode()).hexdigest()[:10]
+        fun = ca.Function(f"tune_problem_{ns}_{nv}_{tag}", [v] + data, [out], ["v"] + names, ["out"],
+                          {"is_diff_in": [True] + [False] * len(data), "ad_weight": 1})
+        return compiled(fun, with_jacobian=True), [d.shape for d in data]
+
+    def _bounds(self):
+        """Bounds of the outputs after the costs (smooth maxima are conservative)."""
+        spec = self.spec
+        ns = len(self.scen_params)
         lb, ub = [], []
-        for _ in range(ns):
-            for _ in AXES:
-                lb += [-np.inf, -np.inf, -np.inf]
-                ub += [1 + spec.overshoot_max, 1 - spec.headroom, -spec.headroom]
-                if spec.settling_time_s is not None:
+        for _ in self.scen_params:
+            for tr in self.trajectories:
+                if tr.step_axis is not None:
+                    lb.append(-np.inf)
+                    ub.append(1 + spec.overshoot_max)
+                lb += [-np.inf, -np.inf]
+                ub += [1 - spec.headroom, -spec.headroom]
+                if tr.step_axis is not None and self.settle_k is not None:
                     lb.append(-np.inf)
                     ub.append(0.02)
         lb += [1.0 / self.ms_max ** 2] * (3 * ns)  # |1 + L|^2 >= 1 / Ms^2
         ub += [np.inf] * (3 * ns)
         self.lbg, self.ubg = np.array(lb), np.array(ub)
+        if spec.aggregate == "worst":
+            self.lbg_nlp = np.concatenate([np.full(ns, -np.inf), self.lbg])
+            self.ubg_nlp = np.concatenate([np.zeros(ns), self.ubg])
+        else:
+            self.lbg_nlp, self.ubg_nlp = self.lbg, self.ubg
 
-        # data
+    def _data(self) -> list:
+        """The numeric inputs after ``v``, in the order of :meth:`_build`."""
+        spec, dt = self.spec, self.fc.dt
+        loop = ClosedLoop(self.smooth_opts)
+        nv = len(self.var_index)
         g_fix = self.g0.copy()
         e = np.zeros((len(GAIN_NAMES), nv))
         for j, idx in enumerate(self.var_index):
             g_fix[idx] = 0.0
             e[idx, j] = 1.0
-        dt = self.fc.dt
-        weights = self.t * dt if spec.objective == "itae" else np.full(self.n, dt)
-        omega = np.logspace(math.log10(2 * math.pi * 0.3), math.log10(0.95 * math.pi / dt), n_freq)
-        self.data = [g_fix, e, self.scale, self.fc.to_vector(),
-                     np.column_stack([loop.initial_state(p) for p in self.scen_params]),
-                     np.column_stack([p.to_vector() for p in self.scen_params]),
-                     np.radians([spec.step_deg[a] for a in AXES]), weights.reshape(1, -1),
-                     np.cos(omega * dt), np.sin(omega * dt),
-                     np.column_stack([torque_effectiveness(p, self.fc) for p in self.scen_params])]
-        vx = ca.MX.sym("v", nv)
-        z = ca.MX.sym("z")
-        outx = self.evaluator(vx, *[ca.DM(d) for d in self.data])
-        cost_x, g_x = outx[:ns], outx[ns:]
-        if spec.aggregate == "worst":
-            x, f = ca.vertcat(vx, z), z
-            g = ca.vertcat(cost_x - z, g_x)
-            self.lbg_nlp = np.concatenate([np.full(ns, -np.inf), self.lbg])
-            self.ubg_nlp = np.concatenate([np.zeros(ns), self.ubg])
-        else:
-            x, f, g = vx, ca.sum1(cost_x) / ns, g_x
-            self.lbg_nlp, self.ubg_nlp = self.lbg, self.ubg
-        self.solver = ca.nlpsol("tune", "ipopt", {"x": x, "f": f, "g": g}, {
-            "ipopt.hessian_approximation": "limited-memory", "ipopt.max_iter": spec.max_iter,
-            "ipopt.tol": 1e-6, "ipopt.acceptable_tol": 1e-4, "ipopt.acceptable_iter": 5,
-            "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes"})
+        omega = np.logspace(math.log10(2 * math.pi * 0.3), math.log10(0.95 * math.pi / dt), self.N_FREQ)
+        # rate errors are normalised by the rate demand of the reference under the current gains
+        kang = np.array([getattr(self.current, a).angle_p for a in AXES])
+        data = [g_fix, e, self.scale, self.fc.to_vector(),
+                np.column_stack([loop.initial_state(p) for p in self.scen_params]),
+                np.column_stack([p.to_vector() for p in self.scen_params]),
+                np.cos(omega * dt), np.sin(omega * dt),
+                np.column_stack([torque_effectiveness(p, self.fc) for p in self.scen_params]),
+                np.array([spec.effort_weight]), np.maximum(kang, 1e-6)]
+        for tr in self.trajectories:
+            data += [tr.angles, tr.time_weights(spec.objective, dt).reshape(1, -1), tr.weights,
+                     tr.scale]
+        return data
 
     def numeric(self, v):
         """(costs per scenario, constraint values) for gains ``v``."""
         out = np.asarray(self.evaluator(v, *self.data)).ravel()
         return out[:self.n_costs], out[self.n_costs:]
 
-    def hard_rollout(self):
-        """The hard-limited model and its compiled rollout (built on first use)."""
-        if not hasattr(self, "_hard"):
-            loop = ClosedLoop(self.hard_opts)
-            self._hard = (loop, loop.rollout(self.n, compiled=True))
-        return self._hard
+    def hard_rollout(self, n: int | None = None):
+        """The hard-limited model and its compiled rollout over ``n`` steps (built on first use)."""
+        loop = _hard_loop(self.hard_opts)
+        return loop, loop.rollout(n or self.n, compiled=True)
 
     def aggregate(self, costs) -> float:
         costs = np.asarray(costs, float).ravel()
         return float(costs.max() if self.spec.aggregate == "worst" else costs.mean())
 
     def solve(self, v0):
-        """IPOPT from ``v0``; returns (v, stats)."""
+        """IPOPT from ``v0``; returns (v, stats). Safe to call from several threads."""
         costs0 = self.numeric(v0)[0]
         if self.spec.aggregate == "worst":
             x0 = np.concatenate([v0, [costs0.max()]])
@@ -528,8 +745,14 @@ class _Problem:
             ubx = np.concatenate([self.hi, [np.inf]])
         else:
             x0, lbx, ubx = v0, self.lo, self.hi
-        sol = self.solver(x0=x0, lbx=lbx, ubx=ubx, lbg=self.lbg_nlp, ubg=self.ubg_nlp)
-        st = self.solver.stats()
+        item = self.built.nlp(self.n_costs, len(self.var_index), self.spec.aggregate,
+                              self.spec.max_iter)
+        try:
+            solver = item[1]
+            sol = solver(x0=x0, p=self.p_value, lbx=lbx, ubx=ubx, lbg=self.lbg_nlp, ubg=self.ubg_nlp)
+            st = solver.stats()
+        finally:
+            self.built.release(item)
         v = np.asarray(sol["x"]).ravel()[:len(self.var_index)]
         return np.clip(v, self.lo, self.hi), {"status": st["return_status"],
                                                "success": bool(st["success"]),
@@ -540,6 +763,12 @@ class _Problem:
         costs, g = self.numeric(v)
         viol = np.maximum(g - self.ubg, 0).sum() + np.maximum(self.lbg - g, 0).sum()
         return self.aggregate(costs) + 100.0 * viol
+
+
+@functools.lru_cache(maxsize=8)
+def _hard_loop(options: ModelOptions) -> ClosedLoop:
+    """One hard-limited closed loop per model structure (its compiled rollouts are kept)."""
+    return ClosedLoop(options)
 
 
 @dataclass
@@ -579,6 +808,7 @@ class TuneResult:
     loop_rate_hz: float
     vehicle: Vehicle | None = None
     traces: dict = field(default_factory=dict, repr=False)
+    reference_traces: dict = field(default_factory=dict, repr=False)
 
     def gains_dict(self) -> dict:
         """``gains.json``: ``{"before": G, "after": G, "loop_rate_hz": ...}``."""
@@ -591,6 +821,7 @@ class TuneResult:
         """``result.json``."""
         return {"status": self.status, "improved": self.improved, "safe": self.safe,
                 "objective": {"measure": self.spec.objective, "aggregate": self.spec.aggregate,
+                              "reference": self.spec.reference,
                               "before": self.objective_before, "after": self.objective_after,
                               "ratio": self.objective_after / self.objective_before
                               if self.objective_before else None},
@@ -649,7 +880,54 @@ class TuneResult:
         self.plot(out / "steps.png")
         paths["plot"] = out / "steps.png"
         paths["steps"] = self._write_traces(out / "steps.csv")
+        if any(self.reference_traces.values()):
+            paths["reference"] = self._write_reference(out / "reference.csv")
+            self.plot_reference(out / "reference.png")
+            paths["reference_plot"] = out / "reference.png"
         return paths
+
+    def plot_reference(self, path=None):
+        """The objective's references (doublets, recorded) before/after: a row per scenario
+        and reference, a column per axis; PNG if ``path``."""
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        from .atomic import save_figure
+
+        rows = [(sc, name) for sc, refs in self.reference_traces.items() for name in refs]
+        fig, ax = plt.subplots(len(rows), 3, figsize=(11, 2.6 * len(rows)), squeeze=False)
+        for i, (sc, name) in enumerate(rows):
+            t, r, yb, ya = self.reference_traces[sc][name]
+            for j, axis in enumerate(AXES):
+                a = ax[i, j]
+                a.plot(t, r[j], "k--", lw=1, label="desired")
+                a.plot(t, yb[j], color="C3", lw=1.1, label="before")
+                a.plot(t, ya[j], color="C0", lw=1.1, label="after")
+                a.set_title(f"{sc}, {name}: {axis}", fontsize=8)
+                a.set_ylabel("deg")
+        ax[0, 0].legend(fontsize=8)
+        for a in ax[-1]:
+            a.set_xlabel("time [s]")
+        return save_figure(fig, path)
+
+    def _write_reference(self, path) -> Path:
+        """The references as a long table: scenario, reference, axis, t, desired, before, after [deg]."""
+        import pandas as pd
+
+        from .atomic import atomic_path
+
+        frames = []
+        for sc, refs in self.reference_traces.items():
+            for name, (t, r, yb, ya) in refs.items():
+                for j, axis in enumerate(AXES):
+                    frames.append(pd.DataFrame({"scenario": sc, "reference": name, "axis": axis,
+                                                "t": t, "desired": r[j], "before": yb[j],
+                                                "after": ya[j]}))
+        with atomic_path(path) as tmp:
+            pd.concat(frames).to_csv(tmp, index=False, float_format="%.6g")
+        return Path(path)
 
     def _write_traces(self, path) -> Path:
         """Step responses before/after as a long table: scenario, axis, t, desired, before, after [deg]."""
@@ -681,32 +959,58 @@ def _spec_dict(spec: TuneSpec) -> dict:
     return d
 
 
+_ROWS_CMD = [OUTPUT_NAMES.index(f"cmd_{k}") for k in range(1, 5)]
+_ROWS_THRUST = [OUTPUT_NAMES.index(f"thrust_{k}") for k in range(1, 5)]
+_ROWS_ANGLE = [OUTPUT_NAMES.index(a) for a in AXES]
+
+
+def _trajectory_cost(problem: _Problem, tr: _Trajectory, y: np.ndarray) -> float:
+    """The NLP's cost of one rollout, with exact absolute values (hard-model verification)."""
+    spec, dt = problem.spec, problem.fc.dt
+    tw = tr.time_weights(spec.objective, dt)
+    measure = np.abs if spec.objective == "itae" else np.square
+    err = measure((tr.angles - y[_ROWS_ANGLE]) / tr.scale[:, None])
+    if spec.rate_weight > 0:
+        kang = np.maximum([getattr(problem.current, a).angle_p for a in AXES], 1e-6)
+        er = ((y[[OUTPUT_NAMES.index(a) for a in ("p_sp", "q_sp", "r_sp")]]
+               - y[[OUTPUT_NAMES.index(a) for a in ("p", "q", "r")]]) / (tr.scale * kang)[:, None])
+        err = err + spec.rate_weight * measure(er)
+    cost = float(tr.weights @ (err @ tw))
+    if spec.effort_weight > 0:
+        cost += spec.effort_weight * float(np.sum(np.diff(y[_ROWS_CMD], axis=1) ** 2))
+    return cost
+
+
 def _evaluate(problem: _Problem, gains: Gains, scen_names) -> list:
     """Hard-model metrics and constraint checks of ``gains`` in every scenario."""
     spec = problem.spec
-    loop, roll = problem.hard_rollout()
     out = []
     for name, p in zip(scen_names, problem.scen_params):
-        x0 = loop.initial_state(p)
-        axes, traces, peak, low = {}, {}, -np.inf, np.inf
-        sat = False
-        for i, axis in enumerate(AXES):
-            r = math.radians(spec.step_deg[axis])
-            sp = np.zeros((4, problem.n))
-            sp[i] = r
-            sp[3] = p.mass * p.g
-            _, y = roll(x0, sp, p.to_vector(), gains.to_vector(), problem.fc.to_vector())
+        axes, traces, refs, peak, low = {}, {}, {}, -np.inf, np.inf
+        sat, objective = False, 0.0
+        for tr in problem.trajectories:
+            loop, roll = problem.hard_rollout(tr.n)
+            sp = np.vstack([tr.angles, np.full((1, tr.n), p.mass * p.g)])
+            _, y = roll(loop.initial_state(p), sp, p.to_vector(), gains.to_vector(),
+                        problem.fc.to_vector())
             y = np.asarray(y)
-            ang = y[OUTPUT_NAMES.index(axis)]
-            m = step_metrics(problem.t, ang, r)
-            cmd = y[[OUTPUT_NAMES.index(f"cmd_{k}") for k in range(1, 5)]]
-            thrust = y[[OUTPUT_NAMES.index(f"thrust_{k}") for k in range(1, 5)]]
-            m["peak_thrust_n"], m["min_thrust_n"] = float(thrust.max()), float(thrust.min())
-            m["max_cmd"], m["min_cmd"] = float(cmd.max()), float(cmd.min())
-            peak, low = max(peak, m["peak_thrust_n"]), min(low, m["min_thrust_n"])
-            sat = sat or m["max_cmd"] > 1 - spec.headroom + 1e-6 or m["min_cmd"] < spec.headroom - 1e-6
-            axes[axis] = m
-            traces[axis] = (problem.t, spec.step_deg[axis], np.degrees(ang))
+            cmd, thrust = y[_ROWS_CMD], y[_ROWS_THRUST]
+            peak, low = max(peak, float(thrust.max())), min(low, float(thrust.min()))
+            sat = sat or cmd.max() > 1 - spec.headroom + 1e-6 or cmd.min() < spec.headroom - 1e-6
+            if tr.is_cost:
+                objective += _trajectory_cost(problem, tr, y)
+            if tr.step_axis is not None:
+                axis = AXES[tr.step_axis]
+                r = tr.angles[tr.step_axis, 0]
+                ang = y[_ROWS_ANGLE[tr.step_axis]]
+                m = step_metrics(problem.t, ang, r)
+                m["peak_thrust_n"], m["min_thrust_n"] = float(thrust.max()), float(thrust.min())
+                m["max_cmd"], m["min_cmd"] = float(cmd.max()), float(cmd.min())
+                axes[axis] = m
+                traces[axis] = (problem.t, spec.step_deg[axis], np.degrees(ang))
+            else:
+                refs[tr.name] = (np.arange(tr.n) * problem.fc.dt, np.degrees(tr.angles),
+                                 np.degrees(y[_ROWS_ANGLE]), float(cmd.max()), float(cmd.min()))
         margins = loop_margins(p, gains, problem.fc, problem.hard_opts)
         for axis in AXES:
             axes[axis].update({"gain_margin_db": margins[axis].gain_margin_db,
@@ -724,12 +1028,9 @@ def _evaluate(problem: _Problem, gains: Gains, scen_names) -> list:
             checks["settling_time"] = all(
                 np.isfinite(axes[a]["settling_time_s"]) and axes[a]["settling_time_s"] <= spec.settling_time_s
                 for a in AXES)
-        weights = spec.axis_weights
-        key = "itae" if spec.objective == "itae" else "ise"
-        objective = sum(weights.get(a, 1.0) * axes[a][key] for a in AXES)
         out.append({"name": name, "axes": axes, "checks": checks, "ok": all(checks.values()),
                     "objective": objective, "peak_thrust_n": peak, "min_thrust_n": low,
-                    "traces": traces})
+                    "traces": traces, "references": refs})
     return out
 
 
@@ -746,7 +1047,7 @@ def _in_bounds(problem: _Problem, gains: Gains) -> Gains:
 
 
 def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig | None = None,
-         spec: TuneSpec = TuneSpec()) -> TuneResult:
+         spec: TuneSpec = TuneSpec(), references=(), threads: int | None = None) -> TuneResult:
     """Propose PID gains for ``params`` (a fitted vehicle) and the spec's scenarios.
 
     Parameters
@@ -760,6 +1061,11 @@ def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig 
     fc : FCConfig, optional
         Default: from the vehicle.
     spec : TuneSpec
+    references : sequence of Reference
+        The recorded references of ``spec.reference = "recorded"``.
+    threads : int, optional
+        IPOPT starts run side by side on this many threads (default: the processor cores
+        this process may use, ``$QUADTUNE_THREADS`` if set).
 
     Returns
     -------
@@ -772,34 +1078,53 @@ def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig 
     scenarios = spec.all_scenarios()
     scen_params = [scenario_params(vehicle, params, s) for s in scenarios]
     names = [s.name for s in scenarios]
-    problem = _Problem(spec, scen_params, fc, current)
+    if spec.reference == "recorded" and not references:
+        raise InputError("reference = 'recorded' needs recordings whose desired angles move",
+                         field="reference")
+    problem = _Problem(spec, scen_params, fc, current,
+                       references if spec.reference == "recorded" else ())
     build_s = time.perf_counter() - t_start
 
-    before_eval = _evaluate(problem, current, names)
-    obj_before = _aggregate(spec, before_eval)
     rng = np.random.default_rng(spec.seed)
     simc = _in_bounds(problem, simc_gains(params, fc, current))
     g_simc = simc.to_vector()
     v_simc = np.array([np.mean(g_simc[idx]) for idx in problem.var_index]) / problem.scale
-    starts = [("current", problem.v_current), ("classical rule", v_simc)]
-    for k in range(spec.multistart):
-        starts.append((f"random {k + 1}", np.exp(rng.uniform(np.log(np.maximum(problem.lo, 0.25)),
-                                                              np.log(np.minimum(problem.hi, 3.0))))))
-    runs, solver_stats = [], []
     t_nlp = time.perf_counter()
-    for label, v0 in starts:
+    # random starts: the best of SCREEN log-uniform samples each (the penalised objective), run
+    # first so that the longer solves from far away overlap the two informed starts
+    starts = []
+    for k in range(spec.multistart):
+        cands = np.exp(rng.uniform(np.log(np.maximum(problem.lo, 0.25)),
+                                   np.log(np.minimum(problem.hi, 3.0)), size=(SCREEN, problem.lo.size)))
+        starts.append((f"random {k + 1}", cands[int(np.argmin([problem.penalised(c) for c in cands]))]))
+    starts += [("current", problem.v_current), ("classical rule", v_simc)]
+
+    def run_start(start):
+        label, v0 = start
+        t0 = time.perf_counter()
         v, st = problem.solve(np.clip(v0, problem.lo, problem.hi))
-        st["start"] = label
-        st["objective_smooth"] = problem.aggregate(problem.numeric(v)[0])
-        solver_stats.append(st)
-        runs.append(v)
+        st.update(start=label, objective_smooth=problem.aggregate(problem.numeric(v)[0]),
+                  wall_time_s=time.perf_counter() - t0)
+        return v, st
+
+    for n in sorted({tr.n for tr in problem.trajectories}):  # compiled before the threads start
+        problem.hard_rollout(n)
+    # the starts and the checks of the current gains and the classical rule share the threads
+    n_threads = max(1, min(len(starts), threads or _default_threads()))
+    with ThreadPoolExecutor(n_threads) as pool:
+        futures = [pool.submit(run_start, s) for s in starts]
+        before_future = pool.submit(_evaluate, problem, current, names)
+        simc_future = pool.submit(_evaluate, problem, simc, names)
+        done = [f.result() for f in futures]
+        before_eval, simc_eval = before_future.result(), simc_future.result()
+    runs, solver_stats = [d[0] for d in done], [d[1] for d in done]
     nlp_s = time.perf_counter() - t_nlp
+    obj_before = _aggregate(spec, before_eval)
 
     # verified outer loop: check candidates on the hard model and the margins; pull back
     order = np.argsort([s["objective_smooth"] for s in solver_stats])
     chosen, chosen_eval, how = None, None, ""
     for k in order:
-        cand = problem.gains_of(runs[k])
         for alpha in (1.0, 0.8, 0.6, 0.4, 0.2):
             g = problem.gains_of(problem.v_current + alpha * (runs[k] - problem.v_current))
             ev = _evaluate(problem, g, names)
@@ -811,7 +1136,6 @@ def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig 
                 break
         if chosen is not None:
             break
-        del cand
     if chosen is None:
         chosen, chosen_eval = current, before_eval
         current_ok = all(e["ok"] for e in before_eval)
@@ -824,14 +1148,17 @@ def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig 
     obj_after = _aggregate(spec, chosen_eval)
 
     baselines = {"current": _baseline_entry(spec, before_eval),
-                 "classical_rule": _baseline_entry(spec, _evaluate(problem, simc, names), simc)}
+                 "classical_rule": _baseline_entry(spec, simc_eval, simc)}
     if spec.de_baseline:
         from scipy.optimize import differential_evolution
 
         t_de = time.perf_counter()
-        de = differential_evolution(problem.penalised, list(zip(problem.lo, problem.hi)),
-                                    maxiter=spec.de_maxiter, popsize=10, seed=spec.seed, tol=1e-8,
-                                    polish=False)
+        with ThreadPoolExecutor(n_threads) as pool:  # the same cores as the IPOPT starts
+            de = differential_evolution(problem.penalised, list(zip(problem.lo, problem.hi)),
+                                        maxiter=spec.de_maxiter, popsize=10, seed=spec.seed,
+                                        tol=1e-8, polish=False,
+                                        updating="deferred" if n_threads > 1 else "immediate",
+                                        workers=pool.map if n_threads > 1 else 1)
         g_de = problem.gains_of(de.x)
         entry = _baseline_entry(spec, _evaluate(problem, g_de, names), g_de)
         entry.update({"wall_time_s": time.perf_counter() - t_de, "evaluations": int(de.nfev)})
@@ -839,16 +1166,36 @@ def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig 
     traces = {e["name"]: {a: (e["traces"][a][0], e["traces"][a][1], e["traces"][a][2],
                               c["traces"][a][2]) for a in AXES}
               for e, c in zip(before_eval, chosen_eval)}
+    ref_traces = {e["name"]: {k: (tb[0], tb[1], tb[2], c["references"][k][2])
+                              for k, tb in e["references"].items()}
+                  for e, c in zip(before_eval, chosen_eval)}
     scen_out = [{"name": b["name"], "before": _strip(b), "after": _strip(a)}
                 for b, a in zip(before_eval, chosen_eval)]
-    solver = {"starts": solver_stats, "build_s": build_s, "nlp_s": nlp_s,
+    solver = {"starts": solver_stats, "threads": n_threads, "build_s": build_s, "nlp_s": nlp_s,
               "wall_time_s": time.perf_counter() - t_start, "variables": problem.var_names}
     return TuneResult(current, chosen, improved, safe, status, obj_before, obj_after, scen_out,
-                      baselines, solver, spec, fc.loop_rate_hz, vehicle, traces)
+                      baselines, solver, spec, fc.loop_rate_hz, vehicle, traces, ref_traces)
+
+
+SCREEN = 32
+"""Random samples screened for each random start."""
+
+
+def _default_threads() -> int:
+    env = os.environ.get("QUADTUNE_THREADS")
+    if env:
+        return max(1, int(env))
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
 
 
 def _strip(ev) -> dict:
-    return {k: v for k, v in ev.items() if k not in ("traces", "name")}
+    out = {k: v for k, v in ev.items() if k not in ("traces", "name", "references")}
+    if ev.get("references"):
+        out["references"] = {k: {"max_cmd": r[3], "min_cmd": r[4]} for k, r in ev["references"].items()}
+    return out
 
 
 def _baseline_entry(spec, evals, gains: Gains | None = None) -> dict:

@@ -1,0 +1,158 @@
+"""Tuning references besides the standard steps: doublets and the recorded desired angles; the
+parallel starts; the objective's time weights checked against a direct computation."""
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from model import AXES, OUTPUT_NAMES, ClosedLoop, FCConfig, Gains, InputError, ModelOptions, Payload
+from tuner.cli import main
+from tuner.recording import load_recording
+from tuner.stand import stand_run
+from tuner.tune import Reference, TuneSpec, _Trajectory, _trajectories, tune
+
+from conftest import ROOT
+
+GEN = ROOT / "datasets" / "generated"
+PAYLOAD = Payload(0.1, (0.0, 0.0, 0.05))
+QUICK = dict(de_baseline=False, multistart=0)
+
+
+@pytest.fixture(scope="module")
+def plant(paper_vehicle):
+    """The emulator's true plant of the paper vehicle (as a fit would give it)."""
+    from model import PhysicalParams
+
+    rec = load_recording(GEN / "paper_pitch_fig16.csv")
+    truth = PhysicalParams.from_vector(list(rec.meta["truth"]["params"].values()))
+    base = paper_vehicle.physical_params().replace(inertia=truth.inertia, tau_motor=truth.tau_motor,
+                                                   delay=truth.delay, c_m=truth.c_m)
+    return base, Gains.from_dict(paper_vehicle.fc["gains"]), FCConfig.from_vehicle(paper_vehicle)
+
+
+def _itae_direct(t, r, y, scale):
+    """ITAE of a piecewise-constant reference, the clock restarting at every change of r."""
+    total, t0 = 0.0, 0.0
+    prev = 0.0
+    dt = t[1] - t[0]
+    for k in range(t.size):
+        if abs(r[k] - prev) > 1e-9:
+            t0 = t[k]
+        prev = r[k]
+        total += (t[k] - t0) * abs(r[k] - y[k]) / scale * dt
+    return total
+
+
+def test_time_weights_restart_at_each_change():
+    dt = 0.01
+    ang = np.zeros((3, 100))
+    ang[1, :30] = 0.1
+    ang[1, 30:60] = -0.1
+    tr = _Trajectory("d", ang, np.array([0, 1.0, 0]), np.full(3, 0.1), None)
+    w = tr.time_weights("itae", dt) / dt
+    assert w[0] == 0 and w[29] == pytest.approx(0.29) and w[30] == 0 and w[60] == 0
+    assert w[99] == pytest.approx(0.39)
+    step = _Trajectory("s", np.full((3, 50), 0.1), np.ones(3), np.ones(3), 0)
+    assert np.allclose(step.time_weights("itae", dt), np.arange(50) * dt * dt)
+    chirp = _Trajectory("c", np.sin(np.linspace(0, 20, 100))[None].repeat(3, 0), np.ones(3),
+                        np.ones(3), None)
+    assert np.allclose(chirp.time_weights("itae", dt), np.arange(100) * dt * dt)
+    assert np.allclose(step.time_weights("ise", dt), dt)
+
+
+def test_doublets_lower_their_cost_and_match_a_direct_simulation(paper_vehicle, plant):
+    base, current, fc = plant
+    spec = TuneSpec(reference="doublets", **QUICK).with_payload(PAYLOAD)
+    res = tune(paper_vehicle, base, current, fc, spec)
+    assert res.improved and res.safe, res.status
+    assert res.objective_after < 0.9 * res.objective_before
+    # the objective is the ITAE of the doublets, recomputed here from a plain simulation
+    sc = res.scenarios[0]
+    from tuner.tune import scenario_params
+
+    p = scenario_params(paper_vehicle, base, spec.all_scenarios()[0])
+    loop = ClosedLoop(ModelOptions(loop_rate_hz=fc.loop_rate_hz, translation=False,
+                                   delay_steps=math.ceil(p.delay * fc.loop_rate_hz - 1e-9)))
+    n = int(round(spec.duration_s * fc.loop_rate_hz))
+    nd = int(round(spec.doublet_s * fc.loop_rate_hz))
+    t = np.arange(n) * fc.dt
+    for gains, key in ((res.before, "before"), (res.after, "after")):
+        total = 0.0
+        for i, axis in enumerate(AXES):
+            r = np.zeros(n)
+            r[:nd], r[nd:2 * nd] = spec.step_deg[axis], -spec.step_deg[axis]
+            sp = np.zeros((n, 4))
+            sp[:, i] = np.radians(r)
+            sp[:, 3] = p.mass * p.g
+            y = np.degrees(loop.simulate(p, gains, fc, sp)["y"][:, OUTPUT_NAMES.index(axis)])
+            total += _itae_direct(t, r, y, spec.step_deg[axis])
+        assert sc[key]["objective"] == pytest.approx(total, rel=1e-6)
+    # the standard steps still carry the constraints and the reported metrics
+    assert sc["after"]["axes"]["pitch"]["overshoot_pct"] <= 5.05
+    names = list(res.reference_traces["nominal"])
+    assert names == ["roll doublet", "pitch doublet", "yaw doublet"]
+    t_ref, r_deg, _, _ = res.reference_traces["nominal"]["pitch doublet"]
+    assert r_deg[1, 0] == 10.0 and r_deg[1, nd] == -10.0 and r_deg[1, 2 * nd] == 0.0
+
+
+def test_recorded_reference_window_and_outputs(paper_vehicle, plant, tmp_path):
+    base, current, fc = plant
+    run = stand_run(load_recording(GEN / "paper_pitch_fig16.csv"))
+    ref = Reference.from_run(run, window_s=3.0)
+    k_move = np.nonzero(np.abs(run.setpoints[:, 1]) > math.radians(0.05))[0][0]
+    assert ref.angles.shape == (1500, 3)
+    # starts 0.25 s before the desired pitch first moves and follows the recording
+    k0 = k_move - 125
+    assert np.array_equal(ref.angles, run.setpoints[k0:k0 + 1500, :3])
+    spec = TuneSpec(reference="recorded", reference_window_s=3.0, **QUICK).with_payload(PAYLOAD)
+    res = tune(paper_vehicle, base, current, fc, spec, references=[ref])
+    assert res.improved and res.safe, res.status
+    assert res.objective_after < res.objective_before
+    paths = res.save(tmp_path)
+    table = pd.read_csv(paths["reference"])
+    pitch = table[(table.scenario == "payload +100 g") & (table.axis == "pitch")]
+    assert len(pitch) == 1500
+    assert np.allclose(pitch["desired"], np.degrees(ref.angles[:, 1]), atol=1e-5)
+    assert (tmp_path / "reference.png").stat().st_size > 0
+    # the recorded manoeuvre is tracked better after (its error integral is smaller)
+    err = lambda col: np.abs(pitch[col] - pitch["desired"]).sum()  # noqa: E731
+    assert err("after") < err("before")
+
+
+def test_parallel_starts_give_the_serial_answer(paper_vehicle, plant):
+    base, current, fc = plant
+    spec = TuneSpec(de_baseline=False, multistart=1).with_payload(PAYLOAD)
+    one = tune(paper_vehicle, base, current, fc, spec, threads=1)
+    two = tune(paper_vehicle, base, current, fc, spec, threads=2)
+    assert two.solver["threads"] == 2 and one.solver["threads"] == 1
+    assert [s["start"] for s in one.solver["starts"]] == ["random 1", "current", "classical rule"]
+    assert np.array_equal(one.after.to_vector(), two.after.to_vector())
+    for a, b in zip(one.solver["starts"], two.solver["starts"]):
+        assert a["iterations"] == b["iterations"]
+
+
+def test_reference_errors(paper_vehicle, plant, tmp_path):
+    base, current, fc = plant
+    with pytest.raises(InputError, match="steps") as err:
+        TuneSpec(reference="chirp")
+    assert err.value.field == "reference"
+    with pytest.raises(InputError, match="does not fit") as err:
+        TuneSpec(reference="doublets", doublet_s=1.0, duration_s=1.5)
+    assert err.value.field == "doublet_s"
+    with pytest.raises(InputError, match="needs recordings"):
+        tune(paper_vehicle, base, current, fc, TuneSpec(reference="recorded", **QUICK))
+    # a recording whose desired angles never move: the CLI names the file and exits with 2
+    src = GEN / "paper_pitch_fig16.csv"
+    flat = tmp_path / "flat.csv"
+    data = pd.read_csv(src)
+    data[["roll_sp", "pitch_sp", "yaw_sp"]] = 0.0
+    data.to_csv(flat, index=False)
+    (tmp_path / "flat.toml").write_text((GEN / "paper_pitch_fig16.toml").read_text()
+                                        .replace('"../vehicles/', f'"{GEN.parent}/vehicles/'))
+    assert Reference.from_run(stand_run(load_recording(flat)), 4.0) is None
+    code = main(["tune", str(flat), "--reference", "recorded", "--no-fit", "--no-de",
+                 "--no-report", "--out", str(tmp_path / "o")])
+    assert code == 2
+    assert not (tmp_path / "o" / "gains.json").exists()
