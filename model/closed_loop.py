@@ -268,7 +268,7 @@ class ClosedLoop:
         """Number of states."""
         return len(self.state_names)
 
-    def rollout(self, n_steps: int, compiled: bool = False) -> ca.Function:
+    def rollout(self, n_steps: int, compiled: bool = False, disturbance: bool = False) -> ca.Function:
         """``(x0, sp[4 x N], p, gains, fc) -> (X[nx x N], Y[ny x N])`` over ``n_steps`` periods.
 
         Column ``k`` of ``X`` is the state after step ``k``; column ``k`` of ``Y`` the outputs at
@@ -281,15 +281,20 @@ class ClosedLoop:
         compiled : bool
             Generate C, compile and load it (cached on disk; falls back to the plain function
             without a compiler).
+        disturbance : bool
+            One more input ``delta[3]`` [N m], held: a torque disturbance added to the FC's
+            torque commands before the mixer (:meth:`loop_break_step`) from the first step on.
         """
-        key = (int(n_steps), bool(compiled))
+        key = (int(n_steps), bool(compiled), bool(disturbance))
         if key not in self._rollouts:
             n = int(n_steps)
-            ins = [ca.MX.sym(name, self.step.size1_in(i), n if name == "sp" else 1)
-                   for i, name in enumerate(self.step.name_in())]
-            xs, ys = self.step.mapaccum(n)(*ins)
-            f = ca.Function(f"closed_loop_rollout_{n}", ins, [xs, ys],
-                            ["x0", "sp", "p", "gains", "fc"], ["X", "Y"])
+            step = self.loop_break_step() if disturbance else self.step
+            ins = [ca.MX.sym(name, step.size1_in(i), n if name == "sp" else 1)
+                   for i, name in enumerate(step.name_in())]
+            xs, ys = step.mapaccum(n)(*ins)
+            names = ["x0", "sp", "p", "gains", "fc"] + (["delta"] if disturbance else [])
+            f = ca.Function(f"closed_loop_rollout_{n}{'_disturbed' if disturbance else ''}", ins,
+                            [xs, ys], names, ["X", "Y"])
             self._rollouts[key] = compile_function(f) if compiled else f
         return self._rollouts[key]
 

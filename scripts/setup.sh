@@ -9,4 +9,4 @@ if [ ! -x .venv/bin/python ]; then
 fi
 . .venv/bin/activate
 python -m pip install --quiet --upgrade pip
-python -m pip install --quiet -e ".[test,betaflight,cluster]"
+python -m pip install --quiet -e ".[test,betaflight,cluster,fast]"

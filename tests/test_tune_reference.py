@@ -7,7 +7,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from model import AXES, OUTPUT_NAMES, ClosedLoop, FCConfig, Gains, InputError, ModelOptions, Payload
+from model import AXES, GAIN_NAMES, OUTPUT_NAMES, ClosedLoop, FCConfig, Gains, InputError, ModelOptions, Payload
 from tuner.cli import main
 from tuner.recording import load_recording
 from tuner.stand import stand_run
@@ -127,7 +127,7 @@ def test_parallel_starts_give_the_serial_answer(paper_vehicle, plant):
     one = tune(paper_vehicle, base, current, fc, spec, threads=1)
     two = tune(paper_vehicle, base, current, fc, spec, threads=2)
     assert two.solver["threads"] == 2 and one.solver["threads"] == 1
-    assert [s["start"] for s in one.solver["starts"]] == ["random 1", "current", "classical rule"]
+    assert [s["start"] for s in one.solver["starts"]][:3] == ["random 1", "current", "classical rule"]
     assert np.array_equal(one.after.to_vector(), two.after.to_vector())
     for a, b in zip(one.solver["starts"], two.solver["starts"]):
         assert a["iterations"] == b["iterations"]
@@ -156,3 +156,38 @@ def test_reference_errors(paper_vehicle, plant, tmp_path):
                  "--no-report", "--out", str(tmp_path / "o")])
     assert code == 2
     assert not (tmp_path / "o" / "gains.json").exists()
+
+
+def test_disturbance_rollout_holds_attitude_against_a_torque_step(paper_vehicle, plant):
+    """A constant input torque: the attitude deviates, the rate integrator brings it back; its
+    deviation grows when the I gain goes down (what the disturbance objective measures)."""
+    base, current, fc = plant
+    loop = ClosedLoop(ModelOptions(loop_rate_hz=fc.loop_rate_hz, translation=False, delay_steps=3))
+    n = 1500
+    roll = loop.rollout(n, disturbance=True)
+    sp = np.zeros((4, n))
+    sp[3] = base.mass * base.g
+    d = np.array([0.1, 0.0, 0.0])
+    peaks = []
+    for scale in (1.0, 0.3):
+        g = Gains.from_dict(paper_vehicle.fc["gains"]).to_vector()
+        g[GAIN_NAMES.index("roll.rate_i")] *= scale
+        _, y = roll(loop.initial_state(base), sp, base.to_vector(), g, fc.to_vector(), d)
+        r = np.degrees(np.asarray(y)[OUTPUT_NAMES.index("roll")])
+        assert r.max() > 0.1 and abs(r[-1]) < 0.5 * r.max()  # pushed positive, recovering
+        assert np.abs(np.asarray(y)[OUTPUT_NAMES.index("pitch")]).max() < 0.02 * r.max()
+        peaks.append(np.sum(np.abs(r)))
+    assert peaks[1] > 1.5 * peaks[0]
+
+
+def test_disturbance_objective_keeps_the_integral_action(paper_vehicle, plant):
+    base, current, fc = plant
+    free = TuneSpec(rate_i_min_fraction=0.0, **QUICK)
+    steps_only = tune(paper_vehicle, base, current, fc, free)
+    with_dist = tune(paper_vehicle, base, current, fc,
+                     TuneSpec(rate_i_min_fraction=0.0, disturbance_weight=5.0, **QUICK))
+    assert steps_only.improved and with_dist.improved and with_dist.safe
+    for axis in ("roll", "pitch"):
+        assert getattr(with_dist.after, axis).rate_i > 1.5 * getattr(steps_only.after, axis).rate_i
+    names = list(with_dist.reference_traces["nominal"])
+    assert names == ["roll disturbance", "pitch disturbance", "yaw disturbance"]

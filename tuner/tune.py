@@ -87,6 +87,13 @@ class TuneSpec:
     rate_weight : float
         Weight of the rate loop's error (setpoint minus gyro) in the objective, normalised by
         the reference's rate demand under the current angle P (0: angles only).
+    disturbance_weight : float
+        Weight of disturbance rejection in the objective: per axis, the ITAE of the angle's
+        deviation (normalised by that axis' step) after a torque step ``disturbance_nm`` at the
+        plant input, attitude held at zero. Steps alone do not measure integral action; with
+        this term the rate I gains are tuned for it (0: off).
+    disturbance_nm : dict
+        Torque disturbance per axis [N m].
     axis_weights : dict
     effort_weight : float
         Weight on the squared motor command changes.
@@ -129,6 +136,8 @@ class TuneSpec:
     reference_window_s: float = 4.0
     objective: str = "itae"
     rate_weight: float = 0.0
+    disturbance_weight: float = 0.0
+    disturbance_nm: dict = field(default_factory=lambda: {"roll": 0.1, "pitch": 0.1, "yaw": 0.02})
     axis_weights: dict = field(default_factory=lambda: {"roll": 1.0, "pitch": 1.0, "yaw": 1.0})
     effort_weight: float = 0.0
     aggregate: str = "worst"
@@ -163,9 +172,9 @@ class TuneSpec:
         if self.reference_window_s <= 0 or self.duration_s <= 0:
             raise InputError("expected positive durations", field="reference_window_s"
                              if self.reference_window_s <= 0 else "duration_s")
-        if self.rate_weight < 0 or self.effort_weight < 0:
-            raise InputError("expected a weight >= 0", field="rate_weight" if self.rate_weight < 0
-                             else "effort_weight")
+        for name in ("rate_weight", "effort_weight", "disturbance_weight"):
+            if getattr(self, name) < 0:
+                raise InputError(f"expected a weight >= 0, got {getattr(self, name)}", field=name)
         if self.aggregate not in ("worst", "mean"):
             raise InputError(f"expected 'worst' or 'mean', got '{self.aggregate}'", field="aggregate")
         if not 0 <= self.headroom < 0.5:
@@ -418,7 +427,8 @@ class _Trajectory:
 
     ``weights`` are the axis weights of the cost (zeros: constraints only), ``scale`` the
     normalisation of each axis' error [rad]; ``step_axis`` is the axis whose overshoot and
-    settling are constrained (standard steps), None for other references.
+    settling are constrained (standard steps), None for other references; ``disturbance`` a
+    torque step at the plant input (disturbance rejection), None for tracking.
     """
 
     name: str
@@ -426,6 +436,7 @@ class _Trajectory:
     weights: np.ndarray     # (3,)
     scale: np.ndarray       # (3,) [rad]
     step_axis: int | None
+    disturbance: np.ndarray | None = None  # (3,) torque at the plant input [N m]
 
     @property
     def n(self) -> int:
@@ -479,6 +490,14 @@ def _trajectories(spec: "TuneSpec", dt: float, references=()) -> list:
             ang = np.asarray(ref.angles, float).T
             scale = np.maximum(np.max(np.abs(ang), axis=1), math.radians(1.0))
             out.append(_Trajectory(f"recorded: {ref.name}", ang, aw, scale, None))
+    if spec.disturbance_weight > 0:
+        for i, axis in enumerate(AXES):
+            d = np.zeros(3)
+            d[i] = spec.disturbance_nm.get(axis, 0.0)
+            if d[i]:
+                out.append(_Trajectory(f"{axis} disturbance", np.zeros((3, n)),
+                                       np.where(np.arange(3) == i, spec.disturbance_weight * aw, 0.0),
+                                       np.full(3, steps[i]), None, d))
     return out
 
 
@@ -593,7 +612,8 @@ class _Problem:
                           gm / (gm - 1) if gm > 1 else np.inf)
         self.settle_k = (None if spec.settling_time_s is None
                          else int(round(spec.settling_time_s / dt)))
-        structure = (len(scen_params), nv, tuple((tr.n, tr.step_axis, tr.is_cost)
+        structure = (len(scen_params), nv, tuple((tr.n, tr.step_axis, tr.is_cost,
+                                                        tr.disturbance is not None)
                                                  for tr in self.trajectories),
                      spec.objective, spec.effort_weight > 0, spec.rate_weight > 0, self.settle_k,
                      self.smooth_opts, self.N_FREQ, self.SUBSAMPLE)
@@ -628,7 +648,8 @@ class _Problem:
         ps = arg("ps", len(self.scen_params[0].to_vector()), ns)
         zc, zs, kappa = arg("zc", n_freq), arg("zs", n_freq), arg("kappa", 3, ns)
         effort, rate_norm = arg("effort_weight", 1), arg("rate_norm", 3)
-        traj = [(arg(f"ref{j}", 3, tr.n), arg(f"tw{j}", 1, tr.n), arg(f"w{j}", 3), arg(f"s{j}", 3))
+        traj = [(arg(f"ref{j}", 3, tr.n), arg(f"tw{j}", 1, tr.n), arg(f"w{j}", 3), arg(f"s{j}", 3),
+                 arg(f"d{j}", 3) if tr.disturbance is not None else None)
                 for j, tr in enumerate(self.trajectories)]
         gains = g_fixed + ca.mtimes(emap, scale * v)
         rows_angle = [OUTPUT_NAMES.index(a) for a in AXES]
@@ -641,9 +662,12 @@ class _Problem:
             p, x0 = ps[:, k], x0s[:, k]
             thrust = p[0] * spec_g(self)  # mass * g: hover
             total = 0
-            for tr, (ref, tw, w, s) in zip(self.trajectories, traj):
-                _, y = loop.rollout(tr.n)(x0, ca.vertcat(ref, ca.repmat(thrust, 1, tr.n)), p,
-                                          gains, fcv)
+            for tr, (ref, tw, w, s, dist) in zip(self.trajectories, traj):
+                sp = ca.vertcat(ref, ca.repmat(thrust, 1, tr.n))
+                if dist is None:
+                    _, y = loop.rollout(tr.n)(x0, sp, p, gains, fcv)
+                else:
+                    _, y = loop.rollout(tr.n, disturbance=True)(x0, sp, p, gains, fcv, dist)
                 if tr.is_cost:
                     err = measure((ref - y[rows_angle, :]) / ca.repmat(s, 1, tr.n))
                     if spec.rate_weight > 0:
@@ -674,22 +698,25 @@ class _Problem:
                           {"is_diff_in": [True] + [False] * len(data), "ad_weight": 1})
         return compiled(fun, with_jacobian=True), [d.shape for d in data]
 
-    def _bounds(self):
-        """Bounds of the outputs after the costs (smooth maxima are conservative)."""
+    def _bounds(self, tighten: dict | None = None):
+        """Bounds of the outputs after the costs (smooth maxima are conservative), tightened by
+        ``tighten`` (``headroom``, ``overshoot``: fractions; ``ms``: factor on the allowed peak
+        sensitivity) where the hard-model check found the smooth model optimistic."""
         spec = self.spec
+        t = {"headroom": 0.0, "overshoot": 0.0, "ms": 1.0, **(tighten or {})}
         ns = len(self.scen_params)
         lb, ub = [], []
         for _ in self.scen_params:
             for tr in self.trajectories:
                 if tr.step_axis is not None:
                     lb.append(-np.inf)
-                    ub.append(1 + spec.overshoot_max)
+                    ub.append(1 + spec.overshoot_max - t["overshoot"])
                 lb += [-np.inf, -np.inf]
-                ub += [1 - spec.headroom, -spec.headroom]
+                ub += [1 - spec.headroom - t["headroom"], -spec.headroom - t["headroom"]]
                 if tr.step_axis is not None and self.settle_k is not None:
                     lb.append(-np.inf)
                     ub.append(0.02)
-        lb += [1.0 / self.ms_max ** 2] * (3 * ns)  # |1 + L|^2 >= 1 / Ms^2
+        lb += [1.0 / (self.ms_max * t["ms"]) ** 2] * (3 * ns)  # |1 + L|^2 >= 1 / Ms^2
         ub += [np.inf] * (3 * ns)
         self.lbg, self.ubg = np.array(lb), np.array(ub)
         if spec.aggregate == "worst":
@@ -720,17 +747,23 @@ class _Problem:
         for tr in self.trajectories:
             data += [tr.angles, tr.time_weights(spec.objective, dt).reshape(1, -1), tr.weights,
                      tr.scale]
+            if tr.disturbance is not None:
+                data.append(tr.disturbance)
         return data
+
+    def tighten(self, tighten: dict | None) -> None:
+        """Tighten the NLP's bounds (see :meth:`_bounds`); None: back to the spec's."""
+        self._bounds(tighten)
 
     def numeric(self, v):
         """(costs per scenario, constraint values) for gains ``v``."""
         out = np.asarray(self.evaluator(v, *self.data)).ravel()
         return out[:self.n_costs], out[self.n_costs:]
 
-    def hard_rollout(self, n: int | None = None):
+    def hard_rollout(self, n: int | None = None, disturbance: bool = False):
         """The hard-limited model and its compiled rollout over ``n`` steps (built on first use)."""
         loop = _hard_loop(self.hard_opts)
-        return loop, loop.rollout(n or self.n, compiled=True)
+        return loop, loop.rollout(n or self.n, compiled=True, disturbance=disturbance)
 
     def aggregate(self, costs) -> float:
         costs = np.asarray(costs, float).ravel()
@@ -989,10 +1022,10 @@ def _evaluate(problem: _Problem, gains: Gains, scen_names) -> list:
         axes, traces, refs, peak, low = {}, {}, {}, -np.inf, np.inf
         sat, objective = False, 0.0
         for tr in problem.trajectories:
-            loop, roll = problem.hard_rollout(tr.n)
+            loop, roll = problem.hard_rollout(tr.n, tr.disturbance is not None)
             sp = np.vstack([tr.angles, np.full((1, tr.n), p.mass * p.g)])
-            _, y = roll(loop.initial_state(p), sp, p.to_vector(), gains.to_vector(),
-                        problem.fc.to_vector())
+            args = [loop.initial_state(p), sp, p.to_vector(), gains.to_vector(), problem.fc.to_vector()]
+            _, y = roll(*args, *([] if tr.disturbance is None else [tr.disturbance]))
             y = np.asarray(y)
             cmd, thrust = y[_ROWS_CMD], y[_ROWS_THRUST]
             peak, low = max(peak, float(thrust.max())), min(low, float(thrust.min()))
@@ -1032,6 +1065,26 @@ def _evaluate(problem: _Problem, gains: Gains, scen_names) -> list:
                     "objective": objective, "peak_thrust_n": peak, "min_thrust_n": low,
                     "traces": traces, "references": refs})
     return out
+
+
+TIGHTEN_ROUNDS = 3
+"""Re-solves with tightened bounds when the hard-model check of the best candidate fails."""
+
+
+def _shortfalls(spec: TuneSpec, evals) -> dict:
+    """By how much the hard-model check misses the spec: motor headroom and overshoot
+    (fractions, 0 when met) and whether any margin or stability check fails."""
+    head = over = 0.0
+    margins = False
+    for e in evals:
+        for m in e["axes"].values():
+            head = max(head, m["max_cmd"] - (1 - spec.headroom), spec.headroom - m["min_cmd"])
+            over = max(over, m["overshoot_pct"] / 100 - spec.overshoot_max)
+        for r in e.get("references", {}).values():
+            head = max(head, r[3] - (1 - spec.headroom), spec.headroom - r[4])
+        margins = margins or not (e["checks"]["phase_margin"] and e["checks"]["gain_margin"]
+                                  and e["checks"]["stable"])
+    return {"headroom": max(head, 0.0), "overshoot": max(over, 0.0), "margins": margins}
 
 
 def _aggregate(spec, evals) -> float:
@@ -1107,8 +1160,8 @@ def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig 
                   wall_time_s=time.perf_counter() - t0)
         return v, st
 
-    for n in sorted({tr.n for tr in problem.trajectories}):  # compiled before the threads start
-        problem.hard_rollout(n)
+    for tr in problem.trajectories:  # compiled before the threads start
+        problem.hard_rollout(tr.n, tr.disturbance is not None)
     # the starts and the checks of the current gains and the classical rule share the threads
     n_threads = max(1, min(len(starts), threads or _default_threads()))
     with ThreadPoolExecutor(n_threads) as pool:
@@ -1121,16 +1174,41 @@ def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig 
     nlp_s = time.perf_counter() - t_nlp
     obj_before = _aggregate(spec, before_eval)
 
-    # verified outer loop: check candidates on the hard model and the margins; pull back
+    # verified outer loop: check the best candidate on the hard model and the exact margins; where
+    # the smooth model was optimistic, tighten those bounds and solve again from it (a few rounds)
+    best = int(np.argmin([s["objective_smooth"] for s in solver_stats]))
+    tighten = {"headroom": 0.0, "overshoot": 0.0, "ms": 1.0}
+    checked = {}  # candidate index -> its evaluation at full step
+    for round_ in range(1, TIGHTEN_ROUNDS + 1):
+        checked[best] = _evaluate(problem, problem.gains_of(runs[best]), names)
+        short = _shortfalls(spec, checked[best])
+        if not any(short.values()):
+            break
+        tighten["headroom"] += short["headroom"] + 0.002 * bool(short["headroom"])
+        tighten["overshoot"] += short["overshoot"] + 0.002 * bool(short["overshoot"])
+        tighten["ms"] *= 0.97 if short["margins"] else 1.0
+        problem.tighten(tighten)
+        v, st = problem.solve(runs[best])
+        st.update(start=solver_stats[best]["start"], tightened_rounds=round_,
+                  objective_smooth=problem.aggregate(problem.numeric(v)[0]), tightened=dict(tighten))
+        runs.append(v)
+        solver_stats.append(st)
+        best = len(runs) - 1
+    problem.tighten(None)
+    # then every candidate, best first, pulled back towards the current gains until it passes
     order = np.argsort([s["objective_smooth"] for s in solver_stats])
+    order = [best] + [k for k in order if k != best]
     chosen, chosen_eval, how = None, None, ""
     for k in order:
         for alpha in (1.0, 0.8, 0.6, 0.4, 0.2):
             g = problem.gains_of(problem.v_current + alpha * (runs[k] - problem.v_current))
-            ev = _evaluate(problem, g, names)
+            ev = checked[k] if alpha == 1.0 and k in checked else _evaluate(problem, g, names)
             if all(e["ok"] for e in ev) and _aggregate(spec, ev) < obj_before * (1 - 1e-3):
                 chosen, chosen_eval = g, ev
+                rounds = solver_stats[k].get("tightened_rounds", 0)
                 how = (f"IPOPT from the {solver_stats[k]['start']} start"
+                       + (f", re-solved {rounds}x with the bounds tightened to the hard-model check"
+                          if rounds else "")
                        + ("" if alpha == 1.0 else f", pulled back to {alpha:.0%} of its step to "
                           "meet every constraint"))
                 break
