@@ -940,6 +940,10 @@ class TuneResult:
                 a.plot(t, ya[j], color="C0", lw=1.1, label="after")
                 a.set_title(f"{sc}, {name}: {axis}", fontsize=8)
                 a.set_ylabel("deg")
+                lo, hi = a.get_ylim()
+                if hi - lo < 1.0:  # an axis that does not move: rounding noise, not a response
+                    mid = 0.5 * (lo + hi)
+                    a.set_ylim(mid - 0.5, mid + 0.5)
         ax[0, 0].legend(fontsize=8)
         for a in ax[-1]:
             a.set_xlabel("time [s]")
