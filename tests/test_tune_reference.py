@@ -191,3 +191,18 @@ def test_disturbance_objective_keeps_the_integral_action(paper_vehicle, plant):
         assert getattr(with_dist.after, axis).rate_i > 1.5 * getattr(steps_only.after, axis).rate_i
     names = list(with_dist.reference_traces["nominal"])
     assert names == ["roll disturbance", "pitch disturbance", "yaw disturbance"]
+
+
+def test_rate_weight_is_data_of_the_shared_problem(paper_vehicle, plant):
+    """Problems of one structure share compiled code; the rate weight must still act linearly."""
+    from tuner.tune import _Problem, scenario_params
+
+    base, current, fc = plant
+    costs = []
+    for w in (0.5, 1.0, 2.0):
+        spec = TuneSpec(rate_weight=w, **QUICK)
+        p = [scenario_params(paper_vehicle, base, s) for s in spec.all_scenarios()]
+        problem = _Problem(spec, p, fc, current)
+        costs.append(problem.numeric(problem.v_current)[0][0])
+    assert costs[1] - costs[0] > 0
+    assert costs[2] - costs[1] == pytest.approx(2 * (costs[1] - costs[0]), rel=1e-9)

@@ -25,7 +25,7 @@ import casadi as ca
 import numpy as np
 
 from model import (AXES, GAIN_NAMES, OUTPUT_NAMES, ClosedLoop, FCConfig, Gains, InputError,
-                   ModelOptions, Payload, PhysicalParams, Vehicle)
+                   ModelOptions, PARAM_NAMES, Payload, PhysicalParams, Vehicle)
 from model.compile import compiled
 
 from .atomic import write_text
@@ -332,7 +332,6 @@ def axis_sensitivity(p, gains, kappa, zc, zs, dt):
     ``K_i dt / (z - 1)``, D on the PT1-filtered rate) and feed-forward. The verified margins are
     computed on the exact linearisation afterwards (:mod:`tuner.margins`).
     """
-    from model.params import PARAM_NAMES
 
     pv = {n: p[PARAM_NAMES.index(n)] for n in ("ixx", "iyy", "izz", "tau_motor", "delay")}
     a = ca.exp(-dt / pv["tau_motor"])
@@ -372,11 +371,6 @@ def _smooth_max(x, beta):
     ``log(n) / beta``, so constraints on it are conservative."""
     m = ca.mmax(x)
     return m + ca.log(ca.sum1(ca.exp(beta * (ca.vec(x) - m)))) / beta
-
-
-def spec_g(problem) -> float:
-    """Gravity of the problem's plants [m/s^2]."""
-    return float(problem.scen_params[0].g)
 
 
 @dataclass(frozen=True)
@@ -647,7 +641,7 @@ class _Problem:
         fcv, x0s = arg("fc", self.fc.to_vector().size), arg("x0s", nx, ns)
         ps = arg("ps", len(self.scen_params[0].to_vector()), ns)
         zc, zs, kappa = arg("zc", n_freq), arg("zs", n_freq), arg("kappa", 3, ns)
-        effort, rate_norm = arg("effort_weight", 1), arg("rate_norm", 3)
+        effort, rate_weight, rate_norm = arg("effort_weight", 1), arg("rate_weight", 1), arg("rate_norm", 3)
         traj = [(arg(f"ref{j}", 3, tr.n), arg(f"tw{j}", 1, tr.n), arg(f"w{j}", 3), arg(f"s{j}", 3),
                  arg(f"d{j}", 3) if tr.disturbance is not None else None)
                 for j, tr in enumerate(self.trajectories)]
@@ -660,7 +654,7 @@ class _Problem:
         measure = _smooth_abs if spec.objective == "itae" else (lambda x: x ** 2)
         for k in range(ns):
             p, x0 = ps[:, k], x0s[:, k]
-            thrust = p[0] * spec_g(self)  # mass * g: hover
+            thrust = p[PARAM_NAMES.index("mass")] * p[PARAM_NAMES.index("g")]  # hover
             total = 0
             for tr, (ref, tw, w, s, dist) in zip(self.trajectories, traj):
                 sp = ca.vertcat(ref, ca.repmat(thrust, 1, tr.n))
@@ -672,7 +666,7 @@ class _Problem:
                     err = measure((ref - y[rows_angle, :]) / ca.repmat(s, 1, tr.n))
                     if spec.rate_weight > 0:
                         er = (y[rows_rate_sp, :] - y[rows_rate, :]) / ca.repmat(s * rate_norm, 1, tr.n)
-                        err = err + spec.rate_weight * measure(er)
+                        err = err + rate_weight * measure(er)
                     total += ca.dot(w, ca.mtimes(err, tw.T))
                     if spec.effort_weight > 0:
                         total += effort * ca.sumsqr(ca.diff(y[rows_cmd, :], 1, 1))
@@ -743,7 +737,7 @@ class _Problem:
                 np.column_stack([p.to_vector() for p in self.scen_params]),
                 np.cos(omega * dt), np.sin(omega * dt),
                 np.column_stack([torque_effectiveness(p, self.fc) for p in self.scen_params]),
-                np.array([spec.effort_weight]), np.maximum(kang, 1e-6)]
+                np.array([spec.effort_weight]), np.array([spec.rate_weight]), np.maximum(kang, 1e-6)]
         for tr in self.trajectories:
             data += [tr.angles, tr.time_weights(spec.objective, dt).reshape(1, -1), tr.weights,
                      tr.scale]
