@@ -13,6 +13,7 @@ import os
 import shutil
 import subprocess
 import tempfile
+import threading
 import warnings
 from pathlib import Path
 
@@ -88,7 +89,7 @@ def compiled(f: ca.Function, flags=DEFAULT_FLAGS, cc: str | None = None,
                 _warn_once(f"compiling {name} failed ({proc.stderr.strip()[:200]}); "
                            "using the uncompiled CasADi function")
                 return f
-            partial = out_dir / f".{lib.name}.{os.getpid()}"
+            partial = out_dir / f".{lib.name}.{os.getpid()}.{threading.get_ident()}"
             shutil.copyfile(tmp_lib, partial)
             os.replace(partial, lib)
     return ca.external(name, str(lib))

@@ -58,8 +58,18 @@ def test_time_weights_restart_at_each_change():
     assert np.allclose(step.time_weights("itae", dt), np.arange(50) * dt * dt)
     chirp = _Trajectory("c", np.sin(np.linspace(0, 20, 100))[None].repeat(3, 0), np.ones(3),
                         np.ones(3), None)
-    assert np.allclose(chirp.time_weights("itae", dt), np.arange(100) * dt * dt)
+    # a chirp from zero moves from sample 1 on: one manoeuvre, timed from there
+    assert np.allclose(chirp.time_weights("itae", dt), np.maximum(np.arange(100) - 1, 0) * dt * dt)
     assert np.allclose(step.time_weights("ise", dt), dt)
+    # a ramp restarts the clock once, at its first sample, and its error counts from there
+    ramp = np.zeros((3, 12))
+    ramp[1, 2:6] = np.linspace(0.01, 0.04, 4)
+    ramp[1, 6:] = 0.04
+    w = _Trajectory("r", ramp, np.ones(3), np.ones(3), None).time_weights("itae", dt) / dt ** 2
+    assert np.allclose(w, [0, 1, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9])
+    # no reference motion at all (disturbance rejection): the clock runs from the start
+    still = _Trajectory("z", np.zeros((3, 10)), np.ones(3), np.ones(3), None)
+    assert np.allclose(still.time_weights("itae", dt) / dt ** 2, np.arange(10))
 
 
 def test_doublets_lower_their_cost_and_match_a_direct_simulation(paper_vehicle, plant):
@@ -105,7 +115,15 @@ def test_recorded_reference_window_and_outputs(paper_vehicle, plant, tmp_path):
     assert ref.angles.shape == (1500, 3)
     # starts 0.25 s before the desired pitch first moves and follows the recording
     k0 = k_move - 125
-    assert np.array_equal(ref.angles, run.setpoints[k0:k0 + 1500, :3])
+    assert np.array_equal(ref.angles, run.setpoints[k0:k0 + 1500, :3] - run.setpoints[k0, :3])
+    # relative to the window's start, yaw unwrapped: a heading of 179 deg is no manoeuvre
+    from dataclasses import replace as dc_replace
+
+    sp = run.setpoints.copy()
+    sp[:, 2] = np.radians(179.0) + np.where(np.arange(sp.shape[0]) > k_move, np.radians(3.0), 0.0)
+    sp[:, 2] = (sp[:, 2] + np.pi) % (2 * np.pi) - np.pi  # wrapped as a log has it
+    yawed = Reference.from_run(dc_replace(run, setpoints=sp), window_s=3.0)
+    assert np.allclose(np.degrees(yawed.angles[:, 2]), np.where(np.arange(1500) > 125, 3.0, 0.0))
     spec = TuneSpec(reference="recorded", reference_window_s=3.0, **QUICK).with_payload(PAYLOAD)
     res = tune(paper_vehicle, base, current, fc, spec, references=[ref])
     assert res.improved and res.safe, res.status
@@ -141,6 +159,17 @@ def test_reference_errors(paper_vehicle, plant, tmp_path):
     with pytest.raises(InputError, match="does not fit") as err:
         TuneSpec(reference="doublets", doublet_s=1.0, duration_s=1.5)
     assert err.value.field == "doublet_s"
+    for bad in ({"rate_weight": "high"}, {"disturbance_nm": 0.1}, {"reference_window_s": math.nan},
+                {"disturbance_nm": {"roll": "x"}}, {"step_deg": {"roll": 10.0}}, {"multistart": 1.5},
+                {"disturbance_weight": True}):
+        with pytest.raises(InputError) as err:
+            TuneSpec(**bad)
+        assert err.value.field.split(".")[0] == next(iter(bad))
+    toml = tmp_path / "spec.toml"
+    toml.write_text('rate_weight = "high"\n')
+    with pytest.raises(InputError, match="finite number") as err:
+        TuneSpec.from_toml(toml)
+    assert err.value.path == str(toml) and err.value.field == "rate_weight"
     with pytest.raises(InputError, match="needs recordings"):
         tune(paper_vehicle, base, current, fc, TuneSpec(reference="recorded", **QUICK))
     # a recording whose desired angles never move: the CLI names the file and exits with 2

@@ -111,6 +111,12 @@ def tune_recordings(recordings, *, vehicle: Vehicle | None = None, spec: TuneSpe
     spec = spec.with_payload(payload) if payload is not None else spec
     references = []
     if spec.reference == "recorded":
+        for r in recs:
+            rate = stand_run(r, vehicle).fc.loop_rate_hz
+            if abs(rate - run.fc.loop_rate_hz) > 1e-9:
+                raise InputError(f"reference = 'recorded': loop rate {rate:g} Hz differs from the "
+                                 f"first recording's {run.fc.loop_rate_hz:g} Hz",
+                                 path=r.sidecar_path or r.path, field="fc.loop_rate_hz")
         references = [ref for r in recs
                       if (ref := Reference.from_run(stand_run(r, vehicle), spec.reference_window_s))]
         if not references:

@@ -57,6 +57,18 @@ class Scenario:
     thrust_scale: float = 1.0
 
 
+_FLOAT_FIELDS = ("duration_s", "doublet_s", "reference_window_s", "rate_weight", "effort_weight",
+                 "disturbance_weight", "headroom", "overshoot_max", "settling_time_s",
+                 "phase_margin_deg", "gain_margin_db", "trust_factor", "rate_i_min_fraction")
+
+
+def _number(value, name: str) -> float:
+    """``value`` as a finite float, or an InputError naming the setting."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise InputError(f"expected a finite number, got {value!r}", field=name)
+    return float(value)
+
+
 @dataclass(frozen=True)
 class TuneSpec:
     """What to tune for (TOML file or Python object). Units: degrees, seconds, fractions.
@@ -157,6 +169,25 @@ class TuneSpec:
     seed: int = 0
 
     def __post_init__(self):
+        for name in _FLOAT_FIELDS:
+            value = getattr(self, name)
+            if value is None and name == "settling_time_s":
+                continue
+            object.__setattr__(self, name, _number(value, name))
+        for name in ("multistart", "de_maxiter", "max_iter", "seed"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise InputError(f"expected a whole number >= 0, got {value!r}", field=name)
+        for name in ("step_deg", "axis_weights", "disturbance_nm"):
+            table = getattr(self, name)
+            if not isinstance(table, dict) or set(table) - set(AXES):
+                raise InputError(f"expected a table with some of the keys {list(AXES)}, got {table!r}",
+                                 field=name)
+            object.__setattr__(self, name, {k: _number(v, f"{name}.{k}") for k, v in table.items()})
+        missing = [a for a in AXES if not self.step_deg.get(a, 0) > 0]
+        if missing:
+            raise InputError(f"expected a positive step for every axis, missing or <= 0: {missing}",
+                             field="step_deg")
         bad = [v for v in self.variables if v not in _FIELDS]
         if bad:
             raise InputError(f"unknown gain(s) {bad}, expected some of {list(_FIELDS)}",
@@ -382,7 +413,8 @@ class Reference:
     name : str
         Where it comes from (a recording's file name).
     angles : numpy.ndarray (N, 3)
-        Desired roll, pitch, yaw [rad], sample ``k`` at ``k / loop_rate``.
+        Desired roll, pitch, yaw [rad] relative to the first sample (yaw unwrapped), sample
+        ``k`` at ``k / loop_rate``.
     """
 
     name: str
@@ -405,14 +437,19 @@ class Reference:
         Reference or None
             None when the desired angles never move.
         """
-        sp = np.asarray(run.setpoints[:, :3], float)
+        sp = np.asarray(run.setpoints[:, :3], float).copy()
+        sp[:, 2] = np.unwrap(sp[:, 2])
         moving = np.nonzero(np.any(np.abs(sp - sp[0]) > math.radians(0.05), axis=1))[0]
         if not moving.size:
             return None
         dt = 1.0 / run.fc.loop_rate_hz
         k0 = max(int(moving[0] - round(lead_s / dt)), 0)
         n = min(int(round(window_s / dt)), sp.shape[0] - k0)
-        return cls(Path(str(run.recording.path)).name, sp[k0:k0 + n])
+        if n < 2:
+            return None
+        # relative to the window's start: the model starts level at rest (heading and trim are
+        # not part of the manoeuvre)
+        return cls(Path(str(run.recording.path)).name, sp[k0:k0 + n] - sp[k0])
 
 
 @dataclass(frozen=True)
@@ -443,19 +480,21 @@ class _Trajectory:
     def time_weights(self, objective: str, dt: float) -> np.ndarray:
         """Weights of the error samples [s^2 for ITAE, s for ISE].
 
-        ITAE weighs each sample by the time since the reference last changed (from zero before
-        the start), so every manoeuvre of a reference counts like a step response; a reference
-        that moves most of the time (a chirp, stick inputs) is weighed by the time since its start.
+        ITAE weighs each sample by the time since the current manoeuvre started: where the
+        reference (zero before the start) changes after holding still for ``HOLD_S``. A step or
+        each half of a doublet counts like a step response, a ramp from its first sample, and a
+        reference that keeps moving (a chirp, stick inputs) from its start.
         """
         if objective != "itae":
             return np.full(self.n, dt)
         prev = np.concatenate([np.zeros((3, 1)), self.angles[:, :-1]], axis=1)
         changed = np.any(np.abs(self.angles - prev) > math.radians(0.01), axis=0)
         k = np.arange(self.n)
-        if changed.mean() > 0.5:
-            last = np.zeros(self.n)
-        else:
-            last = np.maximum.accumulate(np.where(changed, k, 0))
+        hold = max(int(round(HOLD_S / dt)), 1)
+        # a manoeuvre starts where the reference changes after holding still for HOLD_S
+        count = np.concatenate([[0], np.cumsum(changed)])  # changes before each sample
+        starts = changed & (count[k] - count[np.maximum(k - hold, 0)] == 0)
+        last = np.maximum.accumulate(np.where(starts, k, 0))
         return (k - last) * dt * dt
 
 
@@ -1082,7 +1121,9 @@ def _shortfalls(spec: TuneSpec, evals) -> dict:
             head = max(head, r[3] - (1 - spec.headroom), spec.headroom - r[4])
         margins = margins or not (e["checks"]["phase_margin"] and e["checks"]["gain_margin"]
                                   and e["checks"]["stable"])
-    return {"headroom": max(head, 0.0), "overshoot": max(over, 0.0), "margins": margins}
+    # the tolerances of the checks in _evaluate
+    return {"headroom": head if head > 1e-6 else 0.0, "overshoot": over if over > 5e-4 else 0.0,
+            "margins": margins}
 
 
 def _aggregate(spec, evals) -> float:
@@ -1180,7 +1221,7 @@ def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig 
     for round_ in range(1, TIGHTEN_ROUNDS + 1):
         checked[best] = _evaluate(problem, problem.gains_of(runs[best]), names)
         short = _shortfalls(spec, checked[best])
-        if not any(short.values()):
+        if all(e["ok"] for e in checked[best]) or not any(short.values()):
             break
         tighten["headroom"] += short["headroom"] + 0.002 * bool(short["headroom"])
         tighten["overshoot"] += short["overshoot"] + 0.002 * bool(short["overshoot"])
@@ -1255,6 +1296,8 @@ def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig 
 
 SCREEN = 32
 """Random samples screened for each random start."""
+HOLD_S = 0.05
+"""A reference that holds still this long [s] restarts the ITAE clock when it moves again."""
 
 
 def _default_threads() -> int:
