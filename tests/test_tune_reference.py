@@ -235,3 +235,15 @@ def test_rate_weight_is_data_of_the_shared_problem(paper_vehicle, plant):
         costs.append(problem.numeric(problem.v_current)[0][0])
     assert costs[1] - costs[0] > 0
     assert costs[2] - costs[1] == pytest.approx(2 * (costs[1] - costs[0]), rel=1e-9)
+
+
+def test_pipeline_counts_a_repeated_manoeuvre_once():
+    """fig16 and fig17 (+100 g) fly the same desired angles: one reference, not two."""
+    from tuner.pipeline import tune_recordings
+
+    spec = TuneSpec(reference="recorded", reference_window_s=1.5, **QUICK)
+    run = tune_recordings([GEN / "paper_pitch_fig16.csv", GEN / "paper_pitch_fig17_payload100g.csv"],
+                          spec=spec, do_fit=False)
+    assert [s["name"] for s in run.tune.scenarios] == ["nominal", "payload +100 g"]
+    assert list(run.tune.reference_traces["nominal"]) == ["recorded: paper_pitch_fig16.csv"]
+    assert run.tune.to_dict()["objective"]["reference"] == "recorded"

@@ -6,6 +6,8 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from model import InputError, PhysicalParams, Vehicle
 
 from .atomic import write_text
@@ -117,8 +119,13 @@ def tune_recordings(recordings, *, vehicle: Vehicle | None = None, spec: TuneSpe
                 raise InputError(f"reference = 'recorded': loop rate {rate:g} Hz differs from the "
                                  f"first recording's {run.fc.loop_rate_hz:g} Hz",
                                  path=r.sidecar_path or r.path, field="fc.loop_rate_hz")
-        references = [ref for r in recs
-                      if (ref := Reference.from_run(stand_run(r, vehicle), spec.reference_window_s))]
+        references = []
+        for r in recs:  # recordings of one manoeuvre (e.g. with and without payload) count once
+            ref = Reference.from_run(stand_run(r, vehicle), spec.reference_window_s)
+            if ref is not None and not any(o.angles.shape == ref.angles.shape
+                                           and np.allclose(o.angles, ref.angles, atol=1e-9)
+                                           for o in references):
+                references.append(ref)
         if not references:
             raise InputError("reference = 'recorded': the desired angles of these recordings never "
                              "move (columns roll_sp, pitch_sp, yaw_sp)",
