@@ -214,7 +214,9 @@ def cmd_tune(args) -> int:
 
         paths.update(write_report(args.out))
     res = run.tune
-    print(f"objective ({spec.objective}, {spec.aggregate} over {len(res.scenarios)} scenarios): "
+    print(f"objective ({spec.objective} of the {spec.reference}"
+          f"{' and torque steps' if spec.disturbance_weight > 0 else ''}, "
+          f"{spec.aggregate} over {len(res.scenarios)} scenarios): "
           f"{res.objective_before:.4g} -> {res.objective_after:.4g}")
     for sc in res.scenarios:
         failed = [k for k, ok in sc["after"]["checks"].items() if not ok]

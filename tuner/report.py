@@ -651,6 +651,8 @@ def _verdict(run: _Run, data: dict) -> dict:
     measure = str(obj.get("measure", "itae")).upper()
     if obj.get("reference", "steps") != "steps":
         measure += f" of the {obj['reference']} reference"
+    if _num(spec.get("disturbance_weight", 0.0)) > 0:
+        measure += " and of torque-step rejection"
     agg = "worst-case" if obj.get("aggregate", "worst") == "worst" else "mean"
     n_checks = sum(1 for c in checks if c["after_ok"] is not None)
     reasons, caveats = [], []
