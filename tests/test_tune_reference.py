@@ -226,15 +226,20 @@ def test_rate_weight_is_data_of_the_shared_problem(paper_vehicle, plant):
     """Problems of one structure share compiled code; the rate weight must still act linearly."""
     from tuner.tune import _Problem, scenario_params
 
+    from tuner.tune import _evaluate
+
     base, current, fc = plant
-    costs = []
+    costs, hard = [], []
     for w in (0.5, 1.0, 2.0):
         spec = TuneSpec(rate_weight=w, **QUICK)
         p = [scenario_params(paper_vehicle, base, s) for s in spec.all_scenarios()]
         problem = _Problem(spec, p, fc, current)
         costs.append(problem.numeric(problem.v_current)[0][0])
+        hard.append(_evaluate(problem, current, ["nominal"])[0]["objective"])
     assert costs[1] - costs[0] > 0
     assert costs[2] - costs[1] == pytest.approx(2 * (costs[1] - costs[0]), rel=1e-9)
+    # the hard-model verification scores the rate error the same way (smooth |x| aside)
+    assert hard[2] - hard[1] == pytest.approx(costs[2] - costs[1], rel=0.02)
 
 
 def test_pipeline_counts_a_repeated_manoeuvre_once():

@@ -34,6 +34,11 @@ from .margins import loop_margins
 __all__ = ["Scenario", "Reference", "TuneSpec", "TuneResult", "tune", "simc_gains", "step_metrics"]
 
 _FIELDS = ("angle_p", "rate_p", "rate_i", "rate_d", "d_cutoff_hz", "rate_ff")
+_ROWS_ANGLE = [OUTPUT_NAMES.index(a) for a in AXES]
+_ROWS_RATE = [OUTPUT_NAMES.index(a) for a in ("p", "q", "r")]
+_ROWS_RATE_SP = [OUTPUT_NAMES.index(a) for a in ("p_sp", "q_sp", "r_sp")]
+_ROWS_CMD = [OUTPUT_NAMES.index(f"cmd_{k}") for k in range(1, 5)]
+_ROWS_THRUST = [OUTPUT_NAMES.index(f"thrust_{k}") for k in range(1, 5)]
 
 
 @dataclass(frozen=True)
@@ -685,10 +690,7 @@ class _Problem:
                  arg(f"d{j}", 3) if tr.disturbance is not None else None)
                 for j, tr in enumerate(self.trajectories)]
         gains = g_fixed + ca.mtimes(emap, scale * v)
-        rows_angle = [OUTPUT_NAMES.index(a) for a in AXES]
-        rows_rate = [OUTPUT_NAMES.index(a) for a in ("p", "q", "r")]
-        rows_rate_sp = [OUTPUT_NAMES.index(a) for a in ("p_sp", "q_sp", "r_sp")]
-        rows_cmd = [OUTPUT_NAMES.index(f"cmd_{i}") for i in range(1, 5)]
+        rows_angle, rows_cmd = _ROWS_ANGLE, _ROWS_CMD
         costs, cons, ms = [], [], []
         measure = _smooth_abs if spec.objective == "itae" else (lambda x: x ** 2)
         for k in range(ns):
@@ -704,7 +706,7 @@ class _Problem:
                 if tr.is_cost:
                     err = measure((ref - y[rows_angle, :]) / ca.repmat(s, 1, tr.n))
                     if spec.rate_weight > 0:
-                        er = (y[rows_rate_sp, :] - y[rows_rate, :]) / ca.repmat(s * rate_norm, 1, tr.n)
+                        er = (y[_ROWS_RATE_SP, :] - y[_ROWS_RATE, :]) / ca.repmat(s * rate_norm, 1, tr.n)
                         err = err + rate_weight * measure(er)
                     total += ca.dot(w, ca.mtimes(err, tw.T))
                     if spec.effort_weight > 0:
@@ -770,13 +772,13 @@ class _Problem:
             e[idx, j] = 1.0
         omega = np.logspace(math.log10(2 * math.pi * 0.3), math.log10(0.95 * math.pi / dt), self.N_FREQ)
         # rate errors are normalised by the rate demand of the reference under the current gains
-        kang = np.array([getattr(self.current, a).angle_p for a in AXES])
+        self.rate_norm = np.maximum([getattr(self.current, a).angle_p for a in AXES], 1e-6)
         data = [g_fix, e, self.scale, self.fc.to_vector(),
                 np.column_stack([loop.initial_state(p) for p in self.scen_params]),
                 np.column_stack([p.to_vector() for p in self.scen_params]),
                 np.cos(omega * dt), np.sin(omega * dt),
                 np.column_stack([torque_effectiveness(p, self.fc) for p in self.scen_params]),
-                np.array([spec.effort_weight]), np.array([spec.rate_weight]), np.maximum(kang, 1e-6)]
+                np.array([spec.effort_weight]), np.array([spec.rate_weight]), self.rate_norm]
         for tr in self.trajectories:
             data += [tr.angles, tr.time_weights(spec.objective, dt).reshape(1, -1), tr.weights,
                      tr.scale]
@@ -1029,9 +1031,6 @@ def _spec_dict(spec: TuneSpec) -> dict:
     return d
 
 
-_ROWS_CMD = [OUTPUT_NAMES.index(f"cmd_{k}") for k in range(1, 5)]
-_ROWS_THRUST = [OUTPUT_NAMES.index(f"thrust_{k}") for k in range(1, 5)]
-_ROWS_ANGLE = [OUTPUT_NAMES.index(a) for a in AXES]
 
 
 def _trajectory_cost(problem: _Problem, tr: _Trajectory, y: np.ndarray) -> float:
@@ -1041,9 +1040,7 @@ def _trajectory_cost(problem: _Problem, tr: _Trajectory, y: np.ndarray) -> float
     measure = np.abs if spec.objective == "itae" else np.square
     err = measure((tr.angles - y[_ROWS_ANGLE]) / tr.scale[:, None])
     if spec.rate_weight > 0:
-        kang = np.maximum([getattr(problem.current, a).angle_p for a in AXES], 1e-6)
-        er = ((y[[OUTPUT_NAMES.index(a) for a in ("p_sp", "q_sp", "r_sp")]]
-               - y[[OUTPUT_NAMES.index(a) for a in ("p", "q", "r")]]) / (tr.scale * kang)[:, None])
+        er = (y[_ROWS_RATE_SP] - y[_ROWS_RATE]) / (tr.scale * problem.rate_norm)[:, None]
         err = err + spec.rate_weight * measure(er)
     cost = float(tr.weights @ (err @ tw))
     if spec.effort_weight > 0:
