@@ -798,10 +798,9 @@ def _run_local(tasks, n_workers: int, outcomes: dict, progress: bool) -> None:
     methods = mp.get_all_start_methods()
     ctx = mp.get_context("forkserver" if "forkserver" in methods else "spawn")
     bar = _progress_bar(len(tasks), progress)
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:
-        cores = os.cpu_count() or 1
+    from .tune import available_cores
+
+    cores = available_cores()
     pool = ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx, initializer=_set_threads,
                                initargs=(max(1, cores // n_workers),))
     try:

@@ -113,15 +113,13 @@ def tune_recordings(recordings, *, vehicle: Vehicle | None = None, spec: TuneSpe
     spec = spec.with_payload(payload) if payload is not None else spec
     references = []
     if spec.reference == "recorded":
-        for r in recs:
-            rate = stand_run(r, vehicle).fc.loop_rate_hz
-            if abs(rate - run.fc.loop_rate_hz) > 1e-9:
-                raise InputError(f"reference = 'recorded': loop rate {rate:g} Hz differs from the "
-                                 f"first recording's {run.fc.loop_rate_hz:g} Hz",
-                                 path=r.sidecar_path or r.path, field="fc.loop_rate_hz")
-        references = []
         for r in recs:  # recordings of one manoeuvre (e.g. with and without payload) count once
-            ref = Reference.from_run(stand_run(r, vehicle), spec.reference_window_s)
+            sr = stand_run(r, vehicle)
+            if abs(sr.fc.loop_rate_hz - run.fc.loop_rate_hz) > 1e-9:
+                raise InputError(f"reference = 'recorded': loop rate {sr.fc.loop_rate_hz:g} Hz differs "
+                                 f"from the first recording's {run.fc.loop_rate_hz:g} Hz",
+                                 path=r.sidecar_path or r.path, field="fc.loop_rate_hz")
+            ref = Reference.from_run(sr, spec.reference_window_s)
             if ref is not None and not any(o.angles.shape == ref.angles.shape
                                            and np.allclose(o.angles, ref.angles, atol=1e-9)
                                            for o in references):

@@ -1301,6 +1301,11 @@ def _default_threads() -> int:
     env = os.environ.get("QUADTUNE_THREADS")
     if env:
         return max(1, int(env))
+    return available_cores()
+
+
+def available_cores() -> int:
+    """Processor cores this process may run on."""
     try:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
