@@ -28,8 +28,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tuner.batch import batch  # noqa: E402
-from tuner.tune import TuneSpec  # noqa: E402
+from quadtune.app.batch import batch  # noqa: E402
+from quadtune.tuning.tune import TuneSpec  # noqa: E402
 
 GEN = ROOT / "datasets" / "generated"
 VEHICLE = ROOT / "datasets" / "vehicles" / "paper_x.toml"

@@ -29,9 +29,9 @@ FREE = ["ixx", "iyy", "izz", "tau_motor", "delay"]
 
 
 def make_recording():
-    from model import load_vehicle
-    from tuner.emulator import emulate
-    from tuner.recording import Recording
+    from quadtune.model import load_vehicle
+    from quadtune.stand.emulator import emulate
+    from quadtune.data.recording import Recording
 
     vehicle = load_vehicle(ROOT / "datasets" / "vehicles" / "paper_x.toml")
     rec = emulate(vehicle, "ident_chirp_60s", seed=60)
@@ -45,9 +45,9 @@ def scipy_baseline(rec, fixed):
     import casadi as ca
     from scipy.optimize import least_squares
 
-    from model import OUTPUT_NAMES, ClosedLoop
-    from tuner.fit import _directions, _nominal_theta, _with_fixed
-    from tuner.stand import stand_run
+    from quadtune.model import OUTPUT_NAMES, ClosedLoop
+    from quadtune.identify.fit import _directions, _nominal_theta, _with_fixed
+    from quadtune.stand.run import stand_run
 
     run = _with_fixed(stand_run(rec), fixed)
     d, scales, lo, hi = _directions(run, FREE)
@@ -79,7 +79,7 @@ def main(argv=None):
     ap.add_argument("--skip-baseline", action="store_true")
     args = ap.parse_args(argv)
     os.environ["QUADTUNE_CACHE"] = tempfile.mkdtemp(prefix="quadtune_bench_")  # cold start
-    from tuner import fit as fit_module
+    from quadtune.identify import fit as fit_module
 
     rec = make_recording()
     truth = rec.meta["truth"]["params"]

@@ -2,7 +2,7 @@
 
 Each seed emulates the Fig. 16 pitch sequence with its own stand noise, fits Iyy, tau_motor and
 delay, and records ``(estimate - truth) / stderr`` with the uncalibrated (Newey-West) and the
-reported (calibrated, :data:`tuner.fit.CLOSED_LOOP_SE_FACTOR`) standard errors. Prints JSON with
+reported (calibrated, :data:`quadtune.identify.fit.CLOSED_LOOP_SE_FACTOR`) standard errors. Prints JSON with
 the spread of these z-values and the share of intervals that hold the truth.
 
     python benchmarks/fit_coverage.py [--seeds 12]
@@ -27,10 +27,10 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=12)
     args = ap.parse_args(argv)
-    from model import load_vehicle
-    from tuner import fit as fit_module
-    from tuner.emulator import emulate
-    from tuner.recording import Recording
+    from quadtune.model import load_vehicle
+    from quadtune.identify import fit as fit_module
+    from quadtune.stand.emulator import emulate
+    from quadtune.data.recording import Recording
 
     path = ROOT / "datasets" / "vehicles" / "paper_x.toml"
     vehicle = load_vehicle(path)

@@ -23,8 +23,8 @@ import casadi as ca
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tuner.importers import read_blackbox  # noqa: E402
-from tuner.rate_fit import fit_rate_loop  # noqa: E402
+from quadtune.data.importers import read_blackbox  # noqa: E402
+from quadtune.identify.rate_loop import fit_rate_loop  # noqa: E402
 
 LOGS = ("btfl_002.bbl", "LOG00037.BFL")
 

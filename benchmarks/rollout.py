@@ -24,8 +24,8 @@ from scipy.integrate import solve_ivp
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from model import ClosedLoop, FCConfig, Gains, ModelOptions, load_vehicle  # noqa: E402
-from model.compile import compiler_available  # noqa: E402
+from quadtune.model import ClosedLoop, FCConfig, Gains, ModelOptions, load_vehicle  # noqa: E402
+from quadtune.model.compile import compiler_available  # noqa: E402
 
 VEHICLE = Path(__file__).resolve().parents[1] / "datasets" / "vehicles" / "paper_x.toml"
 

@@ -45,9 +45,9 @@ def main(argv=None):
     os.environ["QUADTUNE_CACHE"] = tempfile.mkdtemp(prefix="quadtune_bench_")
     from scipy.optimize import differential_evolution
 
-    from model import FCConfig, Gains, Payload, PhysicalParams, load_vehicle
-    from tuner import tune as tm
-    from tuner.recording import load_recording
+    from quadtune.model import FCConfig, Gains, Payload, PhysicalParams, load_vehicle
+    from quadtune.tuning import tune as tm
+    from quadtune.data.recording import load_recording
 
     vehicle = load_vehicle(ROOT / "datasets" / "vehicles" / "paper_x.toml")
     rec = load_recording(ROOT / "datasets" / "generated" / "paper_pitch_fig16.csv")

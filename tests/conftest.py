@@ -15,7 +15,7 @@ def shared_data() -> Path:
 
 @pytest.fixture(scope="session")
 def paper_vehicle():
-    from model import load_vehicle
+    from quadtune.model import load_vehicle
 
     return load_vehicle(PAPER_X)
 

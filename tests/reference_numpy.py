@@ -22,10 +22,10 @@ import math
 
 import numpy as np
 
-from model.closed_loop import OUTPUT_NAMES
-from model.controller import AXES, CONTROLLER_STATES, FC_NAMES, GAIN_NAMES
-from model.dynamics import PLANT_STATES, RIGID_BODY_STATES
-from model.params import PARAM_NAMES
+from quadtune.model.closed_loop import OUTPUT_NAMES
+from quadtune.model.controller import AXES, CONTROLLER_STATES, FC_NAMES, GAIN_NAMES
+from quadtune.model.dynamics import PLANT_STATES, RIGID_BODY_STATES
+from quadtune.model.params import PARAM_NAMES
 
 N_MOTORS = 4
 MOTORS = tuple(range(1, N_MOTORS + 1))

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import pytest
 
-from model import InputError
-from tuner.batch import BatchSummary, GroupOutcome, batch, discover
-from tuner.tune import TuneSpec
+from quadtune.model import InputError
+from quadtune.app.batch import BatchSummary, GroupOutcome, batch, discover
+from quadtune.tuning.tune import TuneSpec
 
 from conftest import PAPER_X, ROOT
 
@@ -24,7 +24,7 @@ REAL = ROOT / "datasets" / "real"
 FAST = TuneSpec(de_baseline=False, multistart=0)
 CROP_ROWS = 3000                      # 6 s at 500 Hz
 try:
-    import tuner.report  # noqa: F401
+    import quadtune.report  # noqa: F401
     HAVE_REPORT = True
 except ImportError:
     HAVE_REPORT = False
@@ -265,7 +265,7 @@ def test_changed_input_redoes_only_its_group(first, inputs, tmp_path):
     assert "not found" in _group(again, "bad/broken.csv").reason
 
 
-@pytest.mark.skipif(not HAVE_REPORT, reason="tuner.report not available")
+@pytest.mark.skipif(not HAVE_REPORT, reason="quadtune.report not available")
 def test_report_interrupted_is_written_alone(first, inputs, tmp_path):
     summary, out, _, _ = first
     work = tmp_path / "out"
@@ -288,7 +288,7 @@ def test_report_interrupted_is_written_alone(first, inputs, tmp_path):
 
 def test_killed_batch_resumes(inputs, tmp_path):
     out = tmp_path / "out"
-    code = ("import sys; from tuner.batch import batch; from tuner.tune import TuneSpec; "
+    code = ("import sys; from quadtune.app.batch import batch; from quadtune.tuning.tune import TuneSpec; "
             "batch(sys.argv[1], sys.argv[2], jobs=1, progress=False, report=False, "
             "spec=TuneSpec(de_baseline=False, multistart=0))")
     env = dict(os.environ, PYTHONPATH=str(ROOT))

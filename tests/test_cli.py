@@ -9,11 +9,11 @@ import pandas as pd
 import pytest
 
 from conftest import PAPER_X
-from tuner.cli import main
+from quadtune.app.cli import main
 
 
 def run(*args):
-    return subprocess.run([sys.executable, "-m", "tuner.cli", *map(str, args)],
+    return subprocess.run([sys.executable, "-m", "quadtune.app.cli", *map(str, args)],
                           capture_output=True, text=True)
 
 
@@ -70,7 +70,7 @@ def test_simulate_closed_loop_csv(tmp_path):
      "--payload-offset"),
 ])
 def test_bad_input_one_line_no_traceback(tmp_path, args, needle):
-    proc = subprocess.run([sys.executable, "-m", "tuner.cli", *args], capture_output=True,
+    proc = subprocess.run([sys.executable, "-m", "quadtune.app.cli", *args], capture_output=True,
                           text=True, cwd=tmp_path)
     assert proc.returncode == 2
     assert needle in proc.stderr

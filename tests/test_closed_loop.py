@@ -7,8 +7,8 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from model import FCConfig, Gains, ModelOptions, ClosedLoop, OUTPUT_NAMES, Payload
-from tuner.simulate import simulate_setpoints
+from quadtune.model import FCConfig, Gains, ModelOptions, ClosedLoop, OUTPUT_NAMES, Payload
+from quadtune.stand.simulate import simulate_setpoints
 
 
 def _setup(vehicle, n=2000, pitch=12.0, roll=0.0, yaw=0.0, start=250):
@@ -57,8 +57,8 @@ def test_heavier_payload_slows_the_response(paper_vehicle):
 
 
 def test_saturation_keeps_motors_in_range_attitude_first(paper_vehicle):
-    from model.controller import mix
-    from model.geometry import mixer_matrix
+    from quadtune.model.controller import mix
+    from quadtune.model.geometry import mixer_matrix
 
     p = paper_vehicle.physical_params()
     m = ca.DM(mixer_matrix(p.allocation()))
@@ -104,7 +104,7 @@ def test_gradients_match_finite_differences(paper_vehicle):
         e[i] = h
         fd = (float(cost_f(pv, gv + e)) - float(cost_f(pv, gv - e))) / (2 * h)
         assert dg[i] == pytest.approx(fd, rel=1e-4, abs=1e-10)
-    from model import PARAM_NAMES
+    from quadtune.model import PARAM_NAMES
 
     k = PARAM_NAMES.index("iyy")
     h = 1e-7
@@ -150,7 +150,7 @@ def test_delay_slows_response(paper_vehicle):
 
 
 def test_fc_rate_mismatch_is_an_error(paper_vehicle):
-    from model import InputError
+    from quadtune.model import InputError
 
     p, g, fc, sp = _setup(paper_vehicle, n=10)
     with pytest.raises(InputError, match="loop rate"):

@@ -6,9 +6,9 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from model import ModelOptions, Plant
-from model import dynamics as dyn
-from tuner.simulate import MANOEUVRES, simulate_manoeuvre
+from quadtune.model import ModelOptions, Plant
+from quadtune.model import dynamics as dyn
+from quadtune.stand.simulate import MANOEUVRES, simulate_manoeuvre
 
 ROLL, PITCH, YAW = 6, 7, 8
 
@@ -43,7 +43,7 @@ def test_manoeuvre_signs_figs_11_to_13(paper_vehicle, name, axis, sign):
 
 
 def test_roll_left_raises_m1_m4(paper_vehicle):
-    from tuner.simulate import manoeuvre_targets
+    from quadtune.stand.simulate import manoeuvre_targets
 
     hover = paper_vehicle.physical_params().hover_thrust()
     d = manoeuvre_targets(paper_vehicle, "roll-left") - hover

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from model import ClosedLoop, FCConfig, Gains, ModelOptions, OUTPUT_NAMES, PhysicalParams
-from tuner.emulator import DATASETS, StandSettings, TruthChanges, emulate, generate_datasets
-from tuner.recording import load_recording, loads_to_thrust, stand_settings
+from quadtune.model import ClosedLoop, FCConfig, Gains, ModelOptions, OUTPUT_NAMES, PhysicalParams
+from quadtune.stand.emulator import DATASETS, StandSettings, TruthChanges, emulate, generate_datasets
+from quadtune.data.recording import load_recording, loads_to_thrust, stand_settings
 
 from conftest import PAPER_X, ROOT
 

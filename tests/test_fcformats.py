@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from model import AXES, Gains
-from tuner import fcformats as f
+from quadtune.model import AXES, Gains
+from quadtune.firmware import formats as f
 
 
 @pytest.fixture
@@ -77,7 +77,7 @@ def test_betaflight_known_scaling():
 
 
 def test_bad_parameter_file(tmp_path):
-    from model import InputError
+    from quadtune.model import InputError
 
     path = tmp_path / "x.param"
     path.write_text("ATC_RAT_RLL_P 0.1\n")

@@ -5,11 +5,11 @@ import json
 import numpy as np
 import pytest
 
-from model import InputError, PhysicalParams, load_vehicle
-from tuner.cli import main
-from tuner.fit import fit
-from tuner.recording import Recording, load_recording
-from tuner.replay import find_segments, replay
+from quadtune.model import InputError, PhysicalParams, load_vehicle
+from quadtune.app.cli import main
+from quadtune.identify.fit import fit
+from quadtune.data.recording import Recording, load_recording
+from quadtune.stand.replay import find_segments, replay
 
 from conftest import ROOT
 

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from model import LAYOUTS, InputError, allocation_matrix, get_layout, mixer_matrix
-from model.geometry import rotor_positions
+from quadtune.model import LAYOUTS, InputError, allocation_matrix, get_layout, mixer_matrix
+from quadtune.model.geometry import rotor_positions
 
 ARM, CM = 0.2265, 0.016
 

@@ -13,11 +13,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from model.errors import InputError
-from tuner.importers import (BlackboxImport, MotorCurveTable, detect_kind, import_log,
+from quadtune.model.errors import InputError
+from quadtune.data.importers import (BlackboxImport, MotorCurveTable, detect_kind, import_log,
                              read_blackbox, read_rcbench, read_ulog, thrust_curve_fit)
-from tuner.importers.px4 import quaternion_to_euler_deg
-from tuner.recording import load_recording
+from quadtune.data.importers.px4 import quaternion_to_euler_deg
+from quadtune.data.recording import load_recording
 
 SHARED_DATA = Path(os.environ.get("QUADTUNE_SHARED_DATA",
                                   Path(__file__).resolve().parents[2] / "shared" / "data"))

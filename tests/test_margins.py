@@ -7,9 +7,9 @@ import control
 import numpy as np
 import pytest
 
-from model import AXES, FCConfig, Gains, ModelOptions
-from tuner.margins import loop_margins, loop_transfer
-from tuner.tune import axis_sensitivity, torque_effectiveness
+from quadtune.model import AXES, FCConfig, Gains, ModelOptions
+from quadtune.tuning.margins import loop_margins, loop_transfer
+from quadtune.tuning.tune import axis_sensitivity, torque_effectiveness
 
 
 @pytest.fixture

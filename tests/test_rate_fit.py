@@ -1,4 +1,4 @@
-"""Rate-loop identification (tuner.rate_fit): recovery, physics, real logs, bad input.
+"""Rate-loop identification (quadtune.identify.rate_loop): recovery, physics, real logs, bad input.
 
 The synthetic flights come from an independent fine-step simulation (below): a 4 kHz flight
 controller (PI + filtered D on a low-passed gyro, pilot setpoints) driving, per axis, a motor lag
@@ -18,12 +18,12 @@ import pandas as pd
 import pytest
 from scipy.integrate import solve_ivp
 
-from model.errors import InputError
-from model.geometry import allocation_matrix, get_layout, rotor_positions
+from quadtune.model.errors import InputError
+from quadtune.model.geometry import allocation_matrix, get_layout, rotor_positions
 from conftest import shared_data
-from tuner.rate_fit import (AXES, PARAMETERS, _history, _Problem, axis_commands, fit_rate_loop,
+from quadtune.identify.rate_loop import (AXES, PARAMETERS, _history, _Problem, axis_commands, fit_rate_loop,
                             flying_spans)
-from tuner.recording import Recording
+from quadtune.data.recording import Recording
 
 TRUTH = {  # axis: b [deg/s^2 per unit command], tau [s], d [s], c [deg/s^2]
     "roll": (20000.0, 0.020, 0.006, 200.0),
@@ -271,7 +271,7 @@ def real_fits():
                 importlib.import_module("orangebox")
             except ImportError:
                 pytest.skip("orangebox is needed for Betaflight blackbox logs")
-            from tuner.importers import read_blackbox
+            from quadtune.data.importers import read_blackbox
 
             cache[name] = fit_rate_loop(read_blackbox(path)[0], axes=("roll", "pitch"))
         return cache[name]
@@ -307,7 +307,7 @@ def test_real_log_physics(real_fits, name):
 @pytest.mark.slow
 @pytest.mark.xfail(strict=False, reason="closed-loop flight data: tau and d trade off "
                    "(correlation near -1) and tau runs to its lower bound on these logs; see "
-                   "the Limits section of tuner.rate_fit")
+                   "the Limits section of quadtune.identify.rate_loop")
 @pytest.mark.parametrize("name", REAL_LOGS)
 def test_real_log_motor_lag_in_physical_range(real_fits, name):
     result = real_fits(name)
@@ -404,7 +404,7 @@ def test_px4_logs_without_usable_flight_raise_input_errors(name, rate_hz, match,
     path = shared_data() / "px4_ulog" / name
     if not path.is_file():
         pytest.skip(f"shared data not available: {path}")
-    from tuner.importers import read_ulog
+    from quadtune.data.importers import read_ulog
 
     rec = read_ulog(path, rate_hz=rate_hz)
     with pytest.raises(InputError, match=match) as err:

@@ -14,8 +14,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from model.errors import InputError, QuadtuneError
-from tuner.recording import (CANONICAL_UNITS, G_PER_BIT, GRAMS_FORCE_TO_N, Recording,
+from quadtune.model.errors import InputError, QuadtuneError
+from quadtune.data.recording import (CANONICAL_UNITS, G_PER_BIT, GRAMS_FORCE_TO_N, Recording,
                              load_recording, loads_to_thrust, replace_meta, tema,
                              validate_recording, with_stand_thrust)
 

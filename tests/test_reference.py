@@ -9,13 +9,13 @@ import casadi as ca
 import numpy as np
 import pytest
 
-import model
-from model import controller as ctl
-from model import dynamics as dyn
-from model.closed_loop import OUTPUT_NAMES, ClosedLoop, ModelOptions
-from model.compile import compiler_available
-from model.dynamics import RIGID_BODY_STATES
-from model.params import PARAM_NAMES
+import quadtune.model as model
+from quadtune.model import controller as ctl
+from quadtune.model import dynamics as dyn
+from quadtune.model.closed_loop import OUTPUT_NAMES, ClosedLoop, ModelOptions
+from quadtune.model.compile import compiler_available
+from quadtune.model.dynamics import RIGID_BODY_STATES
+from quadtune.model.params import PARAM_NAMES
 
 from tests import reference_numpy as ref
 

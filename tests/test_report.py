@@ -13,10 +13,10 @@ from pathlib import Path
 
 import pytest
 
-from model import AXES, InputError, Payload
-from tuner.pipeline import tune_recordings
-from tuner.report import REPORT_DIR, write_report
-from tuner.tune import TuneSpec
+from quadtune.model import AXES, InputError, Payload
+from quadtune.app.pipeline import tune_recordings
+from quadtune.report.report import REPORT_DIR, write_report
+from quadtune.tuning.tune import TuneSpec
 
 from conftest import ROOT
 
@@ -273,7 +273,7 @@ def test_identification_report(tmp_path):
     """A flight log that can only be identified still gets a self-contained report."""
     import json as _json
 
-    from tuner.report import write_identification_report
+    from quadtune.report.report import write_identification_report
 
     folder = tmp_path / "bf"
     folder.mkdir()
@@ -290,7 +290,7 @@ def test_identification_report(tmp_path):
 
 
 def test_failure_report_explains_and_shows_the_recording(tmp_path):
-    from tuner.report import write_failure_report
+    from quadtune.report.report import write_failure_report
 
     real = ROOT / "datasets" / "real" / "px4_sample_hand_roll" / "px4_sample_hand_roll.csv"
     if not real.exists():

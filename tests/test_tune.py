@@ -6,12 +6,12 @@ import math
 import numpy as np
 import pytest
 
-from model import (AXES, OUTPUT_NAMES, ClosedLoop, FCConfig, Gains, InputError, ModelOptions,
+from quadtune.model import (AXES, OUTPUT_NAMES, ClosedLoop, FCConfig, Gains, InputError, ModelOptions,
                    Payload)
-from tuner.cli import main
-from tuner.margins import loop_margins
-from tuner.pipeline import tune_recordings
-from tuner.tune import TuneSpec, scenario_params, simc_gains, tune
+from quadtune.app.cli import main
+from quadtune.tuning.margins import loop_margins
+from quadtune.app.pipeline import tune_recordings
+from quadtune.tuning.tune import TuneSpec, scenario_params, simc_gains, tune
 
 from conftest import ROOT
 
@@ -43,8 +43,8 @@ def test_acceptance_worst_case_itae_and_constraints(run):
 
 def test_proposal_checked_independently_on_the_truth(run):
     """Simulate the proposal on the emulator's true vehicle (+100 g) with the hard model."""
-    from model import PhysicalParams
-    from tuner.recording import load_recording
+    from quadtune.model import PhysicalParams
+    from quadtune.data.recording import load_recording
 
     rec = load_recording(GEN / "paper_pitch_fig17_payload100g.csv")
     truth = PhysicalParams.from_vector(list(rec.meta["truth"]["params"].values())).replace(tema_alpha=1.0)
@@ -105,7 +105,7 @@ def test_classical_rule_formula(paper_vehicle):
 
 def test_payload_scenario_adds_steiner_terms(paper_vehicle):
     base = paper_vehicle.physical_params().with_values(ixx=0.02)
-    from tuner.tune import Scenario
+    from quadtune.tuning.tune import Scenario
 
     p = scenario_params(paper_vehicle, base, Scenario("x", PAYLOAD))
     assert p.mass == pytest.approx(base.mass + 0.1)

@@ -7,11 +7,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from model import AXES, GAIN_NAMES, OUTPUT_NAMES, ClosedLoop, FCConfig, Gains, InputError, ModelOptions, Payload
-from tuner.cli import main
-from tuner.recording import load_recording
-from tuner.stand import stand_run
-from tuner.tune import Reference, TuneSpec, _Trajectory, _trajectories, tune
+from quadtune.model import AXES, GAIN_NAMES, OUTPUT_NAMES, ClosedLoop, FCConfig, Gains, InputError, ModelOptions, Payload
+from quadtune.app.cli import main
+from quadtune.data.recording import load_recording
+from quadtune.stand.run import stand_run
+from quadtune.tuning.tune import Reference, TuneSpec, _Trajectory, _trajectories, tune
 
 from conftest import ROOT
 
@@ -23,7 +23,7 @@ QUICK = dict(de_baseline=False, multistart=0)
 @pytest.fixture(scope="module")
 def plant(paper_vehicle):
     """The emulator's true plant of the paper vehicle (as a fit would give it)."""
-    from model import PhysicalParams
+    from quadtune.model import PhysicalParams
 
     rec = load_recording(GEN / "paper_pitch_fig16.csv")
     truth = PhysicalParams.from_vector(list(rec.meta["truth"]["params"].values()))
@@ -80,7 +80,7 @@ def test_doublets_lower_their_cost_and_match_a_direct_simulation(paper_vehicle, 
     assert res.objective_after < 0.9 * res.objective_before
     # the objective is the ITAE of the doublets, recomputed here from a plain simulation
     sc = res.scenarios[0]
-    from tuner.tune import scenario_params
+    from quadtune.tuning.tune import scenario_params
 
     p = scenario_params(paper_vehicle, base, spec.all_scenarios()[0])
     loop = ClosedLoop(ModelOptions(loop_rate_hz=fc.loop_rate_hz, translation=False,
@@ -224,9 +224,9 @@ def test_disturbance_objective_keeps_the_integral_action(paper_vehicle, plant):
 
 def test_rate_weight_is_data_of_the_shared_problem(paper_vehicle, plant):
     """Problems of one structure share compiled code; the rate weight must still act linearly."""
-    from tuner.tune import _Problem, scenario_params
+    from quadtune.tuning.tune import _Problem, scenario_params
 
-    from tuner.tune import _evaluate
+    from quadtune.tuning.tune import _evaluate
 
     base, current, fc = plant
     costs, hard = [], []
@@ -244,7 +244,7 @@ def test_rate_weight_is_data_of_the_shared_problem(paper_vehicle, plant):
 
 def test_pipeline_counts_a_repeated_manoeuvre_once():
     """fig16 and fig17 (+100 g) fly the same desired angles: one reference, not two."""
-    from tuner.pipeline import tune_recordings
+    from quadtune.app.pipeline import tune_recordings
 
     spec = TuneSpec(reference="recorded", reference_window_s=1.5, **QUICK)
     run = tune_recordings([GEN / "paper_pitch_fig16.csv", GEN / "paper_pitch_fig17_payload100g.csv"],

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from model import InputError, Payload, load_vehicle, vehicle_from_dict
-from model.inertia import Component, combine, paper_inertia, steiner
+from quadtune.model import InputError, Payload, load_vehicle, vehicle_from_dict
+from quadtune.model.inertia import Component, combine, paper_inertia, steiner
 
 from conftest import PAPER_X
 
@@ -130,7 +130,7 @@ def test_not_toml(tmp_path):
 
 
 def test_params_vector_round_trip(paper_vehicle):
-    from model import PARAM_NAMES, PhysicalParams
+    from quadtune.model import PARAM_NAMES, PhysicalParams
 
     p = paper_vehicle.physical_params(Payload(0.1, (0.02, 0.01, 0.05)))
     v = p.to_vector()

@@ -1,6 +1,6 @@
 """Betaflight / Cleanflight blackbox logs (``.bbl``, ``.bfl``) -> recordings (via orangebox).
 
-Every log session in a file becomes its own :class:`~tuner.recording.Recording`; sessions that
+Every log session in a file becomes its own :class:`~quadtune.data.recording.Recording`; sessions that
 do not decode are reported in :attr:`BlackboxImport.skipped`, not raised.
 
 Fields used and conversions:
@@ -42,9 +42,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from model.errors import InputError
-from tuner.importers._magic import require_magic
-from tuner.recording import GAP_FACTOR, Recording, validate_recording
+from quadtune.model.errors import InputError
+from quadtune.data.importers._magic import require_magic
+from quadtune.data.recording import GAP_FACTOR, Recording, validate_recording
 
 __all__ = ["BLACKBOX_MAGIC", "BlackboxImport", "SkippedSession", "native_gains", "read_blackbox"]
 

@@ -12,12 +12,12 @@ import time
 import casadi as ca
 import numpy as np
 
-from model import PARAM_NAMES, InputError, NumericalError, PhysicalParams, Plant
+from quadtune.model import PARAM_NAMES, InputError, NumericalError, PhysicalParams, Plant
 
-from .fit import (FitResult, _directions, _gauss_newton, _nominal_theta, _summarise,
+from quadtune.identify.fit import (FitResult, _directions, _gauss_newton, _nominal_theta, _summarise,
                   _with_fixed)
-from .recording import Recording
-from .stand import stand_run
+from quadtune.data.recording import Recording
+from quadtune.stand.run import stand_run
 
 __all__ = ["fit_open_loop"]
 

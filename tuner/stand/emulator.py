@@ -18,11 +18,11 @@ import casadi as ca
 import numpy as np
 import pandas as pd
 
-from model import (FCConfig, Gains, InputError, ModelOptions, Payload, PhysicalParams, Plant,
+from quadtune.model import (FCConfig, Gains, InputError, ModelOptions, Payload, PhysicalParams, Plant,
                    Vehicle)
-from model.controller import fc_update
+from quadtune.model.controller import fc_update
 
-from .recording import G_PER_BIT, GRAMS_FORCE_TO_N, Recording
+from quadtune.data.recording import G_PER_BIT, GRAMS_FORCE_TO_N, Recording
 
 __all__ = ["StandSettings", "TruthChanges", "PROFILES", "setpoint_profile", "emulate",
            "generate_datasets", "DATASETS"]

@@ -3,7 +3,7 @@
 :func:`import_log` converts one file of any supported kind into canonical CSV + TOML files; the
 readers behind it return objects for use in scripts:
 
-- :func:`read_ulog` (PX4 ``.ulg``, via pyulog) -> :class:`~tuner.recording.Recording`
+- :func:`read_ulog` (PX4 ``.ulg``, via pyulog) -> :class:`~quadtune.data.recording.Recording`
 - :func:`read_blackbox` (Betaflight ``.bbl`` / ``.bfl``, via orangebox) -> :class:`BlackboxImport`
 - :func:`read_rcbench` (RCbenchmark / Tyto stand ``.csv``) -> :class:`MotorCurveTable`, and
   :func:`thrust_curve_fit` on it.
@@ -15,11 +15,11 @@ import logging
 import os
 from pathlib import Path
 
-from model.errors import InputError
-from tuner.importers.betaflight import (BLACKBOX_MAGIC, BlackboxImport, SkippedSession,
+from quadtune.model.errors import InputError
+from quadtune.data.importers.betaflight import (BLACKBOX_MAGIC, BlackboxImport, SkippedSession,
                                         read_blackbox)
-from tuner.importers.px4 import ULOG_MAGIC, read_ulog
-from tuner.importers.rcbench import (MotorCurveTable, ThrustCurveFit, is_rcbench_csv,
+from quadtune.data.importers.px4 import ULOG_MAGIC, read_ulog
+from quadtune.data.importers.rcbench import (MotorCurveTable, ThrustCurveFit, is_rcbench_csv,
                                      read_rcbench, thrust_curve_fit)
 
 __all__ = ["KINDS", "BlackboxImport", "MotorCurveTable", "SkippedSession", "ThrustCurveFit",

@@ -45,9 +45,9 @@ import numpy as np
 import pandas as pd
 import tomli_w
 
-from model.controller import AXES, GAIN_NAMES
-from model.errors import InputError
-from model.geometry import LAYOUTS
+from quadtune.model.controller import AXES, GAIN_NAMES
+from quadtune.model.errors import InputError
+from quadtune.model.geometry import LAYOUTS
 
 __all__ = [
     "ANGLE_COLUMNS", "CANONICAL_UNITS", "CMD_COLUMNS", "FIRMWARES", "G_PER_BIT", "GAP_FACTOR",
@@ -655,7 +655,7 @@ def _read_table(path: Path) -> pd.DataFrame:
         hint = ""
         if {"cmd", "thrust"} <= set(header):
             hint = (" (this looks like a motor-curve table: read it with "
-                    "tuner.importers.read_rcbench)")
+                    "quadtune.data.importers.read_rcbench)")
         raise InputError(f"no time column 't' [s]; columns found: {_names(header)}{hint}",
                          path=path, field="t")
     try:

@@ -18,9 +18,9 @@ import casadi as ca
 import control
 import numpy as np
 
-from model import (AXES, GAIN_NAMES, PARAM_NAMES, ClosedLoop, FCConfig, Gains, ModelOptions,
+from quadtune.model import (AXES, GAIN_NAMES, PARAM_NAMES, ClosedLoop, FCConfig, Gains, ModelOptions,
                    PhysicalParams)
-from model.controller import FC_NAMES
+from quadtune.model.controller import FC_NAMES
 
 __all__ = ["LoopMargins", "loop_transfer", "loop_margins"]
 
@@ -66,7 +66,7 @@ def _hover_state(loop: ClosedLoop, params: PhysicalParams, fc: FCConfig):
 def _linearisation(options: ModelOptions):
     """Built once per model structure: ``(x, sp, p, gains, fc) -> (A, B[3], C[3], A_closed)``
     at a given state with the loop opened at each axis' plant input."""
-    from model import OUTPUT_NAMES
+    from quadtune.model import OUTPUT_NAMES
 
     loop = ClosedLoop(options)
     step = loop.loop_break_step()

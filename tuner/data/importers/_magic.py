@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from model import InputError
+from quadtune.model import InputError
 
 
 def require_magic(path: Path, magic: bytes, what: str) -> None:

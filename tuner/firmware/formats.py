@@ -26,9 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-from model import AXES, AxisGains, Gains, InputError, Vehicle, mixer_matrix
+from quadtune.model import AXES, AxisGains, Gains, InputError, Vehicle, mixer_matrix
 
-from .atomic import write_text
+from quadtune.data.atomic import write_text
 
 __all__ = ["actuator_effectiveness", "to_px4", "from_px4", "to_betaflight", "from_betaflight",
            "to_ardupilot", "from_ardupilot", "write_formats", "BF_SCALE", "FORMATS"]

@@ -2,7 +2,7 @@
 
 :func:`batch` finds the recordings under a folder (a ``.csv``/``.parquet`` table with a TOML
 sidecar of the same name), groups the recordings of one vehicle (same vehicle file and same FC
-gains), and fits and tunes each group with :func:`tuner.pipeline.tune_recordings`, in local worker
+gains), and fits and tunes each group with :func:`quadtune.app.pipeline.tune_recordings`, in local worker
 processes or on a Dask cluster. Each group gets its run folder ``out_dir/<group>/``, built in a
 hidden temporary folder and renamed into place when complete, with a ``batch.json`` that records
 a content hash of the group's inputs and the spec: a second run skips the groups whose hash is
@@ -10,7 +10,7 @@ unchanged, so a batch that was interrupted resumes where it stopped. One bad rec
 as a failure with its reason and does not stop the others.
 
 A recording without physical FC gains (a PX4 or Betaflight import) cannot be tuned; a flight
-log of 100 Hz or faster gets a rate-loop identification (:func:`tuner.rate_fit.fit_rate_loop`)
+log of 100 Hz or faster gets a rate-loop identification (:func:`quadtune.identify.rate_loop.fit_rate_loop`)
 instead, any other is a failure that says why.
 """
 
@@ -33,10 +33,10 @@ import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from model import InputError, QuadtuneError
+from quadtune.model import InputError, QuadtuneError
 
-from . import __version__
-from .atomic import atomic_path, write_text
+from quadtune import __version__
+from quadtune.data.atomic import atomic_path, write_text
 
 __all__ = ["batch", "discover", "RecordingGroup", "GroupOutcome", "BatchFailure", "BatchSummary"]
 
@@ -152,7 +152,7 @@ def discover(in_dir, out_dir=None) -> tuple[list[RecordingGroup], list[dict]]:
             continue
         if meta.get("recording", {}).get("kind") == "motor_curve":
             ignored.append({"path": rel, "reason": "motor-curve table (read it with "
-                                                   "tuner.importers.read_rcbench)"})
+                                                   "quadtune.data.importers.read_rcbench)"})
             continue
         vehicle_key, vehicle_file, vehicle_gains, stem = _vehicle_identity(path, meta)
         fc = meta.get("fc", {})
@@ -286,9 +286,9 @@ class GroupOutcome:
     objective_before, objective_after : float or None
         The tuning objective (spec's measure and aggregate) of the current and proposed gains.
     safe, improved : bool or None
-        :class:`tuner.tune.TuneResult`'s flags.
+        :class:`quadtune.tuning.tune.TuneResult`'s flags.
     tune_status : str or None
-        :attr:`tuner.tune.TuneResult.status`.
+        :attr:`quadtune.tuning.tune.TuneResult.status`.
     notes : list of str
         Fit warnings, report problems.
     wall_time_s : float
@@ -584,7 +584,7 @@ def batch(in_dir, out_dir, *, jobs: int | None = None, scheduler=None, strict: b
     in_dir : path-like
         Folder searched recursively for recordings (see :func:`discover`); only read.
     out_dir : path-like
-        ``<group>/`` run folders (:meth:`tuner.pipeline.RunResult.save`, ``report/`` and
+        ``<group>/`` run folders (:meth:`quadtune.app.pipeline.RunResult.save`, ``report/`` and
         ``batch.json``), ``summary.csv``, ``summary.json`` and ``index.html``. May lie inside
         ``in_dir`` (it is then not searched); one batch at a time per folder.
     jobs : int, optional
@@ -594,7 +594,7 @@ def batch(in_dir, out_dir, *, jobs: int | None = None, scheduler=None, strict: b
         its workers must import quadtune and see ``in_dir`` and ``out_dir`` at the same paths.
     strict : bool
         Any failure makes :attr:`BatchSummary.exit_status` 1 (the groups still all run).
-    spec : tuner.tune.TuneSpec, optional
+    spec : quadtune.tuning.tune.TuneSpec, optional
         Default ``TuneSpec()``.
     spec_path : path-like, optional
         Read the spec from this TOML file instead (not with ``spec``).
@@ -605,7 +605,7 @@ def batch(in_dir, out_dir, *, jobs: int | None = None, scheduler=None, strict: b
     force : bool
         Redo every group, also those whose inputs and spec are unchanged.
     report : bool
-        Write each tuned group's report (:func:`tuner.report.write_report`, when that module
+        Write each tuned group's report (:func:`quadtune.report.report.write_report`, when that module
         exists) into ``<group>/report/``, after the run folder is in place (the report names its
         folder). A batch killed while writing a report writes only the report the next time.
     report_pdf : bool
@@ -622,7 +622,7 @@ def batch(in_dir, out_dir, *, jobs: int | None = None, scheduler=None, strict: b
         ``in_dir`` missing, not a folder or without recordings; ``out_dir`` equal to ``in_dir``
         or used by another batch; bad ``jobs``; both ``spec`` and ``spec_path``; Dask missing.
     """
-    from .tune import TuneSpec
+    from quadtune.tuning.tune import TuneSpec
 
     t_start = time.perf_counter()
     if spec is not None and spec_path is not None:
@@ -798,7 +798,7 @@ def _run_local(tasks, n_workers: int, outcomes: dict, progress: bool) -> None:
     methods = mp.get_all_start_methods()
     ctx = mp.get_context("forkserver" if "forkserver" in methods else "spawn")
     bar = _progress_bar(len(tasks), progress)
-    from .tune import available_cores
+    from quadtune.tuning.tune import available_cores
 
     cores = available_cores()
     pool = ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx, initializer=_set_threads,
@@ -972,7 +972,7 @@ def _compute(task: dict, folder: Path) -> GroupOutcome:
     except QuadtuneError as exc:
         _write_error(folder, exc)
         try:
-            from .report import write_failure_report
+            from quadtune.report.report import write_failure_report
 
             write_failure_report(folder, task["recordings"], str(exc), title=name)
         except Exception as report_exc:  # noqa: BLE001 - the failure itself is what matters
@@ -991,9 +991,9 @@ def _write_error(folder: Path, exc: BaseException) -> None:
 
 def _tune_group(task: dict, folder: Path) -> GroupOutcome:
     """Check each recording, fit and tune the rest together, save the run and its report."""
-    from .pipeline import tune_recordings
-    from .recording import load_recording
-    from .stand import stand_run
+    from quadtune.app.pipeline import tune_recordings
+    from quadtune.data.recording import load_recording
+    from quadtune.stand.run import stand_run
 
     recs, used, dropped = [], [], []
     for path, rel in zip(task["recordings"], task["relative"]):
@@ -1052,11 +1052,11 @@ def _culprit(exc: InputError, recs) -> int | None:
 
 
 def _report(folder: Path, pdf: bool) -> tuple[str, list]:
-    """Write the run's report when :mod:`tuner.report` exists: (state, notes)."""
+    """Write the run's report when :mod:`quadtune.report.report` exists: (state, notes)."""
     try:
-        from .report import write_report
+        from quadtune.report.report import write_report
     except ImportError:
-        return "unavailable", ["report skipped: tuner.report is not available"]
+        return "unavailable", ["report skipped: quadtune.report.report is not available"]
     try:
         write_report(folder, pdf=pdf)
     except Exception as exc:  # noqa: BLE001 - a report problem must not lose the run
@@ -1067,7 +1067,7 @@ def _report(folder: Path, pdf: bool) -> tuple[str, list]:
 
 def _single(task: dict, folder: Path) -> GroupOutcome:
     """A recording that cannot be tuned: rate-loop identification of a fast flight log."""
-    from .recording import load_recording
+    from quadtune.data.recording import load_recording
 
     rel = list(task["relative"])
     rec = load_recording(task["recordings"][0])   # raises the loader's message when broken
@@ -1076,7 +1076,7 @@ def _single(task: dict, folder: Path) -> GroupOutcome:
     gyro = all(rec.has(c) for c in ("p", "q", "r")) and rec.has("cmd_1")
     if source not in _FLIGHT_LOG_SOURCES or not gyro:
         raise InputError(cannot, path=rec.sidecar_path or rec.path)
-    from .rate_fit import fit_rate_loop
+    from quadtune.identify.rate_loop import fit_rate_loop
 
     try:
         result = fit_rate_loop(rec)
@@ -1092,7 +1092,7 @@ def _single(task: dict, folder: Path) -> GroupOutcome:
 
     plt.close("all")
     try:
-        from .report import write_identification_report
+        from quadtune.report.report import write_identification_report
 
         write_identification_report(folder, title=task["name"],
                                     reason=f"{cannot}; rate-loop identification only")

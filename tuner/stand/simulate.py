@@ -8,11 +8,11 @@ from pathlib import Path
 
 import numpy as np
 
-from model import (ClosedLoop, FCConfig, Gains, InputError, ModelOptions, Payload, Plant,
+from quadtune.model import (ClosedLoop, FCConfig, Gains, InputError, ModelOptions, Payload, Plant,
                    Vehicle, mixer_matrix)
-from model.dynamics import PLANT_STATES
+from quadtune.model.dynamics import PLANT_STATES
 
-from .atomic import atomic_path, save_figure
+from quadtune.data.atomic import atomic_path, save_figure
 
 __all__ = ["MANOEUVRES", "SimulationResult", "manoeuvre_targets", "simulate_manoeuvre",
            "simulate_setpoints", "parse_setpoints"]

@@ -8,13 +8,13 @@ from pathlib import Path
 
 import numpy as np
 
-from model import InputError, PhysicalParams, Vehicle
+from quadtune.model import InputError, PhysicalParams, Vehicle
 
-from .atomic import write_text
-from .fit import DEFAULT_FREE, FitResult, fit
-from .recording import Recording, load_recording
-from .stand import payload_of, stand_run, vehicle_of
-from .tune import Reference, TuneResult, TuneSpec, tune
+from quadtune.data.atomic import write_text
+from quadtune.identify.fit import DEFAULT_FREE, FitResult, fit
+from quadtune.data.recording import Recording, load_recording
+from quadtune.stand.run import payload_of, stand_run, vehicle_of
+from quadtune.tuning.tune import Reference, TuneResult, TuneSpec, tune
 
 __all__ = ["fitted_params", "tune_recordings", "RunResult"]
 
@@ -59,7 +59,7 @@ class RunResult:
         import hashlib
         import platform
 
-        from . import __version__ as qt_version
+        from quadtune import __version__ as qt_version
 
         def sha(path):
             try:
@@ -96,7 +96,7 @@ def tune_recordings(recordings, *, vehicle: Vehicle | None = None, spec: TuneSpe
     payload : Payload, optional
         Adds a payload scenario; default: the payload of any recording that has one.
     free, fixed :
-        The fit's free and fixed parameters (:func:`tuner.fit.fit`).
+        The fit's free and fixed parameters (:func:`quadtune.identify.fit.fit`).
     do_fit : bool
         False: tune the nominal vehicle file as it is.
     """

@@ -4,7 +4,7 @@ A stand export has one row per sample or per averaged step, with units in the co
 ``Time (s)``, ``ESC signal (µs)``, ``Thrust (gf)``, ``Torque (N·m)``, ``Voltage (V)``,
 ``Current (A)``, ``Motor Electrical Speed (RPM)``, ... Steady-state rows do not form a time
 series (their times may repeat or go back), so the result is a :class:`MotorCurveTable`, not a
-:class:`~tuner.recording.Recording`. :func:`thrust_curve_fit` turns it into the thrust curve
+:class:`~quadtune.data.recording.Recording`. :func:`thrust_curve_fit` turns it into the thrust curve
 ``T(cmd)``, the thrust and torque coefficients and ``C_M = torque / thrust`` [m].
 """
 
@@ -22,9 +22,9 @@ import numpy as np
 import pandas as pd
 import tomli_w
 
-from model.errors import InputError
-from tuner.atomic import write_bytes
-from tuner.recording import sidecar_path
+from quadtune.model.errors import InputError
+from quadtune.data.atomic import write_bytes
+from quadtune.data.recording import sidecar_path
 
 __all__ = ["MOTOR_CURVE_COLUMNS", "MotorCurveTable", "ThrustCurveFit", "is_rcbench_csv",
            "read_rcbench", "thrust_curve_fit"]

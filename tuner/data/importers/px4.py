@@ -1,4 +1,4 @@
-"""PX4 ULog flight logs -> canonical :class:`~tuner.recording.Recording` (parsing by pyulog).
+"""PX4 ULog flight logs -> canonical :class:`~quadtune.data.recording.Recording` (parsing by pyulog).
 
 Topics used (instance 0), each converted to the recording's units:
 
@@ -30,9 +30,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from model.errors import InputError
-from tuner.importers._magic import require_magic
-from tuner.recording import Recording, validate_recording
+from quadtune.model.errors import InputError
+from quadtune.data.importers._magic import require_magic
+from quadtune.data.recording import Recording, validate_recording
 
 __all__ = ["ULOG_MAGIC", "NATIVE_PARAMETERS", "read_ulog", "quaternion_to_euler_deg"]
 

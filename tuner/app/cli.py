@@ -11,9 +11,9 @@ import json
 import sys
 from pathlib import Path
 
-from model import InputError, NumericalError, Payload, QuadtuneError, load_vehicle
+from quadtune.model import InputError, NumericalError, Payload, QuadtuneError, load_vehicle
 
-from .atomic import atomic_path, write_text
+from quadtune.data.atomic import atomic_path, write_text
 
 __all__ = ["main"]
 
@@ -59,7 +59,7 @@ def cmd_vehicle(args) -> int:
 
 
 def cmd_simulate(args) -> int:
-    from .simulate import parse_setpoints, simulate_manoeuvre, simulate_setpoints
+    from quadtune.stand.simulate import parse_setpoints, simulate_manoeuvre, simulate_setpoints
 
     vehicle = load_vehicle(args.vehicle)
     payload = _payload(args)
@@ -81,7 +81,7 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_import(args) -> int:
-    from .importers import import_log
+    from quadtune.data.importers import import_log
 
     written = import_log(args.file, args.out, kind=args.kind, overwrite=args.force)
     for path in written:
@@ -90,7 +90,7 @@ def cmd_import(args) -> int:
 
 
 def cmd_generate(args) -> int:
-    from .emulator import generate_datasets
+    from quadtune.stand.emulator import generate_datasets
 
     vehicle = load_vehicle(args.vehicle)
     for path in generate_datasets(vehicle, args.vehicle, args.out, args.name):
@@ -99,7 +99,7 @@ def cmd_generate(args) -> int:
 
 
 def _load_recordings(paths):
-    from .recording import load_recording
+    from quadtune.data.recording import load_recording
 
     if not paths:
         raise InputError("no recordings given", field="DATASET")
@@ -111,7 +111,7 @@ def _vehicle_arg(args):
 
 
 def cmd_replay(args) -> int:
-    from .replay import replay
+    from quadtune.stand.replay import replay
 
     rec = _load_recordings([args.dataset])[0]
     result = replay(rec, _vehicle_arg(args), rotational=args.rotational)
@@ -136,7 +136,7 @@ def _parse_fixed(items) -> dict:
 
 
 def cmd_fit(args) -> int:
-    from .fit import fit
+    from quadtune.identify.fit import fit
 
     recs = _load_recordings(args.dataset)
     free = [n.strip() for n in args.free.split(",") if n.strip()]
@@ -156,9 +156,9 @@ def cmd_fit(args) -> int:
 
 
 def cmd_fit_rate(args) -> int:
-    from .importers import read_blackbox, read_ulog
-    from .recording import load_recording
-    from .rate_fit import fit_rate_loop
+    from quadtune.data.importers import read_blackbox, read_ulog
+    from quadtune.data.recording import load_recording
+    from quadtune.identify.rate_loop import fit_rate_loop
 
     path = Path(args.log)
     suffix = path.suffix.lower()
@@ -192,7 +192,7 @@ def _spec_arg(args):
     """The tuning spec of ``--spec`` (or the defaults), without DE when ``--no-de``."""
     from dataclasses import replace
 
-    from .tune import TuneSpec
+    from quadtune.tuning.tune import TuneSpec
 
     spec = TuneSpec.from_toml(args.spec) if args.spec else TuneSpec()
     if getattr(args, "reference", None):
@@ -201,7 +201,7 @@ def _spec_arg(args):
 
 
 def cmd_tune(args) -> int:
-    from .pipeline import tune_recordings
+    from quadtune.app.pipeline import tune_recordings
 
     spec = _spec_arg(args)
     free = [n.strip() for n in args.free.split(",") if n.strip()]
@@ -210,7 +210,7 @@ def cmd_tune(args) -> int:
                           do_fit=not args.no_fit)
     paths = run.save(args.out)
     if not args.no_report:
-        from .report import write_report
+        from quadtune.report.report import write_report
 
         paths.update(write_report(args.out))
     res = run.tune
@@ -230,7 +230,7 @@ def cmd_tune(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from .report import write_report
+    from quadtune.report.report import write_report
 
     paths = write_report(args.run_dir, pdf=not args.no_pdf)
     for key in ("html", "pdf", "md", "json"):
@@ -240,7 +240,7 @@ def cmd_report(args) -> int:
 
 
 def cmd_batch(args) -> int:
-    from .batch import batch
+    from quadtune.app.batch import batch
 
     spec = _spec_arg(args)
     summary = batch(args.in_dir, args.out, jobs=args.jobs, scheduler=args.scheduler,
@@ -256,7 +256,7 @@ def cmd_batch(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from .simulate import MANOEUVRES, simulate_manoeuvre, simulate_setpoints
+    from quadtune.stand.simulate import MANOEUVRES, simulate_manoeuvre, simulate_setpoints
 
     vehicle = load_vehicle(args.vehicle)
     out = Path(args.out)

@@ -7,10 +7,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model import (FCConfig, Gains, InputError, ModelOptions, Payload, PhysicalParams, Vehicle,
+from quadtune.model import (FCConfig, Gains, InputError, ModelOptions, Payload, PhysicalParams, Vehicle,
                    load_vehicle, vehicle_from_dict)
 
-from .recording import Recording
+from quadtune.data.recording import Recording
 
 __all__ = ["StandRun", "stand_run", "vehicle_of", "payload_of"]
 

@@ -14,11 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
-from model import PhysicalParams, Plant, Vehicle
+from quadtune.model import PhysicalParams, Plant, Vehicle
 
-from .atomic import atomic_path, save_figure, write_text
-from .recording import Recording
-from .stand import stand_run
+from quadtune.data.atomic import atomic_path, save_figure, write_text
+from quadtune.data.recording import Recording
+from quadtune.stand.run import stand_run
 
 __all__ = ["ReplayResult", "replay", "find_segments", "segment_metrics"]
 
@@ -211,7 +211,7 @@ def replay(rec: Recording, vehicle: Vehicle | None = None, *, params: PhysicalPa
     xs = np.asarray(plant.replay_step.mapaccum(run.n - 1)(x0, run.thrust[:-1].T, p.to_vector()))
     states = np.column_stack([x0, xs]).T
     if not np.all(np.isfinite(states)):
-        from model import NumericalError
+        from quadtune.model import NumericalError
 
         raise NumericalError("the replay diverged (non-finite angles)")
     t = run.t

@@ -33,12 +33,12 @@ import casadi as ca
 import numpy as np
 from scipy.optimize import lsq_linear
 
-from model import (OUTPUT_NAMES, PARAM_NAMES, ClosedLoop, InputError, ModelOptions,
+from quadtune.model import (OUTPUT_NAMES, PARAM_NAMES, ClosedLoop, InputError, ModelOptions,
                    NumericalError, PhysicalParams)
 
-from .atomic import write_text
-from .recording import Recording
-from .stand import StandRun, stand_run
+from quadtune.data.atomic import write_text
+from quadtune.data.recording import Recording
+from quadtune.stand.run import StandRun, stand_run
 
 __all__ = ["FREE_PARAMETERS", "FitResult", "fit", "DEFAULT_FREE"]
 
@@ -130,7 +130,7 @@ class _ClosedLoopProblem:
         return cls._cache[key]
 
     def __init__(self, options, n_free):
-        from model.compile import compiled
+        from quadtune.model.compile import compiled
 
         self.loop = ClosedLoop(options)
         L = self.CHUNK
@@ -381,7 +381,7 @@ class FitResult:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        from .atomic import save_figure
+        from quadtune.data.atomic import save_figure
 
         t, rec, nom, fit_y, mask = self._traces[0]
         rows = 4 if rec.shape[0] == 7 else 3
@@ -494,7 +494,7 @@ def fit(recordings, vehicle=None, free=DEFAULT_FREE, *, mode: str = "closed_loop
         Missing columns or sidecar fields, unknown free parameters.
     """
     if mode == "open_loop":
-        from .fit_open_loop import fit_open_loop
+        from quadtune.identify.open_loop import fit_open_loop
 
         return fit_open_loop(recordings, vehicle, free, validation_fraction=validation_fraction,
                              rotational=rotational, max_iter=max_iter, fixed=fixed)

@@ -2,7 +2,7 @@
 
 The model is the closed loop of :mod:`model` with smooth saturations (exact derivatives, IPOPT
 with a limited-memory Hessian); every candidate is then checked on the hard-limited model and on
-the stability margins of each loop linearised at hover (:mod:`tuner.margins`), a verified outer
+the stability margins of each loop linearised at hover (:mod:`quadtune.tuning.margins`), a verified outer
 loop: a proposal that violates anything is pulled back towards the current gains, and if nothing
 safe is better the current gains are proposed and the result says so.
 """
@@ -24,12 +24,12 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from model import (AXES, GAIN_NAMES, OUTPUT_NAMES, ClosedLoop, FCConfig, Gains, InputError,
+from quadtune.model import (AXES, GAIN_NAMES, OUTPUT_NAMES, ClosedLoop, FCConfig, Gains, InputError,
                    ModelOptions, PARAM_NAMES, Payload, PhysicalParams, Vehicle)
-from model.compile import compiled
+from quadtune.model.compile import compiled
 
-from .atomic import write_text
-from .margins import loop_margins
+from quadtune.data.atomic import write_text
+from quadtune.tuning.margins import loop_margins
 
 __all__ = ["Scenario", "Reference", "TuneSpec", "TuneResult", "tune", "simc_gains", "step_metrics"]
 
@@ -366,7 +366,7 @@ def axis_sensitivity(p, gains, kappa, zc, zs, dt):
     discrete first-order lag behind the interpolated command delay, trapezoidal integration of
     torque to rate and of rate to angle, and the FC's discrete angle P, rate PID (integrator
     ``K_i dt / (z - 1)``, D on the PT1-filtered rate) and feed-forward. The verified margins are
-    computed on the exact linearisation afterwards (:mod:`tuner.margins`).
+    computed on the exact linearisation afterwards (:mod:`quadtune.tuning.margins`).
     """
 
     pv = {n: p[PARAM_NAMES.index(n)] for n in ("ixx", "iyy", "izz", "tau_motor", "delay")}
@@ -431,7 +431,7 @@ class Reference:
 
         Parameters
         ----------
-        run : tuner.stand.StandRun
+        run : quadtune.stand.run.StandRun
         window_s : float
             Length [s].
         lead_s : float
@@ -915,7 +915,7 @@ class TuneResult:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        from .atomic import save_figure
+        from quadtune.data.atomic import save_figure
 
         names = list(self.traces)
         fig, ax = plt.subplots(len(names), 3, figsize=(11, 2.6 * len(names)), squeeze=False,
@@ -936,7 +936,7 @@ class TuneResult:
 
     def save(self, out_dir) -> dict:
         """``gains.json``, ``result.json``, FC parameter files and ``steps.png`` into ``out_dir``."""
-        from .fcformats import write_formats
+        from quadtune.firmware.formats import write_formats
 
         out = Path(out_dir)
         paths = {"gains": write_text(out / "gains.json", json.dumps(self.gains_dict(), indent=2)),
@@ -962,7 +962,7 @@ class TuneResult:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        from .atomic import save_figure
+        from quadtune.data.atomic import save_figure
 
         rows = [(sc, name) for sc, refs in self.reference_traces.items() for name in refs]
         fig, ax = plt.subplots(len(rows), 3, figsize=(11, 2.6 * len(rows)), squeeze=False)
@@ -988,7 +988,7 @@ class TuneResult:
         """The references as a long table: scenario, reference, axis, t, desired, before, after [deg]."""
         import pandas as pd
 
-        from .atomic import atomic_path
+        from quadtune.data.atomic import atomic_path
 
         frames = []
         for sc, refs in self.reference_traces.items():
@@ -1005,7 +1005,7 @@ class TuneResult:
         """Step responses before/after as a long table: scenario, axis, t, desired, before, after [deg]."""
         import pandas as pd
 
-        from .atomic import atomic_path
+        from quadtune.data.atomic import atomic_path
 
         frames = []
         for name, axes in self.traces.items():

@@ -76,11 +76,11 @@ import casadi as ca
 import numpy as np
 from scipy.signal import lfilter
 
-from model.errors import InputError, NumericalError
-from model.geometry import allocation_matrix, get_layout, rotor_positions
+from quadtune.model.errors import InputError, NumericalError
+from quadtune.model.geometry import allocation_matrix, get_layout, rotor_positions
 
-from .atomic import atomic_path
-from .recording import Recording
+from quadtune.data.atomic import atomic_path
+from quadtune.data.recording import Recording
 
 __all__ = ["AXES", "GYRO_COLUMNS", "PARAMETERS", "UNITS", "AxisRateFit", "RateFitResult",
            "axis_commands", "flying_spans", "fit_rate_loop"]
@@ -181,7 +181,7 @@ def flying_spans(rec: Recording, *, min_command: float = 0.05, join_s: float = 1
     than ``join_s`` are joined (throttle cuts in flips and dives keep flying); spans break at time
     gaps (a step longer than 1.5 median periods); ``edge_s`` is trimmed from both ends of every
     span (take-off and landing touch the ground, a crash ends a log). Samples inside the
-    sidecar's ``gaps`` (listed by :meth:`~tuner.recording.Recording.resample`) are not active.
+    sidecar's ``gaps`` (listed by :meth:`~quadtune.data.recording.Recording.resample`) are not active.
 
     Parameters
     ----------

@@ -1,6 +1,6 @@
 """The report of a tuning run folder: a verdict, tables and figures for the lab engineer.
 
-:func:`write_report` reads a run folder written by ``quadtune tune`` (:meth:`tuner.pipeline.
+:func:`write_report` reads a run folder written by ``quadtune tune`` (:meth:`quadtune.app.pipeline.
 RunResult.save`) and writes ``report/`` inside it:
 
 ``report.html``
@@ -38,10 +38,10 @@ from pathlib import Path
 
 import numpy as np
 
-from model import (AXES, OUTPUT_NAMES, PARAM_NAMES, ClosedLoop, FCConfig, Gains, InputError,
+from quadtune.model import (AXES, OUTPUT_NAMES, PARAM_NAMES, ClosedLoop, FCConfig, Gains, InputError,
                    ModelOptions, Payload, PhysicalParams, Vehicle, load_vehicle)
 
-from .atomic import atomic_path, write_bytes, write_text
+from quadtune.data.atomic import atomic_path, write_bytes, write_text
 
 __all__ = ["write_report", "REPORT_DIR"]
 
@@ -77,7 +77,7 @@ _TRACE_METRICS = (("required_min", "required angle min", "deg"),
                   ("steady_mae", "MAE, steady part", "deg"),
                   ("steady_mape", "MAPE, steady part", "%"),
                   ("steady_variance", "variance, steady part", "deg^2"))
-# format -> (file, name, half range: see tuner.fcformats.actuator_effectiveness)
+# format -> (file, name, half range: see quadtune.firmware.formats.actuator_effectiveness)
 _FC_FILES = {"px4": ("px4.params", "PX4", True),
              "betaflight": ("betaflight_cli.txt", "Betaflight", False),
              "ardupilot": ("ardupilot.param", "ArduPilot", True)}
@@ -251,7 +251,7 @@ def _load_run(run_dir: Path) -> _Run:
 
 
 def _load_fc_files(run: _Run) -> None:
-    from .fcformats import read_ardupilot_params, read_betaflight_cli, read_px4_params
+    from quadtune.firmware.formats import read_ardupilot_params, read_betaflight_cli, read_px4_params
 
     readers = {"px4": read_px4_params, "betaflight": read_betaflight_cli,
                "ardupilot": read_ardupilot_params}
@@ -378,8 +378,8 @@ def _report_data(run: _Run) -> dict:
 
 
 def _scenario_objects(run: _Run) -> dict:
-    """name -> tuner.tune.Scenario, rebuilt from result.json's spec (or from the names)."""
-    from .tune import Scenario, TuneSpec
+    """name -> quadtune.tuning.tune.Scenario, rebuilt from result.json's spec (or from the names)."""
+    from quadtune.tuning.tune import Scenario, TuneSpec
 
     spec = run.spec
     names = [s.get("name") for s in run.result["scenarios"]]
@@ -417,8 +417,8 @@ def _recompute(run: _Run) -> dict:
         return rec
     import control
 
-    from .margins import loop_transfer
-    from .tune import scenario_params
+    from quadtune.tuning.margins import loop_transfer
+    from quadtune.tuning.tune import scenario_params
 
     scen = _scenario_objects(run)
     rate = _num(run.gains_json.get("loop_rate_hz", run.manifest.get("loop_rate_hz")))
@@ -492,7 +492,7 @@ def _recompute_summary(rec: dict) -> dict:
 
 
 def _margins_of(omega, lv) -> dict:
-    """Phase and gain margin of a frequency response, as :func:`tuner.margins.loop_margins`
+    """Phase and gain margin of a frequency response, as :func:`quadtune.tuning.margins.loop_margins`
     reads them (main, highest-frequency gain crossover; smallest gain increase at a -180 deg
     crossing with ``|L| < 1``), with their frequencies [rad/s]."""
     mag = np.abs(lv)
@@ -576,7 +576,7 @@ def _checks(run: _Run) -> list:
 
 def _fc_rounding(run: _Run) -> dict:
     """Per FC format: before (computed), after as in the file, exact proposal, rounding [%]."""
-    from .fcformats import FORMATS, actuator_effectiveness
+    from quadtune.firmware.formats import FORMATS, actuator_effectiveness
 
     out = {}
     for fmt, info in run.fc_files.items():
@@ -615,7 +615,7 @@ def _rounding_bound(fmt: str, exact: float) -> float:
 
 def _exact_fc(fmt: str, gains: Gains, tau: dict) -> dict:
     """The proposal in FC units before the format's rounding (Betaflight: not to integers)."""
-    from .fcformats import BF_SCALE, FORMATS
+    from quadtune.firmware.formats import BF_SCALE, FORMATS
 
     if fmt != "betaflight":
         return FORMATS[fmt][2](gains, tau)
@@ -829,7 +829,7 @@ def _slug(name) -> str:
 
 def _trace_metrics(run: _Run) -> dict:
     """Tables 6-7 of the paper on steps.csv: name -> {(when, axis): metrics} [deg, %]."""
-    from .replay import segment_metrics
+    from quadtune.stand.replay import segment_metrics
 
     out = {}
     if run.steps is None:
@@ -1545,7 +1545,7 @@ def write_failure_report(folder, recordings, reason: str, *, title: str = "") ->
     """
     from matplotlib.figure import Figure
 
-    from .recording import load_recording
+    from quadtune.data.recording import load_recording
 
     folder = Path(folder)
     parts, md, info = [], [], []
