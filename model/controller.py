@@ -179,15 +179,40 @@ class FCConfig:
         from .geometry import mixer_matrix
 
         s = dict(vehicle.fc if settings is None else settings)
+        path = getattr(vehicle, "path", None) if settings is None else None
         params = vehicle.physical_params(payload)
-        rate = s.get("loop_rate_hz", 500.0)
-        rate_max = tuple(math.radians(v) for v in s.get("rate_max_deg_s", (220.0, 220.0, 200.0)))
-        i_limit = tuple(s.get("i_limit_nm", (0.3, 0.3, 0.15)))
-        if len(rate_max) != 3 or len(i_limit) != 3:
-            raise InputError("rate_max_deg_s and i_limit_nm take 3 numbers (roll, pitch, yaw)",
-                             field="fc")
+        rate = _setting_number(s.get("loop_rate_hz", 500.0), "fc.loop_rate_hz", path,
+                               low=MIN_LOOP_RATE_HZ, high=MAX_LOOP_RATE_HZ, unit="Hz")
+        rate_max = tuple(math.radians(v) for v in _setting_triple(
+            s.get("rate_max_deg_s", (220.0, 220.0, 200.0)), "fc.rate_max_deg_s", path,
+            low=0.0, high=MAX_RATE_DEG_S, unit="deg/s", open_low=True))
+        i_limit = _setting_triple(s.get("i_limit_nm", (0.3, 0.3, 0.15)), "fc.i_limit_nm", path,
+                                  low=0.0, high=None, unit="N m")
         return cls(float(rate), mixer_matrix(params.allocation()), params.thrust_min,
                    params.thrust_max, rate_max, i_limit)
+
+
+# Bounds of the [fc] settings: beyond them a value is a typing or unit error.
+MIN_LOOP_RATE_HZ = 20.0      # below this no attitude loop holds a quadcopter
+MAX_LOOP_RATE_HZ = 32000.0   # the fastest FC loops (Betaflight 32 kHz gyro/PID)
+MAX_RATE_DEG_S = 3600.0      # ten turns per second: far above any firmware's rate limit (2000 deg/s)
+
+
+def _setting_number(v, field, path, *, low, high, unit, open_low=False):
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise InputError(f"expected a finite number [{unit}], got {v!r}", path=path, field=field)
+    if (v <= low if open_low else v < low) or (high is not None and v > high):
+        rng = f"({low:g}" if open_low else f"[{low:g}"
+        rng += f", {high:g}]" if high is not None else ", inf)"
+        raise InputError(f"expected a value in {rng} {unit}, got {v:g}", path=path, field=field)
+    return float(v)
+
+
+def _setting_triple(v, field, path, **bounds):
+    if not isinstance(v, (list, tuple)) or len(v) != 3:
+        raise InputError(f"expected 3 numbers (roll, pitch, yaw) [{bounds['unit']}], got {v!r}",
+                         path=path, field=field)
+    return tuple(_setting_number(x, f"{field}[{k}]", path, **bounds) for k, x in enumerate(v))
 
 
 FC_NAMES = (tuple(f"mixer_{i}{j}" for i in range(1, 5) for j in range(1, 5))

@@ -20,9 +20,36 @@ from .geometry import Layout, get_layout, rotor_positions
 from .inertia import Component, MassProperties, combine, paper_inertia
 from .params import GRAVITY, PhysicalParams
 
-__all__ = ["Vehicle", "Payload", "MotorSpec", "load_vehicle", "vehicle_from_dict"]
+__all__ = ["Vehicle", "Payload", "MotorSpec", "LiftCheck", "load_vehicle", "vehicle_from_dict",
+           "PLAUSIBLE"]
 
 INERTIA_MODELS = ("paper", "components", "direct")
+
+
+@dataclass(frozen=True)
+class _Bounds:
+    """Physical bounds a vehicle file's values must respect (beyond them a value is a unit or
+    typing error, not a vehicle this tool can model)."""
+
+    # the largest multirotor arms (heavy-lift octocopters) are about 1.5 m
+    arm_m: float = 5.0
+    # a quadcopter of more than 200 kg is outside every regulation class this tool targets
+    mass_kg: float = 200.0
+    # body and payload edges, offsets: the size of the largest frames, with room
+    size_m: float = 5.0
+    # ESC + motor transport delays are 1-30 ms; 0.1 s keeps the model's delay buffer at <= 50 FC
+    # periods at 500 Hz (longer buffers make the compiled loop grow without limit)
+    delay_s: float = 0.1
+    # motor lags are 10-100 ms; 1 s is no motor a rate loop could hold
+    time_constant_s: float = 1.0
+    # per-motor thrust of the largest multirotor motors (~ 100 kgf) with room
+    thrust_n: float = 5000.0
+    # relative tolerance of the inertia triangle inequalities (round-off of the Steiner sums)
+    triangle_rtol: float = 1e-9
+
+
+PLAUSIBLE = _Bounds()
+"""The physical bounds :func:`load_vehicle` enforces (:class:`_Bounds`, SI units)."""
 
 
 @dataclass(frozen=True)
@@ -73,17 +100,64 @@ class Payload:
     size: tuple = (0.0, 0.0, 0.0)
 
     def __post_init__(self):
-        if not math.isfinite(self.mass) or self.mass < 0:
-            raise InputError(f"payload mass must be >= 0 kg, got {self.mass}", field="payload.mass_kg")
-        if len(self.offset) != 3 or not all(math.isfinite(v) for v in self.offset):
-            raise InputError(f"payload offset takes 3 finite numbers X,Y,Z [m], got {self.offset}",
-                             field="payload.offset_m")
+        if (isinstance(self.mass, bool) or not isinstance(self.mass, (int, float))
+                or not math.isfinite(self.mass) or not 0 <= self.mass <= PLAUSIBLE.mass_kg):
+            raise InputError(f"payload mass must be a number in [0, {PLAUSIBLE.mass_kg:g}] kg, "
+                             f"got {self.mass!r}", field="payload.mass_kg")
+        for name, value in (("offset_m", self.offset), ("size_m", self.size)):
+            if (not isinstance(value, (tuple, list)) or len(value) != 3
+                    or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                               and math.isfinite(v) and abs(v) <= PLAUSIBLE.size_m for v in value)):
+                raise InputError(f"payload {name[:-2]} takes 3 finite numbers X,Y,Z within "
+                                 f"+-{PLAUSIBLE.size_m:g} m, got {value!r}", field=f"payload.{name}")
+        if any(v < 0 for v in self.size):
+            raise InputError(f"payload size edges must be >= 0 m, got {self.size}",
+                             field="payload.size_m")
 
     def as_component(self) -> Component:
         """The payload as a point mass or cuboid component."""
         shape = "cuboid" if any(self.size) else "point"
         return Component("payload", float(self.mass), tuple(map(float, self.offset)), shape,
                          tuple(map(float, self.size)))
+
+
+@dataclass(frozen=True, kw_only=True)
+class LiftCheck:
+    """Whether the motors hold the vehicle (and payload) in hover with the stated headroom.
+
+    Attributes
+    ----------
+    hover_thrust_n : tuple of 4 floats
+        Per-motor thrust that holds the vehicle level [N].
+    usable_min_n, usable_max_n : float
+        The motor range less the headroom at each end [N].
+    headroom : float
+        Fraction of the motor range kept free at each end for control (0..0.5).
+    margin_n : float
+        Smallest distance of a hover thrust to the usable range [N]; negative when outside.
+    lift_margin : float
+        Usable thrust of all motors over the weight (1.0: just holds hover).
+    ok : bool
+        Every motor's hover thrust inside the usable range.
+    message : str
+        One line saying what holds or fails.
+    """
+
+    hover_thrust_n: tuple
+    usable_min_n: float
+    usable_max_n: float
+    headroom: float
+    margin_n: float
+    lift_margin: float
+    ok: bool
+    message: str
+
+    def to_dict(self) -> dict:
+        """Plain-Python dictionary (JSON)."""
+        return {"hover_thrust_n": list(self.hover_thrust_n), "usable_min_n": self.usable_min_n,
+                "usable_max_n": self.usable_max_n, "headroom": self.headroom,
+                "margin_n": self.margin_n, "lift_margin": self.lift_margin, "ok": self.ok,
+                "message": self.message}
 
 
 @dataclass(frozen=True)
@@ -149,11 +223,48 @@ class Vehicle:
             c_m=m.c_m, tau_motor=m.time_constant, delay=m.delay, thrust_min=m.thrust_min,
             thrust_max=m.thrust_max, k_thrust=m.thrust_coefficient, j_rotor=m.rotor_inertia, g=g)
 
-    def summary(self, payload: Payload | None = None) -> dict:
-        """What the model derives (the ``quadtune vehicle --json`` output)."""
+    def lift_check(self, payload: Payload | None = None, headroom: float = 0.0) -> LiftCheck:
+        """Whether each motor's hover thrust (with ``payload``) lies inside the motor range less
+        ``headroom`` (a fraction of the range at each end, as :class:`~tuner.tuning.TuneSpec`'s
+        ``headroom``).
+
+        Parameters
+        ----------
+        payload : Payload, optional
+        headroom : float
+            Fraction of the motor range [0, 0.5) kept free at each end.
+        """
+        if not 0 <= headroom < 0.5:
+            raise InputError(f"headroom must lie in [0, 0.5), got {headroom}", field="headroom")
+        p = self.physical_params(payload)
+        hover = p.hover_thrust()
+        span = p.thrust_max - p.thrust_min
+        lo, hi = p.thrust_min + headroom * span, p.thrust_max - headroom * span
+        margin = float(min(np.min(hover - lo), np.min(hi - hover)))
+        weight = p.mass * p.g
+        lift = 4 * hi / weight if weight > 0 else math.inf
+        ok = bool(margin >= 0)
+        what = "the vehicle" if payload is None or payload.mass == 0 else (
+            f"the vehicle with {payload.mass * 1000:g} g at {tuple(payload.offset)} m")
+        if ok:
+            msg = (f"{what} hovers at {hover.min():.3g}..{hover.max():.3g} N per motor, inside the "
+                   f"usable range {lo:.3g}..{hi:.3g} N (lift margin {lift:.2f}x)")
+        else:
+            worst = int(np.argmax(np.maximum(lo - hover, hover - hi))) + 1
+            msg = (f"{what} needs {hover[worst - 1]:.3g} N on motor {worst}, outside the usable "
+                   f"range {lo:.3g}..{hi:.3g} N (motor range {p.thrust_min:g}..{p.thrust_max:g} N, "
+                   f"headroom {headroom:g}); lift margin {lift:.2f}x: the motors cannot hold it")
+        return LiftCheck(hover_thrust_n=tuple(float(v) for v in hover), usable_min_n=float(lo),
+                         usable_max_n=float(hi), headroom=float(headroom), margin_n=margin,
+                         lift_margin=float(lift), ok=ok, message=msg)
+
+    def summary(self, payload: Payload | None = None, headroom: float = 0.0) -> dict:
+        """What the model derives (the ``quadtune vehicle --json`` output), with the lift check
+        (``lift``) and its warning (``warnings``) when the motors cannot hold the payload."""
         from .geometry import mixer_matrix
 
         p = self.physical_params(payload)
+        lift = self.lift_check(payload, headroom)
         alloc = p.allocation()
         mp = self.mass_properties_with(payload)
         return {
@@ -171,6 +282,8 @@ class Vehicle:
             "thrust_limits": [p.thrust_min, p.thrust_max],
             "payload": None if payload is None else {"mass": payload.mass,
                                                      "offset": list(payload.offset)},
+            "lift": lift.to_dict(),
+            "warnings": [] if lift.ok else [lift.message],
         }
 
 
@@ -198,7 +311,7 @@ class _Table:
             return _Table({}, self.path, self.prefix + key + ".")
         return _Table(self.data[key], self.path, self.prefix + key + ".")
 
-    def number(self, key, default=None, *, positive=False, nonneg=False):
+    def number(self, key, default=None, *, positive=False, nonneg=False, maximum=None):
         if key not in self.data:
             if default is None:
                 raise self._err(key, "missing, expected a number")
@@ -210,9 +323,11 @@ class _Table:
             raise self._err(key, f"expected a number > 0, got {v}")
         if nonneg and v < 0:
             raise self._err(key, f"expected a number >= 0, got {v}")
+        if maximum is not None and abs(v) > maximum:
+            raise self._err(key, f"expected at most {maximum:g} (a physical bound), got {v:g}")
         return float(v)
 
-    def vector(self, key, n, default=None):
+    def vector(self, key, n, default=None, *, nonneg=False, maximum=None):
         if key not in self.data:
             if default is None:
                 raise self._err(key, f"missing, expected {n} numbers")
@@ -222,6 +337,10 @@ class _Table:
                 or not all(isinstance(x, (int, float)) and not isinstance(x, bool)
                            and math.isfinite(x) for x in v)):
             raise self._err(key, f"expected a list of {n} finite numbers, got {v!r}")
+        if nonneg and any(x < 0 for x in v):
+            raise self._err(key, f"expected {n} numbers >= 0, got {v!r}")
+        if maximum is not None and any(abs(x) > maximum for x in v):
+            raise self._err(key, f"expected numbers within +-{maximum:g} (a physical bound), got {v!r}")
         return tuple(float(x) for x in v)
 
     def string(self, key, default=None, choices=None):
@@ -278,11 +397,11 @@ def vehicle_from_dict(data: dict, path=None) -> Vehicle:
     except InputError as exc:
         raise InputError(exc.message, path=path, field="frame.layout") from None
     if frame.has("arm_length_m"):
-        arm = frame.number("arm_length_m", positive=True)
-        arm_inner = frame.number("arm_inner_m", 0.0, nonneg=True)
+        arm = frame.number("arm_length_m", positive=True, maximum=PLAUSIBLE.arm_m)
+        arm_inner = frame.number("arm_inner_m", 0.0, nonneg=True, maximum=PLAUSIBLE.arm_m)
     else:
-        arm_inner = frame.number("arm_inner_m", nonneg=True)
-        arm = arm_inner + frame.number("arm_outer_m", positive=True)
+        arm_inner = frame.number("arm_inner_m", nonneg=True, maximum=PLAUSIBLE.arm_m)
+        arm = arm_inner + frame.number("arm_outer_m", positive=True, maximum=PLAUSIBLE.arm_m)
 
     masses = root.table("masses")
     body = root.table("body")
@@ -297,26 +416,30 @@ def vehicle_from_dict(data: dict, path=None) -> Vehicle:
         components = _derived_components(masses, body, layout, arm, arm_inner)
 
     if model == "direct":
-        total = (masses.number("total_kg", positive=True) if masses.has("total_kg")
+        total = (masses.number("total_kg", positive=True, maximum=PLAUSIBLE.mass_kg)
+                 if masses.has("total_kg")
                  else sum(c.mass for c in components))
         if total <= 0:
             raise InputError("missing, expected the total mass for inertia.model = 'direct'",
                              path=path, field="masses.total_kg")
+        i_max = PLAUSIBLE.mass_kg * PLAUSIBLE.size_m ** 2
         inertia = np.array([
-            [inertia_t.number("ixx_kg_m2", positive=True), inertia_t.number("ixy_kg_m2", 0.0),
-             inertia_t.number("ixz_kg_m2", 0.0)],
-            [0.0, inertia_t.number("iyy_kg_m2", positive=True), inertia_t.number("iyz_kg_m2", 0.0)],
-            [0.0, 0.0, inertia_t.number("izz_kg_m2", positive=True)]])
+            [inertia_t.number("ixx_kg_m2", positive=True, maximum=i_max),
+             inertia_t.number("ixy_kg_m2", 0.0, maximum=i_max),
+             inertia_t.number("ixz_kg_m2", 0.0, maximum=i_max)],
+            [0.0, inertia_t.number("iyy_kg_m2", positive=True, maximum=i_max),
+             inertia_t.number("iyz_kg_m2", 0.0, maximum=i_max)],
+            [0.0, 0.0, inertia_t.number("izz_kg_m2", positive=True, maximum=i_max)]])
         inertia = np.triu(inertia) + np.triu(inertia, 1).T
-        cg = np.array(inertia_t.vector("cg_m", 3, (0.0, 0.0, 0.0)))
+        cg = np.array(inertia_t.vector("cg_m", 3, (0.0, 0.0, 0.0), maximum=PLAUSIBLE.size_m))
         mp = MassProperties(total, cg, inertia)
     elif model == "paper":
         for key in ("motors_propellers", "frame_arms", "battery", "electronics", "frame_centre"):
-            masses.number(key, nonneg=True)
+            masses.number(key, nonneg=True, maximum=PLAUSIBLE.mass_kg)
         m_arm = masses.number("motors_propellers") + masses.number("frame_arms")
         m_body = (masses.number("battery") + masses.number("electronics")
                   + masses.number("frame_centre"))
-        a, b, c = body.vector("size_m", 3)
+        a, b, c = body.vector("size_m", 3, nonneg=True, maximum=PLAUSIBLE.size_m)
         mp = MassProperties(m_arm + m_body, np.zeros(3), paper_inertia(m_arm, m_body, arm, a, b, c))
     else:
         if not components:
@@ -324,16 +447,28 @@ def vehicle_from_dict(data: dict, path=None) -> Vehicle:
                              path=path, field="components")
         mp = combine(components)
 
-    if np.any(np.linalg.eigvalsh(mp.inertia) <= 0):
+    if not np.all(np.isfinite(mp.inertia)) or not math.isfinite(mp.mass):
+        raise InputError("mass or inertia is not finite", path=path, field="inertia")
+    if not 0 < mp.mass <= PLAUSIBLE.mass_kg:
+        raise InputError(f"total mass {mp.mass:g} kg outside (0, {PLAUSIBLE.mass_kg:g}] kg",
+                         path=path, field="masses")
+    principal = np.linalg.eigvalsh(mp.inertia)
+    if np.any(principal <= 0):
         raise InputError(f"inertia is not positive definite: {mp.inertia.tolist()}", path=path,
                          field="inertia")
+    # a rigid body's principal moments obey I1 + I2 >= I3 (equality only for a flat plate)
+    if principal[0] + principal[1] < principal[2] * (1 - PLAUSIBLE.triangle_rtol):
+        raise InputError(f"principal moments {principal.round(6).tolist()} kg m^2 violate the "
+                         f"triangle inequality I1 + I2 >= I3 (no physical body has them; is Izz "
+                         f"larger than Ixx + Iyy?)", path=path, field="inertia")
 
     mt = root.table("motor", required=True)
     motor = MotorSpec(
-        thrust_min=mt.number("thrust_min_n", 0.0, nonneg=True),
-        thrust_max=mt.number("thrust_max_n", positive=True),
-        time_constant=mt.number("time_constant_s", positive=True),
-        delay=mt.number("delay_s", 0.0, nonneg=True),
+        thrust_min=mt.number("thrust_min_n", 0.0, nonneg=True, maximum=PLAUSIBLE.thrust_n),
+        thrust_max=mt.number("thrust_max_n", positive=True, maximum=PLAUSIBLE.thrust_n),
+        time_constant=mt.number("time_constant_s", positive=True,
+                                maximum=PLAUSIBLE.time_constant_s),
+        delay=mt.number("delay_s", 0.0, nonneg=True, maximum=PLAUSIBLE.delay_s),
         c_m=mt.number("c_m_m", positive=True),
         thrust_coefficient=mt.number("thrust_coefficient", positive=True),
         rotor_inertia=mt.number("rotor_inertia_kg_m2", 0.0, nonneg=True),
@@ -362,10 +497,11 @@ def _components(items, path) -> tuple:
         shape = t.string("shape", default="point", choices=("point", "cuboid", "rod"))
         out.append(Component(
             name=t.string("name", default=f"component {k}"),
-            mass=t.number("mass_kg", nonneg=True),
-            position=t.vector("position_m", 3, (0.0, 0.0, 0.0)),
+            mass=t.number("mass_kg", nonneg=True, maximum=PLAUSIBLE.mass_kg),
+            position=t.vector("position_m", 3, (0.0, 0.0, 0.0), maximum=PLAUSIBLE.size_m),
             shape=shape,
-            size=t.vector("size_m", 3, (0.0, 0.0, 0.0)) if shape != "point" else (0.0, 0.0, 0.0)))
+            size=(t.vector("size_m", 3, (0.0, 0.0, 0.0), maximum=PLAUSIBLE.size_m)
+                  if shape != "point" else (0.0, 0.0, 0.0))))
     return tuple(out)
 
 
@@ -378,12 +514,12 @@ def _derived_components(masses: _Table, body: _Table, layout: Layout, arm: float
     ``a x b x c`` whose centre lies ``body.offset_z_m`` below the rotor plane.
     """
     n = layout.n_motors
-    m_motor = masses.number("motors_propellers", nonneg=True) / n
-    m_arm = masses.number("frame_arms", 0.0, nonneg=True) / n
-    m_body = sum(masses.number(k, 0.0, nonneg=True)
+    m_motor = masses.number("motors_propellers", nonneg=True, maximum=PLAUSIBLE.mass_kg) / n
+    m_arm = masses.number("frame_arms", 0.0, nonneg=True, maximum=PLAUSIBLE.mass_kg) / n
+    m_body = sum(masses.number(k, 0.0, nonneg=True, maximum=PLAUSIBLE.mass_kg)
                  for k in ("battery", "electronics", "frame_centre"))
-    size = body.vector("size_m", 3, (0.0, 0.0, 0.0))
-    dz = body.number("offset_z_m", 0.0)
+    size = body.vector("size_m", 3, (0.0, 0.0, 0.0), nonneg=True, maximum=PLAUSIBLE.size_m)
+    dz = body.number("offset_z_m", 0.0, maximum=PLAUSIBLE.size_m)
     parts = [Component("central body", m_body, (0.0, 0.0, dz),
                        "cuboid" if any(size) else "point", size)]
     for i, (ux, uy) in enumerate(layout.directions, start=1):
