@@ -2,38 +2,42 @@
 
 A double integrator driven by noisy measured thrust drifts over a long recording, so the
 recording is cut into windows (default 1 s); each window starts from its own unknown attitude
-and rates, estimated together with the physical parameters.
+and rates, estimated together with the physical parameters. The windows are independent
+clusters of the window-robust (sandwich) covariance, floored by the white-noise one.
 """
 
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 
-from quadtune.model import PARAM_NAMES, InputError, NumericalError, PhysicalParams, Plant
+from quadtune.model import PARAM_NAMES, InputError, NumericalError, Plant
+from quadtune.model.cache import StructureCache
 
-from quadtune.identify.fit import (FitResult, _directions, _gauss_newton, _nominal_theta, _summarise,
-                  _with_fixed)
-from quadtune.data.recording import Recording
-from quadtune.stand.run import stand_run
+from quadtune.identify import defaults as D
+from quadtune.identify.lsq import bread, gauss_newton, sandwich, white_covariance
+from quadtune.identify.parameters import Directions, directions, stand_runs, with_fixed
+from quadtune.identify.result import FitResult, FitTrace
+from quadtune.identify.summary import identifiability_warning, summarise
+from quadtune.stand.run import StandRun
 
 __all__ = ["fit_open_loop"]
 
-_RIGID = {"ixx", "iyy", "izz", "inertia_scale", "c_m"}
-_Z_SCALE = np.array([0.05, 0.05, 0.05, 0.2, 0.2, 0.2])  # rad, rad/s
+_Z_SCALE = np.array(D.OPEN_LOOP_STATE_SCALE)  # rad, rad/s
 
 
 class _WindowProblem:
-    _cache: dict = {}
+    """Angles of ``n_windows`` windows of ``window`` samples and their Jacobian (built once)."""
+
+    _cache: StructureCache = StructureCache("open-loop fit windows")
 
     @classmethod
-    def get(cls, options, window, n_windows, n_free):
-        key = (options, window, n_windows, n_free)
-        if key not in cls._cache:
-            cls._cache[key] = cls(options, window, n_windows, n_free)
-        return cls._cache[key]
+    def get(cls, options, window, n_windows, n_free) -> "_WindowProblem":
+        return cls._cache.get((options, window, n_windows, n_free),
+                              lambda: cls(options, window, n_windows, n_free))
 
     def __init__(self, options, window, n_windows, n_free):
         plant = Plant(options)
@@ -63,6 +67,26 @@ class _WindowProblem:
         self.n_free = n_free
 
 
+@dataclass(frozen=True, kw_only=True)
+class _Block:
+    """One recording's windows of the fit part."""
+
+    run: StandRun
+    problem: _WindowProblem
+    windows: list              # (start, stop) sample ranges
+    window: int                # samples per window
+    dirs: Directions
+    thrust: np.ndarray         # (4, (window - 1) * n_windows) [N]
+    meas: np.ndarray           # (3, window * n_windows) [rad]
+    z0: np.ndarray             # (6, n_windows) scaled start states
+    n_fit: int                 # samples of the fit part
+
+    def angles(self, w, weight):
+        """Modelled angles [rad] for ``w = [theta, vec(z)]``."""
+        return np.asarray(self.problem.y(w, self.dirs.nominal, self.run.params.to_vector(),
+                                         self.dirs.matrix, self.thrust, self.meas, weight))
+
+
 def _windows(n_samples, window):
     n_windows = n_samples // window
     return [(k * window, (k + 1) * window) for k in range(n_windows)]
@@ -73,20 +97,52 @@ def _initial_z(angles, t, i0):
     return np.concatenate([angles[i0], rates]) / _Z_SCALE
 
 
-def fit_open_loop(recordings, vehicle=None, free=("ixx", "iyy", "izz"), *, window_s: float = 1.0,
-                  validation_fraction: float = 0.25, sigma_deg: float = 0.1,
-                  rotational: str = "paper", max_iter: int = 40, fixed=None) -> FitResult:
+def _block(run: StandRun, names, window_s, validation_fraction) -> _Block:
+    run.recording.require([f"thrust_{i}" for i in range(1, 5)] + ["roll", "pitch", "yaw"],
+                          purpose="an open-loop fit")
+    window = max(D.OPEN_LOOP_MIN_WINDOW, int(round(window_s / run.options.dt)))
+    n_fit = run.n - int(round(validation_fraction * run.n))
+    wins = _windows(n_fit, window)
+    if not wins:
+        raise InputError(f"recording shorter than one {window_s} s window",
+                         path=run.recording.path, field="t")
+    return _Block(run=run, problem=_WindowProblem.get(run.options, window, len(wins), len(names)),
+                  windows=wins, window=window, dirs=directions(run, names),
+                  thrust=np.hstack([run.thrust[a:b - 1].T for a, b in wins]),
+                  meas=np.hstack([run.angles[a:b].T for a, b in wins]),
+                  z0=np.column_stack([_initial_z(run.angles, run.t, a) for a, _ in wins]),
+                  n_fit=n_fit)
+
+
+def fit_open_loop(recordings, vehicle=None, free=D.OPEN_LOOP_FREE, *,
+                  window_s: float = D.OPEN_LOOP_WINDOW_S,
+                  validation_fraction: float = D.VALIDATION_FRACTION,
+                  sigma_deg: float = D.SIGMA_DEG, rotational: str = D.ROTATIONAL,
+                  max_iter: int = D.MAX_ITER, fixed=None) -> FitResult:
     """Fit rigid-body parameters from recorded thrusts and angles (see module docstring).
 
     Parameters
     ----------
-    recordings : Recording or sequence of Recording
-        With ``thrust_1..4`` [N] and ``roll, pitch, yaw`` [deg].
+    recordings : StandRun, Recording, path, or a sequence of them
+        With ``thrust_1..4`` [N] and ``roll, pitch, yaw`` [deg] (see
+        :func:`quadtune.identify.fit.fit`).
+    vehicle : Vehicle, optional
+        Nominal vehicle (default: the sidecar's).
     free : sequence of str
         Among ``ixx, iyy, izz, inertia_scale, c_m`` (the motors are not in this model; from
         thrust and yaw alone only ``C_M / I_zz`` is identifiable).
     window_s : float
         Window length [s].
+    validation_fraction : float
+        Final fraction of each recording held out and used to validate the fit.
+    sigma_deg : float
+        Residual scale of the angles [deg].
+    rotational : str
+        Form of the rotational dynamics.
+    max_iter : int
+        Most Gauss-Newton iterations.
+    fixed : dict, optional
+        Values [SI] replacing nominal ones of parameters that are not free.
 
     Returns
     -------
@@ -94,40 +150,22 @@ def fit_open_loop(recordings, vehicle=None, free=("ixx", "iyy", "izz"), *, windo
         ``mode = "open_loop"``; validation: windowed prediction error on the held-out part, each
         window started from the recorded angle and finite-difference rate.
     """
-    if isinstance(recordings, Recording):
-        recordings = [recordings]
     names = list(free)
-    bad = [n for n in names if n not in _RIGID]
+    bad = [n for n in names if n not in D.OPEN_LOOP_RIGID]
     if bad:
-        raise InputError(f"the open-loop fit identifies {sorted(_RIGID)}, not {bad}", field="--free")
+        raise InputError(f"the open-loop fit identifies {sorted(D.OPEN_LOOP_RIGID)}, not {bad}",
+                         field="--free")
     t_start = time.perf_counter()
-    runs = [_with_fixed(stand_run(rec, vehicle, rotational=rotational), dict(fixed or {}))
-            for rec in recordings]
-    blocks = []
-    for run in runs:
-        run.recording.require([f"thrust_{i}" for i in range(1, 5)] + ["roll", "pitch", "yaw"],
-                              purpose="an open-loop fit")
-        window = max(3, int(round(window_s / run.options.dt)))
-        n_fit = run.n - int(round(validation_fraction * run.n))
-        wins = _windows(n_fit, window)
-        if not wins:
-            raise InputError(f"recording shorter than one {window_s} s window",
-                             path=run.recording.path, field="t")
-        d, scales, lo, hi = _directions(run, names)
-        theta0 = _nominal_theta(run, names, d, scales)
-        prob = _WindowProblem.get(run.options, window, len(wins), len(names))
-        thrust = np.hstack([run.thrust[a:b - 1].T for a, b in wins])
-        meas = np.hstack([run.angles[a:b].T for a, b in wins])
-        z0 = np.column_stack([_initial_z(run.angles, run.t, a) for a, _ in wins])
-        blocks.append(dict(run=run, prob=prob, wins=wins, window=window, d=d, scales=scales,
-                           lo=lo, hi=hi, theta0=theta0, thrust=thrust, meas=meas, z0=z0,
-                           n_fit=n_fit))
+    runs = [with_fixed(run, dict(fixed or {}))
+            for run in stand_runs(recordings, vehicle, rotational=rotational)]
+    blocks = [_block(run, names, window_s, validation_fraction) for run in runs]
     weight = 1.0 / np.radians(sigma_deg)
     nf = len(names)
-    sizes = [b["z0"].size for b in blocks]
-    w0 = np.concatenate([blocks[0]["theta0"]] + [b["z0"].ravel(order="F") for b in blocks])
-    lo = np.concatenate([blocks[0]["lo"]] + [np.full(s, -np.inf) for s in sizes])
-    hi = np.concatenate([blocks[0]["hi"]] + [np.full(s, np.inf) for s in sizes])
+    first = blocks[0].dirs
+    sizes = [b.z0.size for b in blocks]
+    w0 = np.concatenate([first.nominal] + [b.z0.ravel(order="F") for b in blocks])
+    lo = np.concatenate([first.lower] + [np.full(s, -np.inf) for s in sizes])
+    hi = np.concatenate([first.upper] + [np.full(s, np.inf) for s in sizes])
 
     def split(w):
         out, k = [], nf
@@ -142,8 +180,9 @@ def fit_open_loop(recordings, vehicle=None, free=("ixx", "iyy", "izz"), *, windo
         total = w.size
         k = nf
         for b, z in zip(blocks, zs):
-            r, jac = b["prob"].rj(np.concatenate([theta, z]), b["theta0"], b["run"].params.to_vector(),
-                                  b["d"], b["thrust"], b["meas"], weight)
+            r, jac = b.problem.rj(np.concatenate([theta, z]), b.dirs.nominal,
+                                  b.run.params.to_vector(), b.dirs.matrix, b.thrust, b.meas,
+                                  weight)
             jac = np.asarray(ca.DM(jac))
             full = np.zeros((jac.shape[0], total))
             full[:, :nf] = jac[:, :nf]
@@ -153,75 +192,73 @@ def fit_open_loop(recordings, vehicle=None, free=("ixx", "iyy", "izz"), *, windo
             js.append(full)
         return np.concatenate(rs), np.vstack(js)
 
-    w, r, jac, info = _gauss_newton(rj, w0, lo, hi, max_iter=max_iter)
+    sol = gauss_newton(rj, w0, lo, hi, max_iter=max_iter)
+    w, r, jac = sol.x, sol.residuals, sol.jacobian
     if not np.all(np.isfinite(r)):
         raise NumericalError("the open-loop fit diverged (non-finite residuals)")
     theta = w[:nf]
     # covariance of theta with the window states profiled out; windows are independent blocks
-    jtj_inv = np.linalg.pinv(jac.T @ jac)
+    inverse = bread(jac)
     k_all = w.size
     meat = np.zeros((k_all, k_all))
     row = 0
     for b in blocks:
-        per_window = 3 * b["window"]
-        for _ in b["wins"]:
+        per_window = 3 * b.window
+        for _ in b.windows:
             g = jac[row:row + per_window].T @ r[row:row + per_window]
             meat += np.outer(g, g)
             row += per_window
-    n_blocks = sum(len(b["wins"]) for b in blocks)
-    cov_hac = jtj_inv @ meat @ jtj_inv * n_blocks / max(n_blocks - 1, 1)
-    cov_white = jtj_inv * float(r @ r) / max(r.size - k_all, 1)
+    n_blocks = sum(len(b.windows) for b in blocks)
+    cov_hac = sandwich(inverse, meat) * n_blocks / max(n_blocks - 1, 1)
+    cov_white = white_covariance(jac, r, r.size, inverse=inverse)
     cov = cov_hac[:nf, :nf]
     se = np.sqrt(np.maximum(np.diag(cov), np.diag(cov_white[:nf, :nf])))
-    scales = blocks[0]["scales"]
-    theta0 = blocks[0]["theta0"]
     warnings_ = []
-    cols = jac[:, :nf] / np.maximum(np.linalg.norm(jac[:, :nf], axis=0), 1e-300)
-    sv = np.linalg.svd(cols, compute_uv=False)
-    cond = float(sv[0] / max(sv[-1], 1e-300))
-    if cond > 1e6:
-        warnings_.append(f"not identifiable from these data: {', '.join(names)} "
-                         f"(condition number {cond:.2g})")
-    values, nominal, stderr, ci, corr = _summarise(names, theta, theta0, scales, se, cov,
-                                                    lo[:nf], hi[:nf], info, warnings_)
+    cond, warning = identifiability_warning(jac[:, :nf], names, name_involved=False)
+    if warning:
+        warnings_.append(warning)
+    summary = summarise(first, sol, theta, se, cov)
+    warnings_ += summary.warnings
 
     params, traces, before, after, valid = [], [], [], [], []
     _, zs = split(w)
     for b, z in zip(blocks, zs):
-        run = b["run"]
-        p_fit = run.params.to_vector() + b["d"] @ (theta - b["theta0"])
-        params.append(PhysicalParams.from_vector(p_fit))
-        y_fit = np.asarray(b["prob"].y(np.concatenate([theta, z]), b["theta0"], run.params.to_vector(),
-                                       b["d"], b["thrust"], b["meas"], weight))
-        y_nom = np.asarray(b["prob"].y(np.concatenate([b["theta0"], z]), b["theta0"],
-                                       run.params.to_vector(), b["d"], b["thrust"], b["meas"], weight))
-        t = np.concatenate([run.t[a:e] for a, e in b["wins"]])
-        mask = np.ones(t.size, bool)
-        traces.append((t, b["meas"], y_nom, y_fit, mask))
-        before.append({"angle_deg": float(np.degrees(np.sqrt(np.mean((y_nom - b["meas"]) ** 2))))})
-        after.append({"angle_deg": float(np.degrees(np.sqrt(np.mean((y_fit - b["meas"]) ** 2))))})
-        valid.append(_validate(run, b, theta, p_fit))
-    status = dict(info, wall_time_s=time.perf_counter() - t_start, condition_number=cond)
-    return FitResult(names, "open_loop", values, nominal, stderr, ci, corr, params,
-                     {"before": before, "after": after},
-                     {"fraction": validation_fraction, "per_recording": [v for v in valid if v]},
-                     warnings_, status, [rec.path for rec in recordings], runs, traces)
+        run = b.run
+        params.append(b.dirs.params(run, theta))
+        y_fit = b.angles(np.concatenate([theta, z]), weight)
+        y_nom = b.angles(np.concatenate([b.dirs.nominal, z]), weight)
+        t = np.concatenate([run.t[a:e] for a, e in b.windows])
+        traces.append(FitTrace(t=t, recorded=b.meas, nominal=y_nom, fitted=y_fit,
+                               fit_mask=np.ones(t.size, bool)))
+        before.append({"angle_deg": float(np.degrees(np.sqrt(np.mean((y_nom - b.meas) ** 2))))})
+        after.append({"angle_deg": float(np.degrees(np.sqrt(np.mean((y_fit - b.meas) ** 2))))})
+        valid.append(_validate(b, theta))
+    status = dict(sol.status(), wall_time_s=time.perf_counter() - t_start, condition_number=cond)
+    return FitResult(names=names, mode="open_loop", values_=summary.values,
+                     nominal_=summary.nominal, stderr_=summary.stderr, ci95_=summary.ci95,
+                     correlation_=summary.correlation, params_=params,
+                     residual_rms_={"before": before, "after": after},
+                     validation_={"fraction": validation_fraction,
+                                  "per_recording": [v for v in valid if v]},
+                     warnings_=warnings_, status_=status,
+                     recordings=[run.recording.path for run in runs], runs_=runs,
+                     traces_=traces)
 
 
-def _validate(run, b, theta, p_fit):
+def _validate(b: _Block, theta):
     """Windowed prediction error [deg] on the held-out part (nominal and fitted)."""
-    window = b["window"]
-    start = b["n_fit"]
-    wins = [(a + start, e + start) for a, e in _windows(run.n - start, window)]
+    run = b.run
+    start = b.n_fit
+    wins = [(a + start, e + start) for a, e in _windows(run.n - start, b.window)]
     if not wins:
         return None
-    prob = _WindowProblem.get(run.options, window, len(wins), len(theta))
+    prob = _WindowProblem.get(run.options, b.window, len(wins), len(theta))
     thrust = np.hstack([run.thrust[a:e - 1].T for a, e in wins])
     meas = np.hstack([run.angles[a:e].T for a, e in wins])
     z0 = np.column_stack([_initial_z(run.angles, run.t, a) for a, _ in wins]).ravel(order="F")
     out = {}
-    for label, th in (("nominal_deg", b["theta0"]), ("fitted_deg", theta)):
-        y = np.asarray(prob.y(np.concatenate([th, z0]), b["theta0"], run.params.to_vector(), b["d"],
-                              thrust, meas, 1.0))
+    for label, th in (("nominal_deg", b.dirs.nominal), ("fitted_deg", theta)):
+        y = np.asarray(prob.y(np.concatenate([th, z0]), b.dirs.nominal, run.params.to_vector(),
+                              b.dirs.matrix, thrust, meas, 1.0))
         out[label] = float(np.degrees(np.sqrt(np.mean((y - meas) ** 2))))
     return out
