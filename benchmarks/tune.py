@@ -57,7 +57,7 @@ def main(argv=None):
     current = Gains.from_dict(vehicle.fc["gains"])
     fc = FCConfig.from_vehicle(vehicle)
     spec = replace(tm.TuneSpec(), de_baseline=False).with_payload(Payload(0.1, (0, 0, 0.05)))
-    cores = tm._default_threads()
+    cores = tm.default_threads()
 
     def timed(threads):
         t0 = time.perf_counter()
@@ -67,7 +67,7 @@ def main(argv=None):
     cold, res = timed(cores)
     seconds = {"quadtune_cold": cold}
     for label, threads in (("1_thread", 1), (f"{cores}_threads", cores)):
-        tm._Built._cache.clear()
+        tm.clear_structures()
         seconds[f"quadtune_new_process_{label}"] = timed(threads)[0]
         warm = [timed(threads) for _ in range(args.repeats)]
         seconds[f"quadtune_warm_median_{label}"] = statistics.median(w[0] for w in warm)
@@ -77,14 +77,13 @@ def main(argv=None):
     # the same problem for the derivative-free search
     scen = [tm.scenario_params(vehicle, base, s) for s in spec.all_scenarios()]
     names = [s.name for s in spec.all_scenarios()]
-    problem = tm._Problem(spec, scen, fc, current)
+    problem = tm.Problem(spec, scen, fc, current)
     bounds = list(zip(problem.lo, problem.hi))
-    g = res.after.to_vector()
-    target = problem.penalised(np.array([np.mean(g[idx]) for idx in problem.var_index]) / problem.scale)
+    target = problem.penalised(problem.v_of(res.after))
 
     def checked(v):
-        ev = tm._evaluate(problem, problem.gains_of(v), names)
-        return {"safe": all(e["ok"] for e in ev), "objective_hard_model": tm._aggregate(spec, ev)}
+        ev = tm.evaluate(problem, problem.gains_of(v), names)
+        return {"safe": all(e.ok for e in ev), "objective_hard_model": tm.aggregate(spec, ev)}
 
     t0 = time.perf_counter()
     de = differential_evolution(problem.penalised, bounds, seed=0)

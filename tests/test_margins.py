@@ -9,7 +9,7 @@ import pytest
 
 from quadtune.model import AXES, FCConfig, Gains, ModelOptions
 from quadtune.tuning.margins import loop_margins, loop_transfer
-from quadtune.tuning.tune import axis_sensitivity, torque_effectiveness
+from quadtune.tuning.sensitivity import axis_sensitivity, torque_effectiveness
 
 
 @pytest.fixture

@@ -11,7 +11,7 @@ from quadtune.model import AXES, GAIN_NAMES, OUTPUT_NAMES, ClosedLoop, FCConfig,
 from quadtune.app.cli import main
 from quadtune.data.recording import load_recording
 from quadtune.stand.run import stand_run
-from quadtune.tuning.tune import Reference, TuneSpec, _Trajectory, _trajectories, tune
+from quadtune.tuning.tune import Reference, Trajectory, TuneSpec, tune
 
 from conftest import ROOT
 
@@ -50,13 +50,13 @@ def test_time_weights_restart_at_each_change():
     ang = np.zeros((3, 100))
     ang[1, :30] = 0.1
     ang[1, 30:60] = -0.1
-    tr = _Trajectory("d", ang, np.array([0, 1.0, 0]), np.full(3, 0.1), None)
+    tr = Trajectory("d", ang, np.array([0, 1.0, 0]), np.full(3, 0.1), None)
     w = tr.time_weights("itae", dt) / dt
     assert w[0] == 0 and w[29] == pytest.approx(0.29) and w[30] == 0 and w[60] == 0
     assert w[99] == pytest.approx(0.39)
-    step = _Trajectory("s", np.full((3, 50), 0.1), np.ones(3), np.ones(3), 0)
+    step = Trajectory("s", np.full((3, 50), 0.1), np.ones(3), np.ones(3), 0)
     assert np.allclose(step.time_weights("itae", dt), np.arange(50) * dt * dt)
-    chirp = _Trajectory("c", np.sin(np.linspace(0, 20, 100))[None].repeat(3, 0), np.ones(3),
+    chirp = Trajectory("c", np.sin(np.linspace(0, 20, 100))[None].repeat(3, 0), np.ones(3),
                         np.ones(3), None)
     # a chirp from zero moves from sample 1 on: one manoeuvre, timed from there
     assert np.allclose(chirp.time_weights("itae", dt), np.maximum(np.arange(100) - 1, 0) * dt * dt)
@@ -65,10 +65,10 @@ def test_time_weights_restart_at_each_change():
     ramp = np.zeros((3, 12))
     ramp[1, 2:6] = np.linspace(0.01, 0.04, 4)
     ramp[1, 6:] = 0.04
-    w = _Trajectory("r", ramp, np.ones(3), np.ones(3), None).time_weights("itae", dt) / dt ** 2
+    w = Trajectory("r", ramp, np.ones(3), np.ones(3), None).time_weights("itae", dt) / dt ** 2
     assert np.allclose(w, [0, 1, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9])
     # no reference motion at all (disturbance rejection): the clock runs from the start
-    still = _Trajectory("z", np.zeros((3, 10)), np.ones(3), np.ones(3), None)
+    still = Trajectory("z", np.zeros((3, 10)), np.ones(3), np.ones(3), None)
     assert np.allclose(still.time_weights("itae", dt) / dt ** 2, np.arange(10))
 
 
@@ -101,9 +101,9 @@ def test_doublets_lower_their_cost_and_match_a_direct_simulation(paper_vehicle, 
         assert sc[key]["objective"] == pytest.approx(total, rel=1e-6)
     # the standard steps still carry the constraints and the reported metrics
     assert sc["after"]["axes"]["pitch"]["overshoot_pct"] <= 5.05
-    names = list(res.reference_traces["nominal"])
-    assert names == ["roll doublet", "pitch doublet", "yaw doublet"]
-    t_ref, r_deg, _, _ = res.reference_traces["nominal"]["pitch doublet"]
+    refs = res.results[0].before.references
+    assert list(refs) == ["roll doublet", "pitch doublet", "yaw doublet"]
+    r_deg = refs["pitch doublet"].desired_deg
     assert r_deg[1, 0] == 10.0 and r_deg[1, nd] == -10.0 and r_deg[1, 2 * nd] == 0.0
 
 
@@ -218,24 +218,22 @@ def test_disturbance_objective_keeps_the_integral_action(paper_vehicle, plant):
     assert steps_only.improved and with_dist.improved and with_dist.safe
     for axis in ("roll", "pitch"):
         assert getattr(with_dist.after, axis).rate_i > 1.5 * getattr(steps_only.after, axis).rate_i
-    names = list(with_dist.reference_traces["nominal"])
+    names = list(with_dist.results[0].before.references)
     assert names == ["roll disturbance", "pitch disturbance", "yaw disturbance"]
 
 
 def test_rate_weight_is_data_of_the_shared_problem(paper_vehicle, plant):
     """Problems of one structure share compiled code; the rate weight must still act linearly."""
-    from quadtune.tuning.tune import _Problem, scenario_params
-
-    from quadtune.tuning.tune import _evaluate
+    from quadtune.tuning.tune import Problem, evaluate, scenario_params
 
     base, current, fc = plant
     costs, hard = [], []
     for w in (0.5, 1.0, 2.0):
         spec = TuneSpec(rate_weight=w, **QUICK)
         p = [scenario_params(paper_vehicle, base, s) for s in spec.all_scenarios()]
-        problem = _Problem(spec, p, fc, current)
+        problem = Problem(spec, p, fc, current)
         costs.append(problem.numeric(problem.v_current)[0][0])
-        hard.append(_evaluate(problem, current, ["nominal"])[0]["objective"])
+        hard.append(evaluate(problem, current, ["nominal"])[0].objective)
     assert costs[1] - costs[0] > 0
     assert costs[2] - costs[1] == pytest.approx(2 * (costs[1] - costs[0]), rel=1e-9)
     # the hard-model verification scores the rate error the same way (smooth |x| aside)
@@ -250,5 +248,5 @@ def test_pipeline_counts_a_repeated_manoeuvre_once():
     run = tune_recordings([GEN / "paper_pitch_fig16.csv", GEN / "paper_pitch_fig17_payload100g.csv"],
                           spec=spec, do_fit=False)
     assert [s["name"] for s in run.tune.scenarios] == ["nominal", "payload +100 g"]
-    assert list(run.tune.reference_traces["nominal"]) == ["recorded: paper_pitch_fig16.csv"]
+    assert list(run.tune.results[0].before.references) == ["recorded: paper_pitch_fig16.csv"]
     assert run.tune.to_dict()["objective"]["reference"] == "recorded"

@@ -3,13 +3,13 @@
 The loop of one axis is opened at the plant input: a torque ``delta`` is added to that axis'
 command before the mixer, the other axes stay closed. Linearising the discrete closed-loop step
 gives ``T(z)`` from ``delta`` to the FC's own torque; with ``u_c = -L (delta + u_c)`` the loop
-transfer is ``L = -T / (1 + T)``. Gain and phase margins come from
-:func:`control.stability_margins`, the disk margin from :func:`control.disk_margins`.
+transfer is ``L = -T / (1 + T)``. The gain and phase margins are read off its frequency response
+by :func:`margins_from_response` (the one margin reader: the checks and ``bode.csv`` use it), the
+disk margin comes from :func:`control.disk_margins`.
 """
 
 from __future__ import annotations
 
-import functools
 import math
 import warnings
 from dataclasses import dataclass
@@ -18,14 +18,42 @@ import casadi as ca
 import control
 import numpy as np
 
-from quadtune.model import (AXES, GAIN_NAMES, PARAM_NAMES, ClosedLoop, FCConfig, Gains, ModelOptions,
-                   PhysicalParams)
+from quadtune.model import (AXES, GAIN_NAMES, OUTPUT_NAMES, PARAM_NAMES, ClosedLoop, FCConfig, Gains,
+                            ModelOptions, PhysicalParams)
+from quadtune.model.cache import StructureCache
 from quadtune.model.controller import FC_NAMES
+from quadtune.tuning.defaults import (DISK_MARGIN_STRIDE, MARGIN_FREQUENCIES, NYQUIST_FRACTION,
+                                      OMEGA_MIN_RAD_S, STABLE_TOL)
 
-__all__ = ["LoopMargins", "loop_transfer", "loop_margins"]
+__all__ = ["LoopMargins", "ResponseMargins", "frequency_grid", "loop_transfer", "loop_response",
+           "margins_from_response", "loop_margins", "margin_options"]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
+class ResponseMargins:
+    """Gain and phase margin read off a frequency response ``L(j w)``.
+
+    Attributes
+    ----------
+    gain_margin_db : float
+        Smallest gain increase [dB] at a -180 deg crossing where ``|L| < 1``; ``inf`` when there
+        is none.
+    phase_margin_deg : float
+        Distance of ``L`` from -180 deg [deg] at the main (highest-frequency) gain crossover;
+        ``inf`` when ``|L|`` never crosses 1.
+    crossover_hz : float
+        That gain crossover frequency [Hz] (nan when there is none).
+    phase_crossover_hz : float
+        The -180 deg crossing where the gain margin is read [Hz] (nan when there is none).
+    """
+
+    gain_margin_db: float
+    phase_margin_deg: float
+    crossover_hz: float
+    phase_crossover_hz: float
+
+
+@dataclass(frozen=True, kw_only=True)
 class LoopMargins:
     """Margins of one loop.
 
@@ -37,6 +65,8 @@ class LoopMargins:
     phase_margin_deg : float
     crossover_hz : float
         Gain crossover frequency [Hz] (nan when |L| < 1 everywhere).
+    phase_crossover_hz : float
+        Frequency [Hz] of the -180 deg crossing the gain margin is read at (nan when none).
     disk_margin : float
         Symmetric disk margin alpha (a skew-0 disk).
     stable : bool
@@ -47,6 +77,7 @@ class LoopMargins:
     gain_margin_db: float
     phase_margin_deg: float
     crossover_hz: float
+    phase_crossover_hz: float
     disk_margin: float
     stable: bool
 
@@ -56,18 +87,70 @@ class LoopMargins:
                 for k, v in self.__dict__.items()}
 
 
-def _hover_state(loop: ClosedLoop, params: PhysicalParams, fc: FCConfig):
+def frequency_grid(fc: FCConfig, n: int = MARGIN_FREQUENCIES) -> np.ndarray:
+    """Log grid [rad/s] from ``OMEGA_MIN_RAD_S`` to ``NYQUIST_FRACTION`` of the FC's Nyquist."""
+    return np.logspace(math.log10(OMEGA_MIN_RAD_S), math.log10(NYQUIST_FRACTION * math.pi / fc.dt), n)
+
+
+def margins_from_response(omega, lv) -> ResponseMargins:
+    """Gain and phase margin of the frequency response ``lv = L(j omega)``.
+
+    The attitude loops are conditionally stable (an integrator in the plant and one in the
+    controller give phases above -180 deg at low frequency), so the phase margin is read at the
+    main, highest-frequency gain crossover, and the gain margin is the smallest gain *increase*
+    at a -180 deg crossing where ``|L| < 1``. Crossings are interpolated linearly between grid
+    points (``|L|`` in log).
+
+    Parameters
+    ----------
+    omega : array (n,)
+        Increasing frequencies [rad/s].
+    lv : complex array (n,)
+        ``L`` at those frequencies.
+    """
+    omega = np.asarray(omega, float)
+    lv = np.asarray(lv).ravel()
+    mag = np.abs(lv)
+    above = mag >= 1
+    cross = np.nonzero(above[:-1] != above[1:])[0]
+    if cross.size:
+        k = cross[-1]
+        w = np.log(mag[k]) / (np.log(mag[k]) - np.log(mag[k + 1]))
+        lc = lv[k] + w * (lv[k + 1] - lv[k])
+        phase = math.degrees(math.atan2(lc.imag, lc.real))
+        pm = 180.0 - abs(phase)
+        wgc = omega[k] + w * (omega[k + 1] - omega[k])
+    else:
+        pm, wgc = float("inf"), float("nan")
+    flips = np.nonzero((np.sign(lv.imag[:-1]) != np.sign(lv.imag[1:])) & (lv.real[:-1] < 0))[0]
+    increases, where = [], []
+    for k in flips:
+        w = lv.imag[k] / (lv.imag[k] - lv.imag[k + 1])
+        m = abs(lv[k] + w * (lv[k + 1] - lv[k]))
+        if m < 1:
+            increases.append(1 / m)
+            where.append(omega[k] + w * (omega[k + 1] - omega[k]))
+    if increases:
+        j = int(np.argmin(increases))
+        gm_db, wpc = float(20 * np.log10(min(increases))), float(where[j])
+    else:
+        gm_db, wpc = float("inf"), float("nan")
+    return ResponseMargins(
+        gain_margin_db=gm_db, phase_margin_deg=float(pm),
+        crossover_hz=float(wgc / (2 * math.pi)) if np.isfinite(wgc) else float("nan"),
+        phase_crossover_hz=wpc / (2 * math.pi) if np.isfinite(wpc) else float("nan"))
+
+
+def _hover_state(loop: ClosedLoop, params: PhysicalParams):
     x0 = loop.initial_state(params)
     sp = np.array([0.0, 0.0, 0.0, params.mass * params.g])
     return x0, sp
 
 
-@functools.lru_cache(maxsize=16)
-def _linearisation(options: ModelOptions):
-    """Built once per model structure: ``(x, sp, p, gains, fc) -> (A, B[3], C[3], A_closed)``
-    at a given state with the loop opened at each axis' plant input."""
-    from quadtune.model import OUTPUT_NAMES
+_LINEARISATIONS = StructureCache("hover linearisations")
 
+
+def _build_linearisation(options: ModelOptions):
     loop = ClosedLoop(options)
     step = loop.loop_break_step()
     x = ca.SX.sym("x", loop.n_states)
@@ -84,17 +167,34 @@ def _linearisation(options: ModelOptions):
     return loop, lambda *args: [np.asarray(m) for m in fun(*args, zero)]
 
 
+def _linearisation(options: ModelOptions):
+    """Built once per model structure: ``(x, sp, p, gains, fc) -> (A, B[3], C[3], D[3])``
+    at a given state with the loop opened at each axis' plant input."""
+    return _LINEARISATIONS.get(options, lambda: _build_linearisation(options))
+
+
+def margin_options(params: PhysicalParams, fc: FCConfig) -> ModelOptions:
+    """The model options of a plant's linearisation when none are given (its delay in FC steps)."""
+    return ModelOptions(loop_rate_hz=fc.loop_rate_hz, translation=False,
+                        delay_steps=int(math.ceil(params.delay * fc.loop_rate_hz - 1e-9)))
+
+
 def loop_transfer(params: PhysicalParams, gains: Gains, fc: FCConfig, axis: str,
                   options: ModelOptions | None = None) -> control.StateSpace:
     """Discrete loop transfer ``L(z)`` of ``axis`` at hover (opened at the plant input)."""
-    options = options or _options(params, fc)
+    options = options or margin_options(params, fc)
     loop, lin = _linearisation(options)
     i = AXES.index(axis)
-    x0, sp = _hover_state(loop, params, fc)
+    x0, sp = _hover_state(loop, params)
     a, b, c, dd = lin(x0, sp, params.to_vector(), gains.to_vector(), fc.to_vector())
     a, b, c = _drop_frozen(a, b[:, i:i + 1], c[i:i + 1, :])
     t = control.ss(a, b, c, dd[i:i + 1, i:i + 1], fc.dt)
     return control.feedback(-t, -1)
+
+
+def loop_response(lt: control.StateSpace, omega) -> np.ndarray:
+    """``L(j omega)`` of a loop transfer (:func:`loop_transfer`) as a complex array."""
+    return np.asarray(control.frequency_response(lt, omega).complex).ravel()
 
 
 def _drop_frozen(a, b, c):
@@ -110,65 +210,37 @@ def _drop_frozen(a, b, c):
 
 
 def loop_margins(params: PhysicalParams, gains: Gains, fc: FCConfig,
-                 options: ModelOptions | None = None, n_freq: int = 1200) -> dict:
-    """:class:`LoopMargins` of the roll, pitch and yaw loops at hover.
+                 options: ModelOptions | None = None, n_freq: int = MARGIN_FREQUENCIES) -> dict:
+    """:class:`LoopMargins` of the roll, pitch and yaw loops at hover, by axis name.
 
-    The attitude loops are conditionally stable (an integrator in the plant and one in the
-    controller give phases above -180 deg at low frequency), so the margins are read off the
-    frequency response (:func:`control.frequency_response`) at the main, highest-frequency gain
-    crossover: the phase margin is the angular distance of ``L`` from -180 deg there, and the
-    gain margin the smallest gain *increase* at a -180 deg crossing where ``|L| < 1``.
-    Stability is decided from the eigenvalues of the linearised closed loop.
+    The margins are read by :func:`margins_from_response` on :func:`frequency_grid` with
+    ``n_freq`` points; stability is decided from the eigenvalues of the linearised closed loop.
     """
     out = {}
-    omega = np.logspace(-1, math.log10(0.999 * math.pi / fc.dt), n_freq)
+    omega = frequency_grid(fc, n_freq)
     stable = bool(np.max(np.abs(np.linalg.eigvals(_closed_loop_a(params, gains, fc, options))))
-                  < 1 - 1e-9)
+                  < 1 - STABLE_TOL)
     for axis in AXES:
         lt = loop_transfer(params, gains, fc, axis, options)
-        resp = control.frequency_response(lt, omega)
-        lv = np.asarray(resp.complex).ravel()
-        mag = np.abs(lv)
-        above = mag >= 1
-        cross = np.nonzero(above[:-1] != above[1:])[0]
-        if cross.size:
-            k = cross[-1]
-            w = np.log(mag[k]) / (np.log(mag[k]) - np.log(mag[k + 1]))
-            lc = lv[k] + w * (lv[k + 1] - lv[k])
-            phase = math.degrees(math.atan2(lc.imag, lc.real))
-            pm = 180.0 - abs(phase)
-            wgc = omega[k] + w * (omega[k + 1] - omega[k])
-        else:
-            pm, wgc = float("inf"), float("nan")
-        flips = np.nonzero((np.sign(lv.imag[:-1]) != np.sign(lv.imag[1:])) & (lv.real[:-1] < 0))[0]
-        increases = []
-        for k in flips:
-            w = lv.imag[k] / (lv.imag[k] - lv.imag[k + 1])
-            m = abs(lv[k] + w * (lv[k + 1] - lv[k]))
-            if m < 1:
-                increases.append(1 / m)
-        gm_db = float(20 * np.log10(min(increases))) if increases else float("inf")
+        m = margins_from_response(omega, loop_response(lt, omega))
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                dm = float(np.min(control.disk_margins(lt, omega[::10])[0]))
+                dm = float(np.min(control.disk_margins(lt, omega[::DISK_MARGIN_STRIDE])[0]))
         except Exception:  # noqa: BLE001 (python-control raises several types for degenerate loops)
             dm = float("nan")
-        out[axis] = LoopMargins(axis, gm_db, float(pm), float(wgc / (2 * math.pi)) if np.isfinite(wgc) else float("nan"),
-                                dm, stable)
+        out[axis] = LoopMargins(axis=axis, gain_margin_db=m.gain_margin_db,
+                                phase_margin_deg=m.phase_margin_deg, crossover_hz=m.crossover_hz,
+                                phase_crossover_hz=m.phase_crossover_hz, disk_margin=dm,
+                                stable=stable)
     return out
 
 
 def _closed_loop_a(params, gains, fc, options=None) -> np.ndarray:
     """State matrix of the linearised closed loop at hover (frozen states removed)."""
-    options = options or _options(params, fc)
+    options = options or margin_options(params, fc)
     loop, lin = _linearisation(options)
-    x0, sp = _hover_state(loop, params, fc)
+    x0, sp = _hover_state(loop, params)
     a = lin(x0, sp, params.to_vector(), gains.to_vector(), fc.to_vector())[0]
     a, _, _ = _drop_frozen(a, np.zeros((a.shape[0], 1)), np.zeros((1, a.shape[0])))
     return a
-
-
-def _options(params, fc) -> ModelOptions:
-    return ModelOptions(loop_rate_hz=fc.loop_rate_hz, translation=False,
-                        delay_steps=int(math.ceil(params.delay * fc.loop_rate_hz - 1e-9)))

@@ -1,0 +1,85 @@
+"""Named numerical defaults of the tuning: one table, each value with the reason for it.
+
+Changing a value here changes the tuner's answers (gains.json, result.json): do so deliberately.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "TRUST_FACTOR", "RATE_I_MIN_FRACTION", "DE_MAXITER", "DE_POPSIZE", "DE_TOL", "MAX_ITER",
+    "TIGHTEN_ROUNDS", "TIGHTEN_STEP", "MS_TIGHTEN", "SCREEN", "RANDOM_START_RANGE",
+    "PULL_BACK_STEPS", "IMPROVEMENT_TOL", "HOLD_S", "CHANGE_DEG", "MOVE_DEG", "REFERENCE_LEAD_S",
+    "MIN_REFERENCE_SCALE_DEG", "RATE_NORM_MIN", "CMD_TOL", "OVERSHOOT_TOL_PCT",
+    "HEADROOM_SHORTFALL_MIN", "OVERSHOOT_SHORTFALL_MIN", "SETTLE_BAND", "TYPICAL_GAIN",
+    "RATE_GAIN_GUESS", "RATE_P_GUESS", "PENALTY", "SMOOTH_MAX_BETA", "SENS_MIN_BETA",
+    "SMOOTH_ABS_EPS", "SETTLE_EPS", "NLP_FREQUENCIES", "NLP_FREQ_MIN_HZ", "NLP_NYQUIST_FRACTION",
+    "SUBSAMPLE", "IPOPT_OPTIONS", "SIMC_EXTRA_PERIODS", "SIMC_TAU_C_FACTOR", "SIMC_YAW_DETUNE",
+    "SIMC_ANGLE_SEPARATION", "MARGIN_FREQUENCIES", "BODE_FREQUENCIES", "OMEGA_MIN_RAD_S",
+    "NYQUIST_FRACTION", "DISK_MARGIN_STRIDE", "STABLE_TOL",
+]
+
+# -- the spec's defaults --------------------------------------------------------------------
+TRUST_FACTOR = 4.0          # gains stay within [current / 4, current x 4]: the fitted model is trusted that far
+RATE_I_MIN_FRACTION = 0.5   # steps do not measure disturbance rejection: keep half the integral action
+DE_MAXITER = 12             # the baseline's generations: enough to show where DE stands in seconds
+MAX_ITER = 150              # IPOPT iterations per start; converged runs take 20-80
+DE_POPSIZE = 10             # per variable; matched quadtune's objective sooner than scipy's 15 (README)
+DE_TOL = 1e-8               # effectively off: the baseline runs its full maxiter
+
+# -- search: starts, tightening, pull-back ------------------------------------------------------
+TIGHTEN_ROUNDS = 3          # re-solves with tightened bounds when the hard-model check fails; 1-2 suffice in practice
+TIGHTEN_STEP = 0.002        # added to a headroom/overshoot shortfall, so the re-solve clears it rather than touches it
+MS_TIGHTEN = 0.97           # factor on the allowed peak sensitivity per round when a margin check fails
+SCREEN = 32                 # log-uniform samples screened for each random start (cheap, one evaluation each)
+RANDOM_START_RANGE = (0.25, 3.0)  # random starts within these factors of the current gains (inside the bounds)
+PULL_BACK_STEPS = (1.0, 0.8, 0.6, 0.4, 0.2)  # fractions of a candidate's step tried until every check passes
+IMPROVEMENT_TOL = 1e-3      # a proposal must beat the current gains by 0.1 % to count as an improvement
+PENALTY = 100.0             # per unit of constraint violation in the derivative-free objective: dominates the cost
+
+# -- references and the objective -----------------------------------------------------------
+HOLD_S = 0.05               # a reference holding still this long [s] restarts the ITAE clock when it moves
+CHANGE_DEG = 0.01           # a reference sample differing by more [deg] is a change (recording noise is below)
+MOVE_DEG = 0.05             # a recording's desired angles move when they leave their start by this much [deg]
+REFERENCE_LEAD_S = 0.25     # kept before a recording's first move [s]: the response starts from rest
+MIN_REFERENCE_SCALE_DEG = 1.0  # an axis' error normaliser is at least 1 deg: small axes do not dominate
+RATE_NORM_MIN = 1e-6        # floor of the rate-error normaliser (angle P) [1/s]: no division by zero
+
+# -- checks on the hard model -----------------------------------------------------------------
+CMD_TOL = 1e-6              # motor command tolerance of the saturation check (round-off of the clip)
+OVERSHOOT_TOL_PCT = 0.05    # overshoot tolerance [percentage points]: the NLP's smooth max lands on the bound
+HEADROOM_SHORTFALL_MIN = 1e-6   # smaller headroom shortfalls are the check's tolerance, not a miss
+OVERSHOOT_SHORTFALL_MIN = 5e-4  # smaller overshoot shortfalls [fraction] are within OVERSHOOT_TOL_PCT
+SETTLE_BAND = 0.02          # settling: within 2 % of the step (the textbook band)
+
+# -- the NLP ------------------------------------------------------------------------------------
+TYPICAL_GAIN = {"angle_p": 4.0, "d_cutoff_hz": 50.0}  # scale of a gain whose current value is 0
+RATE_GAIN_GUESS = {"rate_i": 1.0, "rate_d": 0.02, "rate_ff": 0.1}  # x rate_p: scale of a zero rate gain
+RATE_P_GUESS = 0.5          # scale of a zero rate P [N m s/rad]
+SMOOTH_MAX_BETA = 500.0     # log-sum-exp sharpness of the constraint maxima: conservative by log(n)/500
+SENS_MIN_BETA = 200.0       # sharpness of the smooth minimum of |1 + L|^2 over the frequency grid
+SMOOTH_ABS_EPS = 1e-6       # |x| ~ sqrt(x^2 + eps): differentiable at zero error
+SETTLE_EPS = 1e-8           # the same for the settling band's |y/r - 1|
+NLP_FREQUENCIES = 40        # frequency grid of the NLP's sensitivity bound (the exact check uses more)
+NLP_FREQ_MIN_HZ = 0.3       # its lowest frequency [Hz]: below, the loops' gain is far above 1
+NLP_NYQUIST_FRACTION = 0.95  # its highest frequency, a fraction of Nyquist
+SUBSAMPLE = 10              # every 10th sample enters the time-domain constraints (50 Hz at 500 Hz)
+IPOPT_OPTIONS = {
+    "ipopt.hessian_approximation": "limited-memory",  # an exact Hessian of the rollouts costs 10x more
+    "ipopt.tol": 1e-5, "ipopt.acceptable_tol": 1e-4,  # gains to ~4 digits: well below the model's accuracy
+    "ipopt.acceptable_iter": 3,
+    "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",  # silent
+}
+
+# -- the classical rule (SIMC) ----------------------------------------------------------------
+SIMC_EXTRA_PERIODS = 1.5    # FC periods added to the transport delay (sample and hold, computation)
+SIMC_TAU_C_FACTOR = 1.5     # closed-loop time constant in units of max(delay, motor lag): SIMC's robust choice
+SIMC_YAW_DETUNE = 4.0       # yaw's closed-loop time constant is 4x slower: its authority is small
+SIMC_ANGLE_SEPARATION = 3.0  # the angle loop 3x slower than the rate loop (cascade separation)
+
+# -- margins ----------------------------------------------------------------------------------------
+MARGIN_FREQUENCIES = 1200   # log grid of the margin checks: crossings interpolated to well below 0.1 deg
+BODE_FREQUENCIES = 3000     # log grid of bode.csv (the report's figures)
+OMEGA_MIN_RAD_S = 0.1       # lowest frequency [rad/s]: below every crossover of a multicopter's loops
+NYQUIST_FRACTION = 0.999    # highest frequency, a fraction of Nyquist (the response is periodic beyond)
+DISK_MARGIN_STRIDE = 10     # every 10th frequency for the disk margin (it is reported, not checked)
+STABLE_TOL = 1e-9           # eigenvalues within 1 - 1e-9 of the unit circle count as stable

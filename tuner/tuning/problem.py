@@ -1,0 +1,381 @@
+"""The tuning NLP: reference-tracking costs, time-domain constraints on the standard steps and a
+sensitivity bound on every loop at hover, over scaled gains.
+
+The symbolic problem of one structure is built and compiled once per process
+(:class:`BuiltProblem`, kept in a :class:`quadtune.model.cache.StructureCache`); a
+:class:`Problem` fills it with one spec's data (plants, references, weights, bounds).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import threading
+from dataclasses import replace
+
+import casadi as ca
+import numpy as np
+
+from quadtune.model import (AXES, GAIN_NAMES, OUTPUT_NAMES, PARAM_NAMES, ClosedLoop, FCConfig, Gains,
+                            ModelOptions)
+from quadtune.model.cache import StructureCache
+from quadtune.model.compile import compiled
+from quadtune.tuning.defaults import (IPOPT_OPTIONS, NLP_FREQ_MIN_HZ, NLP_FREQUENCIES,
+                                      NLP_NYQUIST_FRACTION, PENALTY, RATE_GAIN_GUESS, RATE_NORM_MIN,
+                                      RATE_P_GUESS, SENS_MIN_BETA, SETTLE_BAND, SETTLE_EPS,
+                                      SMOOTH_ABS_EPS, SMOOTH_MAX_BETA, SUBSAMPLE, TYPICAL_GAIN)
+from quadtune.tuning.reference import trajectories
+from quadtune.tuning.sensitivity import axis_sensitivity, torque_effectiveness
+from quadtune.tuning.spec import TuneSpec
+
+__all__ = ["Problem", "BuiltProblem", "hard_loop", "clear_structures", "ROWS_ANGLE", "ROWS_RATE",
+           "ROWS_RATE_SP", "ROWS_CMD", "ROWS_THRUST"]
+
+ROWS_ANGLE = [OUTPUT_NAMES.index(a) for a in AXES]
+"""Rows of the model's outputs: roll, pitch, yaw [rad]."""
+ROWS_RATE = [OUTPUT_NAMES.index(a) for a in ("p", "q", "r")]
+"""Body rates [rad/s]."""
+ROWS_RATE_SP = [OUTPUT_NAMES.index(a) for a in ("p_sp", "q_sp", "r_sp")]
+"""The FC's rate setpoints [rad/s]."""
+ROWS_CMD = [OUTPUT_NAMES.index(f"cmd_{k}") for k in range(1, 5)]
+"""Motor commands (0..1)."""
+ROWS_THRUST = [OUTPUT_NAMES.index(f"thrust_{k}") for k in range(1, 5)]
+"""Motor thrusts [N]."""
+
+_STRUCTURES = StructureCache("tuning NLP structures")
+_HARD_LOOPS = StructureCache("hard-limited closed loops")
+
+
+def clear_structures() -> None:
+    """Forget the built NLP structures and hard-model loops of this process (as a new process
+    starts: compiled code stays on disk)."""
+    _STRUCTURES.clear()
+    _HARD_LOOPS.clear()
+
+
+def hard_loop(options: ModelOptions) -> ClosedLoop:
+    """One hard-limited closed loop per model structure (its compiled rollouts are kept)."""
+    return _HARD_LOOPS.get(options, lambda: ClosedLoop(options))
+
+
+def _smooth_max(x, beta):
+    """Log-sum-exp maximum of the entries of ``x``: above the true maximum by at most
+    ``log(n) / beta``, so constraints on it are conservative."""
+    m = ca.mmax(x)
+    return m + ca.log(ca.sum1(ca.exp(beta * (ca.vec(x) - m)))) / beta
+
+
+def _smooth_abs(x):
+    return ca.sqrt(x ** 2 + SMOOTH_ABS_EPS)
+
+
+class BuiltProblem:
+    """The symbolic problem of one structure, compiled once per process: the evaluator
+    ``(v, data...) -> [costs; constraints]`` with its Jacobian, and IPOPT solvers on it (one
+    per thread: a CasADi solver is not re-entrant)."""
+
+    def __init__(self, key, build):
+        self.key = key
+        self.evaluator, self.shapes = build()
+        self._free: list = []
+        self._lock = threading.Lock()
+
+    @classmethod
+    def get(cls, key, build) -> "BuiltProblem":
+        """The structure ``key``, built by ``build() -> (evaluator, shapes)`` on first use."""
+        return _STRUCTURES.get(key, lambda: cls(key, build))
+
+    def nlp(self, ns: int, nv: int, aggregate: str, max_iter: int):
+        """An IPOPT solver ``(x0, p, bounds) -> x`` (reused when free), as ``(tag, solver)``."""
+        with self._lock:
+            for k, (tag, s) in enumerate(self._free):
+                if tag == (aggregate, max_iter):
+                    return self._free.pop(k)
+        vx = ca.MX.sym("v", nv)
+        p = ca.MX.sym("p", sum(r * c for r, c in self.shapes))
+        pieces, o = [], 0
+        for r, c in self.shapes:
+            pieces.append(ca.reshape(p[o:o + r * c], r, c))
+            o += r * c
+        out = self.evaluator(vx, *pieces)
+        cost, g = out[:ns], out[ns:]
+        if aggregate == "worst":
+            z = ca.MX.sym("z")
+            x, f, g = ca.vertcat(vx, z), z, ca.vertcat(cost - z, g)
+        else:
+            x, f = vx, ca.sum1(cost) / ns
+        solver = ca.nlpsol("tune", "ipopt", {"x": x, "f": f, "g": g, "p": p},
+                           {**IPOPT_OPTIONS, "ipopt.max_iter": max_iter})
+        return ((aggregate, max_iter), solver)
+
+    def release(self, item) -> None:
+        """Give a solver of :meth:`nlp` back for reuse."""
+        with self._lock:
+            self._free.append(item)
+
+
+class Problem:
+    """The NLP for a set of scenarios: reference-tracking costs, time-domain constraints on the
+    standard steps and a sensitivity bound on every loop at hover, one compiled function with
+    its Jacobian (built once per problem structure and process).
+
+    Parameters
+    ----------
+    spec : TuneSpec
+    scen_params : list of PhysicalParams
+        The plant of each scenario.
+    fc : FCConfig
+    current : Gains
+        The current gains: the scale of the variables and the centre of the trust region.
+    references : sequence of Reference
+        The recorded references (``spec.reference == "recorded"``).
+    """
+
+    N_FREQ = NLP_FREQUENCIES
+    SUBSAMPLE = SUBSAMPLE
+
+    def __init__(self, spec: TuneSpec, scen_params: list, fc: FCConfig, current: Gains,
+                 references=()):
+        self.spec, self.fc, self.current = spec, fc, current
+        self.scen_params = scen_params
+        dt = fc.dt
+        self.trajectories = trajectories(spec, dt, references)
+        self.n = self.trajectories[0].n
+        nd = max(int(math.ceil(max(p.delay for p in scen_params) / dt - 1e-9)), 0)
+        self.smooth_opts = ModelOptions(loop_rate_hz=fc.loop_rate_hz, translation=False,
+                                        saturation="smooth", delay_steps=nd)
+        self.hard_opts = replace(self.smooth_opts, saturation="hard")
+        self.t = np.arange(self.n) * dt
+        # decision variables
+        g0 = current.to_vector()
+        self.var_index = []  # list of lists of gain-vector indices per variable
+        self.var_names = []
+        axes = ("roll", "yaw") if spec.tie_roll_pitch else AXES
+        for axis in axes:
+            for f in spec.variables:
+                idx = [GAIN_NAMES.index(f"{axis}.{f}")]
+                if spec.tie_roll_pitch and axis == "roll":
+                    idx.append(GAIN_NAMES.index(f"pitch.{f}"))
+                self.var_index.append(idx)
+                self.var_names.append(f"{'roll+pitch' if len(idx) > 1 else axis}.{f}")
+        nv = len(self.var_index)
+        self.scale = np.empty(nv)
+        self.lo, self.hi = np.empty(nv), np.empty(nv)
+        for j, idx in enumerate(self.var_index):
+            cur = float(np.mean(g0[idx]))
+            field_name = self.var_names[j].split(".")[1]
+            axis = self.var_names[j].split(".")[0].split("+")[0]
+            rate_p = g0[GAIN_NAMES.index(f"{axis}.rate_p")]
+            if field_name in RATE_GAIN_GUESS:
+                guess = rate_p if field_name == "rate_i" else RATE_GAIN_GUESS[field_name] * rate_p
+            elif field_name == "rate_p":
+                guess = RATE_P_GUESS
+            else:
+                guess = TYPICAL_GAIN.get(field_name, 1.0)
+            self.scale[j] = cur if cur > 0 else guess
+            lo_f = 1.0 / spec.trust_factor if cur > 0 else 0.0
+            if field_name == "rate_i" and cur > 0:
+                lo_f = max(lo_f, spec.rate_i_min_fraction)
+            self.lo[j], self.hi[j] = lo_f, spec.trust_factor
+        self.v_current = self.v_of(current, g0)
+        self.g0 = g0
+        # |S| = |1 + T| <= Ms at the plant input guarantees PM >= 2 asin(1/(2 Ms)) and
+        # GM >= Ms / (Ms - 1); take the Ms that gives both required margins
+        gm = 10 ** (spec.gain_margin_db / 20)
+        self.ms_max = min(1 / (2 * math.sin(math.radians(spec.phase_margin_deg) / 2)),
+                          gm / (gm - 1) if gm > 1 else np.inf)
+        self.settle_k = (None if spec.settling_time_s is None
+                         else int(round(spec.settling_time_s / dt)))
+        structure = (len(scen_params), nv, tuple((tr.n, tr.step_axis, tr.is_cost,
+                                                  tr.disturbance is not None)
+                                                 for tr in self.trajectories),
+                     spec.objective, spec.effort_weight > 0, spec.rate_weight > 0, self.settle_k,
+                     self.smooth_opts, self.N_FREQ, self.SUBSAMPLE)
+        self.built = BuiltProblem.get(structure, lambda: self._build(structure))
+        self.evaluator = self.built.evaluator
+        self.n_costs = len(scen_params)
+        self._bounds()
+        self.data = self._data()
+        self.p_value = np.concatenate([np.asarray(d, float).ravel(order="F") for d in self.data])
+
+    def gains_of(self, v) -> Gains:
+        """The gains of the scaled variables ``v`` (the untuned gains stay current)."""
+        g = self.g0.copy()
+        for j, idx in enumerate(self.var_index):
+            g[idx] = v[j] * self.scale[j]
+        return Gains.from_vector(g)
+
+    def v_of(self, gains: Gains, g=None) -> np.ndarray:
+        """The scaled variables of ``gains`` (tied gains averaged)."""
+        g = gains.to_vector() if g is None else g
+        return np.array([np.mean(g[idx]) for idx in self.var_index]) / self.scale
+
+    def in_bounds(self, gains: Gains) -> Gains:
+        """``gains`` with the tuned entries clipped into the problem's bounds."""
+        return self.gains_of(np.clip(self.v_of(gains), self.lo, self.hi))
+
+    def _build(self, structure):
+        """The symbolic problem: ``(v, data...) -> [cost per scenario; constraints]``."""
+        spec = self.spec
+        loop = ClosedLoop(self.smooth_opts)
+        nx, ns, nv = loop.n_states, len(self.scen_params), len(self.var_index)
+        n_freq = self.N_FREQ
+        sym = {}
+
+        def arg(name, rows, cols=1):
+            sym[name] = ca.MX.sym(name, rows, cols)
+            return sym[name]
+
+        v = ca.MX.sym("v", nv)
+        g_fixed, emap, scale = arg("g_fixed", len(GAIN_NAMES)), arg("E", len(GAIN_NAMES), nv), arg("scale", nv)
+        fcv, x0s = arg("fc", self.fc.to_vector().size), arg("x0s", nx, ns)
+        ps = arg("ps", len(self.scen_params[0].to_vector()), ns)
+        zc, zs, kappa = arg("zc", n_freq), arg("zs", n_freq), arg("kappa", 3, ns)
+        effort, rate_weight, rate_norm = arg("effort_weight", 1), arg("rate_weight", 1), arg("rate_norm", 3)
+        traj = [(arg(f"ref{j}", 3, tr.n), arg(f"tw{j}", 1, tr.n), arg(f"w{j}", 3), arg(f"s{j}", 3),
+                 arg(f"d{j}", 3) if tr.disturbance is not None else None)
+                for j, tr in enumerate(self.trajectories)]
+        gains = g_fixed + ca.mtimes(emap, scale * v)
+        rows_angle, rows_cmd = ROWS_ANGLE, ROWS_CMD
+        costs, cons, ms = [], [], []
+        measure = _smooth_abs if spec.objective == "itae" else (lambda x: x ** 2)
+        for k in range(ns):
+            p, x0 = ps[:, k], x0s[:, k]
+            thrust = p[PARAM_NAMES.index("mass")] * p[PARAM_NAMES.index("g")]  # hover
+            total = 0
+            for tr, (ref, tw, w, s, dist) in zip(self.trajectories, traj):
+                sp = ca.vertcat(ref, ca.repmat(thrust, 1, tr.n))
+                if dist is None:
+                    _, y = loop.rollout(tr.n)(x0, sp, p, gains, fcv)
+                else:
+                    _, y = loop.rollout(tr.n, disturbance=True)(x0, sp, p, gains, fcv, dist)
+                if tr.is_cost:
+                    err = measure((ref - y[rows_angle, :]) / ca.repmat(s, 1, tr.n))
+                    if spec.rate_weight > 0:
+                        er = (y[ROWS_RATE_SP, :] - y[ROWS_RATE, :]) / ca.repmat(s * rate_norm, 1, tr.n)
+                        err = err + rate_weight * measure(er)
+                    total += ca.dot(w, ca.mtimes(err, tw.T))
+                    if spec.effort_weight > 0:
+                        total += effort * ca.sumsqr(ca.diff(y[rows_cmd, :], 1, 1))
+                sub = slice(0, tr.n, self.SUBSAMPLE)
+                cmd = ca.vec(y[rows_cmd, sub])
+                if tr.step_axis is not None:
+                    i = tr.step_axis
+                    cons.append(_smooth_max(y[rows_angle[i], sub] / s[i], SMOOTH_MAX_BETA))  # overshoot
+                cons.append(_smooth_max(cmd, SMOOTH_MAX_BETA))         # highest motor command
+                cons.append(_smooth_max(-cmd, SMOOTH_MAX_BETA))        # minus the lowest
+                if tr.step_axis is not None and self.settle_k is not None:
+                    d = y[rows_angle[tr.step_axis], self.settle_k::self.SUBSAMPLE] / s[tr.step_axis] - 1
+                    cons.append(_smooth_max(ca.sqrt(d ** 2 + SETTLE_EPS), SMOOTH_MAX_BETA))
+            costs.append(total)
+            sens = axis_sensitivity(p, gains, kappa[:, k], zc, zs, self.fc.dt)
+            for i in range(3):  # smallest |1 + L|^2 of each loop (a smooth minimum)
+                ms.append(-_smooth_max(-sens[i * n_freq:(i + 1) * n_freq], SENS_MIN_BETA))
+        out = ca.vertcat(*costs, *cons, *ms)
+        names = list(sym)
+        data = [sym[n] for n in names]
+        tag = hashlib.sha256(repr(structure).encode()).hexdigest()[:10]
+        fun = ca.Function(f"tune_problem_{ns}_{nv}_{tag}", [v] + data, [out], ["v"] + names, ["out"],
+                          {"is_diff_in": [True] + [False] * len(data), "ad_weight": 1})
+        return compiled(fun, with_jacobian=True), [d.shape for d in data]
+
+    def _bounds(self, tighten: dict | None = None):
+        """Bounds of the outputs after the costs (smooth maxima are conservative), tightened by
+        ``tighten`` (``headroom``, ``overshoot``: fractions; ``ms``: factor on the allowed peak
+        sensitivity) where the hard-model check found the smooth model optimistic."""
+        spec = self.spec
+        t = {"headroom": 0.0, "overshoot": 0.0, "ms": 1.0, **(tighten or {})}
+        ns = len(self.scen_params)
+        lb, ub = [], []
+        for _ in self.scen_params:
+            for tr in self.trajectories:
+                if tr.step_axis is not None:
+                    lb.append(-np.inf)
+                    ub.append(1 + spec.overshoot_max - t["overshoot"])
+                lb += [-np.inf, -np.inf]
+                ub += [1 - spec.headroom - t["headroom"], -spec.headroom - t["headroom"]]
+                if tr.step_axis is not None and self.settle_k is not None:
+                    lb.append(-np.inf)
+                    ub.append(SETTLE_BAND)
+        lb += [1.0 / (self.ms_max * t["ms"]) ** 2] * (3 * ns)  # |1 + L|^2 >= 1 / Ms^2
+        ub += [np.inf] * (3 * ns)
+        self.lbg, self.ubg = np.array(lb), np.array(ub)
+        if spec.aggregate == "worst":
+            self.lbg_nlp = np.concatenate([np.full(ns, -np.inf), self.lbg])
+            self.ubg_nlp = np.concatenate([np.zeros(ns), self.ubg])
+        else:
+            self.lbg_nlp, self.ubg_nlp = self.lbg, self.ubg
+
+    def _data(self) -> list:
+        """The numeric inputs after ``v``, in the order of :meth:`_build`."""
+        spec, dt = self.spec, self.fc.dt
+        loop = ClosedLoop(self.smooth_opts)
+        nv = len(self.var_index)
+        g_fix = self.g0.copy()
+        e = np.zeros((len(GAIN_NAMES), nv))
+        for j, idx in enumerate(self.var_index):
+            g_fix[idx] = 0.0
+            e[idx, j] = 1.0
+        omega = np.logspace(math.log10(2 * math.pi * NLP_FREQ_MIN_HZ),
+                            math.log10(NLP_NYQUIST_FRACTION * math.pi / dt), self.N_FREQ)
+        # rate errors are normalised by the rate demand of the reference under the current gains
+        self.rate_norm = np.maximum([getattr(self.current, a).angle_p for a in AXES], RATE_NORM_MIN)
+        data = [g_fix, e, self.scale, self.fc.to_vector(),
+                np.column_stack([loop.initial_state(p) for p in self.scen_params]),
+                np.column_stack([p.to_vector() for p in self.scen_params]),
+                np.cos(omega * dt), np.sin(omega * dt),
+                np.column_stack([torque_effectiveness(p, self.fc) for p in self.scen_params]),
+                np.array([spec.effort_weight]), np.array([spec.rate_weight]), self.rate_norm]
+        for tr in self.trajectories:
+            data += [tr.angles, tr.time_weights(spec.objective, dt).reshape(1, -1), tr.weights,
+                     tr.scale]
+            if tr.disturbance is not None:
+                data.append(tr.disturbance)
+        return data
+
+    def tighten(self, tighten: dict | None) -> None:
+        """Tighten the NLP's bounds (see :meth:`_bounds`); None: back to the spec's."""
+        self._bounds(tighten)
+
+    def numeric(self, v):
+        """(costs per scenario, constraint values) for gains ``v``."""
+        out = np.asarray(self.evaluator(v, *self.data)).ravel()
+        return out[:self.n_costs], out[self.n_costs:]
+
+    def hard_rollout(self, n: int | None = None, disturbance: bool = False):
+        """The hard-limited model and its compiled rollout over ``n`` steps (built on first use)."""
+        loop = hard_loop(self.hard_opts)
+        return loop, loop.rollout(n or self.n, compiled=True, disturbance=disturbance)
+
+    def aggregate(self, costs) -> float:
+        """Worst case or mean of per-scenario costs (``spec.aggregate``)."""
+        costs = np.asarray(costs, float).ravel()
+        return float(costs.max() if self.spec.aggregate == "worst" else costs.mean())
+
+    def solve(self, v0):
+        """IPOPT from ``v0``; returns (v, stats). Safe to call from several threads."""
+        costs0 = self.numeric(v0)[0]
+        if self.spec.aggregate == "worst":
+            x0 = np.concatenate([v0, [costs0.max()]])
+            lbx = np.concatenate([self.lo, [-np.inf]])
+            ubx = np.concatenate([self.hi, [np.inf]])
+        else:
+            x0, lbx, ubx = v0, self.lo, self.hi
+        item = self.built.nlp(self.n_costs, len(self.var_index), self.spec.aggregate,
+                              self.spec.max_iter)
+        try:
+            solver = item[1]
+            sol = solver(x0=x0, p=self.p_value, lbx=lbx, ubx=ubx, lbg=self.lbg_nlp, ubg=self.ubg_nlp)
+            st = solver.stats()
+        finally:
+            self.built.release(item)
+        v = np.asarray(sol["x"]).ravel()[:len(self.var_index)]
+        return np.clip(v, self.lo, self.hi), {"status": st["return_status"],
+                                               "success": bool(st["success"]),
+                                               "iterations": int(st["iter_count"])}
+
+    def penalised(self, v) -> float:
+        """Objective plus a penalty on constraint violation (the derivative-free baseline's)."""
+        costs, g = self.numeric(v)
+        viol = np.maximum(g - self.ubg, 0).sum() + np.maximum(self.lbg - g, 0).sum()
+        return self.aggregate(costs) + PENALTY * viol

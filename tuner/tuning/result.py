@@ -1,0 +1,290 @@
+"""A tuning run's result and its files: gains.json, result.json, steps.csv, bode.csv, the
+reference table and the figures. Everything a report shows is written here, so it renders from
+the run folder alone."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from quadtune.data.atomic import atomic_path, save_figure, write_text
+from quadtune.model import AXES, FCConfig, Gains, ModelOptions, Vehicle
+from quadtune.tuning.defaults import BODE_FREQUENCIES
+from quadtune.tuning.evaluate import ScenarioEvaluation
+from quadtune.tuning.margins import frequency_grid, loop_response, loop_transfer
+from quadtune.tuning.spec import TuneSpec
+
+__all__ = ["ScenarioResult", "TuneResult", "GAIN_UNITS"]
+
+GAIN_UNITS = {"angle_p": "1/s", "rate_p": "N m s/rad", "rate_i": "N m/rad",
+              "rate_d": "N m s^2/rad", "d_cutoff_hz": "Hz", "rate_ff": "N m s/rad"}
+"""Units of the gains in gains.json."""
+
+_WHEN = ("before", "after")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ScenarioResult:
+    """One scenario's evaluation with the current and the proposed gains.
+
+    Attributes
+    ----------
+    name : str
+    before, after : ScenarioEvaluation
+    """
+
+    name: str
+    before: ScenarioEvaluation
+    after: ScenarioEvaluation
+
+    def to_dict(self) -> dict:
+        """result.json's scenario entry: name, before, after, the plant's thrust limits [N] and
+        its physical parameters (:meth:`quadtune.model.PhysicalParams.to_dict`)."""
+        p = self.before.params
+        return {"name": self.name, "before": self.before.to_dict(), "after": self.after.to_dict(),
+                "thrust_limits_n": [float(p.thrust_min), float(p.thrust_max)],
+                "params": p.to_dict()}
+
+
+@dataclass(kw_only=True)
+class TuneResult:
+    """A tuning run: proposal, baselines, per-scenario checks.
+
+    Attributes
+    ----------
+    before, after : Gains
+        Current and proposed gains (physical units).
+    improved : bool
+        The proposal differs from the current gains and is better.
+    safe : bool
+        Every constraint holds in every scenario for the proposal.
+    status : str
+        What happened, in words (also when the current gains are proposed).
+    objective_before, objective_after : float
+        The spec's aggregate objective of the current and proposed gains (hard model).
+    results : list of ScenarioResult
+        Per scenario: the hard-model evaluation before and after.
+    baselines : dict
+        Name -> :class:`quadtune.tuning.baselines.Baseline`: the current gains, the classical
+        rule and the derivative-free search.
+    solver : dict
+        IPOPT status, iterations, starts, wall time (JSON-ready).
+    spec : TuneSpec
+    fc : FCConfig
+        The FC the gains are for.
+    model_options : ModelOptions
+        The hard-limited model of the checks (delay steps, loop rate).
+    vehicle : Vehicle or None
+    """
+
+    before: Gains
+    after: Gains
+    improved: bool
+    safe: bool
+    status: str
+    objective_before: float
+    objective_after: float
+    results: list
+    baselines: dict
+    solver: dict
+    spec: TuneSpec
+    fc: FCConfig
+    model_options: ModelOptions
+    vehicle: Vehicle | None = None
+
+    @property
+    def loop_rate_hz(self) -> float:
+        """The FC loop rate [Hz]."""
+        return self.fc.loop_rate_hz
+
+    @property
+    def delay_steps(self) -> int:
+        """Transport delay of the checked model [FC steps]."""
+        return self.model_options.delay_steps
+
+    @property
+    def scenarios(self) -> list:
+        """Per scenario, JSON-ready (result.json's ``scenarios``): see :meth:`ScenarioResult.to_dict`."""
+        return [r.to_dict() for r in self.results]
+
+    def gains_dict(self) -> dict:
+        """``gains.json``: ``{"before": G, "after": G, "loop_rate_hz": ...}``."""
+        return {"before": self.before.to_dict(), "after": self.after.to_dict(),
+                "loop_rate_hz": self.loop_rate_hz, "units": dict(GAIN_UNITS)}
+
+    def to_dict(self) -> dict:
+        """``result.json``."""
+        return {"status": self.status, "improved": self.improved, "safe": self.safe,
+                "objective": {"measure": self.spec.objective, "aggregate": self.spec.aggregate,
+                              "reference": self.spec.reference,
+                              "before": self.objective_before, "after": self.objective_after,
+                              "ratio": self.objective_after / self.objective_before
+                              if self.objective_before else None},
+                "scenarios": self.scenarios,
+                "baselines": {k: b.to_dict() for k, b in self.baselines.items()},
+                "solver": self.solver, "spec": self.spec.to_dict(),
+                "loop_rate_hz": self.loop_rate_hz, "delay_steps": self.delay_steps}
+
+    def to_pandas(self):
+        """Per scenario and axis: metrics before and after."""
+        import pandas as pd
+
+        rows = []
+        for sc in self.scenarios:
+            for axis in AXES:
+                for when in _WHEN:
+                    rows.append(dict(scenario=sc["name"], axis=axis, gains=when,
+                                     **sc[when]["axes"][axis]))
+        return pd.DataFrame(rows)
+
+    def bode(self, n_freq: int = BODE_FREQUENCIES):
+        """``L(j w)`` at hover of every scenario, axis and gain set, on the margins' log grid
+        (:func:`quadtune.tuning.margins.frequency_grid`) with ``n_freq`` points.
+
+        Returns
+        -------
+        omega : numpy.ndarray (n_freq,)
+            [rad/s]
+        responses : dict
+            ``(scenario, axis, when) -> complex array (n_freq,)``.
+        """
+        omega = frequency_grid(self.fc, n_freq)
+        out = {}
+        for r in self.results:
+            for when, gains in (("before", self.before), ("after", self.after)):
+                for axis in AXES:
+                    lt = loop_transfer(r.before.params, gains, self.fc, axis, self.model_options)
+                    out[(r.name, axis, when)] = loop_response(lt, omega)
+        return omega, out
+
+    def plot(self, path=None):
+        """Step responses before/after per scenario and axis; PNG if ``path``."""
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(len(self.results), 3, figsize=(11, 2.6 * len(self.results)),
+                               squeeze=False, sharex=True)
+        for i, res in enumerate(self.results):
+            for j, axis in enumerate(AXES):
+                b, a_ = res.before.axes[axis], res.after.axes[axis]
+                a = ax[i, j]
+                a.plot(b.t, np.full_like(b.t, b.desired_deg), "k--", lw=1, label="desired")
+                a.plot(b.t, b.angle_deg, color="C3", lw=1.2, label="before")
+                a.plot(b.t, a_.angle_deg, color="C0", lw=1.2, label="after")
+                a.set_title(f"{res.name}: {axis}", fontsize=9)
+                a.set_ylabel("deg")
+        ax[0, 0].legend(fontsize=8)
+        for a in ax[-1]:
+            a.set_xlabel("time [s]")
+        return save_figure(fig, path)
+
+    def plot_reference(self, path=None):
+        """The objective's references (doublets, recorded) before/after: a row per scenario
+        and reference, a column per axis; PNG if ``path``."""
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        rows = [(res, name) for res in self.results for name in res.before.references]
+        fig, ax = plt.subplots(len(rows), 3, figsize=(11, 2.6 * len(rows)), squeeze=False)
+        for i, (res, name) in enumerate(rows):
+            b, a_ = res.before.references[name], res.after.references[name]
+            for j, axis in enumerate(AXES):
+                a = ax[i, j]
+                a.plot(b.t, b.desired_deg[j], "k--", lw=1, label="desired")
+                a.plot(b.t, b.angle_deg[j], color="C3", lw=1.1, label="before")
+                a.plot(b.t, a_.angle_deg[j], color="C0", lw=1.1, label="after")
+                a.set_title(f"{res.name}, {name}: {axis}", fontsize=8)
+                a.set_ylabel("deg")
+                lo, hi = a.get_ylim()
+                if hi - lo < 1.0:  # an axis that does not move: rounding noise, not a response
+                    mid = 0.5 * (lo + hi)
+                    a.set_ylim(mid - 0.5, mid + 0.5)
+        ax[0, 0].legend(fontsize=8)
+        for a in ax[-1]:
+            a.set_xlabel("time [s]")
+        return save_figure(fig, path)
+
+    def save(self, out_dir) -> dict:
+        """``gains.json``, ``result.json``, FC parameter files, ``steps.csv``, ``bode.csv`` and
+        ``steps.png`` (and the references' table and figure) into ``out_dir``; returns the paths."""
+        from quadtune.firmware.formats import write_formats
+
+        out = Path(out_dir)
+        paths = {"gains": write_text(out / "gains.json", json.dumps(self.gains_dict(), indent=2)),
+                 "result": write_text(out / "result.json", json.dumps(self.to_dict(), indent=2,
+                                                                      default=_json_default))}
+        if self.vehicle is not None:
+            paths.update(write_formats(self.after, self.vehicle, out,
+                                       note=f"status: {self.status}"))
+        self.plot(out / "steps.png")
+        paths["plot"] = out / "steps.png"
+        paths["steps"] = self._write_steps(out / "steps.csv")
+        paths["bode"] = self._write_bode(out / "bode.csv")
+        if any(r.before.references for r in self.results):
+            paths["reference"] = self._write_reference(out / "reference.csv")
+            self.plot_reference(out / "reference.png")
+            paths["reference_plot"] = out / "reference.png"
+        return paths
+
+    def _write_reference(self, path) -> Path:
+        """The references as a long table: scenario, reference, axis, t, desired, before, after [deg]."""
+        import pandas as pd
+
+        frames = []
+        for res in self.results:
+            for name, b in res.before.references.items():
+                a_ = res.after.references[name]
+                for j, axis in enumerate(AXES):
+                    frames.append(pd.DataFrame({"scenario": res.name, "reference": name, "axis": axis,
+                                                "t": b.t, "desired": b.desired_deg[j],
+                                                "before": b.angle_deg[j], "after": a_.angle_deg[j]}))
+        with atomic_path(path) as tmp:
+            pd.concat(frames).to_csv(tmp, index=False, float_format="%.6g")
+        return Path(path)
+
+    def _write_steps(self, path) -> Path:
+        """Step responses before/after as a long table: scenario, axis, t [s], desired, before,
+        after [deg], then thrust_before_k, thrust_after_k [N] and cmd_before_k, cmd_after_k
+        (0..1) of motor k = 1..4, from the same hard-model rollouts."""
+        import pandas as pd
+
+        frames = []
+        for res in self.results:
+            for axis in res.before.axes:
+                b, a_ = res.before.axes[axis], res.after.axes[axis]
+                cols = {"scenario": res.name, "axis": axis, "t": b.t,
+                        "desired": np.full(b.t.size, b.desired_deg), "before": b.angle_deg,
+                        "after": a_.angle_deg}
+                for kind, attr in (("thrust", "thrust_n"), ("cmd", "cmd")):
+                    for when, ev in (("before", b), ("after", a_)):
+                        for k in range(4):
+                            cols[f"{kind}_{when}_{k + 1}"] = getattr(ev, attr)[k]
+                frames.append(pd.DataFrame(cols))
+        with atomic_path(path) as tmp:
+            pd.concat(frames).to_csv(tmp, index=False, float_format="%.6g")
+        return Path(path)
+
+    def _write_bode(self, path) -> Path:
+        """:meth:`bode` as a long table: scenario, axis, when, omega_rad_s, re, im."""
+        import pandas as pd
+
+        omega, resp = self.bode()
+        frames = [pd.DataFrame({"scenario": sc, "axis": axis, "when": when, "omega_rad_s": omega,
+                                "re": lv.real, "im": lv.imag})
+                  for (sc, axis, when), lv in resp.items()]
+        with atomic_path(path) as tmp:
+            pd.concat(frames).to_csv(tmp, index=False, float_format="%.10g")
+        return Path(path)
+
+
+def _json_default(o):
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    return str(o)

@@ -1,0 +1,193 @@
+"""The search: IPOPT from several starts, the verified outer loop (tighten the bounds where the
+hard-model check fails, then pull candidates back towards the current gains until every check
+passes), and the baselines."""
+
+from __future__ import annotations
+
+import os
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+from quadtune.model import FCConfig, Gains, InputError, PhysicalParams, Vehicle
+from quadtune.tuning.baselines import baseline_of, differential_evolution_baseline, simc_gains
+from quadtune.tuning.defaults import (IMPROVEMENT_TOL, MS_TIGHTEN, PULL_BACK_STEPS,
+                                      RANDOM_START_RANGE, SCREEN, TIGHTEN_ROUNDS, TIGHTEN_STEP)
+from quadtune.tuning.evaluate import aggregate, evaluate, shortfalls
+from quadtune.tuning.problem import Problem
+from quadtune.tuning.result import ScenarioResult, TuneResult
+from quadtune.tuning.spec import TuneSpec, scenario_params
+
+__all__ = ["tune", "available_cores", "default_threads"]
+
+
+def available_cores() -> int:
+    """Processor cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def default_threads() -> int:
+    """Threads of the IPOPT starts: ``$QUADTUNE_THREADS`` if set, else :func:`available_cores`."""
+    env = os.environ.get("QUADTUNE_THREADS")
+    if env:
+        return max(1, int(env))
+    return available_cores()
+
+
+def _starts(problem: Problem, rng, v_simc) -> list:
+    """(label, v0) of every IPOPT start: the random ones first (the best of SCREEN log-uniform
+    samples each, by the penalised objective), so that their longer solves from far away
+    overlap the two informed starts, then the current gains and the classical rule."""
+    lo_f, hi_f = RANDOM_START_RANGE
+    starts = []
+    for k in range(problem.spec.multistart):
+        cands = np.exp(rng.uniform(np.log(np.maximum(problem.lo, lo_f)),
+                                   np.log(np.minimum(problem.hi, hi_f)), size=(SCREEN, problem.lo.size)))
+        starts.append((f"random {k + 1}", cands[int(np.argmin([problem.penalised(c) for c in cands]))]))
+    return starts + [("current", problem.v_current), ("classical rule", v_simc)]
+
+
+def _tighten_rounds(problem: Problem, runs: list, solver_stats: list, names) -> tuple:
+    """Check the best candidate on the hard model and the exact margins; where the smooth
+    model was optimistic, tighten those bounds and solve again from it (up to TIGHTEN_ROUNDS).
+    Appends the re-solves to ``runs``/``solver_stats``; returns (best index, {index: evaluation})."""
+    spec = problem.spec
+    best = int(np.argmin([s["objective_smooth"] for s in solver_stats]))
+    tighten = {"headroom": 0.0, "overshoot": 0.0, "ms": 1.0}
+    checked = {}  # candidate index -> its evaluation at full step
+    for round_ in range(1, TIGHTEN_ROUNDS + 1):
+        checked[best] = evaluate(problem, problem.gains_of(runs[best]), names)
+        short = shortfalls(spec, checked[best])
+        if all(e.ok for e in checked[best]) or not short.any:
+            break
+        tighten["headroom"] += short.headroom + TIGHTEN_STEP * bool(short.headroom)
+        tighten["overshoot"] += short.overshoot + TIGHTEN_STEP * bool(short.overshoot)
+        tighten["ms"] *= MS_TIGHTEN if short.margins else 1.0
+        problem.tighten(tighten)
+        v, st = problem.solve(runs[best])
+        st.update(start=solver_stats[best]["start"], tightened_rounds=round_,
+                  objective_smooth=problem.aggregate(problem.numeric(v)[0]), tightened=dict(tighten))
+        runs.append(v)
+        solver_stats.append(st)
+        best = len(runs) - 1
+    problem.tighten(None)
+    return best, checked
+
+
+def _pull_back(problem: Problem, runs, solver_stats, best, checked, names, obj_before):
+    """Every candidate, best first, pulled back towards the current gains until it passes every
+    check and beats the current gains: (gains, evaluation, how) or (None, None, "")."""
+    spec = problem.spec
+    order = np.argsort([s["objective_smooth"] for s in solver_stats])
+    order = [best] + [k for k in order if k != best]
+    for k in order:
+        for alpha in PULL_BACK_STEPS:
+            g = problem.gains_of(problem.v_current + alpha * (runs[k] - problem.v_current))
+            ev = checked[k] if alpha == 1.0 and k in checked else evaluate(problem, g, names)
+            if all(e.ok for e in ev) and aggregate(spec, ev) < obj_before * (1 - IMPROVEMENT_TOL):
+                rounds = solver_stats[k].get("tightened_rounds", 0)
+                how = (f"IPOPT from the {solver_stats[k]['start']} start"
+                       + (f", re-solved {rounds}x with the bounds tightened to the hard-model check"
+                          if rounds else "")
+                       + ("" if alpha == 1.0 else f", pulled back to {alpha:.0%} of its step to "
+                          "meet every constraint"))
+                return g, ev, how
+    return None, None, ""
+
+
+def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig | None = None,
+         spec: TuneSpec = TuneSpec(), references=(), threads: int | None = None) -> TuneResult:
+    """Propose PID gains for ``params`` (a fitted vehicle) and the spec's scenarios.
+
+    Parameters
+    ----------
+    vehicle : Vehicle
+        Nominal vehicle (geometry for payloads, mixer, FC formats).
+    params : PhysicalParams
+        The fitted plant (without payload).
+    current : Gains
+        The FC's current gains (the warm start and the fallback).
+    fc : FCConfig, optional
+        Default: from the vehicle.
+    spec : TuneSpec
+    references : sequence of Reference
+        The recorded references of ``spec.reference = "recorded"``.
+    threads : int, optional
+        IPOPT starts run side by side on this many threads (default: the processor cores
+        this process may use, ``$QUADTUNE_THREADS`` if set).
+
+    Returns
+    -------
+    TuneResult
+        ``safe`` and ``improved`` say whether the proposal satisfies every constraint in every
+        scenario and beats the current gains; otherwise ``after`` is the current gains.
+    """
+    t_start = time.perf_counter()
+    fc = fc or FCConfig.from_vehicle(vehicle)
+    scenarios = spec.all_scenarios()
+    scen_params = [scenario_params(vehicle, params, s) for s in scenarios]
+    names = [s.name for s in scenarios]
+    if spec.reference == "recorded" and not references:
+        raise InputError("reference = 'recorded' needs recordings whose desired angles move",
+                         field="reference")
+    problem = Problem(spec, scen_params, fc, current,
+                      references if spec.reference == "recorded" else ())
+    build_s = time.perf_counter() - t_start
+
+    rng = np.random.default_rng(spec.seed)
+    simc = problem.in_bounds(simc_gains(params, fc, current))
+    t_nlp = time.perf_counter()
+    starts = _starts(problem, rng, problem.v_of(simc))
+
+    def run_start(start):
+        label, v0 = start
+        t0 = time.perf_counter()
+        v, st = problem.solve(np.clip(v0, problem.lo, problem.hi))
+        st.update(start=label, objective_smooth=problem.aggregate(problem.numeric(v)[0]),
+                  wall_time_s=time.perf_counter() - t0)
+        return v, st
+
+    for tr in problem.trajectories:  # compiled before the threads start
+        problem.hard_rollout(tr.n, tr.disturbance is not None)
+    # the starts and the checks of the current gains and the classical rule share the threads
+    n_threads = max(1, min(len(starts), threads or default_threads()))
+    with ThreadPoolExecutor(n_threads) as pool:
+        futures = [pool.submit(run_start, s) for s in starts]
+        before_future = pool.submit(evaluate, problem, current, names)
+        simc_future = pool.submit(evaluate, problem, simc, names)
+        done = [f.result() for f in futures]
+        before_eval, simc_eval = before_future.result(), simc_future.result()
+    runs, solver_stats = [d[0] for d in done], [d[1] for d in done]
+    nlp_s = time.perf_counter() - t_nlp
+    obj_before = aggregate(spec, before_eval)
+
+    best, checked = _tighten_rounds(problem, runs, solver_stats, names)
+    chosen, chosen_eval, how = _pull_back(problem, runs, solver_stats, best, checked, names,
+                                          obj_before)
+    if chosen is None:
+        chosen, chosen_eval = current, before_eval
+        current_ok = all(e.ok for e in before_eval)
+        status = ("no safe improvement found: the current gains are proposed"
+                  + ("" if current_ok else " (they violate constraints too, see scenarios)"))
+        improved, safe = False, current_ok
+    else:
+        status = f"improved and every constraint holds in every scenario ({how})"
+        improved, safe = True, True
+    obj_after = aggregate(spec, chosen_eval)
+
+    baselines = {"current": baseline_of(spec, before_eval),
+                 "classical_rule": baseline_of(spec, simc_eval, simc)}
+    if spec.de_baseline:  # on the same cores as the IPOPT starts
+        baselines["differential_evolution"] = differential_evolution_baseline(problem, names, n_threads)
+    solver = {"starts": solver_stats, "threads": n_threads, "build_s": build_s, "nlp_s": nlp_s,
+              "wall_time_s": time.perf_counter() - t_start, "variables": problem.var_names}
+    return TuneResult(
+        before=current, after=chosen, improved=improved, safe=safe, status=status,
+        objective_before=obj_before, objective_after=obj_after,
+        results=[ScenarioResult(name=b.name, before=b, after=a) for b, a in zip(before_eval, chosen_eval)],
+        baselines=baselines, solver=solver, spec=spec, fc=fc, model_options=problem.hard_opts,
+        vehicle=vehicle)

@@ -1,0 +1,327 @@
+"""What to tune for: :class:`Scenario` and :class:`TuneSpec`, with their one schema.
+
+``TuneSpec.to_dict`` / ``TuneSpec.from_dict`` are the only spelling of a spec as data: the TOML
+file (:meth:`TuneSpec.from_toml`), the ``"spec"`` entry of ``result.json`` and anything that reads
+a spec back go through them, and ``TuneSpec.from_dict(spec.to_dict()) == spec``.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+
+import numpy as np
+
+from quadtune.model import AXES, InputError, Payload, PhysicalParams, Vehicle
+from quadtune.tuning.defaults import DE_MAXITER, MAX_ITER, RATE_I_MIN_FRACTION, TRUST_FACTOR
+
+__all__ = ["Scenario", "TuneSpec", "TUNABLE_GAINS", "scenario_params", "number"]
+
+TUNABLE_GAINS = ("angle_p", "rate_p", "rate_i", "rate_d", "d_cutoff_hz", "rate_ff")
+"""The per-axis gains a spec may tune (``TuneSpec.variables``)."""
+
+_FLOAT_FIELDS = ("duration_s", "doublet_s", "reference_window_s", "rate_weight", "effort_weight",
+                 "disturbance_weight", "headroom", "overshoot_max", "settling_time_s",
+                 "phase_margin_deg", "gain_margin_db", "trust_factor", "rate_i_min_fraction")
+_TUPLE_FIELDS = ("payload_range_kg", "payload_offset_m", "variables")
+
+
+def number(value, name: str) -> float:
+    """``value`` as a finite float, or an InputError naming the setting ``name``."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise InputError(f"expected a finite number, got {value!r}", field=name)
+    return float(value)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A vehicle variant the gains must work for.
+
+    Attributes
+    ----------
+    name : str
+    payload : Payload or None
+        Added to the (fitted) vehicle.
+    inertia_scale : float
+        Factor on the inertia (uncertainty).
+    thrust_scale : float
+        Factor on every motor's thrust gain (uncertainty).
+    """
+
+    name: str
+    payload: Payload | None = None
+    inertia_scale: float = 1.0
+    thrust_scale: float = 1.0
+
+    def to_dict(self) -> dict:
+        """JSON-ready: ``{"name", "payload": {"mass", "offset", "size"} or None, "inertia_scale",
+        "thrust_scale"}`` (mass [kg], offset and size [m])."""
+        pl = self.payload
+        return {"name": self.name,
+                "payload": None if pl is None else {"mass": pl.mass, "offset": list(pl.offset),
+                                                    "size": list(pl.size)},
+                "inertia_scale": self.inertia_scale, "thrust_scale": self.thrust_scale}
+
+    @classmethod
+    def from_dict(cls, d: dict, default_name: str = "scenario") -> "Scenario":
+        """The inverse of :meth:`to_dict`.
+
+        A TOML file may also give the payload flat, as ``payload_mass_kg`` [kg] and
+        ``payload_offset_m`` [m] (a mass of 0 or none: no payload).
+        """
+        if not isinstance(d, dict):
+            raise InputError(f"expected a table, got {d!r}", field="scenarios")
+        known = {"name", "payload", "payload_mass_kg", "payload_offset_m", "inertia_scale",
+                 "thrust_scale"}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise InputError(f"unknown setting(s) {unknown}, expected some of {sorted(known)}",
+                             field="scenarios")
+        payload = None
+        if d.get("payload") is not None:
+            pl = d["payload"]
+            if not isinstance(pl, dict) or "mass" not in pl:
+                raise InputError(f"expected a table with mass, offset, size, got {pl!r}",
+                                 field="scenarios.payload")
+            payload = Payload(number(pl["mass"], "scenarios.payload.mass"),
+                              tuple(pl.get("offset", (0.0, 0.0, 0.0))),
+                              tuple(pl.get("size", (0.0, 0.0, 0.0))))
+        elif d.get("payload_mass_kg"):
+            payload = Payload(number(d["payload_mass_kg"], "scenarios.payload_mass_kg"),
+                              tuple(d.get("payload_offset_m", (0, 0, 0))))
+        return cls(str(d.get("name", default_name)), payload,
+                   number(d.get("inertia_scale", 1.0), "scenarios.inertia_scale"),
+                   number(d.get("thrust_scale", 1.0), "scenarios.thrust_scale"))
+
+
+@dataclass(frozen=True)
+class TuneSpec:
+    """What to tune for (TOML file or Python object). Units: degrees, seconds, fractions.
+
+    Attributes
+    ----------
+    scenarios : tuple of Scenario
+        Empty: nominal only (the CLI adds the payload scenario).
+    payload_range_kg : tuple or None
+        ``(min, max, n)``: n payload masses sampled at ``payload_offset_m``.
+    payload_offset_m : tuple of 3 floats
+    step_deg : dict
+        Standard step per axis [deg]: the reference of the constraints (overshoot, settling,
+        saturation) and of the reported step metrics.
+    duration_s : float
+        Length of each step response [s].
+    reference : {"steps", "doublets", "recorded"}
+        What the objective tracks: the standard steps; a doublet per axis (``+step`` for
+        ``doublet_s``, ``-step`` for ``doublet_s``, then zero); or the recordings' desired
+        angles over ``reference_window_s`` (errors normalised by each axis' largest desired
+        angle, at least 1 deg). Saturation is constrained on every reference.
+    doublet_s : float
+        Length of each half of a doublet [s].
+    reference_window_s : float
+        Length of each recording's reference [s], from just before its desired angles move.
+    objective : {"itae", "ise"}
+        Angle tracking error measure, normalised by the step size.
+    rate_weight : float
+        Weight of the rate loop's error (setpoint minus gyro) in the objective, normalised by
+        the reference's rate demand under the current angle P (0: angles only).
+    disturbance_weight : float
+        Weight of disturbance rejection in the objective: per axis, the ITAE of the angle's
+        deviation (normalised by that axis' step) after a torque step ``disturbance_nm`` at the
+        plant input, attitude held at zero. Steps alone do not measure integral action; with
+        this term the rate I gains are tuned for it (0: off).
+    disturbance_nm : dict
+        Torque disturbance per axis [N m].
+    axis_weights : dict
+    effort_weight : float
+        Weight on the squared motor command changes.
+    aggregate : {"worst", "mean"}
+        Over scenarios: worst case (epigraph) or mean.
+    headroom : float
+        Motor commands must stay within ``[headroom, 1 - headroom]``.
+    overshoot_max : float
+        Largest overshoot (fraction of the step).
+    settling_time_s : float or None
+        Within 2 % of the step after this time [s].
+    phase_margin_deg, gain_margin_db : float
+        Required margins of every loop (checked on each scenario).
+    trust_factor : float
+        Each gain stays within ``[current / f, current * f]``.
+    rate_i_min_fraction : float
+        The rate I gains stay at or above this fraction of the current ones: step responses
+        without disturbances do not measure disturbance rejection, which needs integral action.
+    variables : tuple of str
+        Tuned gains per axis (of ``angle_p, rate_p, rate_i, rate_d, d_cutoff_hz, rate_ff``).
+    tie_roll_pitch : bool
+        Roll and pitch share their gains.
+    multistart : int
+        Random starts besides the current gains and the classical rule.
+    de_baseline : bool
+        Run scipy's differential evolution on the same objective as a baseline.
+    de_maxiter : int
+    max_iter : int
+        IPOPT iterations per start.
+    seed : int
+    """
+
+    scenarios: tuple = ()
+    payload_range_kg: tuple | None = None
+    payload_offset_m: tuple = (0.0, 0.0, 0.05)
+    step_deg: dict = field(default_factory=lambda: {"roll": 10.0, "pitch": 10.0, "yaw": 5.0})
+    duration_s: float = 1.5
+    reference: str = "steps"
+    doublet_s: float = 0.3
+    reference_window_s: float = 4.0
+    objective: str = "itae"
+    rate_weight: float = 0.0
+    disturbance_weight: float = 0.0
+    disturbance_nm: dict = field(default_factory=lambda: {"roll": 0.1, "pitch": 0.1, "yaw": 0.02})
+    axis_weights: dict = field(default_factory=lambda: {"roll": 1.0, "pitch": 1.0, "yaw": 1.0})
+    effort_weight: float = 0.0
+    aggregate: str = "worst"
+    headroom: float = 0.05
+    overshoot_max: float = 0.05
+    settling_time_s: float | None = None
+    phase_margin_deg: float = 45.0
+    gain_margin_db: float = 6.0
+    trust_factor: float = TRUST_FACTOR
+    rate_i_min_fraction: float = RATE_I_MIN_FRACTION
+    variables: tuple = ("angle_p", "rate_p", "rate_i", "rate_d")
+    tie_roll_pitch: bool = False
+    multistart: int = 1
+    de_baseline: bool = True
+    de_maxiter: int = DE_MAXITER
+    max_iter: int = MAX_ITER
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in _FLOAT_FIELDS:
+            value = getattr(self, name)
+            if value is None and name == "settling_time_s":
+                continue
+            object.__setattr__(self, name, number(value, name))
+        for name in ("multistart", "de_maxiter", "max_iter", "seed"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise InputError(f"expected a whole number >= 0, got {value!r}", field=name)
+        for name in ("step_deg", "axis_weights", "disturbance_nm"):
+            table = getattr(self, name)
+            if not isinstance(table, dict) or set(table) - set(AXES):
+                raise InputError(f"expected a table with some of the keys {list(AXES)}, got {table!r}",
+                                 field=name)
+            object.__setattr__(self, name, {k: number(v, f"{name}.{k}") for k, v in table.items()})
+        missing = [a for a in AXES if not self.step_deg.get(a, 0) > 0]
+        if missing:
+            raise InputError(f"expected a positive step for every axis, missing or <= 0: {missing}",
+                             field="step_deg")
+        bad = [v for v in self.variables if v not in TUNABLE_GAINS]
+        if bad:
+            raise InputError(f"unknown gain(s) {bad}, expected some of {list(TUNABLE_GAINS)}",
+                             field="tune.variables")
+        if self.objective not in ("itae", "ise"):
+            raise InputError(f"expected 'itae' or 'ise', got '{self.objective}'", field="objective")
+        if self.reference not in ("steps", "doublets", "recorded"):
+            raise InputError(f"expected 'steps', 'doublets' or 'recorded', got '{self.reference}'",
+                             field="reference")
+        if self.reference == "doublets" and not 0 < 2 * self.doublet_s < self.duration_s:
+            raise InputError(f"a doublet of 2 x {self.doublet_s} s does not fit in duration_s = "
+                             f"{self.duration_s} s", field="doublet_s")
+        if self.reference_window_s <= 0 or self.duration_s <= 0:
+            raise InputError("expected positive durations", field="reference_window_s"
+                             if self.reference_window_s <= 0 else "duration_s")
+        for name in ("rate_weight", "effort_weight", "disturbance_weight"):
+            if getattr(self, name) < 0:
+                raise InputError(f"expected a weight >= 0, got {getattr(self, name)}", field=name)
+        if self.aggregate not in ("worst", "mean"):
+            raise InputError(f"expected 'worst' or 'mean', got '{self.aggregate}'", field="aggregate")
+        if not 0 <= self.headroom < 0.5:
+            raise InputError(f"expected 0 <= headroom < 0.5, got {self.headroom}", field="headroom")
+        if self.trust_factor <= 1:
+            raise InputError(f"expected a trust factor > 1, got {self.trust_factor}", field="trust_factor")
+
+    def to_dict(self) -> dict:
+        """JSON-ready, every setting by its field name (tuples as lists, scenarios by
+        :meth:`Scenario.to_dict`); read back by :meth:`from_dict`."""
+        out = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name == "scenarios":
+                value = [s.to_dict() for s in value]
+            elif isinstance(value, tuple):
+                value = list(value)
+            elif isinstance(value, dict):
+                value = dict(value)
+            out[f.name] = value
+        return out
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TuneSpec":
+        """The spec of a dictionary of settings (:meth:`to_dict`, a TOML file, ``result.json``'s
+        ``"spec"``); missing settings take their defaults, unknown ones are an InputError."""
+        if not isinstance(d, dict):
+            raise InputError(f"expected a table of settings, got {type(d).__name__}")
+        known = {f.name for f in fields(cls)}
+        kwargs = {}
+        for key, value in d.items():
+            if key not in known:
+                raise InputError(f"unknown setting, expected one of {sorted(known)}", field=key)
+            if key == "scenarios":
+                if not isinstance(value, (list, tuple)):
+                    raise InputError(f"expected a list of tables, got {value!r}", field=key)
+                value = tuple(s if isinstance(s, Scenario) else
+                              Scenario.from_dict(s, f"scenario {k + 1}") for k, s in enumerate(value))
+            elif isinstance(value, list):
+                value = tuple(value)
+            kwargs[key] = value
+        return cls(**kwargs)
+
+    @classmethod
+    def from_toml(cls, path) -> "TuneSpec":
+        """Read a tuning specification (see ``datasets/tune_spec.toml``)."""
+        path = Path(path)
+        try:
+            data = tomllib.loads(path.read_text(encoding="utf-8"))
+        except OSError as exc:
+            raise InputError(f"cannot read: {exc.strerror}", path=path) from None
+        except tomllib.TOMLDecodeError as exc:
+            raise InputError(f"not valid TOML: {exc}", path=path) from None
+        try:
+            return cls.from_dict(data)
+        except InputError as exc:
+            raise InputError(exc.message, path=path, field=exc.field) from None
+
+    def with_payload(self, payload: Payload | None) -> "TuneSpec":
+        """The spec with a payload scenario added (the CLI's ``--payload-mass``)."""
+        if payload is None:
+            return self
+        name = f"payload +{payload.mass * 1000:g} g"
+        return replace(self, scenarios=tuple(self.scenarios) + (Scenario(name, payload),))
+
+    def all_scenarios(self) -> list:
+        """Nominal first, then the given scenarios and the sampled payload range."""
+        out = [Scenario("nominal")]
+        out += [s for s in self.scenarios if s.name != "nominal"]
+        if self.payload_range_kg:
+            lo, hi, n = self.payload_range_kg
+            for m in np.linspace(lo, hi, int(n)):
+                if m > 0:
+                    out.append(Scenario(f"payload {m * 1000:g} g", Payload(float(m), tuple(self.payload_offset_m))))
+        return out
+
+
+def scenario_params(vehicle: Vehicle, base: PhysicalParams, scenario: Scenario) -> PhysicalParams:
+    """The plant of a scenario: the fitted parameters with the payload (Steiner) and factors."""
+    p = base
+    if scenario.payload is not None and scenario.payload.mass > 0:
+        nominal = vehicle.physical_params()
+        with_payload = vehicle.physical_params(scenario.payload)
+        # the payload's changes on top of the fitted parameters
+        p = p.replace(mass=p.mass + scenario.payload.mass,
+                      inertia=p.inertia + (with_payload.inertia - nominal.inertia),
+                      rotor_xy=p.rotor_xy + (with_payload.rotor_xy - nominal.rotor_xy))
+    if scenario.inertia_scale != 1.0:
+        p = p.replace(inertia=p.inertia * scenario.inertia_scale)
+    if scenario.thrust_scale != 1.0:
+        p = p.replace(motor_gain=p.motor_gain * scenario.thrust_scale)
+    return p
