@@ -102,7 +102,7 @@ def first(inputs, tmp_path_factory):
 
 def _group(summary, member):
     return next(g for g in summary.groups if any(member in r for r in g.recordings + [
-        d["recording"] for d in g.dropped]))
+        d.recording for d in g.dropped]))
 
 
 # ---- discovery -----------------------------------------------------------------------------
@@ -117,7 +117,7 @@ def test_discover_groups_by_vehicle_and_gains(inputs):
     assert all(g.name.startswith("paper_x-") and g.vehicle_file == PAPER_X for g in tune)
     single = [g for g in groups if g.kind == "single"]
     assert [g.name for g in single] == ["broken"]
-    reasons = {i["path"]: i["reason"] for i in ignored}
+    reasons = {i.path: i.reason for i in ignored}
     assert "no sidecar" in reasons["notes.csv"] and "motor-curve" in reasons["motor/curve.csv"]
     assert groups == discover(inputs)[0]      # stable names
 
@@ -190,7 +190,7 @@ def test_each_malformed_recording_is_a_listed_failure(first):
     broken = _group(summary, "bad/broken.csv")
     assert broken.status == "failed" and "TOML" in (out / "broken" / "error.txt").read_text()
     big = _group(summary, "stand/pitch.csv")
-    assert big.status == "tuned" and [d["recording"] for d in big.dropped] == [
+    assert big.status == "tuned" and [d.recording for d in big.dropped] == [
         "bad/nan.csv", "bad/no_angles.csv"]
 
 
@@ -219,10 +219,12 @@ def test_summary_files(first):
 def test_strict_sets_the_exit_status(first):
     summary, _, _, _ = first
     assert not summary.strict and summary.exit_status == 0 and not summary.ok
-    clean = BatchSummary([GroupOutcome("a", "tuned")], [], Path("."), Path("."), strict=True)
+    clean = BatchSummary(groups=[GroupOutcome(name="a", status="tuned")], ignored=[],
+                         in_dir=Path("."), out_dir=Path("."), strict=True)
     assert clean.exit_status == 0 and clean.ok
-    bad = BatchSummary([GroupOutcome("a", "failed", ["x.csv"], reason="bad")], [], Path("."),
-                       Path("."), strict=True)
+    bad = BatchSummary(groups=[GroupOutcome(name="a", status="failed", recordings=["x.csv"],
+                                            reason="bad")],
+                       ignored=[], in_dir=Path("."), out_dir=Path("."), strict=True)
     assert bad.exit_status == 1 and bad.failures[0].recording == "x.csv"
 
 

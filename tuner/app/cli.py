@@ -1,5 +1,9 @@
 """The ``quadtune`` command line: thin wrappers over library calls.
 
+Each command's function only turns its arguments into values and calls one library function
+(most of them in :mod:`quadtune.app.commands`, callable from a lab script), then prints what
+was written.
+
 Every command's errors of type :class:`model.QuadtuneError` print one line on stderr and exit
 with status 2 (bad input) or 3 (numerical failure); nothing is half-written.
 """
@@ -13,9 +17,9 @@ from pathlib import Path
 
 from quadtune.model import InputError, NumericalError, Payload, QuadtuneError, load_vehicle
 
-from quadtune.data.atomic import atomic_path, write_text
+from quadtune.app.defaults import SIMULATE_DURATION_S
 
-__all__ = ["main"]
+__all__ = ["main", "build_parser"]
 
 
 def _payload(args) -> Payload | None:
@@ -41,9 +45,8 @@ def _add_payload_args(p):
                    help="payload position from the frame centre [m], x forward, y right, z down")
 
 
-def cmd_vehicle(args) -> int:
-    vehicle = load_vehicle(args.file)
-    summary = vehicle.summary(_payload(args))
+def _cmd_vehicle(args) -> int:
+    summary = load_vehicle(args.file).summary(_payload(args))
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
@@ -58,67 +61,42 @@ def cmd_vehicle(args) -> int:
     return 0
 
 
-def cmd_simulate(args) -> int:
-    from quadtune.stand.simulate import parse_setpoints, simulate_manoeuvre, simulate_setpoints
+def _cmd_simulate(args) -> int:
+    from quadtune.stand.simulate import parse_setpoints
 
-    vehicle = load_vehicle(args.vehicle)
-    payload = _payload(args)
-    if args.setpoint:
-        if args.manoeuvre:
-            raise InputError("give either --manoeuvre or --setpoint, not both", field="--setpoint")
-        result = simulate_setpoints(vehicle, parse_setpoints(args.setpoint), args.duration,
-                                    payload=payload)
-    else:
-        result = simulate_manoeuvre(vehicle, args.manoeuvre or "hover", args.duration,
-                                    payload=payload)
-    out = Path(args.out)
-    if out.suffix.lower() != ".csv":
-        raise InputError(f"expected an output file ending in .csv, got '{out}'", field="--out")
-    result.to_csv(out)
-    result.plot(out.with_suffix(".png"))
-    print(f"wrote {out} and {out.with_suffix('.png')}")
+    from quadtune.app.commands import simulate_to_csv
+
+    saved = simulate_to_csv(args.vehicle, args.out, manoeuvre=args.manoeuvre,
+                            setpoints=parse_setpoints(args.setpoint) if args.setpoint else None,
+                            duration_s=args.duration, payload=_payload(args))
+    print(f"wrote {saved.paths['csv']} and {saved.paths['png']}")
     return 0
 
 
-def cmd_import(args) -> int:
+def _cmd_import(args) -> int:
     from quadtune.data.importers import import_log
 
-    written = import_log(args.file, args.out, kind=args.kind, overwrite=args.force)
-    for path in written:
+    for path in import_log(args.file, args.out, kind=args.kind, overwrite=args.force):
         print(f"wrote {path}")
     return 0
 
 
-def cmd_generate(args) -> int:
+def _cmd_generate(args) -> int:
     from quadtune.stand.emulator import generate_datasets
 
-    vehicle = load_vehicle(args.vehicle)
-    for path in generate_datasets(vehicle, args.vehicle, args.out, args.name):
+    for path in generate_datasets(load_vehicle(args.vehicle), args.vehicle, args.out, args.name):
         print(f"wrote {path}")
     return 0
 
 
-def _load_recordings(paths):
-    from quadtune.data.recording import load_recording
+def _cmd_replay(args) -> int:
+    from quadtune.app.commands import replay_to_folder
 
-    if not paths:
-        raise InputError("no recordings given", field="DATASET")
-    return [load_recording(p) for p in paths]
-
-
-def _vehicle_arg(args):
-    return load_vehicle(args.vehicle) if getattr(args, "vehicle", None) else None
-
-
-def cmd_replay(args) -> int:
-    from quadtune.stand.replay import replay
-
-    rec = _load_recordings([args.dataset])[0]
-    result = replay(rec, _vehicle_arg(args), rotational=args.rotational)
-    paths = result.save(args.out)
-    for axis, m in result.fidelity.items():
+    saved = replay_to_folder(args.dataset, args.out, vehicle_file=args.vehicle,
+                             rotational=args.rotational)
+    for axis, m in saved.result.fidelity.items():
         print(f"{axis:5s} modelled vs recorded: MAE {m['mae']:.4f} deg, max {m['max']:.4f} deg")
-    print(f"wrote {', '.join(str(p) for p in paths.values())}")
+    print(f"wrote {', '.join(str(p) for p in saved.paths.values())}")
     return 0
 
 
@@ -135,19 +113,23 @@ def _parse_fixed(items) -> dict:
     return out
 
 
-def cmd_fit(args) -> int:
-    from quadtune.identify.fit import fit
+def _parse_free(text):
+    """``--free``: the names, or None for the fit's default."""
+    return None if text is None else [n.strip() for n in text.split(",") if n.strip()]
 
-    recs = _load_recordings(args.dataset)
-    free = [n.strip() for n in args.free.split(",") if n.strip()]
-    result = fit(recs, _vehicle_arg(args), free, mode=args.mode, fixed=_parse_fixed(args.fix),
-                 validation_fraction=args.validation, rotational=args.rotational)
-    paths = result.save(args.out)
-    table = result.to_pandas()
-    print(table.to_string(float_format=lambda v: f"{v:.6g}"))
+
+def _cmd_fit(args) -> int:
+    from quadtune.app.commands import fit_to_folder
+
+    saved = fit_to_folder(args.dataset, args.out, vehicle_file=args.vehicle,
+                          free=_parse_free(args.free), mode=args.mode,
+                          fixed=_parse_fixed(args.fix), validation_fraction=args.validation,
+                          rotational=args.rotational)
+    result = saved.result
+    print(result.to_pandas().to_string(float_format=lambda v: f"{v:.6g}"))
     for w in result.warnings_:
         print(f"warning: {w}", file=sys.stderr)
-    print(f"wrote {', '.join(str(p) for p in paths.values())}")
+    print(f"wrote {', '.join(str(p) for p in saved.paths.values())}")
     if not result.converged:
         print(f"quadtune fit: numerical failure: {result.status_['message']} (results written, "
               "marked unconverged)", file=sys.stderr)
@@ -155,37 +137,13 @@ def cmd_fit(args) -> int:
     return 0
 
 
-def cmd_fit_rate(args) -> int:
-    from quadtune.data.importers import read_blackbox, read_ulog
-    from quadtune.data.recording import load_recording
-    from quadtune.identify.rate_loop import fit_rate_loop
+def _cmd_fit_rate(args) -> int:
+    from quadtune.app.commands import fit_rate_to_folder
 
-    path = Path(args.log)
-    suffix = path.suffix.lower()
-    if suffix in (".bbl", ".bfl"):
-        logs = list(read_blackbox(path))
-        if not logs:
-            raise InputError("no decodable flight session", path=path)
-        rec = max(logs, key=lambda r: len(r.data))
-    elif suffix == ".ulg":
-        rec = read_ulog(path)
-    else:
-        rec = load_recording(path)
-    result = fit_rate_loop(rec, horizon_s=args.horizon)
-    out = Path(args.out)
-    write_text(out / "rate_fit.json", json.dumps(result.to_dict(), indent=2, default=str))
-    with atomic_path(out / "rate_fit.csv") as tmp:
-        result.to_pandas().to_csv(tmp)
-    result.plot(out / "rate_fit.png")
-    print(result.to_pandas().to_string())
-    print(f"wrote {out / 'rate_fit.json'}, {out / 'rate_fit.csv'}, {out / 'rate_fit.png'}")
+    saved = fit_rate_to_folder(args.log, args.out, horizon_s=args.horizon)
+    print(saved.result.to_pandas().to_string())
+    print(f"wrote {', '.join(str(p) for p in saved.paths.values())}")
     return 0
-
-
-def _add_reference_arg(p) -> None:
-    p.add_argument("--reference", choices=("steps", "doublets", "recorded"),
-                   help="what the objective tracks: standard steps, doublets, or the recordings' "
-                        "desired angles (overrides the spec's reference)")
 
 
 def _spec_arg(args):
@@ -200,20 +158,15 @@ def _spec_arg(args):
     return replace(spec, de_baseline=False) if args.no_de else spec
 
 
-def cmd_tune(args) -> int:
-    from quadtune.app.pipeline import tune_recordings
+def _cmd_tune(args) -> int:
+    from quadtune.app.commands import tune_to_folder
 
     spec = _spec_arg(args)
-    free = [n.strip() for n in args.free.split(",") if n.strip()]
-    run = tune_recordings(_load_recordings(args.dataset), vehicle=_vehicle_arg(args), spec=spec,
-                          payload=_payload(args), free=free, fixed=_parse_fixed(args.fix),
-                          do_fit=not args.no_fit)
-    paths = run.save(args.out)
-    if not args.no_report:
-        from quadtune.report.report import write_report
-
-        paths.update(write_report(args.out))
-    res = run.tune
+    saved = tune_to_folder(args.dataset, args.out, vehicle_file=args.vehicle, spec=spec,
+                           payload=_payload(args), free=_parse_free(args.free),
+                           fixed=_parse_fixed(args.fix), do_fit=not args.no_fit,
+                           report=not args.no_report)
+    res = saved.result.tune
     print(f"objective ({spec.objective} of the {spec.reference}"
           f"{' and torque steps' if spec.disturbance_weight > 0 else ''}, "
           f"{spec.aggregate} over {len(res.scenarios)} scenarios): "
@@ -222,14 +175,15 @@ def cmd_tune(args) -> int:
         failed = [k for k, ok in sc["after"]["checks"].items() if not ok]
         print(f"  {sc['name']}: {'all constraints hold' if not failed else 'FAILS ' + ', '.join(failed)}")
     print(res.status)
-    print(f"wrote {args.out} ({len(paths)} files; report: {Path(args.out) / 'report' / 'report.html'})")
+    print(f"wrote {args.out} ({len(saved.paths)} files; report: "
+          f"{Path(args.out) / 'report' / 'report.html'})")
     if not res.safe or not res.improved:
         print("quadtune tune: no safe improvement; the current gains are proposed", file=sys.stderr)
         return 3
     return 0
 
 
-def cmd_report(args) -> int:
+def _cmd_report(args) -> int:
     from quadtune.report.report import write_report
 
     paths = write_report(args.run_dir, pdf=not args.no_pdf)
@@ -239,12 +193,11 @@ def cmd_report(args) -> int:
     return 0
 
 
-def cmd_batch(args) -> int:
+def _cmd_batch(args) -> int:
     from quadtune.app.batch import batch
 
-    spec = _spec_arg(args)
     summary = batch(args.in_dir, args.out, jobs=args.jobs, scheduler=args.scheduler,
-                    strict=args.strict, spec=spec, payload=_payload(args),
+                    strict=args.strict, spec=_spec_arg(args), payload=_payload(args),
                     progress=not args.no_progress, force=args.force,
                     report=not args.no_report, report_pdf=not args.no_pdf)
     print(summary.table())
@@ -255,20 +208,36 @@ def cmd_batch(args) -> int:
     return summary.exit_status
 
 
-def cmd_demo(args) -> int:
-    from quadtune.stand.simulate import MANOEUVRES, simulate_manoeuvre, simulate_setpoints
+def _cmd_demo(args) -> int:
+    from quadtune.app.commands import write_demo
 
-    vehicle = load_vehicle(args.vehicle)
-    out = Path(args.out)
-    for name in MANOEUVRES:
-        res = simulate_manoeuvre(vehicle, name, 2.0)
-        res.to_csv(out / f"{name}.csv")
-        res.plot(out / f"{name}.png")
-    res = simulate_setpoints(vehicle, {"pitch": 12.0}, 4.0)
-    res.to_csv(out / "pitch-step-12.csv")
-    res.plot(out / "pitch-step-12.png")
-    print(f"wrote {len(MANOEUVRES) + 1} simulations (CSV + PNG) into {out}")
+    written = write_demo(args.vehicle, args.out)
+    print(f"wrote {len(written)} simulations (CSV + PNG) into {args.out}")
     return 0
+
+
+def _add_tuning_args(p) -> None:
+    """The options of ``tune`` and ``batch``: the spec, its reference, a payload, no DE, no
+    report."""
+    p.add_argument("--spec", help="tuning specification TOML (see datasets/tune_spec.toml)")
+    p.add_argument("--reference", choices=("steps", "doublets", "recorded"),
+                   help="what the objective tracks: standard steps, doublets, or the recordings' "
+                        "desired angles (overrides the spec's reference)")
+    _add_payload_args(p)
+    p.add_argument("--no-de", action="store_true", help="skip the differential-evolution baseline")
+    p.add_argument("--no-report", action="store_true",
+                   help="do not write report/ (of each group, for batch)")
+
+
+_FREE_HELP = ("comma-separated: ixx, iyy, izz, inertia_scale, c_m, tau_motor, delay, tema_alpha, "
+             "gain_1..4, offset_1..4 (default: ixx,iyy,izz,tau_motor,delay)")
+
+
+def _add_fit_args(p, *, free_help: str, fix_help: str) -> None:
+    """The options of ``fit`` and ``tune``: nominal vehicle, free and fixed parameters."""
+    p.add_argument("--vehicle", help="nominal vehicle TOML (default: the sidecar's)")
+    p.add_argument("--free", help=free_help)
+    p.add_argument("--fix", action="append", metavar="NAME=VALUE", help=fix_help)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -287,24 +256,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="local worker processes (default: the number of CPUs)")
     p.add_argument("--scheduler", metavar="ADDRESS",
                    help="run on this Dask scheduler (e.g. tcp://host:8786) instead")
-    p.add_argument("--spec", help="tuning specification TOML (see datasets/tune_spec.toml)")
-    _add_reference_arg(p)
-    _add_payload_args(p)
-    p.add_argument("--no-de", action="store_true", help="skip the differential-evolution baseline")
+    _add_tuning_args(p)
     p.add_argument("--strict", action="store_true",
                    help="exit with status 1 when any recording or group failed")
     p.add_argument("--force", action="store_true",
                    help="redo also the groups whose inputs and spec are unchanged")
-    p.add_argument("--no-report", action="store_true", help="no report per group")
     p.add_argument("--no-pdf", action="store_true", help="reports without the PDF")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=cmd_batch)
+    p.set_defaults(func=_cmd_batch)
 
     p = sub.add_parser("vehicle", help="print what the model derives from a vehicle file")
     p.add_argument("file", help="vehicle TOML file")
     p.add_argument("--json", action="store_true", help="JSON output")
     _add_payload_args(p)
-    p.set_defaults(func=cmd_vehicle)
+    p.set_defaults(func=_cmd_vehicle)
 
     p = sub.add_parser("simulate", help="simulate an open-loop manoeuvre or a closed-loop step")
     p.add_argument("--vehicle", required=True, help="vehicle TOML file")
@@ -312,10 +277,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "pitch-back, yaw-left, yaw-right (open loop)")
     p.add_argument("--setpoint", action="append", metavar="AXIS=DEG",
                    help="closed-loop step, e.g. pitch=12 (repeatable)")
-    p.add_argument("--duration", type=float, default=4.0, metavar="S", help="seconds (default 4)")
+    p.add_argument("--duration", type=float, default=SIMULATE_DURATION_S, metavar="S",
+                   help="seconds (default %(default)g)")
     p.add_argument("--out", required=True, metavar="FILE.csv", help="output CSV (PNG beside it)")
     _add_payload_args(p)
-    p.set_defaults(func=cmd_simulate)
+    p.set_defaults(func=_cmd_simulate)
 
     p = sub.add_parser("import", help="convert a PX4 ULog, Betaflight blackbox or stand CSV")
     p.add_argument("file", help="log file")
@@ -323,67 +289,57 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--kind", choices=("px4", "betaflight", "rcbench"),
                    help="format (default: from the file's content and name)")
     p.add_argument("--force", action="store_true", help="replace existing outputs")
-    p.set_defaults(func=cmd_import)
+    p.set_defaults(func=_cmd_import)
 
     p = sub.add_parser("replay", help="drive the model with a recording's thrusts; paper metrics")
     p.add_argument("dataset", help="recording (CSV + TOML sidecar)")
     p.add_argument("--vehicle", help="vehicle TOML (default: the sidecar's)")
     p.add_argument("--rotational", default="paper", choices=("paper", "newton_euler"))
     p.add_argument("--out", required=True, metavar="DIR")
-    p.set_defaults(func=cmd_replay)
+    p.set_defaults(func=_cmd_replay)
 
     p = sub.add_parser("fit", help="fit physical parameters to recordings")
     p.add_argument("dataset", nargs="+", help="recordings of one vehicle")
-    p.add_argument("--free", default="ixx,iyy,izz,tau_motor,delay",
-                   help="comma-separated: ixx, iyy, izz, inertia_scale, c_m, tau_motor, delay, "
-                        "tema_alpha, gain_1..4, offset_1..4 (default %(default)s)")
-    p.add_argument("--fix", action="append", metavar="NAME=VALUE",
-                   help="set a parameter that is not free, e.g. c_m=0.0145 (repeatable)")
+    _add_fit_args(p, free_help=_FREE_HELP,
+                  fix_help="set a parameter that is not free, e.g. c_m=0.0145 (repeatable)")
     p.add_argument("--mode", default="closed_loop", choices=("closed_loop", "open_loop"))
-    p.add_argument("--validation", type=float, default=0.25, metavar="FRACTION",
-                   help="final fraction held out (default 0.25)")
-    p.add_argument("--vehicle", help="nominal vehicle TOML (default: the sidecar's)")
+    p.add_argument("--validation", type=float, metavar="FRACTION",
+                   help="final fraction held out (default: the fit's, 0.25)")
     p.add_argument("--rotational", default="paper", choices=("paper", "newton_euler"))
     p.add_argument("--out", required=True, metavar="DIR")
-    p.set_defaults(func=cmd_fit)
+    p.set_defaults(func=_cmd_fit)
 
     p = sub.add_parser("fit-rate", help="identify the rate loop from a flight log (BF, PX4)")
     p.add_argument("log", help="Betaflight .bbl/.bfl, PX4 .ulg or a recording CSV")
-    p.add_argument("--horizon", type=float, default=0.05, metavar="S",
-                   help="prediction horizon of the windows [s] (default 0.05)")
+    p.add_argument("--horizon", type=float, metavar="S",
+                   help="prediction horizon of the windows [s] (default: the fit's, 0.05)")
     p.add_argument("--out", required=True, metavar="DIR")
-    p.set_defaults(func=cmd_fit_rate)
+    p.set_defaults(func=_cmd_fit_rate)
 
     p = sub.add_parser("tune", help="fit the vehicle to recordings, then tune its PID gains")
     p.add_argument("dataset", nargs="+", help="recordings of one vehicle (the first one's FC gains "
                    "are the current gains)")
-    p.add_argument("--spec", help="tuning specification TOML (see datasets/tune_spec.toml)")
-    _add_reference_arg(p)
-    _add_payload_args(p)
-    p.add_argument("--vehicle", help="nominal vehicle TOML (default: the sidecar's)")
-    p.add_argument("--free", default="ixx,iyy,izz,tau_motor,delay", help="the fit's free parameters")
-    p.add_argument("--fix", action="append", metavar="NAME=VALUE", help="the fit's fixed values")
+    _add_tuning_args(p)
+    _add_fit_args(p, free_help=_FREE_HELP, fix_help="the fit's fixed values")
     p.add_argument("--no-fit", action="store_true", help="tune the vehicle file as it is")
-    p.add_argument("--no-de", action="store_true", help="skip the differential-evolution baseline")
-    p.add_argument("--no-report", action="store_true", help="do not write report/")
     p.add_argument("--out", required=True, metavar="DIR")
-    p.set_defaults(func=cmd_tune)
+    p.set_defaults(func=_cmd_tune)
 
     p = sub.add_parser("report", help="write the report of a tuning run folder")
     p.add_argument("run_dir", help="a folder written by quadtune tune")
     p.add_argument("--no-pdf", action="store_true", help="HTML, Markdown and JSON only")
-    p.set_defaults(func=cmd_report)
+    p.set_defaults(func=_cmd_report)
 
     p = sub.add_parser("generate", help="write the emulated stand recordings (paper's manoeuvres)")
     p.add_argument("--vehicle", default="datasets/vehicles/paper_x.toml", help="nominal vehicle")
     p.add_argument("--name", action="append", help="only these datasets (repeatable)")
     p.add_argument("--out", default="datasets/generated", metavar="DIR")
-    p.set_defaults(func=cmd_generate)
+    p.set_defaults(func=_cmd_generate)
 
     p = sub.add_parser("demo", help="simulate the paper's checks and a pitch step into a folder")
     p.add_argument("--vehicle", default="datasets/vehicles/paper_x.toml")
     p.add_argument("--out", default="reports/demo", metavar="DIR")
-    p.set_defaults(func=cmd_demo)
+    p.set_defaults(func=_cmd_demo)
     return parser
 
 

@@ -1,0 +1,171 @@
+"""What each ``quadtune`` command does, as library functions a lab script can call.
+
+The CLI (:mod:`quadtune.app.cli`) parses arguments and calls one of these; each loads its
+inputs, runs one library verb and writes its outputs, and returns what it wrote.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from quadtune.model import InputError, load_vehicle
+
+from quadtune.app.defaults import (DEMO_MANOEUVRE_S, DEMO_STEP_DEG, DEMO_STEP_S,
+                                   SIMULATE_DURATION_S)
+
+__all__ = ["Saved", "load_recordings", "simulate_to_csv", "replay_to_folder", "fit_to_folder",
+           "fit_rate_to_folder", "tune_to_folder", "write_demo"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class Saved:
+    """A library result and the files it was written to.
+
+    Attributes
+    ----------
+    result : object
+        The verb's result (``FitResult``, ``RunResult``, ``RateFitResult``, ...).
+    paths : dict of str -> pathlib.Path
+        The files written.
+    """
+
+    result: object
+    paths: dict
+
+
+def load_recordings(paths) -> list:
+    """The recordings at ``paths`` (:func:`quadtune.data.recording.load_recording`).
+
+    Raises
+    ------
+    InputError
+        No path given, or a recording does not load.
+    """
+    from quadtune.data.recording import load_recording
+
+    if not paths:
+        raise InputError("no recordings given", field="DATASET")
+    return [load_recording(p) for p in paths]
+
+
+def _vehicle(path):
+    return load_vehicle(path) if path else None
+
+
+def simulate_to_csv(vehicle_file, out, *, manoeuvre: str | None = None,
+                    setpoints: dict | None = None, duration_s: float = SIMULATE_DURATION_S,
+                    payload=None) -> Saved:
+    """Simulate an open-loop manoeuvre (default hover) or closed-loop steps into ``out`` (CSV)
+    and a plot beside it (PNG).
+
+    Parameters
+    ----------
+    vehicle_file : path-like
+    out : path-like
+        Ends in ``.csv``.
+    manoeuvre : str, optional
+        See :data:`quadtune.stand.simulate.MANOEUVRES` (open loop).
+    setpoints : dict, optional
+        Axis -> step [deg] (closed loop); not with ``manoeuvre``.
+    duration_s : float
+        [s]
+    payload : model.Payload, optional
+    """
+    from quadtune.stand.simulate import simulate_manoeuvre, simulate_setpoints
+
+    vehicle = load_vehicle(vehicle_file)
+    if setpoints:
+        if manoeuvre:
+            raise InputError("give either --manoeuvre or --setpoint, not both", field="--setpoint")
+        result = simulate_setpoints(vehicle, setpoints, duration_s, payload=payload)
+    else:
+        result = simulate_manoeuvre(vehicle, manoeuvre or "hover", duration_s, payload=payload)
+    out = Path(out)
+    if out.suffix.lower() != ".csv":
+        raise InputError(f"expected an output file ending in .csv, got '{out}'", field="--out")
+    result.to_csv(out)
+    result.plot(out.with_suffix(".png"))
+    return Saved(result=result, paths={"csv": out, "png": out.with_suffix(".png")})
+
+
+def replay_to_folder(dataset, out_dir, *, vehicle_file=None, rotational: str = "paper") -> Saved:
+    """Drive the model with a recording's thrusts (:func:`quadtune.stand.replay.replay`); save."""
+    from quadtune.stand.replay import replay
+
+    result = replay(load_recordings([dataset])[0], _vehicle(vehicle_file), rotational=rotational)
+    return Saved(result=result, paths=result.save(out_dir))
+
+
+def fit_to_folder(datasets, out_dir, *, vehicle_file=None, free=None, mode: str = "closed_loop",
+                  fixed=None, validation_fraction: float | None = None,
+                  rotational: str = "paper") -> Saved:
+    """Fit physical parameters to recordings (:func:`quadtune.identify.fit.fit`); save.
+
+    ``free`` None: :data:`quadtune.identify.fit.DEFAULT_FREE`; ``validation_fraction`` None:
+    the fit's default.
+    """
+    from quadtune.identify.fit import DEFAULT_FREE, fit
+
+    options = {} if validation_fraction is None else {"validation_fraction": validation_fraction}
+    result = fit(load_recordings(datasets), _vehicle(vehicle_file),
+                 list(DEFAULT_FREE if free is None else free), mode=mode, fixed=fixed,
+                 rotational=rotational, **options)
+    return Saved(result=result, paths=result.save(out_dir))
+
+
+def fit_rate_to_folder(log, out_dir, *, horizon_s: float | None = None) -> Saved:
+    """Identify the rate loop of a flight log (:func:`quadtune.identify.rate_loop.fit_rate_loop`)
+    and save it (:func:`quadtune.app.flight_log.save_rate_fit`); ``horizon_s`` None: the fit's
+    default [s]."""
+    from quadtune.identify.rate_loop import fit_rate_loop
+
+    from quadtune.app.flight_log import read_flight_log, save_rate_fit
+
+    options = {} if horizon_s is None else {"horizon_s": horizon_s}
+    result = fit_rate_loop(read_flight_log(log), **options)
+    return Saved(result=result, paths=save_rate_fit(result, out_dir))
+
+
+def tune_to_folder(datasets, out_dir, *, vehicle_file=None, spec=None, payload=None, free=None,
+                   fixed=None, do_fit: bool = True, report: bool = True) -> Saved:
+    """Fit then tune (:func:`quadtune.app.pipeline.tune_recordings`); save the run folder and,
+    with ``report``, its report (:func:`quadtune.report.report.write_report`).
+
+    ``spec`` None: ``TuneSpec()``; ``free`` None: :data:`quadtune.identify.fit.DEFAULT_FREE`.
+    """
+    from quadtune.app.pipeline import tune_recordings
+    from quadtune.identify.fit import DEFAULT_FREE
+    from quadtune.tuning.tune import TuneSpec
+
+    run = tune_recordings(load_recordings(datasets), vehicle=_vehicle(vehicle_file),
+                          spec=spec if spec is not None else TuneSpec(), payload=payload,
+                          free=list(DEFAULT_FREE if free is None else free), fixed=fixed,
+                          do_fit=do_fit)
+    paths = run.save(out_dir)
+    if report:
+        from quadtune.report.report import write_report
+
+        paths.update(write_report(out_dir))
+    return Saved(result=run, paths=paths)
+
+
+def write_demo(vehicle_file, out_dir) -> list[Path]:
+    """The paper's open-loop checks and a closed-loop pitch step (CSV + PNG each) into
+    ``out_dir``; returns the CSV files."""
+    from quadtune.stand.simulate import MANOEUVRES, simulate_manoeuvre, simulate_setpoints
+
+    vehicle = load_vehicle(vehicle_file)
+    out = Path(out_dir)
+    written = []
+    for name in MANOEUVRES:
+        res = simulate_manoeuvre(vehicle, name, DEMO_MANOEUVRE_S)
+        res.to_csv(out / f"{name}.csv")
+        res.plot(out / f"{name}.png")
+        written.append(out / f"{name}.csv")
+    res = simulate_setpoints(vehicle, {"pitch": DEMO_STEP_DEG}, DEMO_STEP_S)
+    stem = f"pitch-step-{DEMO_STEP_DEG:g}"
+    res.to_csv(out / f"{stem}.csv")
+    res.plot(out / f"{stem}.png")
+    written.append(out / f"{stem}.csv")
+    return written

@@ -1,0 +1,71 @@
+"""Named defaults of the application room (batch, CLI), each with the reason for its value.
+
+Changing a value here changes what ``quadtune batch`` and the CLI do: group names, resumption
+hashes and command defaults. Formats and file names are here too, so that a reader finds every
+fixed choice of the room in one place.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "BATCH_FORMAT", "LOCK_NAME", "HASH_CHUNK_BYTES", "SHORT_HASH_CHARS", "MAX_NAME_CHARS",
+    "NOTE_MAX_CHARS", "DASK_KEY_HASH_CHARS", "TIME_DECIMALS", "FLIGHT_LOG_SOURCES",
+    "RATE_FIT_MIN_COLUMNS", "SIMULATE_DURATION_S", "DEMO_MANOEUVRE_S", "DEMO_STEP_DEG",
+    "DEMO_STEP_S",
+]
+
+# ---- batch: files and formats --------------------------------------------------------------
+
+BATCH_FORMAT = 1
+"""Version of ``batch.json``; part of the content hash, so a new format redoes every group."""
+
+LOCK_NAME = ".quadtune-batch.lock"
+"""File in the output folder that one batch at a time holds locked (hidden: not a result)."""
+
+# ---- batch: hashing and names --------------------------------------------------------------
+
+HASH_CHUNK_BYTES = 1 << 20
+"""Files are hashed in 1 MiB pieces: bounded memory for large Parquet logs, few system calls."""
+
+SHORT_HASH_CHARS = 8
+"""Hex digits of a hash in a group's folder name: 32 bits tell a few thousand groups apart and
+keep the name readable."""
+
+MAX_NAME_CHARS = 80
+"""Longest group folder name: well below the 255 bytes of common file systems, with room for the
+``.<name>.tmp-<pid>`` temporary folder."""
+
+DASK_KEY_HASH_CHARS = 12
+"""Hex digits of the input hash in a Dask task key: readable on the dashboard; the key also
+holds the process id and a time stamp, so it is unique without more."""
+
+# ---- batch: summary ------------------------------------------------------------------------
+
+NOTE_MAX_CHARS = 120
+"""A failure's note in the printed table is cut to one terminal-wide line."""
+
+TIME_DECIMALS = 3
+"""Wall and CPU times in ``summary.csv`` to the millisecond: finer digits are timer noise."""
+
+# ---- batch: what a recording without physical gains can still give -------------------------
+
+FLIGHT_LOG_SOURCES = ("betaflight_blackbox", "px4_ulog")
+"""``[recording].source`` values of flight logs that get a rate-loop identification."""
+
+RATE_FIT_MIN_COLUMNS = ("p", "q", "r", "cmd_1")
+"""Columns a flight log needs for the rate-loop identification: body rates and motor commands."""
+
+# ---- CLI: simulation and demo --------------------------------------------------------------
+
+SIMULATE_DURATION_S = 4.0
+"""``quadtune simulate --duration`` [s]: a step of the paper's gains settles within ~1 s; 4 s
+shows the settled tail."""
+
+DEMO_MANOEUVRE_S = 2.0
+"""Length of each open-loop manoeuvre of ``quadtune demo`` [s]: the paper's checks last 2 s."""
+
+DEMO_STEP_DEG = 12.0
+"""Pitch step of ``quadtune demo`` [deg]: the paper's Fig. 16 step."""
+
+DEMO_STEP_S = 4.0
+"""Length of the demo's closed-loop step [s] (as :data:`SIMULATE_DURATION_S`)."""

@@ -1,0 +1,268 @@
+"""Running one batch group in a worker: tune a stand group, identify a flight log, or fail.
+
+:func:`run_group` is the worker's entry point. It builds the group's results in a hidden
+temporary folder ``out_dir/.<name>.tmp-<pid>`` and renames it into place when complete, then
+writes the report of a tuned group in place (the report names its folder) and marks
+``batch.json`` final.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import shutil
+import threading
+import time
+import traceback
+from pathlib import Path
+
+from quadtune.model import InputError, QuadtuneError
+
+from quadtune.data.atomic import write_text
+
+from quadtune.app.defaults import FLIGHT_LOG_SOURCES, RATE_FIT_MIN_COLUMNS
+from quadtune.app.outcome import ALL_DROPPED, DroppedRecording, GroupOutcome
+from quadtune.app.tasks import GroupTask, write_record
+
+__all__ = ["run_group", "tune_group", "identify_flight_log"]
+
+_PROCESS_LOCK = threading.Lock()   # one group at a time per process (see run_group)
+_START_PPID: int | None = None
+
+
+def run_group(task: GroupTask) -> GroupOutcome:
+    """Run one group into ``out_dir/.<name>.tmp-<pid>``, then rename it to ``out_dir/<name>``.
+
+    Runs in a worker process. Input and numerical errors become a failed outcome (written, so
+    that the next run skips it while the inputs are unchanged); any other exception too, marked
+    to be retried. A worker whose parent died (the batch was killed) commits nothing.
+    """
+    global _START_PPID
+    with _PROCESS_LOCK:  # compiled code, cwd changes and matplotlib: one group per process
+        if _START_PPID is None:
+            _START_PPID = os.getppid()
+        final = task.final_dir
+        if task.report_of is not None:
+            return _finish_report(task, final, dataclasses.replace(task.report_of, skipped=False))
+        tmp = task.out_dir / f".{task.name}.tmp-{os.getpid()}"
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        tmp.mkdir(parents=True)
+        t0, c0 = time.perf_counter(), time.process_time()
+        try:
+            if final.exists() and not (final / "batch.json").is_file():
+                raise InputError("exists and is not a quadtune batch folder; not replaced",
+                                 path=final, field="out_dir")
+            outcome = dataclasses.replace(_compute(task, tmp),
+                                          wall_time_s=time.perf_counter() - t0,
+                                          cpu_time_s=time.process_time() - c0,
+                                          input_hash=task.input_hash)
+            pending = outcome.status == "tuned" and task.report
+            write_record(tmp, task, outcome, "pending" if pending else "none")
+            _check_parent()
+            _commit(tmp, final)
+        except InputError as exc:    # the folder name is taken by something else
+            shutil.rmtree(tmp, ignore_errors=True)
+            return task.failed(str(exc), retry=True, input_hash=task.input_hash,
+                               wall_time_s=time.perf_counter() - t0)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        if pending:
+            outcome = _finish_report(task, final, outcome)
+        return outcome
+
+
+def _check_parent() -> None:
+    """Stop a worker whose batch was killed (it was handed to another parent)."""
+    if os.getppid() != _START_PPID:
+        raise SystemExit("the batch that started this worker is gone")
+
+
+def _finish_report(task: GroupTask, final: Path, outcome: GroupOutcome) -> GroupOutcome:
+    """Write the report of the run folder in place, then mark ``batch.json`` final."""
+    _check_parent()
+    t0, c0 = time.perf_counter(), time.process_time()
+    state, notes = _report(final, task.report_pdf)
+    outcome = dataclasses.replace(
+        outcome, notes=[n for n in outcome.notes if not n.startswith("report ")] + notes,
+        wall_time_s=outcome.wall_time_s + time.perf_counter() - t0,
+        cpu_time_s=outcome.cpu_time_s + time.process_time() - c0)
+    write_record(final, task, outcome, state)
+    return outcome
+
+
+def _commit(tmp: Path, final: Path) -> None:
+    """Put the finished ``tmp`` folder in place of ``final`` (two renames when it exists)."""
+    if not final.exists():
+        os.replace(tmp, final)
+        return
+    old = final.parent / f".{final.name}.old-{os.getpid()}"
+    if old.exists():
+        shutil.rmtree(old)
+    os.replace(final, old)
+    os.replace(tmp, final)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _compute(task: GroupTask, folder: Path) -> GroupOutcome:
+    """The group's results into ``folder``; every error becomes a failed outcome."""
+    try:
+        if task.kind == "tune":
+            return tune_group(task, folder)
+        return identify_flight_log(task, folder)
+    except QuadtuneError as exc:
+        _write_error(folder, exc)
+        try:
+            from quadtune.report.report import write_failure_report
+
+            write_failure_report(folder, [str(p) for p in task.recordings], str(exc),
+                                 title=task.name)
+        except Exception as report_exc:  # noqa: BLE001 - the failure itself is what matters
+            _write_error(folder / "report", report_exc)
+        return task.failed(str(exc))
+    except Exception as exc:  # noqa: BLE001 - a bug or a crash of a library: report, retry later
+        _write_error(folder, exc)
+        return task.failed(f"{type(exc).__name__}: {exc}", retry=True)
+
+
+def _write_error(folder: Path, exc: BaseException) -> None:
+    text = "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))
+    write_text(folder / "error.txt", text)
+
+
+def _checked_recordings(task: GroupTask):
+    """Each recording loaded and interpreted once; those that fail a check are dropped.
+
+    A vehicle file named by several recordings is loaded once.
+
+    Returns
+    -------
+    runs : list of quadtune.stand.run.StandRun
+        The recordings that pass, interpreted with their vehicle.
+    used : list of str
+        Their paths relative to the input folder.
+    dropped : list of DroppedRecording
+    """
+    from quadtune.data.recording import load_recording
+    from quadtune.stand.run import stand_run, vehicle_of
+
+    runs, used, dropped, vehicles = [], [], [], {}
+    for path, rel in zip(task.recordings, task.relative):
+        try:
+            rec = load_recording(path)
+            key = rec.vehicle_path() or ("inline", rec.sidecar_path)
+            if key not in vehicles:
+                vehicles[key] = vehicle_of(rec)
+            run = stand_run(rec, vehicles[key])
+            run.require_gains("tuning")
+            if run.angles is None:
+                rec.require(["roll", "pitch", "yaw"], purpose="the closed-loop fit")
+            runs.append(run)
+            used.append(rel)
+        except InputError as exc:
+            dropped.append(DroppedRecording(recording=rel, reason=str(exc)))
+    return runs, used, dropped
+
+
+def tune_group(task: GroupTask, folder: Path) -> GroupOutcome:
+    """Check each recording, fit and tune the rest together, save the run into ``folder``.
+
+    A recording that fails its checks, or that the fit names in an input error, is left out
+    and listed in :attr:`GroupOutcome.dropped`; the others go on. The recordings are passed
+    down loaded, with the first one's vehicle.
+    """
+    from quadtune.app.pipeline import tune_recordings
+
+    runs, used, dropped = _checked_recordings(task)
+    while True:
+        if not runs:
+            write_text(folder / "error.txt", "\n".join(
+                f"{d.recording}: {d.reason}" for d in dropped) + "\n")
+            return task.failed(ALL_DROPPED, dropped=dropped)
+        recs = [r.recording for r in runs]
+        try:
+            result = tune_recordings(recs, vehicle=runs[0].vehicle, spec=task.spec,
+                                     payload=task.payload)
+            break
+        except QuadtuneError as exc:
+            k = _culprit(exc, recs) if isinstance(exc, InputError) else None
+            if k is None or len(recs) == 1:
+                _write_error(folder, exc)
+                return GroupOutcome(name=task.name, status="failed", recordings=used,
+                                    dropped=dropped, reason=str(exc))
+            # a recording the checks above let through: leave it out, go on with the others
+            dropped.append(DroppedRecording(recording=used.pop(k), reason=str(exc)))
+            runs.pop(k)
+    result.save(folder)
+    res = result.tune
+    notes = [f"fit: {w}" for w in result.fit.warnings_] if result.fit is not None else []
+    return GroupOutcome(name=task.name, status="tuned", recordings=used, dropped=dropped,
+                        objective_before=float(res.objective_before),
+                        objective_after=float(res.objective_after), safe=bool(res.safe),
+                        improved=bool(res.improved), tune_status=res.status, notes=notes)
+
+
+def _culprit(exc: InputError, recs) -> int | None:
+    """Index of the recording an error names (its table or sidecar), or None."""
+    if not exc.path:
+        return None
+    named = os.path.realpath(exc.path)
+    for k, rec in enumerate(recs):
+        if rec.path is not None and named in (os.path.realpath(rec.path),
+                                              os.path.realpath(rec.path.with_suffix(".toml"))):
+            return k
+    return None
+
+
+def _report(folder: Path, pdf: bool) -> tuple[str, list]:
+    """Write the run's report when :mod:`quadtune.report.report` exists: (state, notes)."""
+    try:
+        from quadtune.report.report import write_report
+    except ImportError:
+        return "unavailable", ["report skipped: quadtune.report.report is not available"]
+    try:
+        write_report(folder, pdf=pdf)
+    except Exception as exc:  # noqa: BLE001 - a report problem must not lose the run
+        _write_error(folder / "report", exc)
+        return "failed", [f"report failed: {type(exc).__name__}: {exc}"]
+    return "done", []
+
+
+def identify_flight_log(task: GroupTask, folder: Path) -> GroupOutcome:
+    """A recording that cannot be tuned: rate-loop identification of a fast flight log.
+
+    Raises
+    ------
+    InputError
+        Not a flight log with body rates and motor commands, or the identification is not
+        possible (the message says why it cannot be tuned and why it cannot be identified).
+    """
+    from quadtune.data.recording import load_recording
+    from quadtune.identify.rate_loop import fit_rate_loop
+
+    from quadtune.app.flight_log import save_rate_fit
+
+    rec = load_recording(task.recordings[0])   # raises the loader's message when broken
+    cannot = f"cannot tune: {task.note}"
+    source = rec.meta.get("recording", {}).get("source")
+    if source not in FLIGHT_LOG_SOURCES or not all(rec.has(c) for c in RATE_FIT_MIN_COLUMNS):
+        raise InputError(cannot, path=rec.sidecar_path or rec.path)
+    try:
+        result = fit_rate_loop(rec)
+    except InputError as exc:
+        where = f" (field '{exc.field}')" if exc.field else ""
+        raise InputError(f"{cannot}; rate-loop identification not possible either{where}: "
+                         f"{exc.message}", path=rec.path) from None
+    save_rate_fit(result, folder)
+    try:
+        from quadtune.report.report import write_identification_report
+
+        write_identification_report(folder, title=task.name,
+                                    reason=f"{cannot}; rate-loop identification only")
+    except ImportError:
+        pass
+    return GroupOutcome(name=task.name, status="identified", recordings=list(task.relative),
+                        reason=f"rate-loop identification only ({cannot})",
+                        notes=[f"rate fit: {w}" for w in result.warnings])
+
