@@ -1,233 +1,157 @@
-"""Gains in the flight controllers' own parameter formats: PX4, Betaflight, ArduPilot.
+"""Deprecated: the old one-module interface, kept as thin wrappers over the firmware adapters.
 
-All three act on normalised axis commands; a unit command becomes a torque through the motors'
-range and the geometry, the vehicle's *actuator effectiveness* ``tau_unit`` [N m per unit
-command], computed from the mixer (:func:`actuator_effectiveness`):
+Use :mod:`quadtune.firmware.propose` instead (``propose``, ``physical_gains_of``,
+``physical_bounds``, ``read_params``): it takes ``firmware="family@version"`` and has no
+convention argument to get wrong. Here each function keeps its old signature:
 
-* PX4 and ArduPilot: a unit roll/pitch/yaw command moves the motor that the axis drives most by
-  half of its thrust range (their mixers are normalised so that full commands span the motor
-  output around mid-range). Rate gains act on rad/s: ``rate_p = MC_ROLLRATE_P * MC_ROLLRATE_K *
-  tau_unit`` (PX4), ``rate_p = ATC_RAT_RLL_P * tau_unit`` (ArduPilot); I and D likewise on
-  rad/s integrated and differentiated; angle gains are 1/s directly.
-* Betaflight: the PID sum divided by 1000 moves the motors with mixer coefficients of +-1 over
-  the full range, and its terms act on deg/s with the internal scales ``P 0.032029``,
-  ``I 0.244381``, ``D 0.000529``; angle mode: ``angle_p = p_level / 10``. Its feed-forward acts
-  on the setpoint's derivative, not on the setpoint, so ``rate_ff`` has no Betaflight value.
-
-Each writer rounds to what the format stores (Betaflight: integers), and each reader returns
-the physical gains, so that ``read(write(g))`` equals ``g`` within that rounding.
+* :func:`actuator_effectiveness` with ``half_range`` is the old rule (a unit command moves the
+  most-driven motor by half (True) or all (False) of its range). It is right for ArduPilot
+  (half) and Betaflight (full) but **not for PX4** (0.7071 on roll/pitch, 1.0 on yaw for a quad
+  X); pass ``firmware=`` to get the adapter's normalisation.
+* ``to_*``/``from_*`` convert with a given ``tau_unit`` through the adapters (PX4 may now write
+  ``MC_*RATE_K`` != 1 when P or D would leave its range; Betaflight yaw I includes the
+  firmware's 2.5 factor).
+* :func:`write_formats` writes one file per firmware (default versions in
+  :data:`quadtune.firmware.defaults.DEFAULT_FIRMWARES`) with each firmware's own normalisation.
 """
 
 from __future__ import annotations
 
-import math
-import re
-from pathlib import Path
-
 import numpy as np
 
-from quadtune.model import AXES, AxisGains, Gains, InputError, Vehicle, mixer_matrix
+from quadtune.model import AXES, Gains, Vehicle, mixer_matrix
 
-from quadtune.data.atomic import write_text
+from quadtune.firmware.base import Normalisation, parse_firmware, rows_from_entries
+from quadtune.firmware.betaflight import BF_SCALES
+from quadtune.firmware.defaults import DEFAULT_FIRMWARES
+from quadtune.firmware.propose import propose
 
 __all__ = ["actuator_effectiveness", "to_px4", "from_px4", "to_betaflight", "from_betaflight",
-           "to_ardupilot", "from_ardupilot", "write_formats", "BF_SCALE", "FORMATS"]
+           "to_ardupilot", "from_ardupilot", "write_formats", "read_px4_params",
+           "read_betaflight_cli", "read_ardupilot_params", "BF_SCALE", "FORMATS"]
 
-BF_SCALE = {"p": 0.032029, "i": 0.244381, "d": 0.000529}
-"""Betaflight's internal PID scales (pid.h: PTERM_SCALE, ITERM_SCALE, DTERM_SCALE)."""
-_DEG = 180.0 / math.pi
-_PX4_AXES = {"roll": ("MC_ROLLRATE", "MC_ROLL_P"), "pitch": ("MC_PITCHRATE", "MC_PITCH_P"),
-             "yaw": ("MC_YAWRATE", "MC_YAW_P")}
-_AP_AXES = {"roll": "RLL", "pitch": "PIT", "yaw": "YAW"}
+BF_SCALE = {k: BF_SCALES[k] for k in ("p", "i", "d")}
+"""Deprecated: Betaflight's PID scales (pid.h); yaw I is further multiplied by 2.5 in the
+firmware (:data:`quadtune.firmware.betaflight.YAW_I_FACTOR`)."""
 
 
-def actuator_effectiveness(vehicle: Vehicle, half_range: bool = True) -> dict:
-    """Torque [N m] per unit normalised command on each axis.
+def _version(family: str) -> str:
+    return next(f for f in DEFAULT_FIRMWARES if f.startswith(family + "@"))
+
+
+def actuator_effectiveness(vehicle: Vehicle, half_range: bool = True,
+                           firmware: str | None = None) -> dict:
+    """Deprecated: torque [N m] per unit normalised command on each axis.
 
     Parameters
     ----------
     vehicle : Vehicle
-        Its geometry (without payload, as the FC is configured) and motor thrust range.
     half_range : bool
-        True for PX4/ArduPilot (a unit command moves the most-driven motor by half its range),
-        False for Betaflight (by its full range).
+        The old rule: True (ArduPilot; formerly also used for PX4, which is wrong) or False
+        (Betaflight). Ignored when ``firmware`` is given.
+    firmware : str, optional
+        ``"family@version"``: the adapter's normalisation (right for every firmware).
     """
+    if firmware is not None:
+        adapter, version = parse_firmware(firmware)
+        return dict(adapter.normalisation(vehicle, version).torque_per_command)
     p = vehicle.physical_params()
     alloc = p.allocation()
     mix = mixer_matrix(alloc)
     span = (p.thrust_max - p.thrust_min) * (0.5 if half_range else 1.0)
     out = {}
     for i, axis in enumerate(AXES, start=1):
-        column = mix[:, i] / np.abs(mix[:, i]).max()  # unit command: largest motor offset = 1
+        column = mix[:, i] / np.abs(mix[:, i]).max()
         out[axis] = float(alloc[i] @ column * span)
     return out
 
 
-def _phys(gains: Gains, axis: str) -> AxisGains:
-    return getattr(gains, axis)
+def _norm(tau_unit: dict) -> Normalisation:
+    return Normalisation(torque_per_command=dict(tau_unit), motor_mix=np.zeros((0, 3)),
+                         thrust_slope=float("nan"), command="given", source="caller's tau_unit")
+
+
+def _values(family: str, gains: Gains, tau_unit: dict, rounded: bool) -> dict:
+    adapter, version = parse_firmware(_version(family))
+    entries = adapter.entries(gains, None, _norm(tau_unit), version)
+    rows, _ = rows_from_entries(entries)
+    key = "written" if rounded else "exact"
+    return {r.name: getattr(r, key) for r in rows if not isinstance(r.written, str)}
 
 
 def to_px4(gains: Gains, tau_unit: dict) -> dict:
-    """PX4 parameters (MC_*RATE_P/I/D/FF with K = 1, MC_*_P, IMU_DGYRO_CUTOFF)."""
-    out = {}
-    for axis, (rate, angle) in _PX4_AXES.items():
-        g, t = _phys(gains, axis), tau_unit[axis]
-        out[f"{rate}_P"] = g.rate_p / t
-        out[f"{rate}_I"] = g.rate_i / t
-        out[f"{rate}_D"] = g.rate_d / t
-        out[f"{rate}_FF"] = g.rate_ff / t
-        out[f"{rate}_K"] = 1.0
-        out[angle] = g.angle_p
-    out["IMU_DGYRO_CUTOFF"] = gains.roll.d_cutoff_hz
-    return out
-
-
-def from_px4(params: dict, tau_unit: dict) -> Gains:
-    """Physical gains from PX4 parameters."""
-    axes = []
-    for axis, (rate, angle) in _PX4_AXES.items():
-        t = tau_unit[axis]
-        k = float(params.get(f"{rate}_K", 1.0))
-        axes.append(AxisGains(angle_p=float(params[angle]), rate_p=k * float(params[f"{rate}_P"]) * t,
-                              rate_i=k * float(params[f"{rate}_I"]) * t,
-                              rate_d=k * float(params[f"{rate}_D"]) * t,
-                              d_cutoff_hz=float(params.get("IMU_DGYRO_CUTOFF", 30.0)),
-                              rate_ff=float(params.get(f"{rate}_FF", 0.0)) * t))
-    return Gains(*axes)
+    """Deprecated: PX4 parameter values (exact, before the file's 6-digit rounding)."""
+    return _values("px4", gains, tau_unit, rounded=False)
 
 
 def to_betaflight(gains: Gains, tau_unit: dict) -> dict:
-    """Betaflight CLI values (integers): p_roll, i_roll, d_roll, ..., p_level, dterm_lpf1_static_hz."""
-    out = {}
-    for axis in AXES:
-        g, t = _phys(gains, axis), tau_unit[axis]
-        per_deg = 1000.0 / (t * _DEG)  # PID-sum units per (N m per rad/s) ...
-        out[f"p_{axis}"] = int(round(g.rate_p * per_deg / BF_SCALE["p"]))
-        out[f"i_{axis}"] = int(round(g.rate_i * per_deg / BF_SCALE["i"]))
-        out[f"d_{axis}"] = int(round(g.rate_d * per_deg / BF_SCALE["d"]))
-    out["p_level"] = int(round(10 * 0.5 * (gains.roll.angle_p + gains.pitch.angle_p)))
-    out["dterm_lpf1_static_hz"] = int(round(gains.roll.d_cutoff_hz))
-    return out
-
-
-def from_betaflight(values: dict, tau_unit: dict, yaw_angle_p: float = 0.0) -> Gains:
-    """Physical gains from Betaflight values (yaw has no angle loop in Betaflight)."""
-    axes = []
-    for axis in AXES:
-        t = tau_unit[axis]
-        per_unit = t * _DEG / 1000.0
-        angle_p = float(values["p_level"]) / 10.0 if axis != "yaw" else yaw_angle_p
-        axes.append(AxisGains(angle_p=angle_p,
-                              rate_p=float(values[f"p_{axis}"]) * BF_SCALE["p"] * per_unit,
-                              rate_i=float(values[f"i_{axis}"]) * BF_SCALE["i"] * per_unit,
-                              rate_d=float(values[f"d_{axis}"]) * BF_SCALE["d"] * per_unit,
-                              d_cutoff_hz=float(values.get("dterm_lpf1_static_hz", 100.0))))
-    return Gains(*axes)
+    """Deprecated: Betaflight CLI values (integers as written; words such as OFF omitted)."""
+    return _values("betaflight", gains, tau_unit, rounded=True)
 
 
 def to_ardupilot(gains: Gains, tau_unit: dict) -> dict:
-    """ArduPilot parameters ATC_RAT_{RLL,PIT,YAW}_{P,I,D,FF,FLTD}, ATC_ANG_*_P."""
-    out = {}
-    for axis, code in _AP_AXES.items():
-        g, t = _phys(gains, axis), tau_unit[axis]
-        out[f"ATC_RAT_{code}_P"] = g.rate_p / t
-        out[f"ATC_RAT_{code}_I"] = g.rate_i / t
-        out[f"ATC_RAT_{code}_D"] = g.rate_d / t
-        out[f"ATC_RAT_{code}_FF"] = g.rate_ff / t
-        out[f"ATC_RAT_{code}_FLTD"] = g.d_cutoff_hz
-        out[f"ATC_ANG_{code}_P"] = g.angle_p
-    return out
+    """Deprecated: ArduPilot parameter values (exact)."""
+    return _values("ardupilot", gains, tau_unit, rounded=False)
+
+
+def _from(family: str, values: dict, tau_unit: dict, fallback=None) -> Gains:
+    adapter, version = parse_firmware(_version(family))
+    return adapter.gains_from(values, _norm(tau_unit), version, fallback=fallback)
+
+
+def from_px4(params: dict, tau_unit: dict) -> Gains:
+    """Deprecated: physical gains from PX4 parameters."""
+    return _from("px4", params, tau_unit)
+
+
+def from_betaflight(values: dict, tau_unit: dict, yaw_angle_p: float = 0.0) -> Gains:
+    """Deprecated: physical gains from Betaflight values (yaw angle P given: none in Betaflight)."""
+    g = _from("betaflight", values, tau_unit)
+    return g.replace_axis("yaw", angle_p=yaw_angle_p)
 
 
 def from_ardupilot(params: dict, tau_unit: dict) -> Gains:
-    """Physical gains from ArduPilot parameters."""
-    axes = []
-    for axis, code in _AP_AXES.items():
-        t = tau_unit[axis]
-        axes.append(AxisGains(angle_p=float(params[f"ATC_ANG_{code}_P"]),
-                              rate_p=float(params[f"ATC_RAT_{code}_P"]) * t,
-                              rate_i=float(params[f"ATC_RAT_{code}_I"]) * t,
-                              rate_d=float(params[f"ATC_RAT_{code}_D"]) * t,
-                              d_cutoff_hz=float(params.get(f"ATC_RAT_{code}_FLTD", 20.0)),
-                              rate_ff=float(params.get(f"ATC_RAT_{code}_FF", 0.0)) * t))
-    return Gains(*axes)
-
-
-# -- files ----------------------------------------------------------------------------------
-
-def _px4_text(params: dict, header: str) -> str:
-    lines = [f"# {line}" for line in header.splitlines()]
-    lines.append("# Vehicle-Id Component-Id Name Value Type")
-    for name, value in params.items():
-        lines.append(f"1\t1\t{name}\t{value:.6g}\t9")
-    return "\n".join(lines) + "\n"
+    """Deprecated: physical gains from ArduPilot parameters."""
+    return _from("ardupilot", params, tau_unit)
 
 
 def read_px4_params(path) -> dict:
-    """A QGroundControl/PX4 parameter file (tab-separated: vehicle, component, name, value, type)."""
-    out = {}
-    for k, line in enumerate(Path(path).read_text().splitlines(), start=1):
-        if not line.strip() or line.startswith("#"):
-            continue
-        parts = line.split("\t")
-        if len(parts) < 4:
-            raise InputError(f"expected 'vehicle component name value type', got '{line}'",
-                             path=path, row=k)
-        out[parts[2]] = float(parts[3])
-    return out
-
-
-def _bf_text(values: dict, header: str) -> str:
-    lines = [f"# {line}" for line in header.splitlines()]
-    lines += [f"set {name} = {value}" for name, value in values.items()]
-    return "\n".join(lines + ["save"]) + "\n"
+    """A QGroundControl/PX4 parameter file (vehicle, component, name, value, type)."""
+    return parse_firmware("px4")[0].read(path)
 
 
 def read_betaflight_cli(path) -> dict:
-    """``set name = value`` lines of a Betaflight CLI dump."""
-    out = {}
-    for line in Path(path).read_text().splitlines():
-        m = re.match(r"\s*set\s+(\w+)\s*=\s*(-?\d+(?:\.\d+)?)\s*$", line)
-        if m:
-            out[m.group(1)] = float(m.group(2))
-    return out
-
-
-def _ap_text(params: dict, header: str) -> str:
-    lines = [f"# {line}" for line in header.splitlines()]
-    lines += [f"{name},{value:.6g}" for name, value in params.items()]
-    return "\n".join(lines) + "\n"
+    """Numeric ``set name = value`` lines of a Betaflight CLI file."""
+    return parse_firmware("betaflight")[0].read(path)
 
 
 def read_ardupilot_params(path) -> dict:
-    """``NAME,VALUE`` lines of an ArduPilot parameter file."""
-    out = {}
-    for k, line in enumerate(Path(path).read_text().splitlines(), start=1):
-        if not line.strip() or line.startswith("#"):
-            continue
-        name, sep, value = line.partition(",")
-        if not sep:
-            raise InputError(f"expected NAME,VALUE, got '{line}'", path=path, row=k)
-        out[name.strip()] = float(value)
-    return out
+    """An ArduPilot parameter file: ``NAME,VALUE`` (Mission Planner) or ``NAME VALUE``
+    (MAVProxy)."""
+    return parse_firmware("ardupilot")[0].read(path)
 
 
 FORMATS = {
-    "px4": ("px4.params", True, to_px4, _px4_text),
-    "betaflight": ("betaflight_cli.txt", False, to_betaflight, _bf_text),
-    "ardupilot": ("ardupilot.param", True, to_ardupilot, _ap_text),
+    "px4": ("px4.params", True, to_px4, None),
+    "betaflight": ("betaflight_cli.txt", False, to_betaflight, None),
+    "ardupilot": ("ardupilot.param", True, to_ardupilot, None),
 }
+"""Deprecated: ``{format: (file name, old half-range rule, to_* converter, unused)}``."""
 
 
-def write_formats(gains: Gains, vehicle: Vehicle, out_dir, note: str = "") -> dict:
-    """Write the gains in every FC format into ``out_dir``; returns ``{format: path}``."""
+def write_formats(gains: Gains, vehicle: Vehicle, out_dir, note: str = "",
+                  firmwares=DEFAULT_FIRMWARES) -> dict:
+    """Write the gains in every firmware's format into ``out_dir``.
+
+    Returns ``{family: path}`` of the parameter files, plus ``{family}_{extra}`` for extra files
+    (PX4's ``param set`` script as ``"px4_param_set"``).
+    """
     out = {}
-    for name, (filename, half, to_fmt, text) in FORMATS.items():
-        tau = actuator_effectiveness(vehicle, half_range=half)
-        header = (f"quadtune gains for {vehicle.name} ({name}). {note}\n"
-                  f"actuator effectiveness [N m per unit command]: "
-                  + ", ".join(f"{a} {tau[a]:.5g}" for a in AXES))
-        if name == "betaflight" and any(getattr(gains, a).rate_ff for a in AXES):
-            header += "\nrate_ff not converted: Betaflight's feed-forward acts on the setpoint derivative"
-        out[name] = write_text(Path(out_dir) / filename, text(to_fmt(gains, tau), header))
+    for firmware in firmwares:
+        file = propose(vehicle, gains, firmware, note=note)
+        name = FORMATS[file.firmware][0] if file.firmware in FORMATS else file.file_name
+        paths = file.write(out_dir, file_name=name)
+        for fname, path in paths.items():
+            key = file.firmware if fname == file.file_name else fname.rsplit(".", 1)[0]
+            out[key] = path
     return out

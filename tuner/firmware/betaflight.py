@@ -1,0 +1,266 @@
+"""Betaflight 4.3, 4.4, 4.5 and 2025.12.
+
+Scales (betaflight ``src/main/flight/pid.h``, unchanged 4.0 .. 2025.12): ``PTERM_SCALE 0.032029``,
+``ITERM_SCALE 0.244381``, ``DTERM_SCALE 0.000529``, ``FEEDFORWARD_SCALE 0.013754``; yaw's Ki is
+multiplied by 2.5 (``pid_init.c`` ``pidInitConfig``; confirmed on the shipped 4.2 logs, see
+tests/test_firmware_betaflight.py). Rate loop (``pid.c`` ``pidController``, deg/s):
+``P = Kp e``, ``I += Ki e dT`` (clamped at ``iterm_limit``), ``D = -Kd d(gyro_dterm)/dt`` on the
+measurement after the D-term low-pass chain (``dterm_lpf1`` static or dynamic, ``dterm_lpf2``),
+``F = Kf d(setpoint)/dt`` (an acceleration feed-forward; a torque-per-rate feed-forward has no
+Betaflight equivalent). Mixer (``mixer.c`` ``mixTable``): ``pidSum / 1000`` (``PID_MIXER_SCALING``)
+moves each motor by the table coefficient (+-1 on quad X) times its output range, so a PID sum of
+1000 makes ``sum_i |lever_i| dT`` of torque. Parameter names and limits: ``src/main/cli/settings.c``
+(4.3/4.4: ``angle_level_strength``, ``d_min_*``; 4.5: ``angle_p_gain``, ``d_min_*``; 2025.12:
+``angle_p_gain``, ``d_max_*`` with ``d_*`` the base D, betaflight PR #13908); P/I/D are uint8
+0..250 (``PID_GAIN_MAX``), F uint16 0..1000 (``F_GAIN_MAX``).
+
+Written so that the loaded profile is the linear controller quadtune tuned:
+``simplified_pids_mode = OFF`` and ``simplified_dterm_filter = OFF`` (else the sliders recompute
+the gains), dynamic D off (``d_min_* = 0`` / ``d_max_* = 0``), D-term ``lpf1`` PT1 static at the
+cutoff with ``dterm_lpf1_dyn_min_hz = 0`` (else the dynamic LPF ignores the static value),
+``dterm_lpf2_static_hz = 0``, ``f_* = 0``, ``thrust_linear = 0``.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+
+from quadtune.model import AXES, AxisGains, Gains
+
+from quadtune.firmware.base import (
+    DEG_PER_RAD, ControllerStructure, Entry, FilterStage, FirmwareAdapter, GainRange,
+    Normalisation, ParamSpec, PhysicalBounds, Problem, register, shared_cutoff_problems, unique_cutoff)
+from quadtune.firmware.thrust import hover_thrust_per_motor, linear_span
+
+__all__ = ["BetaflightAdapter", "BF_SCALES", "YAW_I_FACTOR", "PID_MIXER_SCALING",
+           "values_from_header", "ADAPTER"]
+
+BF_SCALES = {"p": 0.032029, "i": 0.244381, "d": 0.000529, "f": 0.013754}
+"""pid.h PTERM_SCALE, ITERM_SCALE, DTERM_SCALE, FEEDFORWARD_SCALE (F per 100 of f_*)."""
+YAW_I_FACTOR = 2.5
+"""pid_init.c: yaw Ki is 2.5 x ITERM_SCALE x i_yaw."""
+PID_MIXER_SCALING = 1000.0
+"""mixer.c: the PID sum divided by this is the motor mix input."""
+_PID_MAX = 250          # PID_GAIN_MAX (4.3+)
+_F_MAX = 1000           # F_GAIN_MAX (4.3+)
+_ANGLE_MAX = 200        # angle_level_strength / angle_p_gain
+_LPF_MAX = 1000         # dterm_lpf*_hz upper limit
+_ITERM_LIMIT = 400      # iterm_limit default, PID-sum units (not written)
+_YAW_LOWPASS_HZ = 100.0  # yaw_lowpass_hz default (PT1 on yaw P; not written)
+_PROFILES = 4           # PID_PROFILE_COUNT (4.3+)
+_SET = re.compile(r"^set\s+(\w+)\s*=\s*(-?\d+(?:\.\d+)?)\s*$")
+
+
+def _int(name, lo, hi):
+    return ParamSpec(name=name, kind="int", minimum=lo, maximum=hi, step=1)
+
+
+def _word(name):
+    return ParamSpec(name=name, kind="enum")
+
+
+def values_from_header(header: dict) -> dict:
+    """CLI-named values from a blackbox log header (``rollPID`` = [p, i, d], ``ff_weight`` /
+    ``feedforward_weight``, ``d_min`` / ``d_max``, D-term filter fields, 4.2 .. 2025 names)."""
+    out = {}
+    for axis in AXES:
+        pid = header.get(f"{axis}PID")
+        if pid:
+            out[f"p_{axis}"], out[f"i_{axis}"], out[f"d_{axis}"] = map(float, pid[:3])
+    ff = header.get("feedforward_weight") or header.get("ff_weight")
+    for key, cli in (("d_min", "d_min"), ("d_max", "d_max")):
+        if header.get(key) is not None:
+            for axis, v in zip(AXES, header[key]):
+                out[f"{cli}_{axis}"] = float(v)
+    if ff:
+        for axis, v in zip(AXES, ff):
+            out[f"f_{axis}"] = float(v)
+    static = header.get("dterm_lpf1_static_hz", header.get("dterm_lowpass_hz"))
+    dyn = header.get("dterm_lpf1_dyn_hz", header.get("dterm_lowpass_dyn_hz"))
+    if static is not None:
+        out["dterm_lpf1_static_hz"] = float(static)
+    if dyn:
+        out["dterm_lpf1_dyn_min_hz"], out["dterm_lpf1_dyn_max_hz"] = map(float, dyn[:2])
+    lpf2 = header.get("dterm_lpf2_static_hz", header.get("dterm_lowpass2_hz"))
+    if lpf2 is not None:
+        out["dterm_lpf2_static_hz"] = float(lpf2)
+    ftype = header.get("dterm_lpf1_type", header.get("dterm_filter_type"))
+    if ftype is not None:
+        out["dterm_lpf1_type"] = float(ftype)
+    for key in ("yaw_lowpass_hz", "iterm_limit", "pidsum_limit", "pidsum_limit_yaw",
+                "thrust_linear", "tpa_rate", "tpa_breakpoint"):
+        if header.get(key) is not None:
+            out[key] = float(header[key])
+    return out
+
+
+class BetaflightAdapter(FirmwareAdapter):
+    """Betaflight PID profile; see the module docstring for sources."""
+
+    family = "betaflight"
+    versions = ("4.3", "4.4", "4.5", "2025.12")
+    file_name = "betaflight_cli.txt"
+
+    @staticmethod
+    def angle_name(version) -> str:
+        """``angle_level_strength`` (4.3, 4.4) or ``angle_p_gain`` (4.5+)."""
+        return "angle_level_strength" if version in ("4.3", "4.4") else "angle_p_gain"
+
+    @staticmethod
+    def dynamic_d_name(version) -> str:
+        """Prefix of the dynamic-D gains: ``d_min`` (4.3 .. 4.5) or ``d_max`` (2025.12)."""
+        return "d_max" if version.startswith("20") else "d_min"
+
+    # -- normalisation ------------------------------------------------------------------
+    def normalisation(self, vehicle, version, params=None, thrust_curve=None):
+        p = vehicle.physical_params()
+        x, y = p.rotor_xy[:, 0], p.rotor_xy[:, 1]
+        # Betaflight's mixer table is fixed: +-1 by quadrant (mixerQuadX), 0 on an axis line
+        mix = np.column_stack([-np.sign(np.round(y, 9)), np.sign(np.round(x, 9)), p.spins])
+        slope = linear_span(vehicle)
+        if thrust_curve is not None:  # thrust_linear = 0: no linearisation
+            slope = thrust_curve.slope(hover_thrust_per_motor(vehicle))
+        b_phys = np.vstack([-y, x, p.c_m * p.spins]) * slope
+        tau = {a: float((b_phys @ mix)[k, k]) for k, a in enumerate(AXES)}
+        return Normalisation(torque_per_command=tau, motor_mix=mix, thrust_slope=slope,
+                             command="PID sum 1000 (PID_MIXER_SCALING)",
+                             source="Betaflight's fixed mixer table on the vehicle geometry")
+
+    def scale(self, axis: str, term: str, norm: Normalisation) -> float:
+        """Physical value of one unit of ``p_``/``i_``/``d_``/``f_`` on ``axis`` [N m s/rad,
+        N m/rad, N m s^2/rad, N m s^2/rad (acceleration feed-forward)]."""
+        per_pid_sum = norm.torque_per_command[axis] * DEG_PER_RAD / PID_MIXER_SCALING
+        factor = YAW_I_FACTOR if (term == "i" and axis == "yaw") else 1.0
+        f = BF_SCALES[term] / (100.0 if term == "f" else 1.0)
+        return f * factor * per_pid_sum
+
+    # -- controller structure -----------------------------------------------------------
+    def structure(self, version, params=None, norm=None):
+        params = params or {}
+        dyn_min = params.get("dterm_lpf1_dyn_min_hz", 0.0)
+        dyn = (dyn_min, params.get("dterm_lpf1_dyn_max_hz", 2 * dyn_min)) if dyn_min else None
+        kind = {0: "pt1", 1: "biquad", 2: "pt2", 3: "pt3"}.get(int(params.get("dterm_lpf1_type", 0)))
+        d_filters = (FilterStage(kind=kind, cutoff_hz=params.get("dterm_lpf1_static_hz", 0.0),
+                                 parameter="dterm_lpf1_static_hz", dynamic_hz=dyn),
+                     FilterStage(kind="pt1", cutoff_hz=params.get("dterm_lpf2_static_hz", 0.0),
+                                 parameter="dterm_lpf2_static_hz"))
+        limit = params.get("iterm_limit", _ITERM_LIMIT) / PID_MIXER_SCALING
+        limits = tuple(limit * (norm.torque_per_command[a] if norm else 1.0) for a in AXES)
+        dyn_d = any(params.get(f"{self.dynamic_d_name(version)}_{a}", 0) > 0 for a in AXES)
+        return ControllerStructure(
+            firmware=f"betaflight@{version}", d_on="measurement", gyro_filters=(),
+            d_filters=d_filters,
+            output_filters={"roll": (), "pitch": (),
+                            "yaw": (FilterStage(kind="pt1", parameter="yaw_lowpass_hz",
+                                                cutoff_hz=params.get("yaw_lowpass_hz",
+                                                                     _YAW_LOWPASS_HZ)),)},
+            feedforward="setpoint_derivative", integrator_limit_nm=limits,
+            yaw_angle_loop=False, dynamic_d=dyn_d,
+            notes=("yaw I uses 2.5 x ITERM_SCALE (included in the conversion)",
+                   "yaw_lowpass_hz low-passes yaw P only",
+                   "gyro_lpf1/2, notches and RPM filter act before P, I and D (not modelled)",
+                   "TPA lowers P and D above tpa_breakpoint; gains hold below it",
+                   "iterm_relax and anti_gravity change I during stick moves",
+                   "angle mode has no yaw angle loop: yaw is rate-controlled"))
+
+    # -- parameters ---------------------------------------------------------------------
+    def entries(self, gains, vehicle, norm, version):
+        out = [Entry(spec=_word("simplified_pids_mode"), exact="OFF"),
+               Entry(spec=_word("simplified_dterm_filter"), exact="OFF")]
+        for axis in AXES:
+            g = getattr(gains, axis)
+            for term, key in (("rate_p", "p"), ("rate_i", "i"), ("rate_d", "d")):
+                unit = self.scale(axis, key, norm)
+                out.append(Entry(spec=_int(f"{key}_{axis}", 0, _PID_MAX),
+                                 exact=getattr(g, term) / unit, axis=axis, term=term,
+                                 per_unit=unit, physical_exact=getattr(g, term)))
+            out.append(Entry(spec=_int(f"f_{axis}", 0, _F_MAX), exact=0.0, axis=axis,
+                             term="rate_ff", per_unit=0.0, physical_exact=g.rate_ff,
+                             lost_reason="a feed-forward on the rate setpoint has no Betaflight "
+                                         "equivalent (f_* acts on the setpoint's derivative)"))
+        dyn = self.dynamic_d_name(version)
+        out += [Entry(spec=_int(f"{dyn}_{a}", 0, _PID_MAX), exact=0.0) for a in AXES]
+        angle = 5.0 * (gains.roll.angle_p + gains.pitch.angle_p)
+        out.append(Entry(spec=_int(self.angle_name(version), 0, _ANGLE_MAX), exact=angle,
+                         term="angle_p", per_unit=0.1, physical_exact=angle / 10.0))
+        cutoff = unique_cutoff(gains)
+        out += [Entry(spec=_word("dterm_lpf1_type"), exact="PT1"),
+                Entry(spec=_int("dterm_lpf1_dyn_min_hz", 0, _LPF_MAX), exact=0.0),
+                Entry(spec=_int("dterm_lpf1_static_hz", 0, _LPF_MAX), exact=cutoff,
+                      term="d_cutoff_hz", per_unit=1.0, physical_exact=cutoff),
+                Entry(spec=_int("dterm_lpf2_static_hz", 0, _LPF_MAX), exact=0.0),
+                Entry(spec=_int("thrust_linear", 0, 150), exact=0.0)]
+        return out
+
+    def checks(self, gains, rows, version):
+        """Roll and pitch share one angle gain and one D cutoff in Betaflight."""
+        out = shared_cutoff_problems(gains, "dterm_lpf1_static_hz")
+        if abs(gains.roll.angle_p - gains.pitch.angle_p) > 0.05:  # half a written step
+            out.append(Problem(parameter=self.angle_name(version),
+                            value=f"{gains.roll.angle_p:g} / {gains.pitch.angle_p:g} 1/s",
+                            range=f"[0, {_ANGLE_MAX}]",
+                            reason="roll and pitch share one angle gain in Betaflight"))
+        return out
+
+    # -- files --------------------------------------------------------------------------
+    def render(self, version, rows, header, profile: int = 0):
+        lines = [f"# {h}" for h in header]
+        lines.append(f"# Betaflight {version}: paste into the CLI tab, then the board saves "
+                     "and reboots")
+        lines.append(f"profile {int(profile)}")
+        lines += [f"set {r.name} = {r.written}" for r in rows]
+        lines.append("save")
+        return "\n".join(lines) + "\n", {}
+
+    def read(self, path):
+        """Numeric ``set name = value`` lines (words such as ``OFF`` and other CLI commands
+        are skipped)."""
+        out = {}
+        for line in Path(path).read_text(encoding="utf-8", errors="replace").splitlines():
+            m = _SET.match(line.strip())
+            if m:
+                out[m.group(1)] = float(m.group(2))
+        return out
+
+    def gains_from(self, values, norm, version, fallback=None):
+        angle_key = next((k for k in ("angle_p_gain", "angle_level_strength", "p_level")
+                          if k in values), None)
+        cutoff = values.get("dterm_lpf1_static_hz", values.get("dterm_lowpass_hz", 0.0))
+        if values.get("dterm_lpf1_dyn_min_hz", 0.0) > 0:  # dynamic: the low end acts at hover
+            cutoff = values["dterm_lpf1_dyn_min_hz"]
+        axes = []
+        for axis in AXES:
+            fb = getattr(fallback, axis) if fallback else None
+            if angle_key and axis != "yaw":
+                angle = float(values[angle_key]) / 10.0
+            else:  # no yaw angle loop in Betaflight: keep the caller's (outer loop) value
+                angle = fb.angle_p if fb else 0.0
+            axes.append(AxisGains(
+                angle_p=angle,
+                rate_p=float(values.get(f"p_{axis}", 0.0)) * self.scale(axis, "p", norm),
+                rate_i=float(values.get(f"i_{axis}", 0.0)) * self.scale(axis, "i", norm),
+                rate_d=float(values.get(f"d_{axis}", 0.0)) * self.scale(axis, "d", norm),
+                d_cutoff_hz=float(cutoff) or (fb.d_cutoff_hz if fb else 100.0),
+                rate_ff=0.0))
+        return Gains(*axes)
+
+    def ranges(self, norm, version):
+        out = {}
+        for axis in AXES:
+            box = {t: GainRange(low=0.0, high=_PID_MAX * self.scale(axis, k, norm),
+                                parameter=f"{k}_{axis}")
+                   for t, k in (("rate_p", "p"), ("rate_i", "i"), ("rate_d", "d"))}
+            box["rate_ff"] = GainRange(low=0.0, high=0.0, parameter=f"f_{axis}")
+            if axis != "yaw":
+                box["angle_p"] = GainRange(low=0.0, high=_ANGLE_MAX / 10.0,
+                                           parameter=self.angle_name(version))
+            box["d_cutoff_hz"] = GainRange(low=0.0, high=float(_LPF_MAX),
+                                           parameter="dterm_lpf1_static_hz")
+            out[axis] = box
+        return PhysicalBounds(firmware=f"betaflight@{version}", **out)
+
+
+ADAPTER = register(BetaflightAdapter())

@@ -1,0 +1,141 @@
+"""Physical gains to a firmware's parameter file, and back: the room's public entry points.
+
+* :func:`propose` - one call per firmware: vehicle + physical gains (+ the firmware's own
+  parameters from a log or parameter file) -> :class:`~quadtune.firmware.base.FirmwareFile`
+  (text ready to load, every written row with its range and the physical value it stands for,
+  and the problems that make it not flashable);
+* :func:`physical_gains_of` - the gains the written (rounded) file flies;
+* :func:`physical_bounds` - each gain's representable range in physical units (for NLP bounds);
+* :func:`controller_structure`, :func:`normalisation` - what runs, and torque per command;
+* :func:`read_params` - a parameter file of any supported firmware.
+
+The firmware is named ``"family@version"`` (``"betaflight@4.5"``, ``"px4@1.15"``,
+``"ardupilot@4.5"``); see :func:`~quadtune.firmware.base.known_firmwares`.
+"""
+
+from __future__ import annotations
+
+from quadtune.model import AXES, Gains
+
+from quadtune.firmware.base import (
+    ControllerStructure, FirmwareFile, Normalisation, PhysicalBounds, parse_firmware,
+    rounded_values, rows_from_entries)
+from quadtune.firmware.defaults import BETAFLIGHT_PROFILE
+
+__all__ = ["propose", "physical_gains_of", "physical_bounds", "controller_structure",
+           "normalisation", "read_params"]
+
+
+def normalisation(vehicle, firmware: str, params: dict | None = None,
+                  thrust_curve=None) -> Normalisation:
+    """Torque per unit axis command of ``firmware`` on ``vehicle``.
+
+    Parameters
+    ----------
+    vehicle : quadtune.model.Vehicle
+    firmware : str
+        ``"family@version"``.
+    params : dict, optional
+        The firmware's own parameters (a log's or a parameter file's), e.g. PX4 ``CA_ROTOR*``.
+    thrust_curve : quadtune.firmware.thrust.ThrustCurve, optional
+        Measured thrust against motor output; the slope is then taken at hover.
+    """
+    adapter, version = parse_firmware(firmware)
+    return adapter.normalisation(vehicle, version, params, thrust_curve)
+
+
+def controller_structure(firmware: str, params: dict | None = None, vehicle=None,
+                         thrust_curve=None) -> ControllerStructure:
+    """The controller ``firmware`` runs with ``params`` (integrator limits in N m when the
+    vehicle is given)."""
+    adapter, version = parse_firmware(firmware)
+    norm = None if vehicle is None else adapter.normalisation(vehicle, version, params,
+                                                              thrust_curve)
+    return adapter.structure(version, params, norm)
+
+
+def propose(vehicle, gains: Gains, firmware: str, params: dict | None = None,
+            thrust_curve=None, note: str = "", profile: int = BETAFLIGHT_PROFILE) -> FirmwareFile:
+    """The parameter file for ``gains`` on ``vehicle`` in ``firmware``.
+
+    Parameters
+    ----------
+    vehicle : quadtune.model.Vehicle
+        As the FC is configured (no payload).
+    gains : Gains
+        Physical gains (angle P [1/s], rate P [N m s/rad], I [N m/rad], D [N m s^2/rad],
+        D cutoff [Hz], rate FF [N m s/rad]).
+    firmware : str
+        ``"family@version"``; unknown names raise InputError listing the known ones.
+    params : dict, optional
+        The firmware's parameters from a log or parameter file (override the geometry).
+    thrust_curve : ThrustCurve, optional
+        Measured motor curve: the slope at hover is used, and the firmware's linearisation
+        parameter (PX4 ``THR_MDL_FAC``, ArduPilot ``MOT_THST_EXPO``) fitted and written.
+    note : str
+        One line for the header (e.g. the tuning status).
+    profile : int
+        Betaflight PID profile selected by the file.
+
+    Returns
+    -------
+    FirmwareFile
+        ``problems`` is empty only if every value is inside the firmware's range and no
+        proposed term is lost to rounding.
+    """
+    adapter, version = parse_firmware(firmware)
+    norm = adapter.normalisation(vehicle, version, params, thrust_curve)
+    entries = adapter.entries(gains, vehicle, norm, version)
+    if thrust_curve is not None and hasattr(adapter, "thrust_entry"):
+        entries.append(adapter.thrust_entry(thrust_curve))
+    rows, problems = rows_from_entries(entries)
+    problems += adapter.checks(gains, rows, version)
+    written = rounded_values(rows)
+    structure = adapter.structure(version, written, norm)
+    tau = norm.torque_per_command
+    header = [f"quadtune gains for {vehicle.name} ({adapter.family} {version}). {note}".rstrip(),
+              "actuator effectiveness [N m per unit command]: "
+              + ", ".join(f"{a} {tau[a]:.5g}" for a in AXES),
+              f"unit command: {norm.command}; mix from {norm.source}; motor thrust slope "
+              f"{norm.thrust_slope:.4g} N per unit output"]
+    if any(getattr(gains, a).rate_ff for a in AXES) and structure.feedforward != "rate_setpoint":
+        header.append("rate_ff not converted: this firmware's feed-forward acts on the setpoint "
+                      "derivative")
+    if problems:
+        header.append("DO NOT FLASH: " + "; ".join(f"{p.parameter} = {p.value} {p.range}: "
+                                                   f"{p.reason}" for p in problems))
+    text, extra = adapter.render(version, rows, header, profile=profile)
+    file_name = adapter.file_name
+    return FirmwareFile(firmware=adapter.family, version=version, file_name=file_name, text=text,
+                        parameters=rows, problems=tuple(problems), normalisation=norm,
+                        structure=structure, proposal=gains, extra_files=extra)
+
+
+def physical_gains_of(file: FirmwareFile) -> Gains:
+    """The physical gains the written (rounded) file flies, through the same normalisation.
+
+    A term rounded to 0 is 0 here; Betaflight's rate feed-forward is 0 (not representable) and
+    its yaw angle P is the proposal's (Betaflight has no yaw angle loop: see
+    ``file.structure.yaw_angle_loop``).
+    """
+    adapter, version = parse_firmware(file.label)
+    return adapter.gains_from(rounded_values(file.parameters), file.normalisation, version,
+                              fallback=file.proposal)
+
+
+def physical_bounds(vehicle, firmware: str, params: dict | None = None,
+                    thrust_curve=None) -> PhysicalBounds:
+    """Each gain's representable range [physical units] from the firmware's parameter ranges.
+
+    For the NLP's bounds (per axis ``{field: GainRange(low, high, parameter)}``). PX4's ranges
+    assume ``MC_*RATE_K`` is free in 0.01..5; since one K is shared by P, I and D of an axis,
+    a corner of the box may still need :func:`propose`'s problems check.
+    """
+    adapter, version = parse_firmware(firmware)
+    return adapter.ranges(adapter.normalisation(vehicle, version, params, thrust_curve), version)
+
+
+def read_params(path, firmware: str) -> dict:
+    """``{name: value}`` of a parameter file in ``firmware``'s format (numeric values)."""
+    adapter, _ = parse_firmware(firmware)
+    return adapter.read(path)

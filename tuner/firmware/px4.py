@@ -1,0 +1,265 @@
+"""PX4 (v1.12 mixer era, v1.13+ control allocator; the default ``SYS_CTRL_ALLOC`` from v1.14).
+
+Normalisation (PX4-Autopilot ``src/modules/control_allocator/ActuatorEffectiveness/
+ActuatorEffectivenessRotors.cpp`` ``computeEffectivenessMatrix`` and ``ControlAllocation/
+ControlAllocationPseudoInverse.cpp`` ``updateControlAllocationMatrixScale``, v1.14/v1.15;
+the mixer era's ``src/lib/mixer/MultirotorMixer/geometries/tools/px_generate_mixers.py``
+``normalize_mix_px4`` applies the same rule): the effectiveness ``B`` (rotor i: roll ``-CT y_i``,
+pitch ``CT x_i``, yaw ``CT KM_i``) is pseudo-inverted, then the roll and pitch columns are divided
+by ``sqrt(max(|m_roll|^2, |m_pitch|^2) / (n/2))`` and the yaw column by its largest entry. On a
+quad X each motor moves +-0.7071 of its range per unit roll or pitch torque setpoint and +-1 per
+unit yaw, so the torque per unit setpoint is ``2 d dT`` (roll, pitch) and ``4 k_m dT`` (yaw).
+With the log's ``CA_ROTOR*`` the mix is computed from them, else from the vehicle geometry.
+
+Rate loop (``src/lib/rate_control/rate_control.cpp``, v1.14+, gains set in
+``src/modules/mc_rate_control/MulticopterRateControl.cpp``):
+``torque_sp = K (P e + I int e - D d(omega)/dt) + FF omega_sp``, D on the measurement, FF not
+scaled by K, the integrator state (which includes K) clamped at ``MC_*R_INT_LIM``. Parameter
+metadata: ``src/modules/mc_rate_control/mc_rate_control_params.c`` (``.yaml`` from v1.15),
+``mc_att_control_params.c``, ``src/modules/sensors/vehicle_angular_velocity/
+imu_gyro_parameters.c``. The D input is the gyro after ``IMU_GYRO_CUTOFF`` (2nd-order), then
+differentiated and low-passed first-order at ``IMU_DGYRO_CUTOFF``. v1.16+ low-passes the yaw
+torque at ``MC_YAW_TQ_CUTOFF`` (default 2 Hz): quadtune writes 0 (off), as its model has none.
+Motor thrust model: ``src/lib/mixer_module/functions/FunctionMotors.hpp`` (``THR_MDL_FAC``).
+"""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+
+from quadtune.model import AXES, AxisGains, Gains
+
+from quadtune.firmware.base import (
+    ControllerStructure, Entry, FilterStage, FirmwareAdapter, GainRange, Normalisation,
+    ParamSpec, PhysicalBounds, read_key_value_file, integrator_limits, register, shared_cutoff_problems, unique_cutoff)
+from quadtune.firmware.thrust import ThrustCurve, hover_thrust_per_motor, linear_span
+
+__all__ = ["Px4Adapter", "px4_normalised_mix", "ADAPTER"]
+
+_RATE = {"roll": "MC_ROLLRATE", "pitch": "MC_PITCHRATE", "yaw": "MC_YAWRATE"}
+_INT_LIM = {"roll": "MC_RR_INT_LIM", "pitch": "MC_PR_INT_LIM", "yaw": "MC_YR_INT_LIM"}
+_ANGLE = {"roll": "MC_ROLL_P", "pitch": "MC_PITCH_P", "yaw": "MC_YAW_P"}
+# metadata ranges of mc_rate_control_params (v1.14): P max differs per axis
+_P_RANGE = {"roll": (0.01, 0.5), "pitch": (0.01, 0.6), "yaw": (0.0, 0.6)}
+_D_MAX = {"roll": 0.01, "pitch": None, "yaw": None}
+_ANGLE_MAX = {"roll": 12.0, "pitch": 12.0, "yaw": 5.0}
+_K_RANGE = (0.01, 5.0)
+_K_STEP = 0.0005
+_ZERO_ENTRY = 1e-3       # PX4 zeroes |mix| entries below this (normalizeControlAllocationMatrix)
+_DEFAULT_GYRO_CUTOFF_HZ = 40.0   # IMU_GYRO_CUTOFF default (2nd-order Butterworth)
+_DEFAULT_INT_LIM = 0.30          # MC_*R_INT_LIM default [torque setpoint]
+_LINE = re.compile(r"^\s*\S+\s+\S+\s+(\w+)\s+(\S+)(?:\s+\S+)?\s*$")
+
+
+def px4_normalised_mix(positions_xy, km) -> np.ndarray:
+    """PX4's normalised mix, motor output per unit (roll, pitch, yaw) torque setpoint.
+
+    Parameters
+    ----------
+    positions_xy : array_like, shape (n, 2)
+        Rotor positions as PX4 has them (``CA_ROTORn_PX/PY``), FRD [m].
+    km : array_like of n floats
+        ``CA_ROTORn_KM`` (positive: counter-clockwise seen from above) [m].
+
+    Returns
+    -------
+    numpy.ndarray, shape (n, 3)
+    """
+    pos = np.asarray(positions_xy, dtype=float)
+    km = np.asarray(km, dtype=float)
+    n = len(km)
+    b = np.zeros((6, n))  # CT = 1 for every rotor: CT only scales, and the scale is normalised
+    b[0], b[1], b[2], b[5] = -pos[:, 1], pos[:, 0], km, -1.0
+    mix = np.linalg.pinv(b)
+    s_rp = np.sqrt(max((mix[:, 0] ** 2).sum(), (mix[:, 1] ** 2).sum()) / (n / 2.0))
+    s_yaw = mix[:, 2].max()
+    out = np.column_stack([mix[:, 0] / s_rp, mix[:, 1] / s_rp, mix[:, 2] / s_yaw])
+    out[np.abs(out) < _ZERO_ENTRY] = 0.0
+    return out
+
+
+def _spec(name, lo=None, hi=None, step=None, kind="float", unit=""):
+    return ParamSpec(name=name, kind=kind, minimum=lo, maximum=hi, step=step, unit=unit)
+
+
+class Px4Adapter(FirmwareAdapter):
+    """PX4 multicopter rate and attitude controller; see the module docstring for sources."""
+
+    family = "px4"
+    versions = ("1.12", "1.13", "1.14", "1.15", "1.16")
+    file_name = "px4.params"
+
+    # -- normalisation ------------------------------------------------------------------
+    def normalisation(self, vehicle, version, params=None, thrust_curve=None):
+        params = params or {}
+        n_ca = int(params.get("CA_ROTOR_COUNT", 0))
+        p = vehicle.physical_params()
+        if n_ca and all(f"CA_ROTOR{i}_PX" in params for i in range(n_ca)):
+            pos = np.array([[params[f"CA_ROTOR{i}_PX"], params[f"CA_ROTOR{i}_PY"]]
+                            for i in range(n_ca)], dtype=float)
+            km = np.array([params.get(f"CA_ROTOR{i}_KM", 0.05) for i in range(n_ca)], float)
+            spins = np.sign(km)
+            source = "CA_ROTOR* parameters of the firmware"
+        else:
+            pos, spins = p.rotor_xy, p.spins
+            km = p.c_m * spins
+            source = "vehicle geometry (no CA_ROTOR* parameters given)"
+        mix = px4_normalised_mix(pos, km)
+        slope = linear_span(vehicle)
+        if thrust_curve is not None:
+            fac = float(params.get("THR_MDL_FAC", thrust_curve.quadratic_factor()))
+            slope = thrust_curve.slope(hover_thrust_per_motor(vehicle), factor=fac)
+        # physical torque per motor output: real positions, real k_m, thrust slope
+        b_phys = np.vstack([-pos[:, 1], pos[:, 0], p.c_m * spins]) * slope
+        tau = {a: float((b_phys @ mix)[k, k]) for k, a in enumerate(AXES)}
+        return Normalisation(torque_per_command=tau, motor_mix=mix, thrust_slope=slope,
+                             command="normalised torque setpoint (vehicle_torque_setpoint) 1.0",
+                             source=source)
+
+    # -- controller structure -----------------------------------------------------------
+    def structure(self, version, params=None, norm=None):
+        params = params or {}
+        gyro = float(params.get("IMU_GYRO_CUTOFF", _DEFAULT_GYRO_CUTOFF_HZ))
+        dgyro = float(params.get("IMU_DGYRO_CUTOFF", 0.0))
+        out = {a: () for a in AXES}
+        if self._has_yaw_tq(version):
+            out["yaw"] = (FilterStage(kind="pt1", cutoff_hz=float(params.get("MC_YAW_TQ_CUTOFF", 0.0)),
+                                      parameter="MC_YAW_TQ_CUTOFF"),)
+        limits = tuple(float(params.get(_INT_LIM[a], _DEFAULT_INT_LIM))
+                       * (norm.torque_per_command[a] if norm else 1.0) for a in AXES)
+        notes = ("integrator gain reduced for large errors: i_factor = 1 - (e / 400 deg/s)^2",
+                 "integration stops towards a saturated axis (control_allocator_status)",
+                 "IMU_GYRO_CUTOFF also lags P and I (not in quadtune's model)",
+                 "MC_BAT_SCALE_EN = 1 scales the torque setpoint with battery voltage")
+        return ControllerStructure(
+            firmware=f"px4@{version}", d_on="measurement",
+            gyro_filters=(FilterStage(kind="butterworth2", cutoff_hz=gyro,
+                                      parameter="IMU_GYRO_CUTOFF"),),
+            d_filters=(FilterStage(kind="pt1", cutoff_hz=dgyro, parameter="IMU_DGYRO_CUTOFF"),),
+            output_filters=out, feedforward="rate_setpoint", integrator_limit_nm=limits,
+            yaw_angle_loop=True, dynamic_d=False, notes=notes)
+
+    @staticmethod
+    def _has_yaw_tq(version) -> bool:
+        return tuple(map(int, version.split("."))) >= (1, 16)
+
+    # -- parameters ---------------------------------------------------------------------
+    def specs(self, axis: str) -> dict:
+        """The rate and angle parameters of one axis (mc_rate_control / mc_att_control metadata)."""
+        r = _RATE[axis]
+        lo, hi = _P_RANGE[axis]
+        return {"rate_p": _spec(f"{r}_P", lo, hi, 0.01),
+                "rate_i": _spec(f"{r}_I", 0.0, None, 0.01),
+                "rate_d": _spec(f"{r}_D", 0.0, _D_MAX[axis], 0.0005),
+                "rate_ff": _spec(f"{r}_FF", 0.0, None),
+                "k": _spec(f"{r}_K", *_K_RANGE, _K_STEP),
+                "int_lim": _spec(_INT_LIM[axis], 0.0, None, 0.01),
+                "angle_p": _spec(_ANGLE[axis], 0.0, _ANGLE_MAX[axis], 0.1, unit="1/s")}
+
+    @staticmethod
+    def choose_k(needed: dict, specs: dict) -> float:
+        """``MC_*RATE_K``: 1 when P and D fit their ranges, else the nearest value (on the
+        metadata's step) that brings them inside."""
+        k_lo, k_hi = 0.0, np.inf
+        for term in ("rate_p", "rate_d"):
+            value, spec = needed[term], specs[term]
+            if value <= 0:
+                continue
+            if spec.maximum is not None:
+                k_lo = max(k_lo, value / spec.maximum)
+            if spec.minimum:
+                k_hi = min(k_hi, value / spec.minimum)
+        if k_lo <= 1.0 <= k_hi:
+            return 1.0
+        k = k_lo if k_lo > 1.0 else k_hi
+        k = np.ceil(k / _K_STEP) * _K_STEP if k_lo > 1.0 else np.floor(k / _K_STEP) * _K_STEP
+        return float(min(max(k, _K_RANGE[0]), _K_RANGE[1]))
+
+    def entries(self, gains, vehicle, norm, version):
+        out = []
+        i_limit = integrator_limits(vehicle)
+        for k, axis in enumerate(AXES):
+            g, tau, s = getattr(gains, axis), norm.torque_per_command[axis], self.specs(axis)
+            need = {t: getattr(g, t) / tau for t in ("rate_p", "rate_i", "rate_d")}
+            gain_k = s["k"].store(self.choose_k(need, s))
+            out.append(Entry(spec=s["k"], exact=gain_k, axis=axis, term=None))
+            for term in ("rate_p", "rate_i", "rate_d"):
+                out.append(Entry(spec=s[term], exact=need[term] / gain_k, axis=axis, term=term,
+                                 per_unit=gain_k * tau, physical_exact=getattr(g, term)))
+            out.append(Entry(spec=s["rate_ff"], exact=g.rate_ff / tau, axis=axis, term="rate_ff",
+                             per_unit=tau, physical_exact=g.rate_ff))
+            out.append(Entry(spec=s["int_lim"], exact=i_limit[k] / tau, axis=axis, term=None))
+            out.append(Entry(spec=s["angle_p"], exact=g.angle_p, axis=axis, term="angle_p",
+                             per_unit=1.0, physical_exact=g.angle_p))
+        cutoff = unique_cutoff(gains)
+        out.append(Entry(spec=_spec("IMU_DGYRO_CUTOFF", 0.0, 1000.0, 0.1, unit="Hz"), exact=cutoff,
+                         term="d_cutoff_hz", per_unit=1.0, physical_exact=cutoff))
+        if self._has_yaw_tq(version):
+            out.append(Entry(spec=_spec("MC_YAW_TQ_CUTOFF", 0.0, 10.0, unit="Hz"), exact=0.0))
+        return out
+
+    def checks(self, gains, rows, version):
+        """One IMU_DGYRO_CUTOFF for all axes."""
+        return shared_cutoff_problems(gains, "IMU_DGYRO_CUTOFF")
+
+    def thrust_entry(self, curve: ThrustCurve) -> Entry:
+        """``THR_MDL_FAC`` fitted to a measured thrust curve."""
+        return Entry(spec=_spec("THR_MDL_FAC", 0.0, 1.0, 0.01), exact=curve.quadratic_factor())
+
+    # -- files --------------------------------------------------------------------------
+    def render(self, version, rows, header, profile=0):
+        lines = [f"# {h}" for h in header]
+        lines.append("# Onboard parameters for Vehicle 1")
+        lines.append("#")
+        lines.append("# Vehicle-Id Component-Id Name Value Type")
+        script = [f"# {h}" for h in header]
+        script.append("# paste into the MAVLink console (QGroundControl > Analyze > MAVLink "
+                      "Console) or nsh")
+        for r in rows:
+            kind = 6 if isinstance(r.written, int) else 9   # MAV_PARAM_TYPE_INT32 / REAL32
+            value = f"{r.written:d}" if kind == 6 else f"{r.written:.6g}"
+            lines.append(f"1\t1\t{r.name}\t{value}\t{kind}")
+            script.append(f"param set {r.name} {value}")
+        script.append("param save")
+        return "\n".join(lines) + "\n", {"px4_param_set.txt": "\n".join(script) + "\n"}
+
+    def read(self, path):
+        return read_key_value_file(path, _LINE)
+
+    def gains_from(self, values, norm, version, fallback=None):
+        axes = []
+        cutoff = float(values.get("IMU_DGYRO_CUTOFF", 0.0)) or (
+            fallback.roll.d_cutoff_hz if fallback else 30.0)
+        for axis in AXES:
+            r, tau = _RATE[axis], norm.torque_per_command[axis]
+            k = float(values.get(f"{r}_K", 1.0))
+            axes.append(AxisGains(angle_p=float(values[_ANGLE[axis]]),
+                                  rate_p=k * float(values[f"{r}_P"]) * tau,
+                                  rate_i=k * float(values.get(f"{r}_I", 0.0)) * tau,
+                                  rate_d=k * float(values.get(f"{r}_D", 0.0)) * tau,
+                                  d_cutoff_hz=cutoff,
+                                  rate_ff=float(values.get(f"{r}_FF", 0.0)) * tau))
+        return Gains(*axes)
+
+    def ranges(self, norm, version):
+        """With ``MC_*RATE_K`` free in 0.01..5: P, I, D from ``K_min x min`` to ``K_max x max``
+        (one K per axis is shared by P, I and D, so not every corner is writable at once)."""
+        out = {}
+        for axis in AXES:
+            s, tau = self.specs(axis), norm.torque_per_command[axis]
+            box = {}
+            for term in ("rate_p", "rate_i", "rate_d"):
+                spec = s[term]
+                hi = np.inf if spec.maximum is None else spec.maximum * _K_RANGE[1] * tau
+                box[term] = GainRange(low=(spec.minimum or 0.0) * _K_RANGE[0] * tau, high=hi,
+                                      parameter=f"{spec.name} x {s['k'].name}")
+            box["rate_ff"] = GainRange(low=0.0, high=np.inf, parameter=s["rate_ff"].name)
+            box["angle_p"] = GainRange(low=0.0, high=_ANGLE_MAX[axis], parameter=_ANGLE[axis])
+            box["d_cutoff_hz"] = GainRange(low=0.0, high=1000.0, parameter="IMU_DGYRO_CUTOFF")
+            out[axis] = box
+        return PhysicalBounds(firmware=f"px4@{version}", **out)
+
+
+ADAPTER = register(Px4Adapter())
