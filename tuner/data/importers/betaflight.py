@@ -43,14 +43,19 @@ import numpy as np
 import pandas as pd
 
 from quadtune.model.errors import InputError
-from quadtune.data.importers._magic import require_magic
-from quadtune.data.recording import GAP_FACTOR, Recording, validate_recording
 
-__all__ = ["BLACKBOX_MAGIC", "BlackboxImport", "SkippedSession", "native_gains", "read_blackbox"]
+from quadtune.data.defaults import BLACKBOX_MIN_FRAMES, GAP_FACTOR
+from quadtune.data.importers.registry import Importer, register, require_magic
+from quadtune.data.table import Recording
+from quadtune.data.validate import validate_recording
+
+__all__ = ["BLACKBOX_MAGIC", "IMPORTER", "BlackboxImport", "SkippedSession", "import_blackbox",
+           "native_gains", "read_blackbox"]
 
 BLACKBOX_MAGIC = b"H Product:Blackbox flight data recorder"
 """First bytes of every blackbox log session."""
 
+_log = logging.getLogger(__name__)
 _AXES = ("roll", "pitch", "yaw")
 _FRD_SIGN = (1.0, -1.0, -1.0)       # Betaflight (x fwd, y left, z up) -> FRD per axis
 _NEEDED = ["time", "gyroADC[0]", "gyroADC[1]", "gyroADC[2]", "setpoint[0]", "setpoint[1]",
@@ -95,7 +100,7 @@ _AXIS_HEADERS = {                   # per-axis lists [roll, pitch, yaw]
 }
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class SkippedSession:
     """A log session that was not imported.
 
@@ -111,7 +116,7 @@ class SkippedSession:
     reason: str
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class BlackboxImport:
     """Result of :func:`read_blackbox`: the decoded sessions and the skipped ones.
 
@@ -156,7 +161,8 @@ class BlackboxImport:
         return "\n".join(lines)
 
 
-def read_blackbox(path: str | os.PathLike, *, min_frames: int = 50) -> BlackboxImport:
+def read_blackbox(path: str | os.PathLike, *,
+                  min_frames: int = BLACKBOX_MIN_FRAMES) -> BlackboxImport:
     """Decode every session of a Betaflight blackbox log.
 
     Parameters
@@ -194,12 +200,48 @@ def read_blackbox(path: str | os.PathLike, *, min_frames: int = 50) -> BlackboxI
             try:
                 rec = _read_session(parser, index, path, count, min_frames)
             except _SessionSkipped as skip:
-                skipped.append(SkippedSession(index, str(skip)))
+                skipped.append(SkippedSession(index=index, reason=str(skip)))
                 continue
             recordings.append(rec)
     for rec in recordings:
         rec.meta["recording"]["skipped_sessions"] = [s.index for s in skipped]
-    return BlackboxImport(path, count, tuple(recordings), tuple(skipped))
+    return BlackboxImport(path=path, session_count=count, recordings=tuple(recordings),
+                          skipped=tuple(skipped))
+
+
+def import_blackbox(path: Path, out_dir: Path, *, overwrite: bool = False) -> list[Path]:
+    """Convert every decoded session into ``out_dir/<stem>_s<NN>.csv`` + ``.toml``.
+
+    Skipped sessions are logged as one warning (grouped by reason) and listed in every
+    sidecar's ``recording.skipped_sessions``. This is the registry's ``convert``.
+
+    Returns
+    -------
+    list of pathlib.Path
+        The CSV files written, in session order.
+
+    Raises
+    ------
+    InputError
+        If no session decodes, or as :func:`read_blackbox` and
+        :meth:`~quadtune.data.table.Recording.save`.
+    """
+    result = read_blackbox(path)
+    if result.skipped:
+        by_reason: dict[str, list[int]] = {}
+        for skip in result.skipped:
+            by_reason.setdefault(skip.reason, []).append(skip.index)
+        _log.warning("%s: %d of %d session(s) skipped: %s", path.name, len(result.skipped),
+                     result.session_count, "; ".join(
+                         f"session(s) {', '.join(map(str, idx))}: {reason}"
+                         for reason, idx in by_reason.items()))
+    if not result.recordings:
+        raise InputError(f"no session decodes ({result.session_count} found; "
+                         f"{'; '.join(f'{s.index}: {s.reason}' for s in result.skipped)})",
+                         path=path)
+    width = max(2, len(str(result.session_count)))
+    return [rec.save(out_dir / f"{path.stem}_s{rec.meta['recording']['session']:0{width}d}.csv",
+                     overwrite=overwrite) for rec in result.recordings]
 
 
 def native_gains(headers: dict) -> dict:
@@ -387,3 +429,10 @@ def _first_header(headers: dict, names: list[str]):
         if name in headers:
             return headers[name]
     return None
+
+
+IMPORTER = register(Importer(
+    kind="betaflight", description="a Betaflight blackbox log (.bbl/.bfl)",
+    suffixes=(".bbl", ".bfl"), magic=BLACKBOX_MAGIC, content="blackbox log", read=read_blackbox,
+    convert=import_blackbox))
+"""Betaflight / Cleanflight blackbox logs in the importer registry."""

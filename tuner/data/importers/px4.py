@@ -31,10 +31,14 @@ import numpy as np
 import pandas as pd
 
 from quadtune.model.errors import InputError
-from quadtune.data.importers._magic import require_magic
-from quadtune.data.recording import Recording, validate_recording
 
-__all__ = ["ULOG_MAGIC", "NATIVE_PARAMETERS", "read_ulog", "quaternion_to_euler_deg"]
+from quadtune.data.defaults import PWM_RANGE_US, PX4_MIN_OVERLAP, QUATERNION_NORM_TOLERANCE
+from quadtune.data.importers.registry import Importer, register, require_magic
+from quadtune.data.table import Recording
+from quadtune.data.validate import validate_recording
+
+__all__ = ["IMPORTER", "NATIVE_PARAMETERS", "ULOG_MAGIC", "import_ulog", "quaternion_to_euler_deg",
+           "read_ulog"]
 
 ULOG_MAGIC = b"ULog\x01\x12\x35"
 """First bytes of every ULog file."""
@@ -53,7 +57,6 @@ _TOPICS = ["vehicle_attitude", "vehicle_attitude_setpoint", "vehicle_angular_vel
            "vehicle_rates_setpoint", "sensor_combined", "actuator_motors", "actuator_outputs",
            "vehicle_local_position"]
 _DEG = 180.0 / math.pi
-_MIN_OVERLAP = 0.5        # a series covering less of the attitude span than this is left out
 
 
 def read_ulog(path: str | os.PathLike, *, rate_hz: float | None = None) -> Recording:
@@ -99,7 +102,7 @@ def read_ulog(path: str | os.PathLike, *, rate_hz: float | None = None) -> Recor
     setpoint = topics.get("vehicle_attitude_setpoint")
     if setpoint is not None and _has(setpoint, *[f"q_d[{i}]" for i in range(4)]) and \
             np.all(np.abs(np.linalg.norm(_stack(setpoint, [f"q_d[{i}]" for i in range(4)]),
-                                         axis=1) - 1.0) < 1e-3):
+                                         axis=1) - 1.0) < QUATERNION_NORM_TOLERANCE):
         euler_sp = quaternion_to_euler_deg(_stack(setpoint, [f"q_d[{i}]" for i in range(4)]))
         used["attitude_setpoint"] = "vehicle_attitude_setpoint.q_d"
     elif setpoint is not None and _has(setpoint, "roll_body", "pitch_body", "yaw_body"):
@@ -162,6 +165,17 @@ def read_ulog(path: str | os.PathLike, *, rate_hz: float | None = None) -> Recor
         "fc": _fc_meta(parameters, ulog),
     }
     return validate_recording(Recording(frame, meta, None), allow_gaps=True)
+
+
+def import_ulog(path: Path, out_dir: Path, *, overwrite: bool = False) -> list[Path]:
+    """Convert a ULog into ``out_dir/<stem>.csv`` + ``.toml`` (the registry's ``convert``).
+
+    Returns
+    -------
+    list of pathlib.Path
+        The one CSV file written.
+    """
+    return [read_ulog(path).save(out_dir / f"{path.stem}.csv", overwrite=overwrite)]
 
 
 def quaternion_to_euler_deg(q: np.ndarray) -> np.ndarray:
@@ -250,8 +264,8 @@ def _motors(topics, parameters, used, missing, notes):
     pwm = _stack(outputs, [f"output[{i}]" for i in range(4)])
     low, high = [], []
     for i in range(1, 5):
-        low.append(_pwm_limit(parameters, f"PWM_MAIN_MIN{i}", "PWM_MAIN_MIN", 1000.0))
-        high.append(_pwm_limit(parameters, f"PWM_MAIN_MAX{i}", "PWM_MAIN_MAX", 2000.0))
+        low.append(_pwm_limit(parameters, f"PWM_MAIN_MIN{i}", "PWM_MAIN_MIN", PWM_RANGE_US[0]))
+        high.append(_pwm_limit(parameters, f"PWM_MAIN_MAX{i}", "PWM_MAIN_MAX", PWM_RANGE_US[1]))
     low, high = np.array(low), np.array(high)
     values = np.clip((pwm - low) / (high - low), 0.0, 1.0)
     used["motors"] = "actuator_outputs.output"
@@ -275,7 +289,7 @@ def _common_grid(series, rate_hz, path):
     for name, t_us, columns in series:
         t_us = np.asarray(t_us, dtype=float)
         overlap = min(end, t_us[-1]) - max(start, t_us[0])
-        if name != "attitude" and overlap < _MIN_OVERLAP * (end - start):
+        if name != "attitude" and overlap < PX4_MIN_OVERLAP * (end - start):
             dropped.append(name)
             continue
         kept.append((name, t_us, columns))
@@ -341,3 +355,9 @@ def _origin(path: Path, ulog) -> str:
     if info.get("ver_sw"):
         parts.append(f"firmware git {str(info['ver_sw'])[:12]}")
     return ", ".join(parts)
+
+
+IMPORTER = register(Importer(
+    kind="px4", description="a PX4 ULog (.ulg)", suffixes=(".ulg",), magic=ULOG_MAGIC,
+    content="ULog file", read=read_ulog, convert=import_ulog))
+"""PX4 ULog logs in the importer registry."""

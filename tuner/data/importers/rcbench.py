@@ -11,6 +11,7 @@ series (their times may repeat or go back), so the result is a :class:`MotorCurv
 from __future__ import annotations
 
 import io
+import logging
 import math
 import os
 import re
@@ -23,11 +24,18 @@ import pandas as pd
 import tomli_w
 
 from quadtune.model.errors import InputError
-from quadtune.data.atomic import write_bytes
-from quadtune.data.recording import sidecar_path
 
-__all__ = ["MOTOR_CURVE_COLUMNS", "MotorCurveTable", "ThrustCurveFit", "is_rcbench_csv",
-           "read_rcbench", "thrust_curve_fit"]
+from quadtune.data.atomic import write_bytes
+from quadtune.data.columns import GRAMS_FORCE_TO_N
+from quadtune.data.defaults import (ESC_RANGE_US, MIN_THRUST_FRACTION, MIN_THRUST_N,
+                                    SLOPE_GRID_POINTS, TORQUE_CORRELATION_MIN)
+from quadtune.data.importers.registry import Importer, register
+from quadtune.data.sidecar import sidecar_path
+
+__all__ = ["IMPORTER", "MOTOR_CURVE_COLUMNS", "MotorCurveTable", "ThrustCurveFit",
+           "import_rcbench", "is_rcbench_csv", "read_rcbench", "thrust_curve_fit"]
+
+_log = logging.getLogger(__name__)
 
 MOTOR_CURVE_COLUMNS = {
     "cmd": "1", "esc_us": "us", "thrust": "N", "torque": "N m", "voltage": "V",
@@ -35,8 +43,8 @@ MOTOR_CURVE_COLUMNS = {
 }
 """Columns of a motor-curve table and their units (``cmd`` and ``thrust`` always present)."""
 
-_THRUST_TO_N = {"gf": 9.80665e-3, "g": 9.80665e-3, "kgf": 9.80665, "kg": 9.80665, "n": 1.0,
-                "lbf": 4.4482216152605, "ozf": 0.27801385095378125}
+_THRUST_TO_N = {"gf": GRAMS_FORCE_TO_N, "g": GRAMS_FORCE_TO_N, "kgf": 9.80665, "kg": 9.80665,
+                "n": 1.0, "lbf": 4.4482216152605, "ozf": 0.27801385095378125}
 _TORQUE_TO_NM = {"n·m": 1.0, "n.m": 1.0, "nm": 1.0, "n m": 1.0, "n*m": 1.0,
                  "kgf·m": 9.80665, "kgf.m": 9.80665, "lbf·ft": 1.3558179483314004,
                  "lbf.ft": 1.3558179483314004, "lbf·in": 0.1129848290276167,
@@ -100,7 +108,7 @@ class MotorCurveTable:
         return target
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class ThrustCurveFit:
     """Thrust and torque of one motor against its command, fitted by least squares.
 
@@ -179,7 +187,7 @@ def is_rcbench_csv(path: str | os.PathLike) -> bool:
 
 
 def read_rcbench(path: str | os.PathLike, *,
-                 esc_range_us: tuple[float, float] = (1000.0, 2000.0)) -> MotorCurveTable:
+                 esc_range_us: tuple[float, float] = ESC_RANGE_US) -> MotorCurveTable:
     """Read an RCbenchmark / Tyto stand export (or a motor-curve table written by quadtune).
 
     Parameters
@@ -262,7 +270,27 @@ def read_rcbench(path: str | os.PathLike, *,
         "esc_range_us": [low_us, high_us], "rows_dropped": dropped,
         "units_found": {k: v[1] for k, v in units.items()},
     }}
-    return MotorCurveTable(frame, meta, path)
+    return MotorCurveTable(data=frame, meta=meta, path=path)
+
+
+def import_rcbench(path: Path, out_dir: Path, *, overwrite: bool = False) -> list[Path]:
+    """Convert a stand export into ``out_dir/<stem>.csv`` + ``.toml`` (the registry's ``convert``).
+
+    The sidecar holds the thrust-curve fit as ``[motor_curve]`` when it succeeds; a failed fit is
+    logged as a warning and the table is written without it.
+
+    Returns
+    -------
+    list of pathlib.Path
+        The one CSV file written.
+    """
+    table = read_rcbench(path)
+    fit = None
+    try:
+        fit = thrust_curve_fit(table)
+    except InputError as exc:
+        _log.warning("%s: no thrust curve fitted: %s", path.name, exc.message)
+    return [table.save(out_dir / f"{path.stem}.csv", overwrite=overwrite, fit=fit)]
 
 
 def thrust_curve_fit(table: MotorCurveTable | pd.DataFrame, *,
@@ -295,8 +323,8 @@ def thrust_curve_fit(table: MotorCurveTable | pd.DataFrame, *,
     u = frame["cmd"].to_numpy(dtype=float)
     thrust = frame["thrust"].to_numpy(dtype=float)
     finite = np.isfinite(u) & np.isfinite(thrust)
-    threshold = (max(0.01, 0.03 * float(np.nanmax(thrust))) if min_thrust_n is None
-                 else float(min_thrust_n))
+    threshold = (max(MIN_THRUST_N, MIN_THRUST_FRACTION * float(np.nanmax(thrust)))
+                 if min_thrust_n is None else float(min_thrust_n))
     use = finite & (thrust > threshold)
     if use.sum() < 3 or np.unique(u[use]).size < 3:
         raise InputError(f"thrust-curve fit needs 3 distinct commands with thrust above "
@@ -307,7 +335,7 @@ def thrust_curve_fit(table: MotorCurveTable | pd.DataFrame, *,
     coefficients, *_ = np.linalg.lstsq(design, tt, rcond=None)
     residual = tt - design @ coefficients
     k_thrust = float(np.dot(uu * uu, tt) / np.dot(uu * uu, uu * uu))
-    grid = np.linspace(uu.min(), uu.max(), 50)
+    grid = np.linspace(uu.min(), uu.max(), SLOPE_GRID_POINTS)
     slope = coefficients[1] + 2 * coefficients[2] * grid
     c_m = c_m_spread = c_t = c_q = None
     torque_resolved = False
@@ -319,7 +347,7 @@ def thrust_curve_fit(table: MotorCurveTable | pd.DataFrame, *,
             torque_abs = sign * torque[ok]
             c_m = float(np.dot(tt[ok], torque_abs) / np.dot(tt[ok], tt[ok]))
             c_m_spread = float(np.std(torque_abs / tt[ok]))
-            torque_resolved = bool(np.corrcoef(torque_abs, tt[ok])[0, 1] >= 0.9)
+            torque_resolved = bool(np.corrcoef(torque_abs, tt[ok])[0, 1] >= TORQUE_CORRELATION_MIN)
     if "rpm" in frame.columns:
         omega = frame["rpm"].to_numpy(dtype=float)[use] * 2 * math.pi / 60.0
         ok = np.isfinite(omega) & (omega > 0)
@@ -373,4 +401,11 @@ def _read_motor_curve(raw: pd.DataFrame, path: Path) -> MotorCurveTable:
             meta = tomllib.loads(side.read_text(encoding="utf-8"))
         except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
             raise InputError(f"sidecar is not valid TOML: {exc}", path=side) from None
-    return MotorCurveTable(frame, meta, path)
+    return MotorCurveTable(data=frame, meta=meta, path=path)
+
+
+IMPORTER = register(Importer(
+    kind="rcbench",
+    description="an RCbenchmark CSV export (header with 'ESC signal' and 'Thrust')",
+    suffixes=(".csv",), sniff=is_rcbench_csv, read=read_rcbench, convert=import_rcbench))
+"""RCbenchmark / Tyto stand exports in the importer registry."""

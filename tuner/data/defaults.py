@@ -1,0 +1,81 @@
+"""Named numerical defaults of :mod:`quadtune.data` (recording checks, stand channels, importers).
+
+Each value says why it is what it is. Changing one changes what loads, so change them only with a
+test that shows why.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "BLACKBOX_MIN_FRAMES", "CMD_TOLERANCE", "DEFAULT_CELLS", "DEG_COMPANION_MIN",
+    "DERIVATIVE_SMOOTHING_S", "ESC_RANGE_US", "G_PER_BIT", "GAP_FACTOR", "GRID_ROUNDING",
+    "MIN_CORRELATION", "MIN_THRUST_FRACTION", "MIN_THRUST_N", "PWM_RANGE_US",
+    "PX4_MIN_OVERLAP", "QUATERNION_NORM_TOLERANCE", "RAD_COMPANION_MAX", "RAD_MAX",
+    "RATIO_TOLERANCE", "SLOPE_GRID_POINTS", "THRUST_NOISE_N", "TORQUE_CORRELATION_MIN",
+]
+
+# ---- the recording's time base ----------------------------------------------------------------
+GAP_FACTOR = 3.0
+"""A time step longer than this many median sample periods is a gap: logger jitter stays well
+below 3 periods, while one lost sample already makes a step of 2 and two lost ones of 3."""
+GRID_ROUNDING = 1e-12
+"""Relative slack when counting the samples of a resampling grid, so that a span that is an
+exact multiple of the period in decimal (but not in binary) keeps its last sample."""
+
+# ---- value checks of validate_recording ------------------------------------------------------
+THRUST_NOISE_N = 0.02
+"""Thrust [N] may dip this far below zero: the noise of the paper's load cells around zero
+(about 2 g) after the tare."""
+CMD_TOLERANCE = 1e-3
+"""Motor commands may leave 0..1 by this much: loggers round normalised PWM to 3 decimals."""
+
+# ---- the radians-in-degree-columns test (rules in datasets/README.md) -------------------------
+RAD_MAX = 3.2
+"""An angle in radians stays below pi (3.14...) in magnitude; this is pi with rounding room."""
+RAD_COMPANION_MAX = 0.2
+"""An angle column whose magnitude stays below this (0.2 rad = 11 deg; 0.2 deg is level) ..."""
+DEG_COMPANION_MIN = 5.0
+"""... while its companion exceeds 5 deg, is radians: a real setpoint and angle differ by less."""
+RATIO_TOLERANCE = 2.5
+"""Accepted factor around 57.3 (deg per rad) in the ratio tests: wide enough for lag and noise,
+far from 1 (equal units)."""
+MIN_CORRELATION = 0.7
+"""The angle's derivative and its rate must correlate this well before their ratio judges units;
+below it the signal is mostly noise or held still."""
+DERIVATIVE_SMOOTHING_S = 0.02
+"""Moving-average window [s] of angle and rate before the derivative ratio: removes sample noise,
+short against the attitude dynamics (>= 0.1 s)."""
+
+# ---- the stand's load cells --------------------------------------------------------------------
+G_PER_BIT = 0.0579625
+"""Resolution of one stand load cell [g/bit]: the paper's stand (16-bit ADC); the default of
+``[stand].g_per_bit``."""
+DEFAULT_CELLS = ((1, 2), (3, 4), (5, 6), (7, 8))
+"""Load cells summed per motor (1-based sensor numbers): the paper's stand has two per motor,
+wired in motor order; the default of ``[stand].cells``."""
+
+# ---- importers ---------------------------------------------------------------------------------
+PX4_MIN_OVERLAP = 0.5
+"""A PX4 topic covering less than this share of the attitude's time span is left out: keeping it
+would cut the common grid to less than half the flight."""
+QUATERNION_NORM_TOLERANCE = 1e-3
+"""A logged setpoint quaternion whose norm is off 1 by more is not a rotation (PX4 logs zeros or
+NaN when no attitude setpoint is active); the Euler setpoint fields are used instead."""
+PWM_RANGE_US = (1000.0, 2000.0)
+"""PWM pulse [us] of motor off and full throttle when the log has no ``PWM_MAIN_MIN/MAX``: the
+common ESC calibration."""
+BLACKBOX_MIN_FRAMES = 50
+"""Blackbox sessions with fewer usable frames are skipped: fewer than 50 frames (0.1 s at a
+typical 500 Hz logging rate) hold no usable response."""
+ESC_RANGE_US = (1000.0, 2000.0)
+"""ESC pulse [us] mapped to ``cmd = 0`` and ``cmd = 1`` for stand exports: the common ESC
+calibration."""
+MIN_THRUST_N = 0.01
+"""Thrust-curve fits skip rows below this thrust [N] (1 g, the stand's noise) ..."""
+MIN_THRUST_FRACTION = 0.03
+"""... or below this share of the largest thrust: below it the motor has not started."""
+TORQUE_CORRELATION_MIN = 0.9
+"""|torque| must correlate this well with thrust for C_M to be a measurement, not noise."""
+SLOPE_GRID_POINTS = 50
+"""Commands at which the thrust fit's slope is checked for monotonicity: fine enough for a
+quadratic."""

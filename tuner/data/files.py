@@ -1,0 +1,204 @@
+"""The files of a recording: reading its CSV / Parquet table, writing table and sidecar atomically.
+
+These functions work on a DataFrame and a metadata dict; :class:`~quadtune.data.table.Recording`
+and :func:`~quadtune.data.recording.load_recording` are built on them.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+import warnings
+from collections.abc import Mapping
+from pathlib import Path
+
+import pandas as pd
+
+from quadtune.model.errors import InputError
+
+from quadtune.data.atomic import atomic_path
+from quadtune.data.columns import DATA_SUFFIXES, describe_columns
+from quadtune.data.sidecar import sidecar_path, sidecar_text
+
+__all__ = ["data_path", "read_table", "write_recording_files"]
+
+# pandas < 3 parses floats fast but up to 1 ulp off unless asked; pandas 3 is exact by default
+_PRECISE_FLOATS = ({"float_precision": "round_trip"} if int(pd.__version__.split(".")[0]) < 3
+                   else {})
+
+
+def data_path(path: Path) -> Path:
+    """The table of a recording given the table or its ``.toml`` sidecar.
+
+    Raises
+    ------
+    InputError
+        If the file is missing, not a file, or a sidecar without a table beside it.
+    """
+    if path.suffix.lower() == ".toml":
+        for suffix in DATA_SUFFIXES:
+            if path.with_suffix(suffix).is_file():
+                return path.with_suffix(suffix)
+        raise InputError("no data table beside this sidecar (looked for "
+                         f"{', '.join(path.with_suffix(s).name for s in DATA_SUFFIXES)})",
+                         path=path)
+    if not path.exists():
+        raise InputError("file not found", path=path)
+    if not path.is_file():
+        raise InputError("not a file", path=path)
+    return path
+
+
+def read_table(path: Path) -> pd.DataFrame:
+    """The table at ``path`` (CSV, or Parquet by suffix) as read, before any value check.
+
+    Raises
+    ------
+    InputError
+        For unreadable files, a header without ``t``, duplicated or empty column names and rows
+        with another number of fields than the header (the CSV line is named).
+    """
+    suffix = path.suffix.lower()
+    if suffix in (".parquet", ".pq"):
+        try:
+            frame = pd.read_parquet(path)
+        except ImportError as exc:
+            raise InputError(f"reading Parquet needs pyarrow ({exc}); `pip install pyarrow` "
+                             "or convert to CSV", path=path) from None
+        except Exception as exc:                         # pyarrow raises many types
+            raise InputError(f"not a readable Parquet file ({exc})", path=path) from None
+        frame.columns = [str(c).strip() for c in frame.columns]
+        return frame
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise InputError(f"cannot read the file ({exc.strerror or exc})", path=path) from None
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise InputError(f"not UTF-8 text (byte {exc.start}); expected a CSV table",
+                         path=path) from None
+    if "\x00" in text:
+        raise InputError("contains NUL bytes; expected a CSV text table", path=path)
+    if not text.strip():
+        raise InputError("file is empty; expected a header line with the column names "
+                         "(at least 't') and data rows", path=path)
+    text = text.rstrip() + "\n"                       # trailing blank lines are no rows
+    header = _read_header(text, path)
+    if "t" not in header:
+        hint = ""
+        if {"cmd", "thrust"} <= set(header):
+            hint = (" (this looks like a motor-curve table: read it with "
+                    "quadtune.data.importers.read_rcbench)")
+        raise InputError(f"no time column 't' [s]; columns found: {describe_columns(header)}"
+                         f"{hint}", path=path, field="t")
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", pd.errors.ParserWarning)
+            frame = pd.read_csv(io.StringIO(text), skip_blank_lines=False, index_col=False,
+                                skipinitialspace=True, **_PRECISE_FLOATS)
+    except (pd.errors.ParserError, ValueError) as exc:
+        _check_field_counts(text, len(header), path)
+        raise InputError(f"not a well-formed CSV table ({str(exc).strip()})", path=path) from None
+    if caught or frame.shape[1] != len(header) or frame.isna().to_numpy().any():
+        _check_field_counts(text, len(header), path)   # only files with a problem pay for this
+    frame.columns = header
+    return frame
+
+
+def write_recording_files(frame: pd.DataFrame, meta: Mapping, path: str | os.PathLike, *,
+                          source: Path | None = None, overwrite: bool = False,
+                          float_format: str | None = None) -> Path:
+    """Write a table (``t`` first) and its sidecar atomically; return the table's path.
+
+    Both files are written to temporary files beside their targets, flushed to disk, and only
+    then renamed into place (table first), so a reader never sees half a file.
+
+    Parameters
+    ----------
+    frame : pandas.DataFrame
+        The table, with a column ``t``.
+    meta : mapping
+        The sidecar (see :func:`~quadtune.data.sidecar.sidecar_text`).
+    path : path-like
+        ``*.csv`` or ``*.parquet``; the sidecar goes beside it as ``*.toml``.
+    source : pathlib.Path, optional
+        The table the data were read from: it and its sidecar are never replaced.
+    overwrite : bool
+        Replace existing files.
+    float_format : str, optional
+        printf-style format for CSV floats (e.g. ``"%.7g"``); default: shortest exact repr.
+
+    Raises
+    ------
+    InputError
+        Unsupported suffix, a target that is the source, or existing files without
+        ``overwrite``.
+    """
+    target = Path(path)
+    suffix = target.suffix.lower()
+    if suffix not in DATA_SUFFIXES:
+        raise InputError(f"cannot save as '{target.suffix}', expected one of "
+                         f"{', '.join(DATA_SUFFIXES)}", path=target)
+    side = sidecar_path(target)
+    if source is not None:
+        sources = {_same_file_key(source), _same_file_key(sidecar_path(source))}
+        for out in (target, side):
+            if _same_file_key(out) in sources:
+                raise InputError("refusing to overwrite the recording's own input file; "
+                                 "save under another name", path=out)
+    if not overwrite:
+        for out in (target, side):
+            if out.exists():
+                raise InputError("file exists; pass overwrite=True to replace it", path=out)
+    frame = frame[["t"] + [c for c in frame.columns if c != "t"]]
+    if suffix == ".csv":
+        payload = frame.to_csv(index=False, lineterminator="\n",
+                               float_format=float_format).encode("utf-8")
+    else:
+        buffer = io.BytesIO()
+        try:
+            frame.to_parquet(buffer, index=False)
+        except ImportError as exc:
+            raise InputError(f"writing Parquet needs pyarrow ({exc}); save as .csv or "
+                             "`pip install pyarrow`", path=target) from None
+        payload = buffer.getvalue()
+    side_text = sidecar_text(meta)
+    # the inner context renames first: the table, then the sidecar
+    with atomic_path(side) as side_tmp, atomic_path(target) as data_tmp:
+        data_tmp.write_bytes(payload)
+        side_tmp.write_bytes(side_text.encode("utf-8"))
+    return target
+
+
+def _same_file_key(path: Path):
+    return os.path.normcase(os.path.abspath(os.path.realpath(path)))
+
+
+def _read_header(text: str, path: Path) -> list[str]:
+    first_line = text.splitlines()[0] if text.splitlines() else ""
+    try:
+        header = next(csv.reader([first_line]))
+    except (csv.Error, StopIteration) as exc:
+        raise InputError(f"cannot read the header line ({exc})", path=path, row=1) from None
+    header = [h.strip() for h in header]
+    for k, name in enumerate(header, start=1):
+        if not name:
+            raise InputError(f"column {k} of the header has no name", path=path, row=1)
+    seen = set()
+    for name in header:
+        if name in seen:
+            raise InputError(f"column name '{name}' appears twice in the header", path=path,
+                             field=name, row=1)
+        seen.add(name)
+    return header
+
+
+def _check_field_counts(text: str, expected: int, path: Path) -> None:
+    """Raise for the first line whose number of fields differs from the header's."""
+    for line, fields in enumerate(csv.reader(io.StringIO(text)), start=1):
+        if len(fields) != expected:
+            found = "an empty line" if not fields else f"{len(fields)} field(s)"
+            raise InputError(f"expected {expected} comma-separated fields as in the header, "
+                             f"found {found}", path=path, row=line)
