@@ -15,7 +15,8 @@ import numpy as np
 
 from . import dynamics as dyn
 from .compile import compiled as compile_function
-from .controller import CONTROLLER_STATES, FC_NAMES, GAIN_NAMES, FCConfig, Gains, fc_update
+from .controller import (CONTROLLER_STATES, D_TERMS, FC_NAMES, GAIN_NAMES, YAW_TORQUE_STATE,
+                         FCConfig, Gains, fc_update)
 from .errors import InputError
 from .params import N_MOTORS, PARAM_NAMES, PhysicalParams
 
@@ -58,6 +59,12 @@ class ModelOptions:
         ``"tema"``: the rigid body is driven by the motor thrusts as the paper's stand measures
         them, sampled once per FC period and TEMA-filtered (parameter ``tema_alpha``), instead
         of the motors' thrust itself; the filter adds 12 states.
+    d_term : {"measurement", "error"}
+        Where the FC's rate D term acts (:func:`model.controller.fc_update`): on the measured
+        rate (PX4, Betaflight; the default) or on the rate error (ArduPilot).
+    yaw_torque_cutoff_hz : float
+        First-order low-pass of the FC's yaw torque output [Hz] (PX4 ``MC_YAW_TQ_CUTOFF``);
+        0 (the default) for none. A structure, like the loop rate: it adds a controller state.
     """
 
     rotational: str = "paper"
@@ -68,6 +75,8 @@ class ModelOptions:
     smooth_width: float = 0.05
     translation: bool = True
     thrust_filter: str = "none"
+    d_term: str = "measurement"
+    yaw_torque_cutoff_hz: float = 0.0
 
     def __post_init__(self):
         if self.rotational not in dyn.ROTATIONAL_FORMS:
@@ -85,6 +94,12 @@ class ModelOptions:
             raise InputError(f"expected an integer >= 1, got {self.n_substeps}", field="n_substeps")
         if int(self.delay_steps) != self.delay_steps or self.delay_steps < 0:
             raise InputError(f"expected an integer >= 0, got {self.delay_steps}", field="delay_steps")
+        if self.d_term not in D_TERMS:
+            raise InputError(f"expected one of {D_TERMS}, got {self.d_term!r}", field="d_term")
+        if not (0 <= self.yaw_torque_cutoff_hz < 0.5 * self.loop_rate_hz):
+            raise InputError(f"expected 0 (none) or a cutoff below the Nyquist frequency "
+                             f"{0.5 * self.loop_rate_hz:g} Hz, got {self.yaw_torque_cutoff_hz}",
+                             field="yaw_torque_cutoff_hz")
 
     @property
     def dt(self) -> float:
@@ -198,7 +213,8 @@ class ClosedLoop:
         self.state_names = (dyn.PLANT_STATES
                             + tuple(f"buf_{k}_{i}" for k in range(1, nd + 1) for i in range(1, 5))
                             + tuple(f"tema{j}_{i}" for j in range(1, nf // 4 + 1) for i in range(1, 5))
-                            + CONTROLLER_STATES)
+                            + CONTROLLER_STATES
+                            + ((YAW_TORQUE_STATE,) if o.yaw_torque_cutoff_hz > 0 else ()))
         self.step = self._build(with_delta=False)
         self._rollouts = {}
         self._loop_break = None
@@ -230,7 +246,8 @@ class ClosedLoop:
         xc = x[n_plant + 4 * nd + nf:]
         xc_next, thrust_sp, rate_sp, torque = fc_update(
             xc, xp[6:9], xp[9:12], sp, gains, fc, o.dt, o.width,
-            torque_offset=delta if with_delta else None)
+            torque_offset=delta if with_delta else None, d_term=o.d_term,
+            yaw_torque_cutoff_hz=o.yaw_torque_cutoff_hz)
         t_min_fc, t_max_fc = fc[16], fc[17]
         cmd = (thrust_sp - t_min_fc) / (t_max_fc - t_min_fc)
 

@@ -28,7 +28,7 @@ from .dynamics import clip, smooth_max, smooth_min
 from .errors import InputError
 
 __all__ = ["AxisGains", "Gains", "FCConfig", "GAIN_NAMES", "AXES", "CONTROLLER_STATES",
-           "FC_NAMES", "fc_update", "mix"]
+           "D_TERMS", "FC_NAMES", "YAW_TORQUE_STATE", "fc_update", "mix"]
 
 AXES = ("roll", "pitch", "yaw")
 _AXIS_FIELDS = ("angle_p", "rate_p", "rate_i", "rate_d", "d_cutoff_hz", "rate_ff")
@@ -271,14 +271,23 @@ def mix(mixer, throttle, torque, t_min, t_max, smooth_width=None):
     return clip(d + m0 * collective, t_min, t_max, smooth_width)
 
 
+D_TERMS = ("measurement", "error")
+"""Where the rate D term acts: on the measured rate (PX4, Betaflight) or on the rate error
+(ArduPilot's ``AC_PID``)."""
+
+YAW_TORQUE_STATE = "lpf_torque_yaw"
+"""Controller state of the optional yaw torque low-pass [N m] (PX4 ``MC_YAW_TQ_CUTOFF``)."""
+
+
 def fc_update(state, angles, rates, setpoint, gains, fc, dt, smooth_width=None,
-              torque_offset=None):
+              torque_offset=None, d_term="measurement", yaw_torque_cutoff_hz=0.0):
     """One FC period of the cascaded loop (symbolic).
 
     Parameters
     ----------
-    state : 6-vector
-        :data:`CONTROLLER_STATES`.
+    state : 6- or 7-vector
+        :data:`CONTROLLER_STATES`, then :data:`YAW_TORQUE_STATE` when
+        ``yaw_torque_cutoff_hz > 0``.
     angles : 3-vector
         Measured roll, pitch, yaw [rad].
     rates : 3-vector
@@ -296,6 +305,13 @@ def fc_update(state, angles, rates, setpoint, gains, fc, dt, smooth_width=None,
     torque_offset : 3-vector, optional
         Added to the torque commands before the mixer (the loop opened for margins); the
         returned ``torque`` is the FC's own.
+    d_term : {"measurement", "error"}
+        The D term differentiates the low-passed measured rate (``-K_d d/dt LPF(w)``), or the
+        low-passed rate error (``K_d d/dt LPF(w_sp - w)``, ArduPilot's ``AC_PID``).
+    yaw_torque_cutoff_hz : float
+        Cutoff [Hz] of a first-order low-pass on the yaw torque output (PX4's
+        ``MC_YAW_TQ_CUTOFF``: ``y += a (tau - y)``, ``a = w / (w + 1)``, the filtered value is
+        the output); 0 for none.
 
     Returns
     -------
@@ -314,14 +330,23 @@ def fc_update(state, angles, rates, setpoint, gains, fc, dt, smooth_width=None,
     err = ca.vertcat(err[0], err[1], yaw_err)
     rate_sp = clip(k_ang * err, -rate_max, rate_max, w_rate)
 
+    if d_term not in D_TERMS:
+        raise InputError(f"expected one of {D_TERMS}, got {d_term!r}", field="d_term")
     integ, lpf = state[:3], state[3:6]
     omega = 2 * ca.pi * f_c * dt
     alpha = omega / (omega + 1)
-    lpf_next = lpf + alpha * (rates - lpf)
+    d_input = rates if d_term == "measurement" else rates - rate_sp
+    lpf_next = lpf + alpha * (d_input - lpf)
     d_rate = (lpf_next - lpf) * (1.0 / dt)
     rate_err = rate_sp - rates
     torque = k_p * rate_err + integ + k_ff * rate_sp - k_d * d_rate
     integ_next = clip(integ + k_i * rate_err * dt, -i_lim, i_lim, w_torque)
+    state_next = ca.vertcat(integ_next, lpf_next)
+    if yaw_torque_cutoff_hz > 0:
+        w_y = 2 * math.pi * float(yaw_torque_cutoff_hz) * dt
+        yaw = state[6] + (w_y / (w_y + 1)) * (torque[2] - state[6])
+        torque = ca.vertcat(torque[0], torque[1], yaw)
+        state_next = ca.vertcat(state_next, yaw)
     applied = torque if torque_offset is None else torque + torque_offset
     thrust_sp = mix(mixer, setpoint[3], applied, t_min, t_max, smooth_width)
-    return ca.vertcat(integ_next, lpf_next), thrust_sp, rate_sp, torque
+    return state_next, thrust_sp, rate_sp, torque

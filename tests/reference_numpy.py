@@ -258,10 +258,17 @@ def mix(mixer, throttle, torque, t_min, t_max):
     return np.clip(col * thr + d, t_min, t_max)
 
 
-def fc_update(state, angles, rates, setpoint, gains_vector, fc_vector, dt):
+def fc_update(state, angles, rates, setpoint, gains_vector, fc_vector, dt, d_on_error=False,
+              yaw_tq_cutoff_hz=0.0):
     """One FC period (hard limits). Returns ``state_next, thrust_sp, rate_sp, torque``.
 
-    ``state`` ordered as ``CONTROLLER_STATES`` (integrators roll/pitch/yaw, filtered p/q/r).
+    ``state`` ordered as ``CONTROLLER_STATES`` (integrators roll/pitch/yaw, filtered p/q/r),
+    then the filtered yaw torque when ``yaw_tq_cutoff_hz > 0``.
+
+    ``d_on_error``: ArduPilot's AC_PID differentiates the (filtered) error instead of the
+    measurement: ``D = K_d * d/dt PT1(w_sp - w)``. ``yaw_tq_cutoff_hz``: PX4's
+    ``MC_YAW_TQ_CUTOFF``, an AlphaFilter (first order, ``alpha = w dt / (w dt + 1)``) on the yaw
+    torque, whose new value is the output.
     """
     g = np.asarray(gains_vector, dtype=float).ravel()
     fc = np.asarray(fc_vector, dtype=float).ravel()
@@ -285,13 +292,24 @@ def fc_update(state, angles, rates, setpoint, gains_vector, fc_vector, dt):
         wc = 2.0 * math.pi * gk["d_cutoff_hz"] * dt
         a = wc / (wc + 1.0)
         lpf_old = s[_CI[lpf_names[k]]]
-        lpf_new = lpf_old + a * (rates[k] - lpf_old)
-        d_meas = (lpf_new - lpf_old) / dt
+        if d_on_error:   # PT1 on the error, D term = + K_d * its derivative
+            lpf_new = lpf_old + a * (e_rate - lpf_old)
+            d_term = gk["rate_d"] * (lpf_new - lpf_old) / dt
+        else:            # PT1 on the measurement, D term = - K_d * its derivative
+            lpf_new = lpf_old + a * (rates[k] - lpf_old)
+            d_term = -gk["rate_d"] * (lpf_new - lpf_old) / dt
+        # with D on error the model stores the filtered (w - w_sp); this mirror stores the filtered
+        # error: same magnitude, opposite sign
         integ = s[_CI[integ_names[k]]]
-        torque[k] = gk["rate_p"] * e_rate + integ + gk["rate_ff"] * w_sp - gk["rate_d"] * d_meas
+        torque[k] = gk["rate_p"] * e_rate + integ + gk["rate_ff"] * w_sp + d_term
         ilim = fc[_FI[f"i_limit_{axis}"]]
         s_next[_CI[integ_names[k]]] = _clip(integ + gk["rate_i"] * e_rate * dt, -ilim, ilim)
         s_next[_CI[lpf_names[k]]] = lpf_new
+    if yaw_tq_cutoff_hz > 0:
+        wy = 2.0 * math.pi * yaw_tq_cutoff_hz * dt
+        filtered = s[len(CONTROLLER_STATES)] + wy / (wy + 1.0) * (torque[2] - s[len(CONTROLLER_STATES)])
+        torque[2] = filtered
+        s_next[len(CONTROLLER_STATES)] = filtered
     t_min, t_max = fc[_FI["fc_thrust_min"]], fc[_FI["fc_thrust_max"]]
     thrust_sp = mix(mixer_from_fc(fc), setpoint[3], torque, t_min, t_max)
     return s_next, thrust_sp, rate_sp, torque
@@ -338,12 +356,14 @@ def closed_loop_simulate(params_vector, gains_vector, fc_vector, setpoints, x0=N
     n_sub = int(_opt(options, "n_substeps", 1))
     n_buf = int(_opt(options, "delay_steps", 0))
     translation = bool(_opt(options, "translation", True))
+    d_on_error = _opt(options, "d_term", "measurement") == "error"
+    yaw_tq = float(_opt(options, "yaw_torque_cutoff_hz", 0.0))
     dt = 1.0 / rate_hz
     sp = np.asarray(setpoints, dtype=float)
     n_steps = sp.shape[0]
 
     n_pl = len(PLANT_STATES)
-    n_ctl = len(CONTROLLER_STATES)
+    n_ctl = len(CONTROLLER_STATES) + (1 if yaw_tq > 0 else 0)
     nx = n_pl + N_MOTORS * n_buf + n_ctl
 
     fc_tmin, fc_tmax = fc[_FI["fc_thrust_min"]], fc[_FI["fc_thrust_max"]]
@@ -376,7 +396,7 @@ def closed_loop_simulate(params_vector, gains_vector, fc_vector, setpoints, x0=N
         angles = plant[[_PLI[n] for n in ("roll", "pitch", "yaw")]]
         rates = plant[[_PLI[n] for n in ("p", "q", "r")]]
         ctl_next, thrust_sp, rate_sp, torque = fc_update(ctl, angles, rates, sp[k], gains_vector,
-                                                         fc, dt)
+                                                         fc, dt, d_on_error, yaw_tq)
         cmd = (thrust_sp - fc_tmin) / (fc_tmax - fc_tmin)
 
         # delayed command: hat-function interpolation over (current, buf_1..buf_n)

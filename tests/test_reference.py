@@ -266,6 +266,35 @@ def test_closed_loop_delay(params, gains, fc, setpoints, reference_default):
     assert np.max(np.abs(Y[:, ANGLES] - reference_default[0][:, ANGLES])) > 1e-3
 
 
+def _flip_d_state(X, loop):
+    """The model stores PT1(w - w_sp) for D on error, the reference PT1(w_sp - w)."""
+    X = X.copy()
+    for n in ("lpf_p", "lpf_q", "lpf_r"):
+        X[:, loop.state_names.index(n)] *= -1
+    return X
+
+
+def test_closed_loop_d_on_error(params, gains, fc, setpoints, reference_default):
+    opts = ModelOptions(d_term="error")
+    res, Y, X = _run_both(params, gains, fc, setpoints, opts)
+    _compare(res, Y, _flip_d_state(X, ClosedLoop(opts)), "D on error")
+    # D on the error kicks at a setpoint step: the torque right after the pitch step differs
+    k = int(np.searchsorted(res["t"], 0.5)) + 1
+    torque_pitch = OUTPUT_NAMES.index("torque_pitch")
+    assert abs(Y[k, torque_pitch] - reference_default[0][k, torque_pitch]) > 1e-3
+
+
+def test_closed_loop_yaw_torque_filter(params, gains, fc, setpoints, reference_default):
+    opts = ModelOptions(yaw_torque_cutoff_hz=2.0)
+    res, Y, X = _run_both(params, gains, fc, setpoints, opts)
+    _compare(res, Y, X, "yaw torque low-pass 2 Hz")
+    assert ClosedLoop(opts).state_names[-1] == "lpf_torque_yaw"
+    # the 2 Hz filter slows the yaw response, and leaves roll and pitch alone until yaw couples
+    yaw = OUTPUT_NAMES.index("torque_yaw")
+    k = int(np.searchsorted(res["t"], 1.5)) + 2
+    assert abs(Y[k, yaw]) < 0.2 * abs(reference_default[0][k, yaw])
+
+
 def test_closed_loop_saturation(vehicle, params, gains, setpoints):
     fc_fast = model.FCConfig.from_vehicle(
         vehicle, dict(vehicle.fc, rate_max_deg_s=[2000.0, 2000.0, 2000.0]))
