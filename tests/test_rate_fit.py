@@ -21,8 +21,8 @@ from scipy.integrate import solve_ivp
 from quadtune.model.errors import InputError
 from quadtune.model.geometry import allocation_matrix, get_layout, rotor_positions
 from conftest import shared_data
-from quadtune.identify.rate_loop import (AXES, PARAMETERS, _history, _Problem, axis_commands, fit_rate_loop,
-                            flying_spans)
+from quadtune.identify.rate_loop import AXES, PARAMETERS, axis_commands, fit_rate_loop, flying_spans
+from quadtune.identify.rate_model import RateProblem, command_history
 from quadtune.data.recording import Recording
 
 TRUTH = {  # axis: b [deg/s^2 per unit command], tau [s], d [s], c [deg/s^2]
@@ -212,8 +212,9 @@ def test_discretisation_agrees_with_an_ode_solver():
     dt, n, n_buf = 0.002, 300, 17
     u = np.cumsum(rng.normal(size=n + 5)) * 0.01
     t_u = np.arange(u.size) * dt
-    problem = _Problem(n, n_buf)
-    data = problem.data(_history(u, 0, n, n_buf), np.zeros(n + 1), np.zeros(n), np.ones(n), dt)
+    problem = RateProblem(n, n_buf)
+    data = problem.data(command_history(u, 0, n, n_buf), np.zeros(n + 1), np.zeros(n), np.ones(n),
+                        dt)
     for b, tau, d, a, c in [(2e4, 0.02, 0.0073, 3.0, 50.0), (1e4, 0.03, 0.0, 5.0, -20.0),
                             (8e3, 0.015, 0.006, 0.0, 0.0)]:
         def rhs(t, x):
@@ -222,8 +223,7 @@ def test_discretisation_agrees_with_an_ode_solver():
 
         ref = solve_ivp(rhs, (0, n * dt), [0.0, u[0]], t_eval=t_u[1:n + 1], max_step=dt / 10,
                         rtol=1e-10, atol=1e-10).y[0]
-        y = problem.predict([b, tau, d, a, c], np.ones(len(PARAMETERS)), [0.0, u[0]],
-                            *data).full().ravel()[:n]
+        y = problem.predict([b, tau, d, a, c], np.ones(len(PARAMETERS)), [0.0, u[0]], data)
         assert np.max(np.abs(y - ref)) < 1e-6 * np.max(np.abs(ref)) + 1e-4
 
 

@@ -1,0 +1,157 @@
+"""The rate fit's inputs from a flight log: the roll, pitch and yaw commands and the flying part.
+
+The axis commands come from the logged motor commands through the geometry of the recording's
+layout (:mod:`quadtune.model.geometry`); see :mod:`quadtune.identify.rate_loop` for the sign
+conventions.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from quadtune.model.errors import InputError
+from quadtune.model.geometry import allocation_matrix, get_layout, rotor_positions
+
+from quadtune.data.recording import Recording
+from quadtune.identify import defaults as D
+
+__all__ = ["AXES", "GYRO_COLUMNS", "source_of", "layout_of", "require_columns", "axis_commands",
+           "flying_spans"]
+
+AXES = ("roll", "pitch", "yaw")
+"""Body axes, in the order of the allocation matrix rows 1..3."""
+GYRO_COLUMNS = {"roll": "p", "pitch": "q", "yaw": "r"}
+"""Gyro column [deg/s] of each axis."""
+
+def source_of(rec: Recording) -> str | None:
+    """The file a recording came from, for error messages (its path, else the importer's note)."""
+    if rec.path is not None:
+        return str(rec.path)
+    origin = rec.meta.get("recording", {}).get("origin")
+    return str(origin) if origin else None
+
+
+def layout_of(rec: Recording, layout):
+    name = layout if layout is not None else rec.layout
+    if name is None:
+        raise InputError("the rate fit needs the motor numbering: no [vehicle].layout in the "
+                         "sidecar and no layout= argument", path=source_of(rec),
+                         field="vehicle.layout")
+    try:
+        return get_layout(name)
+    except InputError as exc:
+        raise InputError(exc.message, path=source_of(rec), field="vehicle.layout") from None
+
+
+def require_columns(rec: Recording, columns: Sequence[str], purpose: str) -> None:
+    missing = [c for c in columns if c not in rec.data.columns]
+    if missing:
+        raise InputError(f"{purpose} needs column(s) {', '.join(missing)}; columns found: "
+                         f"{', '.join(map(str, rec.data.columns))}", path=source_of(rec),
+                         field=",".join(missing))
+
+
+def axis_commands(rec: Recording, *, layout: str | None = None) -> dict[str, np.ndarray]:
+    """Roll, pitch and yaw commands [1] from the motor commands through the layout's geometry.
+
+    ``u_axis = sum_i a_i cmd_i / sum_i |a_i|`` with ``a`` the axis row of the allocation matrix
+    of unit-distance rotors and ``C_M = 1`` (see the module docstring).
+
+    Parameters
+    ----------
+    rec : Recording
+        With ``cmd_1 .. cmd_n`` [0..1] in the layout's motor numbering.
+    layout : str, optional
+        Layout name (:data:`model.geometry.LAYOUTS`); default the sidecar's ``[vehicle].layout``.
+
+    Returns
+    -------
+    dict of str -> numpy.ndarray
+        ``{"roll": u_roll, "pitch": u_pitch, "yaw": u_yaw}``, one value per sample.
+
+    Raises
+    ------
+    InputError
+        No layout, or a motor command column missing.
+    """
+    lay = layout_of(rec, layout)
+    columns = [f"cmd_{i}" for i in range(1, lay.n_motors + 1)]
+    require_columns(rec, columns, f"the axis commands of layout '{lay.name}'")
+    cmd = rec.data[columns].to_numpy(dtype=float)
+    alloc = allocation_matrix(rotor_positions(lay, 1.0), lay.spins, 1.0)
+    out = {}
+    for row, axis in enumerate(AXES, start=1):
+        a = alloc[row]
+        out[axis] = cmd @ (a / np.abs(a).sum())
+    return out
+
+
+def flying_spans(rec: Recording, *, min_command: float = D.RATE_MIN_COMMAND,
+                 join_s: float = D.RATE_JOIN_S,
+                 edge_s: float = D.RATE_EDGE_S, layout: str | None = None) -> list[tuple[int, int]]:
+    """Index ranges ``[i0, i1)`` of the flying part of a recording.
+
+    A sample is *active* when the mean motor command exceeds ``min_command``; active runs closer
+    than ``join_s`` are joined (throttle cuts in flips and dives keep flying); spans break at time
+    gaps (a step longer than 1.5 median periods); ``edge_s`` is trimmed from both ends of every
+    span (take-off and landing touch the ground, a crash ends a log). Samples inside the
+    sidecar's ``gaps`` (listed by :meth:`~quadtune.data.recording.Recording.resample`) are not active.
+
+    Parameters
+    ----------
+    rec : Recording
+        With ``cmd_1 .. cmd_n`` [0..1].
+    min_command : float
+        Mean motor command [0..1] above which the motors count as active.
+    join_s : float
+        Inactive stretches shorter than this [s] inside a flight are kept.
+    edge_s : float
+        Trimmed from each end of a span [s].
+    layout : str, optional
+        Layout name; default the sidecar's.
+
+    Returns
+    -------
+    list of (int, int)
+        Possibly empty, in time order.
+    """
+    lay = layout_of(rec, layout)
+    columns = [f"cmd_{i}" for i in range(1, lay.n_motors + 1)]
+    require_columns(rec, columns, "finding the flying part")
+    cmd = rec.data[columns].to_numpy(dtype=float)
+    t = rec.t
+    if t.size < 2:
+        return []
+    dt = float(np.median(np.diff(t)))
+    with np.errstate(invalid="ignore"):
+        active = np.nan_to_num(cmd.mean(axis=1), nan=-1.0) > min_command
+    for t_before, t_after in rec.meta.get("gaps", []):          # interpolated by a resample
+        active[(t > t_before) & (t < t_after)] = False
+    breaks = np.flatnonzero(np.diff(t) > D.RATE_GAP * dt) + 1       # first sample after a gap
+    pieces = np.split(np.arange(t.size), breaks)
+    spans: list[tuple[int, int]] = []
+    for piece in pieces:
+        runs = _runs(active[piece])
+        merged: list[list[int]] = []
+        for i0, i1 in runs:
+            if merged and (t[piece[i0]] - t[piece[merged[-1][1] - 1]]) < join_s:
+                merged[-1][1] = i1
+            else:
+                merged.append([i0, i1])
+        for i0, i1 in merged:
+            start = piece[0] + i0
+            stop = piece[0] + i1
+            trim = int(round(edge_s / dt))
+            start, stop = start + trim, stop - trim
+            if stop - start >= 2:
+                spans.append((int(start), int(stop)))
+    return spans
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """Runs of True as [i0, i1) pairs."""
+    edges = np.diff(np.r_[0, mask.astype(np.int8), 0])
+    return list(zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist()))
+
