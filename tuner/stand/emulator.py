@@ -11,6 +11,8 @@ nominal vehicle file, so that fitting has something to find; it is written to th
 from __future__ import annotations
 
 import math
+import os
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -18,14 +20,18 @@ import casadi as ca
 import numpy as np
 import pandas as pd
 
-from quadtune.model import (FCConfig, Gains, InputError, ModelOptions, Payload, PhysicalParams, Plant,
-                   Vehicle)
+from quadtune.model import (FCConfig, Gains, InputError, ModelOptions, Payload, PhysicalParams,
+                            Plant, Vehicle)
 from quadtune.model.controller import fc_update
 
 from quadtune.data.recording import G_PER_BIT, GRAMS_FORCE_TO_N, Recording
+from quadtune.stand.defaults import (EMULATOR_ADC_BITS, EMULATOR_CELL_IMBALANCE,
+                                     EMULATOR_NOISE_COUNTS, EMULATOR_TARE_RANGE,
+                                     EMULATOR_TEMA_ALPHA, TRUTH_C_M, TRUTH_DELAY_S,
+                                     TRUTH_INERTIA_SCALE, TRUTH_TAU_MOTOR_S)
 
-__all__ = ["StandSettings", "TruthChanges", "PROFILES", "setpoint_profile", "emulate",
-           "generate_datasets", "DATASETS"]
+__all__ = ["DATASETS", "PAYLOAD_100G", "PROFILES", "Profile", "StandSettings", "TruthChanges",
+           "emulate", "generate_datasets", "setpoint_profile"]
 
 
 @dataclass(frozen=True)
@@ -49,11 +55,11 @@ class StandSettings:
     """
 
     g_per_bit: float = G_PER_BIT
-    noise_counts: float = 1.5
-    tema_alpha: float = 0.35
-    cell_imbalance: float = 0.03
-    tare_range: tuple = (1500, 3500)
-    adc_bits: int = 16
+    noise_counts: float = EMULATOR_NOISE_COUNTS
+    tema_alpha: float = EMULATOR_TEMA_ALPHA
+    cell_imbalance: float = EMULATOR_CELL_IMBALANCE
+    tare_range: tuple = EMULATOR_TARE_RANGE
+    adc_bits: int = EMULATOR_ADC_BITS
 
 
 @dataclass(frozen=True)
@@ -72,10 +78,10 @@ class TruthChanges:
         Reaction torque per thrust [m] (None: the file's).
     """
 
-    inertia_scale: tuple = (0.92, 1.06, 0.95)
-    tau_motor: float | None = 0.035
-    delay: float = 0.0047
-    c_m: float | None = 0.0145
+    inertia_scale: tuple = TRUTH_INERTIA_SCALE
+    tau_motor: float | None = TRUTH_TAU_MOTOR_S
+    delay: float = TRUTH_DELAY_S
+    c_m: float | None = TRUTH_C_M
 
     def apply(self, params: PhysicalParams) -> PhysicalParams:
         """The truth parameters from the nominal ones."""
@@ -110,19 +116,38 @@ def _chirp(t, f0, f1, amplitude, t0=1.0, t1=None):
 FIG16 = [(2.0, -11.96), (6.0, 0.0), (10.0, 12.06), (14.0, 0.0)]
 FIG19 = [(1.5, 8.0), (4.5, -10.0), (8.0, 5.0), (11.0, -6.0), (14.0, 0.0)]
 
+@dataclass(frozen=True, kw_only=True)
+class Profile:
+    """An operator input of the emulated stand.
+
+    Attributes
+    ----------
+    duration_s : float
+        Length of the run [s].
+    angles : callable
+        ``angles(t) -> {axis: desired angle [deg]}`` for the times ``t`` [s]; axes left out
+        stay at 0 deg.
+    """
+
+    duration_s: float
+    angles: Callable[[np.ndarray], dict]
+
+
+def _ident_chirps(t):
+    return {"roll": _chirp(t, 0.2, 4.0, 5.0), "pitch": _chirp(t, 0.25, 4.5, 5.0, t0=1.3),
+            "yaw": _chirp(t, 0.1, 1.5, 1.5, t0=1.6)}
+
+
 PROFILES = {
-    "pitch_fig16": (17.0, lambda t: {"pitch": _steps_profile(t, FIG16)}),
-    "pitch_fig19": (17.0, lambda t: {"pitch": _steps_profile(t, FIG19)}),
-    "roll_fig16": (17.0, lambda t: {"roll": _steps_profile(t, FIG16)}),
-    "yaw_steps": (12.0, lambda t: {"yaw": _steps_profile(t, [(1.5, 2.0), (5.0, -1.5), (8.5, 0.0)], 0.8)}),
-    "ident_chirp": (20.0, lambda t: {"roll": _chirp(t, 0.2, 4.0, 5.0),
-                                     "pitch": _chirp(t, 0.25, 4.5, 5.0, t0=1.3),
-                                     "yaw": _chirp(t, 0.1, 1.5, 1.5, t0=1.6)}),
-    "ident_chirp_60s": (60.0, lambda t: {"roll": _chirp(t, 0.2, 4.0, 5.0),
-                                         "pitch": _chirp(t, 0.25, 4.5, 5.0, t0=1.3),
-                                         "yaw": _chirp(t, 0.1, 1.5, 1.5, t0=1.6)}),
+    "pitch_fig16": Profile(duration_s=17.0, angles=lambda t: {"pitch": _steps_profile(t, FIG16)}),
+    "pitch_fig19": Profile(duration_s=17.0, angles=lambda t: {"pitch": _steps_profile(t, FIG19)}),
+    "roll_fig16": Profile(duration_s=17.0, angles=lambda t: {"roll": _steps_profile(t, FIG16)}),
+    "yaw_steps": Profile(duration_s=12.0, angles=lambda t: {
+        "yaw": _steps_profile(t, [(1.5, 2.0), (5.0, -1.5), (8.5, 0.0)], 0.8)}),
+    "ident_chirp": Profile(duration_s=20.0, angles=_ident_chirps),
+    "ident_chirp_60s": Profile(duration_s=60.0, angles=_ident_chirps),
 }
-"""Operator inputs: duration [s] and desired angles [deg] as functions of time [s]."""
+"""Operator inputs by name."""
 
 
 def setpoint_profile(name: str, rate_hz: float) -> tuple[np.ndarray, dict]:
@@ -130,10 +155,10 @@ def setpoint_profile(name: str, rate_hz: float) -> tuple[np.ndarray, dict]:
     if name not in PROFILES:
         raise InputError(f"unknown profile '{name}', expected one of {list(PROFILES)}",
                          field="profile")
-    duration, fn = PROFILES[name]
-    t = np.arange(int(round(duration * rate_hz))) / rate_hz
+    profile = PROFILES[name]
+    t = np.arange(int(round(profile.duration_s * rate_hz))) / rate_hz
     angles = {axis: np.zeros_like(t) for axis in ("roll", "pitch", "yaw")}
-    angles.update(fn(t))
+    angles.update(profile.angles(t))
     return t, angles
 
 
@@ -275,6 +300,7 @@ def emulate(vehicle: Vehicle, profile: str = "pitch_fig16", *, payload: Payload 
 
 
 PAYLOAD_100G = Payload(0.1, (0.0, 0.0, 0.05))
+"""The payload of the paper's Figs 17 and 19: 100 g, 5 cm below the centre of mass [kg, m]."""
 
 DATASETS = {
     "paper_pitch_fig16": dict(profile="pitch_fig16", seed=16),
@@ -289,9 +315,25 @@ DATASETS = {
 
 def generate_datasets(vehicle: Vehicle, vehicle_path: Path, out_dir, names=None,
                       overwrite: bool = True) -> list[Path]:
-    """Write the :data:`DATASETS` recordings (CSV + sidecar) into ``out_dir``."""
-    import os
+    """Write the :data:`DATASETS` recordings (CSV + sidecar) into ``out_dir``.
 
+    Parameters
+    ----------
+    vehicle : Vehicle
+        The nominal vehicle.
+    vehicle_path : pathlib.Path
+        Its file, named relative to ``out_dir`` in each sidecar's ``[vehicle].file``.
+    out_dir : path-like
+    names : list of str, optional
+        Some of :data:`DATASETS` (default: all).
+    overwrite : bool
+        Replace existing files.
+
+    Returns
+    -------
+    list of pathlib.Path
+        The CSV files written.
+    """
     out_dir = Path(out_dir)
     names = list(DATASETS) if not names else list(names)
     unknown = [n for n in names if n not in DATASETS]

@@ -15,18 +15,20 @@ from pathlib import Path
 import numpy as np
 
 from quadtune.model import PhysicalParams, Plant, Vehicle
+from quadtune.model.controller import AXES
 
 from quadtune.data.atomic import atomic_path, save_figure, write_text
 from quadtune.data.recording import Recording
+from quadtune.stand.defaults import (MAPE_MIN_DEG, SEGMENT_MIN_STEADY_S, SEGMENT_RATE_DEG_S,
+                                     SEGMENT_SETTLE_S)
 from quadtune.stand.run import stand_run
 
 __all__ = ["ReplayResult", "replay", "find_segments", "segment_metrics"]
 
-AXES = ("roll", "pitch", "yaw")
 
-
-def find_segments(t: np.ndarray, setpoint: np.ndarray, *, rate_deg_s: float = 2.0,
-                  settle_s: float = 1.0, min_steady_s: float = 0.3) -> list[dict]:
+def find_segments(t: np.ndarray, setpoint: np.ndarray, *, rate_deg_s: float = SEGMENT_RATE_DEG_S,
+                  settle_s: float = SEGMENT_SETTLE_S,
+                  min_steady_s: float = SEGMENT_MIN_STEADY_S) -> list[dict]:
     """Steady parts and transitions of a setpoint signal.
 
     A transition is where the setpoint moves faster than ``rate_deg_s`` plus ``settle_s`` after
@@ -71,7 +73,8 @@ def find_segments(t: np.ndarray, setpoint: np.ndarray, *, rate_deg_s: float = 2.
     return out
 
 
-def segment_metrics(t, required, modelled, segments, *, mape_min_deg: float = 1.0) -> list[dict]:
+def segment_metrics(t, required, modelled, segments, *,
+                    mape_min_deg: float = MAPE_MIN_DEG) -> list[dict]:
     """Table 7: MAAE, MAE, MAPE [%] and variance of ``modelled - required`` [deg] per segment.
 
     MAPE is taken over samples with ``|required| >= mape_min_deg`` and is None where there are
@@ -92,7 +95,7 @@ def segment_metrics(t, required, modelled, segments, *, mape_min_deg: float = 1.
     return out
 
 
-@dataclass
+@dataclass(kw_only=True)
 class ReplayResult:
     """Modelled angles from recorded thrusts, with the paper's metrics.
 
@@ -109,6 +112,12 @@ class ReplayResult:
         Per axis: list of segment metrics (:func:`segment_metrics`) of modelled vs required.
     fidelity : dict
         Per axis: MAE and maximal error of modelled vs recorded angle [deg].
+    source : str
+        The recording's data file, or ``""``.
+    meta : dict
+        How the replay was run (``rotational``); merged into :meth:`to_dict`.
+
+    The metrics are JSON records (they are written as ``replay.json`` as they are).
     """
 
     t: np.ndarray
@@ -232,5 +241,6 @@ def replay(rec: Recording, vehicle: Vehicle | None = None, *, params: PhysicalPa
         if a in recorded:
             e = mod - recorded[a]
             fidelity[a] = {"mae": float(np.abs(e).mean()), "max": float(np.abs(e).max())}
-    return ReplayResult(t, required, recorded, modelled, table6, table7, fidelity,
-                        str(rec.path or ""), {"rotational": rotational})
+    return ReplayResult(t=t, required=required, recorded=recorded, modelled=modelled,
+                        table6=table6, table7=table7, fidelity=fidelity,
+                        source=str(rec.path or ""), meta={"rotational": rotational})

@@ -7,19 +7,29 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from quadtune.model import (FCConfig, Gains, InputError, ModelOptions, Payload, PhysicalParams, Vehicle,
-                   load_vehicle, vehicle_from_dict)
+from quadtune.model import (FCConfig, Gains, InputError, ModelOptions, Payload, PhysicalParams,
+                            Vehicle, load_vehicle, vehicle_from_dict)
 
+from quadtune.data.sidecar import vehicle_path
 from quadtune.data.recording import Recording
+from quadtune.stand.defaults import LOOP_RATE_TOLERANCE, MAX_DELAY_S
 
 __all__ = ["StandRun", "stand_run", "vehicle_of", "payload_of"]
 
 
 def vehicle_of(rec: Recording, vehicle: Vehicle | None = None) -> Vehicle:
-    """The recording's vehicle: ``vehicle`` if given, else its sidecar's file or inline table."""
+    """The recording's vehicle: ``vehicle`` if given, else its sidecar's file or inline table.
+
+    The file is found by :func:`quadtune.data.sidecar.vehicle_path` (the one rule).
+
+    Raises
+    ------
+    InputError
+        If there is no vehicle, or the file named is missing or invalid.
+    """
     if vehicle is not None:
         return vehicle
-    path = rec.vehicle_path()
+    path = vehicle_path(rec.meta, rec.path)
     if path is not None:
         return load_vehicle(path)
     inline = rec.vehicle_inline()
@@ -37,24 +47,28 @@ def payload_of(rec: Recording) -> Payload | None:
     return Payload(float(table["mass_kg"]), tuple(table.get("offset_m", (0.0, 0.0, 0.0))))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class StandRun:
     """A recording as the model sees it (SI units, radians).
 
     Attributes
     ----------
     recording : Recording
+        The recording interpreted.
     vehicle : Vehicle
         Nominal vehicle (without payload).
     payload : Payload or None
+        The sidecar's ``[payload]``.
     params : PhysicalParams
         Nominal parameters of the vehicle with the payload (and the stand's TEMA factor).
     gains : Gains or None
         The FC's gains in physical units, when the sidecar has them.
     fc : FCConfig
+        The FC's configuration: the vehicle's ``[fc]`` with the recording's loop rate and limits.
     options : ModelOptions
         Loop rate of the recording, TEMA thrust filter when the thrust columns are filtered.
     t : numpy.ndarray (N,)
+        Sample times from 0 [s].
     setpoints : numpy.ndarray (N, 4)
         Desired roll, pitch, yaw [rad], throttle [N] (nominal hover if not recorded).
     angles : numpy.ndarray (N, 3) or None
@@ -90,7 +104,7 @@ class StandRun:
 
 
 def stand_run(rec: Recording, vehicle: Vehicle | None = None, *, rotational: str = "paper",
-              max_delay_s: float = 0.012) -> StandRun:
+              max_delay_s: float = MAX_DELAY_S) -> StandRun:
     """Interpret ``rec`` for the model.
 
     Parameters
@@ -103,6 +117,15 @@ def stand_run(rec: Recording, vehicle: Vehicle | None = None, *, rotational: str
         Form of the rotational dynamics.
     max_delay_s : float
         Length of the model's delay buffer [s].
+
+    Returns
+    -------
+    StandRun
+
+    Raises
+    ------
+    InputError
+        No vehicle, invalid gains, or a sample period other than the FC loop period.
     """
     vehicle = vehicle_of(rec, vehicle)
     payload = payload_of(rec)
@@ -112,7 +135,7 @@ def stand_run(rec: Recording, vehicle: Vehicle | None = None, *, rotational: str
     fc = FCConfig.from_vehicle(vehicle, fc_meta)
     dt = rec.dt
     where = rec.sidecar_path or rec.path
-    if abs(dt * fc.loop_rate_hz - 1) > 1e-3:
+    if abs(dt * fc.loop_rate_hz - 1) > LOOP_RATE_TOLERANCE:
         raise InputError(f"sample period {dt:.6g} s does not match the FC loop rate "
                          f"{fc.loop_rate_hz:g} Hz; resample the recording to the loop rate",
                          path=where, field="fc.loop_rate_hz")
@@ -142,5 +165,6 @@ def stand_run(rec: Recording, vehicle: Vehicle | None = None, *, rotational: str
     thrust = None
     if all(f"thrust_{i}" in data for i in range(1, 5)):
         thrust = np.column_stack([data[f"thrust_{i}"].to_numpy(float) for i in range(1, 5)])
-    return StandRun(rec, vehicle, payload, params, gains, fc, options, rec.t - rec.t[0], sp,
-                    angles, thrust)
+    return StandRun(recording=rec, vehicle=vehicle, payload=payload, params=params, gains=gains,
+                    fc=fc, options=options, t=rec.t - rec.t[0], setpoints=sp, angles=angles,
+                    thrust=thrust)

@@ -9,33 +9,51 @@ from pathlib import Path
 import numpy as np
 
 from quadtune.model import (ClosedLoop, FCConfig, Gains, InputError, ModelOptions, Payload, Plant,
-                   Vehicle, mixer_matrix)
+                            Vehicle, mixer_matrix)
 from quadtune.model.dynamics import PLANT_STATES
 
 from quadtune.data.atomic import atomic_path, save_figure
+from quadtune.stand.defaults import (CLOSED_LOOP_DURATION_S, CLOSED_LOOP_START_S,
+                                     MAX_SETPOINT_DEG, OPEN_LOOP_DURATION_S,
+                                     OPEN_LOOP_LOOP_RATE_HZ, OPEN_LOOP_START_S, TORQUE_FRACTION)
 
-__all__ = ["MANOEUVRES", "SimulationResult", "manoeuvre_targets", "simulate_manoeuvre",
-           "simulate_setpoints", "parse_setpoints"]
+__all__ = ["MANOEUVRES", "Manoeuvre", "SimulationResult", "manoeuvre_targets",
+           "simulate_manoeuvre", "simulate_setpoints", "parse_setpoints"]
 
-# Open-loop manoeuvres: the body wrench added to hover, as fractions of the available range.
-# (collective [fraction of weight], roll, pitch, yaw [fraction of the hover thrust's torque]).
+
+@dataclass(frozen=True, kw_only=True)
+class Manoeuvre:
+    """An open-loop manoeuvre: the body wrench added to hover, as fractions of its range.
+
+    Attributes
+    ----------
+    collective : float
+        Added collective thrust [fraction of the weight].
+    roll, pitch, yaw : float
+        Added torque about each body axis [fraction of ``torque_fraction`` times the torque the
+        hover thrusts can make on that axis]; signs as the FRD body axes.
+    """
+
+    collective: float = 0.0
+    roll: float = 0.0
+    pitch: float = 0.0
+    yaw: float = 0.0
+
+
 MANOEUVRES = {
-    "hover": (0.0, 0.0, 0.0, 0.0),
-    "climb": (0.10, 0.0, 0.0, 0.0),
-    "roll-left": (0.0, -1.0, 0.0, 0.0),
-    "roll-right": (0.0, 1.0, 0.0, 0.0),
-    "pitch-forward": (0.0, 0.0, -1.0, 0.0),
-    "pitch-back": (0.0, 0.0, 1.0, 0.0),
-    "yaw-left": (0.0, 0.0, 0.0, -1.0),
-    "yaw-right": (0.0, 0.0, 0.0, 1.0),
+    "hover": Manoeuvre(),
+    "climb": Manoeuvre(collective=0.10),
+    "roll-left": Manoeuvre(roll=-1.0),
+    "roll-right": Manoeuvre(roll=1.0),
+    "pitch-forward": Manoeuvre(pitch=-1.0),
+    "pitch-back": Manoeuvre(pitch=1.0),
+    "yaw-left": Manoeuvre(yaw=-1.0),
+    "yaw-right": Manoeuvre(yaw=1.0),
 }
 """Open-loop thrust patterns as in the paper's verification (Figs 10-13), from the geometry:
 roll left is a negative roll torque (the right-hand motors raised), pitch forward a negative
 pitch torque (nose down: rear motors raised), yaw left a negative yaw torque (counter-clockwise
 seen from above)."""
-
-_DEG_COLUMNS = ("roll", "pitch", "yaw", "p", "q", "r", "p_sp", "q_sp", "r_sp",
-                "roll_sp", "pitch_sp", "yaw_sp")
 
 
 @dataclass
@@ -102,7 +120,7 @@ class SimulationResult:
 
 
 def manoeuvre_targets(vehicle: Vehicle, name: str, payload: Payload | None = None,
-                      torque_fraction: float = 0.02) -> np.ndarray:
+                      torque_fraction: float = TORQUE_FRACTION) -> np.ndarray:
     """Per-motor thrust [N] of an open-loop manoeuvre (:data:`MANOEUVRES`).
 
     The wrench is hover plus ``torque_fraction`` of the largest torque the hover thrust allows on
@@ -117,16 +135,18 @@ def manoeuvre_targets(vehicle: Vehicle, name: str, payload: Payload | None = Non
     hover = p.hover_thrust()
     # half the torque the hover thrusts could make on each axis: that axis' natural scale
     axis_scale = 0.5 * np.abs(alloc[1:]) @ hover
-    dc, *dtau = MANOEUVRES[name]
-    wrench = np.array([weight * (1 + dc), *(torque_fraction * axis_scale * np.array(dtau))])
+    move = MANOEUVRES[name]
+    torque = np.array([move.roll, move.pitch, move.yaw])
+    wrench = np.array([weight * (1 + move.collective), *(torque_fraction * axis_scale * torque)])
     return mixer_matrix(alloc) @ wrench
 
 
-def simulate_manoeuvre(vehicle: Vehicle, name: str, duration: float = 2.0, *,
+def simulate_manoeuvre(vehicle: Vehicle, name: str, duration: float = OPEN_LOOP_DURATION_S, *,
                        payload: Payload | None = None, options: ModelOptions | None = None,
-                       start: float = 0.2) -> SimulationResult:
+                       start: float = OPEN_LOOP_START_S) -> SimulationResult:
     """Open-loop run of a manoeuvre: hover until ``start`` [s], then the thrust pattern."""
-    options = options or ModelOptions(loop_rate_hz=float(vehicle.fc.get("loop_rate_hz", 500.0)))
+    options = options or ModelOptions(
+        loop_rate_hz=float(vehicle.fc.get("loop_rate_hz", OPEN_LOOP_LOOP_RATE_HZ)))
     n = _steps(duration, options)
     p = vehicle.physical_params(payload)
     targets = np.tile(p.hover_thrust(), (n, 1))
@@ -164,14 +184,15 @@ def parse_setpoints(items) -> dict:
             except ValueError:
                 raise InputError(f"expected a number of degrees, got '{value}'",
                                  field="--setpoint") from None
-            if not math.isfinite(out[key]) or abs(out[key]) > 90:
-                raise InputError(f"expected |angle| <= 90 deg, got {value}", field="--setpoint")
+            if not math.isfinite(out[key]) or abs(out[key]) > MAX_SETPOINT_DEG:
+                raise InputError(f"expected |angle| <= {MAX_SETPOINT_DEG:g} deg, got {value}",
+                                 field="--setpoint")
     return out
 
 
-def simulate_setpoints(vehicle: Vehicle, steps: dict, duration: float = 4.0, *,
-                       gains: Gains | None = None, payload: Payload | None = None,
-                       options: ModelOptions | None = None, start: float = 0.5,
+def simulate_setpoints(vehicle: Vehicle, steps: dict,
+                       duration: float = CLOSED_LOOP_DURATION_S, *, gains: Gains | None = None, payload: Payload | None = None,
+                       options: ModelOptions | None = None, start: float = CLOSED_LOOP_START_S,
                        compiled: bool = False) -> SimulationResult:
     """Closed-loop setpoint step: level hover until ``start`` [s], then the angles ``steps`` [deg].
 
