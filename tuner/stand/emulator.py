@@ -113,8 +113,9 @@ def _chirp(t, f0, f1, amplitude, t0=1.0, t1=None):
     return amplitude * window * np.sin(2 * np.pi * (f0 * tau + 0.5 * k * tau ** 2))
 
 
-FIG16 = [(2.0, -11.96), (6.0, 0.0), (10.0, 12.06), (14.0, 0.0)]
-FIG19 = [(1.5, 8.0), (4.5, -10.0), (8.0, 5.0), (11.0, -6.0), (14.0, 0.0)]
+# the paper's setpoint levels: (start [s], angle [deg]) of Figs 16 and 19
+_FIG16 = [(2.0, -11.96), (6.0, 0.0), (10.0, 12.06), (14.0, 0.0)]
+_FIG19 = [(1.5, 8.0), (4.5, -10.0), (8.0, 5.0), (11.0, -6.0), (14.0, 0.0)]
 
 @dataclass(frozen=True, kw_only=True)
 class Profile:
@@ -139,9 +140,11 @@ def _ident_chirps(t):
 
 
 PROFILES = {
-    "pitch_fig16": Profile(duration_s=17.0, angles=lambda t: {"pitch": _steps_profile(t, FIG16)}),
-    "pitch_fig19": Profile(duration_s=17.0, angles=lambda t: {"pitch": _steps_profile(t, FIG19)}),
-    "roll_fig16": Profile(duration_s=17.0, angles=lambda t: {"roll": _steps_profile(t, FIG16)}),
+    "pitch_fig16": Profile(duration_s=17.0,
+                           angles=lambda t: {"pitch": _steps_profile(t, _FIG16)}),
+    "pitch_fig19": Profile(duration_s=17.0,
+                           angles=lambda t: {"pitch": _steps_profile(t, _FIG19)}),
+    "roll_fig16": Profile(duration_s=17.0, angles=lambda t: {"roll": _steps_profile(t, _FIG16)}),
     "yaw_steps": Profile(duration_s=12.0, angles=lambda t: {
         "yaw": _steps_profile(t, [(1.5, 2.0), (5.0, -1.5), (8.5, 0.0)], 0.8)}),
     "ident_chirp": Profile(duration_s=20.0, angles=_ident_chirps),
