@@ -1,4 +1,5 @@
-"""PX4, Betaflight and ArduPilot parameter files: written, read back, converted."""
+"""PX4, Betaflight and ArduPilot parameter files through the deprecated formats wrappers:
+written, read back, converted (each firmware with its own normalisation)."""
 
 import math
 
@@ -36,7 +37,8 @@ def test_px4_round_trip(tmp_path, gains, paper_vehicle):
     paths = f.write_formats(gains, paper_vehicle, tmp_path)
     params = f.read_px4_params(paths["px4"])
     assert params["MC_ROLLRATE_K"] == 1.0
-    back = f.from_px4(params, f.actuator_effectiveness(paper_vehicle, True))
+    assert (tmp_path / "px4_param_set.txt").is_file()
+    back = f.from_px4(params, f.actuator_effectiveness(paper_vehicle, firmware="px4@1.16"))
     _close(gains, back, rel=1e-5)  # 6 significant digits in the file
     assert back.roll.rate_ff == pytest.approx(0.05, rel=1e-5)
 
@@ -44,7 +46,7 @@ def test_px4_round_trip(tmp_path, gains, paper_vehicle):
 def test_ardupilot_round_trip(tmp_path, gains, paper_vehicle):
     paths = f.write_formats(gains, paper_vehicle, tmp_path)
     params = f.read_ardupilot_params(paths["ardupilot"])
-    back = f.from_ardupilot(params, f.actuator_effectiveness(paper_vehicle, True))
+    back = f.from_ardupilot(params, f.actuator_effectiveness(paper_vehicle, firmware="ardupilot"))
     _close(gains, back, rel=1e-5)
 
 
@@ -52,7 +54,7 @@ def test_betaflight_round_trip_within_integer_rounding(tmp_path, gains, paper_ve
     paths = f.write_formats(gains, paper_vehicle, tmp_path)
     text = paths["betaflight"].read_text()
     assert "set p_roll = " in text and text.rstrip().endswith("save")
-    assert "rate_ff not converted" in text
+    assert "rate_ff not converted" in text and "DO NOT FLASH" in text
     values = f.read_betaflight_cli(paths["betaflight"])
     assert all(float(v).is_integer() for v in values.values())
     tau = f.actuator_effectiveness(paper_vehicle, False)
@@ -61,6 +63,7 @@ def test_betaflight_round_trip_within_integer_rounding(tmp_path, gains, paper_ve
         per_unit = tau[axis] * 180 / math.pi / 1000
         for name, key in (("rate_p", "p"), ("rate_i", "i"), ("rate_d", "d")):
             step = f.BF_SCALE[key] * per_unit  # one integer step in physical units
+            step *= 2.5 if (axis, key) == ("yaw", "i") else 1.0  # pid_init.c: yaw Ki x 2.5
             assert abs(getattr(getattr(back, axis), name) - getattr(getattr(gains, axis), name)) <= step / 2 + 1e-12
     assert back.roll.angle_p == pytest.approx(gains.roll.angle_p, abs=0.05)
 
@@ -80,6 +83,18 @@ def test_bad_parameter_file(tmp_path):
     from quadtune.model import InputError
 
     path = tmp_path / "x.param"
-    path.write_text("ATC_RAT_RLL_P 0.1\n")
+    path.write_text("ATC_RAT_RLL_P 0.1\n")      # MAVProxy's separator is accepted
+    assert f.read_ardupilot_params(path) == {"ATC_RAT_RLL_P": 0.1}
+    path.write_text("ATC_RAT_RLL_P\n")
     with pytest.raises(InputError, match="NAME,VALUE"):
         f.read_ardupilot_params(path)
+
+
+def test_px4_effectiveness_is_the_allocator_not_half_range(paper_vehicle):
+    """The old half-range rule was sqrt(2) too low for PX4 roll/pitch and 2x for yaw."""
+    half = f.actuator_effectiveness(paper_vehicle, half_range=True)
+    px4 = f.actuator_effectiveness(paper_vehicle, firmware="px4")
+    assert px4["roll"] == pytest.approx(math.sqrt(2) * half["roll"])
+    assert px4["yaw"] == pytest.approx(2 * half["yaw"])
+    assert f.actuator_effectiveness(paper_vehicle, firmware="ardupilot")["roll"] == \
+        pytest.approx(half["roll"])
