@@ -1,19 +1,39 @@
-"""Identification on the shipped emulated recordings (known truth) and its failure modes."""
+"""Identification: recovery of known parameters from an independent simulation, and the fit's
+failure modes and outputs on the shipped emulated recordings.
+
+The "fit recovers the truth" tests fit recordings made by the plain-numpy reference of the closed
+loop (``tests/reference_numpy.py``), which shares no code with the CasADi ``Plant`` /
+``fc_update`` that both the fitter and the emulator use: agreement there tests the model, not
+only the optimiser.
+"""
 
 import json
+import math
 
 import numpy as np
+import pandas as pd
 import pytest
 
-from quadtune.model import InputError, PhysicalParams, load_vehicle
+import reference_numpy
+from quadtune.model import (OUTPUT_NAMES, PARAM_NAMES, FCConfig, Gains, InputError, ModelOptions,
+                            PhysicalParams, load_vehicle)
 from quadtune.app.cli import main
 from quadtune.identify.fit import fit
-from quadtune.data.recording import Recording, load_recording
+from quadtune.data.recording import G_PER_BIT, Recording, load_recording
+from quadtune.stand.emulator import setpoint_profile
 from quadtune.stand.replay import find_segments, replay
+from quadtune.stand.run import stand_run
 
-from conftest import ROOT
+from conftest import PAPER_X, ROOT
 
 GEN = ROOT / "datasets" / "generated"
+
+# Stand noise of the reference recordings. Thrust: two load cells per motor, each with 1.5 ADC
+# counts of noise at G_PER_BIT grams per count (the emulator's stand); angles: 0.02 deg, a fifth
+# of the fit's residual scale sigma_deg.
+THRUST_NOISE_N = math.sqrt(2.0) * 1.5 * G_PER_BIT * 9.80665e-3
+ANGLE_NOISE_DEG = 0.02
+INERTIA_FACTORS = (0.92, 1.06, 0.95)   # truth / nominal vehicle file, on Ixx, Iyy, Izz
 
 
 def _rec(name):
@@ -24,17 +44,67 @@ def _truth(rec):
     return rec.meta["truth"]["params"]
 
 
+def reference_recording(truth: PhysicalParams, profile: str, *, seed: int = 0):
+    """A stand recording of the paper's quad simulated by ``reference_numpy`` with ``truth``.
+
+    The FC runs the vehicle file's gains on the operator profile (:func:`setpoint_profile`);
+    the recording holds the setpoints, the angles and the motor thrusts with white stand noise
+    (:data:`ANGLE_NOISE_DEG`, :data:`THRUST_NOISE_N`). It has no ``[stand]`` table: the thrusts
+    are the motors' own, not TEMA-filtered, which is what the reference simulates.
+
+    Returns
+    -------
+    (Recording, dict)
+        The recording (vehicle file ``paper_x.toml``) and the truth by parameter name [SI].
+    """
+    vehicle = load_vehicle(PAPER_X)
+    fc = FCConfig.from_vehicle(vehicle, dict(vehicle.fc))
+    gains = Gains.from_dict(vehicle.fc["gains"])
+    # the model structure stand_run gives such a recording: 12 ms delay buffer, no translation
+    options = ModelOptions(rotational="paper", loop_rate_hz=fc.loop_rate_hz,
+                           delay_steps=math.ceil(0.012 * fc.loop_rate_hz), translation=False)
+    t, angles_deg = setpoint_profile(profile, fc.loop_rate_hz)
+    sp = np.column_stack([np.radians(angles_deg[a]) for a in ("roll", "pitch", "yaw")]
+                         + [np.full(t.size, vehicle.mass * truth.g)])
+    y, _ = reference_numpy.closed_loop_simulate(truth.to_vector(), gains.to_vector(),
+                                                fc.to_vector(), sp, options=options)
+    rng = np.random.default_rng(seed)
+    row = {n: i for i, n in enumerate(OUTPUT_NAMES)}
+    data = {"t": t}
+    data.update({f"{a}_sp": angles_deg[a] for a in ("roll", "pitch", "yaw")})
+    data.update({a: np.degrees(y[:, row[a]]) + rng.normal(0.0, ANGLE_NOISE_DEG, t.size)
+                 for a in ("roll", "pitch", "yaw")})
+    data.update({f"thrust_{i}": y[:, row[f"thrust_{i}"]] + rng.normal(0.0, THRUST_NOISE_N, t.size)
+                 for i in range(1, 5)})
+    meta = {"recording": {"source": "generated", "origin": "tests/test_fit.py reference_numpy"},
+            "vehicle": {"file": str(PAPER_X), "layout": "paper"}}
+    return Recording(pd.DataFrame(data), meta), dict(zip(PARAM_NAMES, truth.to_vector()))
+
+
+def _reference_truth() -> PhysicalParams:
+    """The paper's quad with other inertia, motor lag, delay and C_M than its vehicle file."""
+    p = load_vehicle(PAPER_X).physical_params()
+    factors = np.sqrt(np.outer(INERTIA_FACTORS, INERTIA_FACTORS))
+    return p.replace(inertia=p.inertia * factors, tau_motor=0.035, delay=0.0047, c_m=0.0145)
+
+
 @pytest.fixture(scope="module")
-def chirp_fit():
-    rec = _rec("paper_ident_chirp")
+def reference_chirp():
+    """The identification chirp (20 s) simulated by the reference, and its truth."""
+    return reference_recording(_reference_truth(), "ident_chirp", seed=1)
+
+
+@pytest.fixture(scope="module")
+def chirp_fit(reference_chirp):
+    rec, truth = reference_chirp
     # C_M from a single-motor thrust-stand measurement (stand angles only see C_M / Izz)
-    return rec, fit(rec, free=["ixx", "iyy", "izz", "tau_motor", "delay"],
-                    fixed={"c_m": _truth(rec)["c_m"]})
+    return rec, truth, fit(rec, free=["ixx", "iyy", "izz", "tau_motor", "delay"],
+                           fixed={"c_m": truth["c_m"]})
 
 
+@pytest.mark.slow
 def test_closed_loop_fit_recovers_truth(chirp_fit):
-    rec, res = chirp_fit
-    truth = _truth(rec)
+    rec, truth, res = chirp_fit
     assert res.converged and not res.warnings_
     for name in res.names:
         assert res.values_[name] == pytest.approx(truth[name], rel=0.02), name
@@ -45,24 +115,46 @@ def test_closed_loop_fit_recovers_truth(chirp_fit):
         assert abs(res.nominal_[name] / truth[name] - 1) > 0.02
 
 
+@pytest.mark.slow
 def test_fit_lowers_error_on_held_out_part(chirp_fit):
-    _, res = chirp_fit
+    _, _, res = chirp_fit
     v = res.validation_["per_recording"][0]
-    assert v["fitted_deg"] < 0.2 * v["nominal_deg"]
+    # the fitted model predicts the held-out part to the noise floor, the nominal one does not
+    assert v["fitted_deg"] < 1.05 * ANGLE_NOISE_DEG < 0.5 * v["nominal_deg"]
     assert res.residual_rms_["after"][0]["angle_deg"] < res.residual_rms_["before"][0]["angle_deg"]
     assert res.status_["cost_end"] < res.status_["cost_start"]
 
 
-def test_c_m_recovered_when_izz_is_known():
-    rec = _rec("paper_yaw_steps")
-    truth = _truth(rec)
-    base = load_vehicle(ROOT / "datasets" / "vehicles" / "paper_x.toml").inertia
-    res = fit(rec, free=["c_m"], fixed={"izz": base[2, 2] * 0.95, "tau_motor": truth["tau_motor"],
+@pytest.mark.slow
+def test_c_m_recovered_when_izz_is_known(reference_chirp):
+    rec, truth = reference_chirp
+    res = fit(rec, free=["c_m"], fixed={"izz": truth["izz"], "tau_motor": truth["tau_motor"],
                                         "delay": truth["delay"]})
     assert res.values_["c_m"] == pytest.approx(truth["c_m"], rel=0.02)
     assert res.ci95_["c_m"][0] <= truth["c_m"] <= res.ci95_["c_m"][1]
 
 
+@pytest.mark.slow
+def test_open_loop_windows_recover_inertia(reference_chirp):
+    rec, truth = reference_chirp
+    res = fit(rec, free=["ixx", "iyy", "izz"], mode="open_loop", fixed={"c_m": truth["c_m"]})
+    for name in res.names:
+        assert res.values_[name] == pytest.approx(truth[name], rel=0.01)
+
+
+@pytest.mark.slow
+def test_fit_takes_interpreted_runs(reference_chirp, tmp_path):
+    """A StandRun (a recording interpreted once) fits like the recording it came from."""
+    rec, truth = reference_chirp
+    kwargs = dict(free=["iyy"], fixed={"c_m": truth["c_m"], "tau_motor": truth["tau_motor"],
+                                       "delay": truth["delay"]}, max_iter=3)
+    from_rec = fit(rec, **kwargs)
+    from_run = fit(stand_run(rec), **kwargs)
+    assert from_run.values_ == from_rec.values_
+    assert from_run.runs_[0].recording is rec
+
+
+@pytest.mark.slow
 def test_c_m_and_izz_together_are_flagged():
     res = fit(_rec("paper_yaw_steps"), free=["izz", "c_m"], validation_fraction=0.0)
     assert any("c_m" in w and "izz" in w for w in res.warnings_) or \
@@ -77,16 +169,17 @@ def test_unexcited_axis_is_flagged():
     assert res.values_["iyy"] == pytest.approx(truth["iyy"], rel=0.02)
 
 
-def test_open_loop_windows_recover_inertia():
+@pytest.fixture(scope="module")
+def emulated_chirp_fit():
     rec = _rec("paper_ident_chirp")
-    truth = _truth(rec)
-    res = fit(rec, free=["ixx", "iyy", "izz"], mode="open_loop", fixed={"c_m": truth["c_m"]})
-    for name in res.names:
-        assert res.values_[name] == pytest.approx(truth[name], rel=0.01)
+    return rec, fit(rec, free=["ixx", "iyy", "izz", "tau_motor", "delay"],
+                    fixed={"c_m": _truth(rec)["c_m"]})
 
 
-def test_replay_fig16_matches_paper_metrics(chirp_fit):
-    _, res = chirp_fit
+@pytest.mark.slow
+def test_replay_fig16_matches_paper_metrics(emulated_chirp_fit):
+    """The paper's Tables 6-7 on its emulated stand (the emulator's own TEMA-filtered chain)."""
+    _, res = emulated_chirp_fit
     rec = _rec("paper_pitch_fig16")
     nominal = replay(rec)
     fitted = replay(rec, params=PhysicalParams.from_vector(
