@@ -46,12 +46,13 @@ def scipy_baseline(rec, fixed):
     from scipy.optimize import least_squares
 
     from quadtune.model import OUTPUT_NAMES, ClosedLoop
-    from quadtune.identify.fit import _directions, _nominal_theta, _with_fixed
+    from quadtune.identify.parameters import directions, with_fixed
     from quadtune.stand.run import stand_run
 
-    run = _with_fixed(stand_run(rec), fixed)
-    d, scales, lo, hi = _directions(run, FREE)
-    theta0 = _nominal_theta(run, FREE, d, scales)
+    run = with_fixed(stand_run(rec), fixed)
+    dirs = directions(run, FREE)
+    d, scales, lo, hi = dirs.matrix, dirs.scales, dirs.lower, dirs.upper
+    theta0 = dirs.nominal.copy()
     theta0[FREE.index("delay")] += 0.5 * run.options.dt / scales[FREE.index("delay")]
     loop = ClosedLoop(run.options)
     f = loop.rollout(run.n)
