@@ -32,8 +32,8 @@ __all__ = ["Recording", "find_gaps", "replace_meta"]
 class Recording:
     """A validated table of time series and its sidecar metadata.
 
-    Build one with :func:`~quadtune.data.recording.load_recording` (which validates) or directly from a DataFrame;
-    treat ``data`` as read-only, every method returns a new Recording.
+    Build one with :func:`~quadtune.data.recording.load_recording` (which validates) or
+    directly from a DataFrame; treat ``data`` as read-only, every method returns a new Recording.
 
     Attributes
     ----------
@@ -54,8 +54,8 @@ class Recording:
         if not isinstance(self.data, pd.DataFrame):
             raise TypeError(f"Recording.data must be a pandas DataFrame, got {type(self.data)}")
         if "t" not in self.data.columns:
-            raise InputError(f"no time column 't' [s]; columns found: {describe_columns(self.data.columns)}",
-                             path=self.path, field="t")
+            raise InputError("no time column 't' [s]; columns found: "
+                             f"{describe_columns(self.data.columns)}", path=self.path, field="t")
         object.__setattr__(self, "meta", plain(dict(self.meta)))
         if self.path is not None:
             object.__setattr__(self, "path", Path(self.path))

@@ -1,4 +1,4 @@
-"""The registry of log importers, and the dispatch through it (:func:`detect_kind`, :func:`import_log`).
+"""The registry of log importers, and :func:`detect_kind` / :func:`import_log` dispatching on it.
 
 Each importer module describes itself with an :class:`Importer` and calls :func:`register` when it
 is imported; this module knows no format by name. See the package docstring
