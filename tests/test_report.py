@@ -59,6 +59,7 @@ def report(run_dir):
             "json": json.loads(paths["json"].read_text())}
 
 
+@pytest.mark.slow
 def test_every_file_written_into_report_only(report, run_dir):
     paths = report["paths"]
     out = run_dir / REPORT_DIR
@@ -74,6 +75,7 @@ def test_every_file_written_into_report_only(report, run_dir):
     assert not list(out.glob(".*")), "temporary files left behind"
 
 
+@pytest.mark.slow
 def test_html_is_self_contained(report, run_dir):
     html = report["html"]
     images = DATA_URI.findall(html)
@@ -88,6 +90,7 @@ def test_html_is_self_contained(report, run_dir):
     assert "<style>" in text
 
 
+@pytest.mark.slow
 def test_html_has_every_table_and_its_values(report):
     html, res, gains, rep = report["html"], report["result"], report["gains"], report["json"]
     for table in rep["tables"].values():
@@ -120,6 +123,7 @@ def test_html_has_every_table_and_its_values(report):
     assert run["vehicle_sha256"] in html and run["recordings"][0]["sha256"] in html
 
 
+@pytest.mark.slow
 def test_verdict_and_constraints_match_result(report):
     res, v = report["result"], report["json"]["verdict"]
     assert v["decision"] == ("flash" if res["safe"] and res["improved"] else "do not flash")
@@ -139,26 +143,65 @@ def test_verdict_and_constraints_match_result(report):
     assert report["html"].count('<td class="fail">FAILS</td>') == n_fail
 
 
-def test_recomputed_thrusts_and_margins_agree_with_the_run(report):
-    """The report simulates and linearises again; it must reproduce steps.csv and result.json."""
-    rec, res = report["json"]["recomputed"], report["result"]
-    assert rec["available"] and rec["max_angle_diff_deg"] < 1e-3
+@pytest.mark.slow
+def test_figures_and_verdict_are_the_stored_data(report, run_dir):
+    """The report renders what the run wrote: the Bode curves are bode.csv, the thrusts are
+    steps.csv, the margin markers result.json's, the verdict verdict.json's."""
+    import numpy as np
+    import pandas as pd
+
+    from quadtune.report.data import load_run
+    from quadtune.report.figures import bode_figure, thrust_figure
+
+    stored = json.loads((run_dir / "verdict.json").read_text())
+    assert report["json"]["verdict"] == stored["verdict"]
+    assert report["json"]["checks"] == stored["checks"]
+    run = load_run(run_dir)
+    bode = pd.read_csv(run_dir / "bode.csv")
+    res = report["result"]
     for sc in res["scenarios"]:
-        mine = rec["scenarios"][sc["name"]]
-        t_min, t_max = mine["thrust_limits_n"]
-        for when in ("before", "after"):
-            for axis in AXES:
-                ref, got = sc[when]["axes"][axis], mine[when][axis]
-                assert got["peak_thrust_n"] == pytest.approx(ref["peak_thrust_n"], abs=1e-6)
-                assert got["min_thrust_n"] == pytest.approx(ref["min_thrust_n"], abs=1e-6)
-                assert t_min <= got["min_thrust_n"] <= got["peak_thrust_n"] <= t_max
-                assert got["phase_margin_deg"] == pytest.approx(ref["phase_margin_deg"], abs=0.05)
-                assert got["crossover_hz"] == pytest.approx(ref["crossover_hz"], rel=1e-3)
-                gm = ref["gain_margin_db"]
-                if math.isfinite(gm):
-                    assert got["gain_margin_db"] == pytest.approx(gm, abs=0.05)
+        fig = bode_figure(run, sc["name"]).mpl
+        for j, axis in enumerate(AXES):
+            mag_axes = fig.axes[j]  # first row: |L| [dB] per axis
+            curves = {ln.get_label().split(":")[0]: ln for ln in mag_axes.get_lines()}
+            for when in ("before", "after"):
+                line = curves[when]
+                s = bode[(bode.scenario == sc["name"]) & (bode.axis == axis) & (bode["when"] == when)]
+                lv = s["re"].to_numpy() + 1j * s["im"].to_numpy()
+                assert np.allclose(line.get_xdata(), s["omega_rad_s"] / (2 * math.pi))
+                assert np.allclose(line.get_ydata(), 20 * np.log10(np.abs(lv)))
+                m = sc[when]["axes"][axis]
+                assert f"PM {m['phase_margin_deg']:.3g} deg" in line.get_label()
+    steps = pd.read_csv(run_dir / "steps.csv")
+    fig = thrust_figure(run).mpl
+    first = steps[(steps.scenario == res["scenarios"][0]["name"]) & (steps.axis == "roll")]
+    for m, line in enumerate(fig.axes[0].get_lines()[:4], start=1):
+        assert np.allclose(line.get_ydata(), first[f"thrust_before_{m}"])
 
 
+@pytest.mark.slow
+def test_report_renders_without_the_vehicle_file(run_dir, tmp_path):
+    """`quadtune report RUN` needs the run folder only: the vehicle file deleted first, every
+    figure is still there."""
+    from quadtune.app.cli import main
+
+    d = _copy_run(run_dir, tmp_path / "run")
+    manifest = json.loads((d / "run.json").read_text())
+    vehicle = tmp_path / "vehicle.toml"
+    shutil.copy(manifest["vehicle_file"], vehicle)
+    manifest["vehicle_file"] = str(vehicle)
+    (d / "run.json").write_text(json.dumps(manifest))
+    vehicle.unlink()
+    (d / "fit" / "fitted_vehicle.toml").unlink()
+    assert main(["report", str(d), "--no-pdf"]) == 0
+    html = (d / REPORT_DIR / "report.html").read_text(encoding="utf-8")
+    assert len(DATA_URI.findall(html)) == len(FIGURES)
+    for name in FIGURES:
+        assert f'id="f-{name}"' in html and (d / REPORT_DIR / f"{name}.png").is_file()
+    assert "missing (not needed by the report)" in html
+
+
+@pytest.mark.slow
 def test_pdf_has_text_and_figure_pages(report):
     data = report["paths"]["pdf"].read_bytes()
     assert data.startswith(b"%PDF")
@@ -166,31 +209,44 @@ def test_pdf_has_text_and_figure_pages(report):
     assert pages >= 2 + len(FIGURES)  # verdict and tables on >= 2 pages, one page per figure
 
 
-def test_do_not_flash_when_a_constraint_fails(run_dir, tmp_path):
-    """An edited result (a check fails, unsafe) must give 'do not flash' with the reason."""
+@pytest.mark.slow
+def test_do_not_flash_when_a_constraint_fails(run_dir):
+    """A result with a failing check (unsafe) gives 'do not flash' with the reason."""
+    from quadtune.app.verdict import constraint_checks, verdict
+    from quadtune.model import Gains
+
+    res = json.loads((run_dir / "result.json").read_text())
+    gains = json.loads((run_dir / "gains.json").read_text())
+    res["safe"] = False
+    res["scenarios"][1]["after"]["checks"]["phase_margin"] = False
+    checks = constraint_checks(res)
+    v = verdict(res, Gains.from_dict(gains["before"]), Gains.from_dict(gains["after"]), checks,
+                {}, None)
+    assert v.decision == "do not flash" and not v.flash
+    assert any("phase margin FAILS in scenario 'payload +100 g'" in r for r in v.reasons)
+    assert "the tuner reports the proposal unsafe (safe = false)" in v.reasons
+
+
+@pytest.mark.slow
+def test_a_file_changed_since_the_run_voids_the_verdict(run_dir, tmp_path):
     d = _copy_run(run_dir, tmp_path / "run")
     res = json.loads((d / "result.json").read_text())
     res["safe"] = False
-    res["scenarios"][1]["after"]["checks"]["phase_margin"] = False
     (d / "result.json").write_text(json.dumps(res))
-    (d / "run.json").unlink()  # no vehicle: quicker, and notes say what is missing
-    (d / "fit" / "fitted_vehicle.toml").unlink()
     paths = write_report(d, pdf=False)
     assert "pdf" not in paths and not (d / REPORT_DIR / "report.pdf").exists()
     v = json.loads(paths["json"].read_text())["verdict"]
     assert v["decision"] == "do not flash" and not v["flash"]
-    assert any("phase margin FAILS in scenario 'payload +100 g'" in r for r in v["reasons"])
+    assert any(r.startswith("result.json changed since the run") for r in v["reasons"])
     html = paths["html"].read_text(encoding="utf-8")
     assert 'class="verdict noflash"' in html and "Verdict: DO NOT FLASH" in html
-    assert "run.json is missing" in html
 
 
+@pytest.mark.slow
 def test_do_not_flash_fc_files_that_do_not_hold_the_proposal(run_dir, tmp_path):
     d = _copy_run(run_dir, tmp_path / "run")
     text = (d / "px4.params").read_text()
     (d / "px4.params").write_text(re.sub(r"(MC_ROLLRATE_P\t)\S+", r"\g<1>0.9", text))
-    (d / "run.json").unlink()  # no vehicle: the file's own actuator effectiveness is used
-    (d / "fit" / "fitted_vehicle.toml").unlink()
     paths = write_report(d, pdf=False)
     v = json.loads(paths["json"].read_text())["verdict"]
     assert v["decision"] == "do not flash"
@@ -198,38 +254,25 @@ def test_do_not_flash_fc_files_that_do_not_hold_the_proposal(run_dir, tmp_path):
                for r in v["reasons"])
 
 
-def test_missing_vehicle_skips_recomputed_figures(run_dir, report, tmp_path):
-    d = tmp_path / "run"
-    shutil.copytree(run_dir, d)  # with the full report of the fixture in report/
-    manifest = json.loads((d / "run.json").read_text())
-    manifest["vehicle_file"] = str(tmp_path / "gone.toml")
-    (d / "run.json").write_text(json.dumps(manifest))
-    (d / "fit" / "fitted_vehicle.toml").unlink()
-    paths = write_report(d, pdf=False)
-    assert {k[4:] for k in paths if k.startswith("fig_")} == {"steps", "differences", "fit"}
-    # the earlier report's thrust and Bode figures and its PDF are gone, not left stale
-    assert {p.name for p in (d / REPORT_DIR).glob("*.png")} == {"steps.png", "differences.png", "fit.png"}
-    assert not (d / REPORT_DIR / "report.pdf").exists()
-    rep = json.loads(paths["json"].read_text())
-    assert not rep["recomputed"]["available"]
-    assert any("no vehicle file" in n for n in rep["notes"])
-    html = paths["html"].read_text(encoding="utf-8")
-    assert "No Bode plots" in html and "No thrust figure" in html
-    assert rep["verdict"]["decision"] == report["json"]["verdict"]["decision"]
-
-
-def test_missing_named_vehicle_falls_back_to_the_fitted_one(run_dir, tmp_path):
+@pytest.mark.slow
+@pytest.mark.parametrize("schema", [None, "quadtune-run/1"])
+def test_older_run_folder_is_named_with_its_schema(run_dir, tmp_path, schema):
     d = _copy_run(run_dir, tmp_path / "run")
     manifest = json.loads((d / "run.json").read_text())
-    manifest["vehicle_file"] = str(tmp_path / "gone.toml")
+    manifest.pop("schema")
+    if schema:
+        manifest["schema"] = schema
     (d / "run.json").write_text(json.dumps(manifest))
-    paths = write_report(d, pdf=False)
-    rep = json.loads(paths["json"].read_text())
-    assert rep["recomputed"]["available"] and rep["recomputed"]["max_angle_diff_deg"] < 1e-3
-    assert any("fitted_vehicle.toml" in n for n in rep["notes"])
-    assert "fig_thrusts" in paths and "fig_bode_nominal" in paths
+    with pytest.raises(InputError) as err:
+        write_report(d, pdf=False)
+    text = str(err.value)
+    assert "run.json" in text and repr(schema) in text and "quadtune-run/2" in text
+    (d / "run.json").unlink()
+    with pytest.raises(InputError, match="missing run.json"):
+        write_report(d, pdf=False)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("missing", ["result.json", "gains.json"])
 def test_missing_required_file_names_folder_and_file(run_dir, tmp_path, missing):
     d = tmp_path / "partial"
@@ -253,6 +296,7 @@ def test_bad_calls(tmp_path):
         write_report(tmp_path)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not CHROMIUM.exists(), reason="needs /usr/bin/chromium (Debian package chromium)")
 def test_chromium_loads_every_image(report, tmp_path):
     html = report["paths"]["html"]

@@ -1,1 +1,1 @@
-"""report"""
+"""report: renders a run folder (and the batch's pages) from stored data; never recomputes."""
