@@ -8,13 +8,16 @@ from pathlib import Path
 
 import numpy as np
 
-from quadtune.model import InputError, PhysicalParams, Vehicle
+from quadtune.model import FCConfig, InputError, PhysicalParams, Vehicle
 
 from quadtune.data.atomic import write_text
 from quadtune.identify.fit import DEFAULT_FREE, FitResult, fit
 from quadtune.data.recording import Recording, load_recording
 from quadtune.stand.run import payload_of, stand_run, vehicle_of
 from quadtune.tuning.tune import Reference, TuneResult, TuneSpec, tune
+from quadtune.report import runfolder as rf
+from quadtune.app.step_metrics import write_step_metrics
+from quadtune.app.verdict import decide
 
 __all__ = ["fitted_params", "tune_recordings", "RunResult"]
 
@@ -43,19 +46,41 @@ class RunResult:
         return {"fit": None if self.fit is None else self.fit.to_dict(), "tune": self.tune.to_dict()}
 
     def save(self, out_dir) -> dict:
-        """Fit outputs into ``out_dir/fit``, tuning outputs into ``out_dir``."""
+        """The run folder (schema :data:`quadtune.report.runfolder.SCHEMA`): fit outputs into
+        ``out_dir/fit``, tuning outputs, FC parameter files, the verdict (``verdict.json``), the
+        FC files' rounding (``firmware.json``), the step metrics and, last, ``run.json``, which
+        lists every file written with its sha256.
+
+        Returns
+        -------
+        dict of str -> pathlib.Path
+            Every file written.
+        """
+        from quadtune.firmware.formats import write_formats
+
         out = Path(out_dir)
         paths = {}
         if self.fit is not None:
             paths.update({f"fit_{k}": v for k, v in self.fit.save(out / "fit").items()})
         paths.update(self.tune.save(out))
-        paths["params"] = write_text(out / "tuned_for_params.json",
+        paths.update(write_formats(self.tune.after, self.vehicle, out,
+                                   note=f"status: {self.tune.status}"))
+        paths["params"] = write_text(out / rf.PARAMS_JSON,
                                      json.dumps(self.params.to_dict(), indent=2))
-        paths["run"] = write_text(out / "run.json", json.dumps(self.manifest(), indent=2))
+        if (out / rf.STEPS_CSV).is_file():
+            paths["step_metrics"] = write_step_metrics(out / rf.STEPS_CSV, out / rf.STEP_METRICS_JSON)
+        decision = decide(self, out)
+        paths["verdict"] = write_text(out / rf.VERDICT_JSON,
+                                      rf.verdict_file(decision.verdict, decision.checks))
+        paths["firmware"] = write_text(out / rf.FIRMWARE_JSON, rf.firmware_file(decision.firmware))
+        files = {Path(p).relative_to(out).as_posix(): rf.sha256(p) for p in paths.values()}
+        paths["run"] = write_text(out / rf.RUN_JSON,
+                                  json.dumps(self.manifest(files=files), indent=2))
         return paths
 
-    def manifest(self) -> dict:
-        """What the run used: vehicle file, recordings, versions (for reports and provenance)."""
+    def manifest(self, files: dict | None = None) -> dict:
+        """``run.json``: the schema, what the run used (vehicle file, recordings, versions) and
+        the files it wrote (``files``: path relative to the run folder -> sha256)."""
         import hashlib
         import platform
 
@@ -73,14 +98,17 @@ class RunResult:
         import scipy
 
         recs = [str(p) for p in (self.fit.recordings if self.fit else [])]
-        return {"quadtune": qt_version, "python": platform.python_version(),
+        fc = FCConfig.from_vehicle(self.vehicle)
+        return {"schema": rf.SCHEMA, "quadtune": qt_version, "python": platform.python_version(),
                 "versions": {"casadi": casadi.__version__, "numpy": numpy.__version__,
                              "scipy": scipy.__version__, "control": control.__version__},
                 "vehicle_file": str(self.vehicle.path) if self.vehicle.path else None,
                 "vehicle_sha256": sha(self.vehicle.path) if self.vehicle.path else None,
                 "recordings": [{"path": r, "sha256": sha(r)} for r in recs],
                 "loop_rate_hz": self.tune.loop_rate_hz,
-                "scenarios": [{"name": s["name"]} for s in self.tune.scenarios]}
+                "scenarios": [{"name": s["name"]} for s in self.tune.scenarios],
+                "fc_thrust_range_n": [fc.thrust_min, fc.thrust_max],
+                "files": dict(files or {})}
 
 
 def tune_recordings(recordings, *, vehicle: Vehicle | None = None, spec: TuneSpec = TuneSpec(),
