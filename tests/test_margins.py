@@ -48,3 +48,94 @@ def test_roll_and_pitch_margins_equal_for_a_symmetric_vehicle(setup):
     p, g, fc = setup
     m = loop_margins(p, g, fc)
     assert m["roll"].phase_margin_deg == pytest.approx(m["pitch"].phase_margin_deg, abs=1e-6)
+
+
+# -- the margin reader against loops whose margins are known analytically -------------------
+
+def _delayed_servo(w, k=10.0, a=2.0, delay=0.05):
+    """L(jw) of K e^{-sT} / (s (s + a))."""
+    s = 1j * w
+    return k * np.exp(-s * delay) / (s * (s + a))
+
+
+def test_margins_of_a_delayed_servo_loop():
+    from scipy.optimize import brentq
+
+    from quadtune.tuning.margins import margins_from_response
+
+    k, a, delay = 10.0, 2.0, 0.05
+    wc = math.sqrt((-a ** 2 + math.sqrt(a ** 4 + 4 * k ** 2)) / 2)   # |L(j wc)| = 1
+    pm = 90.0 - math.degrees(math.atan(wc / a)) - math.degrees(wc * delay)
+    w180 = brentq(lambda w: math.atan(w / a) + w * delay - math.pi / 2, 1e-3, 100.0)
+    gm_db = 20 * math.log10(w180 * math.sqrt(w180 ** 2 + a ** 2) / k)
+    omega = np.logspace(-1, 2, 3000)
+    m = margins_from_response(omega, _delayed_servo(omega, k, a, delay))
+    assert m.crossover_hz == pytest.approx(wc / (2 * math.pi), rel=1e-4)
+    assert m.phase_margin_deg == pytest.approx(pm, abs=0.01)
+    assert m.phase_crossover_hz == pytest.approx(w180 / (2 * math.pi), rel=1e-4)
+    assert m.gain_margin_db == pytest.approx(gm_db, abs=0.01)
+
+
+def test_conditionally_stable_loop_reads_the_highest_crossover():
+    """L = K (s + 1)^2 e^{-sT} / s^3: phase -270 deg at low frequency, crossing -180 deg near
+    1 rad/s with |L| >> 1 (a gain decrease, not a margin), the gain crossover near K."""
+    from scipy.optimize import brentq
+
+    from quadtune.tuning.margins import margins_from_response
+
+    k, delay = 20.0, 0.01
+
+    def lv(w):
+        s = 1j * w
+        return k * (s + 1) ** 2 * np.exp(-s * delay) / s ** 3
+
+    def phase(w):  # continuous phase [rad]
+        return -1.5 * math.pi + 2 * math.atan(w) - w * delay
+
+    wc = brentq(lambda w: abs(lv(w)) - 1, 2.0, 1000.0)
+    w180 = brentq(lambda w: phase(w) + math.pi, wc, 1000.0)   # the one above crossover
+    omega = np.logspace(-2, 3, 4000)
+    m = margins_from_response(omega, lv(omega))
+    assert m.crossover_hz == pytest.approx(wc / (2 * math.pi), rel=1e-4)
+    assert m.phase_margin_deg == pytest.approx(math.degrees(phase(wc) + math.pi), abs=0.01)
+    assert m.phase_crossover_hz == pytest.approx(w180 / (2 * math.pi), rel=1e-4)
+    assert m.gain_margin_db == pytest.approx(-20 * math.log10(abs(lv(w180))), abs=0.01)
+
+
+def test_no_crossing_gives_infinite_margins():
+    from quadtune.tuning.margins import margins_from_response
+
+    omega = np.logspace(-1, 2, 500)
+    m = margins_from_response(omega, 0.5 / (1j * omega + 1))
+    assert math.isinf(m.phase_margin_deg) and math.isinf(m.gain_margin_db)
+    assert math.isnan(m.crossover_hz) and math.isnan(m.phase_crossover_hz)
+
+
+def test_discrete_loop_margins_match_the_analytic_ones():
+    """A sampled integrator with a one-step delay, L(z) = K dt / (z (z - 1)): on the unit circle
+    |L| = K dt / (2 sin(w dt / 2)) and arg L = -pi/2 - 3 w dt / 2, so the phase crosses -180 deg
+    at w dt = pi / 3 (gain margin 1 / (K dt)) and the gain crosses 1 at 2 asin(K dt / 2)."""
+    from quadtune.tuning.margins import margins_from_response
+
+    dt, k = 0.002, 100.0
+    omega = np.logspace(-1, math.log10(0.999 * math.pi / dt), 3000)
+    lv = np.asarray(control.frequency_response(control.tf([k * dt], [1, -1, 0], dt), omega).complex).ravel()
+    m = margins_from_response(omega, lv)
+    wc = 2 * math.asin(k * dt / 2) / dt
+    assert m.crossover_hz == pytest.approx(wc / (2 * math.pi), rel=1e-4)
+    assert m.phase_margin_deg == pytest.approx(90 - math.degrees(1.5 * wc * dt), abs=0.01)
+    assert m.phase_crossover_hz == pytest.approx(math.pi / 3 / dt / (2 * math.pi), rel=1e-4)
+    assert m.gain_margin_db == pytest.approx(20 * math.log10(1 / (k * dt)), abs=0.01)
+
+
+def test_loop_margins_read_their_response_with_the_one_reader(setup):
+    """loop_margins equals margins_from_response on its own grid and loop transfer."""
+    from quadtune.tuning.margins import frequency_grid, loop_response, margins_from_response
+
+    p, g, fc = setup
+    m = loop_margins(p, g, fc)["pitch"]
+    omega = frequency_grid(fc)
+    r = margins_from_response(omega, loop_response(loop_transfer(p, g, fc, "pitch"), omega))
+    assert (m.phase_margin_deg, m.gain_margin_db, m.crossover_hz, m.phase_crossover_hz) == (
+        r.phase_margin_deg, r.gain_margin_db, r.crossover_hz, r.phase_crossover_hz)
+    assert 0 < m.crossover_hz < m.phase_crossover_hz < fc.loop_rate_hz / 2

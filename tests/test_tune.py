@@ -4,12 +4,13 @@ import json
 import math
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from quadtune.model import (AXES, OUTPUT_NAMES, ClosedLoop, FCConfig, Gains, InputError, ModelOptions,
                    Payload)
 from quadtune.app.cli import main
-from quadtune.tuning.margins import loop_margins
+from quadtune.tuning.margins import loop_margins, margins_from_response
 from quadtune.app.pipeline import tune_recordings
 from quadtune.tuning.tune import TuneSpec, scenario_params, simc_gains, tune
 
@@ -25,6 +26,7 @@ def run():
                            payload=PAYLOAD)
 
 
+@pytest.mark.slow
 def test_acceptance_worst_case_itae_and_constraints(run):
     res = run.tune
     assert res.improved and res.safe
@@ -41,6 +43,7 @@ def test_acceptance_worst_case_itae_and_constraints(run):
             assert 0.0 < m["min_thrust_n"] and m["peak_thrust_n"] < 8.0
 
 
+@pytest.mark.slow
 def test_proposal_checked_independently_on_the_truth(run):
     """Simulate the proposal on the emulator's true vehicle (+100 g) with the hard model."""
     from quadtune.model import PhysicalParams
@@ -65,6 +68,7 @@ def test_proposal_checked_independently_on_the_truth(run):
     assert all(m.stable and m.phase_margin_deg >= 45 for m in margins.values())
 
 
+@pytest.mark.slow
 def test_outputs_written(run, tmp_path):
     paths = run.save(tmp_path)
     gains = json.loads((tmp_path / "gains.json").read_text())
@@ -80,8 +84,28 @@ def test_outputs_written(run, tmp_path):
     for name in ("px4.params", "betaflight_cli.txt", "ardupilot.param", "steps.png",
                  "fit/fitted_vehicle.toml"):
         assert (tmp_path / name).stat().st_size > 0
+    # what the report shows is stored: the spec (round trip), plants, thrusts, Bode data
+    assert TuneSpec.from_dict(result["spec"]) == run.tune.spec
+    assert result["loop_rate_hz"] == 500.0 and result["delay_steps"] == run.tune.delay_steps
+    assert sc["params"]["mass"] == pytest.approx(run.params.mass + 0.1)
+    assert sc["thrust_limits_n"] == [run.params.thrust_min, run.params.thrust_max]
+    pitch = sc["after"]["axes"]["pitch"]
+    assert pitch["crossover_hz"] < pitch["phase_crossover_hz"]
+    steps = pd.read_csv(tmp_path / "steps.csv")
+    rows = steps[(steps.scenario == "payload +100 g") & (steps.axis == "pitch")]
+    thrust = rows[[f"thrust_after_{k}" for k in range(1, 5)]].to_numpy()
+    assert thrust.max() == pytest.approx(pitch["peak_thrust_n"], rel=1e-5)
+    cmd = rows[[f"cmd_after_{k}" for k in range(1, 5)]].to_numpy()
+    assert cmd.max() == pytest.approx(pitch["max_cmd"], rel=1e-5)
+    bode = pd.read_csv(tmp_path / "bode.csv")
+    assert len(bode) == 2 * 3 * 2 * 3000
+    b = bode[(bode.scenario == "payload +100 g") & (bode.axis == "pitch") & (bode["when"] == "after")]
+    m = margins_from_response(b.omega_rad_s.to_numpy(), b.re.to_numpy() + 1j * b.im.to_numpy())
+    assert m.phase_margin_deg == pytest.approx(pitch["phase_margin_deg"], abs=0.05)
+    assert m.gain_margin_db == pytest.approx(pitch["gain_margin_db"], abs=0.05)
 
 
+@pytest.mark.slow
 def test_impossible_spec_proposes_current_gains(run):
     spec = TuneSpec(overshoot_max=0.0, phase_margin_deg=88.0, de_baseline=False, multistart=0)
     res = tune(run.vehicle, run.params, run.tune.before, FCConfig.from_vehicle(run.vehicle), spec)

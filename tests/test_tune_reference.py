@@ -72,6 +72,7 @@ def test_time_weights_restart_at_each_change():
     assert np.allclose(still.time_weights("itae", dt) / dt ** 2, np.arange(10))
 
 
+@pytest.mark.slow
 def test_doublets_lower_their_cost_and_match_a_direct_simulation(paper_vehicle, plant):
     base, current, fc = plant
     spec = TuneSpec(reference="doublets", **QUICK).with_payload(PAYLOAD)
@@ -107,6 +108,7 @@ def test_doublets_lower_their_cost_and_match_a_direct_simulation(paper_vehicle, 
     assert r_deg[1, 0] == 10.0 and r_deg[1, nd] == -10.0 and r_deg[1, 2 * nd] == 0.0
 
 
+@pytest.mark.slow
 def test_recorded_reference_window_and_outputs(paper_vehicle, plant, tmp_path):
     base, current, fc = plant
     run = stand_run(load_recording(GEN / "paper_pitch_fig16.csv"))
@@ -139,6 +141,7 @@ def test_recorded_reference_window_and_outputs(paper_vehicle, plant, tmp_path):
     assert err("after") < err("before")
 
 
+@pytest.mark.slow
 def test_parallel_starts_give_the_serial_answer(paper_vehicle, plant):
     base, current, fc = plant
     spec = TuneSpec(de_baseline=False, multistart=1).with_payload(PAYLOAD)
@@ -209,6 +212,7 @@ def test_disturbance_rollout_holds_attitude_against_a_torque_step(paper_vehicle,
     assert peaks[1] > 1.5 * peaks[0]
 
 
+@pytest.mark.slow
 def test_disturbance_objective_keeps_the_integral_action(paper_vehicle, plant):
     base, current, fc = plant
     free = TuneSpec(rate_i_min_fraction=0.0, **QUICK)
@@ -222,6 +226,7 @@ def test_disturbance_objective_keeps_the_integral_action(paper_vehicle, plant):
     assert names == ["roll disturbance", "pitch disturbance", "yaw disturbance"]
 
 
+@pytest.mark.slow
 def test_rate_weight_is_data_of_the_shared_problem(paper_vehicle, plant):
     """Problems of one structure share compiled code; the rate weight must still act linearly."""
     from quadtune.tuning.tune import Problem, evaluate, scenario_params
@@ -240,6 +245,7 @@ def test_rate_weight_is_data_of_the_shared_problem(paper_vehicle, plant):
     assert hard[2] - hard[1] == pytest.approx(costs[2] - costs[1], rel=0.02)
 
 
+@pytest.mark.slow
 def test_pipeline_counts_a_repeated_manoeuvre_once():
     """fig16 and fig17 (+100 g) fly the same desired angles: one reference, not two."""
     from quadtune.app.pipeline import tune_recordings
