@@ -78,6 +78,7 @@ class TuneResult:
     model_options : ModelOptions
         The hard-limited model of the checks (delay steps, loop rate).
     vehicle : Vehicle or None
+        The nominal vehicle the gains are for.
     """
 
     before: Gains
@@ -212,17 +213,13 @@ class TuneResult:
         return save_figure(fig, path)
 
     def save(self, out_dir) -> dict:
-        """``gains.json``, ``result.json``, FC parameter files, ``steps.csv``, ``bode.csv`` and
-        ``steps.png`` (and the references' table and figure) into ``out_dir``; returns the paths."""
-        from quadtune.firmware.formats import write_formats
-
+        """``gains.json``, ``result.json``, ``steps.csv``, ``bode.csv`` and ``steps.png`` (and the
+        references' table and figure) into ``out_dir``; returns the paths. The FC parameter files
+        are the app's (:meth:`quadtune.app.pipeline.RunResult.save`)."""
         out = Path(out_dir)
         paths = {"gains": write_text(out / "gains.json", json.dumps(self.gains_dict(), indent=2)),
                  "result": write_text(out / "result.json", json.dumps(self.to_dict(), indent=2,
                                                                       default=_json_default))}
-        if self.vehicle is not None:
-            paths.update(write_formats(self.after, self.vehicle, out,
-                                       note=f"status: {self.status}"))
         self.plot(out / "steps.png")
         paths["plot"] = out / "steps.png"
         paths["steps"] = self._write_steps(out / "steps.csv")
