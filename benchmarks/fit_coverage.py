@@ -2,8 +2,8 @@
 
 Each seed emulates the Fig. 16 pitch sequence with its own stand noise, fits Iyy, tau_motor and
 delay, and records ``(estimate - truth) / stderr`` with the uncalibrated (Newey-West) and the
-reported (calibrated, :data:`quadtune.identify.fit.CLOSED_LOOP_SE_FACTOR`) standard errors. Prints JSON with
-the spread of these z-values and the share of intervals that hold the truth.
+reported (calibrated, :data:`quadtune.identify.defaults.CLOSED_LOOP_SE_FACTOR`) standard
+errors. Prints JSON with the spread of these z-values and the share of intervals that hold the truth.
 
     python benchmarks/fit_coverage.py [--seeds 12]
 """

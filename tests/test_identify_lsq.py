@@ -84,3 +84,17 @@ def test_correlation_length_sees_autocorrelation():
     assert correlation_length(white, 200) == 1
     assert correlation_length(ar, 200) == 14           # 0.8^14 = 0.044 < 0.05 < 0.8^13
     assert correlation_length(ar, 5) == 5              # capped
+
+
+@pytest.mark.parametrize("bounds", [([-np.inf, -np.inf], [np.inf, np.inf]), ([0.0, 0.0], [1.5, 9.0])])
+def test_nielsen_damping_on_normal_equations_reaches_the_same_minimum(bounds):
+    _, _, rj = _decay(seed=4)
+    lo, hi = bounds
+    a = gauss_newton(rj, [0.5, 6.0], lo, hi, tol=1e-14, step_atol=1e-12)
+    b = gauss_newton(rj, [0.5, 6.0], lo, hi, tol=1e-14, step_atol=1e-12, damping="nielsen",
+                     normal_equations=True, residual=lambda x: rj(x)[0])
+    assert a.converged and b.converged
+    np.testing.assert_allclose(b.x, a.x, rtol=1e-8)
+    np.testing.assert_array_equal(b.at_upper, a.at_upper)
+    with pytest.raises(ValueError, match="damping"):
+        gauss_newton(rj, [0.5, 6.0], lo, hi, damping="trust-region")

@@ -1,1 +1,20 @@
-"""identify"""
+"""Identification: the model's parameters from stand recordings and flight logs.
+
+Stand fits (recordings of the measuring stand, :func:`quadtune.identify.fit.fit`):
+
+- :mod:`~quadtune.identify.fit` -- closed-loop output error, the entry point (``mode=``)
+- :mod:`~quadtune.identify.open_loop` -- recorded thrusts through the rigid body, in windows
+- :mod:`~quadtune.identify.parameters` -- free parameters, scaling, bounds, fixed values, runs
+- :mod:`~quadtune.identify.summary` -- values, intervals, warnings of a solved fit
+- :mod:`~quadtune.identify.result` -- :class:`FitResult` (summary, table, plot, vehicle file)
+
+Rate loop (flight logs, :func:`quadtune.identify.rate_loop.fit_rate_loop`):
+
+- :mod:`~quadtune.identify.rate_loop` -- the fit per axis
+- :mod:`~quadtune.identify.rate_inputs` -- axis commands from the motors, the flying part
+- :mod:`~quadtune.identify.rate_model` -- the sampled axis model in CasADi
+- :mod:`~quadtune.identify.rate_result` -- :class:`RateFitResult`
+
+Shared: :mod:`~quadtune.identify.lsq` (the one bounded Gauss-Newton solver and its
+covariances) and :mod:`~quadtune.identify.defaults` (every tolerance, bound and start value).
+"""

@@ -10,6 +10,7 @@ __all__ = [
     # solver
     "LM_LAMBDA_START", "LM_LAMBDA_FACTOR", "LM_LAMBDA_MAX", "LM_LAMBDA_MIN", "JTJ_DIAG_FLOOR",
     "GN_COST_TOL", "GN_STEP_ATOL", "GN_STEP_RTOL", "GN_STEP_FLOOR", "GN_STUCK_STEP",
+    "NIELSEN_NU", "NIELSEN_MIN_FACTOR", "NIELSEN_LAMBDA_MAX", "NIELSEN_MIN_TAKEN",
     "BOUND_TOL", "TINY",
     # uncertainty and warnings
     "Z95", "CONDITION_LIMIT", "NULL_INVOLVEMENT", "ACF_THRESHOLD", "MAX_LAG_FRACTION",
@@ -28,7 +29,8 @@ __all__ = [
     "RATE_TAYLOR_ORDER", "RATE_BLOCK", "RATE_WARM_UP_S", "RATE_FIT_FRACTION", "RATE_HORIZON_S",
     "RATE_MAX_DELAY_S", "RATE_MIN_COMMAND", "RATE_JOIN_S", "RATE_EDGE_S", "RATE_MAX_ITER",
     "RATE_COST_TOL", "RATE_STEP_ATOL", "RATE_C_SCALE_MIN", "RATE_C_SCALE_B_SHARE",
-    "RATE_TRADE_OFF", "RATE_FIXED_TOL", "RATE_JITTER", "RATE_MAX_DELAY_LIMIT_S",
+    "RATE_TRADE_OFF", "RATE_BOUND_FLOOR_S", "RATE_FIXED_TOL", "RATE_JITTER",
+    "RATE_MAX_DELAY_LIMIT_S",
     "RATE_CACHE_CAPACITY",
 ]
 
@@ -40,11 +42,15 @@ LM_LAMBDA_FACTOR = 10.0     # one decade per rejected / accepted step (Marquardt
 LM_LAMBDA_MAX = 1e10        # damping beyond this is a step of ~1e-10: no step lowers the cost
 LM_LAMBDA_MIN = 1e-9        # keeps the damped system regular where J^T J is nearly singular
 JTJ_DIAG_FLOOR = 1e-12      # Marquardt scaling of a column the data do not see
-GN_COST_TOL = 1e-10         # relative cost decrease counted as stalled (near round-off of 7 N residuals)
+GN_COST_TOL = 1e-10         # relative cost decrease counted as stalled (round-off of 7 N residuals)
 GN_STEP_ATOL = 1e-7         # absolute part of the stalled-step test [scaled units, nominal = 1]
 GN_STEP_RTOL = 1e-5         # relative part of the stalled-step test
 GN_STEP_FLOOR = 1e-9        # a step below this has converged whatever the cost does
 GN_STUCK_STEP = 1e-8        # "no step lowers the cost" with a step below this counts as converged
+NIELSEN_NU = 2.0            # Nielsen's rule: a refused step doubles the growth of lam
+NIELSEN_MIN_FACTOR = 1.0 / 3.0  # Nielsen's rule: lam falls at most threefold per good step
+NIELSEN_LAMBDA_MAX = 1e12   # Nielsen's rule: damping beyond this moves nothing any more
+NIELSEN_MIN_TAKEN = 1e-12   # a refused step this small: the start is already the minimum
 BOUND_TOL = 1e-6            # relative distance to a bound reported as "at a bound"
 TINY = 1e-300               # guard of divisions by norms and costs that can be exactly zero
 
@@ -133,5 +139,6 @@ RATE_COST_TOL = 1e-6                    # relative cost decrease counted as stal
 RATE_STEP_ATOL = 1e-2                   # [scaled units] a step below 1 % of a typical value
                                         # changes nothing the fit's figures show
 RATE_TRADE_OFF = -0.95                  # tau-d correlation below this: only their sum is seen
+RATE_BOUND_FLOOR_S = 1e-3               # [s] "at its bound" is judged on at least 1 ms
 RATE_FIXED_TOL = 1e-12                  # fixed values may sit on their bounds up to round-off
 RATE_CACHE_CAPACITY = 8                 # crop-length problems kept: each holds a long MX graph

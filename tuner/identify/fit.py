@@ -30,7 +30,8 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from quadtune.model import OUTPUT_NAMES, PARAM_NAMES, ClosedLoop, InputError, ModelOptions, NumericalError
+from quadtune.model import (OUTPUT_NAMES, PARAM_NAMES, ClosedLoop, InputError, ModelOptions,
+                            NumericalError)
 from quadtune.model.cache import StructureCache
 
 from quadtune.identify import defaults as D

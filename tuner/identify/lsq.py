@@ -7,10 +7,11 @@ damped, bounded linear least-squares problem
     min ||J s + r||^2 + lam ||diag(sqrt(diag(J^T J))) s||^2,   lo - x <= s <= hi - x
 
 by bounded-variable least squares (:func:`scipy.optimize.lsq_linear`, ``bvls``), so a variable
-at a bound whose gradient points outwards simply stays there. A step is accepted when it does
-not raise the cost (``lam`` then falls a decade), else ``lam`` rises a decade and the step is
-solved again. The closed-loop, open-loop and rate-loop fits all use it on parameters scaled by
-typical values (order 1).
+at a bound whose gradient points outwards simply stays there. With Marquardt's rule (the stand
+fits) a step is accepted when it does not raise the cost (``lam`` then falls a decade), else
+``lam`` rises a decade and the step is solved again; with Nielsen's rule (the rate fit) ``lam``
+follows the ratio of actual to predicted decrease. The closed-loop, open-loop and rate-loop fits
+all use it on parameters scaled by typical values (order 1).
 
 The covariance helpers return the white-noise estimate ``s^2 (J^T J)^-1`` and sandwich
 estimates ``B M B`` (``B = (J^T J)^-1``) with the meat ``M`` from per-sample scores: Newey-West
@@ -24,6 +25,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg import cho_factor, solve_triangular
 from scipy.optimize import lsq_linear
 
 from quadtune.identify import defaults as D
@@ -79,9 +81,26 @@ class LsqResult:
                 "message": self.message, "cost_start": self.cost_start, "cost_end": self.cost}
 
 
+def _step_augmented(jac, r, lam, diag, lower, upper):
+    """The damped, bounded step from the augmented system ``[J; sqrt(lam D)] s = [-r; 0]``."""
+    a = np.vstack([jac, np.diag(np.sqrt(lam * diag))])
+    b = -np.concatenate([r, np.zeros(jac.shape[1])])
+    return lsq_linear(a, b, bounds=(lower, upper), method="bvls").x
+
+
+def _step_normal(jtj, grad, lam, diag, lower, upper):
+    """The same step from the normal equations: ``A = J^T J + lam D = L L^T`` and
+    ``min ||L^T s + L^-1 J^T r||`` (k by k, for tall Jacobians; equal up to round-off)."""
+    chol = cho_factor(jtj + lam * np.diag(diag), lower=True)[0]
+    low = np.tril(chol)
+    c = solve_triangular(low, grad, lower=True)
+    return lsq_linear(low.T, -c, bounds=(lower, upper), method="bvls").x
+
+
 def gauss_newton(rj: Callable, x0, lo, hi, *, max_iter: int = D.MAX_ITER,
                  tol: float = D.GN_COST_TOL, step_atol: float = D.GN_STEP_ATOL,
-                 step_rtol: float = D.GN_STEP_RTOL, residual: Callable | None = None) -> LsqResult:
+                 step_rtol: float = D.GN_STEP_RTOL, residual: Callable | None = None,
+                 damping: str = "marquardt", normal_equations: bool = False) -> LsqResult:
     """Bounded Gauss-Newton with Levenberg-Marquardt damping (see the module docstring).
 
     Parameters
@@ -103,53 +122,90 @@ def gauss_newton(rj: Callable, x0, lo, hi, *, max_iter: int = D.MAX_ITER,
     residual : callable, optional
         ``residual(x) -> r`` for trial steps, when it is cheaper than ``rj``; ``rj`` is then
         evaluated once per accepted step. The iterates are the same either way.
+    damping : {"marquardt", "nielsen"}
+        How ``lam`` follows the steps. ``"marquardt"``: a step that does not raise the cost is
+        taken and ``lam`` falls a decade, else it rises a decade. ``"nielsen"``: a step that
+        lowers the cost as the linear model predicts is taken and ``lam`` follows the ratio of
+        actual to predicted decrease (H. B. Nielsen, *Damping parameter in Marquardt's method*,
+        IMM-REP-1999-05), which stops the zig-zag of Gauss-Newton steps in curved valleys; a
+        refused step multiplies ``lam`` by 2, 4, 8, ...
+    normal_equations : bool
+        Solve each step from the k-by-k normal equations instead of the augmented m-by-k
+        system: much cheaper for tall Jacobians, equal up to round-off.
 
     Returns
     -------
     LsqResult
     """
+    if damping not in ("marquardt", "nielsen"):
+        raise ValueError(f"damping must be 'marquardt' or 'nielsen', got {damping!r}")
+    nielsen = damping == "nielsen"
+    lam_max = D.NIELSEN_LAMBDA_MAX if nielsen else D.LM_LAMBDA_MAX
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     x = np.clip(np.asarray(x0, float), lo, hi)
     r, jac = rj(x)
     cost = 0.5 * float(r @ r)
     cost_start = cost
-    lam = D.LM_LAMBDA_START
+    lam, nu = D.LM_LAMBDA_START, D.NIELSEN_NU
     iterations, converged, message = 0, False, f"stopped after {max_iter} iterations"
     for it in range(1, max_iter + 1):
         iterations = it
-        jtj_diag = np.maximum(np.einsum("ij,ij->j", jac, jac), D.JTJ_DIAG_FLOOR)
+        if normal_equations or nielsen:
+            jtj, grad = jac.T @ jac, jac.T @ r
+        if normal_equations:
+            diag = np.maximum(np.diag(jtj).copy(), D.JTJ_DIAG_FLOOR)
+        else:
+            diag = np.maximum(np.einsum("ij,ij->j", jac, jac), D.JTJ_DIAG_FLOOR)
         stuck = False
         while True:
-            a = np.vstack([jac, np.diag(np.sqrt(lam * jtj_diag))])
-            b = -np.concatenate([r, np.zeros(x.size)])
-            step = lsq_linear(a, b, bounds=(lo - x, hi - x), method="bvls").x
+            if normal_equations:
+                step = _step_normal(jtj, grad, lam, diag, lo - x, hi - x)
+            else:
+                step = _step_augmented(jac, r, lam, diag, lo - x, hi - x)
             x_new = np.clip(x + step, lo, hi)
             if residual is None:
                 r_new, jac_new = rj(x_new)
             else:
                 r_new, jac_new = residual(x_new), None
             cost_new = 0.5 * float(r_new @ r_new)
-            if np.isfinite(cost_new) and cost_new <= cost:
-                break
-            lam *= D.LM_LAMBDA_FACTOR
-            if lam > D.LM_LAMBDA_MAX:
+            if nielsen:
+                taken = x_new - x
+                predicted = -float(grad @ taken) - 0.5 * float(taken @ jtj @ taken)
+                if np.isfinite(cost_new) and cost_new < cost and predicted > 0:
+                    rho = (cost - cost_new) / predicted
+                    lam *= max(D.NIELSEN_MIN_FACTOR, 1.0 - (2.0 * rho - 1.0) ** 3)
+                    nu = D.NIELSEN_NU
+                    break
+                if not np.max(np.abs(taken)) > D.NIELSEN_MIN_TAKEN:
+                    stuck = True
+                    break
+                lam *= nu
+                nu *= 2.0
+            else:
+                if np.isfinite(cost_new) and cost_new <= cost:
+                    break
+                lam *= D.LM_LAMBDA_FACTOR
+            if lam > lam_max:
                 stuck = True
                 break
         if stuck:
             message = "no step lowers the cost"
             converged = bool(np.max(np.abs(step)) < D.GN_STUCK_STEP)
+            if converged and nielsen:
+                message = "converged: no step lowers the cost"
             break
         if jac_new is None:
             r_new, jac_new = rj(x_new)
         decrease = cost - cost_new
         x, r, jac, cost = x_new, r_new, jac_new, cost_new
-        lam = max(lam / D.LM_LAMBDA_FACTOR, D.LM_LAMBDA_MIN)
+        if not nielsen:
+            lam = max(lam / D.LM_LAMBDA_FACTOR, D.LM_LAMBDA_MIN)
         moved = np.max(np.abs(step))
         if decrease <= tol * max(cost, D.TINY) and moved < step_atol + step_rtol * np.max(np.abs(x)):
             converged, message = True, "converged: cost and step stalled"
             break
         if moved < D.GN_STEP_FLOOR:
-            converged, message = True, "converged: step below 1e-9"
+            converged, message = True, "converged: step below 1e-9"  # GN_STEP_FLOOR
             break
     near = D.BOUND_TOL * np.maximum(1.0, np.abs(x))
     return LsqResult(x=x, residuals=r, jacobian=jac, cost=cost, cost_start=cost_start,

@@ -31,22 +31,22 @@ modelled, so ``b`` is an average over the throttle range flown.
 The fit
 -------
 The rate integrates the command, so a long open-loop simulation drifts. The flying part (see
-:func:`~quadtune.identify.rate_inputs.flying_spans`) is cut into multiple-shooting windows of ``horizon_s``; every window starts
-from the measured gyro and the residuals are the ``1 .. H``-step-ahead prediction errors (``H``
-= ``horizon_s`` in samples). The motor-lag state is not measured: it is the filtered, delayed
-command, run over the whole crop (its own start value is forgotten within the ``edge_s`` trimmed
-from each flying span). The model is sampled exactly at the log rate, with the command linear
-between the logged samples and a fractional delay
-(:func:`quadtune.identify.rate_model.discretise_function`). It is one
-CasADi SX step function and a ``mapaccum`` over the whole crop, built once per crop length with
-the data as inputs; window starts enter as a 0/1 ``reset`` input that replaces the predicted rate
-by the measured one.
+:func:`~quadtune.identify.rate_inputs.flying_spans`) is cut into multiple-shooting windows of
+``horizon_s``; every window starts from the measured gyro and the residuals are the ``1 .. H``-
+step-ahead prediction errors (``H`` = ``horizon_s`` in samples). The motor-lag state is not
+measured: it is the filtered, delayed command, run over the whole crop (its own start value is
+forgotten within the ``edge_s`` trimmed from each flying span). The model is sampled exactly at
+the log rate, with the command linear between the logged samples and a fractional delay
+(:func:`quadtune.identify.rate_model.discretise_function`). It is one CasADi SX step function
+and a ``mapaccum`` over the whole crop, built once per crop length with the data as inputs;
+window starts enter as a 0/1 ``reset`` input that replaces the predicted rate by the measured
+one.
 
 The parameters, scaled by nominal values, are fitted by the bounded Gauss-Newton method with
 Levenberg-Marquardt damping of :mod:`quadtune.identify.lsq` (the one solver of the stand fits,
 with the rate fit's looser stopping test) from a start found by linear least squares on a small
-grid of ``tau`` and ``d``. The first ``fit_fraction`` of the flying samples is fitted; the rest is held out. Logs
-with jittery time stamps are first put on a uniform grid at their median rate.
+grid of ``tau`` and ``d``. The first ``fit_fraction`` of the flying samples is fitted; the rest
+is held out. Logs with jittery time stamps are first put on a uniform grid at their median rate.
 
 What is reported per axis (:class:`AxisRateFit`): the parameters with standard errors from the
 Gauss-Newton Jacobian (``s^2 (J^T J)^-1``, white residuals; the prediction errors inside a window
@@ -245,7 +245,8 @@ def _check_settings(axes, fit_fraction, horizon_s, max_delay_s, fixed, min_comma
     checks = [
         ("fit_fraction", fit_fraction, 0.0 < fit_fraction < 1.0, "0 < fit_fraction < 1"),
         ("horizon_s", horizon_s, horizon_s > 0, "a positive number of seconds"),
-        ("max_delay_s", max_delay_s, 0 <= max_delay_s <= 1.0, "between 0 and 1 s"),
+        ("max_delay_s", max_delay_s, 0 <= max_delay_s <= D.RATE_MAX_DELAY_LIMIT_S,
+         f"between 0 and {D.RATE_MAX_DELAY_LIMIT_S:g} s"),
         ("min_command", min_command, 0 <= min_command < 1, "0 <= min_command < 1"),
         ("edge_s", edge_s, edge_s >= 0, ">= 0 s"),
     ]
@@ -364,7 +365,7 @@ def _fit_axis(axis: str, problem: RateProblem, data: _AxisData, bounds, free, fi
 
     sol = gauss_newton(residual_jacobian, theta_all[idx], lo, hi, max_iter=max_iter,
                        tol=D.RATE_COST_TOL, step_atol=D.RATE_STEP_ATOL, step_rtol=0.0,
-                       residual=residual)
+                       residual=residual, damping="nielsen", normal_equations=True)
     theta = full(sol.x)
     y = problem.predict(theta, scale_dm, x0, inputs)
     if not np.all(np.isfinite(y)):
@@ -420,7 +421,7 @@ def _warnings(axis, values, bounds, free, correlation, fit_val, zero_val,
         lo_b, hi_b = bounds[name]
         v = values[name]
         at_low = lo_b > 0 and v - lo_b < D.BOUND_TOL * lo_b
-        at_high = hi_b - v < D.BOUND_TOL * max(hi_b, 1e-3)
+        at_high = hi_b - v < D.BOUND_TOL * max(hi_b, D.RATE_BOUND_FLOOR_S)
         if name in free and (at_low or at_high):
             out.append(f"{name} = {1e3 * v:.3g} ms is at its bound [{1e3 * lo_b:.3g}, "
                        f"{1e3 * hi_b:.3g}] ms: not determined by these data")
