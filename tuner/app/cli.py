@@ -229,6 +229,8 @@ def _add_tuning_args(p) -> None:
                    help="do not write report/ (of each group, for batch)")
 
 
+_PAPER_VEHICLE = "datasets/vehicles/paper_x.toml"   # the paper's quadcopter, in the repository
+
 _FREE_HELP = ("comma-separated: ixx, iyy, izz, inertia_scale, c_m, tau_motor, delay, tema_alpha, "
              "gain_1..4, offset_1..4 (default: ixx,iyy,izz,tau_motor,delay)")
 
@@ -331,13 +333,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_report)
 
     p = sub.add_parser("generate", help="write the emulated stand recordings (paper's manoeuvres)")
-    p.add_argument("--vehicle", default="datasets/vehicles/paper_x.toml", help="nominal vehicle")
+    p.add_argument("--vehicle", default=_PAPER_VEHICLE, help="nominal vehicle")
     p.add_argument("--name", action="append", help="only these datasets (repeatable)")
     p.add_argument("--out", default="datasets/generated", metavar="DIR")
     p.set_defaults(func=_cmd_generate)
 
     p = sub.add_parser("demo", help="simulate the paper's checks and a pitch step into a folder")
-    p.add_argument("--vehicle", default="datasets/vehicles/paper_x.toml")
+    p.add_argument("--vehicle", default=_PAPER_VEHICLE, help="vehicle TOML file")
     p.add_argument("--out", default="reports/demo", metavar="DIR")
     p.set_defaults(func=_cmd_demo)
     return parser

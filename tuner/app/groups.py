@@ -18,6 +18,8 @@ from pathlib import Path
 
 from quadtune.model import InputError
 
+from quadtune.data.sidecar import vehicle_path
+
 from quadtune.app.defaults import MAX_NAME_CHARS, SHORT_HASH_CHARS
 
 __all__ = ["DATA_SUFFIXES", "RecordingGroup", "IgnoredFile", "discover", "canonical_json",
@@ -196,11 +198,9 @@ def _vehicle_identity(data_path: Path, meta: dict):
     if not isinstance(table, dict):
         return None, None, None, None
     if table.get("file"):
-        where = Path(str(table["file"])).expanduser()
-        if not where.is_absolute():
-            where = data_path.parent / where
-        where = Path(os.path.realpath(where))
-        if not where.is_file():
+        try:
+            where = vehicle_path(meta, data_path)
+        except InputError:   # not found: a group of its own, whose worker says why
             return None, None, None, None
         try:
             vmeta = tomllib.loads(where.read_text(encoding="utf-8"))

@@ -21,7 +21,7 @@ from quadtune.app.defaults import BATCH_FORMAT, HASH_CHUNK_BYTES
 from quadtune.app.groups import RecordingGroup, canonical_json
 from quadtune.app.outcome import GroupOutcome
 
-__all__ = ["InputFile", "GroupTask", "make_task", "kept_outcome", "write_record",
+__all__ = ["InputFile", "GroupTask", "KeptResult", "make_task", "kept_outcome", "write_record",
            "settings_text"]
 
 
