@@ -13,13 +13,13 @@ from quadtune.model import FCConfig, InputError, PhysicalParams, Vehicle
 from quadtune.data.atomic import write_text
 from quadtune.identify.fit import DEFAULT_FREE, FitResult, fit
 from quadtune.data.recording import Recording, load_recording
-from quadtune.stand.run import payload_of, stand_run, vehicle_of
+from quadtune.stand.run import StandRun, stand_run, vehicle_of
 from quadtune.tuning.tune import Reference, TuneResult, TuneSpec, tune
 from quadtune.report import runfolder as rf
 from quadtune.app.step_metrics import write_step_metrics
 from quadtune.app.verdict import decide
 
-__all__ = ["fitted_params", "tune_recordings", "RunResult"]
+__all__ = ["fitted_params", "interpret", "recorded_references", "tune_recordings", "RunResult"]
 
 
 def fitted_params(vehicle: Vehicle, result: FitResult) -> PhysicalParams:
@@ -111,13 +111,68 @@ class RunResult:
                 "files": dict(files or {})}
 
 
+def interpret(recordings, vehicle: Vehicle | None = None) -> list[StandRun]:
+    """Each recording interpreted once for the model (loaded first when given as a path).
+
+    Parameters
+    ----------
+    recordings : StandRun, Recording, path, or a sequence of them (mixed freely)
+    vehicle : Vehicle, optional
+        Overrides the sidecars' vehicle for recordings and paths (a StandRun keeps its own).
+
+    Returns
+    -------
+    list of StandRun
+    """
+    if isinstance(recordings, (str, Path, Recording, StandRun)):
+        recordings = [recordings]
+    runs = []
+    for item in recordings:
+        if isinstance(item, StandRun):
+            runs.append(item)
+            continue
+        if not isinstance(item, (Recording, str, Path)):
+            raise InputError(f"expected a path, a Recording or a StandRun, got "
+                             f"{type(item).__name__}", field="recordings")
+        rec = item if isinstance(item, Recording) else load_recording(item)
+        runs.append(stand_run(rec, vehicle_of(rec, vehicle)))
+    if not runs:
+        raise InputError("no recordings given", field="DATASET")
+    return runs
+
+
+def recorded_references(runs, window_s: float) -> list[Reference]:
+    """The desired angles of the runs as tuning references (a manoeuvre recorded twice, e.g.
+    with and without payload, counts once)."""
+    first = runs[0]
+    references = []
+    for sr in runs:
+        if abs(sr.fc.loop_rate_hz - first.fc.loop_rate_hz) > 1e-9:
+            r = sr.recording
+            raise InputError(f"reference = 'recorded': loop rate {sr.fc.loop_rate_hz:g} Hz differs "
+                             f"from the first recording's {first.fc.loop_rate_hz:g} Hz",
+                             path=r.sidecar_path or r.path, field="fc.loop_rate_hz")
+        ref = Reference.from_run(sr, window_s)
+        if ref is not None and not any(o.angles.shape == ref.angles.shape
+                                       and np.allclose(o.angles, ref.angles, atol=1e-9)
+                                       for o in references):
+            references.append(ref)
+    if not references:
+        raise InputError("reference = 'recorded': the desired angles of these recordings never "
+                         "move (columns roll_sp, pitch_sp, yaw_sp)",
+                         path=first.recording.path, field="roll_sp")
+    return references
+
+
 def tune_recordings(recordings, *, vehicle: Vehicle | None = None, spec: TuneSpec = TuneSpec(),
-                    payload=None, free=DEFAULT_FREE, fixed=None, do_fit: bool = True) -> RunResult:
+                    payload=None, free=DEFAULT_FREE, fixed=None, do_fit: bool = True,
+                    fit_result: FitResult | None = None) -> RunResult:
     """Fit the vehicle to its recordings, then tune its gains for the spec's scenarios.
 
     Parameters
     ----------
-    recordings : sequence of Recording or paths
+    recordings : StandRun, Recording, path, or a sequence of them
+        Each is interpreted once (:func:`interpret`).
     vehicle : Vehicle, optional
         Default: the first recording's.
     spec : TuneSpec
@@ -127,34 +182,20 @@ def tune_recordings(recordings, *, vehicle: Vehicle | None = None, spec: TuneSpe
         The fit's free and fixed parameters (:func:`quadtune.identify.fit.fit`).
     do_fit : bool
         False: tune the nominal vehicle file as it is.
+    fit_result : FitResult, optional
+        A fit of these recordings to reuse instead of fitting again.
     """
-    recs = [r if isinstance(r, Recording) else load_recording(r) for r in recordings]
-    if not recs:
-        raise InputError("no recordings given", field="DATASET")
-    vehicle = vehicle_of(recs[0], vehicle)
-    run = stand_run(recs[0], vehicle)
+    runs = interpret(recordings, vehicle)
+    run = runs[0]
+    vehicle = run.vehicle
     current = run.require_gains("tuning")
-    fit_result = fit(recs, vehicle, free, fixed=fixed) if do_fit else None
+    if fit_result is None and do_fit:
+        fit_result = fit(runs, vehicle, free, fixed=fixed)
     params = fitted_params(vehicle, fit_result) if fit_result else vehicle.physical_params()
     if payload is None:
-        payload = next((payload_of(r) for r in recs if payload_of(r) is not None), None)
+        payload = next((r.payload for r in runs if r.payload is not None), None)
     spec = spec.with_payload(payload) if payload is not None else spec
-    references = []
-    if spec.reference == "recorded":
-        for r in recs:  # recordings of one manoeuvre (e.g. with and without payload) count once
-            sr = stand_run(r, vehicle)
-            if abs(sr.fc.loop_rate_hz - run.fc.loop_rate_hz) > 1e-9:
-                raise InputError(f"reference = 'recorded': loop rate {sr.fc.loop_rate_hz:g} Hz differs "
-                                 f"from the first recording's {run.fc.loop_rate_hz:g} Hz",
-                                 path=r.sidecar_path or r.path, field="fc.loop_rate_hz")
-            ref = Reference.from_run(sr, spec.reference_window_s)
-            if ref is not None and not any(o.angles.shape == ref.angles.shape
-                                           and np.allclose(o.angles, ref.angles, atol=1e-9)
-                                           for o in references):
-                references.append(ref)
-        if not references:
-            raise InputError("reference = 'recorded': the desired angles of these recordings never "
-                             "move (columns roll_sp, pitch_sp, yaw_sp)",
-                             path=recs[0].path, field="roll_sp")
+    references = (recorded_references(runs, spec.reference_window_s)
+                  if spec.reference == "recorded" else [])
     result = tune(vehicle, params, current, run.fc, spec, references=references)
     return RunResult(fit_result, result, params, vehicle)

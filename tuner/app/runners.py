@@ -182,8 +182,7 @@ def tune_group(task: GroupTask, folder: Path) -> GroupOutcome:
             return task.failed(ALL_DROPPED, dropped=dropped)
         recs = [r.recording for r in runs]
         try:
-            result = tune_recordings(recs, vehicle=runs[0].vehicle, spec=task.spec,
-                                     payload=task.payload)
+            result = tune_recordings(runs, spec=task.spec, payload=task.payload)
             break
         except QuadtuneError as exc:
             k = _culprit(exc, recs) if isinstance(exc, InputError) else None

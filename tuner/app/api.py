@@ -1,0 +1,93 @@
+"""The verbs of ``import quadtune as qt``: fit once, tune many.
+
+Every verb takes paths, :class:`~quadtune.data.recording.Recording` objects,
+:class:`~quadtune.stand.run.StandRun` objects, or a mix of them, and interprets each recording
+once. :func:`tune` also takes a :class:`~quadtune.identify.fit.FitResult`: it then reuses the
+fit, the recorded gains and the FC settings, and a sweep over payloads or specs reuses the
+compiled tuning problem (built once per problem structure and process).
+
+Units: SI everywhere (kg, m, s, N, N m, rad inside the model); angles in recordings, tables and
+reports are degrees; :class:`~quadtune.tuning.spec.TuneSpec` states each field's unit.
+"""
+
+from __future__ import annotations
+
+from quadtune.model import InputError, Payload, Vehicle
+
+from quadtune.identify.fit import DEFAULT_FREE, FitResult
+from quadtune.identify.fit import fit as _fit_runs
+from quadtune.tuning.tune import TuneSpec
+from quadtune.app.pipeline import RunResult, interpret, tune_recordings
+
+__all__ = ["fit", "tune", "LIBRARY_SPEC"]
+
+LIBRARY_SPEC = TuneSpec(de_baseline=False)
+"""The library's default spec: the CLI's defaults without the differential-evolution baseline,
+which costs about 4 s a call and is a baseline for the report, not part of the answer
+(``TuneSpec(de_baseline=True)`` turns it on)."""
+
+
+def fit(recordings, *, vehicle: Vehicle | None = None, free=DEFAULT_FREE, fixed: dict | None = None,
+        mode: str = "closed_loop") -> FitResult:
+    """Fit the physical parameters of one vehicle to its recordings.
+
+    Parameters
+    ----------
+    recordings : path, Recording, StandRun, or a sequence of them
+    vehicle : Vehicle, optional
+        Overrides the sidecars' vehicle file.
+    free : sequence of str
+        Parameters to fit (:data:`quadtune.identify.fit.FREE_PARAMETERS`).
+    fixed : dict, optional
+        Values [SI units] replacing the nominal ones of parameters that are not free.
+    mode : {"closed_loop", "open_loop"}
+
+    Returns
+    -------
+    FitResult
+        Estimates with 95 % intervals; ``runs_`` holds the interpreted recordings, so that
+        :func:`tune` can reuse them.
+    """
+    runs = interpret(recordings, vehicle)
+    return _fit_runs(runs, runs[0].vehicle, free, fixed=fixed, mode=mode)
+
+
+def tune(data, spec: TuneSpec | None = None, *, payload: Payload | None = None,
+         vehicle: Vehicle | None = None, free=DEFAULT_FREE, fixed: dict | None = None,
+         do_fit: bool = True) -> RunResult:
+    """Tune the gains of one vehicle: from a fit (reused) or from recordings (fitted first).
+
+    Parameters
+    ----------
+    data : FitResult, or path / Recording / StandRun / a sequence of them
+        A :class:`FitResult` is reused with its recordings, their gains and FC settings.
+    spec : TuneSpec, optional
+        Default :data:`LIBRARY_SPEC` (the CLI's defaults without the differential-evolution
+        baseline).
+    payload : Payload, optional
+        The payload scenario (replaces the spec's and the recordings' payload).
+    vehicle : Vehicle, optional
+        Overrides the sidecars' vehicle file (recordings only).
+    free, fixed : optional
+        The fit's free and fixed parameters (recordings only).
+    do_fit : bool
+        False: tune the nominal vehicle file as it is (recordings only).
+
+    Returns
+    -------
+    RunResult
+        ``fit``, ``tune`` (:class:`~quadtune.tuning.result.TuneResult`), ``params``, ``vehicle``;
+        ``save(folder)`` writes the run folder that :func:`quadtune.write_report` renders.
+    """
+    spec = LIBRARY_SPEC if spec is None else spec
+    if not isinstance(spec, TuneSpec):
+        raise InputError(f"expected a TuneSpec, got {type(spec).__name__}", field="spec")
+    if payload is not None and not isinstance(payload, Payload):
+        raise InputError(f"expected a Payload, got {type(payload).__name__}", field="payload")
+    if isinstance(data, FitResult):
+        if not data.runs_:
+            raise InputError("this FitResult holds no recordings to tune from (was it loaded "
+                             "from fit.json?); pass the recordings instead", field="data")
+        return tune_recordings(data.runs_, spec=spec, payload=payload, fit_result=data)
+    return tune_recordings(data, vehicle=vehicle, spec=spec, payload=payload, free=free,
+                           fixed=fixed, do_fit=do_fit)
