@@ -57,7 +57,7 @@ _FACE = {
     # firmware
     "write_formats": "quadtune.firmware.formats",
     # report
-    "write_report": "quadtune.report",
+    "write_report": "quadtune.report.report",
     # app
     "fit": "quadtune.app.api",
     "tune": "quadtune.app.api",
