@@ -47,6 +47,8 @@ def _add_payload_args(p):
 
 def _cmd_vehicle(args) -> int:
     summary = load_vehicle(args.file).summary(_payload(args))
+    for w in summary["warnings"]:
+        print(f"warning: {w}", file=sys.stderr)
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
@@ -155,6 +157,8 @@ def _spec_arg(args):
     spec = TuneSpec.from_toml(args.spec) if args.spec else TuneSpec()
     if getattr(args, "reference", None):
         spec = replace(spec, reference=args.reference)
+    if getattr(args, "firmware", None):
+        spec = replace(spec, firmware=args.firmware)
     return replace(spec, de_baseline=False) if args.no_de else spec
 
 
@@ -227,6 +231,11 @@ def _add_tuning_args(p) -> None:
     p.add_argument("--no-de", action="store_true", help="skip the differential-evolution baseline")
     p.add_argument("--no-report", action="store_true",
                    help="do not write report/ (of each group, for batch)")
+    p.add_argument("--firmware", metavar="NAME@VER",
+                   help="the FC's firmware, e.g. betaflight@4.5, px4@1.15, ardupilot@4.5: tune "
+                        "within its parameter ranges and controller structure and write only its "
+                        "file (default: the vehicle file's [fc] firmware, else one file per "
+                        "firmware family)")
 
 
 _PAPER_VEHICLE = "datasets/vehicles/paper_x.toml"   # the paper's quadcopter, in the repository

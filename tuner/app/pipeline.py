@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -56,15 +57,13 @@ class RunResult:
         dict of str -> pathlib.Path
             Every file written.
         """
-        from quadtune.firmware.formats import write_formats
-
         out = Path(out_dir)
         paths = {}
         if self.fit is not None:
             paths.update({f"fit_{k}": v for k, v in self.fit.save(out / "fit").items()})
         paths.update(self.tune.save(out))
-        paths.update(write_formats(self.tune.after, self.vehicle, out,
-                                   note=f"status: {self.tune.status}"))
+        for check in self.tune.firmware:   # each firmware's file, as the tuning checked it
+            paths.update({f"fc_{name}": p for name, p in check.file.write(out).items()})
         paths["params"] = write_text(out / rf.PARAMS_JSON,
                                      json.dumps(self.params.to_dict(), indent=2))
         if (out / rf.STEPS_CSV).is_file():
@@ -164,6 +163,17 @@ def recorded_references(runs, window_s: float) -> list[Reference]:
     return references
 
 
+def _with_vehicle_firmware(spec: TuneSpec, vehicle: Vehicle) -> TuneSpec:
+    """The spec with the vehicle file's ``[fc] firmware`` as its target when it names none."""
+    name = vehicle.fc.get("firmware") if isinstance(vehicle.fc, dict) else None
+    if spec.firmware is not None or name is None:
+        return spec
+    try:
+        return dataclasses.replace(spec, firmware=name)
+    except InputError as exc:
+        raise InputError(exc.message, path=vehicle.path, field="fc.firmware") from None
+
+
 def tune_recordings(recordings, *, vehicle: Vehicle | None = None, spec: TuneSpec = TuneSpec(),
                     payload=None, free=DEFAULT_FREE, fixed=None, do_fit: bool = True,
                     fit_result: FitResult | None = None) -> RunResult:
@@ -195,6 +205,12 @@ def tune_recordings(recordings, *, vehicle: Vehicle | None = None, spec: TuneSpe
     if payload is None:
         payload = next((r.payload for r in runs if r.payload is not None), None)
     spec = spec.with_payload(payload) if payload is not None else spec
+    spec = _with_vehicle_firmware(spec, vehicle)
+    for scenario in spec.all_scenarios():   # refused up front: no gains hold what cannot hover
+        lift = vehicle.lift_check(scenario.payload, spec.headroom)
+        if not lift.ok:
+            raise InputError(f"scenario '{scenario.name}': {lift.message}",
+                             path=vehicle.path, field="payload")
     references = (recorded_references(runs, spec.reference_window_s)
                   if spec.reference == "recorded" else [])
     result = tune(vehicle, params, current, run.fc, spec, references=references)

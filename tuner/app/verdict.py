@@ -27,7 +27,6 @@ __all__ = ["Decision", "decide", "constraint_checks", "firmware_rounding", "verd
 ROUNDING_CAVEAT_PCT = 1.0
 """A file value rounded further than this from the proposal [%] is a caveat: 1 % is below what
 a flight shows, yet a Betaflight integer at low gains can round by more."""
-_ROUNDING_REL = 1e-4  # a file's 6 significant digits, with room: 0.01 %
 
 
 @dataclass(kw_only=True)
@@ -43,7 +42,7 @@ def decide(run, out_dir) -> Decision:
     """The verdict of ``run`` (a RunResult) whose FC files were written into ``out_dir``."""
     result = run.tune.to_dict()
     checks = constraint_checks(result)
-    firmware = firmware_rounding(run.tune.before, run.tune.after, run.vehicle, Path(out_dir))
+    firmware = firmware_rounding(run, Path(out_dir))
     fit = run.fit.to_dict() if run.fit is not None else None
     return Decision(verdict=verdict(result, run.tune.before, run.tune.after, checks, firmware, fit),
                     checks=checks, firmware=firmware)
@@ -110,63 +109,45 @@ def constraint_checks(result: dict) -> list:
     return rows
 
 
-def _fc_files(out_dir: Path, vehicle: Vehicle, before: Gains, after: Gains):
-    """The one place that uses the firmware room. Per FC file written into ``out_dir``
-    (:func:`quadtune.firmware.formats.write_formats`): format, file name, its values, the
-    actuator effectiveness [N m per unit command], the current gains in the same units, the
-    exact (unrounded) proposal and each parameter's rounding step (None: none). Files that
-    are missing or cannot be read are skipped."""
-    from quadtune.firmware.defaults import DEFAULT_FIRMWARES
-    from quadtune.firmware.formats import FORMATS
-    from quadtune.firmware.propose import propose, read_params
+def firmware_rounding(run, out_dir: Path) -> dict:
+    """Per FC file the run wrote (``run.tune.firmware``, :mod:`quadtune.tuning.firmware_check`):
+    the current gains converted, the file's values, the exact proposal, the rounding [%], the
+    values the firmware would refuse, and the checks of what the rounded values fly;
+    family -> FirmwareRounding."""
+    from quadtune.firmware.propose import propose
 
-    for firmware in DEFAULT_FIRMWARES:
-        family = firmware.partition("@")[0]
-        name = FORMATS[family][0] if family in FORMATS else None
-        path = Path(out_dir) / name if name else None
-        if path is None or not path.is_file():
-            continue
-        try:
-            values = read_params(path, firmware)
-        except (OSError, InputError, ValueError):
-            continue
-        proposal, current = propose(vehicle, after, firmware), propose(vehicle, before, firmware)
-        numeric = lambda v: isinstance(v, (int, float)) and not isinstance(v, bool)  # noqa: E731
-        exact = {r.name: float(r.exact) for r in proposal.parameters if numeric(r.exact)}
-        conv = {r.name: r.written for r in current.parameters if numeric(r.written)}
-        steps = {r.name: r.step for r in proposal.parameters}
-        tau = dict(proposal.normalisation.torque_per_command)
-        yield family, name, values, tau, conv, exact, steps
-
-
-def _rounding_bound(exact: float, step: float | None) -> float:
-    """Largest difference the format's rounding explains: half the parameter's step (Betaflight:
-    integers), and 0.01 % for the file's digits."""
-    return _ROUNDING_REL * abs(exact) + 1e-9 + (0.5 * step if step else 0.0)
-
-
-def firmware_rounding(before: Gains, after: Gains, vehicle: Vehicle, out_dir: Path) -> dict:
-    """Per FC file in ``out_dir``: before (converted), after as in the file, exact proposal and
-    rounding [%]; format -> FirmwareRounding (files that are missing or unreadable are left out)."""
     out = {}
-    for fmt_key, name, values, tau, conv, exact, steps in _fc_files(out_dir, vehicle, before,
-                                                                     after):
-        rows, worst, mismatch = [], (0.0, None), []
-        for pname, value in values.items():
-            b, e = conv.get(pname), exact.get(pname)
-            err = (100 * abs(value - e) / abs(e)) if e not in (None, 0) else None
-            if fmt_key == "betaflight" and pname in conv:
-                value = int(round(value))
+    numeric = lambda v: isinstance(v, (int, float)) and not isinstance(v, bool)  # noqa: E731
+    for check in run.tune.firmware:
+        file = check.file
+        try:
+            current = {r.name: r.written for r in propose(run.vehicle, run.tune.before,
+                                                          check.label).parameters}
+        except InputError:
+            current = {}
+        rows, worst = [], (0.0, None)
+        for r in file.parameters:
+            if not numeric(r.written):
+                continue
+            e = float(r.exact) if numeric(r.exact) else None
+            err = None if r.rounding_pct is None else float(r.rounding_pct)
             if err is not None and err > worst[0]:
-                worst = (err, pname)
-            if e is not None and abs(value - e) > _rounding_bound(e, steps.get(pname)):
-                mismatch.append(pname)
-            rows.append(FirmwareRow(parameter=pname, before=b, after=value, exact=e,
-                                    rounding_pct=err))
-        out[fmt_key] = FirmwareRounding(format=fmt_key, file=name,
-                                        sha256=sha256(Path(out_dir) / name), tau_unit_nm=tau, rows=rows, largest_rounding_pct=worst[0],
-                                        largest_rounding_at=worst[1],
-                                        matches_proposal=not mismatch, mismatched=mismatch)
+                worst = (err, r.name)
+            b = current.get(r.name)
+            rows.append(FirmwareRow(parameter=r.name, before=b if numeric(b) else None,
+                                    after=r.written, exact=e, rounding_pct=err))
+        problems = [f"{p.parameter} = {p.value} {p.range}: {p.reason}" for p in file.problems]
+        if check.error:
+            problems.append(check.error)
+        failing = [f"{c.replace('_', ' ')} in scenario '{sc}'" for sc, c in check.failing]
+        out[file.firmware] = FirmwareRounding(
+            format=file.firmware, file=file.file_name, sha256=sha256(Path(out_dir) / file.file_name),
+            tau_unit_nm=dict(file.normalisation.torque_per_command), rows=rows,
+            largest_rounding_pct=worst[0], largest_rounding_at=worst[1],
+            matches_proposal=not problems, mismatched=[p.parameter for p in file.problems],
+            firmware=file.label, target=check.target, problems=problems, rounded=check.rounded,
+            flown_checks_hold=check.checks_hold, flown_failing=failing,
+            flown_objective=check.objective)
     return out
 
 
@@ -208,21 +189,29 @@ def verdict(result: dict, before: Gains, after: Gains, checks: list, firmware: d
     n_checks = sum(1 for c in checks if c.after_ok is not None)
     reasons, caveats = [], []
     margins_ok = pm_min >= pm_req and gm_min >= gm_req
-    fc_bad = [info for info in firmware.values() if not info.matches_proposal]
-    flash = (improved and safe and not failing and not same and margins_ok and not fc_bad
-             and math.isfinite(ratio) and ratio < 1)
+    targets = [i for i in firmware.values() if i.target]
+    considered = targets or list(firmware.values())
+    good = [i for i in considered if i.flashable]
+    bad = [i for i in firmware.values() if not i.flashable]
+    proposal_ok = (improved and safe and not failing and not same and margins_ok
+                   and math.isfinite(ratio) and ratio < 1)
+    flash = proposal_ok and bool(good) and not (targets and not targets[0].flashable)
     if flash:
-        headline = (f"The proposed gains lower the {agg} {measure} by {100 * (1 - ratio):.0f} % "
-                    f"(ratio {ratio:.3f}) and every constraint holds in every scenario "
-                    f"({len(scen)} scenarios, {n_checks} checks); smallest margins "
-                    f"{pm_min:.1f} deg phase (>= {fmt(pm_req)} required), "
-                    f"{fmt(gm_min, 3)} dB gain (>= {fmt(gm_req)}), disk margin {fmt(dm_min, 3)}.")
+        files = ", ".join(f"{i.file} ({i.firmware})" for i in good)
+        headline = (f"FLASH {files}: the proposed gains lower the {agg} {measure} by "
+                    f"{100 * (1 - ratio):.0f} % (ratio {ratio:.3f}) and every constraint holds in "
+                    f"every scenario ({len(scen)} scenarios, {n_checks} checks), also for the "
+                    f"files' rounded values; smallest margins {pm_min:.1f} deg phase "
+                    f"(>= {fmt(pm_req)} required), {fmt(gm_min, 3)} dB gain (>= {fmt(gm_req)}), "
+                    f"disk margin {fmt(dm_min, 3)}.")
+        if bad:
+            headline += " Not the other files: " + ", ".join(i.file for i in bad) + " (see below)."
     elif same:
         headline = ("No safe improvement was found: the proposal is the current gains, so there is "
                     "nothing to flash.")
-    elif fc_bad and improved and safe and not failing:
-        headline = ("The proposal passes its checks, but the FC parameter files do not hold it: "
-                    "do not flash them; write them again from gains.json.")
+    elif proposal_ok:
+        headline = ("The proposal passes its checks, but no parameter file can hold it as it "
+                    "is: do not flash them (see the parameters below).")
     else:
         headline = "The proposal is not both better and safe: keep the current gains."
     if not improved:
@@ -250,14 +239,17 @@ def verdict(result: dict, before: Gains, after: Gains, checks: list, firmware: d
     if fit is not None and not (fit.get("solver") or {}).get("converged", True):
         caveats.append("the model fit did not converge")
     for info in firmware.values():
-        if not info.matches_proposal:
-            reasons.append(f"{info.file} does not hold the proposal of gains.json "
-                           f"({', '.join(info.mismatched[:4])} differ beyond the format's "
-                           "rounding)")
-        elif info.largest_rounding_pct > ROUNDING_CAVEAT_PCT:
-            caveats.append(f"{info.label} stores {info.largest_rounding_at} "
+        where = f"{info.file} ({info.firmware})"
+        if info.problems:
+            reasons.append(f"DO NOT FLASH {where}: " + "; ".join(info.problems))
+        if info.flown_checks_hold is False:
+            reasons.append(f"DO NOT FLASH {where}: its rounded values fail "
+                           + ", ".join(info.flown_failing[:4]))
+        if info.matches_proposal and info.largest_rounding_pct > ROUNDING_CAVEAT_PCT:
+            caveats.append(f"{where} stores {info.largest_rounding_at} "
                            f"{info.largest_rounding_pct:.1f} % away from the proposal (the format's "
-                           "rounding; the checks used the exact gains)")
+                           "rounding; what the file flies was checked"
+                           + (" and passes)" if info.flown_checks_hold else ")"))
     caveats.append("evidence: simulation of the fitted model and margins linearised at hover; "
                    "confirm on the stand before free flight")
     return Verdict(decision="flash" if flash else "do not flash", flash=flash, headline=headline,

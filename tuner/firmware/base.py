@@ -251,6 +251,8 @@ class ControllerStructure:
         Whether the firmware closes a yaw angle loop in its angle mode.
     dynamic_d : bool
         Whether D changes with stick/gyro activity (Betaflight d_min/d_max).
+    shared_roll_pitch : tuple of str
+        Gains that roll and pitch share in one parameter (Betaflight's angle gain).
     notes : tuple of str
         What else differs from quadtune's model, in words.
     """
@@ -264,6 +266,7 @@ class ControllerStructure:
     integrator_limit_nm: tuple
     yaw_angle_loop: bool = True
     dynamic_d: bool = False
+    shared_roll_pitch: tuple = ()
     notes: tuple = ()
 
 

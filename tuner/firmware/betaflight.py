@@ -153,14 +153,13 @@ class BetaflightAdapter(FirmwareAdapter):
         return ControllerStructure(
             firmware=f"betaflight@{version}", d_on="measurement", gyro_filters=(),
             d_filters=d_filters,
-            output_filters={"roll": (), "pitch": (),
-                            "yaw": (FilterStage(kind="pt1", parameter="yaw_lowpass_hz",
-                                                cutoff_hz=params.get("yaw_lowpass_hz",
-                                                                     _YAW_LOWPASS_HZ)),)},
+            # yaw_lowpass_hz filters yaw P alone, not the axis output: a note, not an output filter
+            output_filters={"roll": (), "pitch": (), "yaw": ()},
             feedforward="setpoint_derivative", integrator_limit_nm=limits,
-            yaw_angle_loop=False, dynamic_d=dyn_d,
+            yaw_angle_loop=False, dynamic_d=dyn_d, shared_roll_pitch=("angle_p",),
             notes=("yaw I uses 2.5 x ITERM_SCALE (included in the conversion)",
-                   "yaw_lowpass_hz low-passes yaw P only",
+                   f"yaw_lowpass_hz ({params.get('yaw_lowpass_hz', _YAW_LOWPASS_HZ):g} Hz) "
+                   "low-passes yaw P only (not modelled)",
                    "gyro_lpf1/2, notches and RPM filter act before P, I and D (not modelled)",
                    "TPA lowers P and D above tpa_breakpoint; gains hold below it",
                    "iterm_relax and anti_gravity change I during stick moves",

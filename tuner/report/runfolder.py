@@ -107,7 +107,23 @@ class FirmwareRounding:
         Largest rounding of a file value against the exact proposal [%], at parameter
         ``largest_rounding_at``.
     matches_proposal : bool
-        Every value is the proposal up to the format's rounding; else ``mismatched`` names them.
+        Every value is inside the firmware's range and no proposed term is lost to rounding;
+        else ``mismatched`` names the parameters and ``problems`` says why.
+    firmware : str
+        ``"family@version"`` the file is written for.
+    target : bool
+        The spec's target firmware (its ranges bounded the NLP, its structure was simulated).
+    problems : list of str
+        Each value the firmware would refuse or that rounding removes: parameter, value, range.
+    rounded : bool
+        The file's rounded values fly gains other than the proposal, checked on their own.
+    flown_checks_hold : bool or None
+        Every constraint holds in every scenario for what the file flies (None: the file flies
+        the proposal itself, whose checks apply).
+    flown_failing : list of str
+        ``"check in scenario"`` that fail for what the file flies.
+    flown_objective : float or None
+        The objective of what the file flies.
     """
 
     format: str
@@ -119,6 +135,18 @@ class FirmwareRounding:
     largest_rounding_at: str | None = None
     matches_proposal: bool = True
     mismatched: list = field(default_factory=list)
+    firmware: str = ""
+    target: bool = False
+    problems: list = field(default_factory=list)
+    rounded: bool = False
+    flown_checks_hold: bool | None = None
+    flown_failing: list = field(default_factory=list)
+    flown_objective: float | None = None
+
+    @property
+    def flashable(self) -> bool:
+        """The file holds every value and what it flies passes every check."""
+        return self.matches_proposal and self.flown_checks_hold is not False
 
     @property
     def label(self) -> str:

@@ -5,6 +5,8 @@ Changing a value here changes the tuner's answers (gains.json, result.json): do 
 
 from __future__ import annotations
 
+from quadtune.firmware.defaults import DEFAULT_FIRMWARES as _FIRMWARE_DEFAULTS
+
 __all__ = [
     "TRUST_FACTOR", "RATE_I_MIN_FRACTION", "DE_MAXITER", "DE_POPSIZE", "DE_TOL", "MAX_ITER",
     "TIGHTEN_ROUNDS", "TIGHTEN_STEP", "MS_TIGHTEN", "SCREEN", "RANDOM_START_RANGE",
@@ -15,7 +17,7 @@ __all__ = [
     "SMOOTH_ABS_EPS", "SETTLE_EPS", "NLP_FREQUENCIES", "NLP_FREQ_MIN_HZ", "NLP_NYQUIST_FRACTION",
     "SUBSAMPLE", "IPOPT_OPTIONS", "SIMC_EXTRA_PERIODS", "SIMC_TAU_C_FACTOR", "SIMC_YAW_DETUNE",
     "SIMC_ANGLE_SEPARATION", "MARGIN_FREQUENCIES", "BODE_FREQUENCIES", "OMEGA_MIN_RAD_S",
-    "NYQUIST_FRACTION", "DISK_MARGIN_STRIDE", "STABLE_TOL",
+    "NYQUIST_FRACTION", "DISK_MARGIN_STRIDE", "STABLE_TOL", "DEFAULT_FIRMWARES", "FLOWN_RTOL",
 ]
 
 # -- the spec's defaults --------------------------------------------------------------------
@@ -83,3 +85,9 @@ OMEGA_MIN_RAD_S = 0.1       # lowest frequency [rad/s]: below every crossover of
 NYQUIST_FRACTION = 0.999    # highest frequency, a fraction of Nyquist (the response is periodic beyond)
 DISK_MARGIN_STRIDE = 10     # every 10th frequency for the disk margin (it is reported, not checked)
 STABLE_TOL = 1e-9           # eigenvalues within 1 - 1e-9 of the unit circle count as stable
+
+# -- the written parameter files --------------------------------------------------------------------
+# without a target firmware: one file per family, at the firmware room's default versions
+DEFAULT_FIRMWARES = _FIRMWARE_DEFAULTS
+FLOWN_RTOL = 1e-6           # a file whose gains are within 1e-6 of the proposal flies the proposal
+                            # (6 significant digits of the PX4/ArduPilot files): not checked again

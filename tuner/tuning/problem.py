@@ -129,13 +129,23 @@ class Problem:
         The current gains: the scale of the variables and the centre of the trust region.
     references : sequence of Reference
         The recorded references (``spec.reference == "recorded"``).
+    limits : dict, optional
+        ``{(axis, field): (low, high)}`` [physical units]: what the target firmware's parameter
+        ranges can represent (:func:`quadtune.tuning.firmware_check.gain_limits`); the NLP's
+        bounds are cut to them.
+    structure : dict, optional
+        :class:`~quadtune.model.ModelOptions` fields of the firmware's controller structure
+        (``d_term``, ``yaw_torque_cutoff_hz``).
+    tied_roll_pitch : tuple of str
+        Gains that roll and pitch share (one firmware parameter), tuned as one variable.
     """
 
     N_FREQ = NLP_FREQUENCIES
     SUBSAMPLE = SUBSAMPLE
 
     def __init__(self, spec: TuneSpec, scen_params: list, fc: FCConfig, current: Gains,
-                 references=()):
+                 references=(), limits: dict | None = None, structure: dict | None = None,
+                 tied_roll_pitch: tuple = ()):
         self.spec, self.fc, self.current = spec, fc, current
         self.scen_params = scen_params
         dt = fc.dt
@@ -143,18 +153,20 @@ class Problem:
         self.n = self.trajectories[0].n
         nd = max(int(math.ceil(max(p.delay for p in scen_params) / dt - 1e-9)), 0)
         self.smooth_opts = ModelOptions(loop_rate_hz=fc.loop_rate_hz, translation=False,
-                                        saturation="smooth", delay_steps=nd)
+                                        saturation="smooth", delay_steps=nd, **(structure or {}))
         self.hard_opts = replace(self.smooth_opts, saturation="hard")
         self.t = np.arange(self.n) * dt
         # decision variables
         g0 = current.to_vector()
         self.var_index = []  # list of lists of gain-vector indices per variable
         self.var_names = []
-        axes = ("roll", "yaw") if spec.tie_roll_pitch else AXES
-        for axis in axes:
+        tied = set(spec.variables) if spec.tie_roll_pitch else set(tied_roll_pitch)
+        for axis in AXES:
             for f in spec.variables:
+                if axis == "pitch" and f in tied:
+                    continue
                 idx = [GAIN_NAMES.index(f"{axis}.{f}")]
-                if spec.tie_roll_pitch and axis == "roll":
+                if axis == "roll" and f in tied:
                     idx.append(GAIN_NAMES.index(f"pitch.{f}"))
                 self.var_index.append(idx)
                 self.var_names.append(f"{'roll+pitch' if len(idx) > 1 else axis}.{f}")
@@ -177,6 +189,13 @@ class Problem:
             if field_name == "rate_i" and cur > 0:
                 lo_f = max(lo_f, spec.rate_i_min_fraction)
             self.lo[j], self.hi[j] = lo_f, spec.trust_factor
+            for (axis_k, field_k), (low, high) in (limits or {}).items():
+                if GAIN_NAMES.index(f"{axis_k}.{field_k}") in idx:
+                    # the firmware's range is hard; the trust region yields where they do not meet
+                    lo_j, hi_j = max(self.lo[j], low / self.scale[j]), min(self.hi[j], high / self.scale[j])
+                    if lo_j > hi_j:
+                        lo_j, hi_j = low / self.scale[j], high / self.scale[j]
+                    self.lo[j], self.hi[j] = lo_j, hi_j
         self.v_current = self.v_of(current, g0)
         self.g0 = g0
         # |S| = |1 + T| <= Ms at the plant input guarantees PM >= 2 asin(1/(2 Ms)) and

@@ -5,7 +5,7 @@ the run folder alone."""
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -79,6 +79,9 @@ class TuneResult:
         The hard-limited model of the checks (delay steps, loop rate).
     vehicle : Vehicle or None
         The nominal vehicle the gains are for.
+    firmware : list of FirmwareCheck
+        Each firmware's parameter file for the proposal and the checks of what its rounded
+        values fly (:mod:`quadtune.tuning.firmware_check`).
     """
 
     before: Gains
@@ -95,6 +98,7 @@ class TuneResult:
     fc: FCConfig
     model_options: ModelOptions
     vehicle: Vehicle | None = None
+    firmware: list = field(default_factory=list)
 
     @property
     def loop_rate_hz(self) -> float:
@@ -127,7 +131,8 @@ class TuneResult:
                 "scenarios": self.scenarios,
                 "baselines": {k: b.to_dict() for k, b in self.baselines.items()},
                 "solver": self.solver, "spec": self.spec.to_dict(),
-                "loop_rate_hz": self.loop_rate_hz, "delay_steps": self.delay_steps}
+                "loop_rate_hz": self.loop_rate_hz, "delay_steps": self.delay_steps,
+                "firmware": [c.to_dict() for c in self.firmware]}
 
     def to_pandas(self):
         """Per scenario and axis: metrics before and after."""

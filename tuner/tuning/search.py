@@ -11,6 +11,8 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from quadtune.model import FCConfig, Gains, InputError, PhysicalParams, Vehicle
+from quadtune.tuning.firmware_check import (check_files, gain_limits, snapper,
+                                            structure_options, target_firmwares, tied_gains)
 from quadtune.tuning.baselines import baseline_of, differential_evolution_baseline, simc_gains
 from quadtune.tuning.defaults import (IMPROVEMENT_TOL, MS_TIGHTEN, PULL_BACK_STEPS,
                                       RANDOM_START_RANGE, SCREEN, TIGHTEN_ROUNDS, TIGHTEN_STEP)
@@ -78,16 +80,27 @@ def _tighten_rounds(problem: Problem, runs: list, solver_stats: list, names) -> 
     return best, checked
 
 
-def _pull_back(problem: Problem, runs, solver_stats, best, checked, names, obj_before):
+def _pull_back(problem: Problem, runs, solver_stats, best, checked, names, obj_before,
+               snap=None):
     """Every candidate, best first, pulled back towards the current gains until it passes every
-    check and beats the current gains: (gains, evaluation, how) or (None, None, "")."""
+    check and beats the current gains: (gains, evaluation, how) or (None, None, "").
+
+    ``snap`` (a target firmware's :func:`~quadtune.tuning.firmware_check.snapper`) turns each
+    candidate into the gains its parameter file flies (None: the file cannot hold it); those
+    are what is checked and proposed."""
     spec = problem.spec
     order = np.argsort([s["objective_smooth"] for s in solver_stats])
     order = [best] + [k for k in order if k != best]
     for k in order:
         for alpha in PULL_BACK_STEPS:
             g = problem.gains_of(problem.v_current + alpha * (runs[k] - problem.v_current))
-            ev = checked[k] if alpha == 1.0 and k in checked else evaluate(problem, g, names)
+            if snap is not None:
+                g = snap(g)
+                if g is None:
+                    continue
+                ev = evaluate(problem, g, names)
+            else:
+                ev = checked[k] if alpha == 1.0 and k in checked else evaluate(problem, g, names)
             if all(e.ok for e in ev) and aggregate(spec, ev) < obj_before * (1 - IMPROVEMENT_TOL):
                 rounds = solver_stats[k].get("tightened_rounds", 0)
                 how = (f"IPOPT from the {solver_stats[k]['start']} start"
@@ -135,7 +148,10 @@ def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig 
         raise InputError("reference = 'recorded' needs recordings whose desired angles move",
                          field="reference")
     problem = Problem(spec, scen_params, fc, current,
-                      references if spec.reference == "recorded" else ())
+                      references if spec.reference == "recorded" else (),
+                      limits=gain_limits(vehicle, spec.firmware),
+                      structure=structure_options(spec.firmware, vehicle),
+                      tied_roll_pitch=tied_gains(spec.firmware))
     build_s = time.perf_counter() - t_start
 
     rng = np.random.default_rng(spec.seed)
@@ -167,7 +183,9 @@ def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig 
 
     best, checked = _tighten_rounds(problem, runs, solver_stats, names)
     chosen, chosen_eval, how = _pull_back(problem, runs, solver_stats, best, checked, names,
-                                          obj_before)
+                                          obj_before, snapper(vehicle, spec.firmware))
+    if chosen is not None and spec.firmware:
+        how += f", as {spec.firmware} stores it"
     if chosen is None:
         chosen, chosen_eval = current, before_eval
         current_ok = all(e.ok for e in before_eval)
@@ -183,6 +201,9 @@ def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig 
                  "classical_rule": baseline_of(spec, simc_eval, simc)}
     if spec.de_baseline:  # on the same cores as the IPOPT starts
         baselines["differential_evolution"] = differential_evolution_baseline(problem, names, n_threads)
+    firmware = check_files(vehicle, chosen, target_firmwares(spec),
+                           lambda g: evaluate(problem, g, names), lambda ev: aggregate(spec, ev),
+                           obj_after, spec.firmware, note=f"status: {status}")
     solver = {"starts": solver_stats, "threads": n_threads, "build_s": build_s, "nlp_s": nlp_s,
               "wall_time_s": time.perf_counter() - t_start, "variables": problem.var_names}
     return TuneResult(
@@ -190,4 +211,4 @@ def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig 
         objective_before=obj_before, objective_after=obj_after,
         results=[ScenarioResult(name=b.name, before=b, after=a) for b, a in zip(before_eval, chosen_eval)],
         baselines=baselines, solver=solver, spec=spec, fc=fc, model_options=problem.hard_opts,
-        vehicle=vehicle)
+        vehicle=vehicle, firmware=firmware)

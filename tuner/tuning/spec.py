@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from quadtune.model import AXES, InputError, Payload, PhysicalParams, Vehicle
+from quadtune.firmware.base import parse_firmware
 from quadtune.tuning.defaults import DE_MAXITER, MAX_ITER, RATE_I_MIN_FRACTION, TRUST_FACTOR
 
 __all__ = ["Scenario", "TuneSpec", "TUNABLE_GAINS", "scenario_params", "number"]
@@ -163,6 +164,12 @@ class TuneSpec:
     max_iter : int
         IPOPT iterations per start.
     seed : int
+    firmware : str or None
+        The flight controller's firmware, ``"family@version"`` (e.g. ``"betaflight@4.5"``,
+        ``"px4@1.15"``): the NLP is bounded by its parameter ranges (in physical units), the
+        model runs its controller structure (where D acts, the yaw torque low-pass) and only
+        its file is written. None: quadtune's generic loop, one file per firmware family, each
+        checked for what its rounded values fly.
     """
 
     scenarios: tuple = ()
@@ -194,8 +201,15 @@ class TuneSpec:
     de_maxiter: int = DE_MAXITER
     max_iter: int = MAX_ITER
     seed: int = 0
+    firmware: str | None = None
 
     def __post_init__(self):
+        if self.firmware is not None:
+            if not isinstance(self.firmware, str):
+                raise InputError(f"expected 'family@version' (a string), got {self.firmware!r}",
+                                 field="firmware")
+            adapter, version = parse_firmware(self.firmware)
+            object.__setattr__(self, "firmware", f"{adapter.family}@{version}")
         for name in _FLOAT_FIELDS:
             value = getattr(self, name)
             if value is None and name == "settling_time_s":

@@ -1,0 +1,125 @@
+"""Tuning for a firmware: the NLP stays inside the firmware's parameter ranges, the model runs its
+controller structure, the rounded file values are what the final checks simulate, and FLASH
+never stands beside a value the firmware would refuse."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from conftest import ROOT
+from quadtune.firmware.base import parse_firmware
+from quadtune.firmware.propose import physical_gains_of, propose
+from quadtune.model import FCConfig, Gains, InputError, Payload, load_vehicle
+from quadtune.tuning.firmware_check import gain_limits, structure_options
+from quadtune.tuning.tune import TuneSpec, tune
+
+RACER = ROOT / "datasets" / "vehicles" / "racer_5in.toml"
+FAST = TuneSpec(de_baseline=False, multistart=0, duration_s=1.0)
+
+
+@pytest.fixture(scope="module")
+def racer():
+    return load_vehicle(RACER)
+
+
+def _tune(vehicle, spec):
+    return tune(vehicle, vehicle.physical_params(), Gains.from_dict(vehicle.fc["gains"]),
+                FCConfig.from_vehicle(vehicle), spec)
+
+
+def test_spec_names_a_known_firmware():
+    assert TuneSpec(firmware="Betaflight@4.5").firmware == "betaflight@4.5"
+    with pytest.raises(InputError, match="unknown firmware"):
+        TuneSpec(firmware="inav@7")
+    with pytest.raises(InputError):
+        TuneSpec(firmware=4.5)
+    # the schema carries it through result.json
+    assert TuneSpec.from_dict(TuneSpec(firmware="px4@1.15").to_dict()).firmware == "px4@1.15"
+
+
+def test_structure_of_each_firmware(racer):
+    assert structure_options(None) == {}
+    assert structure_options("ardupilot@4.5", racer)["d_term"] == "error"
+    assert structure_options("betaflight@4.5", racer)["d_term"] == "measurement"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("firmware", ["betaflight@4.5", "px4@1.15", "ardupilot@4.5"])
+def test_racer_tuned_for_its_firmware_is_flashable(racer, firmware):
+    spec = replace(FAST, firmware=firmware,
+                   scenarios=(FAST.with_payload(Payload(0.05, (0, 0, 0.02))).scenarios))
+    res = _tune(racer, spec)
+    assert len(res.firmware) == 1 and res.firmware[0].target
+    check = res.firmware[0]
+    # every written value inside the firmware's range (its own definitions)
+    off = ("_FLTT", "_FLTE")   # ArduPilot: 0 turns these filters off (AC_PID::get_filt_alpha)
+    for row in check.file.parameters:
+        if not isinstance(row.written, (int, float)) or (row.name.endswith(off) and row.written == 0):
+            continue
+        assert row.minimum is None or row.written >= row.minimum - 1e-9, row
+        assert row.maximum is None or row.written <= row.maximum + 1e-9, row
+    # the NLP respected the ranges: the proposal lies in the representable box
+    for (axis, field), (low, high) in gain_limits(racer, firmware).items():
+        if field in spec.variables:
+            v = getattr(getattr(res.after, axis), field)
+            assert low * (1 - 1e-6) <= v <= high * (1 + 1e-6), (axis, field, v, low, high)
+    # what the file flies is what was checked
+    flown = physical_gains_of(check.file)
+    assert np.allclose(flown.to_vector(), check.flown.to_vector())
+    if res.safe and res.improved:
+        assert check.file.representable, check.file.problems
+        assert check.checks_hold in (None, True)
+    # the checked model ran the firmware's structure
+    assert res.model_options.d_term == structure_options(firmware, racer)["d_term"]
+
+
+def test_rounding_to_zero_is_a_problem(racer):
+    g = Gains.from_dict(racer.fc["gains"])
+    tiny = g.replace_axis("roll", rate_i=1e-6)   # Betaflight's integer i_roll rounds this to 0
+    file = propose(racer, tiny, "betaflight@4.5")
+    assert not file.representable
+    assert any(p.parameter == "i_roll" for p in file.problems)
+    flown = physical_gains_of(file)
+    assert flown.roll.rate_i == 0.0   # the term the quad no longer has
+
+
+def test_no_flash_beside_a_refused_value():
+    """The main job's vehicle: its yaw needs p_yaw far above Betaflight's 250, so the verdict
+    may flash PX4's file but never Betaflight's."""
+    from quadtune.app.verdict import verdict
+    from quadtune.report.runfolder import FirmwareRounding
+
+    good = FirmwareRounding(format="px4", file="px4.params", sha256=None, tau_unit_nm=None,
+                            firmware="px4@1.16")
+    bad = FirmwareRounding(format="betaflight", file="betaflight_cli.txt", sha256=None,
+                           tau_unit_nm=None, matches_proposal=False, mismatched=["p_yaw"],
+                           problems=["p_yaw = 796 [0, 250]: above the maximum"],
+                           firmware="betaflight@4.5")
+    result = {"improved": True, "safe": True, "status": "improved",
+              "objective": {"measure": "itae", "aggregate": "worst", "before": 1.0, "after": 0.5,
+                            "ratio": 0.5},
+              "scenarios": [{"name": "nominal", "after": {"axes": {
+                  a: {"phase_margin_deg": 50.0, "gain_margin_db": 10.0, "disk_margin": 0.9}
+                  for a in ("roll", "pitch", "yaw")}}}],
+              "spec": {}}
+    g0 = Gains.from_dict(load_vehicle(RACER).fc["gains"])
+    g1 = g0.replace_axis("roll", rate_p=0.31)
+    v = verdict(result, g0, g1, [], {"px4": good, "betaflight": bad}, None)
+    assert v.flash and "px4.params" in v.headline and "betaflight_cli.txt" in v.headline
+    assert any("DO NOT FLASH betaflight_cli.txt" in r and "p_yaw" in r for r in v.reasons)
+    # a target firmware whose file cannot hold the proposal: no FLASH at all
+    v = verdict(result, g0, g1, [], {"betaflight": replace(bad, target=True),
+                                     "px4": good}, None)
+    assert not v.flash
+    # rounded values that fail a check: no FLASH for that file
+    failing = replace(good, rounded=True, flown_checks_hold=False,
+                      flown_failing=["overshoot in scenario 'nominal'"])
+    v = verdict(result, g0, g1, [], {"px4": failing}, None)
+    assert not v.flash and any("rounded values fail" in r for r in v.reasons)
+
+
+def test_parse_firmware_lists_known_versions():
+    with pytest.raises(InputError) as exc:
+        parse_firmware("betaflight@9.9")
+    assert "betaflight@4.5" in str(exc.value)

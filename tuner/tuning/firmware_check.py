@@ -1,0 +1,184 @@
+"""What the written parameter files fly: each firmware's file from the proposal, the gains its
+rounded values represent, and those gains checked on the hard model like the proposal.
+
+A term rounded to 0 is a term the quadcopter no longer has; a value outside the firmware's
+range is refused by the firmware. So the verdict judges the files, not the exact proposal:
+:func:`check_files` writes each file's content (:func:`quadtune.firmware.propose.propose`), takes
+back the physical gains it flies (:func:`~quadtune.firmware.propose.physical_gains_of`), and
+evaluates them on the same hard model and constraints when they differ from the proposal.
+
+With a target firmware (``TuneSpec.firmware``), :func:`gain_limits` bounds the NLP by that
+firmware's parameter ranges (in physical units) and :func:`structure_options` makes the model
+run its controller structure (where D acts, the yaw torque low-pass).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from quadtune.model import AXES, Gains, InputError, Vehicle
+
+from quadtune.firmware.base import FirmwareFile
+from quadtune.firmware.propose import (controller_structure, physical_bounds, physical_gains_of,
+                                       propose)
+from quadtune.tuning.defaults import DEFAULT_FIRMWARES, FLOWN_RTOL
+
+__all__ = ["FirmwareCheck", "target_firmwares", "structure_options", "tied_gains", "snapper",
+           "gain_limits", "check_files"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class FirmwareCheck:
+    """One firmware's file for the proposal and whether what it flies passes the checks.
+
+    Attributes
+    ----------
+    file : FirmwareFile
+        The file's content, its parameter rows and the values it cannot hold (``problems``).
+    flown : Gains
+        The physical gains the written (rounded) values represent.
+    rounded : bool
+        ``flown`` differs from the proposal (relative tolerance
+        :data:`~quadtune.tuning.defaults.FLOWN_RTOL`), so it was checked on its own.
+    evaluations : list of ScenarioEvaluation or None
+        The hard-model checks of ``flown`` per scenario (None: the proposal's own apply).
+    objective : float
+        The spec's aggregate objective of ``flown`` (the proposal's when not rounded).
+    target : bool
+        The spec's target firmware: its structure was simulated and its ranges bounded the NLP.
+    error : str
+        Why the file's values stand for no valid gains (e.g. a cutoff of 0), or "".
+    """
+
+    file: FirmwareFile
+    flown: Gains
+    rounded: bool
+    evaluations: list | None
+    objective: float
+    target: bool
+    error: str = ""
+
+    @property
+    def label(self) -> str:
+        """``"family@version"``."""
+        return self.file.label
+
+    @property
+    def checks_hold(self) -> bool | None:
+        """Every constraint holds for the flown gains in every scenario (None: not checked
+        separately, the proposal's checks apply)."""
+        return None if self.evaluations is None else all(e.ok for e in self.evaluations)
+
+    @property
+    def failing(self) -> list:
+        """``(scenario, check)`` that fail for the flown gains."""
+        return [(e.name, k) for e in (self.evaluations or []) for k, ok in e.checks.items() if not ok]
+
+    def to_dict(self) -> dict:
+        """JSON-ready summary (result.json's ``firmware``)."""
+        return {"firmware": self.label, "file": self.file.file_name, "target": self.target,
+                "representable": self.file.representable,
+                "problems": [{"parameter": p.parameter, "value": p.value, "range": p.range,
+                              "reason": p.reason} for p in self.file.problems],
+                "rounded": self.rounded, "checks_hold": self.checks_hold,
+                "failing": [{"scenario": s, "check": c} for s, c in self.failing],
+                "objective": self.objective, "flown": self.flown.to_dict(), "error": self.error}
+
+
+def target_firmwares(spec) -> tuple:
+    """The firmwares whose files a run writes: the spec's target, or one default version of
+    each family (:data:`~quadtune.tuning.defaults.DEFAULT_FIRMWARES`)."""
+    return (spec.firmware,) if spec.firmware else DEFAULT_FIRMWARES
+
+
+def structure_options(firmware: str | None, vehicle: Vehicle | None = None) -> dict:
+    """The :class:`~quadtune.model.ModelOptions` fields of the firmware's controller structure
+    (``d_term``, ``yaw_torque_cutoff_hz``); empty for None (quadtune's generic loop)."""
+    if not firmware:
+        return {}
+    s = controller_structure(firmware, vehicle=vehicle)
+    # the output filters low-pass the whole axis output (PX4 MC_YAW_TQ_CUTOFF)
+    yaw = [f.cutoff_hz for f in s.output_filters.get("yaw", ()) if f.cutoff_hz > 0]
+    return {"d_term": s.d_on, "yaw_torque_cutoff_hz": float(yaw[0]) if yaw else 0.0}
+
+
+def tied_gains(firmware: str | None) -> tuple:
+    """The gains roll and pitch share in one of the firmware's parameters (empty for None)."""
+    return controller_structure(firmware).shared_roll_pitch if firmware else ()
+
+
+def snapper(vehicle: Vehicle, firmware: str | None):
+    """``Gains -> Gains or None``: the gains the firmware's file for them flies, or None when
+    the file cannot hold them (a value out of range, a term lost to rounding); None for no
+    firmware."""
+    if not firmware:
+        return None
+
+    def snap(gains: Gains):
+        file = propose(vehicle, gains, firmware)
+        if not file.representable:
+            return None
+        try:
+            return physical_gains_of(file)
+        except InputError:
+            return None
+
+    return snap
+
+
+def gain_limits(vehicle: Vehicle, firmware: str | None) -> dict:
+    """``{(axis, field): (low, high)}`` [physical units]: what the firmware's parameter ranges
+    can represent (empty for None)."""
+    if not firmware:
+        return {}
+    bounds = physical_bounds(vehicle, firmware)
+    return {(axis, name): (float(r.low), float(r.high))
+            for axis in AXES for name, r in bounds.axis(axis).items()}
+
+
+def check_files(vehicle: Vehicle, gains: Gains, firmwares, evaluate_gains, aggregate_of,
+                proposal_objective: float, target: str | None, note: str = "") -> list:
+    """Each firmware's file for ``gains`` and the hard-model checks of what it flies.
+
+    Parameters
+    ----------
+    vehicle : Vehicle
+        The nominal vehicle (the FC's configuration).
+    gains : Gains
+        The proposal (physical units).
+    firmwares : sequence of str
+        ``"family@version"`` of each file to write.
+    evaluate_gains : callable
+        ``Gains -> list of ScenarioEvaluation`` on the run's hard model.
+    aggregate_of : callable
+        ``list of ScenarioEvaluation -> float``, the spec's objective.
+    proposal_objective : float
+        The proposal's objective (used when the file holds the proposal exactly).
+    target : str or None
+        The spec's target firmware.
+    note : str
+        One line for the files' headers.
+
+    Returns
+    -------
+    list of FirmwareCheck
+    """
+    out = []
+    g0 = gains.to_vector()
+    for fw in firmwares:
+        file = propose(vehicle, gains, fw, note=note)
+        try:
+            flown = physical_gains_of(file)
+        except InputError as exc:   # written values that no physical gains match
+            out.append(FirmwareCheck(file=file, flown=gains, rounded=True, evaluations=None,
+                                     objective=float("nan"), target=bool(target) and fw == target,
+                                     error=str(exc)))
+            continue
+        rounded = not np.allclose(flown.to_vector(), g0, rtol=FLOWN_RTOL, atol=0.0)
+        evaluations = evaluate_gains(flown) if rounded else None
+        objective = aggregate_of(evaluations) if rounded else proposal_objective
+        out.append(FirmwareCheck(file=file, flown=flown, rounded=rounded, evaluations=evaluations,
+                                 objective=float(objective), target=bool(target) and fw == target))
+    return out
