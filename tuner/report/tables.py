@@ -130,7 +130,16 @@ def build_tables(run: RunData) -> list:
         if tau:
             note += ("; actuator effectiveness [N m per unit command] "
                      + ", ".join(f"{a} {fmt(tau[a])}" for a in AXES))
-        tables.append(Table(key=f"fc_{fmt_key}", title=f"{info.label} parameters ({info.file})",
+        fw = info.firmware or info.label
+        if info.flashable:
+            note = (f"FLASH-able for {fw}: every value in the firmware's range"
+                    + ("; what the rounded values fly passes every check" if info.rounded else "")
+                    + ". " + note)
+        else:
+            why = list(info.problems) + [f"the rounded values fail {f}" for f in info.flown_failing]
+            note = f"DO NOT FLASH for {fw}: " + "; ".join(why) + ". " + note
+        tables.append(Table(key=f"fc_{fmt_key}", title=f"{fw} parameters ({info.file})"
+                                                      + ("" if info.flashable else ": DO NOT FLASH"),
                             columns=["parameter", "before", "after (file)", "after (exact)",
                                      "rounding [%]"],
                             kinds=["text", "num", "num", "num", "num"], rows=rows, note=note,
