@@ -12,6 +12,9 @@ __all__ = [
     "MIN_CORRELATION", "MIN_THRUST_FRACTION", "MIN_THRUST_N", "PWM_RANGE_US",
     "PX4_MIN_OVERLAP", "QUATERNION_NORM_TOLERANCE", "RAD_COMPANION_MAX", "RAD_MAX",
     "RATIO_TOLERANCE", "SLOPE_GRID_POINTS", "THRUST_NOISE_N", "TORQUE_CORRELATION_MIN",
+    "ANGLE_LIMIT_DEG", "MIN_DURATION_S", "MIN_MOTION_DEG", "RATE_LIMIT_DEG_S",
+    "SPIKE_FLOOR", "SPIKE_MAD_FACTOR", "SPIKE_WINDOW", "THRUST_LIMIT_FACTOR",
+    "THRUST_WARN_FRACTION",
 ]
 
 # ---- the recording's time base ----------------------------------------------------------------
@@ -79,3 +82,36 @@ TORQUE_CORRELATION_MIN = 0.9
 SLOPE_GRID_POINTS = 50
 """Commands at which the thrust fit's slope is checked for monotonicity: fine enough for a
 quadratic."""
+
+
+# ---- plausibility of a recording against its vehicle (check_plausible) -----------------------
+THRUST_LIMIT_FACTOR = 1.5
+"""Thrust above this multiple of the vehicle's ``thrust_max`` is an error: no motor delivers 50 %
+more than its rated maximum, so the value is a unit error, a broken load cell or another vehicle."""
+THRUST_WARN_FRACTION = 0.1
+"""Thrust beyond the motor range by more than this share of the range (but below
+:data:`THRUST_LIMIT_FACTOR`) is a warning: load-cell noise and a conservative rating stay within
+10 %, more means the vehicle file's limits or the tare are off."""
+ANGLE_LIMIT_DEG = 360.0
+"""|roll|, |pitch|, |yaw| and their setpoints beyond one full turn [deg] are no Euler angles
+(logged yaw wraps at +-180 deg; a stand cannot turn further)."""
+RATE_LIMIT_DEG_S = 5000.0
+"""|p|, |q|, |r| and their setpoints beyond this [deg/s] are no body rates: FC gyros saturate at
+2000-4000 deg/s."""
+MIN_DURATION_S = 0.5
+"""A recording shorter than this [s] is an error: it cannot hold one attitude step and its
+settling (attitude dynamics >= 0.1 s, motor lags and delays up to 0.1 s)."""
+MIN_MOTION_DEG = 0.5
+"""Recorded angles and setpoints whose peak-to-peak range stays below this [deg] on every axis
+hold no excitation (the stand's angle noise is ~0.1 deg); a warning, as a hover replay may want it."""
+SPIKE_WINDOW = 5
+"""Samples of the running median a sample is compared with: an odd window that keeps steps
+(a median preserves edges) and removes one- and two-sample spikes."""
+SPIKE_MAD_FACTOR = 12.0
+"""A sample farther than this many robust standard deviations (1.4826 x the median absolute
+deviation of the residual to the running median) from the running median is a spike: Gaussian
+noise exceeds 12 sigma with probability ~1e-32, so a genuine signal is never flagged."""
+SPIKE_FLOOR = {"angle": 2.0, "rate": 100.0, "thrust": 0.1}
+"""Smallest spike reported per kind of column [deg, deg/s, share of the motor range]: a clean
+(simulated) signal has a residual MAD near zero, so departures below these are sensor
+resolution, not spikes."""

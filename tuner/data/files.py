@@ -45,8 +45,11 @@ def data_path(path: Path) -> Path:
                          path=path)
     if not path.exists():
         raise InputError("file not found", path=path)
+    if path.is_dir():
+        raise InputError("is a folder; expected a recording (CSV or Parquet table)", path=path)
     if not path.is_file():
-        raise InputError("not a file", path=path)
+        raise InputError("not a regular file (a FIFO, device or socket); expected a recording",
+                         path=path)
     return path
 
 
@@ -151,7 +154,8 @@ def write_recording_files(frame: pd.DataFrame, meta: Mapping, path: str | os.Pat
     if not overwrite:
         for out in (target, side):
             if out.exists():
-                raise InputError("file exists; pass overwrite=True to replace it", path=out)
+                raise InputError("file exists; pass overwrite=True to replace it", path=out,
+                                 field="overwrite")
     frame = frame[["t"] + [c for c in frame.columns if c != "t"]]
     if suffix == ".csv":
         payload = frame.to_csv(index=False, lineterminator="\n",

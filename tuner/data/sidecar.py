@@ -238,6 +238,10 @@ def check_sidecar(meta: dict, path, data_path) -> None:
              f"{', '.join(FIRMWARES)}")
     if "loop_rate_hz" in fc:
         number("fc.loop_rate_hz", fc["loop_rate_hz"], positive=True)
+    if "rate_max_deg_s" in fc:                   # roll, pitch, yaw [deg/s]
+        numbers("fc.rate_max_deg_s", fc["rate_max_deg_s"], 3, positive=True)
+    if "i_limit_nm" in fc:                       # roll, pitch, yaw [N m]
+        numbers("fc.i_limit_nm", fc["i_limit_nm"], 3, non_negative=True)
     gains = fc.get("gains", {})
     if not isinstance(gains, Mapping):
         fail("fc.gains", f"expected a table, found {gains!r}")

@@ -13,14 +13,17 @@ import pandas as pd
 
 from quadtune.model.errors import InputError
 
-from quadtune.data.columns import CMD_COLUMNS, THRUST_COLUMNS
-from quadtune.data.defaults import (CMD_TOLERANCE, DEG_COMPANION_MIN, DERIVATIVE_SMOOTHING_S,
-                                    GAP_FACTOR, MIN_CORRELATION, RAD_COMPANION_MAX, RAD_MAX,
-                                    RATIO_TOLERANCE, THRUST_NOISE_N)
+from quadtune.data.columns import ANGLE_COLUMNS, CMD_COLUMNS, RATE_COLUMNS, THRUST_COLUMNS
+from quadtune.data.defaults import (ANGLE_LIMIT_DEG, CMD_TOLERANCE, DEG_COMPANION_MIN,
+                                    DERIVATIVE_SMOOTHING_S, GAP_FACTOR, MIN_CORRELATION,
+                                    MIN_DURATION_S, MIN_MOTION_DEG, RAD_COMPANION_MAX, RAD_MAX,
+                                    RATE_LIMIT_DEG_S, RATIO_TOLERANCE, SPIKE_FLOOR,
+                                    SPIKE_MAD_FACTOR, SPIKE_WINDOW, THRUST_LIMIT_FACTOR,
+                                    THRUST_NOISE_N, THRUST_WARN_FRACTION)
 from quadtune.data.sidecar import check_sidecar
 from quadtune.data.table import Recording, find_gaps
 
-__all__ = ["validate_recording"]
+__all__ = ["check_plausible", "validate_recording"]
 
 _DEG_PER_RAD = 180.0 / math.pi
 _RATE_PARTNER = {"roll": "p", "pitch": "q", "yaw": "r"}
@@ -145,6 +148,101 @@ def validate_recording(rec: Recording, *, allow_gaps: bool = False,
     frame = pd.DataFrame(values)
     frame = frame[["t"] + [c for c in frame.columns if c != "t"]]
     return Recording(frame, meta, rec.path)
+
+
+def check_plausible(rec: Recording, *, thrust_range: tuple[float, float],
+                    min_duration_s: float = MIN_DURATION_S) -> tuple[str, ...]:
+    """Check a validated recording against physics and its vehicle's motors.
+
+    Errors (the data cannot be used): thrust above :data:`THRUST_LIMIT_FACTOR` x the motors'
+    maximum, angles beyond :data:`ANGLE_LIMIT_DEG`, rates beyond :data:`RATE_LIMIT_DEG_S`, a
+    recording shorter than ``min_duration_s``. Warnings (it may still be usable, but no gains
+    should be flashed from it unseen): thrust outside the motor range by more than
+    :data:`THRUST_WARN_FRACTION` of it, no motion on any axis (:data:`MIN_MOTION_DEG`), spikes
+    (samples more than :data:`SPIKE_MAD_FACTOR` robust standard deviations off the running
+    median of :data:`SPIKE_WINDOW` samples).
+
+    Parameters
+    ----------
+    rec : Recording
+        Validated (:func:`validate_recording`): float columns, ``t`` increasing.
+    thrust_range : (float, float)
+        The vehicle's motor range ``thrust_min, thrust_max`` [N].
+    min_duration_s : float
+        Shortest usable recording [s].
+
+    Returns
+    -------
+    tuple of str
+        One line per warning, naming the file and the column.
+
+    Raises
+    ------
+    InputError
+        Naming the file, column and row of the first implausible value.
+    """
+    data, path = rec.data, rec.path
+    lo, hi = (float(v) for v in thrust_range)
+    name_of = path.name if path is not None else "recording"
+    if rec.duration < min_duration_s:
+        raise InputError(f"recording of {len(data)} samples spans {rec.duration:.3g} s, shorter "
+                         f"than the {min_duration_s:g} s one attitude step and its settling need",
+                         path=path, field="t")
+    limits = [(c, ANGLE_LIMIT_DEG, "deg") for c in ANGLE_COLUMNS]
+    limits += [(c, RATE_LIMIT_DEG_S, "deg/s") for c in RATE_COLUMNS]
+    limits += [(c, THRUST_LIMIT_FACTOR * hi, "N") for c in THRUST_COLUMNS]
+    limits.append(("throttle", 4 * THRUST_LIMIT_FACTOR * hi, "N"))
+    for name, limit, unit in limits:
+        if name not in data:
+            continue
+        x = data[name].to_numpy(float)
+        bad = np.abs(x) > limit
+        if bad.any():
+            k = int(np.argmax(bad))
+            what = (f"{THRUST_LIMIT_FACTOR:g} x the motors' maximum {hi:g} N" if unit == "N"
+                    else "the physical bound")
+            raise InputError(f"implausible value {x[k]:.6g} {unit}: beyond {limit:.6g} {unit} "
+                             f"({what}); a unit error or a corrupt sample", path=path,
+                             field=name, row=_row(rec, k))
+    warnings = []
+    slack = THRUST_WARN_FRACTION * (hi - lo)
+    for name in THRUST_COLUMNS:
+        if name in data:
+            x = data[name].to_numpy(float)
+            if x.max() > hi + slack or x.min() < lo - slack:
+                warnings.append(f"{name_of}: column {name} spans {x.min():.4g}..{x.max():.4g} N, "
+                                f"outside the motor range {lo:g}..{hi:g} N of the vehicle file")
+    moving = [c for c in ANGLE_COLUMNS if c in data
+              and np.ptp(np.unwrap(data[c].to_numpy(float), period=360.0)) >= MIN_MOTION_DEG]
+    if any(c in data for c in ANGLE_COLUMNS) and not moving:
+        warnings.append(f"{name_of}: no motion: every angle and setpoint column stays within "
+                        f"{MIN_MOTION_DEG:g} deg; nothing to identify")
+    spiky = [(c, "angle") for c in ANGLE_COLUMNS if c in data and not c.endswith("_sp")]
+    spiky += [(c, "rate") for c in ("p", "q", "r") if c in data]
+    spiky += [(c, "thrust") for c in THRUST_COLUMNS if c in data]
+    for name, kind in spiky:
+        x = data[name].to_numpy(float)
+        if kind == "angle":
+            x = np.unwrap(x, period=360.0)
+        floor = SPIKE_FLOOR[kind] * ((hi - lo) if kind == "thrust" else 1.0)
+        rows = _spikes(x, floor)
+        if rows.size:
+            warnings.append(f"{name_of}: column {name} has {rows.size} spike(s) (first at row "
+                            f"{_row(rec, int(rows[0]))}, {x[rows[0]]:.4g}) that the fit would "
+                            "chase; check the sensor or cut them out")
+    return tuple(warnings)
+
+
+def _spikes(x: np.ndarray, floor: float) -> np.ndarray:
+    """Indices of samples far from the running median (robust MAD test)."""
+    half = SPIKE_WINDOW // 2
+    if x.size < SPIKE_WINDOW:
+        return np.array([], dtype=int)
+    padded = np.pad(x, half, mode="edge")
+    median = np.median(np.lib.stride_tricks.sliding_window_view(padded, SPIKE_WINDOW), axis=1)
+    residual = x - median
+    sigma = 1.4826 * float(np.median(np.abs(residual - np.median(residual))))
+    return np.flatnonzero(np.abs(residual) > max(SPIKE_MAD_FACTOR * sigma, floor))
 
 
 def _check_angle_units(values: dict[str, np.ndarray], path) -> None:

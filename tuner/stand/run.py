@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import difflib
 import math
 from dataclasses import dataclass
 
@@ -10,8 +11,11 @@ import numpy as np
 from quadtune.model import (FCConfig, Gains, InputError, ModelOptions, Payload, PhysicalParams,
                             Vehicle, load_vehicle, vehicle_from_dict)
 
+from quadtune.data.columns import (CANONICAL_UNITS, SETPOINT_COLUMNS, THRUST_COLUMNS,
+                                   require_columns)
 from quadtune.data.sidecar import vehicle_path
 from quadtune.data.recording import Recording
+from quadtune.data.validate import check_plausible
 from quadtune.stand.defaults import LOOP_RATE_TOLERANCE, MAX_DELAY_S
 
 __all__ = ["StandRun", "stand_run", "vehicle_of", "payload_of"]
@@ -44,7 +48,12 @@ def payload_of(rec: Recording) -> Payload | None:
     table = rec.meta.get("payload")
     if not table or not table.get("mass_kg"):
         return None
-    return Payload(float(table["mass_kg"]), tuple(table.get("offset_m", (0.0, 0.0, 0.0))))
+    try:
+        return Payload(float(table["mass_kg"]), tuple(table.get("offset_m", (0.0, 0.0, 0.0))))
+    except (InputError, TypeError, ValueError) as exc:
+        field = getattr(exc, "field", None) or "payload"
+        raise InputError(getattr(exc, "message", str(exc)), path=rec.sidecar_path or rec.path,
+                         field=field) from None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -75,6 +84,10 @@ class StandRun:
         Recorded roll, pitch, yaw [rad].
     thrust : numpy.ndarray (N, 4) or None
         Recorded thrusts [N].
+    warnings : tuple of str
+        Why the data may mislead a fit though they load (spikes, thrust outside the motor range,
+        no motion, a payload the motors cannot hold): one line each, naming file and column. A
+        run with warnings must not lead to gains being flashed unseen.
     """
 
     recording: Recording
@@ -88,6 +101,7 @@ class StandRun:
     setpoints: np.ndarray
     angles: np.ndarray | None
     thrust: np.ndarray | None
+    warnings: tuple = ()
 
     @property
     def n(self) -> int:
@@ -101,6 +115,18 @@ class StandRun:
                              path=self.recording.sidecar_path or self.recording.path,
                              field="fc.gains")
         return self.gains
+
+    def require_columns(self, columns, purpose: str) -> "StandRun":
+        """Check that the recording has ``columns``; return ``self`` for chaining.
+
+        Raises
+        ------
+        InputError
+            Naming the missing columns and any close matches among the columns found.
+        """
+        require_columns(self.recording.columns, columns, purpose=purpose,
+                        path=self.recording.path)
+        return self
 
 
 def stand_run(rec: Recording, vehicle: Vehicle | None = None, *, rotational: str = "paper",
@@ -125,16 +151,22 @@ def stand_run(rec: Recording, vehicle: Vehicle | None = None, *, rotational: str
     Raises
     ------
     InputError
-        No vehicle, invalid gains, or a sample period other than the FC loop period.
+        No vehicle, invalid gains or ``[fc]`` settings, a sidecar layout other than the
+        vehicle's, a sample period other than the FC loop period, an incomplete or misspelt
+        group of columns (setpoints, angles, thrusts), or implausible values
+        (:func:`quadtune.data.validate.check_plausible`).
     """
     vehicle = vehicle_of(rec, vehicle)
     payload = payload_of(rec)
-    fc_meta = dict(vehicle.fc)
-    fc_meta.update({k: v for k, v in rec.meta.get("fc", {}).items()
-                    if k in ("loop_rate_hz", "rate_max_deg_s", "i_limit_nm")})
-    fc = FCConfig.from_vehicle(vehicle, fc_meta)
-    dt = rec.dt
     where = rec.sidecar_path or rec.path
+    layout = rec.layout
+    if layout is not None and layout != vehicle.layout.name:
+        raise InputError(f"motor layout {layout!r} differs from the vehicle's "
+                         f"{vehicle.layout.name!r} ({vehicle.path or 'inline vehicle'}): the "
+                         "motor numbering of the thrust and command columns would be wrong",
+                         path=where, field="vehicle.layout")
+    fc = _fc_config(vehicle, rec.meta.get("fc", {}), where)
+    dt = rec.dt
     if abs(dt * fc.loop_rate_hz - 1) > LOOP_RATE_TOLERANCE:
         raise InputError(f"sample period {dt:.6g} s does not match the FC loop rate "
                          f"{fc.loop_rate_hz:g} Hz; resample the recording to the loop rate",
@@ -153,6 +185,13 @@ def stand_run(rec: Recording, vehicle: Vehicle | None = None, *, rotational: str
     elif "gains" in vehicle.fc:
         gains = Gains.from_dict(vehicle.fc["gains"], path=vehicle.path, prefix="fc.gains")
     data = rec.data
+    for group in (SETPOINT_COLUMNS, ("roll", "pitch", "yaw"), THRUST_COLUMNS):
+        _check_group(rec, group)
+    warnings = check_plausible(rec, thrust_range=(fc.thrust_min, fc.thrust_max))
+    if payload is not None:
+        lift = vehicle.lift_check(payload)
+        if not lift.ok:
+            warnings += (f"{where}: [payload]: {lift.message}",)
     n = len(data)
     sp = np.zeros((n, 4))
     for i, axis in enumerate(("roll", "pitch", "yaw")):
@@ -167,4 +206,30 @@ def stand_run(rec: Recording, vehicle: Vehicle | None = None, *, rotational: str
         thrust = np.column_stack([data[f"thrust_{i}"].to_numpy(float) for i in range(1, 5)])
     return StandRun(recording=rec, vehicle=vehicle, payload=payload, params=params, gains=gains,
                     fc=fc, options=options, t=rec.t - rec.t[0], setpoints=sp, angles=angles,
-                    thrust=thrust)
+                    thrust=thrust, warnings=warnings)
+
+
+def _fc_config(vehicle: Vehicle, sidecar_fc, where) -> FCConfig:
+    """The FC settings: the vehicle's ``[fc]`` with the sidecar's loop rate and limits; an error
+    names the file the bad value came from."""
+    keys = ("loop_rate_hz", "rate_max_deg_s", "i_limit_nm")
+    own = {k: v for k, v in sidecar_fc.items() if k in keys}
+    try:
+        return FCConfig.from_vehicle(vehicle, {**vehicle.fc, **own})
+    except InputError as exc:
+        key = (exc.field or "").removeprefix("fc.").split("[")[0]
+        raise InputError(exc.message, path=where if key in own else vehicle.path,
+                         field=exc.field) from None
+
+
+def _check_group(rec: Recording, group) -> None:
+    """Columns that only make sense together: all or none, and none misspelt."""
+    present = [c for c in group if rec.has(c)]
+    if present:
+        require_columns(rec.columns, group, purpose=f"the group {', '.join(group)}",
+                        path=rec.path)
+        return
+    unknown = [c for c in rec.columns if c not in CANONICAL_UNITS]
+    if any(difflib.get_close_matches(c, unknown, n=1, cutoff=0.75) for c in group):
+        require_columns(rec.columns, group, purpose=f"the group {', '.join(group)}",
+                        path=rec.path)

@@ -29,7 +29,7 @@ from quadtune.data.atomic import write_bytes
 from quadtune.data.columns import GRAMS_FORCE_TO_N
 from quadtune.data.defaults import (ESC_RANGE_US, MIN_THRUST_FRACTION, MIN_THRUST_N,
                                     SLOPE_GRID_POINTS, TORQUE_CORRELATION_MIN)
-from quadtune.data.importers.registry import Importer, register
+from quadtune.data.importers.registry import Importer, check_input_file, register
 from quadtune.data.sidecar import sidecar_path
 
 __all__ = ["IMPORTER", "MOTOR_CURVE_COLUMNS", "MotorCurveTable", "ThrustCurveFit",
@@ -98,7 +98,8 @@ class MotorCurveTable:
             if self.path is not None and out.resolve() == self.path.resolve():
                 raise InputError("refusing to overwrite the input file", path=out)
             if out.exists() and not overwrite:
-                raise InputError("file exists; pass overwrite=True to replace it", path=out)
+                raise InputError("file exists; pass overwrite=True to replace it", path=out,
+                                 field="overwrite")
         meta = {k: (dict(v) if isinstance(v, dict) else v) for k, v in self.meta.items()}
         if fit is not None:
             meta["motor_curve"] = {k: v for k, v in fit.to_dict().items() if v is not None}
@@ -213,8 +214,7 @@ def read_rcbench(path: str | os.PathLike, *,
     if not high_us > low_us:
         raise InputError(f"esc_range_us must be (low, high) with high > low, got {esc_range_us}",
                          field="esc_range_us")
-    if not path.is_file():
-        raise InputError("file not found", path=path)
+    check_input_file(path)
     try:
         text = path.read_bytes().decode("utf-8-sig")
     except (OSError, UnicodeDecodeError) as exc:

@@ -14,8 +14,8 @@ from pathlib import Path
 
 from quadtune.model.errors import InputError
 
-__all__ = ["Importer", "detect_kind", "get_importer", "import_log", "importers", "kinds",
-           "register", "require_magic"]
+__all__ = ["Importer", "check_input_file", "detect_kind", "get_importer", "import_log",
+           "importers", "kinds", "read_head", "register", "require_magic"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -110,6 +110,39 @@ def get_importer(kind: str) -> Importer:
     return _REGISTRY[kind]
 
 
+def check_input_file(path: Path) -> None:
+    """Raise :class:`InputError` unless ``path`` is an existing regular file.
+
+    Missing, a folder, and a special file (FIFO, device, socket: reading one may block) are
+    told apart in the message.
+    """
+    if path.is_file():
+        return
+    if path.is_dir():
+        raise InputError("is a folder; expected a log file", path=path)
+    if path.exists():
+        raise InputError("not a regular file (a FIFO, device or socket); expected a log file",
+                         path=path)
+    raise InputError("file not found", path=path)
+
+
+def read_head(path: Path, length: int) -> bytes:
+    """The first ``length`` bytes of the regular file ``path``.
+
+    Raises
+    ------
+    InputError
+        If it is not a regular file (:func:`check_input_file`) or cannot be read
+        (permissions, I/O error), naming the file and the reason.
+    """
+    check_input_file(path)
+    try:
+        with open(path, "rb") as handle:
+            return handle.read(length)
+    except OSError as exc:
+        raise InputError(f"cannot read the file ({exc.strerror or exc})", path=path) from None
+
+
 def require_magic(path: Path, magic: bytes, what: str) -> None:
     """Raise :class:`InputError` unless ``path`` is a file that starts with ``magic``.
 
@@ -121,10 +154,7 @@ def require_magic(path: Path, magic: bytes, what: str) -> None:
     what : str
         The format's name in the message (``"ULog file"`` -> "not a ULog file").
     """
-    if not path.is_file():
-        raise InputError("file not found", path=path)
-    with open(path, "rb") as handle:
-        head = handle.read(len(magic))
+    head = read_head(path, len(magic))
     if head != magic:
         raise InputError(f"not a {what}: expected it to start with {magic!r}, found {head!r}",
                          path=path)
@@ -143,12 +173,9 @@ def detect_kind(path: str | os.PathLike) -> str:
         If the file is missing or of no registered kind.
     """
     path = Path(path)
-    if not path.is_file():
-        raise InputError("file not found", path=path)
     registered = importers()
     length = max((len(imp.magic) for imp in registered if imp.magic), default=0)
-    with open(path, "rb") as handle:
-        head = handle.read(length)
+    head = read_head(path, length)
     for imp in registered:
         if imp.magic is not None and head.startswith(imp.magic):
             return imp.kind
@@ -199,5 +226,13 @@ def import_log(path: str | os.PathLike, out_dir: str | os.PathLike, *, kind: str
     path = Path(path)
     out_dir = Path(out_dir)
     importer = get_importer(detect_kind(path) if kind is None else kind)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    check_input_file(path)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InputError("the output folder is an existing file; give a folder",
+                         path=out_dir, field="out_dir")
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"cannot create the output folder ({exc.strerror or exc})",
+                         path=out_dir, field="out_dir") from None
     return importer.convert(path, out_dir, overwrite=overwrite)
