@@ -179,8 +179,9 @@ def _cmd_tune(args) -> int:
         failed = [k for k, ok in sc["after"]["checks"].items() if not ok]
         print(f"  {sc['name']}: {'all constraints hold' if not failed else 'FAILS ' + ', '.join(failed)}")
     print(res.status)
-    print(f"wrote {args.out} ({len(saved.paths)} files; report: "
-          f"{Path(args.out) / 'report' / 'report.html'})")
+    report = saved.paths.get("html")
+    print(f"wrote {args.out} ({len(saved.paths)} files"
+          + (f"; report: {report})" if report is not None else "; no report)"))
     if not res.safe or not res.improved:
         print("quadtune tune: no safe improvement; the current gains are proposed", file=sys.stderr)
         return 3
@@ -354,8 +355,59 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+_CLI_NAMES = {"overwrite": "--force", "out_dir": "--out"}
+"""Library argument names an InputError may name, and the command-line flag the user sets."""
+
+_POSITIONAL = {"dataset": "DATASET", "file": "FILE", "in_dir": "DIR", "log": "LOG",
+               "run_dir": "RUN_DIR"}
+"""Positional arguments by their ``dest``, as the usage line names them."""
+
+
+def _input_message(exc: InputError) -> str:
+    """``exc`` in the words of the command line (``--force``, not ``overwrite=True``)."""
+    flag = _CLI_NAMES.get(exc.field)
+    if flag is None:
+        return str(exc)
+    message = exc.message.replace(f"{exc.field}=True", flag)
+    if flag not in message:
+        message = f"{message} ({flag})"
+    return str(InputError(message, path=exc.path, row=exc.row))
+
+
+def _argument_of(args, filename) -> str | None:
+    """The command-line argument whose path is ``filename`` or a folder holding it."""
+    if filename is None:
+        return None
+    target = Path(str(filename)).absolute()
+    for dest, value in vars(args).items():
+        for item in value if isinstance(value, list) else [value]:
+            if not isinstance(item, str) or not item:
+                continue
+            given = Path(item).absolute()
+            if target == given or given in target.parents:
+                return _POSITIONAL.get(dest, "--" + dest.replace("_", "-"))
+    return None
+
+
+def _os_message(exc: OSError, args) -> str:
+    """One line for a file-system error: the file, the reason, the argument that named it."""
+    where = exc.filename
+    flag = _argument_of(args, where)
+    if where is None and getattr(args, "out", None):
+        where, flag = args.out, "--out"               # a write that failed inside --out
+    reason = exc.strerror or str(exc)
+    told = f" (given by {flag})" if flag else ""
+    return f"{where}: {reason}{told}" if where is not None else reason
+
+
 def main(argv=None) -> int:
-    """Run the ``quadtune`` command; returns the exit status."""
+    """Run the ``quadtune`` command; returns the exit status.
+
+    :class:`~quadtune.model.InputError` and file-system errors (an :class:`OSError` with an
+    ``errno``: unreadable, missing, a folder, read-only, disk full) print one line naming the
+    file and exit with 2; :class:`~quadtune.model.NumericalError` exits with 3. Anything else
+    is a bug and keeps its traceback.
+    """
     import logging
 
     logging.basicConfig(level=logging.WARNING, format="quadtune: %(message)s")
@@ -364,7 +416,12 @@ def main(argv=None) -> int:
     try:
         return args.func(args)
     except InputError as exc:
-        print(f"quadtune {args.command}: error: {exc}", file=sys.stderr)
+        print(f"quadtune {args.command}: error: {_input_message(exc)}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        if exc.errno is None:                          # not the file system's: a bug
+            raise
+        print(f"quadtune {args.command}: error: {_os_message(exc, args)}", file=sys.stderr)
         return 2
     except NumericalError as exc:
         print(f"quadtune {args.command}: numerical failure: {exc}", file=sys.stderr)

@@ -14,7 +14,7 @@ from quadtune.model import InputError, load_vehicle
 from quadtune.app.defaults import (DEMO_MANOEUVRE_S, DEMO_STEP_DEG, DEMO_STEP_S,
                                    SIMULATE_DURATION_S)
 
-__all__ = ["Saved", "load_recordings", "simulate_to_csv", "replay_to_folder", "fit_to_folder",
+__all__ = ["Saved", "load_recordings", "require_fit_columns", "simulate_to_csv", "replay_to_folder", "fit_to_folder",
            "fit_rate_to_folder", "tune_to_folder", "write_demo"]
 
 
@@ -51,6 +51,46 @@ def load_recordings(paths) -> list:
 
 def _vehicle(path):
     return load_vehicle(path) if path else None
+
+
+_ANGLES = ("roll", "pitch", "yaw")
+_MOTOR_PARAMETERS = ("tau_motor", "delay", "tema_alpha", "gain_", "offset_")
+"""Free parameters (names or prefixes) only the recorded thrusts identify: the motor's lag, delay,
+filter and thrust curve act on the angles only through the thrusts."""
+
+
+def require_fit_columns(recordings, mode: str, free, purpose: str) -> None:
+    """Check that every recording has the columns a fit of ``free`` in ``mode`` needs.
+
+    ``closed_loop``: the desired angles (the loop's input) and the angles (its output); the
+    thrusts ``thrust_1..4`` when a motor parameter is free. ``open_loop``: thrusts and angles.
+
+    Raises
+    ------
+    InputError
+        Naming the recording, the missing columns and close matches among its columns.
+    """
+    from quadtune.data.columns import SETPOINT_COLUMNS, THRUST_COLUMNS, require_columns
+
+    motor = [n for n in free if n.startswith(_MOTOR_PARAMETERS)]
+    for rec in recordings:
+        wanted = list(_ANGLES)
+        if mode == "closed_loop":
+            wanted = list(SETPOINT_COLUMNS) + wanted
+        if mode != "closed_loop" or motor:
+            wanted += THRUST_COLUMNS
+        why = purpose if mode != "closed_loop" or not motor else (
+            f"{purpose} (free {', '.join(motor)}: identified from the thrusts)")
+        require_columns(rec.columns, wanted, purpose=why, path=rec.path)
+
+
+def _out_folder(out_dir) -> Path:
+    """``out_dir`` as a Path, refused when it is an existing file (not a folder)."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise InputError("the output folder is an existing file; give a folder", path=out,
+                         field="--out")
+    return out
 
 
 def simulate_to_csv(vehicle_file, out, *, manoeuvre: str | None = None,
@@ -93,6 +133,7 @@ def replay_to_folder(dataset, out_dir, *, vehicle_file=None, rotational: str = "
     """Drive the model with a recording's thrusts (:func:`quadtune.stand.replay.replay`); save."""
     from quadtune.stand.replay import replay
 
+    _out_folder(out_dir)
     result = replay(load_recordings([dataset])[0], _vehicle(vehicle_file), rotational=rotational)
     return Saved(result=result, paths=result.save(out_dir))
 
@@ -108,8 +149,11 @@ def fit_to_folder(datasets, out_dir, *, vehicle_file=None, free=None, mode: str 
     from quadtune.identify.fit import DEFAULT_FREE, fit
 
     options = {} if validation_fraction is None else {"validation_fraction": validation_fraction}
-    result = fit(load_recordings(datasets), _vehicle(vehicle_file),
-                 list(DEFAULT_FREE if free is None else free), mode=mode, fixed=fixed,
+    _out_folder(out_dir)
+    recordings = load_recordings(datasets)
+    free = list(DEFAULT_FREE if free is None else free)
+    require_fit_columns(recordings, mode, free, purpose=f"the {mode.replace('_', '-')} fit")
+    result = fit(recordings, _vehicle(vehicle_file), free, mode=mode, fixed=fixed,
                  rotational=rotational, **options)
     return Saved(result=result, paths=result.save(out_dir))
 
@@ -123,6 +167,7 @@ def fit_rate_to_folder(log, out_dir, *, horizon_s: float | None = None) -> Saved
     from quadtune.app.flight_log import read_flight_log, save_rate_fit
 
     options = {} if horizon_s is None else {"horizon_s": horizon_s}
+    _out_folder(out_dir)
     result = fit_rate_loop(read_flight_log(log), **options)
     return Saved(result=result, paths=save_rate_fit(result, out_dir))
 
@@ -138,10 +183,14 @@ def tune_to_folder(datasets, out_dir, *, vehicle_file=None, spec=None, payload=N
     from quadtune.identify.fit import DEFAULT_FREE
     from quadtune.tuning.tune import TuneSpec
 
-    run = tune_recordings(load_recordings(datasets), vehicle=_vehicle(vehicle_file),
+    _out_folder(out_dir)
+    recordings = load_recordings(datasets)
+    free = list(DEFAULT_FREE if free is None else free)
+    if do_fit:
+        require_fit_columns(recordings, "closed_loop", free, purpose="tune (its closed-loop fit)")
+    run = tune_recordings(recordings, vehicle=_vehicle(vehicle_file),
                           spec=spec if spec is not None else TuneSpec(), payload=payload,
-                          free=list(DEFAULT_FREE if free is None else free), fixed=fixed,
-                          do_fit=do_fit)
+                          free=free, fixed=fixed, do_fit=do_fit)
     paths = run.save(out_dir)
     if report:
         from quadtune.report.report import write_report
