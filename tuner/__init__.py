@@ -7,7 +7,13 @@ fast and a CLI worker loads only what it runs)::
     import quadtune as qt
     rec = qt.load_recording("datasets/generated/paper_pitch_fig16.csv")
     fit = qt.fit([rec, "datasets/generated/paper_ident_chirp.csv"])
-    run = qt.tune(fit, qt.TuneSpec(payload_mass_kg=0.1))
+    run = qt.tune(fit, payload=qt.Payload(0.1, (0.0, 0.0, 0.05)))
+    print(run.tune.to_pandas())
+
+Units: SI inside the model (kg, m, s, N, N m, rad); angles in recordings, tables and reports in
+degrees; every setting and column name ends in its unit (``_deg``, ``_s``, ``_hz``, ``_db``,
+``_kg``, ``_pct`` ...), and a name without one is a fraction or a factor (see
+:class:`quadtune.tuning.spec.TuneSpec`).
 
 The subpackages, arrows pointing down (a room imports only from the rooms below it):
 
@@ -56,6 +62,8 @@ _FACE = {
     "loop_margins": "quadtune.tuning.margins",
     # firmware
     "write_formats": "quadtune.firmware.formats",
+    "propose": "quadtune.firmware.propose",
+    "read_params": "quadtune.firmware.propose",
     # report
     "write_report": "quadtune.report.report",
     # app

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from quadtune.model import InputError, Payload, Vehicle
 
+from quadtune.identify.defaults import VALIDATION_FRACTION
 from quadtune.identify.fit import DEFAULT_FREE, FitResult
 from quadtune.identify.fit import fit as _fit_runs
 from quadtune.tuning.tune import TuneSpec
@@ -28,28 +29,39 @@ which costs about 4 s a call and is a baseline for the report, not part of the a
 
 
 def fit(recordings, *, vehicle: Vehicle | None = None, free=DEFAULT_FREE, fixed: dict | None = None,
-        mode: str = "closed_loop") -> FitResult:
+        mode: str = "closed_loop", validate=None,
+        validation_fraction: float = VALIDATION_FRACTION) -> FitResult:
     """Fit the physical parameters of one vehicle to its recordings.
 
     Parameters
     ----------
     recordings : path, Recording, StandRun, or a sequence of them
+        Recordings of one vehicle on the stand, with setpoints and the FC gains they flew.
     vehicle : Vehicle, optional
         Overrides the sidecars' vehicle file.
     free : sequence of str
-        Parameters to fit (:data:`quadtune.identify.fit.FREE_PARAMETERS`).
+        Parameters to fit, of :data:`quadtune.identify.fit.FREE_PARAMETERS` (``"ixx"`` [kg m^2],
+        ``"tau_motor"`` [s], ``"delay"`` [s], ...).
     fixed : dict, optional
         Values [SI units] replacing the nominal ones of parameters that are not free.
     mode : {"closed_loop", "open_loop"}
+        Closed loop: the recorded setpoints drive the model with the recorded FC gains.
+    validate : path, Recording, StandRun, or a sequence of them, optional
+        Whole recordings held out of the fit, on which the fitted model is checked
+        (``validation_["held_out_recordings"]``).
+    validation_fraction : float
+        Final fraction of each fitted recording held out (0..0.9).
 
     Returns
     -------
     FitResult
         Estimates with 95 % intervals; ``runs_`` holds the interpreted recordings, so that
-        :func:`tune` can reuse them.
+        :func:`tune` can reuse them; ``simulate`` / ``predict`` give the model's response to
+        any recording [deg].
     """
     runs = interpret(recordings, vehicle)
-    return _fit_runs(runs, runs[0].vehicle, free, fixed=fixed, mode=mode)
+    return _fit_runs(runs, runs[0].vehicle, free, fixed=fixed, mode=mode, validate=validate,
+                     validation_fraction=validation_fraction)
 
 
 def tune(data, spec: TuneSpec | None = None, *, payload: Payload | None = None,
@@ -60,16 +72,21 @@ def tune(data, spec: TuneSpec | None = None, *, payload: Payload | None = None,
     Parameters
     ----------
     data : FitResult, or path / Recording / StandRun / a sequence of them
-        A :class:`FitResult` is reused with its recordings, their gains and FC settings.
+        A :class:`FitResult` is reused with its recordings, their gains and FC settings (no
+        refit; a sweep over payloads or specs also reuses the compiled tuning problem).
     spec : TuneSpec, optional
         Default :data:`LIBRARY_SPEC` (the CLI's defaults without the differential-evolution
-        baseline).
+        baseline, which costs about 4 s a call).
     payload : Payload, optional
-        The payload scenario (replaces the spec's and the recordings' payload).
+        Mass [kg], offset and size [m]: one scenario ``"payload +<g> g"`` added to the spec's
+        scenarios, in place of the recordings' own payload (which is added when this is None).
+        The spec's scenarios always stay.
     vehicle : Vehicle, optional
         Overrides the sidecars' vehicle file (recordings only).
-    free, fixed : optional
-        The fit's free and fixed parameters (recordings only).
+    free : sequence of str
+        The fit's free parameters (recordings only; see :func:`fit`).
+    fixed : dict, optional
+        The fit's fixed parameters [SI] (recordings only).
     do_fit : bool
         False: tune the nominal vehicle file as it is (recordings only).
 
@@ -85,6 +102,13 @@ def tune(data, spec: TuneSpec | None = None, *, payload: Payload | None = None,
     if payload is not None and not isinstance(payload, Payload):
         raise InputError(f"expected a Payload, got {type(payload).__name__}", field="payload")
     if isinstance(data, FitResult):
+        extra = [name for name, given in (("vehicle", vehicle is not None),
+                                          ("free", tuple(free) != tuple(DEFAULT_FREE)),
+                                          ("fixed", fixed is not None), ("do_fit", not do_fit))
+                 if given]
+        if extra:
+            raise InputError(f"{extra} apply to recordings, not to a FitResult (which is reused "
+                             "as fitted)", field=extra[0])
         if not data.runs_:
             raise InputError("this FitResult holds no recordings to tune from (was it loaded "
                              "from fit.json?); pass the recordings instead", field="data")

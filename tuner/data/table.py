@@ -20,8 +20,10 @@ import pandas as pd
 
 from quadtune.model.errors import InputError
 
-from quadtune.data.columns import ANGLE_COLUMNS, CANONICAL_UNITS, describe_columns
+from quadtune.data.columns import (ANGLE_COLUMNS, CANONICAL_UNITS, CMD_COLUMNS, RATE_COLUMNS,
+                                   THRUST_COLUMNS, describe_columns)
 from quadtune.data.defaults import GAP_FACTOR, GRID_ROUNDING
+from quadtune.data.atomic import save_figure
 from quadtune.data.files import write_recording_files
 from quadtune.data.sidecar import plain, sidecar_path, vehicle_path
 
@@ -82,6 +84,16 @@ class Recording:
     def columns(self) -> tuple[str, ...]:
         """Column names (``t`` first once validated)."""
         return tuple(str(c) for c in self.data.columns)
+
+    @property
+    def name(self) -> str:
+        """What the recording is called in tables and warnings: its file name, else the
+        sidecar's ``[recording] name``, else ``"recording"``."""
+        if self.path is not None:
+            return self.path.name
+        table = self.meta.get("recording")
+        named = table.get("name") if isinstance(table, Mapping) else None
+        return str(named) if named else "recording"
 
     @property
     def sidecar_path(self) -> Path | None:
@@ -222,6 +234,61 @@ class Recording:
     def to_pandas(self) -> pd.DataFrame:
         """A copy of :attr:`data`."""
         return self.data.copy()
+
+    def plot(self, path: str | os.PathLike | None = None, columns: Iterable[str] | None = None):
+        """The recorded signals against time, one panel per quantity and unit.
+
+        Panels, in this order, for the columns present: attitude (``roll, pitch, yaw`` solid,
+        their setpoints ``*_sp`` dashed) [deg], body rates [deg/s], thrusts [N], motor
+        commands [-]; ``columns`` draws the given ones instead, one panel per unit.
+
+        Parameters
+        ----------
+        path : path-like, optional
+            Write the figure there as PNG (and close it).
+        columns : iterable of str, optional
+            Columns to draw (default: all of the groups above that are present).
+
+        Returns
+        -------
+        matplotlib.figure.Figure
+
+        Raises
+        ------
+        InputError
+            A requested column the recording does not have, or nothing to draw.
+        """
+        import matplotlib.pyplot as plt
+
+        if columns is None:
+            groups = [[c for c in g if self.has(c)]
+                      for g in (ANGLE_COLUMNS, RATE_COLUMNS, THRUST_COLUMNS, CMD_COLUMNS)]
+        else:
+            columns = [columns] if isinstance(columns, str) else list(columns)
+            self.require(columns, purpose="the plot")
+            by_unit: dict = {}
+            for c in columns:
+                by_unit.setdefault(CANONICAL_UNITS.get(c, "-"), []).append(c)
+            groups = list(by_unit.values())
+        groups = [g for g in groups if g]
+        if not groups:
+            raise InputError("nothing to plot: none of the angle, rate, thrust or command "
+                             f"columns; columns found: {describe_columns(self.data.columns)}",
+                             path=self.path)
+        fig, axes = plt.subplots(len(groups), 1, figsize=(9, 2.2 * len(groups) + 0.6),
+                                 sharex=True, squeeze=False)
+        t = self.t
+        for ax, group in zip(axes[:, 0], groups):
+            for c in group:
+                ax.plot(t, self.data[c].to_numpy(float), lw=1, label=c,
+                        ls="--" if c.endswith("_sp") else "-")
+            unit = CANONICAL_UNITS.get(group[0], "-")
+            ax.set_ylabel(f"[{unit}]")
+            ax.legend(fontsize=7, loc="upper right", ncol=min(len(group), 6))
+            ax.grid(alpha=0.3)
+        axes[-1, 0].set_xlabel("time [s]")
+        fig.suptitle(self.name, fontsize=10)
+        return save_figure(fig, path)
 
     # ---- writing ---------------------------------------------------------------------------
     def save(self, path: str | os.PathLike, *, overwrite: bool = False,

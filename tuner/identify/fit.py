@@ -39,11 +39,19 @@ from quadtune.identify.defaults import CLOSED_LOOP_SE_FACTOR, DEFAULT_FREE, FREE
 from quadtune.identify.lsq import (LsqResult, bread, correlation_length, gauss_newton,
                                    newey_west, sandwich, white_covariance)
 from quadtune.identify.parameters import Directions, directions, stand_runs, with_fixed
-from quadtune.identify.result import FitResult, FitTrace
+from quadtune.identify.result import FitResult, FitTrace, start_state
 from quadtune.identify.summary import identifiability_warning, rms, summarise
 from quadtune.stand.run import StandRun
 
-__all__ = ["FREE_PARAMETERS", "DEFAULT_FREE", "CLOSED_LOOP_SE_FACTOR", "FitResult", "fit"]
+__all__ = ["FREE_PARAMETERS", "DEFAULT_FREE", "CLOSED_LOOP_SE_FACTOR", "CORRELATION_WARNING",
+           "EXCITATION_SPAN_DEG", "FitResult", "fit", "check_free"]
+
+CORRELATION_WARNING = 0.9
+"""|correlation| of two estimates above which the fit warns: their data barely tell them apart."""
+
+EXCITATION_SPAN_DEG = 1.0
+"""A held-out block whose setpoints move less than this [deg] tests settling only, not the
+dynamics (a step of the Fig. 16 sequence is 5-15 deg)."""
 
 _ANGLE_ROWS = [OUTPUT_NAMES.index(n) for n in ("roll", "pitch", "yaw")]
 _THRUST_ROWS = [OUTPUT_NAMES.index(f"thrust_{i}") for i in range(1, 5)]
@@ -172,17 +180,13 @@ def _closed_loop_data(run: StandRun, dirs: Directions, theta_nom, sigma_deg, sig
     weight = np.zeros((7, n))
     meas[:3] = run.angles.T
     weight[:3] = 1.0 / math.radians(sigma_deg)
-    x0_thrust = None
     if run.thrust is not None:
         meas[3:] = run.thrust.T
         weight[3:] = 1.0 / sigma_n
-        # the stand starts at rest: average out the first samples' noise
-        x0_thrust = run.thrust[:D.THRUST_START_SAMPLES].mean(axis=0)
     n_fit = n - int(round(validation_fraction * n))
     mask = np.zeros(n, bool)
     mask[:n_fit] = True
-    x0 = problem.loop.initial_state(run.params, thrust=x0_thrust)
-    x0[6:9] = run.angles[0]
+    x0 = start_state(problem.loop, run, run.params)
     data = _Data(run=run, theta_nom=theta_nom, x0=x0, setpoints=run.setpoints.T,
                  p_nom=run.params.to_vector(), dmat=dirs.matrix, gains=gains.to_vector(),
                  fc=run.fc.to_vector(), meas=meas, weight=weight * mask[None, :], fit_mask=mask,
@@ -193,7 +197,7 @@ def _closed_loop_data(run: StandRun, dirs: Directions, theta_nom, sigma_deg, sig
 def fit(recordings, vehicle=None, free=DEFAULT_FREE, *, mode: str = "closed_loop",
         validation_fraction: float = D.VALIDATION_FRACTION, sigma_deg: float = D.SIGMA_DEG,
         sigma_n: float = D.SIGMA_N, rotational: str = D.ROTATIONAL, max_iter: int = D.MAX_ITER,
-        fixed: dict | None = None) -> FitResult:
+        fixed: dict | None = None, validate=None) -> FitResult:
     """Fit physical parameters to one or more recordings of one vehicle.
 
     Parameters
@@ -210,7 +214,10 @@ def fit(recordings, vehicle=None, free=DEFAULT_FREE, *, mode: str = "closed_loop
         Parameters to fit (:data:`FREE_PARAMETERS`); shared by all recordings.
     mode : {"closed_loop", "open_loop"}
     validation_fraction : float
-        Final fraction of each recording held out of the fit and used to validate it.
+        Final fraction of each recording held out of the fit and used to validate it (0..0.9).
+        ``validation_["per_recording"]`` names each recording, the held-out block [s] and
+        whether its setpoints move there (``excited``); a block without excitation tests
+        settling only and is flagged in ``warnings_``.
     sigma_deg, sigma_n : float
         Residual scales of angles [deg] and thrusts [N] (relative weights).
     rotational : str
@@ -221,6 +228,10 @@ def fit(recordings, vehicle=None, free=DEFAULT_FREE, *, mode: str = "closed_loop
         Values [SI] that replace the nominal ones of parameters that are not free, e.g.
         ``{"c_m": 0.0145}`` from a thrust-stand measurement (inertia names: the vehicle
         without payload).
+    validate : path, Recording, StandRun, or a sequence of them, optional
+        Whole recordings held out of the fit: the fitted and the nominal model are simulated on
+        each (:meth:`FitResult.validate`), and the RMS errors land in
+        ``validation_["held_out_recordings"]``. They do not change the estimates.
 
     Returns
     -------
@@ -235,6 +246,7 @@ def fit(recordings, vehicle=None, free=DEFAULT_FREE, *, mode: str = "closed_loop
     """
     if mode not in ("closed_loop", "open_loop"):
         raise InputError(f"expected mode 'closed_loop' or 'open_loop', got '{mode}'", field="mode")
+    check_free(free)
     if mode == "open_loop":
         from quadtune.identify.open_loop import fit_open_loop
 
@@ -243,14 +255,9 @@ def fit(recordings, vehicle=None, free=DEFAULT_FREE, *, mode: str = "closed_loop
     if not 0 <= validation_fraction < D.VALIDATION_FRACTION_MAX:
         raise InputError(f"expected 0 <= validation_fraction < {D.VALIDATION_FRACTION_MAX}, "
                          f"got {validation_fraction}", field="validation_fraction")
-    names = list(free)
-    if not names:
-        raise InputError("nothing to fit: give at least one free parameter", field="--free")
+    names = check_free(free)
     t_start = time.perf_counter()
-    fixed = dict(fixed or {})
-    clash = set(fixed) & set(names)
-    if clash:
-        raise InputError(f"{sorted(clash)} cannot be both free and fixed", field="--fix")
+    fixed = _check_fixed(fixed, names)
     runs = [with_fixed(run, fixed)
             for run in stand_runs(recordings, vehicle, rotational=rotational)]
     dirs = [directions(run, names) for run in runs]
@@ -290,6 +297,7 @@ def fit(recordings, vehicle=None, free=DEFAULT_FREE, *, mode: str = "closed_loop
     se = CLOSED_LOOP_SE_FACTOR * se_raw
     summary = summarise(dirs[0], sol, theta, se, cov)
     warnings_ += summary.warnings
+    warnings_ += correlation_warnings(names, summary.correlation)
 
     params, traces, rms_before, rms_after, valid = [], [], [], [], []
     for (problem, data), d in zip(problems, dirs):
@@ -302,19 +310,119 @@ def fit(recordings, vehicle=None, free=DEFAULT_FREE, *, mode: str = "closed_loop
         rms_before.append(rms(y_nom, meas, mask, ch))
         rms_after.append(rms(y_fit, meas, mask, ch))
         if (~mask).any():
-            valid.append({"nominal_deg": rms(y_nom, meas, ~mask, 3)["angle_deg"],
+            held = _held_out_block(data.run, mask)
+            valid.append({**held, "nominal_deg": rms(y_nom, meas, ~mask, 3)["angle_deg"],
                           "fitted_deg": rms(y_fit, meas, ~mask, 3)["angle_deg"]})
+            if not held["excited"]:
+                warnings_.append(f"{held['recording']}: the held-out block {held['t_start_s']:.3g}"
+                                 f"-{held['t_end_s']:.3g} s has no excitation (setpoints move "
+                                 f"< {EXCITATION_SPAN_DEG:g} deg), it validates settling only; "
+                                 "pass whole recordings as validate=")
     status = dict(sol.status(), wall_time_s=time.perf_counter() - t_start,
                   condition_number=float(cond), se_factor=CLOSED_LOOP_SE_FACTOR,
                   stderr_uncalibrated={n: float(se_raw[j] * scales[j]) for j, n in enumerate(names)})
-    return FitResult(names=names, mode="closed_loop", values_=summary.values,
+    result = FitResult(names=names, mode="closed_loop", values_=summary.values,
                      nominal_=summary.nominal, stderr_=summary.stderr, ci95_=summary.ci95,
                      correlation_=summary.correlation, params_=params,
                      residual_rms_={"before": rms_before, "after": rms_after},
                      validation_={"fraction": validation_fraction, "per_recording": valid},
                      warnings_=warnings_, status_=status,
                      recordings=[run.recording.path for run in runs], runs_=runs,
-                     traces_=traces)
+                     traces_=traces, fixed_=fixed)
+    if validate is not None:
+        result.validation_["held_out_recordings"] = result.validate(validate)
+    return result
+
+
+def check_free(free) -> list:
+    """The names of ``free`` as a list, or an InputError naming the parameter ``free``.
+
+    Parameters
+    ----------
+    free : sequence of str
+        Free parameters, of :data:`FREE_PARAMETERS`.
+
+    Returns
+    -------
+    list of str
+
+    Raises
+    ------
+    InputError
+        Not a sequence of names, empty, an unknown name, or ``inertia_scale`` with
+        ``ixx/iyy/izz``.
+    """
+    if isinstance(free, str) or not all(isinstance(n, str) for n in free):
+        raise InputError(f"expected a sequence of parameter names (of {list(FREE_PARAMETERS)}), "
+                         f"got {free!r}", field="free")
+    names = list(free)
+    if not names:
+        raise InputError("nothing to fit: give at least one free parameter, of "
+                         f"{list(FREE_PARAMETERS)}", field="free")
+    unknown = [n for n in names if n not in FREE_PARAMETERS]
+    if unknown:
+        hint = [n for n in unknown if n.lower() in FREE_PARAMETERS]
+        raise InputError(f"unknown parameter(s) {unknown}; free parameters are "
+                         f"{list(FREE_PARAMETERS)}" + (" (names are lower case)" if hint else ""),
+                         field="free")
+    if "inertia_scale" in names and set(names) & {"ixx", "iyy", "izz"}:
+        raise InputError("free either inertia_scale or ixx/iyy/izz, not both", field="free")
+    return names
+
+
+def _check_fixed(fixed, names) -> dict:
+    """``fixed`` as a dict of finite floats [SI], none of them also free."""
+    if fixed is None:
+        return {}
+    if not isinstance(fixed, dict):
+        raise InputError(f"expected a dict of name -> value [SI], got {type(fixed).__name__}",
+                         field="fixed")
+    unknown = [n for n in fixed if n not in FREE_PARAMETERS]
+    if unknown:
+        raise InputError(f"unknown parameter(s) {unknown}; parameters that can be fixed are "
+                         f"{list(FREE_PARAMETERS)}", field="fixed")
+    clash = set(fixed) & set(names)
+    if clash:
+        raise InputError(f"{sorted(clash)} cannot be both free and fixed", field="fixed")
+    out = {}
+    for n, v in fixed.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise InputError(f"expected a finite number [SI], got {v!r}", field=f"fixed.{n}")
+        out[n] = float(v)
+    return out
+
+
+def correlation_warnings(names, corr) -> list:
+    """One warning per pair of estimates correlated beyond :data:`CORRELATION_WARNING`.
+
+    Parameters
+    ----------
+    names : sequence of str
+        Free parameters, in the order of ``corr``.
+    corr : array_like (k, k)
+        Correlation matrix of the estimates.
+
+    Returns
+    -------
+    list of str
+        E.g. ``"strongly correlated estimates: tau_motor/delay -0.91"``.
+    """
+    corr = np.asarray(corr, float)
+    if corr.shape != (len(names), len(names)):
+        return []
+    pairs = [f"{names[i]}/{names[j]} {corr[i, j]:+.2f}" for i in range(len(names))
+             for j in range(i + 1, len(names)) if abs(corr[i, j]) >= CORRELATION_WARNING]
+    return [f"strongly correlated estimates: {', '.join(pairs)}"] if pairs else []
+
+
+def _held_out_block(run: StandRun, mask) -> dict:
+    """The held-out block of one recording: its name, times [s] and whether it is excited."""
+    t = run.t[~mask]
+    sp = np.degrees(run.setpoints[~mask, :3])
+    span = float(np.max(sp.max(axis=0) - sp.min(axis=0)))
+    return {"recording": run.recording.name, "t_start_s": float(t[0]),
+            "t_end_s": float(t[-1]), "setpoint_span_deg": span,
+            "excited": bool(span >= EXCITATION_SPAN_DEG)}
 
 
 def _covariance(data: list[_Data], sol: LsqResult) -> np.ndarray:

@@ -11,10 +11,11 @@ from pathlib import Path
 import numpy as np
 
 from quadtune.data.atomic import atomic_path, save_figure, write_text
-from quadtune.model import AXES, FCConfig, Gains, ModelOptions, Vehicle
+from quadtune.model import AXES, FCConfig, Gains, InputError, ModelOptions, Vehicle
 from quadtune.tuning.defaults import BODE_FREQUENCIES
 from quadtune.tuning.evaluate import ScenarioEvaluation
 from quadtune.tuning.margins import frequency_grid, loop_response, loop_transfer
+from quadtune.tuning.payload_range import RangeCheck, SafePayload
 from quadtune.tuning.spec import TuneSpec
 
 __all__ = ["ScenarioResult", "TuneResult", "GAIN_UNITS"]
@@ -82,6 +83,13 @@ class TuneResult:
     firmware : list of FirmwareCheck
         Each firmware's parameter file for the proposal and the checks of what its rounded
         values fly (:mod:`quadtune.tuning.firmware_check`).
+    payload_range : RangeCheck or None
+        The proposal checked over the spec's payload interval (``TuneSpec.payload_mass_kg``),
+        with the masses the search added as scenarios (:mod:`quadtune.tuning.payload_range`);
+        None without an interval.
+    largest_safe_payload : SafePayload or None
+        The heaviest payload at ``TuneSpec.payload_offset_m`` for which every constraint holds,
+        with the current and the proposed gains [kg]; None when not computed.
     """
 
     before: Gains
@@ -99,6 +107,8 @@ class TuneResult:
     model_options: ModelOptions
     vehicle: Vehicle | None = None
     firmware: list = field(default_factory=list)
+    payload_range: RangeCheck | None = None
+    largest_safe_payload: SafePayload | None = None
 
     @property
     def loop_rate_hz(self) -> float:
@@ -132,19 +142,52 @@ class TuneResult:
                 "baselines": {k: b.to_dict() for k, b in self.baselines.items()},
                 "solver": self.solver, "spec": self.spec.to_dict(),
                 "loop_rate_hz": self.loop_rate_hz, "delay_steps": self.delay_steps,
-                "firmware": [c.to_dict() for c in self.firmware]}
+                "firmware": [c.to_dict() for c in self.firmware],
+                "payload_range": None if self.payload_range is None else self.payload_range.to_dict(),
+                "largest_safe_payload_kg": (None if self.largest_safe_payload is None
+                                            else self.largest_safe_payload.to_dict())}
 
-    def to_pandas(self):
-        """Per scenario and axis: metrics before and after."""
+    def to_pandas(self, layout: str = "wide"):
+        """Per scenario and axis: the step metrics and margins with the current and the proposed gains.
+
+        Column names carry their unit as a suffix (``overshoot_pct`` [%], ``rise_time_s`` [s],
+        ``phase_margin_deg`` [deg], ``gain_margin_db`` [dB], ``crossover_hz`` [Hz],
+        ``peak_thrust_n`` [N]); a name without one is a fraction or a number without unit
+        (``max_cmd``, ``disk_margin``, ``itae``, ``ise``), as in :class:`TuneSpec`.
+
+        Parameters
+        ----------
+        layout : {"wide", "long"}
+            ``"wide"``: one row per (scenario, axis) index, columns a two-level index
+            ``(metric, "before" | "after")``, so ``df["overshoot_pct"]["after"]`` is a column
+            and ``df.xs("after", axis=1, level=1)`` the proposal's table. ``"long"``: one row per
+            scenario, axis and gain set, the set in the column ``gains``.
+
+        Returns
+        -------
+        pandas.DataFrame
+        """
         import pandas as pd
 
+        if layout not in ("wide", "long"):
+            raise InputError(f"expected 'wide' or 'long', got {layout!r}", field="layout")
         rows = []
         for sc in self.scenarios:
             for axis in AXES:
                 for when in _WHEN:
                     rows.append(dict(scenario=sc["name"], axis=axis, gains=when,
                                      **sc[when]["axes"][axis]))
-        return pd.DataFrame(rows)
+        long = pd.DataFrame(rows)
+        if layout == "long":
+            return long
+        wide = long.pivot(index=["scenario", "axis"], columns="gains")
+        metrics = [c for c in long.columns if c not in ("scenario", "axis", "gains")]
+        order = pd.MultiIndex.from_product([metrics, list(_WHEN)])
+        wide = wide.reindex(columns=order)
+        # scenarios and axes in the run's order, not sorted by name
+        index = pd.MultiIndex.from_tuples(list(dict.fromkeys(zip(long.scenario, long.axis))),
+                                          names=["scenario", "axis"])
+        return wide.reindex(index)
 
     def bode(self, n_freq: int = BODE_FREQUENCIES):
         """``L(j w)`` at hover of every scenario, axis and gain set, on the margins' log grid

@@ -18,7 +18,7 @@ from quadtune.model import AXES, InputError, Payload, PhysicalParams, Vehicle
 from quadtune.firmware.base import parse_firmware
 from quadtune.tuning.defaults import DE_MAXITER, MAX_ITER, RATE_I_MIN_FRACTION, TRUST_FACTOR
 
-__all__ = ["Scenario", "TuneSpec", "TUNABLE_GAINS", "scenario_params", "number"]
+__all__ = ["Scenario", "TuneSpec", "TUNABLE_GAINS", "scenario_params", "payload_scenario", "number"]
 
 TUNABLE_GAINS = ("angle_p", "rate_p", "rate_i", "rate_d", "d_cutoff_hz", "rate_ff")
 """The per-axis gains a spec may tune (``TuneSpec.variables``)."""
@@ -27,6 +27,52 @@ _FLOAT_FIELDS = ("duration_s", "doublet_s", "reference_window_s", "rate_weight",
                  "disturbance_weight", "headroom", "overshoot_max", "settling_time_s",
                  "phase_margin_deg", "gain_margin_db", "trust_factor", "rate_i_min_fraction")
 _TUPLE_FIELDS = ("payload_range_kg", "payload_offset_m", "variables")
+
+# setting -> (lowest, highest, unit, whether the ends are allowed): what a spec may ask for.
+# Outside these a value is a unit mistake (a percent for a fraction, radians for degrees) or
+# asks for what no multirotor loop can give.
+_RANGES = {
+    "overshoot_max": (0.0, 1.0, "(a fraction of the step: 0.05 = 5 %)", True),
+    "headroom": (0.0, 0.5, "(a fraction of the motor command range)", (True, False)),
+    "phase_margin_deg": (20.0, 90.0, "deg", True),   # below 20 deg a loop rings; 90 is the most
+    "gain_margin_db": (0.0, 40.0, "dB", True),        # 40 dB: a factor 100, beyond any loop
+    "trust_factor": (1.0, 1000.0, "(a factor)", (False, True)),
+    "rate_i_min_fraction": (0.0, 1.0, "(a fraction of the current rate I gains)", True),
+    "duration_s": (0.0, 60.0, "s", (False, True)),
+    "doublet_s": (0.0, 30.0, "s", (False, True)),
+    "reference_window_s": (0.0, 600.0, "s", (False, True)),
+    "settling_time_s": (0.0, 60.0, "s", (False, True)),
+}
+
+
+def check_range(value: float, name: str) -> float:
+    """``value`` if it lies in the allowed range of the setting ``name`` (:data:`_RANGES`).
+
+    Parameters
+    ----------
+    value : float
+        The setting's value, in the unit of the setting.
+    name : str
+        The setting's field name.
+
+    Returns
+    -------
+    float
+        ``value``.
+
+    Raises
+    ------
+    InputError
+        Outside the range; the message names the unit and the allowed range.
+    """
+    lo, hi, unit, closed = _RANGES[name]
+    lo_ok, hi_ok = (closed, closed) if isinstance(closed, bool) else closed
+    inside = (value >= lo if lo_ok else value > lo) and (value <= hi if hi_ok else value < hi)
+    if not inside:
+        left, right = "[" if lo_ok else "(", "]" if hi_ok else ")"
+        raise InputError(f"expected a value in {left}{lo:g}, {hi:g}{right} {unit}, got {value:g}",
+                         field=name)
+    return value
 
 
 def number(value, name: str) -> float:
@@ -55,6 +101,18 @@ class Scenario:
     payload: Payload | None = None
     inertia_scale: float = 1.0
     thrust_scale: float = 1.0
+
+    def __post_init__(self):
+        if not isinstance(self.name, str) or not self.name:
+            raise InputError(f"expected a non-empty name, got {self.name!r}", field="name")
+        if self.payload is not None and not isinstance(self.payload, Payload):
+            raise InputError(f"expected a Payload or None, got {type(self.payload).__name__}",
+                             field="payload")
+        for name in ("inertia_scale", "thrust_scale"):
+            value = number(getattr(self, name), name)
+            if not 0.1 <= value <= 10:
+                raise InputError(f"expected a factor in [0.1, 10], got {value:g}", field=name)
+            object.__setattr__(self, name, value)
 
     def to_dict(self) -> dict:
         """JSON-ready: ``{"name", "payload": {"mass", "offset", "size"} or None, "inertia_scale",
@@ -99,14 +157,32 @@ class Scenario:
 
 @dataclass(frozen=True)
 class TuneSpec:
-    """What to tune for (TOML file or Python object). Units: degrees, seconds, fractions.
+    """What to tune for (TOML file or Python object).
+
+    Every setting is refused at construction (:class:`~quadtune.model.errors.InputError` naming
+    the field, its unit and its allowed range) when it has the wrong type or lies outside what a
+    multirotor loop can be asked for.
+
+    Units, one convention for the spec, the tables and the report: each name ends in its unit
+    (``_deg`` degrees, ``_s`` seconds, ``_hz`` hertz, ``_db`` decibels, ``_kg`` kilograms,
+    ``_m`` metres, ``_nm`` newton metres); a name without a unit is a fraction or a factor
+    (``overshoot_max = 0.05`` is 5 %, ``headroom = 0.05`` is 5 % of the motor command range).
+    Percent is a unit like the others, ``_pct``: ``overshoot_max = 0.05`` (a fraction) and a
+    measured ``overshoot_pct = 5.0`` are the same 5 %. Tables (``TuneResult.to_pandas()``,
+    ``result.json``) and the report follow the same rule.
 
     Attributes
     ----------
     scenarios : tuple of Scenario
         Empty: nominal only (the CLI adds the payload scenario).
     payload_range_kg : tuple or None
-        ``(min, max, n)``: n payload masses sampled at ``payload_offset_m``.
+        ``(min, max, n)``: n payload masses sampled at ``payload_offset_m``, each a fixed
+        scenario (the interval between them is not checked; see ``payload_mass_kg``).
+    payload_mass_kg : tuple or None
+        ``(min, max)`` [kg]: every payload in the interval, at ``payload_offset_m``. The solver
+        starts from its ends and midpoint, checks the gains on the hard model at
+        ``PAYLOAD_GRID`` evenly spaced masses and adds the worst one as a scenario until every
+        one holds (:mod:`quadtune.tuning.payload_range`). A single number: that payload only.
     payload_offset_m : tuple of 3 floats
     step_deg : dict
         Standard step per axis [deg]: the reference of the constraints (overshoot, settling,
@@ -174,6 +250,7 @@ class TuneSpec:
 
     scenarios: tuple = ()
     payload_range_kg: tuple | None = None
+    payload_mass_kg: tuple | None = None
     payload_offset_m: tuple = (0.0, 0.0, 0.05)
     step_deg: dict = field(default_factory=lambda: {"roll": 10.0, "pitch": 10.0, "yaw": 5.0})
     duration_s: float = 1.5
@@ -214,7 +291,38 @@ class TuneSpec:
             value = getattr(self, name)
             if value is None and name == "settling_time_s":
                 continue
-            object.__setattr__(self, name, number(value, name))
+            object.__setattr__(self, name, check_range(number(value, name), name)
+                               if name in _RANGES else number(value, name))
+        if not isinstance(self.scenarios, (tuple, list)) or isinstance(self.scenarios, str):
+            raise InputError(f"expected a tuple of Scenario, got {type(self.scenarios).__name__}",
+                             field="scenarios")
+        for k, sc in enumerate(self.scenarios):
+            if not isinstance(sc, Scenario):
+                hint = (" (wrap it: Scenario('name', payload=...), or use payload_mass_kg / "
+                        "with_payload)" if isinstance(sc, Payload) else "")
+                raise InputError(f"expected a Scenario, got {type(sc).__name__}{hint}",
+                                 field=f"scenarios[{k}]")
+        object.__setattr__(self, "scenarios", tuple(self.scenarios))
+        if isinstance(self.variables, str) or not isinstance(self.variables, (tuple, list)):
+            raise InputError(f"expected a tuple of gain names (of {list(TUNABLE_GAINS)}), got "
+                             f"{self.variables!r}", field="variables")
+        object.__setattr__(self, "variables", tuple(self.variables))
+        offset = self.payload_offset_m
+        if not isinstance(offset, (tuple, list)) or len(offset) != 3:
+            raise InputError(f"expected 3 numbers x, y, z [m], got {offset!r}",
+                             field="payload_offset_m")
+        object.__setattr__(self, "payload_offset_m",
+                           tuple(number(c, "payload_offset_m") for c in offset))
+        if self.payload_mass_kg is not None:
+            masses = self.payload_mass_kg
+            masses = [masses] if not isinstance(masses, (tuple, list)) else list(masses)
+            masses = [number(m, "payload_mass_kg") for m in masses]
+            if len(masses) == 1:
+                masses = masses * 2
+            if len(masses) != 2 or not 0 <= masses[0] <= masses[1]:
+                raise InputError(f"expected [min, max] with 0 <= min <= max [kg], got "
+                                 f"{self.payload_mass_kg!r}", field="payload_mass_kg")
+            object.__setattr__(self, "payload_mass_kg", tuple(masses))
         for name in ("multistart", "de_maxiter", "max_iter", "seed"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
@@ -225,6 +333,10 @@ class TuneSpec:
                 raise InputError(f"expected a table with some of the keys {list(AXES)}, got {table!r}",
                                  field=name)
             object.__setattr__(self, name, {k: number(v, f"{name}.{k}") for k, v in table.items()})
+        for axis, step in self.step_deg.items():
+            if not 0 < step <= 90:
+                raise InputError(f"expected a step in deg in (0, 90], got {step:g}",
+                                 field=f"step_deg.{axis}")
         missing = [a for a in AXES if not self.step_deg.get(a, 0) > 0]
         if missing:
             raise InputError(f"expected a positive step for every axis, missing or <= 0: {missing}",
@@ -249,10 +361,6 @@ class TuneSpec:
                 raise InputError(f"expected a weight >= 0, got {getattr(self, name)}", field=name)
         if self.aggregate not in ("worst", "mean"):
             raise InputError(f"expected 'worst' or 'mean', got '{self.aggregate}'", field="aggregate")
-        if not 0 <= self.headroom < 0.5:
-            raise InputError(f"expected 0 <= headroom < 0.5, got {self.headroom}", field="headroom")
-        if self.trust_factor <= 1:
-            raise InputError(f"expected a trust factor > 1, got {self.trust_factor}", field="trust_factor")
 
     def to_dict(self) -> dict:
         """JSON-ready, every setting by its field name (tuples as lists, scenarios by
@@ -306,22 +414,50 @@ class TuneSpec:
             raise InputError(exc.message, path=path, field=exc.field) from None
 
     def with_payload(self, payload: Payload | None) -> "TuneSpec":
-        """The spec with a payload scenario added (the CLI's ``--payload-mass``)."""
+        """The spec with one more scenario, ``"payload +<g> g"``, carrying ``payload``.
+
+        The spec's own scenarios stay; the new one is added after them (the CLI's
+        ``--payload-mass``; :func:`quadtune.tune`'s ``payload=``, which takes the place of the
+        recordings' payload, not of the spec's scenarios).
+
+        Parameters
+        ----------
+        payload : Payload or None
+            Mass [kg], offset and size [m]. None: the spec unchanged.
+
+        Returns
+        -------
+        TuneSpec
+        """
+        if payload is not None and not isinstance(payload, Payload):
+            raise InputError(f"expected a Payload or None, got {type(payload).__name__}",
+                             field="payload")
         if payload is None:
             return self
         name = f"payload +{payload.mass * 1000:g} g"
         return replace(self, scenarios=tuple(self.scenarios) + (Scenario(name, payload),))
 
     def all_scenarios(self) -> list:
-        """Nominal first, then the given scenarios and the sampled payload range."""
+        """Nominal first, then the given scenarios, the payload interval's ends and midpoint
+        (``payload_mass_kg``) and the sampled payload range (``payload_range_kg``)."""
         out = [Scenario("nominal")]
         out += [s for s in self.scenarios if s.name != "nominal"]
+        if self.payload_mass_kg is not None:
+            lo, hi = self.payload_mass_kg
+            for m in dict.fromkeys((lo, 0.5 * (lo + hi), hi)):
+                if m > 0:
+                    out.append(payload_scenario(m, self.payload_offset_m))
         if self.payload_range_kg:
             lo, hi, n = self.payload_range_kg
             for m in np.linspace(lo, hi, int(n)):
                 if m > 0:
                     out.append(Scenario(f"payload {m * 1000:g} g", Payload(float(m), tuple(self.payload_offset_m))))
         return out
+
+
+def payload_scenario(mass_kg: float, offset_m) -> Scenario:
+    """The scenario ``"payload <g> g"`` of a payload of ``mass_kg`` [kg] at ``offset_m`` [m]."""
+    return Scenario(f"payload {mass_kg * 1000:.4g} g", Payload(float(mass_kg), tuple(offset_m)))
 
 
 def scenario_params(vehicle: Vehicle, base: PhysicalParams, scenario: Scenario) -> PhysicalParams:
