@@ -15,6 +15,9 @@ __all__ = [
     # uncertainty and warnings
     "Z95", "CONDITION_LIMIT", "NULL_INVOLVEMENT", "ACF_THRESHOLD", "MAX_LAG_FRACTION",
     "CLOSED_LOOP_SE_FACTOR",
+    # fit quality (what a fit must show before its tuning may be flashed)
+    "QUALITY_MAX_ANGLE_RMS_DEG", "QUALITY_MAX_RELATIVE_RMS", "QUALITY_MIN_SPREAD_DEG",
+    "QUALITY_MAX_THRUST_RMS_SHARE",
     # stand fits
     "FREE_PARAMETERS", "DEFAULT_FREE", "THETA_LOWER", "THETA_UPPER", "OFFSET_BOUNDS_N",
     "TYPICAL_SCALE", "PARAMETER_BOUNDS", "NOMINAL_ZERO", "MAX_ITER", "VALIDATION_FRACTION",
@@ -67,6 +70,25 @@ CLOSED_LOOP_SE_FACTOR = 2.0
 seeds, ``benchmarks/fit_coverage.py``) the estimates scattered about 1.5-1.7 times more than the
 Newey-West standard errors say (the noise enters the loop and its response is long-correlated);
 the reported standard errors and intervals are this factor times the sandwich estimate."""
+
+# --------------------------------------------------------------------------------------------
+# Fit quality (quadtune.identify.summary.fit_quality): the gates before FLASH
+# --------------------------------------------------------------------------------------------
+QUALITY_MAX_ANGLE_RMS_DEG = 1.0
+"""Largest angle error RMS [deg] of the fitted model, on the fitted and on the held-out part of
+each recording: ten times the stand's encoder noise (SIGMA_DEG); a model further off misses
+dynamics that the tuned margins rely on."""
+QUALITY_MAX_RELATIVE_RMS = 0.25
+"""Largest angle error RMS relative to the recording's angle spread (RMS about the mean), on
+the fitted and on the held-out part: a fit of at least 75 % in the sense of the normalised RMS
+fit (system identification's usual acceptance of 70-80 %)."""
+QUALITY_MIN_SPREAD_DEG = 0.3
+"""Smallest angle spread [deg RMS about the mean] of a recording: three times the encoder noise
+(SIGMA_DEG); a recording that moves less shows the fit mostly noise."""
+QUALITY_MAX_THRUST_RMS_SHARE = 0.05
+"""Largest thrust error RMS of the fitted model per motor, as a share of the motor's maximum
+thrust: 5 % (0.4 N of 8 N, twenty times the load cells' noise SIGMA_N); beyond it the thrust
+channel, hence the motor model, is wrong."""
 
 # --------------------------------------------------------------------------------------------
 # Stand fits (closed loop, open loop)
