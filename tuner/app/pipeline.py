@@ -9,10 +9,11 @@ from pathlib import Path
 
 import numpy as np
 
-from quadtune.model import FCConfig, InputError, PhysicalParams, Vehicle
+from quadtune.model import AXES, FCConfig, InputError, NumericalError, PhysicalParams, Vehicle
 
 from quadtune.data.atomic import write_text
 from quadtune.identify.fit import DEFAULT_FREE, FitResult, fit
+from quadtune.identify.summary import fit_quality
 from quadtune.data.recording import Recording, load_recording
 from quadtune.stand.run import StandRun, stand_run, vehicle_of
 from quadtune.tuning.tune import Reference, TuneResult, TuneSpec, tune
@@ -20,7 +21,26 @@ from quadtune.report import runfolder as rf
 from quadtune.app.step_metrics import write_step_metrics
 from quadtune.app.verdict import decide
 
-__all__ = ["fitted_params", "interpret", "recorded_references", "tune_recordings", "RunResult"]
+__all__ = ["fitted_params", "interpret", "recorded_references", "tune_recordings", "RunResult",
+           "NotTunedError", "check_gains"]
+
+
+class NotTunedError(NumericalError):
+    """The recordings gave no model to tune from (the fit failed, did not converge, or saw
+    nothing): the group ends as "not tuned: <reason>", never as a proposal.
+
+    Parameters
+    ----------
+    reason : str
+        Why, in words (the message is ``"not tuned: " + reason``).
+    fit : FitResult, optional
+        The fit as far as it went, for its report (``fit.save(folder)``).
+    """
+
+    def __init__(self, reason: str, *, fit: FitResult | None = None):
+        self.reason = reason
+        self.fit = fit
+        super().__init__(f"not tuned: {reason}")
 
 
 def fitted_params(vehicle: Vehicle, result: FitResult) -> PhysicalParams:
@@ -163,6 +183,31 @@ def recorded_references(runs, window_s: float) -> list[Reference]:
     return references
 
 
+def check_gains(runs) -> None:
+    """Refuse recorded gains that mean nothing at the runs' loop rates: a derivative cutoff
+    above the Nyquist frequency (half the loop rate) cannot be realised by the FC's filter.
+
+    Raises
+    ------
+    InputError
+        Naming the file the gains came from (sidecar or vehicle file) and the field.
+    """
+    for sr in runs:
+        if sr.gains is None:
+            continue
+        nyquist = 0.5 * sr.fc.loop_rate_hz
+        rec = sr.recording
+        in_sidecar = "gains" in (rec.meta.get("fc") or {})
+        where = (rec.sidecar_path or rec.path) if in_sidecar else sr.vehicle.path
+        for axis in AXES:
+            cutoff = getattr(sr.gains, axis).d_cutoff_hz
+            if cutoff > nyquist:
+                raise InputError(f"expected a derivative cutoff at most the Nyquist frequency "
+                                 f"{nyquist:g} Hz of the {sr.fc.loop_rate_hz:g} Hz loop, got "
+                                 f"{cutoff:g} Hz", path=where,
+                                 field=f"fc.gains.{axis}.d_cutoff_hz")
+
+
 def _with_vehicle_firmware(spec: TuneSpec, vehicle: Vehicle) -> TuneSpec:
     """The spec with the vehicle file's ``[fc] firmware`` as its target when it names none."""
     name = vehicle.fc.get("firmware") if isinstance(vehicle.fc, dict) else None
@@ -194,13 +239,30 @@ def tune_recordings(recordings, *, vehicle: Vehicle | None = None, spec: TuneSpe
         False: tune the nominal vehicle file as it is.
     fit_result : FitResult, optional
         A fit of these recordings to reuse instead of fitting again.
+
+    Raises
+    ------
+    InputError
+        Recorded gains that mean nothing at the loop rate (:func:`check_gains`), a payload the
+        motors cannot hold.
+    NotTunedError
+        The fit failed, did not converge or saw no motion
+        (:attr:`quadtune.identify.summary.FitQuality.tunable`): nothing is proposed.
     """
     runs = interpret(recordings, vehicle)
     run = runs[0]
     vehicle = run.vehicle
     current = run.require_gains("tuning")
+    check_gains(runs)
     if fit_result is None and do_fit:
-        fit_result = fit(runs, vehicle, free, fixed=fixed)
+        try:
+            fit_result = fit(runs, vehicle, free, fixed=fixed)
+        except NumericalError as exc:
+            raise NotTunedError(f"the model fit failed: {exc}") from None
+    if fit_result is not None:
+        quality = fit_quality(fit_result)
+        if not quality.tunable:
+            raise NotTunedError("; ".join(quality.reasons), fit=fit_result)
     params = fitted_params(vehicle, fit_result) if fit_result else vehicle.physical_params()
     if payload is None:
         payload = next((r.payload for r in runs if r.payload is not None), None)

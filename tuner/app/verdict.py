@@ -5,6 +5,11 @@ wrote) into the records of ``verdict.json`` and ``firmware.json``
 (:mod:`quadtune.report.runfolder`): each constraint per scenario with its worst value
 (:func:`constraint_checks`), each FC file against the exact proposal (:func:`firmware_rounding`),
 and flash / do not flash with the reasons (:func:`verdict`). The report only shows them.
+
+FLASH needs evidence on every level: a fit that converged and passes the thresholds of
+:func:`quadtune.identify.summary.fit_quality` on recordings without plausibility warnings, a
+proposal better than the current gains with every constraint holding, and a parameter file whose
+rounded values hold them too. Each failing condition is a reason, and a reason is no FLASH.
 """
 
 from __future__ import annotations
@@ -17,16 +22,23 @@ import numpy as np
 
 from quadtune.model import AXES, Gains, InputError, Vehicle
 
+from quadtune.identify.summary import FitQuality, fit_quality
 from quadtune.report.runfolder import (ConstraintCheck, FailedCheck, FirmwareRounding, FirmwareRow,
                                        Verdict, sha256)
 from quadtune.report.values import fmt, num
 
-__all__ = ["Decision", "decide", "constraint_checks", "firmware_rounding", "verdict",
+__all__ = ["Decision", "decide", "NO_FIT", "constraint_checks", "firmware_rounding", "verdict",
            "ROUNDING_CAVEAT_PCT"]
 
 ROUNDING_CAVEAT_PCT = 1.0
 """A file value rounded further than this from the proposal [%] is a caveat: 1 % is below what
 a flight shows, yet a Betaflight integer at low gains can round by more."""
+
+
+NO_FIT = FitQuality(passed=False, tunable=True, reasons=[
+    "no model fit: the gains were tuned for the nominal vehicle file, never checked against a "
+    "recording"])
+"""The fit quality of a run tuned without a fit (``--no-fit``)."""
 
 
 @dataclass(kw_only=True)
@@ -44,7 +56,9 @@ def decide(run, out_dir) -> Decision:
     checks = constraint_checks(result)
     firmware = firmware_rounding(run, Path(out_dir))
     fit = run.fit.to_dict() if run.fit is not None else None
-    return Decision(verdict=verdict(result, run.tune.before, run.tune.after, checks, firmware, fit),
+    quality = fit_quality(run.fit) if run.fit is not None else NO_FIT
+    return Decision(verdict=verdict(result, run.tune.before, run.tune.after, checks, firmware, fit,
+                                    quality=quality),
                     checks=checks, firmware=firmware)
 
 
@@ -152,7 +166,7 @@ def firmware_rounding(run, out_dir: Path) -> dict:
 
 
 def verdict(result: dict, before: Gains, after: Gains, checks: list, firmware: dict,
-            fit: dict | None) -> Verdict:
+            fit: dict | None, *, quality: FitQuality | None = None) -> Verdict:
     """Flash or do not flash, with the reasons, in words.
 
     Parameters
@@ -164,7 +178,11 @@ def verdict(result: dict, before: Gains, after: Gains, checks: list, firmware: d
     checks : list of ConstraintCheck
     firmware : dict of str -> FirmwareRounding
     fit : dict or None
-        ``FitResult.to_dict()`` (its warnings and convergence become caveats).
+        ``FitResult.to_dict()`` (its warnings are caveats).
+    quality : FitQuality, optional
+        The fit's quality (:func:`quadtune.identify.summary.fit_quality`; :data:`NO_FIT` for a
+        run without a fit): each of its reasons is a reason not to flash. None: judged by the
+        caller (:func:`decide` always passes it).
     """
     res = result
     spec = res.get("spec") or {}
@@ -193,8 +211,10 @@ def verdict(result: dict, before: Gains, after: Gains, checks: list, firmware: d
     considered = targets or list(firmware.values())
     good = [i for i in considered if i.flashable]
     bad = [i for i in firmware.values() if not i.flashable]
+    fit_converged = fit is None or bool((fit.get("solver") or {}).get("converged", True))
+    model_ok = quality.passed if quality is not None else fit_converged
     proposal_ok = (improved and safe and not failing and not same and margins_ok
-                   and math.isfinite(ratio) and ratio < 1)
+                   and math.isfinite(ratio) and ratio < 1 and model_ok)
     flash = proposal_ok and bool(good) and not (targets and not targets[0].flashable)
     if flash:
         files = ", ".join(f"{i.file} ({i.firmware})" for i in good)
@@ -209,6 +229,9 @@ def verdict(result: dict, before: Gains, after: Gains, checks: list, firmware: d
     elif same:
         headline = ("No safe improvement was found: the proposal is the current gains, so there is "
                     "nothing to flash.")
+    elif not model_ok and not same:
+        headline = ("The model behind the proposal fails its checks: do not flash (see the "
+                    "reasons below).")
     elif proposal_ok:
         headline = ("The proposal passes its checks, but no parameter file can hold it as it "
                     "is: do not flash them (see the parameters below).")
@@ -236,8 +259,10 @@ def verdict(result: dict, before: Gains, after: Gains, checks: list, firmware: d
                        + " in at least one scenario" + (": the proposal fixes this" if flash else ""))
     for w in (fit or {}).get("warnings") or []:
         caveats.append(f"fit warning: {w}")
-    if fit is not None and not (fit.get("solver") or {}).get("converged", True):
-        caveats.append("the model fit did not converge")
+    if quality is not None:
+        reasons += [f"model: {r}" for r in quality.reasons]
+    elif not fit_converged:
+        reasons.append("model: the model fit did not converge")
     for info in firmware.values():
         where = f"{info.file} ({info.firmware})"
         if info.problems:
