@@ -95,6 +95,12 @@ def tune(data, spec: TuneSpec | None = None, *, payload: Payload | None = None,
     RunResult
         ``fit``, ``tune`` (:class:`~quadtune.tuning.result.TuneResult`), ``params``, ``vehicle``;
         ``save(folder)`` writes the run folder that :func:`quadtune.write_report` renders.
+
+    Raises
+    ------
+    quadtune.app.pipeline.NotTunedError
+        The fit failed, did not converge or saw no motion: nothing is proposed (its ``fit``
+        holds the fit as far as it went).
     """
     spec = LIBRARY_SPEC if spec is None else spec
     if not isinstance(spec, TuneSpec):

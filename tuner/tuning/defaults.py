@@ -18,6 +18,8 @@ __all__ = [
     "SUBSAMPLE", "IPOPT_OPTIONS", "SIMC_EXTRA_PERIODS", "SIMC_TAU_C_FACTOR", "SIMC_YAW_DETUNE",
     "SIMC_ANGLE_SEPARATION", "MARGIN_FREQUENCIES", "BODE_FREQUENCIES", "OMEGA_MIN_RAD_S",
     "NYQUIST_FRACTION", "DISK_MARGIN_STRIDE", "STABLE_TOL", "DEFAULT_FIRMWARES", "FLOWN_RTOL",
+    "PAYLOAD_GRID", "PAYLOAD_ROUNDS", "PAYLOAD_OBJECTIVE_RTOL", "SAFE_PAYLOAD_TOL_KG",
+    "SAFE_PAYLOAD_MAX_KG",
 ]
 
 # -- the spec's defaults --------------------------------------------------------------------
@@ -37,6 +39,13 @@ RANDOM_START_RANGE = (0.25, 3.0)  # random starts within these factors of the cu
 PULL_BACK_STEPS = (1.0, 0.8, 0.6, 0.4, 0.2)  # fractions of a candidate's step tried until every check passes
 IMPROVEMENT_TOL = 1e-3      # a proposal must beat the current gains by 0.1 % to count as an improvement
 PENALTY = 100.0             # per unit of constraint violation in the derivative-free objective: dominates the cost
+
+# -- payload interval and the largest safe payload ------------------------------------------------
+PAYLOAD_GRID = 11           # evenly spaced payloads of the interval checked on the hard model (ends included)
+PAYLOAD_ROUNDS = 2          # scenarios added at the worst checked payload: each is one re-solve (one new NLP shape)
+PAYLOAD_OBJECTIVE_RTOL = 0.01  # a checked payload whose objective is 1 % above the solved worst case is added too
+SAFE_PAYLOAD_TOL_KG = 0.005    # bisection of the largest safe payload to 5 g: below a scale's reading of a payload
+SAFE_PAYLOAD_MAX_KG = 100.0    # the bisection's search ceiling [kg], before the lift check cuts it to what hovers
 
 # -- references and the objective -----------------------------------------------------------
 HOLD_S = 0.05               # a reference holding still this long [s] restarts the ITAE clock when it moves

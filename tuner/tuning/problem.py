@@ -8,6 +8,7 @@ The symbolic problem of one structure is built and compiled once per process
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import math
 import threading
@@ -365,6 +366,15 @@ class Problem:
         """The hard-limited model and its compiled rollout over ``n`` steps (built on first use)."""
         loop = hard_loop(self.hard_opts)
         return loop, loop.rollout(n or self.n, compiled=True, disturbance=disturbance)
+
+    def for_plants(self, scen_params: list) -> "Problem":
+        """This problem with other plants, for the hard-model checks only
+        (:func:`quadtune.tuning.evaluate.evaluate`): the same model, references, spec and
+        compiled rollouts, no new NLP. The plants must share this problem's transport delay
+        steps (payload variants do)."""
+        other = copy.copy(self)
+        other.scen_params = list(scen_params)
+        return other
 
     def aggregate(self, costs) -> float:
         """Worst case or mean of per-scenario costs (``spec.aggregate``)."""

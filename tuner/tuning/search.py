@@ -14,12 +14,14 @@ from quadtune.model import FCConfig, Gains, InputError, PhysicalParams, Vehicle
 from quadtune.tuning.firmware_check import (check_files, gain_limits, snapper,
                                             structure_options, target_firmwares, tied_gains)
 from quadtune.tuning.baselines import baseline_of, differential_evolution_baseline, simc_gains
-from quadtune.tuning.defaults import (IMPROVEMENT_TOL, MS_TIGHTEN, PULL_BACK_STEPS,
-                                      RANDOM_START_RANGE, SCREEN, TIGHTEN_ROUNDS, TIGHTEN_STEP)
+from quadtune.tuning.defaults import (IMPROVEMENT_TOL, MS_TIGHTEN, PAYLOAD_ROUNDS, PULL_BACK_STEPS,
+                                      RANDOM_START_RANGE, SAFE_PAYLOAD_TOL_KG, SCREEN,
+                                      TIGHTEN_ROUNDS, TIGHTEN_STEP)
 from quadtune.tuning.evaluate import aggregate, evaluate, shortfalls
+from quadtune.tuning.payload_range import check_range, largest_safe_payload, lift_limit_kg, SafePayload
 from quadtune.tuning.problem import Problem
 from quadtune.tuning.result import ScenarioResult, TuneResult
-from quadtune.tuning.spec import TuneSpec, scenario_params
+from quadtune.tuning.spec import TuneSpec, payload_scenario, scenario_params
 
 __all__ = ["tune", "available_cores", "default_threads"]
 
@@ -81,13 +83,14 @@ def _tighten_rounds(problem: Problem, runs: list, solver_stats: list, names) -> 
 
 
 def _pull_back(problem: Problem, runs, solver_stats, best, checked, names, obj_before,
-               snap=None):
+               snap=None, accept=None):
     """Every candidate, best first, pulled back towards the current gains until it passes every
     check and beats the current gains: (gains, evaluation, how) or (None, None, "").
 
     ``snap`` (a target firmware's :func:`~quadtune.tuning.firmware_check.snapper`) turns each
     candidate into the gains its parameter file flies (None: the file cannot hold it); those
-    are what is checked and proposed."""
+    are what is checked and proposed. ``accept(gains) -> bool`` (optional) is one more check a
+    candidate must pass (the payload interval's)."""
     spec = problem.spec
     order = np.argsort([s["objective_smooth"] for s in solver_stats])
     order = [best] + [k for k in order if k != best]
@@ -101,7 +104,8 @@ def _pull_back(problem: Problem, runs, solver_stats, best, checked, names, obj_b
                 ev = evaluate(problem, g, names)
             else:
                 ev = checked[k] if alpha == 1.0 and k in checked else evaluate(problem, g, names)
-            if all(e.ok for e in ev) and aggregate(spec, ev) < obj_before * (1 - IMPROVEMENT_TOL):
+            if (all(e.ok for e in ev) and aggregate(spec, ev) < obj_before * (1 - IMPROVEMENT_TOL)
+                    and (accept is None or accept(g))):
                 rounds = solver_stats[k].get("tightened_rounds", 0)
                 how = (f"IPOPT from the {solver_stats[k]['start']} start"
                        + (f", re-solved {rounds}x with the bounds tightened to the hard-model check"
@@ -113,8 +117,15 @@ def _pull_back(problem: Problem, runs, solver_stats, best, checked, names, obj_b
 
 
 def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig | None = None,
-         spec: TuneSpec = TuneSpec(), references=(), threads: int | None = None) -> TuneResult:
+         spec: TuneSpec = TuneSpec(), references=(), threads: int | None = None,
+         safe_payload: bool = True) -> TuneResult:
     """Propose PID gains for ``params`` (a fitted vehicle) and the spec's scenarios.
+
+    With a payload interval (``spec.payload_mass_kg``) the proposal is checked on the hard
+    model at evenly spaced payloads of the interval; the worst one (a violated constraint, or
+    an objective above the solved worst case) is added as a scenario and the problem solved
+    again, up to ``PAYLOAD_ROUNDS`` times; in the last round only a proposal that holds every
+    checked payload is accepted (``TuneResult.payload_range``).
 
     Parameters
     ----------
@@ -132,21 +143,67 @@ def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig 
     threads : int, optional
         IPOPT starts run side by side on this many threads (default: the processor cores
         this process may use, ``$QUADTUNE_THREADS`` if set).
+    safe_payload : bool
+        Find the largest safe payload at ``spec.payload_offset_m`` for the current and the
+        proposed gains (``TuneResult.largest_safe_payload``; a bisection on the hard-model check).
 
     Returns
     -------
     TuneResult
         ``safe`` and ``improved`` say whether the proposal satisfies every constraint in every
-        scenario and beats the current gains; otherwise ``after`` is the current gains.
+        scenario (and every checked payload of the interval) and beats the current gains;
+        otherwise ``after`` is the current gains.
     """
     t_start = time.perf_counter()
     fc = fc or FCConfig.from_vehicle(vehicle)
-    scenarios = spec.all_scenarios()
-    scen_params = [scenario_params(vehicle, params, s) for s in scenarios]
-    names = [s.name for s in scenarios]
     if spec.reference == "recorded" and not references:
         raise InputError("reference = 'recorded' needs recordings whose desired angles move",
                          field="reference")
+    offset = tuple(spec.payload_offset_m)
+    solved = {s.payload.mass for s in spec.all_scenarios() if s.payload is not None}
+    added, rounds, final = [], [], spec.payload_mass_kg is None
+    while True:
+        final = final or len(added) >= PAYLOAD_ROUNDS
+        scenarios = spec.all_scenarios() + [payload_scenario(m, offset) for m in added]
+        result, problem, range_check = _tune_scenarios(
+            vehicle, params, current, fc, spec, scenarios, references, threads,
+            range_accept=final and spec.payload_mass_kg is not None, added=added)
+        rounds.append(result.solver["wall_time_s"])
+        if final:
+            break
+        worst = range_check.worst(result.objective_after)
+        if worst is None:  # every checked payload holds, none is worse than the solved ones
+            break
+        if worst in solved or worst in added:
+            final = True  # already solved for: the last round accepts only what holds them all
+        else:
+            added.append(worst)
+    if spec.de_baseline:  # on the same cores as the IPOPT starts
+        result.baselines["differential_evolution"] = differential_evolution_baseline(
+            problem, [r.name for r in result.results], result.solver["threads"])
+    if safe_payload:
+        t0 = time.perf_counter()
+        cap = lift_limit_kg(vehicle, offset, spec.headroom)
+        with ThreadPoolExecutor(2) as pool:
+            before_f, after_f = (pool.submit(largest_safe_payload, problem, vehicle, params, g,
+                                             offset, SAFE_PAYLOAD_TOL_KG, cap)
+                                 for g in (result.before, result.after))
+            result.largest_safe_payload = SafePayload(
+                before=before_f.result(), after=after_f.result(), offset_m=offset,
+                tolerance_kg=SAFE_PAYLOAD_TOL_KG, lift_limit_kg=cap)
+        result.solver["largest_safe_payload_s"] = time.perf_counter() - t0
+    result.solver["payload_rounds_s"] = rounds
+    result.solver["wall_time_s"] = time.perf_counter() - t_start
+    return result
+
+
+def _tune_scenarios(vehicle, params, current, fc, spec, scenarios, references, threads,
+                    range_accept: bool, added) -> tuple:
+    """One solve over ``scenarios``: ``(TuneResult, Problem, RangeCheck or None)``.
+    ``range_accept``: a proposal must also hold the payload interval's checks."""
+    t_start = time.perf_counter()
+    scen_params = [scenario_params(vehicle, params, s) for s in scenarios]
+    names = [s.name for s in scenarios]
     problem = Problem(spec, scen_params, fc, current,
                       references if spec.reference == "recorded" else (),
                       limits=gain_limits(vehicle, spec.firmware),
@@ -181,34 +238,46 @@ def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig 
     nlp_s = time.perf_counter() - t_nlp
     obj_before = aggregate(spec, before_eval)
 
+    def holds_range(g):
+        return check_range(problem, vehicle, params, g, added).ok
+
     best, checked = _tighten_rounds(problem, runs, solver_stats, names)
+    t_check = time.perf_counter()
     chosen, chosen_eval, how = _pull_back(problem, runs, solver_stats, best, checked, names,
-                                          obj_before, snapper(vehicle, spec.firmware))
+                                          obj_before, snapper(vehicle, spec.firmware),
+                                          holds_range if range_accept else None)
     if chosen is not None and spec.firmware:
         how += f", as {spec.firmware} stores it"
     if chosen is None:
         chosen, chosen_eval = current, before_eval
         current_ok = all(e.ok for e in before_eval)
+        if current_ok and spec.payload_mass_kg is not None:
+            current_ok = holds_range(current)
         status = ("no safe improvement found: the current gains are proposed"
                   + ("" if current_ok else " (they violate constraints too, see scenarios)"))
         improved, safe = False, current_ok
     else:
-        status = f"improved and every constraint holds in every scenario ({how})"
+        status = (f"improved and every constraint holds in every scenario"
+                  + (" and every checked payload of the interval" if range_accept else "")
+                  + f" ({how})")
         improved, safe = True, True
     obj_after = aggregate(spec, chosen_eval)
+    range_check = (None if spec.payload_mass_kg is None
+                   else check_range(problem, vehicle, params, chosen, added))
+    check_s = time.perf_counter() - t_check
 
-    baselines = {"current": baseline_of(spec, before_eval),
-                 "classical_rule": baseline_of(spec, simc_eval, simc)}
-    if spec.de_baseline:  # on the same cores as the IPOPT starts
-        baselines["differential_evolution"] = differential_evolution_baseline(problem, names, n_threads)
+    baseline = {"current": baseline_of(spec, before_eval),
+                "classical_rule": baseline_of(spec, simc_eval, simc)}
     firmware = check_files(vehicle, chosen, target_firmwares(spec),
                            lambda g: evaluate(problem, g, names), lambda ev: aggregate(spec, ev),
                            obj_after, spec.firmware, note=f"status: {status}")
     solver = {"starts": solver_stats, "threads": n_threads, "build_s": build_s, "nlp_s": nlp_s,
-              "wall_time_s": time.perf_counter() - t_start, "variables": problem.var_names}
-    return TuneResult(
+              "check_s": check_s, "wall_time_s": time.perf_counter() - t_start,
+              "variables": problem.var_names}
+    result = TuneResult(
         before=current, after=chosen, improved=improved, safe=safe, status=status,
         objective_before=obj_before, objective_after=obj_after,
         results=[ScenarioResult(name=b.name, before=b, after=a) for b, a in zip(before_eval, chosen_eval)],
-        baselines=baselines, solver=solver, spec=spec, fc=fc, model_options=problem.hard_opts,
-        vehicle=vehicle, firmware=firmware)
+        baselines=baseline, solver=solver, spec=spec, fc=fc, model_options=problem.hard_opts,
+        vehicle=vehicle, firmware=firmware, payload_range=range_check)
+    return result, problem, range_check
