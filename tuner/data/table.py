@@ -101,7 +101,13 @@ class Recording:
         return None if self.path is None else sidecar_path(self.path)
 
     def has(self, column: str) -> bool:
-        """Whether the recording has ``column``."""
+        """Whether the recording has ``column``.
+
+        Parameters
+        ----------
+        column : str
+            A column name (:data:`~quadtune.data.columns.CANONICAL_UNITS`).
+        """
         return column in self.data.columns
 
     def require(self, columns: Iterable[str] | str, purpose: str = "this use") -> "Recording":
@@ -130,6 +136,13 @@ class Recording:
 
     def require_meta(self, dotted: str, purpose: str = "this use") -> Any:
         """Return the sidecar value at ``dotted`` (e.g. ``"vehicle.layout"``) or raise.
+
+        Parameters
+        ----------
+        dotted : str
+            The key path through the sidecar's tables.
+        purpose : str
+            What needs the value (for the message).
 
         Raises
         ------
@@ -171,6 +184,11 @@ class Recording:
     def segment(self, t0: float, t1: float) -> "Recording":
         """Samples with ``t0 <= t <= t1`` [s] (times are kept, not shifted).
 
+        Parameters
+        ----------
+        t0, t1 : float
+            First and last time kept [s].
+
         Raises
         ------
         InputError
@@ -190,6 +208,11 @@ class Recording:
 
     def resample(self, rate_hz: float) -> "Recording":
         """Linear interpolation of every column onto a uniform grid of ``rate_hz`` [Hz].
+
+        Parameters
+        ----------
+        rate_hz : float
+            Sample rate of the grid [Hz] (the FC loop rate for a fit).
 
         The grid starts at the first sample and ends at or before the last. Gaps are interpolated
         over and listed in ``meta["gaps"]``.
@@ -259,18 +282,20 @@ class Recording:
             A requested column the recording does not have, or nothing to draw.
         """
         import matplotlib.pyplot as plt
+        from matplotlib.ticker import MaxNLocator
 
         if columns is None:
-            groups = [[c for c in g if self.has(c)]
-                      for g in (ANGLE_COLUMNS, RATE_COLUMNS, THRUST_COLUMNS, CMD_COLUMNS)]
+            named = zip(("angle", "rate", "thrust", "command"),
+                        (ANGLE_COLUMNS, RATE_COLUMNS, THRUST_COLUMNS, CMD_COLUMNS))
+            groups = [(what, [c for c in g if self.has(c)]) for what, g in named]
         else:
             columns = [columns] if isinstance(columns, str) else list(columns)
             self.require(columns, purpose="the plot")
             by_unit: dict = {}
             for c in columns:
-                by_unit.setdefault(CANONICAL_UNITS.get(c, "-"), []).append(c)
-            groups = list(by_unit.values())
-        groups = [g for g in groups if g]
+                by_unit.setdefault(CANONICAL_UNITS.get(c, "1"), []).append(c)
+            groups = [("", g) for g in by_unit.values()]
+        groups = [(what, g) for what, g in groups if g]
         if not groups:
             raise InputError("nothing to plot: none of the angle, rate, thrust or command "
                              f"columns; columns found: {describe_columns(self.data.columns)}",
@@ -278,12 +303,13 @@ class Recording:
         fig, axes = plt.subplots(len(groups), 1, figsize=(9, 2.2 * len(groups) + 0.6),
                                  sharex=True, squeeze=False)
         t = self.t
-        for ax, group in zip(axes[:, 0], groups):
+        for ax, (what, group) in zip(axes[:, 0], groups):
             for c in group:
                 ax.plot(t, self.data[c].to_numpy(float), lw=1, label=c,
                         ls="--" if c.endswith("_sp") else "-")
-            unit = CANONICAL_UNITS.get(group[0], "-")
-            ax.set_ylabel(f"[{unit}]")
+            unit = CANONICAL_UNITS.get(group[0], "1")
+            ax.set_ylabel(f"{what} [{unit}]".strip())
+            ax.yaxis.set_major_locator(MaxNLocator(nbins=5, prune="both"))  # clear of neighbours
             ax.legend(fontsize=7, loc="upper right", ncol=min(len(group), 6))
             ax.grid(alpha=0.3)
         axes[-1, 0].set_xlabel("time [s]")

@@ -165,10 +165,17 @@ class FitResult:
                               "ci95_high": self.ci95_[n][1]} for n in self.names]).set_index("parameter")
 
     def plot(self, path=None):
-        """Fitted vs recorded angles (and thrust) of the first recording; PNG if ``path``."""
-        import matplotlib
+        """Fitted vs recorded angles (and thrust) of the first recording.
 
-        matplotlib.use("Agg")
+        Parameters
+        ----------
+        path : path-like, optional
+            Write the figure there as PNG (and close it).
+
+        Returns
+        -------
+        matplotlib.figure.Figure
+        """
         import matplotlib.pyplot as plt
 
         tr = self.traces_[0]
@@ -350,7 +357,18 @@ class FitResult:
                 + ("" if same else " (the first recording; the others flew other gains)"))
 
     def save(self, out_dir) -> dict:
-        """Write ``fitted_vehicle.toml``, ``fit.json`` and ``fit.png`` into ``out_dir``."""
+        """Write ``fitted_vehicle.toml``, ``fit.json`` and ``fit.png`` into ``out_dir``.
+
+        Parameters
+        ----------
+        out_dir : path-like
+            The folder (created if needed).
+
+        Returns
+        -------
+        dict
+            ``vehicle``, ``summary``, ``plot``: the paths written.
+        """
         out = Path(out_dir)
         paths = {"vehicle": write_text(out / "fitted_vehicle.toml", self.vehicle_toml()),
                  "summary": write_text(out / "fit.json", json.dumps(self.to_dict(), indent=2))}

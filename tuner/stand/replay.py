@@ -155,15 +155,25 @@ class ReplayResult:
         return pd.DataFrame(rows)
 
     def plot(self, path=None, axes=None):
-        """Desired, recorded and modelled angle with the segments shaded; PNG if ``path``."""
-        import matplotlib
+        """Desired, recorded and modelled angle with the segments shaded, and the error below.
 
-        matplotlib.use("Agg")
+        Parameters
+        ----------
+        path : path-like, optional
+            Write the figure there as PNG (and close it).
+        axes : list of str, optional
+            Axes to draw (default: those whose desired angle moves by more than 0.5 deg).
+
+        Returns
+        -------
+        matplotlib.figure.Figure
+        """
         import matplotlib.pyplot as plt
+        from matplotlib.ticker import MaxNLocator
 
         axes = axes or [a for a in self.modelled if np.ptp(self.required[a]) > 0.5] or ["pitch"]
-        fig, ax = plt.subplots(2 * len(axes), 1, figsize=(9, 3.2 * len(axes)), sharex=True,
-                               squeeze=False)
+        fig, ax = plt.subplots(2 * len(axes), 1, figsize=(9, 4.2 * len(axes)), sharex=True,
+                               squeeze=False, height_ratios=[3, 1.6] * len(axes))
         for i, a in enumerate(axes):
             top, bottom = ax[2 * i, 0], ax[2 * i + 1, 0]
             top.plot(self.t, self.required[a], "k--", lw=1, label="desired")
@@ -175,8 +185,12 @@ class ReplayResult:
                     top.axvspan(seg["t0"], seg["t1"], color="C2", alpha=0.1)
             top.set_ylabel(f"{a} [deg]")
             top.legend(fontsize=8, loc="best")
-            bottom.plot(self.t, self.modelled[a] - self.required[a], color="C3", lw=1)
-            bottom.set_ylabel("modelled - desired [deg]")
+            bottom.plot(self.t, self.modelled[a] - self.required[a], color="C3", lw=1,
+                        label="modelled - desired")
+            bottom.set_ylabel("error [deg]")
+            bottom.legend(fontsize=8, loc="upper right")
+            for panel in (top, bottom):   # no tick label at the edges, where panels meet
+                panel.yaxis.set_major_locator(MaxNLocator(nbins=5, prune="both"))
         ax[-1, 0].set_xlabel("time [s]")
         fig.suptitle(f"replay of {Path(self.source).name if self.source else 'recording'}")
         return save_figure(fig, path)

@@ -193,6 +193,11 @@ class TuneResult:
         """``L(j w)`` at hover of every scenario, axis and gain set, on the margins' log grid
         (:func:`quadtune.tuning.margins.frequency_grid`) with ``n_freq`` points.
 
+        Parameters
+        ----------
+        n_freq : int
+            Number of frequencies of the grid.
+
         Returns
         -------
         omega : numpy.ndarray (n_freq,)
@@ -210,7 +215,17 @@ class TuneResult:
         return omega, out
 
     def plot(self, path=None):
-        """Step responses before/after per scenario and axis; PNG if ``path``."""
+        """Step responses before/after per scenario and axis.
+
+        Parameters
+        ----------
+        path : path-like, optional
+            Write the figure there as PNG (and close it).
+
+        Returns
+        -------
+        matplotlib.figure.Figure
+        """
         import matplotlib
 
         matplotlib.use("Agg")
@@ -234,7 +249,13 @@ class TuneResult:
 
     def plot_reference(self, path=None):
         """The objective's references (doublets, recorded) before/after: a row per scenario
-        and reference, a column per axis; PNG if ``path``."""
+        and reference, a column per axis.
+
+        Parameters
+        ----------
+        path : path-like, optional
+            Write the figure there as PNG (and close it).
+        """
         import matplotlib
 
         matplotlib.use("Agg")
@@ -263,7 +284,13 @@ class TuneResult:
     def save(self, out_dir) -> dict:
         """``gains.json``, ``result.json``, ``steps.csv``, ``bode.csv`` and ``steps.png`` (and the
         references' table and figure) into ``out_dir``; returns the paths. The FC parameter files
-        are the app's (:meth:`quadtune.app.pipeline.RunResult.save`)."""
+        are the app's (:meth:`quadtune.app.pipeline.RunResult.save`).
+
+        Parameters
+        ----------
+        out_dir : path-like
+            The run folder (created if needed).
+        """
         out = Path(out_dir)
         paths = {"gains": write_text(out / "gains.json", json.dumps(self.gains_dict(), indent=2)),
                  "result": write_text(out / "result.json", json.dumps(self.to_dict(), indent=2,

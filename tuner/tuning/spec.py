@@ -129,6 +129,13 @@ class Scenario:
 
         A TOML file may also give the payload flat, as ``payload_mass_kg`` [kg] and
         ``payload_offset_m`` [m] (a mass of 0 or none: no payload).
+
+        Parameters
+        ----------
+        d : dict
+            The scenario's settings.
+        default_name : str
+            Its name when ``d`` has none.
         """
         if not isinstance(d, dict):
             raise InputError(f"expected a table, got {d!r}", field="scenarios")
@@ -380,7 +387,13 @@ class TuneSpec:
     @classmethod
     def from_dict(cls, d: dict) -> "TuneSpec":
         """The spec of a dictionary of settings (:meth:`to_dict`, a TOML file, ``result.json``'s
-        ``"spec"``); missing settings take their defaults, unknown ones are an InputError."""
+        ``"spec"``); missing settings take their defaults, unknown ones are an InputError.
+
+        Parameters
+        ----------
+        d : dict
+            Settings by field name (tuples may be lists, scenarios tables).
+        """
         if not isinstance(d, dict):
             raise InputError(f"expected a table of settings, got {type(d).__name__}")
         known = {f.name for f in fields(cls)}
@@ -400,7 +413,13 @@ class TuneSpec:
 
     @classmethod
     def from_toml(cls, path) -> "TuneSpec":
-        """Read a tuning specification (see ``datasets/tune_spec.toml``)."""
+        """Read a tuning specification (see ``datasets/tune_spec.toml``).
+
+        Parameters
+        ----------
+        path : path-like
+            The TOML file; its errors name it.
+        """
         path = Path(path)
         try:
             data = tomllib.loads(path.read_text(encoding="utf-8"))
