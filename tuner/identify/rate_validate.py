@@ -1,0 +1,172 @@
+"""Is a rate-loop fit credible enough to tune on? Per axis against both baselines.
+
+An axis is credible when the physical model predicts the held-out windows better than both the
+zero-order prediction (the gyro held) and the ARX baseline (:mod:`quadtune.identify.rate_arx`)
+by more than :data:`~quadtune.identify.rate_defaults.MIN_MARGIN_PERCENT`. Otherwise the log is not
+good enough for that axis and the verdict names the manoeuvre to fly. The identification
+interval per axis (``b``, ``tau``, ``d`` +- ``INTERVAL_SIGMAS`` robust standard errors, and the
+total lag ``tau + d``) is kept for robust tuning; when ``tau`` and ``d`` correlate below
+``RATE_TRADE_OFF`` only their sum is determined, and the interval says so.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from quadtune.data.recording import Recording
+from quadtune.identify import defaults as D
+from quadtune.identify import rate_defaults as RD
+from quadtune.identify.rate_arx import ArxAxis, fit_arx_baseline
+from quadtune.identify.rate_inputs import GYRO_COLUMNS
+from quadtune.identify.rate_result import AxisRateFit, RateFitResult
+
+__all__ = ["RateInterval", "AxisValidation", "validate_rate_fit", "interval_of"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class RateInterval:
+    """The identification interval of one axis (for robust tuning).
+
+    Attributes
+    ----------
+    b : (float, float)
+        Angular acceleration per unit axis command [deg/s^2].
+    tau, d, lag : (float, float)
+        Motor lag, delay and their sum [s].
+    separable : bool
+        False when ``tau`` and ``d`` trade off (only ``lag`` is determined).
+    tau_d_correlation : float
+        Their correlation (NaN when one is fixed).
+    """
+
+    b: tuple
+    tau: tuple
+    d: tuple
+    lag: tuple
+    separable: bool
+    tau_d_correlation: float
+
+    def to_dict(self) -> dict:
+        """JSON-ready summary."""
+        return {"b": list(self.b), "tau_s": list(self.tau), "d_s": list(self.d),
+                "lag_s": list(self.lag), "separable": self.separable,
+                "tau_d_correlation": _json(self.tau_d_correlation)}
+
+
+@dataclass(frozen=True, kw_only=True)
+class AxisValidation:
+    """Held-out scores of one axis and whether it can be tuned on.
+
+    Attributes
+    ----------
+    axis : str
+    model_percent, zero_order_percent, arx_percent : float
+        Held-out ``1 .. H``-step-ahead fit [%] of the rate model, the zero-order prediction and
+        the ARX baseline (same samples).
+    arx : ArxAxis
+    span_deg_s : float
+        5 .. 95 % spread of the gyro while flying [deg/s] (the excitation).
+    credible : bool
+        The model beats both baselines.
+    reason : str
+        Why not (empty when credible).
+    manoeuvre : str
+        What to fly for a better log (empty when credible).
+    interval : RateInterval
+    """
+
+    axis: str
+    model_percent: float
+    zero_order_percent: float
+    arx_percent: float
+    arx: ArxAxis
+    span_deg_s: float
+    credible: bool
+    reason: str
+    manoeuvre: str
+    interval: RateInterval
+
+    def to_dict(self) -> dict:
+        """JSON-ready summary."""
+        return {"axis": self.axis, "model_percent": _json(self.model_percent),
+                "zero_order_percent": _json(self.zero_order_percent),
+                "arx_percent": _json(self.arx_percent), "arx": self.arx.to_dict(),
+                "span_deg_s": self.span_deg_s, "credible": self.credible,
+                "reason": self.reason, "manoeuvre": self.manoeuvre,
+                "interval": self.interval.to_dict()}
+
+
+def validate_rate_fit(rec: Recording, fit: RateFitResult) -> dict[str, AxisValidation]:
+    """Judge each axis of ``fit`` against the zero-order and ARX baselines.
+
+    Parameters
+    ----------
+    rec : Recording
+        The log ``fit`` was fitted to.
+    fit : RateFitResult
+
+    Returns
+    -------
+    dict of str -> AxisValidation
+    """
+    arx = fit_arx_baseline(rec, fit)
+    out = {}
+    lo, hi = RD.SNAP_RANGE_DEG_S
+    for axis, a in fit.axes.items():
+        g = fit.traces[axis].g if axis in fit.traces else rec.data[GYRO_COLUMNS[axis]].to_numpy()
+        span = float(np.subtract(*np.nanpercentile(g, [95, 5])))
+        m, z, x = a.fit_percent, a.zero_order_percent, arx[axis].fit_percent
+        losses = []
+        if not (math.isfinite(m) and m > z + RD.MIN_MARGIN_PERCENT):
+            losses.append(f"zero-order prediction ({_pct(z)} vs the model's {_pct(m)})")
+        if math.isfinite(x) and not (math.isfinite(m) and m > x + RD.MIN_MARGIN_PERCENT):
+            losses.append(f"ARX({arx[axis].na},{arx[axis].nb},{arx[axis].nk}) baseline "
+                          f"({_pct(x)} vs the model's {_pct(m)})")
+        if a.b <= 0 and axis != "yaw":
+            losses.append("the fitted gain b <= 0 (motor order or layout)")
+        credible = not losses
+        reason = "" if credible else (f"{axis}: the rate model does not beat the "
+                                      + " nor the ".join(losses) + " on held-out windows")
+        manoeuvre = ""
+        if not credible:
+            manoeuvre = (f"fly stick snaps of {lo}-{hi} deg/s on {axis} (sharp stick in, hold "
+                         f"~0.3 s, back to centre), several per direction, away from prop wash")
+            if span < RD.MIN_AXIS_SPAN_DEG_S:
+                manoeuvre += (f"; this log moves {axis} by only {span:.0f} deg/s (5-95 %), "
+                              f"below {RD.MIN_AXIS_SPAN_DEG_S:.0f}")
+        out[axis] = AxisValidation(axis=axis, model_percent=m, zero_order_percent=z,
+                                   arx_percent=x, arx=arx[axis], span_deg_s=span,
+                                   credible=credible, reason=reason, manoeuvre=manoeuvre,
+                                   interval=interval_of(a))
+    return out
+
+
+def interval_of(a: AxisRateFit, sigmas: float = RD.INTERVAL_SIGMAS) -> RateInterval:
+    """``value +- sigmas`` robust standard errors of ``b``, ``tau``, ``d`` and the lag."""
+    def band(name, floor):
+        v, s = a.values[name], a.stderr_robust[name]
+        s = s if math.isfinite(s) else 0.0
+        return (max(v - sigmas * s, floor), v + sigmas * s)
+
+    corr = a.correlation.get("tau", {}).get("d", float("nan"))
+    lag_se = a.lag_stderr if math.isfinite(a.lag_stderr) else 0.0
+    # the robust lag error: scale the white one by the robust/white ratio of tau and d
+    ratios = [a.stderr_robust[n] / a.stderr[n] for n in ("tau", "d")
+              if n in a.free and a.stderr[n] > 0 and math.isfinite(a.stderr_robust[n])]
+    lag_se *= max(ratios) if ratios else 1.0
+    b_lo, b_hi = band("b", 0.0) if a.b > 0 else band("b", -math.inf)
+    return RateInterval(b=(b_lo, b_hi), tau=band("tau", D.RATE_TAU_MIN), d=band("d", 0.0),
+                        lag=(max(a.lag - sigmas * lag_se, D.RATE_TAU_MIN), a.lag + sigmas * lag_se),
+                        separable=not (math.isfinite(corr) and corr < D.RATE_TRADE_OFF),
+                        tau_d_correlation=float(corr))
+
+
+def _pct(v: float) -> str:
+    return f"{v:.1f} %" if math.isfinite(v) else "n/a"
+
+
+def _json(value: float):
+    return value if math.isfinite(value) else None
