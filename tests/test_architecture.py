@@ -11,7 +11,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SOURCES = {"quadtune.model": ROOT / "model", "quadtune": ROOT / "tuner"}
 
 # Rank of each room: a module may import from its own room or from a room of lower rank.
-RANK = {"model": 0, "data": 1, "stand": 2, "firmware": 2, "identify": 3, "tuning": 4,
+RANK = {"model": 0, "data": 1, "stand": 2, "firmware": 2, "identify": 3, "analysis": 3, "tuning": 4,
         "report": 5, "app": 6}
 MAX_LINES = 620   # "about 600": a docstring's worth of slack
 
