@@ -1,0 +1,373 @@
+"""Rate-loop gains from an identified rate model: robust ITAE with margins, headroom and D noise.
+
+Per axis the plant from the PID sum (Betaflight's units: the mixer moves the motors by
+``pidSum / 1000``) to the gyro [deg/s] is
+
+    G(s) = k b exp(-d s) / (s (tau s + 1))
+
+with ``b``, ``tau``, ``d`` from the rate fit (:mod:`quadtune.identify.rate_loop`) and ``k`` the
+logged ratio of the axis command to ``pidSum / 1000`` (:class:`RateAxisPlant`). The controller is
+the firmware's: ``P = kp e``, ``I = ki int e``, ``D = -kd F(s) s gyro`` on the measurement through
+the D low-pass ``F``, and, for the gains that flew, the feed-forward ``kf s setpoint``. Loop,
+closed-loop and control-effort transfer functions are built as discrete polynomials at
+``SIM_HZ`` (zero-order-hold plant, whole-sample delay, backward-difference D and FF, PT1 stages),
+so a step is one ``lfilter`` call.
+
+The tuning per axis (axes are decoupled in the rate model): minimise the worst ITAE over the
+corners of the identification interval (:func:`corners`) of the response to a step smoothed at
+``STEP_SMOOTH_HZ``, over P, I, D in the firmware's units inside its parameter ranges, subject on
+every corner to phase margin >= ``MIN_PHASE_MARGIN_DEG``, gain margin >= ``MIN_GAIN_MARGIN_DB``
+(of the discrete loop broken at the plant input), the peak PID sum of a ``STEP_DEG_S`` step
+inside the logged motor headroom, and the D-term noise at the motors (the measured gyro PSD
+through ``kd s F``) at most ``1 + max_d_noise_growth`` times that of the gains that flew.
+Nelder-Mead on the log of the gains with exact penalties, from the flown gains; the result is
+re-checked without penalties (:attr:`RateAxisTune.checks`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import minimize
+from scipy.signal import cont2discrete, lfilter
+
+from quadtune.analysis.filters import chain_response
+from quadtune.analysis.noise import band_rms
+from quadtune.tuning.margins import margins_from_response
+
+__all__ = ["RateAxisPlant", "PidGains", "RateAxisTune", "corners", "closed_loop_step",
+           "closed_loop_filter", "loop_margins", "d_noise", "tune_rate_axis", "SIM_HZ",
+           "MAX_D_NOISE_GROWTH"]
+
+# named defaults (one reason each); to move to tuning/defaults.py
+SIM_HZ = 4000.0                 # [Hz] discrete loop: above Betaflight's 2-8 kHz PID loop's reach
+STEP_S = 0.3                    # [s] ITAE horizon: a rate loop settles within 0.1-0.2 s
+STEP_SMOOTH_HZ = 25.0           # [Hz] step smoothed as the measured one (Wiener cutoff)
+STEP_DEG_S = 300.0              # [deg/s] design step for the motor headroom (a stick snap)
+MIN_PHASE_MARGIN_DEG = 45.0     # spec default: robust to unmodelled lag
+MIN_GAIN_MARGIN_DB = 6.0        # spec default: robust to a doubled gain
+MAX_D_NOISE_GROWTH = 0.20       # spec default: D noise at the motors may grow by 20 %
+GAIN_FLOOR = 1.0                # [firmware units] P and I below 1 are not a working loop
+MARGIN_POINTS = 400             # log-spaced frequencies of the margin reading
+NM_MAX_ITER = 400               # Nelder-Mead iterations per axis (3 variables)
+PENALTY = 1e3                   # ITAE units per unit of constraint violation
+
+
+@dataclass(frozen=True, kw_only=True)
+class RateAxisPlant:
+    """One corner of the rate plant of an axis.
+
+    Attributes
+    ----------
+    b : float
+        Angular acceleration per unit axis command [deg/s^2].
+    tau : float
+        Motor lag [s].
+    d : float
+        Delay [s].
+    k : float
+        Axis command per ``pidSum / 1000`` [1] (logged).
+    """
+
+    b: float
+    tau: float
+    d: float
+    k: float = 1.0
+
+    @property
+    def gain(self) -> float:
+        """Angular acceleration per PID-sum unit [deg/s^2]."""
+        return self.k * self.b / 1000.0
+
+
+@dataclass(frozen=True, kw_only=True)
+class PidGains:
+    """Rate gains of one axis in PID-sum units.
+
+    Attributes
+    ----------
+    kp : float
+        Per rate error [1 per deg/s].
+    ki : float
+        Per integrated rate error [1 per deg].
+    kd : float
+        Per rate derivative [1 per deg/s^2], on the measurement.
+    kf : float
+        Per setpoint derivative [1 per deg/s^2].
+    d_filter : tuple of (str, float)
+        D low-pass stages ``(kind, cutoff_hz)``.
+    """
+
+    kp: float
+    ki: float
+    kd: float
+    kf: float = 0.0
+    d_filter: tuple = ()
+
+
+def corners(b: tuple, tau: tuple, d: tuple, lag: tuple, separable: bool,
+            k: float = 1.0) -> list[RateAxisPlant]:
+    """Corners of an identification interval: ``b`` low/high times either the ``tau``/``d`` box
+    (separable) or, when only the lag is determined, the lag low/high split all-``tau`` or
+    all-``d`` within their intervals."""
+    out = []
+    if separable:
+        splits = [(t, dd) for t in tau for dd in d]
+    else:
+        splits = []
+        for total in lag:
+            t_hi = min(tau[1], total)
+            t_lo = max(min(tau[0], total), total - d[1])
+            splits += [(t_hi, max(total - t_hi, 0.0)), (max(t_lo, 1e-4), max(total - t_lo, 0.0))]
+    for bb in b:
+        for t, dd in splits:
+            out.append(RateAxisPlant(b=bb, tau=t, d=dd, k=k))
+    return out
+
+
+def _pt1(cutoff_hz: float, ts: float):
+    a = ts / (ts + 1 / (2 * math.pi * cutoff_hz))
+    return np.array([a]), np.array([1.0, a - 1.0])
+
+
+def _filter_poly(stages, ts):
+    num, den = np.array([1.0]), np.array([1.0])
+    for kind, cutoff in stages:
+        if not cutoff or cutoff <= 0:
+            continue
+        n_stage = {"pt2": 2, "biquad": 2, "pt3": 3}.get(kind, 1)
+        wc = cutoff / math.sqrt(2 ** (1 / n_stage) - 1) if n_stage > 1 else cutoff
+        for _ in range(n_stage):
+            b, a = _pt1(wc, ts)
+            num, den = np.convolve(num, b), np.convolve(den, a)
+    return num, den
+
+
+def _polys(plant: RateAxisPlant, pid: PidGains, ts: float):
+    """Discrete polynomials (in z^-1) of plant, PI, D branch and FF."""
+    bp, ap, _ = cont2discrete(([plant.gain], [plant.tau, 1.0, 0.0]), ts, method="zoh")
+    bp = np.trim_zeros(np.ravel(bp), "f")
+    nd = int(round(plant.d / ts))
+    bp = np.r_[np.zeros(nd + 1), bp] if bp.size < ap.size else np.r_[np.zeros(nd), bp]
+    ap = np.ravel(ap)
+    bc = np.array([pid.kp + pid.ki * ts, -pid.kp])
+    ac = np.array([1.0, -1.0])
+    fn, fd = _filter_poly(pid.d_filter, ts)
+    bd = pid.kd / ts * np.convolve(fn, [1.0, -1.0])
+    ad = fd
+    bf = pid.kf / ts * np.array([1.0, -1.0])
+    return bp, ap, bc, ac, bd, ad, bf
+
+
+def _add(*polys):
+    n = max(p.size for p in polys)
+    return sum(np.pad(p, (0, n - p.size)) for p in polys)
+
+
+def closed_loop_step(plant: RateAxisPlant, pid: PidGains, *, duration_s: float = STEP_S,
+                     smooth_hz: float | None = None, amplitude: float = 1.0,
+                     rate_hz: float = SIM_HZ):
+    """Response to a setpoint step of ``amplitude`` [deg/s] (smoothed by a PT1 at ``smooth_hz``
+    when given): ``(t [s], gyro [deg/s], pid_sum [1])``."""
+    ts = 1.0 / rate_hz
+    bp, ap, bc, ac, bd, ad, bf = _polys(plant, pid, ts)
+    ref_num = _add(bc, np.convolve(bf, ac))                       # (C_pi + C_f) Ac
+    num = np.convolve(np.convolve(bp, ref_num), ad)
+    den = _add(np.convolve(np.convolve(ap, ac), ad), np.convolve(np.convolve(bp, bc), ad),
+               np.convolve(np.convolve(bp, bd), ac))
+    n = int(round(duration_s * rate_hz))
+    r = np.full(n, float(amplitude))
+    if smooth_hz:
+        b, a = _pt1(smooth_hz, ts)
+        r = lfilter(b, a, r)
+    y = lfilter(num, den, r)
+    u = lfilter(np.convolve(np.convolve(ref_num, ad), ap), den, r)
+    return np.arange(n) * ts, y, u
+
+
+def closed_loop_filter(plant: RateAxisPlant, pid: PidGains, rate_hz: float):
+    """``(num, den)`` in z^-1 of setpoint -> gyro at ``rate_hz`` (to run a logged setpoint
+    through the model)."""
+    bp, ap, bc, ac, bd, ad, bf = _polys(plant, pid, 1.0 / rate_hz)
+    ref_num = _add(bc, np.convolve(bf, ac))
+    num = np.convolve(np.convolve(bp, ref_num), ad)
+    den = _add(np.convolve(np.convolve(ap, ac), ad), np.convolve(np.convolve(bp, bc), ad),
+               np.convolve(np.convolve(bp, bd), ac))
+    return num, den
+
+
+def loop_margins(plant: RateAxisPlant, pid: PidGains, rate_hz: float = SIM_HZ):
+    """Margins of the discrete loop broken at the plant input
+    (:class:`~quadtune.tuning.margins.ResponseMargins`)."""
+    ts = 1.0 / rate_hz
+    bp, ap, bc, ac, bd, ad, _ = _polys(plant, pid, ts)
+    omega = np.logspace(0, math.log10(math.pi * rate_hz * 0.99), MARGIN_POINTS)
+    zi = np.exp(-1j * omega * ts)
+
+    def ev(p):
+        return np.polyval(p[::-1], zi)
+
+    loop = ev(bp) * (ev(bc) * ev(ad) + ev(bd) * ev(ac)) / (ev(ap) * ev(ac) * ev(ad))
+    return margins_from_response(omega, loop)
+
+
+def d_noise(kd: float, stages, f_hz: np.ndarray, gyro_psd: np.ndarray) -> float:
+    """RMS D term [PID-sum units] from a gyro PSD [(deg/s)^2/Hz] through ``kd s F(s)``."""
+    h = kd * 2 * math.pi * f_hz * np.abs(chain_response(stages, f_hz))
+    return band_rms(f_hz, h ** 2 * gyro_psd)
+
+
+@dataclass(frozen=True, kw_only=True)
+class RateAxisTune:
+    """Tuned gains of one axis and the checks of the result.
+
+    Attributes
+    ----------
+    axis : str
+    native : dict of str -> float
+        ``{"p", "i", "d"}`` in the firmware's units.
+    pid : PidGains
+        The same in PID-sum units (with the proposed D filter).
+    itae_worst : float
+        Worst ITAE over the corners [s^2] (unit step).
+    itae_flown : float
+        Worst ITAE of the flown gains without feed-forward [s^2].
+    phase_margin_deg, gain_margin_db : float
+        Worst over the corners.
+    peak_pid_sum : float
+        Worst peak |PID sum| of a ``STEP_DEG_S`` step; ``pid_sum_limit`` its limit.
+    pid_sum_limit : float
+    d_noise, d_noise_flown : float
+        RMS D term at the motors [PID-sum units], proposed and flown.
+    checks : dict of str -> bool
+        Margins, headroom, D noise, bounds.
+    """
+
+    axis: str
+    native: dict
+    pid: PidGains
+    itae_worst: float
+    itae_flown: float
+    phase_margin_deg: float
+    gain_margin_db: float
+    peak_pid_sum: float
+    pid_sum_limit: float
+    d_noise: float
+    d_noise_flown: float
+    checks: dict = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        """All checks hold."""
+        return all(self.checks.values())
+
+    def to_dict(self) -> dict:
+        """JSON-ready."""
+        return {"axis": self.axis, "native": dict(self.native), "itae_worst": self.itae_worst,
+                "itae_flown": self.itae_flown, "phase_margin_deg": self.phase_margin_deg,
+                "gain_margin_db": self.gain_margin_db, "peak_pid_sum": self.peak_pid_sum,
+                "pid_sum_limit": self.pid_sum_limit, "d_noise": self.d_noise,
+                "d_noise_flown": self.d_noise_flown, "checks": dict(self.checks), "ok": self.ok}
+
+
+def _itae(t, y):
+    return float(np.trapezoid(t * np.abs(1.0 - y), t))
+
+
+def tune_rate_axis(axis: str, plants: list[RateAxisPlant], flown: PidGains, *,
+                   scales: dict, high: dict, d_filter: tuple, pid_sum_limit: float,
+                   f_hz: np.ndarray, gyro_psd: np.ndarray,
+                   max_d_noise_growth: float = MAX_D_NOISE_GROWTH,
+                   min_phase_margin_deg: float = MIN_PHASE_MARGIN_DEG,
+                   min_gain_margin_db: float = MIN_GAIN_MARGIN_DB) -> RateAxisTune:
+    """Tune P, I, D of one axis robustly over ``plants``.
+
+    Parameters
+    ----------
+    axis : str
+    plants : list of RateAxisPlant
+        Corners of the identification interval (:func:`corners`).
+    flown : PidGains
+        The gains that flew (PID-sum units, their D filter, their FF).
+    scales : dict
+        PID-sum units per firmware unit of ``"p"``, ``"i"``, ``"d"``.
+    high : dict
+        Upper bounds of ``"p"``, ``"i"``, ``"d"`` in firmware units (their ranges).
+    d_filter : tuple
+        The proposed D low-pass stages.
+    pid_sum_limit : float
+        Largest PID sum the motors can follow [PID-sum units] (headroom, firmware limit).
+    f_hz, gyro_psd : numpy.ndarray
+        The measured gyro PSD [(deg/s)^2/Hz] of this axis.
+    max_d_noise_growth, min_phase_margin_deg, min_gain_margin_db : float
+        Spec limits.
+
+    Returns
+    -------
+    RateAxisTune
+    """
+    noise_flown = d_noise(flown.kd, flown.d_filter, f_hz, gyro_psd)
+    use_d = flown.kd > 0 and high["d"] > 0
+    names = ("p", "i", "d") if use_d else ("p", "i")
+    start_native = {"p": flown.kp / scales["p"], "i": flown.ki / scales["i"],
+                    "d": flown.kd / scales["d"] if scales["d"] else 0.0}
+    lo = {n: GAIN_FLOOR for n in names}
+
+    def pid_of(x):
+        g = {n: float(np.clip(math.exp(v), lo[n], high[n])) for n, v in zip(names, x)}
+        g.setdefault("d", 0.0)
+        return g, PidGains(kp=g["p"] * scales["p"], ki=g["i"] * scales["i"],
+                           kd=g["d"] * scales["d"], d_filter=d_filter)
+
+    def evaluate(pid):
+        worst = dict(itae=0.0, pm=math.inf, gm=math.inf, peak=0.0)
+        for plant in plants:
+            t, y, u = closed_loop_step(plant, pid, smooth_hz=STEP_SMOOTH_HZ)
+            itae = _itae(t, y) if np.all(np.isfinite(y)) else math.inf
+            m = loop_margins(plant, pid)
+            worst["itae"] = max(worst["itae"], itae)
+            worst["pm"] = min(worst["pm"], m.phase_margin_deg)
+            worst["gm"] = min(worst["gm"], m.gain_margin_db)
+            peak = float(np.max(np.abs(u))) * STEP_DEG_S if np.all(np.isfinite(u)) else math.inf
+            worst["peak"] = max(worst["peak"], peak)
+        worst["noise"] = d_noise(pid.kd, pid.d_filter, f_hz, gyro_psd)
+        return worst
+
+    noise_cap = (1 + max_d_noise_growth) * noise_flown
+
+    def cost(x):
+        _, pid = pid_of(x)
+        w = evaluate(pid)
+        if not math.isfinite(w["itae"]):
+            return 1e9
+        viol = (max(0.0, min_phase_margin_deg - w["pm"]) / 10.0
+                + max(0.0, min_gain_margin_db - w["gm"]) / 2.0
+                + max(0.0, w["peak"] / pid_sum_limit - 1.0)
+                + (max(0.0, w["noise"] / noise_cap - 1.0) if noise_cap > 0 else 0.0))
+        return w["itae"] + PENALTY * viol
+
+    x0 = np.log([max(start_native[n], lo[n]) for n in names])
+    best = None
+    for scale in (1.0, 0.6):            # the flown gains, and a softer start if they violate
+        res = minimize(cost, x0 + math.log(scale), method="Nelder-Mead",
+                       options={"maxiter": NM_MAX_ITER, "xatol": 1e-3, "fatol": 1e-6})
+        if best is None or res.fun < best.fun:
+            best = res
+    native, pid = pid_of(best.x)
+    native = {n: float(round(v)) for n, v in native.items()}   # what the file will hold
+    pid = PidGains(kp=native["p"] * scales["p"], ki=native["i"] * scales["i"],
+                   kd=native["d"] * scales["d"], d_filter=d_filter)
+    w = evaluate(pid)
+    flown_nff = PidGains(kp=flown.kp, ki=flown.ki, kd=flown.kd, d_filter=flown.d_filter)
+    itae_flown = evaluate(flown_nff)["itae"]
+    checks = {"phase_margin": w["pm"] >= min_phase_margin_deg - 1e-6,
+              "gain_margin": w["gm"] >= min_gain_margin_db - 1e-6,
+              "motor_headroom": w["peak"] <= pid_sum_limit * (1 + 1e-6),
+              "d_noise": w["noise"] <= noise_cap * (1 + 1e-6) or noise_flown == 0 == w["noise"],
+              "in_range": all(0 <= native[n] <= high[n] for n in native)}
+    return RateAxisTune(axis=axis, native=native, pid=pid, itae_worst=w["itae"],
+                        itae_flown=itae_flown, phase_margin_deg=w["pm"], gain_margin_db=w["gm"],
+                        peak_pid_sum=w["peak"], pid_sum_limit=pid_sum_limit, d_noise=w["noise"],
+                        d_noise_flown=noise_flown, checks=checks)
