@@ -1,0 +1,287 @@
+"""Tune from a flight log: import -> rate model -> measured response -> tuning -> files -> report.
+
+:func:`tune_flight_log` is the one entry point (``quadtune tune LOG`` and batch call it). A
+Betaflight log needs no stand and no vehicle file: the rate model is fitted in the log's own
+units (motor commands, PID sum), the gains are tuned in the firmware's units, and the vehicle
+only carries the conversion to physical units for :func:`quadtune.firmware.propose.propose`
+(it cancels in the written values; a nominal 5-inch racer is used when none is given).
+
+The verdict is FLASH only when the rate model beats the zero-order and ARX baselines on every
+axis (:func:`quadtune.identify.rate_validate.validate_rate_fit`), every axis's checks hold
+(:func:`quadtune.tuning.rate_tune.tune_rate_axis`) and the file has no problems. Otherwise no
+FC file is written and the report says why and which manoeuvre to fly.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.signal import lfilter
+
+from quadtune.model import InputError
+from quadtune.model.controller import AxisGains, Gains
+from quadtune.model.vehicle import load_vehicle
+
+from quadtune.data.atomic import write_text
+from quadtune.analysis.filters import phase_delay_s
+from quadtune.analysis.noise import psd, psd_over_throttle
+from quadtune.analysis.step_response import StepResponse, measured_step_response, step_metrics
+from quadtune.firmware.betaflight import ADAPTER as BETAFLIGHT, BF_SCALES, YAW_I_FACTOR
+from quadtune.firmware.propose import normalisation, physical_bounds, propose
+from quadtune.identify.rate_inputs import AXES, GYRO_COLUMNS, axis_commands
+from quadtune.identify.rate_loop import fit_rate_loop
+from quadtune.identify.rate_validate import validate_rate_fit
+from quadtune.tuning.rate_tune import (PidGains, closed_loop_filter, closed_loop_step, corners,
+                                       loop_margins, tune_rate_axis, MAX_D_NOISE_GROWTH,
+                                       RateAxisPlant)
+from quadtune.app.flight_log import read_flight_log
+
+__all__ = ["LogTuneResult", "tune_flight_log", "NOMINAL_VEHICLE", "DEFAULT_FIRMWARE"]
+
+NOMINAL_VEHICLE = Path(__file__).resolve().parents[2] / "datasets" / "vehicles" / "racer_5in.toml"
+"""Vehicle for the unit conversion when none is given (it cancels in the written values)."""
+DEFAULT_FIRMWARE = "betaflight@4.3"
+"""The oldest Betaflight the adapter writes (scales unchanged since 4.0)."""
+_ANGLE_P = 5.0        # [1/s] angle_level_strength 50, Betaflight's default (not identified)
+_FILTER_KIND = {0: "pt1", 1: "biquad", 2: "pt2", 3: "pt3"}
+_EVERY = 4            # store every 4th sample of the step curves
+
+
+@dataclass(frozen=True, kw_only=True)
+class LogTuneResult:
+    """What :func:`tune_flight_log` did.
+
+    Attributes
+    ----------
+    verdict : str
+        ``"FLASH"`` or ``"DO NOT FLASH"``.
+    reasons : tuple of str
+        Why not (empty for FLASH), each with what to do.
+    files : dict of str -> Path
+        Written files (``report_json``, ``step_png``, ``report_md``, ``fc_file`` when flashable).
+    gains : dict
+        Proposed native gains per axis (also when not flashable).
+    stage_s : dict of str -> float
+        Wall time per stage [s].
+    """
+
+    verdict: str
+    reasons: tuple
+    files: dict
+    gains: dict
+    stage_s: dict = field(default_factory=dict)
+
+
+def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
+                    max_d_noise_growth: float = MAX_D_NOISE_GROWTH) -> LogTuneResult:
+    """Tune the rate gains of a Betaflight flight log and write files and report.
+
+    Parameters
+    ----------
+    path : path-like
+        ``.bbl``/``.bfl`` blackbox log or a converted recording (CSV + sidecar).
+    out_dir : path-like
+        Folder written: ``report.json``, ``step_response.png``, ``report.md`` and, when
+        flashable, ``betaflight_cli.txt``.
+    firmware : str, optional
+        ``"betaflight@4.x"`` of the file; default :data:`DEFAULT_FIRMWARE`.
+    vehicle : Vehicle or path-like, optional
+        For the physical units of the proposal (default :data:`NOMINAL_VEHICLE`).
+    max_d_noise_growth : float
+        Allowed growth of the D-term noise at the motors (0.2 = +20 %).
+
+    Returns
+    -------
+    LogTuneResult
+
+    Raises
+    ------
+    InputError
+        The log does not decode, is not a Betaflight log, or has no flying part / gains.
+    """
+    stage, clock = {}, time.perf_counter()
+
+    def lap(name):
+        nonlocal clock
+        now = time.perf_counter()
+        stage[name] = now - clock
+        clock = now
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rec = read_flight_log(path)
+    fc = rec.meta.get("fc", {})
+    native = fc.get("native", {})
+    if fc.get("firmware") != "betaflight" or "p_roll" not in native:
+        raise InputError("tuning from a log needs a Betaflight log with its PID header "
+                         "(fc.native p_roll ...)", path=path, field="fc.native")
+    firmware = firmware or DEFAULT_FIRMWARE
+    if isinstance(vehicle, (str, Path)):
+        vehicle = load_vehicle(vehicle)
+    vehicle = vehicle or load_vehicle(NOMINAL_VEHICLE)
+    lap("import")
+
+    fit = fit_rate_loop(rec)
+    lap("rate_fit")
+    validation = validate_rate_fit(rec, fit)
+    lap("baselines")
+
+    rate = fit.log_rate_hz
+    rec_u = rec.resample(rate) if fit.resampled else rec
+    t = rec_u.t
+    fly = np.zeros(t.size, bool)
+    for t0, t1 in fit.flying_s:
+        fly |= (t >= t0) & (t <= t1)
+    commands = axis_commands(rec_u, layout=fit.layout)
+    throttle = rec_u.data["rc_throttle"].to_numpy(float) if "rc_throttle" in rec_u.data else None
+    cmd = rec_u.data[[c for c in rec_u.data.columns if c.startswith("cmd_")]].to_numpy(float)
+    mean_cmd = cmd.mean(axis=1)
+    headroom = float(min(np.percentile(1 - cmd.max(axis=1)[fly], 50),
+                         np.percentile(cmd.min(axis=1)[fly], 50)))
+    flown_filter = _dterm_filter(native)
+    proposed_filter = (("pt1", flown_filter[0][1] if flown_filter else 100.0),)
+
+    norm = normalisation(vehicle, firmware)
+    bounds = physical_bounds(vehicle, firmware)
+    axes_out, tunes, reasons = {}, {}, []
+    for axis in AXES:
+        v = validation[axis]
+        a = fit[axis]
+        scales = {k: BF_SCALES[k] * (YAW_I_FACTOR if (k == "i" and axis == "yaw") else 1.0)
+                  for k in ("p", "i", "d")}
+        flown = PidGains(kp=native.get(f"p_{axis}", 0) * scales["p"],
+                         ki=native.get(f"i_{axis}", 0) * scales["i"],
+                         kd=native.get(f"d_{axis}", 0) * scales["d"],
+                         kf=native.get(f"f_{axis}", 0) * BF_SCALES["f"] / 100.0,
+                         d_filter=flown_filter)
+        pidsum = sum(rec_u.data[c].to_numpy(float) for c in
+                     (f"term_{x}_{axis}" for x in "pidf") if c in rec_u.data)
+        k_mix = _ratio(commands[axis][fly], np.asarray(pidsum)[fly] / 1000.0)
+        sp_col = f"{GYRO_COLUMNS[axis]}_sp"
+        g = rec_u.data[GYRO_COLUMNS[axis]].to_numpy(float)
+        sp = rec_u.data[sp_col].to_numpy(float) if sp_col in rec_u.data else None
+        spectrum = psd(g[fly], rate, name=f"gyro {axis}", unit="deg/s")
+        entry = {"validation": v.to_dict(), "k_mix": k_mix,
+                 "gyro_psd": spectrum.to_dict(), "flown_native": {
+                     k: native.get(f"{k}_{axis}", 0) for k in "pidf"}}
+        if f"term_d_{axis}" in rec_u.data:
+            entry["dterm_psd"] = psd(rec_u.data[f"term_d_{axis}"].to_numpy(float)[fly], rate,
+                                     name=f"D term {axis}", unit="PID sum").to_dict()
+        if throttle is not None:
+            entry["gyro_psd_over_throttle"] = psd_over_throttle(
+                g[fly], throttle[fly], rate, name=f"gyro {axis}", unit="deg/s").to_dict()
+        nominal = RateAxisPlant(b=a.b, tau=a.tau, d=a.d, k=k_mix)
+        measured = predicted = None
+        if sp is not None:
+            measured = measured_step_response(sp[fly], g[fly], rate, axis=axis)
+            if nominal.gain > 0:
+                num, den = closed_loop_filter(nominal, flown, rate)
+                sim = lfilter(num, den, sp[fly] - sp[fly][0]) + sp[fly][0]
+                if np.all(np.isfinite(sim)):
+                    predicted = measured_step_response(sp[fly], sim, rate, axis=axis)
+        entry["step_measured"] = measured.to_dict(_EVERY) if measured else None
+        entry["step_predicted_flown"] = predicted.to_dict(_EVERY) if predicted else None
+        if nominal.gain <= 0:
+            reasons.append(f"{axis}: the identified plant gain is not positive (b = {a.b:.4g}, "
+                           f"command per PID sum {k_mix:.3g}): check motor order / "
+                           "yaw_motors_reversed")
+            axes_out[axis] = entry
+            continue
+        iv = v.interval
+        b_iv = tuple(abs(x) for x in iv.b) if a.b < 0 else iv.b
+        plants = corners(b_iv, iv.tau, iv.d, iv.lag, iv.separable, k=k_mix)
+        box = getattr(bounds, axis)
+        high = {k: box[f"rate_{k}"].high / BETAFLIGHT.scale(axis, k, norm) for k in "pid"}
+        limit = min(headroom * 1000.0 / abs(k_mix) if k_mix else math.inf,
+                    native.get("pidsum_limit_yaw" if axis == "yaw" else "pidsum_limit", 1000))
+        tune = tune_rate_axis(axis, plants, flown, scales=scales, high=high,
+                              d_filter=proposed_filter, pid_sum_limit=limit,
+                              f_hz=spectrum.f_hz, gyro_psd=spectrum.psd,
+                              max_d_noise_growth=max_d_noise_growth)
+        tunes[axis] = tune
+        m = loop_margins(nominal, tune.pid)
+        ts, ys, _ = closed_loop_step(nominal, tune.pid)
+        entry["tune"] = tune.to_dict()
+        entry["step_predicted_proposed"] = {"t_s": ts[::_EVERY * 4].tolist(),
+                                            "mean": ys[::_EVERY * 4].tolist(),
+                                            "metrics": step_metrics(ts, ys).to_dict()}
+        entry["crossover_hz"] = m.crossover_hz
+        if math.isfinite(m.crossover_hz):
+            entry["filter_delay_at_crossover_s"] = {
+                "d_term_flown": phase_delay_s(flown_filter, m.crossover_hz),
+                "d_term_proposed": phase_delay_s(proposed_filter, m.crossover_hz)}
+        if not v.credible:
+            reasons.append(f"{v.reason}. To fix: {v.manoeuvre}")
+        failed = [k for k, ok in tune.checks.items() if not ok]
+        if failed:
+            reasons.append(f"{axis}: the tuned gains fail {', '.join(failed)} on the model's "
+                           "interval")
+        axes_out[axis] = entry
+    lap("analysis_and_tuning")
+
+    gains = {a: tu.native for a, tu in tunes.items()}
+    files = {}
+    if len(tunes) == len(AXES):
+        phys = Gains(*[AxisGains(angle_p=_ANGLE_P,
+                                 rate_p=gains[a]["p"] * BETAFLIGHT.scale(a, "p", norm),
+                                 rate_i=gains[a]["i"] * BETAFLIGHT.scale(a, "i", norm),
+                                 rate_d=gains[a].get("d", 0.0) * BETAFLIGHT.scale(a, "d", norm),
+                                 d_cutoff_hz=proposed_filter[0][1]) for a in AXES])
+        fw_file = propose(vehicle, phys, firmware, note="from flight log " + Path(path).name)
+        reasons += [f"{p.parameter} = {p.value} {p.range}: {p.reason}" for p in fw_file.problems]
+        version = str(fc.get("firmware_version", ""))
+        if version and firmware.split("@")[1] not in version:
+            reasons.append(f"the log is from {version}; the file uses {firmware} parameter "
+                           "names: update the firmware or pass the matching --firmware")
+        if not reasons:
+            files["fc_file"] = write_text(out / fw_file.file_name, fw_file.text)
+        gains_rows = {r.name: r.written for r in fw_file.parameters}
+    else:
+        gains_rows = {}
+    verdict = "FLASH" if not reasons else "DO NOT FLASH"
+    report = {"kind": "log_tune", "schema": "quadtune-log-tune/1", "source": str(path),
+              "firmware": firmware, "firmware_in_log": fc.get("firmware_version"),
+              "verdict": verdict, "reasons": reasons, "log_rate_hz": rate,
+              "flying_s": fit.flying_s, "motor_headroom": headroom,
+              "max_d_noise_growth": max_d_noise_growth, "rate_fit": fit.to_dict(),
+              "proposed_native": gains, "file_values": gains_rows, "axes": axes_out}
+    files["report_json"] = write_text(out / "report.json",
+                                      json.dumps(report, indent=1, default=_json_default))
+    lap("files")
+    from quadtune.report.log_report import write_log_report
+    files.update(write_log_report(out))
+    lap("report")
+    return LogTuneResult(verdict=verdict, reasons=tuple(reasons), files=files, gains=gains,
+                         stage_s=stage)
+
+
+def _dterm_filter(native: dict) -> tuple:
+    """The flown D-term low-pass stages from the log header (4.2 and 4.3+ names)."""
+    dyn = native.get("dterm_lowpass_dyn_min_hz", native.get("dterm_lpf1_dyn_min_hz", 0)) or 0
+    lpf1 = dyn or native.get("dterm_lowpass_hz", native.get("dterm_lpf1_static_hz", 0)) or 0
+    lpf2 = native.get("dterm_lowpass2_hz", native.get("dterm_lpf2_static_hz", 0)) or 0
+    k1 = _FILTER_KIND.get(int(native.get("dterm_filter_type", native.get("dterm_lpf1_type", 0))),
+                          "pt1")
+    k2 = _FILTER_KIND.get(int(native.get("dterm_filter2_type", native.get("dterm_lpf2_type", 0))),
+                          "pt1")
+    return tuple(s for s in ((k1, float(lpf1)), (k2, float(lpf2))) if s[1] > 0)
+
+
+def _ratio(y: np.ndarray, x: np.ndarray) -> float:
+    """Least-squares slope of ``y`` on ``x`` through the origin (means removed)."""
+    x, y = x - x.mean(), y - y.mean()
+    den = float(x @ x)
+    return float(x @ y / den) if den > 0 else 1.0
+
+
+def _json_default(value):
+    if isinstance(value, (np.floating, np.integer)):
+        return value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return str(value)
