@@ -138,3 +138,30 @@ def test_largest_safe_payload_against_the_reference_model(ranged):
         mid = 0.5 * (lo + hi)
         lo, hi = (mid, hi) if _reference_holds(vehicle, res.after, fc, spec, res.model_options, mid) else (lo, mid)
     assert abs(lo - sp.after) <= 2 * sp.tolerance_kg, (lo, sp.after)
+
+
+def test_check_margins_agree_with_python_control():
+    """The checks' direct evaluation of L against python-control's state space (bode.csv's)."""
+    import control
+
+    from quadtune.tuning.defaults import DISK_MARGIN_STRIDE
+    from quadtune.tuning.margins import (frequency_grid, loop_margins, loop_response,
+                                         loop_transfer, margins_from_response)
+
+    vehicle = load_vehicle(VEHICLE)
+    fc = FCConfig.from_vehicle(vehicle)
+    current = Gains.from_dict(vehicle.fc["gains"])
+    omega = frequency_grid(fc)
+    for payload in (None, Payload(0.3, (0.02, 0.0, 0.05))):
+        p = vehicle.physical_params(payload)
+        for gains in (current, Gains.from_vector(current.to_vector() * 1.8)):
+            fast = loop_margins(p, gains, fc)
+            for axis in AXES:
+                lt = loop_transfer(p, gains, fc, axis)
+                ref = margins_from_response(omega, loop_response(lt, omega))
+                dm = float(np.min(control.disk_margins(lt, omega[::DISK_MARGIN_STRIDE])[0]))
+                m = fast[axis]
+                assert m.gain_margin_db == pytest.approx(ref.gain_margin_db, rel=1e-8, abs=1e-8)
+                assert m.phase_margin_deg == pytest.approx(ref.phase_margin_deg, rel=1e-8, abs=1e-8)
+                assert m.crossover_hz == pytest.approx(ref.crossover_hz, rel=1e-8, nan_ok=True)
+                assert m.disk_margin == pytest.approx(dm, rel=1e-6)

@@ -1,22 +1,24 @@
-"""Stability margins of each attitude loop, linearised at hover (python-control).
+"""Stability margins of each attitude loop, linearised at hover.
 
 The loop of one axis is opened at the plant input: a torque ``delta`` is added to that axis'
 command before the mixer, the other axes stay closed. Linearising the discrete closed-loop step
 gives ``T(z)`` from ``delta`` to the FC's own torque; with ``u_c = -L (delta + u_c)`` the loop
 transfer is ``L = -T / (1 + T)``. The gain and phase margins are read off its frequency response
-by :func:`margins_from_response` (the one margin reader: the checks and ``bode.csv`` use it), the
-disk margin comes from :func:`control.disk_margins`.
+by :func:`margins_from_response` (the one margin reader: the checks and ``bode.csv`` use it).
+The checks evaluate ``L`` straight from the linearisation (a Schur form and one triangular
+solve for all frequencies, :func:`loop_margins`); ``bode.csv`` goes through python-control's
+state space (:func:`loop_transfer`); both agree to round-off (tests/test_payload_range.py).
 """
 
 from __future__ import annotations
 
 import math
-import warnings
 from dataclasses import dataclass
 
 import casadi as ca
 import control
 import numpy as np
+import scipy.linalg
 
 from quadtune.model import (AXES, GAIN_NAMES, OUTPUT_NAMES, PARAM_NAMES, ClosedLoop, FCConfig, Gains,
                             ModelOptions, PhysicalParams)
@@ -209,38 +211,53 @@ def _drop_frozen(a, b, c):
     return a[np.ix_(keep, keep)], b[keep], c[:, keep]
 
 
+def _discrete_response(a, b, c, d, z) -> np.ndarray:
+    """``c (z I - a)^-1 b + d`` of a single-input single-output discrete system at the points
+    ``z``: ``a`` in complex Schur form ``U T U^H`` once, then one back substitution through the
+    triangular ``z I - T`` for every ``z`` at once (backward stable, as python-control's
+    Hessenberg solves one frequency at a time)."""
+    t, u = scipy.linalg.schur(a.astype(complex), output="complex")
+    g = u.conj().T @ b[:, 0].astype(complex)
+    cu = c[0].astype(complex) @ u
+    n = a.shape[0]
+    y = np.empty((n, z.size), complex)
+    for i in range(n - 1, -1, -1):  # elementwise sums: no BLAS threads for these small products
+        y[i] = (g[i] + (t[i, i + 1:, None] * y[i + 1:]).sum(axis=0)) / (z - t[i, i])
+    return (cu[:, None] * y).sum(axis=0) + d[0, 0]
+
+
 def loop_margins(params: PhysicalParams, gains: Gains, fc: FCConfig,
                  options: ModelOptions | None = None, n_freq: int = MARGIN_FREQUENCIES) -> dict:
     """:class:`LoopMargins` of the roll, pitch and yaw loops at hover, by axis name.
 
     The margins are read by :func:`margins_from_response` on :func:`frequency_grid` with
-    ``n_freq`` points; stability is decided from the eigenvalues of the linearised closed loop.
+    ``n_freq`` points, from the discrete linearisation's response ``L = -T / (1 + T)`` (the
+    loop of :func:`loop_transfer`, evaluated directly); the disk margin (skew 0) is
+    ``1 / max |S - 1/2|`` with ``S = 1 / (1 + L)``, on every ``DISK_MARGIN_STRIDE``-th
+    frequency; stability is decided from the eigenvalues of the linearised closed loop.
     """
     out = {}
     omega = frequency_grid(fc, n_freq)
-    stable = bool(np.max(np.abs(np.linalg.eigvals(_closed_loop_a(params, gains, fc, options))))
-                  < 1 - STABLE_TOL)
-    for axis in AXES:
-        lt = loop_transfer(params, gains, fc, axis, options)
-        m = margins_from_response(omega, loop_response(lt, omega))
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                dm = float(np.min(control.disk_margins(lt, omega[::DISK_MARGIN_STRIDE])[0]))
-        except Exception:  # noqa: BLE001 (python-control raises several types for degenerate loops)
-            dm = float("nan")
+    z = np.exp(1j * omega * fc.dt)
+    options = options or margin_options(params, fc)
+    loop, lin = _linearisation(options)
+    x0, sp = _hover_state(loop, params)
+    a_full, b_full, c_full, d_full = lin(x0, sp, params.to_vector(), gains.to_vector(),
+                                         fc.to_vector())
+    a_cl, _, _ = _drop_frozen(a_full, np.zeros((a_full.shape[0], 1)), np.zeros((1, a_full.shape[0])))
+    stable = bool(np.max(np.abs(np.linalg.eigvals(a_cl))) < 1 - STABLE_TOL)
+    for i, axis in enumerate(AXES):
+        a, b, c = _drop_frozen(a_full, b_full[:, i:i + 1], c_full[i:i + 1, :])
+        with np.errstate(all="ignore"):
+            t = _discrete_response(a, b, c, d_full[i:i + 1, i:i + 1], z)
+            lv = -t / (1 + t)
+            sens = 1 / (1 + lv[::DISK_MARGIN_STRIDE])
+            peak = np.max(np.abs(sens - 0.5))
+        m = margins_from_response(omega, lv)
+        dm = float(1 / peak) if np.isfinite(peak) and peak > 0 else float("nan")
         out[axis] = LoopMargins(axis=axis, gain_margin_db=m.gain_margin_db,
                                 phase_margin_deg=m.phase_margin_deg, crossover_hz=m.crossover_hz,
                                 phase_crossover_hz=m.phase_crossover_hz, disk_margin=dm,
                                 stable=stable)
     return out
 
-
-def _closed_loop_a(params, gains, fc, options=None) -> np.ndarray:
-    """State matrix of the linearised closed loop at hover (frozen states removed)."""
-    options = options or margin_options(params, fc)
-    loop, lin = _linearisation(options)
-    x0, sp = _hover_state(loop, params)
-    a = lin(x0, sp, params.to_vector(), gains.to_vector(), fc.to_vector())[0]
-    a, _, _ = _drop_frozen(a, np.zeros((a.shape[0], 1)), np.zeros((1, a.shape[0])))
-    return a
