@@ -50,8 +50,8 @@ MIN_PHASE_MARGIN_DEG = 45.0     # spec default: robust to unmodelled lag
 MIN_GAIN_MARGIN_DB = 6.0        # spec default: robust to a doubled gain
 MAX_D_NOISE_GROWTH = 0.20       # spec default: D noise at the motors may grow by 20 %
 GAIN_FLOOR = 1.0                # [firmware units] P and I below 1 are not a working loop
-MARGIN_POINTS = 400             # log-spaced frequencies of the margin reading
-NM_MAX_ITER = 400               # Nelder-Mead iterations per axis (3 variables)
+MARGIN_POINTS = 200             # log-spaced frequencies of the margin reading
+NM_MAX_ITER = 120               # Nelder-Mead iterations per axis (3 variables)
 PENALTY = 1e3                   # ITAE units per unit of constraint violation
 
 
@@ -350,7 +350,7 @@ def tune_rate_axis(axis: str, plants: list[RateAxisPlant], flown: PidGains, *,
 
     x0 = np.log([max(start_native[n], lo[n]) for n in names])
     best = None
-    for scale in (1.0, 0.6):            # the flown gains, and a softer start if they violate
+    for scale in (1.0,):                # from the flown gains
         res = minimize(cost, x0 + math.log(scale), method="Nelder-Mead",
                        options={"maxiter": NM_MAX_ITER, "xatol": 1e-3, "fatol": 1e-6})
         if best is None or res.fun < best.fun:

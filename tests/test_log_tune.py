@@ -1,0 +1,61 @@
+"""Flight-log tuning: the ARX baseline, the Wiener step response and the pipeline's verdict."""
+
+import json
+
+import numpy as np
+import pytest
+from scipy.signal import cont2discrete, lfilter
+
+from quadtune.analysis.step_response import measured_step_response, step_metrics
+from quadtune.tuning.rate_tune import PidGains, RateAxisPlant, closed_loop_step, loop_margins
+
+
+def _loop(fs=1000.0, seconds=60, seed=0):
+    rng = np.random.default_rng(seed)
+    sp = np.repeat(rng.uniform(-300, 300, int(seconds * 2)), int(fs / 2))
+    sp = lfilter([0.05], [1, -0.95], sp)
+    wn, z = 2 * np.pi * 15, 0.5
+    b, a, _ = cont2discrete(([wn * wn], [1, 2 * z * wn, wn * wn]), 1 / fs)
+    return sp, lfilter(b.ravel(), a, sp) + rng.normal(0, 3, sp.size), fs
+
+
+def test_wiener_step_recovers_a_known_loop_gain_and_speed():
+    sp, y, fs = _loop()
+    r = measured_step_response(sp, y, fs, axis="roll")
+    assert r is not None and r.windows > 50
+    assert abs(r.metrics.final - 1.0) < 0.15            # unit steady-state gain
+    assert 0.01 < r.metrics.rise_s < 0.05                # 15 Hz loop, low-passed at 25 Hz
+
+
+def test_step_metrics_of_a_first_order_response():
+    t = np.linspace(0, 0.5, 2001)
+    m = step_metrics(t, 1 - np.exp(-t / 0.02))
+    assert m.rise_s == pytest.approx(0.02 * np.log(9), rel=0.02)
+    assert m.overshoot_percent < 0.1                  # none, up to the final-value estimate
+
+
+def test_more_p_raises_crossover_and_lowers_phase_margin():
+    plant = RateAxisPlant(b=20000.0, tau=0.02, d=0.005, k=1.0)
+    soft = PidGains(kp=1.0, ki=5.0, kd=0.01, d_filter=(("pt1", 100.0),))
+    hard = PidGains(kp=3.0, ki=5.0, kd=0.01, d_filter=(("pt1", 100.0),))
+    ms, mh = loop_margins(plant, soft), loop_margins(plant, hard)
+    assert mh.crossover_hz > ms.crossover_hz
+    assert mh.phase_margin_deg < ms.phase_margin_deg
+    t, y, _ = closed_loop_step(plant, soft, duration_s=3.0)
+    assert abs(y[-1] - 1.0) < 0.05                      # the integrator removes the error
+
+
+@pytest.mark.slow
+def test_shipped_log_is_tuned_or_refused_with_reasons(tmp_path):
+    from quadtune.app.log_tune import tune_flight_log
+
+    r = tune_flight_log("datasets/real/bf_gecko_flips/bf_gecko_flips.csv", tmp_path)
+    data = json.loads((tmp_path / "report.json").read_text())
+    assert data["verdict"] == r.verdict
+    assert (tmp_path / "report.html").is_file()
+    for axis in ("roll", "pitch", "yaw"):
+        assert "validation" in data["axes"][axis]
+    if r.verdict == "FLASH":
+        assert "fc_file" in r.files
+    else:
+        assert r.reasons and "fc_file" not in r.files
