@@ -59,9 +59,9 @@ def main(argv=None):
     spec = replace(tm.TuneSpec(), de_baseline=False).with_payload(Payload(0.1, (0, 0, 0.05)))
     cores = tm.default_threads()
 
-    def timed(threads):
+    def timed(threads, safe_payload=True):
         t0 = time.perf_counter()
-        res = tm.tune(vehicle, base, current, fc, spec, threads=threads)
+        res = tm.tune(vehicle, base, current, fc, spec, threads=threads, safe_payload=safe_payload)
         return time.perf_counter() - t0, res
 
     cold, res = timed(cores)
@@ -73,6 +73,15 @@ def main(argv=None):
         seconds[f"quadtune_warm_median_{label}"] = statistics.median(w[0] for w in warm)
         res = warm[-1][1]
     seconds["quadtune_nlp_only"] = res.solver["nlp_s"]
+    # the largest safe payload's bisections are part of every tune; without them (A/B, one process)
+    seconds[f"quadtune_warm_median_{cores}_threads_without_safe_payload"] = statistics.median(
+        timed(cores, safe_payload=False)[0] for _ in range(args.repeats))
+    profile = {k: res.solver.get(k) for k in ("build_s", "nlp_s", "check_s", "largest_safe_payload_s",
+                                              "wall_time_s")}
+    profile["starts"] = [{k: s_.get(k) for k in ("start", "iterations", "wall_time_s")}
+                         for s_ in res.solver["starts"]]
+    profile["per_iteration_s"] = [s_["wall_time_s"] / max(s_["iterations"], 1)
+                                  for s_ in res.solver["starts"] if "wall_time_s" in s_]
 
     # the same problem for the derivative-free search
     scen = [tm.scenario_params(vehicle, base, s) for s in spec.all_scenarios()]
@@ -126,6 +135,8 @@ def main(argv=None):
                 runs.append(to_match(cores, seconds[f"quadtune_warm_median_{cores}_threads"], popsize))
     warm_default = seconds[f"quadtune_warm_median_{cores}_threads"]
     out = {"benchmark": "tune_12_gains_2_scenarios", "cores": cores, "seconds": seconds,
+           "profile_last_warm_run": profile,
+           "largest_safe_payload_kg": res.to_dict()["largest_safe_payload_kg"],
            "quadtune": {"objective_before": res.objective_before, "objective_after": res.objective_after,
                         "ratio": res.objective_after / res.objective_before, "safe": res.safe,
                         "penalised_objective": target,
