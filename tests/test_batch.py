@@ -83,6 +83,9 @@ def inputs(tmp_path_factory):
     (d / "stand" / "LICENSE").write_text("MIT\n")
     (d / "stand" / "ORIGIN.md").write_text("cropped from datasets/generated\n")
     (d / "notes.csv").write_text("a,b\n1,2\n")
+    (d / "logs").mkdir()
+    (d / "logs" / "trunc.ulg").write_bytes(b"ULog\x01\x12\x35\x01" + bytes(5))
+    (d / "logs" / "junk.bbl").write_bytes(bytes(range(256)))
     (d / "motor").mkdir()
     (d / "motor" / "curve.csv").write_text("cmd,esc_us,thrust\n0.5,1500,3.0\n")
     (d / "motor" / "curve.toml").write_text('[recording]\nsource = "rcbenchmark"\n'
@@ -203,7 +206,9 @@ def test_summary_files(first):
     assert set(table["status"]) == {"tuned", "failed"} and not table["skipped"].any()
     data = json.loads((out / "summary.json").read_text())
     assert data["counts"]["failures"] == 3 and len(data["failures"]) == 3
-    assert {i["path"] for i in data["ignored"]} == {"notes.csv", "motor/curve.csv"}
+    assert {i["path"] for i in data["ignored"]} == {
+        "notes.csv", "motor/curve.csv", "motor/curve.toml", "README.md", "stand/LICENSE",
+        "stand/ORIGIN.md", "logs/trunc.ulg", "logs/junk.bbl"}
     index = (out / "index.html").read_text()
     for g in summary.groups:
         assert g.name in index
@@ -214,6 +219,42 @@ def test_summary_files(first):
     assert "bad/broken.csv" in index and "TOML" in index
     text = summary.table()
     assert "FAILED broken" in text and "3 failure(s)" in text
+
+
+def test_every_input_file_is_in_the_summary(first, inputs):
+    summary, out, _, _ = first
+    files = {e["path"]: e for e in json.loads((out / "summary.json").read_text())["files"]}
+    on_disk = {p.relative_to(inputs).as_posix() for p in inputs.rglob("*") if p.is_file()}
+    assert set(files) == on_disk
+    for entry in files.values():
+        assert entry["status"] in ("used", "dropped", "failed", "ignored")
+        assert (entry["status"] == "used") == (entry["reason"] is None), entry
+    big = _group(summary, "stand/pitch.csv").name
+    assert files["stand/roll.toml"]["status"] == "used" and files["stand/roll.toml"]["group"] == big
+    assert files["bad/nan.toml"]["status"] == "dropped" and "finite" in files["bad/nan.toml"]["reason"]
+    assert files["bad/broken.csv"]["status"] == "failed" and "TOML" in files["bad/broken.csv"]["reason"]
+    assert files["README.md"]["reason"] == files["stand/LICENSE"]["reason"] == "not a recording"
+    assert "ULog" in files["logs/trunc.ulg"]["reason"]
+    assert "Betaflight" in files["logs/junk.bbl"]["reason"]
+    assert "quadtune import" in files["logs/junk.bbl"]["reason"]
+    text = summary.table()
+    # one line per reason, not one per file
+    line = next(x for x in text.splitlines() if x.startswith("ignored (not a recording)"))
+    assert "README.md" in line and "stand/ORIGIN.md" in line
+    assert "logs/trunc.ulg" in text and "logs/junk.bbl" in text
+
+
+def test_vehicle_file_inside_the_input_folder_is_used(tmp_path):
+    src = tmp_path / "in"
+    _copy_recording("paper_pitch_fig16", src / "pitch", rows=500)
+    shutil.copyfile(PAPER_X, src / "paper_x.toml")
+    side = src / "pitch.toml"
+    side.write_text(side.read_text().replace(PAPER_X.as_posix(), "paper_x.toml"))
+    (src / "other_vehicle.toml").write_text(PAPER_X.read_text())
+    groups, ignored = discover(src)
+    assert [g.vehicle_file.name for g in groups] == ["paper_x.toml"]
+    assert [i.path for i in ignored] == ["other_vehicle.toml"]
+    assert "vehicle file" in ignored[0].reason
 
 
 def test_strict_sets_the_exit_status(first):

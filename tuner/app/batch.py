@@ -8,8 +8,12 @@ vehicle (same vehicle file and same FC gains), and fits and tunes each group wit
 hidden temporary folder and renamed into place when complete (:mod:`quadtune.app.runners`), with
 a ``batch.json`` that records a content hash of the group's inputs and the spec
 (:mod:`quadtune.app.tasks`): a second run skips the groups whose hash is unchanged, so a batch
-that was interrupted resumes where it stopped. One bad recording is listed as a failure with its
-reason and does not stop the others (:mod:`quadtune.app.summary`).
+that was interrupted resumes where it stopped. Only the batch moves a finished folder into
+place, while it holds the output folder's lock (:class:`~quadtune.app.tasks.BatchLock`); its
+local workers die with it, also when it is killed with ``SIGKILL`` (:mod:`quadtune.app.workers`),
+and the next run removes the staging folders they left. One bad recording is listed as a
+failure with its reason and does not stop the others; every file under the input folder is in
+the summary: used, left out or ignored, each with its reason (:mod:`quadtune.app.summary`).
 
 A recording without physical FC gains (a PX4 or Betaflight import) cannot be tuned; a flight
 log of 100 Hz or faster gets a rate-loop identification
@@ -27,17 +31,16 @@ from pathlib import Path
 
 from quadtune.model import InputError
 
-from quadtune.app.defaults import LOCK_NAME
 from quadtune.app.groups import IgnoredFile, RecordingGroup, discover
 from quadtune.app.outcome import BatchFailure, DroppedRecording, GroupOutcome
 from quadtune.app.summary import BatchSummary
-from quadtune.app.tasks import GroupTask, kept_outcome, make_task, settings_text
+from quadtune.app.tasks import BatchLock, GroupTask, kept_outcome, make_task, settings_text
 from quadtune.app.workers import run_dask, run_local
 
 __all__ = ["batch", "discover", "RecordingGroup", "IgnoredFile", "GroupOutcome",
            "DroppedRecording", "BatchFailure", "BatchSummary", "GroupTask"]
 
-_STALE = re.compile(r"^\..+\.(tmp|old)-\d+$")
+_STALE = re.compile(r"^\.(?P<name>.+)\.(?P<kind>tmp|old)-\d+$")
 _STALE_FILES = re.compile(r"^\.(summary\.csv|summary\.json|index\.html)\..+")
 
 
@@ -109,13 +112,14 @@ def batch(in_dir, out_dir, *, jobs: int | None = None, scheduler=None, strict: b
                          field="out_dir")
     groups, ignored = discover(in_root, out)
     out.mkdir(parents=True, exist_ok=True)
-    with _BatchLock(out):
+    with BatchLock(out) as lock:
         _clean_stale(out)
         settings = settings_text(spec, payload)
         outcomes, tasks = {}, []
         for group in groups:
             task = make_task(group, in_root=in_root, out_dir=out, spec=spec, payload=payload,
-                             settings=settings, report=report, report_pdf=report_pdf)
+                             settings=settings, report=report, report_pdf=report_pdf,
+                             owner=lock.token)
             kept = None if force else kept_outcome(out / group.name, task.input_hash)
             if (kept is not None and report and kept.outcome.status == "tuned"
                     and kept.report not in ("done", "failed")):
@@ -129,7 +133,8 @@ def batch(in_dir, out_dir, *, jobs: int | None = None, scheduler=None, strict: b
         workers = _run(tasks, jobs, scheduler, outcomes, progress)
         results = [_located(outcomes[group.name], out / group.name) for group in groups]
         summary = BatchSummary(groups=results, ignored=ignored, in_dir=in_root, out_dir=out,
-                               strict=strict, workers=workers)
+                               strict=strict, workers=workers,
+                               vehicle_files=_vehicle_files(groups, in_root))
         summary.wall_time_s = time.perf_counter() - t_start
         summary.write()
     return summary
@@ -146,6 +151,20 @@ def _run(tasks: list[GroupTask], jobs, scheduler, outcomes: dict, progress: bool
     return f"local, {n} process(es)"
 
 
+def _vehicle_files(groups: list[RecordingGroup], in_root: Path) -> dict:
+    """Vehicle file under ``in_root`` (relative) -> the groups that use it."""
+    out = {}
+    for g in groups:
+        if g.vehicle_file is None:
+            continue
+        try:
+            rel = Path(os.path.realpath(g.vehicle_file)).relative_to(in_root).as_posix()
+        except ValueError:
+            continue
+        out.setdefault(rel, []).append(g.name)
+    return out
+
+
 def _located(outcome: GroupOutcome, folder: Path) -> GroupOutcome:
     """The outcome with its run folder and report page, where they exist."""
     run_dir = folder if (folder / "batch.json").is_file() else None
@@ -154,37 +173,17 @@ def _located(outcome: GroupOutcome, folder: Path) -> GroupOutcome:
                                report=page if run_dir is not None and page.is_file() else None)
 
 
-class _BatchLock:
-    """An exclusive lock on ``out_dir`` for the batch's duration (POSIX ``flock``)."""
-
-    def __init__(self, out: Path):
-        self.path = out / LOCK_NAME
-        self.fh = None
-
-    def __enter__(self):
-        try:
-            import fcntl
-        except ImportError:           # not POSIX: no lock
-            return self
-        self.fh = open(self.path, "a")
-        try:
-            fcntl.flock(self.fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            self.fh.close()
-            raise InputError("another quadtune batch is writing to this folder",
-                             path=self.path.parent, field="out_dir") from None
-        return self
-
-    def __exit__(self, *exc):
-        if self.fh is not None:
-            self.fh.close()           # releases the lock
-        return False
-
-
 def _clean_stale(out: Path) -> None:
-    """Remove what killed runs left: temporary group folders and half-written summaries."""
-    for entry in out.iterdir():
-        if entry.is_dir() and _STALE.match(entry.name):
+    """Remove what killed runs left: staging folders and half-written summaries.
+
+    A group folder moved aside (``.<name>.old-<pid>``) by a batch killed before the new one was
+    in place is put back.
+    """
+    for entry in sorted(out.iterdir()):
+        stale = _STALE.match(entry.name) if entry.is_dir() else None
+        if stale and stale["kind"] == "old" and not (out / stale["name"]).exists():
+            os.replace(entry, out / stale["name"])
+        elif stale:
             shutil.rmtree(entry, ignore_errors=True)
         elif entry.is_file() and _STALE_FILES.match(entry.name):
             entry.unlink(missing_ok=True)

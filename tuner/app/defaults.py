@@ -10,6 +10,7 @@ from __future__ import annotations
 __all__ = [
     "BATCH_FORMAT", "LOCK_NAME", "HASH_CHUNK_BYTES", "SHORT_HASH_CHARS", "MAX_NAME_CHARS",
     "NOTE_MAX_CHARS", "DASK_KEY_HASH_CHARS", "TIME_DECIMALS", "FLIGHT_LOG_SOURCES",
+    "WATCHDOG_PERIOD_S", "ORPHAN_EXIT_STATUS", "IGNORED_SHOWN",
     "RATE_FIT_MIN_COLUMNS", "SIMULATE_DURATION_S", "DEMO_MANOEUVRE_S", "DEMO_STEP_DEG",
     "DEMO_STEP_S",
 ]
@@ -39,10 +40,25 @@ DASK_KEY_HASH_CHARS = 12
 """Hex digits of the input hash in a Dask task key: readable on the dashboard; the key also
 holds the process id and a time stamp, so it is unique without more."""
 
+# ---- batch: workers -------------------------------------------------------------------------
+
+WATCHDOG_PERIOD_S = 0.5
+"""How often a local worker checks that its batch process is alive [s]: an orphan ends well
+within a second (the acceptance asks < 10 s); one ``os.kill`` and one ``/proc`` read per period
+cost nothing next to a fit."""
+
+ORPHAN_EXIT_STATUS = 70
+"""Exit status of a worker that ends because its batch died (``EX_SOFTWARE``): tells it apart
+from a crash in the logs."""
+
 # ---- batch: summary ------------------------------------------------------------------------
 
 NOTE_MAX_CHARS = 120
 """A failure's note in the printed table is cut to one terminal-wide line."""
+
+IGNORED_SHOWN = 5
+"""Files named per reason in the printed list of ignored files (the rest counted): the table
+stays readable with a folder of licences and notes; ``summary.json`` lists them all."""
 
 TIME_DECIMALS = 3
 """Wall and CPU times in ``summary.csv`` to the millisecond: finer digits are timer noise."""

@@ -2,7 +2,9 @@
 
 A recording is a table (``.csv``, ``.parquet``, ``.pq``) with a TOML sidecar of the same name.
 Recordings with the same vehicle (file or inline table) and the same FC gains form one group,
-fitted and tuned together; any other recording is a group of its own.
+fitted and tuned together; any other recording is a group of its own. Every other file under
+the folder is an :class:`IgnoredFile` with the reason, so that the batch's summary accounts for
+each file.
 """
 
 from __future__ import annotations
@@ -22,11 +24,15 @@ from quadtune.data.sidecar import vehicle_path
 
 from quadtune.app.defaults import MAX_NAME_CHARS, SHORT_HASH_CHARS
 
-__all__ = ["DATA_SUFFIXES", "RecordingGroup", "IgnoredFile", "discover", "canonical_json",
-           "short_hash"]
+__all__ = ["DATA_SUFFIXES", "NOT_A_RECORDING", "RecordingGroup", "IgnoredFile", "discover",
+           "canonical_json", "short_hash"]
 
 DATA_SUFFIXES = (".csv", ".parquet", ".pq")
 """File name endings of recording tables."""
+
+NOT_A_RECORDING = "not a recording"
+"""The reason of documentation, licence and other files that are not data (one reason for all,
+so that the summary lists them together)."""
 
 _NOT_DATA = re.compile(r"^(readme|licen[cs]e|copying|origin|notice|authors)([-_.].*)?$", re.I)
 
@@ -109,7 +115,8 @@ def discover(in_dir, out_dir=None) -> tuple[list[RecordingGroup], list[IgnoredFi
     groups : list of RecordingGroup
         Sorted by name.
     ignored : list of IgnoredFile
-        The data files that are not recordings.
+        Every other file under ``in_dir``, except the vehicle files the recordings name;
+        hidden folders and earlier run folders as one entry each (``path`` ending in ``/``).
 
     Raises
     ------
@@ -122,7 +129,7 @@ def discover(in_dir, out_dir=None) -> tuple[list[RecordingGroup], list[IgnoredFi
     if not root.is_dir():
         raise InputError("expected a folder of recordings, found a file", path=root)
     root_real = Path(os.path.realpath(root))
-    found, ignored = _walk(root_real, out_dir)
+    found, ignored, others = _walk(root_real, out_dir)
     if not found:
         raise InputError("no recordings found: expected tables (.csv, .parquet) with a TOML "
                          "sidecar of the same name", path=root)
@@ -138,6 +145,8 @@ def discover(in_dir, out_dir=None) -> tuple[list[RecordingGroup], list[IgnoredFi
         if meta.get("recording", {}).get("kind") == "motor_curve":
             ignored.append(IgnoredFile(path=rel, reason="motor-curve table (read it with "
                                                         "quadtune.data.importers.read_rcbench)"))
+            ignored.append(IgnoredFile(path=Path(rel).with_suffix(".toml").as_posix(),
+                                       reason="sidecar of a motor-curve table"))
             continue
         vehicle_key, vehicle_file, vehicle_gains, stem = _vehicle_identity(path, meta)
         fc = meta.get("fc", {})
@@ -164,32 +173,70 @@ def discover(in_dir, out_dir=None) -> tuple[list[RecordingGroup], list[IgnoredFi
         named.append((one.path.stem, short_hash(one.rel), RecordingGroup(
             name=one.path.stem, kind="single", recordings=(one.path,),
             vehicle_file=one.vehicle_file, note=one.note)))
-    return _unique_names(named), ignored
+    groups = _unique_names(named)
+    used = {Path(os.path.realpath(g.vehicle_file)) for g in groups if g.vehicle_file is not None}
+    ignored += [IgnoredFile(path=p.relative_to(root_real).as_posix(), reason=_why_not(p))
+                for p in others if Path(os.path.realpath(p)) not in used]
+    return groups, sorted(ignored, key=lambda i: i.path)
 
 
-def _walk(root_real: Path, out_dir) -> tuple[list[Path], list[IgnoredFile]]:
-    """Tables with a sidecar under ``root_real`` (sorted walk), and the data files ignored."""
+def _why_not(path: Path) -> str:
+    """Why a file that is neither a table nor a sidecar is not a recording."""
+    from quadtune.data.importers import importers
+
+    suffix = path.suffix.lower()
+    if suffix == ".toml":
+        return "TOML file without a table of the same name and not a recording's vehicle file"
+    for imp in importers():
+        if suffix in imp.suffixes and suffix not in DATA_SUFFIXES:
+            return f"{imp.description}, not a recording: convert it with quadtune import first"
+    return NOT_A_RECORDING
+
+
+def _walk(root_real: Path, out_dir):
+    """What is under ``root_real`` (sorted walk).
+
+    Returns the tables with a sidecar, the files and folders ignored so far, and the other
+    files (not tables, not sidecars of tables; :func:`discover` sorts out the vehicle files).
+    """
     skip_real = Path(os.path.realpath(out_dir)) if out_dir is not None else None
-    found, ignored = [], []
+    found, ignored, others = [], [], []
     for folder, dirs, files in os.walk(root_real):
         here = Path(folder)
-        dirs[:] = sorted(d for d in dirs if not d.startswith(".") and d != "__pycache__"
-                         and (skip_real is None or Path(os.path.realpath(here / d)) != skip_real)
-                         and not (here / d / "batch.json").is_file())
+        keep = []
+        for d in sorted(dirs):
+            rel = (here / d).relative_to(root_real).as_posix() + "/"
+            if skip_real is not None and Path(os.path.realpath(here / d)) == skip_real:
+                continue                                  # the batch's own output
+            if d.startswith(".") or d == "__pycache__":
+                ignored.append(IgnoredFile(path=rel, reason="hidden folder, not searched"))
+            elif (here / d / "batch.json").is_file():
+                ignored.append(IgnoredFile(path=rel, reason="run folder of an earlier batch, "
+                                                            "not searched"))
+            else:
+                keep.append(d)
+        dirs[:] = keep
+        tables = {Path(n).stem for n in files if Path(n).suffix.lower() in DATA_SUFFIXES
+                  and not _NOT_DATA.match(Path(n).stem)}
         for name in sorted(files):
             path = here / name
-            if name.startswith(".") or path.suffix.lower() not in DATA_SUFFIXES:
-                continue
             rel = path.relative_to(root_real).as_posix()
+            if name.startswith("."):
+                ignored.append(IgnoredFile(path=rel, reason="hidden file"))
+                continue
+            if path.suffix.lower() not in DATA_SUFFIXES:
+                if not (path.suffix.lower() == ".toml" and path.stem in tables):
+                    others.append(path)
+                continue
             if _NOT_DATA.match(path.stem):
-                ignored.append(IgnoredFile(path=rel, reason="documentation or licence file"))
+                ignored.append(IgnoredFile(path=rel, reason=NOT_A_RECORDING))
                 continue
             sidecar = path.with_suffix(".toml")
             if not sidecar.is_file():
                 ignored.append(IgnoredFile(path=rel, reason=f"no sidecar {sidecar.name}"))
                 continue
             found.append(path)
-    return found, ignored
+    return found, ignored, others
 
 
 def _vehicle_identity(data_path: Path, meta: dict):

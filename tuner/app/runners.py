@@ -1,9 +1,10 @@
 """Running one batch group in a worker: tune a stand group, identify a flight log, or fail.
 
-:func:`run_group` is the worker's entry point. It builds the group's results in a hidden
-temporary folder ``out_dir/.<name>.tmp-<pid>`` and renames it into place when complete, then
-writes the report of a tuned group in place (the report names its folder) and marks
-``batch.json`` final.
+:func:`run_group` is the worker's entry point. It builds the group's results in the hidden
+folder :attr:`GroupTask.staging_dir`; the batch, which holds the output folder's lock, renames
+it into place (:func:`commit_group`) and then has a worker write the report of a tuned group
+in place (the report names its folder; only while the batch still holds the lock) and mark
+``batch.json`` final. A worker never moves anything into the output folder.
 """
 
 from __future__ import annotations
@@ -24,27 +25,23 @@ from quadtune.app.defaults import FLIGHT_LOG_SOURCES, RATE_FIT_MIN_COLUMNS
 from quadtune.app.outcome import ALL_DROPPED, DroppedRecording, GroupOutcome
 from quadtune.app.tasks import GroupTask, write_record
 
-__all__ = ["run_group", "tune_group", "identify_flight_log"]
+__all__ = ["run_group", "commit_group", "discard_staged", "tune_group", "identify_flight_log"]
 
 _PROCESS_LOCK = threading.Lock()   # one group at a time per process (see run_group)
-_START_PPID: int | None = None
 
 
 def run_group(task: GroupTask) -> GroupOutcome:
-    """Run one group into ``out_dir/.<name>.tmp-<pid>``, then rename it to ``out_dir/<name>``.
+    """Run one group into :attr:`GroupTask.staging_dir` (or, for a report task, its report).
 
     Runs in a worker process. Input and numerical errors become a failed outcome (written, so
     that the next run skips it while the inputs are unchanged); any other exception too, marked
-    to be retried. A worker whose parent died (the batch was killed) commits nothing.
+    to be retried. The batch moves the folder into place (:func:`commit_group`).
     """
-    global _START_PPID
     with _PROCESS_LOCK:  # compiled code, cwd changes and matplotlib: one group per process
-        if _START_PPID is None:
-            _START_PPID = os.getppid()
         final = task.final_dir
         if task.report_of is not None:
             return _finish_report(task, final, dataclasses.replace(task.report_of, skipped=False))
-        tmp = task.out_dir / f".{task.name}.tmp-{os.getpid()}"
+        tmp = task.staging_dir
         if tmp.exists():
             shutil.rmtree(tmp)
         tmp.mkdir(parents=True)
@@ -59,8 +56,6 @@ def run_group(task: GroupTask) -> GroupOutcome:
                                           input_hash=task.input_hash)
             pending = outcome.status == "tuned" and task.report
             write_record(tmp, task, outcome, "pending" if pending else "none")
-            _check_parent()
-            _commit(tmp, final)
         except InputError as exc:    # the folder name is taken by something else
             shutil.rmtree(tmp, ignore_errors=True)
             return task.failed(str(exc), retry=True, input_hash=task.input_hash,
@@ -68,26 +63,59 @@ def run_group(task: GroupTask) -> GroupOutcome:
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
-        if pending:
-            outcome = _finish_report(task, final, outcome)
         return outcome
 
 
-def _check_parent() -> None:
-    """Stop a worker whose batch was killed (it was handed to another parent)."""
-    if os.getppid() != _START_PPID:
-        raise SystemExit("the batch that started this worker is gone")
+def commit_group(task: GroupTask, outcome: GroupOutcome) -> tuple[GroupOutcome, GroupTask | None]:
+    """In the batch, holding the lock: move a worker's finished folder into place.
+
+    Returns
+    -------
+    outcome : GroupOutcome
+        ``outcome``, or a failure to retry when the folder cannot be put in place.
+    report_task : GroupTask or None
+        The task that writes the report in place, when one is pending.
+    """
+    tmp = task.staging_dir
+    if task.report_of is not None or not (tmp / "batch.json").is_file():
+        shutil.rmtree(tmp, ignore_errors=True)   # a report task, or nothing was made
+        return outcome, None
+    final = task.final_dir
+    try:
+        if final.exists() and not (final / "batch.json").is_file():
+            raise InputError("exists and is not a quadtune batch folder; not replaced",
+                             path=final, field="out_dir")
+        _commit(tmp, final)
+    except (InputError, OSError) as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        return task.failed(str(exc), retry=True, input_hash=task.input_hash), None
+    if outcome.status == "tuned" and task.report:
+        return outcome, dataclasses.replace(task, report_of=outcome, size=0)
+    return outcome, None
+
+
+def discard_staged(task: GroupTask) -> None:
+    """In the batch: remove what a worker that crashed left of its folder."""
+    shutil.rmtree(task.staging_dir, ignore_errors=True)
 
 
 def _finish_report(task: GroupTask, final: Path, outcome: GroupOutcome) -> GroupOutcome:
-    """Write the report of the run folder in place, then mark ``batch.json`` final."""
-    _check_parent()
+    """Write the report of the run folder in place, then mark ``batch.json`` final.
+
+    Only while the batch that made ``task`` holds the lock: else a failure to retry.
+    """
+    if not task.owner_holds_lock():
+        return task.failed("the batch that started this report no longer holds the output "
+                           "folder's lock", retry=True, input_hash=task.input_hash)
     t0, c0 = time.perf_counter(), time.process_time()
     state, notes = _report(final, task.report_pdf)
     outcome = dataclasses.replace(
         outcome, notes=[n for n in outcome.notes if not n.startswith("report ")] + notes,
         wall_time_s=outcome.wall_time_s + time.perf_counter() - t0,
         cpu_time_s=outcome.cpu_time_s + time.process_time() - c0)
+    if not task.owner_holds_lock():   # the batch died while the report was written
+        return task.failed("the batch that started this report died", retry=True,
+                           input_hash=task.input_hash)
     write_record(final, task, outcome, state)
     return outcome
 
@@ -97,7 +125,7 @@ def _commit(tmp: Path, final: Path) -> None:
     if not final.exists():
         os.replace(tmp, final)
         return
-    old = final.parent / f".{final.name}.old-{os.getpid()}"
+    old = final.parent / f".{final.name}.old-{os.getpid()}"   # the batch's pid
     if old.exists():
         shutil.rmtree(old)
     os.replace(final, old)

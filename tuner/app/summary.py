@@ -1,4 +1,9 @@
-"""The outcome of a whole batch: ``summary.csv``, ``summary.json``, the printed table."""
+"""The outcome of a whole batch: ``summary.csv``, ``summary.json``, the printed table.
+
+The summary accounts for every file under the input folder (:meth:`BatchSummary.files`): each
+recording (table and sidecar) used, left out or failed with its group's reason, each vehicle
+file used, and every other file ignored with the reason.
+"""
 
 from __future__ import annotations
 
@@ -12,11 +17,11 @@ from pathlib import Path
 from quadtune import __version__
 from quadtune.data.atomic import write_text
 
-from quadtune.app.defaults import NOTE_MAX_CHARS, TIME_DECIMALS
+from quadtune.app.defaults import IGNORED_SHOWN, NOTE_MAX_CHARS, TIME_DECIMALS
 from quadtune.app.index_page import index_html
 from quadtune.app.outcome import BatchFailure, GroupOutcome, join_notes, yes_no
 
-__all__ = ["SummaryRow", "BatchSummary", "CSV_COLUMNS"]
+__all__ = ["SummaryRow", "FileEntry", "BatchSummary", "CSV_COLUMNS"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -83,6 +88,34 @@ CSV_COLUMNS = [f.name for f in dataclasses.fields(SummaryRow)]
 """The columns of ``summary.csv``."""
 
 
+@dataclass(frozen=True, kw_only=True)
+class FileEntry:
+    """What the batch did with one file under the input folder (``summary.json``'s ``files``).
+
+    Attributes
+    ----------
+    path : str
+        Relative to the input folder (a folder not searched ends in ``/``).
+    status : {"used", "dropped", "failed", "ignored"}
+        ``"used"``: a recording (table or sidecar) of a tuned or identified group, or a vehicle
+        file; ``"dropped"``: a recording left out of its group; ``"failed"``: a recording of a
+        group without a result; ``"ignored"``: not a recording.
+    group : str or None
+        The group (``;``-separated for a vehicle file of several).
+    reason : str or None
+        Why it was dropped, failed or ignored; ``"vehicle file"`` for a vehicle file.
+    """
+
+    path: str
+    status: str
+    group: str | None = None
+    reason: str | None = None
+
+    def to_dict(self) -> dict:
+        """``{"path", "status", "group", "reason"}``."""
+        return dataclasses.asdict(self)
+
+
 @dataclass(kw_only=True)
 class BatchSummary:
     """The outcome of :func:`quadtune.app.batch.batch`.
@@ -100,6 +133,9 @@ class BatchSummary:
         [s]
     workers : str
         ``"local, N process(es)"`` or the Dask scheduler's address.
+    vehicle_files : dict
+        Vehicle file (relative to ``in_dir``; those outside it are not listed) -> the names of
+        the groups that use it.
     paths : dict
         ``summary_csv``, ``summary_json``, ``index`` -> written files (set by :meth:`write`).
     """
@@ -111,6 +147,7 @@ class BatchSummary:
     strict: bool = False
     wall_time_s: float = 0.0
     workers: str = ""
+    vehicle_files: dict = field(default_factory=dict)
     paths: dict = field(default_factory=dict)
 
     @property
@@ -133,6 +170,22 @@ class BatchSummary:
         """Groups whose earlier result was kept."""
         return sum(g.skipped for g in self.groups)
 
+    def files(self) -> list[FileEntry]:
+        """Every file under the input folder and what became of it, sorted by path."""
+        out = [FileEntry(path=p, status="used", group=";".join(names), reason="vehicle file")
+               for p, names in self.vehicle_files.items()]
+        for g in self.groups:
+            status = "failed" if g.failed else "used"
+            reason = g.reason if g.failed else None
+            for rec in g.recordings:
+                out += [FileEntry(path=p, status=status, group=g.name, reason=reason)
+                        for p in _with_sidecar(rec)]
+            for d in g.dropped:
+                out += [FileEntry(path=p, status="dropped", group=g.name, reason=d.reason)
+                        for p in _with_sidecar(d.recording)]
+        out += [FileEntry(path=i.path, status="ignored", reason=i.reason) for i in self.ignored]
+        return sorted(out, key=lambda e: e.path)
+
     def rows(self) -> list[SummaryRow]:
         """One :class:`SummaryRow` per group."""
         return [SummaryRow.of(g, self.out_dir) for g in self.groups]
@@ -147,7 +200,8 @@ class BatchSummary:
                 "counts": dict(counts, skipped=self.n_skipped, failures=len(self.failures)),
                 "groups": [g.to_dict() for g in self.groups],
                 "failures": [f.to_dict() for f in self.failures],
-                "ignored": [i.to_dict() for i in self.ignored]}
+                "ignored": [i.to_dict() for i in self.ignored],
+                "files": [e.to_dict() for e in self.files()]}
 
     def to_pandas(self):
         """One row per group (the columns of ``summary.csv``)."""
@@ -186,6 +240,7 @@ class BatchSummary:
         for f in fails:
             out.append(f"FAILED {f.group}" + (f" [{f.recording}]" if f.recording else "")
                        + f": {f.reason}")
+        out += _ignored_lines(self.ignored)
         return "\n".join(out)
 
     def write(self) -> dict:
@@ -210,6 +265,25 @@ def _rel(path, root) -> str | None:
         return Path(path).relative_to(root).as_posix()
     except ValueError:
         return str(path)
+
+
+def _with_sidecar(rel: str) -> list[str]:
+    """A recording's table and its sidecar (relative paths)."""
+    stem, dot, _ = rel.rpartition(".")
+    return [rel, f"{stem}.toml"] if dot else [rel]
+
+
+def _ignored_lines(ignored) -> list[str]:
+    """One line per reason: ``ignored (reason): a, b, c and 4 more``."""
+    by_reason = {}
+    for i in ignored:
+        by_reason.setdefault(i.reason, []).append(i.path)
+    lines = []
+    for reason, paths in by_reason.items():
+        shown = ", ".join(paths[:IGNORED_SHOWN])
+        more = f" and {len(paths) - IGNORED_SHOWN} more" if len(paths) > IGNORED_SHOWN else ""
+        lines.append(f"ignored ({reason}): {shown}{more}")
+    return lines
 
 
 def _first_line(text: str) -> str:

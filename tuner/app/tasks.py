@@ -10,19 +10,22 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import os
+import socket
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 from quadtune import __version__
+from quadtune.model import InputError
 from quadtune.data.atomic import write_text
 
-from quadtune.app.defaults import BATCH_FORMAT, HASH_CHUNK_BYTES
+from quadtune.app.defaults import BATCH_FORMAT, HASH_CHUNK_BYTES, LOCK_NAME
 from quadtune.app.groups import RecordingGroup, canonical_json
 from quadtune.app.outcome import GroupOutcome
 
-__all__ = ["InputFile", "GroupTask", "KeptResult", "make_task", "kept_outcome", "write_record",
-           "settings_text"]
+__all__ = ["InputFile", "GroupTask", "KeptResult", "BatchLock", "make_task", "kept_outcome",
+           "write_record", "settings_text", "lock_owner"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -75,8 +78,11 @@ class GroupTask:
     report_pdf : bool
         Also its PDF.
     report_of : GroupOutcome or None
-        Set when only the report of this earlier, kept outcome is to be written (the batch was
-        killed while writing it).
+        Set when only the report of this outcome is to be written, in the group's folder in
+        place (after the batch committed it, or because the batch was killed while writing it).
+    owner : str
+        The token the batch wrote into its lock file (:class:`BatchLock`): a worker writes into
+        the group's folder in place only while the lock file still holds it.
     """
 
     name: str
@@ -93,11 +99,25 @@ class GroupTask:
     report: bool
     report_pdf: bool
     report_of: GroupOutcome | None = None
+    owner: str = ""
 
     @property
     def final_dir(self) -> Path:
         """The group's run folder ``out_dir/<name>``."""
         return self.out_dir / self.name
+
+    @property
+    def staging_dir(self) -> Path:
+        """The hidden folder the worker builds the run in: ``out_dir/.<name>.tmp-<batch pid>``.
+
+        The batch (not the worker) renames it into place while it holds the lock.
+        """
+        pid = self.owner.split()[1] if len(self.owner.split()) > 1 else "0"
+        return self.out_dir / f".{self.name}.tmp-{pid}"
+
+    def owner_holds_lock(self) -> bool:
+        """Whether the batch that made this task still holds the output folder's lock."""
+        return bool(self.owner) and lock_owner(self.out_dir) == self.owner
 
     def failed(self, reason: str, **extra) -> GroupOutcome:
         """A failed outcome of this task's recordings."""
@@ -113,15 +133,18 @@ def settings_text(spec, payload) -> str:
 
 
 def make_task(group: RecordingGroup, *, in_root: Path, out_dir: Path, spec, payload,
-              settings: str, report: bool, report_pdf: bool) -> GroupTask:
-    """The task of ``group``, with the content hash of its files and ``settings``."""
+              settings: str, report: bool, report_pdf: bool, owner: str = "") -> GroupTask:
+    """The task of ``group``, with the content hash of its files and ``settings``.
+
+    ``owner`` is the batch's lock token (:attr:`BatchLock.token`).
+    """
     digest, inputs = _group_hash(group, in_root, settings)
     return GroupTask(name=group.name, kind=group.kind, note=group.note,
                      recordings=tuple(group.recordings),
                      relative=tuple(p.relative_to(in_root).as_posix() for p in group.recordings),
                      out_dir=out_dir, spec=spec, payload=payload, input_hash=digest,
                      inputs=inputs, size=sum(_size(p) for p in group.recordings),
-                     report=bool(report), report_pdf=bool(report_pdf))
+                     report=bool(report), report_pdf=bool(report_pdf), owner=owner)
 
 
 def _group_hash(group: RecordingGroup, in_root: Path, settings: str):
@@ -206,3 +229,105 @@ def kept_outcome(folder: Path, digest: str) -> KeptResult | None:
         return None
     return KeptResult(outcome=dataclasses.replace(outcome, skipped=True),
                       report=record.get("report"))
+
+
+class BatchLock:
+    """An exclusive lock on an output folder for a batch's duration.
+
+    POSIX ``flock`` on ``out_dir/.quadtune-batch.lock`` (released by the kernel when the batch
+    dies, by any signal: a stale lock is taken over by the next batch), which also holds the
+    owner's token ``"<host> <pid> <start ns>"`` (:func:`lock_owner`). Without ``flock`` the token
+    alone: a token of a dead process on this host is stale and taken over.
+
+    Attributes
+    ----------
+    path : pathlib.Path
+    token : str
+        This batch's token, set on entering.
+    """
+
+    def __init__(self, out: Path):
+        self.path = Path(out) / LOCK_NAME
+        self.fh = None
+        self.token = ""
+
+    def __enter__(self):
+        token = f"{socket.gethostname()} {os.getpid()} {time.time_ns()}"
+        try:
+            import fcntl
+        except ImportError:           # not POSIX: the token alone
+            fcntl = None
+        if fcntl is None:
+            held = lock_owner(self.path.parent)
+            if held and _alive_here(held):
+                raise self._busy(held)
+        else:
+            self.fh = open(self.path, "a+", encoding="utf-8")
+            try:
+                fcntl.flock(self.fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                self.fh.seek(0)
+                held = self.fh.read().strip()
+                self.fh.close()
+                raise self._busy(held) from None
+        if self.fh is not None:
+            self.fh.seek(0)
+            self.fh.truncate()
+            self.fh.write(token + "\n")
+            self.fh.flush()
+        else:
+            self.path.write_text(token + "\n", encoding="utf-8")
+        self.token = token
+        return self
+
+    def _busy(self, held: str) -> InputError:
+        who = f" (process {held.split()[1]} on {held.split()[0]})" if len(held.split()) > 2 else ""
+        return InputError(f"another quadtune batch is writing to this folder{who}",
+                          path=self.path.parent, field="out_dir")
+
+    def __exit__(self, *exc):
+        if self.fh is not None:
+            self.fh.close()           # releases the lock (the file stays: no unlink race)
+        elif lock_owner(self.path.parent) == self.token:
+            self.path.unlink(missing_ok=True)
+        return False
+
+
+def lock_owner(out_dir: Path) -> str | None:
+    """The token in ``out_dir``'s lock file while a live batch holds it, else None.
+
+    With ``flock``: None when no process holds the lock (its batch died), whatever the file
+    says.
+    """
+    path = Path(out_dir) / LOCK_NAME
+    try:
+        with open(path, encoding="utf-8") as fh:
+            token = fh.read().strip()
+            try:
+                import fcntl
+            except ImportError:
+                return token or None
+            try:
+                fcntl.flock(fh, fcntl.LOCK_SH | fcntl.LOCK_NB)
+            except BlockingIOError:
+                return token or None              # held by the batch
+            except OSError:
+                return token or None              # no locks on this file system: the token
+            fcntl.flock(fh, fcntl.LOCK_UN)
+            return None                           # nobody holds it
+    except OSError:
+        return None
+
+
+def _alive_here(token: str) -> bool:
+    """Whether a lock token names a live process on this host (a foreign host: assumed)."""
+    parts = token.split()
+    if len(parts) < 2 or parts[0] != socket.gethostname():
+        return True
+    try:
+        os.kill(int(parts[1]), 0)
+    except (ValueError, ProcessLookupError):
+        return False
+    except PermissionError:
+        return True
+    return True

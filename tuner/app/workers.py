@@ -1,19 +1,32 @@
-"""Where the batch's group tasks run: local worker processes or a Dask cluster."""
+"""Where the batch's group tasks run: local worker processes or a Dask cluster.
+
+A worker builds a group's folder in its staging folder and returns the outcome; the batch, which
+holds the output folder's lock, moves the folder into place (:func:`quadtune.app.runners.
+commit_group`) and hands a tuned group's report to a worker as a second task. Local workers
+die with the batch, whatever killed it (also ``SIGKILL``): on Linux the kernel sends them
+``SIGKILL`` when their parent (the forkserver, which exits with the batch) dies
+(``prctl(PR_SET_PDEATHSIG)``), and on every system a watchdog thread ends a worker whose batch
+process is gone (:data:`~quadtune.app.defaults.WATCHDOG_PERIOD_S`).
+"""
 
 from __future__ import annotations
 
 import os
+import signal
 import sys
+import threading
 import time
 
 from quadtune.model import InputError
 
-from quadtune.app.defaults import DASK_KEY_HASH_CHARS
+from quadtune.app.defaults import DASK_KEY_HASH_CHARS, ORPHAN_EXIT_STATUS, WATCHDOG_PERIOD_S
 from quadtune.app.outcome import GroupOutcome
-from quadtune.app.runners import run_group
+from quadtune.app.runners import commit_group, discard_staged, run_group
 from quadtune.app.tasks import GroupTask
 
-__all__ = ["run_local", "run_dask"]
+__all__ = ["run_local", "run_dask", "process_alive"]
+
+_PR_SET_PDEATHSIG = 1          # linux/prctl.h
 
 
 def _progress_bar(total: int, progress: bool):
@@ -30,13 +43,14 @@ def _progress_bar(total: int, progress: bool):
 def run_local(tasks: list[GroupTask], n_workers: int, outcomes: dict, progress: bool) -> None:
     """Run ``tasks`` in ``n_workers`` fresh processes (forkserver, else spawn).
 
-    Each finished group's :class:`GroupOutcome` goes into ``outcomes[name]`` as it arrives, so
-    that what finished is kept when the batch is interrupted.
+    Each finished group's :class:`GroupOutcome` goes into ``outcomes[name]`` as it arrives and
+    its folder is put in place, so that what finished is kept when the batch is interrupted.
+    The workers end when this process dies.
     """
     if not tasks:
         return
     import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
     from quadtune.tuning.tune import available_cores
 
@@ -44,16 +58,22 @@ def run_local(tasks: list[GroupTask], n_workers: int, outcomes: dict, progress: 
     ctx = mp.get_context("forkserver" if "forkserver" in methods else "spawn")
     bar = _progress_bar(len(tasks), progress)
     cores = available_cores()
-    pool = ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx, initializer=_set_threads,
-                               initargs=(max(1, cores // n_workers),))
+    me = os.getpid()
+    pool = ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx, initializer=_start_worker,
+                               initargs=(max(1, cores // n_workers), me, _start_ticks(me)))
     try:
-        futures = {pool.submit(run_group, task): task for task in tasks}
-        for fut in as_completed(futures):
-            task = futures[fut]
-            outcomes[task.name] = _collect(fut, task)
-            if bar is not None:
-                bar.set_postfix_str(task.name, refresh=False)
-                bar.update()
+        pending = {pool.submit(run_group, task): task for task in tasks}
+        while pending:
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in done:
+                task = pending.pop(fut)
+                outcome, follow = _settle(fut, task)
+                outcomes[task.name] = outcome
+                if follow is not None:
+                    pending[pool.submit(run_group, follow)] = follow
+                elif bar is not None:
+                    bar.set_postfix_str(task.name, refresh=False)
+                    bar.update()
     except BaseException:
         pool.shutdown(wait=False, cancel_futures=True)
         raise
@@ -64,9 +84,64 @@ def run_local(tasks: list[GroupTask], n_workers: int, outcomes: dict, progress: 
             bar.close()
 
 
-def _set_threads(n: int) -> None:
-    """Worker start-up: the tuner's IPOPT starts share the cores with the other workers."""
-    os.environ.setdefault("QUADTUNE_THREADS", str(n))
+def _start_worker(n_threads: int, batch_pid: int, batch_ticks: int | None) -> None:
+    """Worker start-up: share the cores, and die with the batch process ``batch_pid``."""
+    os.environ.setdefault("QUADTUNE_THREADS", str(n_threads))
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+        except (OSError, AttributeError):
+            pass                               # the watchdog still ends the worker
+    if not process_alive(batch_pid, batch_ticks):
+        os._exit(ORPHAN_EXIT_STATUS)           # the batch died before this worker started
+
+    def watch():
+        while process_alive(batch_pid, batch_ticks):
+            time.sleep(WATCHDOG_PERIOD_S)
+        os._exit(ORPHAN_EXIT_STATUS)
+
+    threading.Thread(target=watch, name="quadtune-batch-watchdog", daemon=True).start()
+
+
+def _start_ticks(pid: int) -> int | None:
+    """Start time of process ``pid`` in clock ticks since boot (``/proc``), or None."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as fh:
+            fields = fh.read().rsplit(b")", 1)[1].split()
+        return int(fields[19])
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def process_alive(pid: int, start_ticks: int | None = None) -> bool:
+    """Whether process ``pid`` runs (not a zombie; the same process when ``start_ticks`` given).
+
+    Parameters
+    ----------
+    pid : int
+    start_ticks : int, optional
+        Its start time from ``/proc/<pid>/stat`` [clock ticks since boot]: a new process that
+        got the number after it died is not it.
+    """
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass                                   # another user's: the number is taken
+    except OSError:
+        return False
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as fh:
+            fields = fh.read().rsplit(b")", 1)[1].split()
+    except OSError:
+        return not os.path.isdir("/proc/self")  # no /proc: os.kill's answer
+    if fields[0] in (b"Z", b"X"):
+        return False                           # dead, not yet reaped
+    return start_ticks is None or int(fields[19]) == start_ticks
 
 
 def run_dask(tasks: list[GroupTask], scheduler, outcomes: dict, progress: bool) -> str:
@@ -89,18 +164,28 @@ def run_dask(tasks: list[GroupTask], scheduler, outcomes: dict, progress: bool) 
         if not tasks:
             return where
         bar = _progress_bar(len(tasks), progress)
-        futures = [client.submit(run_group, task, pure=False, key=(
-            f"quadtune-{task.name}-{task.input_hash[:DASK_KEY_HASH_CHARS]}-"
-            f"{os.getpid()}-{time.time_ns()}")) for task in tasks]
-        by_key = {f.key: t for f, t in zip(futures, tasks)}
+        by_key, live = {}, []
+
+        def submit(task):
+            fut = client.submit(run_group, task, pure=False, key=(
+                f"quadtune-{task.name}-{task.input_hash[:DASK_KEY_HASH_CHARS]}-"
+                f"{os.getpid()}-{time.time_ns()}"))
+            by_key[fut.key] = task
+            live.append(fut)
+            return fut
+
+        futures = as_completed([submit(t) for t in tasks])
         try:
-            for fut in as_completed(futures):
-                task = by_key[fut.key]
-                outcomes[task.name] = _collect(fut, task)
-                if bar is not None:
+            for fut in futures:
+                task = by_key.pop(fut.key)
+                outcome, follow = _settle(fut, task)
+                outcomes[task.name] = outcome
+                if follow is not None:
+                    futures.add(submit(follow))
+                elif bar is not None:
                     bar.update()
         except BaseException:
-            client.cancel(futures)
+            client.cancel(live)
             raise
         finally:
             if bar is not None:
@@ -111,10 +196,15 @@ def run_dask(tasks: list[GroupTask], scheduler, outcomes: dict, progress: bool) 
             client.close()
 
 
-def _collect(fut, task: GroupTask) -> GroupOutcome:
-    """A finished future's outcome; a worker that died is a failure to retry next time."""
+def _settle(fut, task: GroupTask) -> tuple[GroupOutcome, GroupTask | None]:
+    """A finished future's outcome, its folder put in place, and the report task it needs.
+
+    A worker that died is a failure to retry next time; what it left is removed.
+    """
     try:
-        return fut.result()
+        outcome = fut.result()
     except Exception as exc:  # noqa: BLE001 - a crashed worker (BrokenProcessPool, KilledWorker)
+        discard_staged(task)
         return task.failed(f"the worker failed: {type(exc).__name__}: {exc}", retry=True,
-                           input_hash=task.input_hash)
+                           input_hash=task.input_hash), None
+    return commit_group(task, outcome)
