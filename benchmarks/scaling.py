@@ -25,6 +25,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 GAINS = {4: dict(variables=("rate_p", "rate_d"), tie_roll_pitch=True),
          12: dict(variables=("angle_p", "rate_p", "rate_i", "rate_d")),
@@ -37,17 +38,11 @@ def main(argv=None):
     ap.add_argument("--plot", type=Path, default=None)
     args = ap.parse_args(argv)
 
-    from quadtune.data.recording import load_recording
-    from quadtune.model import FCConfig, Gains, Payload, PhysicalParams, load_vehicle
+    from quadtune.model import Payload
     from quadtune.tuning import tune as tm
+    from tune import benchmark_vehicle
 
-    vehicle = load_vehicle(ROOT / "datasets" / "vehicles" / "paper_x.toml")
-    rec = load_recording(ROOT / "datasets" / "generated" / "paper_pitch_fig16.csv")
-    truth = PhysicalParams.from_vector(list(rec.meta["truth"]["params"].values()))
-    base = vehicle.physical_params().replace(inertia=truth.inertia, tau_motor=truth.tau_motor,
-                                             delay=truth.delay, c_m=truth.c_m)
-    current = Gains.from_dict(vehicle.fc["gains"])
-    fc = FCConfig.from_vehicle(vehicle)
+    vehicle, base, current, fc = benchmark_vehicle()
 
     def spec_of(n_scen, duration, n_gains):
         extra = tuple(tm.Scenario(f"payload {k}", Payload(0.05 * k, (0.0, 0.0, 0.05)))

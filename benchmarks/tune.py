@@ -37,6 +37,20 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
+def benchmark_vehicle():
+    """The benchmarks' vehicle: paper_x with the emulator's true inertia, motor lag, delay and
+    yaw moment coefficient, as ``(vehicle, params, current gains, fc)``."""
+    from quadtune.data.recording import load_recording
+    from quadtune.model import FCConfig, Gains, PhysicalParams, load_vehicle
+
+    vehicle = load_vehicle(ROOT / "datasets" / "vehicles" / "paper_x.toml")
+    rec = load_recording(ROOT / "datasets" / "generated" / "paper_pitch_fig16.csv")
+    truth = PhysicalParams.from_vector(list(rec.meta["truth"]["params"].values()))
+    base = vehicle.physical_params().replace(inertia=truth.inertia, tau_motor=truth.tau_motor,
+                                             delay=truth.delay, c_m=truth.c_m)
+    return vehicle, base, Gains.from_dict(vehicle.fc["gains"]), FCConfig.from_vehicle(vehicle)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5)
@@ -45,17 +59,10 @@ def main(argv=None):
     os.environ["QUADTUNE_CACHE"] = tempfile.mkdtemp(prefix="quadtune_bench_")
     from scipy.optimize import differential_evolution
 
-    from quadtune.model import FCConfig, Gains, Payload, PhysicalParams, load_vehicle
+    from quadtune.model import Payload
     from quadtune.tuning import tune as tm
-    from quadtune.data.recording import load_recording
 
-    vehicle = load_vehicle(ROOT / "datasets" / "vehicles" / "paper_x.toml")
-    rec = load_recording(ROOT / "datasets" / "generated" / "paper_pitch_fig16.csv")
-    truth = PhysicalParams.from_vector(list(rec.meta["truth"]["params"].values()))
-    base = vehicle.physical_params().replace(inertia=truth.inertia, tau_motor=truth.tau_motor,
-                                             delay=truth.delay, c_m=truth.c_m)
-    current = Gains.from_dict(vehicle.fc["gains"])
-    fc = FCConfig.from_vehicle(vehicle)
+    vehicle, base, current, fc = benchmark_vehicle()
     spec = replace(tm.TuneSpec(), de_baseline=False).with_payload(Payload(0.1, (0, 0, 0.05)))
     cores = tm.default_threads()
 
