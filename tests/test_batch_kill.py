@@ -18,7 +18,7 @@ from quadtune.app.batch import batch
 from quadtune.app.groups import discover
 from quadtune.app.runners import commit_group, run_group
 from quadtune.app.tasks import BatchLock, lock_owner, make_task, settings_text
-from quadtune.app.workers import process_alive
+from quadtune.app.workers import process_alive, worker_pool
 from quadtune.tuning.tune import TuneSpec
 
 from conftest import ROOT
@@ -163,6 +163,37 @@ def test_process_alive_sees_zombies_as_dead():
     assert not process_alive(proc.pid)              # exited, not yet reaped
     proc.wait()
     assert process_alive(os.getpid())
+
+
+_POOL_SCRIPT = """
+import os, sys, time
+from quadtune.app.workers import worker_pool
+if __name__ == "__main__":
+    pool = worker_pool(2, 1)
+    print(*sorted({pool.submit(os.getpid).result() for _ in range(8)}), flush=True)
+    for _ in range(2):
+        pool.submit(time.sleep, 120)      # busy workers, as in a long fit
+    time.sleep(120)
+"""
+
+
+def test_pool_workers_die_with_their_parent():
+    proc = subprocess.Popen([sys.executable, "-c", _POOL_SCRIPT], stdout=subprocess.PIPE,
+                            env=dict(os.environ, PYTHONPATH=str(ROOT)), start_new_session=True)
+    try:
+        workers = [int(p) for p in proc.stdout.readline().split()]
+        assert workers and all(process_alive(p) for p in workers)
+        time.sleep(0.5)                              # the sleeps are running
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        deadline = time.monotonic() + ORPHAN_LIMIT_S
+        while _process_group(proc.pid) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert _process_group(proc.pid) == []        # workers, forkserver, resource tracker
+    finally:
+        for pid in _process_group(proc.pid):
+            os.kill(pid, signal.SIGKILL)
+        proc.stdout.close()
 
 
 # ---- kill -9 of the batch process alone ----------------------------------------------------

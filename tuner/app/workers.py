@@ -24,7 +24,7 @@ from quadtune.app.outcome import GroupOutcome
 from quadtune.app.runners import commit_group, discard_staged, run_group
 from quadtune.app.tasks import GroupTask
 
-__all__ = ["run_local", "run_dask", "process_alive"]
+__all__ = ["run_local", "run_dask", "worker_pool", "process_alive"]
 
 _PR_SET_PDEATHSIG = 1          # linux/prctl.h
 
@@ -49,18 +49,12 @@ def run_local(tasks: list[GroupTask], n_workers: int, outcomes: dict, progress: 
     """
     if not tasks:
         return
-    import multiprocessing as mp
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures import FIRST_COMPLETED, wait
 
     from quadtune.tuning.tune import available_cores
 
-    methods = mp.get_all_start_methods()
-    ctx = mp.get_context("forkserver" if "forkserver" in methods else "spawn")
     bar = _progress_bar(len(tasks), progress)
-    cores = available_cores()
-    me = os.getpid()
-    pool = ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx, initializer=_start_worker,
-                               initargs=(max(1, cores // n_workers), me, _start_ticks(me)))
+    pool = worker_pool(n_workers, max(1, available_cores() // n_workers))
     try:
         pending = {pool.submit(run_group, task): task for task in tasks}
         while pending:
@@ -82,6 +76,30 @@ def run_local(tasks: list[GroupTask], n_workers: int, outcomes: dict, progress: 
     finally:
         if bar is not None:
             bar.close()
+
+
+def worker_pool(n_workers: int, n_threads: int):
+    """A process pool (forkserver, else spawn) whose workers die with this process.
+
+    Parameters
+    ----------
+    n_workers : int
+        Worker processes.
+    n_threads : int
+        ``QUADTUNE_THREADS`` of each worker (its share of the cores).
+
+    Returns
+    -------
+    concurrent.futures.ProcessPoolExecutor
+    """
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    methods = mp.get_all_start_methods()
+    ctx = mp.get_context("forkserver" if "forkserver" in methods else "spawn")
+    me = os.getpid()
+    return ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx, initializer=_start_worker,
+                               initargs=(n_threads, me, _start_ticks(me)))
 
 
 def _start_worker(n_threads: int, batch_pid: int, batch_ticks: int | None) -> None:
