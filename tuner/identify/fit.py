@@ -250,8 +250,12 @@ def fit(recordings, vehicle=None, free=DEFAULT_FREE, *, mode: str = "closed_loop
     if mode == "open_loop":
         from quadtune.identify.open_loop import fit_open_loop
 
-        return fit_open_loop(recordings, vehicle, free, validation_fraction=validation_fraction,
-                             rotational=rotational, max_iter=max_iter, fixed=fixed)
+        result = fit_open_loop(recordings, vehicle, free, validation_fraction=validation_fraction,
+                               rotational=rotational, max_iter=max_iter, fixed=fixed)
+        result.warnings_ += correlation_warnings(result.names, result.correlation_)
+        if validate is not None:
+            result.validation_["held_out_recordings"] = result.validate(validate)
+        return result
     if not 0 <= validation_fraction < D.VALIDATION_FRACTION_MAX:
         raise InputError(f"expected 0 <= validation_fraction < {D.VALIDATION_FRACTION_MAX}, "
                          f"got {validation_fraction}", field="validation_fraction")
@@ -362,7 +366,7 @@ def check_free(free) -> list:
     unknown = [n for n in names if n not in FREE_PARAMETERS]
     if unknown:
         hint = [n for n in unknown if n.lower() in FREE_PARAMETERS]
-        raise InputError(f"unknown parameter(s) {unknown}; free parameters are "
+        raise InputError(f"cannot free unknown parameter(s) {unknown}; free parameters are "
                          f"{list(FREE_PARAMETERS)}" + (" (names are lower case)" if hint else ""),
                          field="free")
     if "inertia_scale" in names and set(names) & {"ixx", "iyy", "izz"}:

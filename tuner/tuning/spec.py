@@ -191,6 +191,7 @@ class TuneSpec:
         ``PAYLOAD_GRID`` evenly spaced masses and adds the worst one as a scenario until every
         one holds (:mod:`quadtune.tuning.payload_range`). A single number: that payload only.
     payload_offset_m : tuple of 3 floats
+        Where the sampled payloads hang, from the centre of mass [m] (x forward, z down).
     step_deg : dict
         Standard step per axis [deg]: the reference of the constraints (overshoot, settling,
         saturation) and of the reported step metrics.
@@ -223,15 +224,17 @@ class TuneSpec:
     aggregate : {"worst", "mean"}
         Over scenarios: worst case (epigraph) or mean.
     headroom : float
-        Motor commands must stay within ``[headroom, 1 - headroom]``.
+        Motor commands must stay within ``[headroom, 1 - headroom]`` (a fraction, 0..0.5).
     overshoot_max : float
-        Largest overshoot (fraction of the step).
+        Largest overshoot, a fraction of the step (0.05 = 5 %; 0..1), reported as
+        ``overshoot_pct``.
     settling_time_s : float or None
         Within 2 % of the step after this time [s].
     phase_margin_deg, gain_margin_db : float
-        Required margins of every loop (checked on each scenario).
+        Required margins of every loop (checked on each scenario): phase [deg], 20..90; gain
+        [dB], 0..40.
     trust_factor : float
-        Each gain stays within ``[current / f, current * f]``.
+        Each gain stays within ``[current / f, current * f]`` (a factor > 1).
     rate_i_min_fraction : float
         The rate I gains stay at or above this fraction of the current ones: step responses
         without disturbances do not measure disturbance rejection, which needs integral action.
