@@ -15,7 +15,7 @@ import json
 import sys
 from pathlib import Path
 
-from quadtune.model import InputError, NumericalError, Payload, QuadtuneError, load_vehicle
+from quadtune.model import InputError, NumericalError, Payload, QuadtuneError
 
 from quadtune.app.defaults import SIMULATE_DURATION_S
 
@@ -46,7 +46,9 @@ def _add_payload_args(p):
 
 
 def _cmd_vehicle(args) -> int:
-    summary = load_vehicle(args.file).summary(_payload(args))
+    from quadtune.app.commands import load_vehicle_file
+
+    summary = load_vehicle_file(args.file).summary(_payload(args))
     for w in summary["warnings"]:
         print(f"warning: {w}", file=sys.stderr)
     if args.json:
@@ -86,7 +88,10 @@ def _cmd_import(args) -> int:
 def _cmd_generate(args) -> int:
     from quadtune.stand.emulator import generate_datasets
 
-    for path in generate_datasets(load_vehicle(args.vehicle), args.vehicle, args.out, args.name):
+    from quadtune.app.commands import load_vehicle_file
+
+    for path in generate_datasets(load_vehicle_file(args.vehicle), args.vehicle, args.out,
+                                  args.name):
         print(f"wrote {path}")
     return 0
 

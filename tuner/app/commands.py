@@ -14,7 +14,8 @@ from quadtune.model import InputError, load_vehicle
 from quadtune.app.defaults import (DEMO_MANOEUVRE_S, DEMO_STEP_DEG, DEMO_STEP_S,
                                    SIMULATE_DURATION_S)
 
-__all__ = ["Saved", "load_recordings", "require_fit_columns", "simulate_to_csv", "replay_to_folder", "fit_to_folder",
+__all__ = ["Saved", "load_recordings", "load_vehicle_file", "require_fit_columns",
+           "simulate_to_csv", "replay_to_folder", "fit_to_folder",
            "fit_rate_to_folder", "tune_to_folder", "write_demo"]
 
 
@@ -49,8 +50,23 @@ def load_recordings(paths) -> list:
     return [load_recording(p) for p in paths]
 
 
+def load_vehicle_file(path):
+    """:func:`quadtune.model.load_vehicle`, after checking that ``path`` is a regular file (a
+    FIFO would block the read).
+
+    Raises
+    ------
+    InputError
+        Missing, a folder, a special file, or an invalid vehicle.
+    """
+    from quadtune.data.files import require_file
+
+    require_file(Path(path), "a vehicle TOML file")
+    return load_vehicle(path)
+
+
 def _vehicle(path):
-    return load_vehicle(path) if path else None
+    return load_vehicle_file(path) if path else None
 
 
 _ANGLES = ("roll", "pitch", "yaw")
@@ -114,7 +130,7 @@ def simulate_to_csv(vehicle_file, out, *, manoeuvre: str | None = None,
     """
     from quadtune.stand.simulate import simulate_manoeuvre, simulate_setpoints
 
-    vehicle = load_vehicle(vehicle_file)
+    vehicle = load_vehicle_file(vehicle_file)
     if setpoints:
         if manoeuvre:
             raise InputError("give either --manoeuvre or --setpoint, not both", field="--setpoint")
@@ -204,7 +220,7 @@ def write_demo(vehicle_file, out_dir) -> list[Path]:
     ``out_dir``; returns the CSV files."""
     from quadtune.stand.simulate import MANOEUVRES, simulate_manoeuvre, simulate_setpoints
 
-    vehicle = load_vehicle(vehicle_file)
+    vehicle = load_vehicle_file(vehicle_file)
     out = Path(out_dir)
     written = []
     for name in MANOEUVRES:
