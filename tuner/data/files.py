@@ -21,7 +21,7 @@ from quadtune.data.atomic import atomic_path
 from quadtune.data.columns import DATA_SUFFIXES, describe_columns
 from quadtune.data.sidecar import sidecar_path, sidecar_text
 
-__all__ = ["data_path", "read_table", "write_recording_files"]
+__all__ = ["data_path", "read_table", "require_file", "write_recording_files"]
 
 # pandas < 3 parses floats fast but up to 1 ulp off unless asked; pandas 3 is exact by default
 _PRECISE_FLOATS = ({"float_precision": "round_trip"} if int(pd.__version__.split(".")[0]) < 3
@@ -43,14 +43,25 @@ def data_path(path: Path) -> Path:
         raise InputError("no data table beside this sidecar (looked for "
                          f"{', '.join(path.with_suffix(s).name for s in DATA_SUFFIXES)})",
                          path=path)
-    if not path.exists():
-        raise InputError("file not found", path=path)
-    if path.is_dir():
-        raise InputError("is a folder; expected a recording (CSV or Parquet table)", path=path)
-    if not path.is_file():
-        raise InputError("not a regular file (a FIFO, device or socket); expected a recording",
-                         path=path)
+    require_file(path, "a recording (CSV or Parquet table)")
     return path
+
+
+def require_file(path: Path, what: str) -> None:
+    """Raise :class:`InputError` unless ``path`` is an existing regular file.
+
+    Missing, a folder, and a special file (a FIFO, device or socket, whose reading may block)
+    are told apart in the message; ``what`` says what was expected ("a log file").
+    """
+    path = Path(path)
+    if path.is_file():
+        return
+    if path.is_dir():
+        raise InputError(f"is a folder; expected {what}", path=path)
+    if path.exists():
+        raise InputError(f"not a regular file (a FIFO, device or socket); expected {what}",
+                         path=path)
+    raise InputError("file not found", path=path)
 
 
 def read_table(path: Path) -> pd.DataFrame:

@@ -94,6 +94,8 @@ def read_sidecar(path: Path) -> dict:
     """
     if not path.exists():
         return {}
+    if not path.is_file():                       # a folder, or a FIFO whose read would block
+        raise InputError("the sidecar is not a regular file", path=path)
     try:
         text = path.read_bytes().decode("utf-8")
     except (OSError, UnicodeDecodeError) as exc:

@@ -14,6 +14,8 @@ from pathlib import Path
 
 from quadtune.model.errors import InputError
 
+from quadtune.data.files import require_file
+
 __all__ = ["Importer", "check_input_file", "detect_kind", "get_importer", "import_log",
            "importers", "kinds", "read_head", "register", "require_magic"]
 
@@ -111,19 +113,8 @@ def get_importer(kind: str) -> Importer:
 
 
 def check_input_file(path: Path) -> None:
-    """Raise :class:`InputError` unless ``path`` is an existing regular file.
-
-    Missing, a folder, and a special file (FIFO, device, socket: reading one may block) are
-    told apart in the message.
-    """
-    if path.is_file():
-        return
-    if path.is_dir():
-        raise InputError("is a folder; expected a log file", path=path)
-    if path.exists():
-        raise InputError("not a regular file (a FIFO, device or socket); expected a log file",
-                         path=path)
-    raise InputError("file not found", path=path)
+    """Raise :class:`InputError` unless ``path`` is an existing regular file (a log)."""
+    require_file(path, "a log file")
 
 
 def read_head(path: Path, length: int) -> bytes:
