@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from quadtune.model import AXES, Gains, InputError, Vehicle
+from quadtune.model import AXES, Gains, InputError
 
 from quadtune.identify.summary import FitQuality, fit_quality
 from quadtune.report.runfolder import (ConstraintCheck, FailedCheck, FirmwareRounding, FirmwareRow,

@@ -154,7 +154,7 @@ def fit_open_loop(recordings, vehicle=None, free=D.OPEN_LOOP_FREE, *,
     bad = [n for n in names if n not in D.OPEN_LOOP_RIGID]
     if bad:
         raise InputError(f"the open-loop fit identifies {sorted(D.OPEN_LOOP_RIGID)}, not {bad}",
-                         field="--free")
+                         field="free")
     t_start = time.perf_counter()
     runs = [with_fixed(run, dict(fixed or {}))
             for run in stand_runs(recordings, vehicle, rotational=rotational)]

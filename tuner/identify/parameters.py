@@ -82,9 +82,9 @@ def directions(run: StandRun, names: Sequence[str]) -> Directions:
     unknown = [n for n in names if n not in D.FREE_PARAMETERS]
     if unknown:
         raise InputError(f"cannot free {unknown}; free parameters are {list(D.FREE_PARAMETERS)}",
-                         field="--free")
+                         field="free")
     if "inertia_scale" in names and set(names) & {"ixx", "iyy", "izz"}:
-        raise InputError("free either inertia_scale or ixx/iyy/izz, not both", field="--free")
+        raise InputError("free either inertia_scale or ixx/iyy/izz, not both", field="free")
     base = base_inertia_entries(run)
     p = run.params.to_vector()
     d = np.zeros((len(PARAM_NAMES), len(names)))

@@ -1,7 +1,7 @@
 """Named defaults of the report: figure sizes and the PDF's page, each with its reason."""
 
 __all__ = ["FIG_WIDTH_IN", "FIG_DPI", "STEP_ROW_IN", "THRUST_ROW_IN", "BODE_HEIGHT_IN",
-           "TITLE_ROOM_IN", "BODE_MAG_DB", "BODE_MIN_MAG", "FIT_CORRELATION_NOTE", "PDF_PAGE_IN",
+           "TITLE_ROOM_IN", "BODE_MAG_DB", "BODE_MIN_MAG", "PDF_PAGE_IN",
            "PDF_LINES_PER_PAGE", "PDF_CHARS_PER_LINE", "FAILURE_FIG_DPI"]
 
 FIG_WIDTH_IN = 11.0
@@ -23,9 +23,6 @@ BODE_MAG_DB = 60.0
 loop without the integrator's low-frequency rise squeezing them."""
 BODE_MIN_MAG = 1e-300
 """|L| floor before the logarithm (a zero of the response would be -inf dB)."""
-FIT_CORRELATION_NOTE = 0.9
-"""Fitted parameters correlated at |r| >= 0.9 are named in the fit table's note: beyond that
-their individual intervals mean little."""
 PDF_PAGE_IN = (8.27, 11.69)
 """A4 portrait [in]."""
 PDF_LINES_PER_PAGE = 84

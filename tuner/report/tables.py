@@ -5,12 +5,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 
 from quadtune.model import AXES
 
 from quadtune.report.data import RunData
-from quadtune.report.defaults import FIT_CORRELATION_NOTE
 from quadtune.report.values import fmt, num, slug
 
 __all__ = ["Table", "MARKS", "build_tables", "steps_text", "GAIN_FIELDS", "GAIN_UNITS"]
@@ -242,13 +240,8 @@ def _fit_tables(run: RunData) -> list:
     note = (f"mode {fit.get('mode', '?')}; solver: {solver.get('message', '?')}, "
             f"{solver.get('iterations', '?')} iterations, converged: "
             f"{fmt(bool(solver.get('converged')))}")
-    corr = np.asarray(fit.get("correlation") or [], float)
-    names = list((fit.get("parameters") or {}).keys())
-    strong = [f"{names[i]}/{names[j]} {corr[i, j]:+.2f}" for i in range(len(names))
-              for j in range(i + 1, len(names))
-              if corr.shape == (len(names), len(names)) and abs(corr[i, j]) >= FIT_CORRELATION_NOTE]
-    if strong:
-        note += "; strongly correlated estimates: " + ", ".join(strong)
+    if fit.get("warnings"):   # the fit's one list (correlated estimates among them)
+        note += "; see the fit's warnings"
     tables = [Table(key="fit_parameters", title="Fitted parameters with 95 % intervals",
                     columns=["parameter", "unit", "nominal", "fitted", "change [%]", "95 % low",
                              "95 % high", "std. error"],
