@@ -327,6 +327,18 @@ def test_report_interrupted_is_written_alone(first, inputs, tmp_path):
     assert [g.name for g in again.groups if not g.skipped] == [name]
 
 
+def test_folder_moved_aside_by_a_killed_commit_is_restored(first, inputs, tmp_path):
+    summary, out, _, _ = first
+    work = tmp_path / "out"
+    shutil.copytree(out, work)
+    name = next(g.name for g in summary.groups if g.status == "tuned")
+    (work / name).rename(work / f".{name}.old-99999")      # killed between the two renames
+    (work / f".{name}.tmp-99999").mkdir()                   # and its new folder half made
+    again = batch(inputs, work, jobs=1, spec=FAST, progress=False, report_pdf=False)
+    assert all(g.skipped for g in again.groups)             # nothing redone, nothing lost
+    assert sorted(p.name for p in work.iterdir() if p.name.startswith(f".{name}")) == []
+
+
 # ---- interruption --------------------------------------------------------------------------
 
 def test_killed_batch_resumes(inputs, tmp_path):

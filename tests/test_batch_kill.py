@@ -136,7 +136,7 @@ def test_worker_stages_and_only_the_batch_commits(tmp_path):
     assert (task.final_dir / "batch.json").is_file() and not task.staging_dir.exists()
 
 
-def test_a_report_task_without_the_lock_writes_nothing(tmp_path):
+def test_a_task_without_the_lock_writes_nothing(tmp_path):
     import dataclasses
 
     from quadtune.app.outcome import GroupOutcome
@@ -149,6 +149,9 @@ def test_a_report_task_without_the_lock_writes_nothing(tmp_path):
     task = make_task(group, in_root=src, out_dir=out, spec=TuneSpec(), payload=None,
                      settings=settings_text(TuneSpec(), None), report=True, report_pdf=False,
                      owner="host 1 2")                    # a batch that is gone
+    outcome = run_group(task)                             # e.g. a Dask task of a dead batch
+    assert outcome.failed and outcome.retry and "lock" in outcome.reason
+    assert not task.staging_dir.exists()
     task = dataclasses.replace(task, report_of=GroupOutcome(name=group.name, status="tuned"))
     outcome = run_group(task)
     assert outcome.failed and outcome.retry and "lock" in outcome.reason

@@ -28,6 +28,7 @@ from quadtune.app.tasks import GroupTask, write_record
 __all__ = ["run_group", "commit_group", "discard_staged", "tune_group", "identify_flight_log"]
 
 _PROCESS_LOCK = threading.Lock()   # one group at a time per process (see run_group)
+_NO_LOCK = "the batch that started this task no longer holds the output folder's lock"
 
 
 def run_group(task: GroupTask) -> GroupOutcome:
@@ -41,6 +42,8 @@ def run_group(task: GroupTask) -> GroupOutcome:
         final = task.final_dir
         if task.report_of is not None:
             return _finish_report(task, final, dataclasses.replace(task.report_of, skipped=False))
+        if task.owner and not task.owner_holds_lock():   # e.g. a Dask task of a dead batch
+            return task.failed(_NO_LOCK, retry=True, input_hash=task.input_hash)
         tmp = task.staging_dir
         if tmp.exists():
             shutil.rmtree(tmp)
@@ -55,6 +58,9 @@ def run_group(task: GroupTask) -> GroupOutcome:
                                           cpu_time_s=time.process_time() - c0,
                                           input_hash=task.input_hash)
             pending = outcome.status == "tuned" and task.report
+            if task.owner and not task.owner_holds_lock():   # the batch died meanwhile
+                shutil.rmtree(tmp, ignore_errors=True)
+                return task.failed(_NO_LOCK, retry=True, input_hash=task.input_hash)
             write_record(tmp, task, outcome, "pending" if pending else "none")
         except InputError as exc:    # the folder name is taken by something else
             shutil.rmtree(tmp, ignore_errors=True)
@@ -105,8 +111,7 @@ def _finish_report(task: GroupTask, final: Path, outcome: GroupOutcome) -> Group
     Only while the batch that made ``task`` holds the lock: else a failure to retry.
     """
     if not task.owner_holds_lock():
-        return task.failed("the batch that started this report no longer holds the output "
-                           "folder's lock", retry=True, input_hash=task.input_hash)
+        return task.failed(_NO_LOCK, retry=True, input_hash=task.input_hash)
     t0, c0 = time.perf_counter(), time.process_time()
     state, notes = _report(final, task.report_pdf)
     outcome = dataclasses.replace(
@@ -114,8 +119,7 @@ def _finish_report(task: GroupTask, final: Path, outcome: GroupOutcome) -> Group
         wall_time_s=outcome.wall_time_s + time.perf_counter() - t0,
         cpu_time_s=outcome.cpu_time_s + time.process_time() - c0)
     if not task.owner_holds_lock():   # the batch died while the report was written
-        return task.failed("the batch that started this report died", retry=True,
-                           input_hash=task.input_hash)
+        return task.failed(_NO_LOCK, retry=True, input_hash=task.input_hash)
     write_record(final, task, outcome, state)
     return outcome
 
