@@ -316,7 +316,14 @@ class ClosedLoop:
         return self._rollouts[key]
 
     def initial_state(self, params: PhysicalParams, thrust=None) -> np.ndarray:
-        """Level, at rest, motors at ``thrust`` (default the hover thrust), controller at zero."""
+        """Level, at rest, motors at ``thrust`` (default the hover thrust), controller at zero.
+
+        Parameters
+        ----------
+        params : PhysicalParams
+        thrust : array_like of 4 floats, optional
+            Motor thrusts [N] (default: the hover thrust of ``params``).
+        """
         x0 = np.zeros(self.n_states)
         x0[12:16] = params.hover_thrust() if thrust is None else thrust
         nd = self.options.delay_steps

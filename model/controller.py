@@ -77,7 +77,13 @@ class AxisGains:
 
 @dataclass(frozen=True)
 class Gains:
-    """Gains of the three axes; flattens to the CasADi gain vector (:data:`GAIN_NAMES`)."""
+    """Gains of the three axes; flattens to the CasADi gain vector (:data:`GAIN_NAMES`).
+
+    Attributes
+    ----------
+    roll, pitch, yaw : AxisGains
+        Each axis' gains in physical units (:class:`AxisGains`).
+    """
 
     roll: AxisGains
     pitch: AxisGains
@@ -89,7 +95,13 @@ class Gains:
 
     @classmethod
     def from_vector(cls, v) -> "Gains":
-        """Inverse of :meth:`to_vector`."""
+        """Inverse of :meth:`to_vector`.
+
+        Parameters
+        ----------
+        v : array_like of 18 floats
+            Ordered as :data:`GAIN_NAMES` (physical units).
+        """
         v = np.asarray(v, dtype=float).ravel()
         if v.size != len(GAIN_NAMES):
             raise InputError(f"expected {len(GAIN_NAMES)} gains, got {v.size}", field="gains")
@@ -102,7 +114,17 @@ class Gains:
 
     @classmethod
     def from_dict(cls, data: dict, path=None, prefix: str = "gains") -> "Gains":
-        """Read ``{"roll": {...}, "pitch": {...}, "yaw": {...}}`` (e.g. a TOML ``[fc.gains]`` table)."""
+        """Read ``{"roll": {...}, "pitch": {...}, "yaw": {...}}`` (e.g. a TOML ``[fc.gains]`` table).
+
+        Parameters
+        ----------
+        data : dict
+            Per axis a table of :class:`AxisGains` fields (physical units).
+        path : str or path, optional
+            The file the table came from (for error messages).
+        prefix : str
+            Dotted name of the table in that file (for error messages).
+        """
         axes = []
         for a in AXES:
             if a not in data or not isinstance(data[a], dict):
@@ -120,7 +142,14 @@ class Gains:
         return cls(*axes)
 
     def replace_axis(self, axis: str, **changes) -> "Gains":
-        """A copy with some gains of one axis changed."""
+        """A copy with some gains of one axis changed.
+
+        Parameters
+        ----------
+        axis : {"roll", "pitch", "yaw"}
+        **changes
+            :class:`AxisGains` fields and their new values (physical units).
+        """
         return replace(self, **{axis: replace(getattr(self, axis), **changes)})
 
 
@@ -172,9 +201,16 @@ class FCConfig:
     def from_vehicle(cls, vehicle, settings: dict | None = None, payload=None) -> "FCConfig":
         """FC settings for ``vehicle``: its mixer and motor range, ``settings`` from a TOML ``[fc]``.
 
-        Recognised keys of ``settings``: ``loop_rate_hz``, ``rate_max_deg_s`` (3 numbers),
-        ``i_limit_nm`` (3 numbers). The mixer is computed from the vehicle without ``payload``
-        unless one is given (an FC knows its configured geometry, not the payload).
+        Parameters
+        ----------
+        vehicle : Vehicle
+        settings : dict, optional
+            Default: the vehicle file's ``[fc]``. Recognised keys: ``loop_rate_hz`` [Hz],
+            ``rate_max_deg_s`` (3 numbers, deg/s), ``i_limit_nm`` (3 numbers, N m); each is
+            checked for type, sign and range (InputError naming the field).
+        payload : Payload, optional
+            The mixer is computed from the vehicle without payload unless one is given (an FC
+            knows its configured geometry, not the payload).
         """
         from .geometry import mixer_matrix
 

@@ -134,7 +134,13 @@ class PhysicalParams:
 
     @classmethod
     def from_vector(cls, v) -> "PhysicalParams":
-        """Inverse of :meth:`to_vector`."""
+        """Inverse of :meth:`to_vector`.
+
+        Parameters
+        ----------
+        v : array_like
+            The flat vector ordered as :data:`PARAM_NAMES` (SI units).
+        """
         v = np.asarray(v, dtype=float).ravel()
         if v.size != len(PARAM_NAMES):
             raise InputError(f"expected {len(PARAM_NAMES)} parameters, got {v.size}",
@@ -155,7 +161,13 @@ class PhysicalParams:
 
     @staticmethod
     def index(name: str) -> int:
-        """Position of ``name`` in the parameter vector."""
+        """Position of ``name`` in the parameter vector.
+
+        Parameters
+        ----------
+        name : str
+            One of :data:`PARAM_NAMES`.
+        """
         try:
             return PARAM_NAMES.index(name)
         except ValueError:

@@ -208,13 +208,25 @@ class Vehicle:
         return self.mass_properties.inertia
 
     def mass_properties_with(self, payload: Payload | None = None) -> MassProperties:
-        """Mass properties with ``payload`` added (Steiner), or without when None."""
+        """Mass properties with ``payload`` added (Steiner), or without when None.
+
+        Parameters
+        ----------
+        payload : Payload, optional
+        """
         if payload is None or payload.mass == 0:
             return self.mass_properties
         return self.mass_properties.with_component(payload.as_component())
 
     def physical_params(self, payload: Payload | None = None, g: float = GRAVITY) -> PhysicalParams:
-        """The parameters the dynamics use, with ``payload`` added when given."""
+        """The parameters the dynamics use, with ``payload`` added when given.
+
+        Parameters
+        ----------
+        payload : Payload, optional
+        g : float
+            Gravity [m/s^2].
+        """
         mp = self.mass_properties_with(payload)
         pos = rotor_positions(self.layout, self.arm_length, mp.cg)
         m = self.motor
@@ -260,7 +272,14 @@ class Vehicle:
 
     def summary(self, payload: Payload | None = None, headroom: float = 0.0) -> dict:
         """What the model derives (the ``quadtune vehicle --json`` output), with the lift check
-        (``lift``) and its warning (``warnings``) when the motors cannot hold the payload."""
+        (``lift``) and its warning (``warnings``) when the motors cannot hold the payload.
+
+        Parameters
+        ----------
+        payload : Payload, optional
+        headroom : float
+            Fraction of the motor range kept free at each end for the lift check.
+        """
         from .geometry import mixer_matrix
 
         p = self.physical_params(payload)

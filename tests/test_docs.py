@@ -18,22 +18,6 @@ import quadtune as qt
 
 # "qualified name" -> the parameters its docstring does not document yet
 UNDOCUMENTED: dict[str, set] = {
-    # model/ (rank 0)
-    "ClosedLoop.initial_state": {"params", "thrust"},
-    "FCConfig.from_vehicle": {"payload", "settings", "vehicle"},
-    "Gains": {"pitch", "roll", "yaw"},
-    "Gains.from_vector": {"v"},
-    "Gains.from_dict": {"data", "path", "prefix"},
-    "Gains.replace_axis": {"axis"},
-    "PhysicalParams.from_vector": {"v"},
-    "PhysicalParams.index": {"name"},
-    "Vehicle.mass_properties_with": {"payload"},
-    "Vehicle.physical_params": {"g", "payload"},
-    "Vehicle.summary": {"headroom", "payload"},
-    # tuner/app/pipeline.py
-    "RunResult": {"fit", "params", "tune", "vehicle"},
-    "RunResult.save": {"out_dir"},
-    "RunResult.manifest": {"files"},
     # tuner/tuning/margins.py
     "loop_margins": {"fc", "gains", "n_freq", "options", "params"},
     # tuner/firmware/

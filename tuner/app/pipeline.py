@@ -55,7 +55,19 @@ def fitted_params(vehicle: Vehicle, result: FitResult) -> PhysicalParams:
 
 @dataclass
 class RunResult:
-    """A fit and a tuning of one vehicle's recordings."""
+    """A fit and a tuning of one vehicle's recordings.
+
+    Attributes
+    ----------
+    fit : FitResult or None
+        The fit (None for ``do_fit=False``).
+    tune : TuneResult
+        The tuning: proposal, evaluations, baselines, the firmware files checked.
+    params : PhysicalParams
+        The fitted vehicle without payload, as flown (SI units).
+    vehicle : Vehicle
+        The nominal vehicle file.
+    """
 
     fit: FitResult | None
     tune: TuneResult
@@ -67,7 +79,16 @@ class RunResult:
         return {"fit": None if self.fit is None else self.fit.to_dict(), "tune": self.tune.to_dict()}
 
     def save(self, out_dir) -> dict:
-        """The run folder (schema :data:`quadtune.report.runfolder.SCHEMA`): fit outputs into
+        """Write the run folder ``out_dir``.
+
+        Parameters
+        ----------
+        out_dir : str or path
+            The run folder (created when missing).
+
+        Notes
+        -----
+        The run folder (schema :data:`quadtune.report.runfolder.SCHEMA`): fit outputs into
         ``out_dir/fit``, tuning outputs, FC parameter files, the verdict (``verdict.json``), the
         FC files' rounding (``firmware.json``), the step metrics and, last, ``run.json``, which
         lists every file written with its sha256.
@@ -99,7 +120,13 @@ class RunResult:
 
     def manifest(self, files: dict | None = None) -> dict:
         """``run.json``: the schema, what the run used (vehicle file, recordings, versions) and
-        the files it wrote (``files``: path relative to the run folder -> sha256)."""
+        the files it wrote.
+
+        Parameters
+        ----------
+        files : dict, optional
+            Path relative to the run folder -> sha256 of every file the run wrote.
+        """
         import hashlib
         import platform
 
