@@ -184,6 +184,12 @@ def _cmd_tune(args) -> int:
         failed = [k for k, ok in sc["after"]["checks"].items() if not ok]
         print(f"  {sc['name']}: {'all constraints hold' if not failed else 'FAILS ' + ', '.join(failed)}")
     print(res.status)
+    sp = res.largest_safe_payload
+    if sp is not None:
+        def grams(v):
+            return "unsafe even without payload" if v is None else f"{1000 * v:.0f} g"
+        print(f"largest safe payload at {tuple(sp.offset_m)} m: current {grams(sp.before)}, "
+              f"proposed {grams(sp.after)} (motors lift {1000 * sp.lift_limit_kg:.0f} g)")
     report = saved.paths.get("html")
     print(f"wrote {args.out} ({len(saved.paths)} files"
           + (f"; report: {report})" if report is not None else "; no report)"))

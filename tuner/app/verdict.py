@@ -277,6 +277,14 @@ def verdict(result: dict, before: Gains, after: Gains, checks: list, firmware: d
                            + (" and passes)" if info.flown_checks_hold else ")"))
     caveats.append("evidence: simulation of the fitted model and margins linearised at hover; "
                    "confirm on the stand before free flight")
+    sp = res.get("largest_safe_payload_kg") or {}
+    if sp:
+        def grams(v):
+            return "unsafe even without payload" if v is None else f"{1000 * v:.0f} g"
+        caveats.insert(0, f"largest safe payload at {sp.get('offset_m')} m: current gains "
+                          f"{grams(sp.get('before'))}, proposed gains {grams(sp.get('after'))} "
+                          f"(within {1000 * num(sp.get('tolerance_kg')):.0f} g; the motors lift at "
+                          f"most {1000 * num(sp.get('lift_limit_kg')):.0f} g with the headroom)")
     return Verdict(decision="flash" if flash else "do not flash", flash=flash, headline=headline,
                    reasons=reasons, caveats=caveats, status=res.get("status", ""),
                    improved=improved, safe=safe, proposal_is_current=bool(same),
@@ -285,4 +293,6 @@ def verdict(result: dict, before: Gains, after: Gains, checks: list, firmware: d
                    objective_ratio=ratio, all_constraints_hold=not failing,
                    failing_constraints=[FailedCheck(scenario=s, constraint=c) for s, c in failing],
                    min_phase_margin_deg=pm_min, min_gain_margin_db=gm_min, min_disk_margin=dm_min,
-                   required_phase_margin_deg=pm_req, required_gain_margin_db=gm_req)
+                   required_phase_margin_deg=pm_req, required_gain_margin_db=gm_req,
+                   safe_payload_before_kg=sp.get("before"), safe_payload_after_kg=sp.get("after"),
+                   safe_payload_offset_m=sp.get("offset_m"), lift_limit_kg=sp.get("lift_limit_kg"))

@@ -49,7 +49,14 @@ def _key_numbers(v) -> list:
             ("smallest gain margin [dB]", f"{fmt(v.min_gain_margin_db)} "
                                           f"(required {fmt(v.required_gain_margin_db)})"),
             ("smallest disk margin", fmt(v.min_disk_margin)),
-            ("improved / safe (result.json)", f"{fmt(v.improved)} / {fmt(v.safe)}")]
+            ("improved / safe (result.json)", f"{fmt(v.improved)} / {fmt(v.safe)}"),
+            ("largest safe payload, current / proposed [kg]",
+             f"{_kg(v.safe_payload_before_kg)} / {_kg(v.safe_payload_after_kg)}"
+             + (f" at {v.safe_payload_offset_m} m" if v.safe_payload_offset_m else ""))]
+
+
+def _kg(value) -> str:
+    return "none (unsafe without payload)" if value is None else fmt(value)
 
 
 def render_run_report(run, tables: list, figures: list) -> str:

@@ -159,6 +159,10 @@ class Verdict:
     """Flash or do not flash, with the reasons and the numbers behind them.
 
     Margins in deg and dB; objective values in the spec's measure (see ``objective_measure``).
+    ``safe_payload_before_kg`` / ``safe_payload_after_kg``: the heaviest payload [kg] at
+    ``safe_payload_offset_m`` for which every constraint still holds with the current / the
+    proposed gains (None: not even without payload, or not computed); ``lift_limit_kg``: the
+    heaviest the motors can hold with the spec's headroom.
     """
 
     decision: str
@@ -182,6 +186,10 @@ class Verdict:
     min_disk_margin: float
     required_phase_margin_deg: float
     required_gain_margin_db: float
+    safe_payload_before_kg: float | None = None
+    safe_payload_after_kg: float | None = None
+    safe_payload_offset_m: list | None = None
+    lift_limit_kg: float | None = None
 
     def to_dict(self) -> dict:
         """JSON-ready (inf as "inf", nan as None)."""
