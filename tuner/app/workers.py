@@ -124,14 +124,19 @@ def _start_worker(n_threads: int, batch_pid: int, batch_ticks: int | None) -> No
     threading.Thread(target=watch, name="quadtune-batch-watchdog", daemon=True).start()
 
 
-def _start_ticks(pid: int) -> int | None:
-    """Start time of process ``pid`` in clock ticks since boot (``/proc``), or None."""
+def _proc_stat(pid: int) -> list[bytes] | None:
+    """The fields of ``/proc/<pid>/stat`` after the command name (state first), or None."""
     try:
         with open(f"/proc/{pid}/stat", "rb") as fh:
-            fields = fh.read().rsplit(b")", 1)[1].split()
-        return int(fields[19])
-    except (OSError, IndexError, ValueError):
+            return fh.read().rsplit(b")", 1)[1].split()
+    except (OSError, IndexError):
         return None
+
+
+def _start_ticks(pid: int) -> int | None:
+    """Start time of process ``pid`` in clock ticks since boot (``/proc``), or None."""
+    fields = _proc_stat(pid)
+    return int(fields[19]) if fields is not None and len(fields) > 19 else None
 
 
 def process_alive(pid: int, start_ticks: int | None = None) -> bool:
@@ -152,14 +157,12 @@ def process_alive(pid: int, start_ticks: int | None = None) -> bool:
         pass                                   # another user's: the number is taken
     except OSError:
         return False
-    try:
-        with open(f"/proc/{pid}/stat", "rb") as fh:
-            fields = fh.read().rsplit(b")", 1)[1].split()
-    except OSError:
+    fields = _proc_stat(pid)
+    if fields is None:
         return not os.path.isdir("/proc/self")  # no /proc: os.kill's answer
     if fields[0] in (b"Z", b"X"):
         return False                           # dead, not yet reaped
-    return start_ticks is None or int(fields[19]) == start_ticks
+    return start_ticks is None or _start_ticks(pid) == start_ticks
 
 
 def run_dask(tasks: list[GroupTask], scheduler, outcomes: dict, progress: bool) -> str:
