@@ -220,6 +220,8 @@ def tune_group(task: GroupTask, folder: Path) -> GroupOutcome:
             k = _culprit(exc, recs) if isinstance(exc, InputError) else None
             if k is None or len(recs) == 1:
                 _write_error(folder, exc)
+                if getattr(exc, "fit", None) is not None:  # not tuned: keep what the fit found
+                    exc.fit.save(folder / "fit")
                 return GroupOutcome(name=task.name, status="failed", recordings=used,
                                     dropped=dropped, reason=str(exc))
             # a recording the checks above let through: leave it out, go on with the others
