@@ -110,19 +110,19 @@ def fit_arx_baseline(rec: Recording, fit: RateFitResult, *, max_na: int = RD.ARX
     nk_max = int(math.floor(fit.settings.get("max_delay_s", D.RATE_MAX_DELAY_S) * fit.log_rate_hz))
     nk_grid = range(0, nk_max + 1, max(1, nk_max // RD.ARX_DELAY_STEPS))
     out = {}
+    orders = [(na, nb, nk) for na in range(1, max_na + 1) for nb in nb_choices for nk in nk_grid]
     for axis in fit.axes:
         y = rec.data[GYRO_COLUMNS[axis]].to_numpy(dtype=float)
         u = commands[axis]
+        ranked = _one_step_ranking(y, u, train, h, orders)
         best = None
-        for na in range(1, max_na + 1):
-            for nb in nb_choices:
-                for nk in nk_grid:
-                    theta = _least_squares(y, u, train, h, na, nb, nk)
-                    if theta is None:
-                        continue
-                    score = _score(y, u, train, h, na, nb, nk, theta)
-                    if best is None or score > best[0]:
-                        best = (score, na, nb, nk, theta)
+        for na, nb, nk in ranked[:RD.ARX_MULTI_STEP_CANDIDATES]:
+            theta = _least_squares(y, u, train, h, na, nb, nk)
+            if theta is None:
+                continue
+            score = _score(y, u, train, h, na, nb, nk, theta)
+            if best is None or score > best[0]:
+                best = (score, na, nb, nk, theta)
         if best is None:
             out[axis] = ArxAxis(axis=axis, na=0, nb=0, nk=0, coefficients=(),
                                 fit_percent=float("nan"), fit_percent_train=float("nan"))
@@ -133,6 +133,31 @@ def fit_arx_baseline(rec: Recording, fit: RateFitResult, *, max_na: int = RD.ARX
                             fit_percent=_score(y, u, held, h, na, nb, nk, theta),
                             fit_percent_train=score)
     return out
+
+
+def _one_step_ranking(y, u, starts, h, orders) -> list:
+    """``orders`` sorted by their one-step residual on the training samples (one Gram matrix of
+    all lags; each order solves its sub-system), penalised as Akaike's criterion."""
+    na_max = max(o[0] for o in orders)
+    nu_max = max(o[1] + o[2] for o in orders)
+    k = (starts[:, None] + np.arange(1, h + 1)[None, :]).ravel()
+    k = k[(k - max(na_max, nu_max) >= 0) & (k < y.size)]
+    if k.size < 4 * (na_max + nu_max + 1):
+        return orders
+    x = np.column_stack([_lags(y, k, range(1, na_max + 1)), _lags(u, k, range(0, nu_max)),
+                         np.ones(k.size)])
+    gram, rhs, yy = x.T @ x, x.T @ y[k], float(y[k] @ y[k])
+    scored = []
+    for na, nb, nk in orders:
+        cols = list(range(na)) + [na_max + j for j in range(nk, nk + nb)] + [x.shape[1] - 1]
+        g, r = gram[np.ix_(cols, cols)], rhs[cols]
+        try:
+            theta = np.linalg.solve(g, r)
+        except np.linalg.LinAlgError:
+            continue
+        sse = max(yy - float(r @ theta), 1e-300)
+        scored.append((k.size * np.log(sse / k.size) + 2 * len(cols), (na, nb, nk)))
+    return [o for _, o in sorted(scored)]
 
 
 def _lags(x: np.ndarray, k: np.ndarray, lags) -> np.ndarray:

@@ -2,7 +2,8 @@
 
 An axis is credible when the physical model predicts the held-out windows better than both the
 zero-order prediction (the gyro held) and the ARX baseline (:mod:`quadtune.identify.rate_arx`)
-by more than :data:`~quadtune.identify.rate_defaults.MIN_MARGIN_PERCENT`. Otherwise the log is not
+with a held-out error (``100 - fit %``) at least
+:data:`~quadtune.identify.rate_defaults.MIN_ERROR_REDUCTION` smaller. Otherwise the log is not
 good enough for that axis and the verdict names the manoeuvre to fly. The identification
 interval per axis (``b``, ``tau``, ``d`` +- ``INTERVAL_SIGMAS`` robust standard errors, and the
 total lag ``tau + d``) is kept for robust tuning; when ``tau`` and ``d`` correlate below
@@ -120,9 +121,9 @@ def validate_rate_fit(rec: Recording, fit: RateFitResult) -> dict[str, AxisValid
         span = float(np.subtract(*np.nanpercentile(g, [95, 5])))
         m, z, x = a.fit_percent, a.zero_order_percent, arx[axis].fit_percent
         losses = []
-        if not (math.isfinite(m) and m > z + RD.MIN_MARGIN_PERCENT):
+        if not _beats(m, z):
             losses.append(f"zero-order prediction ({_pct(z)} vs the model's {_pct(m)})")
-        if math.isfinite(x) and not (math.isfinite(m) and m > x + RD.MIN_MARGIN_PERCENT):
+        if math.isfinite(x) and not _beats(m, x):
             losses.append(f"ARX({arx[axis].na},{arx[axis].nb},{arx[axis].nk}) baseline "
                           f"({_pct(x)} vs the model's {_pct(m)})")
         if a.b <= 0 and axis != "yaw":
@@ -162,6 +163,15 @@ def interval_of(a: AxisRateFit, sigmas: float = RD.INTERVAL_SIGMAS) -> RateInter
                         lag=(max(a.lag - sigmas * lag_se, D.RATE_TAU_MIN), a.lag + sigmas * lag_se),
                         separable=not (math.isfinite(corr) and corr < D.RATE_TRADE_OFF),
                         tau_d_correlation=float(corr))
+
+
+def _beats(model: float, baseline: float) -> bool:
+    """The model's held-out error (100 - fit %) is ``MIN_ERROR_REDUCTION`` below the baseline's."""
+    if not math.isfinite(model):
+        return False
+    if not math.isfinite(baseline):
+        return True
+    return 100.0 - model < (1.0 - RD.MIN_ERROR_REDUCTION) * (100.0 - baseline)
 
 
 def _pct(v: float) -> str:
