@@ -31,27 +31,32 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import minimize
-from scipy.signal import cont2discrete, lfilter
+from scipy.signal import lfilter
 
 from quadtune.analysis.filters import chain_response
 from quadtune.analysis.noise import band_rms
 from quadtune.tuning.margins import margins_from_response
 
 __all__ = ["RateAxisPlant", "PidGains", "RateAxisTune", "corners", "closed_loop_step",
-           "closed_loop_filter", "loop_margins", "d_noise", "tune_rate_axis", "SIM_HZ",
+           "closed_loop_filter", "disturbance_step", "loop_margins", "d_noise", "tune_rate_axis", "SIM_HZ",
            "MAX_D_NOISE_GROWTH"]
 
 # named defaults (one reason each); to move to tuning/defaults.py
-SIM_HZ = 4000.0                 # [Hz] discrete loop: above Betaflight's 2-8 kHz PID loop's reach
+SIM_HZ = 2000.0                 # [Hz] discrete loop: 10x any rate-loop crossover, as logs (1-2 kHz)
 STEP_S = 0.3                    # [s] ITAE horizon: a rate loop settles within 0.1-0.2 s
 STEP_SMOOTH_HZ = 25.0           # [Hz] step smoothed as the measured one (Wiener cutoff)
 STEP_DEG_S = 300.0              # [deg/s] design step for the motor headroom (a stick snap)
+DIST_PID_SUM = 100.0            # [PID sum] step torque disturbance (prop wash, trim): I's job
 MIN_PHASE_MARGIN_DEG = 45.0     # spec default: robust to unmodelled lag
 MIN_GAIN_MARGIN_DB = 6.0        # spec default: robust to a doubled gain
 MAX_D_NOISE_GROWTH = 0.20       # spec default: D noise at the motors may grow by 20 %
 GAIN_FLOOR = 1.0                # [firmware units] P and I below 1 are not a working loop
 MARGIN_POINTS = 200             # log-spaced frequencies of the margin reading
 NM_MAX_ITER = 120               # Nelder-Mead iterations per axis (3 variables)
+SOFTER_STARTS = (1.0, 0.5, 0.25)  # start scales of the flown gains tried while infeasible
+PM_CUSHION_DEG = 1.0            # the optimiser aims this far inside: rounding keeps the margin
+PEAK_CUSHION = 0.02             # and this share below the PID-sum limit
+GM_CUSHION_DB = 0.3             # the same for the gain margin
 PENALTY = 1e3                   # ITAE units per unit of constraint violation
 
 
@@ -107,20 +112,18 @@ class PidGains:
     d_filter: tuple = ()
 
 
-def corners(b: tuple, tau: tuple, d: tuple, lag: tuple, separable: bool,
-            k: float = 1.0) -> list[RateAxisPlant]:
-    """Corners of an identification interval: ``b`` low/high times either the ``tau``/``d`` box
-    (separable) or, when only the lag is determined, the lag low/high split all-``tau`` or
-    all-``d`` within their intervals."""
+def corners(b: tuple, tau: tuple, d: tuple, lag: tuple, k: float = 1.0) -> list[RateAxisPlant]:
+    """Corners of an identification interval: ``b`` low/high times the total lag ``tau + d``
+    low/high, each split as far towards ``tau`` and as far towards ``d`` as their intervals
+    allow. The lag is what a log determines best; the ``tau``/``d`` box corners (a long lag
+    and a long delay at once) are outside what the data allow when the two trade off, and the
+    split's extremes bracket its effect (``d`` costs phase at all frequencies, ``tau`` gain)."""
     out = []
-    if separable:
-        splits = [(t, dd) for t in tau for dd in d]
-    else:
-        splits = []
-        for total in lag:
-            t_hi = min(tau[1], total)
-            t_lo = max(min(tau[0], total), total - d[1])
-            splits += [(t_hi, max(total - t_hi, 0.0)), (max(t_lo, 1e-4), max(total - t_lo, 0.0))]
+    splits = []
+    for total in lag:
+        t_hi = max(min(tau[1], total), 1e-4)
+        t_lo = max(min(tau[0], total), total - d[1], 1e-4)
+        splits += [(t_hi, max(total - t_hi, 0.0)), (t_lo, max(total - t_lo, 0.0))]
     for bb in b:
         for t, dd in splits:
             out.append(RateAxisPlant(b=bb, tau=t, d=dd, k=k))
@@ -147,11 +150,13 @@ def _filter_poly(stages, ts):
 
 def _polys(plant: RateAxisPlant, pid: PidGains, ts: float):
     """Discrete polynomials (in z^-1) of plant, PI, D branch and FF."""
-    bp, ap, _ = cont2discrete(([plant.gain], [plant.tau, 1.0, 0.0]), ts, method="zoh")
-    bp = np.trim_zeros(np.ravel(bp), "f")
+    # zero-order hold of g / (s (tau s + 1)), then the delay in whole samples
+    e = math.exp(-ts / plant.tau)
+    g = plant.gain
     nd = int(round(plant.d / ts))
-    bp = np.r_[np.zeros(nd + 1), bp] if bp.size < ap.size else np.r_[np.zeros(nd), bp]
-    ap = np.ravel(ap)
+    bp = np.r_[np.zeros(nd + 1), g * (ts - plant.tau * (1 - e)),
+               g * (plant.tau * (1 - e) - ts * e)]
+    ap = np.array([1.0, -(1.0 + e), e])
     bc = np.array([pid.kp + pid.ki * ts, -pid.kp])
     ac = np.array([1.0, -1.0])
     fn, fd = _filter_poly(pid.d_filter, ts)
@@ -185,6 +190,18 @@ def closed_loop_step(plant: RateAxisPlant, pid: PidGains, *, duration_s: float =
     y = lfilter(num, den, r)
     u = lfilter(np.convolve(np.convolve(ref_num, ad), ap), den, r)
     return np.arange(n) * ts, y, u
+
+
+def disturbance_step(plant: RateAxisPlant, pid: PidGains, *, duration_s: float = STEP_S,
+                     amplitude: float = DIST_PID_SUM, rate_hz: float = SIM_HZ):
+    """Gyro [deg/s] after a step disturbance of ``amplitude`` [PID sum] at the plant input:
+    ``(t [s], gyro [deg/s])``."""
+    bp, ap, bc, ac, bd, ad, _ = _polys(plant, pid, 1.0 / rate_hz)
+    num = np.convolve(np.convolve(bp, ac), ad)
+    den = _add(np.convolve(np.convolve(ap, ac), ad), np.convolve(np.convolve(bp, bc), ad),
+               np.convolve(np.convolve(bp, bd), ac))
+    n = int(round(duration_s * rate_hz))
+    return np.arange(n) / rate_hz, lfilter(num, den, np.full(n, float(amplitude)))
 
 
 def closed_loop_filter(plant: RateAxisPlant, pid: PidGains, rate_hz: float):
@@ -234,6 +251,8 @@ class RateAxisTune:
         Worst ITAE over the corners [s^2] (unit step).
     itae_flown : float
         Worst ITAE of the flown gains without feed-forward [s^2].
+        (ITAE here: of the unit setpoint step plus of the ``DIST_PID_SUM`` disturbance step
+        per ``STEP_DEG_S``.)
     phase_margin_deg, gain_margin_db : float
         Worst over the corners.
     peak_pid_sum : float
@@ -279,6 +298,7 @@ def _itae(t, y):
 def tune_rate_axis(axis: str, plants: list[RateAxisPlant], flown: PidGains, *,
                    scales: dict, high: dict, d_filter: tuple, pid_sum_limit: float,
                    f_hz: np.ndarray, gyro_psd: np.ndarray,
+                   firmware_pid_sum_limit: float = 1000.0,
                    max_d_noise_growth: float = MAX_D_NOISE_GROWTH,
                    min_phase_margin_deg: float = MIN_PHASE_MARGIN_DEG,
                    min_gain_margin_db: float = MIN_GAIN_MARGIN_DB) -> RateAxisTune:
@@ -298,9 +318,12 @@ def tune_rate_axis(axis: str, plants: list[RateAxisPlant], flown: PidGains, *,
     d_filter : tuple
         The proposed D low-pass stages.
     pid_sum_limit : float
-        Largest PID sum the motors can follow [PID-sum units] (headroom, firmware limit).
+        Largest PID sum the logged motor headroom allows [PID-sum units]; the flown gains'
+        demand for the same step is allowed too, up to ``firmware_pid_sum_limit``.
     f_hz, gyro_psd : numpy.ndarray
         The measured gyro PSD [(deg/s)^2/Hz] of this axis.
+    firmware_pid_sum_limit : float
+        The firmware's ``pidsum_limit`` [PID-sum units].
     max_d_noise_growth, min_phase_margin_deg, min_gain_margin_db : float
         Spec limits.
 
@@ -325,7 +348,9 @@ def tune_rate_axis(axis: str, plants: list[RateAxisPlant], flown: PidGains, *,
         worst = dict(itae=0.0, pm=math.inf, gm=math.inf, peak=0.0)
         for plant in plants:
             t, y, u = closed_loop_step(plant, pid, smooth_hz=STEP_SMOOTH_HZ)
-            itae = _itae(t, y) if np.all(np.isfinite(y)) else math.inf
+            td, yd = disturbance_step(plant, pid)
+            itae = (_itae(t, y) + _itae(td, 1.0 - yd / STEP_DEG_S)
+                    if np.all(np.isfinite(y)) and np.all(np.isfinite(yd)) else math.inf)
             m = loop_margins(plant, pid)
             worst["itae"] = max(worst["itae"], itae)
             worst["pm"] = min(worst["pm"], m.phase_margin_deg)
@@ -336,32 +361,37 @@ def tune_rate_axis(axis: str, plants: list[RateAxisPlant], flown: PidGains, *,
         return worst
 
     noise_cap = (1 + max_d_noise_growth) * noise_flown
+    flown_nff = PidGains(kp=flown.kp, ki=flown.ki, kd=flown.kd, d_filter=flown.d_filter)
+    flown_eval = evaluate(flown_nff)
+    # the motors may be asked for what the flown gains ask, or the headroom if that is more
+    pid_sum_limit = max(pid_sum_limit, min(flown_eval["peak"], firmware_pid_sum_limit))
 
     def cost(x):
         _, pid = pid_of(x)
         w = evaluate(pid)
         if not math.isfinite(w["itae"]):
             return 1e9
-        viol = (max(0.0, min_phase_margin_deg - w["pm"]) / 10.0
-                + max(0.0, min_gain_margin_db - w["gm"]) / 2.0
-                + max(0.0, w["peak"] / pid_sum_limit - 1.0)
+        viol = (max(0.0, min_phase_margin_deg + PM_CUSHION_DEG - w["pm"]) / 10.0
+                + max(0.0, min_gain_margin_db + GM_CUSHION_DB - w["gm"]) / 2.0
+                + max(0.0, w["peak"] / (pid_sum_limit * (1 - PEAK_CUSHION)) - 1.0)
                 + (max(0.0, w["noise"] / noise_cap - 1.0) if noise_cap > 0 else 0.0))
         return w["itae"] + PENALTY * viol
 
     x0 = np.log([max(start_native[n], lo[n]) for n in names])
     best = None
-    for scale in (1.0,):                # from the flown gains
+    for scale in SOFTER_STARTS:         # from the flown gains, then softer while infeasible
         res = minimize(cost, x0 + math.log(scale), method="Nelder-Mead",
                        options={"maxiter": NM_MAX_ITER, "xatol": 1e-3, "fatol": 1e-6})
         if best is None or res.fun < best.fun:
             best = res
+        if best.fun < 1.0:              # no penalty paid (the ITAE alone stays far below 1)
+            break
     native, pid = pid_of(best.x)
     native = {n: float(round(v)) for n, v in native.items()}   # what the file will hold
     pid = PidGains(kp=native["p"] * scales["p"], ki=native["i"] * scales["i"],
                    kd=native["d"] * scales["d"], d_filter=d_filter)
     w = evaluate(pid)
-    flown_nff = PidGains(kp=flown.kp, ki=flown.ki, kd=flown.kd, d_filter=flown.d_filter)
-    itae_flown = evaluate(flown_nff)["itae"]
+    itae_flown = flown_eval["itae"]
     checks = {"phase_margin": w["pm"] >= min_phase_margin_deg - 1e-6,
               "gain_margin": w["gm"] >= min_gain_margin_db - 1e-6,
               "motor_headroom": w["peak"] <= pid_sum_limit * (1 + 1e-6),
