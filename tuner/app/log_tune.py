@@ -41,14 +41,19 @@ from quadtune.tuning.rate_tune import (PidGains, closed_loop_filter, closed_loop
                                        RateAxisPlant)
 from quadtune.app.flight_log import read_flight_log
 
-__all__ = ["LogTuneResult", "tune_flight_log", "NOMINAL_VEHICLE", "DEFAULT_FIRMWARE"]
+__all__ = ["LogTuneResult", "tune_flight_log", "NOMINAL_VEHICLE", "DEFAULT_FIRMWARE",
+           "FIT_MAX_HZ"]
 
 NOMINAL_VEHICLE = Path(__file__).resolve().parents[2] / "datasets" / "vehicles" / "racer_5in.toml"
 """Vehicle for the unit conversion when none is given (it cancels in the written values)."""
 DEFAULT_FIRMWARE = "betaflight@4.3"
 """The oldest Betaflight the adapter writes (scales unchanged since 4.0)."""
+FIT_MAX_HZ = 1000.0
+"""[Hz] faster logs are resampled to this for the fit and the analysis: 20x the motor lag's
+bandwidth, and the fit's time grows with the samples (spectra then end at 500 Hz)."""
 _ANGLE_P = 5.0        # [1/s] angle_level_strength 50, Betaflight's default (not identified)
 _FILTER_KIND = {0: "pt1", 1: "biquad", 2: "pt2", 3: "pt3"}
+_B_FLOOR = 0.3       # lowest plant gain tuned for, share of the fit's (interval beyond it)
 _EVERY = 4            # store every 4th sample of the step curves
 
 
@@ -126,6 +131,8 @@ def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
     vehicle = vehicle or load_vehicle(NOMINAL_VEHICLE)
     lap("import")
 
+    if rec.dt > 0 and 1.0 / rec.dt > FIT_MAX_HZ * (1 + 1e-6):
+        rec = rec.resample(FIT_MAX_HZ)       # the fit's cost grows with the samples
     fit = fit_rate_loop(rec)
     lap("rate_fit")
     validation = validate_rate_fit(rec, fit)
@@ -193,15 +200,21 @@ def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
             axes_out[axis] = entry
             continue
         iv = v.interval
-        b_iv = tuple(abs(x) for x in iv.b) if a.b < 0 else iv.b
-        plants = corners(b_iv, iv.tau, iv.d, iv.lag, iv.separable, k=k_mix)
+        b_iv = sorted(abs(x) for x in iv.b) if a.b < 0 else list(iv.b)
+        if iv.b[0] * iv.b[1] <= 0:
+            reasons.append(f"{axis}: the gain b ({a.b:.4g} deg/s^2) is not determined (its "
+                           "interval includes 0). To fix: fly stick snaps on this axis")
+        b_iv = (max(b_iv[0], _B_FLOOR * abs(a.b)), max(b_iv[1], abs(a.b)))
+        plants = corners(b_iv, iv.tau, iv.d, iv.lag, k=k_mix)
         box = getattr(bounds, axis)
         high = {k: box[f"rate_{k}"].high / BETAFLIGHT.scale(axis, k, norm) for k in "pid"}
-        limit = min(headroom * 1000.0 / abs(k_mix) if k_mix else math.inf,
-                    native.get("pidsum_limit_yaw" if axis == "yaw" else "pidsum_limit", 1000))
+        fw_limit = float(native.get("pidsum_limit_yaw" if axis == "yaw" else "pidsum_limit",
+                                    1000))
+        limit = min(headroom * 1000.0 / abs(k_mix) if k_mix else math.inf, fw_limit)
         tune = tune_rate_axis(axis, plants, flown, scales=scales, high=high,
                               d_filter=proposed_filter, pid_sum_limit=limit,
                               f_hz=spectrum.f_hz, gyro_psd=spectrum.psd,
+                              firmware_pid_sum_limit=fw_limit,
                               max_d_noise_growth=max_d_noise_growth)
         tunes[axis] = tune
         m = loop_margins(nominal, tune.pid)
