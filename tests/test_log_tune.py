@@ -59,3 +59,36 @@ def test_shipped_log_is_tuned_or_refused_with_reasons(tmp_path):
         assert "fc_file" in r.files
     else:
         assert r.reasons and "fc_file" not in r.files
+
+
+def _emulated_log(tmp_path, seconds=20.0, rate=1000.0):
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "bench_log_tune", Path(__file__).resolve().parents[1] / "benchmarks" / "log_tune.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    return bench, bench.write_log(tmp_path, seconds, rate)
+
+
+@pytest.mark.slow
+def test_arx_baseline_and_verdict_on_an_emulated_rate_loop(tmp_path):
+    from quadtune.app.flight_log import read_flight_log
+    from quadtune.identify.rate_arx import fit_arx_baseline, rate_windows
+    from quadtune.identify.rate_loop import fit_rate_loop
+    from quadtune.identify.rate_validate import validate_rate_fit
+
+    bench, csv = _emulated_log(tmp_path)
+    rec = read_flight_log(csv)
+    fit = fit_rate_loop(rec)
+    train, held = rate_windows(fit, rec.t)
+    assert train.size > 0 and held.size == fit.axes["roll"].windows_validation
+    assert train.max() < held.min()                      # training precedes the held-out part
+    arx = fit_arx_baseline(rec, fit)
+    for axis in ("roll", "pitch"):
+        assert arx[axis].fit_percent > fit[axis].zero_order_percent   # ARX is a real baseline
+        assert fit[axis].b == pytest.approx(bench.TRUTH[axis][0], rel=0.3)
+    verdict = validate_rate_fit(rec, fit)
+    assert verdict["roll"].credible and verdict["pitch"].credible
+    assert not verdict["roll"].reason and not verdict["roll"].manoeuvre
