@@ -180,7 +180,7 @@ def test_tune_no_report_prints_no_report_path(tmp_path, recording, capsys, monke
 
     def fake_tune(datasets, out_dir, *, report, **kwargs):
         tune = SimpleNamespace(scenarios=[], objective_before=2.0, objective_after=1.0,
-                               status="tuned", safe=True, improved=True)
+                               status="tuned", safe=True, improved=True, largest_safe_payload=None)
         paths = {"run": pathlib.Path(out_dir) / "run.json"}
         if report:
             paths["html"] = pathlib.Path(out_dir) / "report" / "report.html"
@@ -202,3 +202,19 @@ def test_a_bug_keeps_its_traceback(monkeypatch, recording, tmp_path):
     monkeypatch.setattr(commands, "fit_to_folder", bug)
     with pytest.raises(OSError, match="not a file-system"):
         main(["fit", str(recording), "--out", str(tmp_path / "o")])
+
+
+def test_simulate_out_below_a_file_names_the_flag(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    assert main(["simulate", "--vehicle", str(PAPER_X), "--duration", "0.1",
+                 "--out", str(blocker / "hover.csv")]) == 2
+    err = error_line(capsys)
+    assert str(blocker) in err and "--out" in err and "folder" in err
+
+
+def test_spec_that_is_a_fifo_does_not_hang(tmp_path, recording, capsys):
+    fifo = tmp_path / "spec.toml"
+    os.mkfifo(fifo)
+    assert main(["tune", str(recording), "--spec", str(fifo), "--out", str(tmp_path / "o")]) == 2
+    assert str(fifo) in error_line(capsys)

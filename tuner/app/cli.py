@@ -159,6 +159,10 @@ def _spec_arg(args):
 
     from quadtune.tuning.tune import TuneSpec
 
+    if args.spec:
+        from quadtune.data.files import require_file
+
+        require_file(Path(args.spec), "a tuning spec TOML file")    # a FIFO would block
     spec = TuneSpec.from_toml(args.spec) if args.spec else TuneSpec()
     if getattr(args, "reference", None):
         spec = replace(spec, reference=args.reference)
@@ -395,7 +399,7 @@ def _argument_of(args, filename) -> str | None:
             if not isinstance(item, str) or not item:
                 continue
             given = Path(item).absolute()
-            if target == given or given in target.parents:
+            if target == given or given in target.parents or target in given.parents:
                 return _POSITIONAL.get(dest, "--" + dest.replace("_", "-"))
     return None
 
@@ -407,6 +411,9 @@ def _os_message(exc: OSError, args) -> str:
     if where is None and getattr(args, "out", None):
         where, flag = args.out, "--out"               # a write that failed inside --out
     reason = exc.strerror or str(exc)
+    if isinstance(exc, (FileExistsError, NotADirectoryError)) and where is not None \
+            and Path(str(where)).is_file():
+        reason = f"{reason}: a file where a folder is needed"
     told = f" (given by {flag})" if flag else ""
     return f"{where}: {reason}{told}" if where is not None else reason
 
