@@ -116,7 +116,7 @@ def fit_arx_baseline(rec: Recording, fit: RateFitResult, *, max_na: int = RD.ARX
         u = commands[axis]
         ranked = _one_step_ranking(y, u, train, h, orders)
         best = None
-        for na, nb, nk in ranked[:RD.ARX_MULTI_STEP_CANDIDATES]:
+        for na, nb, nk in _candidates(ranked, list(nk_grid)):
             theta = _least_squares(y, u, train, h, na, nb, nk)
             if theta is None:
                 continue
@@ -132,6 +132,17 @@ def fit_arx_baseline(rec: Recording, fit: RateFitResult, *, max_na: int = RD.ARX
                             coefficients=tuple(float(v) for v in theta),
                             fit_percent=_score(y, u, held, h, na, nb, nk, theta),
                             fit_percent_train=score)
+    return out
+
+
+def _candidates(ranked: list, delays: list) -> list:
+    """The best one-step orders, and the best one per spread-out delay (the one-step error
+    favours short delays; the multi-step fit judges them)."""
+    out = list(ranked[:RD.ARX_MULTI_STEP_CANDIDATES])
+    for nk in delays[::max(1, len(delays) // RD.ARX_DELAY_CANDIDATES)]:
+        best = next((o for o in ranked if o[2] == nk), None)
+        if best is not None and best not in out:
+            out.append(best)
     return out
 
 

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 __all__ = ["ARX_MAX_NA", "ARX_NB_CHOICES", "ARX_DELAY_STEPS", "ARX_MULTI_STEP_CANDIDATES",
+           "ARX_DELAY_CANDIDATES",
            "MIN_ERROR_REDUCTION", "MIN_AXIS_SPAN_DEG_S", "SNAP_RANGE_DEG_S", "INTERVAL_SIGMAS"]
 
 ARX_MAX_NA = 3                   # output orders 1..3: integrator + motor lag + one filter pole
 ARX_NB_CHOICES = (2, 4, 8)       # input orders: a ramp, a lag, a short filter's impulse
 ARX_MULTI_STEP_CANDIDATES = 4   # best one-step orders judged by the multi-step fit
+ARX_DELAY_CANDIDATES = 5         # delays spread over the range also judged by the multi-step fit
 ARX_DELAY_STEPS = 15             # at most ~15 input delays tried (the rate fit's delay range)
 MIN_ERROR_REDUCTION = 0.02       # the model's held-out error 2 % below each baseline's: not noise
 MIN_AXIS_SPAN_DEG_S = 200.0      # [deg/s] 5..95 % gyro span below this: too little excitation

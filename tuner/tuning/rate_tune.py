@@ -57,6 +57,7 @@ SOFTER_STARTS = (1.0, 0.5, 0.25)  # start scales of the flown gains tried while 
 PM_CUSHION_DEG = 1.0            # the optimiser aims this far inside: rounding keeps the margin
 PEAK_CUSHION = 0.02             # and this share below the PID-sum limit
 GM_CUSHION_DB = 0.3             # the same for the gain margin
+MIN_REACH = 0.9                 # the step must reach 90 % within STEP_S on every corner
 PENALTY = 1e3                   # ITAE units per unit of constraint violation
 
 
@@ -171,35 +172,37 @@ def _add(*polys):
     return sum(np.pad(p, (0, n - p.size)) for p in polys)
 
 
+def _closed_loop(plant: RateAxisPlant, pid: PidGains, ts: float):
+    """``(gyro num, effort num, disturbance num, den)`` in z^-1: setpoint -> gyro, setpoint ->
+    PID sum, plant-input disturbance -> gyro, over the one characteristic polynomial."""
+    bp, ap, bc, ac, bd, ad, bf = _polys(plant, pid, ts)
+    ref_num = _add(bc, np.convolve(bf, ac))                       # (C_pi + C_f) Ac
+    den = _add(np.convolve(np.convolve(ap, ac), ad), np.convolve(np.convolve(bp, bc), ad),
+               np.convolve(np.convolve(bp, bd), ac))
+    return (np.convolve(np.convolve(bp, ref_num), ad), np.convolve(np.convolve(ref_num, ad), ap),
+            np.convolve(np.convolve(bp, ac), ad), den)
+
+
 def closed_loop_step(plant: RateAxisPlant, pid: PidGains, *, duration_s: float = STEP_S,
                      smooth_hz: float | None = None, amplitude: float = 1.0,
                      rate_hz: float = SIM_HZ):
     """Response to a setpoint step of ``amplitude`` [deg/s] (smoothed by a PT1 at ``smooth_hz``
     when given): ``(t [s], gyro [deg/s], pid_sum [1])``."""
     ts = 1.0 / rate_hz
-    bp, ap, bc, ac, bd, ad, bf = _polys(plant, pid, ts)
-    ref_num = _add(bc, np.convolve(bf, ac))                       # (C_pi + C_f) Ac
-    num = np.convolve(np.convolve(bp, ref_num), ad)
-    den = _add(np.convolve(np.convolve(ap, ac), ad), np.convolve(np.convolve(bp, bc), ad),
-               np.convolve(np.convolve(bp, bd), ac))
+    num, effort, _, den = _closed_loop(plant, pid, ts)
     n = int(round(duration_s * rate_hz))
     r = np.full(n, float(amplitude))
     if smooth_hz:
         b, a = _pt1(smooth_hz, ts)
         r = lfilter(b, a, r)
-    y = lfilter(num, den, r)
-    u = lfilter(np.convolve(np.convolve(ref_num, ad), ap), den, r)
-    return np.arange(n) * ts, y, u
+    return np.arange(n) * ts, lfilter(num, den, r), lfilter(effort, den, r)
 
 
 def disturbance_step(plant: RateAxisPlant, pid: PidGains, *, duration_s: float = STEP_S,
                      amplitude: float = DIST_PID_SUM, rate_hz: float = SIM_HZ):
     """Gyro [deg/s] after a step disturbance of ``amplitude`` [PID sum] at the plant input:
     ``(t [s], gyro [deg/s])``."""
-    bp, ap, bc, ac, bd, ad, _ = _polys(plant, pid, 1.0 / rate_hz)
-    num = np.convolve(np.convolve(bp, ac), ad)
-    den = _add(np.convolve(np.convolve(ap, ac), ad), np.convolve(np.convolve(bp, bc), ad),
-               np.convolve(np.convolve(bp, bd), ac))
+    _, _, num, den = _closed_loop(plant, pid, 1.0 / rate_hz)
     n = int(round(duration_s * rate_hz))
     return np.arange(n) / rate_hz, lfilter(num, den, np.full(n, float(amplitude)))
 
@@ -207,11 +210,7 @@ def disturbance_step(plant: RateAxisPlant, pid: PidGains, *, duration_s: float =
 def closed_loop_filter(plant: RateAxisPlant, pid: PidGains, rate_hz: float):
     """``(num, den)`` in z^-1 of setpoint -> gyro at ``rate_hz`` (to run a logged setpoint
     through the model)."""
-    bp, ap, bc, ac, bd, ad, bf = _polys(plant, pid, 1.0 / rate_hz)
-    ref_num = _add(bc, np.convolve(bf, ac))
-    num = np.convolve(np.convolve(bp, ref_num), ad)
-    den = _add(np.convolve(np.convolve(ap, ac), ad), np.convolve(np.convolve(bp, bc), ad),
-               np.convolve(np.convolve(bp, bd), ac))
+    num, _, _, den = _closed_loop(plant, pid, 1.0 / rate_hz)
     return num, den
 
 
@@ -261,7 +260,8 @@ class RateAxisTune:
     d_noise, d_noise_flown : float
         RMS D term at the motors [PID-sum units], proposed and flown.
     checks : dict of str -> bool
-        Margins, headroom, D noise, bounds.
+        Margins, headroom, D noise, bounds, and ``responds``: the step reaches ``MIN_REACH``
+        within ``STEP_S`` on every corner (a loop with no gain has endless margins).
     """
 
     axis: str
@@ -345,7 +345,7 @@ def tune_rate_axis(axis: str, plants: list[RateAxisPlant], flown: PidGains, *,
                            kd=g["d"] * scales["d"], d_filter=d_filter)
 
     def evaluate(pid):
-        worst = dict(itae=0.0, pm=math.inf, gm=math.inf, peak=0.0)
+        worst = dict(itae=0.0, pm=math.inf, gm=math.inf, peak=0.0, reach=math.inf)
         for plant in plants:
             t, y, u = closed_loop_step(plant, pid, smooth_hz=STEP_SMOOTH_HZ)
             td, yd = disturbance_step(plant, pid)
@@ -353,6 +353,7 @@ def tune_rate_axis(axis: str, plants: list[RateAxisPlant], flown: PidGains, *,
                     if np.all(np.isfinite(y)) and np.all(np.isfinite(yd)) else math.inf)
             m = loop_margins(plant, pid)
             worst["itae"] = max(worst["itae"], itae)
+            worst["reach"] = min(worst["reach"], float(np.max(y)) if y.size else 0.0)
             worst["pm"] = min(worst["pm"], m.phase_margin_deg)
             worst["gm"] = min(worst["gm"], m.gain_margin_db)
             peak = float(np.max(np.abs(u))) * STEP_DEG_S if np.all(np.isfinite(u)) else math.inf
@@ -396,7 +397,8 @@ def tune_rate_axis(axis: str, plants: list[RateAxisPlant], flown: PidGains, *,
               "gain_margin": w["gm"] >= min_gain_margin_db - 1e-6,
               "motor_headroom": w["peak"] <= pid_sum_limit * (1 + 1e-6),
               "d_noise": w["noise"] <= noise_cap * (1 + 1e-6) or noise_flown == 0 == w["noise"],
-              "in_range": all(0 <= native[n] <= high[n] for n in native)}
+              "in_range": all(0 <= native[n] <= high[n] for n in native),
+              "responds": w["reach"] >= MIN_REACH}
     return RateAxisTune(axis=axis, native=native, pid=pid, itae_worst=w["itae"],
                         itae_flown=itae_flown, phase_margin_deg=w["pm"], gain_margin_db=w["gm"],
                         peak_pid_sum=w["peak"], pid_sum_limit=pid_sum_limit, d_noise=w["noise"],
