@@ -152,6 +152,14 @@ def test_fc_limits_are_named_in_stand_run_for_a_recording_built_in_memory(copy):
     assert info.value.field.startswith("fc.rate_max_deg_s") and info.value.path.endswith("rec.toml")
 
 
+def test_d_cutoff_above_nyquist_is_an_error(copy):
+    def fast(meta):
+        meta["fc"]["gains"]["roll"]["d_cutoff_hz"] = 1e6
+    with pytest.raises(InputError, match="Nyquist") as info:
+        stand_run(load_recording(copy(edit_meta=fast)))
+    assert info.value.field == "fc.gains.roll.d_cutoff_hz" and info.value.path.endswith("rec.toml")
+
+
 def test_a_payload_the_motors_cannot_hold_is_a_warning(copy):
     def heavy(meta):
         meta["payload"] = {"mass_kg": 5.0, "offset_m": [0.0, 0.0, 0.0]}

@@ -144,7 +144,8 @@ def validate_recording(rec: Recording, *, allow_gaps: bool = False,
                     f"-{abs(thrust_noise_n):g} N (thrust_noise_n); check the tare and the sign "
                     "of the load cells", path=path, field=name, row=_row(rec, k))
     if check_angle_units:
-        _check_angle_units(values, path)
+        with np.errstate(over="ignore", invalid="ignore"):   # 1e300 is refused later, by name
+            _check_angle_units(values, path)
     frame = pd.DataFrame(values)
     frame = frame[["t"] + [c for c in frame.columns if c != "t"]]
     return Recording(frame, meta, rec.path)

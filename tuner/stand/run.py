@@ -181,9 +181,9 @@ def stand_run(rec: Recording, vehicle: Vehicle | None = None, *, rotational: str
         params = params.replace(tema_alpha=float(stand["tema_alpha"]))
     gains = None
     if "gains" in rec.meta.get("fc", {}):
-        gains = Gains.from_dict(rec.meta["fc"]["gains"], path=where, prefix="fc.gains")
+        gains = _checked_gains(rec.meta["fc"]["gains"], fc, where)
     elif "gains" in vehicle.fc:
-        gains = Gains.from_dict(vehicle.fc["gains"], path=vehicle.path, prefix="fc.gains")
+        gains = _checked_gains(vehicle.fc["gains"], fc, vehicle.path)
     data = rec.data
     for group in (SETPOINT_COLUMNS, ("roll", "pitch", "yaw"), THRUST_COLUMNS):
         _check_group(rec, group)
@@ -220,6 +220,20 @@ def _fc_config(vehicle: Vehicle, sidecar_fc, where) -> FCConfig:
         key = (exc.field or "").removeprefix("fc.").split("[")[0]
         raise InputError(exc.message, path=where if key in own else vehicle.path,
                          field=exc.field) from None
+
+
+def _checked_gains(table, fc: FCConfig, path) -> Gains:
+    """The ``[fc.gains]`` of ``path``, each D-term cutoff below the loop's Nyquist frequency
+    (above it the discrete filter is no low-pass: a typing or unit error)."""
+    gains = Gains.from_dict(table, path=path, prefix="fc.gains")
+    nyquist = fc.loop_rate_hz / 2
+    for axis in ("roll", "pitch", "yaw"):
+        cutoff = getattr(gains, axis).d_cutoff_hz
+        if cutoff > nyquist:
+            raise InputError(f"expected a D-term cutoff below the Nyquist frequency {nyquist:g} Hz "
+                             f"of the {fc.loop_rate_hz:g} Hz loop, found {cutoff:g} Hz",
+                             path=path, field=f"fc.gains.{axis}.d_cutoff_hz")
+    return gains
 
 
 def _check_group(rec: Recording, group) -> None:
