@@ -12,7 +12,7 @@ __all__ = [
     "NOTE_MAX_CHARS", "DASK_KEY_HASH_CHARS", "TIME_DECIMALS", "FLIGHT_LOG_SOURCES",
     "WATCHDOG_PERIOD_S", "ORPHAN_EXIT_STATUS", "IGNORED_SHOWN",
     "RATE_FIT_MIN_COLUMNS", "SIMULATE_DURATION_S", "DEMO_MANOEUVRE_S", "DEMO_STEP_DEG",
-    "DEMO_STEP_S",
+    "DEMO_STEP_S", "LOG_TUNE_DIR",
 ]
 
 # ---- batch: files and formats --------------------------------------------------------------
@@ -85,3 +85,7 @@ DEMO_STEP_DEG = 12.0
 
 DEMO_STEP_S = 4.0
 """Length of the demo's closed-loop step [s] (as :data:`SIMULATE_DURATION_S`)."""
+
+LOG_TUNE_DIR = "log_tune"
+"""Sub-folder of a flight log's batch group with its tuning from the log (report.json, report,
+FC file when flashable)."""

@@ -21,7 +21,7 @@ from quadtune.model import InputError, QuadtuneError
 
 from quadtune.data.atomic import write_text
 
-from quadtune.app.defaults import FLIGHT_LOG_SOURCES, RATE_FIT_MIN_COLUMNS
+from quadtune.app.defaults import FLIGHT_LOG_SOURCES, LOG_TUNE_DIR, RATE_FIT_MIN_COLUMNS
 from quadtune.app.outcome import ALL_DROPPED, DroppedRecording, GroupOutcome
 from quadtune.app.tasks import GroupTask, write_record
 
@@ -288,14 +288,31 @@ def identify_flight_log(task: GroupTask, folder: Path) -> GroupOutcome:
         raise InputError(f"{cannot}; rate-loop identification not possible either{where}: "
                          f"{exc.message}", path=rec.path) from None
     save_rate_fit(result, folder)
+    tuned = _tune_log(rec, folder / LOG_TUNE_DIR)
+    if tuned is not None and tuned.verdict == "FLASH":
+        why = f"tuned from the log: FLASH ({LOG_TUNE_DIR}/)"
+    elif tuned is not None:
+        why = "refused to tune from the log: " + "; ".join(tuned.reasons[:3])
+    else:
+        why = "rate-loop identification only"
     try:
         from quadtune.report.report import write_identification_report
 
-        write_identification_report(folder, title=task.name,
-                                    reason=f"{cannot}; rate-loop identification only")
+        write_identification_report(folder, title=task.name, reason=f"{cannot}; {why}")
     except ImportError:
         pass
-    return GroupOutcome(name=task.name, status="identified", recordings=list(task.relative),
-                        reason=f"rate-loop identification only ({cannot})",
-                        notes=[f"rate fit: {w}" for w in result.warnings])
+    status = "tuned" if tuned is not None and tuned.verdict == "FLASH" else "identified"
+    return GroupOutcome(name=task.name, status=status, recordings=list(task.relative),
+                        reason=why, notes=[f"rate fit: {w}" for w in result.warnings])
+
+
+def _tune_log(rec, out_dir):
+    """The flight log tuned on its own (:func:`quadtune.app.log_tune.tune_flight_log`), or None
+    when it is not a log that can be (the reason is the identification's)."""
+    from quadtune.app.log_tune import tune_flight_log
+
+    try:
+        return tune_flight_log(rec.path, out_dir)
+    except InputError:
+        return None
 
