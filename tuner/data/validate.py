@@ -1,4 +1,6 @@
-"""The checks of a recording's values and sidecar (:func:`validate_recording`).
+"""The checks of a recording's values and sidecar (:func:`validate_recording`), and of its
+plausibility against physics and its vehicle's motors (:func:`check_plausible`, called by
+:func:`quadtune.stand.run.stand_run`, which knows the vehicle).
 
 Every problem is an :class:`~quadtune.model.errors.InputError` that names the file, the column or
 field, the row (CSV line numbers, header = line 1), what was expected and what was found.
