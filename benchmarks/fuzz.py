@@ -4,9 +4,12 @@ Each shipped real log (``datasets/real``, and the raw logs in ``../shared/data``
 each generated recording and each vehicle file is mutated N times (truncation, byte flips,
 zeroed block, duplicated block, garbage appended) and read back through the public readers
 (:func:`quadtune.data.importers.read_ulog`, ``read_blackbox``, ``read_rcbench``,
-:func:`quadtune.data.recording.load_recording`, :func:`quadtune.model.load_vehicle`). A case
-passes when it loads or raises a :class:`~quadtune.model.QuadtuneError`; any other exception is
-a traceback, a case over the time limit a hang.
+:func:`quadtune.data.recording.load_recording`, :func:`quadtune.model.load_vehicle`). A recording
+that loads is also interpreted against its vehicle (:func:`quadtune.stand.run.stand_run`, the
+plausibility checks before any tune): ``refused`` there ends a run before a proposal,
+``warned`` blocks FLASH. A case passes when it loads, warns or raises a
+:class:`~quadtune.model.QuadtuneError`; any other exception is a traceback, a case over the time
+limit a hang.
 
     python benchmarks/fuzz.py [--mutants 30] [--timeout 20] [--seed 0] [--quick]
 
@@ -140,8 +143,17 @@ def read(kind: str, path: Path):
         return read_rcbench(path)
     if kind in ("recording", "sidecar"):
         from quadtune.data.recording import load_recording
+        from quadtune.stand.run import stand_run
         csv = path if path.suffix == ".csv" else path.with_suffix(".csv")
-        return load_recording(csv)
+        rec = load_recording(csv)
+        if rec.vehicle_path() is None:
+            return rec
+        # the plausibility checks that stand between a recording and a tune: an InputError
+        # here ends the run before any proposal, a warning blocks FLASH (FitQuality)
+        run = stand_run(rec)
+        if run.warnings:
+            raise _Warned("; ".join(run.warnings))
+        return run
     if kind == "vehicle":
         from quadtune.model import load_vehicle
         return load_vehicle(path)
@@ -164,6 +176,10 @@ class Outcome:
 
 class _Timeout(Exception):
     pass
+
+
+class _Warned(Exception):
+    """Loaded, but a plausibility warning blocks FLASH."""
 
 
 def _alarm(_signum, _frame):
@@ -196,6 +212,8 @@ def run_case(target: Target, mutation: str, data: bytes, folder: Path, timeout_s
         status, msg = "loaded", ""
     except QuadtuneError as exc:
         status, msg = "refused", str(exc).splitlines()[0][:300]
+    except _Warned as exc:
+        status, msg = "warned", str(exc)[:300]
     except _Timeout:
         status, msg = "hang", f"no answer within {timeout_s:g} s"
     except Exception as exc:   # noqa: BLE001 - what the fuzzer looks for

@@ -388,9 +388,14 @@ def test_flight_logs_without_gains(tmp_path):
     summary = batch(src, tmp_path / "out", jobs=2, progress=False)
     by_name = {g.name: g for g in summary.groups}
     bf, px4 = by_name["bf_gecko_flips"], by_name["px4_sitl_hover"]
-    assert bf.status == "identified" and "rate-loop identification only" in bf.reason
+    # identified, then tuned from the log or refused with the pilot's reasons
+    assert bf.status in ("identified", "tuned") and "from the log" in bf.reason
     fit = json.loads((tmp_path / "out" / "bf_gecko_flips" / "rate_fit.json").read_text())
     assert set(fit["axes"]) == {"roll", "pitch", "yaw"}
+    log = json.loads((tmp_path / "out" / "bf_gecko_flips" / "log_tune" / "report.json").read_text())
+    assert log["verdict"] in ("FLASH", "DO NOT FLASH")
+    if bf.status == "identified":   # refused: every reason says what to do
+        assert log["verdict"] == "DO NOT FLASH" and log["reasons"]
     assert px4.status == "failed" and "no physical FC gains" in px4.reason
     assert "100 Hz" in px4.reason
     assert [f.group for f in summary.failures] == ["px4_sitl_hover"]

@@ -28,7 +28,8 @@ def test_mutant_loads_or_is_refused(kind, mutator, seed):
     data = mutator(target.path.read_bytes(), random.Random(seed))
     with tempfile.TemporaryDirectory() as tmp:
         out = fuzz.run_case(target, mutator.__name__, data, Path(tmp), PER_CASE_S)
-    assert out.status in ("loaded", "refused"), f"{kind} {target.path.name} {mutator.__name__}: {out.message}"
+    assert out.status in ("loaded", "warned", "refused"), \
+        f"{kind} {target.path.name} {mutator.__name__}: {out.message}"
 
 
 def test_unmutated_files_load():

@@ -172,7 +172,16 @@ def _spec_arg(args):
 
 
 def _cmd_tune(args) -> int:
-    from quadtune.app.commands import tune_to_folder
+    from quadtune.app.commands import is_flight_log, tune_log_to_folder, tune_to_folder
+
+    if is_flight_log(args.dataset):   # a pilot's log, no stand: tuned from the log alone
+        saved = tune_log_to_folder(args.dataset[0], args.out, firmware=args.firmware,
+                                   vehicle_file=args.vehicle)
+        res = saved.result
+        print(f"{res.verdict}: " + ("the proposed rate gains pass every check"
+                                    if not res.reasons else "; ".join(res.reasons)))
+        print(f"wrote {args.out} ({', '.join(sorted(p.name for p in saved.paths.values()))})")
+        return 0 if res.verdict == "FLASH" else 3
 
     spec = _spec_arg(args)
     saved = tune_to_folder(args.dataset, args.out, vehicle_file=args.vehicle, spec=spec,
@@ -345,7 +354,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("tune", help="fit the vehicle to recordings, then tune its PID gains")
     p.add_argument("dataset", nargs="+", help="recordings of one vehicle (the first one's FC gains "
-                   "are the current gains)")
+                   "are the current gains), or one Betaflight flight log (.bbl/.bfl, or its "
+                   "converted recording): its rate gains tuned from the log alone")
     _add_tuning_args(p)
     _add_fit_args(p, free_help=_FREE_HELP, fix_help="the fit's fixed values")
     p.add_argument("--no-fit", action="store_true", help="tune the vehicle file as it is")

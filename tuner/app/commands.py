@@ -12,9 +12,9 @@ from pathlib import Path
 from quadtune.model import InputError, load_vehicle
 
 from quadtune.app.defaults import (DEMO_MANOEUVRE_S, DEMO_STEP_DEG, DEMO_STEP_S,
-                                   SIMULATE_DURATION_S)
+                                   FLIGHT_LOG_SOURCES, SIMULATE_DURATION_S)
 
-__all__ = ["Saved", "load_recordings", "load_vehicle_file", "require_fit_columns",
+__all__ = ["Saved", "is_flight_log", "tune_log_to_folder", "FLIGHT_LOG_SUFFIXES", "load_recordings", "load_vehicle_file", "require_fit_columns",
            "simulate_to_csv", "replay_to_folder", "fit_to_folder",
            "fit_rate_to_folder", "tune_to_folder", "write_demo"]
 
@@ -204,15 +204,57 @@ def tune_to_folder(datasets, out_dir, *, vehicle_file=None, spec=None, payload=N
     free = list(DEFAULT_FREE if free is None else free)
     if do_fit:
         require_fit_columns(recordings, "closed_loop", free, purpose="tune (its closed-loop fit)")
-    run = tune_recordings(recordings, vehicle=_vehicle(vehicle_file),
-                          spec=spec if spec is not None else TuneSpec(), payload=payload,
-                          free=free, fixed=fixed, do_fit=do_fit)
+    from quadtune.app.pipeline import NotTunedError
+
+    try:
+        run = tune_recordings(recordings, vehicle=_vehicle(vehicle_file),
+                              spec=spec if spec is not None else TuneSpec(), payload=payload,
+                              free=free, fixed=fixed, do_fit=do_fit)
+    except NotTunedError as exc:   # keep what the fit found, then report the failure
+        if exc.fit is not None:
+            exc.fit.save(Path(out_dir) / "fit")
+        raise
     paths = run.save(out_dir)
     if report:
         from quadtune.report.report import write_report
 
         paths.update(write_report(out_dir))
     return Saved(result=run, paths=paths)
+
+
+FLIGHT_LOG_SUFFIXES = (".bbl", ".bfl", ".ulg")
+"""Files ``quadtune tune`` takes as a flight log (tuned from the log alone)."""
+
+
+def is_flight_log(datasets) -> bool:
+    """Whether ``quadtune tune``'s arguments are one raw flight log (``.bbl``, ``.bfl``,
+    ``.ulg``), or one converted recording of a flight log (its sidecar's source)."""
+    if len(datasets) != 1:
+        return False
+    path = Path(datasets[0])
+    if path.suffix.lower() in FLIGHT_LOG_SUFFIXES:
+        return True
+    if path.suffix.lower() != ".csv" or not path.with_suffix(".toml").is_file():
+        return False
+    import tomllib
+
+    try:
+        meta = tomllib.loads(path.with_suffix(".toml").read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return False
+    source = (meta.get("recording") or {}).get("source")
+    return source in FLIGHT_LOG_SOURCES and "vehicle" not in meta
+
+
+def tune_log_to_folder(log, out_dir, *, firmware=None, vehicle_file=None) -> Saved:
+    """Tune the rate gains from a flight log alone
+    (:func:`quadtune.app.log_tune.tune_flight_log`) into ``out_dir``."""
+    from quadtune.app.log_tune import tune_flight_log
+
+    _out_folder(out_dir)
+    result = tune_flight_log(log, out_dir, firmware=firmware,
+                             vehicle=_vehicle(vehicle_file))
+    return Saved(result=result, paths=dict(result.files))
 
 
 def write_demo(vehicle_file, out_dir) -> list[Path]:

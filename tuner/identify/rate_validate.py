@@ -129,8 +129,9 @@ def validate_rate_fit(rec: Recording, fit: RateFitResult) -> dict[str, AxisValid
         if a.b <= 0 and axis != "yaw":
             losses.append("the fitted gain b <= 0 (motor order or layout)")
         credible = not losses
-        reason = "" if credible else (f"{axis}: the rate model does not beat the "
-                                      + " nor the ".join(losses) + " on held-out windows")
+        reason = "" if credible else (
+            f"{axis}: the rate model does not beat (by {100 * RD.MIN_ERROR_REDUCTION:g} % of "
+            "the error) the " + " nor the ".join(losses) + " on held-out windows")
         manoeuvre = ""
         if not credible:
             manoeuvre = (f"fly stick snaps of {lo}-{hi} deg/s on {axis} (sharp stick in, hold "
