@@ -70,6 +70,9 @@ class MotorSpec:
         ``C`` in ``T = C w^2`` [N s^2/rad^2].
     rotor_inertia : float
         Rotor inertia about its axis [kg m^2].
+    thrust_curve : tuple of (output, thrust) pairs, or None
+        Measured static thrust [N] against the normalised motor output 0..1 (a thrust stand),
+        for the firmware files' thrust per command at hover; None: linear over the range.
     """
 
     thrust_min: float = 0.0
@@ -79,6 +82,7 @@ class MotorSpec:
     c_m: float = 0.016
     thrust_coefficient: float = 1.5e-5
     rotor_inertia: float = 3.0e-5
+    thrust_curve: tuple | None = None
 
 
 @dataclass(frozen=True)
@@ -491,6 +495,7 @@ def vehicle_from_dict(data: dict, path=None) -> Vehicle:
         c_m=mt.number("c_m_m", positive=True),
         thrust_coefficient=mt.number("thrust_coefficient", positive=True),
         rotor_inertia=mt.number("rotor_inertia_kg_m2", 0.0, nonneg=True),
+        thrust_curve=_thrust_curve(mt),
     )
     if motor.thrust_min >= motor.thrust_max:
         raise InputError(f"thrust_min_n ({motor.thrust_min}) must be below thrust_max_n "
@@ -505,6 +510,28 @@ def vehicle_from_dict(data: dict, path=None) -> Vehicle:
     return Vehicle(name=name, layout=layout, arm_length=arm, components=tuple(components),
                    inertia_model=model, mass_properties=mp, motor=motor, fc=fc,
                    source=root.string("source", default=""), path=Path(path) if path else None)
+
+
+def _thrust_curve(motor: _Table):
+    """``[motor] thrust_curve = [[output, thrust_n], ...]`` (output 0..1 increasing, thrust [N]
+    not decreasing, at least 3 points), or None."""
+    if not motor.has("thrust_curve"):
+        return None
+    v = motor.data["thrust_curve"]
+    ok = (isinstance(v, list) and len(v) >= 3
+          and all(isinstance(p, list) and len(p) == 2
+                  and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                          and math.isfinite(x) for x in p) for p in v))
+    if ok:
+        out = [float(p[0]) for p in v]
+        thr = [float(p[1]) for p in v]
+        ok = (all(0 <= x <= 1 for x in out) and all(b > a for a, b in zip(out, out[1:]))
+              and all(b >= a for a, b in zip(thr, thr[1:])) and thr[0] >= 0
+              and thr[-1] <= PLAUSIBLE.thrust_n)
+    if not ok:
+        raise motor._err("thrust_curve", "expected >= 3 pairs [output 0..1, thrust N] with the "
+                         f"output increasing and the thrust not decreasing, got {v!r}")
+    return tuple((float(p[0]), float(p[1])) for p in v)
 
 
 def _components(items, path) -> tuple:

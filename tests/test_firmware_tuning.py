@@ -123,3 +123,33 @@ def test_parse_firmware_lists_known_versions():
     with pytest.raises(InputError) as exc:
         parse_firmware("betaflight@9.9")
     assert "betaflight@4.5" in str(exc.value)
+
+
+def test_motor_curve_sets_the_slope_at_hover(tmp_path):
+    """A measured curve T = T_max x^2 (props: thrust ~ command^2) has slope 2 sqrt(T_h T_max)
+    at the hover thrust T_h, not the linear span: the files carry the gains for that slope."""
+    from quadtune.tuning.firmware_check import thrust_curve_of
+
+    text = RACER.read_text()
+    x = np.linspace(0, 1, 11)
+    curve = ", ".join(f"[{v:.3f}, {12.0 * v * v:.5f}]" for v in x)
+    curved = tmp_path / "racer_curve.toml"
+    curved.write_text(text.replace("[motor]\n", f"[motor]\nthrust_curve = [{curve}]\n", 1))
+    v_lin, v_curve = load_vehicle(RACER), load_vehicle(curved)
+    assert thrust_curve_of(v_lin) is None and thrust_curve_of(v_curve) is not None
+    g = Gains.from_dict(v_lin.fc["gains"])
+    lin = propose(v_lin, g, "betaflight@4.5")
+    cur = propose(v_curve, g, "betaflight@4.5", thrust_curve=thrust_curve_of(v_curve))
+    hover = v_lin.physical_params().hover_thrust().mean()
+    expected = 2 * np.sqrt(hover * 12.0) / 12.0          # slope at hover / linear span
+    ratio = (cur.normalisation.torque_per_command["roll"]
+             / lin.normalisation.torque_per_command["roll"])
+    assert ratio == pytest.approx(expected, rel=0.03)
+    # more torque per command: smaller firmware numbers for the same physical gains
+    p_lin = {r.name: r.exact for r in lin.parameters}["p_roll"]
+    p_cur = {r.name: r.exact for r in cur.parameters}["p_roll"]
+    assert p_cur == pytest.approx(p_lin / ratio, rel=1e-6)
+    with pytest.raises(InputError, match="thrust_curve"):
+        bad = tmp_path / "bad.toml"
+        bad.write_text(text.replace("[motor]\n", "[motor]\nthrust_curve = [[0, 1], [0.5, 0.5], [1, 2]]\n", 1))
+        load_vehicle(bad)

@@ -129,14 +129,16 @@ def firmware_rounding(run, out_dir: Path) -> dict:
     values the firmware would refuse, and the checks of what the rounded values fly;
     family -> FirmwareRounding."""
     from quadtune.firmware.propose import propose
+    from quadtune.tuning.firmware_check import thrust_curve_of
 
     out = {}
     numeric = lambda v: isinstance(v, (int, float)) and not isinstance(v, bool)  # noqa: E731
     for check in run.tune.firmware:
         file = check.file
         try:
-            current = {r.name: r.written for r in propose(run.vehicle, run.tune.before,
-                                                          check.label).parameters}
+            current = {r.name: r.written for r in propose(
+                run.vehicle, run.tune.before, check.label,
+                thrust_curve=thrust_curve_of(run.vehicle)).parameters}
         except InputError:
             current = {}
         rows, worst = [], (0.0, None)

@@ -21,12 +21,13 @@ import numpy as np
 from quadtune.model import AXES, Gains, InputError, Vehicle
 
 from quadtune.firmware.base import FirmwareFile
+from quadtune.firmware.thrust import ThrustCurve
 from quadtune.firmware.propose import (controller_structure, physical_bounds, physical_gains_of,
                                        propose)
 from quadtune.tuning.defaults import DEFAULT_FIRMWARES, FLOWN_RTOL
 
 __all__ = ["FirmwareCheck", "target_firmwares", "structure_options", "tied_gains", "snapper",
-           "gain_limits", "check_files"]
+           "gain_limits", "check_files", "thrust_curve_of"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -87,6 +88,15 @@ class FirmwareCheck:
                 "objective": self.objective, "flown": self.flown.to_dict(), "error": self.error}
 
 
+def thrust_curve_of(vehicle: Vehicle):
+    """The vehicle file's measured motor curve (``[motor] thrust_curve``) as the firmware room's
+    :class:`~quadtune.firmware.thrust.ThrustCurve`, or None (thrust linear over the range)."""
+    pts = getattr(vehicle.motor, "thrust_curve", None)
+    if not pts:
+        return None
+    return ThrustCurve(output=np.array([p[0] for p in pts]), thrust=np.array([p[1] for p in pts]))
+
+
 def target_firmwares(spec) -> tuple:
     """The firmwares whose files a run writes: the spec's target, or one default version of
     each family (:data:`~quadtune.tuning.defaults.DEFAULT_FIRMWARES`)."""
@@ -116,8 +126,10 @@ def snapper(vehicle: Vehicle, firmware: str | None):
     if not firmware:
         return None
 
+    curve = thrust_curve_of(vehicle)
+
     def snap(gains: Gains):
-        file = propose(vehicle, gains, firmware)
+        file = propose(vehicle, gains, firmware, thrust_curve=curve)
         if not file.representable:
             return None
         try:
@@ -133,7 +145,7 @@ def gain_limits(vehicle: Vehicle, firmware: str | None) -> dict:
     can represent (empty for None)."""
     if not firmware:
         return {}
-    bounds = physical_bounds(vehicle, firmware)
+    bounds = physical_bounds(vehicle, firmware, thrust_curve=thrust_curve_of(vehicle))
     return {(axis, name): (float(r.low), float(r.high))
             for axis in AXES for name, r in bounds.axis(axis).items()}
 
@@ -167,8 +179,9 @@ def check_files(vehicle: Vehicle, gains: Gains, firmwares, evaluate_gains, aggre
     """
     out = []
     g0 = gains.to_vector()
+    curve = thrust_curve_of(vehicle)
     for fw in firmwares:
-        file = propose(vehicle, gains, fw, note=note)
+        file = propose(vehicle, gains, fw, note=note, thrust_curve=curve)
         try:
             flown = physical_gains_of(file)
         except InputError as exc:   # written values that no physical gains match
