@@ -13,9 +13,9 @@ from quadtune.model import AXES, FCConfig, InputError, NumericalError, PhysicalP
 
 from quadtune.data.atomic import write_text
 from quadtune.identify.fit import DEFAULT_FREE, FitResult, fit
+from quadtune.identify.parameters import stand_runs
 from quadtune.identify.summary import fit_quality
-from quadtune.data.recording import Recording, load_recording
-from quadtune.stand.run import StandRun, stand_run, vehicle_of
+from quadtune.stand.run import StandRun
 from quadtune.tuning.tune import Reference, TuneResult, TuneSpec, tune
 from quadtune.report import runfolder as rf
 from quadtune.app.step_metrics import write_step_metrics
@@ -170,21 +170,7 @@ def interpret(recordings, vehicle: Vehicle | None = None) -> list[StandRun]:
     -------
     list of StandRun
     """
-    if isinstance(recordings, (str, Path, Recording, StandRun)):
-        recordings = [recordings]
-    runs = []
-    for item in recordings:
-        if isinstance(item, StandRun):
-            runs.append(item)
-            continue
-        if not isinstance(item, (Recording, str, Path)):
-            raise InputError(f"expected a path, a Recording or a StandRun, got "
-                             f"{type(item).__name__}", field="recordings")
-        rec = item if isinstance(item, Recording) else load_recording(item)
-        runs.append(stand_run(rec, vehicle_of(rec, vehicle)))
-    if not runs:
-        raise InputError("no recordings given", field="DATASET")
-    return runs
+    return stand_runs(recordings, vehicle)
 
 
 def recorded_references(runs, window_s: float) -> list[Reference]:

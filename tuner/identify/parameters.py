@@ -149,6 +149,9 @@ def stand_runs(recordings, vehicle: Vehicle | None = None, *,
         if isinstance(item, StandRun):
             runs.append(item)
             continue
+        if not isinstance(item, (Recording, str, PathLike)):
+            raise InputError(f"expected a path, a Recording or a StandRun, got "
+                             f"{type(item).__name__}", field="recordings")
         rec = item if isinstance(item, Recording) else load_recording(item)
         runs.append(stand_run(rec, vehicle, rotational=rotational))
     if not runs:
