@@ -105,7 +105,10 @@ def chirp_fit(reference_chirp):
 @pytest.mark.slow
 def test_closed_loop_fit_recovers_truth(chirp_fit):
     rec, truth, res = chirp_fit
-    assert res.converged and not res.warnings_
+    # tau_motor and delay trade off on any recording (the correlation warning is physics, not
+    # a failed fit); nothing else may be flagged
+    assert res.converged
+    assert not [w for w in res.warnings_ if not w.startswith("strongly correlated")], res.warnings_
     for name in res.names:
         assert res.values_[name] == pytest.approx(truth[name], rel=0.02), name
         lo, hi = res.ci95_[name]

@@ -136,6 +136,9 @@ def test_loop_margins_read_their_response_with_the_one_reader(setup):
     m = loop_margins(p, g, fc)["pitch"]
     omega = frequency_grid(fc)
     r = margins_from_response(omega, loop_response(loop_transfer(p, g, fc, "pitch"), omega))
+    # loop_margins evaluates L from the discrete linearisation directly, loop_response through
+    # python-control's state space: the same response to round-off
     assert (m.phase_margin_deg, m.gain_margin_db, m.crossover_hz, m.phase_crossover_hz) == (
-        r.phase_margin_deg, r.gain_margin_db, r.crossover_hz, r.phase_crossover_hz)
+        pytest.approx((r.phase_margin_deg, r.gain_margin_db, r.crossover_hz, r.phase_crossover_hz),
+                      rel=1e-9))
     assert 0 < m.crossover_hz < m.phase_crossover_hz < fc.loop_rate_hz / 2

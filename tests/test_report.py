@@ -95,8 +95,8 @@ def test_html_has_every_table_and_its_values(report):
     html, res, gains, rep = report["html"], report["result"], report["gains"], report["json"]
     for table in rep["tables"].values():
         assert f">{table['title']}</h3>" in html
-    for heading in ("Gains in physical units", "PX4 parameters", "Betaflight parameters",
-                    "ArduPilot parameters", "Step responses and margins: nominal",
+    for heading in ("Gains in physical units", "px4@1.16 parameters", "betaflight@4.5 parameters",
+                    "ardupilot@4.5 parameters", "Step responses and margins: nominal",
                     "Step responses and margins: payload +100 g", "Constraints per scenario",
                     "Baselines", "Fitted parameters with 95 % intervals", "Fit warnings",
                     "Provenance", "Tuning specification used"):
