@@ -17,13 +17,7 @@ import pytest
 import quadtune as qt
 
 # "qualified name" -> the parameters its docstring does not document yet
-UNDOCUMENTED: dict[str, set] = {
-    # tuner/tuning/margins.py
-    "loop_margins": {"fc", "gains", "n_freq", "options", "params"},
-    # tuner/firmware/
-    "read_params": {"firmware", "path"},
-    "write_formats": {"firmwares", "gains", "note", "out_dir", "vehicle"},
-}
+UNDOCUMENTED: dict[str, set] = {}
 
 _SECTION = re.compile(r"^(\w[\w ]*)\n-{3,}\s*$", re.M)
 _ENTRY = re.compile(r"^(\*{0,2}[A-Za-z_][\w, *]*?)\s*(?::.*)?$")

@@ -141,10 +141,26 @@ FORMATS = {
 
 def write_formats(gains: Gains, vehicle: Vehicle, out_dir, note: str = "",
                   firmwares=DEFAULT_FIRMWARES) -> dict:
-    """Write the gains in every firmware's format into ``out_dir``.
+    """Write the gains in every firmware's format into ``out_dir`` (deprecated: a run writes
+    the files its tuning checked, :mod:`quadtune.tuning.firmware_check`).
 
-    Returns ``{family: path}`` of the parameter files, plus ``{family}_{extra}`` for extra files
-    (PX4's ``param set`` script as ``"px4_param_set"``).
+    Parameters
+    ----------
+    gains : Gains
+        Physical gains.
+    vehicle : Vehicle
+        The nominal vehicle (the FC's configuration).
+    out_dir : str or path
+    note : str
+        One line for the files' headers.
+    firmwares : sequence of str
+        ``"family@version"`` of each file.
+
+    Returns
+    -------
+    dict
+        ``{family: path}`` of the parameter files, plus ``{family}_{extra}`` for extra files
+        (PX4's ``param set`` script as ``"px4_param_set"``).
     """
     out = {}
     for firmware in firmwares:

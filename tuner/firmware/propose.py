@@ -136,6 +136,15 @@ def physical_bounds(vehicle, firmware: str, params: dict | None = None,
 
 
 def read_params(path, firmware: str) -> dict:
-    """``{name: value}`` of a parameter file in ``firmware``'s format (numeric values)."""
+    """``{name: value}`` of a parameter file in ``firmware``'s format (numeric values).
+
+    Parameters
+    ----------
+    path : str or path
+        A PX4 ``.params`` (QGroundControl), Betaflight CLI dump or ArduPilot ``.param`` file
+        (Mission Planner's ``NAME,VALUE`` or MAVProxy's ``NAME VALUE``).
+    firmware : str
+        ``"family@version"``.
+    """
     adapter, _ = parse_firmware(firmware)
     return adapter.read(path)

@@ -235,6 +235,22 @@ def loop_margins(params: PhysicalParams, gains: Gains, fc: FCConfig,
     loop of :func:`loop_transfer`, evaluated directly); the disk margin (skew 0) is
     ``1 / max |S - 1/2|`` with ``S = 1 / (1 + L)``, on every ``DISK_MARGIN_STRIDE``-th
     frequency; stability is decided from the eigenvalues of the linearised closed loop.
+
+    Parameters
+    ----------
+    params : PhysicalParams
+        The plant (SI units).
+    gains : Gains
+        Physical gains.
+    fc : FCConfig
+    options : ModelOptions, optional
+        The model structure (default :func:`margin_options`: attitude only, the delay buffer).
+    n_freq : int
+        Points of the log frequency grid.
+
+    Returns
+    -------
+    dict of str -> LoopMargins
     """
     out = {}
     omega = frequency_grid(fc, n_freq)
