@@ -247,3 +247,19 @@ def test_cli_replay_and_bad_dataset(tmp_path, capsys):
     assert "missing.csv" in capsys.readouterr().err
     assert main(["fit", str(GEN / "paper_yaw_steps.csv"), "--free", "mass", "--out",
                  str(tmp_path / "f")]) == 2
+
+
+def test_held_out_block_is_chosen_to_contain_excitation():
+    """The yaw-step recording's last quarter only settles (setpoints still within 0.5 deg):
+    its held-out block moves to the quarter whose setpoints move most, and says so."""
+    from quadtune.identify.fit import EXCITATION_SPAN_DEG
+
+    rec = ROOT / "datasets" / "generated" / "paper_yaw_steps.csv"
+    res = fit([rec], free=["izz"], max_iter=3)
+    (block,) = res.validation_["per_recording"]
+    assert block["recording"].startswith("paper_yaw_steps")
+    assert block["excited"] and block["setpoint_span_deg"] >= EXCITATION_SPAN_DEG
+    duration = res.traces_[0].t[-1]
+    assert block["t_end_s"] < duration - 1.0          # not the settling tail
+    assert block["t_end_s"] - block["t_start_s"] == pytest.approx(0.25 * duration, rel=0.01)
+    assert not any("has no excitation" in w for w in res.warnings_)

@@ -183,9 +183,7 @@ def _closed_loop_data(run: StandRun, dirs: Directions, theta_nom, sigma_deg, sig
     if run.thrust is not None:
         meas[3:] = run.thrust.T
         weight[3:] = 1.0 / sigma_n
-    n_fit = n - int(round(validation_fraction * n))
-    mask = np.zeros(n, bool)
-    mask[:n_fit] = True
+    mask = _fit_mask(run, validation_fraction)
     x0 = start_state(problem.loop, run, run.params)
     data = _Data(run=run, theta_nom=theta_nom, x0=x0, setpoints=run.setpoints.T,
                  p_nom=run.params.to_vector(), dmat=dirs.matrix, gains=gains.to_vector(),
@@ -214,7 +212,9 @@ def fit(recordings, vehicle=None, free=DEFAULT_FREE, *, mode: str = "closed_loop
         Parameters to fit (:data:`FREE_PARAMETERS`); shared by all recordings.
     mode : {"closed_loop", "open_loop"}
     validation_fraction : float
-        Final fraction of each recording held out of the fit and used to validate it (0..0.9).
+        Fraction of each recording held out of the fit and used to validate it (0..0.9): its
+        end, or, where the setpoints do not move there, the block of that length that moves
+        most (after the first quarter).
         ``validation_["per_recording"]`` names each recording, the held-out block [s] and
         whether its setpoints move there (``excited``); a block without excitation tests
         settling only and is flagged in ``warnings_``.
@@ -417,6 +417,36 @@ def correlation_warnings(names, corr) -> list:
     pairs = [f"{names[i]}/{names[j]} {corr[i, j]:+.2f}" for i in range(len(names))
              for j in range(i + 1, len(names)) if abs(corr[i, j]) >= CORRELATION_WARNING]
     return [f"strongly correlated estimates: {', '.join(pairs)}"] if pairs else []
+
+
+def _fit_mask(run: StandRun, validation_fraction: float) -> np.ndarray:
+    """Samples the fit uses (True); the rest is one held-out block of ``validation_fraction``.
+
+    The block is the recording's end when its setpoints move there (at least
+    :data:`EXCITATION_SPAN_DEG`); otherwise the block of the same length, away from the first
+    quarter (where the start state settles), whose setpoints move most: a validation of the
+    dynamics, not of settling.
+    """
+    n = run.n
+    n_val = int(round(validation_fraction * n))
+    mask = np.ones(n, bool)
+    if n_val == 0:
+        return mask
+    sp = np.degrees(run.setpoints[:, :3])
+
+    def span(k):
+        block = sp[k:k + n_val]
+        return float(np.max(block.max(axis=0) - block.min(axis=0)))
+
+    start = n - n_val
+    if span(start) < EXCITATION_SPAN_DEG:
+        step = max(n_val // 8, 1)
+        candidates = range(max(n // 4, 1), n - n_val + 1, step)
+        best = max(candidates, key=span, default=start)
+        if span(best) >= EXCITATION_SPAN_DEG:
+            start = best
+    mask[start:start + n_val] = False
+    return mask
 
 
 def _held_out_block(run: StandRun, mask) -> dict:

@@ -194,7 +194,7 @@ class FitResult:
             axes[3].set_ylabel("thrust [N]")
         if not mask.all():
             for ax in axes:
-                ax.axvspan(t[~mask][0], t[-1], color="0.9", zorder=0)
+                ax.axvspan(t[~mask][0], t[~mask][-1], color="0.9", zorder=0)
         axes[0].legend(fontsize=8, loc="best")
         axes[-1].set_xlabel("time [s] (grey: validation part)")
         fig.suptitle(f"identification ({self.mode}): {', '.join(self.names)}")
