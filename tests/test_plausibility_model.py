@@ -104,3 +104,17 @@ def test_fc_settings_of_the_vehicle_file_name_the_file(tmp_path):
     with pytest.raises(InputError) as exc:
         FCConfig.from_vehicle(v)
     assert "bad.toml" in str(exc.value) and exc.value.field == "fc.i_limit_nm[1]"
+
+
+def test_vehicle_command_warns_when_the_motors_cannot_hold_the_payload(capsys):
+    """`quadtune vehicle --payload-mass 5` (15.5 N a motor against 8 N) and 0.5 kg at 1 m
+    forward (negative thrust behind) warn on stderr; the paper quad alone does not."""
+    from quadtune.app.cli import main
+
+    assert main(["vehicle", str(PAPER_X)]) == 0
+    assert "warning" not in capsys.readouterr().err
+    assert main(["vehicle", str(PAPER_X), "--payload-mass", "5"]) == 0
+    err = capsys.readouterr().err
+    assert "warning" in err and "cannot hold" in err
+    assert main(["vehicle", str(PAPER_X), "--payload-mass", "0.5", "--payload-offset", "1,0,0"]) == 0
+    assert "cannot hold" in capsys.readouterr().err
