@@ -155,6 +155,7 @@ def test_bad_arguments(inputs, tmp_path):
 
 # ---- the first run -------------------------------------------------------------------------
 
+@pytest.mark.slow  # runs whole batches
 def test_good_groups_get_run_folders(first):
     summary, out, _, _ = first
     tuned = [g for g in summary.groups if g.status == "tuned"]
@@ -183,6 +184,7 @@ def test_good_groups_get_run_folders(first):
     assert not any(p.name.startswith(".") and "tmp-" in p.name for p in out.iterdir())
 
 
+@pytest.mark.slow  # runs whole batches
 def test_each_malformed_recording_is_a_listed_failure(first):
     summary, out, _, _ = first
     reasons = {f.recording: f.reason for f in summary.failures}
@@ -197,6 +199,7 @@ def test_each_malformed_recording_is_a_listed_failure(first):
         "bad/nan.csv", "bad/no_angles.csv"]
 
 
+@pytest.mark.slow  # runs whole batches
 def test_summary_files(first):
     summary, out, _, _ = first
     import pandas as pd
@@ -221,6 +224,7 @@ def test_summary_files(first):
     assert "FAILED broken" in text and "3 failure(s)" in text
 
 
+@pytest.mark.slow  # runs whole batches
 def test_every_input_file_is_in_the_summary(first, inputs):
     summary, out, _, _ = first
     files = {e["path"]: e for e in json.loads((out / "summary.json").read_text())["files"]}
@@ -244,6 +248,7 @@ def test_every_input_file_is_in_the_summary(first, inputs):
     assert "logs/trunc.ulg" in text and "logs/junk.bbl" in text
 
 
+@pytest.mark.slow  # runs whole batches
 def test_vehicle_file_inside_the_input_folder_is_used(tmp_path):
     src = tmp_path / "in"
     _copy_recording("paper_pitch_fig16", src / "pitch", rows=500)
@@ -257,6 +262,7 @@ def test_vehicle_file_inside_the_input_folder_is_used(tmp_path):
     assert "vehicle file" in ignored[0].reason
 
 
+@pytest.mark.slow  # runs whole batches
 def test_strict_sets_the_exit_status(first):
     summary, _, _, _ = first
     assert not summary.strict and summary.exit_status == 0 and not summary.ok
@@ -269,6 +275,7 @@ def test_strict_sets_the_exit_status(first):
     assert bad.exit_status == 1 and bad.failures[0].recording == "x.csv"
 
 
+@pytest.mark.slow  # runs whole batches
 def test_inputs_unchanged(first, inputs):
     _, _, before, _ = first
     assert _snapshot(inputs) == before
@@ -276,6 +283,7 @@ def test_inputs_unchanged(first, inputs):
 
 # ---- re-runs -------------------------------------------------------------------------------
 
+@pytest.mark.slow  # runs whole batches
 def test_rerun_skips_unchanged_groups(first, inputs):
     summary, out, before, wall = first
     stamps = {g.name: (out / g.name / "batch.json").stat().st_mtime_ns for g in summary.groups}
@@ -292,6 +300,7 @@ def test_rerun_skips_unchanged_groups(first, inputs):
     assert _snapshot(inputs) == before
 
 
+@pytest.mark.slow  # runs whole batches
 def test_changed_input_redoes_only_its_group(first, inputs, tmp_path):
     summary, out, _, _ = first
     src = tmp_path / "in"
@@ -308,6 +317,7 @@ def test_changed_input_redoes_only_its_group(first, inputs, tmp_path):
     assert "not found" in _group(again, "bad/broken.csv").reason
 
 
+@pytest.mark.slow  # runs whole batches
 @pytest.mark.skipif(not HAVE_REPORT, reason="quadtune.report not available")
 def test_report_interrupted_is_written_alone(first, inputs, tmp_path):
     summary, out, _, _ = first
@@ -327,6 +337,7 @@ def test_report_interrupted_is_written_alone(first, inputs, tmp_path):
     assert [g.name for g in again.groups if not g.skipped] == [name]
 
 
+@pytest.mark.slow  # runs whole batches
 def test_folder_moved_aside_by_a_killed_commit_is_restored(first, inputs, tmp_path):
     summary, out, _, _ = first
     work = tmp_path / "out"
@@ -341,6 +352,7 @@ def test_folder_moved_aside_by_a_killed_commit_is_restored(first, inputs, tmp_pa
 
 # ---- interruption --------------------------------------------------------------------------
 
+@pytest.mark.slow  # runs whole batches
 def test_killed_batch_resumes(inputs, tmp_path):
     out = tmp_path / "out"
     code = ("import sys; from quadtune.app.batch import batch; from quadtune.tuning.tune import TuneSpec; "
@@ -378,6 +390,7 @@ def test_killed_batch_resumes(inputs, tmp_path):
 
 # ---- rate-loop identification of flight logs -----------------------------------------------
 
+@pytest.mark.slow  # runs whole batches
 def test_flight_logs_without_gains(tmp_path):
     src = tmp_path / "in"
     for name in ("bf_gecko_flips", "px4_sitl_hover"):
@@ -403,6 +416,7 @@ def test_flight_logs_without_gains(tmp_path):
 
 # ---- Dask ----------------------------------------------------------------------------------
 
+@pytest.mark.slow  # runs whole batches
 def test_dask_cluster_gives_the_same_gains(first, inputs, tmp_path):
     distributed = pytest.importorskip("dask.distributed")
     summary, out, before, _ = first

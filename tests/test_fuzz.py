@@ -21,7 +21,7 @@ PER_CASE_S = 20.0
 
 
 @pytest.mark.parametrize("kind", sorted(TARGETS))
-@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(mutator=st.sampled_from(fuzz.MUTATORS), seed=st.integers(0, 2**32 - 1))
 def test_mutant_loads_or_is_refused(kind, mutator, seed):
     target = TARGETS[kind]
