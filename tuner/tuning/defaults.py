@@ -98,5 +98,5 @@ STABLE_TOL = 1e-9           # eigenvalues within 1 - 1e-9 of the unit circle cou
 # -- the written parameter files --------------------------------------------------------------------
 # without a target firmware: one file per family, at the firmware room's default versions
 DEFAULT_FIRMWARES = _FIRMWARE_DEFAULTS
-FLOWN_RTOL = 1e-6           # a file whose gains are within 1e-6 of the proposal flies the proposal
-                            # (6 significant digits of the PX4/ArduPilot files): not checked again
+FLOWN_RTOL = 1e-5           # a file whose gains are within 1e-5 of the proposal flies the proposal:
+                            # 6 significant digits (PX4/ArduPilot files) round by <= 5e-6; not checked again

@@ -42,11 +42,14 @@ class FirmwareCheck:
         The physical gains the written (rounded) values represent.
     rounded : bool
         ``flown`` differs from the proposal (relative tolerance
-        :data:`~quadtune.tuning.defaults.FLOWN_RTOL`), so it was checked on its own.
+        :data:`~quadtune.tuning.defaults.FLOWN_RTOL`), so it is checked on its own when the
+        file is representable.
     evaluations : list of ScenarioEvaluation or None
-        The hard-model checks of ``flown`` per scenario (None: the proposal's own apply).
+        The hard-model checks of ``flown`` per scenario (None: the proposal's own apply, or the
+        file holds values its firmware refuses and is not flashable anyway).
     objective : float
-        The spec's aggregate objective of ``flown`` (the proposal's when not rounded).
+        The spec's aggregate objective of ``flown`` (the proposal's when not rounded; nan when
+        not checked).
     target : bool
         The spec's target firmware: its structure was simulated and its ranges bounded the NLP.
     error : str
@@ -190,8 +193,11 @@ def check_files(vehicle: Vehicle, gains: Gains, firmwares, evaluate_gains, aggre
                                      error=str(exc)))
             continue
         rounded = not np.allclose(flown.to_vector(), g0, rtol=FLOWN_RTOL, atol=0.0)
-        evaluations = evaluate_gains(flown) if rounded else None
-        objective = aggregate_of(evaluations) if rounded else proposal_objective
+        # a file the firmware refuses is DO NOT FLASH already: what it would fly is not checked
+        checked = rounded and file.representable
+        evaluations = evaluate_gains(flown) if checked else None
+        objective = aggregate_of(evaluations) if checked else (
+            proposal_objective if not rounded else float("nan"))
         out.append(FirmwareCheck(file=file, flown=flown, rounded=rounded, evaluations=evaluations,
                                  objective=float(objective), target=bool(target) and fw == target))
     return out
