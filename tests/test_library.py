@@ -324,8 +324,9 @@ def test_fit_validation_is_named_and_its_warnings_are_one_list(fit_and_tune):
     rec, fit, _ = fit_and_tune
     block = fit.validation_["per_recording"][0]
     assert block["recording"] == rec.name
-    assert block["t_start_s"] < block["t_end_s"] == pytest.approx(rec.t[-1])
-    assert isinstance(block["excited"], bool)
+    # the end of the recording, or the quarter that moves most when the end only settles
+    assert block["t_start_s"] < block["t_end_s"] <= rec.t[-1] + 1e-9
+    assert block["excited"] is True
     held = fit.validation_["held_out_recordings"]
     assert [h["recording"] for h in held] == [ROLL16.name]
     names, corr = fit.names, np.asarray(fit.correlation_)
