@@ -180,6 +180,7 @@ if __name__ == "__main__":
 """
 
 
+@pytest.mark.slow
 def test_pool_workers_die_with_their_parent():
     proc = subprocess.Popen([sys.executable, "-c", _POOL_SCRIPT], stdout=subprocess.PIPE,
                             env=dict(os.environ, PYTHONPATH=str(ROOT)), start_new_session=True)

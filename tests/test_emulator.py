@@ -12,6 +12,7 @@ from conftest import PAPER_X, ROOT
 GENERATED = ROOT / "datasets" / "generated"
 
 
+@pytest.mark.slow
 def test_noise_free_emulator_equals_closed_loop_model(paper_vehicle):
     """Without noise and quantisation the stand chain is the model with thrust_filter='tema'."""
     stand = StandSettings(noise_counts=0.0, g_per_bit=1e-9, adc_bits=62, cell_imbalance=0.0)
@@ -29,6 +30,7 @@ def test_noise_free_emulator_equals_closed_loop_model(paper_vehicle):
     assert np.abs(thrust - rec.data["thrust_1"]).max() < 1e-6
 
 
+@pytest.mark.slow
 def test_truth_differs_as_declared(paper_vehicle):
     changes = TruthChanges(inertia_scale=(0.5, 2.0, 1.0), tau_motor=0.05, delay=0.006, c_m=0.01)
     rec = emulate(paper_vehicle, "yaw_steps", truth=changes, seed=1)
@@ -39,6 +41,7 @@ def test_truth_differs_as_declared(paper_vehicle):
     assert (t["tau_motor"], t["delay"], t["c_m"]) == (0.05, 0.006, 0.01)
 
 
+@pytest.mark.slow
 def test_emulator_is_reproducible_and_noisy(paper_vehicle):
     a = emulate(paper_vehicle, "yaw_steps", seed=5).data
     b = emulate(paper_vehicle, "yaw_steps", seed=5).data
@@ -67,6 +70,7 @@ def test_shipped_datasets_load_and_match_their_load_cells(name):
     assert rec.dt == pytest.approx(0.002)
 
 
+@pytest.mark.slow
 def test_generated_files_are_current(tmp_path, paper_vehicle):
     """The shipped recordings are exactly what `quadtune generate` writes today."""
     name = "paper_yaw_steps"

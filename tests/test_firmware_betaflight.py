@@ -103,6 +103,7 @@ def _active(h, d):
     return np.any(np.column_stack([d[f"motor[{k}]"] for k in range(4)]) > lo + 5, 1)
 
 
+@pytest.mark.slow
 def test_p_term_scale(log):
     name, h, d, dt = log
     m, tpa = _active(h, d), _tpa(h, d)

@@ -164,6 +164,7 @@ def test_c_m_and_izz_together_are_flagged():
         sum("wider than the value" in w for w in res.warnings_) == 2
 
 
+@pytest.mark.slow
 def test_unexcited_axis_is_flagged():
     truth = _truth(_rec("paper_pitch_fig16"))
     res = fit(_rec("paper_pitch_fig16"), free=["ixx", "iyy"],

@@ -155,6 +155,7 @@ def test_import_px4_writes_loadable_files(tmp_path):
 
 # ---- Betaflight blackbox ---------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_btfl_002_gains_rates_and_time(btfl_002):
     assert isinstance(btfl_002, BlackboxImport) and len(btfl_002) == 1 and not btfl_002.skipped
     rec = btfl_002[0]
@@ -202,6 +203,7 @@ def test_log00037_gains():
     assert result[0].duration == pytest.approx(17.0, abs=0.2)
 
 
+@pytest.mark.slow
 def test_btfl_all_loads_good_sessions_and_reports_the_damaged(btfl_all):
     print(btfl_all.report())
     assert btfl_all.session_count == 44
@@ -226,6 +228,7 @@ def test_blackbox_artefacts_are_dropped_and_counted(btfl_002):
     assert info["frames_negative_motor"] == 0                       # none left after that
 
 
+@pytest.mark.slow
 def test_import_blackbox_writes_one_file_per_session(tmp_path, caplog):
     needs_orangebox()
     source = shared("betaflight_blackbox", "btfl_all.bbl")

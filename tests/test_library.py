@@ -57,6 +57,7 @@ FACE = ("load_recording", "load_vehicle", "fit", "tune", "TuneSpec", "Scenario",
         "FitResult", "TuneResult", "Recording", "InputError")
 
 
+@pytest.mark.slow
 def test_face_names_import_from_a_lab_folder_with_its_own_model_and_tuner(tmp_path):
     lab = _lab_folder(tmp_path)
     code = ("import quadtune as qt\n"

@@ -249,11 +249,13 @@ def test_closed_loop_default(params, gains, fc, setpoints, reference_default):
     assert abs(math.degrees(res["y"][-1, ANGLES[2]]) - 5.0) < 0.5
 
 
+@pytest.mark.slow
 def test_closed_loop_newton_euler(params, gains, fc, setpoints):
     _compare(*_run_both(params, gains, fc, setpoints, ModelOptions(rotational="newton_euler")),
              "newton_euler")
 
 
+@pytest.mark.slow
 def test_closed_loop_substeps(params, gains, fc, setpoints):
     _compare(*_run_both(params, gains, fc, setpoints, ModelOptions(n_substeps=3)), "n_substeps=3")
 
