@@ -30,7 +30,7 @@ from quadtune.model.vehicle import load_vehicle
 from quadtune.data.atomic import write_text
 from quadtune.analysis.filters import phase_delay_s
 from quadtune.analysis.noise import psd, psd_over_throttle
-from quadtune.analysis.step_response import StepResponse, measured_step_response, step_metrics
+from quadtune.analysis.step_response import measured_step_response, step_metrics
 from quadtune.firmware.betaflight import ADAPTER as BETAFLIGHT, BF_SCALES, YAW_I_FACTOR
 from quadtune.firmware.propose import normalisation, physical_bounds, propose
 from quadtune.identify.rate_inputs import AXES, GYRO_COLUMNS, axis_commands
@@ -83,7 +83,8 @@ class LogTuneResult:
 
 
 def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
-                    max_d_noise_growth: float = MAX_D_NOISE_GROWTH) -> LogTuneResult:
+                    max_d_noise_growth: float = MAX_D_NOISE_GROWTH,
+                    rate_fit=None) -> LogTuneResult:
     """Tune the rate gains of a Betaflight flight log and write files and report.
 
     Parameters
@@ -99,6 +100,9 @@ def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
         For the physical units of the proposal (default :data:`NOMINAL_VEHICLE`).
     max_d_noise_growth : float
         Allowed growth of the D-term noise at the motors (0.2 = +20 %).
+    rate_fit : RateFitResult, optional
+        The rate-loop fit of this log already made (batch identifies the log first); used
+        when the log needs no resampling, else fitted again.
 
     Returns
     -------
@@ -133,7 +137,8 @@ def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
 
     if rec.dt > 0 and 1.0 / rec.dt > FIT_MAX_HZ * (1 + 1e-6):
         rec = rec.resample(FIT_MAX_HZ)       # the fit's cost grows with the samples
-    fit = fit_rate_loop(rec)
+        rate_fit = None                      # a fit of the log as logged does not apply
+    fit = rate_fit if rate_fit is not None else fit_rate_loop(rec)
     lap("rate_fit")
     validation = validate_rate_fit(rec, fit)
     lap("baselines")
@@ -147,7 +152,6 @@ def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
     commands = axis_commands(rec_u, layout=fit.layout)
     throttle = rec_u.data["rc_throttle"].to_numpy(float) if "rc_throttle" in rec_u.data else None
     cmd = rec_u.data[[c for c in rec_u.data.columns if c.startswith("cmd_")]].to_numpy(float)
-    mean_cmd = cmd.mean(axis=1)
     headroom = float(min(np.percentile(1 - cmd.max(axis=1)[fly], 50),
                          np.percentile(cmd.min(axis=1)[fly], 50)))
     flown_filter = _dterm_filter(native)

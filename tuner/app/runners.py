@@ -288,13 +288,13 @@ def identify_flight_log(task: GroupTask, folder: Path) -> GroupOutcome:
         raise InputError(f"{cannot}; rate-loop identification not possible either{where}: "
                          f"{exc.message}", path=rec.path) from None
     save_rate_fit(result, folder)
-    tuned = _tune_log(rec, folder / LOG_TUNE_DIR)
+    tuned, not_tunable = _tune_log(rec, folder / LOG_TUNE_DIR, result)
     if tuned is not None and tuned.verdict == "FLASH":
         why = f"tuned from the log: FLASH ({LOG_TUNE_DIR}/)"
     elif tuned is not None:
         why = "refused to tune from the log: " + "; ".join(tuned.reasons[:3])
     else:
-        why = "rate-loop identification only"
+        why = f"rate-loop identification only (not tuned from the log: {not_tunable})"
     try:
         from quadtune.report.report import write_identification_report
 
@@ -306,13 +306,13 @@ def identify_flight_log(task: GroupTask, folder: Path) -> GroupOutcome:
                         reason=why, notes=[f"rate fit: {w}" for w in result.warnings])
 
 
-def _tune_log(rec, out_dir):
-    """The flight log tuned on its own (:func:`quadtune.app.log_tune.tune_flight_log`), or None
-    when it is not a log that can be (the reason is the identification's)."""
+def _tune_log(rec, out_dir, rate_fit):
+    """The flight log tuned on its own (:func:`quadtune.app.log_tune.tune_flight_log`, reusing
+    its rate fit): (result, "") or (None, why it cannot be tuned from the log)."""
     from quadtune.app.log_tune import tune_flight_log
 
     try:
-        return tune_flight_log(rec.path, out_dir)
-    except InputError:
-        return None
+        return tune_flight_log(rec.path, out_dir, rate_fit=rate_fit), ""
+    except InputError as exc:
+        return None, exc.message
 
