@@ -7,6 +7,18 @@ ROOT = Path(__file__).resolve().parents[1]
 PAPER_X = ROOT / "datasets" / "vehicles" / "paper_x.toml"
 
 
+def good_result() -> dict:
+    """A tuning result (``TuneResult.to_dict()``) that is better and safe on every count, for
+    unit tests of the verdict."""
+    return {"improved": True, "safe": True, "status": "improved",
+            "objective": {"measure": "itae", "aggregate": "worst", "before": 1.0, "after": 0.5,
+                          "ratio": 0.5},
+            "scenarios": [{"name": "nominal", "after": {"axes": {
+                a: {"phase_margin_deg": 50.0, "gain_margin_db": 10.0, "disk_margin": 0.9}
+                for a in ("roll", "pitch", "yaw")}}}],
+            "spec": {}}
+
+
 def shared_data() -> Path:
     """The real recordings of ../shared/data (or $QUADTUNE_SHARED_DATA)."""
     env = os.environ.get("QUADTUNE_SHARED_DATA")

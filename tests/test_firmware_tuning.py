@@ -7,7 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from conftest import ROOT
+from conftest import ROOT, good_result
 from quadtune.firmware.base import parse_firmware
 from quadtune.firmware.propose import physical_gains_of, propose
 from quadtune.model import FCConfig, Gains, InputError, Payload, load_vehicle
@@ -96,13 +96,7 @@ def test_no_flash_beside_a_refused_value():
                            tau_unit_nm=None, matches_proposal=False, mismatched=["p_yaw"],
                            problems=["p_yaw = 796 [0, 250]: above the maximum"],
                            firmware="betaflight@4.5")
-    result = {"improved": True, "safe": True, "status": "improved",
-              "objective": {"measure": "itae", "aggregate": "worst", "before": 1.0, "after": 0.5,
-                            "ratio": 0.5},
-              "scenarios": [{"name": "nominal", "after": {"axes": {
-                  a: {"phase_margin_deg": 50.0, "gain_margin_db": 10.0, "disk_margin": 0.9}
-                  for a in ("roll", "pitch", "yaw")}}}],
-              "spec": {}}
+    result = good_result()
     g0 = Gains.from_dict(load_vehicle(RACER).fc["gains"])
     g1 = g0.replace_axis("roll", rate_p=0.31)
     v = verdict(result, g0, g1, [], {"px4": good, "betaflight": bad}, None)

@@ -14,6 +14,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from conftest import good_result
 from quadtune.model import Gains, InputError, QuadtuneError, load_vehicle
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -60,17 +61,6 @@ def clean_fit(tmp_path_factory):
 
     csv = copy_recording(tmp_path_factory.mktemp("clean"))
     return qt.fit(csv, free=PITCH_FREE)
-
-
-def good_result() -> dict:
-    """A tuning result (``TuneResult.to_dict()``) that is better and safe on every count."""
-    return {"improved": True, "safe": True, "status": "improved",
-            "objective": {"measure": "itae", "aggregate": "worst", "before": 1.0, "after": 0.5,
-                          "ratio": 0.5},
-            "scenarios": [{"name": "nominal", "after": {"axes": {
-                a: {"phase_margin_deg": 50.0, "gain_margin_db": 10.0, "disk_margin": 0.9}
-                for a in ("roll", "pitch", "yaw")}}}],
-            "spec": {}}
 
 
 def decide(quality):
