@@ -42,7 +42,7 @@ from quadtune.tuning.rate_tune import (PidGains, closed_loop_filter, closed_loop
 from quadtune.app.flight_log import read_flight_log
 
 __all__ = ["LogTuneResult", "tune_flight_log", "NOMINAL_VEHICLE", "DEFAULT_FIRMWARE",
-           "FIT_MAX_HZ"]
+           "FIT_MAX_HZ", "flown_pid_gains", "command_per_pid_sum"]
 
 NOMINAL_VEHICLE = Path(__file__).resolve().parents[2] / "datasets" / "vehicles" / "racer_5in.toml"
 """Vehicle for the unit conversion when none is given (it cancels in the written values)."""
@@ -302,3 +302,41 @@ def _json_default(value):
     if isinstance(value, float) and not math.isfinite(value):
         return None
     return str(value)
+
+
+def flown_pid_gains(native: dict, axis: str) -> PidGains:
+    """The rate gains of ``axis`` that flew, from a Betaflight header (``fc.native``), in
+    PID-sum units with the header's D-term low-pass stages (as :func:`tune_flight_log` reads
+    them: ``BF_SCALES``, ``YAW_I_FACTOR`` of :mod:`quadtune.firmware.betaflight`).
+
+    Parameters
+    ----------
+    native : dict
+        ``p_roll``, ``i_roll``, ``d_roll``, ``f_roll`` ... and the D-term filter settings.
+    axis : str
+        ``"roll"``, ``"pitch"`` or ``"yaw"``.
+
+    Returns
+    -------
+    PidGains
+    """
+    i_scale = BF_SCALES["i"] * (YAW_I_FACTOR if axis == "yaw" else 1.0)
+    return PidGains(kp=native.get(f"p_{axis}", 0) * BF_SCALES["p"],
+                    ki=native.get(f"i_{axis}", 0) * i_scale,
+                    kd=native.get(f"d_{axis}", 0) * BF_SCALES["d"],
+                    kf=native.get(f"f_{axis}", 0) * BF_SCALES["f"] / 100.0,
+                    d_filter=_dterm_filter(native))
+
+
+def command_per_pid_sum(command: np.ndarray, pid_sum: np.ndarray) -> float:
+    """The logged axis command per ``pidSum / 1000`` [1]: least-squares slope through the
+    origin, means removed (``k`` of :class:`~quadtune.tuning.rate_tune.RateAxisPlant`).
+
+    Parameters
+    ----------
+    command : numpy.ndarray
+        Axis command (:func:`~quadtune.identify.rate_inputs.axis_commands`) [1].
+    pid_sum : numpy.ndarray
+        Sum of the logged P, I, D, F terms of the axis [PID-sum units], same samples.
+    """
+    return _ratio(np.asarray(command, float), np.asarray(pid_sum, float) / 1000.0)
