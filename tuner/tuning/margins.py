@@ -202,12 +202,11 @@ def loop_response(lt: control.StateSpace, omega) -> np.ndarray:
 def _drop_frozen(a, b, c):
     """Remove states that neither move nor act (e.g. position on the stand): unit rows and
     columns of ``a`` with no input and no output."""
-    n = a.shape[0]
-    eye = np.eye(n)
-    frozen = [i for i in range(n)
-              if np.allclose(a[i], eye[i]) and np.allclose(a[:, i], eye[:, i])
-              and np.allclose(b[i], 0) and np.allclose(c[:, i], 0)]
-    keep = np.setdiff1d(np.arange(n), frozen)
+    eye = np.eye(a.shape[0])
+    unit = np.abs(a - eye) <= 1e-8 + 1e-5 * eye  # np.allclose's tolerances, all entries at once
+    frozen = (unit.all(axis=1) & unit.all(axis=0) & (np.abs(b) <= 1e-8).all(axis=1)
+              & (np.abs(c) <= 1e-8).all(axis=0))
+    keep = np.flatnonzero(~frozen)
     return a[np.ix_(keep, keep)], b[keep], c[:, keep]
 
 
