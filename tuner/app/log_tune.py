@@ -1,10 +1,13 @@
 """Tune from a flight log: import -> rate model -> measured response -> tuning -> files -> report.
 
 :func:`tune_flight_log` is the one entry point (``quadtune tune LOG`` and batch call it). A
-Betaflight log needs no stand and no vehicle file: the rate model is fitted in the log's own
-units (motor commands, PID sum), the gains are tuned in the firmware's units, and the vehicle
-only carries the conversion to physical units for :func:`quadtune.firmware.propose.propose`
-(it cancels in the written values; a nominal 5-inch racer is used when none is given).
+Betaflight or PX4 log needs no stand and no vehicle file: the rate model is fitted in the log's
+own units (motor commands, and the controller output: Betaflight's PID sum, PX4's torque
+setpoint), the gains are tuned in the firmware's units, and the vehicle only carries the
+conversion to physical units for :func:`quadtune.firmware.propose.propose` (it cancels in the
+written values; a nominal 5-inch racer is used when none is given). What differs between the
+firmwares (the log's gains and their units, the controller output, the D filter, the file) is
+in one description per firmware, :mod:`quadtune.app.log_firmware`.
 
 The verdict is FLASH only when the rate model beats the zero-order and ARX baselines on every
 axis (:func:`quadtune.identify.rate_validate.validate_rate_fit`), every axis's checks hold
@@ -31,7 +34,6 @@ from quadtune.data.atomic import write_text
 from quadtune.analysis.filters import phase_delay_s
 from quadtune.analysis.noise import psd, psd_over_throttle
 from quadtune.analysis.step_response import measured_step_response, step_metrics
-from quadtune.firmware.betaflight import ADAPTER as BETAFLIGHT, BF_SCALES, YAW_I_FACTOR
 from quadtune.firmware.propose import normalisation, physical_bounds, propose
 from quadtune.identify.rate_inputs import AXES, GYRO_COLUMNS, axis_commands
 from quadtune.identify.rate_loop import fit_rate_loop
@@ -40,6 +42,7 @@ from quadtune.tuning.rate_tune import (PidGains, closed_loop_filter, closed_loop
                                        loop_margins, tune_rate_axis, MAX_D_NOISE_GROWTH,
                                        RateAxisPlant)
 from quadtune.app.flight_log import read_flight_log
+from quadtune.app.log_firmware import LOG_FIRMWARES, log_firmware_of
 
 __all__ = ["LogTuneResult", "tune_flight_log", "NOMINAL_VEHICLE", "DEFAULT_FIRMWARE",
            "FIT_MAX_HZ", "flown_pid_gains", "command_per_pid_sum"]
@@ -47,12 +50,11 @@ __all__ = ["LogTuneResult", "tune_flight_log", "NOMINAL_VEHICLE", "DEFAULT_FIRMW
 NOMINAL_VEHICLE = Path(__file__).resolve().parents[2] / "datasets" / "vehicles" / "racer_5in.toml"
 """Vehicle for the unit conversion when none is given (it cancels in the written values)."""
 DEFAULT_FIRMWARE = "betaflight@4.3"
-"""The oldest Betaflight the adapter writes (scales unchanged since 4.0)."""
+"""The oldest Betaflight the adapter writes (scales unchanged since 4.0); a PX4 log's default is
+``px4@1.15`` (:attr:`quadtune.app.log_firmware.Px4Log.default_firmware`)."""
 FIT_MAX_HZ = 1000.0
 """[Hz] faster logs are resampled to this for the fit and the analysis: 20x the motor lag's
 bandwidth, and the fit's time grows with the samples (spectra then end at 500 Hz)."""
-_ANGLE_P = 5.0        # [1/s] angle_level_strength 50, Betaflight's default (not identified)
-_FILTER_KIND = {0: "pt1", 1: "biquad", 2: "pt2", 3: "pt3"}
 _B_FLOOR = 0.3       # lowest plant gain tuned for, share of the fit's (interval beyond it)
 _EVERY = 4            # store every 4th sample of the step curves
 
@@ -85,17 +87,19 @@ class LogTuneResult:
 def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
                     max_d_noise_growth: float = MAX_D_NOISE_GROWTH,
                     rate_fit=None) -> LogTuneResult:
-    """Tune the rate gains of a Betaflight flight log and write files and report.
+    """Tune the rate gains of a Betaflight or PX4 flight log and write files and report.
 
     Parameters
     ----------
     path : path-like
-        ``.bbl``/``.bfl`` blackbox log or a converted recording (CSV + sidecar).
+        ``.bbl``/``.bfl`` blackbox log, PX4 ``.ulg`` (>= 100 Hz, see the README) or a converted
+        recording (CSV + sidecar).
     out_dir : path-like
         Folder written: ``report.json``, ``step_response.png``, ``report.md`` and, when
-        flashable, ``betaflight_cli.txt``.
+        flashable, ``betaflight_cli.txt`` / ``px4.params``.
     firmware : str, optional
-        ``"betaflight@4.x"`` of the file; default :data:`DEFAULT_FIRMWARE`.
+        ``"betaflight@4.x"`` / ``"px4@1.x"`` of the file, of the log's family; default
+        :data:`DEFAULT_FIRMWARE` for Betaflight, ``px4@1.15`` for PX4.
     vehicle : Vehicle or path-like, optional
         For the physical units of the proposal (default :data:`NOMINAL_VEHICLE`).
     max_d_noise_growth : float
@@ -111,7 +115,9 @@ def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
     Raises
     ------
     InputError
-        The log does not decode, is not a Betaflight log, or has no flying part / gains.
+        The log does not decode, is neither a Betaflight nor a PX4 log, has no gains or no
+        flying part, is too slow (PX4 below 100 Hz: the reason says how to log faster), or
+        ``firmware`` is of another family.
     """
     stage, clock = {}, time.perf_counter()
 
@@ -126,10 +132,12 @@ def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
     rec = read_flight_log(path)
     fc = rec.meta.get("fc", {})
     native = fc.get("native", {})
-    if fc.get("firmware") != "betaflight" or "p_roll" not in native:
-        raise InputError("tuning from a log needs a Betaflight log with its PID header "
-                         "(fc.native p_roll ...)", path=path, field="fc.native")
-    firmware = firmware or DEFAULT_FIRMWARE
+    desc = log_firmware_of(rec, path)
+    firmware = firmware or desc.default_firmware
+    if firmware.split("@")[0] != desc.family:
+        raise InputError(f"a {desc.family} log is tuned into a {desc.family} file, not "
+                         f"{firmware!r}", path=path, field="firmware")
+    params = desc.params(native)
     if isinstance(vehicle, (str, Path)):
         vehicle = load_vehicle(vehicle)
     vehicle = vehicle or load_vehicle(NOMINAL_VEHICLE)
@@ -154,35 +162,33 @@ def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
     cmd = rec_u.data[[c for c in rec_u.data.columns if c.startswith("cmd_")]].to_numpy(float)
     headroom = float(min(np.percentile(1 - cmd.max(axis=1)[fly], 50),
                          np.percentile(cmd.min(axis=1)[fly], 50)))
-    flown_filter = _dterm_filter(native)
-    proposed_filter = (("pt1", flown_filter[0][1] if flown_filter else 100.0),)
+    flown_filter = desc.d_filter(native)
+    proposed_filter = desc.proposed_filter(native)
 
-    norm = normalisation(vehicle, firmware)
-    bounds = physical_bounds(vehicle, firmware)
+    norm = normalisation(vehicle, firmware, params)
+    bounds = physical_bounds(vehicle, firmware, params)
     axes_out, tunes, reasons = {}, {}, []
     for axis in AXES:
         v = validation[axis]
         a = fit[axis]
-        scales = {k: BF_SCALES[k] * (YAW_I_FACTOR if (k == "i" and axis == "yaw") else 1.0)
-                  for k in ("p", "i", "d")}
-        flown = PidGains(kp=native.get(f"p_{axis}", 0) * scales["p"],
-                         ki=native.get(f"i_{axis}", 0) * scales["i"],
-                         kd=native.get(f"d_{axis}", 0) * scales["d"],
-                         kf=native.get(f"f_{axis}", 0) * BF_SCALES["f"] / 100.0,
-                         d_filter=flown_filter)
-        pidsum = sum(rec_u.data[c].to_numpy(float) for c in
-                     (f"term_{x}_{axis}" for x in "pidf") if c in rec_u.data)
-        k_mix = _ratio(commands[axis][fly], np.asarray(pidsum)[fly] / 1000.0)
+        scales = desc.scales(axis)
+        flown = desc.flown(native, axis)
+        pidsum = desc.output(rec_u, axis)
+        if pidsum is None:                       # no controller output logged: the mix's
+            k_mix = desc.command_per_output(rec_u, fit.layout)[axis]
+        else:
+            k_mix = _ratio(commands[axis][fly], np.asarray(pidsum)[fly] / 1000.0)
         sp_col = f"{GYRO_COLUMNS[axis]}_sp"
         g = rec_u.data[GYRO_COLUMNS[axis]].to_numpy(float)
         sp = rec_u.data[sp_col].to_numpy(float) if sp_col in rec_u.data else None
         spectrum = psd(g[fly], rate, name=f"gyro {axis}", unit="deg/s")
         entry = {"validation": v.to_dict(), "k_mix": k_mix,
-                 "gyro_psd": spectrum.to_dict(), "flown_native": {
-                     k: native.get(f"{k}_{axis}", 0) for k in "pidf"}}
-        if f"term_d_{axis}" in rec_u.data:
-            entry["dterm_psd"] = psd(rec_u.data[f"term_d_{axis}"].to_numpy(float)[fly], rate,
-                                     name=f"D term {axis}", unit="PID sum").to_dict()
+                 "gyro_psd": spectrum.to_dict(),
+                 "flown_native": desc.flown_native(native, axis)}
+        dterm = desc.dterm(rec_u, axis)
+        if dterm is not None:
+            entry["dterm_psd"] = psd(dterm[fly], rate, name=f"D term {axis}",
+                                     unit="PID sum").to_dict()
         if throttle is not None:
             entry["gyro_psd_over_throttle"] = psd_over_throttle(
                 g[fly], throttle[fly], rate, name=f"gyro {axis}", unit="deg/s").to_dict()
@@ -211,9 +217,9 @@ def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
         b_iv = (max(b_iv[0], _B_FLOOR * abs(a.b)), max(b_iv[1], abs(a.b)))
         plants = corners(b_iv, iv.tau, iv.d, iv.lag, k=k_mix)
         box = getattr(bounds, axis)
-        high = {k: box[f"rate_{k}"].high / BETAFLIGHT.scale(axis, k, norm) for k in "pid"}
-        fw_limit = float(native.get("pidsum_limit_yaw" if axis == "yaw" else "pidsum_limit",
-                                    1000))
+        high = {k: box[f"rate_{k}"].high / (desc.physical_scale(axis, k, norm)
+                                            * desc.tuner_unit[k]) for k in "pid"}
+        fw_limit = desc.output_limit(native, axis)
         limit = min(headroom * 1000.0 / abs(k_mix) if k_mix else math.inf, fw_limit)
         tune = tune_rate_axis(axis, plants, flown, scales=scales, high=high,
                               d_filter=proposed_filter, pid_sum_limit=limit,
@@ -241,20 +247,21 @@ def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
         axes_out[axis] = entry
     lap("analysis_and_tuning")
 
-    gains = {a: tu.native for a, tu in tunes.items()}
+    gains = {a: desc.to_native(tu.native) for a, tu in tunes.items()}
     files = {}
     if len(tunes) == len(AXES):
-        phys = Gains(*[AxisGains(angle_p=_ANGLE_P,
-                                 rate_p=gains[a]["p"] * BETAFLIGHT.scale(a, "p", norm),
-                                 rate_i=gains[a]["i"] * BETAFLIGHT.scale(a, "i", norm),
-                                 rate_d=gains[a].get("d", 0.0) * BETAFLIGHT.scale(a, "d", norm),
-                                 d_cutoff_hz=proposed_filter[0][1]) for a in AXES])
-        fw_file = propose(vehicle, phys, firmware, note="from flight log " + Path(path).name)
+        phys = Gains(*[AxisGains(angle_p=desc.angle_p(native, a),
+                                 rate_p=gains[a]["p"] * desc.physical_scale(a, "p", norm),
+                                 rate_i=gains[a]["i"] * desc.physical_scale(a, "i", norm),
+                                 rate_d=gains[a].get("d", 0.0) * desc.physical_scale(a, "d", norm),
+                                 d_cutoff_hz=proposed_filter[0][1],
+                                 rate_ff=desc.rate_ff(native, a, norm)) for a in AXES])
+        fw_file = propose(vehicle, phys, firmware, params,
+                          note="from flight log " + Path(path).name)
         reasons += [f"{p.parameter} = {p.value} {p.range}: {p.reason}" for p in fw_file.problems]
-        version = str(fc.get("firmware_version", ""))
-        if version and firmware.split("@")[1] not in version:
-            reasons.append(f"the log is from {version}; the file uses {firmware} parameter "
-                           "names: update the firmware or pass the matching --firmware")
+        problem = desc.version_problem(fc, firmware)
+        if problem:
+            reasons.append(problem)
         if not reasons:
             files["fc_file"] = write_text(out / fw_file.file_name, fw_file.text)
         gains_rows = {r.name: r.written for r in fw_file.parameters}
@@ -263,6 +270,7 @@ def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
     verdict = "FLASH" if not reasons else "DO NOT FLASH"
     report = {"kind": "log_tune", "schema": "quadtune-log-tune/1", "source": str(path),
               "firmware": firmware, "firmware_in_log": fc.get("firmware_version"),
+              "controller_units": desc.output_name, "model_notes": desc.notes(native),
               "verdict": verdict, "reasons": reasons, "log_rate_hz": rate,
               "flying_s": fit.flying_s, "motor_headroom": headroom,
               "max_d_noise_growth": max_d_noise_growth, "rate_fit": fit.to_dict(),
@@ -275,18 +283,6 @@ def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
     lap("report")
     return LogTuneResult(verdict=verdict, reasons=tuple(reasons), files=files, gains=gains,
                          stage_s=stage)
-
-
-def _dterm_filter(native: dict) -> tuple:
-    """The flown D-term low-pass stages from the log header (4.2 and 4.3+ names)."""
-    dyn = native.get("dterm_lowpass_dyn_min_hz", native.get("dterm_lpf1_dyn_min_hz", 0)) or 0
-    lpf1 = dyn or native.get("dterm_lowpass_hz", native.get("dterm_lpf1_static_hz", 0)) or 0
-    lpf2 = native.get("dterm_lowpass2_hz", native.get("dterm_lpf2_static_hz", 0)) or 0
-    k1 = _FILTER_KIND.get(int(native.get("dterm_filter_type", native.get("dterm_lpf1_type", 0))),
-                          "pt1")
-    k2 = _FILTER_KIND.get(int(native.get("dterm_filter2_type", native.get("dterm_lpf2_type", 0))),
-                          "pt1")
-    return tuple(s for s in ((k1, float(lpf1)), (k2, float(lpf2))) if s[1] > 0)
 
 
 def _ratio(y: np.ndarray, x: np.ndarray) -> float:
@@ -305,14 +301,16 @@ def _json_default(value):
 
 
 def flown_pid_gains(native: dict, axis: str) -> PidGains:
-    """The rate gains of ``axis`` that flew, from a Betaflight header (``fc.native``), in
-    PID-sum units with the header's D-term low-pass stages (as :func:`tune_flight_log` reads
-    them: ``BF_SCALES``, ``YAW_I_FACTOR`` of :mod:`quadtune.firmware.betaflight`).
+    """The rate gains of ``axis`` that flew, from a log's header (``fc.native``), in
+    controller (PID-sum) units with the flown D low-pass stages, as :func:`tune_flight_log`
+    reads them (:mod:`quadtune.app.log_firmware`: Betaflight ``p_roll`` ..., PX4
+    ``MC_ROLLRATE_P`` ...).
 
     Parameters
     ----------
     native : dict
-        ``p_roll``, ``i_roll``, ``d_roll``, ``f_roll`` ... and the D-term filter settings.
+        Betaflight ``p_roll``, ``i_roll``, ``d_roll``, ``f_roll`` ... and the D-term filter
+        settings, or PX4 ``MC_ROLLRATE_P/I/D/K`` ... and ``IMU_DGYRO_CUTOFF``.
     axis : str
         ``"roll"``, ``"pitch"`` or ``"yaw"``.
 
@@ -320,12 +318,8 @@ def flown_pid_gains(native: dict, axis: str) -> PidGains:
     -------
     PidGains
     """
-    i_scale = BF_SCALES["i"] * (YAW_I_FACTOR if axis == "yaw" else 1.0)
-    return PidGains(kp=native.get(f"p_{axis}", 0) * BF_SCALES["p"],
-                    ki=native.get(f"i_{axis}", 0) * i_scale,
-                    kd=native.get(f"d_{axis}", 0) * BF_SCALES["d"],
-                    kf=native.get(f"f_{axis}", 0) * BF_SCALES["f"] / 100.0,
-                    d_filter=_dterm_filter(native))
+    family = "px4" if LOG_FIRMWARES["px4"].gain_key in native else "betaflight"
+    return LOG_FIRMWARES[family].flown(native, axis)
 
 
 def command_per_pid_sum(command: np.ndarray, pid_sum: np.ndarray) -> float:
