@@ -12,13 +12,19 @@ columns                        topic and field                             conve
                                (else ``vehicle_attitude.rollspeed`` ...,
                                else ``sensor_combined.gyro_rad``)
 ``p_sp q_sp r_sp``             ``vehicle_rates_setpoint.roll`` ...         rad/s -> deg/s
+``torque_roll torque_pitch``   ``vehicle_torque_setpoint.xyz``              normalised (-1..1)
+``torque_yaw``                 (the rate controller's output)
 ``cmd_1 .. cmd_4``             ``actuator_motors.control[0..3]``           0..1 (NaN -> 0)
                                (else ``actuator_outputs.output[0..3]``)    PWM us -> 0..1
 ``x y z``                      ``vehicle_local_position.x`` ...            m, NED
 =============================  ==========================================  ===================
 
-All series are interpolated onto one uniform grid (default: the attitude rate) over the time
-span they share; angles are interpolated the short way round +-180 deg.
+All series are interpolated onto one uniform grid over the time span they share (default: the
+attitude rate, or the rate of ``vehicle_angular_velocity`` when that is faster, as in a log with
+``SDLOG_PROFILE`` "High rate" or "System identification": the rate loop's own signals set the
+grid); angles are interpolated the short way round +-180 deg. ``[fc]`` holds the PX4 release
+(``firmware_version`` from the ULog's ``ver_sw_release``) and ``[fc.native]`` the rate-loop
+parameters and the ``CA_ROTOR*`` geometry (the control allocator's mix).
 """
 
 from __future__ import annotations
@@ -50,12 +56,13 @@ NATIVE_PARAMETERS = tuple(
     + ["MC_YAW_WEIGHT", "MC_RR_INT_LIM", "MC_PR_INT_LIM", "MC_YR_INT_LIM",
        "IMU_GYRO_CUTOFF", "IMU_DGYRO_CUTOFF", "IMU_GYRO_RATEMAX", "IMU_INTEG_RATE",
        "PWM_MAIN_MIN", "PWM_MAIN_MAX", "PWM_MAIN_RATE", "SYS_AUTOSTART", "CA_AIRFRAME",
-       "CA_ROTOR_COUNT"])
+       "CA_ROTOR_COUNT", "MC_YAW_TQ_CUTOFF", "MC_BAT_SCALE_EN", "THR_MDL_FAC", "SDLOG_PROFILE"]
+    + [f"CA_ROTOR{i}_{c}" for i in range(8) for c in ("PX", "PY", "KM")])
 """PX4 parameters copied into ``[fc.native]`` when the log has them."""
 
 _TOPICS = ["vehicle_attitude", "vehicle_attitude_setpoint", "vehicle_angular_velocity",
-           "vehicle_rates_setpoint", "sensor_combined", "actuator_motors", "actuator_outputs",
-           "vehicle_local_position"]
+           "vehicle_rates_setpoint", "vehicle_torque_setpoint", "sensor_combined",
+           "actuator_motors", "actuator_outputs", "vehicle_local_position"]
 _DEG = 180.0 / math.pi
 
 
@@ -67,7 +74,8 @@ def read_ulog(path: str | os.PathLike, *, rate_hz: float | None = None) -> Recor
     path : path-like
         The ``.ulg`` file.
     rate_hz : float, optional
-        Grid rate [Hz]; default: the median rate of ``vehicle_attitude``.
+        Grid rate [Hz]; default: the median rate of ``vehicle_attitude``, or of
+        ``vehicle_angular_velocity`` when that is faster.
 
     Returns
     -------
@@ -129,6 +137,16 @@ def read_ulog(path: str | os.PathLike, *, rate_hz: float | None = None) -> Recor
     else:
         missing.append("vehicle_rates_setpoint")
 
+    torque = topics.get("vehicle_torque_setpoint")
+    if torque is not None and _has(torque, "xyz[0]", "xyz[1]", "xyz[2]"):
+        values = _stack(torque, ["xyz[0]", "xyz[1]", "xyz[2]"])
+        series.append(("torque_setpoint", torque["timestamp"],
+                       {"torque_roll": values[:, 0], "torque_pitch": values[:, 1],
+                        "torque_yaw": values[:, 2]}))
+        used["torque_setpoint"] = "vehicle_torque_setpoint.xyz"
+    else:
+        missing.append("vehicle_torque_setpoint")
+
     parameters = dict(ulog.initial_parameters)
     notes: dict[str, object] = {}
     motors = _motors(topics, parameters, used, missing, notes)
@@ -143,6 +161,9 @@ def read_ulog(path: str | os.PathLike, *, rate_hz: float | None = None) -> Recor
     else:
         missing.append("vehicle_local_position")
 
+    if rate_hz is None and rates is not None and used.get("rates") == \
+            "vehicle_angular_velocity.xyz":
+        rate_hz = max(_median_rate(attitude["timestamp"]), _median_rate(rates[1]))
     grid_us, frame, dropped = _common_grid(series, rate_hz, path)
     for name in dropped:
         used.pop(name, None)
@@ -273,6 +294,11 @@ def _motors(topics, parameters, used, missing, notes):
     return ("motors", outputs["timestamp"], dict(zip(names, values.T)))
 
 
+def _median_rate(t_us) -> float:
+    """Median sample rate [Hz] of a topic's time stamps [us], to 3 significant digits."""
+    return float(f"{1e6 / float(np.median(np.diff(np.asarray(t_us, dtype=float)))):.3g}")
+
+
 def _pwm_limit(parameters, per_channel, common, default):
     for name in (per_channel, common):
         value = parameters.get(name)
@@ -330,6 +356,9 @@ def _fc_meta(parameters, ulog) -> dict:
         if name in parameters:
             native[name] = _float32_value(parameters[name])
     fc = {"firmware": "px4"}
+    release = ulog.get_version_info()          # ver_sw_release: (major, minor, patch, type)
+    if release is not None and release[0] > 0:
+        fc["firmware_version"] = f"{release[0]}.{release[1]}.{release[2]}"
     rate_max = parameters.get("IMU_GYRO_RATEMAX")
     if rate_max is not None and rate_max > 0:
         fc["loop_rate_hz"] = float(rate_max)            # rate loop runs on each gyro sample
