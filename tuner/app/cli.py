@@ -237,6 +237,19 @@ def _cmd_batch(args) -> int:
     return summary.exit_status
 
 
+def _cmd_compare(args) -> int:
+    from quadtune.app.log_pair import compare_flight_logs
+
+    result = compare_flight_logs(args.log_a, args.log_b, args.out)
+    for axis, a in result.axes.items():
+        word = "undetermined" if a.agree is None else ("yes" if a.agree else "no")
+        print(f"{axis:5s} model ranks as measured: {word}: {a.reason}")
+    for note in result.notes:
+        print(f"note: {note}")
+    print(f"wrote {', '.join(str(p) for p in result.files.values())}")
+    return 0
+
+
 def _cmd_demo(args) -> int:
     from quadtune.app.commands import write_demo
 
@@ -300,6 +313,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-pdf", action="store_true", help="reports without the PDF")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_batch)
+
+    p = sub.add_parser("compare", help="before/after: two flight logs of one craft with "
+                                        "different gains, measured and predicted steps")
+    p.add_argument("log_a", metavar="LOG_A", help="the 'before' log (.bbl/.bfl or recording)")
+    p.add_argument("log_b", metavar="LOG_B", help="the 'after' log, other gains")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="pair.json, pair.md, pair.html, one figure per axis")
+    p.set_defaults(func=_cmd_compare)
 
     p = sub.add_parser("vehicle", help="print what the model derives from a vehicle file")
     p.add_argument("file", help="vehicle TOML file")
@@ -384,6 +405,7 @@ _CLI_NAMES = {"overwrite": "--force", "out_dir": "--out"}
 """Library argument names an InputError may name, and the command-line flag the user sets."""
 
 _POSITIONAL = {"dataset": "DATASET", "file": "FILE", "in_dir": "DIR", "log": "LOG",
+               "log_a": "LOG_A", "log_b": "LOG_B",
                "run_dir": "RUN_DIR"}
 """Positional arguments by their ``dest``, as the usage line names them."""
 
