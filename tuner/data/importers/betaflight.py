@@ -10,11 +10,15 @@ columns                      blackbox field                 conversion
 ===========================  =============================  ===================================
 ``t``                        ``time``                       us -> s from the first kept frame
 ``p q r``                    ``gyroADC[0..2]``              deg/s; pitch and yaw sign flipped
-``p_sp q_sp r_sp``           ``setpoint[0..2]``             deg/s; pitch and yaw sign flipped
+``p_sp q_sp r_sp``           ``setpoint[0..2]``, or         deg/s; pitch and yaw sign flipped
+                             ``rcCommand[0..2]`` + header   (derived as the firmware does, see
+                             rate settings                  :mod:`.betaflight_rates`)
 ``cmd_1 .. cmd_4``           ``motor[0..3]``                ``(m - low) / (high - low)`` with
                                                             the header ``motorOutput``, clipped
                                                             to 0..1
-``rc_throttle``              ``setpoint[3]``                0..1000 -> 0..1
+``rc_throttle``              ``setpoint[3]`` (mixer         0..1000 -> 0..1; ``rcCommand[3]``
+                             throttle), else                1000..2000 -> 0..1
+                             ``rcCommand[3]``
 ``term_{p,i,d,f}_<axis>``    ``axisP/I/D/F[0..2]``          Betaflight PID-sum units, FRD signs
 ===========================  =============================  ===================================
 
@@ -23,6 +27,11 @@ positive yaw rate is nose left. The recording uses the FRD body frame of the mod
 y right, z down), so pitch and yaw rates, setpoints and PID terms change sign. Motor ``motor[k]``
 is motor ``k + 1`` of the ``betaflight_quad_x`` layout (1 rear-right, 2 front-right, 3 rear-left,
 4 front-left).
+
+Logs without ``setpoint[0..2]`` (Betaflight 3.x) get the setpoint from ``rcCommand[0..2]`` and the
+header's rate settings; ``[recording] setpoint_source`` says ``"logged"`` or ``"derived"`` and
+``setpoint_derivation`` how (curve, values, assumptions). A session with neither is skipped with
+the missing fields named.
 
 Decoder artefacts (frames with negative motor values or desynchronised time, as orangebox
 produces around frame errors) are dropped: each session keeps its longest run of frames with a
@@ -45,6 +54,7 @@ import pandas as pd
 from quadtune.model.errors import InputError
 
 from quadtune.data.defaults import BLACKBOX_MIN_FRAMES, GAP_FACTOR
+from quadtune.data.importers.betaflight_rates import rate_settings, setpoint_from_rc
 from quadtune.data.importers.registry import Importer, register, require_magic
 from quadtune.data.table import Recording
 from quadtune.data.validate import validate_recording
@@ -58,8 +68,10 @@ BLACKBOX_MAGIC = b"H Product:Blackbox flight data recorder"
 _log = logging.getLogger(__name__)
 _AXES = ("roll", "pitch", "yaw")
 _FRD_SIGN = (1.0, -1.0, -1.0)       # Betaflight (x fwd, y left, z up) -> FRD per axis
-_NEEDED = ["time", "gyroADC[0]", "gyroADC[1]", "gyroADC[2]", "setpoint[0]", "setpoint[1]",
-           "setpoint[2]", "motor[0]", "motor[1]", "motor[2]", "motor[3]"]
+_NEEDED = ["time", "gyroADC[0]", "gyroADC[1]", "gyroADC[2]", "motor[0]", "motor[1]", "motor[2]",
+           "motor[3]"]
+_SETPOINT = ["setpoint[0]", "setpoint[1]", "setpoint[2]"]
+_RC_COMMAND = ["rcCommand[0]", "rcCommand[1]", "rcCommand[2]"]
 _TERMS = {"p": "axisP", "i": "axisI", "d": "axisD", "f": "axisF"}
 
 # [fc.native] key -> header names that hold it (Betaflight renamed some across versions)
@@ -318,9 +330,22 @@ def _read_session(parser, index: int, path: Path, count: int, min_frames: int) -
     absent = [n for n in _NEEDED if n not in names]
     if absent:
         raise _SessionSkipped(f"fields missing from the header: {', '.join(absent)}")
+    rates = None
+    if any(n not in names for n in _SETPOINT):
+        lacking = [n for n in _RC_COMMAND if n not in names]
+        if lacking:
+            raise _SessionSkipped("no rate setpoint: the log has neither setpoint[0..2] nor "
+                                  f"rcCommand[0..2] (missing {', '.join(lacking)}) to derive "
+                                  "it from")
+        try:
+            rates = rate_settings(headers, path=path)
+        except InputError as exc:
+            raise _SessionSkipped(f"no setpoint[0..2] fields, and {exc.message}") from None
+    source = _RC_COMMAND if rates else _SETPOINT
+    throttle = [n for n in ("setpoint[3]", "rcCommand[3]") if n in names][:1]
     term_names = [f"{field}[{k}]" for field in _TERMS.values() for k in range(3)
                   if f"{field}[{k}]" in names]
-    wanted = _NEEDED + (["setpoint[3]"] if "setpoint[3]" in names else []) + term_names
+    wanted = _NEEDED + source + throttle + term_names
     pick = itemgetter(*[names.index(n) for n in wanted])
     rows, stop_reason = [], None
     try:
@@ -348,15 +373,26 @@ def _read_session(parser, index: int, path: Path, count: int, min_frames: int) -
 
     low, high = _motor_range(headers)
     frame = {"t": (table[:, column["time"]] - table[0, column["time"]]) / 1e6}
+    setpoint = table[:, [column[n] for n in source]]
+    if rates:
+        setpoint = setpoint_from_rc(setpoint, rates)
+        notes["setpoint_source"] = "derived"
+        notes["setpoint_derivation"] = rates.describe()
+    else:
+        notes["setpoint_source"] = "logged"
     for k, (rate, rate_sp) in enumerate((("p", "p_sp"), ("q", "q_sp"), ("r", "r_sp"))):
         frame[rate] = _to_frd(k, table[:, column[f"gyroADC[{k}]"]])
-        frame[rate_sp] = _to_frd(k, table[:, column[f"setpoint[{k}]"]])
+        frame[rate_sp] = _to_frd(k, setpoint[:, k])
     raw_cmd = (table[:, [column[f"motor[{k}]"] for k in range(4)]] - low) / (high - low)
     notes["cmd_samples_clipped"] = int(((raw_cmd < 0) | (raw_cmd > 1)).sum())
     for k in range(4):
         frame[f"cmd_{k + 1}"] = np.clip(raw_cmd[:, k], 0.0, 1.0)
-    if "setpoint[3]" in column:
+    if "setpoint[3]" in column:           # the mixer's throttle, 0..1000
         frame["rc_throttle"] = np.clip(table[:, column["setpoint[3]"]] / 1000.0, 0.0, 1.0)
+    elif "rcCommand[3]" in column:        # 3.x: the stick throttle after thr_mid/thr_expo
+        frame["rc_throttle"] = np.clip((table[:, column["rcCommand[3]"]] - 1000.0) / 1000.0,
+                                       0.0, 1.0)
+        notes["rc_throttle_source"] = "rcCommand[3] (1000..2000), not the mixer throttle"
     for term, field in _TERMS.items():
         for k, axis in enumerate(_AXES):
             if f"{field}[{k}]" in column:
