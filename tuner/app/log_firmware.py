@@ -13,11 +13,12 @@ become the firmware's parameter values. The tuner (:mod:`quadtune.tuning.rate_tu
   in ``src/modules/mc_rate_control/MulticopterRateControl.cpp``:
   ``torque_sp = K (P e + I int e - D d(omega)/dt) + FF omega_sp`` in rad/s, normalised torque
   (``vehicle_torque_setpoint.xyz``, -1..1, the control allocator's input). Controller units are
-  ``1000 x torque_sp``, so ``kp = 1000 K P pi / 180`` per deg/s. The D input is the gyro
-  differentiated and low-passed first-order at ``IMU_DGYRO_CUTOFF``
-  (``src/modules/sensors/vehicle_angular_velocity/``, ``imu_gyro_parameters.c``); the logged
-  ``vehicle_angular_velocity`` is after ``IMU_GYRO_CUTOFF``, whose lag the rate fit takes into its
-  delay. PX4's FF acts on the rate setpoint itself (not its derivative, as Betaflight's), so it
+  ``1000 x torque_sp``, so ``kp = 1000 K P pi / 180`` per deg/s. The D input is the gyro after
+  its notch and ``IMU_GYRO_CUTOFF`` filters (the signal logged as ``vehicle_angular_velocity``),
+  differentiated per sample and low-passed first-order (``AlphaFilter``) at ``IMU_DGYRO_CUTOFF``
+  (``src/modules/sensors/vehicle_angular_velocity/VehicleAngularVelocity.cpp``
+  ``FilterAngularAcceleration``, ``.hpp`` ``_lp_filter_acceleration``): the tuner's D on the
+  logged gyro through a PT1. The gyro filters' lag is in the rate fit's delay. PX4's FF acts on the rate setpoint itself (not its derivative, as Betaflight's), so it
   is not in the tuner's model: the flown FF is kept in the file and said so.
   The tuner's units are ``1e-4`` of PX4's P and I and ``1e-5`` of D (``K`` folded in) so that
   its whole-unit rounding is finer than the metadata's increments (0.01, 0.01, 0.0005 in
@@ -34,7 +35,7 @@ from quadtune.model.geometry import allocation_matrix, get_layout, rotor_positio
 
 from quadtune.firmware.base import DEG_PER_RAD
 from quadtune.firmware.betaflight import ADAPTER as BETAFLIGHT, BF_SCALES, YAW_I_FACTOR
-from quadtune.firmware.px4 import px4_normalised_mix
+from quadtune.firmware.px4 import ADAPTER as PX4, px4_normalised_mix
 from quadtune.identify import defaults as ID
 from quadtune.tuning.rate_tune import PidGains
 
@@ -82,6 +83,10 @@ class LogFirmware:
     gain_key = ""
     output_name = ""
     tuner_unit = {"p": 1.0, "i": 1.0, "d": 1.0}
+
+    def default_for(self, fc: dict) -> str:
+        """The file's ``"family@version"`` when none is asked for, given the log's ``[fc]``."""
+        return self.default_firmware
 
     def check(self, rec, path) -> None:
         """Refuse a log this firmware's path cannot tune (InputError naming file and field).
@@ -237,6 +242,11 @@ class Px4Log(LogFirmware):
     gain_key = "MC_ROLLRATE_P"
     output_name = "1000 x normalised torque setpoint (vehicle_torque_setpoint)"
     tuner_unit = dict(_PX4_UNIT)
+
+    def default_for(self, fc):
+        """The log's own release when the adapter writes it (``Px4Adapter.versions``)."""
+        release = ".".join(str(fc.get("firmware_version", "")).lstrip("v").split(".")[:2])
+        return f"px4@{release}" if release in PX4.versions else self.default_firmware
 
     def check(self, rec, path):
         super().check(rec, path)

@@ -99,7 +99,8 @@ def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
         flashable, ``betaflight_cli.txt`` / ``px4.params``.
     firmware : str, optional
         ``"betaflight@4.x"`` / ``"px4@1.x"`` of the file, of the log's family; default
-        :data:`DEFAULT_FIRMWARE` for Betaflight, ``px4@1.15`` for PX4.
+        :data:`DEFAULT_FIRMWARE` for Betaflight, for PX4 the log's release (``px4@1.15`` when
+        the log does not say or the release is not one the adapter writes).
     vehicle : Vehicle or path-like, optional
         For the physical units of the proposal (default :data:`NOMINAL_VEHICLE`).
     max_d_noise_growth : float
@@ -133,7 +134,7 @@ def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
     fc = rec.meta.get("fc", {})
     native = fc.get("native", {})
     desc = log_firmware_of(rec, path)
-    firmware = firmware or desc.default_firmware
+    firmware = firmware or desc.default_for(fc)
     if firmware.split("@")[0] != desc.family:
         raise InputError(f"a {desc.family} log is tuned into a {desc.family} file, not "
                          f"{firmware!r}", path=path, field="firmware")
@@ -229,7 +230,7 @@ def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
         tunes[axis] = tune
         m = loop_margins(nominal, tune.pid)
         ts, ys, _ = closed_loop_step(nominal, tune.pid)
-        entry["tune"] = tune.to_dict()
+        entry["tune"] = {**tune.to_dict(), "native": desc.to_native(tune.native)}
         entry["step_predicted_proposed"] = {"t_s": ts[::_EVERY * 4].tolist(),
                                             "mean": ys[::_EVERY * 4].tolist(),
                                             "metrics": step_metrics(ts, ys).to_dict()}
