@@ -1,8 +1,8 @@
 """Tuning from a PX4 log: the Betaflight path on a high-rate ULog built from a Betaflight log.
 
 No permissively licensed PX4 log at >= 250 Hz is shipped (``../shared/data/PROVENANCE.md``: the
-PX4 logs there are 10-83 Hz), so the test writes a real ULog file (the format of PX4's
-``src/modules/logger/messages.h``, read back by pyulog through quadtune's importer) from the
+PX4 logs there are 10-83 Hz), so the test writes a real ULog file (the format of PX4-Autopilot's
+``docs/en/dev_log/ulog_file_format.md``, read back by pyulog through quadtune's importer) from the
 signals of the shipped Betaflight log ``bf_gecko_flips`` at its own rate (500 Hz):
 
 * ``vehicle_angular_velocity.xyz`` = the gyro [rad/s], ``vehicle_rates_setpoint`` = the setpoint;
