@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from conftest import ROOT, shared_data
-from quadtune.model import AXES, Gains, load_vehicle
+from quadtune.model import AXES, Gains, InputError, load_vehicle
 from quadtune.firmware.betaflight import (ADAPTER, BF_SCALES, PID_MIXER_SCALING, YAW_I_FACTOR,
                                           values_from_header)
 from quadtune.firmware.propose import physical_gains_of, propose
@@ -211,20 +211,22 @@ def _cli(text):
 
 
 @pytest.mark.parametrize("name", ["paper_x", "racer_5in"])
-@pytest.mark.parametrize("version", ["4.3", "4.4", "4.5", "2025.12"])
+@pytest.mark.parametrize("version", ["4.2", "4.3", "4.4", "4.5", "2025.12"])
 def test_cli_file_torque_per_error(name, version):
     """The file flies its physical_gains_of within 1 %; the racer's proposal within 2 % (P)."""
     v = load_vehicle(ROOT / "datasets" / "vehicles" / f"{name}.toml")
     g = Gains.from_dict(v.fc["gains"])
     if name == "paper_x":   # keep yaw P representable (paper gains ask for p_yaw = 639)
-        g = g.replace_axis("yaw", rate_p=0.2)
+        g = g.replace_axis("yaw", rate_p=0.18 if version == "4.2" else 0.2)   # 4.2: max 200
     f = propose(v, g, f"betaflight@{version}")
     assert f.problems == ()
     text = f.text.splitlines()
-    assert text[-1] == "save" and "profile 0" in text and "set simplified_pids_mode = OFF" in text
+    assert text[-1] == "save" and "profile 0" in text
+    assert ("set simplified_pids_mode = OFF" in text) == (version != "4.2")
     cli = _cli(f.text)
-    assert cli["dterm_lpf1_dyn_min_hz"] == 0 and cli["f_roll"] == 0
-    angle = "angle_level_strength" if version in ("4.3", "4.4") else "angle_p_gain"
+    dyn_lpf = "dyn_lpf_dterm_min_hz" if version == "4.2" else "dterm_lpf1_dyn_min_hz"
+    assert cli[dyn_lpf] == 0 and cli["f_roll"] == 0
+    angle = "angle_level_strength" if version in ("4.2", "4.3", "4.4") else "angle_p_gain"
     dyn = "d_max" if version == "2025.12" else "d_min"
     assert angle in cli and f"{dyn}_roll" in cli and cli[f"{dyn}_roll"] == 0
     flown = physical_gains_of(f)
@@ -249,3 +251,86 @@ def test_unrepresentable_proposal_is_reported(paper_vehicle):
                                                                    rate_i=0.002)
     lost = {p.parameter: p.reason for p in propose(paper_vehicle, tiny, "betaflight@4.5").problems}
     assert "rounded to 0" in lost["i_yaw"]
+
+
+# ---- Betaflight 4.2: its own names and ranges ------------------------------------------------
+
+# Every name of the 4.2 CLI this adapter may write, with its range, from the settings table
+# (src/main/cli/settings.c) of the Betaflight 4.2 development line as stored for
+# IllusionFpv/betaflight at 0a3230630d865618013db010a09db1bb551ceb38 (valueTable, PG_PID_PROFILE;
+# lookups lookupTableDtermLowpassType = PT1, BIQUAD). None: a lookup, not a range.
+SETTINGS_42 = {
+    **{f"{t}_{a}": (0, 200) for t in "pid" for a in AXES},
+    **{f"f_{a}": (0, 2000) for a in AXES},
+    **{f"d_min_{a}": (0, 100) for a in AXES},
+    "angle_level_strength": (0, 200), "horizon_level_strength": (0, 200),
+    "dterm_lowpass_type": None, "dterm_lowpass2_type": None,
+    "dterm_lowpass_hz": (0, 4000), "dterm_lowpass2_hz": (0, 4000),
+    "dyn_lpf_dterm_min_hz": (0, 1000), "dyn_lpf_dterm_max_hz": (0, 1000),
+    "thrust_linear": (0, 100), "iterm_limit": (0, 500), "yaw_lowpass_hz": (0, 500),
+}
+LOOKUP_42 = {"dterm_lowpass_type": ("PT1", "BIQUAD"), "dterm_lowpass2_type": ("PT1", "BIQUAD")}
+
+
+@pytest.mark.parametrize("name", ["paper_x", "racer_5in"])
+def test_a_4_2_file_writes_only_names_the_4_2_firmware_has(name):
+    v = load_vehicle(ROOT / "datasets" / "vehicles" / f"{name}.toml")
+    g = Gains.from_dict(v.fc["gains"])
+    if name == "paper_x":
+        g = g.replace_axis("yaw", rate_p=0.18)      # p_yaw 192 of 200
+    f = propose(v, g, "betaflight@4.2")
+    cli = _cli(f.text)
+    assert set(cli) <= set(SETTINGS_42), set(cli) - set(SETTINGS_42)
+    for key, value in cli.items():
+        if SETTINGS_42[key] is None:
+            assert value in LOOKUP_42[key], (key, value)
+        else:
+            lo, hi = SETTINGS_42[key]
+            assert lo <= value <= hi, (key, value)
+    assert not any(k.startswith("simplified_") or "lpf1" in k for k in cli)
+    for row in f.parameters:                        # the ranges the file checks against
+        if row.name in SETTINGS_42 and SETTINGS_42[row.name] is not None:
+            lo, hi = SETTINGS_42[row.name]
+            assert lo <= row.minimum and row.maximum <= hi, row.name
+
+
+def test_4_2_ranges_differ_from_4_3():
+    v = load_vehicle(ROOT / "datasets" / "vehicles" / "racer_5in.toml")
+    g = Gains.from_dict(v.fc["gains"])
+    p_roll = _cli(propose(v, g, "betaflight@4.3").text)["p_roll"]
+    high = g.replace_axis("roll", rate_p=g.roll.rate_p * 225 / p_roll)   # p_roll 225
+    p42 = {p.parameter for p in propose(v, high, "betaflight@4.2").problems}
+    p43 = {p.parameter for p in propose(v, high, "betaflight@4.3").problems}
+    assert "p_roll" in p42 and "p_roll" not in p43
+
+
+def test_the_log_header_version_picks_the_adapter_version():
+    assert ADAPTER.version_of_log("Betaflight 4.2.8 (101738d8e) STM32F7X2") == "4.2"
+    assert ADAPTER.version_of_log("Betaflight 4.4.3 (738127e7e) STM32F405") == "4.4"
+    assert ADAPTER.version_of_log("Betaflight 2025.12.1 (abc) STM32H743") == "2025.12"
+    with pytest.raises(InputError, match="4.1"):
+        ADAPTER.version_of_log("Betaflight 4.1.6 (ee4e7d8fd) STM32F405")
+    with pytest.raises(InputError, match="not a Betaflight"):
+        ADAPTER.version_of_log("INAV 7.1.0 (abc) MATEKF405")
+    for log_name in sorted(LOGS):
+        path = FOLDER / log_name
+        if not path.is_file():
+            pytest.skip("needs ../shared/data/betaflight_blackbox")
+        headers = _load(path)[0]
+        assert ADAPTER.version_of_log(headers["Firmware revision"]) == "4.2"
+
+
+def test_a_4_2_file_reads_back_to_the_gains_and_structure():
+    v = load_vehicle(ROOT / "datasets" / "vehicles" / "racer_5in.toml")
+    g = Gains.from_dict(v.fc["gains"])
+    f = propose(v, g, "betaflight@4.2")
+    values = {k: float(x) for k, x in _cli(f.text).items() if not isinstance(x, str)}
+    norm = ADAPTER.normalisation(v, "4.2")
+    back = ADAPTER.gains_from(values, norm, "4.2", fallback=g)
+    flown = physical_gains_of(f)
+    for axis in AXES:
+        assert getattr(back, axis).rate_p == pytest.approx(getattr(flown, axis).rate_p)
+        assert getattr(back, axis).d_cutoff_hz == pytest.approx(values["dterm_lowpass_hz"])
+    st = ADAPTER.structure("4.2", values, norm)
+    assert st.d_filters[0].cutoff_hz == values["dterm_lowpass_hz"] and not st.dynamic_d
+    assert st.d_filters[0].dynamic_hz is None

@@ -1,4 +1,4 @@
-"""Betaflight 4.3, 4.4, 4.5 and 2025.12.
+"""Betaflight 4.2, 4.3, 4.4, 4.5 and 2025.12.
 
 Scales (betaflight ``src/main/flight/pid.h``, unchanged 4.0 .. 2025.12): ``PTERM_SCALE 0.032029``,
 ``ITERM_SCALE 0.244381``, ``DTERM_SCALE 0.000529``, ``FEEDFORWARD_SCALE 0.013754``; yaw's Ki is
@@ -14,6 +14,19 @@ moves each motor by the table coefficient (+-1 on quad X) times its output range
 ``angle_p_gain``, ``d_max_*`` with ``d_*`` the base D, betaflight PR #13908); P/I/D are uint8
 0..250 (``PID_GAIN_MAX``), F uint16 0..1000 (``F_GAIN_MAX``).
 
+Betaflight 4.2 (the shipped logs: 4.2.0, 4.2.8) has other names and ranges: the settings table
+``src/main/cli/settings.c`` of the 4.2 development line (cited as stored for
+IllusionFpv/betaflight at 0a3230630d865618013db010a09db1bb551ceb38, the author of 4.2's deadband
+change #9579: ``rates_type`` BETAFLIGHT/RACEFLIGHT/KISS, before Actual rates) has ``p_/i_/d_*``
+uint8 0..200 and ``f_*`` uint16 0..2000 (PID_GAIN_MAX was raised to 250 and F lowered to 1000 in
+4.3 with simplified tuning, betaflight PR #10919; issue #10527 asks for more than 200 on 4.2),
+``d_min_*`` 0..100, ``angle_level_strength`` 0..200, ``dterm_lowpass_type`` PT1/BIQUAD,
+``dterm_lowpass_hz``, ``dyn_lpf_dterm_min_hz`` / ``_max_hz`` 0..1000, ``dterm_lowpass2_hz``,
+``thrust_linear`` 0..100, and no ``simplified_*`` settings (4.3). The 4.2 blackbox header of the
+shipped logs writes the same D-term settings as ``dterm_filter_type``, ``dterm_lowpass_hz``,
+``dterm_lowpass_dyn_hz`` and ``dterm_lowpass2_hz``. :meth:`BetaflightAdapter.version_of_log`
+picks the version from a log's ``Firmware revision``.
+
 Written so that the loaded profile is the linear controller quadtune tuned:
 ``simplified_pids_mode = OFF`` and ``simplified_dterm_filter = OFF`` (else the sliders recompute
 the gains), dynamic D off (``d_min_* = 0`` / ``d_max_* = 0``), D-term ``lpf1`` PT1 static at the
@@ -28,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from quadtune.model import AXES, AxisGains, Gains
+from quadtune.model import AXES, AxisGains, Gains, InputError
 
 from quadtune.firmware.base import (
     DEG_PER_RAD, ControllerStructure, Entry, FilterStage, FirmwareAdapter, GainRange,
@@ -46,12 +59,21 @@ PID_MIXER_SCALING = 1000.0
 """mixer.c: the PID sum divided by this is the motor mix input."""
 _PID_MAX = 250          # PID_GAIN_MAX (4.3+)
 _F_MAX = 1000           # F_GAIN_MAX (4.3+)
+_PID_MAX_42 = 200       # 4.2 settings.c p_/i_/d_* { 0, 200 }
+_F_MAX_42 = 2000        # 4.2 settings.c f_* { 0, 2000 }
+_THRUST_LINEAR_MAX = {"4.2": 100}   # 4.2 settings.c { 0, 100 }; 150 from 4.3
 _ANGLE_MAX = 200        # angle_level_strength / angle_p_gain
-_LPF_MAX = 1000         # dterm_lpf*_hz upper limit
+_LPF_MAX = 1000         # dterm_lpf*_hz upper limit (4.2: within 0..FILTER_FREQUENCY_MAX)
 _ITERM_LIMIT = 400      # iterm_limit default, PID-sum units (not written)
 _YAW_LOWPASS_HZ = 100.0  # yaw_lowpass_hz default (PT1 on yaw P; not written)
 _PROFILES = 4           # PID_PROFILE_COUNT (4.3+)
 _SET = re.compile(r"^set\s+(\w+)\s*=\s*(-?\d+(?:\.\d+)?)\s*$")
+_REVISION = re.compile(r"Betaflight\s+(\d+)\.(\d+)", re.IGNORECASE)
+_NAMES_42 = {           # 4.2 CLI name -> the 4.3+ name this module reads internally
+    "dterm_lowpass_type": "dterm_lpf1_type", "dterm_lowpass_hz": "dterm_lpf1_static_hz",
+    "dyn_lpf_dterm_min_hz": "dterm_lpf1_dyn_min_hz",
+    "dyn_lpf_dterm_max_hz": "dterm_lpf1_dyn_max_hz", "dterm_lowpass2_hz": "dterm_lpf2_static_hz",
+    "dterm_lowpass2_type": "dterm_lpf2_type"}
 
 
 def _int(name, lo, hi):
@@ -101,13 +123,40 @@ class BetaflightAdapter(FirmwareAdapter):
     """Betaflight PID profile; see the module docstring for sources."""
 
     family = "betaflight"
-    versions = ("4.3", "4.4", "4.5", "2025.12")
+    versions = ("4.2", "4.3", "4.4", "4.5", "2025.12")
     file_name = "betaflight_cli.txt"
+
+    def version_of_log(self, revision: str) -> str:
+        """The supported version of a blackbox header's ``Firmware revision`` (``"Betaflight
+        4.2.8 (101738d8e) STM32F7X2"`` -> ``"4.2"``).
+
+        Raises
+        ------
+        InputError
+            Not a Betaflight revision, or a version this adapter does not write.
+        """
+        match = _REVISION.search(str(revision or ""))
+        if not match:
+            raise InputError(f"'{revision}' is not a Betaflight firmware revision",
+                             field="Firmware revision")
+        return self.version(f"{match.group(1)}.{match.group(2)}")
 
     @staticmethod
     def angle_name(version) -> str:
-        """``angle_level_strength`` (4.3, 4.4) or ``angle_p_gain`` (4.5+)."""
-        return "angle_level_strength" if version in ("4.3", "4.4") else "angle_p_gain"
+        """``angle_level_strength`` (4.2 .. 4.4) or ``angle_p_gain`` (4.5+)."""
+        return "angle_level_strength" if version in ("4.2", "4.3", "4.4") else "angle_p_gain"
+
+    @staticmethod
+    def gain_max(version) -> tuple:
+        """``(PID_GAIN_MAX, F_GAIN_MAX)`` of ``version``: (200, 2000) in 4.2, (250, 1000) after."""
+        return (_PID_MAX_42, _F_MAX_42) if version == "4.2" else (_PID_MAX, _F_MAX)
+
+    @staticmethod
+    def dterm_names(version) -> dict:
+        """CLI names of the D-term low-pass settings, keyed by their 4.3+ names."""
+        if version == "4.2":
+            return {new: old for old, new in _NAMES_42.items()}
+        return {n: n for n in _NAMES_42.values()}
 
     @staticmethod
     def dynamic_d_name(version) -> str:
@@ -139,7 +188,7 @@ class BetaflightAdapter(FirmwareAdapter):
 
     # -- controller structure -----------------------------------------------------------
     def structure(self, version, params=None, norm=None):
-        params = params or {}
+        params = _canonical(params or {})
         dyn_min = params.get("dterm_lpf1_dyn_min_hz", 0.0)
         dyn = (dyn_min, params.get("dterm_lpf1_dyn_max_hz", 2 * dyn_min)) if dyn_min else None
         kind = {0: "pt1", 1: "biquad", 2: "pt2", 3: "pt3"}.get(int(params.get("dterm_lpf1_type", 0)))
@@ -167,36 +216,41 @@ class BetaflightAdapter(FirmwareAdapter):
 
     # -- parameters ---------------------------------------------------------------------
     def entries(self, gains, vehicle, norm, version):
-        out = [Entry(spec=_word("simplified_pids_mode"), exact="OFF"),
-               Entry(spec=_word("simplified_dterm_filter"), exact="OFF")]
+        pid_max, f_max = self.gain_max(version)
+        out = [] if version == "4.2" else [   # the sliders arrived in 4.3
+            Entry(spec=_word("simplified_pids_mode"), exact="OFF"),
+            Entry(spec=_word("simplified_dterm_filter"), exact="OFF")]
         for axis in AXES:
             g = getattr(gains, axis)
             for term, key in (("rate_p", "p"), ("rate_i", "i"), ("rate_d", "d")):
                 unit = self.scale(axis, key, norm)
-                out.append(Entry(spec=_int(f"{key}_{axis}", 0, _PID_MAX),
+                out.append(Entry(spec=_int(f"{key}_{axis}", 0, pid_max),
                                  exact=getattr(g, term) / unit, axis=axis, term=term,
                                  per_unit=unit, physical_exact=getattr(g, term)))
-            out.append(Entry(spec=_int(f"f_{axis}", 0, _F_MAX), exact=0.0, axis=axis,
+            out.append(Entry(spec=_int(f"f_{axis}", 0, f_max), exact=0.0, axis=axis,
                              term="rate_ff", per_unit=0.0, physical_exact=g.rate_ff,
                              lost_reason="a feed-forward on the rate setpoint has no Betaflight "
                                          "equivalent (f_* acts on the setpoint's derivative)"))
         dyn = self.dynamic_d_name(version)
-        out += [Entry(spec=_int(f"{dyn}_{a}", 0, _PID_MAX), exact=0.0) for a in AXES]
+        dyn_max = 100 if version == "4.2" else pid_max      # 4.2 d_min_* { 0, 100 }
+        out += [Entry(spec=_int(f"{dyn}_{a}", 0, dyn_max), exact=0.0) for a in AXES]
         angle = 5.0 * (gains.roll.angle_p + gains.pitch.angle_p)
         out.append(Entry(spec=_int(self.angle_name(version), 0, _ANGLE_MAX), exact=angle,
                          term="angle_p", per_unit=0.1, physical_exact=angle / 10.0))
         cutoff = unique_cutoff(gains)
-        out += [Entry(spec=_word("dterm_lpf1_type"), exact="PT1"),
-                Entry(spec=_int("dterm_lpf1_dyn_min_hz", 0, _LPF_MAX), exact=0.0),
-                Entry(spec=_int("dterm_lpf1_static_hz", 0, _LPF_MAX), exact=cutoff,
+        name = self.dterm_names(version)
+        out += [Entry(spec=_word(name["dterm_lpf1_type"]), exact="PT1"),
+                Entry(spec=_int(name["dterm_lpf1_dyn_min_hz"], 0, _LPF_MAX), exact=0.0),
+                Entry(spec=_int(name["dterm_lpf1_static_hz"], 0, _LPF_MAX), exact=cutoff,
                       term="d_cutoff_hz", per_unit=1.0, physical_exact=cutoff),
-                Entry(spec=_int("dterm_lpf2_static_hz", 0, _LPF_MAX), exact=0.0),
-                Entry(spec=_int("thrust_linear", 0, 150), exact=0.0)]
+                Entry(spec=_int(name["dterm_lpf2_static_hz"], 0, _LPF_MAX), exact=0.0),
+                Entry(spec=_int("thrust_linear", 0, _THRUST_LINEAR_MAX.get(version, 150)),
+                      exact=0.0)]
         return out
 
     def checks(self, gains, rows, version):
         """Roll and pitch share one angle gain and one D cutoff in Betaflight."""
-        out = shared_cutoff_problems(gains, "dterm_lpf1_static_hz")
+        out = shared_cutoff_problems(gains, self.dterm_names(version)["dterm_lpf1_static_hz"])
         if abs(gains.roll.angle_p - gains.pitch.angle_p) > 0.05:  # half a written step
             out.append(Problem(parameter=self.angle_name(version),
                             value=f"{gains.roll.angle_p:g} / {gains.pitch.angle_p:g} 1/s",
@@ -225,6 +279,7 @@ class BetaflightAdapter(FirmwareAdapter):
         return out
 
     def gains_from(self, values, norm, version, fallback=None):
+        values = _canonical(values)
         angle_key = next((k for k in ("angle_p_gain", "angle_level_strength", "p_level")
                           if k in values), None)
         cutoff = values.get("dterm_lpf1_static_hz", values.get("dterm_lowpass_hz", 0.0))
@@ -248,8 +303,10 @@ class BetaflightAdapter(FirmwareAdapter):
 
     def ranges(self, norm, version):
         out = {}
+        pid_max = self.gain_max(version)[0]
+        cutoff_name = self.dterm_names(version)["dterm_lpf1_static_hz"]
         for axis in AXES:
-            box = {t: GainRange(low=0.0, high=_PID_MAX * self.scale(axis, k, norm),
+            box = {t: GainRange(low=0.0, high=pid_max * self.scale(axis, k, norm),
                                 parameter=f"{k}_{axis}")
                    for t, k in (("rate_p", "p"), ("rate_i", "i"), ("rate_d", "d"))}
             box["rate_ff"] = GainRange(low=0.0, high=0.0, parameter=f"f_{axis}")
@@ -257,9 +314,18 @@ class BetaflightAdapter(FirmwareAdapter):
                 box["angle_p"] = GainRange(low=0.0, high=_ANGLE_MAX / 10.0,
                                            parameter=self.angle_name(version))
             box["d_cutoff_hz"] = GainRange(low=0.0, high=float(_LPF_MAX),
-                                           parameter="dterm_lpf1_static_hz")
+                                           parameter=cutoff_name)
             out[axis] = box
         return PhysicalBounds(firmware=f"betaflight@{version}", **out)
+
+
+def _canonical(values: dict) -> dict:
+    """``values`` with 4.2 D-term names as their 4.3+ names (a 4.3+ name wins if both)."""
+    out = dict(values)
+    for old, new in _NAMES_42.items():
+        if old in values and new not in values:
+            out[new] = values[old]
+    return out
 
 
 ADAPTER = register(BetaflightAdapter())
