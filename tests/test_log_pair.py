@@ -265,3 +265,33 @@ def test_pair_files_and_a_report_rendered_from_pair_json_alone(pair, tmp_path):
     assert "model_fit_A" in md and "B_by_A" in md
     with pytest.raises(InputError):
         write_pair_report(tmp_path / "nothing")
+
+
+@pytest.mark.slow
+def test_batch_pairs_consecutive_logs_of_one_craft_with_different_gains(pair, tmp_path):
+    import json
+    import shutil
+
+    from quadtune.app.pair_batch import compare_craft_pairs
+
+    _, folder = pair
+    logs = tmp_path / "in"
+    logs.mkdir()
+    for stem, new in (("soft", "a_soft"), ("soft", "b_soft_again"), ("stiff", "c_stiff")):
+        for suffix in (".csv", ".toml"):
+            shutil.copy(folder.parent / "logs" / f"{stem}{suffix}", logs / f"{new}{suffix}")
+    for name in ("bf_gecko_flips", "bf_ar8_acro"):          # other crafts, one log each
+        for suffix in (".csv", ".toml"):
+            shutil.copy(f"datasets/real/{name}/{name}{suffix}", logs / f"{name}{suffix}")
+    tables = sorted(logs.glob("*.csv"))
+    out = tmp_path / "out"
+    first = compare_craft_pairs(tables, out)
+    assert [(p.name, p.status) for p in first] == [("b_soft_again__c_stiff", "compared")]
+    assert first[0].agree is True
+    listed = json.loads((out / "pairs" / "pairs.json").read_text())["pairs"]
+    assert [p["name"] for p in listed] == ["b_soft_again__c_stiff"]
+    assert (out / "pairs" / "b_soft_again__c_stiff" / "pair.html").is_file()
+    again = compare_craft_pairs(tables, out)                 # unchanged inputs: kept
+    assert [(p.status, p.agree) for p in again] == [("kept", True)]
+    assert compare_craft_pairs(tables[:2], tmp_path / "none") == []   # same gains: no pair
+    assert not (tmp_path / "none").exists()

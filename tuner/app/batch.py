@@ -15,6 +15,9 @@ and the next run removes the staging folders they left. One bad recording is lis
 failure with its reason and does not stop the others; every file under the input folder is in
 the summary: used, left out or ignored, each with its reason (:mod:`quadtune.app.summary`).
 
+Betaflight logs of one craft that flew different gains are compared pairwise after the groups
+ran (:func:`quadtune.app.pair_batch.compare_craft_pairs`, into ``out_dir/pairs/``).
+
 A recording without physical FC gains (a PX4 or Betaflight import) cannot be tuned; a flight
 log of 100 Hz or faster gets a rate-loop identification
 (:func:`quadtune.identify.rate_loop.fit_rate_loop`) instead, any other is a failure that says why.
@@ -31,6 +34,7 @@ from pathlib import Path
 
 from quadtune.model import InputError
 
+from quadtune.app.defaults import PAIR_DIR
 from quadtune.app.groups import IgnoredFile, RecordingGroup, discover
 from quadtune.app.outcome import BatchFailure, DroppedRecording, GroupOutcome
 from quadtune.app.summary import BatchSummary
@@ -132,11 +136,17 @@ def batch(in_dir, out_dir, *, jobs: int | None = None, scheduler=None, strict: b
         tasks.sort(key=lambda t: (-t.size, t.name))  # longest first: better balance
         workers = _run(tasks, jobs, scheduler, outcomes, progress)
         results = [_located(outcomes[group.name], out / group.name) for group in groups]
+        from quadtune.app.pair_batch import compare_craft_pairs   # before/after pairs
+
+        pairs = compare_craft_pairs([g.recordings[0] for g in groups if g.kind == "single"],
+                                    out, force=force)
         summary = BatchSummary(groups=results, ignored=ignored, in_dir=in_root, out_dir=out,
                                strict=strict, workers=workers,
                                vehicle_files=_vehicle_files(groups, in_root))
         summary.wall_time_s = time.perf_counter() - t_start
         summary.write()
+        if pairs:
+            summary.paths["pairs"] = out / PAIR_DIR / "pairs.json"
     return summary
 
 

@@ -232,6 +232,8 @@ def _cmd_batch(args) -> int:
     print(summary.table())
     print(f"wrote {summary.paths['index']}, {summary.paths['summary_csv'].name}, "
           f"{summary.paths['summary_json'].name} and {len(summary.groups)} group folder(s)")
+    if "pairs" in summary.paths:
+        print(f"before/after pairs of one craft with different gains: {summary.paths['pairs']}")
     if summary.exit_status:
         print(f"quadtune batch: {len(summary.failures)} failure(s) (--strict)", file=sys.stderr)
     return summary.exit_status
