@@ -45,6 +45,7 @@ ROWS_THRUST = [OUTPUT_NAMES.index(f"thrust_{k}") for k in range(1, 5)]
 
 _STRUCTURES = StructureCache("tuning NLP structures")
 _HARD_LOOPS = StructureCache("hard-limited closed loops")
+_BLOCKS = StructureCache("compiled rollout blocks of the tuning NLP")
 
 
 def clear_structures() -> None:
@@ -52,11 +53,27 @@ def clear_structures() -> None:
     starts: compiled code stays on disk)."""
     _STRUCTURES.clear()
     _HARD_LOOPS.clear()
+    _BLOCKS.clear()
 
 
 def hard_loop(options: ModelOptions) -> ClosedLoop:
     """One hard-limited closed loop per model structure (its compiled rollouts are kept)."""
     return _HARD_LOOPS.get(options, lambda: ClosedLoop(options))
+
+
+def _gain_rollout(step: ca.Function, n: int) -> ca.Function:
+    """The closed loop's rollout (``mapaccum`` of ``step`` over ``n`` periods, as
+    :meth:`quadtune.model.ClosedLoop.rollout`) differentiable in the state and the gains only:
+    its reverse sweep then skips the adjoints of the setpoints, plant parameters and FC
+    settings of every step (the same operations otherwise: half the Jacobian's time)."""
+    xs = [ca.SX.sym(name, step.sparsity_in(i)) for i, name in enumerate(step.name_in())]
+    diff = [name in ("x", "gains") for name in step.name_in()]
+    kernel = ca.Function(f"{step.name()}_gains", xs, step(*xs), step.name_in(), step.name_out(),
+                         {"is_diff_in": diff, "cse": True})
+    ins = [ca.MX.sym(name, step.size1_in(i), n if name == "sp" else 1)
+           for i, name in enumerate(step.name_in())]
+    xs_n, ys_n = kernel.mapaccum(n)(*ins)
+    return ca.Function(f"{step.name()}_gains_rollout_{n}", ins, [xs_n, ys_n])
 
 
 def _smooth_max(x, beta):
@@ -256,37 +273,20 @@ class Problem:
                  arg(f"d{j}", 3) if tr.disturbance is not None else None)
                 for j, tr in enumerate(self.trajectories)]
         gains = g_fixed + ca.mtimes(emap, scale * v)
-        rows_angle, rows_cmd = ROWS_ANGLE, ROWS_CMD
+        blocks = [self._block(tr.n, tr.step_axis is not None, tr.is_cost, tr.disturbance is not None)
+                  for tr in self.trajectories]
         costs, cons, ms = [], [], []
-        measure = _smooth_abs if spec.objective == "itae" else (lambda x: x ** 2)
         for k in range(ns):
             p, x0 = ps[:, k], x0s[:, k]
-            thrust = p[PARAM_NAMES.index("mass")] * p[PARAM_NAMES.index("g")]  # hover
             total = 0
-            for tr, (ref, tw, w, s, dist) in zip(self.trajectories, traj):
-                sp = ca.vertcat(ref, ca.repmat(thrust, 1, tr.n))
-                if dist is None:
-                    _, y = loop.rollout(tr.n)(x0, sp, p, gains, fcv)
-                else:
-                    _, y = loop.rollout(tr.n, disturbance=True)(x0, sp, p, gains, fcv, dist)
+            for tr, block, (ref, tw, w, s, dist) in zip(self.trajectories, blocks, traj):
+                axis = ca.DM.zeros(3) if tr.step_axis is None else ca.DM(np.eye(3)[tr.step_axis])
+                out_kj = block(gains, x0, p, fcv, ref, tw, w, s, axis, effort, rate_weight,
+                               rate_norm, *([] if dist is None else [dist]))
                 if tr.is_cost:
-                    err = measure((ref - y[rows_angle, :]) / ca.repmat(s, 1, tr.n))
-                    if spec.rate_weight > 0:
-                        er = (y[ROWS_RATE_SP, :] - y[ROWS_RATE, :]) / ca.repmat(s * rate_norm, 1, tr.n)
-                        err = err + rate_weight * measure(er)
-                    total += ca.dot(w, ca.mtimes(err, tw.T))
-                    if spec.effort_weight > 0:
-                        total += effort * ca.sumsqr(ca.diff(y[rows_cmd, :], 1, 1))
-                sub = slice(0, tr.n, self.SUBSAMPLE)
-                cmd = ca.vec(y[rows_cmd, sub])
-                if tr.step_axis is not None:
-                    i = tr.step_axis
-                    cons.append(_smooth_max(y[rows_angle[i], sub] / s[i], SMOOTH_MAX_BETA))  # overshoot
-                cons.append(_smooth_max(cmd, SMOOTH_MAX_BETA))         # highest motor command
-                cons.append(_smooth_max(-cmd, SMOOTH_MAX_BETA))        # minus the lowest
-                if tr.step_axis is not None and self.settle_k is not None:
-                    d = y[rows_angle[tr.step_axis], self.settle_k::self.SUBSAMPLE] / s[tr.step_axis] - 1
-                    cons.append(_smooth_max(ca.sqrt(d ** 2 + SETTLE_EPS), SMOOTH_MAX_BETA))
+                    total += out_kj[0]
+                    out_kj = out_kj[1:]
+                cons.append(out_kj)
             costs.append(total)
             sens = axis_sensitivity(p, gains, kappa[:, k], zc, zs, self.fc.dt)
             for i in range(3):  # smallest |1 + L|^2 of each loop (a smooth minimum)
@@ -297,7 +297,62 @@ class Problem:
         tag = hashlib.sha256(repr(structure).encode()).hexdigest()[:10]
         fun = ca.Function(f"tune_problem_{ns}_{nv}_{tag}", [v] + data, [out], ["v"] + names, ["out"],
                           {"is_diff_in": [True] + [False] * len(data), "ad_weight": 1})
-        return compiled(fun, with_jacobian=True), [d.shape for d in data]
+        return fun, [d.shape for d in data]
+
+    def _block(self, n: int, step: bool, is_cost: bool, disturbance: bool) -> ca.Function:
+        spec = self.spec
+        key = (n, step, is_cost, disturbance, spec.objective, spec.effort_weight > 0,
+               spec.rate_weight > 0, self.settle_k, self.smooth_opts, self.SUBSAMPLE)
+        return _BLOCKS.get(key, lambda: self._build_block(key))
+
+    def _build_block(self, key) -> ca.Function:
+        """The compiled rollout block of one (scenario, trajectory) pair: ``(gains, x0, p, fc,
+        ref, tw, w, s, axis, effort, rate_weight, rate_norm[, d]) -> [cost; constraints]`` with
+        its Jacobian in the gains (reverse mode: a handful of outputs, 18 inputs). One block
+        serves every scenario and every step axis (``axis`` is one-hot), so its C code does
+        not grow with the number of scenarios and is shared by every problem of that shape."""
+        n, step, is_cost, disturbance = key[:4]
+        spec = self.spec
+        loop = ClosedLoop(self.smooth_opts)
+        gains, x0 = ca.MX.sym("gains", len(GAIN_NAMES)), ca.MX.sym("x0", loop.n_states)
+        p, fcv = ca.MX.sym("p", len(PARAM_NAMES)), ca.MX.sym("fc", self.fc.to_vector().size)
+        ref, tw = ca.MX.sym("ref", 3, n), ca.MX.sym("tw", 1, n)
+        w, s, axis = ca.MX.sym("w", 3), ca.MX.sym("s", 3), ca.MX.sym("axis", 3)
+        effort, rate_weight, rate_norm = ca.MX.sym("effort", 1), ca.MX.sym("rate_weight", 1), ca.MX.sym("rate_norm", 3)
+        ins = [gains, x0, p, fcv, ref, tw, w, s, axis, effort, rate_weight, rate_norm]
+        thrust = p[PARAM_NAMES.index("mass")] * p[PARAM_NAMES.index("g")]  # hover
+        sp = ca.vertcat(ref, ca.repmat(thrust, 1, n))
+        if disturbance:
+            d = ca.MX.sym("d", 3)
+            ins.append(d)
+            _, y = _gain_rollout(loop.loop_break_step(), n)(x0, sp, p, gains, fcv, d)
+        else:
+            _, y = _gain_rollout(loop.step, n)(x0, sp, p, gains, fcv)
+        measure = _smooth_abs if spec.objective == "itae" else (lambda x: x ** 2)
+        out = []
+        if is_cost:
+            err = measure((ref - y[ROWS_ANGLE, :]) / ca.repmat(s, 1, n))
+            if spec.rate_weight > 0:
+                er = (y[ROWS_RATE_SP, :] - y[ROWS_RATE, :]) / ca.repmat(s * rate_norm, 1, n)
+                err = err + rate_weight * measure(er)
+            total = ca.dot(w, ca.mtimes(err, tw.T))
+            if spec.effort_weight > 0:
+                total += effort * ca.sumsqr(ca.diff(y[ROWS_CMD, :], 1, 1))
+            out.append(total)
+        sub = slice(0, n, self.SUBSAMPLE)
+        cmd = ca.vec(y[ROWS_CMD, sub])
+        ang = ca.mtimes(axis.T, y[ROWS_ANGLE, :]) / ca.dot(axis, s)  # the step axis' angle / step
+        if step:
+            out.append(_smooth_max(ang[:, sub], SMOOTH_MAX_BETA))  # overshoot
+        out.append(_smooth_max(cmd, SMOOTH_MAX_BETA))         # highest motor command
+        out.append(_smooth_max(-cmd, SMOOTH_MAX_BETA))        # minus the lowest
+        if step and self.settle_k is not None:
+            dev = ang[:, self.settle_k::self.SUBSAMPLE] - 1
+            out.append(_smooth_max(ca.sqrt(dev ** 2 + SETTLE_EPS), SMOOTH_MAX_BETA))
+        tag = hashlib.sha256(repr(key).encode()).hexdigest()[:10]
+        fun = ca.Function(f"tune_block_{n}_{tag}", ins, [ca.vertcat(*out)],
+                          {"is_diff_in": [True] + [False] * (len(ins) - 1), "ad_weight": 1})
+        return compiled(fun, with_jacobian=True)
 
     def _bounds(self, tighten: dict | None = None):
         """Bounds of the outputs after the costs (smooth maxima are conservative), tightened by
