@@ -236,6 +236,9 @@ def test_cross_prediction_matches_the_other_log_within_its_spread(pair):
         a = doc["axes"][axis]
         cross = {g["prediction"]: g for g in a["agreements"]}
         assert cross["B_by_A"]["within_spread"] and cross["A_by_B"]["within_spread"]
+        measured_gap = abs(a["rankings"][0]["difference_s2"])
+        for key in ("B_by_A", "A_by_B"):    # its score: far nearer its log's than the other's
+            assert abs(cross[key]["score_error_s2"]) < measured_gap / 3
         # and it tells the two gain sets apart: far closer to B's response than A's is
         ma, mb = a["measured"]["A"], a["measured"]["B"]
         keep = _horizon(mb, horizon)

@@ -28,7 +28,8 @@ when any of them orders them the other way; the axis is undetermined when the me
 difference is within its spread, a response could not be measured, or the gains on that axis
 are the same. A prediction agrees with a measured response *within the spread* when the RMS of
 their difference over the score's horizon is at most the RMS of the measured spread (the
-standard deviation over windows).
+standard deviation over windows), and its score agrees *within the spread* when it lies within
+``PAIR_SIGMAS`` standard errors of the measured score.
 """
 
 from __future__ import annotations
@@ -191,6 +192,11 @@ class Agreement:
         Share of the horizon's samples where the prediction lies within measured +-1 sd.
     within_spread : bool
         ``rms_error <= rms_spread``.
+    score_error : float
+        Predicted minus measured score [s^2].
+    score_within_spread : bool
+        ``|score_error| <= PAIR_SIGMAS`` standard errors of the measured score (a sharper
+        test than the curve's: the windows' spread is wide).
     """
 
     prediction: str
@@ -198,13 +204,17 @@ class Agreement:
     rms_spread: float
     inside_share: float
     within_spread: bool
+    score_error: float = math.nan
+    score_within_spread: bool = False
 
     def to_dict(self) -> dict:
         """JSON-ready (NaN as None)."""
         return {"prediction": self.prediction, "rms_error": _finite(self.rms_error),
                 "rms_spread": _finite(self.rms_spread),
                 "inside_share": _finite(self.inside_share),
-                "within_spread": self.within_spread}
+                "within_spread": self.within_spread,
+                "score_error_s2": _finite(self.score_error),
+                "score_within_spread": self.score_within_spread}
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -497,9 +507,11 @@ def _agreement(key: str, pred: ScoredStep | None, meas: ScoredStep | None) -> Ag
     spread = m.spread[keep]
     rms_e = float(np.sqrt(np.mean(err ** 2)))
     rms_s = float(np.sqrt(np.mean(spread ** 2)))
+    score_error = pred.score - meas.score
     return Agreement(prediction=key, rms_error=rms_e, rms_spread=rms_s,
                      inside_share=float(np.mean(np.abs(err) <= spread)),
-                     within_spread=rms_e <= rms_s)
+                     within_spread=rms_e <= rms_s, score_error=score_error,
+                     score_within_spread=bool(abs(score_error) <= PAIR_SIGMAS * meas.score_se))
 
 
 def _compare_axis(axis: str, logs: dict) -> AxisPair:

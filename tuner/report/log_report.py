@@ -124,7 +124,7 @@ _PAIR_CURVES = (  # (where, key, label, colour, style): measured with bands, the
 _PAIR_COLUMNS = ["axis", "P/I/D/F A", "P/I/D/F B", "score by", "A [s^2]", "B [s^2]",
                  "better", "beyond spread"]
 _AGREE_COLUMNS = ["axis", "prediction", "RMS error [1]", "RMS spread [1]", "inside +-1 sd",
-                  "within spread"]
+                  "curve within spread", "score error [s^2]", "score within spread"]
 
 
 def write_pair_report(folder) -> dict[str, Path]:
@@ -176,6 +176,9 @@ def write_pair_report(folder) -> dict[str, Path]:
         panel.axhline(1.0, color="0.5", lw=0.6)
         panel.axvline(score["horizon_s"], color="0.7", lw=0.6, ls="--")
         panel.set_xlim(0, 0.5)
+        means = [v for where in ("measured", "predicted") for c in a[where].values() if c
+                 for v in c["mean"]]
+        panel.set_ylim(-0.3, min(max(1.6, 1.15 * max(means, default=1.0)), 3.0))
         panel.set_xlabel("time after the step [s]")
         panel.set_ylabel(f"{axis} gyro per setpoint [1]")
         panel.set_title(f"{axis}: {_agree_word(a['agree'])}", fontsize=9)
@@ -192,7 +195,9 @@ def write_pair_report(folder) -> dict[str, Path]:
                          "yes" if r["beyond_spread"] else "no"])
         for g in a["agreements"]:
             agree_rows.append([axis, g["prediction"], fmt(g["rms_error"]), fmt(g["rms_spread"]),
-                               fmt(g["inside_share"]), "yes" if g["within_spread"] else "no"])
+                               fmt(g["inside_share"]), "yes" if g["within_spread"] else "no",
+                               fmt(g["score_error_s2"]),
+                               "yes" if g["score_within_spread"] else "no"])
         verdicts.append(f"{axis}: {_agree_word(a['agree'])}: {a['reason']}")
     logs = data["logs"]
     names = {k: Path(str(v["source"])).name for k, v in logs.items()}
