@@ -23,6 +23,12 @@ Sources (betaflight/betaflight):
   (``yaw_deadband`` on yaw; PR #9579, so that full stick reaches full rate) and limits the
   result to ``rate_limits`` (header ``rate_limits``). The same functions run in 4.3 .. 2025.12.
 
+Stored copies read: ``fc_rc.c`` at 001fb8d4322ca32a41edfa91c0a314b56ad01d73 (3.1/3.2), a 4.2-line
+``rc.c`` (``USE_INTERPOLATED_SP``, ``rcCommandDivider = 500.0f - deadband``) and ``rc.c`` of
+master at 0000ddc4ff105ee0c0711bc5f2123d25551c297e (the same five curves); ``blackbox.c`` of the
+4.2 line (``ff_interpolate_sp`` header, ``rcCommand`` and ``setpoint`` logged with ``lrintf``)
+and of 3.1/3.2 (``rcRate``/``rcYawRate`` header lines).
+
 Common to all: ``rcRate > 2`` adds ``RC_RATE_INCREMENTAL`` (14.54) per unit above 2 (Betaflight
 rates); the super-rate factor ``1 / (1 - |x| rate / 100)`` is held between 1 and 100. The sign
 of ``rcCommand`` is the sign of the setpoint: ``updateRcCommands`` already applies
