@@ -4,6 +4,8 @@
 (``$QUADTUNE_CACHE`` or ``~/.cache/quadtune``) and loads it with ``casadi.external``. The key is
 a hash of the generated source and the compiler flags, so a changed model recompiles and an
 unchanged one loads in milliseconds. Without a working compiler it warns once and returns ``f``.
+``compiled_progressive(f)`` returns a quick -O1 build at once and swaps in the -O3 build when a
+background thread has compiled it (first calls need not wait for the optimiser).
 """
 
 from __future__ import annotations
@@ -19,12 +21,18 @@ from pathlib import Path
 
 import casadi as ca
 
-__all__ = ["compiled", "cache_dir", "compiler_available"]
+__all__ = ["compiled", "compiled_progressive", "Progressive", "wait_for_builds", "cache_dir",
+           "compiler_available", "DEFAULT_FLAGS", "QUICK_FLAGS"]
 
 DEFAULT_FLAGS = ("-O3", "-march=native", "-ffast-math", "-fPIC")
 """Compile flags. Linking is a separate step without -ffast-math, so that gcc does not add the
 start-up code that switches the whole process to flush-to-zero arithmetic."""
+QUICK_FLAGS = ("-O1", "-march=native", "-ffast-math", "-fPIC")
+"""Flags of the quick first build of :func:`compiled_progressive`: about 2.5x less compile time
+than -O3 for the tuning blocks, about 2x slower code (measured on 2 cores, gcc 12)."""
 _warned = set()
+_PENDING: list = []
+_PENDING_LOCK = threading.Lock()
 
 
 def cache_dir() -> Path:
@@ -62,37 +70,134 @@ def compiled(f: ca.Function, flags=DEFAULT_FLAGS, cc: str | None = None,
     if not compiler_available(cc):
         _warn_once(f"no C compiler '{cc}' found; using the uncompiled CasADi function")
         return f
-    name = f.name()
     with tempfile.TemporaryDirectory(prefix="quadtune_cg_") as tmp:
-        src_name = f"{name}.c"
-        cg = ca.CodeGenerator(src_name, {"with_header": False})
-        cg.add(f)
-        if with_jacobian:
-            cg.add(f.jacobian())
-        cg.generate(str(Path(tmp)) + os.sep)  # no chdir: other threads may be compiling too
-        src = Path(tmp) / src_name
-        code = src.read_bytes()
-        key = hashlib.sha256(code + " ".join(flags).encode() + ca.__version__.encode()
-                             + _cpu_id().encode()).hexdigest()[:16]
-        out_dir = cache_dir()
-        lib = out_dir / f"{name}_{key}.so"
-        if not lib.exists():
-            out_dir.mkdir(parents=True, exist_ok=True)
-            tmp_lib = Path(tmp) / "f.so"
-            obj = Path(tmp) / "f.o"
-            proc = subprocess.run([cc, *flags, "-c", str(src), "-o", str(obj)],
-                                  capture_output=True, text=True)
-            if proc.returncode == 0:
-                proc = subprocess.run([cc, "-shared", str(obj), "-o", str(tmp_lib), "-lm"],
-                                      capture_output=True, text=True)
-            if proc.returncode != 0:
-                _warn_once(f"compiling {name} failed ({proc.stderr.strip()[:200]}); "
-                           "using the uncompiled CasADi function")
-                return f
-            partial = out_dir / f".{lib.name}.{os.getpid()}.{threading.get_ident()}"
-            shutil.copyfile(tmp_lib, partial)
-            os.replace(partial, lib)
-    return ca.external(name, str(lib))
+        src = _source(f, with_jacobian, Path(tmp))
+        lib = _library(f.name(), src, flags, cc)
+    return f if lib is None else ca.external(f.name(), str(lib))
+
+
+class Progressive:
+    """A compiled function available at once from a quick build, and from the fully
+    optimised build as soon as that is compiled (in a background thread, at low priority).
+
+    Attributes
+    ----------
+    function : casadi.Function
+        The best build loaded so far (the original function when no compiler works).
+    optimised : bool
+        ``function`` is the fully optimised build.
+    """
+
+    def __init__(self, function: ca.Function, optimised: bool, thread=None):
+        self.function, self.optimised = function, optimised
+        self._thread = thread
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Wait for the optimised build (up to ``timeout`` [s]); whether it is loaded."""
+        if self._thread is not None:
+            self._thread.join(timeout)
+        return self.optimised
+
+
+def compiled_progressive(f: ca.Function, with_jacobian: bool = False, flags=DEFAULT_FLAGS,
+                         quick_flags=QUICK_FLAGS, cc: str | None = None) -> Progressive:
+    """:func:`compiled` without waiting for the optimiser: when the ``flags`` build is not in
+    the cache yet, a ``quick_flags`` build (several times faster to compile, ~2x slower to
+    run) is returned at once and the ``flags`` build is compiled into the cache in a
+    background thread, then swapped in (:attr:`Progressive.function`).
+
+    Parameters
+    ----------
+    f : casadi.Function
+    with_jacobian : bool
+        As :func:`compiled`.
+    flags, quick_flags : sequence of str
+        The optimised and the quick build's compiler flags.
+    cc : str, optional
+        Compiler command (default ``$CC`` or ``gcc``).
+
+    Returns
+    -------
+    Progressive
+    """
+    cc = cc or os.environ.get("CC", "gcc")
+    if not compiler_available(cc):
+        _warn_once(f"no C compiler '{cc}' found; using the uncompiled CasADi function")
+        return Progressive(f, False)
+    tmp = Path(tempfile.mkdtemp(prefix="quadtune_cg_"))
+    src = _source(f, with_jacobian, tmp)
+    name = f.name()
+    lib = _library(name, src, flags, cc, build=False)
+    if lib.exists():
+        shutil.rmtree(tmp, ignore_errors=True)
+        return Progressive(ca.external(name, str(lib)), True)
+    quick = _library(name, src, quick_flags, cc)
+    out = Progressive(f if quick is None else ca.external(name, str(quick)), False)
+
+    def optimise():
+        try:
+            full = _library(name, src, flags, cc, nice=True)
+            if full is not None:
+                out.function, out.optimised = ca.external(name, str(full)), True
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+    out._thread = threading.Thread(target=optimise, name=f"compile {name}", daemon=True)
+    with _PENDING_LOCK:
+        _PENDING.append(out)
+    out._thread.start()
+    return out
+
+
+def wait_for_builds(timeout: float | None = None) -> None:
+    """Wait for every optimised build :func:`compiled_progressive` started in the background
+    (e.g. before timing warm calls, or before a process exits and abandons them)."""
+    with _PENDING_LOCK:
+        pending = list(_PENDING)
+        _PENDING.clear()
+    for p in pending:
+        p.wait(timeout)
+
+
+def _source(f: ca.Function, with_jacobian: bool, tmp: Path) -> Path:
+    """Generate the C source of ``f`` (and its Jacobian) into the folder ``tmp``."""
+    src_name = f"{f.name()}.c"
+    cg = ca.CodeGenerator(src_name, {"with_header": False})
+    cg.add(f)
+    if with_jacobian:
+        cg.add(f.jacobian())
+    cg.generate(str(tmp) + os.sep)  # no chdir: other threads may be compiling too
+    return tmp / src_name
+
+
+def _library(name: str, src: Path, flags, cc: str, build: bool = True, nice: bool = False):
+    """The cached shared library of the source ``src`` built with ``flags`` (compiled first
+    when missing and ``build``; None when compiling fails). The key is a hash of the source,
+    the flags, the CasADi version and the processor."""
+    code = src.read_bytes()
+    key = hashlib.sha256(code + " ".join(flags).encode() + ca.__version__.encode()
+                         + _cpu_id().encode()).hexdigest()[:16]
+    out_dir = cache_dir()
+    lib = out_dir / f"{name}_{key}.so"
+    if lib.exists() or not build:
+        return lib
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tag = f"{os.getpid()}.{threading.get_ident()}"
+    obj, tmp_lib = src.with_suffix(f".{tag}.o"), src.with_suffix(f".{tag}.so")
+    pre = ["nice", "-n", "19"] if nice and shutil.which("nice") else []
+    proc = subprocess.run([*pre, cc, *flags, "-c", str(src), "-o", str(obj)],
+                          capture_output=True, text=True)
+    if proc.returncode == 0:
+        proc = subprocess.run([cc, "-shared", str(obj), "-o", str(tmp_lib), "-lm"],
+                              capture_output=True, text=True)
+    if proc.returncode != 0:
+        _warn_once(f"compiling {name} failed ({proc.stderr.strip()[:200]}); "
+                   "using the uncompiled CasADi function")
+        return None
+    partial = out_dir / f".{lib.name}.{tag}"
+    shutil.copyfile(tmp_lib, partial)
+    os.replace(partial, lib)
+    return lib
 
 
 def _cpu_id() -> str:

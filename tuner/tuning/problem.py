@@ -20,7 +20,7 @@ import numpy as np
 from quadtune.model import (AXES, GAIN_NAMES, OUTPUT_NAMES, PARAM_NAMES, ClosedLoop, FCConfig, Gains,
                             ModelOptions)
 from quadtune.model.cache import StructureCache
-from quadtune.model.compile import compiled
+from quadtune.model.compile import Progressive, compiled_progressive
 from quadtune.tuning.defaults import (IPOPT_OPTIONS, NLP_FREQ_MIN_HZ, NLP_FREQUENCIES,
                                       NLP_NYQUIST_FRACTION, PENALTY, RATE_GAIN_GUESS, RATE_NORM_MIN,
                                       RATE_P_GUESS, SENS_MIN_BETA, SETTLE_BAND, SETTLE_EPS,
@@ -94,20 +94,45 @@ class BuiltProblem:
 
     def __init__(self, key, build):
         self.key = key
-        self.evaluator, self.shapes = build()
+        self._build = build
+        self.evaluator, self.shapes, self._blocks = build()
+        self.optimised = all(b.optimised for b in self._blocks)
         self._free: list = []
+        self._generation = 0
         self._lock = threading.Lock()
+
+    @property
+    def blocks(self) -> list:
+        """The :class:`~quadtune.model.compile.Progressive` rollout blocks the evaluator calls
+        (one per trajectory; blocks of the same shape are one object)."""
+        return list(self._blocks)
+
+    def refresh(self) -> None:
+        """Swap in the blocks' optimised builds once all are compiled (a first use on a fresh
+        cache runs the quick builds meanwhile); the solvers on the quick ones are dropped."""
+        if self.optimised or not all(b.optimised for b in self._blocks):
+            return
+        evaluator, _, blocks = self._build()
+        with self._lock:
+            self.evaluator, self._blocks = evaluator, blocks
+            self.optimised = all(b.optimised for b in blocks)
+            self._free.clear()
+            self._generation += 1
 
     @classmethod
     def get(cls, key, build) -> "BuiltProblem":
-        """The structure ``key``, built by ``build() -> (evaluator, shapes)`` on first use."""
+        """The structure ``key``, built by ``build() -> (evaluator, shapes, blocks)`` on first
+        use (``blocks``: the :class:`~quadtune.model.compile.Progressive` builds it calls)."""
         return _STRUCTURES.get(key, lambda: cls(key, build))
 
     def nlp(self, ns: int, nv: int, aggregate: str, max_iter: int):
         """An IPOPT solver ``(x0, p, bounds) -> x`` (reused when free), as ``(tag, solver)``."""
+        self.refresh()
         with self._lock:
-            for k, (tag, s) in enumerate(self._free):
-                if tag == (aggregate, max_iter):
+            tag = (aggregate, max_iter, self._generation)
+            evaluator = self.evaluator
+            for k, (tag_k, _) in enumerate(self._free):
+                if tag_k == tag:
                     return self._free.pop(k)
         vx = ca.MX.sym("v", nv)
         p = ca.MX.sym("p", sum(r * c for r, c in self.shapes))
@@ -115,7 +140,7 @@ class BuiltProblem:
         for r, c in self.shapes:
             pieces.append(ca.reshape(p[o:o + r * c], r, c))
             o += r * c
-        out = self.evaluator(vx, *pieces)
+        out = evaluator(vx, *pieces)
         cost, g = out[:ns], out[ns:]
         if aggregate == "worst":
             z = ca.MX.sym("z")
@@ -124,12 +149,13 @@ class BuiltProblem:
             x, f = vx, ca.sum1(cost) / ns
         solver = ca.nlpsol("tune", "ipopt", {"x": x, "f": f, "g": g, "p": p},
                            {**IPOPT_OPTIONS, "ipopt.max_iter": max_iter})
-        return ((aggregate, max_iter), solver)
+        return (tag, solver)
 
     def release(self, item) -> None:
         """Give a solver of :meth:`nlp` back for reuse."""
         with self._lock:
-            self._free.append(item)
+            if item[0][2] == self._generation:  # not built on a replaced evaluator
+                self._free.append(item)
 
 
 class Problem:
@@ -229,7 +255,6 @@ class Problem:
                      spec.objective, spec.effort_weight > 0, spec.rate_weight > 0, self.settle_k,
                      self.smooth_opts, self.N_FREQ, self.SUBSAMPLE)
         self.built = BuiltProblem.get(structure, lambda: self._build(structure))
-        self.evaluator = self.built.evaluator
         self.n_costs = len(scen_params)
         self._bounds()
         self.data = self._data()
@@ -273,8 +298,9 @@ class Problem:
                  arg(f"d{j}", 3) if tr.disturbance is not None else None)
                 for j, tr in enumerate(self.trajectories)]
         gains = g_fixed + ca.mtimes(emap, scale * v)
-        blocks = [self._block(tr.n, tr.step_axis is not None, tr.is_cost, tr.disturbance is not None)
-                  for tr in self.trajectories]
+        progressive = [self._block(tr.n, tr.step_axis is not None, tr.is_cost,
+                                   tr.disturbance is not None) for tr in self.trajectories]
+        blocks = [b.function for b in progressive]
         costs, cons, ms = [], [], []
         for k in range(ns):
             p, x0 = ps[:, k], x0s[:, k]
@@ -297,15 +323,15 @@ class Problem:
         tag = hashlib.sha256(repr(structure).encode()).hexdigest()[:10]
         fun = ca.Function(f"tune_problem_{ns}_{nv}_{tag}", [v] + data, [out], ["v"] + names, ["out"],
                           {"is_diff_in": [True] + [False] * len(data), "ad_weight": 1})
-        return fun, [d.shape for d in data]
+        return fun, [d.shape for d in data], progressive
 
-    def _block(self, n: int, step: bool, is_cost: bool, disturbance: bool) -> ca.Function:
+    def _block(self, n: int, step: bool, is_cost: bool, disturbance: bool) -> Progressive:
         spec = self.spec
         key = (n, step, is_cost, disturbance, spec.objective, spec.effort_weight > 0,
                spec.rate_weight > 0, self.settle_k, self.smooth_opts, self.SUBSAMPLE)
         return _BLOCKS.get(key, lambda: self._build_block(key))
 
-    def _build_block(self, key) -> ca.Function:
+    def _build_block(self, key) -> Progressive:
         """The compiled rollout block of one (scenario, trajectory) pair: ``(gains, x0, p, fc,
         ref, tw, w, s, axis, effort, rate_weight, rate_norm[, d]) -> [cost; constraints]`` with
         its Jacobian in the gains (reverse mode: a handful of outputs, 18 inputs). One block
@@ -352,7 +378,7 @@ class Problem:
         tag = hashlib.sha256(repr(key).encode()).hexdigest()[:10]
         fun = ca.Function(f"tune_block_{n}_{tag}", ins, [ca.vertcat(*out)],
                           {"is_diff_in": [True] + [False] * (len(ins) - 1), "ad_weight": 1})
-        return compiled(fun, with_jacobian=True)
+        return compiled_progressive(fun, with_jacobian=True)
 
     def _bounds(self, tighten: dict | None = None):
         """Bounds of the outputs after the costs (smooth maxima are conservative), tightened by
@@ -411,6 +437,12 @@ class Problem:
     def tighten(self, tighten: dict | None) -> None:
         """Tighten the NLP's bounds (see :meth:`_bounds`); None: back to the spec's."""
         self._bounds(tighten)
+
+    @property
+    def evaluator(self) -> ca.Function:
+        """``(v, data...) -> [costs; constraints]`` (its blocks' best build so far)."""
+        self.built.refresh()
+        return self.built.evaluator
 
     def numeric(self, v):
         """(costs per scenario, constraint values) for gains ``v``."""

@@ -1,0 +1,93 @@
+"""The tuning NLP's compiled structure: rollout blocks shared by scenarios and step axes, the
+quick build swapped for the optimised one, values and derivatives against independent ones."""
+
+import numpy as np
+import casadi as ca
+import pytest
+
+from quadtune.model import ClosedLoop, Payload
+from quadtune.model.compile import compiled_progressive, compiler_available
+from quadtune.tuning.defaults import SMOOTH_ABS_EPS, SMOOTH_MAX_BETA
+from quadtune.tuning.problem import ROWS_ANGLE, ROWS_CMD, Problem
+from quadtune.tuning.tune import TuneSpec, scenario_params
+
+from conftest import ROOT
+
+needs_cc = pytest.mark.skipif(not compiler_available(), reason="no C compiler")
+
+
+def _problem(payloads=(0.1,)):
+    from quadtune.model import FCConfig, Gains, load_vehicle
+
+    vehicle = load_vehicle(ROOT / "datasets" / "vehicles" / "paper_x.toml")
+    spec = TuneSpec(de_baseline=False)
+    for m in payloads:
+        spec = spec.with_payload(Payload(m, (0.0, 0.0, 0.05)))
+    params = vehicle.physical_params()
+    scen = [scenario_params(vehicle, params, s) for s in spec.all_scenarios()]
+    return Problem(spec, scen, FCConfig.from_vehicle(vehicle), Gains.from_dict(vehicle.fc["gains"]))
+
+
+@needs_cc
+def test_progressive_build_quick_then_optimised(tmp_path, monkeypatch):
+    monkeypatch.setenv("QUADTUNE_CACHE", str(tmp_path))
+    x = ca.SX.sym("x", 3)
+    f = ca.Function("speed_probe", [x], [ca.vertcat(ca.sin(x[0]) * x[1] ** 2, ca.exp(x[2]) * x[0])])
+    x0 = np.array([0.3, -1.2, 0.7])
+    p = compiled_progressive(f, with_jacobian=True)
+    assert not p.optimised  # a fresh cache: the quick build first
+    quick = np.asarray(p.function(x0)).ravel()
+    assert p.wait(60)
+    np.testing.assert_allclose(np.asarray(p.function(x0)).ravel(), np.asarray(f(x0)).ravel(), rtol=1e-14)
+    np.testing.assert_allclose(quick, np.asarray(f(x0)).ravel(), rtol=1e-14)
+    jac = np.asarray(p.function.jacobian()(x0, np.zeros(2)))
+    np.testing.assert_allclose(jac, np.asarray(f.jacobian()(x0, np.zeros(2))), rtol=1e-12)
+    assert compiled_progressive(f, with_jacobian=True).optimised  # now from the cache at once
+
+
+def _smooth_max(x):
+    m = x.max()
+    return m + np.log(np.exp(SMOOTH_MAX_BETA * (x - m)).sum()) / SMOOTH_MAX_BETA
+
+
+@pytest.mark.slow
+def test_blocks_agree_with_uncompiled_rollouts_and_differences():
+    pr = _problem()
+    v = pr.v_current * 1.05
+    costs, cons = pr.numeric(v)
+    # independently: the smooth loop's rollouts, uncompiled, and the costs and constraints in numpy
+    loop = ClosedLoop(pr.smooth_opts)
+    spec, expect_costs, expect_cons = pr.spec, [], []
+    gains = pr.gains_of(v).to_vector()
+    for p in pr.scen_params:
+        total = 0.0
+        for tr in pr.trajectories:
+            sp = np.vstack([tr.angles, np.full((1, tr.n), p.mass * p.g)])
+            _, y = loop.rollout(tr.n)(loop.initial_state(p), sp, p.to_vector(), gains, pr.fc.to_vector())
+            y = np.asarray(y)
+            err = np.sqrt(((tr.angles - y[ROWS_ANGLE]) / tr.scale[:, None]) ** 2 + SMOOTH_ABS_EPS)
+            total += float(tr.weights @ (err @ tr.time_weights(spec.objective, pr.fc.dt)))
+            cmd = y[ROWS_CMD, ::pr.SUBSAMPLE].ravel(order="F")
+            expect_cons += [_smooth_max(y[ROWS_ANGLE[tr.step_axis], ::pr.SUBSAMPLE] / tr.scale[tr.step_axis]),
+                            _smooth_max(cmd), _smooth_max(-cmd)]
+        expect_costs.append(total)
+    np.testing.assert_allclose(costs, expect_costs, rtol=1e-9)
+    np.testing.assert_allclose(cons[:len(expect_cons)], expect_cons, rtol=1e-9, atol=1e-12)
+    # the Jacobian (reverse mode through the blocks, in the gains only) against central differences
+    jac = np.asarray(pr.evaluator.jacobian()(v, *pr.data, np.zeros(pr.evaluator.size1_out(0)))[0])
+    h = 1e-6
+    for j in (0, 5, 11):
+        dv = np.zeros_like(v)
+        dv[j] = h
+        fd = (np.asarray(pr.evaluator(v + dv, *pr.data)).ravel()
+              - np.asarray(pr.evaluator(v - dv, *pr.data)).ravel()) / (2 * h)
+        np.testing.assert_allclose(jac[:, j], fd, rtol=2e-4, atol=1e-6 * np.abs(fd).max())
+
+
+def test_scenarios_share_one_compiled_block():
+    two, four = _problem((0.1,)), _problem((0.05, 0.1, 0.2))
+    assert len(two.scen_params) == 2 and len(four.scen_params) == 4
+    # three step axes, any number of scenarios: one block of C code
+    assert len({id(b) for b in two.built.blocks}) == 1
+    assert two.built.blocks[0] is four.built.blocks[0]
+    assert four.numeric(four.v_current)[0].shape == (4,)
