@@ -27,9 +27,9 @@ TRUTH = {"roll": (20000.0, 0.02, 0.004), "pitch": (18000.0, 0.022, 0.004),
 _FILTERS = {"dterm_lowpass_hz": 100, "dterm_lowpass2_hz": 0, "dterm_filter_type": 0,
             "dterm_lowpass_dyn_min_hz": 0, "pidsum_limit": 500, "pidsum_limit_yaw": 400}
 SOFT = dict(_FILTERS, p_roll=18, i_roll=35, d_roll=12, f_roll=0, p_pitch=20, i_pitch=38,
-            d_pitch=14, f_pitch=0, p_yaw=18, i_yaw=25, d_yaw=0, f_yaw=0)
+            d_pitch=14, f_pitch=0, p_yaw=30, i_yaw=8, d_yaw=0, f_yaw=0)
 STIFF = dict(_FILTERS, p_roll=50, i_roll=85, d_roll=34, f_roll=0, p_pitch=52, i_pitch=88,
-             d_pitch=36, f_pitch=0, p_yaw=55, i_yaw=60, d_yaw=0, f_yaw=0)
+             d_pitch=36, f_pitch=0, p_yaw=90, i_yaw=25, d_yaw=0, f_yaw=0)
 RATE, SECONDS, SUB = 500.0, 60.0, 4
 
 
