@@ -44,11 +44,18 @@ def test_worst_payload_is_the_violating_then_the_costliest():
 
     rc = RangeCheck(mass_kg=(0, 0.2), offset_m=(0, 0, 0), checks=[
         check(0.0, True, 1.0), check(0.1, False, 1.1, ("overshoot",)), check(0.2, True, 1.5)])
-    assert not rc.ok and rc.worst(1.0) == 0.1
+    assert not rc.ok and rc.worst(1.0) == [(0.1, (0.0, 0.0, 0.0))]
     rc = RangeCheck(mass_kg=(0, 0.2), offset_m=(0, 0, 0),
                     checks=[check(0.0, True, 1.0), check(0.1, True, 1.5)])
-    assert rc.ok and rc.worst(1.0) == 0.1        # 50 % above the solved worst case
-    assert rc.worst(1.5) is None                 # the solved worst case is the worst
+    assert rc.ok and rc.worst(1.0) == [(0.1, (0.0, 0.0, 0.0))]  # 50 % above the solved worst case
+    assert rc.worst(1.5) == []                   # the solved worst case is the worst
+    # per offset the point that misses a check by more, the worst offset first
+    box = [PayloadCheck(mass_kg=m, offset_m=(x, 0.0, 0.05), lift_ok=True, ok=False,
+                        failed=("overshoot",), objective=obj, violation=v)
+           for m, x, obj, v in ((0.2, -0.02, 1.0, 0.3), (0.1, -0.02, 1.3, 0.2),
+                                (0.2, 0.02, 1.2, 0.1))]
+    rc = RangeCheck(mass_kg=(0, 0.2), offset_m=((-0.02, 0.02), 0.0, 0.05), checks=box)
+    assert rc.worst(1.0) == [(0.2, (-0.02, 0.0, 0.05)), (0.2, (0.02, 0.0, 0.05))]
 
 
 def test_lift_limit_is_where_the_lift_check_turns():

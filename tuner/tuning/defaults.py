@@ -42,7 +42,8 @@ PENALTY = 100.0             # per unit of constraint violation in the derivative
 
 # -- payload interval and the largest safe payload ------------------------------------------------
 PAYLOAD_GRID = 11           # evenly spaced payloads of the interval checked on the hard model (ends included)
-PAYLOAD_ROUNDS = 2          # scenarios added at the worst checked payload: each is one re-solve (one new NLP shape)
+PAYLOAD_ROUNDS = 2          # re-solves with scenarios added at the worst checked payloads (one per offset
+                            # that fails, so a box's corners join together): each one new NLP shape
 PAYLOAD_OBJECTIVE_RTOL = 0.01  # a checked payload whose objective is 1 % above the solved worst case is added too
 SAFE_PAYLOAD_TOL_KG = 0.005    # bisection of the largest safe payload to 5 g: below a scale's reading of a payload
 SAFE_PAYLOAD_MAX_KG = 100.0    # the bisection's search ceiling [kg], before the lift check cuts it to what hovers

@@ -84,11 +84,13 @@ class TuneResult:
         Each firmware's parameter file for the proposal and the checks of what its rounded
         values fly (:mod:`quadtune.tuning.firmware_check`).
     payload_range : RangeCheck or None
-        The proposal checked over the spec's payload interval (``TuneSpec.payload_mass_kg``),
-        with the masses the search added as scenarios (:mod:`quadtune.tuning.payload_range`);
-        None without an interval.
+        The proposal checked over the spec's payload interval (``TuneSpec.payload_mass_kg``)
+        at every checked offset of ``TuneSpec.payload_offset_m``, with the points (mass,
+        offset) the search added as scenarios (:mod:`quadtune.tuning.payload_range`); None
+        without an interval.
     largest_safe_payload : SafePayload or None
-        The heaviest payload at ``TuneSpec.payload_offset_m`` for which every constraint holds,
+        The heaviest payload for which every constraint holds at ``TuneSpec.payload_offset_m``
+        (with a box: at each of its corners and its centre, and the offset that limits it),
         with the current and the proposed gains [kg]; None when not computed.
     """
 

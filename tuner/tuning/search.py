@@ -18,7 +18,7 @@ from quadtune.tuning.defaults import (IMPROVEMENT_TOL, MS_TIGHTEN, PAYLOAD_ROUND
                                       RANDOM_START_RANGE, SAFE_PAYLOAD_TOL_KG, SCREEN,
                                       TIGHTEN_ROUNDS, TIGHTEN_STEP)
 from quadtune.tuning.evaluate import aggregate, evaluate, shortfalls
-from quadtune.tuning.payload_range import check_range, largest_safe_payload, lift_limit_kg, SafePayload
+from quadtune.tuning.payload_range import check_range, safe_payloads
 from quadtune.tuning.problem import Problem
 from quadtune.tuning.result import ScenarioResult, TuneResult
 from quadtune.tuning.spec import TuneSpec, payload_scenario, scenario_params
@@ -122,10 +122,12 @@ def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig 
     """Propose PID gains for ``params`` (a fitted vehicle) and the spec's scenarios.
 
     With a payload interval (``spec.payload_mass_kg``) the proposal is checked on the hard
-    model at evenly spaced payloads of the interval; the worst one (a violated constraint, or
-    an objective above the solved worst case) is added as a scenario and the problem solved
-    again, up to ``PAYLOAD_ROUNDS`` times; in the last round only a proposal that holds every
-    checked payload is accepted (``TuneResult.payload_range``).
+    model at evenly spaced payloads of the interval, each at every checked offset of
+    ``spec.payload_offset_m`` (a point, or a box's corners and centre); the worst points (at
+    each offset the worst violating payload, or else the one whose objective lies above the
+    solved worst case) are added as scenarios and the problem solved again, up to
+    ``PAYLOAD_ROUNDS`` times; in the last round only a proposal that holds every checked
+    point is accepted (``TuneResult.payload_range``).
 
     Parameters
     ----------
@@ -144,8 +146,9 @@ def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig 
         IPOPT starts run side by side on this many threads (default: the processor cores
         this process may use, ``$QUADTUNE_THREADS`` if set).
     safe_payload : bool
-        Find the largest safe payload at ``spec.payload_offset_m`` for the current and the
-        proposed gains (``TuneResult.largest_safe_payload``; a bisection on the hard-model check).
+        Find the largest safe payload at ``spec.payload_offset_m`` (at every checked offset of
+        its box) for the current and the proposed gains (``TuneResult.largest_safe_payload``;
+        a bisection on the hard-model check).
 
     Returns
     -------
@@ -159,12 +162,15 @@ def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig 
     if spec.reference == "recorded" and not references:
         raise InputError("reference = 'recorded' needs recordings whose desired angles move",
                          field="reference")
-    offset = tuple(spec.payload_offset_m)
-    solved = {s.payload.mass for s in spec.all_scenarios() if s.payload is not None}
+    label = spec.payload_offset_is_range
+    centre = spec.payload_offset_centre_m
+    # points (mass, offset) already solved for: the nominal and the spec's payload scenarios
+    solved = {(0.0, centre)} | {(s.payload.mass, tuple(s.payload.offset))
+                                for s in spec.all_scenarios() if s.payload is not None}
     added, rounds, final = [], [], spec.payload_mass_kg is None
     while True:
-        final = final or len(added) >= PAYLOAD_ROUNDS
-        scenarios = spec.all_scenarios() + [payload_scenario(m, offset) for m in added]
+        final = final or len(rounds) >= PAYLOAD_ROUNDS
+        scenarios = spec.all_scenarios() + [payload_scenario(m, o, label) for m, o in added]
         result, problem, range_check = _tune_scenarios(
             vehicle, params, current, fc, spec, scenarios, references, threads,
             range_accept=final and spec.payload_mass_kg is not None, added=added)
@@ -172,25 +178,21 @@ def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig 
         if final:
             break
         worst = range_check.worst(result.objective_after)
-        if worst is None:  # every checked payload holds, none is worse than the solved ones
+        if not worst:  # every checked payload holds, none is worse than the solved ones
             break
-        if worst in solved or worst in added:
-            final = True  # already solved for: the last round accepts only what holds them all
+        new = [p for p in dict.fromkeys((m, centre if m == 0 else o) for m, o in worst)
+               if p not in solved and p not in added]
+        if new:
+            added += new  # the worst point of each offset where one fails
         else:
-            added.append(worst)
+            final = True  # already solved for: the last round accepts only what holds them all
     if spec.de_baseline:  # on the same cores as the IPOPT starts
         result.baselines["differential_evolution"] = differential_evolution_baseline(
             problem, [r.name for r in result.results], result.solver["threads"])
     if safe_payload:
         t0 = time.perf_counter()
-        cap = lift_limit_kg(vehicle, offset, spec.headroom)
-        with ThreadPoolExecutor(2) as pool:
-            before_f, after_f = (pool.submit(largest_safe_payload, problem, vehicle, params, g,
-                                             offset, SAFE_PAYLOAD_TOL_KG, cap)
-                                 for g in (result.before, result.after))
-            result.largest_safe_payload = SafePayload(
-                before=before_f.result(), after=after_f.result(), offset_m=offset,
-                tolerance_kg=SAFE_PAYLOAD_TOL_KG, lift_limit_kg=cap)
+        result.largest_safe_payload = safe_payloads(problem, vehicle, params, result.before,
+                                                    result.after, SAFE_PAYLOAD_TOL_KG)
         result.solver["largest_safe_payload_s"] = time.perf_counter() - t0
     result.solver["payload_rounds_s"] = rounds
     result.solver["wall_time_s"] = time.perf_counter() - t_start

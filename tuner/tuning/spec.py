@@ -186,12 +186,20 @@ class TuneSpec:
         ``(min, max, n)``: n payload masses sampled at ``payload_offset_m``, each a fixed
         scenario (the interval between them is not checked; see ``payload_mass_kg``).
     payload_mass_kg : tuple or None
-        ``(min, max)`` [kg]: every payload in the interval, at ``payload_offset_m``. The solver
-        starts from its ends and midpoint, checks the gains on the hard model at
-        ``PAYLOAD_GRID`` evenly spaced masses and adds the worst one as a scenario until every
-        one holds (:mod:`quadtune.tuning.payload_range`). A single number: that payload only.
-    payload_offset_m : tuple of 3 floats
-        Where the sampled payloads hang, from the centre of mass [m] (x forward, z down).
+        ``(min, max)`` [kg]: every payload in the interval, at every offset of
+        ``payload_offset_m``. The solver starts from its ends and midpoint (at the offset's
+        centre), checks the gains on the hard model at ``PAYLOAD_GRID`` evenly spaced masses
+        (at each checked offset of a box: its corners and centre) and adds the worst one as a
+        scenario until every one holds (:mod:`quadtune.tuning.payload_range`). A single
+        number: that payload only.
+    payload_offset_m : tuple of 3 entries
+        Where the payloads hang, from the frame centre [m] (x forward, y right, z down). Each
+        coordinate is a number or an interval ``(min, max)``: ``([-0.02, 0.02], 0.0, 0.05)``
+        is any point of a box (a TOML file writes ``[[-0.02, 0.02], 0.0, 0.05]``). With a box,
+        ``payload_mass_kg``'s check covers its corners and centre too (the worst case over
+        mass x offset), the fixed scenarios sit at the box's centre
+        (:attr:`payload_offset_centre_m`), and the largest safe payload holds at every checked
+        offset (it reports the one that limits it).
     step_deg : dict
         Standard step per axis [deg]: the reference of the constraints (overshoot, settling,
         saturation) and of the reported step metrics.
@@ -317,12 +325,7 @@ class TuneSpec:
             raise InputError(f"expected a tuple of gain names (of {list(TUNABLE_GAINS)}), got "
                              f"{self.variables!r}", field="variables")
         object.__setattr__(self, "variables", tuple(self.variables))
-        offset = self.payload_offset_m
-        if not isinstance(offset, (tuple, list)) or len(offset) != 3:
-            raise InputError(f"expected 3 numbers x, y, z [m], got {offset!r}",
-                             field="payload_offset_m")
-        object.__setattr__(self, "payload_offset_m",
-                           tuple(number(c, "payload_offset_m") for c in offset))
+        object.__setattr__(self, "payload_offset_m", _offset_box(self.payload_offset_m))
         if self.payload_mass_kg is not None:
             masses = self.payload_mass_kg
             masses = [masses] if not isinstance(masses, (tuple, list)) else list(masses)
@@ -381,7 +384,7 @@ class TuneSpec:
             if f.name == "scenarios":
                 value = [s.to_dict() for s in value]
             elif isinstance(value, tuple):
-                value = list(value)
+                value = [list(v) if isinstance(v, tuple) else v for v in value]
             elif isinstance(value, dict):
                 value = dict(value)
             out[f.name] = value
@@ -459,6 +462,22 @@ class TuneSpec:
         name = f"payload +{payload.mass * 1000:g} g"
         return replace(self, scenarios=tuple(self.scenarios) + (Scenario(name, payload),))
 
+    @property
+    def payload_offset_box_m(self) -> tuple:
+        """``payload_offset_m`` as 3 intervals ``(min, max)`` [m] (a number: min = max)."""
+        return tuple(c if isinstance(c, tuple) else (c, c) for c in self.payload_offset_m)
+
+    @property
+    def payload_offset_centre_m(self) -> tuple:
+        """The centre of ``payload_offset_m``'s box [m] (the offset itself when it is a point):
+        where the spec's payload scenarios sit."""
+        return tuple(0.5 * (lo + hi) for lo, hi in self.payload_offset_box_m)
+
+    @property
+    def payload_offset_is_range(self) -> bool:
+        """Some coordinate of ``payload_offset_m`` is an interval."""
+        return any(isinstance(c, tuple) for c in self.payload_offset_m)
+
     def all_scenarios(self) -> list:
         """Nominal first, then the given scenarios, the payload interval's ends and midpoint
         (``payload_mass_kg``) and the sampled payload range (``payload_range_kg``)."""
@@ -468,18 +487,68 @@ class TuneSpec:
             lo, hi = self.payload_mass_kg
             for m in dict.fromkeys((lo, 0.5 * (lo + hi), hi)):
                 if m > 0:
-                    out.append(payload_scenario(m, self.payload_offset_m))
+                    out.append(payload_scenario(m, self.payload_offset_centre_m))
         if self.payload_range_kg:
             lo, hi, n = self.payload_range_kg
             for m in np.linspace(lo, hi, int(n)):
                 if m > 0:
-                    out.append(Scenario(f"payload {m * 1000:g} g", Payload(float(m), tuple(self.payload_offset_m))))
+                    out.append(Scenario(f"payload {m * 1000:g} g", Payload(float(m), self.payload_offset_centre_m)))
         return out
 
 
-def payload_scenario(mass_kg: float, offset_m) -> Scenario:
-    """The scenario ``"payload <g> g"`` of a payload of ``mass_kg`` [kg] at ``offset_m`` [m]."""
-    return Scenario(f"payload {mass_kg * 1000:.4g} g", Payload(float(mass_kg), tuple(offset_m)))
+def _offset_box(offset) -> tuple:
+    """``payload_offset_m`` normalised: per coordinate a float, or ``(min, max)`` with
+    min < max (an interval of equal ends is its number); InputError naming the field."""
+    form = ("expected 3 entries x, y, z [m], each a number or an interval [min, max] with "
+            "min <= max (e.g. [[-0.02, 0.02], 0.0, 0.05])")
+    if not isinstance(offset, (tuple, list)) or len(offset) != 3:
+        raise InputError(f"{form}, got {offset!r}", field="payload_offset_m")
+    out = []
+    for axis, c in zip("xyz", offset):
+        name = f"payload_offset_m.{axis}"
+        what = (f"expected the {axis} coordinate [m] as a number or an interval [min, max] "
+                f"with min <= max, got {list(c) if isinstance(c, tuple) else c!r}")
+        ends = list(c) if isinstance(c, (tuple, list)) else [c]
+        if len(ends) != (2 if isinstance(c, (tuple, list)) else 1) or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                for v in ends) or ends[0] > ends[-1]:
+            raise InputError(what, field=name)
+        lo, hi = float(ends[0]), float(ends[-1])
+        c = lo if lo == hi or not isinstance(c, (tuple, list)) else (lo, hi)
+        out.append(c)
+    for corner in _corners(out):  # the model's own plausibility bound on where a payload sits
+        try:
+            Payload(0.0, corner)
+        except InputError as exc:
+            raise InputError(exc.message, field="payload_offset_m") from None
+    return tuple(out)
+
+
+def _corners(box) -> list:
+    """Every corner of a box given per coordinate as a number or ``(min, max)``."""
+    out = [()]
+    for c in box:
+        out = [p + (v,) for p in out for v in (c if isinstance(c, tuple) else (c,))]
+    return out
+
+
+def payload_scenario(mass_kg: float, offset_m, label_offset: bool = False) -> Scenario:
+    """The scenario ``"payload <g> g"`` of a payload of ``mass_kg`` [kg] at ``offset_m`` [m].
+
+    Parameters
+    ----------
+    mass_kg : float
+        Payload mass [kg].
+    offset_m : sequence of 3 floats
+        Where it sits [m].
+    label_offset : bool
+        Name the offset too (``"payload <g> g at (x, y, z) m"``): payloads of one mass at
+        several offsets of a box.
+    """
+    name = f"payload {mass_kg * 1000:.4g} g"
+    if label_offset:
+        name += " at (" + ", ".join(f"{v:+.4g}" for v in offset_m) + ") m"
+    return Scenario(name, Payload(float(mass_kg), tuple(float(v) for v in offset_m)))
 
 
 def scenario_params(vehicle: Vehicle, base: PhysicalParams, scenario: Scenario) -> PhysicalParams:
