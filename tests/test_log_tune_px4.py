@@ -98,13 +98,28 @@ def _px4_order():
             for d, spin in zip(px4.directions, px4.spins)]
 
 
-def px4_twin(tmp_path: Path, rate_scale: int = 1) -> Path:
-    """A PX4 v1.15 ULog with the signals and gains of ``BF_LOG`` (every ``rate_scale``-th row)."""
+def bf_as_px4_limits(tmp_path: Path) -> Path:
+    """``BF_LOG`` with the limits PX4 has: the output limit of a unit torque setpoint
+    (``pidsum_limit`` 1000 x m_axis) and a PT1 D-term filter (PX4's ``AlphaFilter``), so that
+    the two tunings are one problem in two sets of units."""
+    text = BF_LOG.with_suffix(".toml").read_text()
+    for old, new in (("pidsum_limit = 500", f"pidsum_limit = {1000 * MIX_PX4['roll']:.0f}"),
+                     ("pidsum_limit_yaw = 400", "pidsum_limit_yaw = 1000"),
+                     ("dterm_filter_type = 1", "dterm_filter_type = 0")):
+        assert old in text
+        text = text.replace(old, new)
+    (tmp_path / "bf.toml").write_text(text)
+    (tmp_path / "bf.csv").write_bytes(BF_LOG.read_bytes())
+    return tmp_path / "bf.csv"
+
+
+def px4_twin(tmp_path: Path, rate_scale: int = 1, source: Path = BF_LOG) -> Path:
+    """A PX4 v1.15 ULog with the signals and gains of ``source`` (every ``rate_scale``-th row)."""
     from quadtune.data.recording import load_recording
     from quadtune.firmware.betaflight import BF_SCALES
     from quadtune.model.geometry import get_layout
 
-    rec = load_recording(BF_LOG)
+    rec = load_recording(source)
     df = rec.data.iloc[::rate_scale].reset_index(drop=True)
     native = rec.meta["fc"]["native"]
     t_us = np.round(df["t"].to_numpy() * 1e6).astype(np.int64) + 1_000_000
@@ -135,7 +150,8 @@ def px4_twin(tmp_path: Path, rate_scale: int = 1) -> Path:
                        f"{name}_I": native[f"i_{axis}"] * i_bf * per,
                        f"{name}_D": native[f"d_{axis}"] * BF_SCALES["d"] * per,
                        f"{name}_K": 1.0, f"{name}_FF": 0.0})
-    params.update({"MC_ROLL_P": 6.5, "MC_PITCH_P": 6.5, "MC_YAW_P": 2.8})
+    params.update({"MC_ROLL_P": 6.5, "MC_PITCH_P": 6.5, "MC_YAW_P": 2.8, "MC_RR_INT_LIM": 0.3,
+                   "MC_PR_INT_LIM": 0.3, "MC_YR_INT_LIM": 0.25})
     lay = get_layout("px4_quad_x")
     for i, ((x, y), spin) in enumerate(zip(lay.directions, lay.spins)):
         params.update({f"CA_ROTOR{i}_PX": 0.1 * x, f"CA_ROTOR{i}_PY": 0.1 * y,
@@ -193,20 +209,24 @@ def test_a_px4_log_is_not_written_as_a_betaflight_file(tmp_path):
 @pytest.mark.slow
 def test_px4_twin_finds_the_betaflight_plant_and_writes_px4_params_in_range(tmp_path):
     pytest.importorskip("pyulog")
+    from quadtune.app.log_firmware import LOG_FIRMWARES
     from quadtune.app.log_tune import tune_flight_log
-    from quadtune.firmware.betaflight import BF_SCALES
     from quadtune.firmware.px4 import ADAPTER
 
-    bf = tune_flight_log(BF_LOG, tmp_path / "bf")
-    px4 = tune_flight_log(px4_twin(tmp_path), tmp_path / "px4")
+    source = bf_as_px4_limits(tmp_path)
+    bf = tune_flight_log(source, tmp_path / "bf")
+    px4 = tune_flight_log(px4_twin(tmp_path, source=source), tmp_path / "px4")
     rb = json.loads((tmp_path / "bf" / "report.json").read_text())
     rp = json.loads((tmp_path / "px4" / "report.json").read_text())
     assert rp["firmware"] == "px4@1.15" and rp["log_rate_hz"] == pytest.approx(500, rel=1e-3)
     for axis in AXES:
         fb, fp = rb["rate_fit"]["axes"][axis], rp["rate_fit"]["axes"][axis]
         # the same motors and gyro (float32 in the ULog): the same plant per unit axis command
-        for name in ("b", "tau", "d"):
-            assert fp["parameters"][name]["value"] == pytest.approx(
+        # (up to the yaw command's sign: the Betaflight fit may read the props' direction from
+        # the yaw PID terms, then its k_mix changes sign with it)
+        sign = math.copysign(1.0, rp["axes"][axis]["k_mix"] * rb["axes"][axis]["k_mix"])
+        for name, s in (("b", sign), ("tau", 1.0), ("d", 1.0)):
+            assert s * fp["parameters"][name]["value"] == pytest.approx(
                 fb["parameters"][name]["value"], rel=1e-4, abs=1e-6), (axis, name)
         # per unit of controller output: a unit PX4 torque setpoint is m_axis x pidSum / 1000
         gain_bf = rb["axes"][axis]["k_mix"] * fb["parameters"]["b"]["value"]
@@ -214,21 +234,33 @@ def test_px4_twin_finds_the_betaflight_plant_and_writes_px4_params_in_range(tmp_
         assert gain_px4 == pytest.approx(gain_bf * MIX_PX4[axis], rel=1e-3)
         assert rp["axes"][axis]["validation"]["credible"] == rb["axes"][axis]["validation"][
             "credible"]
-    # the same tuning problem in other units: the tuned gains agree after the conversion (the
-    # optimisers differ by the output limit, BF pidsum_limit 500 vs PX4's unit torque, and by
-    # the rounding; yaw, not tuned on either, is left out)
-    for axis in ("roll", "pitch"):
+    # nearly the same tuning problem in other units: the same axes pass their checks, and the
+    # tuned gains agree after the conversion up to what the spec sets in controller units (the
+    # I term's disturbance step is 100 units: a PID sum of 100, a PX4 torque setpoint of 0.1 =
+    # 141 PID sum), Betaflight's whole-unit rounding and the optimiser's path
+    compared = 0
+    for axis in AXES:
+        checks = rb["axes"][axis].get("tune", {}).get("checks", {})
+        assert checks == rp["axes"][axis].get("tune", {}).get("checks", {}), axis
+        if not checks or not all(checks.values()):
+            continue                  # at the gain floor on this log: nothing to compare
+        compared += 1
         per = 1000.0 * MIX_PX4[axis] * math.pi / 180.0       # PID sum per deg/s / PX4 per rad/s
-        for term, scale in (("p", BF_SCALES["p"]), ("i", BF_SCALES["i"]), ("d", BF_SCALES["d"])):
+        for term, scale in LOG_FIRMWARES["betaflight"].scales(axis).items():
             k = rp["file_values"][f"MC_{axis.upper()}RATE_K"]
             px4_value = k * rp["file_values"][f"MC_{axis.upper()}RATE_{term.upper()}"]
             bf_value = rb["proposed_native"][axis][term] * scale / per
-            assert px4_value == pytest.approx(bf_value, rel=0.2), (axis, term)
+            assert px4_value == pytest.approx(bf_value, rel=0.3, abs=1e-4), (axis, term)
+    assert compared >= 1
     # every written value is a PX4 parameter of v1.14/v1.15's metadata, inside its range
     specs = {s.name: s for a in AXES for s in ADAPTER.specs(a).values()}
     values = rp["file_values"]
     assert values and {f"{r}_{t}" for r in ("MC_ROLLRATE", "MC_PITCHRATE", "MC_YAWRATE")
                        for t in ("P", "I", "D", "K")} <= set(values)
+    # what the log cannot identify is kept from the log: angle P, integrator limits, D cutoff
+    for name, flown in (("MC_ROLL_P", 6.5), ("MC_YAW_P", 2.8), ("MC_RR_INT_LIM", 0.3),
+                        ("MC_YR_INT_LIM", 0.25), ("IMU_DGYRO_CUTOFF", 100.0)):
+        assert values[name] == pytest.approx(flown, rel=1e-5), name
     for name, value in values.items():
         spec = specs.get(name)
         if spec is None:

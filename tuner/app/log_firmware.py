@@ -28,6 +28,8 @@ become the firmware's parameter values. The tuner (:mod:`quadtune.tuning.rate_tu
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from quadtune.model import InputError
@@ -56,6 +58,7 @@ _PX4_UNIT = {"p": 1e-4, "i": 1e-4, "d": 1e-5}    # PX4 value per tuner unit (K f
 _PX4_OUTPUT_LIMIT = 1000.0     # controller units: a unit torque setpoint is the allocator's range
 _PX4_DGYRO_DEFAULT_HZ = 30.0   # IMU_DGYRO_CUTOFF default (imu_gyro_parameters.c, v1.14)
 _PX4_AXIS = {"roll": "MC_ROLLRATE", "pitch": "MC_PITCHRATE", "yaw": "MC_YAWRATE"}
+_PX4_INT_LIM = {"roll": "MC_RR_INT_LIM", "pitch": "MC_PR_INT_LIM", "yaw": "MC_YR_INT_LIM"}
 _PX4_ANGLE = {"roll": "MC_ROLL_P", "pitch": "MC_PITCH_P", "yaw": "MC_YAW_P"}
 _PX4_ANGLE_DEFAULT = {"roll": 6.5, "pitch": 6.5, "yaw": 2.8}   # mc_att_control_params.c
 _PX4_PER_RAD = 1000.0 / DEG_PER_RAD   # controller units per (torque_sp per rad/s), per deg/s
@@ -153,6 +156,11 @@ class LogFirmware:
     def params(self, native: dict):
         """The log's parameters for the normalisation and the file (None: the geometry's)."""
         return None
+
+    def vehicle_for_file(self, vehicle, native: dict, norm):
+        """The vehicle handed to :func:`~quadtune.firmware.propose.propose`: its FC settings
+        replaced by the log's where the file would otherwise take them from the vehicle."""
+        return vehicle
 
     def version_problem(self, fc: dict, firmware: str):
         """A reason not to flash when the log's firmware differs from the file's, or None."""
@@ -299,6 +307,15 @@ class Px4Log(LogFirmware):
 
     def params(self, native):
         return {k: v for k, v in native.items() if k.startswith(("CA_", "THR_MDL_FAC"))} or None
+
+    def vehicle_for_file(self, vehicle, native, norm):
+        """The log's ``MC_*R_INT_LIM`` [torque setpoint] kept (the file writes the vehicle's
+        ``[fc] i_limit_nm`` over the torque per unit setpoint)."""
+        limits = [native.get(name) for name in _PX4_INT_LIM.values()]
+        if any(v is None for v in limits):
+            return vehicle
+        i_limit = [float(v) * norm.torque_per_command[a] for v, a in zip(limits, _PX4_AXIS)]
+        return replace(vehicle, fc={**vehicle.fc, "i_limit_nm": i_limit})
 
     def version_problem(self, fc, firmware):
         version = str(fc.get("firmware_version", ""))

@@ -216,7 +216,8 @@ def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
             reasons.append(f"{axis}: the gain b ({a.b:.4g} deg/s^2) is not determined (its "
                            "interval includes 0). To fix: fly stick snaps on this axis")
         b_iv = (max(b_iv[0], _B_FLOOR * abs(a.b)), max(b_iv[1], abs(a.b)))
-        plants = corners(b_iv, iv.tau, iv.d, iv.lag, k=k_mix)
+        # |b| on the corners, so k carries b's sign too: the loop gain k b is positive here
+        plants = corners(b_iv, iv.tau, iv.d, iv.lag, k=k_mix * math.copysign(1.0, a.b))
         box = getattr(bounds, axis)
         high = {k: box[f"rate_{k}"].high / (desc.physical_scale(axis, k, norm)
                                             * desc.tuner_unit[k]) for k in "pid"}
@@ -257,7 +258,7 @@ def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
                                  rate_d=gains[a].get("d", 0.0) * desc.physical_scale(a, "d", norm),
                                  d_cutoff_hz=proposed_filter[0][1],
                                  rate_ff=desc.rate_ff(native, a, norm)) for a in AXES])
-        fw_file = propose(vehicle, phys, firmware, params,
+        fw_file = propose(desc.vehicle_for_file(vehicle, native, norm), phys, firmware, params,
                           note="from flight log " + Path(path).name)
         reasons += [f"{p.parameter} = {p.value} {p.range}: {p.reason}" for p in fw_file.problems]
         problem = desc.version_problem(fc, firmware)
