@@ -14,7 +14,7 @@ import casadi as ca
 import numpy as np
 
 from . import dynamics as dyn
-from .compile import compiled as compile_function
+from .c_rollout import loop_rollout
 from .controller import (CONTROLLER_STATES, D_TERMS, FC_NAMES, GAIN_NAMES, YAW_TORQUE_STATE,
                          FCConfig, Gains, fc_update)
 from .errors import InputError
@@ -218,6 +218,7 @@ class ClosedLoop:
         self.step = self._build(with_delta=False)
         self._rollouts = {}
         self._loop_break = None
+        self._splits = {}
 
     def loop_break_step(self) -> ca.Function:
         """``(x, sp, p, gains, fc, delta[3]) -> (x_next, y)`` with ``delta`` [N m] added to the
@@ -285,19 +286,54 @@ class ClosedLoop:
         """Number of states."""
         return len(self.state_names)
 
+    def held_split(self, disturbance: bool = False) -> tuple[ca.Function, ca.Function]:
+        """The step with the work on its held inputs taken out, for rollouts.
+
+        Parameters
+        ----------
+        disturbance : bool
+            Split :meth:`loop_break_step` (one more held input ``delta``) instead of :attr:`step`.
+
+        Returns
+        -------
+        prep : casadi.Function
+            ``(p, gains, fc) -> c``: every part of the step that depends on the physical
+            parameters, gains and FC settings only, evaluated once per rollout.
+        core : casadi.Function
+            ``(x, sp, c[, delta]) -> (x_next, y)``: the rest; ``core(x, sp, prep(p, gains, fc))``
+            is :attr:`step` (or :meth:`loop_break_step` with ``disturbance``).
+        """
+        key = bool(disturbance)
+        if key not in self._splits:
+            step = self.loop_break_step() if disturbance else self.step
+            ins = step.sx_in()
+            outs = step.call(ins)
+            ret, syms, held = ca.extract_parametric(outs, ins[2:5], {"extract_trivial": True})
+            c = ca.vertcat(*syms)
+            tag = "_disturbed" if disturbance else ""
+            core = ca.Function(f"closed_loop_core{tag}", [ins[0], ins[1], c] + ins[5:],
+                               [ca.densify(e) for e in ret],
+                               ["x", "sp", "c"] + step.name_in()[5:], ["x_next", "y"],
+                               {"cse": True})
+            prep = ca.Function(f"closed_loop_prep{tag}", ins[2:5], [ca.densify(ca.vertcat(*held))],
+                               ["p", "gains", "fc"], ["c"], {"cse": True})
+            self._splits[key] = prep, core
+        return self._splits[key]
+
     def rollout(self, n_steps: int, compiled: bool = False, disturbance: bool = False) -> ca.Function:
         """``(x0, sp[4 x N], p, gains, fc) -> (X[nx x N], Y[ny x N])`` over ``n_steps`` periods.
 
         Column ``k`` of ``X`` is the state after step ``k``; column ``k`` of ``Y`` the outputs at
         the start of step ``k`` (time ``k dt``). Parameters, gains and FC settings are held over
-        the rollout.
+        the rollout: their share of the step (:meth:`held_split`) is computed once.
 
         Parameters
         ----------
         n_steps : int
         compiled : bool
-            Generate C, compile and load it (cached on disk; falls back to the plain function
-            without a compiler).
+            Generate C (one loop over the step, :func:`model.c_rollout.loop_rollout`), compile and
+            load it (cached on disk; falls back to the plain function without a compiler). The
+            compiled rollout has no derivatives.
         disturbance : bool
             One more input ``delta[3]`` [N m], held: a torque disturbance added to the FC's
             torque commands before the mixer (:meth:`loop_break_step`) from the first step on.
@@ -305,14 +341,18 @@ class ClosedLoop:
         key = (int(n_steps), bool(compiled), bool(disturbance))
         if key not in self._rollouts:
             n = int(n_steps)
-            step = self.loop_break_step() if disturbance else self.step
-            ins = [ca.MX.sym(name, step.size1_in(i), n if name == "sp" else 1)
-                   for i, name in enumerate(step.name_in())]
-            xs, ys = step.mapaccum(n)(*ins)
+            prep, core = self.held_split(disturbance)
             names = ["x0", "sp", "p", "gains", "fc"] + (["delta"] if disturbance else [])
-            f = ca.Function(f"closed_loop_rollout_{n}{'_disturbed' if disturbance else ''}", ins,
-                            [xs, ys], names, ["X", "Y"])
-            self._rollouts[key] = compile_function(f) if compiled else f
+            name = f"closed_loop_rollout_{n}{'_disturbed' if disturbance else ''}"
+            f = loop_rollout(name, prep, core, n, names) if compiled else None
+            if f is None:
+                step = self.loop_break_step() if disturbance else self.step
+                ins = [ca.MX.sym(nm, step.size1_in(i), n if nm == "sp" else 1)
+                       for i, nm in enumerate(step.name_in())]
+                c = prep(*ins[2:5])
+                xs, ys = core.mapaccum(n)(ins[0], ins[1], c, *ins[5:])
+                f = ca.Function(name, ins, [xs, ys], names, ["X", "Y"])
+            self._rollouts[key] = f
         return self._rollouts[key]
 
     def initial_state(self, params: PhysicalParams, thrust=None) -> np.ndarray:

@@ -1,0 +1,207 @@
+"""A rollout compiled as one C loop over the per-step function, cached on disk.
+
+CasADi's ``mapaccum`` is a tower of nested unrolled blocks: generated as C it copies every
+step's outputs once per level and stacks the held inputs once per step, which costs more than
+the step's own arithmetic. :func:`loop_rollout` generates the C of a ``prep`` function (the
+held inputs' work, run once) and a ``core`` step, adds a plain ``for`` loop that feeds each
+step's state to the next and writes the outputs in place, compiles it and loads it with
+``casadi.external``: the same arithmetic as ``core.mapaccum`` on ``prep``'s output, with no
+copies. The loaded function has no derivatives (for checks and simulation; differentiate the
+uncompiled rollout).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import threading
+import warnings
+from pathlib import Path
+
+import casadi as ca
+
+from .compile import DEFAULT_FLAGS, cache_dir, compiler_available
+
+__all__ = ["loop_rollout"]
+
+LINK_FLAGS = ("-shared", "-Wl,-Bsymbolic")
+"""Link flags: calls from the loop to the step bind inside the library (no interposition by a
+same-named step of another loaded library)."""
+_warned = set()
+
+_WRAPPER = """
+/* {name}: {n} steps of {core} with {prep} evaluated once (written by quadtune.model.c_rollout) */
+static const casadi_int {name}_s_in[{n_in}][3] = {{{sp_in}}};
+static const casadi_int {name}_s_out[2][3] = {{{sp_out}}};
+static const char* {name}_names_in[{n_in}] = {{{names_in}}};
+static const char* {name}_names_out[2] = {{{names_out}}};
+
+CASADI_SYMBOL_EXPORT int {name}(const casadi_real** arg, casadi_real** res, casadi_int* iw,
+                                casadi_real* w, int mem) {{
+  const casadi_real** a = arg + {n_in};
+  casadi_real** r = res + 2;
+  casadi_real *c = w, *xa = w + {nc}, *xb = xa + {nx}, *wk = xb + {nx};
+  const casadi_real* xk = arg[0];
+  casadi_int k;
+{prep_args}
+  r[0] = c;
+  if ({prep}(a, r, iw, wk, 0)) return 1;
+  for (k = 0; k < {n}; ++k) {{
+    casadi_real* xn = res[0] ? res[0] + k * {nx} : ((k & 1) ? xb : xa);
+    a[0] = xk;
+    a[1] = arg[1] ? arg[1] + k * {nsp} : 0;
+    a[2] = c;
+{extra_args}
+    r[0] = xn;
+    r[1] = res[1] ? res[1] + k * {ny} : 0;
+    if ({core}(a, r, iw, wk, 0)) return 1;
+    xk = xn;
+  }}
+  return 0;
+}}
+
+CASADI_SYMBOL_EXPORT casadi_int {name}_n_in(void) {{ return {n_in}; }}
+CASADI_SYMBOL_EXPORT casadi_int {name}_n_out(void) {{ return 2; }}
+CASADI_SYMBOL_EXPORT const casadi_int* {name}_sparsity_in(casadi_int i) {{
+  return (i >= 0 && i < {n_in}) ? {name}_s_in[i] : 0;
+}}
+CASADI_SYMBOL_EXPORT const casadi_int* {name}_sparsity_out(casadi_int i) {{
+  return (i >= 0 && i < 2) ? {name}_s_out[i] : 0;
+}}
+CASADI_SYMBOL_EXPORT const char* {name}_name_in(casadi_int i) {{
+  return (i >= 0 && i < {n_in}) ? {name}_names_in[i] : 0;
+}}
+CASADI_SYMBOL_EXPORT const char* {name}_name_out(casadi_int i) {{
+  return (i >= 0 && i < 2) ? {name}_names_out[i] : 0;
+}}
+CASADI_SYMBOL_EXPORT int {name}_work(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw,
+                                     casadi_int* sz_w) {{
+  if (sz_arg) *sz_arg = {sz_arg};
+  if (sz_res) *sz_res = {sz_res};
+  if (sz_iw) *sz_iw = {sz_iw};
+  if (sz_w) *sz_w = {sz_w};
+  return 0;
+}}
+"""
+
+
+def _dense(f: ca.Function, io: str, i: int) -> bool:
+    sp = f.sparsity_in(i) if io == "in" else f.sparsity_out(i)
+    return sp.is_dense()
+
+
+def loop_rollout(name: str, prep: ca.Function, core: ca.Function, n_steps: int,
+                 names_in, names_out=("X", "Y"), flags=DEFAULT_FLAGS, cc: str | None = None):
+    """Compile ``n_steps`` of ``core`` as a C loop; None when no compiler works.
+
+    Parameters
+    ----------
+    name : str
+        Name of the loaded function (a C identifier).
+    prep : casadi.Function
+        ``(h_1, ..., h_m) -> c``: the work on the held inputs, evaluated once.
+    core : casadi.Function
+        ``(x, u, c, e_1, ..., e_j) -> (x_next, y)``, all dense: ``u`` is one column of the
+        per-step input, ``e_i`` are further held inputs passed to every step unchanged.
+    n_steps : int
+        Number of steps.
+    names_in : sequence of str
+        Names of the result's inputs ``(x0, U, h_1..h_m, e_1..e_j)``.
+    names_out : pair of str
+        Names of the result's outputs ``(X, Y)``.
+    flags : sequence of str
+        Compiler flags.
+    cc : str, optional
+        Compiler command (default ``$CC`` or ``gcc``).
+
+    Returns
+    -------
+    casadi.Function or None
+        ``(x0, U[nu x N], h_1..h_m, e_1..e_j) -> (X[nx x N], Y[ny x N])`` with column ``k`` of
+        ``X`` the state after step ``k`` and of ``Y`` the outputs of step ``k`` (as
+        ``core.mapaccum(N)`` on ``prep``'s output).
+    """
+    cc = cc or os.environ.get("CC", "gcc")
+    if not compiler_available(cc):
+        _warn_once(f"no C compiler '{cc}' found; using the uncompiled CasADi function")
+        return None
+    n = int(n_steps)
+    m, j = prep.n_in(), core.n_in() - 3
+    n_in = 2 + m + j
+    if len(names_in) != n_in or core.n_out() != 2 or prep.n_out() != 1:
+        raise ValueError(f"{name}: expected {n_in} input names, a 2-output core, a 1-output prep")
+    if not all(_dense(f, io, i) for f in (prep, core) for io in ("in", "out")
+               for i in range(f.n_in() if io == "in" else f.n_out())):
+        raise ValueError(f"{name}: prep and core need dense inputs and outputs")
+    nx, nsp, nc, ny = core.nnz_in(0), core.nnz_in(1), core.nnz_in(2), core.nnz_out(1)
+    if core.nnz_out(0) != nx or prep.nnz_out(0) != nc:
+        raise ValueError(f"{name}: core's state and prep's output must match core's inputs")
+    sizes = [(core.size1_in(0), 1), (nsp, n)] + [prep.size_in(i) for i in range(m)]
+    sizes += [core.size_in(3 + i) for i in range(j)]
+    q = lambda s: '"' + s + '"'  # noqa: E731
+    prep_args = "\n".join(f"  a[{i}] = arg[{2 + i}];" for i in range(m))
+    extra_args = "\n".join(f"    a[{3 + i}] = arg[{2 + m + i}];" for i in range(j))
+    wrapper = _WRAPPER.format(
+        name=name, n=n, core=core.name(), prep=prep.name(), n_in=n_in, nx=nx, nsp=nsp, nc=nc,
+        ny=ny, prep_args=prep_args, extra_args=extra_args,
+        sp_in=", ".join(f"{{{r}, {c}, 1}}" for r, c in sizes),
+        sp_out=f"{{{nx}, {n}, 1}}, {{{ny}, {n}, 1}}",
+        names_in=", ".join(map(q, names_in)), names_out=", ".join(map(q, names_out)),
+        sz_arg=n_in + max(prep.sz_arg(), core.sz_arg()),
+        sz_res=2 + max(prep.sz_res(), core.sz_res()),
+        sz_iw=max(prep.sz_iw(), core.sz_iw()),
+        sz_w=nc + 2 * nx + max(prep.sz_w(), core.sz_w()))
+    cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+    cg.add(prep)
+    cg.add(core)
+    code = cg.dump() + wrapper
+    lib = _library(name, code, tuple(flags), cc)
+    return None if lib is None else ca.external(name, str(lib))
+
+
+def _library(name: str, code: str, flags, cc: str):
+    """The cached shared library of ``code`` (compiled when missing; None when that fails)."""
+    key = hashlib.sha256((code + " ".join(flags) + " ".join(LINK_FLAGS) + ca.__version__
+                          + _cpu_id()).encode()).hexdigest()[:16]
+    out_dir = cache_dir()
+    lib = out_dir / f"{name}_{key}.so"
+    if lib.exists():
+        return lib
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tag = f"{os.getpid()}.{threading.get_ident()}"
+    with tempfile.TemporaryDirectory(prefix="quadtune_loop_") as tmp:
+        src, obj, tmp_lib = (Path(tmp) / f"{name}.{ext}" for ext in ("c", "o", "so"))
+        src.write_text(code)
+        proc = subprocess.run([cc, *flags, "-c", str(src), "-o", str(obj)],
+                              capture_output=True, text=True)
+        if proc.returncode == 0:  # linked without -ffast-math (no flush-to-zero start-up code)
+            proc = subprocess.run([cc, *LINK_FLAGS, str(obj), "-o", str(tmp_lib), "-lm"],
+                                  capture_output=True, text=True)
+        if proc.returncode != 0:
+            _warn_once(f"compiling {name} failed ({proc.stderr.strip()[:200]}); "
+                       "using the uncompiled CasADi function")
+            return None
+        partial = out_dir / f".{lib.name}.{tag}"
+        shutil.copyfile(tmp_lib, partial)
+        os.replace(partial, lib)
+    return lib
+
+
+def _cpu_id() -> str:
+    """Processor model and features: libraries built with -march=native are CPU-specific."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+        keep = [ln for ln in lines if ln.startswith(("model name", "flags", "Features"))][:2]
+    except OSError:
+        keep = []
+    return platform.machine() + platform.processor() + "".join(keep)
+
+
+def _warn_once(msg: str) -> None:
+    if msg not in _warned:
+        _warned.add(msg)
+        warnings.warn(msg, RuntimeWarning, stacklevel=3)
