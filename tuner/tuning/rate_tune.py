@@ -21,7 +21,9 @@ every corner to phase margin >= ``MIN_PHASE_MARGIN_DEG``, gain margin >= ``MIN_G
 inside the logged motor headroom, and the D-term noise at the motors (the measured gyro PSD
 through ``kd s F``) at most ``1 + max_d_noise_growth`` times that of the gains that flew.
 Nelder-Mead on the log of the gains with exact penalties, from the flown gains; the result is
-re-checked without penalties (:attr:`RateAxisTune.checks`).
+re-checked without penalties (:attr:`RateAxisTune.checks`). The stand path's trust region holds
+here too: each gain stays within ``TRUST_FACTOR`` of the flown one, and I keeps at least
+``RATE_I_MIN_FRACTION`` of it (a step measures little of the disturbance rejection I is for).
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ from scipy.signal import lfilter
 
 from quadtune.analysis.filters import chain_response
 from quadtune.analysis.noise import band_rms
+from quadtune.tuning.defaults import RATE_I_MIN_FRACTION, TRUST_FACTOR
 from quadtune.tuning.margins import margins_from_response
 
 __all__ = ["RateAxisPlant", "PidGains", "RateAxisTune", "corners", "closed_loop_step",
@@ -336,7 +339,14 @@ def tune_rate_axis(axis: str, plants: list[RateAxisPlant], flown: PidGains, *,
     names = ("p", "i", "d") if use_d else ("p", "i")
     start_native = {"p": flown.kp / scales["p"], "i": flown.ki / scales["i"],
                     "d": flown.kd / scales["d"] if scales["d"] else 0.0}
-    lo = {n: GAIN_FLOOR for n in names}
+    # the trust region of the stand path: the identification is trusted within TRUST_FACTOR
+    # of the flown gains, and I keeps RATE_I_MIN_FRACTION of its integral action
+    firmware_high = dict(high)
+    lo = {n: max(GAIN_FLOOR, start_native[n] / TRUST_FACTOR) for n in names}
+    lo["i"] = max(lo["i"], RATE_I_MIN_FRACTION * start_native["i"])
+    high = {n: (min(high[n], start_native[n] * TRUST_FACTOR) if start_native.get(n, 0) > 0
+                else high[n]) for n in high}
+    high = {n: max(high[n], lo.get(n, 0.0)) for n in high}
 
     def pid_of(x):
         g = {n: float(np.clip(math.exp(v), lo[n], high[n])) for n, v in zip(names, x)}
@@ -397,7 +407,7 @@ def tune_rate_axis(axis: str, plants: list[RateAxisPlant], flown: PidGains, *,
               "gain_margin": w["gm"] >= min_gain_margin_db - 1e-6,
               "motor_headroom": w["peak"] <= pid_sum_limit * (1 + 1e-6),
               "d_noise": w["noise"] <= noise_cap * (1 + 1e-6) or noise_flown == 0 == w["noise"],
-              "in_range": all(0 <= native[n] <= high[n] for n in native),
+              "in_range": all(0 <= native[n] <= firmware_high[n] for n in native),
               "responds": w["reach"] >= MIN_REACH}
     return RateAxisTune(axis=axis, native=native, pid=pid, itae_worst=w["itae"],
                         itae_flown=itae_flown, phase_margin_deg=w["pm"], gain_margin_db=w["gm"],
