@@ -119,7 +119,9 @@ def flight():
 
 @pytest.fixture(scope="module")
 def fitted(flight):
-    return fit_rate_loop(flight)
+    """The model without the disturbance observer (the constant bias ``c`` is then fitted) and
+    without the yaw spin-up torque: the structure of the simulation."""
+    return fit_rate_loop(flight, observer=False, spin_up=False)
 
 
 # --------------------------------------------------------------------------------------------
@@ -214,16 +216,18 @@ def test_discretisation_agrees_with_an_ode_solver():
     t_u = np.arange(u.size) * dt
     problem = RateProblem(n, n_buf)
     data = problem.data(command_history(u, 0, n, n_buf), np.zeros(n + 1), np.zeros(n), np.ones(n),
-                        dt)
-    for b, tau, d, a, c in [(2e4, 0.02, 0.0073, 3.0, 50.0), (1e4, 0.03, 0.0, 5.0, -20.0),
-                            (8e3, 0.015, 0.006, 0.0, 0.0)]:
+                        dt, obs=False)
+    for b, tau, d, a, c, k in [(2e4, 0.02, 0.0073, 3.0, 50.0, 0.0),
+                               (1e4, 0.03, 0.0, 5.0, -20.0, 3e3),
+                               (8e3, 0.015, 0.006, 0.0, 0.0, -2e3)]:
         def rhs(t, x):
             u_d = np.interp(t - d, t_u, u, left=u[0])
-            return [b * x[1] - a * x[0] + c, (u_d - x[1]) / tau]
+            return [(b - k) * x[1] + k * u_d - a * x[0] + c, (u_d - x[1]) / tau]
 
         ref = solve_ivp(rhs, (0, n * dt), [0.0, u[0]], t_eval=t_u[1:n + 1], max_step=dt / 10,
                         rtol=1e-10, atol=1e-10).y[0]
-        y = problem.predict([b, tau, d, a, c], np.ones(len(PARAMETERS)), [0.0, u[0]], data)
+        y = problem.predict([b, tau, d, a, c, 1.0, k], np.ones(len(PARAMETERS)),
+                            [0.0, u[0], 0.0, 0.0], data)
         assert np.max(np.abs(y - ref)) < 1e-6 * np.max(np.abs(ref)) + 1e-4
 
 

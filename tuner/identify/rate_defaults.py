@@ -4,7 +4,9 @@ from __future__ import annotations
 
 __all__ = ["ARX_MAX_NA", "ARX_NB_CHOICES", "ARX_DELAY_STEPS", "ARX_MULTI_STEP_CANDIDATES",
            "ARX_DELAY_CANDIDATES",
-           "MIN_ERROR_REDUCTION", "MIN_AXIS_SPAN_DEG_S", "SNAP_RANGE_DEG_S", "INTERVAL_SIGMAS"]
+           "MIN_ERROR_REDUCTION", "MIN_AXIS_SPAN_DEG_S", "SNAP_RANGE_DEG_S", "INTERVAL_SIGMAS",
+           "OBSERVER_T_START_S", "OBSERVER_T_MIN_PERIODS", "OBSERVER_T_MAX_S",
+           "YAW_SIGN_MIN_CORRELATION"]
 
 ARX_MAX_NA = 3                   # output orders 1..3: integrator + motor lag + one filter pole
 ARX_NB_CHOICES = (2, 4, 8)       # input orders: a ramp, a lag, a short filter's impulse
@@ -15,3 +17,7 @@ MIN_ERROR_REDUCTION = 0.02       # the model's held-out error 2 % below each bas
 MIN_AXIS_SPAN_DEG_S = 200.0      # [deg/s] 5..95 % gyro span below this: too little excitation
 SNAP_RANGE_DEG_S = (200, 500)    # [deg/s] stick snaps that excite the rate loop without flips
 INTERVAL_SIGMAS = 2.0            # robust standard errors per side of the identification interval
+OBSERVER_T_START_S = 0.03       # [s] disturbance observer start: prop wash and gusts last 10s of ms
+OBSERVER_T_MIN_PERIODS = 2.0     # t_obs >= 2 log periods: shorter only differentiates gyro noise
+OBSERVER_T_MAX_S = 2.0           # [s] slower than this the observer is a constant bias
+YAW_SIGN_MIN_CORRELATION = 0.5  # |corr(PID sum, yaw command)| above this decides the spin sense

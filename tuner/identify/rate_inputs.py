@@ -16,9 +16,10 @@ from quadtune.model.geometry import allocation_matrix, get_layout, rotor_positio
 
 from quadtune.data.recording import Recording
 from quadtune.identify import defaults as D
+from quadtune.identify import rate_defaults as RD
 
 __all__ = ["AXES", "GYRO_COLUMNS", "source_of", "layout_of", "require_columns", "axis_commands",
-           "flying_spans"]
+           "yaw_spin_sign", "flying_spans"]
 
 AXES = ("roll", "pitch", "yaw")
 """Body axes, in the order of the allocation matrix rows 1..3."""
@@ -57,7 +58,9 @@ def axis_commands(rec: Recording, *, layout: str | None = None) -> dict[str, np.
     """Roll, pitch and yaw commands [1] from the motor commands through the layout's geometry.
 
     ``u_axis = sum_i a_i cmd_i / sum_i |a_i|`` with ``a`` the axis row of the allocation matrix
-    of unit-distance rotors and ``C_M = 1`` (see the module docstring).
+    of unit-distance rotors and ``C_M = 1`` (see the module docstring); the yaw command is
+    negated when the logged yaw PID sum shows the props spinning opposite to the layout
+    (:func:`yaw_spin_sign`).
 
     Parameters
     ----------
@@ -85,7 +88,46 @@ def axis_commands(rec: Recording, *, layout: str | None = None) -> dict[str, np.
     for row, axis in enumerate(AXES, start=1):
         a = alloc[row]
         out[axis] = cmd @ (a / np.abs(a).sum())
+    out["yaw"] = yaw_spin_sign(rec, out["yaw"]) * out["yaw"]
     return out
+
+
+def yaw_spin_sign(rec: Recording, u_yaw: np.ndarray) -> float:
+    """``-1`` when the rotors spin opposite to the layout's directions, judged from the FC's own
+    yaw PID sum, else ``+1``.
+
+    A flying FC's yaw PID sum (``term_{p,i,f}_yaw``, error-signed: its P term follows
+    ``r_sp - r``) accelerates the yaw rate positive, or the loop would diverge. Its mixer turns
+    that sum into the motor commands, with the sign set by Betaflight's ``yaw_motors_reversed``
+    (``src/main/flight/mixer.c``, ``mixTable``: ``scaledAxisPidYaw`` changes sign unless
+    ``yaw_motors_reversed``; betaflight/betaflight 4.2), which the 4.2 blackbox header does not
+    record. So when the layout's yaw command ``u_yaw`` correlates with the PID sum by less than
+    ``-YAW_SIGN_MIN_CORRELATION`` the props turn the other way (props out, or the motor
+    directions reversed): the command is negated so that the fitted ``b`` is the physical,
+    positive angular acceleration per unit command. Without PID-term columns, or with a weak
+    correlation, the layout is trusted (``+1``).
+
+    Parameters
+    ----------
+    rec : Recording
+        With the yaw PID terms when logged.
+    u_yaw : numpy.ndarray
+        The layout's yaw command [1], one value per sample.
+
+    Returns
+    -------
+    float
+    """
+    terms = [c for c in ("term_p_yaw", "term_i_yaw", "term_d_yaw", "term_f_yaw")
+             if c in rec.data.columns]
+    if "term_p_yaw" not in terms:
+        return 1.0
+    pid = rec.data[terms].to_numpy(dtype=float).sum(axis=1)
+    ok = np.isfinite(pid) & np.isfinite(u_yaw)
+    if np.count_nonzero(ok) < 3 or np.std(pid[ok]) == 0 or np.std(u_yaw[ok]) == 0:
+        return 1.0
+    corr = float(np.corrcoef(pid[ok], u_yaw[ok])[0, 1])
+    return -1.0 if corr < -RD.YAW_SIGN_MIN_CORRELATION else 1.0
 
 
 def flying_spans(rec: Recording, *, min_command: float = D.RATE_MIN_COMMAND,

@@ -3,13 +3,30 @@
 Per body axis, the plant seen by the rate controller is fitted as
 
     m'(t) = (u_axis(t - d) - m(t)) / tau          first-order motor lag behind a transport delay
-    w'(t) = b m(t) - a w(t) + c                  body rate w [deg/s]
+    w'(t) = (b - b_spin) m(t) + b_spin u_axis(t - d) - a w(t) + c + delta_j     body rate [deg/s]
 
 with ``b`` [deg/s^2 per unit command] the angular acceleration per unit of axis command (torque
 per unit command over inertia), ``tau`` [s] the motor time constant, ``d`` [s] the delay (it also
 takes in the gyro filters' lag and the logging offset), ``a`` [1/s] an optional aerodynamic
 damping and ``c`` [deg/s^2] an optional bias (trim torque: centre-of-gravity offset, motor
-mismatch).
+mismatch). ``b_spin`` (yaw only) is the torque that acts without the motor lag: the reaction
+torque of the rotors' spin-up (``J_rotor dOmega/dt``, proportional to ``u - m``) adds to the
+drag torque that follows the lagged speed; on roll and pitch the torque is thrust and
+``b_spin = 0``.
+
+The disturbance
+---------------
+``delta_j`` [deg/s^2] is a disturbance torque, constant over prediction window ``j`` and
+estimated from the gyro *before* the window only (as the ARX baseline uses the gyro before its
+window): a first-order observer with time constant ``t_obs`` (fitted) low-passes the model's
+one-step prediction errors from the measured gyro over the whole crop; at the window start
+their value over the one-step gain is frozen as ``delta_j``
+(:func:`quadtune.identify.rate_model.step_function`). Prop wash, gusts and a trim torque that
+changes with throttle and airspeed (a centre-of-gravity offset times the thrust) are what a
+constant ``c`` cannot follow; in closed loop the controller answers them with commands, so a
+model without them attributes the commanded acceleration to the disturbance and fits ``b`` low.
+The observer nests the old model: ``t_obs`` at its upper bound is a constant bias, and with it
+the constant ``c`` cancels, so ``c`` is not fitted when the observer is on.
 
 The axis command
 ----------------
@@ -83,6 +100,7 @@ from quadtune.model.errors import InputError, NumericalError
 from quadtune.data.recording import Recording
 from quadtune.identify import defaults as D
 from quadtune.identify import lsq
+from quadtune.identify import rate_defaults as RD
 from quadtune.identify.lsq import LsqResult, gauss_newton
 from quadtune.identify.rate_inputs import (AXES, GYRO_COLUMNS, axis_commands, flying_spans,
                                            layout_of, require_columns, source_of)
@@ -100,7 +118,8 @@ __all__ = ["AXES", "GYRO_COLUMNS", "PARAMETERS", "UNITS", "AxisRateFit", "RateFi
 def fit_rate_loop(rec: Recording, *, axes: Sequence[str] = AXES,
                   fit_fraction: float = D.RATE_FIT_FRACTION, horizon_s: float = D.RATE_HORIZON_S,
                   max_delay_s: float = D.RATE_MAX_DELAY_S, damping: bool = False,
-                  bias: bool = True, fixed: Mapping[str, float] | None = None,
+                  bias: bool = True, observer: bool = True, spin_up: bool = True,
+                  fixed: Mapping[str, float] | None = None,
                   layout: str | None = None, min_command: float = D.RATE_MIN_COMMAND,
                   edge_s: float = D.RATE_EDGE_S, max_iter: int = D.RATE_MAX_ITER) -> RateFitResult:
     """Fit gain, motor lag and delay of each rate axis to a flight log.
@@ -121,7 +140,15 @@ def fit_rate_loop(rec: Recording, *, axes: Sequence[str] = AXES,
     damping : bool
         Also fit the damping ``a`` [1/s] (else 0).
     bias : bool
-        Also fit the bias ``c`` [deg/s^2] (else 0).
+        Also fit the bias ``c`` [deg/s^2] (else 0). With the observer, the observer's disturbance
+        carries the bias (a constant ``c`` would cancel in it) and ``c`` stays 0.
+    observer : bool
+        Estimate a disturbance torque per window from the gyro before it and fit the observer's
+        time constant ``t_obs`` [s] (else no disturbance beyond the bias ``c``); see
+        :func:`quadtune.identify.rate_model.step_function`.
+    spin_up : bool
+        On yaw, also fit ``b_spin`` [deg/s^2 per unit command], the torque that acts without the
+        motor lag (the rotors' spin-up reaction); 0 on roll and pitch and when False.
     fixed : mapping of str -> float, optional
         Parameters held at given values (units of :data:`UNITS`), e.g. ``{"tau": 0.02}`` from a
         thrust stand; they are not fitted.
@@ -175,14 +202,17 @@ def fit_rate_loop(rec: Recording, *, axes: Sequence[str] = AXES,
         raise InputError(f"horizon_s = {horizon_s} s is shorter than two log periods "
                          f"({2e3 * dt:.3g} ms)", field="horizon_s")
     bounds = {"b": (-np.inf, np.inf), "tau": (max(0.5 * dt, D.RATE_TAU_MIN), D.RATE_TAU_MAX),
-              "d": (0.0, max_delay_s), "a": D.RATE_A_BOUNDS, "c": (-np.inf, np.inf)}
+              "d": (0.0, max_delay_s), "a": D.RATE_A_BOUNDS, "c": (-np.inf, np.inf),
+              "t_obs": (RD.OBSERVER_T_MIN_PERIODS * dt, RD.OBSERVER_T_MAX_S),
+              "b_spin": (-np.inf, np.inf)}
     for name, value in fixed.items():
         lo_b, hi_b = bounds[name]
         if not lo_b - D.RATE_FIXED_TOL <= value <= hi_b + D.RATE_FIXED_TOL:
             raise InputError(f"fixed {name} = {value} {UNITS[name]} is outside its range "
                              f"[{lo_b:.4g}, {hi_b:.4g}]", field=f"fixed.{name}")
     free = tuple(n for n in ("b", "tau", "d") + (("a",) if damping else ())
-                 + (("c",) if bias else ()) if n not in fixed)
+                 + (("c",) if bias and not observer else ()) + (("t_obs",) if observer else ())
+                 if n not in fixed)
 
     spans = [(i0, i1) for i0, i1 in flying_spans(rec, min_command=min_command, edge_s=edge_s,
                                                  layout=lay.name) if i1 - i0 > h]
@@ -222,15 +252,20 @@ def fit_rate_loop(rec: Recording, *, axes: Sequence[str] = AXES,
                              f"{GYRO_COLUMNS[axis]} or of {motors}", path=where,
                              field=GYRO_COLUMNS[axis])
         axis_data = _AxisData(g=g, u_hist=command_history(u, lo, hi - 1, n_buf), u0=float(u[lo]),
-                              reset=reset, w_fit=w_fit, w_val=w_val, dt=dt, h=h)
-        fits[axis], y = _fit_axis(axis, problem, axis_data, bounds, free, fixed, max_iter)
+                              reset=reset, w_fit=w_fit, w_val=w_val, dt=dt, h=h,
+                              observer=bool(observer))
+        free_axis = free + (("b_spin",) if spin_up and axis == "yaw" and "b_spin" not in fixed
+                            else ())
+        fits[axis], y = _fit_axis(axis, problem, axis_data, bounds, free_axis, fixed, max_iter)
         traces[axis] = RateTrace(t=t[lo:hi], g=g, y=y, starts=val_starts - lo)
     return RateFitResult(
         axes=fits, source=where, layout=lay.name, log_rate_hz=1.0 / dt, resampled=resampled,
         horizon_s=h * dt, horizon_samples=h, fit_fraction=float(fit_fraction),
         flying_s=[(float(t[i0]), float(t[i1 - 1])) for i0, i1 in spans],
         split_s=float(t[min(split, t.size - 1)]),
-        settings={"damping": bool(damping), "bias": bool(bias), "fixed": dict(fixed),
+        settings={"damping": bool(damping), "bias": bool(bias), "observer": bool(observer),
+                  "spin_up": bool(spin_up),
+                  "fixed": dict(fixed),
                   "max_delay_s": float(max_delay_s), "min_command": float(min_command),
                   "edge_s": float(edge_s)},
         wall_time_s=time.perf_counter() - t_start, traces=traces)
@@ -305,6 +340,7 @@ class _AxisData:
     w_val: np.ndarray          # (n,) 1 on periods of held-out windows
     dt: float                  # log period [s]
     h: int                     # periods per window
+    observer: bool = True      # the disturbance observer acts
 
 
 def _start(data: _AxisData, bounds, use_bias: bool, fixed) -> tuple[float, float, float, float]:
@@ -338,17 +374,19 @@ def _start(data: _AxisData, bounds, use_bias: bool, fixed) -> tuple[float, float
 def _fit_axis(axis: str, problem: RateProblem, data: _AxisData, bounds, free, fixed, max_iter):
     """Fit one axis; return its :class:`AxisRateFit` and the predictions (NaN at sample 0)."""
     b0, tau0, d0, c0 = _start(data, bounds, "c" in free, fixed)
-    nominal = {"b": b0 if b0 != 0 else 1.0, "tau": tau0, "d": d0, "a": 0.0, "c": c0}
+    nominal = {"b": b0 if b0 != 0 else 1.0, "tau": tau0, "d": d0, "a": 0.0, "c": c0,
+               "t_obs": RD.OBSERVER_T_START_S if data.observer else RD.OBSERVER_T_MAX_S,
+               "b_spin": 0.0}
     nominal.update(fixed)
     scale = np.array([abs(nominal["b"]), D.RATE_TAU_SCALE, D.RATE_D_SCALE, D.RATE_A_SCALE,
                       max(abs(nominal["c"]), D.RATE_C_SCALE_B_SHARE * abs(nominal["b"]),
-                          D.RATE_C_SCALE_MIN)])
+                          D.RATE_C_SCALE_MIN), RD.OBSERVER_T_START_S, abs(nominal["b"])])
     theta_all = np.array([nominal[n] for n in PARAMETERS]) / scale
     idx = [PARAMETERS.index(n) for n in free]
     lo = np.array([bounds[n][0] for n in free]) / scale[idx]
     hi = np.array([bounds[n][1] for n in free]) / scale[idx]
-    x0 = ca.DM([data.g[0], data.u0])
-    inputs = problem.data(data.u_hist, data.g, data.reset, data.w_fit, data.dt)
+    x0 = ca.DM([data.g[0], data.u0, 0.0, 0.0])
+    inputs = problem.data(data.u_hist, data.g, data.reset, data.w_fit, data.dt, data.observer)
     scale_dm = ca.DM(scale)
 
     def full(theta_free) -> ca.DM:

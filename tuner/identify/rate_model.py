@@ -17,9 +17,12 @@ from quadtune.identify import defaults as D
 __all__ = ["PARAMETERS", "UNITS", "discretise_function", "step_function", "RateData",
            "RateProblem", "command_history"]
 
-PARAMETERS = ("b", "tau", "d", "a", "c")
-"""Rate-loop parameters, in the order of the CasADi parameter vector."""
-UNITS = {"b": "deg/s^2 per unit command", "tau": "s", "d": "s", "a": "1/s", "c": "deg/s^2"}
+PARAMETERS = ("b", "tau", "d", "a", "c", "t_obs", "b_spin")
+"""Rate-loop parameters, in the order of the CasADi parameter vector (``t_obs``: time constant of
+the disturbance observer, see :func:`step_function`; ``b_spin``: the share of ``b`` that acts
+without the motor lag, see :func:`discretise_function`)."""
+UNITS = {"b": "deg/s^2 per unit command", "tau": "s", "d": "s", "a": "1/s", "c": "deg/s^2",
+         "t_obs": "s", "b_spin": "deg/s^2 per unit command"}
 """Unit of each parameter."""
 
 
@@ -30,9 +33,9 @@ def _expm_ramp(p, h):
     ``x(h) = Phi x(0) + G0 u0 + G1 s + E q`` with ``x = [w, m]``; the top rows of ``exp(M h)``
     for ``z = [w, m, u, s, 1]`` (Taylor series).
     """
-    b, tau, _, a, _ = (p[i] for i in range(len(PARAMETERS)))
+    b, tau, a, k = p[0], p[1], p[3], p[6]
     m = ca.SX.zeros(5, 5)
-    m[0, 0], m[0, 1], m[0, 4] = -a, b, 1
+    m[0, 0], m[0, 1], m[0, 2], m[0, 4] = -a, b - k, k, 1
     m[1, 1], m[1, 2] = -1 / tau, 1 / tau
     m[2, 3] = 1
     m = m * h
@@ -55,7 +58,10 @@ def discretise_function(n_buf: int) -> ca.Function:
 
         x[k+1] = Phi x[k] + sum_j W[:, j] u[k - j] + E c,   x = [w, m],  j = -1 .. n_buf - 1
 
-    with ``c`` the bias [deg/s^2]. Column 0 of ``W`` is ``j = -1``, the next sample, which only a
+    with ``c`` the bias [deg/s^2]. The rate sees ``(b - b_spin) m + b_spin u(t - d)``: ``b_spin``
+    is the torque that follows the delayed command without the lag (on yaw the reaction torque
+    of the rotors' spin-up, ``J_rotor dOmega/dt``, which is proportional to ``u - m``; 0 on roll
+    and pitch, where the torque is thrust and thrust follows the lagged speed). Column 0 of ``W`` is ``j = -1``, the next sample, which only a
     delay below one period reaches. Unlike a held command, the ramp makes the prediction, and the
     cost, continuously differentiable in ``d`` also where ``d`` crosses a whole number of
     periods (a held command puts kinks there that stall Gauss-Newton).
@@ -79,31 +85,49 @@ def discretise_function(n_buf: int) -> ca.Function:
 
 
 def step_function(block: int = D.RATE_BLOCK) -> ca.Function:
-    """``block`` log periods of the axis predictor: ``(x, v, g, reset, phi, e, c) -> (x_next, y)``.
+    """``block`` log periods of the axis predictor with its disturbance observer.
 
-    ``x = [w, m]`` (predicted rate [deg/s], motor-lag state [1]); per period (columns of
-    ``block``): ``v`` (2) the response to the delayed commands (``W`` times the command history),
-    ``g`` the measured rate at the period's start [deg/s], ``reset`` 1 at a window start (the
-    prediction restarts from ``g``) else 0; ``phi`` (2x2) and ``e`` (2) from
-    :func:`discretise_function`, ``c`` the bias [deg/s^2]. ``y`` holds the predicted rate at
-    the end of each period [deg/s].
+    ``(x, v, g, gn, reset, phi, e, c, k_obs, obs) -> (x_next, y)`` with the state
+    ``x = [w, m, rho, delta]``: predicted rate [deg/s], motor-lag state [1], the observer's
+    low-passed one-step residual [deg/s] and the disturbance held over the current window
+    [deg/s^2]. Per period (columns of ``block``): ``v`` (2) the response to the delayed commands
+    (``W`` times the command history), ``g`` and ``gn`` the measured rate at the period's start
+    and end [deg/s], ``reset`` 1 at a window start else 0; ``phi`` (2x2) and ``e`` (2) from
+    :func:`discretise_function`, ``c`` the bias [deg/s^2], ``k_obs = exp(-dt / t_obs)`` the
+    observer's pole and ``obs`` 1 to use the observer (0: ``delta = 0``).
+
+    The observer runs over the whole crop on the measured gyro only: each period's one-step
+    prediction from the measured ``g`` misses ``gn`` by the unmodelled acceleration times
+    ``e[0]``; ``rho`` low-passes that miss with time constant ``t_obs``. At a window start the
+    disturbance ``delta = rho / e[0]`` (from samples up to the start, none after it) is frozen
+    and acts over the window like the bias: a constant disturbance torque per window (prop
+    wash, gusts, a throttle-dependent trim torque). ``y`` holds the predicted rate at the end of
+    each period [deg/s].
     """
-    x = ca.SX.sym("x", 2)
+    x = ca.SX.sym("x", 4)
     v = ca.SX.sym("v", 2, block)
     g = ca.SX.sym("g", 1, block)
+    gn = ca.SX.sym("gn", 1, block)
     reset = ca.SX.sym("reset", 1, block)
     phi = ca.SX.sym("phi", 2, 2)
     e = ca.SX.sym("e", 2)
     c = ca.SX.sym("c")
-    w, m = x[0], x[1]
+    k_obs = ca.SX.sym("k_obs")
+    obs = ca.SX.sym("obs")
+    w, m, rho, delta = x[0], x[1], x[2], x[3]
     ys = []
     for k in range(block):
         w = reset[k] * g[k] + (1 - reset[k]) * w
-        w, m = (phi[0, 0] * w + phi[0, 1] * m + v[0, k] + e[0] * c,
-                phi[1, 0] * w + phi[1, 1] * m + v[1, k] + e[1] * c)
+        delta = reset[k] * obs * rho / e[0] + (1 - reset[k]) * delta
+        one_step = phi[0, 0] * g[k] + phi[0, 1] * m + v[0, k] + e[0] * c
+        rho = k_obs * rho + (1 - k_obs) * (gn[k] - one_step)
+        w, m = (phi[0, 0] * w + phi[0, 1] * m + v[0, k] + e[0] * (c + delta),
+                phi[1, 0] * w + phi[1, 1] * m + v[1, k] + e[1] * (c + delta))
         ys.append(w)
-    return ca.Function("rate_step", [x, v, g, reset, phi, e, c], [ca.vertcat(w, m), ca.hcat(ys)],
-                       ["x", "v", "g", "reset", "phi", "e", "c"], ["x_next", "y"])
+    return ca.Function("rate_step", [x, v, g, gn, reset, phi, e, c, k_obs, obs],
+                       [ca.vertcat(w, m, rho, delta), ca.hcat(ys)],
+                       ["x", "v", "g", "gn", "reset", "phi", "e", "c", "k_obs", "obs"],
+                       ["x_next", "y"])
 
 
 class RateProblem:
@@ -128,42 +152,47 @@ class RateProblem:
         rollout = step_function().mapaccum("rate_rollout", blocks)
         theta = ca.MX.sym("theta", len(PARAMETERS))
         scale = ca.MX.sym("scale", len(PARAMETERS))
-        x0 = ca.MX.sym("x0", 2)
+        x0 = ca.MX.sym("x0", 4)
         u_hist = ca.MX.sym("u_hist", n_buf + 1, self.padded)
         g = ca.MX.sym("g", 1, self.padded + 1)
         reset = ca.MX.sym("reset", 1, self.padded)
         weight = ca.MX.sym("weight", 1, self.padded)
         dt = ca.MX.sym("dt")
+        obs = ca.MX.sym("obs")
         p = theta * scale
         phi, w_in, e = discretise(p, dt)
         v = ca.mtimes(w_in, u_hist)
-        _, y = rollout(x0, v, g[:, :self.padded], reset, phi, e, p[PARAMETERS.index("c")])
+        k_obs = ca.exp(-dt / p[PARAMETERS.index("t_obs")])
+        _, y = rollout(x0, v, g[:, :self.padded], g[:, 1:], reset, phi, e,
+                       p[PARAMETERS.index("c")], k_obs, obs)
         r = ca.vec(weight * (y - g[:, 1:]))
-        ins = [theta, scale, x0, u_hist, g, reset, weight, dt]
-        names = ["theta", "scale", "x0", "u_hist", "g", "reset", "weight", "dt"]
+        ins = [theta, scale, x0, u_hist, g, reset, weight, dt, obs]
+        names = ["theta", "scale", "x0", "u_hist", "g", "reset", "weight", "dt", "obs"]
         self.predict_fn = ca.Function("rate_predict", ins, [y], names, ["y"])
         self.residual_fn = ca.Function("rate_residual", ins, [r], names, ["r"])
         self.residual_jacobian_fn = ca.Function("rate_residual_jacobian", ins,
                                                 [r, ca.jacobian(r, theta)], names, ["r", "J"])
 
-    def data(self, u_hist, g, reset, weight, dt) -> "RateData":
+    def data(self, u_hist, g, reset, weight, dt, obs: bool = True) -> "RateData":
         """The data inputs as CasADi matrices, padded to the block.
 
         ``u_hist`` (``n_buf + 1`` by ``n``, :func:`command_history`), ``reset`` and ``weight``
-        (``n``) per period, ``g`` (``n + 1``) per sample, ``dt`` [s]. Convert once: converting
-        numpy arrays costs more than a rollout.
+        (``n``) per period, ``g`` (``n + 1``) per sample, ``dt`` [s], ``obs`` whether the
+        disturbance observer acts (:func:`step_function`). Convert once: converting numpy arrays
+        costs more than a rollout.
         """
         extra = self.padded - self.n
         return RateData(u_hist=ca.DM(np.pad(u_hist, ((0, 0), (0, extra)))),
                         g=ca.DM(np.pad(g, (0, extra))[None, :]),
                         reset=ca.DM(np.pad(reset, (0, extra))[None, :]),
-                        weight=ca.DM(np.pad(weight, (0, extra))[None, :]), dt=ca.DM(dt))
+                        weight=ca.DM(np.pad(weight, (0, extra))[None, :]), dt=ca.DM(dt),
+                        obs=ca.DM(1.0 if obs else 0.0))
 
     def predict(self, theta, scale, x0, data: "RateData") -> np.ndarray:
         """Predicted rate [deg/s] at the end of each of the ``n`` periods.
 
         ``theta * scale`` are the parameters (:data:`PARAMETERS`, units of :data:`UNITS`),
-        ``x0 = [w, m]`` the start state.
+        ``x0 = [w, m, rho, delta]`` the start state (:func:`step_function`).
         """
         return self.predict_fn(theta, scale, x0, *data.inputs()).full().ravel()[:self.n]
 
@@ -187,10 +216,11 @@ class RateData:
     reset: ca.DM
     weight: ca.DM
     dt: ca.DM
+    obs: ca.DM
 
     def inputs(self) -> list:
         """The data inputs of the problem's functions, in their order (after theta, scale, x0)."""
-        return [self.u_hist, self.g, self.reset, self.weight, self.dt]
+        return [self.u_hist, self.g, self.reset, self.weight, self.dt, self.obs]
 
 
 def command_history(u: np.ndarray, lo: int, hi: int, n_buf: int) -> np.ndarray:
