@@ -12,17 +12,19 @@ from __future__ import annotations
 
 import hashlib
 import os
+import shlex
 import shutil
 import subprocess
 import tempfile
 import threading
+import time
 import warnings
 from pathlib import Path
 
 import casadi as ca
 
 __all__ = ["compiled", "compiled_progressive", "Progressive", "wait_for_builds", "cache_dir",
-           "compiler_available", "DEFAULT_FLAGS", "QUICK_FLAGS"]
+           "compiler_available", "DEFAULT_FLAGS", "QUICK_FLAGS", "BUILD_TIMEOUT_S"]
 
 DEFAULT_FLAGS = ("-O3", "-march=native", "-ffast-math", "-fPIC")
 """Compile flags. Linking is a separate step without -ffast-math, so that gcc does not add the
@@ -30,6 +32,8 @@ start-up code that switches the whole process to flush-to-zero arithmetic."""
 QUICK_FLAGS = ("-O1", "-march=native", "-ffast-math", "-fPIC")
 """Flags of the quick first build of :func:`compiled_progressive`: about 2.5x less compile time
 than -O3 for the tuning blocks, about 2x slower code (measured on 2 cores, gcc 12)."""
+BUILD_TIMEOUT_S = 600.0
+"""A background build older than this [s] is taken for dead (its marker is removed)."""
 _warned = set()
 _PENDING: list = []
 _PENDING_LOCK = threading.Lock()
@@ -103,8 +107,9 @@ def compiled_progressive(f: ca.Function, with_jacobian: bool = False, flags=DEFA
                          quick_flags=QUICK_FLAGS, cc: str | None = None) -> Progressive:
     """:func:`compiled` without waiting for the optimiser: when the ``flags`` build is not in
     the cache yet, a ``quick_flags`` build (several times faster to compile, ~2x slower to
-    run) is returned at once and the ``flags`` build is compiled into the cache in a
-    background thread, then swapped in (:attr:`Progressive.function`).
+    run) is returned at once and the ``flags`` build is compiled into the cache by a
+    background process (at low priority; it finishes even when this process ends first), then
+    swapped in (:attr:`Progressive.function`).
 
     Parameters
     ----------
@@ -112,7 +117,8 @@ def compiled_progressive(f: ca.Function, with_jacobian: bool = False, flags=DEFA
     with_jacobian : bool
         As :func:`compiled`.
     flags, quick_flags : sequence of str
-        The optimised and the quick build's compiler flags.
+        The optimised and the quick build's compiler flags (``quick_flags`` None: ``f`` itself,
+        uncompiled, until the optimised build is loaded).
     cc : str, optional
         Compiler command (default ``$CC`` or ``gcc``).
 
@@ -124,25 +130,51 @@ def compiled_progressive(f: ca.Function, with_jacobian: bool = False, flags=DEFA
     if not compiler_available(cc):
         _warn_once(f"no C compiler '{cc}' found; using the uncompiled CasADi function")
         return Progressive(f, False)
-    tmp = Path(tempfile.mkdtemp(prefix="quadtune_cg_"))
-    src = _source(f, with_jacobian, tmp)
     name = f.name()
+    out_dir = cache_dir()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".build_", dir=out_dir))  # outlives this process
+    src = _source(f, with_jacobian, tmp)
     lib = _library(name, src, flags, cc, build=False)
     if lib.exists():
         shutil.rmtree(tmp, ignore_errors=True)
         return Progressive(ca.external(name, str(lib)), True)
-    quick = _library(name, src, quick_flags, cc)
+    quick = None if quick_flags is None else _library(name, src, quick_flags, cc)
     out = Progressive(f if quick is None else ca.external(name, str(quick)), False)
+    # the optimised build runs in its own session: a process that ends first leaves it to
+    # finish into the cache for the next one
+    obj, part = tmp / "f.o", tmp / "f.so"
+    marker = out_dir / f".{lib.name}.building"  # one build per library, across processes
+    try:
+        if time.time() - marker.stat().st_mtime > BUILD_TIMEOUT_S:
+            marker.unlink()  # left behind by a build that was killed
+    except OSError:
+        pass
+    proc = None
+    try:
+        fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        os.close(fd)
+        nice = "nice -n 19 " if shutil.which("nice") else ""
+        script = (f"{nice}{shlex.join([cc, *flags, '-c', str(src), '-o', str(obj)])} && "
+                  f"{shlex.join([cc, '-shared', str(obj), '-o', str(part), '-lm'])} && "
+                  f"mv -f {shlex.quote(str(part))} {shlex.quote(str(lib))}; "
+                  f"rm -rf {shlex.quote(str(tmp))} {shlex.quote(str(marker))}")
+        proc = subprocess.Popen(["sh", "-c", script], stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL, start_new_session=True)
+    except FileExistsError:  # another process builds it
+        shutil.rmtree(tmp, ignore_errors=True)
 
-    def optimise():
-        try:
-            full = _library(name, src, flags, cc, nice=True)
-            if full is not None:
-                out.function, out.optimised = ca.external(name, str(full)), True
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
+    def swap():
+        if proc is not None:
+            proc.wait()
+        else:
+            t_end = time.time() + BUILD_TIMEOUT_S
+            while not lib.exists() and marker.exists() and time.time() < t_end:
+                time.sleep(0.2)
+        if lib.exists():
+            out.function, out.optimised = ca.external(name, str(lib)), True
 
-    out._thread = threading.Thread(target=optimise, name=f"compile {name}", daemon=True)
+    out._thread = threading.Thread(target=swap, name=f"compile {name}", daemon=True)
     with _PENDING_LOCK:
         _PENDING.append(out)
     out._thread.start()
@@ -170,7 +202,7 @@ def _source(f: ca.Function, with_jacobian: bool, tmp: Path) -> Path:
     return tmp / src_name
 
 
-def _library(name: str, src: Path, flags, cc: str, build: bool = True, nice: bool = False):
+def _library(name: str, src: Path, flags, cc: str, build: bool = True):
     """The cached shared library of the source ``src`` built with ``flags`` (compiled first
     when missing and ``build``; None when compiling fails). The key is a hash of the source,
     the flags, the CasADi version and the processor."""
@@ -184,8 +216,7 @@ def _library(name: str, src: Path, flags, cc: str, build: bool = True, nice: boo
     out_dir.mkdir(parents=True, exist_ok=True)
     tag = f"{os.getpid()}.{threading.get_ident()}"
     obj, tmp_lib = src.with_suffix(f".{tag}.o"), src.with_suffix(f".{tag}.so")
-    pre = ["nice", "-n", "19"] if nice and shutil.which("nice") else []
-    proc = subprocess.run([*pre, cc, *flags, "-c", str(src), "-o", str(obj)],
+    proc = subprocess.run([cc, *flags, "-c", str(src), "-o", str(obj)],
                           capture_output=True, text=True)
     if proc.returncode == 0:
         proc = subprocess.run([cc, "-shared", str(obj), "-o", str(tmp_lib), "-lm"],
