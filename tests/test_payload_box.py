@@ -13,7 +13,7 @@ import json
 import numpy as np
 import pytest
 
-from quadtune.model import FCConfig, Gains, InputError, Payload, load_vehicle
+from quadtune.model import GAIN_NAMES, FCConfig, Gains, InputError, Payload, load_vehicle
 from quadtune.tuning import payload_range
 from quadtune.tuning.evaluate import evaluate
 from quadtune.tuning.payload_range import (holds_payload, largest_safe_payload, lift_limit_kg,
@@ -39,6 +39,11 @@ def test_offset_box_schema(tmp_path):
     path = tmp_path / "spec.toml"
     path.write_text("payload_mass_kg = [0.0, 0.2]\npayload_offset_m = [[-0.02, 0.02], [0, 0], 0.05]\n")
     assert TuneSpec.from_toml(path) == spec        # [0, 0] is the point 0
+    # the example documented (commented out) in datasets/tune_spec.toml
+    doc = (ROOT / "datasets" / "tune_spec.toml").read_text(encoding="utf-8")
+    path.write_text(doc.replace("# payload_mass_kg =", "payload_mass_kg =")
+                    .replace("# payload_offset_m =", "payload_offset_m ="), encoding="utf-8")
+    assert TuneSpec.from_toml(path).payload_offset_m == ((-0.02, 0.02), 0.0, 0.05)
     # the fixed scenarios sit at the centre; the check covers the centre and both ends
     assert {s.payload.offset for s in spec.all_scenarios() if s.payload} == {(0.0, 0.0, 0.05)}
     assert range_offsets(spec) == ((0.0, 0.0, 0.05), (-0.02, 0.0, 0.05), (0.02, 0.0, 0.05))
@@ -109,7 +114,7 @@ def _plain_bisection(problem, vehicle, base, gains, offset, tol, cap):
 
 
 @pytest.mark.slow
-def test_safe_payload_search_is_the_plain_bisection_with_fewer_checks():
+def test_safe_payload_search_is_the_plain_bisection_with_fewer_checks(monkeypatch):
     vehicle = load_vehicle(VEHICLE)
     base = vehicle.physical_params()
     current = Gains.from_dict(vehicle.fc["gains"])
@@ -117,19 +122,90 @@ def test_safe_payload_search_is_the_plain_bisection_with_fewer_checks():
                     phase_margin_deg=30.0, gain_margin_db=3.0)
     problem = Problem(spec, [base] * 3, FCConfig.from_vehicle(vehicle), current)
     tol = 0.005
-    gain_sets = [current, Gains.from_vector(current.to_vector() * 0.8),
-                 Gains.from_vector(current.to_vector() * 1.2)]
+    calls = []
+
+    def counted(*args):
+        calls.append(1)
+        return evaluate(*args)
+
+    monkeypatch.setattr(payload_range, "evaluate", counted)
+    def scaled(**factors):  # gain name ending -> factor on every axis
+        v = current.to_vector().copy()
+        for i, name in enumerate(GAIN_NAMES):
+            v[i] *= factors.get(name.split(".")[1], 1.0)
+        return Gains.from_vector(v)
+
+    # the current gains overshoot (None); slower angle loops hold
+    gain_sets = [current, scaled(angle_p=0.7), scaled(angle_p=0.5),
+                 scaled(angle_p=0.6, rate_p=1.3)]
     found = 0
     for gains in gain_sets:
         for offset in range_offsets(spec):
             cap = lift_limit_kg(vehicle, offset, spec.headroom, tol)
             want = _plain_bisection(problem, vehicle, base, gains, offset, tol, cap)
-            before = len(payload_range._CHECKS.get(problem, {}))
+            before = len(calls)
             got = largest_safe_payload(problem, vehicle, base, gains, offset, tol, cap)
-            made = len(payload_range._CHECKS.get(problem, {})) - before
+            made = len(calls) - before
             assert got == want, (gains, offset, got, want)  # the same value, to the last bit
             if want is not None:
                 found += 1
                 assert holds_payload(problem, vehicle, base, gains, want, offset)
                 assert made <= 9  # the plain bisection makes ceil(log2(cap / tol)) + 2 = 11
-    assert found >= 3
+    assert found >= 6
+
+
+@pytest.fixture(scope="module")
+def boxed():
+    vehicle = load_vehicle(VEHICLE)
+    base = vehicle.physical_params()
+    current = Gains.from_dict(vehicle.fc["gains"])
+    spec = TuneSpec(payload_mass_kg=(0.0, 0.2), payload_offset_m=BOX, de_baseline=False)
+    return vehicle, base, current, spec, tune(vehicle, base, current, spec=spec)
+
+
+@pytest.mark.slow
+def test_box_proposal_holds_every_mass_at_every_checked_offset(boxed):
+    vehicle, base, current, spec, res = boxed
+    assert res.safe and res.improved, res.status
+    rc = res.payload_range
+    assert rc.ok and len(rc.checks) == 1 + 10 * 3  # no payload once, 10 masses x 3 offsets
+    # checked again here, independently of the search's bookkeeping
+    scen = [Scenario("nominal")] + [
+        Scenario(f"p{k}", Payload(float(m), o)) for k, (m, o) in enumerate(
+            itertools.product(range_masses((0.0, 0.2))[1:], [(x, 0.0, 0.05) for x in (-0.02, 0.0, 0.02)]))]
+    problem = Problem(spec, [base] * 3, res.fc, current)
+    evals = evaluate(problem.for_plants([scenario_params(vehicle, base, s) for s in scen]),
+                     res.after, [s.name for s in scen])
+    for s, e in zip(scen, evals):
+        assert e.ok, (s.payload, e.checks)
+    solved = max(r.after.objective for r in res.results)
+    assert max(e.objective for e in evals) <= solved * 1.01 + 1e-12
+    # the added scenarios sit where the check found the worst, off the centre
+    assert rc.added and all(o != (0.0, 0.0, 0.05) for _, o in rc.added)
+    assert len({r.name for r in res.results}) == len(res.results)
+    d = res.to_dict()
+    assert d["spec"]["payload_offset_m"] == BOX
+    assert {tuple(c["offset_m"]) for c in d["payload_range"]["checks"]} == set(range_offsets(spec))
+
+
+@pytest.mark.slow
+def test_box_safe_payload_is_limited_at_a_corner(boxed):
+    vehicle, base, current, spec, res = boxed
+    sp = res.largest_safe_payload
+    corners = set(range_offsets(spec)[1:])
+    assert sp.offsets_m == range_offsets(spec) and sp.after >= 0.2 - sp.tolerance_kg
+    assert sp.offset_m in corners  # the hover spread is largest there (see above)
+    assert sp.lift_limit_kg == pytest.approx(
+        min(lift_limit_kg(vehicle, o, spec.headroom) for o in sp.offsets_m))
+    problem = Problem(spec, [base] * 3, res.fc, current)
+    for o in sp.offsets_m:  # it holds everywhere; just above, it fails where it is limited
+        assert holds_payload(problem, vehicle, base, res.after, sp.after, o)
+    assert not holds_payload(problem, vehicle, base, res.after, sp.after + 2 * sp.tolerance_kg,
+                             sp.offset_m)
+    d = res.to_dict()["largest_safe_payload_kg"]
+    assert d["offset_m"] == list(sp.offset_m) and len(d["offsets_m"]) == 3
+    assert "every checked offset" in d["meaning"]
+    from quadtune.app.verdict import verdict
+    v = verdict(res.to_dict(), res.before, res.after, [], {}, None)
+    assert any("every checked offset of the box" in c and str(list(sp.offset_m)) in c
+               for c in v.caveats)

@@ -247,8 +247,15 @@ def range_offsets(spec: TuneSpec) -> tuple:
     return (centre,) + tuple(c for c in corners if c != centre)
 
 
-# (gains, mass, offset) -> PayloadCheck, per problem (dropped with it)
+# problem -> {(id(vehicle), id(params)): (vehicle, params, {(gains, mass, offset): PayloadCheck})},
+# dropped with the problem; the plant objects are held, so that their ids stay theirs
 _CHECKS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def _memo(problem: Problem, vehicle: Vehicle, params: PhysicalParams) -> dict:
+    """The checks made so far with ``problem`` on this vehicle and fitted plant."""
+    plants = _CHECKS.setdefault(problem, {})
+    return plants.setdefault((id(vehicle), id(params)), (vehicle, params, {}))[2]
 
 
 def _key(gains: Gains, mass: float, offset) -> tuple:
@@ -297,7 +304,7 @@ def _violation(spec: TuneSpec, failed, slack: dict) -> float:
 def _check(problem: Problem, vehicle: Vehicle, params: PhysicalParams, gains: Gains,
            mass: float, offset) -> PayloadCheck:
     key = _key(gains, mass, offset)
-    memo = _CHECKS.setdefault(problem, {})
+    memo = _memo(problem, vehicle, params)
     if key in memo:
         return memo[key]
     offset = tuple(float(v) for v in offset)
@@ -447,7 +454,7 @@ def largest_safe_payload(problem: Problem, vehicle: Vehicle, params: PhysicalPar
     offset_m = tuple(float(v) for v in offset_m)
     cap = float(lift_limit_kg(vehicle, offset_m, problem.spec.headroom, tol)
                 if ceiling_kg is None else ceiling_kg)
-    memo = _CHECKS.setdefault(problem, {})
+    memo = _memo(problem, vehicle, params)
     gkey = gains.to_vector().tobytes()
 
     def known() -> tuple:
