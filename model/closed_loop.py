@@ -168,6 +168,21 @@ class Plant:
         return np.column_stack([np.asarray(x0, dtype=float), xs]).T
 
 
+class _Reciprocals:
+    """``v -> 1 / v`` as a new symbol (its value recorded): a product with it stays a product,
+    and the reciprocal is part of the work on the held inputs (:meth:`ClosedLoop.held_split`).
+    A matrix gets its inverse."""
+
+    def __init__(self):
+        self.symbols, self.values = [], []
+
+    def __call__(self, v):
+        sym = ca.SX.sym(f"recip_{len(self.symbols)}", v.shape)
+        self.symbols.append(sym)
+        self.values.append(ca.inv(v) if v.is_square() and v.numel() > 1 else 1 / v)
+        return sym
+
+
 def plant_rhs(x, target, p: dyn.ParamView, o: ModelOptions, drive=None):
     """Derivative of the plant state: motor lag, rigid body driven by the thrust states.
 
@@ -229,6 +244,13 @@ class ClosedLoop:
         return self._loop_break
 
     def _build(self, with_delta: bool) -> ca.Function:
+        ins, names, outs = self._expressions(with_delta)
+        return ca.Function("closed_loop_break_step" if with_delta else "closed_loop_step", ins,
+                           outs, names, ["x_next", "y"], {"cse": True})
+
+    def _expressions(self, with_delta: bool, reciprocal=None):
+        """Inputs, their names and the outputs ``(x_next, y)`` of the step (SX); ``reciprocal``
+        as :class:`model.dynamics.ParamView`'s."""
         o = self.options
         nd = o.delay_steps
         nf = 12 if o.thrust_filter == "tema" else 0
@@ -239,7 +261,7 @@ class ClosedLoop:
         gains = ca.SX.sym("gains", len(GAIN_NAMES))
         fc = ca.SX.sym("fc", len(FC_NAMES))
         delta = ca.SX.sym("delta", 3)
-        pv = dyn.ParamView(p)
+        pv = dyn.ParamView(p, reciprocal)
 
         xp = x[:n_plant]
         buf = x[n_plant:n_plant + 4 * nd]
@@ -248,9 +270,12 @@ class ClosedLoop:
         xc_next, thrust_sp, rate_sp, torque = fc_update(
             xc, xp[6:9], xp[9:12], sp, gains, fc, o.dt, o.width,
             torque_offset=delta if with_delta else None, d_term=o.d_term,
-            yaw_torque_cutoff_hz=o.yaw_torque_cutoff_hz)
+            yaw_torque_cutoff_hz=o.yaw_torque_cutoff_hz, reciprocal=reciprocal)
         t_min_fc, t_max_fc = fc[16], fc[17]
-        cmd = (thrust_sp - t_min_fc) / (t_max_fc - t_min_fc)
+        if reciprocal is None:
+            cmd = (thrust_sp - t_min_fc) / (t_max_fc - t_min_fc)
+        else:
+            cmd = (thrust_sp - t_min_fc) * reciprocal(t_max_fc - t_min_fc)
 
         if nd:
             taps = [cmd] + [buf[4 * k:4 * k + 4] for k in range(nd)]
@@ -275,9 +300,7 @@ class ClosedLoop:
         ins, names = [x, sp, p, gains, fc], ["x", "sp", "p", "gains", "fc"]
         if with_delta:
             ins, names = ins + [delta], names + ["delta"]
-        return ca.Function("closed_loop_break_step" if with_delta else "closed_loop_step", ins,
-                           [ca.vertcat(xp_next, buf_next, xf_next, xc_next), y], names,
-                           ["x_next", "y"], {"cse": True})
+        return ins, names, [ca.vertcat(xp_next, buf_next, xf_next, xc_next), y]
 
     _tema = staticmethod(dyn.tema_function(N_MOTORS))
 
@@ -305,17 +328,17 @@ class ClosedLoop:
         """
         key = bool(disturbance)
         if key not in self._splits:
-            step = self.loop_break_step() if disturbance else self.step
-            ins = step.sx_in()
-            outs = step.call(ins)
-            ret, syms, held = ca.extract_parametric(outs, ins[2:5], {"extract_trivial": True})
-            c = ca.vertcat(*syms)
+            recip = _Reciprocals()
+            ins, names, outs = self._expressions(disturbance, recip)
+            held_in = ins[2:5]
+            ret, syms, held = ca.extract_parametric(outs, held_in + recip.symbols,
+                                                    {"extract_trivial": True})
+            held = ca.substitute(held, recip.symbols, recip.values)
             tag = "_disturbed" if disturbance else ""
-            core = ca.Function(f"closed_loop_core{tag}", [ins[0], ins[1], c] + ins[5:],
-                               [ca.densify(e) for e in ret],
-                               ["x", "sp", "c"] + step.name_in()[5:], ["x_next", "y"],
-                               {"cse": True})
-            prep = ca.Function(f"closed_loop_prep{tag}", ins[2:5], [ca.densify(ca.vertcat(*held))],
+            core = ca.Function(f"closed_loop_core{tag}", [ins[0], ins[1], ca.vertcat(*syms)]
+                               + ins[5:], [ca.densify(e) for e in ret],
+                               ["x", "sp", "c"] + names[5:], ["x_next", "y"], {"cse": True})
+            prep = ca.Function(f"closed_loop_prep{tag}", held_in, [ca.densify(ca.vertcat(*held))],
                                ["p", "gains", "fc"], ["c"], {"cse": True})
             self._splits[key] = prep, core
         return self._splits[key]

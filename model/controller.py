@@ -271,7 +271,7 @@ def _min(v, w):
     return out
 
 
-def mix(mixer, throttle, torque, t_min, t_max, smooth_width=None):
+def mix(mixer, throttle, torque, t_min, t_max, smooth_width=None, reciprocal=None):
     """Motor thrust setpoints with attitude authority first, then collective thrust.
 
     The attitude part ``d = M[:, 1:] tau`` is scaled down uniformly when its spread exceeds the
@@ -291,6 +291,9 @@ def mix(mixer, throttle, torque, t_min, t_max, smooth_width=None):
         Motor thrust range [N].
     smooth_width : float or None
         None for exact ``min``/``max``; a width [N] for smooth versions (for optimisation).
+    reciprocal : callable, optional
+        ``v -> 1 / v`` for the mixer's thrust column (see :class:`model.dynamics.ParamView`);
+        default: divide by it.
     """
     d = mixer[:, 1:] @ torque
     m0 = mixer[:, 0]
@@ -301,8 +304,13 @@ def mix(mixer, throttle, torque, t_min, t_max, smooth_width=None):
     else:
         scale = room / smooth_max(span, room, smooth_width)
     d = scale * d
-    lo = _max((t_min - d) / m0, smooth_width)
-    hi = _min((t_max - d) / m0, smooth_width)
+    if reciprocal is None:
+        lo = _max((t_min - d) / m0, smooth_width)
+        hi = _min((t_max - d) / m0, smooth_width)
+    else:
+        inv_m0 = reciprocal(m0)
+        lo = _max((t_min - d) * inv_m0, smooth_width)
+        hi = _min((t_max - d) * inv_m0, smooth_width)
     collective = clip(throttle, lo, hi, smooth_width)
     return clip(d + m0 * collective, t_min, t_max, smooth_width)
 
@@ -316,7 +324,8 @@ YAW_TORQUE_STATE = "lpf_torque_yaw"
 
 
 def fc_update(state, angles, rates, setpoint, gains, fc, dt, smooth_width=None,
-              torque_offset=None, d_term="measurement", yaw_torque_cutoff_hz=0.0):
+              torque_offset=None, d_term="measurement", yaw_torque_cutoff_hz=0.0,
+              reciprocal=None):
     """One FC period of the cascaded loop (symbolic).
 
     Parameters
@@ -348,6 +357,8 @@ def fc_update(state, angles, rates, setpoint, gains, fc, dt, smooth_width=None,
         Cutoff [Hz] of a first-order low-pass on the yaw torque output (PX4's
         ``MC_YAW_TQ_CUTOFF``: ``y += a (tau - y)``, ``a = w / (w + 1)``, the filtered value is
         the output); 0 for none.
+    reciprocal : callable, optional
+        Passed to :func:`mix`.
 
     Returns
     -------
@@ -384,5 +395,5 @@ def fc_update(state, angles, rates, setpoint, gains, fc, dt, smooth_width=None,
         torque = ca.vertcat(torque[0], torque[1], yaw)
         state_next = ca.vertcat(state_next, yaw)
     applied = torque if torque_offset is None else torque + torque_offset
-    thrust_sp = mix(mixer, setpoint[3], applied, t_min, t_max, smooth_width)
+    thrust_sp = mix(mixer, setpoint[3], applied, t_min, t_max, smooth_width, reciprocal)
     return state_next, thrust_sp, rate_sp, torque

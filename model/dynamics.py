@@ -39,11 +39,22 @@ PLANT_STATES = RIGID_BODY_STATES + tuple(f"thrust_{i}" for i in range(1, N_MOTOR
 
 
 class ParamView:
-    """Named access to the entries of a (symbolic or numeric) physical parameter vector."""
+    """Named access to the entries of a (symbolic or numeric) physical parameter vector.
 
-    def __init__(self, p):
+    Parameters
+    ----------
+    p : casadi.SX, MX or DM
+        The parameter vector (:data:`model.params.PARAM_NAMES`).
+    reciprocal : callable, optional
+        ``v -> 1 / v`` for :meth:`inv` and :meth:`solve_inertia` (default: the expression
+        ``1 / v``). A rollout passes one that returns a held symbol, so that products with it
+        stay products (CasADi turns ``x * (1 / v)`` back into ``x / v``).
+    """
+
+    def __init__(self, p, reciprocal=None):
         self._p = p
         self._inv = {}
+        self._reciprocal = reciprocal
 
     def __getattr__(self, name):
         if name.startswith("_"):
@@ -53,7 +64,8 @@ class ParamView:
     def inv(self, name):
         """``1 / name``, built once so that every use shares one expression node."""
         if name not in self._inv:
-            self._inv[name] = 1 / getattr(self, name)
+            v = getattr(self, name)
+            self._inv[name] = 1 / v if self._reciprocal is None else self._reciprocal(v)
         return self._inv[name]
 
     def motor(self, prefix):
@@ -66,6 +78,15 @@ class ParamView:
         return ca.vertcat(ca.horzcat(self.ixx, self.ixy, self.ixz),
                           ca.horzcat(self.ixy, self.iyy, self.iyz),
                           ca.horzcat(self.ixz, self.iyz, self.izz))
+
+    def solve_inertia(self, rhs):
+        """``I^-1 rhs``: solved with the inertia tensor, or with its inverse made once by the
+        ``reciprocal`` of the constructor (given a matrix, it returns the inverse)."""
+        if self._reciprocal is None:
+            return ca.solve(self.inertia(), rhs)
+        if "inertia" not in self._inv:
+            self._inv["inertia"] = self._reciprocal(self.inertia())
+        return self._inv["inertia"] @ rhs
 
 
 def smooth_max(a, b, width):
@@ -164,7 +185,7 @@ def rigid_body_rhs(x, thrust, p: ParamView, rotational: str = "paper", translati
     else:
         inertia = p.inertia()
         h = ca.vertcat(0, 0, hz)
-        rates_dot = ca.solve(inertia, tau - ca.cross(rates, inertia @ rates) - ca.cross(rates, h))
+        rates_dot = p.solve_inertia(tau - ca.cross(rates, inertia @ rates) - ca.cross(rates, h))
         pr, qr, rr = rates[0], rates[1], rates[2]
         sf, cf = ca.sin(phi), ca.cos(phi)
         a = qr * sf + rr * cf
