@@ -1,8 +1,11 @@
 """Closed-loop rollout speed: CasADi (plain, compiled) against scipy solve_ivp with a ZOH controller.
 
 4 s at 500 Hz (2000 FC periods) of the paper's quad, pitch step 12 deg with roll 5 deg and yaw
-3 deg (all three axes active). Prints JSON: median times [ms], ratios against the solve_ivp
-baseline measured in the same run, and the largest difference between the variants [deg].
+3 deg (all three axes active). Prints JSON: median wall and process-CPU times [ms], ratios
+against the solve_ivp baseline measured in the same run, the largest difference between the
+variants [deg], and the arithmetic operations per step (the public step; the per-step part the
+rollouts run, with the work on parameters, gains and FC settings done once per rollout). The
+compiled rollout is one C loop over that part (``quadtune.model.c_rollout``).
 
     python benchmarks/rollout.py [--repeats N]
 """
@@ -99,12 +102,21 @@ def solve_ivp_rollout(p, g, fc, sp, method="RK45"):
 
 
 def median_ms(fn, repeats):
-    times = []
+    """Median wall and process-CPU time of ``fn()`` [ms] (CPU time is not inflated by other
+    processes competing for the cores, wall time is what a caller waits)."""
+    wall, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(times)
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return 1e3 * statistics.median(wall), 1e3 * statistics.median(cpu)
+
+
+def step_ops(f):
+    """Arithmetic operations of an SX function (inputs, outputs and constants not counted)."""
+    skip = (ca.OP_INPUT, ca.OP_OUTPUT, ca.OP_CONST)
+    return sum(1 for k in range(f.n_instructions()) if f.instruction_id(k) not in skip)
 
 
 def main(argv=None):
@@ -119,9 +131,12 @@ def main(argv=None):
               "casadi": ca.__version__, "compiler": compiler_available(), "median_ms": {},
               "max_diff_deg": {}}
 
+    result["median_cpu_ms"] = {}
+    result["ops_per_step"] = {}
     ref = solve_ivp_rollout(p, g, fc, sp)
-    result["median_ms"]["solve_ivp_rk45"] = median_ms(lambda: solve_ivp_rollout(p, g, fc, sp),
-                                                      args.baseline_repeats)
+    base = "solve_ivp_rk45"
+    result["median_ms"][base], result["median_cpu_ms"][base] = median_ms(
+        lambda: solve_ivp_rollout(p, g, fc, sp), args.baseline_repeats)
     variants = {}
     for label, opts, compiled in [
             ("casadi_plain", ModelOptions(), False),
@@ -133,16 +148,20 @@ def main(argv=None):
         x0 = loop.initial_state(p)
         call_args = [ca.DM(a) for a in (x0, sp.T, p.to_vector(), g.to_vector(), fc.to_vector())]
         f(*call_args)  # warm up (and compile)
-        result["median_ms"][label] = median_ms(lambda: f(*call_args), args.repeats)
+        result["median_ms"][label], result["median_cpu_ms"][label] = median_ms(
+            lambda: f(*call_args), args.repeats)
         y = np.asarray(f(*call_args)[1])
         variants[label] = np.degrees(y[:3].T)
+        # the public step and the per-step part the rollouts run (held inputs' work done once)
+        result["ops_per_step"][label] = {"step": step_ops(loop.step),
+                                         "rollout_core": step_ops(loop.held_split()[1])}
     for label, angles in variants.items():
         result["max_diff_deg"][f"{label}_vs_solve_ivp"] = float(np.abs(angles - np.degrees(ref)).max())
-    base = result["median_ms"]["solve_ivp_rk45"]
-    result["speedup_vs_solve_ivp"] = {k: base / v for k, v in result["median_ms"].items()
-                                      if k != "solve_ivp_rk45"}
+    for key, times in (("speedup_vs_solve_ivp", result["median_ms"]),
+                       ("speedup_vs_solve_ivp_cpu", result["median_cpu_ms"])):
+        result[key] = {k: times[base] / v for k, v in times.items() if k != base}
     comp = result["median_ms"]["casadi_compiled"]
-    result["targets"] = {"compiled_speedup_at_least_200x": result["speedup_vs_solve_ivp"]["casadi_compiled"] >= 200,
+    result["targets"] = {"compiled_speedup_at_least_1000x": result["speedup_vs_solve_ivp"]["casadi_compiled"] >= 1000,
                          "compiled_under_1ms": comp < 1.0}
     print(json.dumps(result, indent=2))
     return 0
