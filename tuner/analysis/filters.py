@@ -3,7 +3,13 @@
 Continuous-time forms (the loop runs at kHz, far above the stages' cutoffs): PT1
 ``1 / (1 + s / w)``, PT2 / PT3 two or three PT1 stages with the cutoff corrected as Betaflight
 does (``filter.c``: ``w / sqrt(2^(1/n) - 1)``), biquad a Butterworth second-order low-pass
-(``Q = 1/sqrt(2)``). A cutoff of 0 is a stage that is off.
+(``Q = 1/sqrt(2)``), notch a biquad band-stop ``(s^2 + w^2) / (s^2 + s w / Q + w^2)`` at its
+centre frequency. A cutoff of 0 is a stage that is off.
+
+Betaflight 4.2 (betaflight/betaflight ``src/main/common/filter.c``) gives a static notch by its
+centre and lower cutoff, ``Q = f0 f1 / (f0^2 - f1^2)`` (``filterGetNotchQ``,
+:func:`notch_q`); the dynamic and RPM notches take ``Q`` as the header's ``dyn_notch_q`` and
+``gyro_rpm_notch_q`` over 100.
 """
 
 from __future__ import annotations
@@ -13,11 +19,20 @@ from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["stage_response", "chain_response", "phase_delay_s"]
+__all__ = ["stage_response", "chain_response", "phase_delay_s", "notch_q"]
 
 
-def stage_response(kind: str, cutoff_hz: float, f_hz) -> np.ndarray:
-    """Complex response of one stage at ``f_hz`` [Hz]; ``kind`` in pt1, pt2, pt3, biquad."""
+def notch_q(center_hz: float, cutoff_hz: float) -> float:
+    """Quality factor of a notch given by its centre and lower cutoff [Hz] (Betaflight's
+    ``filterGetNotchQ``): ``f0 f1 / (f0^2 - f1^2)``; needs ``0 < cutoff_hz < center_hz``."""
+    if not 0 < cutoff_hz < center_hz:
+        raise ValueError(f"a notch needs 0 < cutoff ({cutoff_hz}) < centre ({center_hz}) Hz")
+    return center_hz * cutoff_hz / (center_hz ** 2 - cutoff_hz ** 2)
+
+
+def stage_response(kind: str, cutoff_hz: float, f_hz, q: float = 1.0) -> np.ndarray:
+    """Complex response of one stage at ``f_hz`` [Hz]; ``kind`` in pt1, pt2, pt3, biquad, notch
+    (``cutoff_hz`` its centre, ``q`` its quality factor)."""
     f = np.asarray(f_hz, float)
     if not cutoff_hz or cutoff_hz <= 0:
         return np.ones_like(f, dtype=complex)
@@ -29,14 +44,17 @@ def stage_response(kind: str, cutoff_hz: float, f_hz) -> np.ndarray:
         return (1 / (1 + s / wc)) ** order
     if kind == "biquad":
         return w * w / (s * s + math.sqrt(2) * w * s + w * w)
+    if kind == "notch":
+        return (s * s + w * w) / (s * s + s * w / q + w * w)
     return 1 / (1 + s / w)
 
 
 def chain_response(stages: Sequence[tuple[str, float]], f_hz) -> np.ndarray:
-    """Product of the stages' responses at ``f_hz``; ``stages`` are ``(kind, cutoff_hz)``."""
+    """Product of the stages' responses at ``f_hz``; ``stages`` are ``(kind, cutoff_hz)`` or,
+    for a notch, ``("notch", center_hz, q)``."""
     out = np.ones_like(np.asarray(f_hz, float), dtype=complex)
-    for kind, cutoff in stages:
-        out = out * stage_response(kind, cutoff, f_hz)
+    for stage in stages:
+        out = out * stage_response(*stage[:2], f_hz, *stage[2:3])
     return out
 
 
