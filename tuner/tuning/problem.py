@@ -254,7 +254,13 @@ class Problem:
                                                  for tr in self.trajectories),
                      spec.objective, spec.effort_weight > 0, spec.rate_weight > 0, self.settle_k,
                      self.smooth_opts, self.N_FREQ, self.SUBSAMPLE)
-        self.built = BuiltProblem.get(structure, lambda: self._build(structure))
+        # the hard model's compiled rollouts (for the checks) build alongside the NLP's blocks
+        hard = threading.Thread(target=self._hard_rollouts, name="hard rollouts")
+        hard.start()
+        try:
+            self.built = BuiltProblem.get(structure, lambda: self._build(structure))
+        finally:
+            hard.join()
         self.n_costs = len(scen_params)
         self._bounds()
         self.data = self._data()
@@ -448,6 +454,10 @@ class Problem:
         """(costs per scenario, constraint values) for gains ``v``."""
         out = np.asarray(self.evaluator(v, *self.data)).ravel()
         return out[:self.n_costs], out[self.n_costs:]
+
+    def _hard_rollouts(self) -> None:
+        for tr in self.trajectories:
+            self.hard_rollout(tr.n, tr.disturbance is not None)
 
     def hard_rollout(self, n: int | None = None, disturbance: bool = False):
         """The hard-limited model and its compiled rollout over ``n`` steps (built on first use)."""

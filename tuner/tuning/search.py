@@ -243,8 +243,10 @@ def _tune_scenarios(vehicle, params, current, fc, spec, scenarios, references, t
     def holds_range(g):
         return check_range(problem, vehicle, params, g, added).ok
 
+    t_tighten = time.perf_counter()
     best, checked = _tighten_rounds(problem, runs, solver_stats, names)
     t_check = time.perf_counter()
+    tighten_s = t_check - t_tighten  # the best candidate's check and any re-solves
     chosen, chosen_eval, how = _pull_back(problem, runs, solver_stats, best, checked, names,
                                           obj_before, snapper(vehicle, spec.firmware),
                                           holds_range if range_accept else None)
@@ -270,12 +272,14 @@ def _tune_scenarios(vehicle, params, current, fc, spec, scenarios, references, t
 
     baseline = {"current": baseline_of(spec, before_eval),
                 "classical_rule": baseline_of(spec, simc_eval, simc)}
+    t_files = time.perf_counter()
     firmware = check_files(vehicle, chosen, target_firmwares(spec),
                            lambda g: evaluate(problem, g, names), lambda ev: aggregate(spec, ev),
                            obj_after, spec.firmware, note=f"status: {status}")
     solver = {"starts": solver_stats, "threads": n_threads, "build_s": build_s, "nlp_s": nlp_s,
-              "check_s": check_s, "wall_time_s": time.perf_counter() - t_start,
-              "variables": problem.var_names}
+              "tighten_s": tighten_s, "check_s": check_s,
+              "firmware_files_s": time.perf_counter() - t_files,
+              "wall_time_s": time.perf_counter() - t_start, "variables": problem.var_names}
     result = TuneResult(
         before=current, after=chosen, improved=improved, safe=safe, status=status,
         objective_before=obj_before, objective_after=obj_after,
