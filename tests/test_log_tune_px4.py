@@ -113,14 +113,19 @@ def bf_as_px4_limits(tmp_path: Path) -> Path:
     return tmp_path / "bf.csv"
 
 
-def px4_twin(tmp_path: Path, rate_scale: int = 1, source: Path = BF_LOG) -> Path:
-    """A PX4 v1.15 ULog with the signals and gains of ``source`` (every ``rate_scale``-th row)."""
+def px4_twin(tmp_path: Path, rate_scale: int = 1, source: Path = BF_LOG,
+             dropout_s: tuple | None = None, extra: dict | None = None) -> Path:
+    """A PX4 v1.15 ULog with the signals and gains of ``source`` (every ``rate_scale``-th row,
+    none inside ``dropout_s``)."""
     from quadtune.data.recording import load_recording
     from quadtune.firmware.betaflight import BF_SCALES
     from quadtune.model.geometry import get_layout
 
     rec = load_recording(source)
-    df = rec.data.iloc[::rate_scale].reset_index(drop=True)
+    df = rec.data.iloc[::rate_scale]
+    if dropout_s is not None:
+        df = df[(df["t"] < dropout_s[0]) | (df["t"] > dropout_s[1])]
+    df = df.reset_index(drop=True)
     native = rec.meta["fc"]["native"]
     t_us = np.round(df["t"].to_numpy() * 1e6).astype(np.int64) + 1_000_000
     rad = np.pi / 180.0
@@ -156,6 +161,7 @@ def px4_twin(tmp_path: Path, rate_scale: int = 1, source: Path = BF_LOG) -> Path
     for i, ((x, y), spin) in enumerate(zip(lay.directions, lay.spins)):
         params.update({f"CA_ROTOR{i}_PX": 0.1 * x, f"CA_ROTOR{i}_PY": 0.1 * y,
                        f"CA_ROTOR{i}_KM": 0.05 * spin})
+    params.update(extra or {})
     return write_ulog(tmp_path / f"px4_twin_{rate_scale}.ulg", topics, params)
 
 
@@ -179,12 +185,33 @@ def test_the_twin_ulog_imports_at_its_rate_with_the_torque_setpoint(tmp_path):
     assert rec.meta["recording"]["topics"]["torque_setpoint"] == "vehicle_torque_setpoint.xyz"
 
 
+def test_a_logging_dropout_is_a_gap_the_rate_fit_leaves_out(tmp_path):
+    pytest.importorskip("pyulog")
+    from quadtune.app.flight_log import read_flight_log
+    from quadtune.identify.rate_inputs import flying_spans
+
+    # longer than the rate fit's join_s (1 s): shorter silences are bridged like throttle cuts
+    rec = read_flight_log(px4_twin(tmp_path, dropout_s=(2.0, 3.2)))
+    t0 = (rec.meta["recording"]["log_t0_us"] - 1_000_000) / 1e6
+    (before, after), = rec.meta["gaps"]                   # the gyro's and the motors' as one
+    assert before + t0 == pytest.approx(2.0, abs=0.003)
+    assert after + t0 == pytest.approx(3.2, abs=0.003)
+    spans = [(rec.t[i0], rec.t[i1 - 1]) for i0, i1 in flying_spans(rec)]
+    assert spans and not any(a < before + 0.01 and b > after - 0.01 for a, b in spans)
+
+
 def test_px4_mix_moves_each_motor_as_the_adapter_documents():
     """u_axis per unit torque through the geometry of px4_quad_x: 0.7071 roll/pitch, 1 yaw."""
     from quadtune.app.log_firmware import LOG_FIRMWARES
 
-    k = LOG_FIRMWARES["px4"].command_per_output(None, "px4_quad_x")
-    assert [k[a] for a in AXES] == pytest.approx([MIX_PX4[a] for a in AXES], rel=1e-9)
+    px4 = LOG_FIRMWARES["px4"]
+    assert [px4.motor_share({})[a] for a in AXES] == pytest.approx([MIX_PX4[a] for a in AXES])
+    # the same from CA_ROTOR* of a quad X with 0.2 m arms (the mix normalises the size away)
+    ca = {}
+    for i, (x, y, km) in enumerate([(1, 1, 1), (-1, -1, 1), (1, -1, -1), (-1, 1, -1)]):
+        ca.update({f"CA_ROTOR{i}_PX": 0.2 * x, f"CA_ROTOR{i}_PY": 0.2 * y,
+                   f"CA_ROTOR{i}_KM": 0.05 * km})
+    assert [px4.motor_share(ca)[a] for a in AXES] == pytest.approx([MIX_PX4[a] for a in AXES])
 
 
 def test_a_slow_px4_log_is_refused_with_how_to_log_fast(tmp_path):
@@ -195,6 +222,20 @@ def test_a_slow_px4_log_is_refused_with_how_to_log_fast(tmp_path):
     with pytest.raises(InputError, match="SDLOG_PROFILE") as err:
         tune_flight_log(slow, tmp_path / "out")
     assert err.value.field == "t" and "50 Hz" in str(err.value)
+
+
+@pytest.mark.parametrize("extra, field, words", [
+    ({"CA_ROTOR_COUNT": 6}, "CA_ROTOR_COUNT", "4-rotor"),
+    ({"CA_ROTOR0_KM": -0.05}, "CA_ROTOR0_PX", "spinning CCW"),       # the props the other way
+    ({"CA_ROTOR2_PX": -0.1}, "CA_ROTOR2_PX", "front-left"),
+])
+def test_a_px4_log_of_another_geometry_is_refused(tmp_path, extra, field, words):
+    pytest.importorskip("pyulog")
+    from quadtune.app.log_tune import tune_flight_log
+
+    with pytest.raises(InputError, match=words) as err:
+        tune_flight_log(px4_twin(tmp_path, rate_scale=10, extra=extra), tmp_path / "out")
+    assert err.value.field == field
 
 
 def test_a_px4_log_is_not_written_as_a_betaflight_file(tmp_path):
@@ -225,32 +266,36 @@ def test_px4_twin_finds_the_betaflight_plant_and_writes_px4_params_in_range(tmp_
         # (up to the yaw command's sign: the Betaflight fit may read the props' direction from
         # the yaw PID terms, then its k_mix changes sign with it)
         sign = math.copysign(1.0, rp["axes"][axis]["k_mix"] * rb["axes"][axis]["k_mix"])
+        assert sign == 1.0 or axis == "yaw"
         for name, s in (("b", sign), ("tau", 1.0), ("d", 1.0)):
             assert s * fp["parameters"][name]["value"] == pytest.approx(
                 fb["parameters"][name]["value"], rel=1e-4, abs=1e-6), (axis, name)
-        # per unit of controller output: a unit PX4 torque setpoint is m_axis x pidSum / 1000
-        gain_bf = rb["axes"][axis]["k_mix"] * fb["parameters"]["b"]["value"]
-        gain_px4 = rp["axes"][axis]["k_mix"] * fp["parameters"]["b"]["value"]
-        assert gain_px4 == pytest.approx(gain_bf * MIX_PX4[axis], rel=1e-3)
+        # the controller units are the same motor differential (PID sum; 1000 m_axis torque
+        # setpoint), so the same mixer ratio is measured through the converted torque setpoint
+        assert sign * rp["axes"][axis]["k_mix"] == pytest.approx(rb["axes"][axis]["k_mix"],
+                                                                 rel=1e-4)
         assert rp["axes"][axis]["validation"]["credible"] == rb["axes"][axis]["validation"][
             "credible"]
-    # nearly the same tuning problem in other units: the same axes pass their checks, and the
-    # tuned gains agree after the conversion up to what the spec sets in controller units (the
-    # I term's disturbance step is 100 units: a PID sum of 100, a PX4 torque setpoint of 0.1 =
-    # 141 PID sum), Betaflight's whole-unit rounding and the optimiser's path
+    # the same tuning problem in other units: the flown gains, read from MC_*RATE_*, make the
+    # same loop (its ITAE over the same corners); what the Betaflight tuning achieves the PX4
+    # one does too (its units are finer than Betaflight's whole ones, whose rounding can cost
+    # the last degree of margin); where both pass, the optimum is as good and its P the same
+    # up to the rounding and the optimiser's path over a flat optimum
     compared = 0
     for axis in AXES:
-        checks = rb["axes"][axis].get("tune", {}).get("checks", {})
-        assert checks == rp["axes"][axis].get("tune", {}).get("checks", {}), axis
-        if not checks or not all(checks.values()):
-            continue                  # at the gain floor on this log: nothing to compare
+        tb, tp = rb["axes"][axis].get("tune", {}), rp["axes"][axis].get("tune", {})
+        assert tp["itae_flown"] == pytest.approx(tb["itae_flown"], rel=1e-3), axis
+        assert all(tp["checks"][k] for k, ok in tb["checks"].items() if ok), axis
+        if not all(tb["checks"].values()) or not all(tp["checks"].values()):
+            continue                  # not tuned on this log by one of them: nothing to compare
         compared += 1
+        assert tp["itae_worst"] == pytest.approx(tb["itae_worst"], rel=0.15), axis
         per = 1000.0 * MIX_PX4[axis] * math.pi / 180.0       # PID sum per deg/s / PX4 per rad/s
-        for term, scale in LOG_FIRMWARES["betaflight"].scales(axis).items():
-            k = rp["file_values"][f"MC_{axis.upper()}RATE_K"]
-            px4_value = k * rp["file_values"][f"MC_{axis.upper()}RATE_{term.upper()}"]
-            bf_value = rb["proposed_native"][axis][term] * scale / per
-            assert px4_value == pytest.approx(bf_value, rel=0.3, abs=1e-4), (axis, term)
+        k = rp["file_values"][f"MC_{axis.upper()}RATE_K"]
+        p_px4 = k * rp["file_values"][f"MC_{axis.upper()}RATE_P"]
+        p_bf = rb["proposed_native"][axis]["p"] * LOG_FIRMWARES["betaflight"].scales(
+            {}, axis)["p"] / per
+        assert p_px4 == pytest.approx(p_bf, rel=0.2), axis
     assert compared >= 1
     # every written value is a PX4 parameter of v1.14/v1.15's metadata, inside its range
     specs = {s.name: s for a in AXES for s in ADAPTER.specs(a).values()}

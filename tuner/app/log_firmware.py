@@ -13,7 +13,11 @@ become the firmware's parameter values. The tuner (:mod:`quadtune.tuning.rate_tu
   in ``src/modules/mc_rate_control/MulticopterRateControl.cpp``:
   ``torque_sp = K (P e + I int e - D d(omega)/dt) + FF omega_sp`` in rad/s, normalised torque
   (``vehicle_torque_setpoint.xyz``, -1..1, the control allocator's input). Controller units are
-  ``1000 x torque_sp``, so ``kp = 1000 K P pi / 180`` per deg/s. The D input is the gyro after
+  ``1000 m_axis torque_sp`` with ``m_axis`` the axis command per unit torque through PX4's
+  normalised mix (0.7071 roll and pitch, 1 yaw on a quad X, :meth:`Px4Log.motor_share`): the
+  same motor differential as Betaflight's PID sum, so the tuner's limits and steps in PID-sum
+  units mean the same motor motion on both firmwares; ``kp = 1000 m_axis K P pi / 180`` per
+  deg/s. The D input is the gyro after
   its notch and ``IMU_GYRO_CUTOFF`` filters (the signal logged as ``vehicle_angular_velocity``),
   differentiated per sample and low-passed first-order (``AlphaFilter``) at ``IMU_DGYRO_CUTOFF``
   (``src/modules/sensors/vehicle_angular_velocity/VehicleAngularVelocity.cpp``
@@ -55,7 +59,7 @@ _ANGLE_P_BF = 5.0          # [1/s] angle_level_strength 50, Betaflight's default
 _FILTER_KIND = {0: "pt1", 1: "biquad", 2: "pt2", 3: "pt3"}
 _BF_OUTPUT_LIMIT = 1000.0  # pidsum_limit default when the header has none
 _PX4_UNIT = {"p": 1e-4, "i": 1e-4, "d": 1e-5}    # PX4 value per tuner unit (K folded in)
-_PX4_OUTPUT_LIMIT = 1000.0     # controller units: a unit torque setpoint is the allocator's range
+_PX4_OUTPUT_LIMIT = 1000.0     # x m_axis: a unit torque setpoint is the allocator's range
 _PX4_DGYRO_DEFAULT_HZ = 30.0   # IMU_DGYRO_CUTOFF default (imu_gyro_parameters.c, v1.14)
 _PX4_AXIS = {"roll": "MC_ROLLRATE", "pitch": "MC_PITCHRATE", "yaw": "MC_YAWRATE"}
 _PX4_INT_LIM = {"roll": "MC_RR_INT_LIM", "pitch": "MC_PR_INT_LIM", "yaw": "MC_YR_INT_LIM"}
@@ -111,7 +115,7 @@ class LogFirmware:
         """The flown gains as the firmware names them (for the report)."""
         raise NotImplementedError
 
-    def scales(self, axis: str) -> dict:
+    def scales(self, native: dict, axis: str) -> dict:
         """Controller units per tuner unit of ``"p"``, ``"i"``, ``"d"``."""
         raise NotImplementedError
 
@@ -188,7 +192,7 @@ class BetaflightLog(LogFirmware):
         return {k: BF_SCALES[k] * (YAW_I_FACTOR if (k == "i" and axis == "yaw") else 1.0)
                 for k in ("p", "i", "d")}
 
-    def scales(self, axis):
+    def scales(self, native, axis):
         return self._scales(axis)
 
     def flown(self, native, axis):
@@ -258,6 +262,7 @@ class Px4Log(LogFirmware):
 
     def check(self, rec, path):
         super().check(rec, path)
+        self._check_geometry(rec.meta["fc"]["native"], rec.layout, path)
         if rec.dt > 0 and 1.0 / rec.dt < ID.RATE_MIN_HZ:
             raise InputError(
                 f"the PX4 log is at {1.0 / rec.dt:.3g} Hz; tuning the rate loop needs "
@@ -265,18 +270,64 @@ class Px4Log(LogFirmware):
                 f"20-100 Hz): {PX4_HIGH_RATE_HINT}", path=path, field="t")
 
     @staticmethod
+    def _check_geometry(native, layout, path):
+        """The log's ``CA_ROTOR*`` must be the layout's: corners and spin (``KM > 0``: CCW)."""
+        count = native.get("CA_ROTOR_COUNT")
+        lay = get_layout(layout or "px4_quad_x")
+        if count is not None and int(count) != lay.n_motors:
+            raise InputError(f"the log's CA_ROTOR_COUNT is {int(count)}; tuning from a PX4 log "
+                             f"knows the {lay.n_motors}-rotor layout '{lay.name}' only",
+                             path=path, field="CA_ROTOR_COUNT")
+        for i, ((x, y), spin) in enumerate(zip(lay.directions, lay.spins)):
+            keys = [f"CA_ROTOR{i}_{c}" for c in ("PX", "PY", "KM")]
+            if not all(k in native for k in keys):
+                continue
+            px, py, km = (float(native[k]) for k in keys)
+            if np.sign(px) != np.sign(x) or np.sign(py) != np.sign(y) or np.sign(km) != spin:
+                raise InputError(
+                    f"rotor {i} is at ({px:g}, {py:g}) m with KM {km:g} in the log, not at the "
+                    f"{'front' if x > 0 else 'rear'}-{'right' if y > 0 else 'left'} corner "
+                    f"spinning {'CCW' if spin > 0 else 'CW'} as in '{lay.name}': set the "
+                    "airframe's CA_ROTOR* as the motors are, or this is not a quad X",
+                    path=path, field=keys[0])
+
+    @staticmethod
     def _gain(native, axis, term, default=0.0):
         return float(native.get(f"{_PX4_AXIS[axis]}_{term}", default))
 
-    def scales(self, axis):
-        return {k: _PX4_UNIT[k] * _PX4_PER_RAD for k in ("p", "i", "d")}
+    @staticmethod
+    def motor_share(native: dict) -> dict:
+        """``m_axis``: the axis command (:func:`~quadtune.identify.rate_inputs.axis_commands`
+        of ``px4_quad_x``) per unit torque setpoint through PX4's normalised mix
+        (:func:`~quadtune.firmware.px4.px4_normalised_mix`) of the log's ``CA_ROTOR*``, or of
+        the layout's geometry without them: 0.7071 roll and pitch, 1 yaw on a quad X.
+
+        Parameters
+        ----------
+        native : dict
+            The log's ``[fc.native]``.
+        """
+        lay = get_layout("px4_quad_x")
+        pos = rotor_positions(lay, 1.0)
+        keys = [[f"CA_ROTOR{i}_{c}" for c in ("PX", "PY", "KM")] for i in range(lay.n_motors)]
+        if all(k in native for row in keys for k in row):
+            ca = np.array([[float(native[k]) for k in row] for row in keys])
+            mix = px4_normalised_mix(ca[:, :2], ca[:, 2])
+        else:
+            mix = px4_normalised_mix(pos[:, :2], 0.05 * np.asarray(lay.spins, float))
+        alloc = allocation_matrix(pos, lay.spins, 1.0)
+        return {axis: float(alloc[k + 1] @ mix[:, k] / np.abs(alloc[k + 1]).sum())
+                for k, axis in enumerate(("roll", "pitch", "yaw"))}
+
+    def scales(self, native, axis):
+        m = self.motor_share(native)[axis]
+        return {k: _PX4_UNIT[k] * _PX4_PER_RAD * m for k in ("p", "i", "d")}
 
     def flown(self, native, axis):
-        k = self._gain(native, axis, "K", 1.0)
-        return PidGains(kp=k * self._gain(native, axis, "P") * _PX4_PER_RAD,
-                        ki=k * self._gain(native, axis, "I") * _PX4_PER_RAD,
-                        kd=k * self._gain(native, axis, "D") * _PX4_PER_RAD,
-                        kf=0.0, d_filter=self.d_filter(native))
+        k = self._gain(native, axis, "K", 1.0) * _PX4_PER_RAD * self.motor_share(native)[axis]
+        return PidGains(kp=k * self._gain(native, axis, "P"), ki=k * self._gain(native, axis, "I"),
+                        kd=k * self._gain(native, axis, "D"), kf=0.0,
+                        d_filter=self.d_filter(native))
 
     def flown_native(self, native, axis):
         return {t.lower(): self._gain(native, axis, t, 1.0 if t == "K" else 0.0)
@@ -284,7 +335,10 @@ class Px4Log(LogFirmware):
 
     def output(self, rec, axis):
         c = PX4_TORQUE_COLUMNS[axis]
-        return 1000.0 * rec.data[c].to_numpy(float) if c in rec.data else None
+        if c not in rec.data:
+            return None
+        m = self.motor_share(rec.meta.get("fc", {}).get("native", {}))[axis]
+        return 1000.0 * m * rec.data[c].to_numpy(float)
 
     def d_filter(self, native):
         cutoff = float(native.get("IMU_DGYRO_CUTOFF", _PX4_DGYRO_DEFAULT_HZ))
@@ -294,7 +348,7 @@ class Px4Log(LogFirmware):
         return self.d_filter(native) or (("pt1", _PX4_DGYRO_DEFAULT_HZ),)
 
     def output_limit(self, native, axis):
-        return _PX4_OUTPUT_LIMIT
+        return _PX4_OUTPUT_LIMIT * self.motor_share(native)[axis]
 
     def physical_scale(self, axis, term, norm):
         return norm.torque_per_command[axis]    # K x P [torque_sp per rad/s] x N m per unit
@@ -333,13 +387,9 @@ class Px4Log(LogFirmware):
         return out
 
     def command_per_output(self, rec, layout):
-        """From PX4's normalised mix of the layout's geometry (:func:`px4_normalised_mix`)."""
-        lay = get_layout(layout)
-        pos = rotor_positions(lay, 1.0)
-        mix = px4_normalised_mix(pos[:, :2], 0.05 * np.asarray(lay.spins, float))
-        alloc = allocation_matrix(pos, lay.spins, 1.0)
-        return {axis: float(alloc[k + 1] @ mix[:, k] / np.abs(alloc[k + 1]).sum())
-                for k, axis in enumerate(("roll", "pitch", "yaw"))}
+        """1 on every axis: the controller units are the axis command through PX4's mix
+        (:meth:`motor_share`), so without a logged torque setpoint the mix is taken as it is."""
+        return {axis: 1.0 for axis in _PX4_AXIS}
 
 
 LOG_FIRMWARES = {d.family: d for d in (BetaflightLog(), Px4Log())}

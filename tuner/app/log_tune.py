@@ -172,7 +172,7 @@ def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
     for axis in AXES:
         v = validation[axis]
         a = fit[axis]
-        scales = desc.scales(axis)
+        scales = desc.scales(native, axis)
         flown = desc.flown(native, axis)
         pidsum = desc.output(rec_u, axis)
         if pidsum is None:                       # no controller output logged: the mix's

@@ -19,7 +19,8 @@ columns                        topic and field                             conve
 ``x y z``                      ``vehicle_local_position.x`` ...            m, NED
 =============================  ==========================================  ===================
 
-All series are interpolated onto one uniform grid over the time span they share (default: the
+Logging dropouts of the gyro or the motors are listed in ``meta["gaps"]``. All series are
+interpolated onto one uniform grid over the time span they share (default: the
 attitude rate, or the rate of ``vehicle_angular_velocity`` when that is faster, as in a log with
 ``SDLOG_PROFILE`` "High rate" or "System identification": the rate loop's own signals set the
 grid); angles are interpolated the short way round +-180 deg. ``[fc]`` holds the PX4 release
@@ -40,7 +41,7 @@ from quadtune.model.errors import InputError
 
 from quadtune.data.defaults import PWM_RANGE_US, PX4_MIN_OVERLAP, QUATERNION_NORM_TOLERANCE
 from quadtune.data.importers.registry import Importer, register, require_magic
-from quadtune.data.table import Recording
+from quadtune.data.table import Recording, find_gaps
 from quadtune.data.validate import validate_recording
 
 __all__ = ["IMPORTER", "NATIVE_PARAMETERS", "ULOG_MAGIC", "import_ulog", "quaternion_to_euler_deg",
@@ -185,6 +186,9 @@ def read_ulog(path: str | os.PathLike, *, rate_hz: float | None = None) -> Recor
         "vehicle": {"layout": "px4_quad_x"},
         "fc": _fc_meta(parameters, ulog),
     }
+    gaps = _dropouts(series, grid_us)
+    if gaps:
+        meta["gaps"] = gaps
     return validate_recording(Recording(frame, meta, None), allow_gaps=True)
 
 
@@ -292,6 +296,23 @@ def _motors(topics, parameters, used, missing, notes):
     used["motors"] = "actuator_outputs.output"
     notes["motor_pwm_range_us"] = [[float(a), float(b)] for a, b in zip(low, high)]
     return ("motors", outputs["timestamp"], dict(zip(names, values.T)))
+
+
+def _dropouts(series, grid_us) -> list[list[float]]:
+    """Where the gyro or the motors went silent (logging dropouts) on the grid's clock [s], as
+    ``[t_before, t_after]``: interpolated over on the grid, so the rate fit leaves them out."""
+    gaps = []
+    for name, t_us, _ in series:
+        if name in ("rates", "motors"):
+            t_s = (np.asarray(t_us, dtype=float) - grid_us[0]) / 1e6
+            gaps += [g for g in find_gaps(t_s) if g[1] > 0 and g[0] < t_s[-1]]
+    merged: list[list[float]] = []
+    for g in sorted(gaps):                       # one gap where both topics stop
+        if merged and g[0] <= merged[-1][1]:
+            merged[-1][1] = max(merged[-1][1], g[1])
+        else:
+            merged.append(list(g))
+    return merged
 
 
 def _median_rate(t_us) -> float:
