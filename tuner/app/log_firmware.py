@@ -252,7 +252,8 @@ class Px4Log(LogFirmware):
     family = "px4"
     default_firmware = "px4@1.15"
     gain_key = "MC_ROLLRATE_P"
-    output_name = "1000 x normalised torque setpoint (vehicle_torque_setpoint)"
+    output_name = ("1000 x m_axis x normalised torque setpoint (vehicle_torque_setpoint; m_axis "
+                   "the axis command per unit torque of PX4's mix): a PID sum's motor motion")
     tuner_unit = dict(_PX4_UNIT)
 
     def default_for(self, fc):

@@ -72,7 +72,8 @@ class LogTuneResult:
     files : dict of str -> Path
         Written files (``report_json``, ``step_png``, ``report_md``, ``fc_file`` when flashable).
     gains : dict
-        Proposed native gains per axis (also when not flashable).
+        Proposed gains per axis in the firmware's units (also when not flashable): Betaflight
+        ``p``, ``i``, ``d``; PX4 ``K x P``, ``K x I``, ``K x D`` (the file splits off ``K``).
     stage_s : dict of str -> float
         Wall time per stage [s].
     """
