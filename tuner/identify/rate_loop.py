@@ -401,6 +401,9 @@ def _fit_axis(axis: str, problem: RateProblem, data: _AxisData, bounds, free, fi
         r, jac = problem.residual_jacobian(full(theta_free), scale_dm, x0, inputs)
         return r, jac[:, idx]
 
+    if "t_obs" in free:
+        theta_all = _observer_start(theta_all, scale, bounds, residual_of=lambda th: (
+            problem.residual(ca.DM(th), scale_dm, x0, inputs)), free_b="b" in free)
     sol = gauss_newton(residual_jacobian, theta_all[idx], lo, hi, max_iter=max_iter,
                        tol=D.RATE_COST_TOL, step_atol=D.RATE_STEP_ATOL, step_rtol=0.0,
                        residual=residual, damping="nielsen", normal_equations=True)
@@ -435,6 +438,36 @@ def _fit_axis(axis: str, problem: RateProblem, data: _AxisData, bounds, free, fi
         warnings=tuple(_warnings(axis, values, bounds, free, correlation, fit_val, zero_val,
                                  sol)))
     return fit, pred
+
+
+def _observer_start(theta, scale, bounds, residual_of, free_b: bool) -> np.ndarray:
+    """The start of ``t_obs`` (and ``b``) with the lowest cost on a grid of ``t_obs``.
+
+    Given the other parameters, the prediction is affine in ``b``: two residual evaluations per
+    grid point give the best ``b`` there (the observer changes the best ``b`` several-fold, so
+    the start without it is a poor one; from it Gauss-Newton can stall at a bound of ``t_obs``).
+    """
+    i_b, i_t = PARAMETERS.index("b"), PARAMETERS.index("t_obs")
+    lo, hi = bounds["t_obs"]
+    best = None
+    for t_obs in RD.OBSERVER_T_GRID_S:
+        th = theta.copy()
+        th[i_t] = float(np.clip(t_obs, lo, hi)) / scale[i_t]
+        r1 = residual_of(th)
+        beta = 1.0
+        if free_b:
+            th0 = th.copy()
+            th0[i_b] = 0.0
+            r0 = residual_of(th0)
+            step = r1 - r0
+            denom = float(step @ step)
+            beta = -float(r0 @ step) / denom if denom > 0 else 1.0
+            r1 = r0 + beta * step
+        cost = float(r1 @ r1)
+        if np.isfinite(cost) and (best is None or cost < best[0]):
+            th[i_b] = theta[i_b] * beta
+            best = (cost, th)
+    return theta if best is None else best[1]
 
 
 def _uncertainty(r, jac, data: _AxisData):

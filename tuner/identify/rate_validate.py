@@ -139,6 +139,10 @@ def validate_rate_fit(rec: Recording, fit: RateFitResult) -> dict[str, AxisValid
             if span < RD.MIN_AXIS_SPAN_DEG_S:
                 manoeuvre += (f"; this log moves {axis} by only {span:.0f} deg/s (5-95 %), "
                               f"below {RD.MIN_AXIS_SPAN_DEG_S:.0f}")
+            peak = _setpoint_peak(rec, fit, axis)
+            if math.isfinite(peak) and peak < lo:
+                manoeuvre += (f"; its {axis} setpoint never exceeds {peak:.0f} deg/s while "
+                              "flying (no stick snaps)")
         out[axis] = AxisValidation(axis=axis, model_percent=m, zero_order_percent=z,
                                    arx_percent=x, arx=arx[axis], span_deg_s=span,
                                    credible=credible, reason=reason, manoeuvre=manoeuvre,
@@ -164,6 +168,19 @@ def interval_of(a: AxisRateFit, sigmas: float = RD.INTERVAL_SIGMAS) -> RateInter
                         lag=(max(a.lag - sigmas * lag_se, D.RATE_TAU_MIN), a.lag + sigmas * lag_se),
                         separable=not (math.isfinite(corr) and corr < D.RATE_TRADE_OFF),
                         tau_d_correlation=float(corr))
+
+
+def _setpoint_peak(rec: Recording, fit: RateFitResult, axis: str) -> float:
+    """Largest |setpoint| [deg/s] of ``axis`` inside the fit's flying spans (NaN if not logged)."""
+    column = f"{GYRO_COLUMNS[axis]}_sp"
+    if column not in rec.data.columns:
+        return float("nan")
+    sp = rec.data[column].to_numpy(dtype=float)
+    inside = np.zeros(sp.size, dtype=bool)
+    for t0, t1 in fit.flying_s:
+        inside |= (rec.t >= t0) & (rec.t <= t1)
+    values = np.abs(sp[inside & np.isfinite(sp)])
+    return float(values.max()) if values.size else float("nan")
 
 
 def _beats(model: float, baseline: float) -> bool:
