@@ -220,10 +220,10 @@ def _tune_scenarios(vehicle, params, current, fc, spec, scenarios, references, t
 
     def run_start(start):
         label, v0 = start
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         v, st = problem.solve(np.clip(v0, problem.lo, problem.hi))
         st.update(start=label, objective_smooth=problem.aggregate(problem.numeric(v)[0]),
-                  wall_time_s=time.perf_counter() - t0)
+                  wall_time_s=time.perf_counter() - t0, cpu_time_s=time.thread_time() - c0)
         return v, st
 
     for tr in problem.trajectories:  # compiled before the threads start
