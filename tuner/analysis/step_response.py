@@ -1,13 +1,47 @@
 """Measured step response of the rate loop: Wiener deconvolution of setpoint -> gyro.
 
-As PID-Analyzer (Plasmatree) and PIDtoolbox do: the flying part is cut into windows of
-``STEP_WINDOW_S`` (Hann-tapered, overlapping by ``STEP_OVERLAP``); in each, the impulse response
-is ``h = ifft(Y conj(X) / (|X|^2 + n))`` with ``X``, ``Y`` the spectra of setpoint and gyro and
-``n`` a regulariser (``STEP_NOISE`` times the window's peak ``|X|^2`` below ``STEP_CUTOFF_HZ``,
-prohibitive above, so the estimate is the response to a setpoint low-passed at the cutoff); the
-step response is the running sum of ``h``. Windows where the setpoint moves by less than
-``STEP_MIN_SETPOINT_SPAN`` are skipped. The result is the mean over windows and its standard
-deviation (the spread), with rise time, overshoot and settling time (:func:`step_metrics`).
+As PID-Analyzer (Plasmatree, ``Trace.stack_response`` / ``wiener_deconvolution``) and PIDtoolbox
+(``PTstepcalc.m``) do, the flying part is cut into Hann-tapered windows of ``STEP_WINDOW_S``
+(overlapping by ``STEP_OVERLAP``), the impulse response is found per frequency from the setpoint
+and gyro spectra ``X``, ``Y`` and the step response is its running sum. Where those tools bias the
+result, this estimator differs:
+
+* **Causal band limit.** The estimate is ``L(f) H(f)``, ``L`` a critically damped PT2 low-pass
+  with -3 dB at ``STEP_CUTOFF_HZ`` (Betaflight's PT2: two PT1 stages at ``cutoff / sqrt(2^(1/2) -
+  1)``, :func:`band_limit_coefficients`): the result is the loop's response to a setpoint step
+  smoothed by that PT2, and a model's step is compared by running it through the same filter. A
+  real (zero-phase) cut, as a regulariser switched on above the cutoff, makes a kernel symmetric
+  about ``t = 0`` whose negative-time half a running sum from 0 never sees: a perfect loop then
+  reads a final value near 0.5. A PT1 would leave ``|L|`` at 0.14 at 180 Hz, where the setpoint
+  has no power left and the estimate cannot follow it.
+* **Prewhitened windows.** Both signals are first-differenced before the taper (the loop's
+  response is unchanged by it): a pilot's setpoint (snaps and holds) has a spectrum falling as
+  ``1/f^2``, and the taper's leakage would then average ``H`` towards its values at the lowest
+  frequencies (a 4 % low final value for a 20 ms lag with 1 s windows). Differencing also removes
+  constant offsets (gyro bias), so no mean is subtracted and the DC gain stays in the data.
+* **Regulariser = the measured noise (Wiener with a unit prior).** Per frequency: the pooled
+  least-squares response ``H_ls = sum Y conj(X) / sum |X|^2`` over the windows, the noise power
+  ``S_n`` as the mean residual ``|Y - H_ls X|^2`` per window (smoothed over
+  ``STEP_NOISE_SMOOTH_HZ``), the variance ``S_n / sum |X|^2`` of ``H_ls`` and the
+  minimum-mean-square shrink ``share = P / (P + var)``, ``P = STEP_PRIOR_GAIN ** 2`` (a rate loop's
+  ``|H|`` is about 1 in its band). ``share`` is near 1 where the setpoint excites the loop and falls
+  to 0 only where the data say nothing; no constant floor dominates at low frequency.
+* **Windows weighted by excitation.** A window is used when its setpoint spans at least
+  ``STEP_MIN_SETPOINT_SPAN`` and all its samples are finite. In the pooled sums each window counts,
+  per frequency, by its setpoint power ``|X|^2`` there (a window of long zero holds counts little,
+  noise on the setpoint matters least where the setpoint is largest).
+* **Lead kept.** The impulse response at negative lags down to ``-STEP_LEAD_S`` (a gyro moving
+  before the logged setpoint, e.g. a setpoint logged behind the loop's input) is added at ``t =
+  0`` and reported as :attr:`StepResponse.before_step`; PID-Analyzer drops it, and the final value
+  with it.
+
+The step response is **not normalised**: :attr:`StepResponse.mean` is gyro per unit setpoint and
+``metrics.final`` the steady-state gain (rise, overshoot and settling are relative to it). The
+spread is the standard deviation of the windows' own responses (each window deconvolved alone
+with the same regulariser) about the mean, weighted by each window's in-band setpoint energy
+``sum |L X|^2``. None is returned when fewer than ``STEP_MIN_WINDOWS`` windows qualify or when
+the data share at low frequency (mean ``share`` up to ``STEP_GAIN_BAND_HZ``) is below
+``STEP_MIN_DATA_SHARE``: the log does not set the gain.
 """
 
 from __future__ import annotations
@@ -16,16 +50,18 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.ndimage import gaussian_filter1d
 
 from quadtune.analysis import defaults as D
 
-__all__ = ["StepMetrics", "StepResponse", "step_metrics", "measured_step_response"]
+__all__ = ["StepMetrics", "StepResponse", "step_metrics", "measured_step_response",
+           "band_limit_coefficients", "band_limit_response"]
 
 
 @dataclass(frozen=True, kw_only=True)
 class StepMetrics:
     """Rise time (10 -> 90 % of the final value) [s], overshoot [% of the final value], settling
-    time (into +-``SETTLE_BAND`` for good) [s] and the final value [1] of a unit step response;
+    time (into +-``SETTLE_BAND`` for good) [s] and the final value [1] of a step response;
     NaN when not reached."""
 
     rise_s: float
@@ -43,13 +79,26 @@ class StepMetrics:
 def step_metrics(t: np.ndarray, y: np.ndarray, *, final: float | None = None) -> StepMetrics:
     """Metrics of a step response ``y`` [1] over ``t`` [s] (step at ``t = 0``).
 
-    ``final`` defaults to the mean of ``y`` after ``FINAL_FROM_S``.
+    Parameters
+    ----------
+    t : numpy.ndarray
+        Time after the step [s].
+    y : numpy.ndarray
+        Response per unit step [1].
+    final : float, optional
+        Final value [1]; defaults to the mean of ``y`` after ``FINAL_FROM_S``.
+
+    Returns
+    -------
+    StepMetrics
+        NaN rise, overshoot and settling when the final value is not above ``STEP_MIN_FINAL``
+        (no step to measure them on).
     """
     t, y = np.asarray(t, float), np.asarray(y, float)
     if final is None:
         tail = y[t >= D.FINAL_FROM_S]
         final = float(tail.mean()) if tail.size else float(y[-1])
-    if not (math.isfinite(final) and final > 0):
+    if not (math.isfinite(final) and final > D.STEP_MIN_FINAL):
         return StepMetrics(rise_s=math.nan, overshoot_percent=math.nan, settling_s=math.nan,
                            final=float(final))
 
@@ -79,13 +128,20 @@ class StepResponse:
     t : numpy.ndarray
         Time after the step [s].
     mean : numpy.ndarray
-        Mean step response over the windows [1] (gyro per setpoint).
+        Step response [1] (gyro per unit setpoint, not normalised), band-limited by the PT2 of
+        :func:`band_limit_coefficients` at the estimator's cutoff (see the module docstring).
     spread : numpy.ndarray
-        Standard deviation over the windows [1] (zeros for a prediction).
+        Weighted standard deviation of the windows' responses about :attr:`mean` [1].
     windows : int
         Windows used.
     metrics : StepMetrics
-        Of :attr:`mean`.
+        Of :attr:`mean`; ``final`` is the steady-state gain.
+    data_share : float
+        Mean minimum-mean-square shrink of the estimate up to ``STEP_GAIN_BAND_HZ`` [1]: 1 when
+        the log alone sets the low-frequency response, 0 when it says nothing (NaN if unknown).
+    before_step : float
+        Step response accumulated at negative lags (``-STEP_LEAD_S`` .. 0) [1], included in
+        :attr:`mean`: the gyro moving before the logged setpoint; about 0 for a causal log.
     """
 
     axis: str
@@ -94,19 +150,68 @@ class StepResponse:
     spread: np.ndarray
     windows: int
     metrics: StepMetrics
+    data_share: float = math.nan
+    before_step: float = 0.0
 
     def to_dict(self, every: int = 1) -> dict:
         """JSON-ready (every ``every``-th sample of the curves)."""
         return {"axis": self.axis, "windows": self.windows, "metrics": self.metrics.to_dict(),
+                "data_share": _json(self.data_share), "before_step": _json(self.before_step),
                 "t_s": self.t[::every].tolist(), "mean": self.mean[::every].tolist(),
                 "spread": self.spread[::every].tolist()}
+
+
+def band_limit_coefficients(cutoff_hz: float, rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(b, a)`` in ``z^-1`` of the estimator's band limit: Betaflight's PT2, two PT1 stages
+    ``y += k (x - y)``, ``k = ts / (ts + 1 / (2 pi fc))``, ``fc = cutoff / sqrt(2^(1/2) - 1)`` so
+    that the pair is -3 dB at ``cutoff_hz`` (betaflight/betaflight ``src/main/common/filter.c``
+    ``pt2FilterGain`` / ``pt2FilterApply``, commit e74b5e9).
+
+    Parameters
+    ----------
+    cutoff_hz : float
+        -3 dB frequency [Hz].
+    rate_hz : float
+        Sample rate [Hz].
+
+    Returns
+    -------
+    tuple of numpy.ndarray
+        Numerator and denominator for :func:`scipy.signal.lfilter`.
+    """
+    ts = 1.0 / rate_hz
+    fc = cutoff_hz / math.sqrt(2.0 ** 0.5 - 1.0)
+    k = ts / (ts + 1.0 / (2.0 * math.pi * fc))
+    return np.array([k * k]), np.convolve([1.0, k - 1.0], [1.0, k - 1.0])
+
+
+def band_limit_response(f_hz: np.ndarray, cutoff_hz: float, rate_hz: float) -> np.ndarray:
+    """Frequency response [1] of :func:`band_limit_coefficients` at ``f_hz`` [Hz].
+
+    Parameters
+    ----------
+    f_hz : numpy.ndarray
+        Frequencies [Hz].
+    cutoff_hz : float
+        -3 dB frequency [Hz].
+    rate_hz : float
+        Sample rate [Hz].
+
+    Returns
+    -------
+    numpy.ndarray
+        Complex response.
+    """
+    num, den = band_limit_coefficients(cutoff_hz, rate_hz)
+    zi = np.exp(-2j * math.pi * np.asarray(f_hz, float) / rate_hz)
+    return np.polyval(num[::-1], zi) / np.polyval(den[::-1], zi)
 
 
 def measured_step_response(setpoint: np.ndarray, gyro: np.ndarray, rate_hz: float, *,
                            axis: str = "", window_s: float = D.STEP_WINDOW_S,
                            length_s: float = D.STEP_LENGTH_S,
                            cutoff_hz: float = D.STEP_CUTOFF_HZ) -> StepResponse | None:
-    """Step response setpoint -> gyro by Wiener deconvolution over windows.
+    """Step response setpoint -> gyro by Wiener deconvolution over windows (module docstring).
 
     Parameters
     ----------
@@ -119,42 +224,78 @@ def measured_step_response(setpoint: np.ndarray, gyro: np.ndarray, rate_hz: floa
     window_s, length_s : float
         Window and response length [s].
     cutoff_hz : float
-        Regularisation cutoff [Hz].
+        -3 dB frequency of the PT2 band limit [Hz].
 
     Returns
     -------
     StepResponse or None
-        None when fewer than ``STEP_MIN_WINDOWS`` windows have setpoint movement.
+        None when fewer than ``STEP_MIN_WINDOWS`` windows have setpoint movement or the log does
+        not set the low-frequency gain (``data_share < STEP_MIN_DATA_SHARE``).
     """
     x_all, y_all = np.asarray(setpoint, float), np.asarray(gyro, float)
+    if not (math.isfinite(rate_hz) and rate_hz > 0 and cutoff_hz > 0):
+        return None
     n = int(round(window_s * rate_hz))
     m = int(round(length_s * rate_hz))
-    hop = max(1, int(round(n * (1 - D.STEP_OVERLAP))))
-    if n < 8 or m >= n or x_all.size < n:
+    if n < 8 or m >= n or x_all.size < n or y_all.size != x_all.size:
         return None
-    taper = np.hanning(n)
-    nfft = 2 * n
-    freq = np.fft.rfftfreq(nfft, 1.0 / rate_hz)
-    steps = []
-    for k0 in range(0, x_all.size - n + 1, hop):
-        x, y = x_all[k0:k0 + n], y_all[k0:k0 + n]
-        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
-            continue
-        if float(np.ptp(x)) < D.STEP_MIN_SETPOINT_SPAN:
-            continue
-        xs = np.fft.rfft((x - x.mean()) * taper, nfft)
-        ys = np.fft.rfft((y - y.mean()) * taper, nfft)
-        power = np.abs(xs) ** 2
-        reg = np.where(freq <= cutoff_hz, D.STEP_NOISE * float(power.max()), 1e12 * float(power.max()))
-        impulse = np.fft.irfft(ys * np.conj(xs) / (power + reg), nfft)[:m]
-        steps.append(np.cumsum(impulse))
-    if len(steps) < D.STEP_MIN_WINDOWS:
+    starts = _usable_windows(x_all, y_all, n, max(1, int(round(n * (1 - D.STEP_OVERLAP)))))
+    if starts.size < D.STEP_MIN_WINDOWS:
         return None
-    arr = np.array(steps)
+    nfft = 2 * n                                  # room for the response without wrap-around
+    taper = np.hanning(n - 1)                     # over the n - 1 differences of a window
+    idx = starts[:, None] + np.arange(n)
+    xs = np.fft.rfft(np.diff(x_all[idx], axis=1) * taper, nfft, axis=1)
+    ys = np.fft.rfft(np.diff(y_all[idx], axis=1) * taper, nfft, axis=1)
+    f = np.fft.rfftfreq(nfft, 1.0 / rate_hz)
+    band = band_limit_response(f, cutoff_hz, rate_hz)
+    pxx = np.abs(xs) ** 2
+    sxx = pxx.sum(axis=0)
+    floor = D.STEP_POWER_FLOOR * float(sxx.max())
+    h_ls = np.sum(ys * np.conj(xs), axis=0) / (sxx + floor)
+    noise = np.sum(np.abs(ys - h_ls * xs) ** 2, axis=0) / (starts.size - 1)
+    noise = gaussian_filter1d(noise, D.STEP_NOISE_SMOOTH_HZ / f[1], mode="nearest")
+    prior = D.STEP_PRIOR_GAIN ** 2
+    var = noise / (sxx + floor)
+    share = prior / (prior + var)
+    gain_band = f <= D.STEP_GAIN_BAND_HZ
+    data_share = float(np.mean(share[gain_band]))
+    if not data_share >= D.STEP_MIN_DATA_SHARE:
+        return None
+    lead = int(round(D.STEP_LEAD_S * rate_hz))
+    impulse = np.fft.irfft(band * h_ls * share, nfft)
+    mean = _step(impulse, m, lead)
+    own = band * ys * np.conj(xs) / (pxx + noise / prior + floor)
+    steps = _step(np.fft.irfft(own, nfft, axis=1), m, lead)
+    w = np.sum(pxx * np.abs(band) ** 2, axis=1)
+    spread = np.sqrt((w @ (steps - mean) ** 2) / w.sum())
     t = np.arange(m) / rate_hz
-    mean = arr.mean(axis=0)
-    return StepResponse(axis=axis, t=t, mean=mean, spread=arr.std(axis=0), windows=len(steps),
-                        metrics=step_metrics(t, mean))
+    before = float(np.sum(impulse[-lead:])) if lead else 0.0
+    return StepResponse(axis=axis, t=t, mean=mean, spread=spread, windows=int(starts.size),
+                        metrics=step_metrics(t, mean), data_share=data_share,
+                        before_step=before)
+
+
+def _step(impulse: np.ndarray, m: int, lead: int) -> np.ndarray:
+    """Running sum of ``impulse`` (last axis, circular) over ``0 .. m - 1``, the ``lead`` samples
+    before 0 (the gyro moving before the logged setpoint) added to the first."""
+    out = np.cumsum(impulse[..., :m], axis=-1)
+    if lead:
+        out = out + np.sum(impulse[..., -lead:], axis=-1, keepdims=True)
+    return out
+
+
+def _usable_windows(x: np.ndarray, y: np.ndarray, n: int, hop: int) -> np.ndarray:
+    """Start indices of the windows of ``n`` samples that are finite and whose setpoint spans
+    at least ``STEP_MIN_SETPOINT_SPAN``."""
+    bad = np.cumsum(np.r_[0, ~(np.isfinite(x) & np.isfinite(y))])
+    out = []
+    for k0 in range(0, x.size - n + 1, hop):
+        if bad[k0 + n] - bad[k0]:
+            continue
+        if float(np.ptp(x[k0:k0 + n])) >= D.STEP_MIN_SETPOINT_SPAN:
+            out.append(k0)
+    return np.asarray(out, dtype=int)
 
 
 def _json(value: float):
