@@ -114,7 +114,8 @@ def bf_as_px4_limits(tmp_path: Path) -> Path:
 
 
 def px4_twin(tmp_path: Path, rate_scale: int = 1, source: Path = BF_LOG,
-             dropout_s: tuple | None = None, extra: dict | None = None) -> Path:
+             dropout_s: tuple | None = None, extra: dict | None = None,
+             omit: tuple = ()) -> Path:
     """A PX4 v1.15 ULog with the signals and gains of ``source`` (every ``rate_scale``-th row,
     none inside ``dropout_s``)."""
     from quadtune.data.recording import load_recording
@@ -162,6 +163,7 @@ def px4_twin(tmp_path: Path, rate_scale: int = 1, source: Path = BF_LOG,
         params.update({f"CA_ROTOR{i}_PX": 0.1 * x, f"CA_ROTOR{i}_PY": 0.1 * y,
                        f"CA_ROTOR{i}_KM": 0.05 * spin})
     params.update(extra or {})
+    topics = {k: v for k, v in topics.items() if k not in omit}
     return write_ulog(tmp_path / f"px4_twin_{rate_scale}.ulg", topics, params)
 
 
@@ -279,16 +281,15 @@ def test_px4_twin_finds_the_betaflight_plant_and_writes_px4_params_in_range(tmp_
     # the same tuning problem in other units: the flown gains, read from MC_*RATE_*, make the
     # same loop (its ITAE over the same corners); what the Betaflight tuning achieves the PX4
     # one does too (its units are finer than Betaflight's whole ones, whose rounding can cost
-    # the last degree of margin); where both pass, the optimum is as good and its P the same
-    # up to the rounding and the optimiser's path over a flat optimum
-    compared = 0
+    # the last fraction of a degree of margin); the optimum is as good and its P the same up
+    # to the rounding and the optimiser's path (over a flat optimum on yaw)
     for axis in AXES:
-        tb, tp = rb["axes"][axis].get("tune", {}), rp["axes"][axis].get("tune", {})
+        assert ("tune" in rb["axes"][axis]) == ("tune" in rp["axes"][axis]), axis
+        if "tune" not in rb["axes"][axis]:
+            continue                              # a plant gain not positive on both: refused
+        tb, tp = rb["axes"][axis]["tune"], rp["axes"][axis]["tune"]
         assert tp["itae_flown"] == pytest.approx(tb["itae_flown"], rel=1e-3), axis
         assert all(tp["checks"][k] for k, ok in tb["checks"].items() if ok), axis
-        if not all(tb["checks"].values()) or not all(tp["checks"].values()):
-            continue                  # not tuned on this log by one of them: nothing to compare
-        compared += 1
         assert tp["itae_worst"] == pytest.approx(tb["itae_worst"], rel=0.15), axis
         per = 1000.0 * MIX_PX4[axis] * math.pi / 180.0       # PID sum per deg/s / PX4 per rad/s
         k = rp["file_values"][f"MC_{axis.upper()}RATE_K"]
@@ -296,7 +297,6 @@ def test_px4_twin_finds_the_betaflight_plant_and_writes_px4_params_in_range(tmp_
         p_bf = rb["proposed_native"][axis]["p"] * LOG_FIRMWARES["betaflight"].scales(
             {}, axis)["p"] / per
         assert p_px4 == pytest.approx(p_bf, rel=0.2), axis
-    assert compared >= 1
     # every written value is a PX4 parameter of v1.14/v1.15's metadata, inside its range
     specs = {s.name: s for a in AXES for s in ADAPTER.specs(a).values()}
     values = rp["file_values"]
@@ -320,3 +320,23 @@ def test_px4_twin_finds_the_betaflight_plant_and_writes_px4_params_in_range(tmp_
     if px4.verdict == "FLASH":
         text = px4.files["fc_file"].read_text()
         assert px4.files["fc_file"].name == "px4.params" and "MC_ROLLRATE_P" in text
+
+
+@pytest.mark.slow
+def test_without_a_torque_setpoint_the_mix_scales_the_gains(tmp_path):
+    """Motor outputs only: the controller units come from PX4's mix (axis command 1 per unit)."""
+    pytest.importorskip("pyulog")
+    from quadtune.app.log_tune import tune_flight_log
+
+    source = bf_as_px4_limits(tmp_path)
+    with_torque = tune_flight_log(px4_twin(tmp_path, source=source), tmp_path / "a")
+    ulg = px4_twin(tmp_path, source=source, omit=("vehicle_torque_setpoint",))
+    without = tune_flight_log(ulg, tmp_path / "b")
+    ra = json.loads((tmp_path / "a" / "report.json").read_text())
+    rb = json.loads((tmp_path / "b" / "report.json").read_text())
+    for axis in AXES:
+        assert rb["axes"][axis]["k_mix"] == 1.0
+        # the logged mixer passes ~98 % of the output (Betaflight's airmode and clipping)
+        assert abs(ra["axes"][axis]["k_mix"]) == pytest.approx(1.0, abs=0.05)
+    assert (without.verdict == "FLASH") == ("fc_file" in without.files)
+    assert with_torque.verdict in ("FLASH", "DO NOT FLASH")
