@@ -17,17 +17,18 @@ become the firmware's parameter values. The tuner (:mod:`quadtune.tuning.rate_tu
   normalised mix (0.7071 roll and pitch, 1 yaw on a quad X, :meth:`Px4Log.motor_share`): the
   same motor differential as Betaflight's PID sum, so the tuner's limits and steps in PID-sum
   units mean the same motor motion on both firmwares; ``kp = 1000 m_axis K P pi / 180`` per
-  deg/s. The D input is the gyro after
-  its notch and ``IMU_GYRO_CUTOFF`` filters (the signal logged as ``vehicle_angular_velocity``),
-  differentiated per sample and low-passed first-order (``AlphaFilter``) at ``IMU_DGYRO_CUTOFF``
+  deg/s. The D input is the gyro after its notch and ``IMU_GYRO_CUTOFF`` filters (the signal
+  logged as ``vehicle_angular_velocity``), differentiated per sample and low-passed first-order
+  (``AlphaFilter``) at ``IMU_DGYRO_CUTOFF``
   (``src/modules/sensors/vehicle_angular_velocity/VehicleAngularVelocity.cpp``
-  ``FilterAngularAcceleration``, ``.hpp`` ``_lp_filter_acceleration``): the tuner's D on the
-  logged gyro through a PT1. The gyro filters' lag is in the rate fit's delay. PX4's FF acts on the rate setpoint itself (not its derivative, as Betaflight's), so it
-  is not in the tuner's model: the flown FF is kept in the file and said so.
+  ``FilterAngularAcceleration``, ``.hpp`` ``_lp_filter_acceleration`` at PX4-Autopilot commit
+  85e60904): the tuner's D on the logged gyro through a PT1. The gyro filters' lag is in the
+  rate fit's delay. PX4's FF acts on the rate setpoint itself (not its derivative, as
+  Betaflight's), so it is not in the tuner's model: the flown FF is kept in the file and said so.
   The tuner's units are ``1e-4`` of PX4's P and I and ``1e-5`` of D (``K`` folded in) so that
   its whole-unit rounding is finer than the metadata's increments (0.01, 0.01, 0.0005 in
-  ``mc_rate_control_params.c`` v1.14); :func:`quadtune.firmware.propose.propose` then splits
-  ``K x P`` into ``MC_*RATE_K`` and ``MC_*RATE_P`` inside their ranges.
+  ``mc_rate_control_params.c``, commit 00ba1d75); :func:`quadtune.firmware.propose.propose`
+  then splits ``K x P`` into ``MC_*RATE_K`` and ``MC_*RATE_P`` inside their ranges.
 """
 
 from __future__ import annotations
