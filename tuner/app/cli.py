@@ -202,11 +202,13 @@ def _cmd_tune(args) -> int:
         def grams(v):
             return "unsafe even without payload" if v is None else f"{1000 * v:.0f} g"
         if len(sp.offsets_m) > 1:  # an offset box: the limit at its worst checked offset
+            def at(v, offset):
+                return "" if v is None else f" (limited at {tuple(offset)} m)"
             print(f"largest safe payload at every checked offset of the box "
-                  f"{spec.payload_offset_m} m (corners and centre): current {grams(sp.before)} "
-                  f"(limited at {tuple(sp.offset_before_m)} m), proposed {grams(sp.after)} "
-                  f"(limited at {tuple(sp.offset_m)} m; the motors lift "
-                  f"{1000 * sp.lift_limit_kg:.0f} g at every one)")
+                  f"{spec.payload_offset_m} m (corners and centre): current {grams(sp.before)}"
+                  f"{at(sp.before, sp.offset_before_m)}, proposed {grams(sp.after)}"
+                  f"{at(sp.after, sp.offset_m)}; the motors lift at least "
+                  f"{1000 * sp.lift_limit_kg:.0f} g at every one")
         else:
             print(f"largest safe payload at {tuple(sp.offset_m)} m: current {grams(sp.before)}, "
                   f"proposed {grams(sp.after)} (motors lift {1000 * sp.lift_limit_kg:.0f} g)")

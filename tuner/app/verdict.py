@@ -284,9 +284,10 @@ def verdict(result: dict, before: Gains, after: Gains, checks: list, firmware: d
         def grams(v):
             return "unsafe even without payload" if v is None else f"{1000 * v:.0f} g"
         where = (f"at {sp.get('offset_m')} m" if len(sp.get("offsets_m") or ()) <= 1 else
-                 f"at every checked offset of the box {sp.get('offsets_m')} m (limiting the "
-                 f"proposed gains at {sp.get('offset_m')} m, the current at "
-                 f"{sp.get('offset_before_m')} m)")
+                 f"at every checked offset of the box {sp.get('offsets_m')} m (the proposed "
+                 f"gains limited at {sp.get('offset_m')} m"
+                 + ("" if sp.get("before") is None else
+                    f", the current at {sp.get('offset_before_m')} m") + ")")
         caveats.insert(0, f"largest safe payload {where}: current gains "
                           f"{grams(sp.get('before'))}, proposed gains {grams(sp.get('after'))} "
                           f"(within {1000 * num(sp.get('tolerance_kg')):.0f} g; the motors lift at "

@@ -303,8 +303,9 @@ def _provenance_tables(run: RunData) -> list:
             v = "; ".join(_scenario_text(s) for s in v) or "none (nominal only)"
         elif isinstance(v, dict):
             v = ", ".join(f"{a} {fmt(x)}" for a, x in v.items())
-        elif isinstance(v, list):
-            v = ", ".join(fmt(x) for x in v)
+        elif isinstance(v, list):  # entries may be intervals (payload_offset_m's box)
+            v = ", ".join("[" + ", ".join(fmt(y) for y in x) + "]" if isinstance(x, list)
+                          else fmt(x) for x in v)
         spec_rows.append([k, "-" if v is None else v])
     tables.append(Table(key="spec", title="Tuning specification used", columns=["setting", "value"],
                         kinds=["text", "text"], rows=spec_rows, section="provenance"))
