@@ -36,7 +36,9 @@ from scipy.optimize import minimize
 from scipy.signal import lfilter
 
 from quadtune.analysis.filters import chain_response
+from quadtune.analysis.defaults import STEP_CUTOFF_HZ
 from quadtune.analysis.noise import band_rms
+from quadtune.analysis.step_response import band_limit_coefficients
 from quadtune.tuning.defaults import RATE_I_MIN_FRACTION, TRUST_FACTOR
 from quadtune.tuning.margins import margins_from_response
 
@@ -47,7 +49,7 @@ __all__ = ["RateAxisPlant", "PidGains", "RateAxisTune", "corners", "closed_loop_
 # named defaults (one reason each); to move to tuning/defaults.py
 SIM_HZ = 2000.0                 # [Hz] discrete loop: 10x any rate-loop crossover, as logs (1-2 kHz)
 STEP_S = 0.3                    # [s] ITAE horizon: a rate loop settles within 0.1-0.2 s
-STEP_SMOOTH_HZ = 25.0           # [Hz] step smoothed as the measured one (Wiener cutoff)
+STEP_SMOOTH_HZ = STEP_CUTOFF_HZ  # [Hz] step band-limited as the measured one (its cutoff, PT2)
 STEP_DEG_S = 300.0              # [deg/s] design step for the motor headroom (a stick snap)
 DIST_PID_SUM = 100.0            # [PID sum] step torque disturbance (prop wash, trim): I's job
 MIN_PHASE_MARGIN_DEG = 45.0     # spec default: robust to unmodelled lag
@@ -189,14 +191,15 @@ def _closed_loop(plant: RateAxisPlant, pid: PidGains, ts: float):
 def closed_loop_step(plant: RateAxisPlant, pid: PidGains, *, duration_s: float = STEP_S,
                      smooth_hz: float | None = None, amplitude: float = 1.0,
                      rate_hz: float = SIM_HZ):
-    """Response to a setpoint step of ``amplitude`` [deg/s] (smoothed by a PT1 at ``smooth_hz``
-    when given): ``(t [s], gyro [deg/s], pid_sum [1])``."""
+    """Response to a setpoint step of ``amplitude`` [deg/s] (band-limited at ``smooth_hz`` when
+    given, by the measured step response's own band limit, so that the two compare):
+    ``(t [s], gyro [deg/s], pid_sum [1])``."""
     ts = 1.0 / rate_hz
     num, effort, _, den = _closed_loop(plant, pid, ts)
     n = int(round(duration_s * rate_hz))
     r = np.full(n, float(amplitude))
     if smooth_hz:
-        b, a = _pt1(smooth_hz, ts)
+        b, a = band_limit_coefficients(smooth_hz, rate_hz)
         r = lfilter(b, a, r)
     return np.arange(n) * ts, lfilter(num, den, r), lfilter(effort, den, r)
 
