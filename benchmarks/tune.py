@@ -98,7 +98,10 @@ def main(argv=None):
             cpu.setdefault(label, []).append(time.process_time() - c0)
         return time.perf_counter() - t0, res
 
+    t_children = os.times()
     cold, res = timed(cores, label="cold")
+    t_children = (os.times().children_user + os.times().children_system
+                  - t_children.children_user - t_children.children_system)
     t0 = time.perf_counter()
     wait_for_builds()
     seconds = {"quadtune_cold": cold, "cold_optimised_build_done_after_s": cold + time.perf_counter() - t0}
@@ -120,6 +123,7 @@ def main(argv=None):
     # CPU time of this process (every thread; not the background compiler): what the work
     # costs, whatever else loads the machine; on 1 thread it bounds the wall time of an idle one
     cpu_s = {k: statistics.median(v) for k, v in cpu.items()}
+    cpu_s["cold_with_the_quick_compile"] = cpu_s["cold"] + t_children
     seconds[f"quadtune_warm_median_{cores}_threads_two_starts"] = statistics.median(w[0] for w in two)
     two_starts = {"ratio": two[-1][1].objective_after / two[-1][1].objective_before,
                   "objective_after": two[-1][1].objective_after}

@@ -91,3 +91,28 @@ def test_scenarios_share_one_compiled_block():
     assert len({id(b) for b in two.built.blocks}) == 1
     assert two.built.blocks[0] is four.built.blocks[0]
     assert four.numeric(four.v_current)[0].shape == (4,)
+
+
+@needs_cc
+@pytest.mark.slow
+def test_quick_build_is_swapped_for_the_optimised_one(tmp_path, monkeypatch):
+    from quadtune.model.compile import wait_for_builds
+    from quadtune.tuning.problem import clear_structures
+
+    monkeypatch.setenv("QUADTUNE_CACHE", str(tmp_path))
+    clear_structures()
+    try:
+        pr = _problem()
+        assert not pr.built.optimised  # an empty cache: the -O1 blocks first
+        v = pr.v_current * 0.9
+        quick = np.concatenate(pr.numeric(v))
+        v_quick, st = pr.solve(pr.v_current)
+        wait_for_builds(300)
+        full = np.concatenate(pr.numeric(v))
+        assert pr.built.optimised
+        np.testing.assert_allclose(full, quick, rtol=1e-10)
+        v_full, _ = pr.solve(pr.v_current)  # a new solver on the optimised blocks
+        np.testing.assert_allclose(v_full, v_quick, rtol=1e-4)
+        assert st["success"]
+    finally:
+        clear_structures()  # other tests use the shared cache's builds
