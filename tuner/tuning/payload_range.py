@@ -37,7 +37,7 @@ from quadtune.tuning.spec import Scenario, TuneSpec, payload_scenario, scenario_
 
 __all__ = ["PayloadCheck", "RangeCheck", "SafePayload", "range_masses", "range_offsets",
            "check_range", "holds_payload", "lift_limit_kg", "largest_safe_payload",
-           "safe_payloads"]
+           "remember", "safe_payloads"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -315,13 +315,46 @@ def _check(problem: Problem, vehicle: Vehicle, params: PhysicalParams, gains: Ga
     else:
         ev = evaluate(problem.for_plants([scenario_params(vehicle, params, sc)]), gains,
                       [sc.name])[0]
-        failed = tuple(k for k, v in ev.checks.items() if not v)
-        slack = _slack(problem.spec, ev)
-        out = PayloadCheck(mass_kg=float(mass), offset_m=offset, lift_ok=True, ok=not failed,
-                           failed=failed, objective=ev.objective,
-                           violation=_violation(problem.spec, failed, slack), slack=slack)
+        out = _from_evaluation(problem.spec, mass, offset, ev)
     memo[key] = out
     return out
+
+
+def _from_evaluation(spec: TuneSpec, mass: float, offset, ev) -> PayloadCheck:
+    failed = tuple(k for k, v in ev.checks.items() if not v)
+    slack = _slack(spec, ev)
+    return PayloadCheck(mass_kg=float(mass), offset_m=tuple(float(v) for v in offset),
+                        lift_ok=True, ok=not failed, failed=failed, objective=ev.objective,
+                        violation=_violation(spec, failed, slack), slack=slack)
+
+
+def remember(problem: Problem, vehicle: Vehicle, params: PhysicalParams, gains: Gains,
+             scenarios, evaluations) -> None:
+    """Keep the hard-model evaluations of ``gains`` in ``scenarios`` that are payload checks
+    (no payload, or a point payload, with unscaled inertia and thrust) as checks made, so that
+    the payload searches do not repeat them.
+
+    Parameters
+    ----------
+    problem : Problem
+        The problem they were evaluated with.
+    vehicle : Vehicle
+    params : PhysicalParams
+        The fitted plant without payload.
+    gains : Gains
+    scenarios : sequence of Scenario
+    evaluations : sequence of ScenarioEvaluation
+        Of ``gains`` in each scenario, in order.
+    """
+    memo = _memo(problem, vehicle, params)
+    for sc, ev in zip(scenarios, evaluations):
+        pl = sc.payload
+        if sc.inertia_scale != 1.0 or sc.thrust_scale != 1.0 or (pl is not None and any(pl.size)):
+            continue
+        mass, offset = (0.0, (0.0, 0.0, 0.0)) if pl is None else (pl.mass, pl.offset)
+        if pl is not None and not vehicle.lift_check(pl, problem.spec.headroom).ok:
+            continue
+        memo.setdefault(_key(gains, mass, offset), _from_evaluation(problem.spec, mass, offset, ev))
 
 
 def check_range(problem: Problem, vehicle: Vehicle, params: PhysicalParams, gains: Gains,

@@ -18,7 +18,7 @@ from quadtune.tuning.defaults import (IMPROVEMENT_TOL, MS_TIGHTEN, PAYLOAD_ROUND
                                       RANDOM_START_RANGE, SAFE_PAYLOAD_TOL_KG, SCREEN,
                                       TIGHTEN_ROUNDS, TIGHTEN_STEP)
 from quadtune.tuning.evaluate import aggregate, evaluate, shortfalls
-from quadtune.tuning.payload_range import check_range, safe_payloads
+from quadtune.tuning.payload_range import check_range, remember, safe_payloads
 from quadtune.tuning.problem import Problem
 from quadtune.tuning.result import ScenarioResult, TuneResult
 from quadtune.tuning.spec import TuneSpec, payload_scenario, scenario_params
@@ -191,6 +191,9 @@ def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig 
             problem, [r.name for r in result.results], result.solver["threads"])
     if safe_payload:
         t0 = time.perf_counter()
+        for g, evals in ((result.before, [r.before for r in result.results]),
+                         (result.after, [r.after for r in result.results])):
+            remember(problem, vehicle, params, g, scenarios, evals)  # checks made already
         result.largest_safe_payload = safe_payloads(problem, vehicle, params, result.before,
                                                     result.after, SAFE_PAYLOAD_TOL_KG)
         result.solver["largest_safe_payload_s"] = time.perf_counter() - t0
