@@ -24,7 +24,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.signal import lfilter
 
 from quadtune.model import InputError
 from quadtune.model.controller import AxisGains, Gains
@@ -33,12 +32,13 @@ from quadtune.model.vehicle import load_vehicle
 from quadtune.data.atomic import write_text
 from quadtune.analysis.filters import phase_delay_s
 from quadtune.analysis.noise import psd, psd_over_throttle
-from quadtune.analysis.step_response import measured_step_response, step_metrics
+from quadtune.analysis.defaults import STEP_CUTOFF_HZ, STEP_LENGTH_S
+from quadtune.analysis.step_response import StepResponse, measured_step_response, step_metrics
 from quadtune.firmware.propose import normalisation, physical_bounds, propose
 from quadtune.identify.rate_inputs import AXES, GYRO_COLUMNS, axis_commands
 from quadtune.identify.rate_loop import fit_rate_loop
 from quadtune.identify.rate_validate import validate_rate_fit
-from quadtune.tuning.rate_tune import (PidGains, closed_loop_filter, closed_loop_step, corners,
+from quadtune.tuning.rate_tune import (PidGains, closed_loop_step, corners,
                                        loop_margins, tune_rate_axis, MAX_D_NOISE_GROWTH,
                                        RateAxisPlant)
 from quadtune.app.flight_log import read_flight_log
@@ -56,6 +56,7 @@ FIT_MAX_HZ = 1000.0
 """[Hz] faster logs are resampled to this for the fit and the analysis: 20x the motor lag's
 bandwidth, and the fit's time grows with the samples (spectra then end at 500 Hz)."""
 _B_FLOOR = 0.3       # lowest plant gain tuned for, share of the fit's (interval beyond it)
+_DIVERGED = 10.0      # a unit step response beyond 10x has diverged (an unstable model loop)
 _EVERY = 4            # store every 4th sample of the step curves
 
 
@@ -83,6 +84,17 @@ class LogTuneResult:
     files: dict
     gains: dict
     stage_s: dict = field(default_factory=dict)
+
+
+def _model_step(plant, pid, rate_hz, axis):
+    """The model's step response for ``pid`` at the log's rate, through the measured step
+    response's band limit (so that the two compare), as a StepResponse; None when it diverges."""
+    t, y, _ = closed_loop_step(plant, pid, duration_s=STEP_LENGTH_S, smooth_hz=STEP_CUTOFF_HZ,
+                               rate_hz=rate_hz)
+    if not (np.all(np.isfinite(y)) and np.max(np.abs(y)) < _DIVERGED):
+        return None
+    return StepResponse(axis=axis, t=t, mean=y, spread=np.zeros_like(y), windows=0,
+                        metrics=step_metrics(t, y))
 
 
 def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
@@ -198,11 +210,9 @@ def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
         measured = predicted = None
         if sp is not None:
             measured = measured_step_response(sp[fly], g[fly], rate, axis=axis)
-            if nominal.gain > 0:
-                num, den = closed_loop_filter(nominal, flown, rate)
-                sim = lfilter(num, den, sp[fly] - sp[fly][0]) + sp[fly][0]
-                if np.all(np.isfinite(sim)):
-                    predicted = measured_step_response(sp[fly], sim, rate, axis=axis)
+        if nominal.gain > 0:
+            # the model's step for the flown gains, band-limited as the measured one is
+            predicted = _model_step(nominal, flown, rate, axis)
         entry["step_measured"] = measured.to_dict(_EVERY) if measured else None
         entry["step_predicted_flown"] = predicted.to_dict(_EVERY) if predicted else None
         if nominal.gain <= 0:
@@ -231,11 +241,9 @@ def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
                               max_d_noise_growth=max_d_noise_growth)
         tunes[axis] = tune
         m = loop_margins(nominal, tune.pid)
-        ts, ys, _ = closed_loop_step(nominal, tune.pid)
         entry["tune"] = {**tune.to_dict(), "native": desc.to_native(tune.native)}
-        entry["step_predicted_proposed"] = {"t_s": ts[::_EVERY * 4].tolist(),
-                                            "mean": ys[::_EVERY * 4].tolist(),
-                                            "metrics": step_metrics(ts, ys).to_dict()}
+        proposed_step = _model_step(nominal, tune.pid, rate, axis)
+        entry["step_predicted_proposed"] = proposed_step.to_dict(_EVERY) if proposed_step else None
         entry["crossover_hz"] = m.crossover_hz
         if math.isfinite(m.crossover_hz):
             entry["filter_delay_at_crossover_s"] = {
