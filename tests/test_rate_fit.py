@@ -38,8 +38,9 @@ HOLD_DELAY = 0.5 / (LOG_HZ * SUB)             # [s], see test_recovers_known_par
 # An independent closed-loop simulation
 # --------------------------------------------------------------------------------------------
 
-def _simulate_axis(b, tau, d, c, sp, h, noise, rng):
-    """One axis on the fine grid ``h``: returns (command, measured rate) per fine step."""
+def _simulate_axis(b, tau, d, c, sp, h, noise, rng, disturbance=None):
+    """One axis on the fine grid ``h``: returns (command, measured rate) per fine step;
+    ``disturbance`` [deg/s^2] per fine step adds to the acceleration (default none)."""
     n = sp.size
     kp, ki, kd = 0.004, 0.02, 0.00004        # command per deg/s, per deg, per deg/s^2
     a_g = 1 - math.exp(-h * 2 * math.pi * 150.0)     # FC gyro low-pass 150 Hz
@@ -62,7 +63,8 @@ def _simulate_axis(b, tau, d, c, sp, h, noise, rng):
         queue.append(u)
         u_delayed = queue.pop(0)
         m_new = lag * m + (1 - lag) * u_delayed
-        w += h * (b * 0.5 * (m + m_new) + c)
+        w += h * (b * 0.5 * (m + m_new) + c
+                  + (disturbance[k] if disturbance is not None else 0.0))
         m = m_new
     return cmd, meas
 
@@ -83,9 +85,23 @@ def _setpoints(n, h, amplitude, rng):
     return out
 
 
+def _drift(n, h, rms, rng):
+    """A disturbance torque [deg/s^2] that drifts: white noise through two 80 ms low-passes."""
+    x = rng.normal(size=n)
+    alpha = 1 - math.exp(-h / 0.08)
+    for _ in range(2):
+        out, acc = np.empty(n), 0.0
+        for i, v in enumerate(x):
+            acc += alpha * (v - acc)
+            out[i] = acc
+        x = out
+    return x * rms / np.std(x)
+
+
 def synthetic_flight(truth=TRUTH, *, duration=14.0, noise=0.5, seed=0, layout="betaflight_quad_x",
-                     idle_s=0.0):
-    """A 500 Hz log of the simulated closed loop; ``idle_s`` of motors off at start and end."""
+                     idle_s=0.0, disturbance_rms=0.0):
+    """A 500 Hz log of the simulated closed loop; ``idle_s`` of motors off at start and end;
+    ``disturbance_rms`` [deg/s^2] of drifting disturbance torque per axis (prop wash, gusts)."""
     rng = np.random.default_rng(seed)
     h = 1.0 / (LOG_HZ * SUB)
     n = int(duration * LOG_HZ) * SUB
@@ -93,8 +109,9 @@ def synthetic_flight(truth=TRUTH, *, duration=14.0, noise=0.5, seed=0, layout="b
     u_log, g_log = {}, {}
     for axis in AXES:
         b, tau, d, c = truth[axis]
+        dist = _drift(n, h, disturbance_rms, rng) if disturbance_rms else None
         cmd, meas = _simulate_axis(b, tau, d, c, _setpoints(n, h, amplitude[axis], rng), h,
-                                   noise, rng)
+                                   noise, rng, dist)
         u_log[axis], g_log[axis] = cmd[::SUB], meas[::SUB]
     lay = get_layout(layout)
     alloc = allocation_matrix(rotor_positions(lay, 1.0), lay.spins, 1.0)
@@ -155,6 +172,24 @@ def test_physics_signs_and_ranges_on_synthetic_flight(fitted):
     for fit in fitted.axes.values():
         assert 0.005 <= fit.tau <= 0.100
         assert 0.0 <= fit.d <= 0.030
+
+
+@pytest.mark.slow
+def test_observer_reduces_the_closed_loop_bias():
+    """Closed loop with strong drifting disturbance torques (1500 deg/s^2 rms): the controller
+    answers them, so a model without them fits b far low and pushes tau to its bound and the
+    lag into d; the observer's b is nearer the truth and tau leaves the bound. Neither is
+    unbiased (measured here: b at 30-40 % of the truth without, 65-80 % with the observer)."""
+    rec = synthetic_flight(duration=10.0, disturbance_rms=1500.0, seed=2)
+    with_obs = fit_rate_loop(rec, axes=("roll", "pitch"))
+    without = fit_rate_loop(rec, axes=("roll", "pitch"), observer=False)
+    for axis in ("roll", "pitch"):
+        b, tau, d, _ = TRUTH[axis]
+        print(axis, with_obs[axis].values, without[axis].values)
+        assert abs(with_obs[axis].b - b) < 0.7 * abs(without[axis].b - b)
+        assert with_obs[axis].b < 1.05 * b
+        assert with_obs[axis].tau > 0.005                   # off its 1 ms bound
+        assert abs(with_obs[axis].lag - (tau + d)) < 0.01
 
 
 def test_fit_lowers_the_cost_from_the_start(flight):

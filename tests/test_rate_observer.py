@@ -160,3 +160,20 @@ def test_reversed_props_give_a_positive_yaw_gain():
     assert fit_rate_loop(rec, axes=("yaw",))["yaw"].b > 0
     bare = flight(reversed_yaw=True, with_terms=False, duration=8.0)
     assert fit_rate_loop(bare, axes=("yaw",))["yaw"].b < 0
+
+
+def test_interval_of_an_undetermined_parameter_is_wide_not_a_point(fits):
+    """A free parameter whose standard error is NaN (singular Jacobian) gets an interval of
+    100 % per sigma, so that a tuner cannot take it for an exact value."""
+    import dataclasses
+
+    from quadtune.identify.rate_validate import interval_of
+
+    fit = fits[0]["roll"]
+    nan = {**fit.stderr_robust, "b": float("nan"), "d": float("nan")}
+    broken = dataclasses.replace(fit, stderr_robust=nan)
+    iv = interval_of(broken)
+    assert iv.b[0] == 0.0 and iv.b[1] >= 3 * fit.b - 1e-9
+    assert iv.d[0] == 0.0 and iv.d[1] > fit.d
+    ok = interval_of(fit)
+    assert 0 < ok.b[0] < fit.b < ok.b[1] < 2 * fit.b

@@ -5,7 +5,7 @@ from __future__ import annotations
 __all__ = ["ARX_MAX_NA", "ARX_NB_CHOICES", "ARX_DELAY_STEPS", "ARX_MULTI_STEP_CANDIDATES",
            "ARX_DELAY_CANDIDATES",
            "MIN_ERROR_REDUCTION", "MIN_AXIS_SPAN_DEG_S", "SNAP_RANGE_DEG_S", "INTERVAL_SIGMAS",
-           "OBSERVER_T_START_S", "OBSERVER_T_MIN_PERIODS", "OBSERVER_T_MAX_S", "OBSERVER_T_GRID_S",
+           "OBSERVER_T_START_S", "OBSERVER_T_MIN_PERIODS", "OBSERVER_T_MAX_S", "OBSERVER_T_GRID_S", "SPIN_UP_TAU_START_S",
            "YAW_SIGN_MIN_CORRELATION"]
 
 ARX_MAX_NA = 3                   # output orders 1..3: integrator + motor lag + one filter pole
@@ -22,3 +22,4 @@ OBSERVER_T_MIN_PERIODS = 2.0     # t_obs >= 2 log periods: shorter only differen
 OBSERVER_T_MAX_S = 2.0           # [s] slower than this the observer is a constant bias
 YAW_SIGN_MIN_CORRELATION = 0.5  # |corr(PID sum, yaw command)| above this decides the spin sense
 OBSERVER_T_GRID_S = (0.01, 0.03, 0.1, 0.3)   # [s] start grid of t_obs: fast gusts .. slow trim
+SPIN_UP_TAU_START_S = 0.02      # [s] tau start with b_spin free: a typical quad motor lag

@@ -77,11 +77,18 @@ Limits
 ------
 Flight logs are recorded in closed loop: the controller answers every disturbance (prop wash,
 gusts) with a command, so commands and unmodelled accelerations are correlated and the
-prediction-error fit is biased. On a synthetic closed loop with strong coloured disturbance
-torques the fit returns ``b`` about half the truth and moves lag from ``tau`` into ``d``;
-without such disturbances it recovers ``b``, ``tau`` and ``d`` (``tests/test_rate_fit.py``). On
-real logs the total lag ``tau + d`` is well determined but its split is not (``tau`` and ``d``
-correlate near -1; fix ``tau`` from a thrust stand with ``fixed={"tau": ...}`` when it is known).
+prediction-error fit is biased. On a synthetic closed loop with strong drifting disturbance
+torques (1500 deg/s^2 rms) the model without the observer returns ``b`` at 30-40 % of the truth,
+``tau`` on its lower bound and the lag in ``d`` (the symptom of the real logs before the
+observer); with the observer ``b`` is at 65-80 % of the truth and ``tau`` off its bound
+(``tests/test_rate_fit.py``); without disturbances both recover ``b``, ``tau`` and ``d``, and
+with open-loop commands the observer recovers them under disturbance torques
+(``tests/test_rate_observer.py``). So ``b`` from a flight log is, if anything, low. When ``tau``
+and ``d`` correlate below ``RATE_TRADE_OFF`` only their sum is determined and the result says so
+(fix ``tau`` from a thrust stand with ``fixed={"tau": ...}`` when it is known). The gyro filters
+of a Betaflight 4.2 header (PT1/biquad low-passes, static, dynamic and RPM notches) delay the
+logged gyro by 2.2-2.6 ms, flat from 10 to 40 Hz on the shipped logs
+(:mod:`quadtune.analysis.filters`): in the band the fit sees they are a pure delay, part of ``d``.
 """
 
 from __future__ import annotations
@@ -148,7 +155,7 @@ def fit_rate_loop(rec: Recording, *, axes: Sequence[str] = AXES,
         :func:`quadtune.identify.rate_model.step_function`.
     spin_up : bool
         On yaw, also fit ``b_spin`` [deg/s^2 per unit command], the torque that acts without the
-        motor lag (the rotors' spin-up reaction); 0 on roll and pitch and when False.
+        motor lag (the rotors' spin-up reaction, >= 0); 0 on roll and pitch and when False.
     fixed : mapping of str -> float, optional
         Parameters held at given values (units of :data:`UNITS`), e.g. ``{"tau": 0.02}`` from a
         thrust stand; they are not fitted.
@@ -204,7 +211,7 @@ def fit_rate_loop(rec: Recording, *, axes: Sequence[str] = AXES,
     bounds = {"b": (-np.inf, np.inf), "tau": (max(0.5 * dt, D.RATE_TAU_MIN), D.RATE_TAU_MAX),
               "d": (0.0, max_delay_s), "a": D.RATE_A_BOUNDS, "c": (-np.inf, np.inf),
               "t_obs": (RD.OBSERVER_T_MIN_PERIODS * dt, RD.OBSERVER_T_MAX_S),
-              "b_spin": (-np.inf, np.inf)}
+              "b_spin": (0.0, np.inf)}       # spin-up reaction and drag turn the same way
     for name, value in fixed.items():
         lo_b, hi_b = bounds[name]
         if not lo_b - D.RATE_FIXED_TOL <= value <= hi_b + D.RATE_FIXED_TOL:
@@ -374,6 +381,10 @@ def _start(data: _AxisData, bounds, use_bias: bool, fixed) -> tuple[float, float
 def _fit_axis(axis: str, problem: RateProblem, data: _AxisData, bounds, free, fixed, max_iter):
     """Fit one axis; return its :class:`AxisRateFit` and the predictions (NaN at sample 0)."""
     b0, tau0, d0, c0 = _start(data, bounds, "c" in free, fixed)
+    if "b_spin" in free and "tau" in free:
+        # the start's grid has no instant torque: it puts tau on its smallest value to mimic
+        # one, where b_spin has no effect (u - m vanishes); start from a typical motor lag
+        tau0 = max(tau0, RD.SPIN_UP_TAU_START_S)
     nominal = {"b": b0 if b0 != 0 else 1.0, "tau": tau0, "d": d0, "a": 0.0, "c": c0,
                "t_obs": RD.OBSERVER_T_START_S if data.observer else RD.OBSERVER_T_MAX_S,
                "b_spin": 0.0}
@@ -403,7 +414,8 @@ def _fit_axis(axis: str, problem: RateProblem, data: _AxisData, bounds, free, fi
 
     if "t_obs" in free:
         theta_all = _observer_start(theta_all, scale, bounds, residual_of=lambda th: (
-            problem.residual(ca.DM(th), scale_dm, x0, inputs)), free_b="b" in free)
+            problem.residual(ca.DM(th), scale_dm, x0, inputs)),
+            linear=[n for n in ("b", "b_spin") if n in free])
     sol = gauss_newton(residual_jacobian, theta_all[idx], lo, hi, max_iter=max_iter,
                        tol=D.RATE_COST_TOL, step_atol=D.RATE_STEP_ATOL, step_rtol=0.0,
                        residual=residual, damping="nielsen", normal_equations=True)
@@ -440,32 +452,39 @@ def _fit_axis(axis: str, problem: RateProblem, data: _AxisData, bounds, free, fi
     return fit, pred
 
 
-def _observer_start(theta, scale, bounds, residual_of, free_b: bool) -> np.ndarray:
-    """The start of ``t_obs`` (and ``b``) with the lowest cost on a grid of ``t_obs``.
+def _observer_start(theta, scale, bounds, residual_of, linear) -> np.ndarray:
+    """The start of ``t_obs`` (with the best ``b``, ``b_spin``) from a grid of ``t_obs``.
 
-    Given the other parameters, the prediction is affine in ``b``: two residual evaluations per
-    grid point give the best ``b`` there (the observer changes the best ``b`` several-fold, so
-    the start without it is a poor one; from it Gauss-Newton can stall at a bound of ``t_obs``).
+    Given the other parameters, the prediction is affine in ``b`` and ``b_spin`` (``linear``:
+    those of them that are free): one residual evaluation per grid point and linear parameter
+    more gives the best of them there by least squares (the observer changes the best ``b``
+    several-fold, so the start without it is a poor one; from it Gauss-Newton can stall at a
+    bound of ``t_obs``).
     """
-    i_b, i_t = PARAMETERS.index("b"), PARAMETERS.index("t_obs")
+    i_t = PARAMETERS.index("t_obs")
+    cols = [PARAMETERS.index(n) for n in linear]
     lo, hi = bounds["t_obs"]
     best = None
     for t_obs in RD.OBSERVER_T_GRID_S:
         th = theta.copy()
         th[i_t] = float(np.clip(t_obs, lo, hi)) / scale[i_t]
-        r1 = residual_of(th)
-        beta = 1.0
-        if free_b:
-            th0 = th.copy()
-            th0[i_b] = 0.0
-            r0 = residual_of(th0)
-            step = r1 - r0
-            denom = float(step @ step)
-            beta = -float(r0 @ step) / denom if denom > 0 else 1.0
-            r1 = r0 + beta * step
-        cost = float(r1 @ r1)
+        th[cols] = 0.0
+        r0 = residual_of(th)
+        basis = []
+        for j, col in enumerate(cols):
+            unit = th.copy()
+            unit[col] = theta[col] if theta[col] != 0 else 1.0
+            basis.append(residual_of(unit) - r0)
+        coef = np.zeros(len(cols))
+        if basis:
+            coef, *_ = np.linalg.lstsq(np.column_stack(basis), -r0, rcond=None)
+        r = r0 + (np.column_stack(basis) @ coef if basis else 0.0)
+        cost = float(r @ r)
         if np.isfinite(cost) and (best is None or cost < best[0]):
-            th[i_b] = theta[i_b] * beta
+            for j, col in enumerate(cols):
+                th[col] = (theta[col] if theta[col] != 0 else 1.0) * coef[j]
+            if "b" not in linear:
+                th[PARAMETERS.index("b")] = theta[PARAMETERS.index("b")]
             best = (cost, th)
     return theta if best is None else best[1]
 
@@ -507,6 +526,11 @@ def _warnings(axis, values, bounds, free, correlation, fit_val, zero_val,
         else:
             out.append("b <= 0: a positive command does not accelerate the axis positive; check "
                        "the layout and the motor order")
+    if "b_spin" in free and values["b"] != 0:
+        out.append(f"b_spin = {values['b_spin']:.4g} deg/s^2 ({values['b_spin'] / values['b']:.2g} x "
+                   "b): this share of the torque follows the command without the motor lag (the "
+                   "rotors' spin-up reaction); a plant of b, tau and d alone responds slower than "
+                   "the one identified")
     if not fit_val > zero_val:
         out.append(f"the model ({fit_val:.1f} %) does not beat the zero-order prediction "
                    f"({zero_val:.1f} %) on the held-out part")

@@ -154,11 +154,17 @@ def interval_of(a: AxisRateFit, sigmas: float = RD.INTERVAL_SIGMAS) -> RateInter
     """``value +- sigmas`` robust standard errors of ``b``, ``tau``, ``d`` and the lag."""
     def band(name, floor):
         v, s = a.values[name], a.stderr_robust[name]
-        s = s if math.isfinite(s) else 0.0
+        if not math.isfinite(s):
+            # a free parameter without a standard error (singular Jacobian: it sits on a bound
+            # or trades with another) is not determined: 100 % per sigma, not a point
+            typical = {"b": 0.0, "tau": D.RATE_TAU_SCALE, "d": D.RATE_D_SCALE}[name]
+            s = max(abs(v), typical) if name in a.free else 0.0
         return (max(v - sigmas * s, floor), v + sigmas * s)
 
     corr = a.correlation.get("tau", {}).get("d", float("nan"))
-    lag_se = a.lag_stderr if math.isfinite(a.lag_stderr) else 0.0
+    lag_free = any(n in a.free for n in ("tau", "d"))
+    lag_se = (a.lag_stderr if math.isfinite(a.lag_stderr)
+              else max(a.lag, D.RATE_TAU_SCALE) if lag_free else 0.0)
     # the robust lag error: scale the white one by the robust/white ratio of tau and d
     ratios = [a.stderr_robust[n] / a.stderr[n] for n in ("tau", "d")
               if n in a.free and a.stderr[n] > 0 and math.isfinite(a.stderr_robust[n])]
