@@ -92,3 +92,22 @@ def test_arx_baseline_and_verdict_on_an_emulated_rate_loop(tmp_path):
     verdict = validate_rate_fit(rec, fit)
     assert verdict["roll"].credible and verdict["pitch"].credible
     assert not verdict["roll"].reason and not verdict["roll"].manoeuvre
+
+
+def test_step_agreement_is_the_models_credential():
+    from quadtune.analysis.step_response import StepResponse
+    from quadtune.app.log_tune import step_agreement
+
+    t = np.arange(500) / 1000.0
+    y = 1 - np.exp(-t / 0.02)
+    meas = StepResponse(axis="roll", t=t, mean=y, spread=np.full(t.size, 0.1), windows=8,
+                        metrics=step_metrics(t, y))
+
+    def pred(curve):
+        return StepResponse(axis="roll", t=t, mean=curve, spread=np.zeros(t.size), windows=0,
+                            metrics=step_metrics(t, curve))
+
+    assert step_agreement(meas, pred(y + 0.05))["agrees"]          # within the spread
+    far = step_agreement(meas, pred(1 - np.exp(-t / 0.08)))        # 4x slower loop
+    assert not far["agrees"] and far["rms_error"] > far["rms_spread"]
+    assert step_agreement(meas, None) is None

@@ -20,7 +20,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -44,7 +44,7 @@ from quadtune.tuning.rate_tune import (PidGains, closed_loop_step, corners,
 from quadtune.app.flight_log import read_flight_log
 from quadtune.app.log_firmware import LOG_FIRMWARES, log_firmware_of
 
-__all__ = ["LogTuneResult", "tune_flight_log", "NOMINAL_VEHICLE", "DEFAULT_FIRMWARE",
+__all__ = ["LogTuneResult", "tune_flight_log", "step_agreement", "STEP_AGREEMENT_SPREADS", "NOMINAL_VEHICLE", "DEFAULT_FIRMWARE",
            "FIT_MAX_HZ", "flown_pid_gains", "command_per_pid_sum"]
 
 NOMINAL_VEHICLE = Path(__file__).resolve().parents[2] / "datasets" / "vehicles" / "racer_5in.toml"
@@ -56,6 +56,9 @@ FIT_MAX_HZ = 1000.0
 """[Hz] faster logs are resampled to this for the fit and the analysis: 20x the motor lag's
 bandwidth, and the fit's time grows with the samples (spectra then end at 500 Hz)."""
 _B_FLOOR = 0.3       # lowest plant gain tuned for, share of the fit's (interval beyond it)
+STEP_AGREEMENT_SPREADS = 1.0
+"""The model's step may differ from the measured one by the measurement's spread (rms over the
+shown response) and still count as reproducing it."""
 _DIVERGED = 10.0      # a unit step response beyond 10x has diverged (an unstable model loop)
 _EVERY = 4            # store every 4th sample of the step curves
 
@@ -95,6 +98,32 @@ def _model_step(plant, pid, rate_hz, axis):
         return None
     return StepResponse(axis=axis, t=t, mean=y, spread=np.zeros_like(y), windows=0,
                         metrics=step_metrics(t, y))
+
+
+def step_agreement(measured, predicted) -> dict | None:
+    """How well the model's step for the flown gains matches the measured one (the model's
+    credential): rms of their difference and of the measurement's spread over the shown
+    response [1]; ``agrees`` when the difference stays within the spread
+    (``STEP_AGREEMENT_SPREADS`` of it). None when either is missing.
+
+    Parameters
+    ----------
+    measured, predicted : StepResponse or None
+        Measured (:func:`~quadtune.analysis.step_response.measured_step_response`) and
+        predicted step responses on the same time grid.
+
+    Returns
+    -------
+    dict or None
+        ``rms_error``, ``rms_spread`` [1], ``agrees`` (bool).
+    """
+    if measured is None or predicted is None:
+        return None
+    n = min(measured.mean.size, predicted.mean.size)
+    err = float(np.sqrt(np.mean((measured.mean[:n] - predicted.mean[:n]) ** 2)))
+    spread = float(np.sqrt(np.mean(measured.spread[:n] ** 2)))
+    return {"rms_error": err, "rms_spread": spread,
+            "agrees": bool(err <= STEP_AGREEMENT_SPREADS * spread)}
 
 
 def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
@@ -215,6 +244,19 @@ def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
             predicted = _model_step(nominal, flown, rate, axis)
         entry["step_measured"] = measured.to_dict(_EVERY) if measured else None
         entry["step_predicted_flown"] = predicted.to_dict(_EVERY) if predicted else None
+        agreement = step_agreement(measured, predicted)
+        entry["step_agreement"] = agreement
+        if agreement is not None and not agreement["agrees"]:
+            reasons.append(
+                f"{axis}: the model's step response for the flown gains differs from the measured "
+                f"one by {agreement['rms_error']:.2f} rms (the measurement's spread is "
+                f"{agreement['rms_spread']:.2f}): the model does not reproduce this axis, so it is not tuned from "
+                f"this log. A log with stick snaps of 200-500 deg/s on {axis} (in, hold 0.5 s, "
+                "out) may identify it")
+        elif predicted is None and measured is not None and nominal.gain > 0:
+            reasons.append(f"{axis}: the model's loop with the flown gains diverges, while the "
+                           "craft flew them: the model does not reproduce this axis. To fix: fly "
+                           f"stick snaps of 200-500 deg/s on {axis}")
         if nominal.gain <= 0:
             reasons.append(f"{axis}: the identified plant gain is not positive (b = {a.b:.4g}, "
                            f"command per PID sum {k_mix:.3g}): check motor order / "
@@ -242,7 +284,8 @@ def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
         tunes[axis] = tune
         m = loop_margins(nominal, tune.pid)
         entry["tune"] = {**tune.to_dict(), "native": desc.to_native(tune.native)}
-        proposed_step = _model_step(nominal, tune.pid, rate, axis)
+        # the file keeps the flown feed-forward: the proposal flies with it
+        proposed_step = _model_step(nominal, replace(tune.pid, kf=flown.kf), rate, axis)
         entry["step_predicted_proposed"] = proposed_step.to_dict(_EVERY) if proposed_step else None
         entry["crossover_hz"] = m.crossover_hz
         if math.isfinite(m.crossover_hz):

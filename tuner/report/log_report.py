@@ -57,7 +57,7 @@ def write_log_report(folder) -> dict[str, Path]:
         if pred:
             panel.plot(pred["t_s"], pred["mean"], "C0", lw=1.2, label="model, flown gains (band-limited as measured)")
         if prop:
-            panel.plot(prop["t_s"], prop["mean"], "C2--", lw=1.2, label="model, proposal (same band limit, no FF)")
+            panel.plot(prop["t_s"], prop["mean"], "C2--", lw=1.2, label="model, proposal (flown FF kept)")
         panel.set_xlim(0, 0.5)
         panel.set_ylabel(f"{axis} [1]")
         panel.legend(fontsize=7, loc="lower right")
