@@ -76,3 +76,14 @@ def test_bad_input_one_line_no_traceback(tmp_path, args, needle):
     assert needle in proc.stderr
     assert "Traceback" not in proc.stderr
     assert not (tmp_path / "x.csv").exists()
+
+
+def test_a_converted_flight_log_takes_the_log_path_and_a_stand_recording_does_not():
+    from pathlib import Path
+
+    from quadtune.app.commands import is_flight_log
+
+    root = Path(__file__).resolve().parents[1] / "datasets"
+    assert is_flight_log([root / "real" / "bf_gecko_flips" / "bf_gecko_flips.csv"])
+    assert is_flight_log([root / "real" / "px4_sitl_hover" / "px4_sitl_hover.csv"])
+    assert not is_flight_log([root / "generated" / "paper_pitch_fig16.csv"])

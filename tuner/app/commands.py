@@ -243,7 +243,7 @@ def is_flight_log(datasets) -> bool:
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
         return False
     source = (meta.get("recording") or {}).get("source")
-    return source in FLIGHT_LOG_SOURCES and "vehicle" not in meta
+    return source in FLIGHT_LOG_SOURCES   # its [vehicle] is the importer's layout, not a stand
 
 
 def tune_log_to_folder(log, out_dir, *, firmware=None, vehicle_file=None) -> Saved:
