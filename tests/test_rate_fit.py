@@ -344,13 +344,20 @@ def test_real_log_physics(real_fits, name):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="closed-loop flight data: tau and d trade off "
-                   "(correlation near -1) and tau runs to its lower bound on these logs; see "
-                   "the Limits section of quadtune.identify.rate_loop")
 @pytest.mark.parametrize("name", REAL_LOGS)
-def test_real_log_motor_lag_in_physical_range(real_fits, name):
+def test_real_log_motor_lag_in_physical_range_where_credible(real_fits, name):
+    """Where the model beats both baselines (rate_validate), the motor lag is a motor's: off
+    its 1 ms bound, the failure of the model without the disturbance observer (tau on the
+    bound, the lag in d). An axis the log does not excite (btfl_002 pitch) is refused instead."""
+    from quadtune.data.importers import read_blackbox
+    from quadtune.identify.rate_validate import validate_rate_fit
+
     result = real_fits(name)
-    for axis in ("roll", "pitch"):
+    verdicts = validate_rate_fit(read_blackbox(shared_data() / "betaflight_blackbox" / name)[0],
+                                 result)
+    credible = [axis for axis in ("roll", "pitch") if verdicts[axis].credible]
+    assert credible, f"{name}: no credible axis"
+    for axis in credible:
         assert 0.005 <= result[axis].tau <= 0.100, (axis, result[axis].tau)
 
 
