@@ -3,7 +3,9 @@
 4 s at 500 Hz (2000 FC periods) of the paper's quad, pitch step 12 deg with roll 5 deg and yaw
 3 deg (all three axes active). Prints JSON: median wall and process-CPU times [ms], ratios
 against the solve_ivp baseline measured in the same run, the largest difference between the
-variants [deg], and the arithmetic operations per step (the public step; the per-step part the
+variants [deg] (measured in rounds of one solve_ivp run and ``--repeats`` runs of each
+variant, so that all see the same load; DM in and out, as CasADi calls it, and numpy in and out: through DM
+conversions, or ``ClosedLoop.rollout_numpy`` without them), and the arithmetic operations per step (the public step; the per-step part the
 rollouts run, with the work on parameters, gains and FC settings done once per rollout). The
 compiled rollout is one C loop over that part (``quadtune.model.c_rollout``).
 
@@ -101,16 +103,12 @@ def solve_ivp_rollout(p, g, fc, sp, method="RK45"):
     return out
 
 
-def median_ms(fn, repeats):
-    """Median wall and process-CPU time of ``fn()`` [ms] (CPU time is not inflated by other
-    processes competing for the cores, wall time is what a caller waits)."""
-    wall, cpu = [], []
-    for _ in range(repeats):
-        t0, c0 = time.perf_counter(), time.process_time()
-        fn()
-        wall.append(time.perf_counter() - t0)
-        cpu.append(time.process_time() - c0)
-    return 1e3 * statistics.median(wall), 1e3 * statistics.median(cpu)
+def timed(fn):
+    """Wall and process-CPU time of ``fn()`` [s] (CPU time is not inflated by other processes
+    holding the cores; wall time is what a caller waits)."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    fn()
+    return time.perf_counter() - t0, time.process_time() - c0
 
 
 def step_ops(f):
@@ -121,8 +119,9 @@ def step_ops(f):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeats", type=int, default=30)
-    ap.add_argument("--baseline-repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=20, help="runs of each variant per round")
+    ap.add_argument("--baseline-repeats", type=int, default=3,
+                    help="rounds (one solve_ivp run each)")
     args = ap.parse_args(argv)
     p, g, fc, sp = scenario()
     n = sp.shape[0]
@@ -135,8 +134,7 @@ def main(argv=None):
     result["ops_per_step"] = {}
     ref = solve_ivp_rollout(p, g, fc, sp)
     base = "solve_ivp_rk45"
-    result["median_ms"][base], result["median_cpu_ms"][base] = median_ms(
-        lambda: solve_ivp_rollout(p, g, fc, sp), args.baseline_repeats)
+    calls = {base: lambda: solve_ivp_rollout(p, g, fc, sp)}
     variants = {}
     for label, opts, compiled in [
             ("casadi_plain", ModelOptions(), False),
@@ -147,21 +145,38 @@ def main(argv=None):
         f = loop.rollout(n, compiled=compiled)
         x0 = loop.initial_state(p)
         call_args = [ca.DM(a) for a in (x0, sp.T, p.to_vector(), g.to_vector(), fc.to_vector())]
-        f(*call_args)  # warm up (and compile)
-        result["median_ms"][label], result["median_cpu_ms"][label] = median_ms(
-            lambda: f(*call_args), args.repeats)
-        y = np.asarray(f(*call_args)[1])
-        variants[label] = np.degrees(y[:3].T)
+        calls[label] = lambda f=f, a=call_args: f(*a)
         # the public step and the per-step part the rollouts run (held inputs' work done once)
         result["ops_per_step"][label] = {"step": step_ops(loop.step),
                                          "rollout_core": step_ops(loop.held_split()[1])}
+    # numpy in and out, as checks and simulations call it: through DM conversions, or without
+    loop = ClosedLoop(ModelOptions())
+    np_args = (loop.initial_state(p), sp.T, p.to_vector(), g.to_vector(), fc.to_vector())
+    f, fn = loop.rollout(n, compiled=True), loop.rollout_numpy(n)
+    calls["casadi_compiled_numpy_via_dm"] = lambda: [np.asarray(v) for v in f(*np_args)]
+    calls["casadi_compiled_rollout_numpy"] = lambda: fn(*np_args)
+    for label, call in calls.items():
+        if label != base:  # warm up (and compile); the angles for the comparison
+            variants[label] = np.degrees(np.asarray(call()[1])[:3].T)
+    # rounds of one baseline run and `repeats` runs of each variant: all see the same load
+    times = {label: [] for label in calls}
+    for _ in range(args.baseline_repeats):
+        times[base].append(timed(calls[base]))
+        for label, call in calls.items():
+            if label != base:
+                times[label] += [timed(call) for _ in range(args.repeats)]
+    for label, ts in times.items():
+        result["median_ms"][label] = 1e3 * statistics.median(t[0] for t in ts)
+        result["median_cpu_ms"][label] = 1e3 * statistics.median(t[1] for t in ts)
     for label, angles in variants.items():
         result["max_diff_deg"][f"{label}_vs_solve_ivp"] = float(np.abs(angles - np.degrees(ref)).max())
     for key, times in (("speedup_vs_solve_ivp", result["median_ms"]),
                        ("speedup_vs_solve_ivp_cpu", result["median_cpu_ms"])):
         result[key] = {k: times[base] / v for k, v in times.items() if k != base}
     comp = result["median_ms"]["casadi_compiled"]
-    result["targets"] = {"compiled_speedup_at_least_1000x": result["speedup_vs_solve_ivp"]["casadi_compiled"] >= 1000,
+    ratio = min(result[k]["casadi_compiled"] for k in ("speedup_vs_solve_ivp",
+                                                       "speedup_vs_solve_ivp_cpu"))
+    result["targets"] = {"compiled_speedup_at_least_1000x": ratio >= 1000,  # wall and CPU
                          "compiled_under_1ms": comp < 1.0}
     print(json.dumps(result, indent=2))
     return 0

@@ -23,10 +23,11 @@ import warnings
 from pathlib import Path
 
 import casadi as ca
+import numpy as np
 
 from .compile import DEFAULT_FLAGS, cache_dir, compiler_available
 
-__all__ = ["loop_rollout", "ROLLOUT_FLAGS"]
+__all__ = ["loop_rollout", "NumpyFunction", "ROLLOUT_FLAGS"]
 
 ROLLOUT_FLAGS = DEFAULT_FLAGS + ("-fno-semantic-interposition",)
 """Compile flags: the project's, and calls inside the library bound there at compile time (so
@@ -164,6 +165,50 @@ def loop_rollout(name: str, prep: ca.Function, core: ca.Function, n_steps: int,
     code = cg.dump() + wrapper
     lib = _library(name, code, tuple(flags), cc)
     return None if lib is None else ca.external(name, str(lib))
+
+
+class NumpyFunction:
+    """A CasADi function evaluated on numpy arrays through a ``FunctionBuffer``: no conversion
+    to and from ``DM`` (which costs ~40 ns per number in and out, more than a compiled
+    rollout's own arithmetic). Each call binds its own buffer, so threads may share it.
+
+    Parameters
+    ----------
+    function : casadi.Function
+        Dense inputs and outputs.
+
+    Attributes
+    ----------
+    function : casadi.Function
+    """
+
+    def __init__(self, function: ca.Function):
+        self.function = function
+        self._in = [(function.name_in(i), function.nnz_in(i)) for i in range(function.n_in())]
+        self._out = [function.size_out(i) for i in range(function.n_out())]
+
+    def __call__(self, *args) -> tuple:
+        """Outputs as float arrays of their shapes, from one array-like per input (each with
+        the input's number of entries, matrices column by column as CasADi stores them)."""
+        f = self.function
+        if len(args) != len(self._in):
+            raise TypeError(f"{f.name()} takes {len(self._in)} inputs "
+                            f"{[n for n, _ in self._in]}, got {len(args)}")
+        fb, evaluate = f.buffer()
+        keep = []
+        for i, (a, (name, nnz)) in enumerate(zip(args, self._in)):
+            v = np.ascontiguousarray(np.asarray(a, dtype=float).ravel(order="F"))
+            if v.size != nnz:
+                raise ValueError(f"{f.name()}: input '{name}' needs {nnz} numbers, got {v.size}")
+            keep.append(v)
+            fb.set_arg(i, memoryview(v))
+        outs = [np.empty(r * c) for r, c in self._out]
+        for i, o in enumerate(outs):
+            fb.set_res(i, memoryview(o))
+        evaluate()
+        if fb.ret() != 0:
+            raise RuntimeError(f"{f.name()} failed (return code {fb.ret()})")
+        return tuple(o.reshape(shape, order="F") for o, shape in zip(outs, self._out))
 
 
 def _library(name: str, code: str, flags, cc: str):

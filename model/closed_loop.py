@@ -14,7 +14,7 @@ import casadi as ca
 import numpy as np
 
 from . import dynamics as dyn
-from .c_rollout import loop_rollout
+from .c_rollout import NumpyFunction, loop_rollout
 from .controller import (CONTROLLER_STATES, D_TERMS, FC_NAMES, GAIN_NAMES, YAW_TORQUE_STATE,
                          FCConfig, Gains, fc_update)
 from .errors import InputError
@@ -378,6 +378,30 @@ class ClosedLoop:
             self._rollouts[key] = f
         return self._rollouts[key]
 
+    def rollout_numpy(self, n_steps: int, compiled: bool = True,
+                      disturbance: bool = False) -> NumpyFunction:
+        """:meth:`rollout` called with and returning numpy arrays, without CasADi's conversions
+        (for checks and simulation: ~5x less time per call than ``rollout(...)(*arrays)`` and
+        ``numpy.asarray`` of its outputs for a 1.5 s rollout).
+
+        Parameters
+        ----------
+        n_steps : int
+        compiled : bool
+            As :meth:`rollout` (default: compiled).
+        disturbance : bool
+            As :meth:`rollout`.
+
+        Returns
+        -------
+        NumpyFunction
+            ``(x0, sp[4 x N], p, gains, fc[, delta]) -> (X[nx x N], Y[ny x N])`` as arrays.
+        """
+        key = ("numpy", int(n_steps), bool(compiled), bool(disturbance))
+        if key not in self._rollouts:
+            self._rollouts[key] = NumpyFunction(self.rollout(n_steps, compiled, disturbance))
+        return self._rollouts[key]
+
     def initial_state(self, params: PhysicalParams, thrust=None) -> np.ndarray:
         """Level, at rest, motors at ``thrust`` (default the hover thrust), controller at zero.
 
@@ -436,9 +460,8 @@ class ClosedLoop:
                              "raise ModelOptions.delay_steps", field="delay")
         x0 = self.initial_state(params) if x0 is None else np.asarray(x0, dtype=float)
         n = sp.shape[0]
-        xs, ys = self.rollout(n, compiled)(x0, sp.T, params.to_vector(), gains.to_vector(),
-                                           fc.to_vector())
-        xs, ys = np.asarray(xs), np.asarray(ys)
+        xs, ys = self.rollout_numpy(n, compiled)(x0, sp.T, params.to_vector(),
+                                                 gains.to_vector(), fc.to_vector())
         return {"t": np.arange(n) * self.options.dt, "y": ys.T,
                 "x": np.column_stack([x0, xs]).T, "output_names": OUTPUT_NAMES,
                 "state_names": self.state_names}

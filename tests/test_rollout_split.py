@@ -93,3 +93,18 @@ def test_compiled_loop_equals_plain_rollout(paper_vehicle, disturbance):
     evaluate()
     assert fb.ret() == 0
     assert np.abs(y.reshape(want[1].shape, order="F") - want[1]).max() < 1e-9
+
+
+def test_numpy_rollout_equals_the_rollout_and_checks_sizes(paper_vehicle):
+    loop = ClosedLoop()
+    rng = np.random.default_rng(4)
+    x0, sp, p, g, fc = _inputs(paper_vehicle, loop, 80, rng)
+    want = [np.asarray(v) for v in loop.rollout(80)(x0, sp.T, p, g, fc)]
+    f = loop.rollout_numpy(80)
+    got = f(x0, sp.T, p, g, fc)
+    for w, v in zip(want, got):
+        assert v.shape == w.shape and np.abs(v - w).max() < 1e-9
+    with pytest.raises(ValueError, match="'sp' needs 320 numbers, got 316"):
+        f(x0, sp[:-1].T, p, g, fc)
+    with pytest.raises(TypeError, match="takes 5 inputs"):
+        f(x0, sp.T, p, g)
