@@ -16,8 +16,8 @@ import pytest
 from quadtune.model import GAIN_NAMES, FCConfig, Gains, InputError, Payload, load_vehicle
 from quadtune.tuning import payload_range
 from quadtune.tuning.evaluate import evaluate
-from quadtune.tuning.payload_range import (holds_payload, largest_safe_payload, lift_limit_kg,
-                                           range_masses, range_offsets)
+from quadtune.tuning.payload_range import holds_payload, range_masses, range_offsets
+from quadtune.tuning.safe_payload import largest_safe_payload, lift_limit_kg
 from quadtune.tuning.problem import Problem
 from quadtune.tuning.search import tune
 from quadtune.tuning.spec import Scenario, TuneSpec, payload_scenario, scenario_params
@@ -209,3 +209,32 @@ def test_box_safe_payload_is_limited_at_a_corner(boxed):
     v = verdict(res.to_dict(), res.before, res.after, [], {}, None)
     assert any("every checked offset of the box" in c and str(list(sp.offset_m)) in c
                for c in v.caveats)
+
+
+def test_holds_range_is_the_range_check_stopping_early(monkeypatch):
+    vehicle = load_vehicle(VEHICLE)
+    base = vehicle.physical_params()
+    current = Gains.from_dict(vehicle.fc["gains"])
+    spec = TuneSpec(payload_mass_kg=(0.0, 0.2), payload_offset_m=BOX, de_baseline=False)
+    problem = Problem(spec, [base] * 3, FCConfig.from_vehicle(vehicle), current)
+    calls = []
+
+    def counted(*args):
+        calls.append(1)
+        return evaluate(*args)
+
+    monkeypatch.setattr(payload_range, "evaluate", counted)
+    slow = Gains.from_vector(current.to_vector() * np.where(
+        [n.endswith(".angle_p") for n in GAIN_NAMES], 0.5, 1.0))
+    seen = set()
+    for gains, n in ((current, 3), (slow, 3)):
+        start = len(calls)
+        ok = payload_range.holds_range(problem, vehicle, base, gains, n)
+        seen.add(ok)
+        made = len(calls) - start
+        rc = payload_range.check_range(problem, vehicle, base, gains, n=n)
+        assert ok == rc.ok
+        assert len(calls) - start == len(rc.checks)  # the range check reuses every point made
+        if not ok:
+            assert made < len(rc.checks)  # stopped at the first failure
+    assert seen == {True, False}  # the current gains overshoot, slower angle loops hold

@@ -12,8 +12,8 @@ import pytest
 
 from quadtune.model import AXES, FCConfig, Gains, InputError, Payload, load_vehicle
 from quadtune.tuning.evaluate import evaluate
-from quadtune.tuning.payload_range import (PayloadCheck, RangeCheck, holds_payload,
-                                           lift_limit_kg, range_masses)
+from quadtune.tuning.payload_range import PayloadCheck, RangeCheck, holds_payload, range_masses
+from quadtune.tuning.safe_payload import lift_limit_kg
 from quadtune.tuning.spec import Scenario, TuneSpec, scenario_params
 from quadtune.tuning.search import tune
 

@@ -15,7 +15,8 @@ from quadtune.model import AXES, FCConfig, Gains, InputError, ModelOptions, Vehi
 from quadtune.tuning.defaults import BODE_FREQUENCIES
 from quadtune.tuning.evaluate import ScenarioEvaluation
 from quadtune.tuning.margins import frequency_grid, loop_response, loop_transfer
-from quadtune.tuning.payload_range import RangeCheck, SafePayload
+from quadtune.tuning.payload_range import RangeCheck
+from quadtune.tuning.safe_payload import SafePayload
 from quadtune.tuning.spec import TuneSpec
 
 __all__ = ["ScenarioResult", "TuneResult", "GAIN_UNITS"]

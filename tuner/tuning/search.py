@@ -18,7 +18,8 @@ from quadtune.tuning.defaults import (IMPROVEMENT_TOL, MS_TIGHTEN, PAYLOAD_ROUND
                                       RANDOM_START_RANGE, SAFE_PAYLOAD_TOL_KG, SCREEN,
                                       TIGHTEN_ROUNDS, TIGHTEN_STEP)
 from quadtune.tuning.evaluate import aggregate, evaluate, shortfalls
-from quadtune.tuning.payload_range import check_range, remember, safe_payloads
+from quadtune.tuning.payload_range import check_range, remember
+from quadtune.tuning.safe_payload import safe_payloads
 from quadtune.tuning.problem import Problem
 from quadtune.tuning.result import ScenarioResult, TuneResult
 from quadtune.tuning.spec import TuneSpec, payload_scenario, scenario_params
