@@ -5,7 +5,8 @@
 a hash of the generated source and the compiler flags, so a changed model recompiles and an
 unchanged one loads in milliseconds. Without a working compiler it warns once and returns ``f``.
 ``compiled_progressive(f)`` returns a quick -O1 build at once and swaps in the -O3 build when a
-background thread has compiled it (first calls need not wait for the optimiser).
+low-priority background process has compiled it into the cache (first calls need not wait for
+the optimiser).
 """
 
 from __future__ import annotations
@@ -82,7 +83,7 @@ def compiled(f: ca.Function, flags=DEFAULT_FLAGS, cc: str | None = None,
 
 class Progressive:
     """A compiled function available at once from a quick build, and from the fully
-    optimised build as soon as that is compiled (in a background thread, at low priority).
+    optimised build as soon as that is compiled (by a background process, at low priority).
 
     Attributes
     ----------
