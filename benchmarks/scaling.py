@@ -5,15 +5,15 @@ Each point is ``quadtune.tuning.tune.tune`` on the benchmarks' vehicle (``benchm
 with the default spec otherwise: the first call (the problem's C code compiled unless the
 cache holds that shape; optimised builds finishing in the background are waited for), then the
 median wall and process-CPU time of ``--repeats`` warm calls in the same process, the NLP's
-share, the IPOPT iterations of the starts and the NLP time per iteration (NLP wall time x the
-threads the starts share / all iterations). The DE baseline
+share, the IPOPT iterations of the starts and the time per iteration (process CPU time / all
+iterations; in the JSON also NLP wall time x the threads the starts share / all iterations). The DE baseline
 and the largest safe payload are off: this is the solve and its checks. Scenarios beyond the
 nominal are payloads of 50 g, 100 g, ... at 5 cm below the frame centre. Free gains: 4 = rate
 P and D with roll and pitch tied; 12 = angle P, rate P, I, D per axis (the default); 18 = those
 with the D cutoff and the rate feed-forward.
 
-Growth per series, of the warm wall time, its process-CPU time and the NLP time per iteration
-(the last without the change in iteration counts): a least-squares line ``t = a + b size`` (its
+Growth per series, of the warm wall time, its process-CPU time and that CPU time per IPOPT
+iteration of all starts (the cost of an iteration, without the change in iteration counts): a least-squares line ``t = a + b size`` (its
 R^2) and the ratio per doubling of the size (the geometric mean over the doublings; 2.0 is
 linear growth without a fixed part, 1.0 no growth). On a shared machine the CPU time is the
 steadier measure (wall time includes waiting for cores other processes hold).
@@ -111,6 +111,9 @@ def main(argv=None):
                 "iterations": iters,
                 # the starts share the threads: NLP wall x threads per iteration
                 "ms_per_iteration": 1e3 * med("nlp_s") * threads / max(1, sum(iters)),
+                # process CPU (all threads) per iteration: steadier on a shared machine
+                "cpu_ms_per_iteration": 1e3 * statistics.median(w[2] for w in warm)
+                / max(1, sum(iters)),
                 "objective_ratio": res.objective_after / res.objective_before, "safe": res.safe}
             print(f"  {key}: warm {points[key]['warm_s']:.2f} s", file=sys.stderr, flush=True)
         return points[key]
@@ -124,6 +127,8 @@ def main(argv=None):
                         "growth_cpu": growth(list(sizes), [r["warm_cpu_s"] for r in rows]),
                         "growth_per_iteration": growth(list(sizes),
                                                        [r["ms_per_iteration"] for r in rows]),
+                        "growth_cpu_per_iteration": growth(
+                            list(sizes), [r["cpu_ms_per_iteration"] for r in rows]),
                         "growth_nlp": growth(list(sizes), [r["nlp_s"] for r in rows])}
     out = {"benchmark": "tune_scaling", "threads": tm.default_threads(), "repeats": args.repeats,
            "total_s": time.perf_counter() - t_all, "series": series}
@@ -138,15 +143,16 @@ def main(argv=None):
 
 def _table(series) -> str:
     head = (f"{'varied':<11}{'size':>6}{'scen':>6}{'len s':>7}{'gains':>7}{'first s':>9}"
-            f"{'warm s':>8}{'cpu s':>8}{'NLP s':>8}{'ms/it':>7}  iterations")
+            f"{'warm s':>8}{'cpu s':>8}{'NLP s':>8}{'cpu ms/it':>10}  iterations")
     lines = [head, "-" * len(head)]
     for kind, s in series.items():
         for size, r in zip(s["sizes"], s["rows"]):
             lines.append(f"{kind:<11}{size:>6g}{r['scenarios']:>6}{r['duration_s']:>7g}"
                          f"{r['free_gains']:>7}{r['first_call_s']:>9.2f}{r['warm_s']:>8.2f}"
-                         f"{r['warm_cpu_s']:>8.2f}{r['nlp_s']:>8.2f}{r['ms_per_iteration']:>7.1f}  "
+                         f"{r['warm_cpu_s']:>8.2f}{r['nlp_s']:>8.2f}"
+                         f"{r['cpu_ms_per_iteration']:>10.1f}  "
                          f"{r['iterations']}")
-        for what, unit in (("warm", "s"), ("cpu", "s"), ("per_iteration", "ms")):
+        for what, unit in (("warm", "s"), ("cpu", "s"), ("cpu_per_iteration", "ms")):
             g = s[f"growth_{what}"]
             lines.append(f"{'':<11}{what} = {g['intercept_s']:.2f} {unit} + "
                          f"{g['slope_s_per_unit']:.3f} {unit} x size (R^2 {g['r2']:.3f}); "

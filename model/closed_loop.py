@@ -324,7 +324,8 @@ class ClosedLoop:
             parameters, gains and FC settings only, evaluated once per rollout.
         core : casadi.Function
             ``(x, sp, c[, delta]) -> (x_next, y)``: the rest; ``core(x, sp, prep(p, gains, fc))``
-            is :attr:`step` (or :meth:`loop_break_step` with ``disturbance``).
+            is :attr:`step` (or :meth:`loop_break_step` with ``disturbance``) to round-off: it
+            multiplies by reciprocals of held values where the step divides by them.
         """
         key = bool(disturbance)
         if key not in self._splits:
