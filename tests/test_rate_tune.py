@@ -29,3 +29,28 @@ def test_gains_stay_within_the_trust_region_of_the_flown_ones():
 def test_in_range_is_judged_on_the_firmware_range():
     res = _tune({"p": 40.0, "i": 60.0, "d": 30.0}, high={"p": 250.0, "i": 250.0, "d": 20.0})
     assert res.native["d"] <= 20.0 and res.checks["in_range"]
+
+
+def test_spin_up_torque_matches_a_zero_order_hold_of_the_continuous_plant():
+    """k (b + b_spin tau s) / (s (tau s + 1)) under P control, against scipy's ZOH."""
+    from scipy.signal import cont2discrete, lfilter
+
+    from quadtune.tuning.rate_tune import closed_loop_step
+
+    b, b_spin, tau, k, kp, fs = 5000.0, 25000.0, 0.03, 0.8, 2.0, 2000.0
+    num_c = [k * b_spin * tau / 1000.0, k * b / 1000.0]
+    den_c = [tau, 1.0, 0.0]
+    num_d, den_d, _ = cont2discrete((num_c, den_c), 1.0 / fs, method="zoh")
+    num_d = np.trim_zeros(np.ravel(num_d), "f") if np.ravel(num_d)[0] == 0 else np.ravel(num_d)
+    g_num = np.r_[np.zeros(len(den_d) - len(num_d)), num_d]       # in z^-1, same length as den
+    t_num, t_den = kp * g_num, np.polyadd(den_d, kp * g_num)
+    n = 600
+    ref = lfilter(t_num, t_den, np.ones(n))
+    plant = RateAxisPlant(b=b, tau=tau, d=0.0, k=k, b_spin=b_spin)
+    _, y, _ = closed_loop_step(plant, PidGains(kp=kp, ki=0.0, kd=0.0), duration_s=n / fs,
+                               rate_hz=fs)
+    assert np.max(np.abs(y - ref)) < 1e-9
+    # the spin-up share makes the early response faster than the lag-only plant's
+    _, y0, _ = closed_loop_step(RateAxisPlant(b=b, tau=tau, d=0.0, k=k), PidGains(kp=kp, ki=0.0, kd=0.0),
+                                duration_s=n / fs, rate_hz=fs)
+    assert y[20] > y0[20]

@@ -447,7 +447,8 @@ def _analyse(rec, path, rate_fit) -> _Log:
                              field=f"term_p_{axis}")
         k_mix = command_per_pid_sum(commands[axis][fly], sum(terms)[fly])
         a = fit[axis]
-        plants[axis] = RateAxisPlant(b=a.b, tau=a.tau, d=a.d, k=k_mix)
+        plants[axis] = RateAxisPlant(b=a.b, tau=a.tau, d=a.d, k=k_mix,
+                                     b_spin=float(a.values.get("b_spin", 0.0)))
         gains[axis] = flown_pid_gains(native, axis)
         sp_col = f"{GYRO_COLUMNS[axis]}_sp"
         if sp_col not in rec_u.data:

@@ -38,9 +38,9 @@ from quadtune.firmware.propose import normalisation, physical_bounds, propose
 from quadtune.identify.rate_inputs import AXES, GYRO_COLUMNS, axis_commands
 from quadtune.identify.rate_loop import fit_rate_loop
 from quadtune.identify.rate_validate import validate_rate_fit
-from quadtune.tuning.rate_tune import (PidGains, closed_loop_step, corners,
-                                       loop_margins, tune_rate_axis, MAX_D_NOISE_GROWTH,
-                                       RateAxisPlant)
+from quadtune.tuning.rate_tune import (MAX_D_NOISE_GROWTH, MIN_GAIN_MARGIN_DB,
+                                       MIN_PHASE_MARGIN_DEG, STEP_DEG_S, PidGains, RateAxisPlant,
+                                       closed_loop_step, corners, loop_margins, tune_rate_axis)
 from quadtune.app.flight_log import read_flight_log
 from quadtune.app.log_firmware import LOG_FIRMWARES, log_firmware_of
 
@@ -98,6 +98,17 @@ def _model_step(plant, pid, rate_hz, axis):
         return None
     return StepResponse(axis=axis, t=t, mean=y, spread=np.zeros_like(y), windows=0,
                         metrics=step_metrics(t, y))
+
+
+def _failed_text(tune, failed) -> str:
+    """The failing checks of a tuned axis with their values (worst over the interval)."""
+    text = {"phase_margin": f"phase margin {tune.phase_margin_deg:.1f} deg (needs "
+                            f"{MIN_PHASE_MARGIN_DEG:g})",
+            "gain_margin": f"gain margin {tune.gain_margin_db:.1f} dB (needs {MIN_GAIN_MARGIN_DB:g})",
+            "motor_headroom": f"peak PID sum {tune.peak_pid_sum:.0f} of a {STEP_DEG_S:g} deg/s "
+                              f"step (the logged headroom allows {tune.pid_sum_limit:.0f})",
+            "d_noise": f"D-term noise {tune.d_noise:.3g} (flown {tune.d_noise_flown:.3g})"}
+    return "; ".join(text.get(k, k.replace("_", " ")) for k in failed)
 
 
 def step_agreement(measured, predicted) -> dict | None:
@@ -235,7 +246,8 @@ def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
         if throttle is not None:
             entry["gyro_psd_over_throttle"] = psd_over_throttle(
                 g[fly], throttle[fly], rate, name=f"gyro {axis}", unit="deg/s").to_dict()
-        nominal = RateAxisPlant(b=a.b, tau=a.tau, d=a.d, k=k_mix)
+        b_spin = float(a.values.get("b_spin", 0.0))
+        nominal = RateAxisPlant(b=a.b, tau=a.tau, d=a.d, k=k_mix, b_spin=b_spin)
         measured = predicted = None
         if sp is not None:
             measured = measured_step_response(sp[fly], g[fly], rate, axis=axis)
@@ -270,7 +282,8 @@ def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
                            "interval includes 0). To fix: fly stick snaps on this axis")
         b_iv = (max(b_iv[0], _B_FLOOR * abs(a.b)), max(b_iv[1], abs(a.b)))
         # |b| on the corners, so k carries b's sign too: the loop gain k b is positive here
-        plants = corners(b_iv, iv.tau, iv.d, iv.lag, k=k_mix * math.copysign(1.0, a.b))
+        plants = corners(b_iv, iv.tau, iv.d, iv.lag, k=k_mix * math.copysign(1.0, a.b),
+                         b_spin=b_spin * math.copysign(1.0, a.b))
         box = getattr(bounds, axis)
         high = {k: box[f"rate_{k}"].high / (desc.physical_scale(axis, k, norm)
                                             * desc.tuner_unit[k]) for k in "pid"}
@@ -296,8 +309,10 @@ def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
             reasons.append(f"{v.reason}. To fix: {v.manoeuvre}")
         failed = [k for k, ok in tune.checks.items() if not ok]
         if failed:
-            reasons.append(f"{axis}: the tuned gains fail {', '.join(failed)} on the model's "
-                           "interval")
+            reasons.append(f"{axis}: no gains within 4x of the flown ones (I at least half) "
+                           f"hold every check on all plants of the identified interval: "
+                           f"{_failed_text(tune, failed)}. A log with more stick snaps on {axis} "
+                           "narrows the interval")
         axes_out[axis] = entry
     lap("analysis_and_tuning")
 

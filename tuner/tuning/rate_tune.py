@@ -3,9 +3,9 @@
 Per axis the plant from the PID sum (Betaflight's units: the mixer moves the motors by
 ``pidSum / 1000``) to the gyro [deg/s] is
 
-    G(s) = k b exp(-d s) / (s (tau s + 1))
+    G(s) = k (b + b_spin tau s) exp(-d s) / (s (tau s + 1))
 
-with ``b``, ``tau``, ``d`` from the rate fit (:mod:`quadtune.identify.rate_loop`) and ``k`` the
+with ``b``, ``tau``, ``d``, ``b_spin`` from the rate fit (:mod:`quadtune.identify.rate_loop`) and ``k`` the
 logged ratio of the axis command to ``pidSum / 1000`` (:class:`RateAxisPlant`). The controller is
 the firmware's: ``P = kp e``, ``I = ki int e``, ``D = -kd F(s) s gyro`` on the measurement through
 the D low-pass ``F``, and, for the gains that flew, the feed-forward ``kf s setpoint``. Loop,
@@ -80,12 +80,17 @@ class RateAxisPlant:
         Delay [s].
     k : float
         Axis command per ``pidSum / 1000`` [1] (logged).
+    b_spin : float
+        The share of ``b`` that follows the delayed command without the motor lag [deg/s^2]
+        (yaw: the rotors' spin-up reaction torque; 0 on roll and pitch): the rate sees
+        ``(b - b_spin) m + b_spin u(t - d)`` with ``m`` the lagged command.
     """
 
     b: float
     tau: float
     d: float
     k: float = 1.0
+    b_spin: float = 0.0
 
     @property
     def gain(self) -> float:
@@ -118,7 +123,8 @@ class PidGains:
     d_filter: tuple = ()
 
 
-def corners(b: tuple, tau: tuple, d: tuple, lag: tuple, k: float = 1.0) -> list[RateAxisPlant]:
+def corners(b: tuple, tau: tuple, d: tuple, lag: tuple, k: float = 1.0,
+            b_spin: float = 0.0) -> list[RateAxisPlant]:
     """Corners of an identification interval: ``b`` low/high times the total lag ``tau + d``
     low/high, each split as far towards ``tau`` and as far towards ``d`` as their intervals
     allow. The lag is what a log determines best; the ``tau``/``d`` box corners (a long lag
@@ -132,7 +138,7 @@ def corners(b: tuple, tau: tuple, d: tuple, lag: tuple, k: float = 1.0) -> list[
         splits += [(t_hi, max(total - t_hi, 0.0)), (t_lo, max(total - t_lo, 0.0))]
     for bb in b:
         for t, dd in splits:
-            out.append(RateAxisPlant(b=bb, tau=t, d=dd, k=k))
+            out.append(RateAxisPlant(b=bb, tau=t, d=dd, k=k, b_spin=b_spin))
     return out
 
 
@@ -162,6 +168,10 @@ def _polys(plant: RateAxisPlant, pid: PidGains, ts: float):
     nd = int(round(plant.d / ts))
     bp = np.r_[np.zeros(nd + 1), g * (ts - plant.tau * (1 - e)),
                g * (plant.tau * (1 - e) - ts * e)]
+    if plant.b_spin:
+        # zero-order hold of k b_spin tau / (tau s + 1) over the same denominator
+        c = plant.k * plant.b_spin / 1000.0 * plant.tau * (1 - e)
+        bp = _add(bp, np.r_[np.zeros(nd + 1), c, -c])
     ap = np.array([1.0, -(1.0 + e), e])
     bc = np.array([pid.kp + pid.ki * ts, -pid.kp])
     ac = np.array([1.0, -1.0])
