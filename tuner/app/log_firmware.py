@@ -381,14 +381,6 @@ class Px4Log(LogFirmware):
         i_limit = [float(v) * norm.torque_per_command[a] for v, a in zip(limits, _PX4_AXIS)]
         return replace(vehicle, fc={**vehicle.fc, "i_limit_nm": i_limit})
 
-    def default_for(self, fc):
-        """The log's own version when the adapter writes it (``version_of_log``: 4.2 names for a
-        4.2 log), else the oldest it writes."""
-        try:
-            return f"betaflight@{BETAFLIGHT.version_of_log(fc.get('firmware_version', ''))}"
-        except InputError:
-            return self.default_firmware
-
     def version_problem(self, fc, firmware):
         version = str(fc.get("firmware_version", ""))
         wanted = firmware.split("@")[1]
