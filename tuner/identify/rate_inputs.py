@@ -104,8 +104,9 @@ def yaw_spin_sign(rec: Recording, u_yaw: np.ndarray) -> float:
     record. So when the layout's yaw command ``u_yaw`` correlates with the PID sum by less than
     ``-YAW_SIGN_MIN_CORRELATION`` the props turn the other way (props out, or the motor
     directions reversed): the command is negated so that the fitted ``b`` is the physical,
-    positive angular acceleration per unit command. Without PID-term columns, or with a weak
-    correlation, the layout is trusted (``+1``).
+    positive angular acceleration per unit command. A PX4 log's rate-controller output, the
+    yaw torque setpoint (``torque_yaw``, ``vehicle_torque_setpoint``), serves the same way.
+    Without either, or with a weak correlation, the layout is trusted (``+1``).
 
     Parameters
     ----------
@@ -120,9 +121,12 @@ def yaw_spin_sign(rec: Recording, u_yaw: np.ndarray) -> float:
     """
     terms = [c for c in ("term_p_yaw", "term_i_yaw", "term_d_yaw", "term_f_yaw")
              if c in rec.data.columns]
-    if "term_p_yaw" not in terms:
+    if "term_p_yaw" in terms:
+        pid = rec.data[terms].to_numpy(dtype=float).sum(axis=1)
+    elif "torque_yaw" in rec.data.columns:   # PX4: the rate controller's torque setpoint
+        pid = rec.data["torque_yaw"].to_numpy(dtype=float)
+    else:
         return 1.0
-    pid = rec.data[terms].to_numpy(dtype=float).sum(axis=1)
     ok = np.isfinite(pid) & np.isfinite(u_yaw)
     if np.count_nonzero(ok) < 3 or np.std(pid[ok]) == 0 or np.std(u_yaw[ok]) == 0:
         return 1.0
