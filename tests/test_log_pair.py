@@ -298,3 +298,19 @@ def test_batch_pairs_consecutive_logs_of_one_craft_with_different_gains(pair, tm
     assert [(p.status, p.agree) for p in again] == [("kept", True)]
     assert compare_craft_pairs(tables[:2], tmp_path / "none") == []   # same gains: no pair
     assert not (tmp_path / "none").exists()
+
+
+def test_the_batch_index_and_summary_list_the_pairs(tmp_path):
+    from quadtune.app.index_page import index_html
+    from quadtune.app.pair_batch import PairOutcome
+    from quadtune.app.summary import BatchSummary
+
+    pair = PairOutcome(name="a__b", logs=("a.csv", "b.csv"), status="compared", agree=True,
+                       reason="roll: B better, the model agrees")
+    summary = BatchSummary(groups=[], ignored=[], in_dir=tmp_path, out_dir=tmp_path, pairs=[pair])
+    page = index_html(summary)
+    assert 'href="pairs/a__b/pair.html"' in page and "roll: B better" in page
+    assert summary.to_dict()["pairs"][0]["agree"] is True
+    assert "pair a__b: compared" in summary.table()
+    assert "Before/after pairs" not in index_html(BatchSummary(groups=[], ignored=[],
+                                                               in_dir=tmp_path, out_dir=tmp_path))

@@ -142,7 +142,7 @@ def batch(in_dir, out_dir, *, jobs: int | None = None, scheduler=None, strict: b
                                     out, force=force)
         summary = BatchSummary(groups=results, ignored=ignored, in_dir=in_root, out_dir=out,
                                strict=strict, workers=workers,
-                               vehicle_files=_vehicle_files(groups, in_root))
+                               vehicle_files=_vehicle_files(groups, in_root), pairs=pairs)
         summary.wall_time_s = time.perf_counter() - t_start
         summary.write()
         if pairs:

@@ -7,8 +7,9 @@ room's template (:func:`quadtune.report.index.render_index`).
 from __future__ import annotations
 
 from quadtune import __version__
-from quadtune.report.index import IndexFailure, IndexIgnored, IndexRow, render_index
+from quadtune.report.index import IndexFailure, IndexIgnored, IndexPair, IndexRow, render_index
 
+from quadtune.app.defaults import PAIR_DIR
 from quadtune.app.outcome import join_notes
 
 __all__ = ["index_rows", "index_html"]
@@ -45,4 +46,6 @@ def index_html(summary) -> str:
                   for f in summary.failures],
         ignored=[IndexIgnored(path=i.path, reason=i.reason) for i in summary.ignored],
         n_skipped=summary.n_skipped, wall_time_s=summary.wall_time_s, workers=summary.workers,
-        version=__version__)
+        version=__version__,
+        pairs=[IndexPair(name=p.name, link=f"{PAIR_DIR}/{p.name}/pair.html", status=p.status,
+                         agree=p.agree, reason=p.reason) for p in summary.pairs])

@@ -138,6 +138,8 @@ class BatchSummary:
         the groups that use it.
     paths : dict
         ``summary_csv``, ``summary_json``, ``index`` -> written files (set by :meth:`write`).
+    pairs : list of quadtune.app.pair_batch.PairOutcome
+        Before/after pairs of one craft's flight logs (``pairs/``).
     """
 
     groups: list
@@ -149,6 +151,7 @@ class BatchSummary:
     workers: str = ""
     vehicle_files: dict = field(default_factory=dict)
     paths: dict = field(default_factory=dict)
+    pairs: list = field(default_factory=list)
 
     @property
     def failures(self) -> list[BatchFailure]:
@@ -201,6 +204,7 @@ class BatchSummary:
                 "groups": [g.to_dict() for g in self.groups],
                 "failures": [f.to_dict() for f in self.failures],
                 "ignored": [i.to_dict() for i in self.ignored],
+                "pairs": [p.to_dict() for p in self.pairs],
                 "files": [e.to_dict() for e in self.files()]}
 
     def to_pandas(self):
@@ -240,6 +244,10 @@ class BatchSummary:
         for f in fails:
             out.append(f"FAILED {f.group}" + (f" [{f.recording}]" if f.recording else "")
                        + f": {f.reason}")
+        for p in self.pairs:
+            out.append(f"pair {p.name}: {p.status}"
+                       + (f", the model ranks the gains as the logs do: {yes_no(p.agree)}"
+                          if p.status != "failed" else "") + f" ({_first_line(p.reason)})")
         out += _ignored_lines(self.ignored)
         return "\n".join(out)
 

@@ -8,7 +8,7 @@ from pathlib import Path
 from quadtune.data.atomic import write_text
 from quadtune.report.html import render
 
-__all__ = ["IndexRow", "IndexFailure", "IndexIgnored", "render_index", "write_index"]
+__all__ = ["IndexRow", "IndexFailure", "IndexIgnored", "render_index", "write_index", "IndexPair"]
 
 
 @dataclass(kw_only=True)
@@ -60,8 +60,20 @@ class IndexIgnored:
     reason: str
 
 
+@dataclass(kw_only=True)
+class IndexPair:
+    """A before/after pair of one craft's flight logs (``link``: its page)."""
+
+    name: str
+    link: str
+    status: str
+    agree: bool | None
+    reason: str
+
+
 def render_index(*, in_dir, rows, failures=(), ignored=(), n_skipped: int = 0,
-                 wall_time_s: float = 0.0, workers: str = "", version: str = "") -> str:
+                 wall_time_s: float = 0.0, workers: str = "", version: str = "",
+                 pairs=()) -> str:
     """The batch index page as HTML (self-contained, the reports' base layout).
 
     Parameters
@@ -79,11 +91,13 @@ def render_index(*, in_dir, rows, failures=(), ignored=(), n_skipped: int = 0,
         How it ran (e.g. ``"2 processes"``).
     version : str
         quadtune's version.
+    pairs : sequence of IndexPair
+        Before/after pairs of flight logs.
     """
     return render("index.html", title=f"quadtune batch: {in_dir}", heading="quadtune batch",
                   in_dir=str(in_dir), rows=list(rows), failures=list(failures),
                   ignored=list(ignored), n_skipped=n_skipped, wall_time_s=float(wall_time_s),
-                  workers=workers, version=version)
+                  workers=workers, version=version, pairs=list(pairs))
 
 
 def write_index(path, **kwargs) -> Path:
