@@ -12,20 +12,14 @@ uncompiled rollout).
 
 from __future__ import annotations
 
-import hashlib
 import os
-import platform
-import shutil
-import subprocess
 import tempfile
-import threading
-import warnings
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
-from .compile import DEFAULT_FLAGS, cache_dir, compiler_available
+from .compile import DEFAULT_FLAGS, compiler_available, shared_library, warn_once
 
 __all__ = ["loop_rollout", "NumpyFunction", "ROLLOUT_FLAGS"]
 
@@ -35,7 +29,6 @@ that gcc may inline the step into the loop; ~10 % faster rollouts measured on th
 LINK_FLAGS = ("-shared", "-Wl,-Bsymbolic")
 """Link flags: calls from the loop to the step bind inside the library (no interposition by a
 same-named step of another loaded library)."""
-_warned = set()
 
 _WRAPPER = """
 /* {name}: {n} steps of {core} with {prep} evaluated once (written by quadtune.model.c_rollout) */
@@ -131,7 +124,7 @@ def loop_rollout(name: str, prep: ca.Function, core: ca.Function, n_steps: int,
     """
     cc = cc or os.environ.get("CC", "gcc")
     if not compiler_available(cc):
-        _warn_once(f"no C compiler '{cc}' found; using the uncompiled CasADi function")
+        warn_once(f"no C compiler '{cc}' found; using the uncompiled CasADi function")
         return None
     n = int(n_steps)
     m, j = prep.n_in(), core.n_in() - 3
@@ -213,43 +206,8 @@ class NumpyFunction:
 
 def _library(name: str, code: str, flags, cc: str):
     """The cached shared library of ``code`` (compiled when missing; None when that fails)."""
-    key = hashlib.sha256((code + " ".join(flags) + " ".join(LINK_FLAGS) + ca.__version__
-                          + _cpu_id()).encode()).hexdigest()[:16]
-    out_dir = cache_dir()
-    lib = out_dir / f"{name}_{key}.so"
-    if lib.exists():
-        return lib
-    out_dir.mkdir(parents=True, exist_ok=True)
-    tag = f"{os.getpid()}.{threading.get_ident()}"
     with tempfile.TemporaryDirectory(prefix="quadtune_loop_") as tmp:
-        src, obj, tmp_lib = (Path(tmp) / f"{name}.{ext}" for ext in ("c", "o", "so"))
+        src = Path(tmp) / f"{name}.c"
         src.write_text(code)
-        proc = subprocess.run([cc, *flags, "-c", str(src), "-o", str(obj)],
-                              capture_output=True, text=True)
-        if proc.returncode == 0:  # linked without -ffast-math (no flush-to-zero start-up code)
-            proc = subprocess.run([cc, *LINK_FLAGS, str(obj), "-o", str(tmp_lib), "-lm"],
-                                  capture_output=True, text=True)
-        if proc.returncode != 0:
-            _warn_once(f"compiling {name} failed ({proc.stderr.strip()[:200]}); "
-                       "using the uncompiled CasADi function")
-            return None
-        partial = out_dir / f".{lib.name}.{tag}"
-        shutil.copyfile(tmp_lib, partial)
-        os.replace(partial, lib)
-    return lib
+        return shared_library(name, src, flags, cc, link_flags=LINK_FLAGS)
 
-
-def _cpu_id() -> str:
-    """Processor model and features: libraries built with -march=native are CPU-specific."""
-    try:
-        lines = Path("/proc/cpuinfo").read_text().splitlines()
-        keep = [ln for ln in lines if ln.startswith(("model name", "flags", "Features"))][:2]
-    except OSError:
-        keep = []
-    return platform.machine() + platform.processor() + "".join(keep)
-
-
-def _warn_once(msg: str) -> None:
-    if msg not in _warned:
-        _warned.add(msg)
-        warnings.warn(msg, RuntimeWarning, stacklevel=3)

@@ -25,11 +25,14 @@ from pathlib import Path
 import casadi as ca
 
 __all__ = ["compiled", "compiled_progressive", "Progressive", "wait_for_builds", "cache_dir",
-           "compiler_available", "DEFAULT_FLAGS", "QUICK_FLAGS", "BUILD_TIMEOUT_S"]
+           "compiler_available", "shared_library", "warn_once", "DEFAULT_FLAGS", "QUICK_FLAGS",
+           "LINK_FLAGS", "BUILD_TIMEOUT_S"]
 
 DEFAULT_FLAGS = ("-O3", "-march=native", "-ffast-math", "-fPIC")
 """Compile flags. Linking is a separate step without -ffast-math, so that gcc does not add the
 start-up code that switches the whole process to flush-to-zero arithmetic."""
+LINK_FLAGS = ("-shared",)
+"""Link flags of the shared libraries."""
 QUICK_FLAGS = ("-O1", "-march=native", "-ffast-math", "-fPIC")
 """Flags of the quick first build of :func:`compiled_progressive`: about 2.5x less compile time
 than -O3 for the tuning blocks, about 2x slower code (measured on 2 cores, gcc 12)."""
@@ -73,11 +76,11 @@ def compiled(f: ca.Function, flags=DEFAULT_FLAGS, cc: str | None = None,
     """
     cc = cc or os.environ.get("CC", "gcc")
     if not compiler_available(cc):
-        _warn_once(f"no C compiler '{cc}' found; using the uncompiled CasADi function")
+        warn_once(f"no C compiler '{cc}' found; using the uncompiled CasADi function")
         return f
     with tempfile.TemporaryDirectory(prefix="quadtune_cg_") as tmp:
         src = _source(f, with_jacobian, Path(tmp))
-        lib = _library(f.name(), src, flags, cc)
+        lib = shared_library(f.name(), src, flags, cc)
     return f if lib is None else ca.external(f.name(), str(lib))
 
 
@@ -129,18 +132,18 @@ def compiled_progressive(f: ca.Function, with_jacobian: bool = False, flags=DEFA
     """
     cc = cc or os.environ.get("CC", "gcc")
     if not compiler_available(cc):
-        _warn_once(f"no C compiler '{cc}' found; using the uncompiled CasADi function")
+        warn_once(f"no C compiler '{cc}' found; using the uncompiled CasADi function")
         return Progressive(f, False)
     name = f.name()
     out_dir = cache_dir()
     out_dir.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".build_", dir=out_dir))  # outlives this process
     src = _source(f, with_jacobian, tmp)
-    lib = _library(name, src, flags, cc, build=False)
+    lib = shared_library(name, src, flags, cc, build=False)
     if lib.exists():
         shutil.rmtree(tmp, ignore_errors=True)
         return Progressive(ca.external(name, str(lib)), True)
-    quick = None if quick_flags is None else _library(name, src, quick_flags, cc)
+    quick = None if quick_flags is None else shared_library(name, src, quick_flags, cc)
     out = Progressive(f if quick is None else ca.external(name, str(quick)), False)
     # the optimised build runs in its own session: a process that ends first leaves it to
     # finish into the cache for the next one
@@ -203,13 +206,33 @@ def _source(f: ca.Function, with_jacobian: bool, tmp: Path) -> Path:
     return tmp / src_name
 
 
-def _library(name: str, src: Path, flags, cc: str, build: bool = True):
-    """The cached shared library of the source ``src`` built with ``flags`` (compiled first
-    when missing and ``build``; None when compiling fails). The key is a hash of the source,
-    the flags, the CasADi version and the processor."""
+def shared_library(name: str, src: Path, flags, cc: str, build: bool = True,
+                   link_flags=LINK_FLAGS) -> Path | None:
+    """The cached shared library of the C source ``src`` built with ``flags`` and linked with
+    ``link_flags`` (compiled first when missing and ``build``; None when compiling fails).
+
+    The key is a hash of the source, the flags, the CasADi version and the processor.
+
+    Parameters
+    ----------
+    name : str
+        The library's name (its file is ``<cache>/<name>_<key>.so``).
+    src : pathlib.Path
+        The C source.
+    flags, link_flags : sequence of str
+        Compile and link flags (linking without -ffast-math).
+    cc : str
+        Compiler command.
+    build : bool
+        Compile when missing (else return the path it would have).
+
+    Returns
+    -------
+    pathlib.Path or None
+    """
     code = src.read_bytes()
-    key = hashlib.sha256(code + " ".join(flags).encode() + ca.__version__.encode()
-                         + _cpu_id().encode()).hexdigest()[:16]
+    key = hashlib.sha256(code + " ".join(flags).encode() + " ".join(link_flags).encode()
+                         + ca.__version__.encode() + _cpu_id().encode()).hexdigest()[:16]
     out_dir = cache_dir()
     lib = out_dir / f"{name}_{key}.so"
     if lib.exists() or not build:
@@ -220,10 +243,10 @@ def _library(name: str, src: Path, flags, cc: str, build: bool = True):
     proc = subprocess.run([cc, *flags, "-c", str(src), "-o", str(obj)],
                           capture_output=True, text=True)
     if proc.returncode == 0:
-        proc = subprocess.run([cc, "-shared", str(obj), "-o", str(tmp_lib), "-lm"],
+        proc = subprocess.run([cc, *link_flags, str(obj), "-o", str(tmp_lib), "-lm"],
                               capture_output=True, text=True)
     if proc.returncode != 0:
-        _warn_once(f"compiling {name} failed ({proc.stderr.strip()[:200]}); "
+        warn_once(f"compiling {name} failed ({proc.stderr.strip()[:200]}); "
                    "using the uncompiled CasADi function")
         return None
     partial = out_dir / f".{lib.name}.{tag}"
@@ -244,7 +267,8 @@ def _cpu_id() -> str:
     return platform.machine() + platform.processor() + "".join(keep)
 
 
-def _warn_once(msg: str) -> None:
+def warn_once(msg: str) -> None:
+    """Warn with ``msg`` once per process (a RuntimeWarning)."""
     if msg not in _warned:
         _warned.add(msg)
         warnings.warn(msg, RuntimeWarning, stacklevel=3)
