@@ -432,9 +432,7 @@ def _analyse(rec, path, rate_fit) -> _Log:
     rate = fit.log_rate_hz
     rec_u = rec.resample(rate) if fit.resampled else rec
     t = rec_u.t
-    fly = np.zeros(t.size, bool)
-    for t0, t1 in fit.flying_s:
-        fly |= (t >= t0) & (t <= t1)
+    fly = fit.flying(t)
     native = rec.meta["fc"]["native"]
     commands = axis_commands(rec_u, layout=fit.layout)
     plants, gains, sps, gyros = {}, {}, {}, {}

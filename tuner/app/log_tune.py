@@ -208,9 +208,7 @@ def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
     rate = fit.log_rate_hz
     rec_u = rec.resample(rate) if fit.resampled else rec
     t = rec_u.t
-    fly = np.zeros(t.size, bool)
-    for t0, t1 in fit.flying_s:
-        fly |= (t >= t0) & (t <= t1)
+    fly = fit.flying(t)
     commands = axis_commands(rec_u, layout=fit.layout)
     throttle = rec_u.data["rc_throttle"].to_numpy(float) if "rc_throttle" in rec_u.data else None
     cmd = rec_u.data[[c for c in rec_u.data.columns if c.startswith("cmd_")]].to_numpy(float)

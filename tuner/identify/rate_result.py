@@ -196,6 +196,14 @@ class RateFitResult:
     def __getitem__(self, axis: str) -> AxisRateFit:
         return self.axes[axis]
 
+    def flying(self, t) -> np.ndarray:
+        """Which samples of the times ``t`` [s] lie in a flying span (:attr:`flying_s`)."""
+        t = np.asarray(t, dtype=float)
+        inside = np.zeros(t.size, dtype=bool)
+        for t0, t1 in self.flying_s:
+            inside |= (t >= t0) & (t <= t1)
+        return inside
+
     @property
     def warnings(self) -> list[str]:
         """All axes' warnings, prefixed with the axis."""

@@ -182,9 +182,7 @@ def _setpoint_peak(rec: Recording, fit: RateFitResult, axis: str) -> float:
     if column not in rec.data.columns:
         return float("nan")
     sp = rec.data[column].to_numpy(dtype=float)
-    inside = np.zeros(sp.size, dtype=bool)
-    for t0, t1 in fit.flying_s:
-        inside |= (rec.t >= t0) & (rec.t <= t1)
+    inside = fit.flying(rec.t)
     values = np.abs(sp[inside & np.isfinite(sp)])
     return float(values.max()) if values.size else float("nan")
 
