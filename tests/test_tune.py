@@ -159,3 +159,25 @@ def test_cli_tune_bad_input(tmp_path, capsys):
     assert "none.csv" in capsys.readouterr().err
     assert main(["tune", str(GEN / "paper_yaw_steps.csv"), "--spec", str(tmp_path / "no.toml"),
                  "--out", str(tmp_path / "o")]) == 2
+
+
+def test_informed_starts_agreement_rule():
+    from quadtune.tuning.search import informed_starts_agree
+
+    ok = [{"success": True, "objective_smooth": 0.1037}, {"success": True, "objective_smooth": 0.1039}]
+    assert informed_starts_agree(ok)
+    assert not informed_starts_agree([ok[0], {"success": True, "objective_smooth": 0.110}])
+    assert not informed_starts_agree([ok[0], {"success": False, "objective_smooth": 0.1037}])
+
+
+@pytest.mark.slow
+def test_random_starts_run_only_when_the_informed_ones_disagree(run):
+    from quadtune.tuning.search import informed_starts_agree
+
+    solver = run.tune.solver
+    informed = [s for s in solver["starts"] if s["start"] in ("current", "classical rule")
+                and not s.get("tightened_rounds")]
+    randoms = [s for s in solver["starts"] if s["start"].startswith("random")]
+    assert len(informed) == 2
+    assert bool(randoms) != informed_starts_agree(informed), solver["random_starts"]
+    assert ("not run" in solver["random_starts"]) == (not randoms)

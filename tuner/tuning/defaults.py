@@ -10,6 +10,7 @@ from quadtune.firmware.defaults import DEFAULT_FIRMWARES as _FIRMWARE_DEFAULTS
 __all__ = [
     "TRUST_FACTOR", "RATE_I_MIN_FRACTION", "DE_MAXITER", "DE_POPSIZE", "DE_TOL", "MAX_ITER",
     "TIGHTEN_ROUNDS", "TIGHTEN_STEP", "MS_TIGHTEN", "SCREEN", "RANDOM_START_RANGE",
+    "START_AGREEMENT_RTOL",
     "PULL_BACK_STEPS", "IMPROVEMENT_TOL", "HOLD_S", "CHANGE_DEG", "MOVE_DEG", "REFERENCE_LEAD_S",
     "MIN_REFERENCE_SCALE_DEG", "RATE_NORM_MIN", "CMD_TOL", "OVERSHOOT_TOL_PCT",
     "HEADROOM_SHORTFALL_MIN", "OVERSHOOT_SHORTFALL_MIN", "SETTLE_BAND", "TYPICAL_GAIN",
@@ -36,6 +37,8 @@ TIGHTEN_STEP = 0.002        # added to a headroom/overshoot shortfall, so the re
 MS_TIGHTEN = 0.97           # factor on the allowed peak sensitivity per round when a margin check fails
 SCREEN = 32                 # log-uniform samples screened for each random start (cheap, one evaluation each)
 RANDOM_START_RANGE = (0.25, 3.0)  # random starts within these factors of the current gains (inside the bounds)
+START_AGREEMENT_RTOL = 0.005  # the two informed starts converged to within 0.5 % of each other
+                              # (DE's match criterion): one optimum, the random starts are not run
 PULL_BACK_STEPS = (1.0, 0.8, 0.6, 0.4, 0.2)  # fractions of a candidate's step tried until every check passes
 IMPROVEMENT_TOL = 1e-3      # a proposal must beat the current gains by 0.1 % to count as an improvement
 PENALTY = 100.0             # per unit of constraint violation in the derivative-free objective: dominates the cost

@@ -16,6 +16,7 @@ from quadtune.tuning.firmware_check import (check_files, gain_limits, snapper,
 from quadtune.tuning.baselines import baseline_of, differential_evolution_baseline, simc_gains
 from quadtune.tuning.defaults import (IMPROVEMENT_TOL, MS_TIGHTEN, PAYLOAD_ROUNDS, PULL_BACK_STEPS,
                                       RANDOM_START_RANGE, SAFE_PAYLOAD_TOL_KG, SCREEN,
+                                      START_AGREEMENT_RTOL,
                                       TIGHTEN_ROUNDS, TIGHTEN_STEP)
 from quadtune.tuning.evaluate import aggregate, evaluate, shortfalls
 from quadtune.tuning.payload_range import check_range, remember
@@ -24,7 +25,7 @@ from quadtune.tuning.problem import Problem
 from quadtune.tuning.result import ScenarioResult, TuneResult
 from quadtune.tuning.spec import TuneSpec, payload_scenario, scenario_params
 
-__all__ = ["tune", "available_cores", "default_threads"]
+__all__ = ["tune", "available_cores", "default_threads", "informed_starts_agree"]
 
 
 def available_cores() -> int:
@@ -43,17 +44,32 @@ def default_threads() -> int:
     return available_cores()
 
 
-def _starts(problem: Problem, rng, v_simc) -> list:
-    """(label, v0) of every IPOPT start: the random ones first (the best of SCREEN log-uniform
-    samples each, by the penalised objective), so that their longer solves from far away
-    overlap the two informed starts, then the current gains and the classical rule."""
+def _random_starts(problem: Problem, rng) -> list:
+    """(label, v0) of the random IPOPT starts: each the best of SCREEN log-uniform samples, by
+    the penalised objective."""
     lo_f, hi_f = RANDOM_START_RANGE
     starts = []
     for k in range(problem.spec.multistart):
         cands = np.exp(rng.uniform(np.log(np.maximum(problem.lo, lo_f)),
                                    np.log(np.minimum(problem.hi, hi_f)), size=(SCREEN, problem.lo.size)))
         starts.append((f"random {k + 1}", cands[int(np.argmin([problem.penalised(c) for c in cands]))]))
-    return starts + [("current", problem.v_current), ("classical rule", v_simc)]
+    return starts
+
+
+def informed_starts_agree(stats, rtol: float = START_AGREEMENT_RTOL) -> bool:
+    """Whether IPOPT from the current gains and from the classical rule converged to one
+    optimum: both succeeded and their smooth objectives agree within ``rtol``.
+
+    Parameters
+    ----------
+    stats : sequence of dict
+        The two starts' solver records (``success``, ``objective_smooth``).
+    rtol : float
+        Relative agreement [1].
+    """
+    objs = [float(s["objective_smooth"]) for s in stats]
+    return (len(stats) == 2 and all(s.get("success") for s in stats)
+            and all(np.isfinite(objs)) and abs(objs[0] - objs[1]) <= rtol * min(map(abs, objs)))
 
 
 def _tighten_rounds(problem: Problem, runs: list, solver_stats: list, names) -> tuple:
@@ -220,7 +236,7 @@ def _tune_scenarios(vehicle, params, current, fc, spec, scenarios, references, t
     rng = np.random.default_rng(spec.seed)
     simc = problem.in_bounds(simc_gains(params, fc, current))
     t_nlp = time.perf_counter()
-    starts = _starts(problem, rng, problem.v_of(simc))
+    informed = [("current", problem.v_current), ("classical rule", problem.v_of(simc))]
 
     def run_start(start):
         label, v0 = start
@@ -232,13 +248,24 @@ def _tune_scenarios(vehicle, params, current, fc, spec, scenarios, references, t
 
     for tr in problem.trajectories:  # compiled before the threads start
         problem.hard_rollout(tr.n, tr.disturbance is not None)
-    # the starts and the checks of the current gains and the classical rule share the threads
-    n_threads = max(1, min(len(starts), threads or default_threads()))
+    # the informed starts and the checks of the current gains and the classical rule share the
+    # threads; the random starts run only when the informed ones do not reach one optimum
+    n_threads = max(1, min(len(informed) + spec.multistart, threads or default_threads()))
     with ThreadPoolExecutor(n_threads) as pool:
-        futures = [pool.submit(run_start, s) for s in starts]
+        futures = [pool.submit(run_start, s) for s in informed]
         before_future = pool.submit(evaluate, problem, current, names)
         simc_future = pool.submit(evaluate, problem, simc, names)
         done = [f.result() for f in futures]
+        if spec.multistart and informed_starts_agree([d[1] for d in done]):
+            random_starts = (f"{spec.multistart} not run: the current-gains and classical-rule "
+                             f"starts converged within {START_AGREEMENT_RTOL:.1%} of each other")
+        elif spec.multistart:
+            done += [f.result() for f in [pool.submit(run_start, s)
+                                          for s in _random_starts(problem, rng)]]
+            random_starts = (f"{spec.multistart} run: the informed starts did not converge to "
+                             "one optimum")
+        else:
+            random_starts = "none asked for (multistart = 0)"
         before_eval, simc_eval = before_future.result(), simc_future.result()
     runs, solver_stats = [d[0] for d in done], [d[1] for d in done]
     nlp_s = time.perf_counter() - t_nlp
@@ -280,7 +307,8 @@ def _tune_scenarios(vehicle, params, current, fc, spec, scenarios, references, t
     firmware = check_files(vehicle, chosen, target_firmwares(spec),
                            lambda g: evaluate(problem, g, names), lambda ev: aggregate(spec, ev),
                            obj_after, spec.firmware, note=f"status: {status}")
-    solver = {"starts": solver_stats, "threads": n_threads, "build_s": build_s, "nlp_s": nlp_s,
+    solver = {"starts": solver_stats, "random_starts": random_starts, "threads": n_threads,
+              "build_s": build_s, "nlp_s": nlp_s,
               "tighten_s": tighten_s, "check_s": check_s,
               "firmware_files_s": time.perf_counter() - t_files,
               "wall_time_s": time.perf_counter() - t_start, "variables": problem.var_names}

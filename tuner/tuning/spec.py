@@ -251,7 +251,8 @@ class TuneSpec:
     tie_roll_pitch : bool
         Roll and pitch share their gains.
     multistart : int
-        Random starts besides the current gains and the classical rule.
+        Random starts besides the current gains and the classical rule, run when those two
+        do not converge to one optimum (within ``START_AGREEMENT_RTOL``).
     de_baseline : bool
         Run scipy's differential evolution on the same objective as a baseline.
     de_maxiter : int
