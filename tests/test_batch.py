@@ -410,7 +410,7 @@ def test_flight_logs_without_gains(tmp_path):
     if bf.status == "identified":   # refused: every reason says what to do
         assert log["verdict"] == "DO NOT FLASH" and log["reasons"]
     assert px4.status == "failed" and "no physical FC gains" in px4.reason
-    assert "100 Hz" in px4.reason
+    assert "100 Hz" in px4.reason and "SDLOG_PROFILE" in px4.reason   # what the pilot does
     assert [f.group for f in summary.failures] == ["px4_sitl_hover"]
 
 

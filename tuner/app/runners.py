@@ -20,6 +20,7 @@ from pathlib import Path
 from quadtune.model import InputError, QuadtuneError
 
 from quadtune.data.atomic import write_text
+from quadtune.identify.defaults import RATE_MIN_HZ
 
 from quadtune.app.defaults import FLIGHT_LOG_SOURCES, LOG_TUNE_DIR, RATE_FIT_MIN_COLUMNS
 from quadtune.app.outcome import ALL_DROPPED, DroppedRecording, GroupOutcome
@@ -285,8 +286,13 @@ def identify_flight_log(task: GroupTask, folder: Path) -> GroupOutcome:
         result = fit_rate_loop(rec)
     except InputError as exc:
         where = f" (field '{exc.field}')" if exc.field else ""
-        raise InputError(f"{cannot}; rate-loop identification not possible either{where}: "
-                         f"{exc.message}", path=rec.path) from None
+        hint = ""
+        if source == "px4_ulog" and rec.dt > 0 and 1.0 / rec.dt < RATE_MIN_HZ:
+            from quadtune.app.log_firmware import PX4_HIGH_RATE_HINT
+
+            hint = f". To fix: {PX4_HIGH_RATE_HINT}"
+        raise InputError(f"rate-loop identification not possible{where}: {exc.message}{hint} "
+                         f"(and the stand path {cannot})", path=rec.path) from None
     save_rate_fit(result, folder)
     tuned, not_tunable = _tune_log(rec, folder / LOG_TUNE_DIR, result)
     if tuned is not None and tuned.verdict == "FLASH":
