@@ -55,10 +55,21 @@ def test_shipped_log_is_tuned_or_refused_with_reasons(tmp_path):
     assert (tmp_path / "report.html").is_file()
     for axis in ("roll", "pitch", "yaw"):
         assert "validation" in data["axes"][axis]
-    if r.verdict == "FLASH":
-        assert "fc_file" in r.files
-    else:
-        assert r.reasons and "fc_file" not in r.files
+    text = r.files["fc_file"].read_text()          # written either way, as the stand path does
+    assert ("DO NOT FLASH" in text) == (r.verdict != "FLASH")
+    if r.verdict != "FLASH":
+        assert r.reasons and r.reasons[0] in text
+    from quadtune.firmware.betaflight import ADAPTER
+    from quadtune.firmware.propose import read_params
+
+    version = data["firmware"].split("@")[1]
+    pid_max, f_max = ADAPTER.gain_max(version)     # the firmware's ranges (pid.h of the version)
+    values = read_params(r.files["fc_file"], data["firmware"])
+    gains = {k: v for k, v in values.items() if k.split("_")[0] in ("p", "i", "d", "f")
+             and k.split("_")[-1] in ("roll", "pitch", "yaw")}
+    assert len(gains) >= 9
+    for name, value in gains.items():
+        assert 0 <= value <= (f_max if name.startswith("f_") else pid_max), name
 
 
 def _emulated_log(tmp_path, seconds=20.0, rate=1000.0):

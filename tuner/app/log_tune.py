@@ -74,7 +74,8 @@ class LogTuneResult:
     reasons : tuple of str
         Why not (empty for FLASH), each with what to do.
     files : dict of str -> Path
-        Written files (``report_json``, ``step_png``, ``report_md``, ``fc_file`` when flashable).
+        Written files (``report_json``, ``step_png``, ``report_md``, and ``fc_file`` when every
+        axis was tuned: marked DO NOT FLASH with the reasons unless the verdict is FLASH).
     gains : dict
         Proposed gains per axis in the firmware's units (also when not flashable): Betaflight
         ``p``, ``i``, ``d``; PX4 ``K x P``, ``K x I``, ``K x D`` (the file splits off ``K``).
@@ -148,8 +149,9 @@ def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
         ``.bbl``/``.bfl`` blackbox log, PX4 ``.ulg`` (>= 100 Hz, see the README) or a converted
         recording (CSV + sidecar).
     out_dir : path-like
-        Folder written: ``report.json``, ``step_response.png``, ``report.md`` and, when
-        flashable, ``betaflight_cli.txt`` / ``px4.params``.
+        Folder written: ``report.json``, ``step_response.png``, ``report.md`` and
+        ``betaflight_cli.txt`` / ``px4.params`` (its header says DO NOT FLASH and why when the
+        verdict is not FLASH).
     firmware : str, optional
         ``"betaflight@4.x"`` / ``"px4@1.x"`` of the file, of the log's family; default
         :data:`DEFAULT_FIRMWARE` for Betaflight, for PX4 the log's release (``px4@1.15`` when
@@ -329,8 +331,11 @@ def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
         problem = desc.version_problem(fc, firmware)
         if problem:
             reasons.append(problem)
-        if not reasons:
-            files["fc_file"] = write_text(out / fw_file.file_name, fw_file.text)
+        if reasons:   # written as the stand path writes it: marked, with the reasons
+            fw_file = propose(desc.vehicle_for_file(vehicle, native, norm), phys, firmware,
+                              params, note=f"from flight log {Path(path).name}. DO NOT FLASH: "
+                              + "; ".join(reasons))
+        files["fc_file"] = write_text(out / fw_file.file_name, fw_file.text)
         gains_rows = {r.name: r.written for r in fw_file.parameters}
     else:
         gains_rows = {}
