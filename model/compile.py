@@ -28,14 +28,17 @@ __all__ = ["compiled", "compiled_progressive", "Progressive", "wait_for_builds",
            "compiler_available", "shared_library", "warn_once", "DEFAULT_FLAGS", "QUICK_FLAGS",
            "LINK_FLAGS", "BUILD_TIMEOUT_S"]
 
-DEFAULT_FLAGS = ("-O3", "-march=native", "-ffast-math", "-fPIC")
-"""Compile flags. Linking is a separate step without -ffast-math, so that gcc does not add the
-start-up code that switches the whole process to flush-to-zero arithmetic."""
+DEFAULT_FLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fPIC")
+"""Compile flags. IEEE arithmetic in the source's order (no -ffast-math, no fused
+multiply-add contraction), so that every optimisation level computes the same bits: the quick
+build of :func:`compiled_progressive` and the optimised one give the same answers, whichever a
+process happens to load. ``-fno-math-errno`` only lets ``sqrt`` compile inline (measured on a
+tuning block: the same speed as -ffast-math, bit-identical across -O1/-O2/-O3)."""
 LINK_FLAGS = ("-shared",)
 """Link flags of the shared libraries."""
-QUICK_FLAGS = ("-O1", "-march=native", "-ffast-math", "-fPIC")
-"""Flags of the quick first build of :func:`compiled_progressive`: about 2.5x less compile time
-than -O3 for the tuning blocks, about 2x slower code (measured on 2 cores, gcc 12)."""
+QUICK_FLAGS = ("-O1",) + DEFAULT_FLAGS[1:]
+"""Flags of the quick first build of :func:`compiled_progressive`: about 2x less compile time
+than -O3 for the tuning blocks, about 1.5-2x slower code (measured on 2 cores, gcc 12)."""
 BUILD_TIMEOUT_S = 600.0
 """A background build older than this [s] is taken for dead (its marker is removed)."""
 _warned = set()

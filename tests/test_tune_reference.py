@@ -148,7 +148,9 @@ def test_parallel_starts_give_the_serial_answer(paper_vehicle, plant):
     one = tune(paper_vehicle, base, current, fc, spec, threads=1)
     two = tune(paper_vehicle, base, current, fc, spec, threads=2)
     assert two.solver["threads"] == 2 and one.solver["threads"] == 1
-    assert [s["start"] for s in one.solver["starts"]][:3] == ["random 1", "current", "classical rule"]
+    # the informed starts first; the random one only when they do not reach one optimum
+    assert [s["start"] for s in one.solver["starts"]][:2] == ["current", "classical rule"]
+    assert [s["start"] for s in one.solver["starts"]] == [s["start"] for s in two.solver["starts"]]
     assert np.array_equal(one.after.to_vector(), two.after.to_vector())
     for a, b in zip(one.solver["starts"], two.solver["starts"]):
         assert a["iterations"] == b["iterations"]

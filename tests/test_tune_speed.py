@@ -110,9 +110,10 @@ def test_quick_build_is_swapped_for_the_optimised_one(tmp_path, monkeypatch):
         wait_for_builds(300)
         full = np.concatenate(pr.numeric(v))
         assert pr.built.optimised
-        np.testing.assert_allclose(full, quick, rtol=1e-10)
+        # the same bits: which build a process loads cannot change its answer
+        assert np.array_equal(full, quick)
         v_full, _ = pr.solve(pr.v_current)  # a new solver on the optimised blocks
-        np.testing.assert_allclose(v_full, v_quick, rtol=1e-4)
+        assert np.array_equal(v_full, v_quick)
         assert st["success"]
     finally:
         clear_structures()  # other tests use the shared cache's builds
