@@ -13,6 +13,13 @@ percentage the rate model is judged by; the held-out score uses the held-out win
 rate fit, each prediction started from the measured gyro before the window (the ARX model may
 look back ``na`` samples; the physical model may not: the baseline is the stronger of the two).
 
+The input delay is at least one sample (``ARX_MIN_DELAY``): a logged command ``u[k]`` is what the
+FC computed from the gyro sample ``y[k]`` of the same loop iteration (Betaflight's blackbox logs
+both from one PID loop pass), so a predictor of ``y[k]`` from ``u[k]`` reads the measurement it
+predicts through the controller, noise included. Measured by helper runs on the shipped logs:
+with ``nk = 0`` allowed the ARX gained 1-6 points over ``nk >= 1`` (btfl_002 pitch 86.9 % against
+81.2 %), all of it from that same-sample feedback.
+
 A black-box ARX model with as many parameters as the data allow is the usual baseline of system
 identification (Ljung, *System Identification*, ch. 4): a physical model that does not predict
 better than it has not earned the right to be tuned on.
@@ -108,7 +115,8 @@ def fit_arx_baseline(rec: Recording, fit: RateFitResult, *, max_na: int = RD.ARX
     commands = axis_commands(rec, layout=fit.layout)
     h = fit.horizon_samples
     nk_max = int(math.floor(fit.settings.get("max_delay_s", D.RATE_MAX_DELAY_S) * fit.log_rate_hz))
-    nk_grid = range(0, nk_max + 1, max(1, nk_max // RD.ARX_DELAY_STEPS))
+    nk_grid = range(RD.ARX_MIN_DELAY, max(nk_max, RD.ARX_MIN_DELAY) + 1,
+                    max(1, nk_max // RD.ARX_DELAY_STEPS))
     out = {}
     orders = [(na, nb, nk) for na in range(1, max_na + 1) for nb in nb_choices for nk in nk_grid]
     for axis in fit.axes:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["ARX_MAX_NA", "ARX_NB_CHOICES", "ARX_DELAY_STEPS", "ARX_MULTI_STEP_CANDIDATES",
+__all__ = ["ARX_MAX_NA", "ARX_NB_CHOICES", "ARX_DELAY_STEPS", "ARX_MIN_DELAY", "ARX_MULTI_STEP_CANDIDATES",
            "ARX_DELAY_CANDIDATES",
            "MIN_ERROR_REDUCTION", "MIN_AXIS_SPAN_DEG_S", "SNAP_RANGE_DEG_S", "INTERVAL_SIGMAS",
            "OBSERVER_T_START_S", "OBSERVER_T_MIN_PERIODS", "OBSERVER_T_MAX_S", "OBSERVER_T_GRID_S", "SPIN_UP_TAU_START_S",
@@ -13,6 +13,7 @@ ARX_NB_CHOICES = (2, 4, 8)       # input orders: a ramp, a lag, a short filter's
 ARX_MULTI_STEP_CANDIDATES = 4   # best one-step orders judged by the multi-step fit
 ARX_DELAY_CANDIDATES = 5         # delays spread over the range also judged by the multi-step fit
 ARX_DELAY_STEPS = 15             # at most ~15 input delays tried (the rate fit's delay range)
+ARX_MIN_DELAY = 1                # [samples] u[k] is computed from y[k]: predicting y[k] with it leaks
 MIN_ERROR_REDUCTION = 0.02       # the model's held-out error 2 % below each baseline's: not noise
 MIN_AXIS_SPAN_DEG_S = 200.0      # [deg/s] 5..95 % gyro span below this: too little excitation
 SNAP_RANGE_DEG_S = (200, 500)    # [deg/s] stick snaps that excite the rate loop without flips
