@@ -314,7 +314,7 @@ def test_px4_twin_finds_the_betaflight_plant_and_writes_px4_params_in_range(tmp_
         assert spec.minimum is None or value >= spec.minimum - 1e-9, name
         assert spec.maximum is None or value <= spec.maximum + 1e-9, name
     # the same verdict rules: a refused Betaflight fit is a refused PX4 fit
-    assert ("DO NOT FLASH" in px4.files["fc_file"].read_text()) == (px4.verdict != "FLASH")
+    assert _marked(px4)
     if bf.verdict == "DO NOT FLASH" and any("does not beat" in r for r in bf.reasons):
         assert px4.verdict == "DO NOT FLASH"
     if px4.verdict == "FLASH":
@@ -338,5 +338,13 @@ def test_without_a_torque_setpoint_the_mix_scales_the_gains(tmp_path):
         assert rb["axes"][axis]["k_mix"] == 1.0
         # the logged mixer passes ~98 % of the output (Betaflight's airmode and clipping)
         assert abs(ra["axes"][axis]["k_mix"]) == pytest.approx(1.0, abs=0.05)
-    assert ("DO NOT FLASH" in without.files["fc_file"].read_text()) == (without.verdict != "FLASH")
+    assert _marked(without)
     assert with_torque.verdict in ("FLASH", "DO NOT FLASH")
+
+
+def _marked(result) -> bool:
+    """The FC file (written when every axis was tuned) says DO NOT FLASH exactly when the
+    verdict does; without every axis tuned there is no file and no FLASH."""
+    if "fc_file" not in result.files:
+        return result.verdict == "DO NOT FLASH"
+    return ("DO NOT FLASH" in result.files["fc_file"].read_text()) == (result.verdict != "FLASH")
