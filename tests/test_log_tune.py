@@ -122,3 +122,11 @@ def test_step_agreement_is_the_models_credential():
     far = step_agreement(meas, pred(1 - np.exp(-t / 0.08)))        # 4x slower loop
     assert not far["agrees"] and far["rms_error"] > far["rms_spread"]
     assert step_agreement(meas, None) is None
+
+
+def test_a_file_tuned_without_a_vehicle_names_the_craft_not_the_nominal_vehicle(tmp_path):
+    from quadtune.app.log_tune import tune_flight_log
+
+    r = tune_flight_log("datasets/real/bf_ar8_acro/bf_ar8_acro.csv", tmp_path)
+    first = r.files["fc_file"].read_text().splitlines()[0]
+    assert first.startswith("# quadtune gains for bf_ar8_acro (no vehicle file")

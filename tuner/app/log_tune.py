@@ -196,7 +196,10 @@ def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
     params = desc.params(native)
     if isinstance(vehicle, (str, Path)):
         vehicle = load_vehicle(vehicle)
-    vehicle = vehicle or load_vehicle(NOMINAL_VEHICLE)
+    if vehicle is None:   # the nominal vehicle only converts units: the file names the craft
+        craft = fc.get("craft_name") or Path(path).stem
+        vehicle = replace(load_vehicle(NOMINAL_VEHICLE), name=f"{craft} (no vehicle file: "
+                          f"units through the nominal {Path(NOMINAL_VEHICLE).stem})")
     lap("import")
 
     if rec.dt > 0 and 1.0 / rec.dt > FIT_MAX_HZ * (1 + 1e-6):
