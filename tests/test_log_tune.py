@@ -124,6 +124,7 @@ def test_step_agreement_is_the_models_credential():
     assert step_agreement(meas, None) is None
 
 
+@pytest.mark.slow
 def test_a_file_tuned_without_a_vehicle_names_the_craft_not_the_nominal_vehicle(tmp_path):
     from quadtune.app.log_tune import tune_flight_log
 
