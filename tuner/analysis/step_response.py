@@ -54,8 +54,9 @@ from scipy.ndimage import gaussian_filter1d
 
 from quadtune.analysis import defaults as D
 
-__all__ = ["StepMetrics", "StepResponse", "step_metrics", "measured_step_response",
-           "band_limit_coefficients", "band_limit_response"]
+__all__ = ["StepMetrics", "StepResponse", "StepDifference", "step_metrics",
+           "measured_step_response", "step_difference", "band_limit_coefficients",
+           "band_limit_response"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -205,6 +206,53 @@ def band_limit_response(f_hz: np.ndarray, cutoff_hz: float, rate_hz: float) -> n
     num, den = band_limit_coefficients(cutoff_hz, rate_hz)
     zi = np.exp(-2j * math.pi * np.asarray(f_hz, float) / rate_hz)
     return np.polyval(num[::-1], zi) / np.polyval(den[::-1], zi)
+
+
+@dataclass(frozen=True, kw_only=True)
+class StepDifference:
+    """How a predicted step response departs from a measured one over a horizon.
+
+    Attributes
+    ----------
+    rms_error : float
+        RMS of predicted minus measured mean [1].
+    rms_spread : float
+        RMS of the measured spread over the same samples [1].
+    inside_share : float
+        Share of the samples where the prediction lies within measured +-1 sd.
+    """
+
+    rms_error: float
+    rms_spread: float
+    inside_share: float
+
+    @property
+    def within_spread(self) -> bool:
+        """``rms_error <= rms_spread``: the prediction stays within the measurement's spread."""
+        return self.rms_error <= self.rms_spread
+
+
+def step_difference(measured: StepResponse, predicted: StepResponse,
+                    horizon_s: float = math.inf) -> StepDifference:
+    """Compare ``predicted`` with ``measured`` (same time grid) up to ``horizon_s`` [s].
+
+    Parameters
+    ----------
+    measured, predicted : StepResponse
+    horizon_s : float
+        Last time compared [s] (default: the shorter of the two).
+
+    Returns
+    -------
+    StepDifference
+    """
+    n = min(measured.mean.size, predicted.mean.size)
+    keep = measured.t[:n] <= horizon_s + 1e-12
+    err = predicted.mean[:n][keep] - measured.mean[:n][keep]
+    spread = measured.spread[:n][keep]
+    return StepDifference(rms_error=float(np.sqrt(np.mean(err ** 2))),
+                          rms_spread=float(np.sqrt(np.mean(spread ** 2))),
+                          inside_share=float(np.mean(np.abs(err) <= spread)))
 
 
 def measured_step_response(setpoint: np.ndarray, gyro: np.ndarray, rate_hz: float, *,

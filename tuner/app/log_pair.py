@@ -46,7 +46,7 @@ from scipy.signal import lfilter
 from quadtune.model import InputError
 
 from quadtune.data.atomic import write_text
-from quadtune.analysis.step_response import StepResponse, measured_step_response
+from quadtune.analysis.step_response import StepResponse, measured_step_response, step_difference
 from quadtune.identify.rate_inputs import AXES, GYRO_COLUMNS, axis_commands
 from quadtune.identify.rate_loop import fit_rate_loop
 from quadtune.tuning.rate_tune import PidGains, RateAxisPlant, closed_loop_filter
@@ -500,16 +500,11 @@ def _rank(by: str, a: ScoredStep | None, b: ScoredStep | None) -> Ranking:
 def _agreement(key: str, pred: ScoredStep | None, meas: ScoredStep | None) -> Agreement | None:
     if pred is None or meas is None:
         return None
-    r, m = pred.response, meas.response
-    keep = m.t <= PAIR_SCORE_HORIZON_S + 1e-12
-    err = r.mean[keep] - m.mean[keep]
-    spread = m.spread[keep]
-    rms_e = float(np.sqrt(np.mean(err ** 2)))
-    rms_s = float(np.sqrt(np.mean(spread ** 2)))
+    diff = step_difference(meas.response, pred.response, PAIR_SCORE_HORIZON_S)
     score_error = pred.score - meas.score
-    return Agreement(prediction=key, rms_error=rms_e, rms_spread=rms_s,
-                     inside_share=float(np.mean(np.abs(err) <= spread)),
-                     within_spread=rms_e <= rms_s, score_error=score_error,
+    return Agreement(prediction=key, rms_error=diff.rms_error, rms_spread=diff.rms_spread,
+                     inside_share=diff.inside_share, within_spread=diff.within_spread,
+                     score_error=score_error,
                      score_within_spread=bool(abs(score_error) <= PAIR_SIGMAS * meas.score_se))
 
 

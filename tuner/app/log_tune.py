@@ -33,7 +33,8 @@ from quadtune.data.atomic import write_text
 from quadtune.analysis.filters import phase_delay_s
 from quadtune.analysis.noise import psd, psd_over_throttle
 from quadtune.analysis.defaults import STEP_CUTOFF_HZ, STEP_LENGTH_S
-from quadtune.analysis.step_response import StepResponse, measured_step_response, step_metrics
+from quadtune.analysis.step_response import (StepResponse, measured_step_response,
+                                             step_difference, step_metrics)
 from quadtune.firmware.propose import normalisation, physical_bounds, propose
 from quadtune.identify.rate_inputs import AXES, GYRO_COLUMNS, axis_commands
 from quadtune.identify.rate_loop import fit_rate_loop
@@ -131,11 +132,9 @@ def step_agreement(measured, predicted) -> dict | None:
     """
     if measured is None or predicted is None:
         return None
-    n = min(measured.mean.size, predicted.mean.size)
-    err = float(np.sqrt(np.mean((measured.mean[:n] - predicted.mean[:n]) ** 2)))
-    spread = float(np.sqrt(np.mean(measured.spread[:n] ** 2)))
-    return {"rms_error": err, "rms_spread": spread,
-            "agrees": bool(err <= STEP_AGREEMENT_SPREADS * spread)}
+    diff = step_difference(measured, predicted)
+    return {"rms_error": diff.rms_error, "rms_spread": diff.rms_spread,
+            "agrees": bool(diff.rms_error <= STEP_AGREEMENT_SPREADS * diff.rms_spread)}
 
 
 def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
@@ -234,7 +233,7 @@ def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
         if pidsum is None:                       # no controller output logged: the mix's
             k_mix = desc.command_per_output(rec_u, fit.layout)[axis]
         else:
-            k_mix = _ratio(commands[axis][fly], np.asarray(pidsum)[fly] / 1000.0)
+            k_mix = command_per_pid_sum(commands[axis][fly], np.asarray(pidsum)[fly])
         sp_col = f"{GYRO_COLUMNS[axis]}_sp"
         g = rec_u.data[GYRO_COLUMNS[axis]].to_numpy(float)
         sp = rec_u.data[sp_col].to_numpy(float) if sp_col in rec_u.data else None
@@ -360,13 +359,6 @@ def tune_flight_log(path, out_dir, firmware: str | None = None, vehicle=None, *,
                          stage_s=stage)
 
 
-def _ratio(y: np.ndarray, x: np.ndarray) -> float:
-    """Least-squares slope of ``y`` on ``x`` through the origin (means removed)."""
-    x, y = x - x.mean(), y - y.mean()
-    den = float(x @ x)
-    return float(x @ y / den) if den > 0 else 1.0
-
-
 def _json_default(value):
     if isinstance(value, (np.floating, np.integer)):
         return value.item()
@@ -408,4 +400,8 @@ def command_per_pid_sum(command: np.ndarray, pid_sum: np.ndarray) -> float:
     pid_sum : numpy.ndarray
         Sum of the logged P, I, D, F terms of the axis [PID-sum units], same samples.
     """
-    return _ratio(np.asarray(command, float), np.asarray(pid_sum, float) / 1000.0)
+    y = np.asarray(command, float)
+    x = np.asarray(pid_sum, float) / 1000.0
+    x, y = x - x.mean(), y - y.mean()
+    den = float(x @ x)
+    return float(x @ y / den) if den > 0 else 1.0
