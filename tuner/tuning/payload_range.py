@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from quadtune.model import AXES, Gains, Payload, PhysicalParams, Vehicle
+from quadtune.model import AXES, Gains, PhysicalParams, Vehicle
 from quadtune.tuning.defaults import OVERSHOOT_TOL_PCT, PAYLOAD_GRID, PAYLOAD_OBJECTIVE_RTOL
 from quadtune.tuning.evaluate import evaluate
 from quadtune.tuning.problem import Problem

@@ -284,7 +284,6 @@ class Problem:
 
     def _build(self, structure):
         """The symbolic problem: ``(v, data...) -> [cost per scenario; constraints]``."""
-        spec = self.spec
         loop = ClosedLoop(self.smooth_opts)
         nx, ns, nv = loop.n_states, len(self.scen_params), len(self.var_index)
         n_freq = self.N_FREQ

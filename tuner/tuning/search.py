@@ -19,7 +19,7 @@ from quadtune.tuning.defaults import (IMPROVEMENT_TOL, MS_TIGHTEN, PAYLOAD_ROUND
                                       START_AGREEMENT_RTOL,
                                       TIGHTEN_ROUNDS, TIGHTEN_STEP)
 from quadtune.tuning.evaluate import aggregate, evaluate, shortfalls
-from quadtune.tuning.payload_range import check_range, remember
+from quadtune.tuning.payload_range import check_range, holds_range, remember
 from quadtune.tuning.safe_payload import safe_payloads
 from quadtune.tuning.problem import Problem
 from quadtune.tuning.result import ScenarioResult, TuneResult
@@ -271,8 +271,8 @@ def _tune_scenarios(vehicle, params, current, fc, spec, scenarios, references, t
     nlp_s = time.perf_counter() - t_nlp
     obj_before = aggregate(spec, before_eval)
 
-    def holds_range(g):
-        return check_range(problem, vehicle, params, g, added).ok
+    def holds(g):   # the range check's answer, stopping at the first failing point
+        return holds_range(problem, vehicle, params, g)
 
     t_tighten = time.perf_counter()
     best, checked = _tighten_rounds(problem, runs, solver_stats, names)
@@ -280,19 +280,19 @@ def _tune_scenarios(vehicle, params, current, fc, spec, scenarios, references, t
     tighten_s = t_check - t_tighten  # the best candidate's check and any re-solves
     chosen, chosen_eval, how = _pull_back(problem, runs, solver_stats, best, checked, names,
                                           obj_before, snapper(vehicle, spec.firmware),
-                                          holds_range if range_accept else None)
+                                          holds if range_accept else None)
     if chosen is not None and spec.firmware:
         how += f", as {spec.firmware} stores it"
     if chosen is None:
         chosen, chosen_eval = current, before_eval
         current_ok = all(e.ok for e in before_eval)
         if current_ok and spec.payload_mass_kg is not None:
-            current_ok = holds_range(current)
+            current_ok = holds(current)
         status = ("no safe improvement found: the current gains are proposed"
                   + ("" if current_ok else " (they violate constraints too, see scenarios)"))
         improved, safe = False, current_ok
     else:
-        status = (f"improved and every constraint holds in every scenario"
+        status = ("improved and every constraint holds in every scenario"
                   + (" and every checked payload of the interval" if range_accept else "")
                   + f" ({how})")
         improved, safe = True, True
