@@ -43,6 +43,8 @@ import numpy as np
 
 from quadtune.model import AXES, AxisGains, Gains, InputError
 
+from quadtune.data.revision import firmware_version
+
 from quadtune.firmware.base import (
     DEG_PER_RAD, ControllerStructure, Entry, FilterStage, FirmwareAdapter, GainRange,
     Normalisation, ParamSpec, PhysicalBounds, Problem, register, shared_cutoff_problems, unique_cutoff)
@@ -68,7 +70,6 @@ _ITERM_LIMIT = 400      # iterm_limit default, PID-sum units (not written)
 _YAW_LOWPASS_HZ = 100.0  # yaw_lowpass_hz default (PT1 on yaw P; not written)
 _PROFILES = 4           # PID_PROFILE_COUNT (4.3+)
 _SET = re.compile(r"^set\s+(\w+)\s*=\s*(-?\d+(?:\.\d+)?)\s*$")
-_REVISION = re.compile(r"Betaflight\s+(\d+)\.(\d+)", re.IGNORECASE)
 _NAMES_42 = {           # 4.2 CLI name -> the 4.3+ name this module reads internally
     "dterm_lowpass_type": "dterm_lpf1_type", "dterm_lowpass_hz": "dterm_lpf1_static_hz",
     "dyn_lpf_dterm_min_hz": "dterm_lpf1_dyn_min_hz",
@@ -135,11 +136,11 @@ class BetaflightAdapter(FirmwareAdapter):
         InputError
             Not a Betaflight revision, or a version this adapter does not write.
         """
-        match = _REVISION.search(str(revision or ""))
-        if not match:
+        found = firmware_version(revision)
+        if found is None:
             raise InputError(f"'{revision}' is not a Betaflight firmware revision",
                              field="Firmware revision")
-        return self.version(f"{match.group(1)}.{match.group(2)}")
+        return self.version(f"{found[0]}.{found[1]}")
 
     @staticmethod
     def angle_name(version) -> str:

@@ -47,12 +47,13 @@ and in-flight rate adjustments change the setpoint the PID controller used (only
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass
 
 import numpy as np
 
 from quadtune.model.errors import InputError
+
+from quadtune.data.revision import firmware_version
 
 __all__ = ["RATES_TYPES", "RC_RATE_INCREMENTAL", "SETPOINT_RATE_LIMIT", "RateSettings",
            "apply_rates", "firmware_version", "rate_settings", "setpoint_from_rc"]
@@ -67,7 +68,6 @@ default of ``rate_limits`` (``CONTROL_RATE_CONFIG_RATE_LIMIT_MAX``)."""
 _RC_HALF_RANGE = 500.0      # rcCommand at full stick without deadband (PWM 1500 +- 500)
 _SUPER_MIN = 0.01           # constrainf(1 - |x| rate/100, 0.01, 1) in every super-rate factor
 _AXES = ("roll", "pitch", "yaw")
-_REVISION = re.compile(r"Betaflight\s+(\d+)\.(\d+)(?:\.(\d+))?", re.IGNORECASE)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -120,13 +120,6 @@ class RateSettings:
                 f"{_fmt(self.super_rate)}, rate_limits {_fmt(self.rate_limit)}, rcCommand per "
                 f"full stick {_fmt(self.divider)}")
         return text + (f"; assumed: {'; '.join(self.assumptions)}" if self.assumptions else "")
-
-
-def firmware_version(revision) -> tuple | None:
-    """``(major, minor)`` from a header ``Firmware revision`` such as ``"Betaflight 4.2.8
-    (101738d8e) STM32F7X2"``; None for other firmwares or an unreadable text."""
-    match = _REVISION.search(str(revision or ""))
-    return (int(match.group(1)), int(match.group(2))) if match else None
 
 
 def rate_settings(headers: dict, *, path=None) -> RateSettings:
