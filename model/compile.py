@@ -95,13 +95,22 @@ class Progressive:
     ----------
     function : casadi.Function
         The best build loaded so far (the original function when no compiler works).
+    companions : dict of str to casadi.Function
+        The functions compiled into the same library (``companions`` of
+        :func:`compiled_progressive`), by name, from the same build as ``function``.
     optimised : bool
         ``function`` is the fully optimised build.
     """
 
-    def __init__(self, function: ca.Function, optimised: bool, thread=None):
+    def __init__(self, function: ca.Function, optimised: bool, thread=None,
+                 companions: dict | None = None):
         self.function, self.optimised = function, optimised
+        self.companions = dict(companions or {})
         self._thread = thread
+
+    def _load(self, lib: Path, optimised: bool) -> None:
+        self.companions = {name: ca.external(name, str(lib)) for name in self.companions}
+        self.function, self.optimised = ca.external(self.function.name(), str(lib)), optimised
 
     def wait(self, timeout: float | None = None) -> bool:
         """Wait for the optimised build (up to ``timeout`` [s]); whether it is loaded."""
@@ -111,7 +120,8 @@ class Progressive:
 
 
 def compiled_progressive(f: ca.Function, with_jacobian: bool = False, flags=DEFAULT_FLAGS,
-                         quick_flags=QUICK_FLAGS, cc: str | None = None) -> Progressive:
+                         quick_flags=QUICK_FLAGS, cc: str | None = None,
+                         companions=()) -> Progressive:
     """:func:`compiled` without waiting for the optimiser: when the ``flags`` build is not in
     the cache yet, a ``quick_flags`` build (several times faster to compile, ~2x slower to
     run) is returned at once and the ``flags`` build is compiled into the cache by a
@@ -128,26 +138,32 @@ def compiled_progressive(f: ca.Function, with_jacobian: bool = False, flags=DEFA
         uncompiled, until the optimised build is loaded).
     cc : str, optional
         Compiler command (default ``$CC`` or ``gcc``).
+    companions : sequence of casadi.Function
+        More functions compiled into the same library (e.g. one that returns ``f``'s value
+        and Jacobian in one pass), loaded with it: :attr:`Progressive.companions`.
 
     Returns
     -------
     Progressive
     """
     cc = cc or os.environ.get("CC", "gcc")
+    out = Progressive(f, False, companions={c.name(): c for c in companions})
     if not compiler_available(cc):
         warn_once(f"no C compiler '{cc}' found; using the uncompiled CasADi function")
-        return Progressive(f, False)
+        return out
     name = f.name()
     out_dir = cache_dir()
     out_dir.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".build_", dir=out_dir))  # outlives this process
-    src = _source(f, with_jacobian, tmp)
+    src = _source(f, with_jacobian, tmp, companions)
     lib = shared_library(name, src, flags, cc, build=False)
     if lib.exists():
         shutil.rmtree(tmp, ignore_errors=True)
-        return Progressive(ca.external(name, str(lib)), True)
+        out._load(lib, True)
+        return out
     quick = None if quick_flags is None else shared_library(name, src, quick_flags, cc)
-    out = Progressive(f if quick is None else ca.external(name, str(quick)), False)
+    if quick is not None:
+        out._load(quick, False)
     # the optimised build runs in its own session: a process that ends first leaves it to
     # finish into the cache for the next one
     obj, part = tmp / "f.o", tmp / "f.so"
@@ -179,7 +195,7 @@ def compiled_progressive(f: ca.Function, with_jacobian: bool = False, flags=DEFA
             while not lib.exists() and marker.exists() and time.time() < t_end:
                 time.sleep(0.2)
         if lib.exists():
-            out.function, out.optimised = ca.external(name, str(lib)), True
+            out._load(lib, True)
 
     out._thread = threading.Thread(target=swap, name=f"compile {name}", daemon=True)
     with _PENDING_LOCK:
@@ -198,13 +214,16 @@ def wait_for_builds(timeout: float | None = None) -> None:
         p.wait(timeout)
 
 
-def _source(f: ca.Function, with_jacobian: bool, tmp: Path) -> Path:
-    """Generate the C source of ``f`` (and its Jacobian) into the folder ``tmp``."""
+def _source(f: ca.Function, with_jacobian: bool, tmp: Path, companions=()) -> Path:
+    """Generate the C source of ``f`` (and its Jacobian, and ``companions``) into the folder
+    ``tmp``."""
     src_name = f"{f.name()}.c"
     cg = ca.CodeGenerator(src_name, {"with_header": False})
     cg.add(f)
     if with_jacobian:
         cg.add(f.jacobian())
+    for c in companions:
+        cg.add(c)
     cg.generate(str(tmp) + os.sep)  # no chdir: other threads may be compiling too
     return tmp / src_name
 

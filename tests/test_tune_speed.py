@@ -33,16 +33,24 @@ def test_progressive_build_quick_then_optimised(tmp_path, monkeypatch):
     monkeypatch.setenv("QUADTUNE_CACHE", str(tmp_path))
     x = ca.SX.sym("x", 3)
     f = ca.Function("speed_probe", [x], [ca.vertcat(ca.sin(x[0]) * x[1] ** 2, ca.exp(x[2]) * x[0])])
+    vj = ca.Function("speed_probe_vj", [x], [f(x), ca.jacobian(f(x), x)])
     x0 = np.array([0.3, -1.2, 0.7])
-    p = compiled_progressive(f, with_jacobian=True)
+    p = compiled_progressive(f, with_jacobian=True, companions=[vj])
     assert not p.optimised  # a fresh cache: the quick build first
     quick = np.asarray(p.function(x0)).ravel()
+    quick_vj = p.companions["speed_probe_vj"]
     assert p.wait(60)
+    # the companion comes from the same library as the function, quick or optimised
+    assert p.companions["speed_probe_vj"] is not quick_vj
+    for g in (quick_vj, p.companions["speed_probe_vj"]):
+        val, jac_vj = g(x0)
+        np.testing.assert_allclose(np.asarray(val).ravel(), np.asarray(f(x0)).ravel(), rtol=1e-14)
+        np.testing.assert_allclose(np.asarray(jac_vj), np.asarray(vj(x0)[1]), rtol=1e-14)
     np.testing.assert_allclose(np.asarray(p.function(x0)).ravel(), np.asarray(f(x0)).ravel(), rtol=1e-14)
     np.testing.assert_allclose(quick, np.asarray(f(x0)).ravel(), rtol=1e-14)
     jac = np.asarray(p.function.jacobian()(x0, np.zeros(2)))
     np.testing.assert_allclose(jac, np.asarray(f.jacobian()(x0, np.zeros(2))), rtol=1e-12)
-    assert compiled_progressive(f, with_jacobian=True).optimised  # now from the cache at once
+    assert compiled_progressive(f, with_jacobian=True, companions=[vj]).optimised  # from the cache
 
 
 def _smooth_max(x):
@@ -68,13 +76,22 @@ def test_blocks_agree_with_uncompiled_rollouts_and_differences():
             err = np.sqrt(((tr.angles - y[ROWS_ANGLE]) / tr.scale[:, None]) ** 2 + SMOOTH_ABS_EPS)
             total += float(tr.weights @ (err @ tr.time_weights(spec.objective, pr.fc.dt)))
             cmd = y[ROWS_CMD, ::pr.SUBSAMPLE].ravel(order="F")
-            expect_cons += [_smooth_max(y[ROWS_ANGLE[tr.step_axis], ::pr.SUBSAMPLE] / tr.scale[tr.step_axis]),
-                            _smooth_max(cmd), _smooth_max(-cmd)]
+            peak = y[ROWS_ANGLE[tr.step_axis], ::pr.SUBSAMPLE] / tr.scale[tr.step_axis]
+            # the overshoot's excess, and one envelope of both motor-command bounds' excess
+            expect_cons += [_smooth_max(peak - (1 + spec.overshoot_max)),
+                            _smooth_max(np.concatenate([cmd - (1 - spec.headroom),
+                                                        spec.headroom - cmd]))]
         expect_costs.append(total)
     np.testing.assert_allclose(costs, expect_costs, rtol=1e-9)
     np.testing.assert_allclose(cons[:len(expect_cons)], expect_cons, rtol=1e-9, atol=1e-12)
-    # the Jacobian (reverse mode through the blocks, in the gains only) against central differences
-    jac = np.asarray(pr.evaluator.jacobian()(v, *pr.data, np.zeros(pr.evaluator.size1_out(0)))[0])
+    # the Jacobian (reverse mode through the blocks, in the gains only) against central
+    # differences: the one-pass evaluator's, and CasADi's derivative of the plain one
+    jac = pr.jacobian(v)
+    np.testing.assert_allclose(np.asarray(pr.evaluator_vj(v, *pr.data)[0]).ravel(),
+                               np.concatenate([costs, cons]), rtol=1e-13)
+    np.testing.assert_allclose(
+        np.asarray(pr.evaluator.jacobian()(v, *pr.data, np.zeros(pr.evaluator.size1_out(0)))[0]),
+        jac, rtol=1e-13)
     h = 1e-6
     for j in (0, 5, 11):
         dv = np.zeros_like(v)

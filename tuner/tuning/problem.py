@@ -12,7 +12,7 @@ import copy
 import hashlib
 import math
 import threading
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import casadi as ca
 import numpy as np
@@ -30,7 +30,7 @@ from quadtune.tuning.sensitivity import axis_sensitivity, torque_effectiveness
 from quadtune.tuning.spec import TuneSpec
 
 __all__ = ["Problem", "BuiltProblem", "hard_loop", "clear_structures", "ROWS_ANGLE", "ROWS_RATE",
-           "ROWS_RATE_SP", "ROWS_CMD", "ROWS_THRUST"]
+           "ROWS_RATE_SP", "ROWS_CMD", "ROWS_THRUST", "LIMIT_NAMES"]
 
 ROWS_ANGLE = [OUTPUT_NAMES.index(a) for a in AXES]
 """Rows of the model's outputs: roll, pitch, yaw [rad]."""
@@ -42,6 +42,14 @@ ROWS_CMD = [OUTPUT_NAMES.index(f"cmd_{k}") for k in range(1, 5)]
 """Motor commands (0..1)."""
 ROWS_THRUST = [OUTPUT_NAMES.index(f"thrust_{k}") for k in range(1, 5)]
 """Motor thrusts [N]."""
+
+LIMIT_NAMES = ("overshoot", "command_max", "command_min", "settle_band")
+"""The bounds of the time-domain constraints a rollout block's envelope measures against: the
+step axis' peak / step, the highest and the lowest motor command (0..1), the settling band."""
+
+ENVELOPES = (("overshoot",), ("command_max", "command_min"), ("settle_band",))
+"""The time-domain constraints of a rollout block, grouped: each group is one constraint, the
+smooth maximum of its members' excess over their bounds (<= 0 when all hold)."""
 
 _STRUCTURES = StructureCache("tuning NLP structures")
 _HARD_LOOPS = StructureCache("hard-limited closed loops")
@@ -61,19 +69,39 @@ def hard_loop(options: ModelOptions) -> ClosedLoop:
     return _HARD_LOOPS.get(options, lambda: ClosedLoop(options))
 
 
-def _gain_rollout(step: ca.Function, n: int) -> ca.Function:
-    """The closed loop's rollout (``mapaccum`` of ``step`` over ``n`` periods, as
-    :meth:`quadtune.model.ClosedLoop.rollout`) differentiable in the state and the gains only:
-    its reverse sweep then skips the adjoints of the setpoints, plant parameters and FC
-    settings of every step (the same operations otherwise: half the Jacobian's time)."""
-    xs = [ca.SX.sym(name, step.sparsity_in(i)) for i, name in enumerate(step.name_in())]
-    diff = [name in ("x", "gains") for name in step.name_in()]
-    kernel = ca.Function(f"{step.name()}_gains", xs, step(*xs), step.name_in(), step.name_out(),
-                         {"is_diff_in": diff, "cse": True})
-    ins = [ca.MX.sym(name, step.size1_in(i), n if name == "sp" else 1)
-           for i, name in enumerate(step.name_in())]
-    xs_n, ys_n = kernel.mapaccum(n)(*ins)
-    return ca.Function(f"{step.name()}_gains_rollout_{n}", ins, [xs_n, ys_n])
+def _gain_rollout(loop: ClosedLoop, n: int, disturbance: bool = False) -> ca.Function:
+    """The closed loop's rollout ``(x0, sp, p, gains, fc[, d]) -> (X, Y)`` over ``n`` periods
+    (as :meth:`quadtune.model.ClosedLoop.rollout`), differentiable in the gains only.
+
+    The held inputs' share of the step (:meth:`~quadtune.model.ClosedLoop.held_split`) is
+    computed once; of its values only those that depend on the gains are differentiated, so
+    the reverse sweep of every step carries the adjoints of the state and of those few values
+    (not of the setpoints, plant parameters and FC settings), and multiplies where the step
+    would divide."""
+    prep, core = loop.held_split(disturbance)
+    held = [ca.SX.sym(name, prep.sparsity_in(i)) for i, name in enumerate(prep.name_in())]
+    c = prep(*held)
+    by_gains = np.asarray(ca.DM(ca.jacobian(c, held[1]).sparsity(), 1)).any(axis=1)
+    i_gain, i_fixed = np.flatnonzero(by_gains).tolist(), np.flatnonzero(~by_gains).tolist()
+    x, sp = ca.SX.sym("x", core.sparsity_in(0)), ca.SX.sym("sp", core.sparsity_in(1))
+    c_gain, c_fixed = ca.SX.sym("c_gain", len(i_gain)), ca.SX.sym("c_fixed", len(i_fixed))
+    extra = [ca.SX.sym(name, core.sparsity_in(3 + i)) for i, name in enumerate(core.name_in()[3:])]
+    c_all = ca.SX.zeros(c.numel())
+    c_all[i_gain], c_all[i_fixed] = c_gain, c_fixed
+    kernel = ca.Function(f"{core.name()}_gains", [x, sp, c_gain, c_fixed] + extra,
+                         core(x, sp, c_all, *extra),
+                         ["x", "sp", "c_gain", "c_fixed"] + core.name_in()[3:], core.name_out(),
+                         {"is_diff_in": [True, False, True, False] + [False] * len(extra),
+                          "cse": True})
+    step = loop.step
+    ins = [ca.MX.sym("x0", loop.n_states), ca.MX.sym("sp", step.size1_in(1), n)]
+    ins += [ca.MX.sym(name, step.size1_in(name)) for name in ("p", "gains", "fc")]
+    ins += [ca.MX.sym("d", 3)] if disturbance else []
+    c_mx = prep(*ins[2:5])
+    xs_n, ys_n = kernel.mapaccum(n)(ins[0], ins[1], c_mx[i_gain], c_mx[i_fixed], *ins[5:])
+    tag = "_disturbed" if disturbance else ""
+    return ca.Function(f"{step.name()}{tag}_gains_rollout_{n}", ins, [xs_n, ys_n],
+                       [str(i.name()) for i in ins], ["X", "Y"])
 
 
 def _smooth_max(x, beta):
@@ -87,15 +115,25 @@ def _smooth_abs(x):
     return ca.sqrt(x ** 2 + SMOOTH_ABS_EPS)
 
 
+@dataclass(frozen=True)
+class _Evaluators:
+    """The compiled problem of one structure: ``values(v, data...) -> out`` (costs per
+    scenario, then constraints) and ``with_jacobian(v, data...) -> (out, d out / d v)``."""
+
+    values: ca.Function
+    with_jacobian: ca.Function
+
+
 class BuiltProblem:
     """The symbolic problem of one structure, compiled once per process: the evaluator
-    ``(v, data...) -> [costs; constraints]`` with its Jacobian, and IPOPT solvers on it (one
-    per thread: a CasADi solver is not re-entrant)."""
+    ``(v, data...) -> [costs; constraints]``, the same with its Jacobian, and IPOPT solvers
+    on them (one per thread: a CasADi solver is not re-entrant)."""
 
     def __init__(self, key, build):
         self.key = key
         self._build = build
-        self.evaluator, self.shapes, self._blocks = build()
+        evaluators, self.shapes, self._blocks = build()
+        self.evaluator, self.evaluator_vj = evaluators.values, evaluators.with_jacobian
         self.optimised = all(b.optimised for b in self._blocks)
         self._free: list = []
         self._generation = 0
@@ -112,43 +150,63 @@ class BuiltProblem:
         cache runs the quick builds meanwhile); the solvers on the quick ones are dropped."""
         if self.optimised or not all(b.optimised for b in self._blocks):
             return
-        evaluator, _, blocks = self._build()
+        evaluators, _, blocks = self._build()
         with self._lock:
-            self.evaluator, self._blocks = evaluator, blocks
+            self.evaluator, self.evaluator_vj = evaluators.values, evaluators.with_jacobian
+            self._blocks = blocks
             self.optimised = all(b.optimised for b in blocks)
             self._free.clear()
             self._generation += 1
 
     @classmethod
     def get(cls, key, build) -> "BuiltProblem":
-        """The structure ``key``, built by ``build() -> (evaluator, shapes, blocks)`` on first
+        """The structure ``key``, built by ``build() -> (evaluators, shapes, blocks)`` on first
         use (``blocks``: the :class:`~quadtune.model.compile.Progressive` builds it calls)."""
         return _STRUCTURES.get(key, lambda: cls(key, build))
 
     def nlp(self, ns: int, nv: int, aggregate: str, max_iter: int):
-        """An IPOPT solver ``(x0, p, bounds) -> x`` (reused when free), as ``(tag, solver)``."""
+        """An IPOPT solver ``(x0, p, bounds) -> x`` (reused when free), as ``(tag, solver)``.
+
+        Its variables are the scaled gains and an epigraph variable ``z``, its objective ``z``:
+        the aggregate of the costs (each scenario's for ``"worst"``, their mean for ``"mean"``)
+        is a constraint ``<= z`` like the others. So every evaluation IPOPT asks for is of the
+        constraints, and their Jacobian comes with their values from one pass of the blocks."""
         self.refresh()
         with self._lock:
             tag = (aggregate, max_iter, self._generation)
-            evaluator = self.evaluator
+            evaluator, evaluator_vj = self.evaluator, self.evaluator_vj
             for k, (tag_k, _) in enumerate(self._free):
                 if tag_k == tag:
                     return self._free.pop(k)
-        vx = ca.MX.sym("v", nv)
+        vx, z = ca.MX.sym("v", nv), ca.MX.sym("z")
         p = ca.MX.sym("p", sum(r * c for r, c in self.shapes))
         pieces, o = [], 0
         for r, c in self.shapes:
             pieces.append(ca.reshape(p[o:o + r * c], r, c))
             o += r * c
-        out = evaluator(vx, *pieces)
-        cost, g = out[:ns], out[ns:]
-        if aggregate == "worst":
-            z = ca.MX.sym("z")
-            x, f, g = ca.vertcat(vx, z), z, ca.vertcat(cost - z, g)
-        else:
-            x, f = vx, ca.sum1(cost) / ns
-        solver = ca.nlpsol("tune", "ipopt", {"x": x, "f": f, "g": g, "p": p},
-                           {**IPOPT_OPTIONS, "ipopt.max_iter": max_iter})
+
+        def constraints(out, jac=None):
+            cost, g = out[:ns], out[ns:]
+            if aggregate == "worst":
+                rows = ca.vertcat(cost - z, g)
+                if jac is None:
+                    return rows
+                d_z = ca.vertcat(-ca.DM.ones(ns), ca.DM.zeros(g.numel()))
+                return rows, ca.horzcat(jac, d_z)
+            rows = ca.vertcat(ca.sum1(cost) / ns - z, g)
+            if jac is None:
+                return rows
+            d_z = ca.vertcat(-1, ca.DM.zeros(g.numel()))
+            return rows, ca.horzcat(ca.vertcat(ca.sum1(jac[:ns, :]) / ns, jac[ns:, :]), d_z)
+
+        x = ca.vertcat(vx, z)
+        out, jac = evaluator_vj(vx, *pieces)
+        g, jac_g = constraints(out, jac)
+        jac_fun = ca.Function("tune_jac_g", [x, p], [g, jac_g], ["x", "p"], ["g", "jac_g_x"])
+        solver = ca.nlpsol("tune", "ipopt", {"x": x, "f": z, "g": constraints(evaluator(vx, *pieces)),
+                                             "p": p},
+                           {**IPOPT_OPTIONS, "ipopt.max_iter": max_iter, "jac_g": jac_fun,
+                            "calc_lam_p": False})
         return (tag, solver)
 
     def release(self, item) -> None:
@@ -262,9 +320,10 @@ class Problem:
         finally:
             hard.join()
         self.n_costs = len(scen_params)
+        self.data = None
         self._bounds()
         self.data = self._data()
-        self.p_value = np.concatenate([np.asarray(d, float).ravel(order="F") for d in self.data])
+        self.p_value = self._p_value()
 
     def gains_of(self, v) -> Gains:
         """The gains of the scaled variables ``v`` (the untuned gains stay current)."""
@@ -282,8 +341,9 @@ class Problem:
         """``gains`` with the tuned entries clipped into the problem's bounds."""
         return self.gains_of(np.clip(self.v_of(gains), self.lo, self.hi))
 
-    def _build(self, structure):
-        """The symbolic problem: ``(v, data...) -> [cost per scenario; constraints]``."""
+    def _build(self, structure) -> "_Evaluators":
+        """The symbolic problem: ``(v, data...) -> [cost per scenario; constraints]``, and the
+        same with its Jacobian in ``v``."""
         loop = ClosedLoop(self.smooth_opts)
         nx, ns, nv = loop.n_states, len(self.scen_params), len(self.var_index)
         n_freq = self.N_FREQ
@@ -299,36 +359,54 @@ class Problem:
         ps = arg("ps", len(self.scen_params[0].to_vector()), ns)
         zc, zs, kappa = arg("zc", n_freq), arg("zs", n_freq), arg("kappa", 3, ns)
         effort, rate_weight, rate_norm = arg("effort_weight", 1), arg("rate_weight", 1), arg("rate_norm", 3)
+        limits = arg("limits", len(LIMIT_NAMES))
         traj = [(arg(f"ref{j}", 3, tr.n), arg(f"tw{j}", 1, tr.n), arg(f"w{j}", 3), arg(f"s{j}", 3),
                  arg(f"d{j}", 3) if tr.disturbance is not None else None)
                 for j, tr in enumerate(self.trajectories)]
         gains = g_fixed + ca.mtimes(emap, scale * v)
+        dgains_dv = emap * ca.repmat(scale.T, len(GAIN_NAMES), 1)
         progressive = [self._block(tr.n, tr.step_axis is not None, tr.is_cost,
                                    tr.disturbance is not None) for tr in self.trajectories]
-        blocks = [b.function for b in progressive]
+        # values: (cost per scenario, constraint blocks); the same from the blocks' one-pass
+        # companions, with Jacobians in v
         costs, cons, ms = [], [], []
+        costs_vj, cons_vj, d_costs, d_cons = [], [], [], []
         for k in range(ns):
             p, x0 = ps[:, k], x0s[:, k]
-            total = 0
-            for tr, block, (ref, tw, w, s, dist) in zip(self.trajectories, blocks, traj):
+            total, total_vj, d_total = 0, 0, 0
+            for tr, block, (ref, tw, w, s, dist) in zip(self.trajectories, progressive, traj):
                 axis = ca.DM.zeros(3) if tr.step_axis is None else ca.DM(np.eye(3)[tr.step_axis])
-                out_kj = block(gains, x0, p, fcv, ref, tw, w, s, axis, effort, rate_weight,
-                               rate_norm, *([] if dist is None else [dist]))
+                args = [gains, x0, p, fcv, ref, tw, w, s, axis, effort, rate_weight, rate_norm,
+                        limits] + ([] if dist is None else [dist])
+                out_kj = block.function(*args)
+                val_kj, jac_kj = block.companions[f"{block.function.name()}_vj"](*args)
+                jac_kj = ca.mtimes(jac_kj, dgains_dv)
                 if tr.is_cost:
                     total += out_kj[0]
-                    out_kj = out_kj[1:]
+                    total_vj += val_kj[0]
+                    d_total += jac_kj[0, :]
+                    out_kj, val_kj, jac_kj = out_kj[1:], val_kj[1:], jac_kj[1:, :]
                 cons.append(out_kj)
+                cons_vj.append(val_kj)
+                d_cons.append(jac_kj)
             costs.append(total)
+            costs_vj.append(total_vj)
+            d_costs.append(d_total)
             sens = axis_sensitivity(p, gains, kappa[:, k], zc, zs, self.fc.dt)
             for i in range(3):  # smallest |1 + L|^2 of each loop (a smooth minimum)
                 ms.append(-_smooth_max(-sens[i * n_freq:(i + 1) * n_freq], SENS_MIN_BETA))
-        out = ca.vertcat(*costs, *cons, *ms)
+        ms = ca.vertcat(*ms)
+        out = ca.vertcat(*costs, *cons, ms)
         names = list(sym)
         data = [sym[n] for n in names]
         tag = hashlib.sha256(repr(structure).encode()).hexdigest()[:10]
-        fun = ca.Function(f"tune_problem_{ns}_{nv}_{tag}", [v] + data, [out], ["v"] + names, ["out"],
-                          {"is_diff_in": [True] + [False] * len(data), "ad_weight": 1})
-        return fun, [d.shape for d in data], progressive
+        values = ca.Function(f"tune_problem_{ns}_{nv}_{tag}", [v] + data, [out], ["v"] + names,
+                             ["out"])
+        both = [ca.vertcat(*costs_vj, *cons_vj, ms),
+                ca.vertcat(*d_costs, *d_cons, ca.jacobian(ms, v))]
+        with_jacobian = ca.Function(f"tune_problem_vj_{ns}_{nv}_{tag}", [v] + data, both,
+                                    ["v"] + names, ["out", "jac_out_v"])
+        return _Evaluators(values, with_jacobian), [d.shape for d in data], progressive
 
     def _block(self, n: int, step: bool, is_cost: bool, disturbance: bool) -> Progressive:
         spec = self.spec
@@ -338,9 +416,14 @@ class Problem:
 
     def _build_block(self, key) -> Progressive:
         """The compiled rollout block of one (scenario, trajectory) pair: ``(gains, x0, p, fc,
-        ref, tw, w, s, axis, effort, rate_weight, rate_norm[, d]) -> [cost; constraints]`` with
-        its Jacobian in the gains (reverse mode: a handful of outputs, 18 inputs). One block
-        serves every scenario and every step axis (``axis`` is one-hot), so its C code does
+        ref, tw, w, s, axis, effort, rate_weight, rate_norm, limits[, d]) -> [cost;
+        envelope]``, and its companion ``..._vj`` that returns the value with its Jacobian in
+        the gains in one pass (reverse mode: two outputs, 18 inputs).
+
+        The envelope is one smooth maximum of every time-domain constraint's excess over its
+        bound (``limits``: the step's overshoot bound, the highest and the lowest motor command
+        allowed, the settling band), <= 0 when all hold: one adjoint sweep for them all. One
+        block serves every scenario and every step axis (``axis`` is one-hot), so its C code does
         not grow with the number of scenarios and is shared by every problem of that shape."""
         n, step, is_cost, disturbance = key[:4]
         spec = self.spec
@@ -350,15 +433,16 @@ class Problem:
         ref, tw = ca.MX.sym("ref", 3, n), ca.MX.sym("tw", 1, n)
         w, s, axis = ca.MX.sym("w", 3), ca.MX.sym("s", 3), ca.MX.sym("axis", 3)
         effort, rate_weight, rate_norm = ca.MX.sym("effort", 1), ca.MX.sym("rate_weight", 1), ca.MX.sym("rate_norm", 3)
-        ins = [gains, x0, p, fcv, ref, tw, w, s, axis, effort, rate_weight, rate_norm]
+        limits = ca.MX.sym("limits", len(LIMIT_NAMES))
+        ins = [gains, x0, p, fcv, ref, tw, w, s, axis, effort, rate_weight, rate_norm, limits]
         thrust = p[PARAM_NAMES.index("mass")] * p[PARAM_NAMES.index("g")]  # hover
         sp = ca.vertcat(ref, ca.repmat(thrust, 1, n))
         if disturbance:
             d = ca.MX.sym("d", 3)
             ins.append(d)
-            _, y = _gain_rollout(loop.loop_break_step(), n)(x0, sp, p, gains, fcv, d)
+            _, y = _gain_rollout(loop, n, disturbance=True)(x0, sp, p, gains, fcv, d)
         else:
-            _, y = _gain_rollout(loop.step, n)(x0, sp, p, gains, fcv)
+            _, y = _gain_rollout(loop, n)(x0, sp, p, gains, fcv)
         measure = _smooth_abs if spec.objective == "itae" else (lambda x: x ** 2)
         out = []
         if is_cost:
@@ -373,44 +457,63 @@ class Problem:
         sub = slice(0, n, self.SUBSAMPLE)
         cmd = ca.vec(y[ROWS_CMD, sub])
         ang = ca.mtimes(axis.T, y[ROWS_ANGLE, :]) / ca.dot(axis, s)  # the step axis' angle / step
+        lim = dict(zip(LIMIT_NAMES, ca.vertsplit(limits)))
+        excess = {"command_max": cmd - lim["command_max"], "command_min": lim["command_min"] - cmd}
         if step:
-            out.append(_smooth_max(ang[:, sub], SMOOTH_MAX_BETA))  # overshoot
-        out.append(_smooth_max(cmd, SMOOTH_MAX_BETA))         # highest motor command
-        out.append(_smooth_max(-cmd, SMOOTH_MAX_BETA))        # minus the lowest
+            excess["overshoot"] = ang[:, sub].T - lim["overshoot"]
         if step and self.settle_k is not None:
             dev = ang[:, self.settle_k::self.SUBSAMPLE] - 1
-            out.append(_smooth_max(ca.sqrt(dev ** 2 + SETTLE_EPS), SMOOTH_MAX_BETA))
+            excess["settle_band"] = ca.sqrt(dev ** 2 + SETTLE_EPS).T - lim["settle_band"]
+        for group in ENVELOPES:
+            parts = [excess[k] for k in group if k in excess]
+            if parts:
+                out.append(_smooth_max(ca.vertcat(*parts), SMOOTH_MAX_BETA))
+        value = ca.vertcat(*out)
         tag = hashlib.sha256(repr(key).encode()).hexdigest()[:10]
-        fun = ca.Function(f"tune_block_{n}_{tag}", ins, [ca.vertcat(*out)],
-                          {"is_diff_in": [True] + [False] * (len(ins) - 1), "ad_weight": 1})
-        return compiled_progressive(fun, with_jacobian=True)
+        name = f"tune_block_{n}_{tag}"
+        fun = ca.Function(name, ins, [value])
+        vj = ca.Function(f"{name}_vj", ins, [value, ca.jacobian(value, gains)])
+        # the block's own Jacobian (CasADi's layout: one per input, after the nominal output)
+        # is the companion's, so that anything differentiating the block gets it
+        nominal = ca.MX.sym("out", value.sparsity())
+        jac = ca.Function(f"jac_{name}", ins + [nominal],
+                          [vj(*ins)[1]] + [ca.MX(value.numel(), i.numel()) for i in ins[1:]])
+        return compiled_progressive(fun, companions=[vj, jac])
 
     def _bounds(self, tighten: dict | None = None):
-        """Bounds of the outputs after the costs (smooth maxima are conservative), tightened by
-        ``tighten`` (``headroom``, ``overshoot``: fractions; ``ms``: factor on the allowed peak
-        sensitivity) where the hard-model check found the smooth model optimistic."""
+        """Bounds of the outputs after the costs and the blocks' ``limits`` (smooth maxima are
+        conservative), tightened by ``tighten`` (``headroom``, ``overshoot``: fractions; ``ms``:
+        factor on the allowed peak sensitivity) where the hard-model check found the smooth
+        model optimistic."""
         spec = self.spec
         t = {"headroom": 0.0, "overshoot": 0.0, "ms": 1.0, **(tighten or {})}
         ns = len(self.scen_params)
-        lb, ub = [], []
-        for _ in self.scen_params:
-            for tr in self.trajectories:
-                if tr.step_axis is not None:
-                    lb.append(-np.inf)
-                    ub.append(1 + spec.overshoot_max - t["overshoot"])
-                lb += [-np.inf, -np.inf]
-                ub += [1 - spec.headroom - t["headroom"], -spec.headroom - t["headroom"]]
-                if tr.step_axis is not None and self.settle_k is not None:
-                    lb.append(-np.inf)
-                    ub.append(SETTLE_BAND)
-        lb += [1.0 / (self.ms_max * t["ms"]) ** 2] * (3 * ns)  # |1 + L|^2 >= 1 / Ms^2
-        ub += [np.inf] * (3 * ns)
+        limits = {"overshoot": 1 + spec.overshoot_max - t["overshoot"],
+                  "command_max": 1 - spec.headroom - t["headroom"],
+                  "command_min": spec.headroom + t["headroom"], "settle_band": SETTLE_BAND}
+        self.limits = np.array([limits[k] for k in LIMIT_NAMES])
+        n_env = ns * sum(self._n_envelopes(tr) for tr in self.trajectories)  # each <= 0
+        lb = [-np.inf] * n_env + [1.0 / (self.ms_max * t["ms"]) ** 2] * (3 * ns)  # |1 + L|^2 >= 1 / Ms^2
+        ub = [0.0] * n_env + [np.inf] * (3 * ns)
         self.lbg, self.ubg = np.array(lb), np.array(ub)
-        if spec.aggregate == "worst":
-            self.lbg_nlp = np.concatenate([np.full(ns, -np.inf), self.lbg])
-            self.ubg_nlp = np.concatenate([np.zeros(ns), self.ubg])
-        else:
-            self.lbg_nlp, self.ubg_nlp = self.lbg, self.ubg
+        n_agg = ns if spec.aggregate == "worst" else 1  # the aggregate's rows: cost - z <= 0
+        self.lbg_nlp = np.concatenate([np.full(n_agg, -np.inf), self.lbg])
+        self.ubg_nlp = np.concatenate([np.zeros(n_agg), self.ubg])
+        if getattr(self, "data", None) is not None:
+            self.data = list(self.data)  # copies of for_plants keep theirs
+            self.data[self._limits_at] = self.limits
+            self.p_value = self._p_value()
+
+    def _n_envelopes(self, tr) -> int:
+        present = {"command_max", "command_min"}
+        if tr.step_axis is not None:
+            present.add("overshoot")
+            if self.settle_k is not None:
+                present.add("settle_band")
+        return sum(bool(present & set(group)) for group in ENVELOPES)
+
+    def _p_value(self) -> np.ndarray:
+        return np.concatenate([np.asarray(d, float).ravel(order="F") for d in self.data])
 
     def _data(self) -> list:
         """The numeric inputs after ``v``, in the order of :meth:`_build`."""
@@ -432,6 +535,8 @@ class Problem:
                 np.cos(omega * dt), np.sin(omega * dt),
                 np.column_stack([torque_effectiveness(p, self.fc) for p in self.scen_params]),
                 np.array([spec.effort_weight]), np.array([spec.rate_weight]), self.rate_norm]
+        self._limits_at = len(data)
+        data.append(self.limits)
         for tr in self.trajectories:
             data += [tr.angles, tr.time_weights(spec.objective, dt).reshape(1, -1), tr.weights,
                      tr.scale]
@@ -449,10 +554,21 @@ class Problem:
         self.built.refresh()
         return self.built.evaluator
 
+    @property
+    def evaluator_vj(self) -> ca.Function:
+        """``(v, data...) -> ([costs; constraints], d/dv)``: :attr:`evaluator` with its
+        Jacobian, from one pass of the blocks."""
+        self.built.refresh()
+        return self.built.evaluator_vj
+
     def numeric(self, v):
         """(costs per scenario, constraint values) for gains ``v``."""
         out = np.asarray(self.evaluator(v, *self.data)).ravel()
         return out[:self.n_costs], out[self.n_costs:]
+
+    def jacobian(self, v) -> np.ndarray:
+        """The Jacobian of ``[costs; constraints]`` in the scaled gains ``v``."""
+        return np.asarray(self.evaluator_vj(v, *self.data)[1])
 
     def _hard_rollouts(self) -> None:
         for tr in self.trajectories:
@@ -480,12 +596,9 @@ class Problem:
     def solve(self, v0):
         """IPOPT from ``v0``; returns (v, stats). Safe to call from several threads."""
         costs0 = self.numeric(v0)[0]
-        if self.spec.aggregate == "worst":
-            x0 = np.concatenate([v0, [costs0.max()]])
-            lbx = np.concatenate([self.lo, [-np.inf]])
-            ubx = np.concatenate([self.hi, [np.inf]])
-        else:
-            x0, lbx, ubx = v0, self.lo, self.hi
+        x0 = np.concatenate([v0, [self.aggregate(costs0)]])
+        lbx = np.concatenate([self.lo, [-np.inf]])
+        ubx = np.concatenate([self.hi, [np.inf]])
         item = self.built.nlp(self.n_costs, len(self.var_index), self.spec.aggregate,
                               self.spec.max_iter)
         try:
