@@ -2,14 +2,15 @@
 
 Measured in one run on the emulator's true vehicle:
 
-- quadtune's ``tune`` (IPOPT from a screened random start, the current gains and the classical
-  rule, then the hard-model and margin checks, the firmware files and the largest safe
+- quadtune's ``tune`` with the default spec (IPOPT from the screened start: the better of the
+  current gains and the classical rule by the penalised objective, its evaluations on every
+  thread; then the hard-model and margin checks, the firmware files and the largest safe
   payload), from the call to the verified result: cold (an empty cache: the quick -O1 build of
   the NLP's blocks, the -O3 build in the background; the time until that is in the cache is
   reported too), new process (compiled code on disk, symbolic problem rebuilt), warm (median of
   repeats in one process), each on 1 thread and on the default threads (the cores); warm also
-  with two starts only (``multistart = 0``: the current gains and the classical rule, one per
-  core) and without the largest safe payload;
+  with both informed starts (``starts = "informed"``, ``multistart = 0``: the current gains and
+  the classical rule side by side, one per core) and without the largest safe payload;
 - where the time goes (the last warm run): build, each start (iterations, time per
   iteration), tightening, checks, firmware files, largest safe payload; and the CPU time of one
   evaluation of the NLP's functions and of its Jacobian;
@@ -115,9 +116,10 @@ def main(argv=None):
     # the largest safe payload's bisections are part of every tune; without them (A/B, one process)
     seconds[f"quadtune_warm_median_{cores}_threads_without_safe_payload"] = statistics.median(
         timed(cores, safe_payload=False)[0] for _ in range(args.repeats))
-    two = [timed(cores, spec_=replace(spec, multistart=0), label=f"warm_{cores}_threads_two_starts")
+    informed = replace(spec, multistart=0, starts="informed")
+    two = [timed(cores, spec_=informed, label=f"warm_{cores}_threads_two_starts")
            for _ in range(args.repeats)]
-    two_1 = [timed(1, spec_=replace(spec, multistart=0), label="warm_1_thread_two_starts")
+    two_1 = [timed(1, spec_=informed, label="warm_1_thread_two_starts")
              for _ in range(args.repeats)]
     seconds["quadtune_warm_median_1_thread_two_starts"] = statistics.median(w[0] for w in two_1)
     # CPU time of this process (every thread; not the background compiler): what the work
@@ -133,7 +135,9 @@ def main(argv=None):
     profile["starts"] = [{"start": s_.get("start"), "iterations": s_.get("iterations"),
                           "wall_time_s": s_.get("wall_time_s"), "cpu_time_s": s_.get("cpu_time_s"),
                           "per_iteration_s": s_["wall_time_s"] / max(s_["iterations"], 1),
-                          "cpu_per_iteration_s": s_.get("cpu_time_s", np.nan) / max(s_["iterations"], 1)}
+                          "threads": s_.get("threads"),
+                          "cpu_per_iteration_s": (None if s_.get("cpu_time_s") is None
+                                                  else s_["cpu_time_s"] / max(s_["iterations"], 1))}
                          for s_ in sol["starts"] if "wall_time_s" in s_]
     profile["re_solves"] = [{k: s_.get(k) for k in ("start", "iterations", "tightened_rounds")}
                             for s_ in sol["starts"] if "wall_time_s" not in s_]
@@ -142,12 +146,10 @@ def main(argv=None):
     scen = [tm.scenario_params(vehicle, base, s) for s in spec.all_scenarios()]
     names = [s.name for s in spec.all_scenarios()]
     problem = tm.Problem(spec, scen, fc, current)
-    ev_fun = problem.evaluator
     v_at = problem.v_of(res.after)
-    jac = ev_fun.jacobian()
-    profile["evaluation_cpu_ms"] = {
-        "function": cpu_ms(ev_fun, v_at, *problem.data),
-        "jacobian": cpu_ms(jac, v_at, *problem.data, np.zeros(ev_fun.size1_out(0))),
+    profile["evaluation_cpu_ms"] = {  # what IPOPT calls: the values, and values with Jacobian
+        "function": cpu_ms(problem.evaluator, v_at, *problem.data),
+        "function_and_jacobian": cpu_ms(problem.evaluator_vj, v_at, *problem.data),
         "rollout_steps": sum(tr.n for tr in problem.trajectories) * len(scen)}
     bounds = list(zip(problem.lo, problem.hi))
     target = problem.penalised(v_at)

@@ -1,6 +1,7 @@
 """Tuning: the acceptance case of the paper's vehicle with +100 g, safe fallbacks, the spec."""
 
 import json
+from dataclasses import replace
 import math
 
 import numpy as np
@@ -170,14 +171,52 @@ def test_informed_starts_agreement_rule():
     assert not informed_starts_agree([ok[0], {"success": False, "objective_smooth": 0.1037}])
 
 
+def _paper_x_tune(spec, params=None, current=None):
+    """A tune of paper_x (its own plant and gains unless given), on one thread."""
+    from quadtune.model import load_vehicle
+
+    vehicle = load_vehicle(ROOT / "datasets" / "vehicles" / "paper_x.toml")
+    return tune(vehicle, params or vehicle.physical_params(),
+                current or Gains.from_dict(vehicle.fc["gains"]), FCConfig.from_vehicle(vehicle),
+                spec, threads=1, safe_payload=False)
+
+
 @pytest.mark.slow
-def test_random_starts_run_only_when_the_informed_ones_disagree(run):
+def test_random_starts_run_only_when_the_informed_ones_disagree():
     from quadtune.tuning.search import informed_starts_agree
 
-    solver = run.tune.solver
+    spec = TuneSpec(de_baseline=False, starts="informed").with_payload(PAYLOAD)
+    solver = _paper_x_tune(spec).solver
     informed = [s for s in solver["starts"] if s["start"] in ("current", "classical rule")
                 and not s.get("tightened_rounds")]
     randoms = [s for s in solver["starts"] if s["start"].startswith("random")]
     assert len(informed) == 2
     assert bool(randoms) != informed_starts_agree(informed), solver["random_starts"]
     assert ("not run" in solver["random_starts"]) == (not randoms)
+
+
+@pytest.mark.slow
+def test_screened_start_runs_alone_unless_it_fails(run):
+    from quadtune.tuning.problem import Problem
+
+    # the default: one IPOPT start, the informed one with the lower penalised objective
+    res = run.tune
+    first = [s for s in res.solver["starts"] if not s.get("tightened_rounds")]
+    assert len(first) == 1 and first[0]["success"], res.solver["random_starts"]
+    assert "not run" in res.solver["random_starts"]
+    spec, vehicle = res.spec, res.vehicle
+    scen = [scenario_params(vehicle, run.params, s) for s in spec.all_scenarios()]
+    pr = Problem(spec, scen, res.fc, res.before)
+    screen = {"current": pr.penalised(np.clip(pr.v_current, pr.lo, pr.hi)),
+              "classical rule": pr.penalised(pr.v_of(pr.in_bounds(simc_gains(run.params, res.fc,
+                                                                               res.before))))}
+    assert first[0]["start"] == min(screen, key=screen.get)
+    # it reaches the optimum both informed starts reach
+    both = _paper_x_tune(replace(spec, starts="informed", multistart=0), run.params, res.before)
+    objs = [s["objective_smooth"] for s in both.solver["starts"] if not s.get("tightened_rounds")]
+    assert first[0]["objective_smooth"] <= min(objs) * (1 + 1e-4)
+    # a start that does not converge (an iteration cap) brings in the other informed start
+    capped = _paper_x_tune(replace(spec, max_iter=2, multistart=0), run.params, res.before)
+    labels = [s["start"] for s in capped.solver["starts"] if not s.get("tightened_rounds")]
+    assert sorted(labels) == ["classical rule", "current"], capped.solver["random_starts"]
+    assert "did not converge" in capped.solver["random_starts"]

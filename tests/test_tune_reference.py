@@ -142,15 +142,20 @@ def test_recorded_reference_window_and_outputs(paper_vehicle, plant, tmp_path):
 
 
 @pytest.mark.slow
-def test_parallel_starts_give_the_serial_answer(paper_vehicle, plant):
+@pytest.mark.parametrize("starts", ["screened", "informed"])
+def test_parallel_starts_give_the_serial_answer(paper_vehicle, plant, starts):
     base, current, fc = plant
-    spec = TuneSpec(de_baseline=False, multistart=1).with_payload(PAYLOAD)
+    spec = TuneSpec(de_baseline=False, multistart=1, starts=starts).with_payload(PAYLOAD)
     one = tune(paper_vehicle, base, current, fc, spec, threads=1)
     two = tune(paper_vehicle, base, current, fc, spec, threads=2)
     assert two.solver["threads"] == 2 and one.solver["threads"] == 1
-    # the informed starts first; the random one only when they do not reach one optimum
-    assert [s["start"] for s in one.solver["starts"]][:2] == ["current", "classical rule"]
-    assert [s["start"] for s in one.solver["starts"]] == [s["start"] for s in two.solver["starts"]]
+    labels = [s["start"] for s in one.solver["starts"]]
+    if starts == "informed":  # both informed starts side by side; the random one only when
+        assert labels[:2] == ["current", "classical rule"]  # they do not reach one optimum
+    else:  # one start, its rollouts on both threads
+        assert labels[0] in ("current", "classical rule")
+        assert two.solver["starts"][0]["threads"] == 2
+    assert labels == [s["start"] for s in two.solver["starts"]]
     assert np.array_equal(one.after.to_vector(), two.after.to_vector())
     for a, b in zip(one.solver["starts"], two.solver["starts"]):
         assert a["iterations"] == b["iterations"]

@@ -17,102 +17,30 @@ from dataclasses import dataclass, replace
 import casadi as ca
 import numpy as np
 
-from quadtune.model import (AXES, GAIN_NAMES, OUTPUT_NAMES, PARAM_NAMES, ClosedLoop, FCConfig, Gains,
-                            ModelOptions)
+from quadtune.model import AXES, GAIN_NAMES, FCConfig, Gains, ModelOptions
 from quadtune.model.cache import StructureCache
-from quadtune.model.compile import Progressive, compiled_progressive
 from quadtune.tuning.defaults import (IPOPT_OPTIONS, NLP_FREQ_MIN_HZ, NLP_FREQUENCIES,
                                       NLP_NYQUIST_FRACTION, PENALTY, RATE_GAIN_GUESS, RATE_NORM_MIN,
-                                      RATE_P_GUESS, SENS_MIN_BETA, SETTLE_BAND, SETTLE_EPS,
-                                      SMOOTH_ABS_EPS, SMOOTH_MAX_BETA, SUBSAMPLE, TYPICAL_GAIN)
+                                      RATE_P_GUESS, SENS_MIN_BETA, SETTLE_BAND, SUBSAMPLE,
+                                      TYPICAL_GAIN)
+from quadtune.tuning.blocks import (LIMIT_NAMES, ROWS_ANGLE, ROWS_CMD, ROWS_RATE, ROWS_RATE_SP,
+                                    ROWS_THRUST, block, clear_blocks, loop_of, n_envelopes,
+                                    smooth_max)
 from quadtune.tuning.reference import trajectories
 from quadtune.tuning.sensitivity import axis_sensitivity, torque_effectiveness
 from quadtune.tuning.spec import TuneSpec
 
-__all__ = ["Problem", "BuiltProblem", "hard_loop", "clear_structures", "ROWS_ANGLE", "ROWS_RATE",
+__all__ = ["Problem", "BuiltProblem", "loop_of", "clear_structures", "ROWS_ANGLE", "ROWS_RATE",
            "ROWS_RATE_SP", "ROWS_CMD", "ROWS_THRUST", "LIMIT_NAMES"]
 
-ROWS_ANGLE = [OUTPUT_NAMES.index(a) for a in AXES]
-"""Rows of the model's outputs: roll, pitch, yaw [rad]."""
-ROWS_RATE = [OUTPUT_NAMES.index(a) for a in ("p", "q", "r")]
-"""Body rates [rad/s]."""
-ROWS_RATE_SP = [OUTPUT_NAMES.index(a) for a in ("p_sp", "q_sp", "r_sp")]
-"""The FC's rate setpoints [rad/s]."""
-ROWS_CMD = [OUTPUT_NAMES.index(f"cmd_{k}") for k in range(1, 5)]
-"""Motor commands (0..1)."""
-ROWS_THRUST = [OUTPUT_NAMES.index(f"thrust_{k}") for k in range(1, 5)]
-"""Motor thrusts [N]."""
-
-LIMIT_NAMES = ("overshoot", "command_max", "command_min", "settle_band")
-"""The bounds of the time-domain constraints a rollout block's envelope measures against: the
-step axis' peak / step, the highest and the lowest motor command (0..1), the settling band."""
-
-ENVELOPES = (("overshoot",), ("command_max", "command_min"), ("settle_band",))
-"""The time-domain constraints of a rollout block, grouped: each group is one constraint, the
-smooth maximum of its members' excess over their bounds (<= 0 when all hold)."""
-
 _STRUCTURES = StructureCache("tuning NLP structures")
-_HARD_LOOPS = StructureCache("hard-limited closed loops")
-_BLOCKS = StructureCache("compiled rollout blocks of the tuning NLP")
 
 
 def clear_structures() -> None:
-    """Forget the built NLP structures and hard-model loops of this process (as a new process
+    """Forget the built NLP structures and closed loops of this process (as a new process
     starts: compiled code stays on disk)."""
     _STRUCTURES.clear()
-    _HARD_LOOPS.clear()
-    _BLOCKS.clear()
-
-
-def hard_loop(options: ModelOptions) -> ClosedLoop:
-    """One hard-limited closed loop per model structure (its compiled rollouts are kept)."""
-    return _HARD_LOOPS.get(options, lambda: ClosedLoop(options))
-
-
-def _gain_rollout(loop: ClosedLoop, n: int, disturbance: bool = False) -> ca.Function:
-    """The closed loop's rollout ``(x0, sp, p, gains, fc[, d]) -> (X, Y)`` over ``n`` periods
-    (as :meth:`quadtune.model.ClosedLoop.rollout`), differentiable in the gains only.
-
-    The held inputs' share of the step (:meth:`~quadtune.model.ClosedLoop.held_split`) is
-    computed once; of its values only those that depend on the gains are differentiated, so
-    the reverse sweep of every step carries the adjoints of the state and of those few values
-    (not of the setpoints, plant parameters and FC settings), and multiplies where the step
-    would divide."""
-    prep, core = loop.held_split(disturbance)
-    held = [ca.SX.sym(name, prep.sparsity_in(i)) for i, name in enumerate(prep.name_in())]
-    c = prep(*held)
-    by_gains = np.asarray(ca.DM(ca.jacobian(c, held[1]).sparsity(), 1)).any(axis=1)
-    i_gain, i_fixed = np.flatnonzero(by_gains).tolist(), np.flatnonzero(~by_gains).tolist()
-    x, sp = ca.SX.sym("x", core.sparsity_in(0)), ca.SX.sym("sp", core.sparsity_in(1))
-    c_gain, c_fixed = ca.SX.sym("c_gain", len(i_gain)), ca.SX.sym("c_fixed", len(i_fixed))
-    extra = [ca.SX.sym(name, core.sparsity_in(3 + i)) for i, name in enumerate(core.name_in()[3:])]
-    c_all = ca.SX.zeros(c.numel())
-    c_all[i_gain], c_all[i_fixed] = c_gain, c_fixed
-    kernel = ca.Function(f"{core.name()}_gains", [x, sp, c_gain, c_fixed] + extra,
-                         core(x, sp, c_all, *extra),
-                         ["x", "sp", "c_gain", "c_fixed"] + core.name_in()[3:], core.name_out(),
-                         {"is_diff_in": [True, False, True, False] + [False] * len(extra),
-                          "cse": True})
-    step = loop.step
-    ins = [ca.MX.sym("x0", loop.n_states), ca.MX.sym("sp", step.size1_in(1), n)]
-    ins += [ca.MX.sym(name, step.size1_in(name)) for name in ("p", "gains", "fc")]
-    ins += [ca.MX.sym("d", 3)] if disturbance else []
-    c_mx = prep(*ins[2:5])
-    xs_n, ys_n = kernel.mapaccum(n)(ins[0], ins[1], c_mx[i_gain], c_mx[i_fixed], *ins[5:])
-    tag = "_disturbed" if disturbance else ""
-    return ca.Function(f"{step.name()}{tag}_gains_rollout_{n}", ins, [xs_n, ys_n],
-                       [str(i.name()) for i in ins], ["X", "Y"])
-
-
-def _smooth_max(x, beta):
-    """Log-sum-exp maximum of the entries of ``x``: above the true maximum by at most
-    ``log(n) / beta``, so constraints on it are conservative."""
-    m = ca.mmax(x)
-    return m + ca.log(ca.sum1(ca.exp(beta * (ca.vec(x) - m)))) / beta
-
-
-def _smooth_abs(x):
-    return ca.sqrt(x ** 2 + SMOOTH_ABS_EPS)
+    clear_blocks()
 
 
 @dataclass(frozen=True)
@@ -240,6 +168,9 @@ class Problem:
         (``d_term``, ``yaw_torque_cutoff_hz``).
     tied_roll_pitch : tuple of str
         Gains that roll and pitch share (one firmware parameter), tuned as one variable.
+    parallel : int
+        Threads of one evaluation: its rollout blocks run side by side (for one IPOPT start
+        at a time; concurrent starts each take 1).
     """
 
     N_FREQ = NLP_FREQUENCIES
@@ -247,8 +178,9 @@ class Problem:
 
     def __init__(self, spec: TuneSpec, scen_params: list, fc: FCConfig, current: Gains,
                  references=(), limits: dict | None = None, structure: dict | None = None,
-                 tied_roll_pitch: tuple = ()):
+                 tied_roll_pitch: tuple = (), parallel: int = 1):
         self.spec, self.fc, self.current = spec, fc, current
+        self.parallel = max(1, int(parallel))
         self.scen_params = scen_params
         dt = fc.dt
         self.trajectories = trajectories(spec, dt, references)
@@ -311,12 +243,12 @@ class Problem:
                                                   tr.disturbance is not None)
                                                  for tr in self.trajectories),
                      spec.objective, spec.effort_weight > 0, spec.rate_weight > 0, self.settle_k,
-                     self.smooth_opts, self.N_FREQ, self.SUBSAMPLE)
+                     self.smooth_opts, self.N_FREQ, self.SUBSAMPLE, self.parallel)
         # the hard model's compiled rollouts (for the checks) build alongside the NLP's blocks
         hard = threading.Thread(target=self._hard_rollouts, name="hard rollouts")
         hard.start()
         try:
-            self.built = BuiltProblem.get(structure, lambda: self._build(structure))
+            self.built = BuiltProblem.get(structure, lambda: self._build(structure, self.parallel))
         finally:
             hard.join()
         self.n_costs = len(scen_params)
@@ -341,10 +273,11 @@ class Problem:
         """``gains`` with the tuned entries clipped into the problem's bounds."""
         return self.gains_of(np.clip(self.v_of(gains), self.lo, self.hi))
 
-    def _build(self, structure) -> "_Evaluators":
+    def _build(self, structure, parallel: int = 1) -> "_Evaluators":
         """The symbolic problem: ``(v, data...) -> [cost per scenario; constraints]``, and the
-        same with its Jacobian in ``v``."""
-        loop = ClosedLoop(self.smooth_opts)
+        same with its Jacobian in ``v``; the rollout blocks of one evaluation run on
+        ``parallel`` threads."""
+        loop = loop_of(self.smooth_opts)
         nx, ns, nv = loop.n_states, len(self.scen_params), len(self.var_index)
         n_freq = self.N_FREQ
         sym = {}
@@ -365,22 +298,39 @@ class Problem:
                 for j, tr in enumerate(self.trajectories)]
         gains = g_fixed + ca.mtimes(emap, scale * v)
         dgains_dv = emap * ca.repmat(scale.T, len(GAIN_NAMES), 1)
-        progressive = [self._block(tr.n, tr.step_axis is not None, tr.is_cost,
-                                   tr.disturbance is not None) for tr in self.trajectories]
-        # values: (cost per scenario, constraint blocks); the same from the blocks' one-pass
-        # companions, with Jacobians in v
+        spec = self.spec
+        progressive = [block((tr.n, tr.step_axis is not None, tr.is_cost, tr.disturbance is not None,
+                              spec.objective, spec.effort_weight > 0, spec.rate_weight > 0,
+                              self.settle_k, self.smooth_opts, self.SUBSAMPLE),
+                             self.fc.to_vector().size) for tr in self.trajectories]
+        # every (scenario, trajectory) pair of one block is one mapped call, over ``parallel``
+        # threads: its values, and from the block's one-pass companion its values and Jacobian
+        pairs = [(k, j) for k in range(ns) for j in range(len(self.trajectories))]
+        value_of, vj_of = {}, {}
+        for blk in dict.fromkeys(progressive):
+            group = [(k, j) for k, j in pairs if progressive[j] is blk]
+            trs = [self.trajectories[j] for _, j in group]
+            cols = [ca.horzcat(*c) for c in zip(*[
+                (x0s[:, k], ps[:, k], traj[j][0], traj[j][1], traj[j][2], traj[j][3],
+                 ca.DM.zeros(3) if tr.step_axis is None else ca.DM(np.eye(3)[tr.step_axis]))
+                + (() if traj[j][4] is None else (traj[j][4],)) for (k, j), tr in zip(group, trs)])]
+            x0_m, p_m, ref_m, tw_m, w_m, s_m, axis_m = cols[:7]
+            args = [gains, x0_m, p_m, fcv, ref_m, tw_m, w_m, s_m, axis_m, effort, rate_weight,
+                    rate_norm, limits] + cols[7:]
+            how = ("thread", parallel) if parallel > 1 and len(group) > 1 else ("serial",)
+            vals = blk.function.map(len(group), *how)(*args)
+            vj_vals, vj_jac = blk.companions[f"{blk.function.name()}_vj"].map(len(group), *how)(*args)
+            n_gain = len(GAIN_NAMES)
+            for i, pair in enumerate(group):
+                value_of[pair] = vals[:, i]
+                vj_of[pair] = (vj_vals[:, i],
+                               ca.mtimes(vj_jac[:, i * n_gain:(i + 1) * n_gain], dgains_dv))
         costs, cons, ms = [], [], []
         costs_vj, cons_vj, d_costs, d_cons = [], [], [], []
         for k in range(ns):
-            p, x0 = ps[:, k], x0s[:, k]
             total, total_vj, d_total = 0, 0, 0
-            for tr, block, (ref, tw, w, s, dist) in zip(self.trajectories, progressive, traj):
-                axis = ca.DM.zeros(3) if tr.step_axis is None else ca.DM(np.eye(3)[tr.step_axis])
-                args = [gains, x0, p, fcv, ref, tw, w, s, axis, effort, rate_weight, rate_norm,
-                        limits] + ([] if dist is None else [dist])
-                out_kj = block.function(*args)
-                val_kj, jac_kj = block.companions[f"{block.function.name()}_vj"](*args)
-                jac_kj = ca.mtimes(jac_kj, dgains_dv)
+            for j, tr in enumerate(self.trajectories):
+                out_kj, (val_kj, jac_kj) = value_of[k, j], vj_of[k, j]
                 if tr.is_cost:
                     total += out_kj[0]
                     total_vj += val_kj[0]
@@ -392,9 +342,9 @@ class Problem:
             costs.append(total)
             costs_vj.append(total_vj)
             d_costs.append(d_total)
-            sens = axis_sensitivity(p, gains, kappa[:, k], zc, zs, self.fc.dt)
+            sens = axis_sensitivity(ps[:, k], gains, kappa[:, k], zc, zs, self.fc.dt)
             for i in range(3):  # smallest |1 + L|^2 of each loop (a smooth minimum)
-                ms.append(-_smooth_max(-sens[i * n_freq:(i + 1) * n_freq], SENS_MIN_BETA))
+                ms.append(-smooth_max(-sens[i * n_freq:(i + 1) * n_freq], SENS_MIN_BETA))
         ms = ca.vertcat(*ms)
         out = ca.vertcat(*costs, *cons, ms)
         names = list(sym)
@@ -408,78 +358,6 @@ class Problem:
                                     ["v"] + names, ["out", "jac_out_v"])
         return _Evaluators(values, with_jacobian), [d.shape for d in data], progressive
 
-    def _block(self, n: int, step: bool, is_cost: bool, disturbance: bool) -> Progressive:
-        spec = self.spec
-        key = (n, step, is_cost, disturbance, spec.objective, spec.effort_weight > 0,
-               spec.rate_weight > 0, self.settle_k, self.smooth_opts, self.SUBSAMPLE)
-        return _BLOCKS.get(key, lambda: self._build_block(key))
-
-    def _build_block(self, key) -> Progressive:
-        """The compiled rollout block of one (scenario, trajectory) pair: ``(gains, x0, p, fc,
-        ref, tw, w, s, axis, effort, rate_weight, rate_norm, limits[, d]) -> [cost;
-        envelope]``, and its companion ``..._vj`` that returns the value with its Jacobian in
-        the gains in one pass (reverse mode: two outputs, 18 inputs).
-
-        The envelope is one smooth maximum of every time-domain constraint's excess over its
-        bound (``limits``: the step's overshoot bound, the highest and the lowest motor command
-        allowed, the settling band), <= 0 when all hold: one adjoint sweep for them all. One
-        block serves every scenario and every step axis (``axis`` is one-hot), so its C code does
-        not grow with the number of scenarios and is shared by every problem of that shape."""
-        n, step, is_cost, disturbance = key[:4]
-        spec = self.spec
-        loop = ClosedLoop(self.smooth_opts)
-        gains, x0 = ca.MX.sym("gains", len(GAIN_NAMES)), ca.MX.sym("x0", loop.n_states)
-        p, fcv = ca.MX.sym("p", len(PARAM_NAMES)), ca.MX.sym("fc", self.fc.to_vector().size)
-        ref, tw = ca.MX.sym("ref", 3, n), ca.MX.sym("tw", 1, n)
-        w, s, axis = ca.MX.sym("w", 3), ca.MX.sym("s", 3), ca.MX.sym("axis", 3)
-        effort, rate_weight, rate_norm = ca.MX.sym("effort", 1), ca.MX.sym("rate_weight", 1), ca.MX.sym("rate_norm", 3)
-        limits = ca.MX.sym("limits", len(LIMIT_NAMES))
-        ins = [gains, x0, p, fcv, ref, tw, w, s, axis, effort, rate_weight, rate_norm, limits]
-        thrust = p[PARAM_NAMES.index("mass")] * p[PARAM_NAMES.index("g")]  # hover
-        sp = ca.vertcat(ref, ca.repmat(thrust, 1, n))
-        if disturbance:
-            d = ca.MX.sym("d", 3)
-            ins.append(d)
-            _, y = _gain_rollout(loop, n, disturbance=True)(x0, sp, p, gains, fcv, d)
-        else:
-            _, y = _gain_rollout(loop, n)(x0, sp, p, gains, fcv)
-        measure = _smooth_abs if spec.objective == "itae" else (lambda x: x ** 2)
-        out = []
-        if is_cost:
-            err = measure((ref - y[ROWS_ANGLE, :]) / ca.repmat(s, 1, n))
-            if spec.rate_weight > 0:
-                er = (y[ROWS_RATE_SP, :] - y[ROWS_RATE, :]) / ca.repmat(s * rate_norm, 1, n)
-                err = err + rate_weight * measure(er)
-            total = ca.dot(w, ca.mtimes(err, tw.T))
-            if spec.effort_weight > 0:
-                total += effort * ca.sumsqr(ca.diff(y[ROWS_CMD, :], 1, 1))
-            out.append(total)
-        sub = slice(0, n, self.SUBSAMPLE)
-        cmd = ca.vec(y[ROWS_CMD, sub])
-        ang = ca.mtimes(axis.T, y[ROWS_ANGLE, :]) / ca.dot(axis, s)  # the step axis' angle / step
-        lim = dict(zip(LIMIT_NAMES, ca.vertsplit(limits)))
-        excess = {"command_max": cmd - lim["command_max"], "command_min": lim["command_min"] - cmd}
-        if step:
-            excess["overshoot"] = ang[:, sub].T - lim["overshoot"]
-        if step and self.settle_k is not None:
-            dev = ang[:, self.settle_k::self.SUBSAMPLE] - 1
-            excess["settle_band"] = ca.sqrt(dev ** 2 + SETTLE_EPS).T - lim["settle_band"]
-        for group in ENVELOPES:
-            parts = [excess[k] for k in group if k in excess]
-            if parts:
-                out.append(_smooth_max(ca.vertcat(*parts), SMOOTH_MAX_BETA))
-        value = ca.vertcat(*out)
-        tag = hashlib.sha256(repr(key).encode()).hexdigest()[:10]
-        name = f"tune_block_{n}_{tag}"
-        fun = ca.Function(name, ins, [value])
-        vj = ca.Function(f"{name}_vj", ins, [value, ca.jacobian(value, gains)])
-        # the block's own Jacobian (CasADi's layout: one per input, after the nominal output)
-        # is the companion's, so that anything differentiating the block gets it
-        nominal = ca.MX.sym("out", value.sparsity())
-        jac = ca.Function(f"jac_{name}", ins + [nominal],
-                          [vj(*ins)[1]] + [ca.MX(value.numel(), i.numel()) for i in ins[1:]])
-        return compiled_progressive(fun, companions=[vj, jac])
-
     def _bounds(self, tighten: dict | None = None):
         """Bounds of the outputs after the costs and the blocks' ``limits`` (smooth maxima are
         conservative), tightened by ``tighten`` (``headroom``, ``overshoot``: fractions; ``ms``:
@@ -492,7 +370,8 @@ class Problem:
                   "command_max": 1 - spec.headroom - t["headroom"],
                   "command_min": spec.headroom + t["headroom"], "settle_band": SETTLE_BAND}
         self.limits = np.array([limits[k] for k in LIMIT_NAMES])
-        n_env = ns * sum(self._n_envelopes(tr) for tr in self.trajectories)  # each <= 0
+        n_env = ns * sum(n_envelopes(tr.step_axis is not None, self.settle_k is not None)
+                         for tr in self.trajectories)  # each <= 0
         lb = [-np.inf] * n_env + [1.0 / (self.ms_max * t["ms"]) ** 2] * (3 * ns)  # |1 + L|^2 >= 1 / Ms^2
         ub = [0.0] * n_env + [np.inf] * (3 * ns)
         self.lbg, self.ubg = np.array(lb), np.array(ub)
@@ -504,21 +383,13 @@ class Problem:
             self.data[self._limits_at] = self.limits
             self.p_value = self._p_value()
 
-    def _n_envelopes(self, tr) -> int:
-        present = {"command_max", "command_min"}
-        if tr.step_axis is not None:
-            present.add("overshoot")
-            if self.settle_k is not None:
-                present.add("settle_band")
-        return sum(bool(present & set(group)) for group in ENVELOPES)
-
     def _p_value(self) -> np.ndarray:
         return np.concatenate([np.asarray(d, float).ravel(order="F") for d in self.data])
 
     def _data(self) -> list:
         """The numeric inputs after ``v``, in the order of :meth:`_build`."""
         spec, dt = self.spec, self.fc.dt
-        loop = ClosedLoop(self.smooth_opts)
+        loop = loop_of(self.smooth_opts)
         nv = len(self.var_index)
         g_fix = self.g0.copy()
         e = np.zeros((len(GAIN_NAMES), nv))
@@ -576,7 +447,7 @@ class Problem:
 
     def hard_rollout(self, n: int | None = None, disturbance: bool = False):
         """The hard-limited model and its compiled rollout over ``n`` steps (built on first use)."""
-        loop = hard_loop(self.hard_opts)
+        loop = loop_of(self.hard_opts)
         return loop, loop.rollout(n or self.n, compiled=True, disturbance=disturbance)
 
     def for_plants(self, scen_params: list) -> "Problem":

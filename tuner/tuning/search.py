@@ -226,11 +226,14 @@ def _tune_scenarios(vehicle, params, current, fc, spec, scenarios, references, t
     t_start = time.perf_counter()
     scen_params = [scenario_params(vehicle, params, s) for s in scenarios]
     names = [s.name for s in scenarios]
+    n_threads = threads or default_threads()
+    # one start at a time (screened) takes every thread inside its evaluations
     problem = Problem(spec, scen_params, fc, current,
                       references if spec.reference == "recorded" else (),
                       limits=gain_limits(vehicle, spec.firmware),
                       structure=structure_options(spec.firmware, vehicle),
-                      tied_roll_pitch=tied_gains(spec.firmware))
+                      tied_roll_pitch=tied_gains(spec.firmware),
+                      parallel=n_threads if spec.starts == "screened" else 1)
     build_s = time.perf_counter() - t_start
 
     rng = np.random.default_rng(spec.seed)
@@ -243,20 +246,39 @@ def _tune_scenarios(vehicle, params, current, fc, spec, scenarios, references, t
         t0, c0 = time.perf_counter(), time.thread_time()
         v, st = problem.solve(np.clip(v0, problem.lo, problem.hi))
         st.update(start=label, objective_smooth=problem.aggregate(problem.numeric(v)[0]),
-                  wall_time_s=time.perf_counter() - t0, cpu_time_s=time.thread_time() - c0)
+                  wall_time_s=time.perf_counter() - t0, threads=problem.parallel,
+                  # this thread's CPU time: the start's own when it runs on one thread
+                  cpu_time_s=time.thread_time() - c0 if problem.parallel == 1 else None)
         return v, st
 
     for tr in problem.trajectories:  # compiled before the threads start
         problem.hard_rollout(tr.n, tr.disturbance is not None)
-    # the informed starts and the checks of the current gains and the classical rule share the
-    # threads; the random starts run only when the informed ones do not reach one optimum
-    n_threads = max(1, min(len(informed) + spec.multistart, threads or default_threads()))
+    if spec.starts == "screened":  # the informed start the smooth model rates better first
+        screen = [problem.penalised(np.clip(v0, problem.lo, problem.hi)) for _, v0 in informed]
+        informed = [informed[k] for k in np.argsort(screen, kind="stable")]
+        first, second = informed[:1], informed[1:]
+    else:
+        first, second = informed, []
+    # the first starts and the checks of the current gains and the classical rule share the
+    # threads; the others run only when those do not settle the answer
+    n_threads = max(1, min(len(informed) + spec.multistart, n_threads))
     with ThreadPoolExecutor(n_threads) as pool:
-        futures = [pool.submit(run_start, s) for s in informed]
+        futures = [pool.submit(run_start, s) for s in first]
         before_future = pool.submit(evaluate, problem, current, names)
         simc_future = pool.submit(evaluate, problem, simc, names)
         done = [f.result() for f in futures]
-        if spec.multistart and informed_starts_agree([d[1] for d in done]):
+        if second and done[0][1]["success"]:
+            others = f"the {second[0][0]} start" + (f" and {spec.multistart} random"
+                                                    if spec.multistart else "")
+            random_starts = (f"{others} not run: IPOPT converged from the {first[0][0]} start, "
+                             f"which has the lower penalised objective ({min(screen):.4g} "
+                             f"against {max(screen):.4g})")
+        elif second:
+            more = second + (_random_starts(problem, rng) if spec.multistart else [])
+            done += [f.result() for f in [pool.submit(run_start, s) for s in more]]
+            random_starts = (f"the {second[0][0]} start and {spec.multistart} random run: IPOPT "
+                             f"did not converge from the {first[0][0]} start")
+        elif spec.multistart and informed_starts_agree([d[1] for d in done]):
             random_starts = (f"{spec.multistart} not run: the current-gains and classical-rule "
                              f"starts converged within {START_AGREEMENT_RTOL:.1%} of each other")
         elif spec.multistart:

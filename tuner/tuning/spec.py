@@ -18,7 +18,11 @@ from quadtune.model import AXES, InputError, Payload, PhysicalParams, Vehicle
 from quadtune.firmware.base import parse_firmware
 from quadtune.tuning.defaults import DE_MAXITER, MAX_ITER, RATE_I_MIN_FRACTION, TRUST_FACTOR
 
-__all__ = ["Scenario", "TuneSpec", "TUNABLE_GAINS", "scenario_params", "payload_scenario", "number"]
+__all__ = ["Scenario", "TuneSpec", "TUNABLE_GAINS", "START_RULES", "scenario_params",
+           "payload_scenario", "number"]
+
+START_RULES = ("screened", "informed")
+"""Which IPOPT starts a tune runs (:attr:`TuneSpec.starts`)."""
 
 TUNABLE_GAINS = ("angle_p", "rate_p", "rate_i", "rate_d", "d_cutoff_hz", "rate_ff")
 """The per-axis gains a spec may tune (``TuneSpec.variables``)."""
@@ -251,8 +255,13 @@ class TuneSpec:
     tie_roll_pitch : bool
         Roll and pitch share their gains.
     multistart : int
-        Random starts besides the current gains and the classical rule, run when those two
-        do not converge to one optimum (within ``START_AGREEMENT_RTOL``).
+        Random starts besides the current gains and the classical rule, run when the informed
+        starts do not settle the answer (see ``starts``).
+    starts : {"screened", "informed"}
+        ``"screened"``: IPOPT from whichever of the current gains and the classical rule has
+        the lower penalised objective on the smooth model; the other one, and the random
+        starts, only when it does not converge. ``"informed"``: IPOPT from both, and the random
+        starts when the two do not reach one optimum (within ``START_AGREEMENT_RTOL``).
     de_baseline : bool
         Run scipy's differential evolution on the same objective as a baseline.
     de_maxiter : int
@@ -293,6 +302,7 @@ class TuneSpec:
     variables: tuple = ("angle_p", "rate_p", "rate_i", "rate_d")
     tie_roll_pitch: bool = False
     multistart: int = 1
+    starts: str = "screened"
     de_baseline: bool = True
     de_maxiter: int = DE_MAXITER
     max_iter: int = MAX_ITER
@@ -373,6 +383,9 @@ class TuneSpec:
         for name in ("rate_weight", "effort_weight", "disturbance_weight"):
             if getattr(self, name) < 0:
                 raise InputError(f"expected a weight >= 0, got {getattr(self, name)}", field=name)
+        if self.starts not in START_RULES:
+            raise InputError(f"expected one of {list(START_RULES)}, got {self.starts!r}",
+                             field="starts")
         if self.aggregate not in ("worst", "mean"):
             raise InputError(f"expected 'worst' or 'mean', got '{self.aggregate}'", field="aggregate")
 

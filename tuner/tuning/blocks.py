@@ -1,0 +1,181 @@
+"""The tuning NLP's rollout blocks: the closed loop rolled out over one reference trajectory,
+reduced to its cost and time-domain constraints, compiled once per shape and shared by every
+scenario, step axis and problem of that shape."""
+
+from __future__ import annotations
+
+import hashlib
+
+import casadi as ca
+import numpy as np
+
+from quadtune.model import AXES, GAIN_NAMES, OUTPUT_NAMES, PARAM_NAMES, ClosedLoop, ModelOptions
+from quadtune.model.cache import StructureCache
+from quadtune.model.compile import Progressive, compiled_progressive
+from quadtune.tuning.defaults import SETTLE_EPS, SMOOTH_ABS_EPS, SMOOTH_MAX_BETA
+
+__all__ = ["block", "loop_of", "clear_blocks", "gain_rollout", "smooth_max", "smooth_abs",
+           "n_envelopes", "ROWS_ANGLE", "ROWS_RATE", "ROWS_RATE_SP", "ROWS_CMD", "ROWS_THRUST",
+           "LIMIT_NAMES", "ENVELOPES"]
+
+ROWS_ANGLE = [OUTPUT_NAMES.index(a) for a in AXES]
+"""Rows of the model's outputs: roll, pitch, yaw [rad]."""
+ROWS_RATE = [OUTPUT_NAMES.index(a) for a in ("p", "q", "r")]
+"""Body rates [rad/s]."""
+ROWS_RATE_SP = [OUTPUT_NAMES.index(a) for a in ("p_sp", "q_sp", "r_sp")]
+"""The FC's rate setpoints [rad/s]."""
+ROWS_CMD = [OUTPUT_NAMES.index(f"cmd_{k}") for k in range(1, 5)]
+"""Motor commands (0..1)."""
+ROWS_THRUST = [OUTPUT_NAMES.index(f"thrust_{k}") for k in range(1, 5)]
+"""Motor thrusts [N]."""
+
+LIMIT_NAMES = ("overshoot", "command_max", "command_min", "settle_band")
+"""The bounds of the time-domain constraints a rollout block's envelope measures against: the
+step axis' peak / step, the highest and the lowest motor command (0..1), the settling band."""
+
+ENVELOPES = (("overshoot",), ("command_max", "command_min"), ("settle_band",))
+"""The time-domain constraints of a rollout block, grouped: each group is one constraint, the
+smooth maximum of its members' excess over their bounds (<= 0 when all hold)."""
+
+_LOOPS = StructureCache("closed loops of the tuning NLP and its checks")
+_BLOCKS = StructureCache("compiled rollout blocks of the tuning NLP")
+
+
+def clear_blocks() -> None:
+    """Forget this process' closed loops and rollout blocks (compiled code stays on disk)."""
+    _LOOPS.clear()
+    _BLOCKS.clear()
+
+
+def loop_of(options: ModelOptions) -> ClosedLoop:
+    """One closed loop per model structure and process (its symbolic step and compiled
+    rollouts are kept)."""
+    return _LOOPS.get(options, lambda: ClosedLoop(options))
+
+
+def gain_rollout(loop: ClosedLoop, n: int, disturbance: bool = False) -> ca.Function:
+    """The closed loop's rollout ``(x0, sp, p, gains, fc[, d]) -> (X, Y)`` over ``n`` periods
+    (as :meth:`quadtune.model.ClosedLoop.rollout`), differentiable in the gains only.
+
+    The held inputs' share of the step (:meth:`~quadtune.model.ClosedLoop.held_split`) is
+    computed once; of its values only those that depend on the gains are differentiated, so
+    the reverse sweep of every step carries the adjoints of the state and of those few values
+    (not of the setpoints, plant parameters and FC settings), and multiplies where the step
+    would divide."""
+    prep, core = loop.held_split(disturbance)
+    held = [ca.SX.sym(name, prep.sparsity_in(i)) for i, name in enumerate(prep.name_in())]
+    c = prep(*held)
+    by_gains = np.asarray(ca.DM(ca.jacobian(c, held[1]).sparsity(), 1)).any(axis=1)
+    i_gain, i_fixed = np.flatnonzero(by_gains).tolist(), np.flatnonzero(~by_gains).tolist()
+    x, sp = ca.SX.sym("x", core.sparsity_in(0)), ca.SX.sym("sp", core.sparsity_in(1))
+    c_gain, c_fixed = ca.SX.sym("c_gain", len(i_gain)), ca.SX.sym("c_fixed", len(i_fixed))
+    extra = [ca.SX.sym(name, core.sparsity_in(3 + i)) for i, name in enumerate(core.name_in()[3:])]
+    c_all = ca.SX.zeros(c.numel())
+    c_all[i_gain], c_all[i_fixed] = c_gain, c_fixed
+    kernel = ca.Function(f"{core.name()}_gains", [x, sp, c_gain, c_fixed] + extra,
+                         core(x, sp, c_all, *extra),
+                         ["x", "sp", "c_gain", "c_fixed"] + core.name_in()[3:], core.name_out(),
+                         {"is_diff_in": [True, False, True, False] + [False] * len(extra),
+                          "cse": True})
+    step = loop.step
+    ins = [ca.MX.sym("x0", loop.n_states), ca.MX.sym("sp", step.size1_in(1), n)]
+    ins += [ca.MX.sym(name, step.size1_in(name)) for name in ("p", "gains", "fc")]
+    ins += [ca.MX.sym("d", 3)] if disturbance else []
+    c_mx = prep(*ins[2:5])
+    xs_n, ys_n = kernel.mapaccum(n)(ins[0], ins[1], c_mx[i_gain], c_mx[i_fixed], *ins[5:])
+    tag = "_disturbed" if disturbance else ""
+    return ca.Function(f"{step.name()}{tag}_gains_rollout_{n}", ins, [xs_n, ys_n],
+                       [str(i.name()) for i in ins], ["X", "Y"])
+
+
+def smooth_max(x, beta):
+    """Log-sum-exp maximum of the entries of ``x``: above the true maximum by at most
+    ``log(n) / beta``, so constraints on it are conservative."""
+    m = ca.mmax(x)
+    return m + ca.log(ca.sum1(ca.exp(beta * (ca.vec(x) - m)))) / beta
+
+
+def smooth_abs(x):
+    return ca.sqrt(x ** 2 + SMOOTH_ABS_EPS)
+
+
+def n_envelopes(step: bool, settle: bool) -> int:
+    """The constraint rows of a block: the groups of :data:`ENVELOPES` with a member present
+    (``step``: a step trajectory; ``settle``: a settling time is asked for)."""
+    present = {"command_max", "command_min"} | ({"overshoot"} if step else set())
+    present |= {"settle_band"} if step and settle else set()
+    return sum(bool(present & set(group)) for group in ENVELOPES)
+
+
+def block(key, n_fc: int) -> Progressive:
+    """The compiled rollout block of ``key = (n, step, is_cost, disturbance, objective,
+    effort_on, rate_on, settle_k, smooth_opts, subsample)``, built on first use in a process
+    (``n_fc``: the length of the FC settings vector)."""
+    return _BLOCKS.get(key, lambda: _build_block(key, n_fc))
+
+
+def _build_block(key, n_fc: int) -> Progressive:
+    """The compiled rollout block of one (scenario, trajectory) pair: ``(gains, x0, p, fc,
+    ref, tw, w, s, axis, effort, rate_weight, rate_norm, limits[, d]) -> [cost;
+    envelope]``, and its companion ``..._vj`` that returns the value with its Jacobian in
+    the gains in one pass (reverse mode: two outputs, 18 inputs).
+
+    The envelope is one smooth maximum of every time-domain constraint's excess over its
+    bound (``limits``: the step's overshoot bound, the highest and the lowest motor command
+    allowed, the settling band), <= 0 when all hold: one adjoint sweep for them all. One
+    block serves every scenario and every step axis (``axis`` is one-hot), so its C code does
+    not grow with the number of scenarios and is shared by every problem of that shape."""
+    (n, step, is_cost, disturbance, objective, effort_on, rate_on, settle_k, smooth_opts,
+     subsample) = key
+    loop = loop_of(smooth_opts)
+    gains, x0 = ca.MX.sym("gains", len(GAIN_NAMES)), ca.MX.sym("x0", loop.n_states)
+    p, fcv = ca.MX.sym("p", len(PARAM_NAMES)), ca.MX.sym("fc", n_fc)
+    ref, tw = ca.MX.sym("ref", 3, n), ca.MX.sym("tw", 1, n)
+    w, s, axis = ca.MX.sym("w", 3), ca.MX.sym("s", 3), ca.MX.sym("axis", 3)
+    effort, rate_weight, rate_norm = ca.MX.sym("effort", 1), ca.MX.sym("rate_weight", 1), ca.MX.sym("rate_norm", 3)
+    limits = ca.MX.sym("limits", len(LIMIT_NAMES))
+    ins = [gains, x0, p, fcv, ref, tw, w, s, axis, effort, rate_weight, rate_norm, limits]
+    thrust = p[PARAM_NAMES.index("mass")] * p[PARAM_NAMES.index("g")]  # hover
+    sp = ca.vertcat(ref, ca.repmat(thrust, 1, n))
+    if disturbance:
+        d = ca.MX.sym("d", 3)
+        ins.append(d)
+        _, y = gain_rollout(loop, n, disturbance=True)(x0, sp, p, gains, fcv, d)
+    else:
+        _, y = gain_rollout(loop, n)(x0, sp, p, gains, fcv)
+    measure = smooth_abs if objective == "itae" else (lambda x: x ** 2)
+    out = []
+    if is_cost:
+        err = measure((ref - y[ROWS_ANGLE, :]) / ca.repmat(s, 1, n))
+        if rate_on:
+            er = (y[ROWS_RATE_SP, :] - y[ROWS_RATE, :]) / ca.repmat(s * rate_norm, 1, n)
+            err = err + rate_weight * measure(er)
+        total = ca.dot(w, ca.mtimes(err, tw.T))
+        if effort_on:
+            total += effort * ca.sumsqr(ca.diff(y[ROWS_CMD, :], 1, 1))
+        out.append(total)
+    sub = slice(0, n, subsample)
+    cmd = ca.vec(y[ROWS_CMD, sub])
+    ang = ca.mtimes(axis.T, y[ROWS_ANGLE, :]) / ca.dot(axis, s)  # the step axis' angle / step
+    lim = dict(zip(LIMIT_NAMES, ca.vertsplit(limits)))
+    excess = {"command_max": cmd - lim["command_max"], "command_min": lim["command_min"] - cmd}
+    if step:
+        excess["overshoot"] = ang[:, sub].T - lim["overshoot"]
+    if step and settle_k is not None:
+        dev = ang[:, settle_k::subsample] - 1
+        excess["settle_band"] = ca.sqrt(dev ** 2 + SETTLE_EPS).T - lim["settle_band"]
+    for group in ENVELOPES:
+        parts = [excess[k] for k in group if k in excess]
+        if parts:
+            out.append(smooth_max(ca.vertcat(*parts), SMOOTH_MAX_BETA))
+    value = ca.vertcat(*out)
+    tag = hashlib.sha256(repr(key).encode()).hexdigest()[:10]
+    name = f"tune_block_{n}_{tag}"
+    fun = ca.Function(name, ins, [value])
+    vj = ca.Function(f"{name}_vj", ins, [value, ca.jacobian(value, gains)])
+    # the block's own Jacobian (CasADi's layout: one per input, after the nominal output)
+    # is the companion's, so that anything differentiating the block gets it
+    nominal = ca.MX.sym("out", value.sparsity())
+    jac = ca.Function(f"jac_{name}", ins + [nominal],
+                      [vj(*ins)[1]] + [ca.MX(value.numel(), i.numel()) for i in ins[1:]])
+    return compiled_progressive(fun, companions=[vj, jac])
