@@ -109,6 +109,9 @@ def test_html_has_every_table_and_its_values(report):
     for key in ("phase_margin_deg", "gain_margin_db", "itae", "overshoot_pct"):
         assert f">{nominal['roll'][key]:.4g}<" in html
     assert f">{res['objective']['after']:.4g}<" in html
+    # which IPOPT starts ran, and why the others did not, as the run stored it
+    prov = rep["tables"]["provenance"]["rows"]
+    assert ["IPOPT start rule", res["solver"]["random_starts"]] in prov
     px4 = (report["paths"]["html"].parents[1] / "px4.params").read_text()
     value = re.search(r"MC_ROLLRATE_P\t(\S+)", px4).group(1)
     assert "<td>MC_ROLLRATE_P</td>" in html and f">{float(value):.4g}<" in html

@@ -116,15 +116,17 @@ def block(key, n_fc: int) -> Progressive:
 
 def _build_block(key, n_fc: int) -> Progressive:
     """The compiled rollout block of one (scenario, trajectory) pair: ``(gains, x0, p, fc,
-    ref, tw, w, s, axis, effort, rate_weight, rate_norm, limits[, d]) -> [cost;
-    envelope]``, and its companion ``..._vj`` that returns the value with its Jacobian in
-    the gains in one pass (reverse mode: two outputs, 18 inputs).
+    ref, tw, w, s, axis, effort, rate_weight, rate_norm, limits[, d]) -> [cost; envelopes]``,
+    and its companion ``..._vj`` that returns the value with its Jacobian in the gains in one
+    pass (reverse mode: a sweep per output, 18 inputs).
 
-    The envelope is one smooth maximum of every time-domain constraint's excess over its
-    bound (``limits``: the step's overshoot bound, the highest and the lowest motor command
-    allowed, the settling band), <= 0 when all hold: one adjoint sweep for them all. One
-    block serves every scenario and every step axis (``axis`` is one-hot), so its C code does
-    not grow with the number of scenarios and is shared by every problem of that shape."""
+    Each envelope is the smooth maximum of its constraints' excess over their bounds
+    (:data:`ENVELOPES`; ``limits``: the step's overshoot bound, the highest and the lowest
+    motor command allowed, the settling band), <= 0 when they hold: both motor-command bounds
+    take one adjoint sweep. (One envelope of every constraint is cheaper still, but IPOPT then
+    needs 3-4x the iterations where the overshoot and a command bound are active together.)
+    One block serves every scenario and every step axis (``axis`` is one-hot), so its C code
+    does not grow with the number of scenarios and is shared by every problem of that shape."""
     (n, step, is_cost, disturbance, objective, effort_on, rate_on, settle_k, smooth_opts,
      subsample) = key
     loop = loop_of(smooth_opts)
