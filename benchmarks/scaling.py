@@ -99,12 +99,12 @@ def main(argv=None):
             wait()
             warm = [timed(spec) for _ in range(max(1, args.repeats))]
             res = warm[-1][0]
-            med = lambda key: statistics.median(w[0].solver[key] for w in warm)  # noqa: E731
-            iters = [s["iterations"] for s in res.solver["starts"]]
-            threads = min(res.solver["threads"], len(iters))
+            med = lambda key: statistics.median(getattr(w[0].solver, key) for w in warm)  # noqa: E731
+            iters = [s.iterations for s in res.solver.starts]
+            threads = min(res.solver.threads, len(iters))
             points[key] = {
                 "scenarios": len(spec.all_scenarios()), "duration_s": spec.duration_s,
-                "free_gains": len(res.solver["variables"]), "first_call_s": first,
+                "free_gains": len(res.solver.variables), "first_call_s": first,
                 "warm_s": statistics.median(w[1] for w in warm),
                 "warm_cpu_s": statistics.median(w[2] for w in warm),
                 "nlp_s": med("nlp_s"), "build_s": med("build_s"), "check_s": med("check_s"),

@@ -60,7 +60,7 @@ def main(argv=None):
         spec = replace(TuneSpec(), de_baseline=False, objective=objective, aggregate=aggregate,
                        starts="informed", multistart=0).with_payload(Payload(mass, (0, 0, dz)))
         res = tune(vehicle, params, current, fc, spec, threads=2, safe_payload=False)
-        runs = {s["start"]: s for s in res.solver["starts"] if not s.get("tightened_rounds")}
+        runs = {s.start: s for s in res.solver.starts if not s.tightened_rounds}
         # the screening, as the default tune does it (the same problem, its bounds)
         problem = Problem(spec, [scenario_params(vehicle, params, s) for s in spec.all_scenarios()],
                           fc, current)
@@ -69,8 +69,8 @@ def main(argv=None):
                   "classical rule": problem.penalised(problem.v_of(simc))}
         picked = min(screen, key=screen.get)
         other = next(k for k in screen if k != picked)
-        objs = {k: float(r["objective_smooth"]) for k, r in runs.items()}
-        ok = {k: bool(r["success"]) for k, r in runs.items()}
+        objs = {k: float(r.objective_smooth) for k, r in runs.items()}
+        ok = {k: bool(r.success) for k, r in runs.items()}
         converged = [objs[k] for k in objs if ok[k]]
         best = min(converged) if converged else float("nan")
         if ok[picked]:
@@ -79,7 +79,7 @@ def main(argv=None):
             reached = ok[other]
         cases.append({"vehicle": name, "payload_kg": mass, "offset_z_m": dz, "objective": objective,
                       "aggregate": aggregate, "objective_smooth": objs, "converged": ok,
-                      "iterations": {k: r["iterations"] for k, r in runs.items()},
+                      "iterations": {k: r.iterations for k, r in runs.items()},
                       "gap": abs(objs["current"] - objs["classical rule"]) / min(objs.values()),
                       "penalised_start": screen, "screened": picked,
                       "screened_converged": ok[picked], "screened_reached_best": bool(reached)})

@@ -112,7 +112,7 @@ def main(argv=None):
         warm = [timed(threads, label=f"warm_{label}") for _ in range(args.repeats)]
         seconds[f"quadtune_warm_median_{label}"] = statistics.median(w[0] for w in warm)
         res = warm[-1][1]
-    seconds["quadtune_nlp_only"] = res.solver["nlp_s"]
+    seconds["quadtune_nlp_only"] = res.solver.nlp_s
     # the largest safe payload's bisections are part of every tune; without them (A/B, one process)
     seconds[f"quadtune_warm_median_{cores}_threads_without_safe_payload"] = statistics.median(
         timed(cores, safe_payload=False)[0] for _ in range(args.repeats))
@@ -130,17 +130,20 @@ def main(argv=None):
     two_starts = {"ratio": two[-1][1].objective_after / two[-1][1].objective_before,
                   "objective_after": two[-1][1].objective_after}
     sol = res.solver
-    profile = {k: sol.get(k) for k in ("build_s", "nlp_s", "tighten_s", "check_s", "firmware_files_s",
-                                       "largest_safe_payload_s", "payload_rounds_s", "wall_time_s")}
-    profile["starts"] = [{"start": s_.get("start"), "iterations": s_.get("iterations"),
-                          "wall_time_s": s_.get("wall_time_s"), "cpu_time_s": s_.get("cpu_time_s"),
-                          "per_iteration_s": s_["wall_time_s"] / max(s_["iterations"], 1),
-                          "threads": s_.get("threads"),
-                          "cpu_per_iteration_s": (None if s_.get("cpu_time_s") is None
-                                                  else s_["cpu_time_s"] / max(s_["iterations"], 1))}
-                         for s_ in sol["starts"] if "wall_time_s" in s_]
-    profile["re_solves"] = [{k: s_.get(k) for k in ("start", "iterations", "tightened_rounds")}
-                            for s_ in sol["starts"] if "wall_time_s" not in s_]
+    profile = {k: getattr(sol, k) for k in ("build_s", "nlp_s", "tighten_s", "check_s",
+                                            "firmware_files_s", "largest_safe_payload_s",
+                                            "payload_rounds_s", "wall_time_s")}
+    profile["start_rule"] = sol.start_rule
+    profile["starts"] = [{"start": s_.start, "iterations": s_.iterations,
+                          "wall_time_s": s_.wall_time_s, "cpu_time_s": s_.cpu_time_s,
+                          "per_iteration_s": s_.wall_time_s / max(s_.iterations, 1),
+                          "threads": s_.threads,
+                          "cpu_per_iteration_s": (None if s_.cpu_time_s is None
+                                                  else s_.cpu_time_s / max(s_.iterations, 1))}
+                         for s_ in sol.starts if not s_.tightened_rounds]
+    profile["re_solves"] = [{"start": s_.start, "iterations": s_.iterations,
+                             "tightened_rounds": s_.tightened_rounds}
+                            for s_ in sol.starts if s_.tightened_rounds]
 
     # the same problem for the derivative-free search
     scen = [tm.scenario_params(vehicle, base, s) for s in spec.all_scenarios()]
@@ -212,8 +215,8 @@ def main(argv=None):
            "quadtune": {"objective_before": res.objective_before, "objective_after": res.objective_after,
                         "ratio": res.objective_after / res.objective_before, "safe": res.safe,
                         "penalised_objective": target,
-                        "starts": [{k: s.get(k) for k in ("start", "iterations", "status", "wall_time_s")}
-                                   for s in res.solver["starts"]]},
+                        "starts": [{"start": s.start, "iterations": s.iterations, "status": s.status,
+                                    "wall_time_s": s.wall_time_s} for s in res.solver.starts]},
            "quadtune_two_starts": two_starts,
            "differential_evolution_defaults": default_run,
            "differential_evolution_to_match": runs,

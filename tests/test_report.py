@@ -111,7 +111,7 @@ def test_html_has_every_table_and_its_values(report):
     assert f">{res['objective']['after']:.4g}<" in html
     # which IPOPT starts ran, and why the others did not, as the run stored it
     prov = rep["tables"]["provenance"]["rows"]
-    assert ["IPOPT start rule", res["solver"]["random_starts"]] in prov
+    assert ["IPOPT start rule", res["solver"]["start_rule"]] in prov
     px4 = (report["paths"]["html"].parents[1] / "px4.params").read_text()
     value = re.search(r"MC_ROLLRATE_P\t(\S+)", px4).group(1)
     assert "<td>MC_ROLLRATE_P</td>" in html and f">{float(value):.4g}<" in html

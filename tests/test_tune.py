@@ -163,12 +163,22 @@ def test_cli_tune_bad_input(tmp_path, capsys):
 
 
 def test_informed_starts_agreement_rule():
+    from quadtune.tuning.result import StartRecord
     from quadtune.tuning.search import informed_starts_agree
 
-    ok = [{"success": True, "objective_smooth": 0.1037}, {"success": True, "objective_smooth": 0.1039}]
+    def run(label, obj, success=True):
+        return StartRecord(start=label, status="x", success=success, iterations=20,
+                           objective_smooth=obj)
+
+    ok = [run("current", 0.1037), run("classical rule", 0.1039)]
     assert informed_starts_agree(ok)
-    assert not informed_starts_agree([ok[0], {"success": True, "objective_smooth": 0.110}])
-    assert not informed_starts_agree([ok[0], {"success": False, "objective_smooth": 0.1037}])
+    assert not informed_starts_agree([ok[0], run("classical rule", 0.110)])
+    assert not informed_starts_agree([ok[0], run("classical rule", 0.1037, success=False)])
+    # result.json's entries: a start has no tightening fields, a re-solve has them
+    assert "tightened_rounds" not in ok[0].to_dict() and ok[0].to_dict()["start"] == "current"
+    again = StartRecord(start="current", status="x", success=True, iterations=3,
+                        objective_smooth=0.1, tightened_rounds=1, tightened={"ms": 0.9})
+    assert again.to_dict()["tightened"] == {"ms": 0.9}
 
 
 def _paper_x_tune(spec, params=None, current=None):
@@ -187,12 +197,12 @@ def test_random_starts_run_only_when_the_informed_ones_disagree():
 
     spec = TuneSpec(de_baseline=False, starts="informed").with_payload(PAYLOAD)
     solver = _paper_x_tune(spec).solver
-    informed = [s for s in solver["starts"] if s["start"] in ("current", "classical rule")
-                and not s.get("tightened_rounds")]
-    randoms = [s for s in solver["starts"] if s["start"].startswith("random")]
+    informed = [s for s in solver.starts if s.start in ("current", "classical rule")
+                and not s.tightened_rounds]
+    randoms = [s for s in solver.starts if s.start.startswith("random")]
     assert len(informed) == 2
-    assert bool(randoms) != informed_starts_agree(informed), solver["random_starts"]
-    assert ("not run" in solver["random_starts"]) == (not randoms)
+    assert bool(randoms) != informed_starts_agree(informed), solver.start_rule
+    assert ("not run" in solver.start_rule) == (not randoms)
 
 
 @pytest.mark.slow
@@ -201,22 +211,22 @@ def test_screened_start_runs_alone_unless_it_fails(run):
 
     # the default: one IPOPT start, the informed one with the lower penalised objective
     res = run.tune
-    first = [s for s in res.solver["starts"] if not s.get("tightened_rounds")]
-    assert len(first) == 1 and first[0]["success"], res.solver["random_starts"]
-    assert "not run" in res.solver["random_starts"]
+    first = [s for s in res.solver.starts if not s.tightened_rounds]
+    assert len(first) == 1 and first[0].success, res.solver.start_rule
+    assert "not run" in res.solver.start_rule
     spec, vehicle = res.spec, res.vehicle
     scen = [scenario_params(vehicle, run.params, s) for s in spec.all_scenarios()]
     pr = Problem(spec, scen, res.fc, res.before)
     screen = {"current": pr.penalised(np.clip(pr.v_current, pr.lo, pr.hi)),
               "classical rule": pr.penalised(pr.v_of(pr.in_bounds(simc_gains(run.params, res.fc,
                                                                                res.before))))}
-    assert first[0]["start"] == min(screen, key=screen.get)
+    assert first[0].start == min(screen, key=screen.get)
     # it reaches the optimum both informed starts reach
     both = _paper_x_tune(replace(spec, starts="informed", multistart=0), run.params, res.before)
-    objs = [s["objective_smooth"] for s in both.solver["starts"] if not s.get("tightened_rounds")]
-    assert first[0]["objective_smooth"] <= min(objs) * (1 + 1e-4)
+    objs = [s.objective_smooth for s in both.solver.starts if not s.tightened_rounds]
+    assert first[0].objective_smooth <= min(objs) * (1 + 1e-4)
     # a start that does not converge (an iteration cap) brings in the other informed start
     capped = _paper_x_tune(replace(spec, max_iter=2, multistart=0), run.params, res.before)
-    labels = [s["start"] for s in capped.solver["starts"] if not s.get("tightened_rounds")]
-    assert sorted(labels) == ["classical rule", "current"], capped.solver["random_starts"]
-    assert "did not converge" in capped.solver["random_starts"]
+    labels = [s.start for s in capped.solver.starts if not s.tightened_rounds]
+    assert sorted(labels) == ["classical rule", "current"], capped.solver.start_rule
+    assert "did not converge" in capped.solver.start_rule

@@ -148,17 +148,17 @@ def test_parallel_starts_give_the_serial_answer(paper_vehicle, plant, starts):
     spec = TuneSpec(de_baseline=False, multistart=1, starts=starts).with_payload(PAYLOAD)
     one = tune(paper_vehicle, base, current, fc, spec, threads=1)
     two = tune(paper_vehicle, base, current, fc, spec, threads=2)
-    assert two.solver["threads"] == 2 and one.solver["threads"] == 1
-    labels = [s["start"] for s in one.solver["starts"]]
+    assert two.solver.threads == 2 and one.solver.threads == 1
+    labels = [s.start for s in one.solver.starts]
     if starts == "informed":  # both informed starts side by side; the random one only when
         assert labels[:2] == ["current", "classical rule"]  # they do not reach one optimum
     else:  # one start, its rollouts on both threads
         assert labels[0] in ("current", "classical rule")
-        assert two.solver["starts"][0]["threads"] == 2
-    assert labels == [s["start"] for s in two.solver["starts"]]
+        assert two.solver.starts[0].threads == 2
+    assert labels == [s.start for s in two.solver.starts]
     assert np.array_equal(one.after.to_vector(), two.after.to_vector())
-    for a, b in zip(one.solver["starts"], two.solver["starts"]):
-        assert a["iterations"] == b["iterations"]
+    for a, b in zip(one.solver.starts, two.solver.starts):
+        assert a.iterations == b.iterations
 
 
 def test_reference_errors(paper_vehicle, plant, tmp_path):

@@ -123,14 +123,14 @@ def test_quick_build_is_swapped_for_the_optimised_one(tmp_path, monkeypatch):
         assert not pr.built.optimised  # an empty cache: the -O1 blocks first
         v = pr.v_current * 0.9
         quick = np.concatenate(pr.numeric(v))
-        v_quick, st = pr.solve(pr.v_current)
+        quick_run = pr.solve(pr.v_current)
         wait_for_builds(300)
         full = np.concatenate(pr.numeric(v))
         assert pr.built.optimised
         # the same bits: which build a process loads cannot change its answer
         assert np.array_equal(full, quick)
-        v_full, _ = pr.solve(pr.v_current)  # a new solver on the optimised blocks
-        assert np.array_equal(v_full, v_quick)
-        assert st["success"]
+        full_run = pr.solve(pr.v_current)  # a new solver on the optimised blocks
+        assert np.array_equal(full_run.v, quick_run.v)
+        assert quick_run.success and quick_run.iterations == full_run.iterations
     finally:
         clear_structures()  # other tests use the shared cache's builds

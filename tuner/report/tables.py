@@ -290,8 +290,9 @@ def _provenance_tables(run: RunData) -> list:
         rows.append([f"IPOPT start '{st.get('start')}'",
                      f"{st.get('status')}, {st.get('iterations')} iterations, smooth objective "
                      f"{fmt(num(st.get('objective_smooth')))}"])
-    if solver.get("random_starts"):  # which starts ran, and why
-        rows.append(["IPOPT start rule", solver["random_starts"]])
+    rule = solver.get("start_rule") or solver.get("random_starts")  # (older runs' name)
+    if rule:  # which starts ran, and why
+        rows.append(["IPOPT start rule", rule])
     if "wall_time_s" in solver:
         rows.append(["tuning wall time [s]", num(solver["wall_time_s"])])
     for info in run.firmware.values():

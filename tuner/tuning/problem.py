@@ -30,7 +30,7 @@ from quadtune.tuning.reference import trajectories
 from quadtune.tuning.sensitivity import axis_sensitivity, torque_effectiveness
 from quadtune.tuning.spec import TuneSpec
 
-__all__ = ["Problem", "BuiltProblem", "loop_of", "clear_structures", "ROWS_ANGLE", "ROWS_RATE",
+__all__ = ["Problem", "BuiltProblem", "SolveOutcome", "loop_of", "clear_structures", "ROWS_ANGLE", "ROWS_RATE",
            "ROWS_RATE_SP", "ROWS_CMD", "ROWS_THRUST", "LIMIT_NAMES"]
 
 _STRUCTURES = StructureCache("tuning NLP structures")
@@ -50,6 +50,17 @@ class _Evaluators:
 
     values: ca.Function
     with_jacobian: ca.Function
+
+
+@dataclass(frozen=True)
+class SolveOutcome:
+    """IPOPT's answer from one start: the scaled gains ``v`` (clipped into the bounds), its
+    return status, whether it converged and its iterations."""
+
+    v: np.ndarray
+    status: str
+    success: bool
+    iterations: int
 
 
 class BuiltProblem:
@@ -464,8 +475,8 @@ class Problem:
         costs = np.asarray(costs, float).ravel()
         return float(costs.max() if self.spec.aggregate == "worst" else costs.mean())
 
-    def solve(self, v0):
-        """IPOPT from ``v0``; returns (v, stats). Safe to call from several threads."""
+    def solve(self, v0) -> "SolveOutcome":
+        """IPOPT from ``v0``. Safe to call from several threads."""
         costs0 = self.numeric(v0)[0]
         x0 = np.concatenate([v0, [self.aggregate(costs0)]])
         lbx = np.concatenate([self.lo, [-np.inf]])
@@ -479,9 +490,8 @@ class Problem:
         finally:
             self.built.release(item)
         v = np.asarray(sol["x"]).ravel()[:len(self.var_index)]
-        return np.clip(v, self.lo, self.hi), {"status": st["return_status"],
-                                               "success": bool(st["success"]),
-                                               "iterations": int(st["iter_count"])}
+        return SolveOutcome(v=np.clip(v, self.lo, self.hi), status=st["return_status"],
+                            success=bool(st["success"]), iterations=int(st["iter_count"]))
 
     def penalised(self, v) -> float:
         """Objective plus a penalty on constraint violation (the derivative-free baseline's)."""

@@ -5,7 +5,7 @@ the run folder alone."""
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +19,7 @@ from quadtune.tuning.payload_range import RangeCheck
 from quadtune.tuning.safe_payload import SafePayload
 from quadtune.tuning.spec import TuneSpec
 
-__all__ = ["ScenarioResult", "TuneResult", "GAIN_UNITS"]
+__all__ = ["ScenarioResult", "TuneResult", "StartRecord", "SolverRecord", "GAIN_UNITS"]
 
 GAIN_UNITS = {"angle_p": "1/s", "rate_p": "N m s/rad", "rate_i": "N m/rad",
               "rate_d": "N m s^2/rad", "d_cutoff_hz": "Hz", "rate_ff": "N m s/rad"}
@@ -51,6 +51,94 @@ class ScenarioResult:
                 "params": p.to_dict()}
 
 
+@dataclass(frozen=True, kw_only=True)
+class StartRecord:
+    """One IPOPT run of a tune: from a start, or a re-solve with tightened bounds.
+
+    Attributes
+    ----------
+    start : str
+        The start: ``"current"``, ``"classical rule"``, ``"random k"``.
+    status : str
+        IPOPT's return status.
+    success : bool
+        IPOPT converged.
+    iterations : int
+    objective_smooth : float
+        The aggregate objective of its answer on the smooth model.
+    wall_time_s : float or None
+        Its wall time [s] (None for a re-solve).
+    cpu_time_s : float or None
+        Its CPU time [s] when it ran on one thread, else None.
+    threads : int
+        Threads of its evaluations.
+    tightened_rounds : int
+        0 for a start; k for the k-th re-solve with tightened bounds.
+    tightened : dict or None
+        The tightening of a re-solve (``headroom``, ``overshoot``: fractions; ``ms``: factor).
+    """
+
+    start: str
+    status: str
+    success: bool
+    iterations: int
+    objective_smooth: float
+    wall_time_s: float | None = None
+    cpu_time_s: float | None = None
+    threads: int = 1
+    tightened_rounds: int = 0
+    tightened: dict | None = None
+
+    def to_dict(self) -> dict:
+        """result.json's entry (fields that do not apply left out)."""
+        d = asdict(self)
+        if not self.tightened_rounds:
+            del d["tightened_rounds"], d["tightened"]
+        return {k: v for k, v in d.items() if v is not None}
+
+
+@dataclass(kw_only=True)
+class SolverRecord:
+    """How a tune searched, and where its time went.
+
+    Attributes
+    ----------
+    starts : list of StartRecord
+        Every IPOPT run, in order: the starts, then the re-solves.
+    start_rule : str
+        Which starts ran and why the others did not, in words.
+    threads : int
+        Threads the starts shared.
+    variables : list of str
+        The NLP's variables (``axis.gain``, ``roll+pitch.gain`` when tied).
+    build_s, nlp_s, tighten_s, check_s, firmware_files_s, wall_time_s : float
+        Wall time [s]: building the problem, the starts, the checks and re-solves of the best,
+        the final checks, the firmware files, the whole tune.
+    largest_safe_payload_s : float or None
+        The largest safe payload's searches [s]; None when not computed.
+    payload_rounds_s : list of float
+        Wall time of each round of a payload interval's scenarios [s].
+    """
+
+    starts: list
+    start_rule: str
+    threads: int
+    variables: list
+    build_s: float
+    nlp_s: float
+    tighten_s: float
+    check_s: float
+    firmware_files_s: float
+    wall_time_s: float
+    largest_safe_payload_s: float | None = None
+    payload_rounds_s: list = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        """result.json's ``solver``."""
+        d = {k: v for k, v in asdict(self).items() if k != "starts"}
+        return {"starts": [s.to_dict() for s in self.starts], **d}
+
+
 @dataclass(kw_only=True)
 class TuneResult:
     """A tuning run: proposal, baselines, per-scenario checks.
@@ -72,8 +160,8 @@ class TuneResult:
     baselines : dict
         Name -> :class:`quadtune.tuning.baselines.Baseline`: the current gains, the classical
         rule and the derivative-free search.
-    solver : dict
-        IPOPT status, iterations, starts, wall time (JSON-ready).
+    solver : SolverRecord
+        The IPOPT runs, the start rule and where the time went.
     spec : TuneSpec
     fc : FCConfig
         The FC the gains are for.
@@ -104,7 +192,7 @@ class TuneResult:
     objective_after: float
     results: list
     baselines: dict
-    solver: dict
+    solver: SolverRecord
     spec: TuneSpec
     fc: FCConfig
     model_options: ModelOptions
@@ -143,7 +231,7 @@ class TuneResult:
                               if self.objective_before else None},
                 "scenarios": self.scenarios,
                 "baselines": {k: b.to_dict() for k, b in self.baselines.items()},
-                "solver": self.solver, "spec": self.spec.to_dict(),
+                "solver": self.solver.to_dict(), "spec": self.spec.to_dict(),
                 "loop_rate_hz": self.loop_rate_hz, "delay_steps": self.delay_steps,
                 "firmware": [c.to_dict() for c in self.firmware],
                 "payload_range": None if self.payload_range is None else self.payload_range.to_dict(),

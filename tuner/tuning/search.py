@@ -22,7 +22,7 @@ from quadtune.tuning.evaluate import aggregate, evaluate, shortfalls
 from quadtune.tuning.payload_range import check_range, holds_range, remember
 from quadtune.tuning.safe_payload import safe_payloads
 from quadtune.tuning.problem import Problem
-from quadtune.tuning.result import ScenarioResult, TuneResult
+from quadtune.tuning.result import ScenarioResult, SolverRecord, StartRecord, TuneResult
 from quadtune.tuning.spec import TuneSpec, payload_scenario, scenario_params
 
 __all__ = ["tune", "available_cores", "default_threads", "informed_starts_agree"]
@@ -62,13 +62,13 @@ def informed_starts_agree(stats, rtol: float = START_AGREEMENT_RTOL) -> bool:
 
     Parameters
     ----------
-    stats : sequence of dict
-        The two starts' solver records (``success``, ``objective_smooth``).
+    stats : sequence of StartRecord
+        The two starts' records.
     rtol : float
         Relative agreement [1].
     """
-    objs = [float(s["objective_smooth"]) for s in stats]
-    return (len(stats) == 2 and all(s.get("success") for s in stats)
+    objs = [float(s.objective_smooth) for s in stats]
+    return (len(stats) == 2 and all(s.success for s in stats)
             and all(np.isfinite(objs)) and abs(objs[0] - objs[1]) <= rtol * min(map(abs, objs)))
 
 
@@ -77,7 +77,7 @@ def _tighten_rounds(problem: Problem, runs: list, solver_stats: list, names) -> 
     model was optimistic, tighten those bounds and solve again from it (up to TIGHTEN_ROUNDS).
     Appends the re-solves to ``runs``/``solver_stats``; returns (best index, {index: evaluation})."""
     spec = problem.spec
-    best = int(np.argmin([s["objective_smooth"] for s in solver_stats]))
+    best = int(np.argmin([s.objective_smooth for s in solver_stats]))
     tighten = {"headroom": 0.0, "overshoot": 0.0, "ms": 1.0}
     checked = {}  # candidate index -> its evaluation at full step
     for round_ in range(1, TIGHTEN_ROUNDS + 1):
@@ -89,11 +89,12 @@ def _tighten_rounds(problem: Problem, runs: list, solver_stats: list, names) -> 
         tighten["overshoot"] += short.overshoot + TIGHTEN_STEP * bool(short.overshoot)
         tighten["ms"] *= MS_TIGHTEN if short.margins else 1.0
         problem.tighten(tighten)
-        v, st = problem.solve(runs[best])
-        st.update(start=solver_stats[best]["start"], tightened_rounds=round_,
-                  objective_smooth=problem.aggregate(problem.numeric(v)[0]), tightened=dict(tighten))
-        runs.append(v)
-        solver_stats.append(st)
+        sol = problem.solve(runs[best])
+        runs.append(sol.v)
+        solver_stats.append(StartRecord(
+            start=solver_stats[best].start, status=sol.status, success=sol.success,
+            iterations=sol.iterations, objective_smooth=problem.aggregate(problem.numeric(sol.v)[0]),
+            threads=problem.parallel, tightened_rounds=round_, tightened=dict(tighten)))
         best = len(runs) - 1
     problem.tighten(None)
     return best, checked
@@ -109,7 +110,7 @@ def _pull_back(problem: Problem, runs, solver_stats, best, checked, names, obj_b
     are what is checked and proposed. ``accept(gains) -> bool`` (optional) is one more check a
     candidate must pass (the payload interval's)."""
     spec = problem.spec
-    order = np.argsort([s["objective_smooth"] for s in solver_stats])
+    order = np.argsort([s.objective_smooth for s in solver_stats])
     order = [best] + [k for k in order if k != best]
     for k in order:
         for alpha in PULL_BACK_STEPS:
@@ -123,8 +124,8 @@ def _pull_back(problem: Problem, runs, solver_stats, best, checked, names, obj_b
                 ev = checked[k] if alpha == 1.0 and k in checked else evaluate(problem, g, names)
             if (all(e.ok for e in ev) and aggregate(spec, ev) < obj_before * (1 - IMPROVEMENT_TOL)
                     and (accept is None or accept(g))):
-                rounds = solver_stats[k].get("tightened_rounds", 0)
-                how = (f"IPOPT from the {solver_stats[k]['start']} start"
+                rounds = solver_stats[k].tightened_rounds
+                how = (f"IPOPT from the {solver_stats[k].start} start"
                        + (f", re-solved {rounds}x with the bounds tightened to the hard-model check"
                           if rounds else "")
                        + ("" if alpha == 1.0 else f", pulled back to {alpha:.0%} of its step to "
@@ -191,7 +192,7 @@ def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig 
         result, problem, range_check = _tune_scenarios(
             vehicle, params, current, fc, spec, scenarios, references, threads,
             range_accept=final and spec.payload_mass_kg is not None, added=added)
-        rounds.append(result.solver["wall_time_s"])
+        rounds.append(result.solver.wall_time_s)
         if final:
             break
         worst = range_check.worst(result.objective_after)
@@ -205,7 +206,7 @@ def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig 
             final = True  # already solved for: the last round accepts only what holds them all
     if spec.de_baseline:  # on the same cores as the IPOPT starts
         result.baselines["differential_evolution"] = differential_evolution_baseline(
-            problem, [r.name for r in result.results], result.solver["threads"])
+            problem, [r.name for r in result.results], result.solver.threads)
     if safe_payload:
         t0 = time.perf_counter()
         for g, evals in ((result.before, [r.before for r in result.results]),
@@ -213,9 +214,9 @@ def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig 
             remember(problem, vehicle, params, g, scenarios, evals)  # checks made already
         result.largest_safe_payload = safe_payloads(problem, vehicle, params, result.before,
                                                     result.after, SAFE_PAYLOAD_TOL_KG)
-        result.solver["largest_safe_payload_s"] = time.perf_counter() - t0
-    result.solver["payload_rounds_s"] = rounds
-    result.solver["wall_time_s"] = time.perf_counter() - t_start
+        result.solver.largest_safe_payload_s = time.perf_counter() - t0
+    result.solver.payload_rounds_s = rounds
+    result.solver.wall_time_s = time.perf_counter() - t_start
     return result
 
 
@@ -244,12 +245,13 @@ def _tune_scenarios(vehicle, params, current, fc, spec, scenarios, references, t
     def run_start(start):
         label, v0 = start
         t0, c0 = time.perf_counter(), time.thread_time()
-        v, st = problem.solve(np.clip(v0, problem.lo, problem.hi))
-        st.update(start=label, objective_smooth=problem.aggregate(problem.numeric(v)[0]),
-                  wall_time_s=time.perf_counter() - t0, threads=problem.parallel,
-                  # this thread's CPU time: the start's own when it runs on one thread
-                  cpu_time_s=time.thread_time() - c0 if problem.parallel == 1 else None)
-        return v, st
+        sol = problem.solve(np.clip(v0, problem.lo, problem.hi))
+        return sol.v, StartRecord(
+            start=label, status=sol.status, success=sol.success, iterations=sol.iterations,
+            objective_smooth=problem.aggregate(problem.numeric(sol.v)[0]),
+            wall_time_s=time.perf_counter() - t0, threads=problem.parallel,
+            # this thread's CPU time: the start's own when it runs on one thread
+            cpu_time_s=time.thread_time() - c0 if problem.parallel == 1 else None)
 
     for tr in problem.trajectories:  # compiled before the threads start
         problem.hard_rollout(tr.n, tr.disturbance is not None)
@@ -267,27 +269,27 @@ def _tune_scenarios(vehicle, params, current, fc, spec, scenarios, references, t
         before_future = pool.submit(evaluate, problem, current, names)
         simc_future = pool.submit(evaluate, problem, simc, names)
         done = [f.result() for f in futures]
-        if second and done[0][1]["success"]:
+        if second and done[0][1].success:
             others = f"the {second[0][0]} start" + (f" and {spec.multistart} random"
                                                     if spec.multistart else "")
-            random_starts = (f"{others} not run: IPOPT converged from the {first[0][0]} start, "
+            start_rule = (f"{others} not run: IPOPT converged from the {first[0][0]} start, "
                              f"which has the lower penalised objective ({min(screen):.4g} "
                              f"against {max(screen):.4g})")
         elif second:
             more = second + (_random_starts(problem, rng) if spec.multistart else [])
             done += [f.result() for f in [pool.submit(run_start, s) for s in more]]
-            random_starts = (f"the {second[0][0]} start and {spec.multistart} random run: IPOPT "
+            start_rule = (f"the {second[0][0]} start and {spec.multistart} random run: IPOPT "
                              f"did not converge from the {first[0][0]} start")
         elif spec.multistart and informed_starts_agree([d[1] for d in done]):
-            random_starts = (f"{spec.multistart} not run: the current-gains and classical-rule "
+            start_rule = (f"{spec.multistart} not run: the current-gains and classical-rule "
                              f"starts converged within {START_AGREEMENT_RTOL:.1%} of each other")
         elif spec.multistart:
             done += [f.result() for f in [pool.submit(run_start, s)
                                           for s in _random_starts(problem, rng)]]
-            random_starts = (f"{spec.multistart} run: the informed starts did not converge to "
+            start_rule = (f"{spec.multistart} run: the informed starts did not converge to "
                              "one optimum")
         else:
-            random_starts = "none asked for (multistart = 0)"
+            start_rule = "none asked for (multistart = 0)"
         before_eval, simc_eval = before_future.result(), simc_future.result()
     runs, solver_stats = [d[0] for d in done], [d[1] for d in done]
     nlp_s = time.perf_counter() - t_nlp
@@ -329,11 +331,11 @@ def _tune_scenarios(vehicle, params, current, fc, spec, scenarios, references, t
     firmware = check_files(vehicle, chosen, target_firmwares(spec),
                            lambda g: evaluate(problem, g, names), lambda ev: aggregate(spec, ev),
                            obj_after, spec.firmware, note=f"status: {status}")
-    solver = {"starts": solver_stats, "random_starts": random_starts, "threads": n_threads,
-              "build_s": build_s, "nlp_s": nlp_s,
-              "tighten_s": tighten_s, "check_s": check_s,
-              "firmware_files_s": time.perf_counter() - t_files,
-              "wall_time_s": time.perf_counter() - t_start, "variables": problem.var_names}
+    solver = SolverRecord(starts=solver_stats, start_rule=start_rule, threads=n_threads,
+                          variables=problem.var_names, build_s=build_s, nlp_s=nlp_s,
+                          tighten_s=tighten_s, check_s=check_s,
+                          firmware_files_s=time.perf_counter() - t_files,
+                          wall_time_s=time.perf_counter() - t_start)
     result = TuneResult(
         before=current, after=chosen, improved=improved, safe=safe, status=status,
         objective_before=obj_before, objective_after=obj_after,
