@@ -24,7 +24,8 @@ from pathlib import Path
 
 import casadi as ca
 
-__all__ = ["compiled", "compiled_progressive", "Progressive", "wait_for_builds", "cache_dir",
+__all__ = ["compiled", "compiled_progressive", "Progressive", "wait_for_builds",
+           "remove_stale_builds", "cache_dir",
            "compiler_available", "shared_library", "warn_once", "DEFAULT_FLAGS", "QUICK_FLAGS",
            "LINK_FLAGS", "BUILD_TIMEOUT_S"]
 
@@ -154,6 +155,7 @@ def compiled_progressive(f: ca.Function, with_jacobian: bool = False, flags=DEFA
     name = f.name()
     out_dir = cache_dir()
     out_dir.mkdir(parents=True, exist_ok=True)
+    remove_stale_builds(out_dir)
     tmp = Path(tempfile.mkdtemp(prefix=".build_", dir=out_dir))  # outlives this process
     src = _source(f, with_jacobian, tmp, companions)
     lib = shared_library(name, src, flags, cc, build=False)
@@ -202,6 +204,21 @@ def compiled_progressive(f: ca.Function, with_jacobian: bool = False, flags=DEFA
         _PENDING.append(out)
     out._thread.start()
     return out
+
+
+def remove_stale_builds(folder: Path, age_s: float = BUILD_TIMEOUT_S) -> list:
+    """Remove the build folders (``.build_*``) in ``folder`` older than ``age_s`` [s]: left
+    behind by background builds that were killed (a live one finishes well within it).
+    Returns the removed paths."""
+    removed, now = [], time.time()
+    for d in folder.glob(".build_*"):
+        try:
+            if d.is_dir() and now - d.stat().st_mtime > age_s:
+                shutil.rmtree(d, ignore_errors=True)
+                removed.append(d)
+        except OSError:  # removed by another process meanwhile
+            pass
+    return removed
 
 
 def wait_for_builds(timeout: float | None = None) -> None:

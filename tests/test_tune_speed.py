@@ -53,6 +53,24 @@ def test_progressive_build_quick_then_optimised(tmp_path, monkeypatch):
     assert compiled_progressive(f, with_jacobian=True, companions=[vj]).optimised  # from the cache
 
 
+def test_stale_build_folders_are_removed(tmp_path):
+    import os
+    import time
+
+    from quadtune.model.compile import BUILD_TIMEOUT_S, remove_stale_builds
+
+    old, fresh, lib = tmp_path / ".build_old", tmp_path / ".build_new", tmp_path / "f_0123.so"
+    for d in (old, fresh):
+        d.mkdir()
+        (d / "f.c").write_text("int x;")
+    lib.write_text("")
+    t = time.time() - BUILD_TIMEOUT_S - 60
+    os.utime(old, (t, t))
+    os.utime(lib, (t, t))
+    assert remove_stale_builds(tmp_path) == [old]
+    assert not old.exists() and fresh.exists() and lib.exists()  # a live build, the cache kept
+
+
 def _smooth_max(x):
     m = x.max()
     return m + np.log(np.exp(SMOOTH_MAX_BETA * (x - m)).sum()) / SMOOTH_MAX_BETA
