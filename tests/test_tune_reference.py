@@ -171,7 +171,7 @@ def test_reference_errors(paper_vehicle, plant, tmp_path):
     assert err.value.field == "doublet_s"
     for bad in ({"rate_weight": "high"}, {"disturbance_nm": 0.1}, {"reference_window_s": math.nan},
                 {"disturbance_nm": {"roll": "x"}}, {"step_deg": {"roll": 10.0}}, {"multistart": 1.5},
-                {"disturbance_weight": True}):
+                {"disturbance_weight": True}, {"starts": "all"}):
         with pytest.raises(InputError) as err:
             TuneSpec(**bad)
         assert err.value.field.split(".")[0] == next(iter(bad))

@@ -124,26 +124,21 @@ class BuiltProblem:
             pieces.append(ca.reshape(p[o:o + r * c], r, c))
             o += r * c
 
-        def constraints(out, jac=None):
-            cost, g = out[:ns], out[ns:]
-            if aggregate == "worst":
-                rows = ca.vertcat(cost - z, g)
-                if jac is None:
-                    return rows
-                d_z = ca.vertcat(-ca.DM.ones(ns), ca.DM.zeros(g.numel()))
-                return rows, ca.horzcat(jac, d_z)
-            rows = ca.vertcat(ca.sum1(cost) / ns - z, g)
-            if jac is None:
-                return rows
-            d_z = ca.vertcat(-1, ca.DM.zeros(g.numel()))
-            return rows, ca.horzcat(ca.vertcat(ca.sum1(jac[:ns, :]) / ns, jac[ns:, :]), d_z)
+        # the aggregate's rows (cost - z <= 0): each scenario's cost, or their mean
+        agg = ca.DM.eye(ns) if aggregate == "worst" else ca.DM.ones(1, ns) / ns
+        n_agg = agg.size1()
+
+        def constraints(rows):  # out, or its Jacobian in v: linear in both
+            return ca.vertcat(ca.mtimes(agg, rows[:ns, :]), rows[ns:, :])
 
         x = ca.vertcat(vx, z)
         out, jac = evaluator_vj(vx, *pieces)
-        g, jac_g = constraints(out, jac)
-        jac_fun = ca.Function("tune_jac_g", [x, p], [g, jac_g], ["x", "p"], ["g", "jac_g_x"])
-        solver = ca.nlpsol("tune", "ipopt", {"x": x, "f": z, "g": constraints(evaluator(vx, *pieces)),
-                                             "p": p},
+        d_z = ca.vertcat(-ca.DM.ones(n_agg), ca.DM.zeros(out.numel() - ns))
+        jac_fun = ca.Function("tune_jac_g", [x, p], [constraints(out) + d_z * z,
+                                                     ca.horzcat(constraints(jac), d_z)],
+                              ["x", "p"], ["g", "jac_g_x"])
+        g = constraints(evaluator(vx, *pieces)) + d_z * z
+        solver = ca.nlpsol("tune", "ipopt", {"x": x, "f": z, "g": g, "p": p},
                            {**IPOPT_OPTIONS, "ipopt.max_iter": max_iter, "jac_g": jac_fun,
                             "calc_lam_p": False})
         return (tag, solver)
@@ -263,7 +258,6 @@ class Problem:
         finally:
             hard.join()
         self.n_costs = len(scen_params)
-        self.data = None
         self._bounds()
         self.data = self._data()
         self.p_value = self._p_value()
@@ -317,7 +311,7 @@ class Problem:
         # every (scenario, trajectory) pair of one block is one mapped call, over ``parallel``
         # threads: its values, and from the block's one-pass companion its values and Jacobian
         pairs = [(k, j) for k in range(ns) for j in range(len(self.trajectories))]
-        value_of, vj_of = {}, {}
+        value_of, vj_value_of, vj_jac_of = {}, {}, {}
         for blk in dict.fromkeys(progressive):
             group = [(k, j) for k, j in pairs if progressive[j] is blk]
             trs = [self.trajectories[j] for _, j in group]
@@ -333,38 +327,39 @@ class Problem:
             vj_vals, vj_jac = blk.companions[f"{blk.function.name()}_vj"].map(len(group), *how)(*args)
             n_gain = len(GAIN_NAMES)
             for i, pair in enumerate(group):
-                value_of[pair] = vals[:, i]
-                vj_of[pair] = (vj_vals[:, i],
-                               ca.mtimes(vj_jac[:, i * n_gain:(i + 1) * n_gain], dgains_dv))
-        costs, cons, ms = [], [], []
-        costs_vj, cons_vj, d_costs, d_cons = [], [], [], []
+                value_of[pair], vj_value_of[pair] = vals[:, i], vj_vals[:, i]
+                vj_jac_of[pair] = ca.mtimes(vj_jac[:, i * n_gain:(i + 1) * n_gain], dgains_dv)
+
+        def stacked(of_pair):
+            """Rows of the blocks' outputs (column vectors or Jacobian rows) as the evaluator
+            stacks them: the cost of each scenario (the sum of its trajectories' first rows),
+            then every block's constraint rows."""
+            costs, cons = [], []
+            for k in range(ns):
+                total = 0
+                for j, tr in enumerate(self.trajectories):
+                    rows = of_pair[k, j]
+                    if tr.is_cost:
+                        total += rows[0, :]
+                        rows = rows[1:, :]
+                    cons.append(rows)
+                costs.append(total)
+            return ca.vertcat(*costs, *cons)
+
+        ms = []
         for k in range(ns):
-            total, total_vj, d_total = 0, 0, 0
-            for j, tr in enumerate(self.trajectories):
-                out_kj, (val_kj, jac_kj) = value_of[k, j], vj_of[k, j]
-                if tr.is_cost:
-                    total += out_kj[0]
-                    total_vj += val_kj[0]
-                    d_total += jac_kj[0, :]
-                    out_kj, val_kj, jac_kj = out_kj[1:], val_kj[1:], jac_kj[1:, :]
-                cons.append(out_kj)
-                cons_vj.append(val_kj)
-                d_cons.append(jac_kj)
-            costs.append(total)
-            costs_vj.append(total_vj)
-            d_costs.append(d_total)
             sens = axis_sensitivity(ps[:, k], gains, kappa[:, k], zc, zs, self.fc.dt)
             for i in range(3):  # smallest |1 + L|^2 of each loop (a smooth minimum)
                 ms.append(-smooth_max(-sens[i * n_freq:(i + 1) * n_freq], SENS_MIN_BETA))
         ms = ca.vertcat(*ms)
-        out = ca.vertcat(*costs, *cons, ms)
+        out = ca.vertcat(stacked(value_of), ms)
         names = list(sym)
         data = [sym[n] for n in names]
         tag = hashlib.sha256(repr(structure).encode()).hexdigest()[:10]
         values = ca.Function(f"tune_problem_{ns}_{nv}_{tag}", [v] + data, [out], ["v"] + names,
                              ["out"])
-        both = [ca.vertcat(*costs_vj, *cons_vj, ms),
-                ca.vertcat(*d_costs, *d_cons, ca.jacobian(ms, v))]
+        both = [ca.vertcat(stacked(vj_value_of), ms),
+                ca.vertcat(stacked(vj_jac_of), ca.jacobian(ms, v))]
         with_jacobian = ca.Function(f"tune_problem_vj_{ns}_{nv}_{tag}", [v] + data, both,
                                     ["v"] + names, ["out", "jac_out_v"])
         return _Evaluators(values, with_jacobian), [d.shape for d in data], progressive
@@ -389,10 +384,6 @@ class Problem:
         n_agg = ns if spec.aggregate == "worst" else 1  # the aggregate's rows: cost - z <= 0
         self.lbg_nlp = np.concatenate([np.full(n_agg, -np.inf), self.lbg])
         self.ubg_nlp = np.concatenate([np.zeros(n_agg), self.ubg])
-        if getattr(self, "data", None) is not None:
-            self.data = list(self.data)  # copies of for_plants keep theirs
-            self.data[self._limits_at] = self.limits
-            self.p_value = self._p_value()
 
     def _p_value(self) -> np.ndarray:
         return np.concatenate([np.asarray(d, float).ravel(order="F") for d in self.data])
@@ -429,6 +420,9 @@ class Problem:
     def tighten(self, tighten: dict | None) -> None:
         """Tighten the NLP's bounds (see :meth:`_bounds`); None: back to the spec's."""
         self._bounds(tighten)
+        self.data = list(self.data)  # copies of for_plants keep theirs
+        self.data[self._limits_at] = self.limits
+        self.p_value = self._p_value()
 
     @property
     def evaluator(self) -> ca.Function:
