@@ -24,7 +24,7 @@ from pathlib import Path
 
 import casadi as ca
 
-__all__ = ["compiled", "compiled_progressive", "Progressive", "wait_for_builds",
+__all__ = ["compiled", "compiled_progressive", "progressive_source", "Progressive", "wait_for_builds",
            "remove_stale_builds", "cache_dir",
            "compiler_available", "shared_library", "warn_once", "DEFAULT_FLAGS", "QUICK_FLAGS",
            "LINK_FLAGS", "BUILD_TIMEOUT_S"]
@@ -147,6 +147,17 @@ def compiled_progressive(f: ca.Function, with_jacobian: bool = False, flags=DEFA
     -------
     Progressive
     """
+    return progressive_source(f, lambda tmp: _source(f, with_jacobian, tmp, companions),
+                              companions, flags, quick_flags, cc)
+
+
+def progressive_source(f: ca.Function, write_source, companions=(), flags=DEFAULT_FLAGS,
+                       quick_flags=QUICK_FLAGS, cc: str | None = None,
+                       link_flags=LINK_FLAGS) -> Progressive:
+    """:func:`compiled_progressive` of a library whose C source ``write_source(folder) -> path``
+    writes (e.g. hand-written loops around generated functions): it exports functions named as
+    ``f`` and each of ``companions``, with their inputs and outputs. ``f`` and ``companions``
+    are what :class:`Progressive` holds when no compiler works (uncompiled equivalents)."""
     cc = cc or os.environ.get("CC", "gcc")
     out = Progressive(f, False, companions={c.name(): c for c in companions})
     if not compiler_available(cc):
@@ -157,13 +168,14 @@ def compiled_progressive(f: ca.Function, with_jacobian: bool = False, flags=DEFA
     out_dir.mkdir(parents=True, exist_ok=True)
     remove_stale_builds(out_dir)
     tmp = Path(tempfile.mkdtemp(prefix=".build_", dir=out_dir))  # outlives this process
-    src = _source(f, with_jacobian, tmp, companions)
-    lib = shared_library(name, src, flags, cc, build=False)
+    src = write_source(tmp)
+    lib = shared_library(name, src, flags, cc, build=False, link_flags=link_flags)
     if lib.exists():
         shutil.rmtree(tmp, ignore_errors=True)
         out._load(lib, True)
         return out
-    quick = None if quick_flags is None else shared_library(name, src, quick_flags, cc)
+    quick = (None if quick_flags is None
+             else shared_library(name, src, quick_flags, cc, link_flags=link_flags))
     if quick is not None:
         out._load(quick, False)
     # the optimised build runs in its own session: a process that ends first leaves it to
@@ -181,7 +193,7 @@ def compiled_progressive(f: ca.Function, with_jacobian: bool = False, flags=DEFA
         os.close(fd)
         nice = "nice -n 19 " if shutil.which("nice") else ""
         script = (f"{nice}{shlex.join([cc, *flags, '-c', str(src), '-o', str(obj)])} && "
-                  f"{shlex.join([cc, '-shared', str(obj), '-o', str(part), '-lm'])} && "
+                  f"{shlex.join([cc, *link_flags, str(obj), '-o', str(part), '-lm'])} && "
                   f"mv -f {shlex.quote(str(part))} {shlex.quote(str(lib))}; "
                   f"rm -rf {shlex.quote(str(tmp))} {shlex.quote(str(marker))}")
         proc = subprocess.Popen(["sh", "-c", script], stdout=subprocess.DEVNULL,

@@ -11,7 +11,8 @@ import numpy as np
 
 from quadtune.model import AXES, GAIN_NAMES, OUTPUT_NAMES, PARAM_NAMES, ClosedLoop, ModelOptions
 from quadtune.model.cache import StructureCache
-from quadtune.model.compile import Progressive, compiled_progressive
+from quadtune.model.c_rollout import LINK_FLAGS, ROLLOUT_FLAGS, gradient_loop_source
+from quadtune.model.compile import QUICK_FLAGS, Progressive, progressive_source
 from quadtune.tuning.defaults import SETTLE_EPS, SMOOTH_ABS_EPS, SMOOTH_MAX_BETA
 
 __all__ = ["block", "loop_of", "clear_blocks", "gain_rollout", "smooth_max", "smooth_abs",
@@ -37,6 +38,9 @@ ENVELOPES = (("overshoot",), ("command_max", "command_min"), ("settle_band",))
 """The time-domain constraints of a rollout block, grouped: each group is one constraint, the
 smooth maximum of its members' excess over their bounds (<= 0 when all hold)."""
 
+ROLLOUT_QUICK_FLAGS = QUICK_FLAGS[:1] + ROLLOUT_FLAGS[1:]
+"""The quick first build of a block: -O1 and the loops' other flags."""
+
 _LOOPS = StructureCache("closed loops of the tuning NLP and its checks")
 _BLOCKS = StructureCache("compiled rollout blocks of the tuning NLP")
 
@@ -53,15 +57,10 @@ def loop_of(options: ModelOptions) -> ClosedLoop:
     return _LOOPS.get(options, lambda: ClosedLoop(options))
 
 
-def gain_rollout(loop: ClosedLoop, n: int, disturbance: bool = False) -> ca.Function:
-    """The closed loop's rollout ``(x0, sp, p, gains, fc[, d]) -> (X, Y)`` over ``n`` periods
-    (as :meth:`quadtune.model.ClosedLoop.rollout`), differentiable in the gains only.
-
-    The held inputs' share of the step (:meth:`~quadtune.model.ClosedLoop.held_split`) is
-    computed once; of its values only those that depend on the gains are differentiated, so
-    the reverse sweep of every step carries the adjoints of the state and of those few values
-    (not of the setpoints, plant parameters and FC settings), and multiplies where the step
-    would divide."""
+def _gain_kernel(loop: ClosedLoop, disturbance: bool):
+    """The step with its held values split by whether they depend on the gains: ``(prep, kernel,
+    i_gain, i_fixed)`` with ``kernel(x, sp, c_gain, c_fixed[, delta]) -> (x_next, y)`` and
+    ``c_gain``, ``c_fixed`` the entries ``i_gain``, ``i_fixed`` of ``prep(p, gains, fc)``."""
     prep, core = loop.held_split(disturbance)
     held = [ca.SX.sym(name, prep.sparsity_in(i)) for i, name in enumerate(prep.name_in())]
     c = prep(*held)
@@ -77,6 +76,34 @@ def gain_rollout(loop: ClosedLoop, n: int, disturbance: bool = False) -> ca.Func
                          ["x", "sp", "c_gain", "c_fixed"] + core.name_in()[3:], core.name_out(),
                          {"is_diff_in": [True, False, True, False] + [False] * len(extra),
                           "cse": True})
+    return prep, kernel, i_gain, i_fixed
+
+
+def _kernel_adjoint(kernel: ca.Function, q: int, name: str) -> ca.Function:
+    """``(x, sp, c_gain, c_fixed[, delta], lam_next[nx x q], y_bar[ny x q]) -> (lam, c_bar)``:
+    the transposed Jacobian of the kernel's ``(x_next, y)`` in ``(x, c_gain)`` times ``q``
+    adjoints at once (one recomputation of the step, ``q`` reverse sweeps)."""
+    ins = [ca.SX.sym(kernel.name_in(i), kernel.sparsity_in(i)) for i in range(kernel.n_in())]
+    x_next, y = kernel(*ins)
+    lam_next = ca.SX.sym("lam_next", x_next.numel(), q)
+    y_bar = ca.SX.sym("y_bar", y.numel(), q)
+    adj = ca.jtimes(ca.vertcat(x_next, y), ca.vertcat(ins[0], ins[2]),
+                    ca.vertcat(lam_next, y_bar), True)
+    nx = x_next.numel()
+    return ca.Function(name, ins + [lam_next, y_bar], [adj[:nx, :], adj[nx:, :]],
+                       kernel.name_in() + ["lam_next", "y_bar"], ["lam", "c_bar"], {"cse": True})
+
+
+def gain_rollout(loop: ClosedLoop, n: int, disturbance: bool = False) -> ca.Function:
+    """The closed loop's rollout ``(x0, sp, p, gains, fc[, d]) -> (X, Y)`` over ``n`` periods
+    (as :meth:`quadtune.model.ClosedLoop.rollout`), differentiable in the gains only.
+
+    The held inputs' share of the step (:meth:`~quadtune.model.ClosedLoop.held_split`) is
+    computed once; of its values only those that depend on the gains are differentiated, so
+    the reverse sweep of every step carries the adjoints of the state and of those few values
+    (not of the setpoints, plant parameters and FC settings), and multiplies where the step
+    would divide."""
+    prep, kernel, i_gain, i_fixed = _gain_kernel(loop, disturbance)
     step = loop.step
     ins = [ca.MX.sym("x0", loop.n_states), ca.MX.sym("sp", step.size1_in(1), n)]
     ins += [ca.MX.sym(name, step.size1_in(name)) for name in ("p", "gains", "fc")]
@@ -118,15 +145,20 @@ def _build_block(key, n_fc: int) -> Progressive:
     """The compiled rollout block of one (scenario, trajectory) pair: ``(gains, x0, p, fc,
     ref, tw, w, s, axis, effort, rate_weight, rate_norm, limits[, d]) -> [cost; envelopes]``,
     and its companion ``..._vj`` that returns the value with its Jacobian in the gains in one
-    pass (reverse mode: a sweep per output, 18 inputs).
+    pass.
 
     Each envelope is the smooth maximum of its constraints' excess over their bounds
     (:data:`ENVELOPES`; ``limits``: the step's overshoot bound, the highest and the lowest
     motor command allowed, the settling band), <= 0 when they hold: both motor-command bounds
-    take one adjoint sweep. (One envelope of every constraint is cheaper still, but IPOPT then
-    needs 3-4x the iterations where the overshoot and a command bound are active together.)
+    share one. (One envelope of every constraint is cheaper still, but IPOPT then needs 3-4x
+    the iterations where the overshoot and a command bound are active together.)
     One block serves every scenario and every step axis (``axis`` is one-hot), so its C code
-    does not grow with the number of scenarios and is shared by every problem of that shape."""
+    does not grow with the number of scenarios and is shared by every problem of that shape.
+
+    The compiled block is one C loop over the step forward and, for the Jacobian, one loop
+    back over its adjoint with every output's adjoint at once
+    (:func:`quadtune.model.c_rollout.gradient_loop_source`); CasADi's reverse mode through the
+    rollout (:func:`gain_rollout`) is the same block uncompiled, used without a compiler."""
     (n, step, is_cost, disturbance, objective, effort_on, rate_on, settle_k, smooth_opts,
      subsample) = key
     loop = loop_of(smooth_opts)
@@ -137,14 +169,16 @@ def _build_block(key, n_fc: int) -> Progressive:
     effort, rate_weight, rate_norm = ca.MX.sym("effort", 1), ca.MX.sym("rate_weight", 1), ca.MX.sym("rate_norm", 3)
     limits = ca.MX.sym("limits", len(LIMIT_NAMES))
     ins = [gains, x0, p, fcv, ref, tw, w, s, axis, effort, rate_weight, rate_norm, limits]
+    if disturbance:
+        ins.append(ca.MX.sym("d", 3))
+    names = [str(i.name()) for i in ins]
     thrust = p[PARAM_NAMES.index("mass")] * p[PARAM_NAMES.index("g")]  # hover
     sp = ca.vertcat(ref, ca.repmat(thrust, 1, n))
-    if disturbance:
-        d = ca.MX.sym("d", 3)
-        ins.append(d)
-        _, y = gain_rollout(loop, n, disturbance=True)(x0, sp, p, gains, fcv, d)
-    else:
-        _, y = gain_rollout(loop, n)(x0, sp, p, gains, fcv)
+    tag = hashlib.sha256(repr(key).encode()).hexdigest()[:10]
+    name = f"tune_block_{n}_{tag}"
+
+    # the reduction of the outputs Y to the cost and the envelopes
+    y = ca.MX.sym("Y", len(OUTPUT_NAMES), n)
     measure = smooth_abs if objective == "itae" else (lambda x: x ** 2)
     out = []
     if is_cost:
@@ -171,13 +205,43 @@ def _build_block(key, n_fc: int) -> Progressive:
         if parts:
             out.append(smooth_max(ca.vertcat(*parts), SMOOTH_MAX_BETA))
     value = ca.vertcat(*out)
-    tag = hashlib.sha256(repr(key).encode()).hexdigest()[:10]
-    name = f"tune_block_{n}_{tag}"
-    fun = ca.Function(name, ins, [value])
-    vj = ca.Function(f"{name}_vj", ins, [value, ca.jacobian(value, gains)])
+    q = value.numel()
+    reduce = ca.Function(f"{name}_reduce", [y] + ins, [value], ["Y"] + names, ["value"])
+    jac_y = ca.jacobian(value, y)  # q x (ny n), row i: d value_i / d vec(Y)
+    y_bar = ca.vertcat(*[ca.reshape(jac_y[i, :], y.size1(), n) for i in range(q)])
+    reduce_adj = ca.Function(f"{name}_reduce_adj", [y] + ins, [value, ca.densify(y_bar)],
+                             ["Y"] + names, ["value", "Y_bar"])
+
+    # uncompiled: CasADi's rollout and its reverse mode
+    rollout = gain_rollout(loop, n, disturbance=disturbance)
+    _, y_roll = rollout(x0, sp, p, gains, fcv, *ins[13:])
+    value_roll = reduce(y_roll, *ins)
+    fun = ca.Function(name, ins, [value_roll])
+    vj = ca.Function(f"{name}_vj", ins, [value_roll, ca.jacobian(value_roll, gains)])
     # the block's own Jacobian (CasADi's layout: one per input, after the nominal output)
     # is the companion's, so that anything differentiating the block gets it
-    nominal = ca.MX.sym("out", value.sparsity())
+    nominal = ca.MX.sym("out", value_roll.sparsity())
     jac = ca.Function(f"jac_{name}", ins + [nominal],
-                      [vj(*ins)[1]] + [ca.MX(value.numel(), i.numel()) for i in ins[1:]])
-    return compiled_progressive(fun, companions=[vj, jac])
+                      [vj(*ins)[1]] + [ca.MX(q, i.numel()) for i in ins[1:]])
+
+    # compiled: the loops over the step and its adjoint
+    prep, kernel, i_gain, i_fixed = _gain_kernel(loop, disturbance)
+    c = prep(p, gains, fcv)
+    pre = ca.Function(f"{name}_pre", ins,
+                      [x0, sp, ca.densify(c[i_gain]), ca.densify(c[i_fixed])] + ins[13:]
+                      + [ca.densify(ca.jacobian(c[i_gain], gains))], names,
+                      ["x_start", "U", "c_gain", "c_fixed"] + [f"{k}_held" for k in names[13:]]
+                      + ["dc_gain"])
+    k_in = kernel.sx_in()
+    kernel = ca.Function(f"{name}_step", k_in, kernel(*k_in), kernel.name_in(),
+                         kernel.name_out(), {"cse": True})
+    kernel_adj = _kernel_adjoint(kernel, q, f"{name}_step_adj")
+
+    def write(folder):
+        path = folder / f"{name}.c"
+        path.write_text(gradient_loop_source(name, pre, kernel, kernel_adj, reduce, reduce_adj,
+                                             n, names))
+        return path
+
+    return progressive_source(fun, write, companions=[vj, jac], flags=ROLLOUT_FLAGS,
+                              quick_flags=ROLLOUT_QUICK_FLAGS, link_flags=LINK_FLAGS)
