@@ -211,7 +211,6 @@ def evaluate(problem: Problem, gains: Gains, scen_names) -> list:
             sp = np.vstack([tr.angles, np.full((1, tr.n), p.mass * p.g)])
             args = [loop.initial_state(p), sp, p.to_vector(), gains.to_vector(), problem.fc.to_vector()]
             _, y = roll(*args, *([] if tr.disturbance is None else [tr.disturbance]))
-            y = np.asarray(y)
             cmd, thrust = y[ROWS_CMD], y[ROWS_THRUST]
             peak, low = max(peak, float(thrust.max())), min(low, float(thrust.min()))
             sat = (sat or cmd.max() > 1 - spec.headroom + CMD_TOL

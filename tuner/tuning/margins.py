@@ -201,7 +201,7 @@ def loop_response(lt: control.StateSpace, omega) -> np.ndarray:
 
 def _drop_frozen(a, b, c):
     """Remove states that neither move nor act (e.g. position on the stand): unit rows and
-    columns of ``a`` with no input and no output."""
+    columns of ``a`` with no input and no output (of any column of ``b``, row of ``c``)."""
     eye = np.eye(a.shape[0])
     unit = np.abs(a - eye) <= 1e-8 + 1e-5 * eye  # np.allclose's tolerances, all entries at once
     frozen = (unit.all(axis=1) & unit.all(axis=0) & (np.abs(b) <= 1e-8).all(axis=1)
@@ -210,19 +210,21 @@ def _drop_frozen(a, b, c):
     return a[np.ix_(keep, keep)], b[keep], c[:, keep]
 
 
-def _discrete_response(a, b, c, d, z) -> np.ndarray:
-    """``c (z I - a)^-1 b + d`` of a single-input single-output discrete system at the points
-    ``z``: ``a`` in complex Schur form ``U T U^H`` once, then one back substitution through the
-    triangular ``z I - T`` for every ``z`` at once (backward stable, as python-control's
-    Hessenberg solves one frequency at a time)."""
+def _discrete_responses(a, b, c, d, z) -> np.ndarray:
+    """``c_i (z I - a)^-1 b_i + d_i`` of each input ``b[:, i]`` paired with its output ``c[i]``
+    of a discrete system, at the points ``z``, as an array (pairs x points): ``a`` in complex
+    Schur form ``U T U^H`` once, then one back substitution through the triangular ``z I - T``
+    for every pair and every ``z`` at once (backward stable, as python-control's Hessenberg
+    solves one frequency at a time)."""
     t, u = scipy.linalg.schur(a.astype(complex), output="complex")
-    g = u.conj().T @ b[:, 0].astype(complex)
-    cu = c[0].astype(complex) @ u
-    n = a.shape[0]
-    y = np.empty((n, z.size), complex)
-    for i in range(n - 1, -1, -1):  # elementwise sums: no BLAS threads for these small products
-        y[i] = (g[i] + (t[i, i + 1:, None] * y[i + 1:]).sum(axis=0)) / (z - t[i, i])
-    return (cu[:, None] * y).sum(axis=0) + d[0, 0]
+    g = u.conj().T @ b.astype(complex)  # n x pairs
+    cu = c.astype(complex) @ u          # pairs x n
+    n, m = g.shape
+    y = np.empty((n, m, z.size), complex)
+    for i in range(n - 1, -1, -1):
+        rest = (t[i, i + 1:] @ y[i + 1:].reshape(n - i - 1, m * z.size)).reshape(m, z.size)
+        y[i] = (g[i][:, None] + rest) / (z - t[i, i])
+    return np.einsum("mn,nmz->mz", cu, y) + np.asarray(d)[:, None]
 
 
 def loop_margins(params: PhysicalParams, gains: Gains, fc: FCConfig,
@@ -261,15 +263,16 @@ def loop_margins(params: PhysicalParams, gains: Gains, fc: FCConfig,
                                          fc.to_vector())
     a_cl, _, _ = _drop_frozen(a_full, np.zeros((a_full.shape[0], 1)), np.zeros((1, a_full.shape[0])))
     stable = bool(np.max(np.abs(np.linalg.eigvals(a_cl))) < 1 - STABLE_TOL)
+    # the three loops share the closed loop's A: one Schur form, one back substitution
+    a, b, c = _drop_frozen(a_full, b_full, c_full)
+    with np.errstate(all="ignore"):
+        t = _discrete_responses(a, b, c, np.diag(d_full), z)
+        lv = -t / (1 + t)
+        sens = 1 / (1 + lv[:, ::DISK_MARGIN_STRIDE])
+        peaks = np.max(np.abs(sens - 0.5), axis=1)
     for i, axis in enumerate(AXES):
-        a, b, c = _drop_frozen(a_full, b_full[:, i:i + 1], c_full[i:i + 1, :])
-        with np.errstate(all="ignore"):
-            t = _discrete_response(a, b, c, d_full[i:i + 1, i:i + 1], z)
-            lv = -t / (1 + t)
-            sens = 1 / (1 + lv[::DISK_MARGIN_STRIDE])
-            peak = np.max(np.abs(sens - 0.5))
-        m = margins_from_response(omega, lv)
-        dm = float(1 / peak) if np.isfinite(peak) and peak > 0 else float("nan")
+        m = margins_from_response(omega, lv[i])
+        dm = float(1 / peaks[i]) if np.isfinite(peaks[i]) and peaks[i] > 0 else float("nan")
         out[axis] = LoopMargins(axis=axis, gain_margin_db=m.gain_margin_db,
                                 phase_margin_deg=m.phase_margin_deg, crossover_hz=m.crossover_hz,
                                 phase_crossover_hz=m.phase_crossover_hz, disk_margin=dm,

@@ -451,9 +451,10 @@ class Problem:
             self.hard_rollout(tr.n, tr.disturbance is not None)
 
     def hard_rollout(self, n: int | None = None, disturbance: bool = False):
-        """The hard-limited model and its compiled rollout over ``n`` steps (built on first use)."""
+        """The hard-limited model and its compiled rollout over ``n`` steps on numpy arrays
+        (:meth:`~quadtune.model.ClosedLoop.rollout_numpy`; built on first use)."""
         loop = loop_of(self.hard_opts)
-        return loop, loop.rollout(n or self.n, compiled=True, disturbance=disturbance)
+        return loop, loop.rollout_numpy(n or self.n, compiled=True, disturbance=disturbance)
 
     def for_plants(self, scen_params: list) -> "Problem":
         """This problem with other plants, for the hard-model checks only
