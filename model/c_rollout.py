@@ -8,6 +8,13 @@ step's state to the next and writes the outputs in place, compiles it and loads 
 ``casadi.external``: the same arithmetic as ``core.mapaccum`` on ``prep``'s output, with no
 copies. The loaded function has no derivatives (for checks and simulation; differentiate the
 uncompiled rollout).
+
+:func:`gradient_loop_source` does the same for a rollout reduced to a few numbers (a cost and
+constraint envelopes), with their Jacobian in one input from a second loop that runs back over
+the step's adjoint: the C of CasADi's reverse mode through ``mapaccum`` keeps a tape of every
+intermediate value (7.7 MB per call for a 750-step tuning block, which ran at memory speed and
+did not scale over 2 threads); this loop keeps only the states and outputs (0.8 MB) and
+computes the same derivative to round-off (tests/test_gradient_loop.py).
 """
 
 from __future__ import annotations
