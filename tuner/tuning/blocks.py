@@ -11,7 +11,9 @@ import numpy as np
 
 from quadtune.model import AXES, GAIN_NAMES, OUTPUT_NAMES, PARAM_NAMES, ClosedLoop, ModelOptions
 from quadtune.model.cache import StructureCache
-from quadtune.model.c_rollout import LINK_FLAGS, ROLLOUT_FLAGS, gradient_loop_source
+from quadtune.model.c_gradient import gradient_loop_source
+from quadtune.model.c_lanes import LANES, supports_lanes
+from quadtune.model.c_rollout import LINK_FLAGS, ROLLOUT_FLAGS
 from quadtune.model.compile import QUICK_FLAGS, Progressive, progressive_source
 from quadtune.tuning.defaults import SETTLE_EPS, SMOOTH_ABS_EPS, SMOOTH_MAX_BETA
 
@@ -157,7 +159,7 @@ def _build_block(key, n_fc: int) -> Progressive:
 
     The compiled block is one C loop over the step forward and, for the Jacobian, one loop
     back over its adjoint with every output's adjoint at once
-    (:func:`quadtune.model.c_rollout.gradient_loop_source`); CasADi's reverse mode through the
+    (:func:`quadtune.model.c_gradient.gradient_loop_source`); CasADi's reverse mode through the
     rollout (:func:`gain_rollout`) is the same block uncompiled, used without a compiler."""
     (n, step, is_cost, disturbance, objective, effort_on, rate_on, settle_k, smooth_opts,
      subsample) = key
@@ -237,11 +239,17 @@ def _build_block(key, n_fc: int) -> Progressive:
                          kernel.name_out(), {"cse": True})
     kernel_adj = _kernel_adjoint(kernel, q, f"{name}_step_adj")
 
+    # and LANES pairs at once (CasADi's map layout), the step and its adjoint as lane code
+    lanes = LANES if supports_lanes(kernel, kernel_adj) else None
+    batched = [] if lanes is None else [
+        fun.map(f"{name}_x{lanes}", "serial", lanes, [], []),
+        vj.map(f"{name}_vj_x{lanes}", "serial", lanes, [], [])]
+
     def write(folder):
         path = folder / f"{name}.c"
         path.write_text(gradient_loop_source(name, pre, kernel, kernel_adj, reduce, reduce_adj,
-                                             n, names))
+                                             n, names, lanes=lanes))
         return path
 
-    return progressive_source(fun, write, companions=[vj, jac], flags=ROLLOUT_FLAGS,
+    return progressive_source(fun, write, companions=[vj, jac] + batched, flags=ROLLOUT_FLAGS,
                               quick_flags=ROLLOUT_QUICK_FLAGS, link_flags=LINK_FLAGS)

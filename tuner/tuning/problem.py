@@ -18,6 +18,7 @@ import casadi as ca
 import numpy as np
 
 from quadtune.model import AXES, GAIN_NAMES, FCConfig, Gains, ModelOptions
+from quadtune.model.c_lanes import LANES
 from quadtune.model.cache import StructureCache
 from quadtune.tuning.defaults import (IPOPT_OPTIONS, NLP_FREQ_MIN_HZ, NLP_FREQUENCIES,
                                       NLP_NYQUIST_FRACTION, PENALTY, RATE_GAIN_GUESS, RATE_NORM_MIN,
@@ -309,11 +310,17 @@ class Problem:
                               self.settle_k, self.smooth_opts, self.SUBSAMPLE),
                              self.fc.to_vector().size) for tr in self.trajectories]
         # every (scenario, trajectory) pair of one block is one mapped call, over ``parallel``
-        # threads: its values, and from the block's one-pass companion its values and Jacobian
+        # threads: its values, and from the block's one-pass companion its values and Jacobian;
+        # LANES pairs per call where the block has lane code
         pairs = [(k, j) for k in range(ns) for j in range(len(self.trajectories))]
         value_of, vj_value_of, vj_jac_of = {}, {}, {}
         for blk in dict.fromkeys(progressive):
             group = [(k, j) for k, j in pairs if progressive[j] is blk]
+            name = blk.function.name()
+            lanes = f"{name}_vj_x{LANES}" in blk.companions
+            n_real = len(group)
+            if lanes:  # whole sets of LANES pairs: the last pair repeated
+                group += [group[-1]] * (-n_real % LANES)
             trs = [self.trajectories[j] for _, j in group]
             cols = [ca.horzcat(*c) for c in zip(*[
                 (x0s[:, k], ps[:, k], traj[j][0], traj[j][1], traj[j][2], traj[j][3],
@@ -322,11 +329,14 @@ class Problem:
             x0_m, p_m, ref_m, tw_m, w_m, s_m, axis_m = cols[:7]
             args = [gains, x0_m, p_m, fcv, ref_m, tw_m, w_m, s_m, axis_m, effort, rate_weight,
                     rate_norm, limits] + cols[7:]
-            how = ("thread", parallel) if parallel > 1 and len(group) > 1 else ("serial",)
-            vals = blk.function.map(len(group), *how)(*args)
-            vj_vals, vj_jac = blk.companions[f"{blk.function.name()}_vj"].map(len(group), *how)(*args)
+            calls = len(group) // LANES if lanes else len(group)
+            how = ("thread", parallel) if parallel > 1 and calls > 1 else ("serial",)
+            value_fn = blk.companions[f"{name}_x{LANES}"] if lanes else blk.function
+            vj_fn = blk.companions[f"{name}_vj_x{LANES}" if lanes else f"{name}_vj"]
+            vals = value_fn.map(calls, *how)(*args)
+            vj_vals, vj_jac = vj_fn.map(calls, *how)(*args)
             n_gain = len(GAIN_NAMES)
-            for i, pair in enumerate(group):
+            for i, pair in enumerate(group[:n_real]):
                 value_of[pair], vj_value_of[pair] = vals[:, i], vj_vals[:, i]
                 vj_jac_of[pair] = ca.mtimes(vj_jac[:, i * n_gain:(i + 1) * n_gain], dgains_dv)
 
