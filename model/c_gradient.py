@@ -98,7 +98,7 @@ CASADI_SYMBOL_EXPORT int {name}_vj(const casadi_real** arg, casadi_real** res, c
   casadi_real *lam = dcg + {ncg} * {ng}, *lam2 = lam + {nx} * {q}, *cbar = lam2 + {nx} * {q};
   casadi_real *gk = cbar + {ncg} * {q}, *wk = gk + {ncg} * {q};
   casadi_int k, i, j, m;
-  casadi_real s;
+  casadi_real s, *swap;
   if ({name}_run_pre(arg, res, iw, wk, xs, u, cg, cf, e, dcg)) return 1;
   for (k = 0; k < {n}; ++k) {{
     a[0] = xs + k * {nx};
@@ -118,7 +118,7 @@ CASADI_SYMBOL_EXPORT int {name}_vj(const casadi_real** arg, casadi_real** res, c
     a[{i_lam}] = lam; a[{i_lam} + 1] = yb + k * {ny} * {q};
     r[0] = lam2; r[1] = gk;
     if ({core_adj}(a, r, iw, wk, 0)) return 1;
-    for (i = 0; i < {nx} * {q}; ++i) lam[i] = lam2[i];
+    swap = lam; lam = lam2; lam2 = swap;
     for (i = 0; i < {ncg} * {q}; ++i) cbar[i] += gk[i];
   }}
   if (res[1]) {{
@@ -388,7 +388,7 @@ CASADI_SYMBOL_EXPORT int {name}_vj_x{L}(const casadi_real** arg, casadi_real** r
   casadi_real *GK = CBAR + {ncg} * {q} * {L}, *tmp = GK + {ncg} * {q} * {L};
   casadi_real *y = tmp + {n_tmp}, *yb = y + {ny} * {n}, *wk = yb + {ny} * {q} * {n};
   casadi_int k, i, j, m, l;
-  casadi_real s;
+  casadi_real s, *swap;
   if ({name}_lanes_pre(arg, res, iw, wk, X, U, CG, CF, E, DCG, tmp)) return 1;
   for (k = 0; k < {n}; ++k) {{
     a[0] = X + k * {nx} * {L};
@@ -405,7 +405,7 @@ CASADI_SYMBOL_EXPORT int {name}_vj_x{L}(const casadi_real** arg, casadi_real** r
     a[{i_lam}] = LAM; a[{i_lam} + 1] = YB + k * {ny} * {q} * {L};
     r[0] = LAM2; r[1] = GK;
     {adj_lanes}(a, r);
-    for (i = 0; i < {nx} * {q} * {L}; ++i) LAM[i] = LAM2[i];
+    swap = LAM; LAM = LAM2; LAM2 = swap;
     for (i = 0; i < {ncg} * {q} * {L}; ++i) CBAR[i] += GK[i];
   }}
   if (res[1]) {{

@@ -179,8 +179,12 @@ def _build_block(key, n_fc: int) -> Progressive:
     tag = hashlib.sha256(repr(key).encode()).hexdigest()[:10]
     name = f"tune_block_{n}_{tag}"
 
-    # the reduction of the outputs Y to the cost and the envelopes
-    y = ca.MX.sym("Y", len(OUTPUT_NAMES), n)
+    # the reduction of the outputs the cost and the envelopes read (rows ``used`` of the
+    # model's outputs, in that order: the compiled loops keep only those)
+    used = sorted(set(ROWS_ANGLE + ROWS_CMD + (ROWS_RATE + ROWS_RATE_SP if rate_on else [])))
+    y_used = ca.MX.sym("Y", len(used), n)
+    y = ca.MX(len(OUTPUT_NAMES), n)
+    y[used, :] = y_used
     measure = smooth_abs if objective == "itae" else (lambda x: x ** 2)
     out = []
     if is_cost:
@@ -208,16 +212,16 @@ def _build_block(key, n_fc: int) -> Progressive:
             out.append(smooth_max(ca.vertcat(*parts), SMOOTH_MAX_BETA))
     value = ca.vertcat(*out)
     q = value.numel()
-    reduce = ca.Function(f"{name}_reduce", [y] + ins, [value], ["Y"] + names, ["value"])
-    jac_y = ca.jacobian(value, y)  # q x (ny n), row i: d value_i / d vec(Y)
-    y_bar = ca.vertcat(*[ca.reshape(jac_y[i, :], y.size1(), n) for i in range(q)])
-    reduce_adj = ca.Function(f"{name}_reduce_adj", [y] + ins, [value, ca.densify(y_bar)],
+    reduce = ca.Function(f"{name}_reduce", [y_used] + ins, [value], ["Y"] + names, ["value"])
+    jac_y = ca.jacobian(value, y_used)  # q x (rows n), row i: d value_i / d vec(Y)
+    y_bar = ca.vertcat(*[ca.reshape(jac_y[i, :], len(used), n) for i in range(q)])
+    reduce_adj = ca.Function(f"{name}_reduce_adj", [y_used] + ins, [value, ca.densify(y_bar)],
                              ["Y"] + names, ["value", "Y_bar"])
 
     # uncompiled: CasADi's rollout and its reverse mode
     rollout = gain_rollout(loop, n, disturbance=disturbance)
     _, y_roll = rollout(x0, sp, p, gains, fcv, *ins[13:])
-    value_roll = reduce(y_roll, *ins)
+    value_roll = reduce(y_roll[used, :], *ins)
     fun = ca.Function(name, ins, [value_roll])
     vj = ca.Function(f"{name}_vj", ins, [value_roll, ca.jacobian(value_roll, gains)])
     # the block's own Jacobian (CasADi's layout: one per input, after the nominal output)
@@ -235,7 +239,8 @@ def _build_block(key, n_fc: int) -> Progressive:
                       ["x_start", "U", "c_gain", "c_fixed"] + [f"{k}_held" for k in names[13:]]
                       + ["dc_gain"])
     k_in = kernel.sx_in()
-    kernel = ca.Function(f"{name}_step", k_in, kernel(*k_in), kernel.name_in(),
+    x_next, y_step = kernel(*k_in)
+    kernel = ca.Function(f"{name}_step", k_in, [x_next, y_step[used]], kernel.name_in(),
                          kernel.name_out(), {"cse": True})
     kernel_adj = _kernel_adjoint(kernel, q, f"{name}_step_adj")
 
