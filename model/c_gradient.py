@@ -15,12 +15,9 @@ from __future__ import annotations
 import casadi as ca
 
 from .c_lanes import LANES, lane_source, prelude
+from .c_rollout import dense_io
 
 __all__ = ["gradient_loop_source"]
-
-
-def _dense(f: ca.Function, io: str, i: int) -> bool:
-    return (f.sparsity_in(i) if io == "in" else f.sparsity_out(i)).is_dense()
 
 
 _SPARSITY = """static const casadi_int {name}_s_in[{n_in}][3] = {{{sp_in}}};
@@ -245,8 +242,7 @@ def gradient_loop_source(name: str, pre: ca.Function, core: ca.Function, core_ad
         if not ok():
             raise ValueError(f"{name}: {what}")
     for f in (pre, core, core_adj, reduce, reduce_adj):
-        if not all(_dense(f, io, i) for io in ("in", "out")
-                   for i in range(f.n_in() if io == "in" else f.n_out())):
+        if not dense_io(f):
             raise ValueError(f"{name}: {f.name()} needs dense inputs and outputs")
     pre_extra = "\n".join(f"  r[{4 + i}] = e + {sum(core.nnz_in(4 + m) for m in range(i))};"
                           for i in range(j_extra))

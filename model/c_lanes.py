@@ -78,9 +78,9 @@ def lane_source(f: ca.Function, name: str, lanes: int = LANES) -> str:
     """C of an SX function evaluated ``lanes`` times at once, instruction by instruction.
 
     ``static void name(const casadi_real** arg, casadi_real** res)``: entry ``j`` of input ``i``
-    of evaluation ``l`` is ``arg[i][j * lanes + l]`` (outputs alike). Each evaluation computes what CasADi's own C of ``f`` computes, the
-    same operations in the same order (compile without FMA contraction, as the project's
-    flags do); the lanes share the instructions, so ``lanes`` evaluations cost about one.
+    of evaluation ``l`` is ``arg[i][j * lanes + l]`` (outputs alike). Each evaluation computes
+    what CasADi's own C of ``f`` computes, the same operations in the same order (compile
+    without FMA contraction, as the project's flags do); the lanes share the instructions.
 
     Raises
     ------
@@ -117,11 +117,7 @@ def lane_source(f: ca.Function, name: str, lanes: int = LANES) -> str:
 
 def supports_lanes(*functions: ca.Function) -> bool:
     """Whether :func:`lane_source` has code for every operation of these SX functions."""
-    try:
-        for f in functions:
-            lane_source(f, "probe", 1)
-    except ValueError:
-        return False
-    return True
-
-
+    known = _LANE_VECTOR.keys() | _LANE_EACH.keys() | {ca.OP_INPUT, ca.OP_OUTPUT, ca.OP_CONST}
+    return all(f.is_a("SXFunction")
+               and all(f.instruction_id(k) in known for k in range(f.n_instructions()))
+               for f in functions)

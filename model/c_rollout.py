@@ -21,13 +21,17 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from .compile import DEFAULT_FLAGS, compiler_available, shared_library, warn_once
+from .compile import DEFAULT_FLAGS, QUICK_FLAGS, compiler_available, shared_library, warn_once
 
-__all__ = ["loop_rollout", "NumpyFunction", "ROLLOUT_FLAGS", "LINK_FLAGS"]
+__all__ = ["loop_rollout", "dense_io", "NumpyFunction", "ROLLOUT_FLAGS", "ROLLOUT_QUICK_FLAGS",
+           "LINK_FLAGS"]
 
 ROLLOUT_FLAGS = DEFAULT_FLAGS + ("-fno-semantic-interposition",)
 """Compile flags: the project's, and calls inside the library bound there at compile time (so
 that gcc may inline the step into the loop; ~10 % faster rollouts measured on this machine)."""
+ROLLOUT_QUICK_FLAGS = QUICK_FLAGS[:1] + ROLLOUT_FLAGS[1:]
+"""The quick first build of a library of loops (:func:`~.compile.progressive_source`): -O1
+and the loops' other flags."""
 LINK_FLAGS = ("-shared", "-Wl,-Bsymbolic")
 """Link flags: calls from the loop to the step bind inside the library (no interposition by a
 same-named step of another loaded library)."""
@@ -88,9 +92,10 @@ CASADI_SYMBOL_EXPORT int {name}_work(casadi_int* sz_arg, casadi_int* sz_res, cas
 """
 
 
-def _dense(f: ca.Function, io: str, i: int) -> bool:
-    sp = f.sparsity_in(i) if io == "in" else f.sparsity_out(i)
-    return sp.is_dense()
+def dense_io(f: ca.Function) -> bool:
+    """Whether every input and output of ``f`` is dense (what the generated loops assume)."""
+    return (all(f.sparsity_in(i).is_dense() for i in range(f.n_in()))
+            and all(f.sparsity_out(i).is_dense() for i in range(f.n_out())))
 
 
 def loop_rollout(name: str, prep: ca.Function, core: ca.Function, n_steps: int,
@@ -133,8 +138,7 @@ def loop_rollout(name: str, prep: ca.Function, core: ca.Function, n_steps: int,
     n_in = 2 + m + j
     if len(names_in) != n_in or core.n_out() != 2 or prep.n_out() != 1:
         raise ValueError(f"{name}: expected {n_in} input names, a 2-output core, a 1-output prep")
-    if not all(_dense(f, io, i) for f in (prep, core) for io in ("in", "out")
-               for i in range(f.n_in() if io == "in" else f.n_out())):
+    if not (dense_io(prep) and dense_io(core)):
         raise ValueError(f"{name}: prep and core need dense inputs and outputs")
     nx, nsp, nc, ny = core.nnz_in(0), core.nnz_in(1), core.nnz_in(2), core.nnz_out(1)
     if core.nnz_out(0) != nx or prep.nnz_out(0) != nc:
@@ -212,5 +216,3 @@ def _library(name: str, code: str, flags, cc: str):
         src = Path(tmp) / f"{name}.c"
         src.write_text(code)
         return shared_library(name, src, flags, cc, link_flags=LINK_FLAGS)
-
-

@@ -13,8 +13,8 @@ from quadtune.model import AXES, GAIN_NAMES, OUTPUT_NAMES, PARAM_NAMES, ClosedLo
 from quadtune.model.cache import StructureCache
 from quadtune.model.c_gradient import gradient_loop_source
 from quadtune.model.c_lanes import LANES, supports_lanes
-from quadtune.model.c_rollout import LINK_FLAGS, ROLLOUT_FLAGS
-from quadtune.model.compile import QUICK_FLAGS, Progressive, progressive_source
+from quadtune.model.c_rollout import LINK_FLAGS, ROLLOUT_FLAGS, ROLLOUT_QUICK_FLAGS
+from quadtune.model.compile import Progressive, progressive_source
 from quadtune.tuning.defaults import SETTLE_EPS, SMOOTH_ABS_EPS, SMOOTH_MAX_BETA
 
 __all__ = ["block", "loop_of", "clear_blocks", "gain_rollout", "smooth_max", "smooth_abs",
@@ -40,16 +40,15 @@ ENVELOPES = (("overshoot",), ("command_max", "command_min"), ("settle_band",))
 """The time-domain constraints of a rollout block, grouped: each group is one constraint, the
 smooth maximum of its members' excess over their bounds (<= 0 when all hold)."""
 
-ROLLOUT_QUICK_FLAGS = QUICK_FLAGS[:1] + ROLLOUT_FLAGS[1:]
-"""The quick first build of a block: -O1 and the loops' other flags."""
-
 _LOOPS = StructureCache("closed loops of the tuning NLP and its checks")
+_KERNELS = StructureCache("the tuning loops' steps split by their dependence on the gains")
 _BLOCKS = StructureCache("compiled rollout blocks of the tuning NLP")
 
 
 def clear_blocks() -> None:
     """Forget this process' closed loops and rollout blocks (compiled code stays on disk)."""
     _LOOPS.clear()
+    _KERNELS.clear()
     _BLOCKS.clear()
 
 
@@ -62,7 +61,13 @@ def loop_of(options: ModelOptions) -> ClosedLoop:
 def _gain_kernel(loop: ClosedLoop, disturbance: bool):
     """The step with its held values split by whether they depend on the gains: ``(prep, kernel,
     i_gain, i_fixed)`` with ``kernel(x, sp, c_gain, c_fixed[, delta]) -> (x_next, y)`` and
-    ``c_gain``, ``c_fixed`` the entries ``i_gain``, ``i_fixed`` of ``prep(p, gains, fc)``."""
+    ``c_gain``, ``c_fixed`` the entries ``i_gain``, ``i_fixed`` of ``prep(p, gains, fc)``
+    (built once per loop structure)."""
+    return _KERNELS.get((loop.options, bool(disturbance)),
+                        lambda: _split_kernel(loop, bool(disturbance)))
+
+
+def _split_kernel(loop: ClosedLoop, disturbance: bool):
     prep, core = loop.held_split(disturbance)
     held = [ca.SX.sym(name, prep.sparsity_in(i)) for i, name in enumerate(prep.name_in())]
     c = prep(*held)
