@@ -12,7 +12,7 @@ SOURCES = {"quadtune.model": ROOT / "model", "quadtune": ROOT / "tuner"}
 
 # Rank of each room: a module may import from its own room or from a room of lower rank.
 RANK = {"model": 0, "data": 1, "stand": 2, "firmware": 2, "identify": 3, "analysis": 3, "tuning": 4,
-        "report": 5, "app": 6}
+        "flightlog": 5, "report": 6, "app": 7}
 MAX_LINES = 620   # "about 600": a docstring's worth of slack
 
 
@@ -36,8 +36,9 @@ MODULES = _modules()
 
 
 def _room(name: str) -> str | None:
+    """The room of a module; None for the face (``quadtune`` and ``python -m quadtune``)."""
     parts = name.split(".")
-    return parts[1] if len(parts) > 1 else None
+    return parts[1] if len(parts) > 1 and parts[1] != "__main__" else None
 
 
 def _imports(name: str):
@@ -152,3 +153,18 @@ def test_all_names_exist(name):
 def test_subpackages_have_their_rooms():
     rooms = {p.name for p in (ROOT / "tuner").iterdir() if (p / "__init__.py").exists()}
     assert set(RANK) - {"model"} <= rooms
+
+
+def test_every_source_folder_is_an_installed_package():
+    """setup.py's package list holds every folder with Python files (each with its __init__)."""
+    import runpy
+
+    installed = set(runpy.run_path(str(ROOT / "setup.py"), run_name="setup")["packages"]())
+    for prefix, folder in SOURCES.items():
+        for path in folder.rglob("*.py"):
+            rel = path.parent.relative_to(folder)
+            if prefix == "quadtune" and rel.parts[:1] == ("model",):
+                continue
+            name = ".".join([prefix, *rel.parts])
+            assert (path.parent / "__init__.py").is_file(), f"{path.parent} has no __init__.py"
+            assert name in installed, f"{name} ({path.parent}) is not installed by setup.py"

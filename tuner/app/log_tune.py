@@ -48,8 +48,9 @@ from quadtune.app.log_firmware import LOG_FIRMWARES, log_firmware_of
 __all__ = ["LogTuneResult", "tune_flight_log", "step_agreement", "STEP_AGREEMENT_SPREADS", "NOMINAL_VEHICLE", "DEFAULT_FIRMWARE",
            "FIT_MAX_HZ", "flown_pid_gains", "command_per_pid_sum"]
 
-NOMINAL_VEHICLE = Path(__file__).resolve().parents[2] / "datasets" / "vehicles" / "racer_5in.toml"
-"""Vehicle for the unit conversion when none is given (it cancels in the written values)."""
+NOMINAL_VEHICLE = Path(__file__).resolve().parents[1] / "flightlog" / "racer_5in.toml"
+"""Vehicle for the unit conversion when none is given (it cancels in the written values);
+package data of :mod:`quadtune.flightlog`, also shipped as ``datasets/vehicles/racer_5in.toml``."""
 DEFAULT_FIRMWARE = "betaflight@4.3"
 """The oldest Betaflight the adapter writes (scales unchanged since 4.0); a PX4 log's default is
 ``px4@1.15`` (:attr:`quadtune.app.log_firmware.Px4Log.default_firmware`)."""

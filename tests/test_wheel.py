@@ -1,0 +1,113 @@
+"""The product as users get it: the wheel built from the tracked files, installed into a fresh
+venv, run from a folder outside the repository."""
+
+import os
+import shutil
+import subprocess
+import sys
+import venv
+import zipfile
+from pathlib import Path
+
+import pytest
+
+from conftest import ROOT, shared_data
+
+pytestmark = pytest.mark.slow
+
+
+def _run(cmd, cwd, env=None, check=True):
+    proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=900)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{cmd} exited {proc.returncode}\n{proc.stdout[-3000:]}\n"
+                             f"{proc.stderr[-3000:]}")
+    return proc
+
+
+@pytest.fixture(scope="module")
+def installed(tmp_path_factory):
+    """(python of a fresh venv with the wheel installed, the wheel, a folder outside the repo)."""
+    if shutil.which("git") is None or not (ROOT / ".git").exists():
+        pytest.skip("needs the git checkout to know the tracked files")
+    root = tmp_path_factory.mktemp("wheel")
+    src = root / "src"
+    files = _run(["git", "ls-files", "-z"], ROOT).stdout.split("\0")
+    for name in filter(None, files):
+        source = ROOT / name
+        if source.is_symlink() or not source.exists():
+            continue
+        target = src / name
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(source, target)
+    dist = root / "dist"
+    _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--quiet", "-w", str(dist),
+          str(src)], root)
+    (wheel,) = dist.glob("quadtune-*.whl")
+    env_dir = root / "venv"
+    venv.EnvBuilder(with_pip=True).create(env_dir)
+    python = env_dir / "bin" / "python"
+    _run([str(python), "-m", "pip", "install", "--quiet", f"{wheel}[betaflight]"], root)
+    work = root / "lab"
+    work.mkdir()
+    return python, wheel, work
+
+
+def _env(python):
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
+    env["PATH"] = f"{python.parent}{os.pathsep}{env.get('PATH', '')}"
+    env["MPLBACKEND"] = "Agg"
+    return env
+
+
+def test_wheel_holds_every_package_and_the_files_the_code_opens(installed):
+    _, wheel, _ = installed
+    names = set(zipfile.ZipFile(wheel).namelist())
+    for folder, package in (("tuner", "quadtune"), ("model", "quadtune/model")):
+        for init in (ROOT / folder).rglob("__init__.py"):
+            rel = init.parent.relative_to(ROOT / folder)
+            if folder == "tuner" and rel.parts[:1] == ("model",):
+                continue
+            assert f"{package}/{rel.as_posix()}/__init__.py".replace("/./", "/") in names
+    assert any(n.startswith("quadtune/report/templates/") for n in names)
+    assert "quadtune/flightlog/racer_5in.toml" in names
+    assert not any(n.startswith(("tests/", "datasets/", "benchmarks/")) for n in names)
+    meta = next(n for n in names if n.endswith(".dist-info/METADATA"))
+    text = zipfile.ZipFile(wheel).read(meta).decode()
+    assert "License-Expression: MIT" in text
+
+
+def test_installed_package_imports_outside_the_repo(installed):
+    python, _, work = installed
+    out = _run([str(python), "-c", "import quadtune, quadtune.model, quadtune.flightlog, "
+                "quadtune.analysis; print(quadtune.__file__)"], work, env=_env(python)).stdout
+    assert str(ROOT) not in out and "site-packages" in out
+    help_text = _run([str(python), "-m", "quadtune", "--help"], work, env=_env(python)).stdout
+    assert help_text.startswith("usage: quadtune")
+
+
+def test_stand_tune_from_the_wheel(installed):
+    python, _, work = installed
+    out = work / "stand"
+    proc = _run([str(python), "-m", "quadtune", "tune",
+                 str(ROOT / "datasets" / "generated" / "paper_pitch_fig16.csv"),
+                 "--out", str(out)], work, env=_env(python), check=False)
+    assert proc.returncode in (0, 3), proc.stderr[-3000:]
+    assert "Traceback" not in proc.stderr
+    for name in ("gains.json", "result.json", "px4.params", "report/report.html"):
+        assert (out / name).is_file(), name
+
+
+def test_flight_log_tune_from_the_wheel(installed):
+    python, _, work = installed
+    logs = [ROOT / "datasets" / "real" / "bf_gecko_flips" / "bf_gecko_flips.csv"]
+    raw = shared_data() / "betaflight_blackbox" / "LOG00037.BFL"
+    if raw.is_file():
+        logs.append(raw)   # the raw blackbox: orangebox, the importer and the analysis
+    for log in logs:
+        out = work / log.stem
+        proc = _run([str(python), "-m", "quadtune", "tune", str(log), "--out", str(out)], work,
+                    env=_env(python), check=False)
+        # 0: FLASH, 3: refused with reasons; 1 would be a crash
+        assert proc.returncode in (0, 3), proc.stderr[-3000:]
+        assert "Traceback" not in proc.stderr
+        assert (out / "report.json").is_file() and (out / "report.html").is_file()
