@@ -5,7 +5,7 @@ per axis the plant ``b / (s (tau s + 1))`` behind a delay ``d``, driven by a Bet
 (P, I, D on the measurement through a PT1, FF on the setpoint derivative) at 2 kHz in PID-sum
 units, the mixer of ``betaflight_quad_x`` moving the motors by ``pidSum / 1000``, stick snaps of
 100-300 deg/s as setpoints, coloured torque disturbances and gyro noise. The log is written as a
-recording (CSV + sidecar with the PID header), then :func:`quadtune.app.log_tune.tune_flight_log`
+recording (CSV + sidecar with the PID header), then :func:`quadtune.app.commands.tune_log_to_folder`
 runs; its stages' wall times are printed as JSON with the total (target < 30 s).
 
     python benchmarks/log_tune.py [--seconds 60] [--rate 2000] [--out DIR]
@@ -112,7 +112,7 @@ def main(argv=None) -> int:
     ap.add_argument("--rate", type=float, default=2000.0)
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args(argv)
-    from quadtune.app.log_tune import tune_flight_log
+    from quadtune.app.commands import tune_log_to_folder
 
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
@@ -120,7 +120,7 @@ def main(argv=None) -> int:
         synth = time.perf_counter() - t0
         out = args.out or Path(tmp) / "out"
         t0 = time.perf_counter()
-        result = tune_flight_log(csv, out)
+        result = tune_log_to_folder(csv, out).result
         total = time.perf_counter() - t0
     print(json.dumps({"seconds": args.seconds, "rate_hz": args.rate, "synthesis_s": synth,
                       "stages_s": result.stage_s, "total_s": total,

@@ -231,7 +231,7 @@ def test_every_input_file_is_in_the_summary(first, inputs):
     on_disk = {p.relative_to(inputs).as_posix() for p in inputs.rglob("*") if p.is_file()}
     assert set(files) == on_disk
     for entry in files.values():
-        assert entry["status"] in ("used", "dropped", "failed", "ignored")
+        assert entry["status"] in ("used", "dropped", "refused", "failed", "ignored")
         assert (entry["status"] == "used") == (entry["reason"] is None), entry
     big = _group(summary, "stand/pitch.csv").name
     assert files["stand/roll.toml"]["status"] == "used" and files["stand/roll.toml"]["group"] == big
@@ -409,9 +409,14 @@ def test_flight_logs_without_gains(tmp_path):
     assert log["verdict"] in ("FLASH", "DO NOT FLASH")
     if bf.status == "identified":   # refused: every reason says what to do
         assert log["verdict"] == "DO NOT FLASH" and log["reasons"]
-    assert px4.status == "failed" and "no physical FC gains" in px4.reason
+    # a log too slow for any rate fit is a limit of the data: refused with what to log, not a
+    # failure of the tool
+    assert px4.status == "refused" and "no physical FC gains" in px4.reason
     assert "100 Hz" in px4.reason and "SDLOG_PROFILE" in px4.reason   # what the pilot does
-    assert [f.group for f in summary.failures] == ["px4_sitl_hover"]
+    assert summary.failures == [] and summary.exit_status == 0
+    files = {e.path: e for e in summary.files()}
+    assert files["px4_sitl_hover/px4_sitl_hover.csv"].status == "refused"
+    assert "1 refused" in summary.table() and "0 failed" in summary.table()
 
 
 # ---- Dask ----------------------------------------------------------------------------------

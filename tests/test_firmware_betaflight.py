@@ -18,8 +18,8 @@ import pytest
 
 from conftest import ROOT, shared_data
 from quadtune.model import AXES, Gains, InputError, load_vehicle
-from quadtune.firmware.betaflight import (ADAPTER, BF_SCALES, PID_MIXER_SCALING, YAW_I_FACTOR,
-                                          values_from_header)
+from quadtune.data.importers.betaflight import native_gains
+from quadtune.firmware.betaflight import ADAPTER, BF_SCALES, PID_MIXER_SCALING, YAW_I_FACTOR
 from quadtune.firmware.propose import physical_gains_of, propose
 
 FOLDER = shared_data() / "betaflight_blackbox"
@@ -56,12 +56,22 @@ def _load(path):
     return p.headers, {key: v[b[k]:b[k + 1]] for key, v in d.items()}, med * 1e-6
 
 
-@pytest.fixture(scope="module", params=sorted(LOGS))
-def log(request):
-    path = FOLDER / request.param
+def _log(name):
+    path = FOLDER / name
     if not path.is_file():
         pytest.skip("needs ../shared/data/betaflight_blackbox")
-    return (request.param, *_load(path))
+    return (name, *_load(path))
+
+
+@pytest.fixture(scope="module", params=sorted(LOGS))
+def log(request):
+    return _log(request.param)
+
+
+@pytest.fixture(scope="module")
+def log_with_f():
+    """btfl_002 flies F (LOG00037's feedforward_transition keeps its F near 0)."""
+    return _log("btfl_002.bbl")
 
 
 def _pt1(x, fc, dt):
@@ -107,7 +117,7 @@ def _active(h, d):
 def test_p_term_scale(log):
     name, h, d, dt = log
     m, tpa = _active(h, d), _tpa(h, d)
-    values = values_from_header(h)
+    values = native_gains(h)
     for k, axis in enumerate(AXES):
         e = d[f"setpoint[{k}]"] - d[f"gyroADC[{k}]"]
         if axis == "yaw":
@@ -120,7 +130,7 @@ def test_p_term_scale(log):
 def test_yaw_i_has_the_2_5_factor(log):
     name, h, d, dt = log
     m = _active(h, d)
-    values = values_from_header(h)
+    values = native_gains(h)
     for k, axis in enumerate(AXES):
         sp, e = d[f"setpoint[{k}]"], d[f"setpoint[{k}]"] - d[f"gyroADC[{k}]"]
         ai = d[f"axisI[{k}]"]
@@ -136,14 +146,13 @@ def test_yaw_i_has_the_2_5_factor(log):
 def test_d_on_measurement_with_its_filters_and_dynamic_d(log):
     name, h, d, dt = log
     m, tpa = _active(h, d), _tpa(h, d)
-    values = values_from_header(h)
-    st = ADAPTER.structure("4.3", values)          # the header's D-term chain, as the adapter reads it
-    lpf1, lpf2 = st.d_filters
-    fc1 = lpf1.dynamic_hz[0] if lpf1.dynamic_hz else lpf1.cutoff_hz
+    values = native_gains(h)
+    # the header's D-term chain, as the log conventions read it (a dynamic LPF at its low end)
+    (kind1, fc1), (_, fc2) = (ADAPTER.log.d_filter(values) + (("pt1", 0.0),))[:2]
     for k, axis in enumerate(AXES[:2]):
         g = d[f"gyroADC[{k}]"]
-        g = _biquad(g, fc1, dt) if lpf1.kind == "biquad" else _pt1(g, fc1, dt)
-        deriv = -np.gradient(_pt1(g, lpf2.cutoff_hz, dt), dt)
+        g = _biquad(g, fc1, dt) if kind1 == "biquad" else _pt1(g, fc1, dt)
+        deriv = -np.gradient(_pt1(g, fc2, dt), dt)
         kd = BF_SCALES["d"] * values[f"d_{axis}"]
         ratio = _slope(d[f"axisD[{k}]"][m], (deriv * tpa)[m]) / kd
         low = values[f"d_min_{axis}"] / values[f"d_{axis}"]
@@ -151,11 +160,9 @@ def test_d_on_measurement_with_its_filters_and_dynamic_d(log):
         assert np.corrcoef(d[f"axisD[{k}]"][m], deriv[m])[0, 1] > 0.8   # sign: opposes gyro motion
 
 
-def test_f_is_a_setpoint_derivative_feed_forward(log):
-    name, h, d, dt = log
-    values = values_from_header(h)
-    if name != "btfl_002.bbl":
-        pytest.skip("F is ~0 in LOG00037 (feedforward_transition): nothing to fit")
+def test_f_is_a_setpoint_derivative_feed_forward(log_with_f):
+    name, h, d, dt = log_with_f
+    values = native_gains(h)
     m = _active(h, d)
     w = max(1, int(round(h.get("rc_interpolation_interval", 20) * 1e-3 / dt)))
     for k, axis in enumerate(AXES[:2]):

@@ -1,4 +1,4 @@
-"""Before/after pair of flight logs (quadtune.app.log_pair): ranking, cross-prediction, bad input.
+"""Before/after pair of flight logs (quadtune.flightlog.pair): ranking, cross-prediction, bad input.
 
 No shipped or shared Betaflight log pair flew different gains (the 44 sessions of
 shared/data/betaflight_blackbox/btfl_all.bbl all log rollPID 35,75,35, pitchPID 39,80,40,
@@ -109,12 +109,13 @@ def write_log(folder, name: str, native: dict, *, craft: str = "Synth", seed: in
 
 @pytest.fixture(scope="module")
 def pair(tmp_path_factory):
-    from quadtune.app.log_pair import compare_flight_logs
+    from quadtune.app.commands import compare_logs_to_folder
 
     root = tmp_path_factory.mktemp("pair")
     a = write_log(root / "logs", "soft", SOFT, seed=1)
     b = write_log(root / "logs", "stiff", STIFF, seed=2)
-    return compare_flight_logs(a, b, root / "out"), root / "out"
+    saved = compare_logs_to_folder(a, b, root / "out")
+    return saved, root / "out"
 
 
 def _horizon(curve, horizon):
@@ -127,7 +128,7 @@ def _horizon(curve, horizon):
 # --------------------------------------------------------------------------------------------
 
 def test_score_of_a_first_order_step_is_the_analytic_itae():
-    from quadtune.app.log_pair import step_score
+    from quadtune.flightlog.pair import step_score
 
     tc, horizon = 0.03, 0.3
     t = np.linspace(0, 0.5, 5001)
@@ -140,7 +141,7 @@ def test_score_of_a_first_order_step_is_the_analytic_itae():
 
 
 def test_craft_from_the_importer_origin_and_a_written_sidecar():
-    from quadtune.app.log_pair import craft_of
+    from quadtune.flightlog.pair import craft_of
 
     imported = craft_of({"recording": {"origin": "btfl_002.bbl, session 1 of 44, craft 'Gecko'"},
                          "fc": {"firmware_version": "Betaflight 4.2.8 (101738d8e) STM32F7X2"},
@@ -155,7 +156,7 @@ def test_craft_from_the_importer_origin_and_a_written_sidecar():
 # --------------------------------------------------------------------------------------------
 
 def test_logs_of_different_crafts_are_refused(tmp_path):
-    from quadtune.app.log_pair import compare_flight_logs
+    from quadtune.flightlog.pair import compare_flight_logs
 
     gecko = "datasets/real/bf_gecko_flips/bf_gecko_flips.csv"
     ar8 = "datasets/real/bf_ar8_acro/bf_ar8_acro.csv"
@@ -167,7 +168,7 @@ def test_logs_of_different_crafts_are_refused(tmp_path):
 
 
 def test_same_gains_are_refused(tmp_path):
-    from quadtune.app.log_pair import compare_flight_logs
+    from quadtune.flightlog.pair import compare_flight_logs
 
     gecko = "datasets/real/bf_gecko_flips/bf_gecko_flips.csv"
     with pytest.raises(InputError) as err:
@@ -176,7 +177,7 @@ def test_same_gains_are_refused(tmp_path):
 
 
 def test_a_px4_log_is_refused_by_name(tmp_path):
-    from quadtune.app.log_pair import compare_flight_logs
+    from quadtune.flightlog.pair import compare_flight_logs
 
     px4 = "datasets/real/px4_sitl_hover/px4_sitl_hover.csv"
     with pytest.raises(InputError) as err:
@@ -202,7 +203,7 @@ def test_cli_refuses_a_pair_with_exit_2_and_one_line(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_the_fits_recover_the_one_craft_from_both_logs(pair):
-    result, _ = pair
+    result = pair[0].result
     for axis in ("roll", "pitch"):
         for log in ("A", "B"):
             plant = result.axes[axis].plants[log]
@@ -212,7 +213,7 @@ def test_the_fits_recover_the_one_craft_from_both_logs(pair):
 
 @pytest.mark.slow
 def test_model_ranks_the_gains_as_the_measurement(pair):
-    result, _ = pair
+    result = pair[0].result
     decided = {axis: a for axis, a in result.axes.items() if a.agree is not None}
     assert {"roll", "pitch"} <= set(decided)
     for axis, a in decided.items():
@@ -229,7 +230,7 @@ def test_model_ranks_the_gains_as_the_measurement(pair):
 def test_cross_prediction_matches_the_other_log_within_its_spread(pair):
     import json
 
-    result, folder = pair
+    _, folder = pair
     doc = json.loads((folder / "pair.json").read_text())
     horizon = doc["score"]["horizon_s"]
     for axis in ("roll", "pitch"):
@@ -254,8 +255,8 @@ def test_pair_files_and_a_report_rendered_from_pair_json_alone(pair, tmp_path):
 
     from quadtune.report.log_report import write_pair_report
 
-    result, folder = pair
-    assert {"pair_json", "pair_md", "pair_html"} <= set(result.files)
+    saved, folder = pair
+    assert {"pair_json", "pair_md", "pair_html"} <= set(saved.paths)
     for axis in ("roll", "pitch", "yaw"):
         assert (folder / f"pair_{axis}.png").stat().st_size > 1000
     doc = json.loads((folder / "pair.json").read_text())

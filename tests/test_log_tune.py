@@ -47,9 +47,9 @@ def test_more_p_raises_crossover_and_lowers_phase_margin():
 
 @pytest.mark.slow
 def test_shipped_log_is_tuned_or_refused_with_reasons(tmp_path):
-    from quadtune.app.log_tune import tune_flight_log
+    from quadtune.app.commands import tune_log_to_folder
 
-    r = tune_flight_log("datasets/real/bf_gecko_flips/bf_gecko_flips.csv", tmp_path)
+    r = tune_log_to_folder("datasets/real/bf_gecko_flips/bf_gecko_flips.csv", tmp_path).result
     data = json.loads((tmp_path / "report.json").read_text())
     assert data["verdict"] == r.verdict
     assert (tmp_path / "report.html").is_file()
@@ -85,7 +85,7 @@ def _emulated_log(tmp_path, seconds=20.0, rate=1000.0):
 
 @pytest.mark.slow
 def test_arx_baseline_and_verdict_on_an_emulated_rate_loop(tmp_path):
-    from quadtune.app.flight_log import read_flight_log
+    from quadtune.flightlog.source import read_flight_log
     from quadtune.identify.rate_arx import fit_arx_baseline, rate_windows
     from quadtune.identify.rate_loop import fit_rate_loop
     from quadtune.identify.rate_validate import validate_rate_fit
@@ -107,7 +107,7 @@ def test_arx_baseline_and_verdict_on_an_emulated_rate_loop(tmp_path):
 
 def test_step_agreement_is_the_models_credential():
     from quadtune.analysis.step_response import StepResponse
-    from quadtune.app.log_tune import step_agreement
+    from quadtune.flightlog.tune import step_agreement
 
     t = np.arange(500) / 1000.0
     y = 1 - np.exp(-t / 0.02)
@@ -118,15 +118,15 @@ def test_step_agreement_is_the_models_credential():
         return StepResponse(axis="roll", t=t, mean=curve, spread=np.zeros(t.size), windows=0,
                             metrics=step_metrics(t, curve))
 
-    assert step_agreement(meas, pred(y + 0.05))["agrees"]          # within the spread
+    assert step_agreement(meas, pred(y + 0.05)).agrees             # within the spread
     far = step_agreement(meas, pred(1 - np.exp(-t / 0.08)))        # 4x slower loop
-    assert not far["agrees"] and far["rms_error"] > far["rms_spread"]
+    assert not far.agrees and far.rms_error > far.rms_spread
     assert step_agreement(meas, None) is None
 
 
 @pytest.mark.slow
 def test_a_file_tuned_without_a_vehicle_names_the_craft_not_the_nominal_vehicle(tmp_path):
-    from quadtune.app.log_tune import tune_flight_log
+    from quadtune.flightlog.tune import tune_flight_log
 
     r = tune_flight_log("datasets/real/bf_ar8_acro/bf_ar8_acro.csv", tmp_path)
     first = r.files["fc_file"].read_text().splitlines()[0]

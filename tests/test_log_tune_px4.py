@@ -171,7 +171,7 @@ def px4_twin(tmp_path: Path, rate_scale: int = 1, source: Path = BF_LOG,
 
 def test_the_twin_ulog_imports_at_its_rate_with_the_torque_setpoint(tmp_path):
     pytest.importorskip("pyulog")
-    from quadtune.app.flight_log import read_flight_log
+    from quadtune.flightlog.source import read_flight_log
 
     rec = read_flight_log(px4_twin(tmp_path))
     bf = pd.read_csv(BF_LOG)
@@ -189,7 +189,7 @@ def test_the_twin_ulog_imports_at_its_rate_with_the_torque_setpoint(tmp_path):
 
 def test_a_logging_dropout_is_a_gap_the_rate_fit_leaves_out(tmp_path):
     pytest.importorskip("pyulog")
-    from quadtune.app.flight_log import read_flight_log
+    from quadtune.flightlog.source import read_flight_log
     from quadtune.identify.rate_inputs import flying_spans
 
     # longer than the rate fit's join_s (1 s): shorter silences are bridged like throttle cuts
@@ -204,9 +204,9 @@ def test_a_logging_dropout_is_a_gap_the_rate_fit_leaves_out(tmp_path):
 
 def test_px4_mix_moves_each_motor_as_the_adapter_documents():
     """u_axis per unit torque through the geometry of px4_quad_x: 0.7071 roll/pitch, 1 yaw."""
-    from quadtune.app.log_firmware import LOG_FIRMWARES
+    from quadtune.firmware.px4 import ADAPTER
 
-    px4 = LOG_FIRMWARES["px4"]
+    px4 = ADAPTER.log
     assert [px4.motor_share({})[a] for a in AXES] == pytest.approx([MIX_PX4[a] for a in AXES])
     # the same from CA_ROTOR* of a quad X with 0.2 m arms (the mix normalises the size away)
     ca = {}
@@ -218,7 +218,7 @@ def test_px4_mix_moves_each_motor_as_the_adapter_documents():
 
 def test_a_slow_px4_log_is_refused_with_how_to_log_fast(tmp_path):
     pytest.importorskip("pyulog")
-    from quadtune.app.log_tune import tune_flight_log
+    from quadtune.flightlog.tune import tune_flight_log
 
     slow = px4_twin(tmp_path, rate_scale=10)                     # 50 Hz, PX4's default profile
     with pytest.raises(InputError, match="SDLOG_PROFILE") as err:
@@ -233,7 +233,7 @@ def test_a_slow_px4_log_is_refused_with_how_to_log_fast(tmp_path):
 ])
 def test_a_px4_log_of_another_geometry_is_refused(tmp_path, extra, field, words):
     pytest.importorskip("pyulog")
-    from quadtune.app.log_tune import tune_flight_log
+    from quadtune.flightlog.tune import tune_flight_log
 
     with pytest.raises(InputError, match=words) as err:
         tune_flight_log(px4_twin(tmp_path, rate_scale=10, extra=extra), tmp_path / "out")
@@ -242,7 +242,7 @@ def test_a_px4_log_of_another_geometry_is_refused(tmp_path, extra, field, words)
 
 def test_a_px4_log_is_not_written_as_a_betaflight_file(tmp_path):
     pytest.importorskip("pyulog")
-    from quadtune.app.log_tune import tune_flight_log
+    from quadtune.flightlog.tune import tune_flight_log
 
     with pytest.raises(InputError, match="px4 log") as err:
         tune_flight_log(px4_twin(tmp_path), tmp_path / "out", firmware="betaflight@4.5")
@@ -252,9 +252,9 @@ def test_a_px4_log_is_not_written_as_a_betaflight_file(tmp_path):
 @pytest.mark.slow
 def test_px4_twin_finds_the_betaflight_plant_and_writes_px4_params_in_range(tmp_path):
     pytest.importorskip("pyulog")
-    from quadtune.app.log_firmware import LOG_FIRMWARES
-    from quadtune.app.log_tune import tune_flight_log
+    from quadtune.firmware.betaflight import ADAPTER as BETAFLIGHT
     from quadtune.firmware.px4 import ADAPTER
+    from quadtune.flightlog.tune import tune_flight_log
 
     source = bf_as_px4_limits(tmp_path)
     bf = tune_flight_log(source, tmp_path / "bf")
@@ -294,7 +294,7 @@ def test_px4_twin_finds_the_betaflight_plant_and_writes_px4_params_in_range(tmp_
         per = 1000.0 * MIX_PX4[axis] * math.pi / 180.0       # PID sum per deg/s / PX4 per rad/s
         k = rp["file_values"][f"MC_{axis.upper()}RATE_K"]
         p_px4 = k * rp["file_values"][f"MC_{axis.upper()}RATE_P"]
-        p_bf = rb["proposed_native"][axis]["p"] * LOG_FIRMWARES["betaflight"].scales(
+        p_bf = rb["proposed_native"][axis]["p"] * BETAFLIGHT.log.scales(
             {}, axis)["p"] / per
         assert p_px4 == pytest.approx(p_bf, rel=0.2), axis
     # every written value is a PX4 parameter of v1.14/v1.15's metadata, inside its range
@@ -326,7 +326,7 @@ def test_px4_twin_finds_the_betaflight_plant_and_writes_px4_params_in_range(tmp_
 def test_without_a_torque_setpoint_the_mix_scales_the_gains(tmp_path):
     """Motor outputs only: the controller units come from PX4's mix (axis command 1 per unit)."""
     pytest.importorskip("pyulog")
-    from quadtune.app.log_tune import tune_flight_log
+    from quadtune.flightlog.tune import tune_flight_log
 
     source = bf_as_px4_limits(tmp_path)
     with_torque = tune_flight_log(px4_twin(tmp_path, source=source), tmp_path / "a")

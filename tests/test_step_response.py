@@ -212,7 +212,7 @@ def test_step_metrics_need_a_step():
 
 
 def _shipped(path: Path):
-    from quadtune.app.flight_log import read_flight_log
+    from quadtune.flightlog.source import read_flight_log
     from quadtune.identify.rate_inputs import AXES, GYRO_COLUMNS
 
     if not path.is_file():

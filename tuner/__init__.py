@@ -61,7 +61,7 @@ _FACE = {
     "TuneResult": "quadtune.tuning.tune",
     "loop_margins": "quadtune.tuning.margins",
     # firmware
-    "write_formats": "quadtune.firmware.formats",
+    "write_formats": "quadtune.firmware.propose",
     "propose": "quadtune.firmware.propose",
     "read_params": "quadtune.firmware.propose",
     # report

@@ -138,8 +138,8 @@ def batch(in_dir, out_dir, *, jobs: int | None = None, scheduler=None, strict: b
         results = [_located(outcomes[group.name], out / group.name) for group in groups]
         from quadtune.app.pair_batch import compare_craft_pairs   # before/after pairs
 
-        pairs = compare_craft_pairs([g.recordings[0] for g in groups if g.kind == "single"],
-                                    out, force=force)
+        pairs = compare_craft_pairs({g.recordings[0]: out / g.name for g in groups
+                                     if g.kind == "single"}, out, force=force)
         summary = BatchSummary(groups=results, ignored=ignored, in_dir=in_root, out_dir=out,
                                strict=strict, workers=workers,
                                vehicle_files=_vehicle_files(groups, in_root), pairs=pairs)

@@ -249,15 +249,16 @@ def _cmd_batch(args) -> int:
 
 
 def _cmd_compare(args) -> int:
-    from quadtune.app.log_pair import compare_flight_logs
+    from quadtune.app.commands import compare_logs_to_folder
 
-    result = compare_flight_logs(args.log_a, args.log_b, args.out)
+    saved = compare_logs_to_folder(args.log_a, args.log_b, args.out)
+    result = saved.result
     for axis, a in result.axes.items():
         word = "undetermined" if a.agree is None else ("yes" if a.agree else "no")
         print(f"{axis:5s} model ranks as measured: {word}: {a.reason}")
     for note in result.notes:
         print(f"note: {note}")
-    print(f"wrote {', '.join(str(p) for p in result.files.values())}")
+    print(f"wrote {', '.join(str(p) for p in saved.paths.values())}")
     return 0
 
 

@@ -12,11 +12,12 @@ from pathlib import Path
 from quadtune.model import InputError, load_vehicle
 
 from quadtune.app.defaults import (DEMO_MANOEUVRE_S, DEMO_STEP_DEG, DEMO_STEP_S,
-                                   FLIGHT_LOG_SOURCES, SIMULATE_DURATION_S)
+                                   SIMULATE_DURATION_S)
 
-__all__ = ["Saved", "is_flight_log", "tune_log_to_folder", "FLIGHT_LOG_SUFFIXES", "load_recordings", "load_vehicle_file", "require_fit_columns",
-           "simulate_to_csv", "replay_to_folder", "fit_to_folder",
-           "fit_rate_to_folder", "tune_to_folder", "write_demo"]
+__all__ = ["Saved", "is_flight_log", "tune_log_to_folder", "compare_logs_to_folder",
+           "load_recordings", "load_vehicle_file", "require_fit_columns", "simulate_to_csv",
+           "replay_to_folder", "fit_to_folder", "fit_rate_to_folder", "tune_to_folder",
+           "write_demo"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -175,16 +176,17 @@ def fit_to_folder(datasets, out_dir, *, vehicle_file=None, free=None, mode: str 
 
 
 def fit_rate_to_folder(log, out_dir, *, horizon_s: float | None = None) -> Saved:
-    """Identify the rate loop of a flight log (:func:`quadtune.identify.rate_loop.fit_rate_loop`)
-    and save it (:func:`quadtune.app.flight_log.save_rate_fit`); ``horizon_s`` None: the fit's
-    default [s]."""
+    """Identify the rate loop of a flight log (:func:`quadtune.identify.rate_loop.fit_rate_loop`
+    at the log's analysis rate, :func:`quadtune.flightlog.prepare.at_fit_rate`) and save it
+    (:func:`quadtune.flightlog.source.save_rate_fit`); ``horizon_s`` None: the fit's default
+    [s]."""
     from quadtune.identify.rate_loop import fit_rate_loop
-
-    from quadtune.app.flight_log import read_flight_log, save_rate_fit
+    from quadtune.flightlog.prepare import at_fit_rate
+    from quadtune.flightlog.source import read_flight_log, save_rate_fit
 
     options = {} if horizon_s is None else {"horizon_s": horizon_s}
     _out_folder(out_dir)
-    result = fit_rate_loop(read_flight_log(log), **options)
+    result = fit_rate_loop(at_fit_rate(read_flight_log(log)), **options)
     return Saved(result=result, paths=save_rate_fit(result, out_dir))
 
 
@@ -222,39 +224,52 @@ def tune_to_folder(datasets, out_dir, *, vehicle_file=None, spec=None, payload=N
     return Saved(result=run, paths=paths)
 
 
-FLIGHT_LOG_SUFFIXES = (".bbl", ".bfl", ".ulg")
-"""Files ``quadtune tune`` takes as a flight log (tuned from the log alone)."""
-
-
 def is_flight_log(datasets) -> bool:
-    """Whether ``quadtune tune``'s arguments are one raw flight log (``.bbl``, ``.bfl``,
-    ``.ulg``), or one converted recording of a flight log (its sidecar's source)."""
-    if len(datasets) != 1:
-        return False
-    path = Path(datasets[0])
-    if path.suffix.lower() in FLIGHT_LOG_SUFFIXES:
-        return True
-    if path.suffix.lower() != ".csv" or not path.with_suffix(".toml").is_file():
-        return False
-    import tomllib
+    """Whether ``quadtune tune``'s arguments are one flight log: a raw ``.bbl``, ``.bfl`` or
+    ``.ulg``, or one converted recording of a flight log
+    (:func:`quadtune.flightlog.source.is_flight_log`)."""
+    from quadtune.flightlog.source import is_flight_log as one_flight_log
 
-    try:
-        meta = tomllib.loads(path.with_suffix(".toml").read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
-        return False
-    source = (meta.get("recording") or {}).get("source")
-    return source in FLIGHT_LOG_SOURCES   # its [vehicle] is the importer's layout, not a stand
+    return len(datasets) == 1 and one_flight_log(datasets[0])
 
 
-def tune_log_to_folder(log, out_dir, *, firmware=None, vehicle_file=None) -> Saved:
+def tune_log_to_folder(log, out_dir, *, firmware=None, vehicle_file=None, prepared=None,
+                       report: bool = True) -> Saved:
     """Tune the rate gains from a flight log alone
-    (:func:`quadtune.app.log_tune.tune_flight_log`) into ``out_dir``."""
-    from quadtune.app.log_tune import tune_flight_log
+    (:func:`quadtune.flightlog.tune.tune_flight_log`) into ``out_dir``, and render its report
+    (:func:`quadtune.report.log_report.write_log_report`)."""
+    from quadtune.flightlog.tune import tune_flight_log
 
     _out_folder(out_dir)
-    result = tune_flight_log(log, out_dir, firmware=firmware,
-                             vehicle=_vehicle(vehicle_file))
+    result = tune_flight_log(log, out_dir, firmware=firmware, vehicle=_vehicle(vehicle_file),
+                             prepared=prepared)
+    if report:
+        import dataclasses
+        import time
+
+        from quadtune.report.log_report import write_log_report
+
+        t0 = time.perf_counter()
+        result = result.with_files(**write_log_report(out_dir))
+        result = dataclasses.replace(result, stage_s={**result.stage_s,
+                                                      "report": time.perf_counter() - t0})
     return Saved(result=result, paths=dict(result.files))
+
+
+def compare_logs_to_folder(log_a, log_b, out_dir, *, report: bool = True, **options) -> Saved:
+    """Compare two flight logs of one craft (:func:`quadtune.flightlog.pair.compare_flight_logs`)
+    into ``out_dir`` and render the pair's report
+    (:func:`quadtune.report.log_report.write_pair_report`)."""
+    from quadtune.flightlog.pair import compare_flight_logs
+
+    _out_folder(out_dir)
+    result = compare_flight_logs(log_a, log_b, out_dir, **options)
+    paths = dict(result.files)
+    if report:
+        from quadtune.report.log_report import write_pair_report
+
+        paths.update(write_pair_report(out_dir))
+    return Saved(result=result, paths=paths)
 
 
 def write_demo(vehicle_file, out_dir) -> list[Path]:

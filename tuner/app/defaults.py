@@ -9,11 +9,10 @@ from __future__ import annotations
 
 __all__ = [
     "BATCH_FORMAT", "LOCK_NAME", "HASH_CHUNK_BYTES", "SHORT_HASH_CHARS", "MAX_NAME_CHARS",
-    "NOTE_MAX_CHARS", "DASK_KEY_HASH_CHARS", "TIME_DECIMALS", "FLIGHT_LOG_SOURCES",
+    "NOTE_MAX_CHARS", "DASK_KEY_HASH_CHARS", "TIME_DECIMALS",
     "WATCHDOG_PERIOD_S", "ORPHAN_EXIT_STATUS", "IGNORED_SHOWN",
-    "RATE_FIT_MIN_COLUMNS", "SIMULATE_DURATION_S", "DEMO_MANOEUVRE_S", "DEMO_STEP_DEG",
-    "DEMO_STEP_S", "LOG_TUNE_DIR", "PAIR_SCORE_HORIZON_S", "PAIR_BLOCKS", "PAIR_SIGMAS",
-    "PAIR_DIR",
+    "SIMULATE_DURATION_S", "DEMO_MANOEUVRE_S", "DEMO_STEP_DEG",
+    "DEMO_STEP_S", "LOG_TUNE_DIR", "PAIR_DIR",
 ]
 
 # ---- batch: files and formats --------------------------------------------------------------
@@ -64,14 +63,6 @@ stays readable with a folder of licences and notes; ``summary.json`` lists them 
 TIME_DECIMALS = 3
 """Wall and CPU times in ``summary.csv`` to the millisecond: finer digits are timer noise."""
 
-# ---- batch: what a recording without physical gains can still give -------------------------
-
-FLIGHT_LOG_SOURCES = ("betaflight_blackbox", "px4_ulog")
-"""``[recording].source`` values of flight logs that get a rate-loop identification."""
-
-RATE_FIT_MIN_COLUMNS = ("p", "q", "r", "cmd_1")
-"""Columns a flight log needs for the rate-loop identification: body rates and motor commands."""
-
 # ---- CLI: simulation and demo --------------------------------------------------------------
 
 SIMULATE_DURATION_S = 4.0
@@ -91,22 +82,7 @@ LOG_TUNE_DIR = "log_tune"
 """Sub-folder of a flight log's batch group with its tuning from the log (report.json, report,
 FC file when flashable)."""
 
-# ---- before/after pair of flight logs (quadtune compare, log_pair) -------------------------
-
-PAIR_SCORE_HORIZON_S = 0.3
-"""[s] the pair's score is the ITAE of the step response over its first 0.3 s: a rate loop
-settles within 0.1-0.2 s (the rate tuning's ITAE horizon), and later samples mostly carry the
-estimator's drift."""
-
-PAIR_BLOCKS = 6
-"""The flying part of a log is cut into 6 consecutive blocks whose scores give the score's
-standard error: the blocks do not overlap (the windows do, so the windows' count overstates the
-independent ones); 6 blocks of a 30-60 s log hold 9-19 deconvolution windows each (fewer
-blocks gave standard errors that swung with one block on the synthetic pair)."""
-
-PAIR_SIGMAS = 2.0
-"""Two scores differ beyond their spread when the difference exceeds 2 standard errors of the
-difference (about 95 % for normal errors)."""
+# ---- before/after pairs of flight logs (the batch's pairs/ folder) ------------------------
 
 PAIR_DIR = "pairs"
 """Folder of the batch's output with one before/after comparison per pair of logs of one craft

@@ -66,15 +66,17 @@ class GroupOutcome:
     Attributes
     ----------
     name : str
-    status : {"tuned", "identified", "failed"}
+    status : {"tuned", "identified", "refused", "failed"}
         ``"tuned"``: fitted and tuned (see ``safe`` and ``improved``); ``"identified"``:
-        rate-loop identification only (no physical gains to tune); ``"failed"``: no result.
+        rate-loop identification only (no physical gains to tune); ``"refused"``: a limit of
+        the data (a log too slow or too short for the rate fit), with what to record instead;
+        ``"failed"``: what the tool could not do (unreadable input, a numerical failure).
     recordings : list of str
         The recordings used (paths relative to the input folder).
     dropped : list of DroppedRecording
         The group's recordings that failed their checks and were left out.
     reason : str or None
-        Why the group failed, or why it was only identified.
+        Why the group failed or was refused, or why it was only identified.
     objective_before, objective_after : float or None
         The tuning objective (spec's measure and aggregate) of the current and proposed gains.
     safe, improved : bool or None

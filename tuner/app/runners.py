@@ -20,15 +20,22 @@ from pathlib import Path
 from quadtune.model import InputError, QuadtuneError
 
 from quadtune.data.atomic import write_text
-from quadtune.identify.defaults import RATE_MIN_HZ
+from quadtune.flightlog.defaults import FLIGHT_LOG_SOURCES, RATE_FIT_MIN_COLUMNS
 
-from quadtune.app.defaults import FLIGHT_LOG_SOURCES, LOG_TUNE_DIR, RATE_FIT_MIN_COLUMNS
+from quadtune.app.defaults import LOG_TUNE_DIR
 from quadtune.app.outcome import ALL_DROPPED, DroppedRecording, GroupOutcome
 from quadtune.app.tasks import GroupTask, write_record
 
-__all__ = ["run_group", "commit_group", "discard_staged", "tune_group", "identify_flight_log"]
+__all__ = ["run_group", "commit_group", "discard_staged", "tune_group", "identify_flight_log",
+           "DataLimit"]
 
 _PROCESS_LOCK = threading.Lock()   # one group at a time per process (see run_group)
+
+
+class DataLimit(InputError):
+    """A recording that reads fine but cannot give what was asked (a log too slow or too short
+    for the rate fit): the group is refused with the reason, not failed."""
+
 _NO_LOCK = "the batch that started this task no longer holds the output folder's lock"
 
 
@@ -153,7 +160,7 @@ def _compute(task: GroupTask, folder: Path) -> GroupOutcome:
                                  title=task.name)
         except Exception as report_exc:  # noqa: BLE001 - the failure itself is what matters
             _write_error(folder / "report", report_exc)
-        return task.failed(str(exc))
+        return task.refused(str(exc)) if isinstance(exc, DataLimit) else task.failed(str(exc))
     except Exception as exc:  # noqa: BLE001 - a bug or a crash of a library: report, retry later
         _write_error(folder, exc)
         return task.failed(f"{type(exc).__name__}: {exc}", retry=True)
@@ -250,11 +257,9 @@ def _culprit(exc: InputError, recs) -> int | None:
 
 
 def _report(folder: Path, pdf: bool) -> tuple[str, list]:
-    """Write the run's report when :mod:`quadtune.report.report` exists: (state, notes)."""
-    try:
-        from quadtune.report.report import write_report
-    except ImportError:
-        return "unavailable", ["report skipped: quadtune.report.report is not available"]
+    """Write the run's report: (state, notes)."""
+    from quadtune.report.report import write_report
+
     try:
         write_report(folder, pdf=pdf)
     except Exception as exc:  # noqa: BLE001 - a report problem must not lose the run
@@ -264,7 +269,12 @@ def _report(folder: Path, pdf: bool) -> tuple[str, list]:
 
 
 def identify_flight_log(task: GroupTask, folder: Path) -> GroupOutcome:
-    """A recording that cannot be tuned: rate-loop identification of a fast flight log.
+    """A recording that cannot be tuned on the stand: a flight log's rate-loop identification,
+    and its tuning from the log when the log allows (``log_tune/``).
+
+    The log is fitted once, at its analysis rate
+    (:func:`quadtune.flightlog.prepare.at_fit_rate`); ``rate_fit.json`` and the tuning's
+    ``report.json`` hold that one fit.
 
     Raises
     ------
@@ -274,8 +284,8 @@ def identify_flight_log(task: GroupTask, folder: Path) -> GroupOutcome:
     """
     from quadtune.data.recording import load_recording
     from quadtune.identify.rate_loop import fit_rate_loop
-
-    from quadtune.app.flight_log import save_rate_fit
+    from quadtune.flightlog.prepare import at_fit_rate, slow_log_hint
+    from quadtune.flightlog.source import save_rate_fit
 
     rec = load_recording(task.recordings[0])   # raises the loader's message when broken
     cannot = f"cannot tune: {task.note}"
@@ -283,16 +293,13 @@ def identify_flight_log(task: GroupTask, folder: Path) -> GroupOutcome:
     if source not in FLIGHT_LOG_SOURCES or not all(rec.has(c) for c in RATE_FIT_MIN_COLUMNS):
         raise InputError(cannot, path=rec.sidecar_path or rec.path)
     try:
-        result = fit_rate_loop(rec)
+        result = fit_rate_loop(at_fit_rate(rec))
     except InputError as exc:
         where = f" (field '{exc.field}')" if exc.field else ""
-        hint = ""
-        if source == "px4_ulog" and rec.dt > 0 and 1.0 / rec.dt < RATE_MIN_HZ:
-            from quadtune.app.log_firmware import PX4_HIGH_RATE_HINT
-
-            hint = f". To fix: {PX4_HIGH_RATE_HINT}"
-        raise InputError(f"rate-loop identification not possible{where}: {exc.message}{hint} "
-                         f"(and the stand path {cannot})", path=rec.path) from None
+        hint = slow_log_hint(rec)
+        hint = f". To fix: {hint}" if hint else ""
+        raise DataLimit(f"rate-loop identification not possible{where}: {exc.message}{hint} "
+                        f"(and the stand path {cannot})", path=rec.path) from None
     save_rate_fit(result, folder)
     tuned, not_tunable = _tune_log(rec, folder / LOG_TUNE_DIR, result)
     if tuned is not None and tuned.verdict == "FLASH":
@@ -301,24 +308,24 @@ def identify_flight_log(task: GroupTask, folder: Path) -> GroupOutcome:
         why = "refused to tune from the log: " + "; ".join(tuned.reasons[:3])
     else:
         why = f"rate-loop identification only (not tuned from the log: {not_tunable})"
-    try:
-        from quadtune.report.report import write_identification_report
+    from quadtune.report.report import write_identification_report
 
-        write_identification_report(folder, title=task.name, reason=f"{cannot}; {why}")
-    except ImportError:
-        pass
+    write_identification_report(folder, title=task.name, reason=f"{cannot}; {why}")
     status = "tuned" if tuned is not None and tuned.verdict == "FLASH" else "identified"
     return GroupOutcome(name=task.name, status=status, recordings=list(task.relative),
                         reason=why, notes=[f"rate fit: {w}" for w in result.warnings])
 
 
 def _tune_log(rec, out_dir, rate_fit):
-    """The flight log tuned on its own (:func:`quadtune.app.log_tune.tune_flight_log`, reusing
-    its rate fit): (result, "") or (None, why it cannot be tuned from the log)."""
-    from quadtune.app.log_tune import tune_flight_log
+    """The flight log tuned on its own, reusing its rate fit
+    (:func:`quadtune.app.commands.tune_log_to_folder`): (result, "") or (None, why it cannot
+    be tuned from the log)."""
+    from quadtune.flightlog.prepare import prepare_log
+
+    from quadtune.app.commands import tune_log_to_folder
 
     try:
-        return tune_flight_log(rec.path, out_dir, rate_fit=rate_fit), ""
+        prepared = prepare_log(rec, rate_fit=rate_fit)
+        return tune_log_to_folder(rec.path, out_dir, prepared=prepared).result, ""
     except InputError as exc:
         return None, exc.message
-

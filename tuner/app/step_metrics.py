@@ -7,7 +7,7 @@ from pathlib import Path
 
 from quadtune.data.atomic import write_text
 from quadtune.report.runfolder import SCHEMA
-from quadtune.report.values import jsonable
+from quadtune.data.jsonio import jsonable
 from quadtune.stand.replay import segment_metrics
 
 __all__ = ["STEADY_FROM", "step_metrics", "write_step_metrics"]

@@ -96,14 +96,15 @@ class FileEntry:
     ----------
     path : str
         Relative to the input folder (a folder not searched ends in ``/``).
-    status : {"used", "dropped", "failed", "ignored"}
+    status : {"used", "dropped", "refused", "failed", "ignored"}
         ``"used"``: a recording (table or sidecar) of a tuned or identified group, or a vehicle
-        file; ``"dropped"``: a recording left out of its group; ``"failed"``: a recording of a
-        group without a result; ``"ignored"``: not a recording.
+        file; ``"dropped"``: a recording left out of its group; ``"refused"``: a recording whose
+        data cannot give a result (the group's reason says what to record); ``"failed"``: a
+        recording of a group without a result; ``"ignored"``: not a recording.
     group : str or None
         The group (``;``-separated for a vehicle file of several).
     reason : str or None
-        Why it was dropped, failed or ignored; ``"vehicle file"`` for a vehicle file.
+        Why it was dropped, refused, failed or ignored; ``"vehicle file"`` for a vehicle file.
     """
 
     path: str
@@ -178,8 +179,8 @@ class BatchSummary:
         out = [FileEntry(path=p, status="used", group=";".join(names), reason="vehicle file")
                for p, names in self.vehicle_files.items()]
         for g in self.groups:
-            status = "failed" if g.failed else "used"
-            reason = g.reason if g.failed else None
+            status = g.status if g.status in ("failed", "refused") else "used"
+            reason = g.reason if status != "used" else None
             for rec in g.recordings:
                 out += [FileEntry(path=p, status=status, group=g.name, reason=reason)
                         for p in _with_sidecar(rec)]
@@ -227,7 +228,7 @@ class BatchSummary:
             note = "unchanged, kept" if g.skipped else ""
             if g.dropped:
                 note = join_notes(note, f"{len(g.dropped)} recording(s) left out")
-            if g.failed or g.status == "identified":
+            if g.failed or g.status in ("identified", "refused"):
                 note = join_notes(note, _first_line(g.reason or ""))
             lines.append((g.name, g.status, str(len(g.recordings)), obj, yes_no(g.safe),
                           yes_no(g.improved), note))
@@ -238,7 +239,7 @@ class BatchSummary:
         fails = self.failures
         out.append(f"{len(self.groups)} group(s): "
                    + ", ".join(f"{sum(g.status == s for g in self.groups)} {s}"
-                               for s in ("tuned", "identified", "failed"))
+                               for s in ("tuned", "identified", "refused", "failed"))
                    + f"; {self.n_skipped} kept from an earlier run; {len(fails)} failure(s)"
                    + f"; {self.wall_time_s:.1f} s")
         for f in fails:

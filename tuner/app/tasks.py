@@ -124,6 +124,11 @@ class GroupTask:
         return GroupOutcome(name=self.name, status="failed", recordings=list(self.relative),
                             reason=reason, **extra)
 
+    def refused(self, reason: str) -> GroupOutcome:
+        """A refused outcome of this task's recordings: a limit of the data, with the advice."""
+        return GroupOutcome(name=self.name, status="refused", recordings=list(self.relative),
+                            reason=reason)
+
 
 def settings_text(spec, payload) -> str:
     """Canonical text of the spec and payload: part of every group's hash."""

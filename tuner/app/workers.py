@@ -33,10 +33,8 @@ def _progress_bar(total: int, progress: bool):
     enabled = progress and total > 0 and sys.stderr.isatty()
     if not enabled:
         return None
-    try:
-        from tqdm import tqdm
-    except ImportError:
-        return None
+    from tqdm import tqdm
+
     return tqdm(total=total, unit="group", desc="quadtune batch", file=sys.stderr)
 
 

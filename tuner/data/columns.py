@@ -15,7 +15,7 @@ from quadtune.model.errors import InputError
 __all__ = [
     "ANGLE_COLUMNS", "CANONICAL_UNITS", "CMD_COLUMNS", "DATA_SUFFIXES", "FIRMWARES", "GAIN_KEYS",
     "GRAMS_FORCE_TO_N", "LOAD_COLUMNS", "RATE_COLUMNS", "SETPOINT_COLUMNS", "SOURCES",
-    "THRUST_COLUMNS", "describe_columns", "require_columns",
+    "THRUST_COLUMNS", "TORQUE_SETPOINT_COLUMNS", "describe_columns", "require_columns",
 ]
 
 ANGLE_COLUMNS = ("roll_sp", "pitch_sp", "yaw_sp", "roll", "pitch", "yaw")
@@ -28,6 +28,8 @@ THRUST_COLUMNS = tuple(f"thrust_{i}" for i in range(1, 5))
 """Per-motor thrust columns [N]."""
 CMD_COLUMNS = tuple(f"cmd_{i}" for i in range(1, 5))
 """Per-motor command columns [0..1]."""
+TORQUE_SETPOINT_COLUMNS = ("torque_roll", "torque_pitch", "torque_yaw")
+"""PX4's ``vehicle_torque_setpoint.xyz`` per axis [normalised torque setpoint, -1..1]."""
 LOAD_COLUMNS = tuple(f"load_{i}" for i in range(1, 9))
 """Raw load-cell columns [ADC counts]."""
 

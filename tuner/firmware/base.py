@@ -36,7 +36,7 @@ from quadtune.model import AXES, Gains, InputError
 
 __all__ = ["ParamSpec", "ParamRow", "Problem", "Entry", "Normalisation", "FilterStage",
            "ControllerStructure", "FirmwareFile", "GainRange", "PhysicalBounds",
-           "FirmwareAdapter", "register", "get_adapter", "parse_firmware", "known_firmwares",
+           "FirmwareAdapter", "register", "log_conventions", "parse_firmware", "known_firmwares",
            "read_key_value_file", "rows_from_entries", "rounded_values", "unique_cutoff",
            "shared_cutoff_problems", "integrator_limits", "DEFAULT_I_LIMIT_NM",
                       "DEG_PER_RAD"]
@@ -364,11 +364,15 @@ class FirmwareAdapter(ABC):
         Supported versions, oldest first; the last is the default.
     file_name : str
         Default name of the written file.
+    log : LogConventions or None
+        What this firmware's flight logs mean for tuning from them
+        (:mod:`quadtune.firmware.log_conventions`); None when quadtune does not tune from them.
     """
 
     family: str = ""
     versions: tuple = ()
     file_name: str = ""
+    log = None
 
     def version(self, version: str | None) -> str:
         """The supported version matching ``version`` (``"4.5.1"`` -> ``"4.5"``; None: newest)."""
@@ -471,9 +475,22 @@ def parse_firmware(text: str) -> tuple:
                          f"{known_firmwares()}", field="firmware") from None
 
 
-def get_adapter(family: str) -> FirmwareAdapter:
-    """The registered adapter of ``family`` (``"px4"``, ``"betaflight"``, ``"ardupilot"``)."""
-    return parse_firmware(family)[0]
+def log_conventions(family) -> "LogConventions":
+    """The flight-log conventions of the firmware that wrote a log (``[fc].firmware``).
+
+    Raises
+    ------
+    InputError
+        No registered firmware of that family reads its own logs; the message lists those that
+        do.
+    """
+    _discover()
+    adapter = _REGISTRY.get(family) if isinstance(family, str) else None
+    if adapter is None or adapter.log is None:
+        known = sorted(a.family for a in _REGISTRY.values() if a.log is not None)
+        raise InputError(f"tuning from a log needs a log of {' or '.join(known)}, found "
+                         f"firmware {family!r}", field="fc.firmware")
+    return adapter.log
 
 
 # -- shared helpers --------------------------------------------------------------------------

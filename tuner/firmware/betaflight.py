@@ -45,13 +45,14 @@ from quadtune.model import AXES, AxisGains, Gains, InputError
 
 from quadtune.data.revision import firmware_version
 
+from quadtune.firmware.log_conventions import FlownGains, LogConventions
 from quadtune.firmware.base import (
     DEG_PER_RAD, ControllerStructure, Entry, FilterStage, FirmwareAdapter, GainRange,
     Normalisation, ParamSpec, PhysicalBounds, Problem, register, shared_cutoff_problems, unique_cutoff)
 from quadtune.firmware.thrust import hover_thrust_per_motor, linear_span
 
-__all__ = ["BetaflightAdapter", "BF_SCALES", "YAW_I_FACTOR", "PID_MIXER_SCALING",
-           "values_from_header", "ADAPTER"]
+__all__ = ["BetaflightAdapter", "BetaflightLog", "BF_SCALES", "YAW_I_FACTOR",
+           "PID_MIXER_SCALING", "ADAPTER"]
 
 BF_SCALES = {"p": 0.032029, "i": 0.244381, "d": 0.000529, "f": 0.013754}
 """pid.h PTERM_SCALE, ITERM_SCALE, DTERM_SCALE, FEEDFORWARD_SCALE (F per 100 of f_*)."""
@@ -70,6 +71,9 @@ _ITERM_LIMIT = 400      # iterm_limit default, PID-sum units (not written)
 _YAW_LOWPASS_HZ = 100.0  # yaw_lowpass_hz default (PT1 on yaw P; not written)
 _PROFILES = 4           # PID_PROFILE_COUNT (4.3+)
 _SET = re.compile(r"^set\s+(\w+)\s*=\s*(-?\d+(?:\.\d+)?)\s*$")
+_FILTER_KINDS = {0: "pt1", 1: "biquad", 2: "pt2", 3: "pt3"}   # filter.h lowpassFilterType_e
+_ANGLE_P_FLOWN = 5.0    # [1/s] angle_level_strength 50, the default (a log does not identify it)
+_PIDSUM_LIMIT = {"roll": 500.0, "pitch": 500.0, "yaw": 400.0}   # pid.h PIDSUM_LIMIT(_YAW), 4.x
 _NAMES_42 = {           # 4.2 CLI name -> the 4.3+ name this module reads internally
     "dterm_lowpass_type": "dterm_lpf1_type", "dterm_lowpass_hz": "dterm_lpf1_static_hz",
     "dyn_lpf_dterm_min_hz": "dterm_lpf1_dyn_min_hz",
@@ -85,47 +89,15 @@ def _word(name):
     return ParamSpec(name=name, kind="enum")
 
 
-def values_from_header(header: dict) -> dict:
-    """CLI-named values from a blackbox log header (``rollPID`` = [p, i, d], ``ff_weight`` /
-    ``feedforward_weight``, ``d_min`` / ``d_max``, D-term filter fields, 4.2 .. 2025 names)."""
-    out = {}
-    for axis in AXES:
-        pid = header.get(f"{axis}PID")
-        if pid:
-            out[f"p_{axis}"], out[f"i_{axis}"], out[f"d_{axis}"] = map(float, pid[:3])
-    ff = header.get("feedforward_weight") or header.get("ff_weight")
-    for key, cli in (("d_min", "d_min"), ("d_max", "d_max")):
-        if header.get(key) is not None:
-            for axis, v in zip(AXES, header[key]):
-                out[f"{cli}_{axis}"] = float(v)
-    if ff:
-        for axis, v in zip(AXES, ff):
-            out[f"f_{axis}"] = float(v)
-    static = header.get("dterm_lpf1_static_hz", header.get("dterm_lowpass_hz"))
-    dyn = header.get("dterm_lpf1_dyn_hz", header.get("dterm_lowpass_dyn_hz"))
-    if static is not None:
-        out["dterm_lpf1_static_hz"] = float(static)
-    if dyn:
-        out["dterm_lpf1_dyn_min_hz"], out["dterm_lpf1_dyn_max_hz"] = map(float, dyn[:2])
-    lpf2 = header.get("dterm_lpf2_static_hz", header.get("dterm_lowpass2_hz"))
-    if lpf2 is not None:
-        out["dterm_lpf2_static_hz"] = float(lpf2)
-    ftype = header.get("dterm_lpf1_type", header.get("dterm_filter_type"))
-    if ftype is not None:
-        out["dterm_lpf1_type"] = float(ftype)
-    for key in ("yaw_lowpass_hz", "iterm_limit", "pidsum_limit", "pidsum_limit_yaw",
-                "thrust_linear", "tpa_rate", "tpa_breakpoint"):
-        if header.get(key) is not None:
-            out[key] = float(header[key])
-    return out
-
-
 class BetaflightAdapter(FirmwareAdapter):
     """Betaflight PID profile; see the module docstring for sources."""
 
     family = "betaflight"
     versions = ("4.2", "4.3", "4.4", "4.5", "2025.12")
     file_name = "betaflight_cli.txt"
+
+    def __init__(self):
+        self.log = BetaflightLog(self)
 
     def version_of_log(self, revision: str) -> str:
         """The supported version of a blackbox header's ``Firmware revision`` (``"Betaflight
@@ -192,7 +164,7 @@ class BetaflightAdapter(FirmwareAdapter):
         params = _canonical(params or {})
         dyn_min = params.get("dterm_lpf1_dyn_min_hz", 0.0)
         dyn = (dyn_min, params.get("dterm_lpf1_dyn_max_hz", 2 * dyn_min)) if dyn_min else None
-        kind = {0: "pt1", 1: "biquad", 2: "pt2", 3: "pt3"}.get(int(params.get("dterm_lpf1_type", 0)))
+        kind = _FILTER_KINDS.get(int(params.get("dterm_lpf1_type", 0)))
         d_filters = (FilterStage(kind=kind, cutoff_hz=params.get("dterm_lpf1_static_hz", 0.0),
                                  parameter="dterm_lpf1_static_hz", dynamic_hz=dyn),
                      FilterStage(kind="pt1", cutoff_hz=params.get("dterm_lpf2_static_hz", 0.0),
@@ -318,6 +290,92 @@ class BetaflightAdapter(FirmwareAdapter):
                                            parameter=cutoff_name)
             out[axis] = box
         return PhysicalBounds(firmware=f"betaflight@{version}", **out)
+
+
+class BetaflightLog(LogConventions):
+    """Betaflight blackbox logs: the controller units are the PID sum, its terms logged as
+    ``term_[pidf]_<axis>`` (``axisP/I/D/F``); the gains ``p_roll`` ... of ``[fc.native]`` (the
+    importer's names, :func:`quadtune.data.importers.betaflight.native_gains`) scaled by
+    :data:`BF_SCALES` (``pid.h``, ``pid_init.c``); the mixer input is ``pidSum / 1000``
+    (``mixer.c``)."""
+
+    family = "betaflight"
+    name = "Betaflight"
+    default_firmware = "betaflight@4.3"
+    gain_key = "p_roll"
+    output_name = "PID sum"
+
+    def __init__(self, adapter):
+        self.adapter = adapter
+
+    @staticmethod
+    def _scales(axis):
+        return {k: BF_SCALES[k] * (YAW_I_FACTOR if (k == "i" and axis == "yaw") else 1.0)
+                for k in ("p", "i", "d")}
+
+    def scales(self, native, axis):
+        return self._scales(axis)
+
+    def flown(self, native, axis):
+        s = self._scales(axis)
+        return FlownGains(kp=native.get(f"p_{axis}", 0) * s["p"],
+                          ki=native.get(f"i_{axis}", 0) * s["i"],
+                          kd=native.get(f"d_{axis}", 0) * s["d"],
+                          kf=native.get(f"f_{axis}", 0) * BF_SCALES["f"] / 100.0,
+                          d_filter=self.d_filter(native))
+
+    def flown_native(self, native, axis):
+        return {k: native.get(f"{k}_{axis}", 0) for k in "pidf"}
+
+    def output(self, rec, axis):
+        """The PID sum: the logged ``axisP/I/D/F`` of ``axis`` added (None when none is
+        logged)."""
+        terms = [rec.data[c].to_numpy(float) for c in (f"term_{x}_{axis}" for x in "pidf")
+                 if c in rec.data]
+        return sum(terms) if terms else None
+
+    def dterm(self, rec, axis):
+        c = f"term_d_{axis}"
+        return rec.data[c].to_numpy(float) if c in rec.data else None
+
+    def d_filter(self, native):
+        """The flown D-term low-pass stages from the log header (the dynamic low end when the
+        dynamic LPF is on: it acts at hover)."""
+        lpf1 = native.get("dterm_lowpass_dyn_min_hz", 0) or native.get("dterm_lowpass_hz", 0) or 0
+        lpf2 = native.get("dterm_lowpass2_hz", 0) or 0
+        k1 = _FILTER_KINDS.get(int(native.get("dterm_filter_type", 0)), "pt1")
+        k2 = _FILTER_KINDS.get(int(native.get("dterm_filter2_type", 0)), "pt1")
+        return tuple(s for s in ((k1, float(lpf1)), (k2, float(lpf2))) if s[1] > 0)
+
+    def output_limit(self, native, axis):
+        """``pidsum_limit`` / ``pidsum_limit_yaw`` of the header, else their 4.x defaults
+        (``pid.h`` ``PIDSUM_LIMIT`` 500, ``PIDSUM_LIMIT_YAW`` 400)."""
+        return float(native.get("pidsum_limit_yaw" if axis == "yaw" else "pidsum_limit",
+                                _PIDSUM_LIMIT[axis]))
+
+    def physical_scale(self, axis, term, norm):
+        return self.adapter.scale(axis, term, norm)
+
+    def to_native(self, tuned):
+        return dict(tuned)                      # the tuner's units are Betaflight's
+
+    def angle_p(self, native, axis):
+        return _ANGLE_P_FLOWN
+
+    def default_for(self, fc):
+        """The log's own version when the adapter writes it (4.2 names for a 4.2 log), else the
+        oldest it writes."""
+        try:
+            return f"betaflight@{self.adapter.version_of_log(fc.get('firmware_version', ''))}"
+        except InputError:
+            return self.default_firmware
+
+    def version_problem(self, fc, firmware):
+        version = str(fc.get("firmware_version", ""))
+        if version and firmware.split("@")[1] not in version:
+            return (f"the log is from {version}; the file uses {firmware} parameter names: "
+                    "update the firmware or pass the matching --firmware")
+        return None
 
 
 def _canonical(values: dict) -> dict:

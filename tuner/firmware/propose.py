@@ -7,7 +7,8 @@
 * :func:`physical_gains_of` - the gains the written (rounded) file flies;
 * :func:`physical_bounds` - each gain's representable range in physical units (for NLP bounds);
 * :func:`controller_structure`, :func:`normalisation` - what runs, and torque per command;
-* :func:`read_params` - a parameter file of any supported firmware.
+* :func:`read_params` - a parameter file of any supported firmware;
+* :func:`write_formats` - one file per firmware family for a set of gains.
 
 The firmware is named ``"family@version"`` (``"betaflight@4.5"``, ``"px4@1.15"``,
 ``"ardupilot@4.5"``); see :func:`~quadtune.firmware.base.known_firmwares`.
@@ -20,10 +21,10 @@ from quadtune.model import AXES, Gains
 from quadtune.firmware.base import (
     ControllerStructure, FirmwareFile, Normalisation, PhysicalBounds, parse_firmware,
     rounded_values, rows_from_entries)
-from quadtune.firmware.defaults import BETAFLIGHT_PROFILE
+from quadtune.firmware.defaults import BETAFLIGHT_PROFILE, DEFAULT_FIRMWARES
 
 __all__ = ["propose", "physical_gains_of", "physical_bounds", "controller_structure",
-           "normalisation", "read_params"]
+           "normalisation", "read_params", "write_formats"]
 
 
 def normalisation(vehicle, firmware: str, params: dict | None = None,
@@ -148,3 +149,37 @@ def read_params(path, firmware: str) -> dict:
     """
     adapter, _ = parse_firmware(firmware)
     return adapter.read(path)
+
+
+def write_formats(gains: Gains, vehicle, out_dir, note: str = "",
+                  firmwares=DEFAULT_FIRMWARES) -> dict:
+    """Write ``gains`` as each firmware's parameter file into ``out_dir`` (each file as
+    :func:`propose` makes it, with its checks in its header).
+
+    A tuning run writes the files its tuning checked (:mod:`quadtune.tuning.firmware_check`);
+    this is for gains from elsewhere, e.g. a lab script's.
+
+    Parameters
+    ----------
+    gains : Gains
+        Physical gains.
+    vehicle : Vehicle
+        The nominal vehicle (the FC's configuration).
+    out_dir : path-like
+    note : str
+        One line for the files' headers.
+    firmwares : sequence of str
+        ``"family@version"`` of each file (default: the newest of each family).
+
+    Returns
+    -------
+    dict
+        ``{family: path}`` of the parameter files, plus ``{stem: path}`` for each extra file
+        (PX4's ``param set`` script as ``"px4_param_set"``).
+    """
+    out = {}
+    for firmware in firmwares:
+        file = propose(vehicle, gains, firmware, note=note)
+        for fname, path in file.write(out_dir).items():
+            out[file.firmware if fname == file.file_name else fname.rsplit(".", 1)[0]] = path
+    return out

@@ -26,17 +26,22 @@ Motor thrust model: ``src/lib/mixer_module/functions/FunctionMotors.hpp`` (``THR
 from __future__ import annotations
 
 import re
+from dataclasses import replace
 
 import numpy as np
 
-from quadtune.model import AXES, AxisGains, Gains
+from quadtune.model import AXES, AxisGains, Gains, InputError
+from quadtune.model.geometry import allocation_matrix, get_layout, rotor_positions
 
+from quadtune.data.columns import TORQUE_SETPOINT_COLUMNS
+
+from quadtune.firmware.log_conventions import FlownGains, LogConventions
 from quadtune.firmware.base import (
-    ControllerStructure, Entry, FilterStage, FirmwareAdapter, GainRange, Normalisation,
+    DEG_PER_RAD, ControllerStructure, Entry, FilterStage, FirmwareAdapter, GainRange, Normalisation,
     ParamSpec, PhysicalBounds, read_key_value_file, integrator_limits, register, shared_cutoff_problems, unique_cutoff)
 from quadtune.firmware.thrust import ThrustCurve, hover_thrust_per_motor, linear_span
 
-__all__ = ["Px4Adapter", "px4_normalised_mix", "ADAPTER"]
+__all__ = ["Px4Adapter", "Px4Log", "px4_normalised_mix", "HIGH_RATE_HINT", "ADAPTER"]
 
 _RATE = {"roll": "MC_ROLLRATE", "pitch": "MC_PITCHRATE", "yaw": "MC_YAWRATE"}
 _INT_LIM = {"roll": "MC_RR_INT_LIM", "pitch": "MC_PR_INT_LIM", "yaw": "MC_YR_INT_LIM"}
@@ -50,6 +55,15 @@ _K_STEP = 0.0005
 _ZERO_ENTRY = 1e-3       # PX4 zeroes |mix| entries below this (normalizeControlAllocationMatrix)
 _DEFAULT_GYRO_CUTOFF_HZ = 40.0   # IMU_GYRO_CUTOFF default (2nd-order Butterworth)
 _DEFAULT_INT_LIM = 0.30          # MC_*R_INT_LIM default [torque setpoint]
+_DEFAULT_DGYRO_CUTOFF_HZ = 30.0  # IMU_DGYRO_CUTOFF default (imu_gyro_parameters.c, v1.14)
+_ANGLE_DEFAULT = {"roll": 6.5, "pitch": 6.5, "yaw": 2.8}   # mc_att_control_params.c defaults
+_LOG_UNIT = {"p": 1e-4, "i": 1e-4, "d": 1e-5}   # PX4 value per tuner unit (K folded in)
+_OUTPUT_LIMIT = 1000.0   # x m_axis: a unit torque setpoint is the allocator's whole range
+_PER_RAD = 1000.0 / DEG_PER_RAD   # controller units per (torque_sp per rad/s), per deg/s
+HIGH_RATE_HINT = ("log with SDLOG_PROFILE bit 4 'High rate' (+16: vehicle_angular_velocity, "
+                  "vehicle_torque_setpoint and actuator_motors at the logger's full rate, "
+                  "~250 Hz) or bit 3 'System identification' (+8), reboot, and fly again")
+"""What a pilot does about a PX4 log too slow for the rate fit (logger ``params.c``)."""
 _LINE = re.compile(r"^\s*\S+\s+\S+\s+(\w+)\s+(\S+)(?:\s+\S+)?\s*$")
 
 
@@ -90,6 +104,9 @@ class Px4Adapter(FirmwareAdapter):
     family = "px4"
     versions = ("1.12", "1.13", "1.14", "1.15", "1.16")
     file_name = "px4.params"
+
+    def __init__(self):
+        self.log = Px4Log(self)
 
     # -- normalisation ------------------------------------------------------------------
     def normalisation(self, vehicle, version, params=None, thrust_curve=None):
@@ -231,7 +248,7 @@ class Px4Adapter(FirmwareAdapter):
     def gains_from(self, values, norm, version, fallback=None):
         axes = []
         cutoff = float(values.get("IMU_DGYRO_CUTOFF", 0.0)) or (
-            fallback.roll.d_cutoff_hz if fallback else 30.0)
+            fallback.roll.d_cutoff_hz if fallback else _DEFAULT_DGYRO_CUTOFF_HZ)
         for axis in AXES:
             r, tau = _RATE[axis], norm.torque_per_command[axis]
             k = float(values.get(f"{r}_K", 1.0))
@@ -260,6 +277,178 @@ class Px4Adapter(FirmwareAdapter):
             box["d_cutoff_hz"] = GainRange(low=0.0, high=1000.0, parameter="IMU_DGYRO_CUTOFF")
             out[axis] = box
         return PhysicalBounds(firmware=f"px4@{version}", **out)
+
+
+class Px4Log(LogConventions):
+    """PX4 v1.14/v1.15 ULogs, ``src/lib/rate_control/rate_control.cpp`` with the gains set in
+    ``src/modules/mc_rate_control/MulticopterRateControl.cpp``:
+    ``torque_sp = K (P e + I int e - D d(omega)/dt) + FF omega_sp`` in rad/s, normalised torque
+    (``vehicle_torque_setpoint.xyz``, -1..1, the control allocator's input).
+
+    Controller units are ``1000 m_axis torque_sp`` with ``m_axis`` the axis command per unit
+    torque through PX4's normalised mix (0.7071 roll and pitch, 1 yaw on a quad X,
+    :meth:`motor_share`): the same motor differential as Betaflight's PID sum, so the tuner's
+    limits and steps in PID-sum units mean the same motor motion on both firmwares;
+    ``kp = 1000 m_axis K P pi / 180`` per deg/s. The D input is the gyro after its notch and
+    ``IMU_GYRO_CUTOFF`` filters (the signal logged as ``vehicle_angular_velocity``),
+    differentiated per sample and low-passed first-order (``AlphaFilter``) at
+    ``IMU_DGYRO_CUTOFF`` (``src/modules/sensors/vehicle_angular_velocity/
+    VehicleAngularVelocity.cpp`` ``FilterAngularAcceleration``, ``.hpp``
+    ``_lp_filter_acceleration`` at PX4-Autopilot commit 85e60904): the tuner's D on the logged
+    gyro through a PT1. The gyro filters' lag is in the rate fit's delay. PX4's FF acts on the
+    rate setpoint itself (not its derivative, as Betaflight's), so it is not in the tuner's
+    model: the flown FF is kept in the file and said so. The tuner's units are ``1e-4`` of PX4's
+    P and I and ``1e-5`` of D (``K`` folded in) so that its whole-unit rounding is finer than
+    the metadata's increments (0.01, 0.01, 0.0005 in ``mc_rate_control_params.c``, commit
+    00ba1d75); :func:`quadtune.firmware.propose.propose` then splits ``K x P`` into
+    ``MC_*RATE_K`` and ``MC_*RATE_P`` inside their ranges.
+    """
+
+    family = "px4"
+    name = "PX4"
+    default_firmware = "px4@1.15"
+    gain_key = "MC_ROLLRATE_P"
+    output_name = ("1000 x m_axis x normalised torque setpoint (vehicle_torque_setpoint; m_axis "
+                   "the axis command per unit torque of PX4's mix): a PID sum's motor motion")
+    tuner_unit = dict(_LOG_UNIT)
+
+    def __init__(self, adapter):
+        self.adapter = adapter
+
+    def default_for(self, fc):
+        """The log's own release when the adapter writes it (``Px4Adapter.versions``)."""
+        release = ".".join(str(fc.get("firmware_version", "")).lstrip("v").split(".")[:2])
+        return f"px4@{release}" if release in self.adapter.versions else self.default_firmware
+
+    def check(self, rec, path):
+        super().check(rec, path)
+        self._check_geometry(rec.meta["fc"]["native"], rec.layout, path)
+
+    @staticmethod
+    def _check_geometry(native, layout, path):
+        """The log's ``CA_ROTOR*`` must be the layout's: corners and spin (``KM > 0``: CCW)."""
+        count = native.get("CA_ROTOR_COUNT")
+        lay = get_layout(layout or "px4_quad_x")
+        if count is not None and int(count) != lay.n_motors:
+            raise InputError(f"the log's CA_ROTOR_COUNT is {int(count)}; tuning from a PX4 log "
+                             f"knows the {lay.n_motors}-rotor layout '{lay.name}' only",
+                             path=path, field="CA_ROTOR_COUNT")
+        for i, ((x, y), spin) in enumerate(zip(lay.directions, lay.spins)):
+            keys = [f"CA_ROTOR{i}_{c}" for c in ("PX", "PY", "KM")]
+            if not all(k in native for k in keys):
+                continue
+            px, py, km = (float(native[k]) for k in keys)
+            if np.sign(px) != np.sign(x) or np.sign(py) != np.sign(y) or np.sign(km) != spin:
+                raise InputError(
+                    f"rotor {i} is at ({px:g}, {py:g}) m with KM {km:g} in the log, not at the "
+                    f"{'front' if x > 0 else 'rear'}-{'right' if y > 0 else 'left'} corner "
+                    f"spinning {'CCW' if spin > 0 else 'CW'} as in '{lay.name}': set the "
+                    "airframe's CA_ROTOR* as the motors are, or this is not a quad X",
+                    path=path, field=keys[0])
+
+    @staticmethod
+    def _gain(native, axis, term, default=0.0):
+        return float(native.get(f"{_RATE[axis]}_{term}", default))
+
+    @staticmethod
+    def motor_share(native: dict) -> dict:
+        """``m_axis``: the axis command (``axis_commands`` of ``px4_quad_x``) per unit torque
+        setpoint through PX4's normalised mix (:func:`px4_normalised_mix`) of the log's
+        ``CA_ROTOR*``, or of the layout's geometry without them: 0.7071 roll and pitch, 1 yaw
+        on a quad X.
+
+        Parameters
+        ----------
+        native : dict
+            The log's ``[fc.native]``.
+        """
+        lay = get_layout("px4_quad_x")
+        pos = rotor_positions(lay, 1.0)
+        keys = [[f"CA_ROTOR{i}_{c}" for c in ("PX", "PY", "KM")] for i in range(lay.n_motors)]
+        if all(k in native for row in keys for k in row):
+            ca = np.array([[float(native[k]) for k in row] for row in keys])
+            mix = px4_normalised_mix(ca[:, :2], ca[:, 2])
+        else:
+            mix = px4_normalised_mix(pos[:, :2], 0.05 * np.asarray(lay.spins, float))
+        alloc = allocation_matrix(pos, lay.spins, 1.0)
+        return {axis: float(alloc[k + 1] @ mix[:, k] / np.abs(alloc[k + 1]).sum())
+                for k, axis in enumerate(AXES)}
+
+    def scales(self, native, axis):
+        m = self.motor_share(native)[axis]
+        return {k: _LOG_UNIT[k] * _PER_RAD * m for k in ("p", "i", "d")}
+
+    def flown(self, native, axis):
+        k = self._gain(native, axis, "K", 1.0) * _PER_RAD * self.motor_share(native)[axis]
+        return FlownGains(kp=k * self._gain(native, axis, "P"),
+                          ki=k * self._gain(native, axis, "I"),
+                          kd=k * self._gain(native, axis, "D"), kf=0.0,
+                          d_filter=self.d_filter(native))
+
+    def flown_native(self, native, axis):
+        return {t.lower(): self._gain(native, axis, t, 1.0 if t == "K" else 0.0)
+                for t in ("P", "I", "D", "FF", "K")}
+
+    def output(self, rec, axis):
+        c = TORQUE_SETPOINT_COLUMNS[AXES.index(axis)]
+        if c not in rec.data:
+            return None
+        m = self.motor_share(rec.meta.get("fc", {}).get("native", {}))[axis]
+        return 1000.0 * m * rec.data[c].to_numpy(float)
+
+    def d_filter(self, native):
+        cutoff = float(native.get("IMU_DGYRO_CUTOFF", _DEFAULT_DGYRO_CUTOFF_HZ))
+        return (("pt1", cutoff),) if cutoff > 0 else ()
+
+    def proposed_filter(self, native):
+        return self.d_filter(native) or (("pt1", _DEFAULT_DGYRO_CUTOFF_HZ),)
+
+    def output_limit(self, native, axis):
+        return _OUTPUT_LIMIT * self.motor_share(native)[axis]
+
+    def physical_scale(self, axis, term, norm):
+        return norm.torque_per_command[axis]    # K x P [torque_sp per rad/s] x N m per unit
+
+    def angle_p(self, native, axis):
+        return float(native.get(_ANGLE[axis], _ANGLE_DEFAULT[axis]))
+
+    def rate_ff(self, native, axis, norm):
+        return self._gain(native, axis, "FF") * norm.torque_per_command[axis]
+
+    def params(self, native):
+        return {k: v for k, v in native.items() if k.startswith(("CA_", "THR_MDL_FAC"))} or None
+
+    def vehicle_for_file(self, vehicle, native, norm):
+        """The log's ``MC_*R_INT_LIM`` [torque setpoint] kept (the file writes the vehicle's
+        ``[fc] i_limit_nm`` over the torque per unit setpoint)."""
+        limits = [native.get(_INT_LIM[a]) for a in AXES]
+        if any(v is None for v in limits):
+            return vehicle
+        i_limit = [float(v) * norm.torque_per_command[a] for v, a in zip(limits, AXES)]
+        return replace(vehicle, fc={**vehicle.fc, "i_limit_nm": i_limit})
+
+    def version_problem(self, fc, firmware):
+        version = str(fc.get("firmware_version", ""))
+        wanted = firmware.split("@")[1]
+        if version and not (version.lstrip("v") + ".").startswith(wanted + "."):
+            return (f"the log is from PX4 {version}; the file is for {firmware}: pass the "
+                    "matching --firmware")
+        return None
+
+    def notes(self, native):
+        out = []
+        if any(self._gain(native, a, "FF") for a in AXES):
+            out.append("MC_*RATE_FF (feed-forward on the rate setpoint) is not in the model: "
+                       "the predicted response of the flown gains leaves it out; the file keeps it")
+        return out
+
+    def command_per_output(self, rec, layout):
+        """1 on every axis: the controller units are the axis command through PX4's mix
+        (:meth:`motor_share`), so without a logged torque setpoint the mix is taken as it is."""
+        return {axis: 1.0 for axis in AXES}
+
+    def slow_log_hint(self):
+        return HIGH_RATE_HINT
 
 
 ADAPTER = register(Px4Adapter())

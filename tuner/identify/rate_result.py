@@ -133,6 +133,25 @@ class AxisRateFit:
                 "converged": self.converged, "iterations": self.iterations,
                 "warnings": list(self.warnings)}
 
+    @classmethod
+    def from_dict(cls, d: dict) -> "AxisRateFit":
+        """The fit of one axis as :meth:`to_dict` stored it (None read back as NaN)."""
+        par = d["parameters"]
+        return cls(axis=d["axis"], values={n: float(par[n]["value"]) for n in PARAMETERS},
+                   stderr={n: _float(par[n]["stderr"]) for n in PARAMETERS},
+                   stderr_robust={n: _float(par[n]["stderr_robust"]) for n in PARAMETERS},
+                   correlation={a: {b: float(v) for b, v in row.items()}
+                                for a, row in d["correlation"].items()},
+                   free=tuple(d["free"]), fit_percent=_float(d["fit_percent"]),
+                   zero_order_percent=_float(d["zero_order_percent"]),
+                   fit_percent_train=_float(d["fit_percent_train"]),
+                   zero_order_percent_train=_float(d["zero_order_percent_train"]),
+                   rms=_float(d["rms_deg_s"]), rms_zero_order=_float(d["rms_zero_order_deg_s"]),
+                   windows_fit=int(d["windows_fit"]),
+                   windows_validation=int(d["windows_validation"]),
+                   converged=bool(d["converged"]), iterations=int(d["iterations"]),
+                   warnings=tuple(d["warnings"]))
+
 
 @dataclass(frozen=True, kw_only=True)
 class RateTrace:
@@ -217,6 +236,24 @@ class RateFitResult:
                 "flying_s": [list(s) for s in self.flying_s], "split_s": self.split_s,
                 "settings": dict(self.settings), "wall_time_s": self.wall_time_s,
                 "axes": {axis: fit.to_dict() for axis, fit in self.axes.items()}}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "RateFitResult":
+        """The fit as :meth:`to_dict` stored it (``rate_fit.json``), without the plot's traces.
+
+        Raises
+        ------
+        KeyError, TypeError, ValueError
+            ``d`` is not such a record.
+        """
+        return cls(axes={axis: AxisRateFit.from_dict(a) for axis, a in d["axes"].items()},
+                   source=d["source"], layout=d["layout"], log_rate_hz=float(d["log_rate_hz"]),
+                   resampled=bool(d["resampled"]), horizon_s=float(d["horizon_s"]),
+                   horizon_samples=int(d["horizon_samples"]),
+                   fit_fraction=float(d["fit_fraction"]),
+                   flying_s=[tuple(map(float, s)) for s in d["flying_s"]],
+                   split_s=float(d["split_s"]), settings=dict(d["settings"]),
+                   wall_time_s=float(d["wall_time_s"]))
 
     def to_pandas(self):
         """One row per axis: parameters, their standard errors, the lag, fit percentages."""
@@ -305,4 +342,8 @@ def _busiest(tr: RateTrace, length: float, h: int) -> tuple[int, int]:
 
 def _json(value: float):
     return value if math.isfinite(value) else None
+
+
+def _float(value) -> float:
+    return math.nan if value is None else float(value)
 

@@ -154,11 +154,9 @@ def _read_csv(run: RunData, name: str, columns, missing_note: str):
 
 def _fc_values(fmt_key: str, path: Path) -> dict:
     """The one place that reads an FC parameter file (to name what changed in it)."""
-    from quadtune.firmware.formats import read_ardupilot_params, read_betaflight_cli, read_px4_params
+    from quadtune.firmware.propose import read_params
 
-    readers = {"px4": read_px4_params, "betaflight": read_betaflight_cli,
-               "ardupilot": read_ardupilot_params}
-    return readers[fmt_key](path)
+    return read_params(path, fmt_key)
 
 
 def _changed_fc_reason(run: RunData, info: rf.FirmwareRounding) -> str:

@@ -20,7 +20,7 @@ class IndexRow:
     name : str
         Group name (the link text).
     status : str
-        ``tuned``, ``identified``, ``failed``, ... (also the row's CSS class).
+        ``tuned``, ``identified``, ``refused``, ``failed`` (also the row's CSS class).
     link : str or None
         Relative href of the group's report (or folder, or PNG); None: no link.
     n_recordings : int

@@ -38,7 +38,7 @@ from quadtune.report.pages import write_failure_report, write_identification_rep
 from quadtune.report.pdf import write_pdf
 from quadtune.report.runfolder import REPORT_DIR
 from quadtune.report.tables import build_tables
-from quadtune.report.values import jsonable
+from quadtune.data.jsonio import jsonable
 
 __all__ = ["write_report", "REPORT_DIR", "write_identification_report", "write_failure_report"]
 

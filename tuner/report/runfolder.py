@@ -19,7 +19,8 @@ from pathlib import Path
 
 from quadtune.model import InputError
 
-from quadtune.report.values import jsonable, num
+from quadtune.data.jsonio import jsonable
+from quadtune.report.values import num
 
 __all__ = ["SCHEMA", "RUN_JSON", "RESULT_JSON", "GAINS_JSON", "VERDICT_JSON", "FIRMWARE_JSON",
            "STEP_METRICS_JSON", "STEPS_CSV", "BODE_CSV", "PARAMS_JSON", "REFERENCE_PNG",

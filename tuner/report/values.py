@@ -1,14 +1,14 @@
-"""Numbers of a run folder as JSON stores them, and as the report shows them."""
+"""Numbers of a run folder as JSON stores them (:mod:`quadtune.data.jsonio`), and as the
+report shows them."""
 
 from __future__ import annotations
 
 import math
 import re
-from pathlib import Path
 
 import numpy as np
 
-__all__ = ["num", "fmt", "jsonable", "slug"]
+__all__ = ["num", "fmt", "slug"]
 
 
 def num(v) -> float:
@@ -44,25 +44,6 @@ def fmt(v, digits: int = 4) -> str:
     if abs(x) < 1e-12:  # round-off of a zero
         return "0"
     return f"{x:.{digits}g}"
-
-
-def jsonable(o):
-    """``o`` with JSON-safe values: numpy scalars as Python numbers, inf as "inf"/"-inf",
-    nan as None, paths as strings."""
-    if isinstance(o, dict):
-        return {str(k): jsonable(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [jsonable(v) for v in o]
-    if isinstance(o, (bool, np.bool_)):
-        return bool(o)
-    if isinstance(o, (int, np.integer)):
-        return int(o)
-    if isinstance(o, (float, np.floating)):
-        x = float(o)
-        return x if math.isfinite(x) else (None if math.isnan(x) else ("inf" if x > 0 else "-inf"))
-    if isinstance(o, Path):
-        return str(o)
-    return o
 
 
 def slug(name) -> str:

@@ -39,6 +39,7 @@ import pandas as pd
 
 from quadtune.model.errors import InputError
 
+from quadtune.data.columns import TORQUE_SETPOINT_COLUMNS
 from quadtune.data.defaults import PWM_RANGE_US, PX4_MIN_OVERLAP, QUATERNION_NORM_TOLERANCE
 from quadtune.data.importers.registry import Importer, register, require_magic
 from quadtune.data.table import Recording, find_gaps
@@ -142,8 +143,7 @@ def read_ulog(path: str | os.PathLike, *, rate_hz: float | None = None) -> Recor
     if torque is not None and _has(torque, "xyz[0]", "xyz[1]", "xyz[2]"):
         values = _stack(torque, ["xyz[0]", "xyz[1]", "xyz[2]"])
         series.append(("torque_setpoint", torque["timestamp"],
-                       {"torque_roll": values[:, 0], "torque_pitch": values[:, 1],
-                        "torque_yaw": values[:, 2]}))
+                       dict(zip(TORQUE_SETPOINT_COLUMNS, values.T))))
         used["torque_setpoint"] = "vehicle_torque_setpoint.xyz"
     else:
         missing.append("vehicle_torque_setpoint")

@@ -2,10 +2,9 @@
 predicted step responses side by side, and whether the model ranks the gains as the logs do.
 
 :func:`compare_flight_logs` is the one entry point (``quadtune compare LOG_A LOG_B`` and the
-batch call it). Per log: the rate fit (:func:`quadtune.identify.rate_loop.fit_rate_loop`), the
-plant of each axis (:class:`~quadtune.tuning.rate_tune.RateAxisPlant`), the flown gains from the
-header (:func:`quadtune.app.log_tune.flown_pid_gains`) and the measured step response by Wiener
-deconvolution of setpoint -> gyro (:func:`quadtune.analysis.step_response.measured_step_response`).
+batch call it). Each log is prepared once (:func:`quadtune.flightlog.prepare.prepare_log`: the
+rate fit, the plant of each axis, the flown gains from the header and the measured step
+response by Wiener deconvolution of setpoint -> gyro), as for tuning from it.
 
 Predictions run a log's own setpoint through the closed loop of a plant and a set of gains
 (:func:`quadtune.tuning.rate_tune.closed_loop_filter`) and pass the result through the same
@@ -19,8 +18,8 @@ normalising by its final value: ``integral_0^H t |1 - y(t) / y_final| dt`` [s^2]
 ``H = PAIR_SCORE_HORIZON_S`` (lower is better; slow rise, overshoot and ringing all cost).
 Its standard error comes from ``PAIR_BLOCKS`` consecutive blocks of the flying part, each
 deconvolved on its own and normalised by the whole log's final value (a block's own final value
-swings with its few windows). Two scores are ranked *beyond the spread* when their difference exceeds
-``PAIR_SIGMAS`` standard errors of the difference.
+swings with its few windows). Two scores are ranked *beyond the spread* when their difference
+exceeds ``PAIR_SIGMAS`` standard errors of the difference.
 
 The model agrees when the measurement ranks the pair beyond its spread and the model's three
 rankings (own fits; fit A for both; fit B for both) order the gains the same way; it disagrees
@@ -34,7 +33,6 @@ standard deviation over windows), and its score agrees *within the spread* when 
 
 from __future__ import annotations
 
-import json
 import math
 import re
 from dataclasses import dataclass, field
@@ -45,23 +43,28 @@ from scipy.signal import lfilter
 
 from quadtune.model import InputError
 
-from quadtune.data.atomic import write_text
+from quadtune.data.jsonio import jsonable, write_json
 from quadtune.analysis.step_response import StepResponse, measured_step_response, step_difference
-from quadtune.identify.rate_inputs import AXES, GYRO_COLUMNS, axis_commands
-from quadtune.identify.rate_loop import fit_rate_loop
+from quadtune.identify.rate_inputs import AXES
 from quadtune.tuning.rate_tune import PidGains, RateAxisPlant, closed_loop_filter
-
-from quadtune.app.defaults import PAIR_BLOCKS, PAIR_SCORE_HORIZON_S, PAIR_SIGMAS
-from quadtune.app.flight_log import read_flight_log
-from quadtune.app.log_tune import FIT_MAX_HZ, command_per_pid_sum, flown_pid_gains
+from quadtune.flightlog.defaults import (PAIR_BLOCKS, PAIR_CURVE_EVERY, PAIR_SCORE_HORIZON_S,
+                                         PAIR_SIGMAS)
+from quadtune.flightlog.prepare import (OpenedLog, PreparedLog, flown_pid_gains, open_log,
+                                        prepare_log)
+from quadtune.flightlog.source import read_flight_log
 
 __all__ = ["Craft", "ScoredStep", "Ranking", "Agreement", "AxisPair", "LogPairResult",
-           "craft_of", "compare_flight_logs", "step_score", "PREDICTIONS"]
+           "craft_of", "compare_flight_logs", "compare_prepared", "step_score", "PREDICTIONS",
+           "PAIR_JSON", "PAIR_SCHEMA"]
+
+PAIR_JSON = "pair.json"
+"""The file of a pair folder that holds everything its report shows."""
+PAIR_SCHEMA = "quadtune-log-pair/1"
+"""Schema of ``pair.json``."""
 
 PREDICTIONS = {"A_by_A": ("A", "A"), "B_by_B": ("B", "B"), "B_by_A": ("B", "A"),
                "A_by_B": ("A", "B")}
 """Prediction key -> (log whose gains and setpoints fly, log whose fitted plant predicts)."""
-_EVERY = 2                  # store every 2nd sample of the curves (2 ms at 1 kHz)
 _GAIN_KEYS = "pidf"
 
 
@@ -137,7 +140,7 @@ class ScoredStep:
 
     def to_dict(self) -> dict:
         """JSON-ready (NaN as None)."""
-        return {**self.response.to_dict(_EVERY), "score_itae_s2": _finite(self.score),
+        return {**self.response.to_dict(PAIR_CURVE_EVERY), "score_itae_s2": _finite(self.score),
                 "score_se_s2": _finite(self.score_se),
                 "block_scores_s2": [_finite(v) for v in self.block_scores]}
 
@@ -288,25 +291,11 @@ class LogPairResult:
     files: dict = field(default_factory=dict)
 
 
-@dataclass(frozen=True, kw_only=True)
-class _Log:
-    """One log of the pair, analysed (internal)."""
-
-    path: Path
-    craft: Craft
-    native: dict
-    rate_hz: float
-    fit: object
-    plants: dict
-    gains: dict
-    setpoint: dict
-    gyro: dict
-
-
-def compare_flight_logs(log_a, log_b, out_dir, *, rate_fits=(None, None),
-                        report: bool = True) -> LogPairResult:
+def compare_flight_logs(log_a, log_b, out_dir, *, prepared=(None, None),
+                        rate_fits=(None, None)) -> LogPairResult:
     """Compare two Betaflight logs of one craft flown with different gains; write ``pair.json``
-    and its report into ``out_dir``.
+    into ``out_dir`` (its report is rendered from it by
+    :func:`quadtune.report.log_report.write_pair_report`).
 
     Parameters
     ----------
@@ -314,12 +303,12 @@ def compare_flight_logs(log_a, log_b, out_dir, *, rate_fits=(None, None),
         ``.bbl``/``.bfl`` blackbox logs or converted recordings (CSV + sidecar); A is the
         "before", B the "after".
     out_dir : path-like
-        Folder written: ``pair.json`` and, with ``report``, ``pair.md``, ``pair.html`` and one
-        ``pair_<axis>.png`` per axis.
+        Folder written: ``pair.json``.
+    prepared : pair of PreparedLog or None
+        The logs already prepared (:func:`~quadtune.flightlog.prepare.prepare_log`).
     rate_fits : pair of RateFitResult or None
-        Rate fits of the logs already made (used when the log needs no resampling).
-    report : bool
-        Also render the report (:func:`quadtune.report.log_report.write_pair_report`).
+        Rate fits of the logs already made (used by the preparation when
+        :func:`~quadtune.flightlog.prepare.reusable_fit`).
 
     Returns
     -------
@@ -331,22 +320,31 @@ def compare_flight_logs(log_a, log_b, out_dir, *, rate_fits=(None, None),
         A log is not a Betaflight log with its PID header, the logs are of different crafts,
         or they flew the same gains on every axis (each naming the file and the field).
     """
-    first = _read(log_a)
-    second = _read(log_b)
-    notes = _check_pair(first, second, log_a, log_b)
-    logs = {"A": _analyse(first, log_a, rate_fits[0]),
-            "B": _analyse(second, log_b, rate_fits[1])}
+    opened = [_opened(log, prep) for log, prep in zip((log_a, log_b), prepared)]
+    notes = _check_pair(*opened)
+    preps = [prep if prep is not None else prepare_log(o, rate_fit=fit)
+             for o, prep, fit in zip(opened, prepared, rate_fits)]
+    return compare_prepared(*preps, out_dir, notes=notes)
+
+
+def compare_prepared(log_a: PreparedLog, log_b: PreparedLog, out_dir, *,
+                     notes=None) -> LogPairResult:
+    """:func:`compare_flight_logs` of two prepared logs (checked as a pair unless ``notes``,
+    the pair check's notes, are given); writes ``pair.json``."""
+    if notes is None:
+        notes = _check_pair(*(_opened(p.path, p) for p in (log_a, log_b)))
+    logs = {"A": log_a, "B": log_b}
+    for key, log in logs.items():
+        _require_terms(log)
     axes = {axis: _compare_axis(axis, logs) for axis in AXES}
     verdicts = [a.agree for a in axes.values() if a.agree is not None]
     agree = None if not verdicts else all(verdicts)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    doc = {"kind": "log_pair", "schema": "quadtune-log-pair/1",
+    doc = {"kind": "log_pair", "schema": PAIR_SCHEMA,
            "score": {"name": "ITAE of the step response normalised by its final value, "
                              "against the unit step", "unit": "s^2",
                      "horizon_s": PAIR_SCORE_HORIZON_S, "blocks": PAIR_BLOCKS,
                      "sigmas": PAIR_SIGMAS, "lower_is_better": True},
-           "logs": {k: {"source": str(v.path), "craft": v.craft.to_dict(),
+           "logs": {k: {"source": str(v.path), "craft": craft_of(v.recording.meta).to_dict(),
                         "log_rate_hz": v.rate_hz, "flown_native": {
                             axis: {g: v.native.get(f"{g}_{axis}", 0) for g in _GAIN_KEYS}
                             for axis in AXES},
@@ -359,11 +357,7 @@ def compare_flight_logs(log_a, log_b, out_dir, *, rate_fits=(None, None),
                            for k, (g, p) in PREDICTIONS.items()},
            "agree": agree, "notes": list(notes),
            "axes": {axis: a.to_dict() for axis, a in axes.items()}}
-    files = {"pair_json": write_text(out / "pair.json", json.dumps(doc, indent=1))}
-    if report:
-        from quadtune.report.log_report import write_pair_report
-
-        files.update(write_pair_report(out))
+    files = {"pair_json": write_json(Path(out_dir) / PAIR_JSON, jsonable(doc), indent=1)}
     return LogPairResult(axes=axes, agree=agree, notes=tuple(notes), files=files)
 
 
@@ -390,29 +384,48 @@ def step_score(t: np.ndarray, y: np.ndarray, final: float,
     return float(np.trapezoid(t[keep] * np.abs(1.0 - y[keep] / final), t[keep]))
 
 
-def _read(path):
+def _opened(path, prepared: PreparedLog | None) -> OpenedLog:
+    """The log opened (or the prepared one's), refused unless a Betaflight log with its PIDs."""
+    if prepared is not None:
+        _require_betaflight(prepared.fc, path)
+        return OpenedLog(path=prepared.path, recording=prepared.recording,
+                         conventions=prepared.conventions)
     rec = read_flight_log(path)
-    fc = rec.meta.get("fc") or {}
+    _require_betaflight(rec.meta.get("fc") or {}, path)
+    return open_log(rec)
+
+
+def _require_betaflight(fc: dict, path) -> None:
     if fc.get("firmware") != "betaflight" or "p_roll" not in (fc.get("native") or {}):
         raise InputError(f"a before/after pair needs Betaflight logs with their PID header; "
                          f"this log's firmware is {fc.get('firmware') or 'not recorded'}",
                          path=path, field="fc.native")
-    if rec.dt > 0 and 1.0 / rec.dt > FIT_MAX_HZ * (1 + 1e-6):
-        rec = rec.resample(FIT_MAX_HZ)
-    return rec
 
 
-def _check_pair(rec_a, rec_b, path_a, path_b) -> list[str]:
+def _require_terms(log: PreparedLog) -> None:
+    for axis, a in log.axes.items():
+        if not a.output_logged:
+            raise InputError(f"the log has no PID terms of {axis} (axisP/I/D/F): the mixer's "
+                             "command per PID sum is not known", path=log.path,
+                             field=f"term_p_{axis}")
+        if a.setpoint is None:
+            raise InputError(f"the log has no rate setpoint of {axis}: the step response "
+                             "needs setpoint[]", path=log.path, field=f"{axis}_sp")
+
+
+def _check_pair(log_a: OpenedLog, log_b: OpenedLog) -> list[str]:
     """Refuse logs of different crafts or with the same gains; notes on what else differs."""
-    ca, cb = craft_of(rec_a.meta), craft_of(rec_b.meta)
+    path_a, path_b = log_a.path, log_b.path
+    ca, cb = craft_of(log_a.recording.meta), craft_of(log_b.recording.meta)
     for what, va, vb in (("craft name", ca.name, cb.name), ("board", ca.board, cb.board),
                          ("motor layout", ca.layout, cb.layout)):
         if va is not None and vb is not None and va != vb:
             raise InputError(f"the logs are of different crafts: {what} '{va}' in {path_a}, "
                              f"'{vb}' in this log; a before/after pair compares one craft",
                              path=path_b, field="craft")
-    na, nb = rec_a.meta["fc"]["native"], rec_b.meta["fc"]["native"]
-    if all(flown_pid_gains(na, axis) == flown_pid_gains(nb, axis) for axis in AXES):
+    na, nb = log_a.fc["native"], log_b.fc["native"]
+    conv = log_a.conventions
+    if all(flown_pid_gains(conv, na, axis) == flown_pid_gains(conv, nb, axis) for axis in AXES):
         raise InputError(f"both logs flew the same gains (P/I/D/F and D-term filters on every "
                          f"axis as in {path_a}): nothing to compare", path=path_b,
                          field="fc.native")
@@ -426,41 +439,11 @@ def _check_pair(rec_a, rec_b, path_a, path_b) -> list[str]:
     return notes
 
 
-def _analyse(rec, path, rate_fit) -> _Log:
-    fit = rate_fit if rate_fit is not None and abs(
-        rate_fit.log_rate_hz * rec.dt - 1.0) < 1e-6 else fit_rate_loop(rec)
-    rate = fit.log_rate_hz
-    rec_u = rec.resample(rate) if fit.resampled else rec
-    t = rec_u.t
-    fly = fit.flying(t)
-    native = rec.meta["fc"]["native"]
-    commands = axis_commands(rec_u, layout=fit.layout)
-    plants, gains, sps, gyros = {}, {}, {}, {}
-    for axis in AXES:
-        terms = [rec_u.data[c].to_numpy(float) for c in
-                 (f"term_{x}_{axis}" for x in "pidf") if c in rec_u.data]
-        if not terms:
-            raise InputError(f"the log has no PID terms of {axis} (axisP/I/D/F): the mixer's "
-                             "command per PID sum is not known", path=path,
-                             field=f"term_p_{axis}")
-        k_mix = command_per_pid_sum(commands[axis][fly], sum(terms)[fly])
-        a = fit[axis]
-        plants[axis] = RateAxisPlant(b=a.b, tau=a.tau, d=a.d, k=k_mix,
-                                     b_spin=float(a.values.get("b_spin", 0.0)))
-        gains[axis] = flown_pid_gains(native, axis)
-        sp_col = f"{GYRO_COLUMNS[axis]}_sp"
-        if sp_col not in rec_u.data:
-            raise InputError(f"the log has no rate setpoint of {axis}: the step response "
-                             "needs setpoint[]", path=path, field=sp_col)
-        sps[axis] = rec_u.data[sp_col].to_numpy(float)[fly]
-        gyros[axis] = rec_u.data[GYRO_COLUMNS[axis]].to_numpy(float)[fly]
-    return _Log(path=Path(path), craft=craft_of(rec.meta), native=native, rate_hz=rate, fit=fit,
-                plants=plants, gains=gains, setpoint=sps, gyro=gyros)
-
-
-def _scored(setpoint, response, rate_hz, axis) -> ScoredStep | None:
-    """The step response over all windows, its score and the score's spread over blocks."""
-    whole = measured_step_response(setpoint, response, rate_hz, axis=axis)
+def _scored(setpoint, response, rate_hz, axis, whole=None) -> ScoredStep | None:
+    """The step response over all windows (``whole``, when already measured), its score and
+    the score's spread over blocks."""
+    if whole is None:
+        whole = measured_step_response(setpoint, response, rate_hz, axis=axis)
     if whole is None:
         return None
     edges = np.linspace(0, setpoint.size, PAIR_BLOCKS + 1).astype(int)
@@ -509,13 +492,14 @@ def _agreement(key: str, pred: ScoredStep | None, meas: ScoredStep | None) -> Ag
 
 
 def _compare_axis(axis: str, logs: dict) -> AxisPair:
-    la, lb = logs["A"], logs["B"]
+    la, lb = logs["A"].axes[axis], logs["B"].axes[axis]
     native = {k: {g: v.native.get(f"{g}_{axis}", 0) for g in _GAIN_KEYS} for k, v in logs.items()}
-    differ = la.gains[axis] != lb.gains[axis]
-    measured = {k: _scored(v.setpoint[axis], v.gyro[axis], v.rate_hz, axis)
+    differ = la.flown != lb.flown
+    measured = {k: _scored(v.axes[axis].setpoint, v.axes[axis].gyro, v.rate_hz, axis,
+                           whole=v.axes[axis].measured) if v.axes[axis].measured else None
                 for k, v in logs.items()}
-    predicted = {key: _predict(logs[plant].plants[axis], logs[flown].gains[axis],
-                               logs[flown].setpoint[axis], logs[flown].rate_hz, axis)
+    predicted = {key: _predict(logs[plant].axes[axis].plant, logs[flown].axes[axis].flown,
+                               logs[flown].axes[axis].setpoint, logs[flown].rate_hz, axis)
                  for key, (flown, plant) in PREDICTIONS.items()}
     rankings = (_rank("measured", measured["A"], measured["B"]),
                 _rank("model_own_fits", predicted["A_by_A"], predicted["B_by_B"]),
@@ -525,7 +509,7 @@ def _compare_axis(axis: str, logs: dict) -> AxisPair:
                                    for key, (flown, _) in PREDICTIONS.items()) if a is not None)
     agree, reason = _verdict(differ, measured, rankings)
     return AxisPair(axis=axis, gains=native, gains_differ=differ,
-                    plants={k: v.plants[axis] for k, v in logs.items()}, measured=measured,
+                    plants={k: v.axes[axis].plant for k, v in logs.items()}, measured=measured,
                     predicted=predicted, rankings=rankings, agreements=agreements, agree=agree,
                     reason=reason)
 

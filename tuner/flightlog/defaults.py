@@ -1,0 +1,59 @@
+"""Named defaults of the flight-log room, each with the reason for its value."""
+
+from __future__ import annotations
+
+__all__ = ["FIT_MAX_HZ", "B_FLOOR", "STEP_AGREEMENT_SPREADS", "DIVERGED", "CURVE_EVERY",
+           "PAIR_CURVE_EVERY", "PAIR_SCORE_HORIZON_S", "PAIR_BLOCKS", "PAIR_SIGMAS",
+           "FLIGHT_LOG_SUFFIXES", "FLIGHT_LOG_SOURCES", "RATE_FIT_MIN_COLUMNS",
+           "DEFAULT_FIRMWARE"]
+
+FIT_MAX_HZ = 1000.0
+"""[Hz] faster logs are resampled to this before the rate fit and the analysis (one rate for
+both): 20x the motor lag's bandwidth, and the fit's time grows with the samples (spectra then
+end at 500 Hz)."""
+
+B_FLOOR = 0.3
+"""Lowest plant gain tuned for, as a share of the fit's: the identification interval of ``b``
+is cut there (a lower corner would be a plant the log did not fly)."""
+
+STEP_AGREEMENT_SPREADS = 1.0
+"""The model's step may differ from the measured one by the measurement's spread (rms over the
+shown response) and still count as reproducing it."""
+
+DIVERGED = 10.0
+"""A unit step response beyond 10x has diverged (an unstable model loop)."""
+
+CURVE_EVERY = 4
+"""report.json stores every 4th sample of the step curves (4 ms at 1 kHz: finer than the plot
+shows)."""
+
+PAIR_CURVE_EVERY = 2
+"""pair.json stores every 2nd sample of the curves (2 ms at 1 kHz)."""
+
+PAIR_SCORE_HORIZON_S = 0.3
+"""[s] the pair's score is the ITAE of the step response over its first 0.3 s: a rate loop
+settles within 0.1-0.2 s (the rate tuning's ITAE horizon), and later samples mostly carry the
+estimator's drift."""
+
+PAIR_BLOCKS = 6
+"""The flying part of a log is cut into 6 consecutive blocks whose scores give the score's
+standard error: the blocks do not overlap (the windows do, so the windows' count overstates the
+independent ones); 6 blocks of a 30-60 s log hold 9-19 deconvolution windows each (fewer
+blocks gave standard errors that swung with one block on the synthetic pair)."""
+
+PAIR_SIGMAS = 2.0
+"""Two scores differ beyond their spread when the difference exceeds 2 standard errors of the
+difference (about 95 % for normal errors)."""
+
+FLIGHT_LOG_SUFFIXES = (".bbl", ".bfl", ".ulg")
+"""Raw flight logs: Betaflight blackbox and PX4 ULog files."""
+
+FLIGHT_LOG_SOURCES = ("betaflight_blackbox", "px4_ulog")
+"""``[recording].source`` of a converted recording that is a flight log."""
+
+RATE_FIT_MIN_COLUMNS = ("p", "q", "r", "cmd_1")
+"""Columns a flight log needs for the rate-loop identification: body rates and motor commands."""
+
+DEFAULT_FIRMWARE = "betaflight@4.3"
+"""The oldest Betaflight the adapter writes with the 4.3+ names (scales unchanged since 4.0);
+a log's own version is preferred (see the firmware's log conventions)."""

@@ -1,0 +1,335 @@
+"""Tune from a flight log: prepared log -> per-axis analysis and tuning -> FC file -> report.json.
+
+:func:`tune_flight_log` runs the stages: :func:`~quadtune.flightlog.prepare.open_log` and
+:func:`~quadtune.flightlog.prepare.prepare_log` (or a :class:`PreparedLog` given), then
+:func:`tune_prepared` (per axis :func:`tune_axis`, then :func:`proposed_file`), then
+:func:`write_log_tune`. A Betaflight or PX4 log needs no stand and no vehicle file: the rate model
+is fitted in the log's own units (motor commands, and the controller output: Betaflight's PID
+sum, PX4's torque setpoint), the gains are tuned in the firmware's units, and the vehicle only
+carries the conversion to physical units for :func:`quadtune.firmware.propose.propose` (it
+cancels in the written values; :data:`NOMINAL_VEHICLE` when none is given). What differs
+between the firmwares is in each firmware's log conventions
+(:mod:`quadtune.firmware.log_conventions`).
+
+The verdict is FLASH only when the rate model beats the zero-order and ARX baselines on every
+axis (:func:`quadtune.identify.rate_validate.validate_rate_fit`), the model's step for the flown
+gains reproduces the measured one, every axis's checks hold
+(:func:`quadtune.tuning.rate_tune.tune_rate_axis`) and the file has no problems. Otherwise the
+file (written when every axis was tuned) is marked DO NOT FLASH with the reasons, which say what
+to fly.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from quadtune.model import InputError
+from quadtune.model.controller import AxisGains, Gains
+from quadtune.model.vehicle import load_vehicle
+
+from quadtune.data.atomic import write_text
+from quadtune.data.jsonio import write_json
+from quadtune.analysis.filters import phase_delay_s
+from quadtune.analysis.defaults import STEP_CUTOFF_HZ, STEP_LENGTH_S
+from quadtune.analysis.step_response import StepResponse, step_difference, step_metrics
+from quadtune.firmware.base import parse_firmware
+from quadtune.firmware.propose import normalisation, physical_bounds, propose
+from quadtune.identify.rate_inputs import AXES
+from quadtune.tuning.rate_tune import (MAX_D_NOISE_GROWTH, MIN_GAIN_MARGIN_DB,
+                                       MIN_PHASE_MARGIN_DEG, STEP_DEG_S, closed_loop_step,
+                                       corners, loop_margins, tune_rate_axis)
+from quadtune.flightlog.defaults import B_FLOOR, DIVERGED, STEP_AGREEMENT_SPREADS
+from quadtune.flightlog.outcome import REPORT_JSON, AxisOutcome, LogTuneResult, StepAgreement
+from quadtune.flightlog.prepare import OpenedLog, PreparedLog, open_log, prepare_log
+
+__all__ = ["NOMINAL_VEHICLE", "tune_flight_log", "tune_prepared", "tune_axis", "proposed_file",
+           "write_log_tune", "step_agreement", "file_firmware"]
+
+NOMINAL_VEHICLE = Path(__file__).with_name("racer_5in.toml")
+"""Vehicle for the unit conversion when none is given (it cancels in the written values);
+package data of this room, also shipped as ``datasets/vehicles/racer_5in.toml``."""
+
+
+def file_firmware(firmware: str | None, opened: OpenedLog) -> str:
+    """The ``"family@version"`` of the file for a log: ``firmware`` checked against the log's
+    family, else the log conventions' choice for the log's version.
+
+    Raises
+    ------
+    InputError
+        ``firmware`` is unknown, or of another family than the log.
+    """
+    family = opened.conventions.family
+    if firmware is None:
+        return opened.conventions.default_for(opened.fc)
+    adapter, version = parse_firmware(firmware)
+    if adapter.family != family:
+        raise InputError(f"a {family} log is tuned into a {family} file, not {firmware!r}",
+                         path=opened.path, field="firmware")
+    return f"{adapter.family}@{version}"
+
+
+def tune_flight_log(log, out_dir, firmware: str | None = None, vehicle=None, *,
+                    max_d_noise_growth: float = MAX_D_NOISE_GROWTH,
+                    prepared: PreparedLog | None = None) -> LogTuneResult:
+    """Tune the rate gains of a Betaflight or PX4 flight log; write ``report.json`` and the FC
+    file into ``out_dir`` (the report is rendered from them by
+    :func:`quadtune.report.log_report.write_log_report`).
+
+    Parameters
+    ----------
+    log : path-like or Recording
+        ``.bbl``/``.bfl`` blackbox log, PX4 ``.ulg`` (>= 100 Hz, see the README) or a converted
+        recording (CSV + sidecar).
+    out_dir : path-like
+        Folder written: ``report.json`` and ``betaflight_cli.txt`` / ``px4.params`` when every
+        axis was tuned (its header says DO NOT FLASH and why when the verdict is not FLASH).
+    firmware : str, optional
+        ``"betaflight@4.x"`` / ``"px4@1.x"`` of the file, of the log's family; default: the
+        log's own version when the adapter writes it (Betaflight: else ``betaflight@4.3``;
+        PX4: else ``px4@1.15``).
+    vehicle : Vehicle or path-like, optional
+        For the physical units of the proposal (default :data:`NOMINAL_VEHICLE`).
+    max_d_noise_growth : float
+        Allowed growth of the D-term noise at the motors (0.2 = +20 %).
+    prepared : PreparedLog, optional
+        The log already prepared (the batch prepares it once).
+
+    Returns
+    -------
+    LogTuneResult
+
+    Raises
+    ------
+    InputError
+        The log does not decode, is neither a Betaflight nor a PX4 log, has no gains or no
+        flying part, is too slow (PX4 below 100 Hz: the reason says how to log faster), or
+        ``firmware`` is unknown or of another family (before any fit).
+    """
+    if firmware is not None:
+        parse_firmware(firmware)                      # an unknown name fails before any work
+    if prepared is None:
+        opened = open_log(log)
+        firmware = file_firmware(firmware, opened)
+        prepared = prepare_log(opened)
+    else:
+        firmware = file_firmware(firmware, OpenedLog(path=prepared.path,
+                                                     recording=prepared.recording,
+                                                     conventions=prepared.conventions))
+    result = tune_prepared(prepared, firmware, vehicle, max_d_noise_growth=max_d_noise_growth)
+    return write_log_tune(result, out_dir)
+
+
+def step_agreement(measured: StepResponse | None,
+                   predicted: StepResponse | None) -> StepAgreement | None:
+    """How well the model's step for the flown gains matches the measured one (the model's
+    credential): ``agrees`` when the rms difference stays within ``STEP_AGREEMENT_SPREADS`` of
+    the measurement's spread over the shown response. None when either is missing.
+
+    Parameters
+    ----------
+    measured, predicted : StepResponse or None
+        Measured (:func:`~quadtune.analysis.step_response.measured_step_response`) and
+        predicted step responses on the same time grid.
+    """
+    if measured is None or predicted is None:
+        return None
+    diff = step_difference(measured, predicted)
+    return StepAgreement(rms_error=diff.rms_error, rms_spread=diff.rms_spread,
+                         agrees=bool(diff.rms_error <= STEP_AGREEMENT_SPREADS * diff.rms_spread))
+
+
+def _model_step(plant, pid, rate_hz, axis) -> StepResponse | None:
+    """The model's step response for ``pid`` at the log's rate, through the measured step
+    response's band limit (so that the two compare); None when it diverges."""
+    t, y, _ = closed_loop_step(plant, pid, duration_s=STEP_LENGTH_S, smooth_hz=STEP_CUTOFF_HZ,
+                               rate_hz=rate_hz)
+    if not (np.all(np.isfinite(y)) and np.max(np.abs(y)) < DIVERGED):
+        return None
+    return StepResponse(axis=axis, t=t, mean=y, spread=np.zeros_like(y), windows=0,
+                        metrics=step_metrics(t, y))
+
+
+def _failed_text(tune, failed) -> str:
+    """The failing checks of a tuned axis with their values (worst over the interval)."""
+    text = {"phase_margin": f"phase margin {tune.phase_margin_deg:.1f} deg (needs "
+                            f"{MIN_PHASE_MARGIN_DEG:g})",
+            "gain_margin": f"gain margin {tune.gain_margin_db:.1f} dB (needs "
+                           f"{MIN_GAIN_MARGIN_DB:g})",
+            "motor_headroom": f"peak PID sum {tune.peak_pid_sum:.0f} of a {STEP_DEG_S:g} deg/s "
+                              f"step (the logged headroom allows {tune.pid_sum_limit:.0f})",
+            "d_noise": f"D-term noise {tune.d_noise:.3g} (flown {tune.d_noise_flown:.3g})"}
+    return "; ".join(text.get(k, k.replace("_", " ")) for k in failed)
+
+
+def _agreement_reasons(axis, log, predicted, agreement) -> list:
+    if agreement is not None and not agreement.agrees:
+        return [f"{axis}: the model's step response for the flown gains differs from the "
+                f"measured one by {agreement.rms_error:.2f} rms (the measurement's spread is "
+                f"{agreement.rms_spread:.2f}): the model does not reproduce this axis, so it is "
+                f"not tuned from this log. A log with stick snaps of 200-500 deg/s on {axis} (in, "
+                "hold 0.5 s, out) may identify it"]
+    if predicted is None and log.measured is not None and log.plant.gain > 0:
+        return [f"{axis}: the model's loop with the flown gains diverges, while the craft flew "
+                f"them: the model does not reproduce this axis. To fix: fly stick snaps of "
+                f"200-500 deg/s on {axis}"]
+    return []
+
+
+def tune_axis(prep: PreparedLog, axis: str, *, norm, bounds,
+              max_d_noise_growth: float = MAX_D_NOISE_GROWTH) -> AxisOutcome:
+    """Check the model of one axis against the log and tune it robustly over the plants of
+    its identified interval.
+
+    Parameters
+    ----------
+    prep : PreparedLog
+    axis : str
+    norm : Normalisation
+        Of the file's firmware for the vehicle (:func:`~quadtune.firmware.propose.normalisation`).
+    bounds : PhysicalBounds
+        The firmware's ranges in physical units.
+    max_d_noise_growth : float
+        Allowed growth of the D-term noise at the motors.
+    """
+    log, conv, native, rate = prep.axes[axis], prep.conventions, prep.native, prep.rate_hz
+    nominal = log.plant
+    predicted = _model_step(nominal, log.flown, rate, axis) if nominal.gain > 0 else None
+    agreement = step_agreement(log.measured, predicted)
+    reasons = _agreement_reasons(axis, log, predicted, agreement)
+    a, v = prep.fit[axis], log.validation
+    if nominal.gain <= 0:
+        reasons.append(f"{axis}: the identified plant gain is not positive (b = {a.b:.4g}, "
+                       f"command per PID sum {log.k_mix:.3g}): check motor order / "
+                       "yaw_motors_reversed")
+        return AxisOutcome(log=log, predicted_flown=predicted, agreement=agreement,
+                           reasons=tuple(reasons))
+    iv = v.interval
+    b_iv = sorted(abs(x) for x in iv.b) if a.b < 0 else list(iv.b)
+    if iv.b[0] * iv.b[1] <= 0:
+        reasons.append(f"{axis}: the gain b ({a.b:.4g} deg/s^2) is not determined (its "
+                       "interval includes 0). To fix: fly stick snaps on this axis")
+    b_iv = (max(b_iv[0], B_FLOOR * abs(a.b)), max(b_iv[1], abs(a.b)))
+    # |b| on the corners, so k carries b's sign too: the loop gain k b is positive here
+    plants = corners(b_iv, iv.tau, iv.d, iv.lag, k=log.k_mix * math.copysign(1.0, a.b),
+                     b_spin=nominal.b_spin * math.copysign(1.0, a.b))
+    box = getattr(bounds, axis)
+    high = {k: box[f"rate_{k}"].high / (conv.physical_scale(axis, k, norm) * conv.tuner_unit[k])
+            for k in "pid"}
+    fw_limit = conv.output_limit(native, axis)
+    limit = min(prep.headroom * 1000.0 / abs(log.k_mix) if log.k_mix else math.inf, fw_limit)
+    proposed_filter = conv.proposed_filter(native)
+    tune = tune_rate_axis(axis, plants, log.flown, scales=conv.scales(native, axis), high=high,
+                          d_filter=proposed_filter, pid_sum_limit=limit,
+                          f_hz=log.gyro_psd.f_hz, gyro_psd=log.gyro_psd.psd,
+                          firmware_pid_sum_limit=fw_limit,
+                          max_d_noise_growth=max_d_noise_growth)
+    m = loop_margins(nominal, tune.pid)
+    # the file keeps the flown feed-forward: the proposal flies with it
+    proposed = _model_step(nominal, replace(tune.pid, kf=log.flown.kf), rate, axis)
+    delay = None
+    if math.isfinite(m.crossover_hz):
+        delay = {"d_term_flown": phase_delay_s(conv.d_filter(native), m.crossover_hz),
+                 "d_term_proposed": phase_delay_s(proposed_filter, m.crossover_hz)}
+    if not v.credible:
+        reasons.append(f"{v.reason}. To fix: {v.manoeuvre}")
+    failed = [k for k, ok in tune.checks.items() if not ok]
+    if failed:
+        reasons.append(f"{axis}: no gains within 4x of the flown ones (I at least half) "
+                       f"hold every check on all plants of the identified interval: "
+                       f"{_failed_text(tune, failed)}. A log with more stick snaps on {axis} "
+                       "narrows the interval")
+    return AxisOutcome(log=log, predicted_flown=predicted, agreement=agreement, tune=tune,
+                       tuned_native=conv.to_native(tune.native), predicted_proposed=proposed,
+                       crossover_hz=m.crossover_hz, filter_delay_s=delay,
+                       reasons=tuple(reasons))
+
+
+def proposed_file(prep: PreparedLog, gains: dict, firmware: str, vehicle, norm, reasons: list):
+    """The FC file of the tuned gains (``gains``: per axis in the firmware's units); marked DO
+    NOT FLASH with the reasons when there are any (its own problems and a firmware version
+    mismatch are added to ``reasons``)."""
+    conv, native = prep.conventions, prep.native
+    params = conv.params(native)
+    cutoff = conv.proposed_filter(native)[0][1]
+    phys = Gains(*[AxisGains(angle_p=conv.angle_p(native, a),
+                             rate_p=gains[a]["p"] * conv.physical_scale(a, "p", norm),
+                             rate_i=gains[a]["i"] * conv.physical_scale(a, "i", norm),
+                             rate_d=gains[a].get("d", 0.0) * conv.physical_scale(a, "d", norm),
+                             d_cutoff_hz=cutoff, rate_ff=conv.rate_ff(native, a, norm))
+                   for a in AXES])
+    for_file = conv.vehicle_for_file(vehicle, native, norm)
+    name = prep.path.name
+    fw_file = propose(for_file, phys, firmware, params, note="from flight log " + name)
+    reasons += [f"{p.parameter} = {p.value} {p.range}: {p.reason}" for p in fw_file.problems]
+    problem = conv.version_problem(prep.fc, firmware)
+    if problem:
+        reasons.append(problem)
+    if reasons:   # written as the stand path writes it: marked, with the reasons
+        fw_file = propose(for_file, phys, firmware, params,
+                          note=f"from flight log {name}. DO NOT FLASH: " + "; ".join(reasons))
+    return fw_file
+
+
+def _vehicle_for(vehicle, prep: PreparedLog):
+    if isinstance(vehicle, (str, Path)):
+        return load_vehicle(vehicle)
+    if vehicle is not None:
+        return vehicle
+    craft = prep.fc.get("craft_name") or prep.path.stem   # the file names the craft
+    return replace(load_vehicle(NOMINAL_VEHICLE), name=f"{craft} (no vehicle file: units "
+                   f"through the nominal {NOMINAL_VEHICLE.stem})")
+
+
+def tune_prepared(prep: PreparedLog, firmware: str, vehicle=None, *,
+                  max_d_noise_growth: float = MAX_D_NOISE_GROWTH) -> LogTuneResult:
+    """Tune every axis of a prepared log and make its FC file (nothing written).
+
+    Parameters
+    ----------
+    prep : PreparedLog
+    firmware : str
+        ``"family@version"`` of the file (:func:`file_firmware`).
+    vehicle : Vehicle or path-like, optional
+        For the physical units (default :data:`NOMINAL_VEHICLE`, named after the craft).
+    max_d_noise_growth : float
+        Allowed growth of the D-term noise at the motors.
+    """
+    t0 = time.perf_counter()
+    vehicle = _vehicle_for(vehicle, prep)
+    params = prep.conventions.params(prep.native)
+    norm = normalisation(vehicle, firmware, params)
+    bounds = physical_bounds(vehicle, firmware, params)
+    axes = {axis: tune_axis(prep, axis, norm=norm, bounds=bounds,
+                            max_d_noise_growth=max_d_noise_growth) for axis in AXES}
+    reasons = [r for a in axes.values() for r in a.reasons]
+    gains = {axis: a.tuned_native for axis, a in axes.items() if a.tune is not None}
+    t1 = time.perf_counter()
+    fw_file = None
+    if len(gains) == len(AXES):
+        fw_file = proposed_file(prep, gains, firmware, vehicle, norm, reasons)
+    stage = {**prep.stage_s, "tuning": t1 - t0, "files": time.perf_counter() - t1}
+    return LogTuneResult(verdict="FLASH" if not reasons else "DO NOT FLASH",
+                         reasons=tuple(reasons), gains=gains, stage_s=stage, firmware=firmware,
+                         prepared=prep, axes=axes, fc_file=fw_file,
+                         max_d_noise_growth=max_d_noise_growth)
+
+
+def write_log_tune(result: LogTuneResult, out_dir) -> LogTuneResult:
+    """Write ``report.json`` and the FC file (when made) into ``out_dir``; the result with
+    ``files`` set."""
+    t0 = time.perf_counter()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    files = {}
+    if result.fc_file is not None:
+        files["fc_file"] = write_text(out / result.fc_file.file_name, result.fc_file.text)
+    files["report_json"] = write_json(out / REPORT_JSON, result.to_dict(), indent=1)
+    stage = {**result.stage_s, "files": result.stage_s.get("files", 0.0)
+             + time.perf_counter() - t0}
+    return replace(result.with_files(**files), stage_s=stage)
