@@ -34,7 +34,14 @@ def paper_vehicle():
 
 @pytest.fixture(autouse=True, scope="session")
 def _cache_dir(tmp_path_factory):
-    # compiled functions go to a per-run folder unless the caller chose one
+    # compiled functions go to a per-run folder unless the caller chose one; the workers of a
+    # pytest-xdist run share it (a library is built once and renamed into place atomically)
     if "QUADTUNE_CACHE" not in os.environ:
-        os.environ["QUADTUNE_CACHE"] = str(tmp_path_factory.mktemp("cache"))
+        base = tmp_path_factory.getbasetemp()
+        if os.environ.get("PYTEST_XDIST_WORKER"):
+            folder = base.parent / "quadtune-cache"
+            folder.mkdir(exist_ok=True)
+        else:
+            folder = tmp_path_factory.mktemp("cache")
+        os.environ["QUADTUNE_CACHE"] = str(folder)
     yield

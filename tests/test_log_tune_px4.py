@@ -283,9 +283,11 @@ def test_px4_twin_finds_the_betaflight_plant_and_writes_px4_params_in_range(tmp_
     # one does too (its units are finer than Betaflight's whole ones, whose rounding can cost
     # the last fraction of a degree of margin); the optimum is as good and its P the same up
     # to the rounding and the optimiser's path (over a flat optimum on yaw)
+    tuned = [axis for axis in AXES if "tune" in rb["axes"][axis]]
+    assert {"roll", "pitch"} <= set(tuned)        # the twin's plant is positive on both
     for axis in AXES:
         assert ("tune" in rb["axes"][axis]) == ("tune" in rp["axes"][axis]), axis
-        if "tune" not in rb["axes"][axis]:
+        if axis not in tuned:
             continue                              # a plant gain not positive on both: refused
         tb, tp = rb["axes"][axis]["tune"], rp["axes"][axis]["tune"]
         assert tp["itae_flown"] == pytest.approx(tb["itae_flown"], rel=1e-3), axis
