@@ -7,16 +7,49 @@ ROOT = Path(__file__).resolve().parents[1]
 PAPER_X = ROOT / "datasets" / "vehicles" / "paper_x.toml"
 
 
-def good_result() -> dict:
-    """A tuning result (``TuneResult.to_dict()``) that is better and safe on every count, for
-    unit tests of the verdict."""
-    return {"improved": True, "safe": True, "status": "improved",
-            "objective": {"measure": "itae", "aggregate": "worst", "before": 1.0, "after": 0.5,
-                          "ratio": 0.5},
-            "scenarios": [{"name": "nominal", "after": {"axes": {
-                a: {"phase_margin_deg": 50.0, "gain_margin_db": 10.0, "disk_margin": 0.9}
-                for a in ("roll", "pitch", "yaw")}}}],
-            "spec": {}}
+def good_result(before, after, spec=None):
+    """A :class:`~quadtune.tuning.result.TuneResult` from ``before`` to ``after`` (Gains) that is
+    better (objective 1.0 -> 0.5) and safe on every count (one scenario, every check of ``spec``
+    (default ``TuneSpec()``) holding, margins 50 deg, 10 dB, disk margin 0.9), for unit tests of
+    the verdict."""
+    import numpy as np
+
+    from quadtune.analysis.step_response import StepMetrics
+    from quadtune.model import AXES, FCConfig, ModelOptions, load_vehicle
+    from quadtune.tuning.constraints import CONSTRAINTS
+    from quadtune.tuning.evaluate import AxisEvaluation, ScenarioEvaluation
+    from quadtune.tuning.margins import LoopMargins
+    from quadtune.tuning.result import ScenarioResult, SolverRecord, TuneResult
+    from quadtune.tuning.spec import TuneSpec
+
+    vehicle = load_vehicle(ROOT / "datasets" / "vehicles" / "racer_5in.toml")
+    spec, t = spec or TuneSpec(), np.arange(10) * 0.002
+
+    def evaluation(objective):
+        axes = {a: AxisEvaluation(
+            metrics=StepMetrics(rise_time_s=0.05, overshoot_pct=2.0, settling_time_s=0.2,
+                                final=1.0),
+            itae=0.1, ise=0.05,
+            margins=LoopMargins(axis=a, gain_margin_db=10.0, phase_margin_deg=50.0,
+                                crossover_hz=5.0, phase_crossover_hz=20.0, disk_margin=0.9,
+                                stable=True),
+            t=t, desired_deg=10.0, angle_deg=np.full(t.size, 10.0), thrust_n=np.ones((4, t.size)),
+            cmd=np.full((4, t.size), 0.5)) for a in AXES}
+        return ScenarioEvaluation(name="nominal", params=vehicle.physical_params(), axes=axes,
+                                  references={}, objective=objective, peak_thrust_n=1.0,
+                                  min_thrust_n=1.0,
+                                  checks={c.name: True for c in CONSTRAINTS if c.applies(spec)})
+
+    solver = SolverRecord(starts=[], start_rule="", threads=1, variables=[], build_s=0.0,
+                          nlp_s=0.0, tighten_s=0.0, check_s=0.0, firmware_files_s=0.0,
+                          wall_time_s=0.0)
+    return TuneResult(before=before, after=after, improved=True, safe=True, status="improved",
+                      objective_before=1.0, objective_after=0.5,
+                      results=[ScenarioResult(name="nominal", before=evaluation(1.0),
+                                              after=evaluation(0.5))],
+                      baselines={}, solver=solver, spec=spec, fc=FCConfig.from_vehicle(vehicle),
+                      model_options=ModelOptions())
+
 
 
 def shared_data() -> Path:

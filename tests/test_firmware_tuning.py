@@ -96,20 +96,21 @@ def test_no_flash_beside_a_refused_value():
                            tau_unit_nm=None, matches_proposal=False, mismatched=["p_yaw"],
                            problems=["p_yaw = 796 [0, 250]: above the maximum"],
                            firmware="betaflight@4.5")
-    result = good_result()
+    from quadtune.identify.summary import FitQuality
+
     g0 = Gains.from_dict(load_vehicle(RACER).fc["gains"])
-    g1 = g0.replace_axis("roll", rate_p=0.31)
-    v = verdict(result, g0, g1, [], {"px4": good, "betaflight": bad}, None)
+    result = good_result(g0, g0.replace_axis("roll", rate_p=0.31))
+    fitted = FitQuality(passed=True, tunable=True)
+    v = verdict(result, [], {"px4": good, "betaflight": bad}, fitted)
     assert v.flash and "px4.params" in v.headline and "betaflight_cli.txt" in v.headline
     assert any("DO NOT FLASH betaflight_cli.txt" in r and "p_yaw" in r for r in v.reasons)
     # a target firmware whose file cannot hold the proposal: no FLASH at all
-    v = verdict(result, g0, g1, [], {"betaflight": replace(bad, target=True),
-                                     "px4": good}, None)
+    v = verdict(result, [], {"betaflight": replace(bad, target=True), "px4": good}, fitted)
     assert not v.flash
     # rounded values that fail a check: no FLASH for that file
     failing = replace(good, rounded=True, flown_checks_hold=False,
                       flown_failing=["overshoot in scenario 'nominal'"])
-    v = verdict(result, g0, g1, [], {"px4": failing}, None)
+    v = verdict(result, [], {"px4": failing}, fitted)
     assert not v.flash and any("rounded values fail" in r for r in v.reasons)
 
 

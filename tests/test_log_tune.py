@@ -7,7 +7,7 @@ import pytest
 from scipy.signal import cont2discrete, lfilter
 
 from quadtune.analysis.step_response import measured_step_response, step_metrics
-from quadtune.tuning.rate_tune import PidGains, RateAxisPlant, closed_loop_step, loop_margins
+from quadtune.tuning.rate_tune import PidGains, RateAxisPlant, closed_loop_step, rate_loop_margins
 
 
 def _loop(fs=1000.0, seconds=60, seed=0):
@@ -24,21 +24,21 @@ def test_wiener_step_recovers_a_known_loop_gain_and_speed():
     r = measured_step_response(sp, y, fs, axis="roll")
     assert r is not None and r.windows > 50
     assert abs(r.metrics.final - 1.0) < 0.15            # unit steady-state gain
-    assert 0.01 < r.metrics.rise_s < 0.05                # 15 Hz loop, low-passed at 25 Hz
+    assert 0.01 < r.metrics.rise_time_s < 0.05                # 15 Hz loop, low-passed at 25 Hz
 
 
 def test_step_metrics_of_a_first_order_response():
     t = np.linspace(0, 0.5, 2001)
     m = step_metrics(t, 1 - np.exp(-t / 0.02))
-    assert m.rise_s == pytest.approx(0.02 * np.log(9), rel=0.02)
-    assert m.overshoot_percent < 0.1                  # none, up to the final-value estimate
+    assert m.rise_time_s == pytest.approx(0.02 * np.log(9), rel=0.02)
+    assert m.overshoot_pct < 0.1                  # none, up to the final-value estimate
 
 
 def test_more_p_raises_crossover_and_lowers_phase_margin():
     plant = RateAxisPlant(b=20000.0, tau=0.02, d=0.005, k=1.0)
     soft = PidGains(kp=1.0, ki=5.0, kd=0.01, d_filter=(("pt1", 100.0),))
     hard = PidGains(kp=3.0, ki=5.0, kd=0.01, d_filter=(("pt1", 100.0),))
-    ms, mh = loop_margins(plant, soft), loop_margins(plant, hard)
+    ms, mh = rate_loop_margins(plant, soft), rate_loop_margins(plant, hard)
     assert mh.crossover_hz > ms.crossover_hz
     assert mh.phase_margin_deg < ms.phase_margin_deg
     t, y, _ = closed_loop_step(plant, soft, duration_s=3.0)

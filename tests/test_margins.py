@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from quadtune.model import AXES, FCConfig, Gains, ModelOptions
-from quadtune.tuning.margins import loop_margins, loop_transfer
+from quadtune.tuning.margins import hover_loop_margins, loop_transfer
 from quadtune.tuning.sensitivity import axis_sensitivity, torque_effectiveness
 
 
@@ -33,20 +33,20 @@ def test_per_axis_model_matches_exact_linearisation(setup):
 
 def test_margin_trends(setup):
     p, g, fc = setup
-    base = loop_margins(p, g, fc)["pitch"]
+    base = hover_loop_margins(p, g, fc)["pitch"]
     assert base.stable and 30 < base.phase_margin_deg < 70
-    slower = loop_margins(p.with_values(delay=0.012), g, fc)["pitch"]
+    slower = hover_loop_margins(p.with_values(delay=0.012), g, fc)["pitch"]
     assert slower.phase_margin_deg < base.phase_margin_deg - 2
     assert slower.gain_margin_db < base.gain_margin_db
-    hot = loop_margins(p, g.replace_axis("pitch", rate_p=3 * g.pitch.rate_p), fc)["pitch"]
+    hot = hover_loop_margins(p, g.replace_axis("pitch", rate_p=3 * g.pitch.rate_p), fc)["pitch"]
     assert hot.crossover_hz > base.crossover_hz
-    wild = loop_margins(p, g.replace_axis("pitch", angle_p=40.0), fc)["pitch"]
+    wild = hover_loop_margins(p, g.replace_axis("pitch", angle_p=40.0), fc)["pitch"]
     assert not wild.stable
 
 
 def test_roll_and_pitch_margins_equal_for_a_symmetric_vehicle(setup):
     p, g, fc = setup
-    m = loop_margins(p, g, fc)
+    m = hover_loop_margins(p, g, fc)
     assert m["roll"].phase_margin_deg == pytest.approx(m["pitch"].phase_margin_deg, abs=1e-6)
 
 
@@ -129,14 +129,14 @@ def test_discrete_loop_margins_match_the_analytic_ones():
 
 
 def test_loop_margins_read_their_response_with_the_one_reader(setup):
-    """loop_margins equals margins_from_response on its own grid and loop transfer."""
+    """hover_loop_margins equals margins_from_response on its own grid and loop transfer."""
     from quadtune.tuning.margins import frequency_grid, loop_response, margins_from_response
 
     p, g, fc = setup
-    m = loop_margins(p, g, fc)["pitch"]
+    m = hover_loop_margins(p, g, fc)["pitch"]
     omega = frequency_grid(fc)
     r = margins_from_response(omega, loop_response(loop_transfer(p, g, fc, "pitch"), omega))
-    # loop_margins evaluates L from the discrete linearisation directly, loop_response through
+    # hover_loop_margins evaluates L from the discrete linearisation directly, loop_response through
     # python-control's state space: the same response to round-off
     assert (m.phase_margin_deg, m.gain_margin_db, m.crossover_hz, m.phase_crossover_hz) == (
         pytest.approx((r.phase_margin_deg, r.gain_margin_db, r.crossover_hz, r.phase_crossover_hz),

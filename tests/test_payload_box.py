@@ -206,12 +206,13 @@ def test_box_safe_payload_is_limited_at_a_corner(boxed):
     assert d["offset_m"] == list(sp.offset_m) and len(d["offsets_m"]) == 3
     assert "every checked offset" in d["meaning"]
     from quadtune.app.verdict import verdict
-    v = verdict(res.to_dict(), res.before, res.after, [], {}, None)
+    from quadtune.identify.summary import FitQuality
+    v = verdict(res, [], {}, FitQuality(passed=True, tunable=True))
     assert any("every checked offset of the box" in c and str(list(sp.offset_m)) in c
                for c in v.caveats)
 
 
-def test_holds_range_is_the_range_check_stopping_early(monkeypatch):
+def test_holds_payload_range_is_the_range_check_stopping_early(monkeypatch):
     vehicle = load_vehicle(VEHICLE)
     base = vehicle.physical_params()
     current = Gains.from_dict(vehicle.fc["gains"])
@@ -229,10 +230,10 @@ def test_holds_range_is_the_range_check_stopping_early(monkeypatch):
     seen = set()
     for gains, n in ((current, 3), (slow, 3)):
         start = len(calls)
-        ok = payload_range.holds_range(problem, vehicle, base, gains, n)
+        ok = payload_range.holds_payload_range(problem, vehicle, base, gains, n)
         seen.add(ok)
         made = len(calls) - start
-        rc = payload_range.check_range(problem, vehicle, base, gains, n=n)
+        rc = payload_range.check_payload_range(problem, vehicle, base, gains, n=n)
         assert ok == rc.ok
         assert len(calls) - start == len(rc.checks)  # the range check reuses every point made
         if not ok:

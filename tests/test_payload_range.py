@@ -152,7 +152,7 @@ def test_check_margins_agree_with_python_control():
     import control
 
     from quadtune.tuning.defaults import DISK_MARGIN_STRIDE
-    from quadtune.tuning.margins import (frequency_grid, loop_margins, loop_response,
+    from quadtune.tuning.margins import (frequency_grid, hover_loop_margins, loop_response,
                                          loop_transfer, margins_from_response)
 
     vehicle = load_vehicle(VEHICLE)
@@ -162,7 +162,7 @@ def test_check_margins_agree_with_python_control():
     for payload in (None, Payload(0.3, (0.02, 0.0, 0.05))):
         p = vehicle.physical_params(payload)
         for gains in (current, Gains.from_vector(current.to_vector() * 1.8)):
-            fast = loop_margins(p, gains, fc)
+            fast = hover_loop_margins(p, gains, fc)
             for axis in AXES:
                 lt = loop_transfer(p, gains, fc, axis)
                 ref = margins_from_response(omega, loop_response(lt, omega))

@@ -39,11 +39,15 @@ def _copy_run(src: Path, dst: Path) -> Path:
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory):
-    out = tmp_path_factory.mktemp("run")
+def run():
     spec = dataclasses.replace(TuneSpec(), de_baseline=False, multistart=0)
-    run = tune_recordings([GEN / "paper_pitch_fig16.csv", GEN / "paper_ident_chirp.csv"],
-                          payload=Payload(0.1, (0.0, 0.0, 0.05)), spec=spec)
+    return tune_recordings([GEN / "paper_pitch_fig16.csv", GEN / "paper_ident_chirp.csv"],
+                           payload=Payload(0.1, (0.0, 0.0, 0.05)), spec=spec)
+
+
+@pytest.fixture(scope="module")
+def run_dir(run, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
     run.save(out)
     return out
 
@@ -213,18 +217,17 @@ def test_pdf_has_text_and_figure_pages(report):
 
 
 @pytest.mark.slow
-def test_do_not_flash_when_a_constraint_fails(run_dir):
+def test_do_not_flash_when_a_constraint_fails(run):
     """A result with a failing check (unsafe) gives 'do not flash' with the reason."""
     from quadtune.app.verdict import constraint_checks, verdict
-    from quadtune.model import Gains
 
-    res = json.loads((run_dir / "result.json").read_text())
-    gains = json.loads((run_dir / "gains.json").read_text())
-    res["safe"] = False
-    res["scenarios"][1]["after"]["checks"]["phase_margin"] = False
+    first, second = run.tune.results
+    failing = dataclasses.replace(second.after, checks={**second.after.checks,
+                                                        "phase_margin": False})
+    res = dataclasses.replace(run.tune, safe=False,
+                              results=[first, dataclasses.replace(second, after=failing)])
     checks = constraint_checks(res)
-    v = verdict(res, Gains.from_dict(gains["before"]), Gains.from_dict(gains["after"]), checks,
-                {}, None)
+    v = verdict(res, checks, {}, run.quality, fit=run.fit)
     assert v.decision == "do not flash" and not v.flash
     assert any("phase margin FAILS in scenario 'payload +100 g'" in r for r in v.reasons)
     assert "the tuner reports the proposal unsafe (safe = false)" in v.reasons

@@ -92,8 +92,8 @@ def test_known_loops_are_recovered(name, fs):
     want = step_metrics(r.t, truth)
     assert np.max(np.abs(r.mean - truth)) < MAX_ERROR
     assert abs(r.metrics.final - 1.0) < FINAL_TOL            # not 0.5 (the zero-phase cut's)
-    assert abs(r.metrics.rise_s - want.rise_s) < RISE_TOL_S
-    assert abs(r.metrics.overshoot_percent - want.overshoot_percent) < OVERSHOOT_TOL
+    assert abs(r.metrics.rise_time_s - want.rise_time_s) < RISE_TOL_S
+    assert abs(r.metrics.overshoot_pct - want.overshoot_pct) < OVERSHOOT_TOL
     assert abs(r.before_step) < 0.03                          # a causal loop does not lead
 
 
@@ -101,7 +101,7 @@ def test_the_second_order_loop_has_20_percent_overshoot_before_the_band_limit():
     fs = 1000.0
     t = np.arange(500) / fs
     raw = step_metrics(t, lfilter(*loop("second_order_20pct", fs), np.ones(t.size)))
-    assert raw.overshoot_percent == pytest.approx(20.0, abs=0.5)
+    assert raw.overshoot_pct == pytest.approx(20.0, abs=0.5)
 
 
 def test_the_steady_state_gain_is_measured_not_normalised():
@@ -207,7 +207,7 @@ def test_band_limit_is_betaflights_pt2():
 def test_step_metrics_need_a_step():
     t = np.arange(500) / 1000.0
     m = step_metrics(t, 0.02 * (1 - np.exp(-t / 0.02)))       # 2 % of the step: no response
-    assert math.isnan(m.rise_s) and math.isnan(m.overshoot_percent)
+    assert math.isnan(m.rise_time_s) and math.isnan(m.overshoot_pct)
     assert m.final == pytest.approx(0.02, rel=0.01)
 
 
@@ -234,7 +234,7 @@ def _shipped(path: Path):
         f, pxy = csd(sp, gyro, fs=rate, nperseg=seg)
         _, pxx = welch(sp, fs=rate, nperseg=seg)
         assert r.metrics.final == pytest.approx(abs(pxy[1] / pxx[1]), abs=0.15), axis
-        assert 0.005 < r.metrics.rise_s < 0.1, axis
+        assert 0.005 < r.metrics.rise_time_s < 0.1, axis
         checked += 1
     assert checked >= 2
 

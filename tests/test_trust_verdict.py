@@ -71,8 +71,8 @@ def decide(quality):
     px4 = FirmwareRounding(format="px4", file="px4.params", sha256=None, tau_unit_nm=None,
                            firmware="px4@1.16", target=True)
     g0 = Gains.from_dict(load_vehicle(DATA / "vehicles" / "racer_5in.toml").fc["gains"])
-    return verdict(good_result(), g0, g0.replace_axis("roll", rate_p=0.31), [], {"px4": px4},
-                   None, quality=quality)
+    return verdict(good_result(g0, g0.replace_axis("roll", rate_p=0.31)), [], {"px4": px4},
+                   quality)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -170,8 +170,7 @@ def test_a_stand_run_warning_blocks_flash(clean_fit):
 
 
 def test_a_failing_fit_quality_blocks_flash():
-    from quadtune.app.verdict import NO_FIT
-    from quadtune.identify.summary import FitQuality
+    from quadtune.identify.summary import NO_FIT, FitQuality
 
     assert decide(FitQuality(passed=True, tunable=True)).flash
     bad = FitQuality(passed=False, tunable=True, reasons=["angle error RMS 3 deg > 1 deg"])

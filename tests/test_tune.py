@@ -11,7 +11,7 @@ import pytest
 from quadtune.model import (AXES, OUTPUT_NAMES, ClosedLoop, FCConfig, Gains, InputError, ModelOptions,
                    Payload)
 from quadtune.app.cli import main
-from quadtune.tuning.margins import loop_margins, margins_from_response
+from quadtune.tuning.margins import hover_loop_margins, margins_from_response
 from quadtune.app.pipeline import tune_recordings
 from quadtune.tuning.tune import TuneSpec, scenario_params, simc_gains, tune
 
@@ -65,7 +65,7 @@ def test_proposal_checked_independently_on_the_truth(run):
         else:
             assert pitch.max() / 12 - 1 < 0.05 < over_before
             assert abs(pitch[-1] - 12) < 0.1
-    margins = loop_margins(truth, run.tune.after, fc)
+    margins = hover_loop_margins(truth, run.tune.after, fc)
     assert all(m.stable and m.phase_margin_deg >= 45 for m in margins.values())
 
 

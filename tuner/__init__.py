@@ -59,7 +59,7 @@ _FACE = {
     "TuneSpec": "quadtune.tuning.tune",
     "Scenario": "quadtune.tuning.tune",
     "TuneResult": "quadtune.tuning.tune",
-    "loop_margins": "quadtune.tuning.margins",
+    "hover_loop_margins": "quadtune.tuning.margins",
     # firmware
     "write_formats": "quadtune.firmware.formats",
     "propose": "quadtune.firmware.propose",

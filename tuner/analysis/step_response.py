@@ -54,31 +54,52 @@ from scipy.ndimage import gaussian_filter1d
 
 from quadtune.analysis import defaults as D
 
-__all__ = ["StepMetrics", "StepResponse", "StepDifference", "step_metrics",
+__all__ = ["StepMetrics", "LOG_FILE_KEYS", "StepResponse", "StepDifference", "step_metrics",
            "measured_step_response", "step_difference", "band_limit_coefficients",
            "band_limit_response"]
 
 
 @dataclass(frozen=True, kw_only=True)
 class StepMetrics:
-    """Rise time (10 -> 90 % of the final value) [s], overshoot [% of the final value], settling
-    time (into +-``SETTLE_BAND`` for good) [s] and the final value [1] of a step response;
-    NaN when not reached."""
+    """Rise, overshoot and settling of a step response, relative to its final value: the one
+    definition of the three (the stand's tuning checks and a log's measured step use it).
 
-    rise_s: float
-    overshoot_percent: float
-    settling_s: float
+    Attributes
+    ----------
+    rise_time_s : float
+        10 -> 90 % of the final value [s]; NaN when not reached.
+    overshoot_pct : float
+        Peak above the final value [% of the final value]; 0 without one.
+    settling_time_s : float
+        Time after which the response stays within ``settle_band`` of the final value [s]
+        (0 when it never leaves it, NaN when it is outside at the last sample).
+    final : float
+        The final value the metrics are relative to [1] (the steady-state gain of a
+        measured step; 1 for a response normalised by its step).
+    """
+
+    rise_time_s: float
+    overshoot_pct: float
+    settling_time_s: float
     final: float
 
     def to_dict(self) -> dict:
-        """JSON-ready (NaN as None)."""
-        return {k: _json(v) for k, v in (("rise_s", self.rise_s),
-                                         ("overshoot_percent", self.overshoot_percent),
-                                         ("settling_s", self.settling_s), ("final", self.final))}
+        """By field name, JSON-ready (NaN as None)."""
+        return {"rise_time_s": _json(self.rise_time_s), "overshoot_pct": _json(self.overshoot_pct),
+                "settling_time_s": _json(self.settling_time_s), "final": _json(self.final)}
 
 
-def step_metrics(t: np.ndarray, y: np.ndarray, *, final: float | None = None) -> StepMetrics:
-    """Metrics of a step response ``y`` [1] over ``t`` [s] (step at ``t = 0``).
+LOG_FILE_KEYS = {"rise_time_s": "rise_s", "overshoot_pct": "overshoot_percent",
+               "settling_time_s": "settling_s", "final": "final"}
+"""The key of each :class:`StepMetrics` field in the flight-log path's JSON files
+(``StepResponse.to_dict()["metrics"]``, read by :mod:`quadtune.report.log_report`): the files
+keep their schema until that report reads the field names."""
+
+
+def step_metrics(t: np.ndarray, y: np.ndarray, *, final: float | None = None,
+                 settle_band: float = D.SETTLE_BAND) -> StepMetrics:
+    """Rise time (10 -> 90 %), overshoot and settling time of a step response ``y`` over ``t``
+    [s] (step at ``t[0]``), relative to its final value.
 
     Parameters
     ----------
@@ -87,7 +108,12 @@ def step_metrics(t: np.ndarray, y: np.ndarray, *, final: float | None = None) ->
     y : numpy.ndarray
         Response per unit step [1].
     final : float, optional
-        Final value [1]; defaults to the mean of ``y`` after ``FINAL_FROM_S``.
+        Final value [1]; defaults to the mean of ``y`` after ``FINAL_FROM_S`` (a measured step;
+        pass ``final=1.0`` for a response already divided by its step).
+    settle_band : float
+        Half-width of the settling band, a fraction of the final value: name it at the call
+        (the stand's checks: :data:`quadtune.tuning.defaults.SETTLE_BAND`, 2 %; a log's
+        measured step: :data:`quadtune.analysis.defaults.SETTLE_BAND`, 5 %, the default).
 
     Returns
     -------
@@ -100,8 +126,8 @@ def step_metrics(t: np.ndarray, y: np.ndarray, *, final: float | None = None) ->
         tail = y[t >= D.FINAL_FROM_S]
         final = float(tail.mean()) if tail.size else float(y[-1])
     if not (math.isfinite(final) and final > D.STEP_MIN_FINAL):
-        return StepMetrics(rise_s=math.nan, overshoot_percent=math.nan, settling_s=math.nan,
-                           final=float(final))
+        return StepMetrics(rise_time_s=math.nan, overshoot_pct=math.nan,
+                           settling_time_s=math.nan, final=float(final))
 
     def first(level):
         k = np.flatnonzero(y >= level * final)
@@ -109,14 +135,15 @@ def step_metrics(t: np.ndarray, y: np.ndarray, *, final: float | None = None) ->
 
     rise = first(0.9) - first(0.1)
     overshoot = max(0.0, 100.0 * (float(y.max()) / final - 1.0))
-    outside = np.flatnonzero(np.abs(y - final) > D.SETTLE_BAND * final)
+    outside = np.flatnonzero(np.abs(y - final) > settle_band * final)
     if outside.size == 0:
         settle = 0.0
     elif outside[-1] + 1 < t.size:
         settle = float(t[outside[-1] + 1])
     else:
         settle = math.nan
-    return StepMetrics(rise_s=rise, overshoot_percent=overshoot, settling_s=settle, final=final)
+    return StepMetrics(rise_time_s=rise, overshoot_pct=overshoot, settling_time_s=settle,
+                       final=final)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -156,7 +183,8 @@ class StepResponse:
 
     def to_dict(self, every: int = 1) -> dict:
         """JSON-ready (every ``every``-th sample of the curves)."""
-        return {"axis": self.axis, "windows": self.windows, "metrics": self.metrics.to_dict(),
+        return {"axis": self.axis, "windows": self.windows,
+                "metrics": {LOG_FILE_KEYS[k]: v for k, v in self.metrics.to_dict().items()},
                 "data_share": _json(self.data_share), "before_step": _json(self.before_step),
                 "t_s": self.t[::every].tolist(), "mean": self.mean[::every].tolist(),
                 "spread": self.spread[::every].tolist()}
@@ -320,7 +348,8 @@ def measured_step_response(setpoint: np.ndarray, gyro: np.ndarray, rate_hz: floa
     t = np.arange(m) / rate_hz
     before = float(np.sum(impulse[-lead:])) if lead else 0.0
     return StepResponse(axis=axis, t=t, mean=mean, spread=spread, windows=int(starts.size),
-                        metrics=step_metrics(t, mean), data_share=data_share,
+                        metrics=step_metrics(t, mean, settle_band=D.SETTLE_BAND),
+                        data_share=data_share,
                         before_step=before)
 
 

@@ -14,11 +14,11 @@ from quadtune.model import AXES, FCConfig, InputError, NumericalError, PhysicalP
 from quadtune.data.atomic import write_text
 from quadtune.identify.fit import DEFAULT_FREE, FitResult, fit
 from quadtune.identify.parameters import stand_runs
-from quadtune.identify.summary import fit_quality
+from quadtune.identify.summary import NO_FIT, FitQuality, fit_quality
 from quadtune.stand.run import StandRun
+from quadtune.tuning.paper_tables import step_tables
 from quadtune.tuning.tune import Reference, TuneResult, TuneSpec, tune
 from quadtune.report import runfolder as rf
-from quadtune.app.step_metrics import write_step_metrics
 from quadtune.app.verdict import decide
 
 __all__ = ["fitted_params", "interpret", "recorded_references", "tune_recordings", "RunResult",
@@ -67,12 +67,17 @@ class RunResult:
         The fitted vehicle without payload, as flown (SI units).
     vehicle : Vehicle
         The nominal vehicle file.
+    quality : FitQuality
+        Whether the fit may stand behind flashed gains
+        (:func:`quadtune.identify.summary.fit_quality`, judged once, before the tune;
+        :data:`~quadtune.identify.summary.NO_FIT` without a fit).
     """
 
     fit: FitResult | None
     tune: TuneResult
     params: PhysicalParams
     vehicle: Vehicle
+    quality: FitQuality
 
     def to_dict(self) -> dict:
         """Summary of both steps."""
@@ -89,8 +94,9 @@ class RunResult:
         Notes
         -----
         The run folder (schema :data:`quadtune.report.runfolder.SCHEMA`): fit outputs into
-        ``out_dir/fit``, tuning outputs, FC parameter files, the verdict (``verdict.json``), the
-        FC files' rounding (``firmware.json``), the step metrics and, last, ``run.json``, which
+        ``out_dir/fit``, tuning outputs, FC parameter files, the paper's Tables 6-7 on the steps
+        (``step_metrics.json``), the verdict (``verdict.json``), the FC files' rounding
+        (``firmware.json``) and, last, ``run.json``, which
         lists every file written with its sha256.
 
         Returns
@@ -107,8 +113,8 @@ class RunResult:
             paths.update({f"fc_{name}": p for name, p in check.file.write(out).items()})
         paths["params"] = write_text(out / rf.PARAMS_JSON,
                                      json.dumps(self.params.to_dict(), indent=2))
-        if (out / rf.STEPS_CSV).is_file():
-            paths["step_metrics"] = write_step_metrics(out / rf.STEPS_CSV, out / rf.STEP_METRICS_JSON)
+        paths["step_metrics"] = write_text(out / rf.STEP_METRICS_JSON,
+                                           rf.step_metrics_file(step_tables(self.tune)))
         decision = decide(self, out)
         paths["verdict"] = write_text(out / rf.VERDICT_JSON,
                                       rf.verdict_file(decision.verdict, decision.checks))
@@ -272,10 +278,9 @@ def tune_recordings(recordings, *, vehicle: Vehicle | None = None, spec: TuneSpe
             fit_result = fit(runs, vehicle, free, fixed=fixed)
         except NumericalError as exc:
             raise NotTunedError(f"the model fit failed: {exc}") from None
-    if fit_result is not None:
-        quality = fit_quality(fit_result)
-        if not quality.tunable:
-            raise NotTunedError("; ".join(quality.reasons), fit=fit_result)
+    quality = fit_quality(fit_result) if fit_result is not None else NO_FIT
+    if not quality.tunable:
+        raise NotTunedError("; ".join(quality.reasons), fit=fit_result)
     params = fitted_params(vehicle, fit_result) if fit_result else vehicle.physical_params()
     if payload is None:
         payload = next((r.payload for r in runs if r.payload is not None), None)
@@ -289,4 +294,4 @@ def tune_recordings(recordings, *, vehicle: Vehicle | None = None, spec: TuneSpe
     references = (recorded_references(runs, spec.reference_window_s)
                   if spec.reference == "recorded" else [])
     result = tune(vehicle, params, current, run.fc, spec, references=references)
-    return RunResult(fit_result, result, params, vehicle)
+    return RunResult(fit_result, result, params, vehicle, quality)

@@ -3,13 +3,19 @@
 :func:`decide` turns a :class:`quadtune.app.pipeline.RunResult` (and the FC parameter files it
 wrote) into the records of ``verdict.json`` and ``firmware.json``
 (:mod:`quadtune.report.runfolder`): each constraint per scenario with its worst value
-(:func:`constraint_checks`), each FC file against the exact proposal (:func:`firmware_rounding`),
-and flash / do not flash with the reasons (:func:`verdict`). The report only shows them.
+(:func:`constraint_checks`, from the table :data:`quadtune.tuning.constraints.CONSTRAINTS`),
+each FC file against the exact proposal (:func:`firmware_rounding`), and flash / do not flash
+with the reasons (:func:`verdict`). The report only shows them.
 
 FLASH needs evidence on every level: a fit that converged and passes the thresholds of
 :func:`quadtune.identify.summary.fit_quality` on recordings without plausibility warnings, a
 proposal better than the current gains with every constraint holding, and a parameter file whose
 rounded values hold them too. Each failing condition is a reason, and a reason is no FLASH.
+
+:func:`verdict` reads the typed results in stages: what the tune says of its proposal
+(:class:`ProposalEvidence`, from the :class:`~quadtune.tuning.result.TuneResult` and its
+:class:`~quadtune.tuning.spec.TuneSpec`), which files may be flashed (:class:`FileEvidence`),
+then the decision and its headline, the reasons and the caveats.
 """
 
 from __future__ import annotations
@@ -20,25 +26,23 @@ from pathlib import Path
 
 import numpy as np
 
-from quadtune.model import AXES, Gains, InputError
+from quadtune.model import AXES, InputError
 
-from quadtune.identify.summary import FitQuality, fit_quality
+from quadtune.identify.result import FitResult
+from quadtune.identify.summary import FitQuality
+from quadtune.tuning.constraints import CONSTRAINTS
+from quadtune.tuning.result import TuneResult
+from quadtune.tuning.safe_payload import SafePayload
 from quadtune.report.runfolder import (ConstraintCheck, FailedCheck, FirmwareRounding, FirmwareRow,
                                        Verdict, sha256)
-from quadtune.report.values import fmt, num
+from quadtune.report.values import fmt
 
-__all__ = ["Decision", "decide", "NO_FIT", "constraint_checks", "firmware_rounding", "verdict",
-           "ROUNDING_CAVEAT_PCT"]
+__all__ = ["Decision", "decide", "constraint_checks", "firmware_rounding", "ProposalEvidence",
+           "proposal_evidence", "FileEvidence", "file_evidence", "verdict", "ROUNDING_CAVEAT_PCT"]
 
 ROUNDING_CAVEAT_PCT = 1.0
 """A file value rounded further than this from the proposal [%] is a caveat: 1 % is below what
 a flight shows, yet a Betaflight integer at low gains can round by more."""
-
-
-NO_FIT = FitQuality(passed=False, tunable=True, reasons=[
-    "no model fit: the gains were tuned for the nominal vehicle file, never checked against a "
-    "recording"])
-"""The fit quality of a run tuned without a fit (``--no-fit``)."""
 
 
 @dataclass(kw_only=True)
@@ -51,19 +55,12 @@ class Decision:
 
 
 def decide(run, out_dir) -> Decision:
-    """The verdict of ``run`` (a RunResult) whose FC files were written into ``out_dir``."""
-    result = run.tune.to_dict()
-    checks = constraint_checks(result)
+    """The verdict of ``run`` (a RunResult, with its fit's quality) whose FC files were written
+    into ``out_dir``."""
+    checks = constraint_checks(run.tune)
     firmware = firmware_rounding(run, Path(out_dir))
-    fit = run.fit.to_dict() if run.fit is not None else None
-    quality = fit_quality(run.fit) if run.fit is not None else NO_FIT
-    return Decision(verdict=verdict(result, run.tune.before, run.tune.after, checks, firmware, fit,
-                                    quality=quality),
+    return Decision(verdict=verdict(run.tune, checks, firmware, run.quality, fit=run.fit),
                     checks=checks, firmware=firmware)
-
-
-def _axis_metric(sc: dict, when: str, axis: str, key: str) -> float:
-    return num(((sc.get(when) or {}).get("axes") or {}).get(axis, {}).get(key))
 
 
 def _min(values) -> float:
@@ -73,53 +70,41 @@ def _min(values) -> float:
     return float(a.min()) if a.size else float("nan")
 
 
-def _worst(sc: dict, when: str, key: str):
-    """The worst axis of a scenario for one constraint (a text range for the motor commands)."""
-    vals = lambda m: [_axis_metric(sc, when, a, m) for a in AXES]  # noqa: E731
-    if key == "no_motor_saturation":
-        lo, hi = np.nanmin(vals("min_cmd")), np.nanmax(vals("max_cmd"))
-        return f"{fmt(lo, 3)} .. {fmt(hi, 3)}"
-    if key == "overshoot":
-        return float(np.nanmax(vals("overshoot_pct")))
-    if key == "phase_margin":
-        return float(np.nanmin(vals("phase_margin_deg")))
-    if key == "gain_margin":
-        return float(np.nanmin(vals("gain_margin_db")))
-    if key == "settling_time":
-        return float(np.nanmax(vals("settling_time_s")))
-    return None
+def _worst(constraint, evaluation):
+    """The worst axis of a scenario's evaluation for one constraint, in its unit (the motor
+    commands as a text range; None without a value)."""
+    if constraint.worst is None:
+        return None
+    with np.errstate(all="ignore"):
+        value = constraint.worst(evaluation.axes)
+    if isinstance(value, tuple):
+        return f"{fmt(value[0], 3)} .. {fmt(value[1], 3)}"
+    return value
 
 
-def constraint_checks(result: dict) -> list:
-    """Each constraint per scenario of ``result`` (``TuneResult.to_dict()``): requirement, worst
-    value and whether it holds."""
-    spec = result.get("spec") or {}
-    h = num(spec.get("headroom", 0.05))
-    over = 100 * num(spec.get("overshoot_max", 0.05))
-    pm_req, gm_req = num(spec.get("phase_margin_deg", 45.0)), num(spec.get("gain_margin_db", 6.0))
-    settle = spec.get("settling_time_s")
-    requirement = {
-        "no_motor_saturation": f"motor commands within [{fmt(h)}, {fmt(1 - h)}]",
-        "overshoot": f"overshoot <= {fmt(over)} % on every axis",
-        "phase_margin": f"phase margin >= {fmt(pm_req)} deg on every loop",
-        "gain_margin": f"gain margin >= {fmt(gm_req)} dB on every loop",
-        "stable": "every loop stable at hover (linearised)",
-        "settling_time": f"within 2 % after {fmt(settle)} s",
-    }
-    units = {"overshoot": "%", "phase_margin": "deg", "gain_margin": "dB", "settling_time": "s",
-             "no_motor_saturation": "-"}
+def constraint_checks(tune: TuneResult) -> list:
+    """Each constraint per scenario of ``tune``: requirement (from its spec), worst value and
+    whether it holds, in the order of :data:`quadtune.tuning.constraints.CONSTRAINTS`.
+
+    Parameters
+    ----------
+    tune : TuneResult
+
+    Returns
+    -------
+    list of ConstraintCheck
+    """
     rows = []
-    for sc in result["scenarios"]:
-        checks_b = (sc.get("before") or {}).get("checks") or {}
-        checks_a = (sc.get("after") or {}).get("checks") or {}
-        for key in list(dict.fromkeys(list(checks_a) + list(checks_b))):
-            with np.errstate(all="ignore"):
-                before, after = _worst(sc, "before", key), _worst(sc, "after", key)
-            rows.append(ConstraintCheck(scenario=sc.get("name"), constraint=key,
-                                        requirement=requirement.get(key, key),
-                                        unit=units.get(key, ""), before_value=before,
-                                        after_value=after, before_ok=checks_b.get(key),
-                                        after_ok=checks_a.get(key)))
+    for r in tune.results:
+        for c in CONSTRAINTS:
+            if c.name not in r.after.checks and c.name not in r.before.checks:
+                continue
+            rows.append(ConstraintCheck(scenario=r.name, constraint=c.name,
+                                        requirement=c.requirement_text(tune.spec, fmt),
+                                        unit=c.unit, before_value=_worst(c, r.before),
+                                        after_value=_worst(c, r.after),
+                                        before_ok=r.before.checks.get(c.name),
+                                        after_ok=r.after.checks.get(c.name)))
     return rows
 
 
@@ -167,104 +152,175 @@ def firmware_rounding(run, out_dir: Path) -> dict:
     return out
 
 
-def verdict(result: dict, before: Gains, after: Gains, checks: list, firmware: dict,
-            fit: dict | None, *, quality: FitQuality | None = None) -> Verdict:
-    """Flash or do not flash, with the reasons, in words.
+@dataclass(frozen=True, kw_only=True)
+class ProposalEvidence:
+    """What the tune says of its proposal (the verdict's first stage).
+
+    Attributes
+    ----------
+    improved, safe : bool
+        As the tuner reports them.
+    same : bool
+        The proposal is the current gains.
+    ratio : float
+        Objective of the proposal / of the current gains (nan when unknown).
+    measure : str
+        The objective in words (``"ITAE"``, ``"... of the recorded reference"`` ...).
+    aggregate : str
+        ``"worst-case"`` or ``"mean"``.
+    scenarios, checks : int
+        Scenarios, and checks of the proposal made.
+    failing : list of (str, str)
+        (scenario, constraint) that fail for the proposal.
+    failing_before : list of str
+        Constraints the current gains violate in some scenario.
+    pm_min, gm_min, dm_min : float
+        The proposal's smallest phase [deg], gain [dB] and disk margin over scenarios and axes.
+    pm_req, gm_req : float
+        The spec's phase [deg] and gain margin [dB].
+    """
+
+    improved: bool
+    safe: bool
+    same: bool
+    ratio: float
+    measure: str
+    aggregate: str
+    scenarios: int
+    checks: int
+    failing: list
+    failing_before: list
+    pm_min: float
+    gm_min: float
+    dm_min: float
+    pm_req: float
+    gm_req: float
+
+    @property
+    def margins_ok(self) -> bool:
+        """Both smallest margins meet the spec."""
+        return self.pm_min >= self.pm_req and self.gm_min >= self.gm_req
+
+    @property
+    def ok(self) -> bool:
+        """Better, safe, not the current gains, every constraint and margin holding."""
+        return (self.improved and self.safe and not self.failing and not self.same
+                and self.margins_ok and math.isfinite(self.ratio) and self.ratio < 1)
+
+
+def proposal_evidence(tune: TuneResult, checks: list) -> ProposalEvidence:
+    """The :class:`ProposalEvidence` of ``tune`` and its constraint rows ``checks``.
 
     Parameters
     ----------
-    result : dict
-        ``TuneResult.to_dict()`` (the content of ``result.json``).
-    before, after : Gains
-        Current gains and proposal.
+    tune : TuneResult
     checks : list of ConstraintCheck
-    firmware : dict of str -> FirmwareRounding
-    fit : dict or None
-        ``FitResult.to_dict()`` (its warnings are caveats).
-    quality : FitQuality, optional
-        The fit's quality (:func:`quadtune.identify.summary.fit_quality`; :data:`NO_FIT` for a
-        run without a fit): each of its reasons is a reason not to flash. None: judged by the
-        caller (:func:`decide` always passes it).
+        :func:`constraint_checks` of ``tune``.
     """
-    res = result
-    spec = res.get("spec") or {}
-    obj = res.get("objective") or {}
-    ratio = num(obj.get("ratio"))
-    improved, safe = bool(res.get("improved")), bool(res.get("safe"))
-    failing = [(c.scenario, c.constraint) for c in checks if c.after_ok is False]
-    failing_before = sorted({c.constraint for c in checks if c.before_ok is False})
-    scen = res["scenarios"]
-    pm = [_axis_metric(s, "after", a, "phase_margin_deg") for s in scen for a in AXES]
-    gm = [_axis_metric(s, "after", a, "gain_margin_db") for s in scen for a in AXES]
-    dm = [_axis_metric(s, "after", a, "disk_margin") for s in scen for a in AXES]
-    pm_min, gm_min, dm_min = _min(pm), _min(gm), _min(dm)
-    pm_req, gm_req = num(spec.get("phase_margin_deg", 45.0)), num(spec.get("gain_margin_db", 6.0))
-    same = np.allclose(before.to_vector(), after.to_vector(), rtol=1e-9, atol=0)
-    measure = str(obj.get("measure", "itae")).upper()
-    if obj.get("reference", "steps") != "steps":
-        measure += f" of the {obj['reference']} reference"
-    if num(spec.get("disturbance_weight", 0.0)) > 0:
+    spec = tune.spec
+    margins = [r.after.axes[a].margins for r in tune.results for a in AXES]
+    measure = spec.objective.upper()
+    if spec.reference != "steps":
+        measure += f" of the {spec.reference} reference"
+    if spec.disturbance_weight > 0:
         measure += " and of torque-step rejection"
-    agg = "worst-case" if obj.get("aggregate", "worst") == "worst" else "mean"
-    n_checks = sum(1 for c in checks if c.after_ok is not None)
-    reasons, caveats = [], []
-    margins_ok = pm_min >= pm_req and gm_min >= gm_req
+    ratio = tune.objective_ratio
+    return ProposalEvidence(
+        improved=bool(tune.improved), safe=bool(tune.safe),
+        same=bool(np.allclose(tune.before.to_vector(), tune.after.to_vector(), rtol=1e-9,
+                              atol=0)),
+        ratio=float("nan") if ratio is None else float(ratio), measure=measure,
+        aggregate="worst-case" if spec.aggregate == "worst" else "mean",
+        scenarios=len(tune.results), checks=sum(1 for c in checks if c.after_ok is not None),
+        failing=[(c.scenario, c.constraint) for c in checks if c.after_ok is False],
+        failing_before=sorted({c.constraint for c in checks if c.before_ok is False}),
+        pm_min=_min([m.phase_margin_deg for m in margins]),
+        gm_min=_min([m.gain_margin_db for m in margins]),
+        dm_min=_min([m.disk_margin for m in margins]),
+        pm_req=float(spec.phase_margin_deg), gm_req=float(spec.gain_margin_db))
+
+
+@dataclass(frozen=True, kw_only=True)
+class FileEvidence:
+    """Which FC parameter files may be flashed (the verdict's second stage).
+
+    Attributes
+    ----------
+    good : list of FirmwareRounding
+        The flashable files among the target firmware's (among all without a target).
+    bad : list of FirmwareRounding
+        Every file that is not flashable.
+    target_refused : bool
+        The target firmware's file is not flashable (then no file is).
+    """
+
+    good: list
+    bad: list
+    target_refused: bool
+
+
+def file_evidence(firmware: dict) -> FileEvidence:
+    """The :class:`FileEvidence` of the FC files ``firmware`` (format -> FirmwareRounding).
+
+    Parameters
+    ----------
+    firmware : dict of str -> FirmwareRounding
+    """
     targets = [i for i in firmware.values() if i.target]
-    considered = targets or list(firmware.values())
-    good = [i for i in considered if i.flashable]
-    bad = [i for i in firmware.values() if not i.flashable]
-    fit_converged = fit is None or bool((fit.get("solver") or {}).get("converged", True))
-    model_ok = quality.passed if quality is not None else fit_converged
-    proposal_ok = (improved and safe and not failing and not same and margins_ok
-                   and math.isfinite(ratio) and ratio < 1 and model_ok)
-    flash = proposal_ok and bool(good) and not (targets and not targets[0].flashable)
+    return FileEvidence(good=[i for i in (targets or list(firmware.values())) if i.flashable],
+                        bad=[i for i in firmware.values() if not i.flashable],
+                        target_refused=bool(targets) and not targets[0].flashable)
+
+
+def _headline(p: ProposalEvidence, files: FileEvidence, model_ok: bool, flash: bool) -> str:
     if flash:
-        files = ", ".join(f"{i.file} ({i.firmware})" for i in good)
-        headline = (f"FLASH {files}: the proposed gains lower the {agg} {measure} by "
-                    f"{100 * (1 - ratio):.0f} % (ratio {ratio:.3f}) and every constraint holds in "
-                    f"every scenario ({len(scen)} scenarios, {n_checks} checks), also for the "
-                    f"files' rounded values; smallest margins {pm_min:.1f} deg phase "
-                    f"(>= {fmt(pm_req)} required), {fmt(gm_min, 3)} dB gain (>= {fmt(gm_req)}), "
-                    f"disk margin {fmt(dm_min, 3)}.")
-        if bad:
-            headline += " Not the other files: " + ", ".join(i.file for i in bad) + " (see below)."
-    elif same:
-        headline = ("No safe improvement was found: the proposal is the current gains, so there is "
-                    "nothing to flash.")
-    elif not model_ok and not same:
-        headline = ("The model behind the proposal fails its checks: do not flash (see the "
-                    "reasons below).")
-    elif proposal_ok:
-        headline = ("The proposal passes its checks, but no parameter file can hold it as it "
-                    "is: do not flash them (see the parameters below).")
-    else:
-        headline = "The proposal is not both better and safe: keep the current gains."
-    if not improved:
+        names = ", ".join(f"{i.file} ({i.firmware})" for i in files.good)
+        headline = (f"FLASH {names}: the proposed gains lower the {p.aggregate} {p.measure} by "
+                    f"{100 * (1 - p.ratio):.0f} % (ratio {p.ratio:.3f}) and every constraint "
+                    f"holds in every scenario ({p.scenarios} scenarios, {p.checks} checks), also "
+                    f"for the files' rounded values; smallest margins {p.pm_min:.1f} deg phase "
+                    f"(>= {fmt(p.pm_req)} required), {fmt(p.gm_min, 3)} dB gain "
+                    f"(>= {fmt(p.gm_req)}), disk margin {fmt(p.dm_min, 3)}.")
+        if files.bad:
+            headline += (" Not the other files: " + ", ".join(i.file for i in files.bad)
+                         + " (see below).")
+        return headline
+    if p.same:
+        return ("No safe improvement was found: the proposal is the current gains, so there is "
+                "nothing to flash.")
+    if not model_ok:
+        return ("The model behind the proposal fails its checks: do not flash (see the "
+                "reasons below).")
+    if p.ok:
+        return ("The proposal passes its checks, but no parameter file can hold it as it "
+                "is: do not flash them (see the parameters below).")
+    return "The proposal is not both better and safe: keep the current gains."
+
+
+def _proposal_reasons(p: ProposalEvidence) -> list:
+    reasons = []
+    if not p.improved:
         reasons.append("the tuner reports no improvement (improved = false)")
-    if not safe:
+    if not p.safe:
         reasons.append("the tuner reports the proposal unsafe (safe = false)")
-    for name, check in failing:
+    for name, check in p.failing:
         reasons.append(f"{check.replace('_', ' ')} FAILS in scenario '{name}'")
-    if math.isnan(pm_min) or math.isnan(gm_min):
+    if math.isnan(p.pm_min) or math.isnan(p.gm_min):
         reasons.append("the margins of the proposal are not in result.json")
-    if pm_min < pm_req:
-        reasons.append(f"smallest phase margin {pm_min:.1f} deg < {fmt(pm_req)} deg required")
-    if gm_min < gm_req:
-        reasons.append(f"smallest gain margin {fmt(gm_min, 3)} dB < {fmt(gm_req)} dB required")
-    if not math.isfinite(ratio):
+    if p.pm_min < p.pm_req:
+        reasons.append(f"smallest phase margin {p.pm_min:.1f} deg < {fmt(p.pm_req)} deg required")
+    if p.gm_min < p.gm_req:
+        reasons.append(f"smallest gain margin {fmt(p.gm_min, 3)} dB < {fmt(p.gm_req)} dB "
+                       "required")
+    if not math.isfinite(p.ratio):
         reasons.append("the objective ratio is not in result.json")
-    elif ratio >= 1:
-        reasons.append(f"the {agg} objective does not decrease (ratio {ratio:.3f})")
-    if failing_before:
-        caveats.append("the current gains violate "
-                       + ", ".join(c.replace("_", " ") for c in failing_before)
-                       + " in at least one scenario" + (": the proposal fixes this" if flash else ""))
-    for w in (fit or {}).get("warnings") or []:
-        caveats.append(f"fit warning: {w}")
-    if quality is not None:
-        reasons += [f"model: {r}" for r in quality.reasons]
-    elif not fit_converged:
-        reasons.append("model: the model fit did not converge")
+    elif p.ratio >= 1:
+        reasons.append(f"the {p.aggregate} objective does not decrease (ratio {p.ratio:.3f})")
+    return reasons
+
+
+def _file_reasons_and_caveats(firmware: dict) -> tuple[list, list]:
+    reasons, caveats = [], []
     for info in firmware.values():
         where = f"{info.file} ({info.firmware})"
         if info.problems:
@@ -277,29 +333,75 @@ def verdict(result: dict, before: Gains, after: Gains, checks: list, firmware: d
                            f"{info.largest_rounding_pct:.1f} % away from the proposal (the format's "
                            "rounding; what the file flies was checked"
                            + (" and passes)" if info.flown_checks_hold else ")"))
+    return reasons, caveats
+
+
+def _payload_caveat(sp: SafePayload) -> str:
+    def grams(v):
+        return "unsafe even without payload" if v is None else f"{1000 * v:.0f} g"
+
+    offset, offsets = list(sp.offset_m), [list(o) for o in sp.offsets_m]
+    where = (f"at {offset} m" if len(offsets) <= 1 else
+             f"at every checked offset of the box {offsets} m (the proposed gains limited at "
+             f"{offset} m" + ("" if sp.before is None else
+                              f", the current at {list(sp.offset_before_m or sp.offset_m)} m")
+             + ")")
+    return (f"largest safe payload {where}: current gains {grams(sp.before)}, proposed gains "
+            f"{grams(sp.after)} (within {1000 * float(sp.tolerance_kg):.0f} g; the motors lift at "
+            f"most {1000 * float(sp.lift_limit_kg):.0f} g with the headroom)")
+
+
+def verdict(tune: TuneResult, checks: list, firmware: dict, quality: FitQuality, *,
+            fit: FitResult | None = None) -> Verdict:
+    """Flash or do not flash, with the reasons, in words.
+
+    Parameters
+    ----------
+    tune : TuneResult
+        The tuning: current gains and proposal, its evaluations and spec.
+    checks : list of ConstraintCheck
+        :func:`constraint_checks` of ``tune``.
+    firmware : dict of str -> FirmwareRounding
+        :func:`firmware_rounding` of the run's FC files.
+    quality : FitQuality
+        The fit's quality (:func:`quadtune.identify.summary.fit_quality`;
+        :data:`quadtune.identify.summary.NO_FIT` for a run without a fit): each of its reasons
+        is a reason not to flash.
+    fit : FitResult, optional
+        The fit (its warnings are caveats).
+    """
+    p = proposal_evidence(tune, checks)
+    files = file_evidence(firmware)
+    flash = p.ok and quality.passed and bool(files.good) and not files.target_refused
+    file_reasons, file_caveats = _file_reasons_and_caveats(firmware)
+    reasons = (_proposal_reasons(p) + [f"model: {r}" for r in quality.reasons] + file_reasons)
+    caveats = []
+    if p.failing_before:
+        caveats.append("the current gains violate "
+                       + ", ".join(c.replace("_", " ") for c in p.failing_before)
+                       + " in at least one scenario" + (": the proposal fixes this" if flash else ""))
+    caveats += [f"fit warning: {w}" for w in (fit.warnings_ if fit is not None else ())]
+    caveats += file_caveats
     caveats.append("evidence: simulation of the fitted model and margins linearised at hover; "
                    "confirm on the stand before free flight")
-    sp = res.get("largest_safe_payload_kg") or {}
-    if sp:
-        def grams(v):
-            return "unsafe even without payload" if v is None else f"{1000 * v:.0f} g"
-        where = (f"at {sp.get('offset_m')} m" if len(sp.get("offsets_m") or ()) <= 1 else
-                 f"at every checked offset of the box {sp.get('offsets_m')} m (the proposed "
-                 f"gains limited at {sp.get('offset_m')} m"
-                 + ("" if sp.get("before") is None else
-                    f", the current at {sp.get('offset_before_m')} m") + ")")
-        caveats.insert(0, f"largest safe payload {where}: current gains "
-                          f"{grams(sp.get('before'))}, proposed gains {grams(sp.get('after'))} "
-                          f"(within {1000 * num(sp.get('tolerance_kg')):.0f} g; the motors lift at "
-                          f"most {1000 * num(sp.get('lift_limit_kg')):.0f} g with the headroom)")
-    return Verdict(decision="flash" if flash else "do not flash", flash=flash, headline=headline,
-                   reasons=reasons, caveats=caveats, status=res.get("status", ""),
-                   improved=improved, safe=safe, proposal_is_current=bool(same),
-                   objective_measure=obj.get("measure"), objective_aggregate=obj.get("aggregate"),
-                   objective_before=num(obj.get("before")), objective_after=num(obj.get("after")),
-                   objective_ratio=ratio, all_constraints_hold=not failing,
-                   failing_constraints=[FailedCheck(scenario=s, constraint=c) for s, c in failing],
-                   min_phase_margin_deg=pm_min, min_gain_margin_db=gm_min, min_disk_margin=dm_min,
-                   required_phase_margin_deg=pm_req, required_gain_margin_db=gm_req,
-                   safe_payload_before_kg=sp.get("before"), safe_payload_after_kg=sp.get("after"),
-                   safe_payload_offset_m=sp.get("offset_m"), lift_limit_kg=sp.get("lift_limit_kg"))
+    sp = tune.largest_safe_payload
+    if sp is not None:
+        caveats.insert(0, _payload_caveat(sp))
+    spec = tune.spec
+    return Verdict(decision="flash" if flash else "do not flash", flash=flash,
+                   headline=_headline(p, files, quality.passed, flash), reasons=reasons,
+                   caveats=caveats, status=tune.status, improved=p.improved, safe=p.safe,
+                   proposal_is_current=p.same, objective_measure=spec.objective,
+                   objective_aggregate=spec.aggregate,
+                   objective_before=float(tune.objective_before),
+                   objective_after=float(tune.objective_after), objective_ratio=p.ratio,
+                   all_constraints_hold=not p.failing,
+                   failing_constraints=[FailedCheck(scenario=s, constraint=c)
+                                        for s, c in p.failing],
+                   min_phase_margin_deg=p.pm_min, min_gain_margin_db=p.gm_min,
+                   min_disk_margin=p.dm_min, required_phase_margin_deg=p.pm_req,
+                   required_gain_margin_db=p.gm_req,
+                   safe_payload_before_kg=None if sp is None else sp.before,
+                   safe_payload_after_kg=None if sp is None else sp.after,
+                   safe_payload_offset_m=None if sp is None else list(sp.offset_m),
+                   lift_limit_kg=None if sp is None else sp.lift_limit_kg)

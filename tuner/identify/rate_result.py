@@ -250,14 +250,11 @@ class RateFitResult:
         -------
         matplotlib.figure.Figure
         """
-        import matplotlib
-
-        if path is not None:
-            matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+        from matplotlib.figure import Figure
 
         names = list(self.axes)
-        fig, panels = plt.subplots(len(names), 1, figsize=(9, 2.4 * len(names)), squeeze=False)
+        fig = Figure(figsize=(9, 2.4 * len(names)))
+        panels = fig.subplots(len(names), 1, squeeze=False)
         h = self.horizon_samples
         for panel, axis in zip(panels[:, 0], names):
             tr, fit = self.traces[axis], self.axes[axis]
@@ -283,7 +280,6 @@ class RateFitResult:
         if path is not None:
             with atomic_path(path, suffix=".png") as tmp:
                 fig.savefig(tmp, dpi=110, format="png")
-            plt.close(fig)
         return fig
 
 

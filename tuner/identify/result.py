@@ -176,12 +176,13 @@ class FitResult:
         -------
         matplotlib.figure.Figure
         """
-        import matplotlib.pyplot as plt
+        from matplotlib.figure import Figure
 
         tr = self.traces_[0]
         t, rec, nom, fit_y, mask = tr.t, tr.recorded, tr.nominal, tr.fitted, tr.fit_mask
         rows = 4 if rec.shape[0] == 7 else 3
-        fig, axes = plt.subplots(rows, 1, figsize=(9, 2.3 * rows), sharex=True)
+        fig = Figure(figsize=(9, 2.3 * rows))
+        axes = fig.subplots(rows, 1, sharex=True)
         for i, name in enumerate(("roll", "pitch", "yaw")):
             ax = axes[i]
             ax.plot(t, np.degrees(rec[i]), color="k", lw=1, label="recorded")

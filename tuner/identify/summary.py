@@ -15,7 +15,7 @@ from quadtune.identify.parameters import Directions, directions
 from quadtune.identify.result import FitResult
 
 __all__ = ["ParameterSummary", "summarise", "identifiability_warning", "rms", "FitQuality",
-           "fit_quality"]
+           "fit_quality", "NO_FIT"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -123,6 +123,12 @@ class FitQuality:
     passed: bool
     tunable: bool
     reasons: list = field(default_factory=list)
+
+
+NO_FIT = FitQuality(passed=False, tunable=True, reasons=[
+    "no model fit: the gains were tuned for the nominal vehicle file, never checked against a "
+    "recording"])
+"""The fit quality of a run tuned without a fit (``--no-fit``)."""
 
 
 def _spread_deg(recorded: np.ndarray) -> float:

@@ -25,8 +25,8 @@ __all__ = ["SCHEMA", "RUN_JSON", "RESULT_JSON", "GAINS_JSON", "VERDICT_JSON", "F
            "STEP_METRICS_JSON", "STEPS_CSV", "BODE_CSV", "PARAMS_JSON", "REFERENCE_PNG",
            "REFERENCE_CSV", "FIT_JSON", "FIT_PNG", "FITTED_VEHICLE", "REPORT_DIR", "FC_LABELS",
            "FailedCheck", "ConstraintCheck", "FirmwareRow", "FirmwareRounding", "Verdict",
-           "sha256", "read_json", "check_schema", "verdict_file", "firmware_file", "read_verdict",
-           "read_firmware"]
+           "sha256", "read_json", "check_schema", "verdict_file", "firmware_file",
+           "step_metrics_file", "read_verdict", "read_firmware"]
 
 SCHEMA = "quadtune-run/2"
 """Version of the run folder's layout; ``run.json`` says it (``"schema"``)."""
@@ -255,6 +255,14 @@ def firmware_file(formats: dict) -> str:
     """The text of ``firmware.json`` (``formats``: format -> FirmwareRounding)."""
     return json.dumps({"schema": SCHEMA, "formats": {k: jsonable(dataclasses.asdict(v))
                                                      for k, v in formats.items()}}, indent=2)
+
+
+def step_metrics_file(tables: dict) -> str:
+    """The text of ``step_metrics.json``: the paper's Tables 6-7 on the standard steps
+    (``tables``: scenario -> axis -> gains -> row, :func:`quadtune.tuning.paper_tables.step_tables`)."""
+    scenarios = {name: {axis: {when: row.to_dict() for when, row in rows.items()}
+                        for axis, rows in axes.items()} for name, axes in tables.items()}
+    return json.dumps(jsonable({"schema": SCHEMA, "scenarios": scenarios}), indent=2)
 
 
 def _build(cls, d, path: Path, what: str):

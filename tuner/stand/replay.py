@@ -168,12 +168,13 @@ class ReplayResult:
         -------
         matplotlib.figure.Figure
         """
-        import matplotlib.pyplot as plt
+        from matplotlib.figure import Figure
         from matplotlib.ticker import MaxNLocator
 
         axes = axes or [a for a in self.modelled if np.ptp(self.required[a]) > 0.5] or ["pitch"]
-        fig, ax = plt.subplots(2 * len(axes), 1, figsize=(9, 4.2 * len(axes)), sharex=True,
-                               squeeze=False, height_ratios=[3, 1.6] * len(axes))
+        fig = Figure(figsize=(9, 4.2 * len(axes)))
+        ax = fig.subplots(2 * len(axes), 1, sharex=True, squeeze=False,
+                          height_ratios=[3, 1.6] * len(axes))
         for i, a in enumerate(axes):
             top, bottom = ax[2 * i, 0], ax[2 * i + 1, 0]
             top.plot(self.t, self.required[a], "k--", lw=1, label="desired")

@@ -90,14 +90,12 @@ class SimulationResult:
 
     def plot(self, path=None):
         """Angles (with setpoints), motor thrusts and height over time; saved as PNG if ``path``."""
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+        from matplotlib.figure import Figure
 
         c = self.columns
         t = c["t"]
-        fig, axes = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
+        fig = Figure(figsize=(8, 8))
+        axes = fig.subplots(3, 1, sharex=True)
         for name, color in zip(("roll", "pitch", "yaw"), ("C0", "C1", "C2")):
             axes[0].plot(t, c[name], color=color, label=name)
             if f"{name}_sp" in c:

@@ -6,11 +6,12 @@ The public names are re-exported here (and by :mod:`quadtune.tuning.tune`), exce
 ``from quadtune.tuning.tune import tune``.
 """
 
+from quadtune.analysis.step_response import StepMetrics
 from quadtune.tuning.baselines import Baseline, simc_gains
-from quadtune.tuning.evaluate import (AxisEvaluation, ReferenceEvaluation, ScenarioEvaluation,
-                                      StepMetrics, step_metrics)
-from quadtune.tuning.margins import (LoopMargins, ResponseMargins, loop_margins, loop_transfer,
-                                     margins_from_response)
+from quadtune.tuning.constraints import CONSTRAINTS, Constraint
+from quadtune.tuning.evaluate import AxisEvaluation, ReferenceEvaluation, ScenarioEvaluation
+from quadtune.tuning.margins import (LoopMargins, ResponseMargins, hover_loop_margins,
+                                     loop_transfer, margins_from_response)
 from quadtune.tuning.reference import Reference
 from quadtune.tuning.result import ScenarioResult, TuneResult
 from quadtune.tuning.search import available_cores
@@ -18,7 +19,7 @@ from quadtune.tuning.sensitivity import axis_sensitivity, torque_effectiveness
 from quadtune.tuning.spec import Scenario, TuneSpec, scenario_params
 
 __all__ = ["Scenario", "TuneSpec", "scenario_params", "Reference", "StepMetrics", "AxisEvaluation",
-           "ReferenceEvaluation", "ScenarioEvaluation", "step_metrics", "Baseline", "simc_gains",
-           "ScenarioResult", "TuneResult", "available_cores", "torque_effectiveness",
-           "axis_sensitivity", "LoopMargins", "ResponseMargins", "loop_margins", "loop_transfer",
-           "margins_from_response"]
+           "ReferenceEvaluation", "ScenarioEvaluation", "Constraint", "CONSTRAINTS", "Baseline",
+           "simc_gains", "ScenarioResult", "TuneResult", "available_cores", "torque_effectiveness",
+           "axis_sensitivity", "LoopMargins", "ResponseMargins", "hover_loop_margins",
+           "loop_transfer", "margins_from_response"]

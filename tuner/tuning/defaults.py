@@ -20,7 +20,7 @@ __all__ = [
     "SIMC_ANGLE_SEPARATION", "MARGIN_FREQUENCIES", "BODE_FREQUENCIES", "OMEGA_MIN_RAD_S",
     "NYQUIST_FRACTION", "DISK_MARGIN_STRIDE", "STABLE_TOL", "DEFAULT_FIRMWARES", "FLOWN_RTOL",
     "PAYLOAD_GRID", "PAYLOAD_ROUNDS", "PAYLOAD_OBJECTIVE_RTOL", "SAFE_PAYLOAD_TOL_KG",
-    "SAFE_PAYLOAD_MAX_KG",
+    "SAFE_PAYLOAD_MAX_KG", "STEADY_FROM",
 ]
 
 # -- the spec's defaults --------------------------------------------------------------------
@@ -65,6 +65,10 @@ OVERSHOOT_TOL_PCT = 0.05    # overshoot tolerance [percentage points]: the NLP's
 HEADROOM_SHORTFALL_MIN = 1e-6   # smaller headroom shortfalls are the check's tolerance, not a miss
 OVERSHOOT_SHORTFALL_MIN = 5e-4  # smaller overshoot shortfalls [fraction] are within OVERSHOOT_TOL_PCT
 SETTLE_BAND = 0.02          # settling: within 2 % of the step (the textbook band)
+
+# -- the paper's Tables 6-7 on the step responses ----------------------------------------------
+STEADY_FROM = 2 / 3         # the steady part of a step starts after this fraction of its window:
+                            # the steps settle within the first half, so the last third shows what is left
 
 # -- the NLP ------------------------------------------------------------------------------------
 TYPICAL_GAIN = {"angle_p": 4.0, "d_cutoff_hz": 50.0}  # scale of a gain whose current value is 0

@@ -1,5 +1,7 @@
-"""Verification on the hard-limited model: step metrics, the objective with exact absolute
-values, the margins at hover (:mod:`quadtune.tuning.margins`) and the spec's checks."""
+"""Verification on the hard-limited model: step metrics
+(:func:`quadtune.analysis.step_response.step_metrics` in the 2 % band), the objective with exact
+absolute values, the margins at hover (:mod:`quadtune.tuning.margins`) and the spec's checks
+(:data:`quadtune.tuning.constraints.CONSTRAINTS`)."""
 
 from __future__ import annotations
 
@@ -8,67 +10,35 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from quadtune.model import AXES, Gains, PhysicalParams
-from quadtune.tuning.defaults import (CMD_TOL, HEADROOM_SHORTFALL_MIN, OVERSHOOT_SHORTFALL_MIN,
-                                      OVERSHOOT_TOL_PCT, SETTLE_BAND)
-from quadtune.tuning.margins import LoopMargins, loop_margins
+from quadtune.analysis.step_response import StepMetrics, step_metrics
+from quadtune.tuning.constraints import hard_checks
+from quadtune.tuning.defaults import HEADROOM_SHORTFALL_MIN, OVERSHOOT_SHORTFALL_MIN, SETTLE_BAND
+from quadtune.tuning.margins import LoopMargins, hover_loop_margins
 from quadtune.tuning.problem import (ROWS_ANGLE, ROWS_CMD, ROWS_RATE, ROWS_RATE_SP, ROWS_THRUST,
                                      Problem)
 from quadtune.tuning.reference import Trajectory
 from quadtune.tuning.spec import TuneSpec
 
-__all__ = ["StepMetrics", "AxisEvaluation", "ReferenceEvaluation", "ScenarioEvaluation",
-           "Shortfalls", "step_metrics", "trajectory_cost", "evaluate", "shortfalls", "aggregate"]
+__all__ = ["AxisEvaluation", "ReferenceEvaluation", "ScenarioEvaluation", "Shortfalls",
+           "tracking_errors", "trajectory_cost", "evaluate", "shortfalls", "aggregate"]
 
 
-@dataclass(frozen=True, kw_only=True)
-class StepMetrics:
-    """Metrics of one step response.
+def tracking_errors(t, y, r) -> tuple[float, float]:
+    """ITAE [s^2] and ISE [s] of the response ``y`` to a step of size ``r`` at ``t[0]``, the
+    error normalised by the step.
 
-    Attributes
+    Parameters
     ----------
-    itae : float
-        Integral of time times the absolute error, error normalised by the step [s^2].
-    ise : float
-        Integral of the squared normalised error [s].
-    overshoot_pct : float
-        Overshoot [% of the step].
-    rise_time_s : float
-        10-90 % rise time [s] (nan when the response never gets there).
-    settling_time_s : float
-        Time after which the response stays within the settling band [s] (nan: never).
+    t : numpy.ndarray
+        Uniform times [s].
+    y : numpy.ndarray
+        The response (the unit of ``r``).
+    r : float
+        The step.
     """
-
-    itae: float
-    ise: float
-    overshoot_pct: float
-    rise_time_s: float
-    settling_time_s: float
-
-    def to_dict(self) -> dict:
-        """By field name."""
-        return {"itae": self.itae, "ise": self.ise, "overshoot_pct": self.overshoot_pct,
-                "rise_time_s": self.rise_time_s, "settling_time_s": self.settling_time_s}
-
-
-def step_metrics(t, y, r, settle_band=SETTLE_BAND) -> StepMetrics:
-    """ITAE, ISE (normalised by the step), overshoot [%], rise time 10-90 % and settling time [s]
-    of the response ``y`` to a step of size ``r`` at ``t[0]`` (times [s])."""
     e = (r - y) / r
     dt = t[1] - t[0]
-    yn = y / r
-    over = max(0.0, float(yn.max() - 1.0)) * 100
-    rise = float("nan")
-    try:
-        t10 = t[np.nonzero(yn >= 0.1)[0][0]]
-        t90 = t[np.nonzero(yn >= 0.9)[0][0]]
-        rise = float(t90 - t10)
-    except IndexError:
-        pass
-    outside = np.nonzero(np.abs(yn - 1) > settle_band)[0]
-    settle = float(t[outside[-1] + 1]) if outside.size and outside[-1] + 1 < t.size else (
-        0.0 if not outside.size else float("nan"))
-    return StepMetrics(itae=float(np.sum(t * np.abs(e)) * dt), ise=float(np.sum(e ** 2) * dt),
-                       overshoot_pct=over, rise_time_s=rise, settling_time_s=settle)
+    return float(np.sum(t * np.abs(e)) * dt), float(np.sum(e ** 2) * dt)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -78,6 +48,11 @@ class AxisEvaluation:
     Attributes
     ----------
     metrics : StepMetrics
+        Rise, overshoot and settling (2 % band) of the step, relative to the step.
+    itae : float
+        Integral of time times the absolute error, error normalised by the step [s^2].
+    ise : float
+        Integral of the squared normalised error [s].
     margins : LoopMargins
     t : numpy.ndarray (n,)
         Time [s].
@@ -92,6 +67,8 @@ class AxisEvaluation:
     """
 
     metrics: StepMetrics
+    itae: float
+    ise: float
     margins: LoopMargins
     t: np.ndarray = field(repr=False)
     desired_deg: float
@@ -101,8 +78,9 @@ class AxisEvaluation:
 
     def to_dict(self) -> dict:
         """result.json's entry: step metrics, thrust and command extremes, margins."""
-        m = self.margins
-        return {**self.metrics.to_dict(),
+        m, s = self.margins, self.metrics
+        return {"itae": self.itae, "ise": self.ise, "overshoot_pct": s.overshoot_pct,
+                "rise_time_s": s.rise_time_s, "settling_time_s": s.settling_time_s,
                 "peak_thrust_n": float(self.thrust_n.max()), "min_thrust_n": float(self.thrust_n.min()),
                 "max_cmd": float(self.cmd.max()), "min_cmd": float(self.cmd.min()),
                 "gain_margin_db": m.gain_margin_db, "phase_margin_deg": m.phase_margin_deg,
@@ -205,7 +183,7 @@ def evaluate(problem: Problem, gains: Gains, scen_names) -> list:
     out = []
     for name, p in zip(scen_names, problem.scen_params):
         steps, refs, peak, low = {}, {}, -np.inf, np.inf
-        sat, objective = False, 0.0
+        cmd_low, cmd_high, objective = np.inf, -np.inf, 0.0
         for tr in problem.trajectories:
             loop, roll = problem.hard_rollout(tr.n, tr.disturbance is not None)
             sp = np.vstack([tr.angles, np.full((1, tr.n), p.mass * p.g)])
@@ -213,37 +191,25 @@ def evaluate(problem: Problem, gains: Gains, scen_names) -> list:
             _, y = roll(*args, *([] if tr.disturbance is None else [tr.disturbance]))
             cmd, thrust = y[ROWS_CMD], y[ROWS_THRUST]
             peak, low = max(peak, float(thrust.max())), min(low, float(thrust.min()))
-            sat = (sat or cmd.max() > 1 - spec.headroom + CMD_TOL
-                   or cmd.min() < spec.headroom - CMD_TOL)
+            cmd_low, cmd_high = min(cmd_low, float(cmd.min())), max(cmd_high, float(cmd.max()))
             if tr.is_cost:
                 objective += trajectory_cost(problem, tr, y)
             if tr.step_axis is not None:
                 axis = AXES[tr.step_axis]
-                ang = y[ROWS_ANGLE[tr.step_axis]]
-                steps[axis] = (step_metrics(problem.t, ang, tr.angles[tr.step_axis, 0]),
-                               np.degrees(ang), thrust, cmd)
+                ang, r = y[ROWS_ANGLE[tr.step_axis]], tr.angles[tr.step_axis, 0]
+                steps[axis] = (step_metrics(problem.t, ang / r, final=1.0, settle_band=SETTLE_BAND),
+                               tracking_errors(problem.t, ang, r), np.degrees(ang), thrust, cmd)
             else:
                 refs[tr.name] = ReferenceEvaluation(
                     t=np.arange(tr.n) * problem.fc.dt, desired_deg=np.degrees(tr.angles),
                     angle_deg=np.degrees(y[ROWS_ANGLE]), max_cmd=float(cmd.max()),
                     min_cmd=float(cmd.min()))
-        margins = loop_margins(p, gains, problem.fc, problem.hard_opts)
-        axes = {axis: AxisEvaluation(metrics=m, margins=margins[axis], t=problem.t,
-                                     desired_deg=spec.step_deg[axis], angle_deg=ang,
+        margins = hover_loop_margins(p, gains, problem.fc, problem.hard_opts)
+        axes = {axis: AxisEvaluation(metrics=m, itae=itae, ise=ise, margins=margins[axis],
+                                     t=problem.t, desired_deg=spec.step_deg[axis], angle_deg=ang,
                                      thrust_n=thrust, cmd=cmd)
-                for axis, (m, ang, thrust, cmd) in steps.items()}
-        checks = {
-            "no_motor_saturation": not sat,
-            "overshoot": all(axes[a].metrics.overshoot_pct <= 100 * spec.overshoot_max + OVERSHOOT_TOL_PCT
-                             for a in AXES),
-            "phase_margin": all(margins[a].phase_margin_deg >= spec.phase_margin_deg for a in AXES),
-            "gain_margin": all(margins[a].gain_margin_db >= spec.gain_margin_db for a in AXES),
-            "stable": all(margins[a].stable for a in AXES),
-        }
-        if spec.settling_time_s is not None:
-            checks["settling_time"] = all(
-                np.isfinite(axes[a].metrics.settling_time_s)
-                and axes[a].metrics.settling_time_s <= spec.settling_time_s for a in AXES)
+                for axis, (m, (itae, ise), ang, thrust, cmd) in steps.items()}
+        checks = hard_checks(spec, axes, (cmd_low, cmd_high))
         out.append(ScenarioEvaluation(name=name, params=p, axes=axes, references=refs,
                                       checks=checks, objective=objective, peak_thrust_n=peak,
                                       min_thrust_n=low))

@@ -4,10 +4,16 @@ The loop of one axis is opened at the plant input: a torque ``delta`` is added t
 command before the mixer, the other axes stay closed. Linearising the discrete closed-loop step
 gives ``T(z)`` from ``delta`` to the FC's own torque; with ``u_c = -L (delta + u_c)`` the loop
 transfer is ``L = -T / (1 + T)``. The gain and phase margins are read off its frequency response
-by :func:`margins_from_response` (the one margin reader: the checks and ``bode.csv`` use it).
-The checks evaluate ``L`` straight from the linearisation (a Schur form and one triangular
-solve for all frequencies, :func:`loop_margins`); ``bode.csv`` goes through python-control's
-state space (:func:`loop_transfer`); both agree to round-off (tests/test_payload_range.py).
+by :func:`margins_from_response`.
+
+:func:`margins_from_response` is the one margin core: gain crossover, phase and gain margin of a
+loop's frequency response, however the response was computed. Its entry points are
+:func:`hover_loop_margins` (the stand's cascaded attitude loops linearised at hover, with disk
+margin and stability: the checks) and :func:`quadtune.tuning.rate_tune.rate_loop_margins` (a
+flight log's rate axis, from its discrete transfer polynomials). :func:`hover_loop_margins`
+evaluates ``L`` straight from the linearisation's state space (a Schur form and one triangular
+solve for all frequencies); ``bode.csv`` goes through python-control's state space
+(:func:`loop_transfer`); both agree to round-off (tests/test_payload_range.py).
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ from quadtune.tuning.defaults import (DISK_MARGIN_STRIDE, MARGIN_FREQUENCIES, NY
                                       OMEGA_MIN_RAD_S, STABLE_TOL)
 
 __all__ = ["LoopMargins", "ResponseMargins", "frequency_grid", "loop_transfer", "loop_response",
-           "margins_from_response", "loop_margins", "margin_options"]
+           "margins_from_response", "hover_loop_margins", "margin_options"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -227,8 +233,9 @@ def _discrete_responses(a, b, c, d, z) -> np.ndarray:
     return np.einsum("mn,nmz->mz", cu, y) + np.asarray(d)[:, None]
 
 
-def loop_margins(params: PhysicalParams, gains: Gains, fc: FCConfig,
-                 options: ModelOptions | None = None, n_freq: int = MARGIN_FREQUENCIES) -> dict:
+def hover_loop_margins(params: PhysicalParams, gains: Gains, fc: FCConfig,
+                       options: ModelOptions | None = None,
+                       n_freq: int = MARGIN_FREQUENCIES) -> dict:
     """:class:`LoopMargins` of the roll, pitch and yaw loops at hover, by axis name.
 
     The margins are read by :func:`margins_from_response` on :func:`frequency_grid` with

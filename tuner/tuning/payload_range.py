@@ -34,7 +34,8 @@ from quadtune.tuning.problem import Problem
 from quadtune.tuning.spec import Scenario, TuneSpec, payload_scenario, scenario_params
 
 __all__ = ["PayloadCheck", "RangeCheck", "range_masses", "range_offsets", "checks_made",
-           "check_point", "remember", "check_range", "holds_range", "holds_payload"]
+           "check_point", "remember", "check_payload_range", "holds_payload_range",
+           "holds_payload"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -327,8 +328,8 @@ def remember(problem: Problem, vehicle: Vehicle, params: PhysicalParams, gains: 
         memo.setdefault(_key(gains, mass, offset), _from_evaluation(problem.spec, mass, offset, ev))
 
 
-def check_range(problem: Problem, vehicle: Vehicle, params: PhysicalParams, gains: Gains,
-                added=(), n: int = PAYLOAD_GRID) -> RangeCheck:
+def check_payload_range(problem: Problem, vehicle: Vehicle, params: PhysicalParams,
+                        gains: Gains, added=(), n: int = PAYLOAD_GRID) -> RangeCheck:
     """``gains`` checked at ``n`` evenly spaced payloads of ``problem.spec.payload_mass_kg``,
     each at every offset of :func:`range_offsets` (lift and every hard-model constraint).
 
@@ -357,10 +358,10 @@ def check_range(problem: Problem, vehicle: Vehicle, params: PhysicalParams, gain
                       added=tuple((float(m), tuple(o)) for m, o in added))
 
 
-def holds_range(problem: Problem, vehicle: Vehicle, params: PhysicalParams, gains: Gains,
-                n: int = PAYLOAD_GRID) -> bool:
-    """``check_range(...).ok``, stopping at the first point that fails: the points of the
-    range check, the checked offsets' failures so far first, then the heaviest masses and
+def holds_payload_range(problem: Problem, vehicle: Vehicle, params: PhysicalParams,
+                        gains: Gains, n: int = PAYLOAD_GRID) -> bool:
+    """``check_payload_range(...).ok``, stopping at the first point that fails: the points of
+    the range check, the checked offsets' failures so far first, then the heaviest masses and
     the box's corners (where the hover spread is largest) first. Every point is checked
     when it holds, so that the range check of an accepted proposal costs nothing more.
 

@@ -22,11 +22,11 @@ from quadtune.model.c_lanes import LANES
 from quadtune.model.cache import StructureCache
 from quadtune.tuning.defaults import (IPOPT_OPTIONS, NLP_FREQ_MIN_HZ, NLP_FREQUENCIES,
                                       NLP_NYQUIST_FRACTION, PENALTY, RATE_GAIN_GUESS, RATE_NORM_MIN,
-                                      RATE_P_GUESS, SENS_MIN_BETA, SETTLE_BAND, SUBSAMPLE,
-                                      TYPICAL_GAIN)
+                                      RATE_P_GUESS, SENS_MIN_BETA, SUBSAMPLE, TYPICAL_GAIN)
 from quadtune.tuning.blocks import (LIMIT_NAMES, ROWS_ANGLE, ROWS_CMD, ROWS_RATE, ROWS_RATE_SP,
                                     ROWS_THRUST, block, clear_blocks, loop_of, n_envelopes,
                                     smooth_max)
+from quadtune.tuning.constraints import envelope_bounds, peak_sensitivity_bound
 from quadtune.tuning.reference import trajectories
 from quadtune.tuning.sensitivity import axis_sensitivity, torque_effectiveness
 from quadtune.tuning.spec import TuneSpec
@@ -239,11 +239,8 @@ class Problem:
                     self.lo[j], self.hi[j] = lo_j, hi_j
         self.v_current = self.v_of(current, g0)
         self.g0 = g0
-        # |S| = |1 + T| <= Ms at the plant input guarantees PM >= 2 asin(1/(2 Ms)) and
-        # GM >= Ms / (Ms - 1); take the Ms that gives both required margins
-        gm = 10 ** (spec.gain_margin_db / 20)
-        self.ms_max = min(1 / (2 * math.sin(math.radians(spec.phase_margin_deg) / 2)),
-                          gm / (gm - 1) if gm > 1 else np.inf)
+        # |S| = |1 + T| <= Ms at the plant input: the Ms that gives every required margin
+        self.ms_max = peak_sensitivity_bound(spec)
         self.settle_k = (None if spec.settling_time_s is None
                          else int(round(spec.settling_time_s / dt)))
         structure = (len(scen_params), nv, tuple((tr.n, tr.step_axis, tr.is_cost,
@@ -382,9 +379,7 @@ class Problem:
         spec = self.spec
         t = {"headroom": 0.0, "overshoot": 0.0, "ms": 1.0, **(tighten or {})}
         ns = len(self.scen_params)
-        limits = {"overshoot": 1 + spec.overshoot_max - t["overshoot"],
-                  "command_max": 1 - spec.headroom - t["headroom"],
-                  "command_min": spec.headroom + t["headroom"], "settle_band": SETTLE_BAND}
+        limits = envelope_bounds(spec, t)   # the constraints' smooth counterparts
         self.limits = np.array([limits[k] for k in LIMIT_NAMES])
         n_env = ns * sum(n_envelopes(tr.step_axis is not None, self.settle_k is not None)
                          for tr in self.trajectories)  # each <= 0

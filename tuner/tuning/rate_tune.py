@@ -40,11 +40,11 @@ from quadtune.analysis.defaults import STEP_CUTOFF_HZ
 from quadtune.analysis.noise import band_rms
 from quadtune.analysis.step_response import band_limit_coefficients
 from quadtune.tuning.defaults import RATE_I_MIN_FRACTION, TRUST_FACTOR
-from quadtune.tuning.margins import margins_from_response
+from quadtune.tuning.margins import ResponseMargins, margins_from_response
 
 __all__ = ["RateAxisPlant", "PidGains", "RateAxisTune", "corners", "closed_loop_step",
-           "closed_loop_filter", "disturbance_step", "loop_margins", "d_noise", "tune_rate_axis", "SIM_HZ",
-           "MAX_D_NOISE_GROWTH"]
+           "closed_loop_filter", "disturbance_step", "rate_loop_margins", "loop_margins", "d_noise",
+           "tune_rate_axis", "SIM_HZ", "MAX_D_NOISE_GROWTH"]
 
 # named defaults (one reason each); to move to tuning/defaults.py
 SIM_HZ = 2000.0                 # [Hz] discrete loop: 10x any rate-loop crossover, as logs (1-2 kHz)
@@ -230,9 +230,25 @@ def closed_loop_filter(plant: RateAxisPlant, pid: PidGains, rate_hz: float):
     return num, den
 
 
-def loop_margins(plant: RateAxisPlant, pid: PidGains, rate_hz: float = SIM_HZ):
-    """Margins of the discrete loop broken at the plant input
-    (:class:`~quadtune.tuning.margins.ResponseMargins`)."""
+def rate_loop_margins(plant: RateAxisPlant, pid: PidGains,
+                      rate_hz: float = SIM_HZ) -> ResponseMargins:
+    """Margins of one rate axis' discrete loop broken at the plant input, read by the one
+    margin core (:func:`quadtune.tuning.margins.margins_from_response`) on ``MARGIN_POINTS``
+    log-spaced frequencies from 1 rad/s to 0.99 of Nyquist.
+
+    Parameters
+    ----------
+    plant : RateAxisPlant
+        One corner of the axis' rate plant.
+    pid : PidGains
+        The axis' gains (PID-sum units, with their D filter).
+    rate_hz : float
+        Rate of the discrete loop [Hz].
+
+    Returns
+    -------
+    ResponseMargins
+    """
     ts = 1.0 / rate_hz
     bp, ap, bc, ac, bd, ad, _ = _polys(plant, pid, ts)
     omega = np.logspace(0, math.log10(math.pi * rate_hz * 0.99), MARGIN_POINTS)
@@ -243,6 +259,11 @@ def loop_margins(plant: RateAxisPlant, pid: PidGains, rate_hz: float = SIM_HZ):
 
     loop = ev(bp) * (ev(bc) * ev(ad) + ev(bd) * ev(ac)) / (ev(ap) * ev(ac) * ev(ad))
     return margins_from_response(omega, loop)
+
+
+loop_margins = rate_loop_margins
+"""The old name of :func:`rate_loop_margins` (:func:`quadtune.tuning.margins.hover_loop_margins`
+is the stand's), kept while the flight-log path's callers move to the new one."""
 
 
 def d_noise(kd: float, stages, f_hz: np.ndarray, gyro_psd: np.ndarray) -> float:
@@ -374,7 +395,7 @@ def tune_rate_axis(axis: str, plants: list[RateAxisPlant], flown: PidGains, *,
             td, yd = disturbance_step(plant, pid)
             itae = (_itae(t, y) + _itae(td, 1.0 - yd / STEP_DEG_S)
                     if np.all(np.isfinite(y)) and np.all(np.isfinite(yd)) else math.inf)
-            m = loop_margins(plant, pid)
+            m = rate_loop_margins(plant, pid)
             worst["itae"] = max(worst["itae"], itae)
             worst["reach"] = min(worst["reach"], float(np.max(y)) if y.size else 0.0)
             worst["pm"] = min(worst["pm"], m.phase_margin_deg)

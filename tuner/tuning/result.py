@@ -212,6 +212,11 @@ class TuneResult:
         return self.model_options.delay_steps
 
     @property
+    def objective_ratio(self) -> float | None:
+        """``objective_after / objective_before`` (None when the current gains' objective is 0)."""
+        return self.objective_after / self.objective_before if self.objective_before else None
+
+    @property
     def scenarios(self) -> list:
         """Per scenario, JSON-ready (result.json's ``scenarios``): see :meth:`ScenarioResult.to_dict`."""
         return [r.to_dict() for r in self.results]
@@ -227,8 +232,7 @@ class TuneResult:
                 "objective": {"measure": self.spec.objective, "aggregate": self.spec.aggregate,
                               "reference": self.spec.reference,
                               "before": self.objective_before, "after": self.objective_after,
-                              "ratio": self.objective_after / self.objective_before
-                              if self.objective_before else None},
+                              "ratio": self.objective_ratio},
                 "scenarios": self.scenarios,
                 "baselines": {k: b.to_dict() for k, b in self.baselines.items()},
                 "solver": self.solver.to_dict(), "spec": self.spec.to_dict(),
@@ -317,13 +321,10 @@ class TuneResult:
         -------
         matplotlib.figure.Figure
         """
-        import matplotlib
+        from matplotlib.figure import Figure
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        fig, ax = plt.subplots(len(self.results), 3, figsize=(11, 2.6 * len(self.results)),
-                               squeeze=False, sharex=True)
+        fig = Figure(figsize=(11, 2.6 * len(self.results)))
+        ax = fig.subplots(len(self.results), 3, squeeze=False, sharex=True)
         for i, res in enumerate(self.results):
             for j, axis in enumerate(AXES):
                 b, a_ = res.before.axes[axis], res.after.axes[axis]
@@ -347,13 +348,11 @@ class TuneResult:
         path : path-like, optional
             Write the figure there as PNG (and close it).
         """
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+        from matplotlib.figure import Figure
 
         rows = [(res, name) for res in self.results for name in res.before.references]
-        fig, ax = plt.subplots(len(rows), 3, figsize=(11, 2.6 * len(rows)), squeeze=False)
+        fig = Figure(figsize=(11, 2.6 * len(rows)))
+        ax = fig.subplots(len(rows), 3, squeeze=False)
         for i, (res, name) in enumerate(rows):
             b, a_ = res.before.references[name], res.after.references[name]
             for j, axis in enumerate(AXES):

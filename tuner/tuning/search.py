@@ -19,7 +19,7 @@ from quadtune.tuning.defaults import (IMPROVEMENT_TOL, MS_TIGHTEN, PAYLOAD_ROUND
                                       START_AGREEMENT_RTOL,
                                       TIGHTEN_ROUNDS, TIGHTEN_STEP)
 from quadtune.tuning.evaluate import aggregate, evaluate, shortfalls
-from quadtune.tuning.payload_range import check_range, holds_range, remember
+from quadtune.tuning.payload_range import check_payload_range, holds_payload_range, remember
 from quadtune.tuning.safe_payload import safe_payloads
 from quadtune.tuning.problem import Problem
 from quadtune.tuning.result import ScenarioResult, SolverRecord, StartRecord, TuneResult
@@ -296,7 +296,7 @@ def _tune_scenarios(vehicle, params, current, fc, spec, scenarios, references, t
     obj_before = aggregate(spec, before_eval)
 
     def holds(g):   # the range check's answer, stopping at the first failing point
-        return holds_range(problem, vehicle, params, g)
+        return holds_payload_range(problem, vehicle, params, g)
 
     t_tighten = time.perf_counter()
     best, checked = _tighten_rounds(problem, runs, solver_stats, names)
@@ -322,7 +322,7 @@ def _tune_scenarios(vehicle, params, current, fc, spec, scenarios, references, t
         improved, safe = True, True
     obj_after = aggregate(spec, chosen_eval)
     range_check = (None if spec.payload_mass_kg is None
-                   else check_range(problem, vehicle, params, chosen, added))
+                   else check_payload_range(problem, vehicle, params, chosen, added))
     check_s = time.perf_counter() - t_check
 
     baseline = {"current": baseline_of(spec, before_eval),

@@ -49,7 +49,7 @@ _RANGES = {
 }
 
 
-def check_range(value: float, name: str) -> float:
+def validate_setting(value: float, name: str) -> float:
     """``value`` if it lies in the allowed range of the setting ``name`` (:data:`_RANGES`).
 
     Parameters
@@ -320,7 +320,7 @@ class TuneSpec:
             value = getattr(self, name)
             if value is None and name == "settling_time_s":
                 continue
-            object.__setattr__(self, name, check_range(number(value, name), name)
+            object.__setattr__(self, name, validate_setting(number(value, name), name)
                                if name in _RANGES else number(value, name))
         if not isinstance(self.scenarios, (tuple, list)) or isinstance(self.scenarios, str):
             raise InputError(f"expected a tuple of Scenario, got {type(self.scenarios).__name__}",

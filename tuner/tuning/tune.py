@@ -16,9 +16,10 @@ This module is the tuning's face: it re-exports the public names of the room's m
 
 from __future__ import annotations
 
+from quadtune.analysis.step_response import StepMetrics
 from quadtune.tuning.baselines import Baseline, simc_gains
 from quadtune.tuning.evaluate import (AxisEvaluation, ReferenceEvaluation, ScenarioEvaluation,
-                                      StepMetrics, aggregate, evaluate, step_metrics)
+                                      aggregate, evaluate)
 from quadtune.tuning.problem import Problem, clear_structures
 from quadtune.tuning.reference import Reference, Trajectory, trajectories
 from quadtune.tuning.result import ScenarioResult, TuneResult
@@ -28,6 +29,6 @@ from quadtune.tuning.spec import Scenario, TuneSpec, scenario_params
 
 __all__ = ["Scenario", "TuneSpec", "scenario_params", "Reference", "Trajectory", "trajectories",
            "Problem", "clear_structures", "StepMetrics", "AxisEvaluation", "ReferenceEvaluation",
-           "ScenarioEvaluation", "step_metrics", "evaluate", "aggregate", "Baseline", "simc_gains",
+           "ScenarioEvaluation", "evaluate", "aggregate", "Baseline", "simc_gains",
            "ScenarioResult", "TuneResult", "tune", "available_cores", "default_threads",
            "torque_effectiveness", "axis_sensitivity"]
