@@ -47,7 +47,8 @@ def test_each_constraint_has_a_requirement_and_a_smooth_counterpart(c):
     assert c.smooth.kind in (ENVELOPE, SENSITIVITY)
     if c.smooth.kind == ENVELOPE:   # one envelope group of the rollout blocks, bounded here
         assert c.smooth.limits in {tuple(g) for g in ENVELOPES}
-        assert set(c.smooth.bounds(spec, {"headroom": 0.0, "overshoot": 0.0})) == set(c.smooth.limits)
+        bounds = c.smooth.bounds(spec, {"headroom": 0.0, "overshoot": 0.0})
+        assert set(bounds) == set(c.smooth.limits)
     else:
         assert c.smooth.limits == ()
     assert constraint(c.name) is c
@@ -101,12 +102,13 @@ def test_hard_checks_at_their_limits():
     assert hard_checks(spec, over, inside)["overshoot"]
     over = with_axis("metrics", overshoot_pct=2.0 + 2 * OVERSHOOT_TOL_PCT)
     assert not hard_checks(spec, over, inside)["overshoot"]
-    assert not hard_checks(spec, with_axis("margins", phase_margin_deg=49.9), inside)["phase_margin"]
-    assert not hard_checks(spec, with_axis("margins", gain_margin_db=9.9), inside)["gain_margin"]
-    assert not hard_checks(spec, with_axis("margins", stable=False), inside)["stable"]
-    checks = hard_checks(spec, with_axis("metrics", settling_time_s=math.nan), inside)
-    assert not checks["settling_time"]
-    assert not hard_checks(spec, with_axis("metrics", settling_time_s=0.21), inside)["settling_time"]
+    for field, values, name in (("margins", {"phase_margin_deg": 49.9}, "phase_margin"),
+                                ("margins", {"gain_margin_db": 9.9}, "gain_margin"),
+                                ("margins", {"stable": False}, "stable"),
+                                ("metrics", {"settling_time_s": math.nan}, "settling_time"),
+                                ("metrics", {"settling_time_s": 0.21}, "settling_time")):
+        checks = hard_checks(spec, with_axis(field, **values), inside)
+        assert not checks[name] and sum(not ok for ok in checks.values()) == 1, name
 
 
 def test_the_verdict_rows_come_from_the_table():

@@ -128,6 +128,49 @@ def test_discrete_loop_margins_match_the_analytic_ones():
     assert m.gain_margin_db == pytest.approx(20 * math.log10(1 / (k * dt)), abs=0.01)
 
 
+def test_the_margin_core_agrees_with_python_control():
+    """L = K / (s (s + 1) (s + 2)), K = 2: the phase crosses -180 deg at sqrt(2) rad/s where
+    |L| = K / 6, so the gain margin is 3 (9.54 dB); python-control's stability_margins reads the
+    same margins and crossovers."""
+    from quadtune.tuning.margins import margins_from_response
+
+    loop = control.tf([2.0], [1.0, 3.0, 2.0, 0.0])
+    gm, pm, _, wpc, wgc, _ = control.stability_margins(loop)
+    assert gm == pytest.approx(3.0, rel=1e-9) and wpc == pytest.approx(math.sqrt(2), rel=1e-9)
+    omega = np.logspace(-2, 2, 4000)
+    m = margins_from_response(omega, np.asarray(control.frequency_response(loop, omega).complex))
+    assert m.gain_margin_db == pytest.approx(20 * math.log10(gm), abs=1e-3)
+    assert m.phase_margin_deg == pytest.approx(pm, abs=1e-3)
+    assert m.crossover_hz == pytest.approx(wgc / (2 * math.pi), rel=1e-4)
+    assert m.phase_crossover_hz == pytest.approx(wpc / (2 * math.pi), rel=1e-4)
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")   # python-control at the pole z = 1
+def test_rate_loop_margins_agree_with_python_control():
+    """A log's rate axis under P control, k b / (s (tau s + 1)) e^{-d s} sampled with a zero-order
+    hold, built again with python-control: rate_loop_margins reads it with the one core."""
+    from quadtune.tuning.rate_tune import PidGains, RateAxisPlant, rate_loop_margins
+
+    plant, rate_hz = RateAxisPlant(b=20000.0, tau=0.02, d=0.003, k=1.0), 2000.0
+    pid = PidGains(kp=0.6, ki=0.0, kd=0.0)
+    ts = 1 / rate_hz
+    sampled = control.sample_system(control.tf([plant.gain], [plant.tau, 1.0, 0.0]), ts, "zoh")
+    delay = control.tf([1.0], [1.0] + [0.0] * int(round(plant.d / ts)), ts)
+    gm, pm, _, wpc, wgc, _ = control.stability_margins(pid.kp * sampled * delay, method="poly")
+    m = rate_loop_margins(plant, pid, rate_hz)
+    assert m.phase_margin_deg == pytest.approx(pm, abs=0.1)
+    assert m.gain_margin_db == pytest.approx(20 * math.log10(gm), abs=0.05)
+    assert m.crossover_hz == pytest.approx(wgc / (2 * math.pi), rel=5e-3)
+    assert m.phase_crossover_hz == pytest.approx(wpc / (2 * math.pi), rel=5e-3)
+
+
+def test_the_two_entry_points_have_their_own_names():
+    from quadtune.tuning import margins, rate_tune
+
+    assert not hasattr(margins, "loop_margins")
+    assert rate_tune.loop_margins is rate_tune.rate_loop_margins   # the old name, for now
+
+
 def test_loop_margins_read_their_response_with_the_one_reader(setup):
     """hover_loop_margins equals margins_from_response on its own grid and loop transfer."""
     from quadtune.tuning.margins import frequency_grid, loop_response, margins_from_response

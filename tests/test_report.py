@@ -234,6 +234,30 @@ def test_do_not_flash_when_a_constraint_fails(run):
 
 
 @pytest.mark.slow
+def test_step_tables_are_those_of_the_written_steps(run_dir):
+    """step_metrics.json is computed from the responses in memory; from steps.csv (6 digits)
+    the same tables come out to 1e-5."""
+    import pandas as pd
+
+    from quadtune.tuning.paper_tables import step_table_row
+
+    doc = json.loads((run_dir / "step_metrics.json").read_text())
+    steps = pd.read_csv(run_dir / "steps.csv")
+    n = 0
+    for (name, axis), s in steps.groupby(["scenario", "axis"], sort=False):
+        for when in ("before", "after"):
+            row = step_table_row(s["t"].to_numpy(), s["desired"].to_numpy(), s[when].to_numpy())
+            stored = doc["scenarios"][name][axis][when]
+            for key, value in row.to_dict().items():
+                if value is None:
+                    assert stored[key] is None
+                else:
+                    assert stored[key] == pytest.approx(value, rel=1e-5, abs=1e-5), (name, key)
+            n += 1
+    assert n == 2 * 3 * 2
+
+
+@pytest.mark.slow
 def test_a_file_changed_since_the_run_voids_the_verdict(run_dir, tmp_path):
     d = _copy_run(run_dir, tmp_path / "run")
     res = json.loads((d / "result.json").read_text())

@@ -211,6 +211,70 @@ def test_step_metrics_need_a_step():
     assert m.final == pytest.approx(0.02, rel=0.01)
 
 
+# -- the one definition of rise, overshoot and settling, against closed forms -----------------
+
+DT = 1e-5   # fine grid: a metric read on it is within one step of the exact time
+
+
+@pytest.mark.parametrize("band", [0.02, 0.05])
+def test_step_metrics_of_a_first_order_step(band):
+    """y = 1 - exp(-t / tau): rise tau ln 9, settling tau ln(1 / band), no overshoot."""
+    tau = 0.02
+    t = np.arange(0.0, 0.5, DT)
+    m = step_metrics(t, 1 - np.exp(-t / tau), final=1.0, settle_band=band)
+    assert m.rise_time_s == pytest.approx(tau * math.log(9), abs=2 * DT)
+    assert m.settling_time_s == pytest.approx(tau * math.log(1 / band), abs=2 * DT)
+    assert m.overshoot_pct == 0.0 and m.final == 1.0
+
+
+def _second_order(t, zeta, wn):
+    wd = wn * math.sqrt(1 - zeta ** 2)
+    return 1 - np.exp(-zeta * wn * t) * (np.cos(wd * t) + zeta / math.sqrt(1 - zeta ** 2)
+                                          * np.sin(wd * t))
+
+
+@pytest.mark.parametrize("band", [0.02, 0.05])
+def test_step_metrics_of_a_second_order_step(band):
+    """Underdamped second order: overshoot exp(-pi zeta / sqrt(1 - zeta^2)); rise and settling
+    where the closed-form response crosses 10 %, 90 % and, for the last time, 1 -+ band (its
+    extrema at k pi / wd have |y - 1| = exp(-zeta wn k pi / wd))."""
+    from scipy.optimize import brentq
+
+    zeta, wn = 0.5, 30.0
+    wd = wn * math.sqrt(1 - zeta ** 2)
+
+    def y(x):
+        return float(_second_order(np.array([x]), zeta, wn)[0])
+
+    peak = math.pi / wd
+    rise = brentq(lambda x: y(x) - 0.9, 0, peak) - brentq(lambda x: y(x) - 0.1, 0, peak)
+    k = math.floor(math.log(band) / (-zeta * wn * math.pi / wd))   # last extremum beyond the band
+    sign = 1 if k % 2 else -1                                      # odd: above 1, even: below
+    settle = brentq(lambda x: sign * (y(x) - 1) - band, k * math.pi / wd, (k + 1) * math.pi / wd)
+    t = np.arange(0.0, 1.0, DT)
+    m = step_metrics(t, _second_order(t, zeta, wn), final=1.0, settle_band=band)
+    overshoot = 100 * math.exp(-math.pi * zeta / math.sqrt(1 - zeta ** 2))
+    assert m.overshoot_pct == pytest.approx(overshoot, abs=1e-6)
+    assert m.rise_time_s == pytest.approx(rise, abs=2 * DT)
+    assert m.settling_time_s == pytest.approx(settle, abs=2 * DT)
+
+
+def test_the_settling_band_is_an_argument_and_the_log_default():
+    """A log's measured step: 5 % (analysis/defaults.py), relative to the estimated final value;
+    the stand's checks: 2 % of a response divided by its step, as evaluate calls it."""
+    from quadtune.analysis.defaults import SETTLE_BAND as LOG_BAND
+    from quadtune.tuning.defaults import SETTLE_BAND as STAND_BAND
+
+    assert (STAND_BAND, LOG_BAND) == (0.02, 0.05)
+    t = np.arange(0.0, 1.0, DT)
+    unit = _second_order(t, 0.5, 30.0)
+    narrow = step_metrics(t, unit, final=1.0, settle_band=STAND_BAND)
+    wide = step_metrics(t, unit, final=1.0, settle_band=LOG_BAND)
+    assert wide.settling_time_s < narrow.settling_time_s
+    assert step_metrics(t, 0.7 * unit) == step_metrics(t, 0.7 * unit, final=float(
+        np.mean(0.7 * unit[t >= 0.2])), settle_band=LOG_BAND)
+
+
 def _shipped(path: Path):
     from quadtune.app.flight_log import read_flight_log
     from quadtune.identify.rate_inputs import AXES, GYRO_COLUMNS

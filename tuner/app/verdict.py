@@ -379,7 +379,8 @@ def verdict(tune: TuneResult, checks: list, firmware: dict, quality: FitQuality,
     if p.failing_before:
         caveats.append("the current gains violate "
                        + ", ".join(c.replace("_", " ") for c in p.failing_before)
-                       + " in at least one scenario" + (": the proposal fixes this" if flash else ""))
+                       + " in at least one scenario"
+                       + (": the proposal fixes this" if flash else ""))
     caveats += [f"fit warning: {w}" for w in (fit.warnings_ if fit is not None else ())]
     caveats += file_caveats
     caveats.append("evidence: simulation of the fitted model and margins linearised at hover; "

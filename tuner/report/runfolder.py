@@ -259,7 +259,8 @@ def firmware_file(formats: dict) -> str:
 
 def step_metrics_file(tables: dict) -> str:
     """The text of ``step_metrics.json``: the paper's Tables 6-7 on the standard steps
-    (``tables``: scenario -> axis -> gains -> row, :func:`quadtune.tuning.paper_tables.step_tables`)."""
+    (``tables``: scenario -> axis -> gains -> row,
+    :func:`quadtune.tuning.paper_tables.step_tables`)."""
     scenarios = {name: {axis: {when: row.to_dict() for when, row in rows.items()}
                         for axis, rows in axes.items()} for name, axes in tables.items()}
     return json.dumps(jsonable({"schema": SCHEMA, "scenarios": scenarios}), indent=2)

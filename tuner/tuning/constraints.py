@@ -166,8 +166,8 @@ CONSTRAINTS = (
             axes[a].metrics.overshoot_pct <= 100 * spec.overshoot_max + OVERSHOOT_TOL_PCT
             for a in AXES),
         worst=lambda axes: float(np.nanmax(_per_axis(axes, lambda m: m.metrics.overshoot_pct))),
-        smooth=Smooth(kind=ENVELOPE, limits=("overshoot",),
-                      bounds=lambda spec, t: {"overshoot": 1 + spec.overshoot_max - t["overshoot"]})),
+        smooth=Smooth(kind=ENVELOPE, limits=("overshoot",), bounds=lambda spec, t: {
+            "overshoot": 1 + spec.overshoot_max - t["overshoot"]})),
     _margin("phase_margin", "phase margin", "deg", "phase_margin_deg", _ms_of_phase_margin),
     _margin("gain_margin", "gain margin", "dB", "gain_margin_db", _ms_of_gain_margin),
     Constraint(

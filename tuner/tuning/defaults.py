@@ -67,8 +67,8 @@ OVERSHOOT_SHORTFALL_MIN = 5e-4  # smaller overshoot shortfalls [fraction] are wi
 SETTLE_BAND = 0.02          # settling: within 2 % of the step (the textbook band)
 
 # -- the paper's Tables 6-7 on the step responses ----------------------------------------------
-STEADY_FROM = 2 / 3         # the steady part of a step starts after this fraction of its window:
-                            # the steps settle within the first half, so the last third shows what is left
+STEADY_FROM = 2 / 3         # the steady part of a step starts after this fraction of its window: the
+                            # steps settle within the first half, so the last third shows what is left
 
 # -- the NLP ------------------------------------------------------------------------------------
 TYPICAL_GAIN = {"angle_p": 4.0, "d_cutoff_hz": 50.0}  # scale of a gain whose current value is 0
