@@ -268,8 +268,11 @@ def test_correlation_warnings_list_every_pair_beyond_the_threshold():
 # ---- figures whose labels do not overlap --------------------------------------------------
 
 def _label_boxes(fig):
-    fig.canvas.draw()
-    r = fig.canvas.get_renderer()
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    canvas = FigureCanvasAgg(fig)   # the pixels of a PNG (a plot's Figure has no canvas of its own)
+    canvas.draw()
+    r = canvas.get_renderer()
     boxes = []
     for ax in fig.axes:
         for text in (ax.yaxis.label, ax.xaxis.label, ax.title):

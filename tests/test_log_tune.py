@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from scipy.signal import cont2discrete, lfilter
 
+from quadtune.analysis.defaults import SETTLE_BAND
 from quadtune.analysis.step_response import measured_step_response, step_metrics
 from quadtune.tuning.rate_tune import PidGains, RateAxisPlant, closed_loop_step, rate_loop_margins
 
@@ -29,7 +30,7 @@ def test_wiener_step_recovers_a_known_loop_gain_and_speed():
 
 def test_step_metrics_of_a_first_order_response():
     t = np.linspace(0, 0.5, 2001)
-    m = step_metrics(t, 1 - np.exp(-t / 0.02))
+    m = step_metrics(t, 1 - np.exp(-t / 0.02), settle_band=SETTLE_BAND)
     assert m.rise_time_s == pytest.approx(0.02 * np.log(9), rel=0.02)
     assert m.overshoot_pct < 0.1                  # none, up to the final-value estimate
 
@@ -112,11 +113,11 @@ def test_step_agreement_is_the_models_credential():
     t = np.arange(500) / 1000.0
     y = 1 - np.exp(-t / 0.02)
     meas = StepResponse(axis="roll", t=t, mean=y, spread=np.full(t.size, 0.1), windows=8,
-                        metrics=step_metrics(t, y))
+                        metrics=step_metrics(t, y, settle_band=SETTLE_BAND))
 
     def pred(curve):
         return StepResponse(axis="roll", t=t, mean=curve, spread=np.zeros(t.size), windows=0,
-                            metrics=step_metrics(t, curve))
+                            metrics=step_metrics(t, curve, settle_band=SETTLE_BAND))
 
     assert step_agreement(meas, pred(y + 0.05))["agrees"]          # within the spread
     far = step_agreement(meas, pred(1 - np.exp(-t / 0.08)))        # 4x slower loop

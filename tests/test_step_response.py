@@ -22,6 +22,7 @@ import pytest
 from scipy.signal import butter, cont2discrete, csd, lfilter, welch
 
 from conftest import ROOT, shared_data
+from quadtune.analysis.defaults import SETTLE_BAND
 from quadtune.analysis.step_response import (band_limit_coefficients, band_limit_response,
                                              measured_step_response, step_metrics)
 
@@ -89,7 +90,7 @@ def test_known_loops_are_recovered(name, fs):
     r = measured_step_response(sp, gyro_of(sp, b, a, fs, rng), fs, axis="roll")
     assert r is not None and r.windows > 80 and r.data_share > 0.95
     truth = band_limited(lfilter(b, a, np.ones(r.t.size)), fs)
-    want = step_metrics(r.t, truth)
+    want = step_metrics(r.t, truth, settle_band=SETTLE_BAND)
     assert np.max(np.abs(r.mean - truth)) < MAX_ERROR
     assert abs(r.metrics.final - 1.0) < FINAL_TOL            # not 0.5 (the zero-phase cut's)
     assert abs(r.metrics.rise_time_s - want.rise_time_s) < RISE_TOL_S
@@ -100,7 +101,8 @@ def test_known_loops_are_recovered(name, fs):
 def test_the_second_order_loop_has_20_percent_overshoot_before_the_band_limit():
     fs = 1000.0
     t = np.arange(500) / fs
-    raw = step_metrics(t, lfilter(*loop("second_order_20pct", fs), np.ones(t.size)))
+    raw = step_metrics(t, lfilter(*loop("second_order_20pct", fs), np.ones(t.size)),
+                       settle_band=SETTLE_BAND)
     assert raw.overshoot_pct == pytest.approx(20.0, abs=0.5)
 
 
@@ -206,7 +208,8 @@ def test_band_limit_is_betaflights_pt2():
 
 def test_step_metrics_need_a_step():
     t = np.arange(500) / 1000.0
-    m = step_metrics(t, 0.02 * (1 - np.exp(-t / 0.02)))       # 2 % of the step: no response
+    # 2 % of the step: no response
+    m = step_metrics(t, 0.02 * (1 - np.exp(-t / 0.02)), settle_band=SETTLE_BAND)
     assert math.isnan(m.rise_time_s) and math.isnan(m.overshoot_pct)
     assert m.final == pytest.approx(0.02, rel=0.01)
 
@@ -262,8 +265,9 @@ def test_step_metrics_of_a_second_order_step(band):
 def test_the_settling_band_is_an_argument_and_the_log_default():
     """A log's measured step: 5 % (analysis/defaults.py), relative to the estimated final value;
     the stand's checks: 2 % of a response divided by its step, as evaluate calls it."""
-    from quadtune.analysis.defaults import SETTLE_BAND as LOG_BAND
     from quadtune.tuning.defaults import SETTLE_BAND as STAND_BAND
+
+    LOG_BAND = SETTLE_BAND
 
     assert (STAND_BAND, LOG_BAND) == (0.02, 0.05)
     t = np.arange(0.0, 1.0, DT)
