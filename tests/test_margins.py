@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from quadtune.model import AXES, FCConfig, Gains, ModelOptions
-from quadtune.tuning.margins import loop_margins, loop_transfer
+from quadtune.tuning.margins import hover_loop_margins, loop_transfer
 from quadtune.tuning.sensitivity import axis_sensitivity, torque_effectiveness
 
 
@@ -33,20 +33,20 @@ def test_per_axis_model_matches_exact_linearisation(setup):
 
 def test_margin_trends(setup):
     p, g, fc = setup
-    base = loop_margins(p, g, fc)["pitch"]
+    base = hover_loop_margins(p, g, fc)["pitch"]
     assert base.stable and 30 < base.phase_margin_deg < 70
-    slower = loop_margins(p.with_values(delay=0.012), g, fc)["pitch"]
+    slower = hover_loop_margins(p.with_values(delay=0.012), g, fc)["pitch"]
     assert slower.phase_margin_deg < base.phase_margin_deg - 2
     assert slower.gain_margin_db < base.gain_margin_db
-    hot = loop_margins(p, g.replace_axis("pitch", rate_p=3 * g.pitch.rate_p), fc)["pitch"]
+    hot = hover_loop_margins(p, g.replace_axis("pitch", rate_p=3 * g.pitch.rate_p), fc)["pitch"]
     assert hot.crossover_hz > base.crossover_hz
-    wild = loop_margins(p, g.replace_axis("pitch", angle_p=40.0), fc)["pitch"]
+    wild = hover_loop_margins(p, g.replace_axis("pitch", angle_p=40.0), fc)["pitch"]
     assert not wild.stable
 
 
 def test_roll_and_pitch_margins_equal_for_a_symmetric_vehicle(setup):
     p, g, fc = setup
-    m = loop_margins(p, g, fc)
+    m = hover_loop_margins(p, g, fc)
     assert m["roll"].phase_margin_deg == pytest.approx(m["pitch"].phase_margin_deg, abs=1e-6)
 
 
@@ -128,15 +128,58 @@ def test_discrete_loop_margins_match_the_analytic_ones():
     assert m.gain_margin_db == pytest.approx(20 * math.log10(1 / (k * dt)), abs=0.01)
 
 
+def test_the_margin_core_agrees_with_python_control():
+    """L = K / (s (s + 1) (s + 2)), K = 2: the phase crosses -180 deg at sqrt(2) rad/s where
+    |L| = K / 6, so the gain margin is 3 (9.54 dB); python-control's stability_margins reads the
+    same margins and crossovers."""
+    from quadtune.tuning.margins import margins_from_response
+
+    loop = control.tf([2.0], [1.0, 3.0, 2.0, 0.0])
+    gm, pm, _, wpc, wgc, _ = control.stability_margins(loop)
+    assert gm == pytest.approx(3.0, rel=1e-9) and wpc == pytest.approx(math.sqrt(2), rel=1e-9)
+    omega = np.logspace(-2, 2, 4000)
+    m = margins_from_response(omega, np.asarray(control.frequency_response(loop, omega).complex))
+    assert m.gain_margin_db == pytest.approx(20 * math.log10(gm), abs=1e-3)
+    assert m.phase_margin_deg == pytest.approx(pm, abs=1e-3)
+    assert m.crossover_hz == pytest.approx(wgc / (2 * math.pi), rel=1e-4)
+    assert m.phase_crossover_hz == pytest.approx(wpc / (2 * math.pi), rel=1e-4)
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")   # python-control at the pole z = 1
+def test_rate_loop_margins_agree_with_python_control():
+    """A log's rate axis under P control, k b / (s (tau s + 1)) e^{-d s} sampled with a zero-order
+    hold, built again with python-control: rate_loop_margins reads it with the one core."""
+    from quadtune.tuning.rate_tune import PidGains, RateAxisPlant, rate_loop_margins
+
+    plant, rate_hz = RateAxisPlant(b=20000.0, tau=0.02, d=0.003, k=1.0), 2000.0
+    pid = PidGains(kp=0.6, ki=0.0, kd=0.0)
+    ts = 1 / rate_hz
+    sampled = control.sample_system(control.tf([plant.gain], [plant.tau, 1.0, 0.0]), ts, "zoh")
+    delay = control.tf([1.0], [1.0] + [0.0] * int(round(plant.d / ts)), ts)
+    gm, pm, _, wpc, wgc, _ = control.stability_margins(pid.kp * sampled * delay, method="poly")
+    m = rate_loop_margins(plant, pid, rate_hz)
+    assert m.phase_margin_deg == pytest.approx(pm, abs=0.1)
+    assert m.gain_margin_db == pytest.approx(20 * math.log10(gm), abs=0.05)
+    assert m.crossover_hz == pytest.approx(wgc / (2 * math.pi), rel=5e-3)
+    assert m.phase_crossover_hz == pytest.approx(wpc / (2 * math.pi), rel=5e-3)
+
+
+def test_the_two_entry_points_have_their_own_names():
+    from quadtune.tuning import margins, rate_tune
+
+    assert not hasattr(margins, "loop_margins")
+    assert not hasattr(rate_tune, "loop_margins")
+
+
 def test_loop_margins_read_their_response_with_the_one_reader(setup):
-    """loop_margins equals margins_from_response on its own grid and loop transfer."""
+    """hover_loop_margins equals margins_from_response on its own grid and loop transfer."""
     from quadtune.tuning.margins import frequency_grid, loop_response, margins_from_response
 
     p, g, fc = setup
-    m = loop_margins(p, g, fc)["pitch"]
+    m = hover_loop_margins(p, g, fc)["pitch"]
     omega = frequency_grid(fc)
     r = margins_from_response(omega, loop_response(loop_transfer(p, g, fc, "pitch"), omega))
-    # loop_margins evaluates L from the discrete linearisation directly, loop_response through
+    # hover_loop_margins evaluates L from the discrete linearisation directly, loop_response through
     # python-control's state space: the same response to round-off
     assert (m.phase_margin_deg, m.gain_margin_db, m.crossover_hz, m.phase_crossover_hz) == (
         pytest.approx((r.phase_margin_deg, r.gain_margin_db, r.crossover_hz, r.phase_crossover_hz),

@@ -22,6 +22,7 @@ import pytest
 from scipy.signal import butter, cont2discrete, csd, lfilter, welch
 
 from conftest import ROOT, shared_data
+from quadtune.analysis.defaults import SETTLE_BAND
 from quadtune.analysis.step_response import (band_limit_coefficients, band_limit_response,
                                              measured_step_response, step_metrics)
 
@@ -89,19 +90,20 @@ def test_known_loops_are_recovered(name, fs):
     r = measured_step_response(sp, gyro_of(sp, b, a, fs, rng), fs, axis="roll")
     assert r is not None and r.windows > 80 and r.data_share > 0.95
     truth = band_limited(lfilter(b, a, np.ones(r.t.size)), fs)
-    want = step_metrics(r.t, truth)
+    want = step_metrics(r.t, truth, settle_band=SETTLE_BAND)
     assert np.max(np.abs(r.mean - truth)) < MAX_ERROR
     assert abs(r.metrics.final - 1.0) < FINAL_TOL            # not 0.5 (the zero-phase cut's)
-    assert abs(r.metrics.rise_s - want.rise_s) < RISE_TOL_S
-    assert abs(r.metrics.overshoot_percent - want.overshoot_percent) < OVERSHOOT_TOL
+    assert abs(r.metrics.rise_time_s - want.rise_time_s) < RISE_TOL_S
+    assert abs(r.metrics.overshoot_pct - want.overshoot_pct) < OVERSHOOT_TOL
     assert abs(r.before_step) < 0.03                          # a causal loop does not lead
 
 
 def test_the_second_order_loop_has_20_percent_overshoot_before_the_band_limit():
     fs = 1000.0
     t = np.arange(500) / fs
-    raw = step_metrics(t, lfilter(*loop("second_order_20pct", fs), np.ones(t.size)))
-    assert raw.overshoot_percent == pytest.approx(20.0, abs=0.5)
+    raw = step_metrics(t, lfilter(*loop("second_order_20pct", fs), np.ones(t.size)),
+                       settle_band=SETTLE_BAND)
+    assert raw.overshoot_pct == pytest.approx(20.0, abs=0.5)
 
 
 def test_the_steady_state_gain_is_measured_not_normalised():
@@ -206,9 +208,77 @@ def test_band_limit_is_betaflights_pt2():
 
 def test_step_metrics_need_a_step():
     t = np.arange(500) / 1000.0
-    m = step_metrics(t, 0.02 * (1 - np.exp(-t / 0.02)))       # 2 % of the step: no response
-    assert math.isnan(m.rise_s) and math.isnan(m.overshoot_percent)
+    # 2 % of the step: no response
+    m = step_metrics(t, 0.02 * (1 - np.exp(-t / 0.02)), settle_band=SETTLE_BAND)
+    assert math.isnan(m.rise_time_s) and math.isnan(m.overshoot_pct)
     assert m.final == pytest.approx(0.02, rel=0.01)
+
+
+# -- the one definition of rise, overshoot and settling, against closed forms -----------------
+
+DT = 1e-5   # fine grid: a metric read on it is within one step of the exact time
+
+
+@pytest.mark.parametrize("band", [0.02, 0.05])
+def test_step_metrics_of_a_first_order_step(band):
+    """y = 1 - exp(-t / tau): rise tau ln 9, settling tau ln(1 / band), no overshoot."""
+    tau = 0.02
+    t = np.arange(0.0, 0.5, DT)
+    m = step_metrics(t, 1 - np.exp(-t / tau), final=1.0, settle_band=band)
+    assert m.rise_time_s == pytest.approx(tau * math.log(9), abs=2 * DT)
+    assert m.settling_time_s == pytest.approx(tau * math.log(1 / band), abs=2 * DT)
+    assert m.overshoot_pct == 0.0 and m.final == 1.0
+
+
+def _second_order(t, zeta, wn):
+    wd = wn * math.sqrt(1 - zeta ** 2)
+    return 1 - np.exp(-zeta * wn * t) * (np.cos(wd * t) + zeta / math.sqrt(1 - zeta ** 2)
+                                          * np.sin(wd * t))
+
+
+@pytest.mark.parametrize("band", [0.02, 0.05])
+def test_step_metrics_of_a_second_order_step(band):
+    """Underdamped second order: overshoot exp(-pi zeta / sqrt(1 - zeta^2)); rise and settling
+    where the closed-form response crosses 10 %, 90 % and, for the last time, 1 -+ band (its
+    extrema at k pi / wd have |y - 1| = exp(-zeta wn k pi / wd))."""
+    from scipy.optimize import brentq
+
+    zeta, wn = 0.5, 30.0
+    wd = wn * math.sqrt(1 - zeta ** 2)
+
+    def y(x):
+        return float(_second_order(np.array([x]), zeta, wn)[0])
+
+    peak = math.pi / wd
+    rise = brentq(lambda x: y(x) - 0.9, 0, peak) - brentq(lambda x: y(x) - 0.1, 0, peak)
+    k = math.floor(math.log(band) / (-zeta * wn * math.pi / wd))   # last extremum beyond the band
+    sign = 1 if k % 2 else -1                                      # odd: above 1, even: below
+    settle = brentq(lambda x: sign * (y(x) - 1) - band, k * math.pi / wd, (k + 1) * math.pi / wd)
+    t = np.arange(0.0, 1.0, DT)
+    m = step_metrics(t, _second_order(t, zeta, wn), final=1.0, settle_band=band)
+    overshoot = 100 * math.exp(-math.pi * zeta / math.sqrt(1 - zeta ** 2))
+    assert m.overshoot_pct == pytest.approx(overshoot, abs=1e-6)
+    assert m.rise_time_s == pytest.approx(rise, abs=2 * DT)
+    assert m.settling_time_s == pytest.approx(settle, abs=2 * DT)
+
+
+def test_the_settling_band_is_an_argument_and_the_log_default():
+    """A log's measured step: 5 % (analysis/defaults.py), relative to the estimated final value;
+    the stand's checks: 2 % of a response divided by its step, as evaluate calls it."""
+    from quadtune.tuning.defaults import SETTLE_BAND as STAND_BAND
+
+    LOG_BAND = SETTLE_BAND
+
+    assert (STAND_BAND, LOG_BAND) == (0.02, 0.05)
+    t = np.arange(0.0, 1.0, DT)
+    unit = _second_order(t, 0.5, 30.0)
+    narrow = step_metrics(t, unit, final=1.0, settle_band=STAND_BAND)
+    wide = step_metrics(t, unit, final=1.0, settle_band=LOG_BAND)
+    assert wide.settling_time_s < narrow.settling_time_s
+    with pytest.raises(TypeError):          # the band is named at every call
+        step_metrics(t, unit)
+    assert step_metrics(t, 0.7 * unit, settle_band=LOG_BAND) == step_metrics(
+        t, 0.7 * unit, final=float(np.mean(0.7 * unit[t >= 0.2])), settle_band=LOG_BAND)
 
 
 def _shipped(path: Path):
@@ -234,7 +304,7 @@ def _shipped(path: Path):
         f, pxy = csd(sp, gyro, fs=rate, nperseg=seg)
         _, pxx = welch(sp, fs=rate, nperseg=seg)
         assert r.metrics.final == pytest.approx(abs(pxy[1] / pxx[1]), abs=0.15), axis
-        assert 0.005 < r.metrics.rise_s < 0.1, axis
+        assert 0.005 < r.metrics.rise_time_s < 0.1, axis
         checked += 1
     assert checked >= 2
 

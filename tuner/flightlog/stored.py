@@ -24,14 +24,15 @@ __all__ = ["StepCurve", "SpectrumCurve", "AxisReport", "LogTuneReport", "read_lo
 
 @dataclass(frozen=True, kw_only=True)
 class StepCurve:
-    """A stored step response: time [s], mean and spread [1], windows, rise [s], overshoot [%]."""
+    """A stored step response: time [s], mean and spread [1], windows, rise time [s] and
+    overshoot [%] (:class:`~quadtune.analysis.step_response.StepMetrics`)."""
 
     t_s: tuple
     mean: tuple
     spread: tuple
     windows: int
-    rise_s: float | None
-    overshoot_percent: float | None
+    rise_time_s: float | None
+    overshoot_pct: float | None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -108,8 +109,8 @@ def _step_curve(d) -> StepCurve | None:
         return None
     m = d.get("metrics") or {}
     return StepCurve(t_s=tuple(d["t_s"]), mean=tuple(d["mean"]), spread=tuple(d["spread"]),
-                     windows=int(d["windows"]), rise_s=m.get("rise_s"),
-                     overshoot_percent=m.get("overshoot_percent"))
+                     windows=int(d["windows"]), rise_time_s=m.get("rise_time_s"),
+                     overshoot_pct=m.get("overshoot_pct"))
 
 
 def _spectrum(d) -> SpectrumCurve | None:

@@ -35,14 +35,14 @@ from quadtune.model.vehicle import load_vehicle
 from quadtune.data.atomic import write_text
 from quadtune.data.jsonio import write_json
 from quadtune.analysis.filters import phase_delay_s
-from quadtune.analysis.defaults import STEP_CUTOFF_HZ, STEP_LENGTH_S
+from quadtune.analysis.defaults import SETTLE_BAND, STEP_CUTOFF_HZ, STEP_LENGTH_S
 from quadtune.analysis.step_response import StepResponse, step_difference, step_metrics
 from quadtune.firmware.base import parse_firmware
 from quadtune.firmware.propose import normalisation, physical_bounds, propose
 from quadtune.identify.rate_inputs import AXES
 from quadtune.tuning.rate_tune import (MAX_D_NOISE_GROWTH, MIN_GAIN_MARGIN_DB,
                                        MIN_PHASE_MARGIN_DEG, STEP_DEG_S, closed_loop_step,
-                                       corners, loop_margins, tune_rate_axis)
+                                       corners, rate_loop_margins, tune_rate_axis)
 from quadtune.flightlog.defaults import B_FLOOR, DIVERGED, STEP_AGREEMENT_SPREADS
 from quadtune.flightlog.outcome import REPORT_JSON, AxisOutcome, LogTuneResult, StepAgreement
 from quadtune.flightlog.prepare import OpenedLog, PreparedLog, open_log, prepare_log
@@ -152,7 +152,7 @@ def _model_step(plant, pid, rate_hz, axis) -> StepResponse | None:
     if not (np.all(np.isfinite(y)) and np.max(np.abs(y)) < DIVERGED):
         return None
     return StepResponse(axis=axis, t=t, mean=y, spread=np.zeros_like(y), windows=0,
-                        metrics=step_metrics(t, y))
+                        metrics=step_metrics(t, y, settle_band=SETTLE_BAND))
 
 
 def _failed_text(tune, failed) -> str:
@@ -229,7 +229,7 @@ def tune_axis(prep: PreparedLog, axis: str, *, norm, bounds,
                           f_hz=log.gyro_psd.f_hz, gyro_psd=log.gyro_psd.psd,
                           firmware_pid_sum_limit=fw_limit,
                           max_d_noise_growth=max_d_noise_growth)
-    m = loop_margins(nominal, tune.pid)
+    m = rate_loop_margins(nominal, tune.pid)
     # the file keeps the flown feed-forward: the proposal flies with it
     proposed = _model_step(nominal, replace(tune.pid, kf=log.flown.kf), rate, axis)
     delay = None

@@ -65,10 +65,10 @@ def write_log_report(folder) -> dict[str, Path]:
         rows.append([axis, fmt(a.model_percent), fmt(a.zero_order_percent),
                      fmt(a.arx_percent), "yes" if a.credible else "no",
                      "yes" if a.separable else "no (lag only)",
-                     fmt(_ms(meas.rise_s if meas else None)),
-                     fmt(_ms(pred.rise_s if pred else None)),
-                     fmt(meas.overshoot_percent if meas else None),
-                     fmt(pred.overshoot_percent if pred else None),
+                     fmt(_ms(meas.rise_time_s if meas else None)),
+                     fmt(_ms(pred.rise_time_s if pred else None)),
+                     fmt(meas.overshoot_pct if meas else None),
+                     fmt(pred.overshoot_pct if pred else None),
                      "/".join(str(a.flown_native.get(k, "-")) for k in "pid"),
                      "/".join(fmt(tuned.get(k)) for k in "pid") if tuned else "-"])
     panels[-1].set_xlabel("time after the step [s]")
