@@ -18,7 +18,7 @@ from quadtune.app.batch import batch
 from quadtune.app.groups import discover
 from quadtune.app.runners import commit_group, run_group
 from quadtune.app.tasks import BatchLock, lock_owner, make_task, settings_text
-from quadtune.app.workers import process_alive, worker_pool
+from quadtune.app.workers import process_alive
 from quadtune.tuning.tune import TuneSpec
 
 from conftest import ROOT

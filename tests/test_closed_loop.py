@@ -1,7 +1,5 @@
 """The FC loop closed around the plant: step response, saturation, derivatives, compilation."""
 
-import math
-import warnings
 
 import casadi as ca
 import numpy as np

@@ -4,7 +4,6 @@ recordings' units, fit once and tune many."""
 
 from __future__ import annotations
 
-import math
 import os
 import re
 import subprocess

@@ -2,7 +2,6 @@
 named error, or loads with a warning (StandRun.warnings) that blocks FLASH (issue 14)."""
 
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pandas as pd

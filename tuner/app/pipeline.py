@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -12,6 +11,7 @@ import numpy as np
 from quadtune.model import AXES, FCConfig, InputError, NumericalError, PhysicalParams, Vehicle
 
 from quadtune.data.atomic import write_text
+from quadtune.data.jsonio import write_json
 from quadtune.identify.fit import DEFAULT_FREE, FitResult, fit
 from quadtune.identify.parameters import stand_runs
 from quadtune.identify.summary import NO_FIT, FitQuality, fit_quality
@@ -111,8 +111,7 @@ class RunResult:
         paths.update(self.tune.save(out))
         for check in self.tune.firmware:   # each firmware's file, as the tuning checked it
             paths.update({f"fc_{name}": p for name, p in check.file.write(out).items()})
-        paths["params"] = write_text(out / rf.PARAMS_JSON,
-                                     json.dumps(self.params.to_dict(), indent=2))
+        paths["params"] = write_json(out / rf.PARAMS_JSON, self.params.to_dict())
         paths["step_metrics"] = write_text(out / rf.STEP_METRICS_JSON,
                                            rf.step_metrics_file(step_tables(self.tune)))
         decision = decide(self, out)
@@ -120,8 +119,7 @@ class RunResult:
                                       rf.verdict_file(decision.verdict, decision.checks))
         paths["firmware"] = write_text(out / rf.FIRMWARE_JSON, rf.firmware_file(decision.firmware))
         files = {Path(p).relative_to(out).as_posix(): rf.sha256(p) for p in paths.values()}
-        paths["run"] = write_text(out / rf.RUN_JSON,
-                                  json.dumps(self.manifest(files=files), indent=2))
+        paths["run"] = write_json(out / rf.RUN_JSON, self.manifest(files=files))
         return paths
 
     def manifest(self, files: dict | None = None) -> dict:

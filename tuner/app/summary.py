@@ -10,12 +10,12 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from quadtune import __version__
 from quadtune.data.atomic import write_text
+from quadtune.data.jsonio import write_json
 
 from quadtune.app.defaults import IGNORED_SHOWN, NOTE_MAX_CHARS, TIME_DECIMALS
 from quadtune.app.index_page import index_html
@@ -261,8 +261,7 @@ class BatchSummary:
         for row in self.rows():
             writer.writerow({k: ("" if v is None else v) for k, v in row.to_dict().items()})
         self.paths = {"summary_csv": write_text(out / "summary.csv", buf.getvalue()),
-                      "summary_json": write_text(out / "summary.json",
-                                                 json.dumps(self.to_dict(), indent=2)),
+                      "summary_json": write_json(out / "summary.json", self.to_dict()),
                       "index": write_text(out / "index.html", index_html(self))}
         return self.paths
 

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from quadtune import __version__
 from quadtune.model import InputError
-from quadtune.data.atomic import write_text
+from quadtune.data.jsonio import write_json
 
 from quadtune.app.defaults import BATCH_FORMAT, HASH_CHUNK_BYTES, LOCK_NAME
 from quadtune.app.groups import RecordingGroup, canonical_json
@@ -202,7 +202,7 @@ def write_record(folder: Path, task: GroupTask, outcome: GroupOutcome, report: s
               "inputs": [i.to_dict() for i in task.inputs],
               "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
               "report": report, "outcome": outcome.to_dict()}
-    write_text(folder / "batch.json", json.dumps(record, indent=2, default=str))
+    write_json(folder / "batch.json", record)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -475,7 +475,7 @@ def parse_firmware(text: str) -> tuple:
                          f"{known_firmwares()}", field="firmware") from None
 
 
-def log_conventions(family) -> "LogConventions":
+def log_conventions(family):
     """The flight-log conventions of the firmware that wrote a log (``[fc].firmware``).
 
     Raises

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from pathlib import Path
 
 from quadtune.data.jsonio import jsonable
 from quadtune.analysis.step_response import StepResponse

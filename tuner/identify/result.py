@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,6 +16,7 @@ from quadtune.model import OUTPUT_NAMES, ClosedLoop, InputError, NumericalError,
 
 from quadtune.data.atomic import save_figure, write_text
 from quadtune.data.table import Recording
+from quadtune.data.jsonio import write_json
 from quadtune.identify import defaults as D
 from quadtune.identify.parameters import (INERTIA_ENTRIES, base_inertia_entries, directions,
                                           stand_runs, with_fixed)
@@ -372,7 +372,7 @@ class FitResult:
         """
         out = Path(out_dir)
         paths = {"vehicle": write_text(out / "fitted_vehicle.toml", self.vehicle_toml()),
-                 "summary": write_text(out / "fit.json", json.dumps(self.to_dict(), indent=2))}
+                 "summary": write_json(out / "fit.json", self.to_dict())}
         self.plot(out / "fit.png")
         paths["plot"] = out / "fit.png"
         return paths

@@ -9,6 +9,7 @@ from pathlib import Path
 from quadtune.model import InputError
 
 from quadtune.data.atomic import write_text
+from quadtune.data.jsonio import write_json
 from quadtune.report.defaults import FAILURE_FIG_DPI
 from quadtune.report.html import render
 from quadtune.report.runfolder import REPORT_DIR
@@ -58,8 +59,8 @@ def write_identification_report(folder, *, title: str = "", reason: str = "") ->
                     "|" + "---|" * (len(_RATE_KEYS) + 1), *("| " + " | ".join(r) + " |" for r in rows),
                     "", "![rate fit](../rate_fit.png)", ""])
     return {"html": write_text(out / "report.html", page), "md": write_text(out / "report.md", md),
-            "json": write_text(out / "report.json", json.dumps({"kind": "rate_fit", "reason": reason,
-                                                                "rate_fit": data}, indent=2))}
+            "json": write_json(out / "report.json", {"kind": "rate_fit", "reason": reason,
+                                                     "rate_fit": data})}
 
 
 def _overview_png(rec) -> bytes | None:
@@ -123,5 +124,5 @@ def write_failure_report(folder, recordings, reason: str, *, title: str = "") ->
     out = folder / REPORT_DIR
     text = "\n".join([f"# {name} was not tuned", "", reason, "", *md, ""])
     return {"html": write_text(out / "report.html", page), "md": write_text(out / "report.md", text),
-            "json": write_text(out / "report.json", json.dumps({"kind": "failure", "reason": reason,
-                                                                "recordings": info}, indent=2))}
+            "json": write_json(out / "report.json", {"kind": "failure", "reason": reason,
+                                                     "recordings": info})}

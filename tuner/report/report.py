@@ -25,7 +25,6 @@ the report (stale figures of an earlier report are removed).
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
 from quadtune.data.atomic import write_bytes, write_text
@@ -38,7 +37,7 @@ from quadtune.report.pages import write_failure_report, write_identification_rep
 from quadtune.report.pdf import write_pdf
 from quadtune.report.runfolder import REPORT_DIR
 from quadtune.report.tables import build_tables
-from quadtune.data.jsonio import jsonable
+from quadtune.data.jsonio import write_json
 
 __all__ = ["write_report", "REPORT_DIR", "write_identification_report", "write_failure_report"]
 
@@ -89,7 +88,7 @@ def write_report(run_dir, *, pdf: bool = True) -> dict[str, Path]:
                "figures": [{"key": f.key, "file": f.file, "title": f.title, "caption": f.caption}
                            for f in figures],
                "notes": list(run.notes), "tables": {t.key: t.to_dict() for t in tables}}
-    paths["json"] = write_text(out / "report.json", json.dumps(jsonable(as_json), indent=2))
+    paths["json"] = write_json(out / "report.json", as_json)
     paths["md"] = write_text(out / "report.md", render_markdown(run, tables, figures))
     paths["html"] = write_text(out / "report.html", render_run_report(run, tables, figures))
     if pdf:

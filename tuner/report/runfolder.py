@@ -19,7 +19,7 @@ from pathlib import Path
 
 from quadtune.model import InputError
 
-from quadtune.data.jsonio import jsonable
+from quadtune.data.jsonio import dumps_json, jsonable
 from quadtune.report.values import num
 
 __all__ = ["SCHEMA", "RUN_JSON", "RESULT_JSON", "GAINS_JSON", "VERDICT_JSON", "FIRMWARE_JSON",
@@ -248,14 +248,14 @@ def check_schema(manifest, path: Path) -> None:
 
 def verdict_file(verdict: Verdict, checks) -> str:
     """The text of ``verdict.json``."""
-    return json.dumps({"schema": SCHEMA, "verdict": verdict.to_dict(),
-                       "checks": jsonable([dataclasses.asdict(c) for c in checks])}, indent=2)
+    return dumps_json({"schema": SCHEMA, "verdict": verdict.to_dict(),
+                       "checks": [dataclasses.asdict(c) for c in checks]})
 
 
 def firmware_file(formats: dict) -> str:
     """The text of ``firmware.json`` (``formats``: format -> FirmwareRounding)."""
-    return json.dumps({"schema": SCHEMA, "formats": {k: jsonable(dataclasses.asdict(v))
-                                                     for k, v in formats.items()}}, indent=2)
+    return dumps_json({"schema": SCHEMA, "formats": {k: dataclasses.asdict(v)
+                                                     for k, v in formats.items()}})
 
 
 def step_metrics_file(tables: dict) -> str:
@@ -264,7 +264,7 @@ def step_metrics_file(tables: dict) -> str:
     :func:`quadtune.tuning.paper_tables.step_tables`)."""
     scenarios = {name: {axis: {when: row.to_dict() for when, row in rows.items()}
                         for axis, rows in axes.items()} for name, axes in tables.items()}
-    return json.dumps(jsonable({"schema": SCHEMA, "scenarios": scenarios}), indent=2)
+    return dumps_json({"schema": SCHEMA, "scenarios": scenarios})
 
 
 def _build(cls, d, path: Path, what: str):

@@ -8,7 +8,6 @@ percentage error MAPE and the error's variance (Table 7).
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -17,8 +16,9 @@ import numpy as np
 from quadtune.model import PhysicalParams, Plant, Vehicle
 from quadtune.model.controller import AXES
 
-from quadtune.data.atomic import atomic_path, save_figure, write_text
+from quadtune.data.atomic import atomic_path, save_figure
 from quadtune.data.recording import Recording
+from quadtune.data.jsonio import write_json
 from quadtune.stand.defaults import (MAPE_MIN_DEG, SEGMENT_MIN_STEADY_S, SEGMENT_RATE_DEG_S,
                                      SEGMENT_SETTLE_S)
 from quadtune.stand.run import stand_run
@@ -199,7 +199,7 @@ class ReplayResult:
     def save(self, out_dir) -> dict:
         """Write ``replay.json``, ``replay.csv``, ``segments.csv`` and ``replay.png``."""
         out = Path(out_dir)
-        paths = {"metrics": write_text(out / "replay.json", json.dumps(self.to_dict(), indent=2))}
+        paths = {"metrics": write_json(out / "replay.json", self.to_dict())}
         for name, frame in (("replay.csv", self.to_pandas()), ("segments.csv", self.segments_table())):
             with atomic_path(out / name) as tmp:
                 frame.to_csv(tmp, index=False, float_format="%.6g")

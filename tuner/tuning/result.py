@@ -4,13 +4,13 @@ the run folder alone."""
 
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from quadtune.data.atomic import atomic_path, save_figure, write_text
+from quadtune.data.atomic import atomic_path, save_figure
+from quadtune.data.jsonio import write_json
 from quadtune.model import AXES, FCConfig, Gains, InputError, ModelOptions, Vehicle
 from quadtune.tuning.defaults import BODE_FREQUENCIES
 from quadtune.tuning.evaluate import ScenarioEvaluation
@@ -382,9 +382,8 @@ class TuneResult:
             The run folder (created if needed).
         """
         out = Path(out_dir)
-        paths = {"gains": write_text(out / "gains.json", json.dumps(self.gains_dict(), indent=2)),
-                 "result": write_text(out / "result.json", json.dumps(self.to_dict(), indent=2,
-                                                                      default=_json_default))}
+        paths = {"gains": write_json(out / "gains.json", self.gains_dict()),
+                 "result": write_json(out / "result.json", self.to_dict())}
         self.plot(out / "steps.png")
         paths["plot"] = out / "steps.png"
         paths["steps"] = self._write_steps(out / "steps.csv")
@@ -444,9 +443,3 @@ class TuneResult:
         with atomic_path(path) as tmp:
             pd.concat(frames).to_csv(tmp, index=False, float_format="%.10g")
         return Path(path)
-
-
-def _json_default(o):
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    return str(o)
