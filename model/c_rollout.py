@@ -7,7 +7,7 @@ held inputs' work, run once) and a ``core`` step, adds a plain ``for`` loop that
 step's state to the next and writes the outputs in place, compiles it and loads it with
 ``casadi.external``: the same arithmetic as ``core.mapaccum`` on ``prep``'s output, with no
 copies. The loaded function has no derivatives (for checks and simulation; differentiate the
-uncompiled rollout).
+uncompiled rollout). The loop's C is ``templates/rollout_loop.c.j2`` (:mod:`.c_templates`).
 
 Reduced rollouts with their gradient in the same style: :mod:`.c_gradient`.
 """
@@ -21,10 +21,11 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from .compile import DEFAULT_FLAGS, QUICK_FLAGS, compiler_available, shared_library, warn_once
+from .c_templates import WorkLayout, max_sizes, render
+from .compile import (DEFAULT_FLAGS, LINK_FLAGS, QUICK_FLAGS, compiler_available, shared_library,
+                      warn_once)
 
-__all__ = ["loop_rollout", "dense_io", "NumpyFunction", "ROLLOUT_FLAGS", "ROLLOUT_QUICK_FLAGS",
-           "LINK_FLAGS"]
+__all__ = ["loop_rollout", "dense_io", "NumpyFunction", "ROLLOUT_FLAGS", "ROLLOUT_QUICK_FLAGS"]
 
 ROLLOUT_FLAGS = DEFAULT_FLAGS + ("-fno-semantic-interposition",)
 """Compile flags: the project's, and calls inside the library bound there at compile time (so
@@ -32,64 +33,7 @@ that gcc may inline the step into the loop; ~10 % faster rollouts measured on th
 ROLLOUT_QUICK_FLAGS = QUICK_FLAGS[:1] + ROLLOUT_FLAGS[1:]
 """The quick first build of a library of loops (:func:`~.compile.progressive_source`): -O1
 and the loops' other flags."""
-LINK_FLAGS = ("-shared", "-Wl,-Bsymbolic")
-"""Link flags: calls from the loop to the step bind inside the library (no interposition by a
-same-named step of another loaded library)."""
-
-_WRAPPER = """
-/* {name}: {n} steps of {core} with {prep} evaluated once (written by quadtune.model.c_rollout) */
-static const casadi_int {name}_s_in[{n_in}][3] = {{{sp_in}}};
-static const casadi_int {name}_s_out[2][3] = {{{sp_out}}};
-static const char* {name}_names_in[{n_in}] = {{{names_in}}};
-static const char* {name}_names_out[2] = {{{names_out}}};
-
-CASADI_SYMBOL_EXPORT int {name}(const casadi_real** arg, casadi_real** res, casadi_int* iw,
-                                casadi_real* w, int mem) {{
-  const casadi_real** a = arg + {n_in};
-  casadi_real** r = res + 2;
-  casadi_real *c = w, *xa = w + {nc}, *xb = xa + {nx}, *wk = xb + {nx};
-  const casadi_real* xk = arg[0];
-  casadi_int k;
-{prep_args}
-  r[0] = c;
-  if ({prep}(a, r, iw, wk, 0)) return 1;
-  for (k = 0; k < {n}; ++k) {{
-    casadi_real* xn = res[0] ? res[0] + k * {nx} : ((k & 1) ? xb : xa);
-    a[0] = xk;
-    a[1] = arg[1] ? arg[1] + k * {nsp} : 0;
-    a[2] = c;
-{extra_args}
-    r[0] = xn;
-    r[1] = res[1] ? res[1] + k * {ny} : 0;
-    if ({core}(a, r, iw, wk, 0)) return 1;
-    xk = xn;
-  }}
-  return 0;
-}}
-
-CASADI_SYMBOL_EXPORT casadi_int {name}_n_in(void) {{ return {n_in}; }}
-CASADI_SYMBOL_EXPORT casadi_int {name}_n_out(void) {{ return 2; }}
-CASADI_SYMBOL_EXPORT const casadi_int* {name}_sparsity_in(casadi_int i) {{
-  return (i >= 0 && i < {n_in}) ? {name}_s_in[i] : 0;
-}}
-CASADI_SYMBOL_EXPORT const casadi_int* {name}_sparsity_out(casadi_int i) {{
-  return (i >= 0 && i < 2) ? {name}_s_out[i] : 0;
-}}
-CASADI_SYMBOL_EXPORT const char* {name}_name_in(casadi_int i) {{
-  return (i >= 0 && i < {n_in}) ? {name}_names_in[i] : 0;
-}}
-CASADI_SYMBOL_EXPORT const char* {name}_name_out(casadi_int i) {{
-  return (i >= 0 && i < 2) ? {name}_names_out[i] : 0;
-}}
-CASADI_SYMBOL_EXPORT int {name}_work(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw,
-                                     casadi_int* sz_w) {{
-  if (sz_arg) *sz_arg = {sz_arg};
-  if (sz_res) *sz_res = {sz_res};
-  if (sz_iw) *sz_iw = {sz_iw};
-  if (sz_w) *sz_w = {sz_w};
-  return 0;
-}}
-"""
+# LINK_FLAGS (imported above, owned by .compile) stays importable from here for older callers
 
 
 def dense_io(f: ca.Function) -> bool:
@@ -145,19 +89,15 @@ def loop_rollout(name: str, prep: ca.Function, core: ca.Function, n_steps: int,
         raise ValueError(f"{name}: core's state and prep's output must match core's inputs")
     sizes = [(core.size1_in(0), 1), (nsp, n)] + [prep.size_in(i) for i in range(m)]
     sizes += [core.size_in(3 + i) for i in range(j)]
-    q = lambda s: '"' + s + '"'  # noqa: E731
-    prep_args = "\n".join(f"  a[{i}] = arg[{2 + i}];" for i in range(m))
-    extra_args = "\n".join(f"    a[{3 + i}] = arg[{2 + m + i}];" for i in range(j))
-    wrapper = _WRAPPER.format(
-        name=name, n=n, core=core.name(), prep=prep.name(), n_in=n_in, nx=nx, nsp=nsp, nc=nc,
-        ny=ny, prep_args=prep_args, extra_args=extra_args,
-        sp_in=", ".join(f"{{{r}, {c}, 1}}" for r, c in sizes),
-        sp_out=f"{{{nx}, {n}, 1}}, {{{ny}, {n}, 1}}",
-        names_in=", ".join(map(q, names_in)), names_out=", ".join(map(q, names_out)),
-        sz_arg=n_in + max(prep.sz_arg(), core.sz_arg()),
-        sz_res=2 + max(prep.sz_res(), core.sz_res()),
-        sz_iw=max(prep.sz_iw(), core.sz_iw()),
-        sz_w=nc + 2 * nx + max(prep.sz_w(), core.sz_w()))
+    sub_arg, sub_res, sub_iw, sub_w = max_sizes((prep, core))
+    layout = WorkLayout.of(("c", nc), ("xa", nx), ("xb", nx), ("wk", sub_w))
+    wrapper = render(
+        "rollout_loop.c.j2", name=name, n=n, core=core.name(), prep=prep.name(), n_in=n_in,
+        n_prep=m, n_extra=j, nx=nx, nsp=nsp, ny=ny, layout=layout, sizes_in=sizes,
+        sizes_out=[(nx, n), (ny, n)],
+        ins=[(f"{name}_s_in[{i}]", s) for i, s in enumerate(names_in)],
+        outs=[(f"{name}_s_out[{i}]", s) for i, s in enumerate(names_out)],
+        work_sizes=(n_in + sub_arg, 2 + sub_res, sub_iw))
     cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
     cg.add(prep)
     cg.add(core)

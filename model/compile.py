@@ -35,8 +35,15 @@ multiply-add contraction), so that every optimisation level computes the same bi
 build of :func:`compiled_progressive` and the optimised one give the same answers, whichever a
 process happens to load. ``-fno-math-errno`` only lets ``sqrt`` compile inline (measured on a
 tuning block: the same speed as -ffast-math, bit-identical across -O1/-O2/-O3)."""
-LINK_FLAGS = ("-shared",)
-"""Link flags of the shared libraries."""
+LINK_FLAGS = ("-shared", "-Wl,-Bsymbolic")
+"""Link flags of every shared library. ``-Bsymbolic`` binds the library's calls to its own
+functions inside it: the loops' calls of the step they were generated with
+(:mod:`.c_rollout`, :mod:`.c_gradient`), and CasADi's calls of its global helpers
+(``<file>_fmax``, ``_dot``, ...), none of which a same-named symbol of the process or of
+another library may then replace. (CasADi loads each library with ``RTLD_LOCAL``, so only
+the global scope could; the libraries of :data:`~.c_rollout.ROLLOUT_FLAGS` bind at compile
+time already, through ``-fno-semantic-interposition``; for CasADi's own code it also removes a
+PLT jump per helper call.)"""
 QUICK_FLAGS = ("-O1",) + DEFAULT_FLAGS[1:]
 """Flags of the quick first build of :func:`compiled_progressive`: about 2x less compile time
 than -O3 for the tuning blocks, about 1.5-2x slower code (measured on 2 cores, gcc 12)."""

@@ -13,11 +13,11 @@ from quadtune.model import AXES, GAIN_NAMES, OUTPUT_NAMES, PARAM_NAMES, ClosedLo
 from quadtune.model.cache import StructureCache
 from quadtune.model.c_gradient import gradient_loop_source
 from quadtune.model.c_lanes import LANES, supports_lanes
-from quadtune.model.c_rollout import LINK_FLAGS, ROLLOUT_FLAGS, ROLLOUT_QUICK_FLAGS
+from quadtune.model.c_rollout import ROLLOUT_FLAGS, ROLLOUT_QUICK_FLAGS
 from quadtune.model.compile import Progressive, progressive_source
 from quadtune.tuning.defaults import SETTLE_EPS, SMOOTH_ABS_EPS, SMOOTH_MAX_BETA
 
-__all__ = ["block", "loop_of", "clear_blocks", "gain_rollout", "smooth_max", "smooth_abs",
+__all__ = ["block", "block_source", "loop_of", "clear_blocks", "gain_rollout", "smooth_max", "smooth_abs",
            "n_envelopes", "ROWS_ANGLE", "ROWS_RATE", "ROWS_RATE_SP", "ROWS_CMD", "ROWS_THRUST",
            "LIMIT_NAMES", "ENVELOPES"]
 
@@ -148,8 +148,26 @@ def block(key, n_fc: int) -> Progressive:
     return _BLOCKS.get(key, lambda: _build_block(key, n_fc))
 
 
+def block_source(key, n_fc: int) -> str:
+    """The C source of the rollout block of ``key`` (as :func:`block` compiles it)."""
+    return _block_parts(key, n_fc)[2]()
+
+
 def _build_block(key, n_fc: int) -> Progressive:
-    """The compiled rollout block of one (scenario, trajectory) pair: ``(gains, x0, p, fc,
+    """The compiled rollout block of ``key`` (:func:`_block_parts`)."""
+    fun, companions, source = _block_parts(key, n_fc)
+
+    def write(folder):
+        path = folder / f"{fun.name()}.c"
+        path.write_text(source())
+        return path
+
+    return progressive_source(fun, write, companions=companions, flags=ROLLOUT_FLAGS,
+                              quick_flags=ROLLOUT_QUICK_FLAGS)
+
+
+def _block_parts(key, n_fc: int):
+    """The rollout block of one (scenario, trajectory) pair: ``(gains, x0, p, fc,
     ref, tw, w, s, axis, effort, rate_weight, rate_norm, limits[, d]) -> [cost; envelopes]``,
     and its companion ``..._vj`` that returns the value with its Jacobian in the gains in one
     pass.
@@ -165,7 +183,10 @@ def _build_block(key, n_fc: int) -> Progressive:
     The compiled block is one C loop over the step forward and, for the Jacobian, one loop
     back over its adjoint with every output's adjoint at once
     (:func:`quadtune.model.c_gradient.gradient_loop_source`); CasADi's reverse mode through the
-    rollout (:func:`gain_rollout`) is the same block uncompiled, used without a compiler."""
+    rollout (:func:`gain_rollout`) is the same block uncompiled, used without a compiler.
+
+    Returns ``(fun, companions, source)``: the uncompiled block, its companions (``_vj``, the
+    Jacobian ``jac_``, the lane versions) and ``source() -> str``, the C of all of them."""
     (n, step, is_cost, disturbance, objective, effort_on, rate_on, settle_k, smooth_opts,
      subsample) = key
     loop = loop_of(smooth_opts)
@@ -255,11 +276,8 @@ def _build_block(key, n_fc: int) -> Progressive:
         fun.map(f"{name}_x{lanes}", "serial", lanes, [], []),
         vj.map(f"{name}_vj_x{lanes}", "serial", lanes, [], [])]
 
-    def write(folder):
-        path = folder / f"{name}.c"
-        path.write_text(gradient_loop_source(name, pre, kernel, kernel_adj, reduce, reduce_adj,
-                                             n, names, lanes=lanes))
-        return path
+    def source() -> str:
+        return gradient_loop_source(name, pre, kernel, kernel_adj, reduce, reduce_adj, n, names,
+                                    lanes=lanes)
 
-    return progressive_source(fun, write, companions=[vj, jac] + batched, flags=ROLLOUT_FLAGS,
-                              quick_flags=ROLLOUT_QUICK_FLAGS, link_flags=LINK_FLAGS)
+    return fun, [vj, jac] + batched, source

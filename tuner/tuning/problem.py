@@ -279,6 +279,13 @@ class Problem:
         """``gains`` with the tuned entries clipped into the problem's bounds."""
         return self.gains_of(np.clip(self.v_of(gains), self.lo, self.hi))
 
+    def block_key(self, tr) -> tuple:
+        """The key of trajectory ``tr``'s rollout block (:func:`quadtune.tuning.blocks.block`)."""
+        spec = self.spec
+        return (tr.n, tr.step_axis is not None, tr.is_cost, tr.disturbance is not None,
+                spec.objective, spec.effort_weight > 0, spec.rate_weight > 0, self.settle_k,
+                self.smooth_opts, self.SUBSAMPLE)
+
     def _build(self, structure, parallel: int = 1) -> "_Evaluators":
         """The symbolic problem: ``(v, data...) -> [cost per scenario; constraints]``, and the
         same with its Jacobian in ``v``; the rollout blocks of one evaluation run on
@@ -304,11 +311,8 @@ class Problem:
                 for j, tr in enumerate(self.trajectories)]
         gains = g_fixed + ca.mtimes(emap, scale * v)
         dgains_dv = emap * ca.repmat(scale.T, len(GAIN_NAMES), 1)
-        spec = self.spec
-        progressive = [block((tr.n, tr.step_axis is not None, tr.is_cost, tr.disturbance is not None,
-                              spec.objective, spec.effort_weight > 0, spec.rate_weight > 0,
-                              self.settle_k, self.smooth_opts, self.SUBSAMPLE),
-                             self.fc.to_vector().size) for tr in self.trajectories]
+        progressive = [block(self.block_key(tr), self.fc.to_vector().size)
+                       for tr in self.trajectories]
         # every (scenario, trajectory) pair of one block is one mapped call, over ``parallel``
         # threads: its values, and from the block's one-pass companion its values and Jacobian;
         # LANES pairs per call where the block has lane code
