@@ -25,7 +25,7 @@ from .c_templates import WorkLayout, max_sizes, render
 from .compile import (DEFAULT_FLAGS, LINK_FLAGS, QUICK_FLAGS, compiler_available, shared_library,
                       warn_once)
 
-__all__ = ["loop_rollout", "dense_io", "NumpyFunction", "ROLLOUT_FLAGS", "ROLLOUT_QUICK_FLAGS"]
+__all__ = ["loop_rollout", "loop_rollout_source", "dense_io", "NumpyFunction", "ROLLOUT_FLAGS", "ROLLOUT_QUICK_FLAGS"]
 
 ROLLOUT_FLAGS = DEFAULT_FLAGS + ("-fno-semantic-interposition",)
 """Compile flags: the project's, and calls inside the library bound there at compile time (so
@@ -77,6 +77,15 @@ def loop_rollout(name: str, prep: ca.Function, core: ca.Function, n_steps: int,
     if not compiler_available(cc):
         warn_once(f"no C compiler '{cc}' found; using the uncompiled CasADi function")
         return None
+    code = loop_rollout_source(name, prep, core, n_steps, names_in, names_out)
+    lib = _library(name, code, tuple(flags), cc)
+    return None if lib is None else ca.external(name, str(lib))
+
+
+def loop_rollout_source(name: str, prep: ca.Function, core: ca.Function, n_steps: int,
+                        names_in, names_out=("X", "Y")) -> str:
+    """The C source that :func:`loop_rollout` compiles (CasADi's generated ``prep`` and
+    ``core``, and the loop of ``templates/rollout_loop.c.j2``); arguments as there."""
     n = int(n_steps)
     m, j = prep.n_in(), core.n_in() - 3
     n_in = 2 + m + j
@@ -101,9 +110,7 @@ def loop_rollout(name: str, prep: ca.Function, core: ca.Function, n_steps: int,
     cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
     cg.add(prep)
     cg.add(core)
-    code = cg.dump() + wrapper
-    lib = _library(name, code, tuple(flags), cc)
-    return None if lib is None else ca.external(name, str(lib))
+    return cg.dump() + wrapper
 
 
 class NumpyFunction:

@@ -8,8 +8,8 @@ set-up from it, and ``work`` the size that the library's ``<fn>_work`` reports t
 (:attr:`WorkLayout.size`), so the two cannot disagree.
 
 A checking build compiled with ``-DQT_GUARD=<n> -fsanitize=address`` leaves ``n`` entries
-between every two slots and poisons them, so that a slot written past its end is reported by
-AddressSanitizer (``templates/work_layout.h.j2``; tests/test_c_templates.py). Without
+before every slot (but the first and the empty ones) and poisons them, so that a slot written
+past its end is reported by AddressSanitizer (``templates/work_layout.h.j2``; tests/test_c_templates.py). Without
 ``QT_GUARD`` the macros add 0: the production code is the same arithmetic.
 """
 
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
-__all__ = ["Slot", "WorkLayout", "render", "TEMPLATES", "max_sizes"]
+__all__ = ["Slot", "WorkLayout", "render", "environment", "TEMPLATES", "max_sizes"]
 
 TEMPLATES = Path(__file__).with_name("templates")
 """Folder of the C templates (package data of quadtune.model)."""
@@ -75,8 +75,11 @@ class WorkLayout:
 
     @property
     def guards(self) -> int:
-        """Guard gaps of the checking build: one between every two slots, and the slots' own."""
-        return max(len(self.slots) - 1, 0) + sum(s.guards for s in self.slots)
+        """Guard gaps of the checking build: one before every slot but the first and the empty
+        ones (so that the data end where the layout ends, and a slot that holds this layout
+        one entry short is reported), and the slots' own."""
+        return (sum(1 for s in self.slots[1:] if s.size or s.guards)
+                + sum(s.guards for s in self.slots))
 
     def resized(self, name: str, size: int) -> WorkLayout:
         """The same layout with slot ``name`` of ``size`` entries (e.g. a deliberately wrong
@@ -96,7 +99,9 @@ def max_sizes(functions) -> tuple[int, int, int, int]:
 
 
 @lru_cache(maxsize=1)
-def _environment():
+def environment():
+    """The Jinja2 environment of the C templates (``jinja2.StrictUndefined``: a missing value
+    is an error, not an empty string in the C)."""
     import jinja2
 
     # Jinja's own delimiters: C never opens an expression with "{{" or "{%" (the templates
@@ -109,4 +114,4 @@ def _environment():
 def render(template: str, **context) -> str:
     """C source from ``templates/<template>`` with ``context`` (no escaping: the values are
     C identifiers and numbers)."""
-    return _environment().get_template(template).render(**context)
+    return environment().get_template(template).render(**context)
