@@ -14,8 +14,6 @@ The C is ``templates/lane_prelude.h.j2`` and ``templates/lane_kernel.c.j2``
 
 from __future__ import annotations
 
-from string import Template
-
 import casadi as ca
 import numpy as np
 
@@ -41,8 +39,14 @@ def _c_constant(c: float) -> str:
     return repr(float(c))
 
 
+def _format_string(pattern: str) -> str:
+    """A ``$x``/``$y`` pattern as a str.format string, the C's braces escaped (3x faster to fill
+    than string.Template: a block's steps have ~4000 operations)."""
+    return pattern.replace("{", "{{").replace("}", "}}").replace("$x", "{x}").replace("$y", "{y}")
+
+
 # each operation on the lane vectors $x, $y (as CasADi's scalar C: casadi_math<double>::print, C99)
-_LANE_VECTOR = {op: Template(text) for op, text in {
+_LANE_VECTOR = {op: _format_string(text) for op, text in {
     ca.OP_ADD: "$x + $y", ca.OP_SUB: "$x - $y", ca.OP_MUL: "$x * $y", ca.OP_DIV: "$x / $y",
     ca.OP_NEG: "-$x", ca.OP_SQ: "$x * $x", ca.OP_TWICE: "2. * $x", ca.OP_ASSIGN: "$x",
     ca.OP_INV: "1. / $x", ca.OP_FMAX: "qt_fmax($x, $y)", ca.OP_FMIN: "qt_fmin($x, $y)",
@@ -89,7 +93,7 @@ def lane_source(f: ca.Function, name: str, lanes: int = LANES) -> str:
             ops.append(("const", outs[0], 0, 0, _c_constant(f.instruction_constant(k))))
         elif op in _LANE_VECTOR:
             y = f"w{ins[1]}" if len(ins) > 1 else ""
-            ops.append(("vector", outs[0], 0, 0, _LANE_VECTOR[op].substitute(x=f"w{ins[0]}", y=y)))
+            ops.append(("vector", outs[0], 0, 0, _LANE_VECTOR[op].format(x=f"w{ins[0]}", y=y)))
         elif op in _LANE_EACH:
             y = f"w{ins[1]}[l]" if len(ins) > 1 else "0"
             ops.append(("each", outs[0], ins[0], y, _LANE_EACH[op]))

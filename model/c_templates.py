@@ -3,14 +3,16 @@
 
 A loop function receives one ``casadi_real`` work array ``w`` from CasADi and cuts it into
 slots (the states it keeps, the held values, the sub-functions' own work). A
-:class:`WorkLayout` lists those slots once: the template macro ``carve`` renders the C pointer
-set-up from it, and ``work`` the size that the library's ``<fn>_work`` reports to CasADi
+:class:`WorkLayout` lists those slots once: the macro ``carve`` of
+``templates/casadi_external.c.j2`` renders the C pointer set-up from it, and the macro
+``external`` the size that the library's ``<fn>_work`` reports to CasADi
 (:attr:`WorkLayout.size`), so the two cannot disagree.
 
 A checking build compiled with ``-DQT_GUARD=<n> -fsanitize=address`` leaves ``n`` entries
 before every slot (but the first and the empty ones) and poisons them, so that a slot written
-past its end is reported by AddressSanitizer (``templates/work_layout.h.j2``; tests/test_c_templates.py). Without
-``QT_GUARD`` the macros add 0: the production code is the same arithmetic.
+past its end is reported by AddressSanitizer (``templates/work_layout.h.j2``;
+tests/test_c_templates.py). Without ``QT_GUARD`` the macros add 0: the production code is the
+same arithmetic.
 """
 
 from __future__ import annotations
@@ -56,6 +58,11 @@ class WorkLayout:
 
     slots: tuple
 
+    def __post_init__(self):
+        names = [s.name for s in self.slots]
+        if len(set(names)) != len(names):
+            raise ValueError(f"work layout: slot names must differ, got {names}")
+
     @classmethod
     def of(cls, *entries) -> WorkLayout:
         """A layout from ``(name, size)`` pairs; a size may be a :class:`WorkLayout` (a slot
@@ -91,8 +98,19 @@ class WorkLayout:
 
 
 def max_sizes(functions) -> tuple[int, int, int, int]:
-    """The largest ``(sz_arg, sz_res, sz_iw, sz_w)`` of CasADi functions: what a caller that
-    runs them one after the other on the same arrays must provide."""
+    """The largest work sizes of CasADi functions: what a caller that runs them one after the
+    other on the same arrays must provide.
+
+    Parameters
+    ----------
+    functions : iterable of casadi.Function
+
+    Returns
+    -------
+    tuple of int
+        ``(sz_arg, sz_res, sz_iw, sz_w)``: pointers to inputs and outputs, integer and
+        ``casadi_real`` work entries.
+    """
     functions = list(functions)
     return (max(f.sz_arg() for f in functions), max(f.sz_res() for f in functions),
             max(f.sz_iw() for f in functions), max(f.sz_w() for f in functions))
@@ -112,6 +130,19 @@ def environment():
 
 
 def render(template: str, **context) -> str:
-    """C source from ``templates/<template>`` with ``context`` (no escaping: the values are
-    C identifiers and numbers)."""
+    """C source from a template.
+
+    Parameters
+    ----------
+    template : str
+        A file name in ``templates/``.
+    **context
+        The template's values (C identifiers, numbers, :class:`WorkLayout` tables; not
+        escaped). A value the template uses but ``context`` lacks raises
+        ``jinja2.UndefinedError``.
+
+    Returns
+    -------
+    str
+    """
     return environment().get_template(template).render(**context)
