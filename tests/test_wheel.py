@@ -69,6 +69,7 @@ def test_wheel_holds_every_package_and_the_files_the_code_opens(installed):
                 continue
             assert f"{package}/{rel.as_posix()}/__init__.py".replace("/./", "/") in names
     assert any(n.startswith("quadtune/report/templates/") for n in names)
+    assert "quadtune/model/templates/gradient_loop.c.j2" in names  # the C templates
     assert "quadtune/flightlog/racer_5in.toml" in names
     assert not any(n.startswith(("tests/", "datasets/", "benchmarks/")) for n in names)
     meta = next(n for n in names if n.endswith(".dist-info/METADATA"))
