@@ -168,3 +168,30 @@ def test_every_source_folder_is_an_installed_package():
             name = ".".join([prefix, *rel.parts])
             assert (path.parent / "__init__.py").is_file(), f"{path.parent} has no __init__.py"
             assert name in installed, f"{name} ({path.parent}) is not installed by setup.py"
+
+
+def test_every_third_party_import_is_a_declared_dependency():
+    """What the package imports outside the standard library is a dependency of pyproject.toml
+    (core or an extra): an undeclared one would break a fresh install, even when the test
+    environment happens to have it."""
+    import re
+    import sys
+    import tomllib
+    from importlib.metadata import packages_distributions
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    declared = project["dependencies"] + [d for extra in project["optional-dependencies"].values()
+                                          for d in extra]
+    names = {re.split(r"[\[<>=!~ ;]", d, maxsplit=1)[0].lower().replace("_", "-")
+             for d in declared}
+    dists = packages_distributions()
+    undeclared = []
+    for name in MODULES:
+        for mod, _, line in _imports(name):
+            top = mod.split(".")[0]
+            if not top or top == "quadtune" or top in sys.stdlib_module_names:
+                continue
+            owners = {d.lower().replace("_", "-") for d in dists.get(top, [top])}
+            if not owners & names:
+                undeclared.append(f"{name}:{line} imports {top} ({', '.join(sorted(owners))})")
+    assert not undeclared, "\n".join(undeclared)

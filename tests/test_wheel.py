@@ -1,12 +1,20 @@
 """The product as users get it: the wheel built from the tracked files, installed into a fresh
-venv, run from a folder outside the repository."""
+venv, run from a folder outside the repository.
+
+The wheel goes into the fresh venv without its dependencies; the venv reads them from the test
+environment's site-packages (a ``.pth`` line after its own), which saves installing ~300 MB
+again, and ``pip check`` confirms the wheel's declared requirements are what that provides.
+An import the wheel does not declare is caught by
+``tests/test_architecture.py::test_every_third_party_import_is_a_declared_dependency``."""
 
 import os
 import shutil
 import subprocess
 import sys
+import sysconfig
 import venv
 import zipfile
+from pathlib import Path
 
 import pytest
 
@@ -45,7 +53,16 @@ def installed(tmp_path_factory):
     env_dir = root / "venv"
     venv.EnvBuilder(with_pip=True).create(env_dir)
     python = env_dir / "bin" / "python"
-    _run([str(python), "-m", "pip", "install", "--quiet", f"{wheel}[betaflight]"], root)
+    site = _run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                root).stdout.strip()
+    # the dependencies from the test environment; its editable quadtune is not on that path
+    # (a .pth line adds a folder without running the .pth files inside it)
+    (Path(site) / "quadtune_test_dependencies.pth").write_text(
+        sysconfig.get_paths()["purelib"] + "\n")
+    _run([str(python), "-m", "pip", "install", "--quiet", "--no-deps", str(wheel)], root)
+    check = _run([str(python), "-m", "pip", "check"], root, check=False)
+    problems = [ln for ln in check.stdout.splitlines() if ln.startswith("quadtune ")]
+    assert not problems, problems          # every declared requirement is there
     work = root / "lab"
     work.mkdir()
     return python, wheel, work
@@ -79,8 +96,9 @@ def test_wheel_holds_every_package_and_the_files_the_code_opens(installed):
 def test_installed_package_imports_outside_the_repo(installed):
     python, _, work = installed
     out = _run([str(python), "-c", "import quadtune, quadtune.model, quadtune.flightlog, "
-                "quadtune.analysis; print(quadtune.__file__)"], work, env=_env(python)).stdout
-    assert str(ROOT) not in out and "site-packages" in out
+                "quadtune.analysis; print(quadtune.__file__); print(quadtune.model.__file__)"],
+               work, env=_env(python)).stdout
+    assert str(ROOT) not in out and out.count(str(python.parents[1])) == 2
     help_text = _run([str(python), "-m", "quadtune", "--help"], work, env=_env(python)).stdout
     assert help_text.startswith("usage: quadtune")
 
@@ -99,10 +117,11 @@ def test_stand_tune_from_the_wheel(installed):
 
 def test_flight_log_tune_from_the_wheel(installed):
     python, _, work = installed
-    logs = [ROOT / "datasets" / "real" / "bf_gecko_flips" / "bf_gecko_flips.csv"]
     raw = shared_data() / "betaflight_blackbox" / "LOG00037.BFL"
-    if raw.is_file():
-        logs.append(raw)   # the raw blackbox: orangebox, the importer and the analysis
+    # the raw blackbox (orangebox, the importer and the analysis) when ../shared is here, else
+    # the shipped converted log
+    logs = [raw if raw.is_file() else
+            ROOT / "datasets" / "real" / "bf_gecko_flips" / "bf_gecko_flips.csv"]
     for log in logs:
         out = work / log.stem
         proc = _run([str(python), "-m", "quadtune", "tune", str(log), "--out", str(out)], work,
