@@ -160,7 +160,9 @@ def _compute(task: GroupTask, folder: Path) -> GroupOutcome:
                                  title=task.name)
         except Exception as report_exc:  # noqa: BLE001 - the failure itself is what matters
             _write_error(folder / "report", report_exc)
-        return task.refused(str(exc)) if isinstance(exc, DataLimit) else task.failed(str(exc))
+        if isinstance(exc, DataLimit):   # one recording: its name is the group's
+            return task.refused(exc.message)
+        return task.failed(str(exc))
     except Exception as exc:  # noqa: BLE001 - a bug or a crash of a library: report, retry later
         _write_error(folder, exc)
         return task.failed(f"{type(exc).__name__}: {exc}", retry=True)
@@ -295,11 +297,10 @@ def identify_flight_log(task: GroupTask, folder: Path) -> GroupOutcome:
     try:
         result = fit_rate_loop(at_fit_rate(rec))
     except InputError as exc:
-        where = f" (field '{exc.field}')" if exc.field else ""
         hint = slow_log_hint(rec)
         hint = f". To fix: {hint}" if hint else ""
-        raise DataLimit(f"rate-loop identification not possible{where}: {exc.message}{hint} "
-                        f"(and the stand path {cannot})", path=rec.path) from None
+        raise DataLimit(f"{exc.message}{hint} (no rate-loop identification is possible; the "
+                        f"stand path {cannot})", path=rec.path, field=exc.field) from None
     save_rate_fit(result, folder)
     tuned, not_tunable = _tune_log(rec, folder / LOG_TUNE_DIR, result)
     if tuned is not None and tuned.verdict == "FLASH":
