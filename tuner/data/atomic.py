@@ -96,7 +96,8 @@ def write_bytes(target, data: bytes) -> Path:
 
 
 def save_figure(fig, path=None, dpi: int = 110):
-    """Tight layout; write ``fig`` as PNG atomically when ``path`` is given (then close it).
+    """Tight layout; write ``fig`` as PNG atomically when ``path`` is given (figures are
+    :class:`matplotlib.figure.Figure` objects outside pyplot: nothing to close).
 
     Parameters
     ----------
@@ -113,9 +114,6 @@ def save_figure(fig, path=None, dpi: int = 110):
     """
     fig.tight_layout()
     if path is not None:
-        import matplotlib.pyplot as plt
-
         with atomic_path(path) as tmp:
             fig.savefig(tmp, dpi=dpi, format="png")
-        plt.close(fig)
     return fig

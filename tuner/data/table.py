@@ -281,7 +281,7 @@ class Recording:
         InputError
             A requested column the recording does not have, or nothing to draw.
         """
-        import matplotlib.pyplot as plt
+        from matplotlib.figure import Figure
         from matplotlib.ticker import MaxNLocator
 
         if columns is None:
@@ -300,8 +300,8 @@ class Recording:
             raise InputError("nothing to plot: none of the angle, rate, thrust or command "
                              f"columns; columns found: {describe_columns(self.data.columns)}",
                              path=self.path)
-        fig, axes = plt.subplots(len(groups), 1, figsize=(9, 2.2 * len(groups) + 0.6),
-                                 sharex=True, squeeze=False)
+        fig = Figure(figsize=(9, 2.2 * len(groups) + 0.6))
+        axes = fig.subplots(len(groups), 1, sharex=True, squeeze=False)
         t = self.t
         for ax, (what, group) in zip(axes[:, 0], groups):
             for c in group:
