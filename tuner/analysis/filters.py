@@ -18,8 +18,9 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+from scipy.signal import lfilter
 
-__all__ = ["stage_response", "chain_response", "phase_delay_s", "notch_q"]
+__all__ = ["stage_response", "chain_response", "phase_delay_s", "notch_q", "filter_chain"]
 
 
 def notch_q(center_hz: float, cutoff_hz: float) -> float:
@@ -64,3 +65,42 @@ def phase_delay_s(stages: Sequence[tuple[str, float]], f_hz: float) -> float:
         return 0.0
     h = chain_response(stages, np.array([f_hz]))[0]
     return float(-np.angle(h) / (2 * math.pi * f_hz))
+
+
+def filter_chain(stages: Sequence[tuple[str, float]], x, rate_hz: float) -> np.ndarray:
+    """``x`` sampled at ``rate_hz`` [Hz] through the low-pass stages in discrete time, as
+    Betaflight runs them (``filter.c``): PT1 ``y += k (x - y)`` with
+    ``k = dT / (dT + 1 / (2 pi fc))`` (PT2/PT3: two/three such stages at the corrected cutoff),
+    biquad the bilinear Butterworth low-pass (``biquadFilterInitLPF``, ``Q = 1/sqrt(2)``);
+    starting from the first sample (no start-up transient). Notches are not low-passes and are
+    refused.
+
+    Parameters
+    ----------
+    stages : sequence of (str, float)
+        ``(kind, cutoff_hz)``; a cutoff of 0 is a stage that is off.
+    x : array_like
+    rate_hz : float
+        Sample rate of ``x`` [Hz].
+    """
+    y = np.asarray(x, float)
+    dt = 1.0 / rate_hz
+    for kind, cutoff in ((s[0], s[1]) for s in stages):
+        if not cutoff or cutoff <= 0:
+            continue
+        if kind == "notch":
+            raise ValueError("filter_chain runs low-pass stages only")
+        if kind == "biquad":
+            w = 2 * math.pi * cutoff * dt
+            alpha, cos_w = math.sin(w) / math.sqrt(2.0), math.cos(w)
+            a0 = 1 + alpha
+            b = np.array([(1 - cos_w) / 2, 1 - cos_w, (1 - cos_w) / 2]) / a0
+            a = np.array([1.0, -2 * cos_w / a0, (1 - alpha) / a0])
+            y = lfilter(b, a, y - y[0]) + y[0]
+            continue
+        order = {"pt2": 2, "pt3": 3}.get(kind, 1)
+        fc = cutoff / math.sqrt(2 ** (1 / order) - 1) if order > 1 else cutoff
+        k = dt / (dt + 1 / (2 * math.pi * fc))
+        for _ in range(order):
+            y = lfilter([k], [1.0, k - 1.0], y - y[0]) + y[0]
+    return y

@@ -330,13 +330,13 @@ class BetaflightLog(LogConventions):
     def output(self, rec, axis):
         """The PID sum: the logged ``axisP/I/D/F`` of ``axis`` added (None when none is
         logged)."""
-        terms = [rec.data[c].to_numpy(float) for c in (f"term_{x}_{axis}" for x in "pidf")
-                 if c in rec.data]
-        return sum(terms) if terms else None
+        terms = self.terms(rec, axis)
+        return sum(terms.values()) if terms else None
 
-    def dterm(self, rec, axis):
-        c = f"term_d_{axis}"
-        return rec.data[c].to_numpy(float) if c in rec.data else None
+    def terms(self, rec, axis):
+        """``axisP/I/D/F`` as imported (``term_[pidf]_<axis>``)."""
+        return {x: rec.data[f"term_{x}_{axis}"].to_numpy(float) for x in "pidf"
+                if f"term_{x}_{axis}" in rec.data}
 
     def d_filter(self, native):
         """The flown D-term low-pass stages from the log header (the dynamic low end when the

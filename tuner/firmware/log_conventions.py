@@ -115,7 +115,12 @@ class LogConventions:
 
     def dterm(self, rec, axis: str):
         """The logged D term of ``axis`` [controller units], or None."""
-        return None
+        return self.terms(rec, axis).get("d")
+
+    def terms(self, rec, axis: str) -> dict:
+        """The logged controller terms of ``axis``: ``"p"``, ``"i"``, ``"d"``, ``"f"`` ->
+        samples [controller units], those the log holds (empty when it logs none)."""
+        return {}
 
     def d_filter(self, native: dict) -> tuple:
         """The flown D low-pass stages ``(kind, cutoff_hz)``."""

@@ -95,6 +95,7 @@ class AxisOutcome:
             out["dterm_psd"] = a.dterm_psd.to_dict()
         if a.gyro_psd_over_throttle is not None:
             out["gyro_psd_over_throttle"] = a.gyro_psd_over_throttle.to_dict()
+        out["controller_replay"] = None if a.replay is None else a.replay.to_dict()
         out["step_measured"] = _curve(a.measured)
         out["step_predicted_flown"] = _curve(self.predicted_flown)
         out["step_agreement"] = None if self.agreement is None else self.agreement.to_dict()

@@ -33,6 +33,7 @@ from quadtune.identify.rate_result import RateFitResult
 from quadtune.identify.rate_validate import AxisValidation, validate_rate_fit
 from quadtune.tuning.rate_tune import PidGains, RateAxisPlant
 from quadtune.flightlog.defaults import FIT_MAX_HZ
+from quadtune.flightlog.replay import ControllerReplay, replay_controller
 from quadtune.flightlog.source import read_flight_log
 
 __all__ = ["OpenedLog", "AxisLog", "PreparedLog", "open_log", "prepare_log", "reusable_fit",
@@ -96,6 +97,8 @@ class AxisLog:
         When the throttle is logged.
     validation : AxisValidation
         The rate model against the baselines on held-out windows.
+    replay : ControllerReplay or None
+        The flown gains' controller against the logged terms (None without a setpoint).
     """
 
     axis: str
@@ -111,6 +114,7 @@ class AxisLog:
     dterm_psd: Spectrum | None
     gyro_psd_over_throttle: ThrottleSpectrum | None
     validation: AxisValidation
+    replay: ControllerReplay | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -290,13 +294,18 @@ def _axis(axis, rec, fit, validation, conventions, native, commands, fly, thrott
     g = rec.data[GYRO_COLUMNS[axis]].to_numpy(float)[fly]
     sp_col = f"{GYRO_COLUMNS[axis]}_sp"
     sp = rec.data[sp_col].to_numpy(float)[fly] if sp_col in rec.data else None
-    dterm = conventions.dterm(rec, axis)
+    terms = conventions.terms(rec, axis)
+    dterm = terms.get("d")
+    flown = flown_pid_gains(conventions, native, axis)
+    replay = None if sp is None else replay_controller(
+        axis, gyro=g, setpoint=sp, terms={k: v[fly] for k, v in terms.items()}, flown=flown,
+        native=native, rate_hz=rate, loop_hz=rec.meta.get("fc", {}).get("loop_rate_hz"))
     a = fit[axis]
     return AxisLog(
         axis=axis, gyro=g, setpoint=sp, output_logged=output is not None, k_mix=k_mix,
         plant=RateAxisPlant(b=a.b, tau=a.tau, d=a.d, k=k_mix,
                             b_spin=float(a.values.get("b_spin", 0.0))),
-        flown=flown_pid_gains(conventions, native, axis),
+        flown=flown,
         flown_native=conventions.flown_native(native, axis),
         measured=measured_step_response(sp, g, rate, axis=axis) if sp is not None else None,
         gyro_psd=psd(g, rate, name=f"gyro {axis}", unit="deg/s"),
@@ -304,7 +313,7 @@ def _axis(axis, rec, fit, validation, conventions, native, commands, fly, thrott
                                                  unit="PID sum"),
         gyro_psd_over_throttle=None if throttle is None else psd_over_throttle(
             g, throttle[fly], rate, name=f"gyro {axis}", unit="deg/s"),
-        validation=validation)
+        validation=validation, replay=replay)
 
 
 def flown_pid_gains(conventions: LogConventions, native: dict, axis: str) -> PidGains:

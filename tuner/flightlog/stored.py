@@ -60,6 +60,8 @@ class AxisReport:
     dterm_psd: SpectrumCurve | None
     flown_native: dict
     proposed_native: dict
+    replay_error_pct: dict
+    replay_factor: dict
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -92,6 +94,7 @@ def read_log_tune(folder) -> LogTuneReport:
 
 def _axis_report(axis: str, a: dict) -> AxisReport:
     v = a["validation"]
+    replay = (a.get("controller_replay") or {}).get("terms") or {}
     return AxisReport(axis=axis, model_percent=v["model_percent"],
                       zero_order_percent=v["zero_order_percent"], arx_percent=v["arx_percent"],
                       credible=bool(v["credible"]), separable=bool(v["interval"]["separable"]),
@@ -101,7 +104,9 @@ def _axis_report(axis: str, a: dict) -> AxisReport:
                       gyro_psd=_spectrum(a.get("gyro_psd")),
                       dterm_psd=_spectrum(a.get("dterm_psd")),
                       flown_native=dict(a.get("flown_native") or {}),
-                      proposed_native=dict((a.get("tune") or {}).get("native") or {}))
+                      proposed_native=dict((a.get("tune") or {}).get("native") or {}),
+                      replay_error_pct={k: t["error_pct"] for k, t in replay.items()},
+                      replay_factor={k: t["factor"] for k, t in replay.items()})
 
 
 def _step_curve(d) -> StepCurve | None:

@@ -22,7 +22,7 @@ __all__ = ["write_log_report", "write_pair_report"]
 
 _COLUMNS = ["axis", "model %", "zero-order %", "ARX %", "credible", "tau-d separable",
             "rise meas. [ms]", "rise pred. [ms]", "overshoot meas. [%]", "overshoot pred. [%]",
-            "P/I/D flown", "P/I/D proposed"]
+            "P/I/D flown", "P/I/D proposed", "replay error P/I/D/F [%] (effective factor)"]
 
 
 def write_log_report(folder) -> dict[str, Path]:
@@ -70,7 +70,10 @@ def write_log_report(folder) -> dict[str, Path]:
                      fmt(meas.overshoot_pct if meas else None),
                      fmt(pred.overshoot_pct if pred else None),
                      "/".join(str(a.flown_native.get(k, "-")) for k in "pid"),
-                     "/".join(fmt(tuned.get(k)) for k in "pid") if tuned else "-"])
+                     "/".join(fmt(tuned.get(k)) for k in "pid") if tuned else "-",
+                     " ".join(f"{k.upper()} {fmt(a.replay_error_pct[k], 2)} "
+                              f"(x{fmt(a.replay_factor[k], 2)})"
+                              for k in "pidf" if k in a.replay_error_pct) or "-"])
     panels[-1].set_xlabel("time after the step [s]")
     fig.tight_layout()
     out = {"step_png": _save(fig, folder / "step_response.png")}
