@@ -1,0 +1,274 @@
+"""Which rate plant flies like the log? Candidate identifications compared on real logs.
+
+Issue 22: the model's closed loop with the flown gains must reproduce the measured step
+response (t50 and t90 within 15 %, peak within 0.08). For every real Betaflight log and
+session at hand (datasets/real/, and ../shared/data/betaflight_blackbox/ when present: LOG00037,
+btfl_002, the sessions of btfl_all that decode, and the two halves of btfl_002) and every axis,
+this prints the measured step (:func:`quadtune.flightlog.prepare.prepare_log`) against the step
+predicted for the flown gains by:
+
+* ``observer``: the product's rate fit (multiple-shooting prediction error with a disturbance
+  observer, :mod:`quadtune.identify.rate_loop`), as the flight-log path predicts it (at the
+  log's rate);
+* ``iv``: the plant ``b exp(-d s) / (s (tau s + 1))`` (yaw: plus the spin-up term) fitted to
+  ``G = S_ry / S_ru``, the command -> gyro response with the setpoint ``r`` as instrument
+  (disturbances are uncorrelated with ``r``, so feedback does not bias it), coherence-weighted,
+  1.5-60 Hz;
+* ``closed``: the same plant fitted so that the closed loop with the controller matches
+  ``T = S_ry / S_rr`` (setpoint -> gyro), 1.5-30 Hz;
+* ``joint``: both at once;
+
+The measured step is also given without the windows whose setpoint exceeds 500 deg/s (flips
+and rolls: motors and the PID sum saturate there; PID-Analyzer splits its response at the same
+input strength): ``measured_linear``. Each prediction is checked against both.
+
+Each is predicted (on an 8 kHz grid, band-limited as the measured step, read on the log's grid)
+with the flown gains as the header says (``nominal``) and with the effective factors the
+controller replay finds against the logged terms (``effective``:
+:mod:`quadtune.flightlog.replay`: P, D and F scaled by what the firmware flew). Also: the plants
+of the two halves of btfl_002 and of btfl_002 against btfl_all's longest session (one craft):
+``b`` and the lag ``tau + d`` side by side.
+
+    python benchmarks/rate_plant.py [--json OUT]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.signal import csd
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared" / "data" / "betaflight_blackbox"
+FINE_HZ = 8000.0          # [Hz] prediction grid: the PID loop's rate of the shipped crafts
+SEGMENT_S = 0.5           # [s] Welch segments of the spectra
+BANDS = {"G": (1.5, 60.0), "T": (1.5, 30.0)}   # [Hz] fitted bands
+T50, T90, PEAK = 0.15, 0.15, 0.08                # issue 22's agreement
+SNAP_LIMIT_DEG_S = 500.0  # [deg/s] PID-Analyzer's split of the response by input strength
+
+
+def _spectra(r, x, spans, fs):
+    """Welch cross spectrum of r and x averaged over the flying spans, weighted by length."""
+    acc, n, f = 0.0, 0, None
+    nper = int(fs * SEGMENT_S)
+    for a, b in spans:
+        if b - a < nper:
+            continue
+        f, p = csd(r[a:b], x[a:b], fs=fs, nperseg=nper, detrend="linear")
+        acc, n = acc + p * (b - a), n + (b - a)
+    return f, (acc / n if n else None)
+
+
+def _plant_response(f, p, spin):
+    s = 2j * np.pi * f
+    b, tau, d = p[:3]
+    bs = p[3] if spin else 0.0
+    return (b + bs * tau * s) * np.exp(-s * d) / (s * (tau * s + 1))
+
+
+def _closed_response(f, p, spin, pid, k):
+    from quadtune.analysis.filters import chain_response
+
+    s = 2j * np.pi * f
+    g = _plant_response(f, p, spin) * k / 1000.0
+    c_pi = pid.kp + pid.ki / s
+    c_d = pid.kd * s * chain_response(pid.d_filter, f)
+    return (pid.kf * s + c_pi) * g / (1 + (c_pi + c_d) * g)
+
+
+def _fit(parts, f, data, coh, spin, pid, k, fs):
+    """The plant (b, tau, d[, b_spin]) fitted to the parts ("G", "T") of the data."""
+    def residual(p):
+        out = []
+        for part in parts:
+            lo, hi = BANDS[part]
+            m = (f >= lo) & (f <= min(hi, fs / 4)) & np.isfinite(data[part])
+            model = (_plant_response(f[m], p, spin) if part == "G"
+                     else _closed_response(f[m], p, spin, pid, k))
+            e = np.log(model / data[part][m]) * np.sqrt(np.clip(coh[m], 0, 1))
+            out += [e.real, e.imag]
+        return np.concatenate(out)
+
+    m = (f >= BANDS["G"][0]) & (f <= min(BANDS["G"][1], fs / 4))
+    b0 = float(np.median(np.abs(data["G"][m] * 2j * np.pi * f[m])))
+    best = None
+    for tau0 in (0.008, 0.02, 0.04):
+        for d0 in (0.001, 0.004, 0.01):
+            x0 = [b0, tau0, d0] + ([0.2 * b0] if spin else [])
+            lo = [1.0, 1e-3, 0.0] + ([0.0] if spin else [])
+            hi = [1e7, 0.2, 0.05] + ([1e7] if spin else [])
+            r = least_squares(residual, x0, bounds=(lo, hi))
+            if best is None or r.cost < best.cost:
+                best = r
+    return tuple(float(v) for v in best.x) + (() if spin else (0.0,))
+
+
+def _times(t, y):
+    """t50, t90 [s] (interpolated) and peak of a step response relative to its final value."""
+    final = float(np.mean(y[(t > 0.3) & (t < 0.5)]))
+    out = []
+    for q in (0.5, 0.9):
+        i = np.flatnonzero(y >= q * final)
+        if not i.size:
+            out.append(math.nan)
+            continue
+        j = int(i[0])
+        out.append(float(t[j]) if j == 0 else float(
+            t[j - 1] + (q * final - y[j - 1]) / (y[j] - y[j - 1]) * (t[j] - t[j - 1])))
+    return out[0], out[1], float(np.max(y))
+
+
+def _predict(plant, pid, t_log, rate_hz):
+    from quadtune.analysis.defaults import STEP_CUTOFF_HZ, STEP_LENGTH_S
+    from quadtune.tuning.rate_tune import closed_loop_step
+
+    t, y, _ = closed_loop_step(plant, pid, duration_s=STEP_LENGTH_S, smooth_hz=STEP_CUTOFF_HZ,
+                               rate_hz=rate_hz)
+    return np.interp(t_log, t, y)
+
+
+def _agrees(m, p):
+    return bool(m is not None and abs(p[0] / m[0] - 1) <= T50 and abs(p[1] / m[1] - 1) <= T90
+                and abs(p[2] - m[2]) <= PEAK)
+
+
+def _linear_step(sp, g, fs):
+    """The measured step of the chunks (one deconvolution window long) whose setpoint stays
+    below :data:`SNAP_LIMIT_DEG_S`; None when none or all are above."""
+    from quadtune.analysis.defaults import STEP_WINDOW_S
+    from quadtune.analysis.step_response import measured_step_response
+
+    n = int(round(STEP_WINDOW_S * fs))
+    keep = [slice(i, i + n) for i in range(0, sp.size - n + 1, n)
+            if np.max(np.abs(sp[i:i + n])) < SNAP_LIMIT_DEG_S]
+    if not keep or len(keep) == sp.size // n:
+        return None
+    m = measured_step_response(np.concatenate([sp[k] for k in keep]),
+                               np.concatenate([g[k] for k in keep]), fs)
+    return None if m is None else _times(m.t, m.mean)
+
+
+def analyse(log, label):
+    """Per axis: the measured step and each method's prediction (a JSON-ready dict)."""
+    from quadtune.identify.rate_inputs import axis_commands, flying_spans
+    from quadtune.flightlog.prepare import prepare_log
+    from quadtune.tuning.rate_tune import RateAxisPlant
+
+    prep = prepare_log(log)
+    rec, fs = prep.recording, prep.rate_hz
+    spans = flying_spans(rec)
+    cmds = axis_commands(rec, layout=prep.fit.layout)
+    out = {"log": label, "rate_hz": fs, "flying_s": sum(b - a for a, b in spans) / fs, "axes": {}}
+    for axis, a in prep.axes.items():
+        if a.measured is None:
+            out["axes"][axis] = {"measured": None}
+            continue
+        col = {"roll": "p", "pitch": "q", "yaw": "r"}[axis]
+        g, sp = rec.data[col].to_numpy(float), rec.data[f"{col}_sp"].to_numpy(float)
+        f, s_ru = _spectra(sp, cmds[axis], spans, fs)
+        _, s_ry = _spectra(sp, g, spans, fs)
+        _, s_rr = _spectra(sp, sp, spans, fs)
+        _, s_yy = _spectra(g, g, spans, fs)
+        data = {"G": s_ry / s_ru, "T": s_ry / s_rr}
+        coh = np.abs(s_ry) ** 2 / np.abs(s_rr * s_yy)
+        rp = a.replay
+        effective = replace(a.flown, kp=a.flown.kp * rp.factor("p"), kd=a.flown.kd * rp.factor("d"),
+                            kf=a.flown.kf * rp.factor("f"))
+        measured = _times(a.measured.t, a.measured.mean)
+        linear = _linear_step(a.setpoint, a.gyro, fs)
+        rows = {"measured": dict(zip(("t50_s", "t90_s", "peak"), measured)),
+                "measured_linear": None if linear is None else dict(
+                    zip(("t50_s", "t90_s", "peak"), linear))}
+        o = a.plant
+        plants = {"observer": (o.b, o.tau, o.d, o.b_spin)}
+        spin = axis == "yaw"
+        for name, parts in (("iv", ("G",)), ("closed", ("T",)), ("joint", ("G", "T"))):
+            plants[name] = _fit(parts, f, data, coh, spin, effective, a.k_mix, fs)
+        for name, p in plants.items():
+            plant = RateAxisPlant(b=p[0], tau=p[1], d=p[2], k=a.k_mix, b_spin=p[3])
+            row = {"b": p[0], "tau_s": p[1], "d_s": p[2], "b_spin": p[3]}
+            for ctl, pid in (("nominal", a.flown), ("effective", effective)):
+                rate = fs if name == "observer" and ctl == "nominal" else FINE_HZ
+                pred = _times(a.measured.t, _predict(plant, pid, a.measured.t, rate))
+                row[ctl] = {"t50_s": pred[0], "t90_s": pred[1], "peak": pred[2],
+                            "agrees": _agrees(measured, pred),
+                            "agrees_linear": _agrees(linear or measured, pred)}
+            rows[name] = row
+        out["axes"][axis] = rows
+    return out
+
+
+def _logs():
+    logs = [(ROOT / "datasets/real/bf_ar8_acro/bf_ar8_acro.csv", "bf_ar8_acro"),
+            (ROOT / "datasets/real/bf_gecko_flips/bf_gecko_flips.csv", "bf_gecko_flips")]
+    if not SHARED.is_dir():
+        return logs
+    from quadtune.data.importers import read_blackbox
+
+    logs.append((SHARED / "LOG00037.BFL", "LOG00037"))
+    whole = max(read_blackbox(SHARED / "btfl_002.bbl"), key=lambda r: len(r.data))
+    logs.append((whole, "btfl_002"))
+    t = whole.t
+    half = float(t[0] + 0.5 * (t[-1] - t[0]))
+    for name, keep in (("btfl_002 first half", t < half), ("btfl_002 second half", t >= half)):
+        part = replace(whole, data=whole.data[keep].reset_index(drop=True))
+        logs.append((part, name))
+    sessions = sorted(read_blackbox(SHARED / "btfl_all.bbl"), key=lambda r: -len(r.data))
+    for rec in sessions:
+        if len(rec.data) * rec.dt >= 20.0:             # at least 20 s of log
+            logs.append((rec, f"btfl_all s{rec.meta['recording'].get('session')}"))
+    return logs
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args(argv)
+    sys.path.insert(0, str(ROOT))
+    t0 = time.perf_counter()
+    results = []
+    for log, label in _logs():
+        try:
+            results.append(analyse(log, label))
+        except Exception as exc:  # noqa: BLE001 - a log that cannot be analysed is listed
+            results.append({"log": label, "error": f"{type(exc).__name__}: {exc}"})
+    methods = ("observer", "iv", "closed", "joint")
+    summary = {f"{m}/{c}{suffix}": sum(bool(r.get("axes", {}).get(ax, {}).get(m, {}).get(c, {})
+                                            .get("agrees" + suffix))
+                                       for r in results for ax in r.get("axes", {}))
+               for suffix in ("", "_linear") for m in methods for c in ("nominal", "effective")}
+    summary["axes"] = sum(1 for r in results for ax, v in r.get("axes", {}).items()
+                          if v.get("measured"))
+    doc = {"results": results, "agreeing_axes": summary, "wall_s": time.perf_counter() - t0}
+    text = json.dumps(doc, indent=1, default=float)
+    if args.json:
+        args.json.write_text(text)
+    print(text if not args.json else json.dumps(summary, indent=1))
+    for r in results:
+        for ax, v in r.get("axes", {}).items():
+            m = v.get("measured")
+            if not m:
+                continue
+            lin = v.get("measured_linear") or m
+            cells = [f"{r['log']:22s} {ax:5s} meas {1e3 * m['t50_s']:5.1f} {1e3 * m['t90_s']:5.1f}"
+                     f" {m['peak']:.2f} (<500: {1e3 * lin['t50_s']:5.1f} {1e3 * lin['t90_s']:5.1f}"
+                     f" {lin['peak']:.2f})"]
+            for name in methods:
+                e = v[name]["effective"]
+                cells.append(f"{name} b {v[name]['b']:7.0f} lag {1e3 * (v[name]['tau_s'] + v[name]['d_s']):4.1f}"
+                             f" -> {1e3 * e['t50_s']:5.1f} {1e3 * e['t90_s']:5.1f} {e['peak']:.2f}"
+                             f" {'ok' if e['agrees'] else '--'}{'/ok' if e['agrees_linear'] else '/--'}")
+            print(" | ".join(cells), file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
