@@ -156,7 +156,24 @@ def _linear_step(sp, g, fs):
     return None if m is None else _times(m.t, m.mean)
 
 
-def analyse(log, label):
+def _unsaturated(spans, sp_all, fs):
+    """The flying spans cut into deconvolution-window chunks whose setpoints (all axes) stay
+    below :data:`SNAP_LIMIT_DEG_S`."""
+    from quadtune.analysis.defaults import STEP_WINDOW_S
+
+    n = int(round(STEP_WINDOW_S * fs))
+    out = []
+    for a, b in spans:
+        for i in range(a, b - n + 1, n):
+            if max(np.max(np.abs(s[i:i + n])) for s in sp_all) < SNAP_LIMIT_DEG_S:
+                if out and out[-1][1] == i:
+                    out[-1] = (out[-1][0], i + n)
+                else:
+                    out.append((i, i + n))
+    return out
+
+
+def analyse(log, label, linear_fit=False):
     """Per axis: the measured step and each method's prediction (a JSON-ready dict)."""
     from quadtune.identify.rate_inputs import axis_commands, flying_spans
     from quadtune.flightlog.prepare import prepare_log
@@ -165,6 +182,9 @@ def analyse(log, label):
     prep = prepare_log(log)
     rec, fs = prep.recording, prep.rate_hz
     spans = flying_spans(rec)
+    if linear_fit:                  # the plants of the unsaturated part of the flight only
+        spans = _unsaturated(spans, [rec.data[c].to_numpy(float) for c in ("p_sp", "q_sp", "r_sp")],
+                             fs) or spans
     cmds = axis_commands(rec, layout=prep.fit.layout)
     out = {"log": label, "rate_hz": fs, "flying_s": sum(b - a for a, b in spans) / fs, "axes": {}}
     for axis, a in prep.axes.items():
@@ -231,13 +251,15 @@ def _logs():
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--linear-fit", action="store_true",
+                    help="fit the plants on the windows below 500 deg/s only")
     args = ap.parse_args(argv)
     sys.path.insert(0, str(ROOT))
     t0 = time.perf_counter()
     results = []
     for log, label in _logs():
         try:
-            results.append(analyse(log, label))
+            results.append(analyse(log, label, linear_fit=args.linear_fit))
         except Exception as exc:  # noqa: BLE001 - a log that cannot be analysed is listed
             results.append({"log": label, "error": f"{type(exc).__name__}: {exc}"})
     methods = ("observer", "iv", "closed", "joint")
