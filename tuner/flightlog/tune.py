@@ -40,6 +40,7 @@ from quadtune.analysis.step_response import StepResponse, step_difference, step_
 from quadtune.firmware.base import parse_firmware
 from quadtune.firmware.propose import normalisation, physical_bounds, propose
 from quadtune.identify.rate_inputs import AXES
+from quadtune.identify.rate_validate import snap_advice
 from quadtune.tuning.rate_tune import (MAX_D_NOISE_GROWTH, MIN_GAIN_MARGIN_DB,
                                        MIN_PHASE_MARGIN_DEG, STEP_DEG_S, closed_loop_step,
                                        corners, rate_loop_margins, tune_rate_axis)
@@ -167,17 +168,20 @@ def _failed_text(tune, failed) -> str:
     return "; ".join(text.get(k, k.replace("_", " ")) for k in failed)
 
 
+def _advice(axis, log) -> str:
+    """What to fly for this axis, counted from the snaps the log holds."""
+    return snap_advice(axis, log.validation.snaps)
+
+
 def _agreement_reasons(axis, log, predicted, agreement) -> list:
     if agreement is not None and not agreement.agrees:
         return [f"{axis}: the model's step response for the flown gains differs from the "
                 f"measured one by {agreement.rms_error:.2f} rms (the measurement's spread is "
                 f"{agreement.rms_spread:.2f}): the model does not reproduce this axis, so it is "
-                f"not tuned from this log. A log with stick snaps of 200-500 deg/s on {axis} (in, "
-                "hold 0.5 s, out) may identify it"]
+                f"not tuned from this log. To fix: {_advice(axis, log)}"]
     if predicted is None and log.measured is not None and log.plant.gain > 0:
         return [f"{axis}: the model's loop with the flown gains diverges, while the craft flew "
-                f"them: the model does not reproduce this axis. To fix: fly stick snaps of "
-                f"200-500 deg/s on {axis}"]
+                f"them: the model does not reproduce this axis. To fix: {_advice(axis, log)}"]
     return []
 
 
@@ -212,8 +216,9 @@ def tune_axis(prep: PreparedLog, axis: str, *, norm, bounds,
     iv = v.interval
     b_iv = sorted(abs(x) for x in iv.b) if a.b < 0 else list(iv.b)
     if iv.b[0] * iv.b[1] <= 0:
+        advice = "the same snaps (above)" if reasons else _advice(axis, log)
         reasons.append(f"{axis}: the gain b ({a.b:.4g} deg/s^2) is not determined (its "
-                       "interval includes 0). To fix: fly stick snaps on this axis")
+                       f"interval includes 0). To fix: {advice}")
     b_iv = (max(b_iv[0], B_FLOOR * abs(a.b)), max(b_iv[1], abs(a.b)))
     # |b| on the corners, so k carries b's sign too: the loop gain k b is positive here
     plants = corners(b_iv, iv.tau, iv.d, iv.lag, k=log.k_mix * math.copysign(1.0, a.b),
@@ -240,10 +245,13 @@ def tune_axis(prep: PreparedLog, axis: str, *, norm, bounds,
         reasons.append(f"{v.reason}. To fix: {v.manoeuvre}")
     failed = [k for k, ok in tune.checks.items() if not ok]
     if failed:
+        narrower = (f"the log's {v.snaps.positive} + {v.snaps.negative} stick snaps on {axis} "
+                    "leave the interval this wide" if v.snaps is not None and v.snaps.enough()
+                    else f"a log with more stick snaps on {axis} narrows the interval"
+                    + (" (see above)" if reasons else ": " + _advice(axis, log)))
         reasons.append(f"{axis}: no gains within 4x of the flown ones (I at least half) "
                        f"hold every check on all plants of the identified interval: "
-                       f"{_failed_text(tune, failed)}. A log with more stick snaps on {axis} "
-                       "narrows the interval")
+                       f"{_failed_text(tune, failed)}. {narrower[0].upper()}{narrower[1:]}")
     return AxisOutcome(log=log, predicted_flown=predicted, agreement=agreement, tune=tune,
                        tuned_native=conv.to_native(tune.native), predicted_proposed=proposed,
                        crossover_hz=m.crossover_hz, filter_delay_s=delay,

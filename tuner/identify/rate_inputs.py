@@ -8,6 +8,7 @@ conventions.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -19,7 +20,7 @@ from quadtune.identify import defaults as D
 from quadtune.identify import rate_defaults as RD
 
 __all__ = ["AXES", "GYRO_COLUMNS", "source_of", "layout_of", "require_columns", "axis_commands",
-           "yaw_spin_sign", "flying_spans"]
+           "yaw_spin_sign", "flying_spans", "StickSnaps", "stick_snaps"]
 
 AXES = ("roll", "pitch", "yaw")
 """Body axes, in the order of the allocation matrix rows 1..3."""
@@ -201,3 +202,67 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     edges = np.diff(np.r_[0, mask.astype(np.int8), 0])
     return list(zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist()))
 
+
+
+@dataclass(frozen=True, kw_only=True)
+class StickSnaps:
+    """The stick snaps of one axis' rate setpoint, as the rate loop sees them.
+
+    A snap leaves centre stick (``|setpoint| < SNAP_FROM_DEG_S``), reaches beyond
+    ``threshold_deg_s`` within ``SNAP_RISE_S`` and holds there for ``SNAP_HOLD_S``.
+
+    Attributes
+    ----------
+    positive, negative : int
+        Snaps in each direction (roll right / left, pitch up / down, yaw right / left).
+    samples_beyond : int
+        Samples with ``|setpoint|`` beyond the threshold.
+    threshold_deg_s : float
+        [deg/s]
+    """
+
+    positive: int
+    negative: int
+    samples_beyond: int
+    threshold_deg_s: float
+
+    def enough(self, wanted: int = RD.SNAPS_WANTED) -> bool:
+        """At least ``wanted`` snaps in each direction."""
+        return min(self.positive, self.negative) >= wanted
+
+    def to_dict(self) -> dict:
+        """JSON-ready."""
+        return {"positive": self.positive, "negative": self.negative,
+                "samples_beyond": self.samples_beyond, "threshold_deg_s": self.threshold_deg_s}
+
+
+def stick_snaps(setpoint, rate_hz: float, *,
+                threshold_deg_s: float = RD.SNAP_RANGE_DEG_S[0]) -> StickSnaps:
+    """Count the stick snaps of a rate setpoint (:class:`StickSnaps`).
+
+    Parameters
+    ----------
+    setpoint : array_like
+        Rate setpoint [deg/s] of the flying samples, uniformly sampled.
+    rate_hz : float
+        Its rate [Hz].
+    threshold_deg_s : float
+        The rate a snap must reach [deg/s].
+    """
+    sp = np.nan_to_num(np.asarray(setpoint, float))
+    rise = max(1, int(round(RD.SNAP_RISE_S * rate_hz)))
+    hold = max(1, int(round(RD.SNAP_HOLD_S * rate_hz)))
+    counts = []
+    for sign in (1.0, -1.0):
+        x = sign * sp
+        beyond = x > threshold_deg_s
+        starts = np.flatnonzero(beyond[1:] & ~beyond[:-1]) + 1
+        n = 0
+        for i in starts:
+            came_from_centre = np.any(np.abs(sp[max(0, i - rise):i]) < RD.SNAP_FROM_DEG_S)
+            held = i + hold <= x.size and bool(np.all(beyond[i:i + hold]))
+            n += bool(came_from_centre and held)
+        counts.append(n)
+    return StickSnaps(positive=counts[0], negative=counts[1],
+                      samples_beyond=int(np.count_nonzero(np.abs(sp) > threshold_deg_s)),
+                      threshold_deg_s=float(threshold_deg_s))

@@ -21,10 +21,10 @@ from quadtune.data.recording import Recording
 from quadtune.identify import defaults as D
 from quadtune.identify import rate_defaults as RD
 from quadtune.identify.rate_arx import ArxAxis, fit_arx_baseline
-from quadtune.identify.rate_inputs import GYRO_COLUMNS
+from quadtune.identify.rate_inputs import GYRO_COLUMNS, StickSnaps, stick_snaps
 from quadtune.identify.rate_result import AxisRateFit, RateFitResult
 
-__all__ = ["RateInterval", "AxisValidation", "validate_rate_fit", "interval_of"]
+__all__ = ["RateInterval", "AxisValidation", "validate_rate_fit", "interval_of", "snap_advice"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -75,8 +75,10 @@ class AxisValidation:
     reason : str
         Why not (empty when credible).
     manoeuvre : str
-        What to fly for a better log (empty when credible).
+        What to fly for a better log (empty when credible): counted from what the log holds.
     interval : RateInterval
+    snaps : StickSnaps or None
+        The log's stick snaps on this axis (None: no setpoint logged).
     """
 
     axis: str
@@ -89,6 +91,7 @@ class AxisValidation:
     reason: str
     manoeuvre: str
     interval: RateInterval
+    snaps: StickSnaps | None = None
 
     def to_dict(self) -> dict:
         """JSON-ready summary."""
@@ -97,7 +100,8 @@ class AxisValidation:
                 "arx_percent": _json(self.arx_percent), "arx": self.arx.to_dict(),
                 "span_deg_s": self.span_deg_s, "credible": self.credible,
                 "reason": self.reason, "manoeuvre": self.manoeuvre,
-                "interval": self.interval.to_dict()}
+                "interval": self.interval.to_dict(),
+                "snaps": None if self.snaps is None else self.snaps.to_dict()}
 
 
 def validate_rate_fit(rec: Recording, fit: RateFitResult) -> dict[str, AxisValidation]:
@@ -115,7 +119,6 @@ def validate_rate_fit(rec: Recording, fit: RateFitResult) -> dict[str, AxisValid
     """
     arx = fit_arx_baseline(rec, fit)
     out = {}
-    lo, hi = RD.SNAP_RANGE_DEG_S
     for axis, a in fit.axes.items():
         g = fit.traces[axis].g if axis in fit.traces else rec.data[GYRO_COLUMNS[axis]].to_numpy()
         span = float(np.subtract(*np.nanpercentile(g, [95, 5])))
@@ -132,22 +135,55 @@ def validate_rate_fit(rec: Recording, fit: RateFitResult) -> dict[str, AxisValid
         reason = "" if credible else (
             f"{axis}: the rate model does not beat (by {100 * RD.MIN_ERROR_REDUCTION:g} % of "
             "the error) the " + " nor the ".join(losses) + " on held-out windows")
-        manoeuvre = ""
-        if not credible:
-            manoeuvre = (f"fly stick snaps of {lo}-{hi} deg/s on {axis} (sharp stick in, hold "
-                         f"~0.3 s, back to centre), several per direction, away from prop wash")
-            if span < RD.MIN_AXIS_SPAN_DEG_S:
-                manoeuvre += (f"; this log moves {axis} by only {span:.0f} deg/s (5-95 %), "
-                              f"below {RD.MIN_AXIS_SPAN_DEG_S:.0f}")
-            peak = _setpoint_peak(rec, fit, axis)
-            if math.isfinite(peak) and peak < lo:
-                manoeuvre += (f"; its {axis} setpoint never exceeds {peak:.0f} deg/s while "
-                              "flying (no stick snaps)")
+        snaps = _snaps(rec, fit, axis)
+        manoeuvre = "" if credible else snap_advice(axis, snaps, _setpoint_peak(rec, fit, axis))
         out[axis] = AxisValidation(axis=axis, model_percent=m, zero_order_percent=z,
                                    arx_percent=x, arx=arx[axis], span_deg_s=span,
                                    credible=credible, reason=reason, manoeuvre=manoeuvre,
-                                   interval=interval_of(a))
+                                   interval=interval_of(a), snaps=snaps)
     return out
+
+
+_DIRECTIONS = {"roll": ("right", "left"), "pitch": ("nose up", "nose down"),
+               "yaw": ("right", "left")}
+
+
+def snap_advice(axis: str, snaps: StickSnaps | None, peak_deg_s: float = math.nan) -> str:
+    """What to fly for a better model of ``axis``, from what the log holds: stick snaps where it
+    lacks them (counted per direction), else not more of what it has.
+
+    Parameters
+    ----------
+    axis : str
+    snaps : StickSnaps or None
+        The log's snaps on ``axis`` (None: no setpoint logged to count them).
+    peak_deg_s : float
+        The largest ``|setpoint|`` while flying [deg/s] (NaN: unknown).
+    """
+    lo, hi = RD.SNAP_RANGE_DEG_S
+    fly = (f"fly stick snaps of {lo}-{hi} deg/s on {axis} (sharp stick in, hold ~0.3 s, back "
+           f"to centre), at least {RD.SNAPS_WANTED} per direction, away from prop wash")
+    if snaps is None:
+        return fly + " (the log has no rate setpoint to count them in)"
+    pos, neg = _DIRECTIONS.get(axis, ("+", "-"))
+    if snaps.enough():
+        return (f"the log already holds {snaps.positive} {pos} and {snaps.negative} {neg} stick "
+                f"snaps beyond {snaps.threshold_deg_s:.0f} deg/s on {axis}: more of them will not "
+                "help; what is missing is a response the model can separate from the "
+                "disturbances: fly them in calm air, at a steady throttle, away from prop wash")
+    text = (f"{fly}: the log holds {snaps.positive} {pos} and {snaps.negative} {neg} beyond "
+            f"{snaps.threshold_deg_s:.0f} deg/s")
+    if math.isfinite(peak_deg_s) and peak_deg_s < lo:
+        text += f"; its {axis} setpoint never exceeds {peak_deg_s:.0f} deg/s while flying"
+    return text
+
+
+def _snaps(rec: Recording, fit: RateFitResult, axis: str) -> StickSnaps | None:
+    column = f"{GYRO_COLUMNS[axis]}_sp"
+    if column not in rec.data.columns:
+        return None
+    return stick_snaps(rec.data[column].to_numpy(dtype=float)[fit.flying(rec.t)],
+                       fit.log_rate_hz)
 
 
 def interval_of(a: AxisRateFit, sigmas: float = RD.INTERVAL_SIGMAS) -> RateInterval:
