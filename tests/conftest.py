@@ -52,6 +52,24 @@ def good_result(before, after, spec=None):
 
 
 
+def betaflight_pt1(x, fc, dt):
+    """Betaflight's PT1 (``filter.c``: ``y += k (x - y)``, ``k = dt / (dt + 1 / (2 pi fc))``),
+    written out sample by sample: the tests' own implementation, against which the package's
+    filters and the logged D terms are checked. A cutoff of 0 passes ``x`` through."""
+    import math
+
+    import numpy as np
+
+    if fc <= 0:
+        return np.array(x, dtype=float)
+    k = dt / (dt + 1 / (2 * math.pi * fc))
+    y, s = np.empty(len(x)), float(x[0])
+    for i, v in enumerate(x):
+        s += k * (v - s)
+        y[i] = s
+    return y
+
+
 def shared_data() -> Path:
     """The real recordings of ../shared/data (or $QUADTUNE_SHARED_DATA)."""
     env = os.environ.get("QUADTUNE_SHARED_DATA")

@@ -12,17 +12,9 @@ from quadtune.analysis.filters import chain_response, filter_chain
 from quadtune.flightlog.replay import I_WINDOW_S, QUANTISATION_RMS, replay_controller
 from quadtune.tuning.rate_tune import PidGains
 
+from conftest import betaflight_pt1
+
 RATE = 1000.0
-
-
-def _pt1(x, fc, dt):
-    """Betaflight's PT1 (filter.c), written out sample by sample."""
-    k = dt / (dt + 1 / (2 * math.pi * fc))
-    y, s = np.empty_like(x), x[0]
-    for i, v in enumerate(x):
-        s += k * (v - s)
-        y[i] = s
-    return y
 
 
 def _signals(seed=0, seconds=20.0):
@@ -36,7 +28,7 @@ def _signals(seed=0, seconds=20.0):
 
 def test_filter_chain_is_betaflights_pt1_and_has_the_chains_response():
     x = np.random.default_rng(1).normal(size=4000)
-    assert np.allclose(filter_chain((("pt1", 80.0),), x, RATE), _pt1(x, 80.0, 1 / RATE),
+    assert np.allclose(filter_chain((("pt1", 80.0),), x, RATE), betaflight_pt1(x, 80.0, 1 / RATE),
                        atol=1e-12)
     # a sine well below Nyquist passes with the continuous chain's gain (biquad and PT2)
     t = np.arange(20000) / 8000.0
@@ -54,7 +46,7 @@ def _logged(flown, gyro, sp, d_scale=1.0):
     e = sp - gyro
     p = flown.kp * e
     i = np.cumsum(flown.ki * e * dt)
-    gf = _pt1(gyro, flown.d_filter[0][1], dt)
+    gf = betaflight_pt1(gyro, flown.d_filter[0][1], dt)
     d = -d_scale * flown.kd * np.r_[0.0, np.diff(gf)] / dt
     f = flown.kf * np.r_[0.0, np.diff(sp)] / dt
     return {"p": p, "i": i, "d": d, "f": f}

@@ -16,7 +16,7 @@ import logging
 import numpy as np
 import pytest
 
-from conftest import ROOT, shared_data
+from conftest import ROOT, betaflight_pt1, shared_data
 from quadtune.model import AXES, Gains, InputError, load_vehicle
 from quadtune.data.importers.betaflight import native_gains
 from quadtune.firmware.betaflight import ADAPTER, BF_SCALES, PID_MIXER_SCALING, YAW_I_FACTOR
@@ -74,17 +74,6 @@ def log_with_f():
     return _log("btfl_002.bbl")
 
 
-def _pt1(x, fc, dt):
-    if fc <= 0:
-        return x.copy()
-    k = dt / (dt + 1 / (2 * np.pi * fc))
-    y, s = np.empty_like(x), x[0]
-    for i, v in enumerate(x):
-        s += k * (v - s)
-        y[i] = s
-    return y
-
-
 def _biquad(x, fc, dt):
     w = 2 * np.pi * fc * dt
     al, cs = np.sin(w) / (2 * 0.7071), np.cos(w)
@@ -121,7 +110,7 @@ def test_p_term_scale(log):
     for k, axis in enumerate(AXES):
         e = d[f"setpoint[{k}]"] - d[f"gyroADC[{k}]"]
         if axis == "yaw":
-            e = _pt1(e, values.get("yaw_lowpass_hz", 0.0), dt)
+            e = betaflight_pt1(e, values.get("yaw_lowpass_hz", 0.0), dt)
         kp = BF_SCALES["p"] * values[f"p_{axis}"]
         ratio = _slope(d[f"axisP[{k}]"][m], (e * tpa)[m]) / kp
         assert ratio == pytest.approx(1.0, abs=0.12 if axis == "yaw" else 0.07), (name, axis)
@@ -151,8 +140,8 @@ def test_d_on_measurement_with_its_filters_and_dynamic_d(log):
     (kind1, fc1), (_, fc2) = (ADAPTER.log.d_filter(values) + (("pt1", 0.0),))[:2]
     for k, axis in enumerate(AXES[:2]):
         g = d[f"gyroADC[{k}]"]
-        g = _biquad(g, fc1, dt) if kind1 == "biquad" else _pt1(g, fc1, dt)
-        deriv = -np.gradient(_pt1(g, fc2, dt), dt)
+        g = _biquad(g, fc1, dt) if kind1 == "biquad" else betaflight_pt1(g, fc1, dt)
+        deriv = -np.gradient(betaflight_pt1(g, fc2, dt), dt)
         kd = BF_SCALES["d"] * values[f"d_{axis}"]
         ratio = _slope(d[f"axisD[{k}]"][m], (deriv * tpa)[m]) / kd
         low = values[f"d_min_{axis}"] / values[f"d_{axis}"]
