@@ -233,6 +233,7 @@ class ClosedLoop:
         self.step = self._build(with_delta=False)
         self._rollouts = {}
         self._loop_break = None
+        self._noise_step = None
         self._splits = {}
 
     def loop_break_step(self) -> ca.Function:
@@ -243,14 +244,28 @@ class ClosedLoop:
             self._loop_break = self._build(with_delta=True)
         return self._loop_break
 
+    def noise_step(self) -> ca.Function:
+        """``(x, sp, p, gains, fc, noise[4]) -> (x_next, y)`` with ``noise`` [N] added to the
+        motor thrusts the stand measures: with ``thrust_filter="tema"`` before the filter (so
+        that it drives the rigid body, as the load cells' noise does on the paper's stand),
+        else to the thrust outputs only. At ``noise = 0`` it is :attr:`step`; its derivative
+        with respect to ``noise`` is how the stand's noise reaches every output (the covariance
+        of a fit, :mod:`quadtune.identify.information`)."""
+        if self._noise_step is None:
+            ins, names, outs = self._expressions(False, with_noise=True)
+            self._noise_step = ca.Function("closed_loop_noise_step", ins, outs, names,
+                                           ["x_next", "y"], {"cse": True})
+        return self._noise_step
+
     def _build(self, with_delta: bool) -> ca.Function:
         ins, names, outs = self._expressions(with_delta)
         return ca.Function("closed_loop_break_step" if with_delta else "closed_loop_step", ins,
                            outs, names, ["x_next", "y"], {"cse": True})
 
-    def _expressions(self, with_delta: bool, reciprocal=None):
+    def _expressions(self, with_delta: bool, reciprocal=None, with_noise: bool = False):
         """Inputs, their names and the outputs ``(x_next, y)`` of the step (SX); ``reciprocal``
-        as :class:`model.dynamics.ParamView`'s."""
+        as :class:`model.dynamics.ParamView`'s; ``with_noise``: one more input, the thrust
+        measurement noise (:meth:`noise_step`)."""
         o = self.options
         nd = o.delay_steps
         nf = 12 if o.thrust_filter == "tema" else 0
@@ -261,6 +276,7 @@ class ClosedLoop:
         gains = ca.SX.sym("gains", len(GAIN_NAMES))
         fc = ca.SX.sym("fc", len(FC_NAMES))
         delta = ca.SX.sym("delta", 3)
+        noise = ca.SX.sym("noise", N_MOTORS)
         pv = dyn.ParamView(p, reciprocal)
 
         xp = x[:n_plant]
@@ -289,17 +305,20 @@ class ClosedLoop:
         target = (pv.motor("gain") * (pv.thrust_min + cmd_delayed * (pv.thrust_max - pv.thrust_min))
                   + pv.motor("offset"))
         target = dyn.clip(target, pv.thrust_min, pv.thrust_max, o.width)
+        sensed = xp[12:16] + noise if with_noise else xp[12:16]
         if nf:
-            xf_next, measured = self._tema(xf, xp[12:16], pv.tema_alpha)
+            xf_next, measured = self._tema(xf, sensed, pv.tema_alpha)
             f = lambda xx, uu: plant_rhs(xx, uu, pv, o, measured)  # noqa: E731
         else:
-            xf_next, measured = ca.SX(0, 1), xp[12:16]
+            xf_next, measured = ca.SX(0, 1), sensed
             f = lambda xx, uu: plant_rhs(xx, uu, pv, o)  # noqa: E731
         xp_next = dyn.rk4(f, xp, target, o.dt, o.n_substeps)
         y = ca.vertcat(xp[6:12], rate_sp, measured, cmd, xp[0:3], torque)
         ins, names = [x, sp, p, gains, fc], ["x", "sp", "p", "gains", "fc"]
         if with_delta:
             ins, names = ins + [delta], names + ["delta"]
+        if with_noise:
+            ins, names = ins + [noise], names + ["noise"]
         return ins, names, [ca.vertcat(xp_next, buf_next, xf_next, xc_next), y]
 
     _tema = staticmethod(dyn.tema_function(N_MOTORS))

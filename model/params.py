@@ -12,7 +12,7 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["PhysicalParams", "PARAM_NAMES", "GRAVITY"]
+__all__ = ["PhysicalParams", "PARAM_NAMES", "PARAM_UNITS", "GRAVITY"]
 
 GRAVITY = 9.80665  # m/s^2, standard gravity
 
@@ -33,6 +33,15 @@ def _names():
 
 PARAM_NAMES = _names()
 """Names of the entries of the physical parameter vector, in order."""
+
+PARAM_UNITS = {"mass": "kg", **{k: "kg m^2" for k in ("ixx", "iyy", "izz", "ixy", "ixz", "iyz")},
+               **{f"{a}_{i}": "m" for a in ("rx", "ry") for i in range(1, N_MOTORS + 1)},
+               **{f"spin_{i}": "-" for i in range(1, N_MOTORS + 1)},
+               "c_m": "m", "tau_motor": "s", "delay": "s", "thrust_min": "N", "thrust_max": "N",
+               "k_thrust": "N s^2/rad^2", "j_rotor": "kg m^2", "drag": "N s/m", "g": "m/s^2",
+               "tema_alpha": "-", **{f"gain_{i}": "-" for i in range(1, N_MOTORS + 1)},
+               **{f"offset_{i}": "N" for i in range(1, N_MOTORS + 1)}}
+"""Unit of each entry of the parameter vector (SI; ``-`` for factors and signs)."""
 
 
 @dataclass(frozen=True)

@@ -44,7 +44,9 @@ from quadtune.identify.summary import identifiability_warning, rms, summarise
 from quadtune.stand.run import StandRun
 
 __all__ = ["FREE_PARAMETERS", "DEFAULT_FREE", "CLOSED_LOOP_SE_FACTOR", "CORRELATION_WARNING",
-           "EXCITATION_SPAN_DEG", "FitResult", "fit", "check_free"]
+           "EXCITATION_SPAN_DEG", "FitResult", "fit", "check_free", "start_theta",
+           "correlation_warnings", "fit_outputs", "FitData", "ClosedLoopProblem",
+           "closed_loop_data"]
 
 CORRELATION_WARNING = 0.9
 """|correlation| of two estimates above which the fit warns: their data barely tell them apart."""
@@ -57,8 +59,15 @@ _ANGLE_ROWS = [OUTPUT_NAMES.index(n) for n in ("roll", "pitch", "yaw")]
 _THRUST_ROWS = [OUTPUT_NAMES.index(f"thrust_{i}") for i in range(1, 5)]
 
 
+def fit_outputs(y):
+    """The rows of the closed loop's outputs ``y`` (:data:`~quadtune.model.OUTPUT_NAMES`, one
+    column per step) that a closed-loop fit compares with the recording: roll, pitch, yaw
+    [rad], then thrust_1..4 [N] (the rows of ``FitData.meas``)."""
+    return ca.vertcat(y[_ANGLE_ROWS, :], y[_THRUST_ROWS, :])
+
+
 @dataclass(frozen=True, kw_only=True)
-class _Data:
+class FitData:
     """One recording's inputs of the closed-loop chunk function (after ``theta``)."""
 
     run: StandRun
@@ -80,7 +89,7 @@ class _Data:
         return self.setpoints.shape[1]
 
 
-class _ClosedLoopProblem:
+class ClosedLoopProblem:
     """Residuals and Jacobian of the closed-loop fit, by chunks of a fixed length.
 
     One chunk function (``chunk`` FC periods) is built, and compiled when a C compiler is
@@ -94,7 +103,7 @@ class _ClosedLoopProblem:
     _cache: StructureCache = StructureCache("closed-loop fit chunk")
 
     @classmethod
-    def get(cls, options: ModelOptions, n_free: int) -> "_ClosedLoopProblem":
+    def get(cls, options: ModelOptions, n_free: int) -> "ClosedLoopProblem":
         return cls._cache.get((options, n_free), lambda: cls(options, n_free))
 
     def __init__(self, options, n_free):
@@ -117,7 +126,7 @@ class _ClosedLoopProblem:
         weight = ca.MX.sym("weight", 7, L)
         p = p_nom + ca.mtimes(dmat, theta - theta_nom)
         xs, y = f(x0, sp, p, gains, fc)
-        sel = ca.vertcat(y[_ANGLE_ROWS, :], y[_THRUST_ROWS, :])
+        sel = fit_outputs(y)
         r = ca.vec(weight * (sel - meas))
         x_end = xs[:, -1]
         z = ca.vertcat(theta, x0)
@@ -131,7 +140,7 @@ class _ClosedLoopProblem:
         self.chunk_rj = compiled(ca.Function(f"fit_chunk_{n_free}", ins, [r, jac, x_end, s_end, sel],
                                              names, ["r", "J", "x_end", "S_end", "y"]))
 
-    def _chunks(self, data: _Data):
+    def chunks(self, data: FitData):
         """Split the per-sample data (sp, meas, weight) into padded chunks."""
         n = data.n
         L = self.CHUNK
@@ -146,36 +155,38 @@ class _ClosedLoopProblem:
                 return piece
             yield k1 - k0, cut(data.setpoints, True), cut(data.meas), cut(data.weight)
 
-    def _sweep(self, theta, data: _Data):
-        """Chunk by chunk: ``(used, r, J, y)`` of each chunk."""
+    def sweep(self, theta, data: FitData):
+        """Chunk by chunk: ``(used, x_start, r, J, y)`` of each chunk (``x_start``: the state at
+        its start; ``r``, ``J``, ``y`` padded to the chunk length)."""
         x = np.asarray(data.x0, float)
         sens = np.zeros((x.size, self.n_free))
-        for used, sp, meas, weight in self._chunks(data):
+        for used, sp, meas, weight in self.chunks(data):
+            x_start = x
             r, jac, x, sens, y = self.chunk_rj(theta, data.theta_nom, x, sens, sp, data.p_nom,
                                                data.dmat, data.gains, data.fc, meas, weight)
-            yield used, r, jac, y
+            yield used, x_start, r, jac, y
             x, sens = np.asarray(x).ravel(), np.asarray(sens)
 
-    def jacobian(self, theta, data: _Data):
+    def jacobian(self, theta, data: FitData):
         """Residuals (7 N) and their Jacobian (7 N x n_free) over the whole recording."""
         rs, js = [], []
-        for used, r, jac, _ in self._sweep(theta, data):
+        for used, _, r, jac, _ in self.sweep(theta, data):
             rs.append(np.asarray(r).ravel()[:7 * used])
             js.append(np.asarray(jac)[:7 * used])
         return np.concatenate(rs), np.vstack(js)
 
-    def outputs(self, theta, data: _Data):
+    def outputs(self, theta, data: FitData):
         """Modelled angles [rad] and thrusts [N], (7, N)."""
-        return np.hstack([np.asarray(y)[:, :used] for used, _, _, y in self._sweep(theta, data)])
+        return np.hstack([np.asarray(y)[:, :used] for used, _, _, _, y in self.sweep(theta, data)])
 
 
-def _closed_loop_data(run: StandRun, dirs: Directions, theta_nom, sigma_deg, sigma_n,
-                      validation_fraction) -> tuple[_ClosedLoopProblem, _Data]:
+def closed_loop_data(run: StandRun, dirs: Directions, theta_nom, sigma_deg, sigma_n,
+                      validation_fraction) -> tuple[ClosedLoopProblem, FitData]:
     gains = run.require_gains("a closed-loop fit")
     if run.angles is None:
         run.recording.require(["roll", "pitch", "yaw"], purpose="a closed-loop fit")
     n = run.n
-    problem = _ClosedLoopProblem.get(run.options, len(dirs.names))
+    problem = ClosedLoopProblem.get(run.options, len(dirs.names))
     meas = np.zeros((7, n))
     weight = np.zeros((7, n))
     meas[:3] = run.angles.T
@@ -185,7 +196,7 @@ def _closed_loop_data(run: StandRun, dirs: Directions, theta_nom, sigma_deg, sig
         weight[3:] = 1.0 / sigma_n
     mask = _fit_mask(run, validation_fraction)
     x0 = start_state(problem.loop, run, run.params)
-    data = _Data(run=run, theta_nom=theta_nom, x0=x0, setpoints=run.setpoints.T,
+    data = FitData(run=run, theta_nom=theta_nom, x0=x0, setpoints=run.setpoints.T,
                  p_nom=run.params.to_vector(), dmat=dirs.matrix, gains=gains.to_vector(),
                  fc=run.fc.to_vector(), meas=meas, weight=weight * mask[None, :], fit_mask=mask,
                  channels=7 if run.thrust is not None else 3)
@@ -266,13 +277,8 @@ def fit(recordings, vehicle=None, free=DEFAULT_FREE, *, mode: str = "closed_loop
             for run in stand_runs(recordings, vehicle, rotational=rotational)]
     dirs = [directions(run, names) for run in runs]
     scales, theta0 = dirs[0].scales, dirs[0].nominal
-    theta_start = theta0.copy()
-    if "delay" in names:  # the delay interpolation has no slope exactly on a sample: start off it
-        j = names.index("delay")
-        dt = runs[0].options.dt
-        if abs(theta0[j] * scales[j] / dt - round(theta0[j] * scales[j] / dt)) < D.ON_SAMPLE_TOL:
-            theta_start[j] += D.DELAY_START_OFFSET * dt / scales[j]
-    problems = [_closed_loop_data(run, d, theta0, sigma_deg, sigma_n, validation_fraction)
+    theta_start = start_theta(dirs[0], runs[0].options.dt)
+    problems = [closed_loop_data(run, d, theta0, sigma_deg, sigma_n, validation_fraction)
                 for run, d in zip(runs, dirs)]
 
     def rj(theta):
@@ -338,6 +344,32 @@ def fit(recordings, vehicle=None, free=DEFAULT_FREE, *, mode: str = "closed_loop
     return result
 
 
+def start_theta(dirs: Directions, dt: float) -> np.ndarray:
+    """Where a fit starts, and where sensitivities are taken: the nominal ``theta``, with a
+    delay that sits exactly on a sample moved :data:`~quadtune.identify.defaults.DELAY_START_OFFSET`
+    periods off it (the delay's interpolation has no slope on a sample).
+
+    Parameters
+    ----------
+    dirs : Directions
+        The free parameters.
+    dt : float
+        FC period [s].
+
+    Returns
+    -------
+    numpy.ndarray
+        Scaled ``theta``.
+    """
+    theta = np.array(dirs.nominal, float)
+    if "delay" in dirs.names:
+        j = dirs.names.index("delay")
+        periods = theta[j] * dirs.scales[j] / dt
+        if abs(periods - round(periods)) < D.ON_SAMPLE_TOL:
+            theta[j] += D.DELAY_START_OFFSET * dt / dirs.scales[j]
+    return theta
+
+
 def check_free(free) -> list:
     """The names of ``free`` as a list, or an InputError naming the parameter ``free``.
 
@@ -396,8 +428,8 @@ def _check_fixed(fixed, names) -> dict:
     return out
 
 
-def correlation_warnings(names, corr) -> list:
-    """One warning per pair of estimates correlated beyond :data:`CORRELATION_WARNING`.
+def correlation_warnings(names, corr, threshold: float = CORRELATION_WARNING) -> list:
+    """One warning per pair of estimates correlated beyond ``threshold``.
 
     Parameters
     ----------
@@ -405,6 +437,8 @@ def correlation_warnings(names, corr) -> list:
         Free parameters, in the order of ``corr``.
     corr : array_like (k, k)
         Correlation matrix of the estimates.
+    threshold : float
+        |correlation| from which a pair is named (default :data:`CORRELATION_WARNING`).
 
     Returns
     -------
@@ -415,7 +449,7 @@ def correlation_warnings(names, corr) -> list:
     if corr.shape != (len(names), len(names)):
         return []
     pairs = [f"{names[i]}/{names[j]} {corr[i, j]:+.2f}" for i in range(len(names))
-             for j in range(i + 1, len(names)) if abs(corr[i, j]) >= CORRELATION_WARNING]
+             for j in range(i + 1, len(names)) if abs(corr[i, j]) >= threshold]
     return [f"strongly correlated estimates: {', '.join(pairs)}"] if pairs else []
 
 
@@ -459,7 +493,7 @@ def _held_out_block(run: StandRun, mask) -> dict:
             "excited": bool(span >= EXCITATION_SPAN_DEG)}
 
 
-def _covariance(data: list[_Data], sol: LsqResult) -> np.ndarray:
+def _covariance(data: list[FitData], sol: LsqResult) -> np.ndarray:
     """Newey-West sandwich covariance over all recordings' samples."""
     r, jac = sol.residuals, sol.jacobian
     k = jac.shape[1]

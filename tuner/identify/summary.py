@@ -14,8 +14,8 @@ from quadtune.identify.lsq import LsqResult, correlation, scaled_condition
 from quadtune.identify.parameters import Directions, directions
 from quadtune.identify.result import FitResult
 
-__all__ = ["ParameterSummary", "summarise", "identifiability_warning", "rms", "FitQuality",
-           "fit_quality", "NO_FIT"]
+__all__ = ["ParameterSummary", "summarise", "interval_warnings", "identifiability_warning",
+           "rms", "FitQuality", "fit_quality", "NO_FIT"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -64,10 +64,7 @@ def summarise(dirs: Directions, solution: LsqResult, theta, se, cov) -> Paramete
     nominal = dirs.physical(dirs.nominal)
     stderr = {n: float(se[j] * scales[j]) for j, n in enumerate(names)}
     ci = {n: (values[n] - D.Z95 * stderr[n], values[n] + D.Z95 * stderr[n]) for n in names}
-    warnings = []
-    for n in names:
-        if D.Z95 * stderr[n] > abs(values[n]) and abs(values[n]) > 0:
-            warnings.append(f"{n}: the 95 % interval is wider than the value")
+    warnings = interval_warnings(values, stderr)
     at_bound = [n for j, n in enumerate(names) if solution.at_bound[j]]
     if at_bound:
         warnings.append(f"at a bound, not determined by these data: {', '.join(at_bound)}")
@@ -75,6 +72,23 @@ def summarise(dirs: Directions, solution: LsqResult, theta, se, cov) -> Paramete
         warnings.append(f"solver did not converge: {solution.message}")
     return ParameterSummary(values=values, nominal=nominal, stderr=stderr, ci95=ci,
                             correlation=correlation(cov), warnings=warnings)
+
+
+def interval_warnings(values: dict, stderr: dict) -> list:
+    """One warning per parameter whose 95 % interval is wider than its value.
+
+    Parameters
+    ----------
+    values, stderr : dict of str -> float
+        Values and standard errors [SI] by name.
+
+    Returns
+    -------
+    list of str
+        E.g. ``"izz: the 95 % interval is wider than the value"``.
+    """
+    return [f"{n}: the 95 % interval is wider than the value" for n in values
+            if D.Z95 * stderr[n] > abs(values[n]) and abs(values[n]) > 0]
 
 
 def identifiability_warning(jac: np.ndarray, names, *, name_involved: bool = True

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 
-from quadtune.model import AXES
+from quadtune.model import AXES, PARAM_UNITS
 
 from quadtune.report.data import RunData
 from quadtune.report.values import fmt, num, slug
@@ -16,13 +16,7 @@ __all__ = ["Table", "MARKS", "build_tables", "steps_text", "GAIN_FIELDS", "GAIN_
 GAIN_FIELDS = ("angle_p", "rate_p", "rate_i", "rate_d", "d_cutoff_hz", "rate_ff")
 GAIN_UNITS = {"angle_p": "1/s", "rate_p": "N m s/rad", "rate_i": "N m/rad",
               "rate_d": "N m s^2/rad", "d_cutoff_hz": "Hz", "rate_ff": "N m s/rad"}
-_PARAM_UNITS = {"mass": "kg", "ixx": "kg m^2", "iyy": "kg m^2", "izz": "kg m^2", "ixy": "kg m^2",
-                "ixz": "kg m^2", "iyz": "kg m^2", "inertia_scale": "-", "c_m": "m",
-                "tau_motor": "s", "delay": "s", "tema_alpha": "-", "thrust_min": "N",
-                "thrust_max": "N", "k_thrust": "N s^2/rad^2", "j_rotor": "kg m^2",
-                "drag": "N s/m", "g": "m/s^2"}
-_PARAM_UNITS.update({f"gain_{i}": "-" for i in range(1, 5)})
-_PARAM_UNITS.update({f"offset_{i}": "N" for i in range(1, 5)})
+_PARAM_UNITS = {**PARAM_UNITS, "inertia_scale": "-"}
 # result.json per-axis metrics: key, label, unit
 _METRICS = (("itae", "ITAE (normalised)", "s^2"), ("ise", "ISE (normalised)", "s"),
             ("overshoot_pct", "overshoot", "%"), ("rise_time_s", "rise time 10-90 %", "s"),

@@ -10,7 +10,7 @@ __all__ = [
     "CLOSED_LOOP_DURATION_S", "CLOSED_LOOP_START_S", "EMULATOR_ADC_BITS",
     "EMULATOR_CELL_IMBALANCE", "EMULATOR_NOISE_COUNTS", "EMULATOR_TARE_RANGE",
     "EMULATOR_TEMA_ALPHA", "LOOP_RATE_TOLERANCE", "MAPE_MIN_DEG", "MAX_DELAY_S",
-    "MAX_SETPOINT_DEG", "OPEN_LOOP_DURATION_S", "OPEN_LOOP_LOOP_RATE_HZ", "OPEN_LOOP_START_S",
+    "MAX_SETPOINT_DEG", "OPEN_LOOP_DURATION_S", "QUANTISATION_VARIANCE_COUNTS2", "OPEN_LOOP_LOOP_RATE_HZ", "OPEN_LOOP_START_S",
     "SEGMENT_MIN_STEADY_S", "SEGMENT_RATE_DEG_S", "SEGMENT_SETTLE_S", "TORQUE_FRACTION",
     "TRUTH_C_M", "TRUTH_DELAY_S", "TRUTH_INERTIA_SCALE", "TRUTH_TAU_MOTOR_S",
 ]
@@ -57,6 +57,9 @@ MAX_SETPOINT_DEG = 90.0
 EMULATOR_NOISE_COUNTS = 1.5
 """Standard deviation of each load cell's noise [ADC counts]: about what the paper's cells show at
 rest (0.09 g)."""
+QUANTISATION_VARIANCE_COUNTS2 = 1.0 / 12.0
+"""Variance [counts^2] the ADC's rounding to whole counts adds to each cell's reading: a uniform
+error of +-0.5 count."""
 EMULATOR_TEMA_ALPHA = 0.35
 """TEMA smoothing factor per FC period: removes the cell noise while lagging the thrust by a few
 ms."""
