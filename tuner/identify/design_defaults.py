@@ -11,7 +11,7 @@ __all__ = [
     "PAIR_HOLD_TIMES_S", "MULTISINE_BANDS_HZ", "MULTISINE_TAPER_S", "SETTLE_S",
     "CMD_RANGE", "ANGLE_RANGE_DEG", "AMPLITUDE_MARGIN", "AMPLITUDE_BISECTIONS",
     "AMPLITUDE_MIN_DEG", "PLAN_MIN_DURATION_S", "PLAN_MAX_DURATION_S", "SEPARABILITY_PARAMETERS",
-    "SEPARABILITY_VIF", "CHECK_CORRELATION", "MEASUREMENTS", "IPOPT_OPTIONS",
+    "SEPARABILITY_VIF", "CHECK_CORRELATION", "SUGGESTION_S", "MEASUREMENTS", "IPOPT_OPTIONS",
     "RELAXATION_FLOOR", "EXCHANGE_ROUNDS",
 ]
 
@@ -88,6 +88,9 @@ CHECK_CORRELATION = 0.85
 0.9 (``CORRELATION_WARNING``) on its own estimate of the correlation, which scatters by about
 0.05 between noise realisations of one manoeuvre (-0.91 to -0.99 over 10 emulated chirps whose
 predicted correlation is -0.88): a pair predicted above 0.85 is one the fit may flag."""
+SUGGESTION_S = 10.0
+"""Length of the recording ``quadtune check`` proposes to add [s]: one short stand session, its
+manoeuvre repeated."""
 MEASUREMENTS = {
     "c_m": ("a torque cell under one motor (reaction torque per thrust; an RCbenchmark / Tyto "
             "stand export through `quadtune import` gives c_m_m), then --fix c_m=VALUE", 0.02),

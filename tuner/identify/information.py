@@ -29,6 +29,7 @@ import casadi as ca
 import numpy as np
 
 from quadtune.model import PARAM_NAMES, ClosedLoop, InputError, ModelOptions
+from quadtune.model.c_rollout import NumpyFunction
 from quadtune.model.cache import StructureCache
 
 from quadtune.identify import defaults as D
@@ -154,11 +155,11 @@ class _NoiseAdjoint:
         r = ca.vec(weight * fit_outputs(y))
         adj = ca.jtimes(ca.vertcat(r, xs[:, -1]), ca.vertcat(ca.vec(w), x0),
                         ca.vertcat(seed_r, seed_x), True)
-        self.chunk = compiled(ca.Function(
+        self.chunk = NumpyFunction(compiled(ca.Function(
             f"noise_adjoint_chunk_{n_free}", [x0, sp, w, p, gains, fc, weight, seed_r, seed_x],
-            [adj[:4 * L, :], adj[4 * L:, :]],
+            [ca.densify(adj[:4 * L, :]), ca.densify(adj[4 * L:, :])],
             ["x0", "sp", "w", "p", "gains", "fc", "weight", "seed_r", "seed_x"],
-            ["U", "lam0"]))
+            ["U", "lam0"])))
         self.nx, self.length = nx, L
 
 
@@ -205,7 +206,6 @@ def run_information(run: StandRun, names, noise: StandNoise, *,
     meat = np.zeros((k, k))
     for x_start, sp, weight, jac in reversed(forward):
         u, lam = adjoint.chunk(x_start, sp, zero, p_at, data.gains, data.fc, weight, jac, lam)
-        u, lam = np.asarray(u), np.asarray(lam)
         meat += u.T @ u
     meat *= noise.sd_n ** 2
     return Information(names=tuple(dirs.names), scales=dirs.scales, nominal=dirs.nominal, at=theta,
