@@ -69,6 +69,8 @@ _FACE = {
     # app
     "fit": "quadtune.app.api",
     "tune": "quadtune.app.api",
+    "plan": "quadtune.app.api",
+    "check": "quadtune.app.api",
     "tune_recordings": "quadtune.app.pipeline",
     "RunResult": "quadtune.app.pipeline",
     "batch": "quadtune.app.batch",

@@ -12,6 +12,8 @@ reports are degrees; :class:`~quadtune.tuning.spec.TuneSpec` states each field's
 
 from __future__ import annotations
 
+import numpy as np
+
 from quadtune.model import InputError, Payload, Vehicle
 
 from quadtune.identify.defaults import VALIDATION_FRACTION
@@ -20,7 +22,7 @@ from quadtune.identify.fit import fit as _fit_runs
 from quadtune.tuning.tune import TuneSpec
 from quadtune.app.pipeline import RunResult, interpret, tune_recordings
 
-__all__ = ["fit", "tune", "LIBRARY_SPEC"]
+__all__ = ["fit", "tune", "plan", "check", "LIBRARY_SPEC"]
 
 LIBRARY_SPEC = TuneSpec(de_baseline=False)
 """The library's default spec: the CLI's defaults without the differential-evolution baseline,
@@ -121,3 +123,75 @@ def tune(data, spec: TuneSpec | None = None, *, payload: Payload | None = None,
         return tune_recordings(data.runs_, spec=spec, payload=payload, fit_result=data)
     return tune_recordings(data, vehicle=vehicle, spec=spec, payload=payload, free=free,
                            fixed=fixed, do_fit=do_fit)
+
+
+def plan(vehicle, duration_s: float, *, free=DEFAULT_FREE, fixed: dict | None = None, like=None,
+         cmd_range=None, angle_range_deg=None,
+         validation_fraction: float = VALIDATION_FRACTION):
+    """Design an excitation programme for the stand by optimal experiment design.
+
+    Parameters
+    ----------
+    vehicle : Vehicle or path
+        The nominal vehicle; the FC flies its ``[fc.gains]`` (or ``like``'s).
+    duration_s : float
+        Length of the programme [s] (the paper's step sequence: 17 s).
+    free : sequence of str
+        The fit's free parameters the programme is designed for.
+    fixed : dict, optional
+        Values [SI] the fit will hold (e.g. ``{"c_m": 0.0145}`` from a torque cell).
+    like : path or Recording, optional
+        A recording of this stand: its FC gains, settings, payload and ``[stand]`` (TEMA factor,
+        noise).
+    cmd_range : (float, float), optional
+        Motor commands the programme stays within (0..1; default 0.05..0.95).
+    angle_range_deg : float or three floats, optional
+        Largest |roll|, |pitch|, |yaw| [deg] (default 20).
+    validation_fraction : float
+        Share the fit will hold out.
+
+    Returns
+    -------
+    quadtune.identify.plan.PlanResult
+        The programme (``to_pandas()``: ``t, roll_sp, pitch_sp, yaw_sp``), its predicted 95 %
+        intervals and correlations (``prediction``), the paper's step sequence of the same
+        length (``baseline``), what no programme separates (``inseparable``); ``save(folder)``.
+    """
+    from quadtune.data.recording import Recording, load_recording
+    from quadtune.identify.plan import plan as _plan
+    from quadtune.app.commands import load_vehicle_file, stand_limits
+
+    if not isinstance(vehicle, Vehicle):
+        vehicle = load_vehicle_file(vehicle)
+    if like is not None and not isinstance(like, Recording):
+        like = load_recording(like)
+    angles = None if angle_range_deg is None else tuple(np.atleast_1d(angle_range_deg))
+    return _plan(vehicle, duration_s, free=free, fixed=fixed, like=like,
+                 limits=stand_limits(cmd_range, angles), validation_fraction=validation_fraction)
+
+
+def check(recordings, *, vehicle: Vehicle | None = None, free=DEFAULT_FREE,
+          fixed: dict | None = None):
+    """What a closed-loop fit of these recordings can identify, before the fit.
+
+    Parameters
+    ----------
+    recordings : path, Recording, StandRun, or a sequence of them
+        Recordings of one vehicle on the stand.
+    vehicle : Vehicle, optional
+        Overrides the sidecars' vehicle file.
+    free : sequence of str
+        The fit's free parameters.
+    fixed : dict, optional
+        Values [SI] the fit will hold.
+
+    Returns
+    -------
+    quadtune.identify.check.CheckResult
+        Predicted 95 % intervals at the nominal parameters (``to_pandas()``), the parameters
+        the set cannot pin (``weak``, in the fit's words in ``prediction.warnings``), the
+        manoeuvre to add (``suggestions``) and what no programme separates (``inseparable``).
+    """
+    from quadtune.identify.check import check as _check
+
+    return _check(interpret(recordings, vehicle), free=free, fixed=fixed)

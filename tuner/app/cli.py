@@ -221,6 +221,72 @@ def _cmd_tune(args) -> int:
     return 0
 
 
+def _floats(text, flag: str, count) -> tuple | None:
+    """``A,B,...`` as floats (``count``: the numbers allowed), or None for None."""
+    if text is None:
+        return None
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) not in count:
+        raise InputError(f"expected {' or '.join(str(c) for c in count)} comma-separated "
+                         f"numbers, got '{text}'", field=flag)
+    return values
+
+
+def _limits(args):
+    from quadtune.app.commands import stand_limits
+
+    return stand_limits(_floats(args.cmd_range, "--cmd-range", (2,)),
+                        _floats(args.angle_range, "--angle-range", (1, 3)))
+
+
+def _cmd_plan(args) -> int:
+    from quadtune.app.commands import plan_to_folder
+
+    saved = plan_to_folder(args.vehicle_file, args.out, args.duration, free=_parse_free(args.free),
+                           fixed=_parse_fixed(args.fix), like=args.like, limits=_limits(args),
+                           validation_fraction=args.validation)
+    res = saved.result
+    for seg in res.segments:
+        m = seg["manoeuvre"]
+        print(f"{seg['t_start_s']:6.2f} s  {m['label']:32s} "
+              + ", ".join(f"{a:5.2f}" for a in m["amplitude_deg"]) + f" deg  ({seg['part']})")
+    table = res.prediction.to_pandas()
+    table["paper_steps_relative_pct"] = [res.baseline.parameter(n).relative_pct
+                                         for n in res.prediction.names]
+    print(table.to_string(float_format=lambda v: f"{v:.4g}"))
+    for w in res.warnings + res.prediction.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    for g in res.inseparable:
+        print(f"stand: {g.sentence()}")
+    print(f"wrote {', '.join(str(p) for p in saved.paths.values())}")
+    return 0 if res.within_limits else 3
+
+
+def _cmd_check(args) -> int:
+    from quadtune.app.commands import check_recordings
+
+    saved = check_recordings(args.dataset, args.out, vehicle_file=args.vehicle,
+                             free=_parse_free(args.free), fixed=_parse_fixed(args.fix),
+                             limits=_limits(args))
+    print(saved.result.to_pandas().to_string(float_format=lambda v: f"{v:.4g}"))
+    for line in saved.result.lines():
+        print(line)
+    if saved.paths:
+        print(f"wrote {', '.join(str(p) for p in saved.paths.values())}")
+    return 0
+
+
+def _add_limit_args(p) -> None:
+    """The stand's limits of ``plan`` and ``check``."""
+    p.add_argument("--cmd-range", metavar="LO,HI",
+                   help="motor commands the manoeuvres stay within, 0..1 (default 0.05,0.95)")
+    p.add_argument("--angle-range", metavar="DEG[,DEG,DEG]",
+                   help="largest |roll|, |pitch|, |yaw| of the stand [deg] (default 20)")
+
+
 def _cmd_report(args) -> int:
     from quadtune.report.report import write_report
 
@@ -395,6 +461,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="DIR")
     p.set_defaults(func=_cmd_tune)
 
+    p = sub.add_parser("plan", help="design an excitation programme for the stand (optimal "
+                                     "experiment design)")
+    p.add_argument("vehicle_file", metavar="VEHICLE",
+                   help="vehicle TOML file (its [fc] gains fly)")
+    p.add_argument("--duration", type=float, required=True, metavar="S",
+                   help="length of the programme [s] (the paper's step sequence: 17)")
+    p.add_argument("--free", help=_FREE_HELP)
+    p.add_argument("--fix", action="append", metavar="NAME=VALUE",
+                   help="a value the fit will hold, e.g. c_m=0.0145 from a torque cell "
+                        "(repeatable)")
+    p.add_argument("--like", metavar="RECORDING",
+                   help="a recording of this stand: its FC gains, settings and [stand] are used")
+    _add_limit_args(p)
+    p.add_argument("--validation", type=float, metavar="FRACTION",
+                   help="share the fit will hold out (default: the fit's, 0.25)")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="plan.csv, plan.png, plan.json, plan.md")
+    p.set_defaults(func=_cmd_plan)
+
+    p = sub.add_parser("check", help="before a fit: what recordings can identify, and the "
+                                      "manoeuvre to add")
+    p.add_argument("dataset", nargs="+", metavar="RECORDING", help="recordings of one vehicle")
+    _add_fit_args(p, free_help=_FREE_HELP, fix_help="a value the fit will hold (repeatable)")
+    _add_limit_args(p)
+    p.add_argument("--out", metavar="DIR", help="also write check.json and check.md")
+    p.set_defaults(func=_cmd_check)
+
     p = sub.add_parser("report", help="write the report of a tuning run folder")
     p.add_argument("run_dir", help="a folder written by quadtune tune")
     p.add_argument("--no-pdf", action="store_true", help="HTML, Markdown and JSON only")
@@ -417,6 +510,7 @@ _CLI_NAMES = {"overwrite": "--force", "out_dir": "--out"}
 """Library argument names an InputError may name, and the command-line flag the user sets."""
 
 _POSITIONAL = {"dataset": "DATASET", "file": "FILE", "in_dir": "DIR", "log": "LOG",
+               "vehicle_file": "VEHICLE",
                "log_a": "LOG_A", "log_b": "LOG_B",
                "run_dir": "RUN_DIR"}
 """Positional arguments by their ``dest``, as the usage line names them."""

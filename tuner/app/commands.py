@@ -17,7 +17,7 @@ from quadtune.app.defaults import (DEMO_MANOEUVRE_S, DEMO_STEP_DEG, DEMO_STEP_S,
 __all__ = ["Saved", "is_flight_log", "tune_log_to_folder", "compare_logs_to_folder",
            "load_recordings", "load_vehicle_file", "require_fit_columns", "simulate_to_csv",
            "replay_to_folder", "fit_to_folder", "fit_rate_to_folder", "tune_to_folder",
-           "write_demo"]
+           "write_demo", "plan_to_folder", "check_recordings", "stand_limits"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -270,6 +270,60 @@ def compare_logs_to_folder(log_a, log_b, out_dir, *, report: bool = True, **opti
 
         paths.update(write_pair_report(out_dir))
     return Saved(result=result, paths=paths)
+
+
+def stand_limits(cmd_range=None, angle_range_deg=None):
+    """The stand's limits (:class:`quadtune.identify.design.StandLimits`): the defaults where
+    an argument is None; one angle [deg] stands for all three axes."""
+    from quadtune.identify.design import StandLimits
+
+    options = {}
+    if cmd_range is not None:
+        options["cmd_range"] = tuple(cmd_range)
+    if angle_range_deg is not None:
+        a = tuple(angle_range_deg)
+        options["angle_range_deg"] = a * 3 if len(a) == 1 else a
+    return StandLimits(**options)
+
+
+def plan_to_folder(vehicle_file, out_dir, duration_s: float, *, free=None, fixed=None,
+                   like=None, limits=None, validation_fraction: float | None = None) -> Saved:
+    """Design an excitation programme (:func:`quadtune.identify.plan.plan`) for the vehicle of
+    ``vehicle_file`` and write it into ``out_dir`` (``plan.csv``, ``plan.png``, ``plan.json``,
+    ``plan.md``).
+
+    ``free`` None: the fit's default; ``like``: a recording of the stand whose sidecar gives
+    the FC gains and the stand's settings; ``limits`` None: the defaults.
+    """
+    from quadtune.identify.defaults import DEFAULT_FREE, VALIDATION_FRACTION
+    from quadtune.identify.plan import plan
+
+    _out_folder(out_dir)
+    vehicle = load_vehicle_file(vehicle_file)
+    like_rec = load_recordings([like])[0] if like is not None else None
+    result = plan(vehicle, duration_s, free=list(DEFAULT_FREE if free is None else free),
+                  fixed=fixed, like=like_rec, limits=limits or stand_limits(),
+                  validation_fraction=(VALIDATION_FRACTION if validation_fraction is None
+                                       else validation_fraction))
+    return Saved(result=result, paths=result.save(out_dir))
+
+
+def check_recordings(datasets, out_dir=None, *, vehicle_file=None, free=None, fixed=None,
+                     limits=None) -> Saved:
+    """What a fit of the recordings can identify, before it
+    (:func:`quadtune.identify.check.check`); written into ``out_dir`` (``check.json``,
+    ``check.md``) when given."""
+    from quadtune.identify.check import check
+    from quadtune.identify.defaults import DEFAULT_FREE
+
+    if out_dir is not None:
+        _out_folder(out_dir)
+    recordings = load_recordings(datasets)
+    free = list(DEFAULT_FREE if free is None else free)
+    require_fit_columns(recordings, "closed_loop", free, purpose="the check (a closed-loop fit)")
+    result = check(recordings, vehicle=_vehicle(vehicle_file), free=free, fixed=fixed,
+                   limits=limits or stand_limits())
+    return Saved(result=result, paths=result.save(out_dir) if out_dir is not None else {})
 
 
 def write_demo(vehicle_file, out_dir) -> list[Path]:
