@@ -279,6 +279,18 @@ def _cmd_check(args) -> int:
     return 0
 
 
+def _cmd_export_c(args) -> int:
+    from quadtune.app.commands import export_c_to_folder
+
+    saved = export_c_to_folder(args.fit_dir, args.out, precision=args.precision,
+                               tema_alpha=args.tema_alpha, rotational=args.rotational)
+    res = saved.result
+    print(f"stand step: {len(res.states)} states, {res.operations} operations per "
+          f"{res.dt * 1000:g} ms step ({res.precision})")
+    print(f"wrote {', '.join(str(p) for p in saved.paths.values())}")
+    return 0
+
+
 def _add_limit_args(p) -> None:
     """The stand's limits of ``plan`` and ``check``."""
     p.add_argument("--cmd-range", metavar="LO,HI",
@@ -488,6 +500,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", help="also write check.json and check.md")
     p.set_defaults(func=_cmd_check)
 
+    p = sub.add_parser("export-c", help="the fitted model's stand step as C99 for the stand's "
+                                         "microcontroller, with a host harness")
+    p.add_argument("fit_dir", metavar="FIT_DIR",
+                   help="a fit folder (quadtune fit --out) or a run folder with fit/")
+    p.add_argument("--precision", choices=("float", "double"), default="double",
+                   help="C type of the arithmetic (default %(default)s)")
+    p.add_argument("--tema-alpha", type=float, metavar="ALPHA",
+                   help="the stand's TEMA factor (default: fitted, or the recordings' [stand])")
+    p.add_argument("--rotational", default="paper", choices=("paper", "newton_euler"),
+                   help="the rigid body's form (the fit's; default %(default)s)")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="qt_stand_model.h/.c, qt_bench.c, qt_harness.c, Makefile, export.json")
+    p.set_defaults(func=_cmd_export_c)
+
     p = sub.add_parser("report", help="write the report of a tuning run folder")
     p.add_argument("run_dir", help="a folder written by quadtune tune")
     p.add_argument("--no-pdf", action="store_true", help="HTML, Markdown and JSON only")
@@ -510,7 +536,7 @@ _CLI_NAMES = {"overwrite": "--force", "out_dir": "--out"}
 """Library argument names an InputError may name, and the command-line flag the user sets."""
 
 _POSITIONAL = {"dataset": "DATASET", "file": "FILE", "in_dir": "DIR", "log": "LOG",
-               "vehicle_file": "VEHICLE",
+               "vehicle_file": "VEHICLE", "fit_dir": "FIT_DIR",
                "log_a": "LOG_A", "log_b": "LOG_B",
                "run_dir": "RUN_DIR"}
 """Positional arguments by their ``dest``, as the usage line names them."""

@@ -17,7 +17,8 @@ from quadtune.app.defaults import (DEMO_MANOEUVRE_S, DEMO_STEP_DEG, DEMO_STEP_S,
 __all__ = ["Saved", "is_flight_log", "tune_log_to_folder", "compare_logs_to_folder",
            "load_recordings", "load_vehicle_file", "require_fit_columns", "simulate_to_csv",
            "replay_to_folder", "fit_to_folder", "fit_rate_to_folder", "tune_to_folder",
-           "write_demo", "plan_to_folder", "check_recordings", "stand_limits"]
+           "write_demo", "plan_to_folder", "check_recordings", "stand_limits",
+           "export_c_to_folder", "read_fit_folder"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -324,6 +325,83 @@ def check_recordings(datasets, out_dir=None, *, vehicle_file=None, free=None, fi
     result = check(recordings, vehicle=_vehicle(vehicle_file), free=free, fixed=fixed,
                    limits=limits or stand_limits())
     return Saved(result=result, paths=result.save(out_dir) if out_dir is not None else {})
+
+
+def read_fit_folder(fit_dir, tema_alpha: float | None = None):
+    """The fitted model of a fit folder (``quadtune fit --out``, or a run folder's ``fit/``):
+    its plant with the stand's TEMA factor, the FC's recorded gains and settings, and the fit's
+    summary.
+
+    The TEMA factor is ``tema_alpha`` if given, else the fitted one, else the ``[stand]
+    tema_alpha`` of the first fitted recording's sidecar that has one.
+
+    Returns
+    -------
+    (PhysicalParams, Gains, FCConfig, dict)
+
+    Raises
+    ------
+    InputError
+        No fitted vehicle or fit summary, no FC gains, no TEMA factor to be found.
+    """
+    import json
+
+    from quadtune.model import FCConfig, Gains
+    from quadtune.data.sidecar import read_sidecar, sidecar_path
+    from quadtune.report import runfolder as rf
+
+    folder = Path(fit_dir)
+    if not (folder / Path(rf.FITTED_VEHICLE).name).is_file() and (folder / rf.FITTED_VEHICLE).is_file():
+        folder = (folder / rf.FITTED_VEHICLE).parent           # a run folder: its fit/
+    vehicle_file = folder / Path(rf.FITTED_VEHICLE).name
+    summary_file = folder / Path(rf.FIT_JSON).name
+    for path in (vehicle_file, summary_file):
+        if not path.is_file():
+            raise InputError("not a fit folder (written by quadtune fit, or a run folder's fit/): "
+                             f"{path.name} is missing", path=folder, field="FIT_DIR")
+    vehicle = load_vehicle_file(vehicle_file)
+    summary = json.loads(summary_file.read_text(encoding="utf-8"))
+    if "gains" not in vehicle.fc:
+        raise InputError("the fitted vehicle has no [fc.gains] (its recordings held none): the "
+                         "harness's FC needs them; add them to the file", path=vehicle_file,
+                         field="fc.gains")
+    gains = Gains.from_dict(vehicle.fc["gains"], path=vehicle_file, prefix="fc.gains")
+    fc = FCConfig.from_vehicle(vehicle)
+    alpha = tema_alpha
+    fitted = (summary.get("parameters") or {}).get("tema_alpha")
+    if alpha is None and fitted:
+        alpha = float(fitted["value"])
+    for rec in [] if alpha is not None else summary.get("recordings") or []:
+        for candidate in (Path(rec), folder / rec):
+            stand = read_sidecar(sidecar_path(candidate)).get("stand") or {}
+            if "tema_alpha" in stand:
+                alpha = float(stand["tema_alpha"])
+                break
+        if alpha is not None:
+            break
+    if alpha is None:
+        raise InputError("the stand's TEMA factor is neither fitted nor in a fitted recording's "
+                         "[stand] table: give --tema-alpha", path=summary_file,
+                         field="--tema-alpha")
+    params = vehicle.physical_params().replace(tema_alpha=alpha)
+    return params, gains, fc, summary
+
+
+def export_c_to_folder(fit_dir, out_dir, *, precision: str = "double",
+                       tema_alpha: float | None = None, rotational: str = "paper") -> Saved:
+    """The fitted model's stand step as C99 with a host harness
+    (:func:`quadtune.stand.export.export_stand_model`) from a fit folder
+    (:func:`read_fit_folder`) into ``out_dir``."""
+    from quadtune.stand.export import export_stand_model
+
+    _out_folder(out_dir)
+    params, gains, fc, summary = read_fit_folder(fit_dir, tema_alpha)
+    free = ", ".join(f"{n} = {p['value']:.6g}" for n, p in (summary.get("parameters") or {}).items())
+    result = export_stand_model(params, gains, fc, out_dir, precision=precision,
+                                rotational=rotational,
+                                description=f"Fitted in {Path(fit_dir)} ({free}); TEMA factor "
+                                            f"{params.tema_alpha:g}.")
+    return Saved(result=result, paths=dict(result.files))
 
 
 def write_demo(vehicle_file, out_dir) -> list[Path]:

@@ -18,7 +18,7 @@ from quadtune.data.recording import Recording
 from quadtune.data.validate import check_plausible
 from quadtune.stand.defaults import LOOP_RATE_TOLERANCE, MAX_DELAY_S
 
-__all__ = ["StandRun", "stand_run", "vehicle_of", "payload_of"]
+__all__ = ["StandRun", "stand_run", "stand_options", "vehicle_of", "payload_of"]
 
 
 def vehicle_of(rec: Recording, vehicle: Vehicle | None = None) -> Vehicle:
@@ -173,9 +173,8 @@ def stand_run(rec: Recording, vehicle: Vehicle | None = None, *, rotational: str
                          path=where, field="fc.loop_rate_hz")
     stand = rec.meta.get("stand", {})
     filtered = "tema_alpha" in stand and stand.get("thrust_columns", "TEMA-filtered") == "TEMA-filtered"
-    options = ModelOptions(rotational=rotational, loop_rate_hz=fc.loop_rate_hz,
-                           delay_steps=int(math.ceil(max_delay_s * fc.loop_rate_hz)),
-                           thrust_filter="tema" if filtered else "none", translation=False)
+    options = stand_options(fc, rotational, thrust_filter="tema" if filtered else "none",
+                            max_delay_s=max_delay_s)
     params = vehicle.physical_params(payload)
     if filtered:
         params = params.replace(tema_alpha=float(stand["tema_alpha"]))
@@ -207,6 +206,16 @@ def stand_run(rec: Recording, vehicle: Vehicle | None = None, *, rotational: str
     return StandRun(recording=rec, vehicle=vehicle, payload=payload, params=params, gains=gains,
                     fc=fc, options=options, t=rec.t - rec.t[0], setpoints=sp, angles=angles,
                     thrust=thrust, warnings=warnings)
+
+
+def stand_options(fc: FCConfig, rotational: str = "paper", *, thrust_filter: str = "tema",
+                  max_delay_s: float = MAX_DELAY_S) -> ModelOptions:
+    """The model structure of a stand recording: the FC's loop rate, a delay buffer of
+    ``max_delay_s`` [s], the stand's thrust filter, no translation (the stand holds the
+    vehicle)."""
+    return ModelOptions(rotational=rotational, loop_rate_hz=fc.loop_rate_hz,
+                        delay_steps=int(math.ceil(max_delay_s * fc.loop_rate_hz)),
+                        thrust_filter=thrust_filter, translation=False)
 
 
 def _fc_config(vehicle: Vehicle, sidecar_fc, where) -> FCConfig:
