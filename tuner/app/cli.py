@@ -131,7 +131,7 @@ def _cmd_fit(args) -> int:
     saved = fit_to_folder(args.dataset, args.out, vehicle_file=args.vehicle,
                           free=_parse_free(args.free), mode=args.mode,
                           fixed=_parse_fixed(args.fix), validation_fraction=args.validation,
-                          rotational=args.rotational)
+                          rotational=args.rotational, plan_s=args.plan)
     result = saved.result
     print(result.to_pandas().to_string(float_format=lambda v: f"{v:.6g}"))
     for w in result.warnings_:
@@ -187,7 +187,7 @@ def _cmd_tune(args) -> int:
     saved = tune_to_folder(args.dataset, args.out, vehicle_file=args.vehicle, spec=spec,
                            payload=_payload(args), free=_parse_free(args.free),
                            fixed=_parse_fixed(args.fix), do_fit=not args.no_fit,
-                           report=not args.no_report)
+                           report=not args.no_report, plan_s=args.plan)
     res = saved.result.tune
     print(f"objective ({spec.objective} of the {spec.reference}"
           f"{' and torque steps' if spec.disturbance_weight > 0 else ''}, "
@@ -453,6 +453,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--validation", type=float, metavar="FRACTION",
                    help="final fraction held out (default: the fit's, 0.25)")
     p.add_argument("--rotational", default="paper", choices=("paper", "newton_euler"))
+    p.add_argument("--plan", type=float, metavar="S",
+                   help="also write plan/: the S-second stand programme that would tighten this "
+                        "fit most")
     p.add_argument("--out", required=True, metavar="DIR")
     p.set_defaults(func=_cmd_fit)
 
@@ -470,6 +473,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_tuning_args(p)
     _add_fit_args(p, free_help=_FREE_HELP, fix_help="the fit's fixed values")
     p.add_argument("--no-fit", action="store_true", help="tune the vehicle file as it is")
+    p.add_argument("--plan", type=float, metavar="S",
+                   help="also write fit/plan/ (linked from the report): the S-second stand "
+                        "programme that would tighten the fit most")
     p.add_argument("--out", required=True, metavar="DIR")
     p.set_defaults(func=_cmd_tune)
 

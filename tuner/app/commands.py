@@ -158,22 +158,30 @@ def replay_to_folder(dataset, out_dir, *, vehicle_file=None, rotational: str = "
 
 def fit_to_folder(datasets, out_dir, *, vehicle_file=None, free=None, mode: str = "closed_loop",
                   fixed=None, validation_fraction: float | None = None,
-                  rotational: str = "paper") -> Saved:
+                  rotational: str = "paper", plan_s: float | None = None) -> Saved:
     """Fit physical parameters to recordings (:func:`quadtune.identify.fit.fit`); save.
 
     ``free`` None: :data:`quadtune.identify.fit.DEFAULT_FREE`; ``validation_fraction`` None:
-    the fit's default.
+    the fit's default; ``plan_s``: also write the stand programme of that length [s] that
+    would tighten the fit into ``out_dir/plan`` (:func:`quadtune.identify.plan.plan_for_fit`).
     """
     from quadtune.identify.fit import DEFAULT_FREE, fit
+    from quadtune.identify.plan import check_plan_duration, plan_for_fit
 
     options = {} if validation_fraction is None else {"validation_fraction": validation_fraction}
     _out_folder(out_dir)
+    if plan_s is not None:
+        check_plan_duration(plan_s)
     recordings = load_recordings(datasets)
     free = list(DEFAULT_FREE if free is None else free)
     require_fit_columns(recordings, mode, free, purpose=f"the {mode.replace('_', '-')} fit")
     result = fit(recordings, _vehicle(vehicle_file), free, mode=mode, fixed=fixed,
                  rotational=rotational, **options)
-    return Saved(result=result, paths=result.save(out_dir))
+    paths = result.save(out_dir)
+    if plan_s is not None and result.converged:
+        paths.update({f"plan_{k}": v for k, v in
+                      plan_for_fit(result, plan_s).save(Path(out_dir) / "plan").items()})
+    return Saved(result=result, paths=paths)
 
 
 def fit_rate_to_folder(log, out_dir, *, horizon_s: float | None = None) -> Saved:
@@ -192,11 +200,14 @@ def fit_rate_to_folder(log, out_dir, *, horizon_s: float | None = None) -> Saved
 
 
 def tune_to_folder(datasets, out_dir, *, vehicle_file=None, spec=None, payload=None, free=None,
-                   fixed=None, do_fit: bool = True, report: bool = True) -> Saved:
+                   fixed=None, do_fit: bool = True, report: bool = True,
+                   plan_s: float | None = None) -> Saved:
     """Fit then tune (:func:`quadtune.app.pipeline.tune_recordings`); save the run folder and,
     with ``report``, its report (:func:`quadtune.report.report.write_report`).
 
-    ``spec`` None: ``TuneSpec()``; ``free`` None: :data:`quadtune.identify.fit.DEFAULT_FREE`.
+    ``spec`` None: ``TuneSpec()``; ``free`` None: :data:`quadtune.identify.fit.DEFAULT_FREE`;
+    ``plan_s``: also the stand programme of that length [s] that would tighten the fit
+    (``fit/plan/``, linked from the report).
     """
     from quadtune.app.pipeline import tune_recordings
     from quadtune.identify.fit import DEFAULT_FREE
@@ -212,7 +223,7 @@ def tune_to_folder(datasets, out_dir, *, vehicle_file=None, spec=None, payload=N
     try:
         run = tune_recordings(recordings, vehicle=_vehicle(vehicle_file),
                               spec=spec if spec is not None else TuneSpec(), payload=payload,
-                              free=free, fixed=fixed, do_fit=do_fit)
+                              free=free, fixed=fixed, do_fit=do_fit, plan_s=plan_s)
     except NotTunedError as exc:   # keep what the fit found, then report the failure
         if exc.fit is not None:
             exc.fit.save(Path(out_dir) / "fit")

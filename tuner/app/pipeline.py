@@ -14,6 +14,7 @@ from quadtune.data.atomic import write_text
 from quadtune.data.jsonio import write_json
 from quadtune.identify.fit import DEFAULT_FREE, FitResult, fit
 from quadtune.identify.parameters import stand_runs
+from quadtune.identify.plan import PlanResult, check_plan_duration, plan_for_fit
 from quadtune.identify.summary import NO_FIT, FitQuality, fit_quality
 from quadtune.stand.run import StandRun
 from quadtune.tuning.paper_tables import step_tables
@@ -71,6 +72,9 @@ class RunResult:
         Whether the fit may stand behind flashed gains
         (:func:`quadtune.identify.summary.fit_quality`, judged once, before the tune;
         :data:`~quadtune.identify.summary.NO_FIT` without a fit).
+    plan : PlanResult or None
+        The stand programme that would tighten the fit
+        (:func:`quadtune.identify.plan.plan_for_fit`), saved into ``fit/plan/``.
     """
 
     fit: FitResult | None
@@ -78,6 +82,7 @@ class RunResult:
     params: PhysicalParams
     vehicle: Vehicle
     quality: FitQuality
+    plan: PlanResult | None = None
 
     def to_dict(self) -> dict:
         """Summary of both steps."""
@@ -108,6 +113,8 @@ class RunResult:
         paths = {}
         if self.fit is not None:
             paths.update({f"fit_{k}": v for k, v in self.fit.save(out / "fit").items()})
+        if self.plan is not None:
+            paths.update({f"plan_{k}": v for k, v in self.plan.save(out / rf.FIT_PLAN_DIR).items()})
         paths.update(self.tune.save(out))
         for check in self.tune.firmware:   # each firmware's file, as the tuning checked it
             paths.update({f"fc_{name}": p for name, p in check.file.write(out).items()})
@@ -238,7 +245,8 @@ def _with_vehicle_firmware(spec: TuneSpec, vehicle: Vehicle) -> TuneSpec:
 
 def tune_recordings(recordings, *, vehicle: Vehicle | None = None, spec: TuneSpec = TuneSpec(),
                     payload=None, free=DEFAULT_FREE, fixed=None, do_fit: bool = True,
-                    fit_result: FitResult | None = None) -> RunResult:
+                    fit_result: FitResult | None = None,
+                    plan_s: float | None = None) -> RunResult:
     """Fit the vehicle to its recordings, then tune its gains for the spec's scenarios.
 
     Parameters
@@ -256,6 +264,9 @@ def tune_recordings(recordings, *, vehicle: Vehicle | None = None, spec: TuneSpe
         False: tune the nominal vehicle file as it is.
     fit_result : FitResult, optional
         A fit of these recordings to reuse instead of fitting again.
+    plan_s : float, optional
+        Also design the stand programme of this length [s] that would tighten the fit
+        (:attr:`RunResult.plan`).
 
     Raises
     ------
@@ -266,6 +277,8 @@ def tune_recordings(recordings, *, vehicle: Vehicle | None = None, spec: TuneSpe
         The fit failed, did not converge or saw no motion
         (:attr:`quadtune.identify.summary.FitQuality.tunable`): nothing is proposed.
     """
+    if plan_s is not None:
+        check_plan_duration(plan_s)
     runs = interpret(recordings, vehicle)
     run = runs[0]
     vehicle = run.vehicle
@@ -292,4 +305,6 @@ def tune_recordings(recordings, *, vehicle: Vehicle | None = None, spec: TuneSpe
     references = (recorded_references(runs, spec.reference_window_s)
                   if spec.reference == "recorded" else [])
     result = tune(vehicle, params, current, run.fc, spec, references=references)
-    return RunResult(fit_result, result, params, vehicle, quality)
+    planned = (plan_for_fit(fit_result, plan_s)
+               if plan_s is not None and fit_result is not None else None)
+    return RunResult(fit_result, result, params, vehicle, quality, planned)

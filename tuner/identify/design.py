@@ -492,7 +492,7 @@ def _combined(infos, weights) -> Information:
     return total
 
 
-def d_optimal(cands: list, slots: int, prior: np.ndarray | None = None) -> DesignSolution:
+def d_optimal(cands: list, slots: int, prior: Information | None = None) -> DesignSolution:
     """The D-optimal choice of ``slots`` manoeuvres among ``cands`` (repetitions allowed).
 
     Parameters
@@ -500,8 +500,9 @@ def d_optimal(cands: list, slots: int, prior: np.ndarray | None = None) -> Desig
     cands : list of Candidate
     slots : int
         Manoeuvres in the programme's fitted part.
-    prior : numpy.ndarray (k, k), optional
-        Information known beforehand (scaled units), added to the programme's.
+    prior : Information, optional
+        What the lab's recordings already give (of the same parameters), added to the
+        programme's.
 
     Returns
     -------
@@ -510,11 +511,13 @@ def d_optimal(cands: list, slots: int, prior: np.ndarray | None = None) -> Desig
     infos = [c.information for c in cands]
     k = len(infos[0].names)
     n = len(infos)
-    floor = DD.RELAXATION_FLOOR * np.eye(k) if prior is None else prior
+    floor = DD.RELAXATION_FLOOR * np.eye(k)
+    a0 = floor if prior is None else floor + prior.jtj
+    m0 = floor if prior is None else floor + prior.meat
     # relaxed: max 2 log det A(w) - log det M(w), w >= 0, sum w = slots (CasADi + IPOPT)
     w = ca.SX.sym("w", n)
-    a = sum(w[i] * ca.DM(infos[i].jtj) for i in range(n)) + ca.DM(floor)
-    m = sum(w[i] * ca.DM(infos[i].meat) for i in range(n)) + ca.DM(floor)
+    a = sum(w[i] * ca.DM(infos[i].jtj) for i in range(n)) + ca.DM(a0)
+    m = sum(w[i] * ca.DM(infos[i].meat) for i in range(n)) + ca.DM(m0)
     objective = -(2 * _logdet_sym(a) - _logdet_sym(m))
     solver = ca.nlpsol("d_optimal", "ipopt", {"x": w, "f": objective, "g": ca.sum1(w)},
                        DD.IPOPT_OPTIONS)
@@ -524,8 +527,8 @@ def d_optimal(cands: list, slots: int, prior: np.ndarray | None = None) -> Desig
     relaxed = -float(sol["f"])
 
     def value(counts):
-        a_ = sum(c * i.jtj for c, i in zip(counts, infos)) + floor
-        m_ = sum(c * i.meat for c, i in zip(counts, infos)) + floor
+        a_ = sum(c * i.jtj for c, i in zip(counts, infos)) + a0
+        m_ = sum(c * i.meat for c, i in zip(counts, infos)) + m0
         sa, la = np.linalg.slogdet(a_)
         sm, lm = np.linalg.slogdet(m_)
         return 2 * la - lm if sa > 0 and sm > 0 else -math.inf

@@ -163,12 +163,14 @@ class Prediction:
                              for p in self.parameters]).set_index("parameter")
 
 
-def predict(info: Information) -> Prediction:
+def predict(info: Information, centre: dict | None = None) -> Prediction:
     """Predicted intervals, correlations and warnings of a fit with this information.
 
     Parameters
     ----------
     info : Information
+    centre : dict of str -> float, optional
+        Where the intervals are centred [SI] (e.g. a fit's values; default the nominal ones).
 
     Returns
     -------
@@ -178,8 +180,10 @@ def predict(info: Information) -> Prediction:
     cov = covariance(info)
     sd_scaled = np.sqrt(np.maximum(np.diag(cov), 0.0))
     values = info.nominal * info.scales
+    if centre:
+        values = np.array([float(centre.get(n, v)) for n, v in zip(names, values)])
     sd = sd_scaled * info.scales
-    typical = np.maximum(np.abs(info.nominal), 1.0) * info.scales
+    typical = np.where(np.abs(values) > 0, np.abs(values), info.scales)
     params = []
     for j, n in enumerate(names):
         half = D.Z95 * sd[j]

@@ -26,7 +26,7 @@ from quadtune.data.atomic import save_figure, write_text
 from quadtune.data.jsonio import write_json
 from quadtune.data.recording import Recording
 from quadtune.identify import design_defaults as DD
-from quadtune.identify.defaults import DEFAULT_FREE, VALIDATION_FRACTION
+from quadtune.identify.defaults import DEFAULT_FREE, FREE_PARAMETERS, VALIDATION_FRACTION
 from quadtune.identify.design import (AXES, Stand, StandLimits, candidates, d_optimal,
                                       sequence)
 from quadtune.identify.fit import check_free
@@ -34,7 +34,8 @@ from quadtune.identify.identifiability import Prediction, inseparable, predict
 from quadtune.identify.information import Information, run_information
 from quadtune.stand.noise import StandNoise
 
-__all__ = ["PlanResult", "plan", "analysis_names", "baseline_setpoints", "PLAN_FILES"]
+__all__ = ["PlanResult", "plan", "plan_for_fit", "check_plan_duration", "analysis_names", "baseline_setpoints",
+           "PLAN_FILES"]
 
 PLAN_FILES = {"csv": "plan.csv", "plot": "plan.png", "summary": "plan.json", "md": "plan.md"}
 """The files :meth:`PlanResult.save` writes, by kind."""
@@ -46,12 +47,14 @@ BASELINE_PROFILE = "pitch_fig16"
 def analysis_names(free, fixed=None) -> list:
     """The free parameters and the vehicle's other unknowns
     (:data:`~quadtune.identify.design_defaults.SEPARABILITY_PARAMETERS`) not fixed: what the
-    separability analysis examines."""
+    separability analysis examines, in the order of
+    :data:`~quadtune.identify.defaults.FREE_PARAMETERS` (one library per stand, whatever the
+    order of ``free``)."""
     fixed = fixed or {}
-    names = list(free)
-    names += [n for n in DD.SEPARABILITY_PARAMETERS if n not in names and n not in fixed
-              and not ("inertia_scale" in names and n in ("ixx", "iyy", "izz"))]
-    return names
+    names = set(free)
+    names |= {n for n in DD.SEPARABILITY_PARAMETERS if n not in fixed
+              and not ("inertia_scale" in names and n in ("ixx", "iyy", "izz"))}
+    return [n for n in FREE_PARAMETERS if n in names]
 
 
 def baseline_setpoints(n: int, dt: float) -> np.ndarray:
@@ -88,9 +91,9 @@ class PlanResult:
         ``"validation"``, the block the fit holds out).
     prediction : Prediction
         Predicted intervals and correlations of the fit's free parameters on the programme (the
-        fit holding out its validation block).
+        fit holding out its validation block), with the prior's recordings when there are.
     baseline : Prediction
-        The same for the paper's step sequence of the same length.
+        The same for the paper's step sequence of the same length instead.
     inseparable : list of Inseparable
         What no programme on this stand separates, with the measurement that would.
     limits : StandLimits
@@ -102,6 +105,8 @@ class PlanResult:
         The optimisation: relaxed and whole ``log det``, D-efficiency, solver status, the
         candidates' amplitudes and shares.
     warnings : list of str
+    current : Prediction or None
+        With a prior (:func:`plan_for_fit`): what its recordings alone give.
     """
 
     vehicle: str
@@ -121,6 +126,7 @@ class PlanResult:
     noise: StandNoise
     design: dict
     warnings: list = field(default_factory=list)
+    current: Prediction | None = None
 
     @property
     def improvement(self) -> dict:
@@ -158,7 +164,8 @@ class PlanResult:
                            "angle_range_deg": list(self.limits.angle_range_deg)},
                 "peaks": self.peaks, "within_limits": self.within_limits,
                 "noise": {"thrust_sd_n": self.noise.sd_n, "source": self.noise.source},
-                "design": self.design, "warnings": list(self.warnings)}
+                "design": self.design, "warnings": list(self.warnings),
+                "current": None if self.current is None else self.current.to_dict()}
 
     def plot(self, path=None):
         """Desired and predicted angles, motor commands with their limits, and the predicted
@@ -288,11 +295,22 @@ def _pct(v: float) -> str:
     return "not seen" if not math.isfinite(v) else f"{v:.3g}"
 
 
+def check_plan_duration(duration_s) -> float:
+    """``duration_s`` [s] if it is a programme's length, else an InputError naming the range
+    (:data:`~quadtune.identify.design_defaults.PLAN_MIN_DURATION_S`..``PLAN_MAX_DURATION_S``)."""
+    if isinstance(duration_s, bool) or not (isinstance(duration_s, (int, float)) and
+                                            DD.PLAN_MIN_DURATION_S <= duration_s
+                                            <= DD.PLAN_MAX_DURATION_S):
+        raise InputError(f"expected a programme of {DD.PLAN_MIN_DURATION_S:g}.."
+                         f"{DD.PLAN_MAX_DURATION_S:g} s, got {duration_s!r}", field="duration_s")
+    return float(duration_s)
+
+
 def plan(vehicle: Vehicle, duration_s: float, *, free=DEFAULT_FREE, fixed: dict | None = None,
          like: Recording | None = None, limits: StandLimits = StandLimits(),
          noise: StandNoise | None = None,
          validation_fraction: float = VALIDATION_FRACTION,
-         prior: Information | None = None) -> PlanResult:
+         prior: Information | None = None, values: dict | None = None) -> PlanResult:
     """Design an excitation programme for the stand.
 
     Parameters
@@ -316,6 +334,8 @@ def plan(vehicle: Vehicle, duration_s: float, *, free=DEFAULT_FREE, fixed: dict 
     prior : Information, optional
         Information the lab has already (its recordings, of :func:`analysis_names` of ``free``
         and ``fixed``): the programme then tightens what they leave open.
+    values : dict, optional
+        Values [SI] of free parameters to design at instead of the vehicle file's (a fit's).
 
     Returns
     -------
@@ -327,14 +347,11 @@ def plan(vehicle: Vehicle, duration_s: float, *, free=DEFAULT_FREE, fixed: dict 
         A duration outside :data:`~quadtune.identify.design_defaults.PLAN_MIN_DURATION_S`..
         ``PLAN_MAX_DURATION_S``, unknown free parameters, limits no manoeuvre fits in.
     """
-    if not (isinstance(duration_s, (int, float)) and
-            DD.PLAN_MIN_DURATION_S <= duration_s <= DD.PLAN_MAX_DURATION_S):
-        raise InputError(f"expected a duration of {DD.PLAN_MIN_DURATION_S:g}.."
-                         f"{DD.PLAN_MAX_DURATION_S:g} s, got {duration_s!r}", field="duration_s")
+    check_plan_duration(duration_s)
     names = check_free(free)
     fixed = dict(fixed or {})
     every = analysis_names(names, fixed)
-    stand = Stand(vehicle, like=like, noise=noise, fixed=fixed)
+    stand = Stand(vehicle, like=like, noise=noise, fixed={**(values or {}), **fixed})
     dt = stand.dt
     slots = int((duration_s - DD.LEAD_IN_S) // DD.CANDIDATE_S)
     held = int(round(validation_fraction * slots)) if validation_fraction > 0 else 0
@@ -358,12 +375,12 @@ def plan(vehicle: Vehicle, duration_s: float, *, free=DEFAULT_FREE, fixed: dict 
                            validation_fraction=validation_fraction)
     base_sp = baseline_setpoints(n, dt)
     base = run_information(stand.run(base_sp), every, stand.noise,
-                           validation_fraction=validation_fraction).restrict(names)
+                           validation_fraction=validation_fraction)
     union = cands[0].information
     for c in cands[1:]:
         union = union + c.information
     data = info if prior is None else info + prior
-    prediction = predict(data.restrict(names))
+    prediction = predict(data.restrict(names), values)
     groups = inseparable(union, data)
     peaks = stand.peaks(y)
     inside = stand.within(y, limits)
@@ -386,6 +403,47 @@ def plan(vehicle: Vehicle, duration_s: float, *, free=DEFAULT_FREE, fixed: dict 
                       commands=y[:, cmd_rows],
                       segments=[{"manoeuvre": m.to_dict(), "t_start_s": float(t0), "part": part}
                                 for m, t0, part in placed],
-                      prediction=prediction, baseline=predict(base), inseparable=groups,
+                      prediction=prediction,
+                      baseline=predict((base if prior is None else base + prior).restrict(names),
+                                       values),
+                      inseparable=groups,
                       limits=limits, peaks=peaks, within_limits=inside, noise=stand.noise,
                       design=design, warnings=warnings)
+
+
+def plan_for_fit(fit, duration_s: float, *, limits: StandLimits = StandLimits()) -> PlanResult:
+    """The programme that would tighten a closed-loop fit most: designed at the fitted values,
+    with the information of the fit's own recordings as prior (what they already pin is not
+    bought again).
+
+    Parameters
+    ----------
+    fit : FitResult
+        A closed-loop fit holding its recordings (``runs_``).
+    duration_s : float
+        Length of the programme [s].
+    limits : StandLimits
+
+    Returns
+    -------
+    PlanResult
+        ``prediction`` is for the fit's recordings and the programme together; ``baseline``
+        for the recordings and the paper's step sequence of the same length.
+    """
+    from quadtune.identify.information import information_of
+    from quadtune.identify.parameters import with_fixed
+    from quadtune.stand.noise import stand_noise
+
+    if not fit.runs_ or fit.mode != "closed_loop":
+        raise InputError("a plan that tightens a fit needs a closed-loop fit with its "
+                         "recordings", field="fit")
+    names = list(fit.names)
+    every = analysis_names(names, fit.fixed_)
+    values = {n: float(fit.values_[n]) for n in names}
+    runs = [with_fixed(r, values) for r in fit.runs_]
+    prior = information_of(runs, every, [stand_noise(r.recording) for r in runs])
+    result = plan(runs[0].vehicle, duration_s, free=names, fixed=fit.fixed_,
+                  like=runs[0].recording, limits=limits, prior=prior, values=values)
+    result.design["prior"] = [r.recording.name for r in runs]
+    result.current = predict(prior.restrict(names), values)
+    return result

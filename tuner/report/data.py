@@ -48,6 +48,8 @@ class RunData:
         ``step_metrics.json``'s scenarios: name -> axis -> when -> metrics [deg, %].
     fit : dict or None
         ``fit/fit.json``.
+    fit_plan : dict or None
+        ``fit/plan/plan.json``: the stand programme that would tighten the fit.
     fit_png, reference_png : bytes or None
     vehicle_state : str
         The named vehicle file now (unchanged, changed, missing): provenance only.
@@ -67,6 +69,7 @@ class RunData:
     bode: object | None = None
     step_metrics: dict = field(default_factory=dict)
     fit: dict | None = None
+    fit_plan: dict | None = None
     fit_png: bytes | None = None
     reference_png: bytes | None = None
     vehicle_state: str = "not recorded"
@@ -117,6 +120,7 @@ def load_run(run_dir) -> RunData:
     run.fit = rf.read_json(d / rf.FIT_JSON, False, run.notes, d)
     if run.fit is None:
         run.notes.append(f"{rf.FIT_JSON} is missing: the run tuned the vehicle file without a fit")
+    run.fit_plan = rf.read_json(d / rf.FIT_PLAN_JSON, False, run.notes, d)
     if (d / rf.FIT_PNG).is_file():
         run.fit_png = (d / rf.FIT_PNG).read_bytes()
     if (d / rf.REFERENCE_PNG).is_file():

@@ -24,6 +24,8 @@ def markdown_table(t: Table) -> str:
         lines.append("| " + " | ".join(map(_cell, cells)) + " |")
     if t.note:
         lines += ["", f"_{t.note}_"]
+    if t.links:
+        lines += ["", "Files: " + ", ".join(f"[{label}](../{path})" for label, path in t.links)]
     return "\n".join(lines) + "\n"
 
 

@@ -37,6 +37,8 @@ def text_table(t: Table) -> list:
             lines.append((chunk, "th" if k == 0 else ("fail" if bad else "td"), scale))
     if t.note:
         lines += [(s, "note", 1.0) for s in textwrap.wrap(t.note, PDF_CHARS_PER_LINE)]
+    if t.links:
+        lines.append(("files: " + ", ".join(path for _, path in t.links), "note", 1.0))
     lines.append(("", "td", 1.0))
     return lines
 

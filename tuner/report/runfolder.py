@@ -24,7 +24,8 @@ from quadtune.report.values import num
 
 __all__ = ["SCHEMA", "RUN_JSON", "RESULT_JSON", "GAINS_JSON", "VERDICT_JSON", "FIRMWARE_JSON",
            "STEP_METRICS_JSON", "STEPS_CSV", "BODE_CSV", "PARAMS_JSON", "REFERENCE_PNG",
-           "REFERENCE_CSV", "FIT_JSON", "FIT_PNG", "FITTED_VEHICLE", "REPORT_DIR", "FC_LABELS",
+           "REFERENCE_CSV", "FIT_JSON", "FIT_PNG", "FITTED_VEHICLE", "FIT_PLAN_DIR",
+           "FIT_PLAN_JSON", "FIT_PLAN_MD", "FIT_PLAN_CSV", "REPORT_DIR", "FC_LABELS",
            "FailedCheck", "ConstraintCheck", "FirmwareRow", "FirmwareRounding", "Verdict",
            "sha256", "read_json", "check_schema", "verdict_file", "firmware_file",
            "step_metrics_file", "read_verdict", "read_firmware"]
@@ -46,6 +47,11 @@ REFERENCE_CSV = "reference.csv"
 FIT_JSON = "fit/fit.json"
 FIT_PNG = "fit/fit.png"
 FITTED_VEHICLE = "fit/fitted_vehicle.toml"
+FIT_PLAN_DIR = "fit/plan"
+"""The stand programme that would tighten the fit (``quadtune tune --plan S``)."""
+FIT_PLAN_JSON = "fit/plan/plan.json"
+FIT_PLAN_MD = "fit/plan/plan.md"
+FIT_PLAN_CSV = "fit/plan/plan.csv"
 REPORT_DIR = "report"
 """Name of the report folder inside a run folder (it belongs to the report)."""
 

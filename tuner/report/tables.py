@@ -8,6 +8,7 @@ from pathlib import Path
 
 from quadtune.model import AXES, PARAM_UNITS
 
+from quadtune.report import runfolder as rf
 from quadtune.report.data import RunData
 from quadtune.report.values import fmt, num, slug
 
@@ -53,6 +54,8 @@ class Table:
     rows: list
     note: str = ""
     section: str = ""
+    links: tuple = ()
+    """(label, path relative to the run folder) of files the table refers to."""
 
     def cell(self, j, v) -> str:
         """Display text of value ``v`` in column ``j``."""
@@ -82,7 +85,8 @@ class Table:
 
     def to_dict(self) -> dict:
         """Title, columns, raw rows and note (for report.json)."""
-        return {"title": self.title, "columns": self.columns, "rows": self.rows, "note": self.note}
+        return {"title": self.title, "columns": self.columns, "rows": self.rows, "note": self.note,
+                "links": [list(link) for link in self.links]}
 
 
 def steps_text(run: RunData) -> str:
@@ -263,6 +267,51 @@ def _fit_tables(run: RunData) -> list:
     warnings = fit.get("warnings") or []
     tables.append(Table(key="fit_warnings", title="Fit warnings", columns=["warning"],
                         kinds=["text"], rows=[[w] for w in warnings] or [["none"]], section="fit"))
+    return tables + _plan_tables(run)
+
+
+def _plan_tables(run: RunData) -> list:
+    """The stand programme that would tighten the fit (``fit/plan/``), or how to get one."""
+    plan, fit = run.fit_plan, run.fit or {}
+    if plan is None:
+        return [Table(key="fit_plan", title="Plan that would tighten this fit", columns=["how"],
+                      kinds=["text"], section="fit", rows=[[
+                          "no plan in this run folder: 'quadtune tune ... --plan 17' designs the "
+                          "17 s stand programme that tightens the fit most (fit/plan/), or "
+                          "'quadtune plan fit/fitted_vehicle.toml --duration 17'"]])]
+    pred = (plan.get("prediction") or {}).get("parameters") or {}
+    now = ((plan.get("current") or {}).get("parameters")) or {}
+    base = ((plan.get("baseline") or {}).get("parameters")) or {}
+    fitted = fit.get("parameters") or {}
+    rows = []
+    for name, p in pred.items():
+        ci = (fitted.get(name) or {}).get("ci95") or (None, None)
+        own = (num(ci[1]) - num(ci[0])) / 2 if None not in ci else None
+        half = {k: 1.96 * num((d.get(name) or {}).get("stderr")) for k, d in
+                (("now", now), ("plan", pred), ("paper", base))}
+        rows.append([name, _PARAM_UNITS.get(name, ""), own, half["now"], half["plan"],
+                     half["now"] / half["plan"] if half["plan"] else None, half["paper"]])
+    duration = num(plan.get("duration_s"))
+    segments = plan.get("segments") or []
+    what = ", ".join(dict.fromkeys((s.get("manoeuvre") or {}).get("label", "?")
+                                   for s in segments if s.get("part") == "fit"))
+    tables = [Table(
+        key="fit_plan", title=f"Plan that would tighten this fit ({fmt(duration)} s on the stand)",
+        columns=["parameter", "unit", "fit's +-95 %", "predicted now +-95 %",
+                 "with the plan +-95 %", "narrower", "with the paper's steps +-95 %"],
+        kinds=["text", "text"] + ["num"] * 5, rows=rows, section="fit",
+        note=(f"The programme {what} (plan.csv, in the recording format's setpoint columns) "
+              "added to these recordings; predicted from the model's sensitivities and the "
+              "stand's noise, at the fitted values. The fit's own intervals are calibrated wider "
+              "and include model error."),
+        links=(("plan.md", rf.FIT_PLAN_MD), ("plan.csv", rf.FIT_PLAN_CSV)))]
+    groups = plan.get("inseparable") or []
+    if groups:
+        tables.append(Table(key="fit_inseparable", title="What no programme on this stand "
+                            "separates", columns=["parameters", "why, and the measurement that "
+                                                  "separates them"], kinds=["text", "text"],
+                            rows=[[" and ".join(g.get("parameters") or []), g.get("sentence", "")]
+                                  for g in groups], section="fit"))
     return tables
 
 
