@@ -249,3 +249,28 @@ def test_cli_plan_and_check(tmp_path, capsys):
     assert "weak:" in capsys.readouterr().out
     assert (tmp_path / "c" / "check.json").is_file()
     assert main(["check", str(tmp_path / "missing.csv")]) == 2
+
+
+@pytest.mark.slow
+def test_the_report_of_a_fit_links_the_plan_that_tightens_it(tmp_path):
+    import dataclasses
+
+    from quadtune.app.pipeline import tune_recordings
+    from quadtune.report.report import write_report
+    from quadtune.tuning.tune import TuneSpec
+
+    spec = dataclasses.replace(TuneSpec(), de_baseline=False, multistart=0)
+    run = tune_recordings([GEN / "paper_pitch_fig16.csv", GEN / "paper_ident_chirp.csv"],
+                          spec=spec, plan_s=9.0)
+    # designed with the fit's recordings as prior: the plan only narrows their intervals
+    for p in run.plan.prediction.parameters:
+        assert p.stderr <= run.plan.current.parameter(p.name).stderr * (1 + 1e-9)
+    run.save(tmp_path)
+    paths = write_report(tmp_path)
+    md, html = paths["md"].read_text(), paths["html"].read_text()
+    tables = json.loads(paths["json"].read_text())["tables"]
+    assert set(r[0] for r in tables["fit_plan"]["rows"]) == set(run.fit.names)
+    for target in ("fit/plan/plan.md", "fit/plan/plan.csv"):
+        assert (tmp_path / target).is_file()
+        assert f"](../{target})" in md and f'href="../{target}"' in html
+    assert "fit_inseparable" in tables

@@ -88,8 +88,10 @@ def test_html_is_self_contained(report, run_dir):
     assert embedded == sorted((run_dir / REPORT_DIR / f"{n}.png").read_bytes() for n in FIGURES)
     text = DATA_URI.sub('src=""', html)  # base64 may spell anything
     assert "http" not in text.lower()
-    for ref in re.findall(r'(?:src|href)\s*=\s*"([^"]*)"', text):
-        assert ref == "" or ref.startswith("#"), ref
+    for ref in re.findall(r'(?:src|href)\s*=\s*"([^"]*)"', text):   # anchors, or files of the run
+        assert ref == "" or ref.startswith("#") or (
+            (run_dir / REPORT_DIR / ref).resolve().is_relative_to(run_dir.resolve())
+            and (run_dir / REPORT_DIR / ref).is_file()), ref
     assert "<link" not in text and "@import" not in text and "url(" not in text
     assert "<style>" in text
 
