@@ -63,7 +63,8 @@ def main(argv=None):
     for seed in range(args.seeds):
         for label, profile in programmes.items():
             rec = emulate(vehicle, profile, seed=100 + seed)
-            rec = Recording(rec.data, dict(rec.meta, vehicle={"file": str(path), "layout": "paper"}))
+            rec = Recording(rec.data, dict(rec.meta, vehicle={"file": str(path),
+                                                              "layout": "paper"}))
             truth = rec.meta["truth"]["params"]
             cmd = rec.data[[f"cmd_{i}" for i in range(1, 5)]].to_numpy()
             ang = rec.data[["roll", "pitch", "yaw"]].abs().max()

@@ -88,15 +88,16 @@ def test_predicted_meat_matches_the_scores_scatter(stand):
     loop = ClosedLoop(run.options)
     step = loop.noise_step()
     w = ca.MX.sym("w", 4, n)
-    _, y = step.mapaccum(n)(data.x0, data.setpoints, data.p_nom + data.dmat @ (theta - data.theta_nom),
-                            data.gains, data.fc, w)
+    p_at = data.p_nom + data.dmat @ (theta - data.theta_nom)
+    _, y = step.mapaccum(n)(data.x0, data.setpoints, p_at, data.gains, data.fc, w)
     rows = [0, 1, 2, 9, 10, 11, 12]
     roll = ca.Function("roll", [w], [y[rows, :]])
     y0 = np.asarray(roll(np.zeros((4, n))))
     rng = np.random.default_rng(3)
     scores = []
     for _ in range(60):
-        r = (data.weight * (np.asarray(roll(rng.normal(0, noise.sd_n, (4, n)))) - y0)).ravel(order="F")
+        y_w = np.asarray(roll(rng.normal(0, noise.sd_n, (4, n))))
+        r = (data.weight * (y_w - y0)).ravel(order="F")
         scores.append(jac.T @ r)
     scores = np.array(scores)
     empirical = scores.T @ scores / len(scores)

@@ -17,6 +17,8 @@ from pathlib import Path
 
 from quadtune.model import InputError, NumericalError, Payload, QuadtuneError
 
+from quadtune.app.cli_args import FREE_HELP, add_fit_args, parse_fixed, parse_free
+from quadtune.app.cli_stand import add_stand_commands
 from quadtune.app.defaults import SIMULATE_DURATION_S
 
 __all__ = ["main", "build_parser"]
@@ -107,30 +109,12 @@ def _cmd_replay(args) -> int:
     return 0
 
 
-def _parse_fixed(items) -> dict:
-    out = {}
-    for item in items or ():
-        key, sep, value = item.partition("=")
-        try:
-            out[key.strip()] = float(value)
-        except ValueError:
-            sep = ""
-        if not sep:
-            raise InputError(f"expected NAME=VALUE (SI units), got '{item}'", field="--fix")
-    return out
-
-
-def _parse_free(text):
-    """``--free``: the names, or None for the fit's default."""
-    return None if text is None else [n.strip() for n in text.split(",") if n.strip()]
-
-
 def _cmd_fit(args) -> int:
     from quadtune.app.commands import fit_to_folder
 
     saved = fit_to_folder(args.dataset, args.out, vehicle_file=args.vehicle,
-                          free=_parse_free(args.free), mode=args.mode,
-                          fixed=_parse_fixed(args.fix), validation_fraction=args.validation,
+                          free=parse_free(args.free), mode=args.mode,
+                          fixed=parse_fixed(args.fix), validation_fraction=args.validation,
                           rotational=args.rotational, plan_s=args.plan)
     result = saved.result
     print(result.to_pandas().to_string(float_format=lambda v: f"{v:.6g}"))
@@ -185,8 +169,8 @@ def _cmd_tune(args) -> int:
 
     spec = _spec_arg(args)
     saved = tune_to_folder(args.dataset, args.out, vehicle_file=args.vehicle, spec=spec,
-                           payload=_payload(args), free=_parse_free(args.free),
-                           fixed=_parse_fixed(args.fix), do_fit=not args.no_fit,
+                           payload=_payload(args), free=parse_free(args.free),
+                           fixed=parse_fixed(args.fix), do_fit=not args.no_fit,
                            report=not args.no_report, plan_s=args.plan)
     res = saved.result.tune
     print(f"objective ({spec.objective} of the {spec.reference}"
@@ -219,84 +203,6 @@ def _cmd_tune(args) -> int:
         print("quadtune tune: no safe improvement; the current gains are proposed", file=sys.stderr)
         return 3
     return 0
-
-
-def _floats(text, flag: str, count) -> tuple | None:
-    """``A,B,...`` as floats (``count``: the numbers allowed), or None for None."""
-    if text is None:
-        return None
-    try:
-        values = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        values = ()
-    if len(values) not in count:
-        raise InputError(f"expected {' or '.join(str(c) for c in count)} comma-separated "
-                         f"numbers, got '{text}'", field=flag)
-    return values
-
-
-def _limits(args):
-    from quadtune.app.commands import stand_limits
-
-    return stand_limits(_floats(args.cmd_range, "--cmd-range", (2,)),
-                        _floats(args.angle_range, "--angle-range", (1, 3)))
-
-
-def _cmd_plan(args) -> int:
-    from quadtune.app.commands import plan_to_folder
-
-    saved = plan_to_folder(args.vehicle_file, args.out, args.duration, free=_parse_free(args.free),
-                           fixed=_parse_fixed(args.fix), like=args.like, limits=_limits(args),
-                           validation_fraction=args.validation)
-    res = saved.result
-    for seg in res.segments:
-        m = seg["manoeuvre"]
-        print(f"{seg['t_start_s']:6.2f} s  {m['label']:32s} "
-              + ", ".join(f"{a:5.2f}" for a in m["amplitude_deg"]) + f" deg  ({seg['part']})")
-    table = res.prediction.to_pandas()
-    table["paper_steps_relative_pct"] = [res.baseline.parameter(n).relative_pct
-                                         for n in res.prediction.names]
-    print(table.to_string(float_format=lambda v: f"{v:.4g}"))
-    for w in res.warnings + res.prediction.warnings:
-        print(f"warning: {w}", file=sys.stderr)
-    for g in res.inseparable:
-        print(f"stand: {g.sentence()}")
-    print(f"wrote {', '.join(str(p) for p in saved.paths.values())}")
-    return 0 if res.within_limits else 3
-
-
-def _cmd_check(args) -> int:
-    from quadtune.app.commands import check_recordings
-
-    saved = check_recordings(args.dataset, args.out, vehicle_file=args.vehicle,
-                             free=_parse_free(args.free), fixed=_parse_fixed(args.fix),
-                             limits=_limits(args))
-    print(saved.result.to_pandas().to_string(float_format=lambda v: f"{v:.4g}"))
-    for line in saved.result.lines():
-        print(line)
-    if saved.paths:
-        print(f"wrote {', '.join(str(p) for p in saved.paths.values())}")
-    return 0
-
-
-def _cmd_export_c(args) -> int:
-    from quadtune.app.commands import export_c_to_folder
-
-    saved = export_c_to_folder(args.fit_dir, args.out, precision=args.precision,
-                               tema_alpha=args.tema_alpha, rotational=args.rotational)
-    res = saved.result
-    print(f"stand step: {len(res.states)} states, {res.operations} operations per "
-          f"{res.dt * 1000:g} ms step ({res.precision})")
-    print(f"wrote {', '.join(str(p) for p in saved.paths.values())}")
-    return 0
-
-
-def _add_limit_args(p) -> None:
-    """The stand's limits of ``plan`` and ``check``."""
-    p.add_argument("--cmd-range", metavar="LO,HI",
-                   help="motor commands the manoeuvres stay within, 0..1 (default 0.05,0.95)")
-    p.add_argument("--angle-range", metavar="DEG[,DEG,DEG]",
-                   help="largest |roll|, |pitch|, |yaw| of the stand [deg] (default 20)")
 
 
 def _cmd_report(args) -> int:
@@ -368,17 +274,6 @@ def _add_tuning_args(p) -> None:
 
 _PAPER_VEHICLE = "datasets/vehicles/paper_x.toml"   # the paper's quadcopter, in the repository
 
-_FREE_HELP = ("comma-separated: ixx, iyy, izz, inertia_scale, c_m, tau_motor, delay, tema_alpha, "
-             "gain_1..4, offset_1..4 (default: ixx,iyy,izz,tau_motor,delay)")
-
-
-def _add_fit_args(p, *, free_help: str, fix_help: str) -> None:
-    """The options of ``fit`` and ``tune``: nominal vehicle, free and fixed parameters."""
-    p.add_argument("--vehicle", help="nominal vehicle TOML (default: the sidecar's)")
-    p.add_argument("--free", help=free_help)
-    p.add_argument("--fix", action="append", metavar="NAME=VALUE", help=fix_help)
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``quadtune`` command."""
     parser = argparse.ArgumentParser(
@@ -447,7 +342,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("fit", help="fit physical parameters to recordings")
     p.add_argument("dataset", nargs="+", help="recordings of one vehicle")
-    _add_fit_args(p, free_help=_FREE_HELP,
+    add_fit_args(p, free_help=FREE_HELP,
                   fix_help="set a parameter that is not free, e.g. c_m=0.0145 (repeatable)")
     p.add_argument("--mode", default="closed_loop", choices=("closed_loop", "open_loop"))
     p.add_argument("--validation", type=float, metavar="FRACTION",
@@ -471,7 +366,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "are the current gains), or one Betaflight flight log (.bbl/.bfl, or its "
                    "converted recording): its rate gains tuned from the log alone")
     _add_tuning_args(p)
-    _add_fit_args(p, free_help=_FREE_HELP, fix_help="the fit's fixed values")
+    add_fit_args(p, free_help=FREE_HELP, fix_help="the fit's fixed values")
     p.add_argument("--no-fit", action="store_true", help="tune the vehicle file as it is")
     p.add_argument("--plan", type=float, metavar="S",
                    help="also write fit/plan/ (linked from the report): the S-second stand "
@@ -479,46 +374,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="DIR")
     p.set_defaults(func=_cmd_tune)
 
-    p = sub.add_parser("plan", help="design an excitation programme for the stand (optimal "
-                                     "experiment design)")
-    p.add_argument("vehicle_file", metavar="VEHICLE",
-                   help="vehicle TOML file (its [fc] gains fly)")
-    p.add_argument("--duration", type=float, required=True, metavar="S",
-                   help="length of the programme [s] (the paper's step sequence: 17)")
-    p.add_argument("--free", help=_FREE_HELP)
-    p.add_argument("--fix", action="append", metavar="NAME=VALUE",
-                   help="a value the fit will hold, e.g. c_m=0.0145 from a torque cell "
-                        "(repeatable)")
-    p.add_argument("--like", metavar="RECORDING",
-                   help="a recording of this stand: its FC gains, settings and [stand] are used")
-    _add_limit_args(p)
-    p.add_argument("--validation", type=float, metavar="FRACTION",
-                   help="share the fit will hold out (default: the fit's, 0.25)")
-    p.add_argument("--out", required=True, metavar="DIR",
-                   help="plan.csv, plan.png, plan.json, plan.md")
-    p.set_defaults(func=_cmd_plan)
-
-    p = sub.add_parser("check", help="before a fit: what recordings can identify, and the "
-                                      "manoeuvre to add")
-    p.add_argument("dataset", nargs="+", metavar="RECORDING", help="recordings of one vehicle")
-    _add_fit_args(p, free_help=_FREE_HELP, fix_help="a value the fit will hold (repeatable)")
-    _add_limit_args(p)
-    p.add_argument("--out", metavar="DIR", help="also write check.json and check.md")
-    p.set_defaults(func=_cmd_check)
-
-    p = sub.add_parser("export-c", help="the fitted model's stand step as C99 for the stand's "
-                                         "microcontroller, with a host harness")
-    p.add_argument("fit_dir", metavar="FIT_DIR",
-                   help="a fit folder (quadtune fit --out) or a run folder with fit/")
-    p.add_argument("--precision", choices=("float", "double"), default="double",
-                   help="C type of the arithmetic (default %(default)s)")
-    p.add_argument("--tema-alpha", type=float, metavar="ALPHA",
-                   help="the stand's TEMA factor (default: fitted, or the recordings' [stand])")
-    p.add_argument("--rotational", default="paper", choices=("paper", "newton_euler"),
-                   help="the rigid body's form (the fit's; default %(default)s)")
-    p.add_argument("--out", required=True, metavar="DIR",
-                   help="qt_stand_model.h/.c, qt_bench.c, qt_harness.c, Makefile, export.json")
-    p.set_defaults(func=_cmd_export_c)
+    add_stand_commands(sub)
 
     p = sub.add_parser("report", help="write the report of a tuning run folder")
     p.add_argument("run_dir", help="a folder written by quadtune tune")

@@ -362,9 +362,10 @@ def read_fit_folder(fit_dir, tema_alpha: float | None = None):
     from quadtune.report import runfolder as rf
 
     folder = Path(fit_dir)
-    if not (folder / Path(rf.FITTED_VEHICLE).name).is_file() and (folder / rf.FITTED_VEHICLE).is_file():
+    name = Path(rf.FITTED_VEHICLE).name
+    if not (folder / name).is_file() and (folder / rf.FITTED_VEHICLE).is_file():
         folder = (folder / rf.FITTED_VEHICLE).parent           # a run folder: its fit/
-    vehicle_file = folder / Path(rf.FITTED_VEHICLE).name
+    vehicle_file = folder / name
     summary_file = folder / Path(rf.FIT_JSON).name
     for path in (vehicle_file, summary_file):
         if not path.is_file():
@@ -407,7 +408,8 @@ def export_c_to_folder(fit_dir, out_dir, *, precision: str = "double",
 
     _out_folder(out_dir)
     params, gains, fc, summary = read_fit_folder(fit_dir, tema_alpha)
-    free = ", ".join(f"{n} = {p['value']:.6g}" for n, p in (summary.get("parameters") or {}).items())
+    free = ", ".join(f"{n} = {p['value']:.6g}"
+                     for n, p in (summary.get("parameters") or {}).items())
     result = export_stand_model(params, gains, fc, out_dir, precision=precision,
                                 rotational=rotational,
                                 description=f"Fitted in {Path(fit_dir)} ({free}); TEMA factor "

@@ -42,6 +42,7 @@ from quadtune.data.recording import Recording
 from quadtune.identify import design_defaults as DD
 from quadtune.identify.information import Information, run_information
 from quadtune.identify.parameters import with_fixed
+from quadtune.stand.emulator import steps_profile
 from quadtune.stand.noise import StandNoise, stand_noise
 from quadtune.stand.run import StandRun, stand_run
 
@@ -79,17 +80,6 @@ class StandLimits:
                              f"{self.angle_range_deg!r}", field="angle_range_deg")
         object.__setattr__(self, "cmd_range", (lo, hi))
         object.__setattr__(self, "angle_range_deg", angles)
-
-
-def _edges(t, levels, ramp=DD.RAMP_S):
-    """Piecewise-constant ``levels = [(t_start, value), ...]`` joined by raised-cosine ramps."""
-    out = np.zeros_like(t)
-    prev = 0.0
-    for t0, value in levels:
-        s = np.clip((t - t0) / ramp, 0.0, 1.0)
-        out += (value - prev) * (0.5 - 0.5 * np.cos(np.pi * s))
-        prev = value
-    return out
 
 
 def _multisine(t, band, t0, t1):
@@ -150,10 +140,10 @@ class Manoeuvre:
         t = np.asarray(t, float)
         start = DD.RAMP_S
         if self.kind == "doublet":
-            shape = _edges(t, [(start, 1.0), (start + self.hold_s, -1.0),
-                               (start + 2 * self.hold_s, 0.0)])
+            shape = steps_profile(t, [(start, 1.0), (start + self.hold_s, -1.0),
+                                      (start + 2 * self.hold_s, 0.0)], DD.RAMP_S)
         elif self.kind == "pulse":
-            shape = _edges(t, [(start, 1.0), (start + self.hold_s, 0.0)])
+            shape = steps_profile(t, [(start, 1.0), (start + self.hold_s, 0.0)], DD.RAMP_S)
         elif self.kind == "multisine":
             shape = _multisine(t, self.band_hz, start, self.duration_s - DD.SETTLE_S)
         else:

@@ -103,7 +103,8 @@ class Information:
         sub = np.ix_(idx, idx)
         return Information(names=tuple(names), scales=self.scales[idx],
                            nominal=self.nominal[idx], at=self.at[idx], jtj=self.jtj[sub],
-                           meat=self.meat[sub], residuals=self.residuals, duration_s=self.duration_s)
+                           meat=self.meat[sub], residuals=self.residuals,
+                           duration_s=self.duration_s)
 
     def covariance(self) -> np.ndarray:
         """``B M B``: covariance of the estimates (scaled ``theta``)."""

@@ -34,8 +34,8 @@ from quadtune.identify.identifiability import Prediction, inseparable, predict
 from quadtune.identify.information import Information, run_information
 from quadtune.stand.noise import StandNoise
 
-__all__ = ["PlanResult", "plan", "plan_for_fit", "check_plan_duration", "analysis_names", "baseline_setpoints",
-           "PLAN_FILES"]
+__all__ = ["PlanResult", "plan", "plan_for_fit", "check_plan_duration", "analysis_names",
+           "baseline_setpoints", "PLAN_FILES"]
 
 PLAN_FILES = {"csv": "plan.csv", "plot": "plan.png", "summary": "plan.json", "md": "plan.md"}
 """The files :meth:`PlanResult.save` writes, by kind."""
@@ -242,11 +242,13 @@ class PlanResult:
         for seg in self.segments:
             m = seg["manoeuvre"]
             lines.append(f"| {seg['t_start_s']:.2f} | {m['label']} | "
-                         + ", ".join(f"{a:.2f}" for a in m["amplitude_deg"]) + f" | {seg['part']} |")
+                         + ", ".join(f"{a:.2f}" for a in m["amplitude_deg"])
+                         + f" | {seg['part']} |")
         lines += ["", "## Predicted 95 % intervals of the closed-loop fit", "",
                   f"Stand noise {1000 * self.noise.sd_n:.3g} mN per motor ({self.noise.source}). "
                   "The fit's own intervals are calibrated to be wider (CLOSED_LOOP_SE_FACTOR).",
-                  "", "| parameter | unit | nominal | +-95 % | +-% | paper's steps +-% | narrower |",
+                  "", "| parameter | unit | nominal | +-95 % | +-% | paper's steps +-% "
+                  "| narrower |",
                   "|---|---|---:|---:|---:|---:|---:|"]
         for p in self.prediction.parameters:
             b = self.baseline.parameter(p.name)
@@ -274,7 +276,8 @@ class PlanResult:
             lines += [f"- {w}" for w in self.warnings + self.prediction.warnings]
         d = self.design
         lines += ["", "## Design", "",
-                  f"D-optimal shares of {d['candidates']} manoeuvres (IPOPT: {d['solver']['ipopt']}, "
+                  f"D-optimal shares of {d['candidates']} manoeuvres (IPOPT: "
+                  f"{d['solver']['ipopt']}, "
                   f"{d['solver']['iterations']} iterations), then whole manoeuvres by exchange: "
                   f"D-efficiency {d['efficiency']:.3f} of the relaxed optimum."]
         return "\n".join(lines) + "\n"

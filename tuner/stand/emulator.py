@@ -31,7 +31,7 @@ from quadtune.stand.defaults import (EMULATOR_ADC_BITS, EMULATOR_CELL_IMBALANCE,
                                      TRUTH_INERTIA_SCALE, TRUTH_TAU_MOTOR_S)
 
 __all__ = ["DATASETS", "PAYLOAD_100G", "PROFILES", "Profile", "StandSettings", "TruthChanges",
-           "emulate", "generate_datasets", "setpoint_profile", "table_profile"]
+           "emulate", "generate_datasets", "setpoint_profile", "steps_profile", "table_profile"]
 
 
 @dataclass(frozen=True)
@@ -94,8 +94,9 @@ class TruthChanges:
             delay=self.delay, c_m=params.c_m if self.c_m is None else self.c_m)
 
 
-def _steps_profile(t, levels, ramp=0.4):
-    """Piecewise-constant levels [(t_start, value), ...] joined by raised-cosine ramps."""
+def steps_profile(t, levels, ramp: float = 0.4) -> np.ndarray:
+    """Piecewise-constant ``levels = [(t_start [s], value), ...]`` from 0, joined by
+    raised-cosine ramps of ``ramp`` [s], at the times ``t`` [s] (values in any unit)."""
     out = np.zeros_like(t)
     prev = 0.0
     for t0, value in levels:
@@ -141,12 +142,12 @@ def _ident_chirps(t):
 
 PROFILES = {
     "pitch_fig16": Profile(duration_s=17.0,
-                           angles=lambda t: {"pitch": _steps_profile(t, _FIG16)}),
+                           angles=lambda t: {"pitch": steps_profile(t, _FIG16)}),
     "pitch_fig19": Profile(duration_s=17.0,
-                           angles=lambda t: {"pitch": _steps_profile(t, _FIG19)}),
-    "roll_fig16": Profile(duration_s=17.0, angles=lambda t: {"roll": _steps_profile(t, _FIG16)}),
+                           angles=lambda t: {"pitch": steps_profile(t, _FIG19)}),
+    "roll_fig16": Profile(duration_s=17.0, angles=lambda t: {"roll": steps_profile(t, _FIG16)}),
     "yaw_steps": Profile(duration_s=12.0, angles=lambda t: {
-        "yaw": _steps_profile(t, [(1.5, 2.0), (5.0, -1.5), (8.5, 0.0)], 0.8)}),
+        "yaw": steps_profile(t, [(1.5, 2.0), (5.0, -1.5), (8.5, 0.0)], 0.8)}),
     "ident_chirp": Profile(duration_s=20.0, angles=_ident_chirps),
     "ident_chirp_60s": Profile(duration_s=60.0, angles=_ident_chirps),
 }
