@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import glob
-import json
 import os
 import statistics
 import subprocess
@@ -63,7 +62,9 @@ def main(argv=None):
            "cli_status": proc.returncode}
     out["targets"] = {"warm_under_5s": out["seconds"]["check_warm_median"] < 5.0,
                       "same_weak_parameters": sorted(result.weak) == flagged}
-    print(json.dumps(out, indent=2))
+    from quadtune.data.jsonio import dumps_json
+
+    print(dumps_json(out))
     return 0
 
 

@@ -70,7 +70,9 @@ def main(argv=None):
                                        for p in ("float", "double")}
     out["real_time_share_at_loop_rate"] = {p: out["us_per_step"][p] * 1e-6 * fc.loop_rate_hz
                                            for p in ("float", "double")}
-    print(json.dumps(out, indent=2))
+    from quadtune.data.jsonio import dumps_json
+
+    print(dumps_json(out))
     return 0
 
 

@@ -18,7 +18,6 @@ cached).
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import sys
 import time
@@ -118,7 +117,9 @@ def main(argv=None):
     ratios = out["c_m_truth"]["ratio_paper_over_plan"]
     out["targets"] = {"every_interval_2x_narrower": all(r >= 2.0 for r in ratios.values()),
                       "inside_limits": all(out["inside_limits"].values())}
-    print(json.dumps(out, indent=2))
+    from quadtune.data.jsonio import dumps_json
+
+    print(dumps_json(out))
     return 0
 
 

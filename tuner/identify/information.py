@@ -17,8 +17,10 @@ computed from the model before any recording: ``J`` by the fit's own chunk funct
 sensitivities), ``U`` by one adjoint sweep back through the closed loop with the noise as an
 input (:meth:`quadtune.model.ClosedLoop.noise_step`), one seed per free parameter. Its inverse
 ``A M^-1 A`` (``A = J^T J``) is the Fisher information of the fit as it is done: output error
-with the stand's noise propagated, not the white-noise ``J^T J / sigma^2``, which would call
-``tau_motor`` and ``delay`` independent where the estimates scatter with correlation -0.94.
+with the stand's noise propagated. On emulated chirps it predicts the estimates' spread within
+the sampling error of 10 seeds, where ``(J^T J)^-1`` with the fit's residual scales (errors of
+0.1 deg and 0.02 N, independent per sample) is 10-13 times too wide
+(``benchmarks/information.py``).
 """
 
 from __future__ import annotations
