@@ -18,8 +18,9 @@ from quadtune.model import ClosedLoop, ModelOptions, load_vehicle
 from quadtune.app.cli import main
 from quadtune.data.recording import load_recording
 from quadtune.identify.check import check
-from quadtune.identify.design import (Manoeuvre, Stand, StandLimits, candidates, d_optimal,
+from quadtune.identify.design import (Manoeuvre, Stand, StandLimits, d_optimal,
                                       largest_amplitude, log_det)
+from quadtune.identify.library import candidates
 from quadtune.identify.fit import ClosedLoopProblem, closed_loop_data, fit, start_theta
 from quadtune.identify.identifiability import inseparable, predict
 from quadtune.identify.information import run_information

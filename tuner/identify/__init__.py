@@ -16,6 +16,7 @@ Experiment design (before a fit: what a programme or a set of recordings will id
   the stand cannot separate
 - :mod:`~quadtune.identify.design` -- the family of manoeuvres, their amplitudes, D-optimal
   shares
+- :mod:`~quadtune.identify.library` -- a stand's candidate library, cached
 - :mod:`~quadtune.identify.plan` -- ``quadtune plan``: :class:`PlanResult`
 - :mod:`~quadtune.identify.check` -- ``quadtune check``: :class:`CheckResult`
 - :mod:`~quadtune.identify.design_defaults` -- their named defaults

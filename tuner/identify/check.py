@@ -22,7 +22,8 @@ from quadtune.data.atomic import write_text
 from quadtune.data.jsonio import write_json
 from quadtune.identify import design_defaults as DD
 from quadtune.identify.defaults import DEFAULT_FREE, VALIDATION_FRACTION
-from quadtune.identify.design import Stand, StandLimits, candidates
+from quadtune.identify.design import Stand, StandLimits
+from quadtune.identify.library import candidates
 from quadtune.identify.fit import check_free
 from quadtune.identify.identifiability import Prediction, inseparable, predict
 from quadtune.identify.information import Information, run_information

@@ -27,8 +27,8 @@ from quadtune.data.jsonio import write_json
 from quadtune.data.recording import Recording
 from quadtune.identify import design_defaults as DD
 from quadtune.identify.defaults import DEFAULT_FREE, FREE_PARAMETERS, VALIDATION_FRACTION
-from quadtune.identify.design import (AXES, Stand, StandLimits, candidates, d_optimal,
-                                      sequence)
+from quadtune.identify.design import AXES, Stand, StandLimits, d_optimal, sequence
+from quadtune.identify.library import candidates
 from quadtune.identify.fit import check_free
 from quadtune.identify.identifiability import Prediction, inseparable, predict
 from quadtune.identify.information import Information, run_information
