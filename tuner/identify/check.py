@@ -69,7 +69,7 @@ class Suggestion:
                 "weak_pairs_after": list(self.weak_pairs_after), "narrower": dict(self.narrower)}
 
 
-@dataclass(kw_only=True)
+@dataclass(frozen=True, kw_only=True)
 class CheckResult:
     """What a set of recordings can identify, predicted before a fit.
 

@@ -37,6 +37,9 @@ __all__ = ["ParameterPrediction", "Prediction", "predict", "covariance", "Measur
 _UNSEEN = 1e-12
 """Eigenvalue of the column-normalised ``J^T J`` (largest 1) below which a direction is not seen
 at all (round-off of a zero column)."""
+_UNSEEN_COLUMN = 1e-8
+"""Sensitivity norm, relative to the largest parameter's (all scaled to their nominal values),
+below which a parameter is not seen at all: the round-off of a zero column."""
 
 
 def parameter_unit(name: str) -> str:
@@ -46,26 +49,33 @@ def parameter_unit(name: str) -> str:
 
 def covariance(info: Information) -> np.ndarray:
     """The covariance of the estimates (scaled), ``inf`` on the diagonal for a parameter the data
-    do not see at all (a direction without information; the fit would leave it where it
-    started)."""
-    a = info.jtj
+    do not see at all (no sensitivity, or a combination without information: the fit would
+    leave it where it started).
+
+    The sandwich ``B M B`` is formed on the column-normalised information (each parameter's
+    sensitivity scaled to 1), so that a parameter seen only a little gets the wide interval it
+    has, not the zero of a pseudo-inverse's cut-off.
+    """
+    a, m = info.jtj, info.meat
     k = a.shape[0]
     d = np.sqrt(np.maximum(np.diag(a), 0.0))
-    seen = d > 0
     cov = np.full((k, k), np.nan)
     np.fill_diagonal(cov, np.inf)
-    if not seen.any():
-        return cov
+    seen = d > _UNSEEN_COLUMN * max(float(d.max()), D.TINY)
     idx = np.nonzero(seen)[0]
-    an = a[np.ix_(idx, idx)] / np.outer(d[idx], d[idx])
-    ev, vec = np.linalg.eigh(an)
-    blind = np.zeros(k, bool)
-    for e, v in zip(ev, vec.T):
-        if e < _UNSEEN * ev[-1]:
-            blind[idx[np.abs(v) > D.NULL_INVOLVEMENT]] = True
-    full = info.covariance()
-    keep = seen & ~blind
-    cov[np.ix_(keep, keep)] = full[np.ix_(keep, keep)]
+    if idx.size:
+        an = a[np.ix_(idx, idx)] / np.outer(d[idx], d[idx])
+        ev, vec = np.linalg.eigh(an)
+        for e, v in zip(ev, vec.T):
+            if e < _UNSEEN * ev[-1]:
+                seen[idx[np.abs(v) > D.NULL_INVOLVEMENT]] = False
+    keep = np.nonzero(seen)[0]
+    if keep.size:
+        dk = d[keep]
+        an = a[np.ix_(keep, keep)] / np.outer(dk, dk)
+        mn = m[np.ix_(keep, keep)] / np.outer(dk, dk)
+        inv = np.linalg.inv(an)
+        cov[np.ix_(keep, keep)] = (inv @ mn @ inv) / np.outer(dk, dk)
     return cov
 
 

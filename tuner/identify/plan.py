@@ -13,6 +13,7 @@ recording format's setpoint columns), ``plan.png``, ``plan.json`` and ``plan.md`
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -68,7 +69,7 @@ def baseline_setpoints(n: int, dt: float) -> np.ndarray:
     return np.vstack([one] * reps)[:n]
 
 
-@dataclass(kw_only=True)
+@dataclass(frozen=True, kw_only=True)
 class PlanResult:
     """An excitation programme for the stand and what a fit will know from it.
 
@@ -447,6 +448,6 @@ def plan_for_fit(fit, duration_s: float, *, limits: StandLimits = StandLimits())
     prior = information_of(runs, every, [stand_noise(r.recording) for r in runs])
     result = plan(runs[0].vehicle, duration_s, free=names, fixed=fit.fixed_,
                   like=runs[0].recording, limits=limits, prior=prior, values=values)
-    result.design["prior"] = [r.recording.name for r in runs]
-    result.current = predict(prior.restrict(names), values)
-    return result
+    return dataclasses.replace(result, current=predict(prior.restrict(names), values),
+                               design={**result.design,
+                                       "prior": [r.recording.name for r in runs]})
