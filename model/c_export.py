@@ -88,6 +88,21 @@ def stand_functions(params: PhysicalParams, gains: Gains, fc: FCConfig,
     """The stand step and the bench step cut out of :attr:`ClosedLoop.step` (see the module
     docstring), with ``params``, ``gains`` and ``fc`` as constants.
 
+    Parameters
+    ----------
+    params : PhysicalParams
+        The plant [SI]; ``tema_alpha`` is the stand's filter.
+    gains : Gains
+        The FC's gains (the bench's).
+    fc : FCConfig
+        The FC's settings; the period is the loop's.
+    options : ModelOptions
+        The model's structure (TEMA filter, no translation).
+
+    Returns
+    -------
+    StandFunctions
+
     Raises
     ------
     InputError

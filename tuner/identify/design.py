@@ -241,8 +241,18 @@ class Stand:
         return Recording(pd.DataFrame(cols), self.meta)
 
     def simulate(self, setpoints_deg) -> np.ndarray:
-        """The nominal model's outputs (hard limits) for desired angles [deg] (N, 3), from rest:
-        (N, len(OUTPUT_NAMES)) in SI units."""
+        """The nominal model's outputs (hard limits) from rest.
+
+        Parameters
+        ----------
+        setpoints_deg : array_like (N, 3)
+            Desired roll, pitch, yaw [deg] per FC period (throttle: hover).
+
+        Returns
+        -------
+        numpy.ndarray (N, len(OUTPUT_NAMES))
+            The closed loop's outputs (SI units, radians) at the start of each period.
+        """
         sp = np.asarray(setpoints_deg, float)
         full = np.column_stack([np.radians(sp),
                                 np.full(sp.shape[0], self.template.setpoints[0, 3])])
@@ -252,9 +262,20 @@ class Stand:
         return ys.T
 
     def run(self, setpoints_deg, outputs=None) -> StandRun:
-        """A programme as the fit will see its recording: the desired angles [deg] (N, 3) and
-        the nominal model's noise-free response (``outputs`` if already simulated) as the
-        recorded angles and thrusts."""
+        """A programme as the fit will see its recording.
+
+        Parameters
+        ----------
+        setpoints_deg : array_like (N, 3)
+            Desired roll, pitch, yaw [deg].
+        outputs : numpy.ndarray, optional
+            :meth:`simulate`'s outputs for them (simulated when None): the nominal model's
+            noise-free response, as the recorded angles and thrusts.
+
+        Returns
+        -------
+        StandRun
+        """
         sp = np.asarray(setpoints_deg, float)
         y = self.simulate(sp) if outputs is None else np.asarray(outputs)
         rec = self._recording(sp, y)
@@ -284,8 +305,21 @@ class Stand:
 
 def largest_amplitude(man: Manoeuvre, stand: Stand, limits: StandLimits) -> Manoeuvre | None:
     """``man`` at :data:`~quadtune.identify.design_defaults.AMPLITUDE_MARGIN` of the largest
-    amplitude inside ``limits`` on the nominal model (bisection), or None when that is below
-    :data:`~quadtune.identify.design_defaults.AMPLITUDE_MIN_DEG`."""
+    amplitude inside ``limits`` on the nominal model (bisection).
+
+    Parameters
+    ----------
+    man : Manoeuvre
+        The shape (its amplitudes are replaced).
+    stand : Stand
+    limits : StandLimits
+
+    Returns
+    -------
+    Manoeuvre or None
+        None when the amplitude would be below
+        :data:`~quadtune.identify.design_defaults.AMPLITUDE_MIN_DEG`.
+    """
     t = np.arange(int(round(man.duration_s / stand.dt))) * stand.dt
     top = min(limits.angle_range_deg[AXES.index(a)] for a in man.axes)
 
@@ -452,6 +486,18 @@ def sequence(cands: list, counts, validation_slots: int, dt: float,
     """The programme: the chosen manoeuvres one after the other (axes interleaved, so that no
     axis rests long), then the first ``validation_slots`` of them again for the fit's
     held-out part, after ``lead_s`` [s] at rest.
+
+    Parameters
+    ----------
+    cands : list of Candidate
+    counts : sequence of int
+        Whole manoeuvres of each candidate (:attr:`DesignSolution.counts`).
+    validation_slots : int
+        Manoeuvres repeated at the end for the held-out block.
+    dt : float
+        FC period [s].
+    lead_s : float
+        Rest at the start [s].
 
     Returns
     -------

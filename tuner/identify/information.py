@@ -217,8 +217,22 @@ def run_information(run: StandRun, names, noise: StandNoise, *,
 
 
 def information_of(runs, names, noise, **options) -> Information:
-    """The summed :func:`run_information` of several recordings (``noise``: one
-    :class:`StandNoise` for all, or one per run)."""
+    """The summed :func:`run_information` of several recordings (a fit sums their residuals).
+
+    Parameters
+    ----------
+    runs : sequence of StandRun
+    names : sequence of str
+        Free parameters.
+    noise : StandNoise or sequence of StandNoise
+        One for all recordings, or one per recording.
+    **options
+        As :func:`run_information` (``validation_fraction``, ``sigma_deg``, ``sigma_n``).
+
+    Returns
+    -------
+    Information
+    """
     noises = noise if isinstance(noise, (list, tuple)) else [noise] * len(runs)
     total = None
     for run, nz in zip(runs, noises):
