@@ -17,6 +17,8 @@ from pathlib import Path
 
 from quadtune.model import InputError, NumericalError, Payload, QuadtuneError
 
+from quadtune.app.cli_args import FREE_HELP, add_fit_args, parse_fixed, parse_free
+from quadtune.app.cli_stand import add_stand_commands
 from quadtune.app.defaults import SIMULATE_DURATION_S
 
 __all__ = ["main", "build_parser"]
@@ -107,31 +109,13 @@ def _cmd_replay(args) -> int:
     return 0
 
 
-def _parse_fixed(items) -> dict:
-    out = {}
-    for item in items or ():
-        key, sep, value = item.partition("=")
-        try:
-            out[key.strip()] = float(value)
-        except ValueError:
-            sep = ""
-        if not sep:
-            raise InputError(f"expected NAME=VALUE (SI units), got '{item}'", field="--fix")
-    return out
-
-
-def _parse_free(text):
-    """``--free``: the names, or None for the fit's default."""
-    return None if text is None else [n.strip() for n in text.split(",") if n.strip()]
-
-
 def _cmd_fit(args) -> int:
     from quadtune.app.commands import fit_to_folder
 
     saved = fit_to_folder(args.dataset, args.out, vehicle_file=args.vehicle,
-                          free=_parse_free(args.free), mode=args.mode,
-                          fixed=_parse_fixed(args.fix), validation_fraction=args.validation,
-                          rotational=args.rotational)
+                          free=parse_free(args.free), mode=args.mode,
+                          fixed=parse_fixed(args.fix), validation_fraction=args.validation,
+                          rotational=args.rotational, plan_s=args.plan)
     result = saved.result
     print(result.to_pandas().to_string(float_format=lambda v: f"{v:.6g}"))
     for w in result.warnings_:
@@ -185,9 +169,9 @@ def _cmd_tune(args) -> int:
 
     spec = _spec_arg(args)
     saved = tune_to_folder(args.dataset, args.out, vehicle_file=args.vehicle, spec=spec,
-                           payload=_payload(args), free=_parse_free(args.free),
-                           fixed=_parse_fixed(args.fix), do_fit=not args.no_fit,
-                           report=not args.no_report)
+                           payload=_payload(args), free=parse_free(args.free),
+                           fixed=parse_fixed(args.fix), do_fit=not args.no_fit,
+                           report=not args.no_report, plan_s=args.plan)
     res = saved.result.tune
     print(f"objective ({spec.objective} of the {spec.reference}"
           f"{' and torque steps' if spec.disturbance_weight > 0 else ''}, "
@@ -290,17 +274,6 @@ def _add_tuning_args(p) -> None:
 
 _PAPER_VEHICLE = "datasets/vehicles/paper_x.toml"   # the paper's quadcopter, in the repository
 
-_FREE_HELP = ("comma-separated: ixx, iyy, izz, inertia_scale, c_m, tau_motor, delay, tema_alpha, "
-             "gain_1..4, offset_1..4 (default: ixx,iyy,izz,tau_motor,delay)")
-
-
-def _add_fit_args(p, *, free_help: str, fix_help: str) -> None:
-    """The options of ``fit`` and ``tune``: nominal vehicle, free and fixed parameters."""
-    p.add_argument("--vehicle", help="nominal vehicle TOML (default: the sidecar's)")
-    p.add_argument("--free", help=free_help)
-    p.add_argument("--fix", action="append", metavar="NAME=VALUE", help=fix_help)
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``quadtune`` command."""
     parser = argparse.ArgumentParser(
@@ -369,12 +342,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("fit", help="fit physical parameters to recordings")
     p.add_argument("dataset", nargs="+", help="recordings of one vehicle")
-    _add_fit_args(p, free_help=_FREE_HELP,
+    add_fit_args(p, free_help=FREE_HELP,
                   fix_help="set a parameter that is not free, e.g. c_m=0.0145 (repeatable)")
     p.add_argument("--mode", default="closed_loop", choices=("closed_loop", "open_loop"))
     p.add_argument("--validation", type=float, metavar="FRACTION",
                    help="final fraction held out (default: the fit's, 0.25)")
     p.add_argument("--rotational", default="paper", choices=("paper", "newton_euler"))
+    p.add_argument("--plan", type=float, metavar="S",
+                   help="also write plan/: the S-second stand programme that would tighten this "
+                        "fit most")
     p.add_argument("--out", required=True, metavar="DIR")
     p.set_defaults(func=_cmd_fit)
 
@@ -390,10 +366,15 @@ def build_parser() -> argparse.ArgumentParser:
                    "are the current gains), or one Betaflight flight log (.bbl/.bfl, or its "
                    "converted recording): its rate gains tuned from the log alone")
     _add_tuning_args(p)
-    _add_fit_args(p, free_help=_FREE_HELP, fix_help="the fit's fixed values")
+    add_fit_args(p, free_help=FREE_HELP, fix_help="the fit's fixed values")
     p.add_argument("--no-fit", action="store_true", help="tune the vehicle file as it is")
+    p.add_argument("--plan", type=float, metavar="S",
+                   help="also write fit/plan/ (linked from the report): the S-second stand "
+                        "programme that would tighten the fit most")
     p.add_argument("--out", required=True, metavar="DIR")
     p.set_defaults(func=_cmd_tune)
+
+    add_stand_commands(sub)
 
     p = sub.add_parser("report", help="write the report of a tuning run folder")
     p.add_argument("run_dir", help="a folder written by quadtune tune")
@@ -417,6 +398,7 @@ _CLI_NAMES = {"overwrite": "--force", "out_dir": "--out"}
 """Library argument names an InputError may name, and the command-line flag the user sets."""
 
 _POSITIONAL = {"dataset": "DATASET", "file": "FILE", "in_dir": "DIR", "log": "LOG",
+               "vehicle_file": "VEHICLE", "fit_dir": "FIT_DIR",
                "log_a": "LOG_A", "log_b": "LOG_B",
                "run_dir": "RUN_DIR"}
 """Positional arguments by their ``dest``, as the usage line names them."""

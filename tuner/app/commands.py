@@ -17,7 +17,8 @@ from quadtune.app.defaults import (DEMO_MANOEUVRE_S, DEMO_STEP_DEG, DEMO_STEP_S,
 __all__ = ["Saved", "is_flight_log", "tune_log_to_folder", "compare_logs_to_folder",
            "load_recordings", "load_vehicle_file", "require_fit_columns", "simulate_to_csv",
            "replay_to_folder", "fit_to_folder", "fit_rate_to_folder", "tune_to_folder",
-           "write_demo"]
+           "write_demo", "plan_to_folder", "check_recordings", "stand_limits",
+           "export_c_to_folder", "read_fit_folder"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -157,22 +158,30 @@ def replay_to_folder(dataset, out_dir, *, vehicle_file=None, rotational: str = "
 
 def fit_to_folder(datasets, out_dir, *, vehicle_file=None, free=None, mode: str = "closed_loop",
                   fixed=None, validation_fraction: float | None = None,
-                  rotational: str = "paper") -> Saved:
+                  rotational: str = "paper", plan_s: float | None = None) -> Saved:
     """Fit physical parameters to recordings (:func:`quadtune.identify.fit.fit`); save.
 
     ``free`` None: :data:`quadtune.identify.fit.DEFAULT_FREE`; ``validation_fraction`` None:
-    the fit's default.
+    the fit's default; ``plan_s``: also write the stand programme of that length [s] that
+    would tighten the fit into ``out_dir/plan`` (:func:`quadtune.identify.plan.plan_for_fit`).
     """
     from quadtune.identify.fit import DEFAULT_FREE, fit
+    from quadtune.identify.plan import check_plan_duration, plan_for_fit
 
     options = {} if validation_fraction is None else {"validation_fraction": validation_fraction}
     _out_folder(out_dir)
+    if plan_s is not None:
+        check_plan_duration(plan_s)
     recordings = load_recordings(datasets)
     free = list(DEFAULT_FREE if free is None else free)
     require_fit_columns(recordings, mode, free, purpose=f"the {mode.replace('_', '-')} fit")
     result = fit(recordings, _vehicle(vehicle_file), free, mode=mode, fixed=fixed,
                  rotational=rotational, **options)
-    return Saved(result=result, paths=result.save(out_dir))
+    paths = result.save(out_dir)
+    if plan_s is not None and result.converged:
+        paths.update({f"plan_{k}": v for k, v in
+                      plan_for_fit(result, plan_s).save(Path(out_dir) / "plan").items()})
+    return Saved(result=result, paths=paths)
 
 
 def fit_rate_to_folder(log, out_dir, *, horizon_s: float | None = None) -> Saved:
@@ -191,11 +200,14 @@ def fit_rate_to_folder(log, out_dir, *, horizon_s: float | None = None) -> Saved
 
 
 def tune_to_folder(datasets, out_dir, *, vehicle_file=None, spec=None, payload=None, free=None,
-                   fixed=None, do_fit: bool = True, report: bool = True) -> Saved:
+                   fixed=None, do_fit: bool = True, report: bool = True,
+                   plan_s: float | None = None) -> Saved:
     """Fit then tune (:func:`quadtune.app.pipeline.tune_recordings`); save the run folder and,
     with ``report``, its report (:func:`quadtune.report.report.write_report`).
 
-    ``spec`` None: ``TuneSpec()``; ``free`` None: :data:`quadtune.identify.fit.DEFAULT_FREE`.
+    ``spec`` None: ``TuneSpec()``; ``free`` None: :data:`quadtune.identify.fit.DEFAULT_FREE`;
+    ``plan_s``: also the stand programme of that length [s] that would tighten the fit
+    (``fit/plan/``, linked from the report).
     """
     from quadtune.app.pipeline import tune_recordings
     from quadtune.identify.fit import DEFAULT_FREE
@@ -211,7 +223,7 @@ def tune_to_folder(datasets, out_dir, *, vehicle_file=None, spec=None, payload=N
     try:
         run = tune_recordings(recordings, vehicle=_vehicle(vehicle_file),
                               spec=spec if spec is not None else TuneSpec(), payload=payload,
-                              free=free, fixed=fixed, do_fit=do_fit)
+                              free=free, fixed=fixed, do_fit=do_fit, plan_s=plan_s)
     except NotTunedError as exc:   # keep what the fit found, then report the failure
         if exc.fit is not None:
             exc.fit.save(Path(out_dir) / "fit")
@@ -270,6 +282,139 @@ def compare_logs_to_folder(log_a, log_b, out_dir, *, report: bool = True, **opti
 
         paths.update(write_pair_report(out_dir))
     return Saved(result=result, paths=paths)
+
+
+def stand_limits(cmd_range=None, angle_range_deg=None):
+    """The stand's limits (:class:`quadtune.identify.design.StandLimits`): the defaults where
+    an argument is None; one angle [deg] stands for all three axes."""
+    from quadtune.identify.design import StandLimits
+
+    options = {}
+    if cmd_range is not None:
+        options["cmd_range"] = tuple(cmd_range)
+    if angle_range_deg is not None:
+        a = tuple(angle_range_deg)
+        options["angle_range_deg"] = a * 3 if len(a) == 1 else a
+    return StandLimits(**options)
+
+
+def plan_to_folder(vehicle_file, out_dir, duration_s: float, *, free=None, fixed=None,
+                   like=None, limits=None, validation_fraction: float | None = None) -> Saved:
+    """Design an excitation programme (:func:`quadtune.identify.plan.plan`) for the vehicle of
+    ``vehicle_file`` and write it into ``out_dir`` (``plan.csv``, ``plan.png``, ``plan.json``,
+    ``plan.md``).
+
+    ``free`` None: the fit's default; ``like``: a recording of the stand whose sidecar gives
+    the FC gains and the stand's settings; ``limits`` None: the defaults.
+    """
+    from quadtune.identify.defaults import DEFAULT_FREE, VALIDATION_FRACTION
+    from quadtune.identify.plan import plan
+
+    _out_folder(out_dir)
+    vehicle = load_vehicle_file(vehicle_file)
+    like_rec = load_recordings([like])[0] if like is not None else None
+    result = plan(vehicle, duration_s, free=list(DEFAULT_FREE if free is None else free),
+                  fixed=fixed, like=like_rec, limits=limits or stand_limits(),
+                  validation_fraction=(VALIDATION_FRACTION if validation_fraction is None
+                                       else validation_fraction))
+    return Saved(result=result, paths=result.save(out_dir))
+
+
+def check_recordings(datasets, out_dir=None, *, vehicle_file=None, free=None, fixed=None,
+                     limits=None) -> Saved:
+    """What a fit of the recordings can identify, before it
+    (:func:`quadtune.identify.check.check`); written into ``out_dir`` (``check.json``,
+    ``check.md``) when given."""
+    from quadtune.identify.check import check
+    from quadtune.identify.defaults import DEFAULT_FREE
+
+    if out_dir is not None:
+        _out_folder(out_dir)
+    recordings = load_recordings(datasets)
+    free = list(DEFAULT_FREE if free is None else free)
+    require_fit_columns(recordings, "closed_loop", free, purpose="the check (a closed-loop fit)")
+    result = check(recordings, vehicle=_vehicle(vehicle_file), free=free, fixed=fixed,
+                   limits=limits or stand_limits())
+    return Saved(result=result, paths=result.save(out_dir) if out_dir is not None else {})
+
+
+def read_fit_folder(fit_dir, tema_alpha: float | None = None):
+    """The fitted model of a fit folder (``quadtune fit --out``, or a run folder's ``fit/``):
+    its plant with the stand's TEMA factor, the FC's recorded gains and settings, and the fit's
+    summary.
+
+    The TEMA factor is ``tema_alpha`` if given, else the fitted one, else the ``[stand]
+    tema_alpha`` of the first fitted recording's sidecar that has one.
+
+    Returns
+    -------
+    (PhysicalParams, Gains, FCConfig, dict)
+
+    Raises
+    ------
+    InputError
+        No fitted vehicle or fit summary, no FC gains, no TEMA factor to be found.
+    """
+    import json
+
+    from quadtune.model import FCConfig, Gains
+    from quadtune.data.sidecar import read_sidecar, sidecar_path
+    from quadtune.report import runfolder as rf
+
+    folder = Path(fit_dir)
+    name = Path(rf.FITTED_VEHICLE).name
+    if not (folder / name).is_file() and (folder / rf.FITTED_VEHICLE).is_file():
+        folder = (folder / rf.FITTED_VEHICLE).parent           # a run folder: its fit/
+    vehicle_file = folder / name
+    summary_file = folder / Path(rf.FIT_JSON).name
+    for path in (vehicle_file, summary_file):
+        if not path.is_file():
+            raise InputError("not a fit folder (written by quadtune fit, or a run folder's fit/): "
+                             f"{path.name} is missing", path=folder, field="FIT_DIR")
+    vehicle = load_vehicle_file(vehicle_file)
+    summary = json.loads(summary_file.read_text(encoding="utf-8"))
+    if "gains" not in vehicle.fc:
+        raise InputError("the fitted vehicle has no [fc.gains] (its recordings held none): the "
+                         "harness's FC needs them; add them to the file", path=vehicle_file,
+                         field="fc.gains")
+    gains = Gains.from_dict(vehicle.fc["gains"], path=vehicle_file, prefix="fc.gains")
+    fc = FCConfig.from_vehicle(vehicle)
+    alpha = tema_alpha
+    fitted = (summary.get("parameters") or {}).get("tema_alpha")
+    if alpha is None and fitted:
+        alpha = float(fitted["value"])
+    for rec in [] if alpha is not None else summary.get("recordings") or []:
+        for candidate in (Path(rec), folder / rec):
+            stand = read_sidecar(sidecar_path(candidate)).get("stand") or {}
+            if "tema_alpha" in stand:
+                alpha = float(stand["tema_alpha"])
+                break
+        if alpha is not None:
+            break
+    if alpha is None:
+        raise InputError("the stand's TEMA factor is neither fitted nor in a fitted recording's "
+                         "[stand] table: give --tema-alpha", path=summary_file,
+                         field="--tema-alpha")
+    params = vehicle.physical_params().replace(tema_alpha=alpha)
+    return params, gains, fc, summary
+
+
+def export_c_to_folder(fit_dir, out_dir, *, precision: str = "double",
+                       tema_alpha: float | None = None, rotational: str = "paper") -> Saved:
+    """The fitted model's stand step as C99 with a host harness
+    (:func:`quadtune.stand.export.export_stand_model`) from a fit folder
+    (:func:`read_fit_folder`) into ``out_dir``."""
+    from quadtune.stand.export import export_stand_model
+
+    _out_folder(out_dir)
+    params, gains, fc, summary = read_fit_folder(fit_dir, tema_alpha)
+    free = ", ".join(f"{n} = {p['value']:.6g}"
+                     for n, p in (summary.get("parameters") or {}).items())
+    result = export_stand_model(params, gains, fc, out_dir, precision=precision,
+                                rotational=rotational,
+                                description=f"Fitted in {Path(fit_dir)} ({free}); TEMA factor "
+                                            f"{params.tema_alpha:g}.")
+    return Saved(result=result, paths=dict(result.files))
 
 
 def write_demo(vehicle_file, out_dir) -> list[Path]:

@@ -31,7 +31,7 @@ from quadtune.stand.defaults import (EMULATOR_ADC_BITS, EMULATOR_CELL_IMBALANCE,
                                      TRUTH_INERTIA_SCALE, TRUTH_TAU_MOTOR_S)
 
 __all__ = ["DATASETS", "PAYLOAD_100G", "PROFILES", "Profile", "StandSettings", "TruthChanges",
-           "emulate", "generate_datasets", "setpoint_profile"]
+           "emulate", "generate_datasets", "setpoint_profile", "steps_profile", "table_profile"]
 
 
 @dataclass(frozen=True)
@@ -94,8 +94,9 @@ class TruthChanges:
             delay=self.delay, c_m=params.c_m if self.c_m is None else self.c_m)
 
 
-def _steps_profile(t, levels, ramp=0.4):
-    """Piecewise-constant levels [(t_start, value), ...] joined by raised-cosine ramps."""
+def steps_profile(t, levels, ramp: float = 0.4) -> np.ndarray:
+    """Piecewise-constant ``levels = [(t_start [s], value), ...]`` from 0, joined by
+    raised-cosine ramps of ``ramp`` [s], at the times ``t`` [s] (values in any unit)."""
     out = np.zeros_like(t)
     prev = 0.0
     for t0, value in levels:
@@ -141,28 +142,45 @@ def _ident_chirps(t):
 
 PROFILES = {
     "pitch_fig16": Profile(duration_s=17.0,
-                           angles=lambda t: {"pitch": _steps_profile(t, _FIG16)}),
+                           angles=lambda t: {"pitch": steps_profile(t, _FIG16)}),
     "pitch_fig19": Profile(duration_s=17.0,
-                           angles=lambda t: {"pitch": _steps_profile(t, _FIG19)}),
-    "roll_fig16": Profile(duration_s=17.0, angles=lambda t: {"roll": _steps_profile(t, _FIG16)}),
+                           angles=lambda t: {"pitch": steps_profile(t, _FIG19)}),
+    "roll_fig16": Profile(duration_s=17.0, angles=lambda t: {"roll": steps_profile(t, _FIG16)}),
     "yaw_steps": Profile(duration_s=12.0, angles=lambda t: {
-        "yaw": _steps_profile(t, [(1.5, 2.0), (5.0, -1.5), (8.5, 0.0)], 0.8)}),
+        "yaw": steps_profile(t, [(1.5, 2.0), (5.0, -1.5), (8.5, 0.0)], 0.8)}),
     "ident_chirp": Profile(duration_s=20.0, angles=_ident_chirps),
     "ident_chirp_60s": Profile(duration_s=60.0, angles=_ident_chirps),
 }
 """Operator inputs by name."""
 
 
-def setpoint_profile(name: str, rate_hz: float) -> tuple[np.ndarray, dict]:
-    """Times [s] and desired angles [deg] of a named profile (:data:`PROFILES`)."""
-    if name not in PROFILES:
+def setpoint_profile(name, rate_hz: float) -> tuple[np.ndarray, dict]:
+    """Times [s] and desired angles [deg] of a profile: a name of :data:`PROFILES` or a
+    :class:`Profile`."""
+    if isinstance(name, Profile):
+        profile = name
+    elif name not in PROFILES:
         raise InputError(f"unknown profile '{name}', expected one of {list(PROFILES)}",
                          field="profile")
-    profile = PROFILES[name]
+    else:
+        profile = PROFILES[name]
     t = np.arange(int(round(profile.duration_s * rate_hz))) / rate_hz
     angles = {axis: np.zeros_like(t) for axis in ("roll", "pitch", "yaw")}
     angles.update(profile.angles(t))
     return t, angles
+
+
+def table_profile(rec: Recording) -> Profile:
+    """A recording's desired angles (``roll_sp, pitch_sp, yaw_sp`` [deg], e.g. a plan's CSV) as
+    an operator profile, linearly interpolated between its samples."""
+    t = rec.t - rec.t[0]
+    columns = {a: rec.data[f"{a}_sp"].to_numpy(float) for a in ("roll", "pitch", "yaw")
+               if rec.has(f"{a}_sp")}
+    if not columns:
+        raise InputError("no desired angles (roll_sp, pitch_sp, yaw_sp) to play",
+                         path=rec.path, field="roll_sp")
+    return Profile(duration_s=float(t[-1] + rec.dt),
+                   angles=lambda tt: {a: np.interp(tt, t, v) for a, v in columns.items()})
 
 
 class _FCStep:
@@ -177,7 +195,7 @@ class _FCStep:
                              ["xc_next", "thrust_sp", "rate_sp", "torque"])
 
 
-def emulate(vehicle: Vehicle, profile: str = "pitch_fig16", *, payload: Payload | None = None,
+def emulate(vehicle: Vehicle, profile="pitch_fig16", *, payload: Payload | None = None,
             truth: TruthChanges = TruthChanges(), stand: StandSettings = StandSettings(),
             gains: Gains | None = None, seed: int = 0,
             options: ModelOptions | None = None) -> Recording:
@@ -187,8 +205,9 @@ def emulate(vehicle: Vehicle, profile: str = "pitch_fig16", *, payload: Payload 
     ----------
     vehicle : Vehicle
         Nominal vehicle: the FC is configured for it (mixer, gains from its ``[fc]``).
-    profile : str
-        Operator input (:data:`PROFILES`).
+    profile : str or Profile
+        Operator input: a name of :data:`PROFILES`, or a :class:`Profile` (e.g. a plan's
+        programme, :func:`table_profile`).
     payload : Payload, optional
         Added to the emulated vehicle only (the FC keeps its gains and mixer).
     truth : TruthChanges
@@ -220,6 +239,7 @@ def emulate(vehicle: Vehicle, profile: str = "pitch_fig16", *, payload: Payload 
     counts_per_newton = 1.0 / (stand.g_per_bit * GRAMS_FORCE_TO_N)
 
     t, angles_deg = setpoint_profile(profile, options.loop_rate_hz)
+    label = "programme" if isinstance(profile, Profile) else profile
     n = t.size
     sp = np.column_stack([np.radians(angles_deg[a]) for a in ("roll", "pitch", "yaw")]
                          + [np.full(n, vehicle.mass * p_true.g)])
@@ -282,9 +302,9 @@ def emulate(vehicle: Vehicle, profile: str = "pitch_fig16", *, payload: Payload 
         cols[f"load_{i + 1}"] = loads_out[:, i].astype(np.int64)
     cols["throttle"] = sp[:, 3]
     meta = {
-        "recording": {"source": "generated", "origin": f"quadtune emulator, profile {profile}, seed {seed}",
+        "recording": {"source": "generated", "origin": f"quadtune emulator, profile {label}, seed {seed}",
                       "licence": "MIT (generated by quadtune)",
-                      "description": f"emulated stand run '{profile}'"
+                      "description": f"emulated stand run '{label}'"
                                      + (f" with payload {payload.mass:g} kg" if payload else "")},
         "vehicle": {"layout": vehicle.layout.name},
         "fc": {"firmware": "quadtune", "loop_rate_hz": fc.loop_rate_hz, "gains": gains.to_dict(),
