@@ -44,5 +44,11 @@ class InputError(QuadtuneError, ValueError):
         return (": ".join([", ".join(where), self.message]) if where else self.message)
 
 
+class ArgumentError(InputError, TypeError):
+    """A call with an argument the function does not take, or of a type it does not take: an
+    :class:`InputError` that is also a :class:`TypeError` (Python's own error for such calls),
+    naming the argument and what is allowed (the valid keyword arguments, the types)."""
+
+
 class NumericalError(QuadtuneError, RuntimeError):
     """A solver did not converge, a simulation diverged or a result failed its checks."""

@@ -9,19 +9,21 @@ Steiner's theorem. See ``datasets/vehicles/paper_x.toml`` for a commented exampl
 from __future__ import annotations
 
 import math
+import os
+import stat
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from .errors import ArgumentError, InputError
 from .geometry import Layout, get_layout, rotor_positions
 from .inertia import Component, MassProperties, combine, paper_inertia
 from .params import GRAVITY, PhysicalParams
 
 __all__ = ["Vehicle", "Payload", "MotorSpec", "LiftCheck", "load_vehicle", "vehicle_from_dict",
-           "PLAUSIBLE"]
+           "as_vehicle", "PLAUSIBLE"]
 
 INERTIA_MODELS = ("paper", "components", "direct")
 
@@ -46,6 +48,9 @@ class _Bounds:
     thrust_n: float = 5000.0
     # relative tolerance of the inertia triangle inequalities (round-off of the Steiner sums)
     triangle_rtol: float = 1e-9
+    # a vehicle file is a few kB of TOML; 1 MiB leaves room for long thrust curves and comments
+    # (the text is parsed in memory)
+    file_bytes: int = 2 ** 20
 
 
 PLAUSIBLE = _Bounds()
@@ -396,8 +401,18 @@ def load_vehicle(path) -> Vehicle:
         The file is missing, is not TOML, or a field is missing or not physical; the message
         names the file and the dotted field.
     """
+    if not isinstance(path, (str, os.PathLike)):
+        raise ArgumentError(f"expected the path of a vehicle TOML file, got "
+                            f"{type(path).__name__}", field="vehicle")
     path = Path(path)
     try:
+        info = path.stat()
+        if not stat.S_ISREG(info.st_mode):      # a folder, or a FIFO whose read would block
+            raise InputError("not a regular file; expected a vehicle TOML file", path=path)
+        if info.st_size > PLAUSIBLE.file_bytes:
+            raise InputError(f"the file is {info.st_size} bytes, larger than the "
+                             f"{PLAUSIBLE.file_bytes} bytes a vehicle TOML file may have",
+                             path=path)
         text = path.read_bytes().decode("utf-8")
     except OSError as exc:
         raise InputError(f"cannot read vehicle file: {exc.strerror}", path=path) from None
@@ -408,6 +423,30 @@ def load_vehicle(path) -> Vehicle:
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"not valid TOML: {exc}", path=path) from None
     return vehicle_from_dict(data, path=path)
+
+
+def as_vehicle(value, field: str = "vehicle"):
+    """A vehicle given as a :class:`Vehicle` or the path of its TOML file (loaded), or None.
+
+    Parameters
+    ----------
+    value : Vehicle, str, os.PathLike or None
+    field : str
+        The argument's name, for the message.
+
+    Raises
+    ------
+    ArgumentError
+        Anything else, naming the argument and the types it takes.
+    InputError
+        A path that does not load (:func:`load_vehicle`).
+    """
+    if value is None or isinstance(value, Vehicle):
+        return value
+    if isinstance(value, (str, os.PathLike)):
+        return load_vehicle(value)
+    raise ArgumentError(f"expected a Vehicle or the path of a vehicle TOML file, got "
+                        f"{type(value).__name__} {value!r:.60}", field=field)
 
 
 def vehicle_from_dict(data: dict, path=None) -> Vehicle:

@@ -163,9 +163,9 @@ def test_good_groups_get_run_folders(first):
     for g in tuned:
         folder = out / g.name
         assert g.run_dir == folder and not g.skipped
-        for name in ("gains.json", "result.json", "steps.csv", "run.json", "px4.params",
+        for name in ("gains.json", "result.json", "steps.csv", "run.json", "px4*.params",
                      "fit/fit.json", "batch.json"):
-            assert (folder / name).is_file(), name
+            assert any(folder.glob(name)), name
         result = json.loads((folder / "result.json").read_text())
         assert result["objective"]["before"] == pytest.approx(g.objective_before)
         assert result["objective"]["after"] == pytest.approx(g.objective_after)

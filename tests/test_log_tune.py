@@ -130,5 +130,6 @@ def test_a_file_tuned_without_a_vehicle_names_the_craft_not_the_nominal_vehicle(
     from quadtune.flightlog.tune import tune_flight_log
 
     r = tune_flight_log("datasets/real/bf_ar8_acro/bf_ar8_acro.csv", tmp_path)
-    first = r.files["fc_file"].read_text().splitlines()[0]
-    assert first.startswith("# quadtune gains for bf_ar8_acro (no vehicle file")
+    lines = r.files["fc_file"].read_text().splitlines()
+    title = lines[1] if r.verdict != "FLASH" else lines[0]     # after the DO NOT FLASH banner
+    assert title.startswith("# quadtune gains for bf_ar8_acro (no vehicle file")

@@ -116,10 +116,11 @@ def test_html_has_every_table_and_its_values(report):
     # which IPOPT starts ran, and why the others did not, as the run stored it
     prov = rep["tables"]["provenance"]["rows"]
     assert ["IPOPT start rule", res["solver"]["start_rule"]] in prov
-    px4 = (report["paths"]["html"].parents[1] / "px4.params").read_text()
+    folder = report["paths"]["html"].parents[1]   # each FC file under the name it was written as
+    px4 = next(folder.glob("px4*.params")).read_text()
     value = re.search(r"MC_ROLLRATE_P\t(\S+)", px4).group(1)
     assert "<td>MC_ROLLRATE_P</td>" in html and f">{float(value):.4g}<" in html
-    bf = (report["paths"]["html"].parents[1] / "betaflight_cli.txt").read_text()
+    bf = next(folder.glob("betaflight_cli*.txt")).read_text()
     p_roll = re.search(r"set p_roll = (\d+)", bf).group(1)
     assert '<td>p_roll</td><td class="num">' in html and f">{p_roll}<" in html
     fit = json.loads((report["paths"]["html"].parents[1] / "fit" / "fit.json").read_text())
@@ -275,12 +276,12 @@ def test_a_file_changed_since_the_run_voids_the_verdict(run_dir, tmp_path):
 @pytest.mark.slow
 def test_do_not_flash_fc_files_that_do_not_hold_the_proposal(run_dir, tmp_path):
     d = _copy_run(run_dir, tmp_path / "run")
-    text = (d / "px4.params").read_text()
-    (d / "px4.params").write_text(re.sub(r"(MC_ROLLRATE_P\t)\S+", r"\g<1>0.9", text))
+    px4 = next(d.glob("px4*.params"))              # FLASH or DO NOT FLASH, as the verdict says
+    px4.write_text(re.sub(r"(MC_ROLLRATE_P\t)\S+", r"\g<1>0.9", px4.read_text()))
     paths = write_report(d, pdf=False)
     v = json.loads(paths["json"].read_text())["verdict"]
     assert v["decision"] == "do not flash"
-    assert any(r.startswith("px4.params does not hold the proposal") and "MC_ROLLRATE_P" in r
+    assert any(r.startswith(f"{px4.name} does not hold the proposal") and "MC_ROLLRATE_P" in r
                for r in v["reasons"])
 
 

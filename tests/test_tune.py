@@ -82,9 +82,9 @@ def test_outputs_written(run, tmp_path):
         assert key in sc["after"]["axes"]["pitch"]
     assert result["baselines"]["differential_evolution"]["evaluations"] > 0
     assert "classical_rule" in result["baselines"] and result["solver"]["starts"]
-    for name in ("px4.params", "betaflight_cli.txt", "ardupilot.param", "steps.png",
-                 "fit/fitted_vehicle.toml"):
-        assert (tmp_path / name).stat().st_size > 0
+    for name in ("px4*.params", "betaflight_cli*.txt", "ardupilot*.param", "steps.png",
+                 "fit/fitted_vehicle.toml"):   # FC files FLASH or DO_NOT_FLASH, as the verdict says
+        assert next(tmp_path.glob(name)).stat().st_size > 0
     # what the report shows is stored: the spec (round trip), plants, thrusts, Bode data
     assert TuneSpec.from_dict(result["spec"]) == run.tune.spec
     assert result["loop_rate_hz"] == 500.0 and result["delay_steps"] == run.tune.delay_steps

@@ -111,8 +111,8 @@ def test_stand_tune_from_the_wheel(installed):
                  "--out", str(out)], work, env=_env(python), check=False)
     assert proc.returncode in (0, 3), proc.stderr[-3000:]
     assert "Traceback" not in proc.stderr
-    for name in ("gains.json", "result.json", "px4.params", "report/report.html"):
-        assert (out / name).is_file(), name
+    for name in ("gains.json", "result.json", "px4*.params", "report/report.html"):
+        assert any(out.glob(name)), name
 
 
 def test_flight_log_tune_from_the_wheel(installed):

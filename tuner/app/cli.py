@@ -160,7 +160,7 @@ def _spec_arg(args):
     from quadtune.tuning.tune import TuneSpec
 
     if args.spec:
-        from quadtune.data.files import require_file
+        from quadtune.data.inputs import require_file
 
         require_file(Path(args.spec), "a tuning spec TOML file")    # a FIFO would block
     spec = TuneSpec.from_toml(args.spec) if args.spec else TuneSpec()

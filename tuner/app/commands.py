@@ -60,7 +60,7 @@ def load_vehicle_file(path):
     InputError
         Missing, a folder, a special file, or an invalid vehicle.
     """
-    from quadtune.data.files import require_file
+    from quadtune.data.inputs import require_file
 
     require_file(Path(path), "a vehicle TOML file")
     return load_vehicle(path)

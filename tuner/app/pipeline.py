@@ -93,8 +93,11 @@ class RunResult:
 
         Notes
         -----
-        The run folder (schema :data:`quadtune.report.runfolder.SCHEMA`): fit outputs into
-        ``out_dir/fit``, tuning outputs, FC parameter files, the paper's Tables 6-7 on the steps
+        The verdict is decided first, in memory (:func:`quadtune.app.verdict.decide`), and
+        the FC parameter files are written as it allows: only a file the FLASH verdict names is
+        loadable; every other is DO NOT FLASH (settings commented out, no save, named
+        ``*.DO_NOT_FLASH.*``). The run folder (schema :data:`quadtune.report.runfolder.SCHEMA`):
+        fit outputs into ``out_dir/fit``, tuning outputs, FC parameter files, the paper's Tables 6-7 on the steps
         (``step_metrics.json``), the verdict (``verdict.json``), the FC files' rounding
         (``firmware.json``) and, last, ``run.json``, which
         lists every file written with its sha256.
@@ -106,18 +109,23 @@ class RunResult:
         """
         out = Path(out_dir)
         paths = {}
+        decision = decide(self)   # in memory: the FC files are written as the verdict allows
+        tune = dataclasses.replace(self.tune, firmware=[
+            dataclasses.replace(c, file=decision.files[c.file.firmware]) for c in self.tune.firmware])
         if self.fit is not None:
             paths.update({f"fit_{k}": v for k, v in self.fit.save(out / "fit").items()})
-        paths.update(self.tune.save(out))
-        for check in self.tune.firmware:   # each firmware's file, as the tuning checked it
-            paths.update({f"fc_{name}": p for name, p in check.file.write(out).items()})
+        paths.update(tune.save(out))
+        firmware = {}
+        for fmt, file in decision.files.items():
+            paths.update({f"fc_{name}": p for name, p in file.write(out).items()})
+            firmware[fmt] = dataclasses.replace(decision.firmware[fmt],
+                                                sha256=rf.sha256(out / file.file_name))
         paths["params"] = write_json(out / rf.PARAMS_JSON, self.params.to_dict())
         paths["step_metrics"] = write_text(out / rf.STEP_METRICS_JSON,
-                                           rf.step_metrics_file(step_tables(self.tune)))
-        decision = decide(self, out)
+                                           rf.step_metrics_file(step_tables(tune)))
         paths["verdict"] = write_text(out / rf.VERDICT_JSON,
                                       rf.verdict_file(decision.verdict, decision.checks))
-        paths["firmware"] = write_text(out / rf.FIRMWARE_JSON, rf.firmware_file(decision.firmware))
+        paths["firmware"] = write_text(out / rf.FIRMWARE_JSON, rf.firmware_file(firmware))
         files = {Path(p).relative_to(out).as_posix(): rf.sha256(p) for p in paths.values()}
         paths["run"] = write_json(out / rf.RUN_JSON, self.manifest(files=files))
         return paths

@@ -1,7 +1,7 @@
 """The verdict of a tuning run and the evidence behind it, decided once, when the run is saved.
 
-:func:`decide` turns a :class:`quadtune.app.pipeline.RunResult` (and the FC parameter files it
-wrote) into the records of ``verdict.json`` and ``firmware.json``
+:func:`decide` turns a :class:`quadtune.app.pipeline.RunResult` into the records of
+``verdict.json`` and ``firmware.json`` and the FC parameter files as the verdict allows them
 (:mod:`quadtune.report.runfolder`): each constraint per scenario with its worst value
 (:func:`constraint_checks`, from the table :data:`quadtune.tuning.constraints.CONSTRAINTS`),
 each FC file against the exact proposal (:func:`firmware_rounding`), and flash / do not flash
@@ -21,8 +21,8 @@ then the decision and its headline, the reasons and the caveats.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from pathlib import Path
+import dataclasses
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -34,7 +34,7 @@ from quadtune.tuning.constraints import CONSTRAINTS
 from quadtune.tuning.result import TuneResult
 from quadtune.tuning.safe_payload import SafePayload
 from quadtune.report.runfolder import (ConstraintCheck, FailedCheck, FirmwareRounding, FirmwareRow,
-                                       Verdict, sha256)
+                                       Verdict)
 from quadtune.report.values import fmt
 
 __all__ = ["Decision", "decide", "constraint_checks", "firmware_rounding", "ProposalEvidence",
@@ -47,20 +47,51 @@ a flight shows, yet a Betaflight integer at low gains can round by more."""
 
 @dataclass(kw_only=True)
 class Decision:
-    """What :func:`decide` finds: the verdict, the constraint rows and the FC-file table."""
+    """What :func:`decide` finds: the verdict, the constraint rows, the FC-file table and the
+    FC files as the verdict allows them to be written.
+
+    Attributes
+    ----------
+    verdict : Verdict
+    checks : list of ConstraintCheck
+    firmware : dict of str -> FirmwareRounding
+        Per format, the evidence of its file under the name it is written as (``sha256`` None:
+        set by whoever writes the files, of the file as written).
+    files : dict of str -> FirmwareFile
+        Per format, the file to write: flashable (settings active, ending in its save) only
+        when the verdict is FLASH and names it; otherwise DO NOT FLASH (every setting commented
+        out, no save, ``*.DO_NOT_FLASH.*``), with the reasons in its header.
+    """
 
     verdict: Verdict
     checks: list  # of ConstraintCheck
     firmware: dict  # format -> FirmwareRounding
+    files: dict = field(default_factory=dict)  # format -> FirmwareFile
 
 
-def decide(run, out_dir) -> Decision:
-    """The verdict of ``run`` (a RunResult, with its fit's quality) whose FC files were written
-    into ``out_dir``."""
+def decide(run) -> Decision:
+    """The verdict of ``run`` (a RunResult, with its fit's quality), and its FC files as the
+    verdict allows them: decided in memory, before anything is written, so that no file that
+    could be loaded into effect is written under DO NOT FLASH."""
+    from quadtune.firmware.propose import with_verdict
+
     checks = constraint_checks(run.tune)
-    firmware = firmware_rounding(run, Path(out_dir))
+    evidence = firmware_rounding(run)
+    first = verdict(run.tune, checks, evidence, run.quality, fit=run.fit)
+    allowed = {i.format for i in file_evidence(evidence).good} if first.flash else set()
+    files, firmware = {}, {}
+    for check in run.tune.firmware:
+        fmt = check.file.firmware
+        info = evidence[fmt]
+        why = [] if fmt in allowed else (
+            list(info.problems) + [f"its rounded values fail {f}" for f in info.flown_failing]
+            or ["the run's verdict is DO NOT FLASH: " + "; ".join(first.reasons[:3])
+                if not first.flash else "the verdict names another firmware's file"])
+        files[fmt] = with_verdict(check.file, fmt in allowed, why)
+        firmware[fmt] = dataclasses.replace(info, file=files[fmt].file_name,
+                                            written_flashable=files[fmt].flashable)
     return Decision(verdict=verdict(run.tune, checks, firmware, run.quality, fit=run.fit),
-                    checks=checks, firmware=firmware)
+                    checks=checks, firmware=firmware, files=files)
 
 
 def _min(values) -> float:
@@ -108,11 +139,11 @@ def constraint_checks(tune: TuneResult) -> list:
     return rows
 
 
-def firmware_rounding(run, out_dir: Path) -> dict:
-    """Per FC file the run wrote (``run.tune.firmware``, :mod:`quadtune.tuning.firmware_check`):
+def firmware_rounding(run) -> dict:
+    """Per FC file of the run (``run.tune.firmware``, :mod:`quadtune.tuning.firmware_check`):
     the current gains converted, the file's values, the exact proposal, the rounding [%], the
     values the firmware would refuse, and the checks of what the rounded values fly;
-    family -> FirmwareRounding."""
+    family -> FirmwareRounding (``sha256`` None: the file is not written yet)."""
     from quadtune.firmware.propose import propose
     from quadtune.tuning.firmware_check import thrust_curve_of
 
@@ -142,7 +173,7 @@ def firmware_rounding(run, out_dir: Path) -> dict:
             problems.append(check.error)
         failing = [f"{c.replace('_', ' ')} in scenario '{sc}'" for sc, c in check.failing]
         out[file.firmware] = FirmwareRounding(
-            format=file.firmware, file=file.file_name, sha256=sha256(Path(out_dir) / file.file_name),
+            format=file.firmware, file=file.file_name, sha256=None,
             tau_unit_nm=dict(file.normalisation.torque_per_command), rows=rows,
             largest_rounding_pct=worst[0], largest_rounding_at=worst[1],
             matches_proposal=not problems, mismatched=[p.parameter for p in file.problems],

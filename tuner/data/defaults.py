@@ -15,7 +15,35 @@ __all__ = [
     "ANGLE_LIMIT_DEG", "MIN_DURATION_S", "MIN_MOTION_DEG", "RATE_LIMIT_DEG_S",
     "SPIKE_FLOOR", "SPIKE_MAD_FACTOR", "SPIKE_WINDOW", "THRUST_LIMIT_FACTOR",
     "THRUST_WARN_FRACTION",
+    "MAX_TABLE_BYTES", "MAX_TABLE_ROWS", "MAX_RECORDING_S", "MAX_LOG_BYTES", "MAX_LOG_FRAMES",
+    "MAX_TEXT_BYTES",
 ]
+
+# ---- input limits: every input is refused past these, before it is parsed --------------------
+# Peak memory of any command stays below 1 GB at the limits (README "Limits"): a table of
+# MAX_TABLE_ROWS rows and 30 columns is 240 MB as float64, and the loader holds at most the
+# file's bytes and two copies of the table at once.
+MAX_TABLE_BYTES = 256 * 2 ** 20
+"""Largest recording table (CSV or Parquet) [bytes], 256 MiB: a 30-column stand recording
+takes ~250 bytes a row, so the limit holds MAX_TABLE_ROWS rows of it; checked on the file size
+before anything is read."""
+MAX_TABLE_ROWS = 1_000_000
+"""Most rows of a recording table (and samples of a decoded log session): 33 min at a 500 Hz
+loop, 8 min of a 2 kHz blackbox log, far beyond any stand manoeuvre (seconds to a minute) or
+battery of a flight; counted from the file's line breaks before it is parsed."""
+MAX_RECORDING_S = 3600.0
+"""Longest recording [s]: one hour, longer than any battery lasts or stand session runs; the
+first and last rows' times are read before the table is parsed."""
+MAX_LOG_BYTES = 256 * 2 ** 20
+"""Largest raw log (PX4 ULog, Betaflight blackbox, stand export) [bytes], 256 MiB: a PX4 log at
+the high-rate profile grows by a few MB a minute, a 2 kHz blackbox log by ~1 MB; checked on the
+file size before it is decoded."""
+MAX_LOG_FRAMES = MAX_TABLE_ROWS
+"""Most frames of one decoded blackbox session: the rows of the recording it becomes; decoding
+stops there and the session is refused."""
+MAX_TEXT_BYTES = 2 ** 20
+"""Largest TOML or parameter text file (sidecar, tuning spec, FC parameter file) [bytes], 1 MiB:
+they are a few kB; the vehicle file has the same bound (``quadtune.model.PLAUSIBLE.file_bytes``)."""
 
 # ---- the recording's time base ----------------------------------------------------------------
 GAP_FACTOR = 3.0

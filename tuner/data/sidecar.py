@@ -27,6 +27,7 @@ from quadtune.model.errors import InputError
 from quadtune.model.geometry import LAYOUTS
 
 from quadtune.data.columns import FIRMWARES, GAIN_KEYS, SOURCES
+from quadtune.data.inputs import read_text
 
 __all__ = ["check_cells", "check_sidecar", "plain", "read_sidecar", "sidecar_path",
            "sidecar_text", "stand_settings", "toml_ready", "vehicle_path"]
@@ -90,16 +91,13 @@ def read_sidecar(path: Path) -> dict:
     Raises
     ------
     InputError
-        If it is not UTF-8 text or not valid TOML.
+        If it is not a regular file, larger than
+        :data:`~quadtune.data.defaults.MAX_TEXT_BYTES`, not UTF-8 text or not valid TOML.
     """
     if not path.exists():
         return {}
-    if not path.is_file():                       # a folder, or a FIFO whose read would block
-        raise InputError("the sidecar is not a regular file", path=path)
-    try:
-        text = path.read_bytes().decode("utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read the sidecar as UTF-8 text ({exc})", path=path) from None
+    # a folder, or a FIFO whose read would block, a huge file, bytes that are not UTF-8
+    text = read_text(path, "a TOML sidecar")
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

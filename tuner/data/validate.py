@@ -148,8 +148,7 @@ def validate_recording(rec: Recording, *, allow_gaps: bool = False,
     if check_angle_units:
         with np.errstate(over="ignore", invalid="ignore"):   # 1e300 is refused later, by name
             _check_angle_units(values, path)
-    frame = pd.DataFrame(values)
-    frame = frame[["t"] + [c for c in frame.columns if c != "t"]]
+    frame = pd.DataFrame({"t": values["t"], **values})   # t first, one copy of the table
     return Recording(frame, meta, rec.path)
 
 

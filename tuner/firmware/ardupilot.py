@@ -30,7 +30,8 @@ from quadtune.model import AXES, AxisGains, Gains
 
 from quadtune.firmware.base import (
     ControllerStructure, Entry, FilterStage, FirmwareAdapter, GainRange, Normalisation,
-    ParamSpec, PhysicalBounds, integrator_limits, read_key_value_file, register)
+    ParamSpec, PhysicalBounds, integrator_limits, register)
+from quadtune.firmware.paramfile import read_key_value_file, render_lines
 from quadtune.firmware.thrust import hover_thrust_per_motor, linear_span
 
 __all__ = ["ArduPilotAdapter", "normalise_rpy_factors", "ADAPTER"]
@@ -148,11 +149,12 @@ class ArduPilotAdapter(FirmwareAdapter):
         """``MOT_THST_EXPO`` fitted to a measured thrust curve (AP_Motors range -0.2..1)."""
         return Entry(spec=_spec("MOT_THST_EXPO", -0.2, 1.0, 0.01), exact=curve.quadratic_factor())
 
-    def render(self, version, rows, header, profile=0):
-        lines = [f"# {h}" for h in header]
-        lines.append(f"# ArduPilot Copter {version}: Mission Planner Config > Full Parameter "
-                     "List > Load from file, or MAVProxy 'param load'")
-        lines += [f"{r.name},{r.written:.6g}" for r in rows]
+    def render(self, version, rows, header, profile=0, flashable=True):
+        how = ("Mission Planner Config > Full Parameter List > Load from file, or MAVProxy "
+               "'param load'" if flashable else
+               "do not load: the settings are commented out, a ground station skips them")
+        lines = render_lines(header, [f"ArduPilot Copter {version}: {how}"],
+                             [f"{r.name},{r.written:.6g}" for r in rows], flashable)
         return "\n".join(lines) + "\n", {}
 
     def read(self, path):

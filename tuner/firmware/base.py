@@ -37,13 +37,12 @@ from quadtune.model import AXES, Gains, InputError
 __all__ = ["ParamSpec", "ParamRow", "Problem", "Entry", "Normalisation", "FilterStage",
            "ControllerStructure", "FirmwareFile", "GainRange", "PhysicalBounds",
            "FirmwareAdapter", "register", "log_conventions", "parse_firmware", "known_firmwares",
-           "read_key_value_file", "rows_from_entries", "rounded_values", "unique_cutoff",
+           "rows_from_entries", "rounded_values", "unique_cutoff",
            "shared_cutoff_problems", "integrator_limits", "DEFAULT_I_LIMIT_NM",
-                      "DEG_PER_RAD"]
+           "DEG_PER_RAD"]
 
 DEG_PER_RAD = 180.0 / math.pi
 _SIG_DIGITS = 6   # float parameters are written with 6 significant digits (float32 holds ~7)
-
 
 # -- parameter definitions and rows ------------------------------------------------------------
 
@@ -279,9 +278,10 @@ class FirmwareFile:
     firmware, version : str
         Family (``"px4"``, ``"betaflight"``, ``"ardupilot"``) and version (``"4.5"``).
     file_name : str
-        Suggested file name.
+        Its file name: the adapter's, or
+        :func:`~quadtune.firmware.paramfile.not_flashable_name` of it when not flashable.
     text : str
-        The file's content.
+        The file's content (:func:`~quadtune.firmware.paramfile.render_lines`).
     parameters : tuple of ParamRow
     problems : tuple of Problem
         Empty when every value is representable; otherwise DO NOT FLASH.
@@ -291,6 +291,14 @@ class FirmwareFile:
         The physical gains asked for.
     extra_files : dict
         ``{file name: text}`` written beside (PX4: the ``param set`` script).
+    flashable : bool
+        The file may be loaded: its settings are active and it ends in its save command. False:
+        DO NOT FLASH (every setting commented out, no save, the name says so); always False
+        when there are ``problems``.
+    header : tuple of str
+        Its header lines (without the ``#``), kept to render it again.
+    profile : int
+        The Betaflight PID profile it selects (other firmwares ignore it).
     """
 
     firmware: str
@@ -303,6 +311,9 @@ class FirmwareFile:
     structure: ControllerStructure
     proposal: Gains
     extra_files: dict = field(default_factory=dict)
+    flashable: bool = False
+    header: tuple = ()
+    profile: int = 0
 
     @property
     def label(self) -> str:
@@ -401,9 +412,12 @@ class FirmwareAdapter(ABC):
         default integrator limits are used)."""
 
     @abstractmethod
-    def render(self, version: str, rows: tuple, header: list, profile: int = 0) -> tuple:
+    def render(self, version: str, rows: tuple, header: list, profile: int = 0,
+               flashable: bool = True) -> tuple:
         """``(text, extra_files)`` of the file from its rows and header lines (``profile``:
-        the Betaflight PID profile; other firmwares ignore it)."""
+        the Betaflight PID profile; other firmwares ignore it), through
+        :func:`~quadtune.firmware.paramfile.render_lines`:
+        not ``flashable``, every setting is commented out and there is no save."""
 
     @abstractmethod
     def gains_from(self, values: dict, norm: Normalisation, version: str,
@@ -494,36 +508,6 @@ def log_conventions(family):
 
 
 # -- shared helpers --------------------------------------------------------------------------
-
-def read_key_value_file(path, pattern) -> dict:
-    """``{name: float}`` from the lines of ``path`` that ``pattern`` (a compiled regex with groups
-    name and value) matches; ``#`` comments and blank lines skipped.
-
-    Raises
-    ------
-    InputError
-        A line is neither a comment nor a match; names the file and the line.
-    """
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8", errors="replace")
-    except OSError as exc:
-        raise InputError(f"cannot read parameter file: {exc.strerror}", path=path) from None
-    out = {}
-    for k, line in enumerate(text.splitlines(), start=1):
-        s = line.strip()
-        if not s or s.startswith("#"):
-            continue
-        m = pattern.match(s)
-        if m is None:
-            raise InputError(f"expected NAME,VALUE or NAME VALUE, got '{line}'", path=path, row=k)
-        try:
-            out[m.group(1)] = float(m.group(2))
-        except ValueError:
-            raise InputError(f"value of {m.group(1)} is not a number: '{m.group(2)}'",
-                             path=path, row=k) from None
-    return out
-
 
 def rows_from_entries(entries) -> tuple:
     """Round each entry as the firmware stores it; ``(rows, problems)``."""

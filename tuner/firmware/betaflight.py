@@ -48,7 +48,9 @@ from quadtune.data.revision import firmware_version
 from quadtune.firmware.log_conventions import FlownGains, LogConventions
 from quadtune.firmware.base import (
     DEG_PER_RAD, ControllerStructure, Entry, FilterStage, FirmwareAdapter, GainRange,
-    Normalisation, ParamSpec, PhysicalBounds, Problem, register, shared_cutoff_problems, unique_cutoff)
+    Normalisation, ParamSpec, PhysicalBounds, Problem, register, shared_cutoff_problems,
+    unique_cutoff)
+from quadtune.firmware.paramfile import enabled_line, read_parameter_text, render_lines
 from quadtune.firmware.thrust import hover_thrust_per_motor, linear_span
 
 __all__ = ["BetaflightAdapter", "BetaflightLog", "BF_SCALES", "YAW_I_FACTOR",
@@ -232,21 +234,20 @@ class BetaflightAdapter(FirmwareAdapter):
         return out
 
     # -- files --------------------------------------------------------------------------
-    def render(self, version, rows, header, profile: int = 0):
-        lines = [f"# {h}" for h in header]
-        lines.append(f"# Betaflight {version}: paste into the CLI tab, then the board saves "
-                     "and reboots")
-        lines.append(f"profile {int(profile)}")
-        lines += [f"set {r.name} = {r.written}" for r in rows]
-        lines.append("save")
+    def render(self, version, rows, header, profile: int = 0, flashable: bool = True):
+        how = ("paste into the CLI tab, then the board saves and reboots" if flashable else
+               "do not paste: the settings are commented out, the CLI would ignore them")
+        body = [f"profile {int(profile)}"] + [f"set {r.name} = {r.written}" for r in rows]
+        lines = render_lines(header, [f"Betaflight {version}: {how}"], body, flashable,
+                             closing=["save"])
         return "\n".join(lines) + "\n", {}
 
     def read(self, path):
         """Numeric ``set name = value`` lines (words such as ``OFF`` and other CLI commands
-        are skipped)."""
+        are skipped), also those a DO NOT FLASH file comments out."""
         out = {}
-        for line in Path(path).read_text(encoding="utf-8", errors="replace").splitlines():
-            m = _SET.match(line.strip())
+        for line in read_parameter_text(path).splitlines():
+            m = _SET.match(enabled_line(line))
             if m:
                 out[m.group(1)] = float(m.group(2))
         return out

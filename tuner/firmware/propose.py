@@ -4,6 +4,8 @@
   parameters from a log or parameter file) -> :class:`~quadtune.firmware.base.FirmwareFile`
   (text ready to load, every written row with its range and the physical value it stands for,
   and the problems that make it not flashable);
+* :func:`with_verdict` - the same file rendered as a verdict allows (DO NOT FLASH: every
+  setting commented out, no save, a name that says so);
 * :func:`physical_gains_of` - the gains the written (rounded) file flies;
 * :func:`physical_bounds` - each gain's representable range in physical units (for NLP bounds);
 * :func:`controller_structure`, :func:`normalisation` - what runs, and torque per command;
@@ -16,14 +18,17 @@ The firmware is named ``"family@version"`` (``"betaflight@4.5"``, ``"px4@1.15"``
 
 from __future__ import annotations
 
-from quadtune.model import AXES, Gains
+from dataclasses import replace
+
+from quadtune.model import AXES, ArgumentError, Gains, InputError, as_vehicle
 
 from quadtune.firmware.base import (
     ControllerStructure, FirmwareFile, Normalisation, PhysicalBounds, parse_firmware,
     rounded_values, rows_from_entries)
+from quadtune.firmware.paramfile import not_flashable_name
 from quadtune.firmware.defaults import BETAFLIGHT_PROFILE, DEFAULT_FIRMWARES
 
-__all__ = ["propose", "physical_gains_of", "physical_bounds", "controller_structure",
+__all__ = ["propose", "with_verdict", "physical_gains_of", "physical_bounds", "controller_structure",
            "normalisation", "read_params", "write_formats"]
 
 
@@ -56,13 +61,14 @@ def controller_structure(firmware: str, params: dict | None = None, vehicle=None
 
 
 def propose(vehicle, gains: Gains, firmware: str, params: dict | None = None,
-            thrust_curve=None, note: str = "", profile: int = BETAFLIGHT_PROFILE) -> FirmwareFile:
+            thrust_curve=None, note: str = "", profile: int = BETAFLIGHT_PROFILE,
+            flashable: bool = True) -> FirmwareFile:
     """The parameter file for ``gains`` on ``vehicle`` in ``firmware``.
 
     Parameters
     ----------
-    vehicle : quadtune.model.Vehicle
-        As the FC is configured (no payload).
+    vehicle : quadtune.model.Vehicle or path-like
+        As the FC is configured (no payload), or its vehicle file.
     gains : Gains
         Physical gains (angle P [1/s], rate P [N m s/rad], I [N m/rad], D [N m s^2/rad],
         D cutoff [Hz], rate FF [N m s/rad]).
@@ -77,13 +83,19 @@ def propose(vehicle, gains: Gains, firmware: str, params: dict | None = None,
         One line for the header (e.g. the tuning status).
     profile : int
         Betaflight PID profile selected by the file.
+    flashable : bool
+        False: a DO NOT FLASH file (every setting commented out, no save, the name says so;
+        ``note`` should say why). A file with ``problems`` is never flashable.
 
     Returns
     -------
     FirmwareFile
         ``problems`` is empty only if every value is inside the firmware's range and no
-        proposed term is lost to rounding.
+        proposed term is lost to rounding; ``flashable`` only then and when asked.
     """
+    if not isinstance(flashable, bool):
+        raise InputError(f"expected True or False, got {flashable!r}", field="flashable")
+    vehicle = _required_vehicle(vehicle)
     adapter, version = parse_firmware(firmware)
     norm = adapter.normalisation(vehicle, version, params, thrust_curve)
     entries = adapter.entries(gains, vehicle, norm, version)
@@ -105,11 +117,51 @@ def propose(vehicle, gains: Gains, firmware: str, params: dict | None = None,
     if problems:
         header.append("DO NOT FLASH: " + "; ".join(f"{p.parameter} = {p.value} {p.range}: "
                                                    f"{p.reason}" for p in problems))
-    text, extra = adapter.render(version, rows, header, profile=profile)
-    file_name = adapter.file_name
-    return FirmwareFile(firmware=adapter.family, version=version, file_name=file_name, text=text,
+    file = FirmwareFile(firmware=adapter.family, version=version, file_name="", text="",
                         parameters=rows, problems=tuple(problems), normalisation=norm,
-                        structure=structure, proposal=gains, extra_files=extra)
+                        structure=structure, proposal=gains, header=tuple(header),
+                        profile=int(profile))
+    return _rendered(file, flashable and not problems)
+
+
+def _required_vehicle(vehicle):
+    """:func:`~quadtune.model.as_vehicle`, None refused."""
+    if vehicle is None:
+        raise ArgumentError("expected a Vehicle or the path of a vehicle TOML file, got None",
+                            field="vehicle")
+    return as_vehicle(vehicle)
+
+
+def with_verdict(file: FirmwareFile, flashable: bool, reasons=()) -> FirmwareFile:
+    """``file`` rendered again as the verdict allows: flashable (settings active, ending in its
+    save) only when ``flashable`` and the file has no problems, else DO NOT FLASH with
+    ``reasons`` in its header (every setting commented out, no save, the name says so).
+
+    Parameters
+    ----------
+    file : FirmwareFile
+        As :func:`propose` made it.
+    flashable : bool
+        What the verdict allows for this file.
+    reasons : sequence of str
+        Why it may not be flashed (a header line when it is not).
+    """
+    flashable = bool(flashable) and file.representable
+    header = list(file.header)
+    if not flashable and reasons:
+        header.append("DO NOT FLASH: " + "; ".join(reasons))
+    return _rendered(replace(file, header=tuple(header)), flashable)
+
+
+def _rendered(file: FirmwareFile, flashable: bool) -> FirmwareFile:
+    """``file`` with its text, extra files and names rendered by its adapter for
+    ``flashable``."""
+    adapter, version = parse_firmware(file.label)
+    text, extra = adapter.render(version, file.parameters, list(file.header),
+                                 profile=file.profile, flashable=flashable)
+    name = (lambda n: n) if flashable else not_flashable_name
+    return replace(file, file_name=name(adapter.file_name), text=text, flashable=flashable,
+                   extra_files={name(k): v for k, v in extra.items()})
 
 
 def physical_gains_of(file: FirmwareFile) -> Gains:
@@ -163,8 +215,8 @@ def write_formats(gains: Gains, vehicle, out_dir, note: str = "",
     ----------
     gains : Gains
         Physical gains.
-    vehicle : Vehicle
-        The nominal vehicle (the FC's configuration).
+    vehicle : Vehicle or path-like
+        The nominal vehicle (the FC's configuration), or its vehicle file.
     out_dir : path-like
     note : str
         One line for the files' headers.
@@ -178,6 +230,7 @@ def write_formats(gains: Gains, vehicle, out_dir, note: str = "",
         (PX4's ``param set`` script as ``"px4_param_set"``).
     """
     out = {}
+    vehicle = _required_vehicle(vehicle)
     for firmware in firmwares:
         file = propose(vehicle, gains, firmware, note=note)
         for fname, path in file.write(out_dir).items():

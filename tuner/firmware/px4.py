@@ -38,7 +38,8 @@ from quadtune.data.columns import TORQUE_SETPOINT_COLUMNS
 from quadtune.firmware.log_conventions import FlownGains, LogConventions
 from quadtune.firmware.base import (
     DEG_PER_RAD, ControllerStructure, Entry, FilterStage, FirmwareAdapter, GainRange, Normalisation,
-    ParamSpec, PhysicalBounds, read_key_value_file, integrator_limits, register, shared_cutoff_problems, unique_cutoff)
+    ParamSpec, PhysicalBounds, integrator_limits, register, shared_cutoff_problems, unique_cutoff)
+from quadtune.firmware.paramfile import read_key_value_file, render_lines
 from quadtune.firmware.thrust import ThrustCurve, hover_thrust_per_motor, linear_span
 
 __all__ = ["Px4Adapter", "Px4Log", "px4_normalised_mix", "HIGH_RATE_HINT", "ADAPTER"]
@@ -226,20 +227,19 @@ class Px4Adapter(FirmwareAdapter):
         return Entry(spec=_spec("THR_MDL_FAC", 0.0, 1.0, 0.01), exact=curve.quadratic_factor())
 
     # -- files --------------------------------------------------------------------------
-    def render(self, version, rows, header, profile=0):
-        lines = [f"# {h}" for h in header]
-        lines.append("# Onboard parameters for Vehicle 1")
-        lines.append("#")
-        lines.append("# Vehicle-Id Component-Id Name Value Type")
-        script = [f"# {h}" for h in header]
-        script.append("# paste into the MAVLink console (QGroundControl > Analyze > MAVLink "
-                      "Console) or nsh")
+    def render(self, version, rows, header, profile=0, flashable=True):
+        params, sets = [], []
         for r in rows:
             kind = 6 if isinstance(r.written, int) else 9   # MAV_PARAM_TYPE_INT32 / REAL32
             value = f"{r.written:d}" if kind == 6 else f"{r.written:.6g}"
-            lines.append(f"1\t1\t{r.name}\t{value}\t{kind}")
-            script.append(f"param set {r.name} {value}")
-        script.append("param save")
+            params.append(f"1\t1\t{r.name}\t{value}\t{kind}")
+            sets.append(f"param set {r.name} {value}")
+        how = ("paste into the MAVLink console (QGroundControl > Analyze > MAVLink Console) or "
+               "nsh" if flashable else "do not paste: the settings are commented out")
+        lines = render_lines(header, ["Onboard parameters for Vehicle 1", "",
+                                      "Vehicle-Id Component-Id Name Value Type"], params,
+                             flashable)
+        script = render_lines(header, [how], sets, flashable, closing=["param save"])
         return "\n".join(lines) + "\n", {"px4_param_set.txt": "\n".join(script) + "\n"}
 
     def read(self, path):

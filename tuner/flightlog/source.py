@@ -70,10 +70,7 @@ def read_flight_log(path) -> Recording:
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix in (".bbl", ".bfl"):
-        logs = list(read_blackbox(path))
-        if not logs:
-            raise InputError("no decodable flight session", path=path)
-        return max(logs, key=lambda r: len(r.data))
+        return read_blackbox(path).flight_session()
     if suffix == ".ulg":
         return read_ulog(path)
     return load_recording(path)

@@ -271,7 +271,7 @@ def proposed_file(prep: PreparedLog, gains: dict, firmware: str, vehicle, norm, 
     if problem:
         reasons.append(problem)
     if reasons:   # written as the stand path writes it: marked, with the reasons
-        fw_file = propose(for_file, phys, firmware, params,
+        fw_file = propose(for_file, phys, firmware, params, flashable=False,
                           note=f"from flight log {name}. DO NOT FLASH: " + "; ".join(reasons))
     return fw_file
 

@@ -125,6 +125,9 @@ class FirmwareRounding:
         ``"check in scenario"`` that fail for what the file flies.
     flown_objective : float or None
         The objective of what the file flies.
+    written_flashable : bool
+        The file was written to be loaded (the verdict is FLASH and names it); False: written
+        DO NOT FLASH (settings commented out, no save, ``*.DO_NOT_FLASH.*``).
     """
 
     format: str
@@ -143,6 +146,7 @@ class FirmwareRounding:
     flown_checks_hold: bool | None = None
     flown_failing: list = field(default_factory=list)
     flown_objective: float | None = None
+    written_flashable: bool = False
 
     @property
     def flashable(self) -> bool:

@@ -129,15 +129,18 @@ def build_tables(run: RunData) -> list:
             note += ("; actuator effectiveness [N m per unit command] "
                      + ", ".join(f"{a} {fmt(tau[a])}" for a in AXES))
         fw = info.firmware or info.label
-        if info.flashable:
-            note = (f"FLASH-able for {fw}: every value in the firmware's range"
+        if info.written_flashable:
+            note = (f"FLASH for {fw}: every value in the firmware's range"
                     + ("; what the rounded values fly passes every check" if info.rounded else "")
                     + ". " + note)
         else:
-            why = list(info.problems) + [f"the rounded values fail {f}" for f in info.flown_failing]
-            note = f"DO NOT FLASH for {fw}: " + "; ".join(why) + ". " + note
+            why = (list(info.problems) + [f"the rounded values fail {f}" for f in info.flown_failing]
+                   or ["the run's verdict is DO NOT FLASH (see its reasons)"])
+            note = (f"DO NOT FLASH for {fw} (written with every setting commented out, no "
+                    "save): " + "; ".join(why) + ". " + note)
         tables.append(Table(key=f"fc_{fmt_key}", title=f"{fw} parameters ({info.file})"
-                                                      + ("" if info.flashable else ": DO NOT FLASH"),
+                                                      + ("" if info.written_flashable
+                                                         else ": DO NOT FLASH"),
                             columns=["parameter", "before", "after (file)", "after (exact)",
                                      "rounding [%]"],
                             kinds=["text", "num", "num", "num", "num"], rows=rows, note=note,

@@ -37,7 +37,9 @@ class FirmwareCheck:
     Attributes
     ----------
     file : FirmwareFile
-        The file's content, its parameter rows and the values it cannot hold (``problems``).
+        The file's content, its parameter rows and the values it cannot hold (``problems``);
+        rendered DO NOT FLASH: only the run's verdict makes a file flashable
+        (:func:`quadtune.firmware.propose.with_verdict`).
     flown : Gains
         The physical gains the written (rounded) values represent.
     rounded : bool
@@ -184,7 +186,8 @@ def check_files(vehicle: Vehicle, gains: Gains, firmwares, evaluate_gains, aggre
     g0 = gains.to_vector()
     curve = thrust_curve_of(vehicle)
     for fw in firmwares:
-        file = propose(vehicle, gains, fw, note=note, thrust_curve=curve)
+        # DO NOT FLASH until the run's verdict allows it (quadtune.app.verdict.decide)
+        file = propose(vehicle, gains, fw, note=note, thrust_curve=curve, flashable=False)
         try:
             flown = physical_gains_of(file)
         except InputError as exc:   # written values that no physical gains match

@@ -43,6 +43,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import re
 from collections.abc import Iterator
 from dataclasses import dataclass
 from operator import itemgetter
@@ -53,14 +54,15 @@ import pandas as pd
 
 from quadtune.model.errors import InputError
 
-from quadtune.data.defaults import BLACKBOX_MIN_FRAMES, GAP_FACTOR
+from quadtune.data.defaults import BLACKBOX_MIN_FRAMES, GAP_FACTOR, MAX_LOG_FRAMES
+from quadtune.data.inputs import size_text
 from quadtune.data.importers.betaflight_rates import rate_settings, setpoint_from_rc
 from quadtune.data.importers.registry import Importer, register, require_magic
 from quadtune.data.table import Recording
 from quadtune.data.validate import validate_recording
 
-__all__ = ["BLACKBOX_MAGIC", "IMPORTER", "BlackboxImport", "SkippedSession", "import_blackbox",
-           "native_gains", "read_blackbox"]
+__all__ = ["BLACKBOX_MAGIC", "IMPORTER", "BlackboxImport", "SkippedSession", "header_problems",
+           "import_blackbox", "native_gains", "read_blackbox"]
 
 BLACKBOX_MAGIC = b"H Product:Blackbox flight data recorder"
 """First bytes of every blackbox log session."""
@@ -73,6 +75,15 @@ _NEEDED = ["time", "gyroADC[0]", "gyroADC[1]", "gyroADC[2]", "motor[0]", "motor[
 _SETPOINT = ["setpoint[0]", "setpoint[1]", "setpoint[2]"]
 _RC_COMMAND = ["rcCommand[0]", "rcCommand[1]", "rcCommand[2]"]
 _TERMS = {"p": "axisP", "i": "axisI", "d": "axisD", "f": "axisF"}
+_REFERENCE_HEADERS = {f"{a}PID" for a in _AXES} | {
+    "feedforward_weight", "ff_weight", "dterm_lowpass_hz", "dterm_lpf1_static_hz",
+    "dterm_lowpass2_hz", "dterm_lpf2_static_hz", "dterm_filter_type", "dterm_lpf1_type",
+    "dterm_filter2_type", "dterm_lpf2_type", "dterm_lowpass_dyn_hz", "dterm_lpf1_dyn_hz",
+    "pidsum_limit", "pidsum_limit_yaw", "motorOutput"}
+"""Headers that make the loop that flew (gains, D filter, output limit, motor range): one that
+does not hold numbers is a problem, not a silent default."""
+_MOTOR_FIELD = re.compile(r"motor\[\d+\]")
+_FRAME_BLOCK = 65536   # frames decoded into one float block: 65536 x ~25 fields is 13 MB
 
 # [fc.native] key -> header names that hold it (Betaflight renamed some across versions)
 _SCALAR_HEADERS = {
@@ -159,6 +170,41 @@ class BlackboxImport:
 
     def __getitem__(self, index: int) -> Recording:
         return self.recordings[index]
+
+    def flight_session(self) -> Recording:
+        """The session a tune from this file uses: the longest decoded one, when every decoded
+        session is of one craft; ``meta["recording"]["session_choice"]`` says which and why.
+
+        Raises
+        ------
+        InputError
+            No session decodes (the reasons listed), or the sessions name different craft,
+            boards or firmware (logs of several craft concatenated into one file).
+        """
+        if not self.recordings:
+            why = "; ".join(f"session {s.index}: {s.reason}" for s in self.skipped[:3])
+            raise InputError(f"no decodable flight session ({self.session_count} found"
+                             + (f"; {why}" if why else "") + ")", path=self.path)
+        crafts = {}
+        for rec in self.recordings:
+            crafts.setdefault(_craft(rec.meta["fc"]), []).append(rec.meta["recording"]["session"])
+        if len(crafts) > 1:
+            seen = "; ".join(f"session(s) {', '.join(map(str, idx))}: {craft}"
+                             for craft, idx in crafts.items())
+            raise InputError(f"the file holds logs of {len(crafts)} different craft ({seen}): "
+                             "logs of several craft concatenated, and gains of one craft are "
+                             "no reference for another's; split them with 'quadtune import' "
+                             "(one recording per session) and tune each", path=self.path,
+                             field="Craft name")
+        best = max(self.recordings, key=lambda r: len(r.data))
+        info = best.meta["recording"]
+        others = [r for r in self.recordings if r is not best]
+        why = "the only decoded session" if not others else (
+            f"the longest of {len(self.recordings)} decoded sessions ({best.duration:.1f} s; "
+            "the others " + ", ".join(f"{r.duration:.1f}" for r in others[:8])
+            + (" ..." if len(others) > 8 else "") + " s)")
+        info["session_choice"] = f"session {info['session']} of {self.session_count}: {why}"
+        return best
 
     def report(self) -> str:
         """One line per session: decoded (duration, rows) or skipped (reason)."""
@@ -263,29 +309,71 @@ def native_gains(headers: dict) -> dict:
     (``feedforward_weight``, ``d_min``, rates) become ``<name>_<axis>``; filter cut-offs [Hz],
     ``looptime`` [us] and ``pid_process_denom`` are copied.
     """
+    return _native_and_problems(headers)[0]
+
+
+def header_problems(headers: dict) -> list:
+    """The header values :func:`native_gains` leaves out because they are not the numbers they
+    should be (``rollPID:a,b,c``), one line each naming the header and its value."""
+    return _native_and_problems(headers)[1]
+
+
+def _native_and_problems(headers: dict) -> tuple[dict, list]:
     native: dict[str, float | int] = {}
+    problems = []
+
+    def numbers(name, n=None):
+        """The header's finite numbers (``n`` of them when given), or None; a header the flown
+        loop depends on (:data:`_REFERENCE_HEADERS`) that holds anything else is a problem."""
+        value = headers.get(name)
+        if value is None:
+            return None
+        values = value if isinstance(value, list) else [value]
+        if (n is None or len(values) == n) and values and all(map(_is_number, values)):
+            return values
+        if name in _REFERENCE_HEADERS:
+            problems.append(f"header {name} = {_shown(value)}: expected "
+                            f"{n or 'some'} finite number(s)")
+        return None
+
+    def first(names):
+        return next((n for n in names if n in headers), names[0])
+
     for axis in _AXES:
-        gains = headers.get(f"{axis}PID")
-        if isinstance(gains, list):
-            for term, value in zip(("p", "i", "d"), gains):
-                native[f"{term}_{axis}"] = value
+        for term, value in zip(("p", "i", "d"), numbers(f"{axis}PID", 3) or ()):
+            native[f"{term}_{axis}"] = value
     for key, names in _AXIS_HEADERS.items():
-        values = _first_header(headers, names)
-        if isinstance(values, list):
-            for axis, value in zip(_AXES, values):
-                native[f"{key}_{axis}"] = value
+        for axis, value in zip(_AXES, numbers(first(names)) or ()):
+            native[f"{key}_{axis}"] = value
     for key, names in _SCALAR_HEADERS.items():
-        value = _first_header(headers, names)
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            native[key] = value
+        value = numbers(first(names), 1)
+        if value:
+            native[key] = value[0]
     for key, names in _PAIR_HEADERS.items():
-        value = _first_header(headers, names)
-        if isinstance(value, list) and len(value) == 2:
+        value = numbers(first(names), 2)
+        if value:
             native[f"{key}_min_hz"], native[f"{key}_max_hz"] = value
-    output = headers.get("motorOutput")
-    if isinstance(output, list) and len(output) == 2:
+    output = numbers("motorOutput", 2)
+    if output:
         native["motor_output_low"], native["motor_output_high"] = output
-    return native
+    return native, problems
+
+
+def _is_number(value) -> bool:
+    return (isinstance(value, (int, float)) and not isinstance(value, bool)
+            and np.isfinite(value))
+
+
+def _shown(value) -> str:
+    """A header value as the header writes it (``a,b,c``), at most 60 characters."""
+    text = ",".join(map(str, value)) if isinstance(value, list) else str(value)
+    return repr(text if len(text) <= 60 else text[:57] + "...")
+
+
+def _craft(fc: dict) -> str:
+    """What names the craft of a session, in words: craft name, board, firmware."""
+    return (f"craft {fc.get('craft_name', '?')!r}, board {fc.get('board', '?')!r}, "
+            f"{fc.get('firmware_version', 'firmware ?')}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -347,19 +435,11 @@ def _read_session(parser, index: int, path: Path, count: int, min_frames: int) -
                   if f"{field}[{k}]" in names]
     wanted = _NEEDED + source + throttle + term_names
     pick = itemgetter(*[names.index(n) for n in wanted])
-    rows, stop_reason = [], None
-    try:
-        for frame in parser.frames():
-            rows.append(pick(frame.data))
-    except Exception as exc:                             # truncated or corrupt tail
-        stop_reason = f"decoding stopped after {len(rows)} frames ({type(exc).__name__}: {exc})"
-    if len(rows) < min_frames:
-        raise _SessionSkipped(f"{len(rows)} frame(s) decoded, fewer than {min_frames}"
+    table, stop_reason = _frames(parser, pick, len(wanted), path, index, count)
+    decoded = len(table)
+    if decoded < min_frames:
+        raise _SessionSkipped(f"{decoded} frame(s) decoded, fewer than {min_frames}"
                               + (f"; {stop_reason}" if stop_reason else ""))
-    try:
-        table = np.array(rows, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise _SessionSkipped(f"frames hold non-numeric values ({exc})") from None
     column = {name: k for k, name in enumerate(wanted)}
     keep, notes = _regular_run(table[:, column["time"]])
     motors = table[:, [column[f"motor[{k}]"] for k in range(4)]]
@@ -406,7 +486,13 @@ def _read_session(parser, index: int, path: Path, count: int, min_frames: int) -
         fc["loop_rate_hz"] = 1e6 / (looptime * denom)   # gyro period [us] x PID denominator
     if isinstance(headers.get("Firmware revision"), str):
         fc["firmware_version"] = headers["Firmware revision"]
-    fc["native"] = native_gains(headers)
+    fc["native"], problems = _native_and_problems(headers)
+    if problems:
+        fc["header_problems"] = problems
+    fc["motor_count"] = sum(1 for n in names if _MOTOR_FIELD.fullmatch(n))
+    for key, header in (("craft_name", "Craft name"), ("board", "Board information")):
+        if isinstance(headers.get(header), str) and headers[header].strip():
+            fc[key] = headers[header].strip()
     recording = {
         "source": "betaflight_blackbox",
         "origin": f"{path.name}, session {index} of {count}"
@@ -418,7 +504,7 @@ def _read_session(parser, index: int, path: Path, count: int, min_frames: int) -
         "session": index,
         "sessions_in_file": count,
         "log_rate_hz": float(f"{log_rate:.6g}"),
-        "frames_decoded": len(rows),
+        "frames_decoded": decoded,
         "frames_kept": len(table),
         **notes,
     }
@@ -429,6 +515,42 @@ def _read_session(parser, index: int, path: Path, count: int, min_frames: int) -
         return validate_recording(Recording(pd.DataFrame(frame), meta, None), allow_gaps=True)
     except InputError as exc:
         raise _SessionSkipped(f"decoded values fail validation ({exc.message})") from None
+
+
+def _frames(parser, pick, width: int, path: Path, index: int, count: int):
+    """The session's frames as a float table, decoded in blocks of ``_FRAME_BLOCK`` rows (no
+    Python object per value), and why decoding stopped early (None: the end was reached).
+
+    Raises
+    ------
+    InputError
+        More than :data:`~quadtune.data.defaults.MAX_LOG_FRAMES` frames: the memory of a
+        session is bounded.
+    _SessionSkipped
+        A frame holds values that are not numbers.
+    """
+    blocks, block, n, stop_reason = [], np.empty((_FRAME_BLOCK, width)), 0, None
+    try:
+        for frame in parser.frames():
+            if n % _FRAME_BLOCK == 0 and n:
+                blocks.append(block)
+                block = np.empty((_FRAME_BLOCK, width))
+            if n >= MAX_LOG_FRAMES:
+                raise InputError(f"session {index} of {count} holds more than {MAX_LOG_FRAMES} "
+                                 f"frames, the most a log session may have (the file is "
+                                 f"{size_text(path.stat().st_size)}); log at a lower "
+                                 "blackbox_sample_rate or split the flight", path=path)
+            try:
+                block[n % _FRAME_BLOCK] = pick(frame.data)
+            except (TypeError, ValueError) as exc:
+                raise _SessionSkipped(f"frames hold non-numeric values ({exc})") from None
+            n += 1
+    except (InputError, _SessionSkipped):
+        raise
+    except Exception as exc:                             # truncated or corrupt tail
+        stop_reason = f"decoding stopped after {n} frames ({type(exc).__name__}: {exc})"
+    table = np.concatenate(blocks + [block])[:n] if blocks else block[:n]
+    return table, stop_reason
 
 
 def _to_frd(axis: int, values: np.ndarray) -> np.ndarray:

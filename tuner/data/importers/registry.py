@@ -14,7 +14,8 @@ from pathlib import Path
 
 from quadtune.model.errors import InputError
 
-from quadtune.data.files import require_file
+from quadtune.data.defaults import MAX_LOG_BYTES
+from quadtune.data.inputs import require_file, require_size
 
 __all__ = ["Importer", "check_input_file", "detect_kind", "get_importer", "import_log",
            "importers", "kinds", "read_head", "register", "require_magic"]
@@ -113,8 +114,10 @@ def get_importer(kind: str) -> Importer:
 
 
 def check_input_file(path: Path) -> None:
-    """Raise :class:`InputError` unless ``path`` is an existing regular file (a log)."""
+    """Raise :class:`InputError` unless ``path`` is an existing regular file (a log) of at most
+    :data:`~quadtune.data.defaults.MAX_LOG_BYTES`."""
     require_file(path, "a log file")
+    require_size(path, MAX_LOG_BYTES, "a log file")
 
 
 def read_head(path: Path, length: int) -> bytes:
