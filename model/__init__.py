@@ -7,7 +7,7 @@ Physics and numerics only (casadi, numpy). Import the parts from here::
 
 from .closed_loop import OUTPUT_NAMES, SETPOINT_NAMES, ClosedLoop, ModelOptions, Plant
 from .controller import AXES, GAIN_NAMES, AxisGains, FCConfig, Gains
-from .errors import ArgumentError, InputError, NumericalError, QuadtuneError
+from .errors import ArgumentError, InputError, NumericalError, QuadtuneError, known_keywords
 from .geometry import LAYOUTS, allocation_matrix, get_layout, mixer_matrix
 from .inertia import Component, MassProperties, combine, paper_inertia
 from .params import GRAVITY, PARAM_NAMES, PhysicalParams
@@ -17,6 +17,6 @@ __all__ = [
     "AXES", "AxisGains", "ClosedLoop", "Component", "FCConfig", "GAIN_NAMES", "GRAVITY", "Gains",
     "InputError", "LAYOUTS", "MassProperties", "ModelOptions", "MotorSpec", "NumericalError",
     "OUTPUT_NAMES", "PARAM_NAMES", "Payload", "PhysicalParams", "Plant", "QuadtuneError",
-    "SETPOINT_NAMES", "Vehicle", "allocation_matrix", "as_vehicle", "ArgumentError", "combine", "get_layout", "load_vehicle",
+    "SETPOINT_NAMES", "Vehicle", "allocation_matrix", "as_vehicle", "ArgumentError", "known_keywords", "combine", "get_layout", "load_vehicle",
     "mixer_matrix", "paper_inertia", "vehicle_from_dict",
 ]

@@ -6,6 +6,9 @@ everything else is a bug and keeps its traceback.
 
 from __future__ import annotations
 
+import functools
+import inspect
+
 
 class QuadtuneError(Exception):
     """Base class of the errors quadtune reports to its users."""
@@ -52,3 +55,40 @@ class ArgumentError(InputError, TypeError):
 
 class NumericalError(QuadtuneError, RuntimeError):
     """A solver did not converge, a simulation diverged or a result failed its checks."""
+
+
+def known_keywords(target):
+    """Make a function or class (a dataclass) refuse arguments it does not take with an
+    :class:`ArgumentError` that lists the ones it takes (Python's own TypeError names only the
+    wrong one).
+
+    Parameters
+    ----------
+    target : function or class
+        A class gets its ``__init__`` checked.
+
+    Returns
+    -------
+    The function wrapped, or the class with its ``__init__`` wrapped.
+    """
+    func = target.__init__ if isinstance(target, type) else target
+    signature = inspect.signature(func)
+    names = [n for n, p in signature.parameters.items() if n != "self"
+             and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+
+    @functools.wraps(func)
+    def checked(*args, **kwargs):
+        unknown = sorted(set(kwargs) - set(names))
+        if unknown:
+            raise ArgumentError(f"unknown argument(s) {unknown}; {target.__qualname__} takes "
+                                f"{names}", field=unknown[0])
+        try:
+            signature.bind(*args, **kwargs)
+        except TypeError as exc:
+            raise ArgumentError(f"{exc}; {target.__qualname__} takes {names}") from None
+        return func(*args, **kwargs)
+
+    if isinstance(target, type):
+        target.__init__ = checked
+        return target
+    return checked

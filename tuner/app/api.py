@@ -12,7 +12,12 @@ reports are degrees; :class:`~quadtune.tuning.spec.TuneSpec` states each field's
 
 from __future__ import annotations
 
-from quadtune.model import InputError, Payload, Vehicle
+from os import PathLike
+
+from quadtune.model import ArgumentError, InputError, Payload, Vehicle, known_keywords
+
+from quadtune.data.recording import Recording
+from quadtune.stand.run import StandRun
 
 from quadtune.identify.defaults import VALIDATION_FRACTION
 from quadtune.identify.fit import DEFAULT_FREE, FitResult
@@ -28,6 +33,7 @@ which costs about 4 s a call and is a baseline for the report, not part of the a
 (``TuneSpec(de_baseline=True)`` turns it on)."""
 
 
+@known_keywords
 def fit(recordings, *, vehicle: Vehicle | None = None, free=DEFAULT_FREE, fixed: dict | None = None,
         mode: str = "closed_loop", validate=None,
         validation_fraction: float = VALIDATION_FRACTION) -> FitResult:
@@ -37,8 +43,8 @@ def fit(recordings, *, vehicle: Vehicle | None = None, free=DEFAULT_FREE, fixed:
     ----------
     recordings : path, Recording, StandRun, or a sequence of them
         Recordings of one vehicle on the stand, with setpoints and the FC gains they flew.
-    vehicle : Vehicle, optional
-        Overrides the sidecars' vehicle file.
+    vehicle : Vehicle or path-like, optional
+        Overrides the sidecars' vehicle file (a path is loaded).
     free : sequence of str
         Parameters to fit, of :data:`quadtune.identify.fit.FREE_PARAMETERS` (``"ixx"`` [kg m^2],
         ``"tau_motor"`` [s], ``"delay"`` [s], ...).
@@ -64,6 +70,7 @@ def fit(recordings, *, vehicle: Vehicle | None = None, free=DEFAULT_FREE, fixed:
                      validation_fraction=validation_fraction)
 
 
+@known_keywords
 def tune(data, spec: TuneSpec | None = None, *, payload: Payload | None = None,
          vehicle: Vehicle | None = None, free=DEFAULT_FREE, fixed: dict | None = None,
          do_fit: bool = True) -> RunResult:
@@ -81,8 +88,8 @@ def tune(data, spec: TuneSpec | None = None, *, payload: Payload | None = None,
         Mass [kg], offset and size [m]: one scenario ``"payload +<g> g"`` added to the spec's
         scenarios, in place of the recordings' own payload (which is added when this is None).
         The spec's scenarios always stay.
-    vehicle : Vehicle, optional
-        Overrides the sidecars' vehicle file (recordings only).
+    vehicle : Vehicle or path-like, optional
+        Overrides the sidecars' vehicle file (recordings only; a path is loaded).
     free : sequence of str
         The fit's free parameters (recordings only; see :func:`fit`).
     fixed : dict, optional
@@ -104,9 +111,14 @@ def tune(data, spec: TuneSpec | None = None, *, payload: Payload | None = None,
     """
     spec = LIBRARY_SPEC if spec is None else spec
     if not isinstance(spec, TuneSpec):
-        raise InputError(f"expected a TuneSpec, got {type(spec).__name__}", field="spec")
+        raise ArgumentError(f"expected a TuneSpec, got {type(spec).__name__}", field="spec")
     if payload is not None and not isinstance(payload, Payload):
-        raise InputError(f"expected a Payload, got {type(payload).__name__}", field="payload")
+        raise ArgumentError(f"expected a Payload, got {type(payload).__name__}", field="payload")
+    if not isinstance(do_fit, bool):
+        raise ArgumentError(f"expected True or False, got {do_fit!r}", field="do_fit")
+    if not isinstance(data, (FitResult, str, PathLike, list, tuple, Recording, StandRun)):
+        raise ArgumentError(f"expected a FitResult, or a path, Recording or StandRun or a list "
+                            f"of them, got {type(data).__name__}", field="data")
     if isinstance(data, FitResult):
         extra = [name for name, given in (("vehicle", vehicle is not None),
                                           ("free", tuple(free) != tuple(DEFAULT_FREE)),

@@ -153,6 +153,20 @@ def _cmd_fit_rate(args) -> int:
     return 0
 
 
+def _firmware_arg(args) -> str | None:
+    """``--firmware`` checked before anything is read or imported: ``"family@version"`` of a
+    known firmware (the message lists them), or None."""
+    if getattr(args, "firmware", None) is None:
+        return None
+    from quadtune.firmware.base import parse_firmware
+
+    try:
+        adapter, version = parse_firmware(args.firmware)
+    except InputError as exc:
+        raise InputError(exc.message, field="--firmware") from None
+    return f"{adapter.family}@{version}"
+
+
 def _spec_arg(args):
     """The tuning spec of ``--spec`` (or the defaults), without DE when ``--no-de``."""
     from dataclasses import replace
@@ -172,12 +186,16 @@ def _spec_arg(args):
 
 
 def _cmd_tune(args) -> int:
+    args.firmware = _firmware_arg(args)     # refused before any import or fit
     from quadtune.app.commands import is_flight_log, tune_log_to_folder, tune_to_folder
 
     if is_flight_log(args.dataset):   # a pilot's log, no stand: tuned from the log alone
         saved = tune_log_to_folder(args.dataset[0], args.out, firmware=args.firmware,
                                    vehicle_file=args.vehicle)
         res = saved.result
+        session = res.prepared.recording.meta.get("recording", {}).get("session_choice")
+        if session:
+            print(f"{args.dataset[0]}: tuned {session}")
         print(f"{res.verdict}: " + ("the proposed rate gains pass every check"
                                     if not res.reasons else "; ".join(res.reasons)))
         print(f"wrote {args.out} ({', '.join(sorted(p.name for p in saved.paths.values()))})")
@@ -232,6 +250,7 @@ def _cmd_report(args) -> int:
 
 
 def _cmd_batch(args) -> int:
+    args.firmware = _firmware_arg(args)     # refused before any import or fit
     from quadtune.app.batch import batch
 
     summary = batch(args.in_dir, args.out, jobs=args.jobs, scheduler=args.scheduler,

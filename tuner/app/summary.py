@@ -181,9 +181,11 @@ class BatchSummary:
         for g in self.groups:
             status = g.status if g.status in ("failed", "refused") else "used"
             reason = g.reason if status != "used" else None
+            dropped = {d.recording for d in g.dropped}   # listed once, as dropped, with why
             for rec in g.recordings:
-                out += [FileEntry(path=p, status=status, group=g.name, reason=reason)
-                        for p in _with_sidecar(rec)]
+                if rec not in dropped:
+                    out += [FileEntry(path=p, status=status, group=g.name, reason=reason)
+                            for p in _with_sidecar(rec)]
             for d in g.dropped:
                 out += [FileEntry(path=p, status="dropped", group=g.name, reason=d.reason)
                         for p in _with_sidecar(d.recording)]

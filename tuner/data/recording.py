@@ -42,6 +42,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from quadtune.model.errors import ArgumentError
+
 from quadtune.data.columns import (ANGLE_COLUMNS, CANONICAL_UNITS, CMD_COLUMNS, FIRMWARES,
                                    GAIN_KEYS, GRAMS_FORCE_TO_N, LOAD_COLUMNS, RATE_COLUMNS,
                                    SOURCES, THRUST_COLUMNS)
@@ -91,6 +93,12 @@ def load_recording(path: str | os.PathLike, *, resample_hz: float | None = None,
         names the file, the column or field, the row, what was expected and what was found.
         The input files are only read.
     """
+    if not isinstance(path, (str, os.PathLike)):
+        raise ArgumentError(f"expected the path of a recording (CSV or Parquet table, or its "
+                            f"TOML sidecar), got {type(path).__name__}", field="path")
+    for name, value in (("allow_gaps", allow_gaps), ("check_angle_units", check_angle_units)):
+        if not isinstance(value, bool):
+            raise ArgumentError(f"expected True or False, got {value!r}", field=name)
     table_path = data_path(Path(path))
     meta = read_sidecar(sidecar_path(table_path))
     frame = read_table(table_path)

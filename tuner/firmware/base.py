@@ -474,10 +474,14 @@ def parse_firmware(text: str) -> tuple:
     Raises
     ------
     InputError
-        Unknown family or version; the message lists the known ones.
+        Unknown family or version, or an ``@`` with no version after it; the message lists
+        the known ones.
     """
     _discover()
-    family, _, version = str(text).strip().lower().partition("@")
+    family, at, version = str(text).strip().lower().partition("@")
+    if at and not version:
+        raise InputError(f"firmware '{text}' names no version after '@', expected NAME@VERSION, "
+                         f"one of {known_firmwares()}", field="firmware")
     if family not in _REGISTRY:
         raise InputError(f"unknown firmware '{text}', expected NAME@VERSION, one of "
                          f"{known_firmwares()}", field="firmware")

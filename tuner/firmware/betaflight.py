@@ -76,6 +76,7 @@ _SET = re.compile(r"^set\s+(\w+)\s*=\s*(-?\d+(?:\.\d+)?)\s*$")
 _FILTER_KINDS = {0: "pt1", 1: "biquad", 2: "pt2", 3: "pt3"}   # filter.h lowpassFilterType_e
 _ANGLE_P_FLOWN = 5.0    # [1/s] angle_level_strength 50, the default (a log does not identify it)
 _PIDSUM_LIMIT = {"roll": 500.0, "pitch": 500.0, "yaw": 400.0}   # pid.h PIDSUM_LIMIT(_YAW), 4.x
+_PID_SUM_RANGE = (100, 1000)   # pid.h PIDSUM_LIMIT_MIN, PIDSUM_LIMIT_MAX: pidsum_limit(_yaw)'s range
 _NAMES_42 = {           # 4.2 CLI name -> the 4.3+ name this module reads internally
     "dterm_lowpass_type": "dterm_lpf1_type", "dterm_lowpass_hz": "dterm_lpf1_static_hz",
     "dyn_lpf_dterm_min_hz": "dterm_lpf1_dyn_min_hz",
@@ -304,6 +305,7 @@ class BetaflightLog(LogConventions):
     name = "Betaflight"
     default_firmware = "betaflight@4.3"
     gain_key = "p_roll"
+    layout = "betaflight_quad_x"
     output_name = "PID sum"
 
     def __init__(self, adapter):
@@ -362,6 +364,28 @@ class BetaflightLog(LogConventions):
 
     def angle_p(self, native, axis):
         return _ANGLE_P_FLOWN
+
+    def flown_ranges(self, fc):
+        """``p_/i_/d_<axis>`` in 0..PID_GAIN_MAX and ``f_<axis>`` in 0..F_GAIN_MAX of the log's
+        version (:meth:`BetaflightAdapter.gain_max`: 200 / 2000 in 4.2, 250 / 1000 after; the
+        widest of them when the log's version is not one the adapter writes), the D-term
+        low-pass settings in 0..1000 Hz and the PID-sum limits in 100..1000 (``pid.h``)."""
+        try:
+            version = self.adapter.version_of_log(fc.get("firmware_version", ""))
+            pid_max, f_max = self.adapter.gain_max(version)
+            what = f"Betaflight {version}'s range"
+        except InputError:
+            pid_max, f_max = (max(m) for m in zip(*(self.adapter.gain_max(v)
+                                                      for v in self.adapter.versions)))
+            what = "every Betaflight version's range"
+        out = {f"{k}_{a}": (0.0, float(pid_max), what) for k in "pid" for a in AXES}
+        out.update({f"f_{a}": (0.0, float(f_max), what) for a in AXES})
+        out.update({k: (0.0, float(_LPF_MAX), what) for k in (
+            "dterm_lowpass_hz", "dterm_lowpass2_hz", "dterm_lowpass_dyn_min_hz",
+            "dterm_lowpass_dyn_max_hz")})
+        out.update({k: (*map(float, _PID_SUM_RANGE), what) for k in ("pidsum_limit",
+                                                                     "pidsum_limit_yaw")})
+        return out
 
     def default_for(self, fc):
         """The log's own version when the adapter writes it (4.2 names for a 4.2 log), else the

@@ -13,14 +13,18 @@ see :mod:`quadtune.firmware.px4`).
 
 from __future__ import annotations
 
+import math
+import re
 from dataclasses import dataclass
 
 from quadtune.model import InputError
+from quadtune.model.geometry import get_layout
 
 __all__ = ["FlownGains", "LogConventions", "TERMS"]
 
 TERMS = ("p", "i", "d")
 """The tuned terms of a rate loop, as the tuner names them."""
+_MOTOR_COLUMN = re.compile(r"cmd_\d+")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -62,6 +66,8 @@ class LogConventions:
         ``"family@version"`` of the written file when neither the caller nor the log says.
     gain_key : str
         The ``[fc.native]`` key that must be there (the roll P that flew).
+    layout : str
+        The motor layout of the firmware's logs (``[vehicle].layout`` when the log lacks it).
     output_name : str
         What the controller units are, in words (for the report).
     tuner_unit : dict
@@ -72,6 +78,7 @@ class LogConventions:
     name = ""
     default_firmware = ""
     gain_key = ""
+    layout = ""
     output_name = ""
     tuner_unit = {"p": 1.0, "i": 1.0, "d": 1.0}
 
@@ -80,7 +87,9 @@ class LogConventions:
         return self.default_firmware
 
     def check(self, rec, path) -> None:
-        """Refuse a log this firmware's conventions cannot read.
+        """Refuse a log whose header cannot be the reference of a tune: header values that
+        are not numbers, no gains, flown gains outside the firmware version's ranges
+        (:meth:`flown_ranges`), or more motors than the layout has.
 
         Parameters
         ----------
@@ -91,11 +100,44 @@ class LogConventions:
         Raises
         ------
         InputError
-            Naming the file and the field.
+            Naming the file, the field, the value and what is allowed.
         """
-        if self.gain_key not in rec.meta.get("fc", {}).get("native", {}):
+        fc = rec.meta.get("fc", {})
+        native = fc.get("native", {})
+        problems = fc.get("header_problems") or []
+        if problems:
+            raise InputError(f"the {self.name} log's header does not say which gains flew: "
+                             + "; ".join(problems[:3]), path=path, field="fc.native")
+        if self.gain_key not in native:
             raise InputError(f"tuning from a {self.family} log needs its gains in the header "
                              f"(fc.native {self.gain_key} ...)", path=path, field="fc.native")
+        for key, (lo, hi, what) in self.flown_ranges(fc).items():
+            if key not in native:
+                continue
+            value = native[key]
+            number = isinstance(value, (int, float)) and not isinstance(value, bool)
+            if not (number and math.isfinite(value) and lo <= value <= hi):
+                raise InputError(f"the log says {key} = {value!r} flew, outside {what} "
+                                 f"[{lo:g}, {hi:g}]: a header no {self.name} flies, not a "
+                                 "reference to tune from", path=path, field=f"fc.native.{key}")
+        self._check_motors(rec, fc, path)
+
+    def _check_motors(self, rec, fc, path) -> None:
+        """The log commands as many motors as its layout has (``fc.motor_count``, the
+        ``cmd_*`` columns)."""
+        layout = get_layout(rec.layout or self.layout)
+        count = max([int(fc.get("motor_count") or 0)]
+                    + [int(c[4:]) for c in rec.columns if _MOTOR_COLUMN.fullmatch(c)])
+        if count and count != layout.n_motors:
+            raise InputError(f"the log commands {count} motors; tuning from a {self.name} log "
+                             f"knows the {layout.n_motors}-motor layout '{layout.name}' only, "
+                             f"and a {count}-motor craft tuned as it would get gains for "
+                             "another craft", path=path, field="fc.motor_count")
+
+    def flown_ranges(self, fc: dict) -> dict:
+        """``{fc.native key: (lowest, highest, what the range is)}`` of the flown gains the
+        log's firmware version can hold (the adapter's ranges)."""
+        return {}
 
     def flown(self, native: dict, axis: str) -> FlownGains:
         """The gains that flew on ``axis`` in controller units with their D filter."""

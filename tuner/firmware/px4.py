@@ -25,6 +25,7 @@ Motor thrust model: ``src/lib/mixer_module/functions/FunctionMotors.hpp`` (``THR
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import replace
 
@@ -308,6 +309,7 @@ class Px4Log(LogConventions):
     name = "PX4"
     default_firmware = "px4@1.15"
     gain_key = "MC_ROLLRATE_P"
+    layout = "px4_quad_x"
     output_name = ("1000 x m_axis x normalised torque setpoint (vehicle_torque_setpoint; m_axis "
                    "the axis command per unit torque of PX4's mix): a PID sum's motor motion")
     tuner_unit = dict(_LOG_UNIT)
@@ -323,6 +325,21 @@ class Px4Log(LogConventions):
     def check(self, rec, path):
         super().check(rec, path)
         self._check_geometry(rec.meta["fc"]["native"], rec.layout, path)
+
+    def flown_ranges(self, fc):
+        """``MC_*RATE_P/I/D/FF/K`` in the metadata ranges of ``mc_rate_control_params.c``
+        (:meth:`Px4Adapter.specs`: P 0.01..0.5 roll, 0.01..0.6 pitch, 0..0.6 yaw; D <= 0.01
+        on roll; I, FF >= 0; K 0.01..5: a gain scale of 0 flies no rate loop at all) and
+        ``IMU_DGYRO_CUTOFF`` in 0..1000 Hz."""
+        what = "PX4's parameter range (mc_rate_control_params.c)"
+        out = {"IMU_DGYRO_CUTOFF": (0.0, 1000.0, what)}
+        for axis in AXES:
+            specs = self.adapter.specs(axis)
+            for term in ("rate_p", "rate_i", "rate_d", "rate_ff", "k"):
+                spec = specs[term]
+                out[spec.name] = (spec.minimum or 0.0,
+                                  math.inf if spec.maximum is None else spec.maximum, what)
+        return out
 
     @staticmethod
     def _check_geometry(native, layout, path):

@@ -15,7 +15,7 @@ from os import PathLike
 
 import numpy as np
 
-from quadtune.model import PARAM_NAMES, InputError, PhysicalParams, Vehicle
+from quadtune.model import PARAM_NAMES, ArgumentError, InputError, PhysicalParams, Vehicle, as_vehicle
 
 from quadtune.data.recording import Recording, load_recording
 from quadtune.identify import defaults as D
@@ -130,7 +130,8 @@ def stand_runs(recordings, vehicle: Vehicle | None = None, *,
     recordings : StandRun, Recording, path, or a sequence of them
         A :class:`~quadtune.stand.run.StandRun` is used as it is (its vehicle and options);
         recordings and paths are interpreted with ``vehicle`` and ``rotational``.
-    vehicle : Vehicle, optional
+    vehicle : Vehicle or path-like, optional
+        A vehicle file is loaded.
     rotational : str
 
     Returns
@@ -142,16 +143,21 @@ def stand_runs(recordings, vehicle: Vehicle | None = None, *,
     InputError
         No recordings, or one that cannot be loaded or interpreted.
     """
+    kinds = "a path, a Recording or a StandRun, or a list of them"
+    vehicle = as_vehicle(vehicle)
     if isinstance(recordings, (StandRun, Recording, str, PathLike)):
         recordings = [recordings]
+    if not isinstance(recordings, (list, tuple)):
+        raise ArgumentError(f"expected {kinds}, got {type(recordings).__name__}",
+                            field="recordings")
     runs = []
     for item in recordings:
         if isinstance(item, StandRun):
             runs.append(item)
             continue
         if not isinstance(item, (Recording, str, PathLike)):
-            raise InputError(f"expected a path, a Recording or a StandRun, got "
-                             f"{type(item).__name__}", field="recordings")
+            raise ArgumentError(f"expected {kinds}, got a list holding "
+                                f"{type(item).__name__}", field="recordings")
         rec = item if isinstance(item, Recording) else load_recording(item)
         runs.append(stand_run(rec, vehicle, rotational=rotational))
     if not runs:

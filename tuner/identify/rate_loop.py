@@ -227,9 +227,18 @@ def fit_rate_loop(rec: Recording, *, axes: Sequence[str] = AXES,
     if not spans:
         cmd = rec.data[motors.split(",")].to_numpy(dtype=float)
         peak = float(np.nanmax(cmd.mean(axis=1)))
-        raise InputError(f"no flying part: expected the mean motor command above {min_command} "
-                         f"for more than {2 * edge_s + horizon_s:.3g} s, its highest value is "
-                         f"{peak:.3g}", path=where, field=motors)
+        need = f"{2 * edge_s + horizon_s:.3g} s"
+        if not peak > min_command:
+            raise InputError(f"no flying part: the mean motor command never exceeds "
+                             f"{min_command} (its highest value is {peak:.3g}): the motors do "
+                             "not run in this log", path=where, field=motors)
+        runs = flying_spans(rec, min_command=min_command, edge_s=0.0, layout=lay.name)
+        longest = max(((i1 - i0) * dt for i0, i1 in runs), default=0.0)
+        raise InputError(f"no flying part long enough: the mean motor command stays above "
+                         f"{min_command} for at most {longest:.3g} s at a stretch, the fit needs "
+                         f"more than {need} ({edge_s:g} s trimmed at each end for take-off and "
+                         f"landing, and one {horizon_s:g} s window); a truncated log? Log a "
+                         "longer flight", path=where, field=motors)
     fit_starts, val_starts, split = _windows(spans, h, fit_fraction)
     if fit_starts.size < 3 or val_starts.size < 1:
         raise InputError(f"too little flight: {fit_starts.size} window(s) of {h} samples to fit "

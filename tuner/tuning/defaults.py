@@ -9,6 +9,8 @@ from quadtune.firmware.defaults import DEFAULT_FIRMWARES as _FIRMWARE_DEFAULTS
 
 __all__ = [
     "TRUST_FACTOR", "RATE_I_MIN_FRACTION", "DE_MAXITER", "DE_POPSIZE", "DE_TOL", "MAX_ITER",
+    "MAX_ITER_LIMIT", "DE_MAXITER_LIMIT", "MULTISTART_LIMIT", "SEED_LIMIT", "PAYLOAD_RANGE_MAX_N",
+    "AXIS_WEIGHT_MAX", "DISTURBANCE_MAX_NM",
     "TIGHTEN_ROUNDS", "TIGHTEN_STEP", "MS_TIGHTEN", "SCREEN", "RANDOM_START_RANGE",
     "START_AGREEMENT_RTOL",
     "PULL_BACK_STEPS", "IMPROVEMENT_TOL", "HOLD_S", "CHANGE_DEG", "MOVE_DEG", "REFERENCE_LEAD_S",
@@ -28,6 +30,13 @@ TRUST_FACTOR = 4.0          # gains stay within [current / 4, current x 4]: the 
 RATE_I_MIN_FRACTION = 0.5   # steps do not measure disturbance rejection: keep half the integral action
 DE_MAXITER = 12             # the baseline's generations: enough to show where DE stands in seconds
 MAX_ITER = 150              # IPOPT iterations per start; converged runs take 20-80
+MAX_ITER_LIMIT = 5000       # most a spec may ask for: 30x the default, converged runs take 20-80
+DE_MAXITER_LIMIT = 1000     # most DE generations: ~12 s each 100 on 2 cores, the 0.5 % match takes ~300
+MULTISTART_LIMIT = 32       # most random starts: each is an IPOPT solve, the benchmarks need 0-1
+SEED_LIMIT = 2 ** 32 - 1    # numpy's seed range of one 32-bit word
+PAYLOAD_RANGE_MAX_N = 25    # most samples of payload_range_kg: each is a scenario (cost ~linear in them)
+AXIS_WEIGHT_MAX = 1000.0    # a larger factor between axes is a typing error, not a priority
+DISTURBANCE_MAX_NM = 1000.0  # torque step per axis [N m]: beyond any multirotor's motors
 DE_POPSIZE = 10             # per variable; matched quadtune's objective sooner than scipy's 15 (README)
 DE_TOL = 1e-8               # effectively off: the baseline runs its full maxiter
 

@@ -7,19 +7,24 @@ a spec back go through them, and ``TuneSpec.from_dict(spec.to_dict()) == spec``.
 
 from __future__ import annotations
 
-import math
 import tomllib
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
 
-from quadtune.model import AXES, InputError, Payload, PhysicalParams, Vehicle
+from quadtune.model import AXES, InputError, Payload, PhysicalParams, Vehicle, known_keywords
+from quadtune.data.inputs import read_text
 from quadtune.firmware.base import parse_firmware
-from quadtune.tuning.defaults import DE_MAXITER, MAX_ITER, RATE_I_MIN_FRACTION, TRUST_FACTOR
+from quadtune.tuning.defaults import (AXIS_WEIGHT_MAX, DE_MAXITER, DE_MAXITER_LIMIT,
+                                      DISTURBANCE_MAX_NM, MAX_ITER, MAX_ITER_LIMIT,
+                                      MULTISTART_LIMIT, RATE_I_MIN_FRACTION, SEED_LIMIT,
+                                      TRUST_FACTOR)
+from quadtune.tuning.spec_checks import (axis_table, flag, gain_names, number, offset_box,
+                                         payload_masses, payload_range, setting, whole_number)
 
 __all__ = ["Scenario", "TuneSpec", "TUNABLE_GAINS", "START_RULES", "scenario_params",
-           "payload_scenario", "number"]
+           "payload_scenario"]
 
 START_RULES = ("screened", "informed")
 """Which IPOPT starts a tune runs (:attr:`TuneSpec.starts`)."""
@@ -32,60 +37,7 @@ _FLOAT_FIELDS = ("duration_s", "doublet_s", "reference_window_s", "rate_weight",
                  "phase_margin_deg", "gain_margin_db", "trust_factor", "rate_i_min_fraction")
 _TUPLE_FIELDS = ("payload_range_kg", "payload_offset_m", "variables")
 
-# setting -> (lowest, highest, unit, whether the ends are allowed): what a spec may ask for.
-# Outside these a value is a unit mistake (a percent for a fraction, radians for degrees) or
-# asks for what no multirotor loop can give.
-_RANGES = {
-    "overshoot_max": (0.0, 1.0, "(a fraction of the step: 0.05 = 5 %)", True),
-    "headroom": (0.0, 0.5, "(a fraction of the motor command range)", (True, False)),
-    "phase_margin_deg": (20.0, 90.0, "deg", True),   # below 20 deg a loop rings; 90 is the most
-    "gain_margin_db": (0.0, 40.0, "dB", True),        # 40 dB: a factor 100, beyond any loop
-    "trust_factor": (1.0, 1000.0, "(a factor)", (False, True)),
-    "rate_i_min_fraction": (0.0, 1.0, "(a fraction of the current rate I gains)", True),
-    "duration_s": (0.0, 60.0, "s", (False, True)),
-    "doublet_s": (0.0, 30.0, "s", (False, True)),
-    "reference_window_s": (0.0, 600.0, "s", (False, True)),
-    "settling_time_s": (0.0, 60.0, "s", (False, True)),
-}
-
-
-def validate_setting(value: float, name: str) -> float:
-    """``value`` if it lies in the allowed range of the setting ``name`` (:data:`_RANGES`).
-
-    Parameters
-    ----------
-    value : float
-        The setting's value, in the unit of the setting.
-    name : str
-        The setting's field name.
-
-    Returns
-    -------
-    float
-        ``value``.
-
-    Raises
-    ------
-    InputError
-        Outside the range; the message names the unit and the allowed range.
-    """
-    lo, hi, unit, closed = _RANGES[name]
-    lo_ok, hi_ok = (closed, closed) if isinstance(closed, bool) else closed
-    inside = (value >= lo if lo_ok else value > lo) and (value <= hi if hi_ok else value < hi)
-    if not inside:
-        left, right = "[" if lo_ok else "(", "]" if hi_ok else ")"
-        raise InputError(f"expected a value in {left}{lo:g}, {hi:g}{right} {unit}, got {value:g}",
-                         field=name)
-    return value
-
-
-def number(value, name: str) -> float:
-    """``value`` as a finite float, or an InputError naming the setting ``name``."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise InputError(f"expected a finite number, got {value!r}", field=name)
-    return float(value)
-
-
+@known_keywords
 @dataclass(frozen=True)
 class Scenario:
     """A vehicle variant the gains must work for.
@@ -166,6 +118,7 @@ class Scenario:
                    number(d.get("thrust_scale", 1.0), "scenarios.thrust_scale"))
 
 
+@known_keywords
 @dataclass(frozen=True)
 class TuneSpec:
     """What to tune for (TOML file or Python object).
@@ -188,7 +141,8 @@ class TuneSpec:
         Empty: nominal only (the CLI adds the payload scenario).
     payload_range_kg : tuple or None
         ``(min, max, n)``: n payload masses sampled at ``payload_offset_m``, each a fixed
-        scenario (the interval between them is not checked; see ``payload_mass_kg``).
+        scenario (the interval between them is not checked; see ``payload_mass_kg``);
+        ``0 <= min < max <= 200`` kg, ``n`` a whole number in ``[2, PAYLOAD_RANGE_MAX_N]``.
     payload_mass_kg : tuple or None
         ``(min, max)`` [kg]: every payload in the interval, at every offset of
         ``payload_offset_m``. The solver starts from its ends and midpoint (at the offset's
@@ -229,8 +183,10 @@ class TuneSpec:
         plant input, attitude held at zero. Steps alone do not measure integral action; with
         this term the rate I gains are tuned for it (0: off).
     disturbance_nm : dict
-        Torque disturbance per axis [N m].
+        Torque disturbance per axis [N m], each in ``[0, DISTURBANCE_MAX_NM]``.
     axis_weights : dict
+        Weight of each axis in the objective, each in ``[0, AXIS_WEIGHT_MAX]``, one at least
+        above 0.
     effort_weight : float
         Weight on the squared motor command changes.
     aggregate : {"worst", "mean"}
@@ -251,23 +207,27 @@ class TuneSpec:
         The rate I gains stay at or above this fraction of the current ones: step responses
         without disturbances do not measure disturbance rejection, which needs integral action.
     variables : tuple of str
-        Tuned gains per axis (of ``angle_p, rate_p, rate_i, rate_d, d_cutoff_hz, rate_ff``).
+        Tuned gains per axis (of ``angle_p, rate_p, rate_i, rate_d, d_cutoff_hz, rate_ff``),
+        at least one, each once.
     tie_roll_pitch : bool
-        Roll and pitch share their gains.
+        Roll and pitch share their gains (True or False: a string is refused).
     multistart : int
         Random starts besides the current gains and the classical rule, run when the informed
-        starts do not settle the answer (see ``starts``).
+        starts do not settle the answer (see ``starts``); 0 .. ``MULTISTART_LIMIT``.
     starts : {"screened", "informed"}
         ``"screened"``: IPOPT from whichever of the current gains and the classical rule has
         the lower penalised objective on the smooth model; the other one, and the random
         starts, only when it does not converge. ``"informed"``: IPOPT from both, and the random
         starts when the two do not reach one optimum (within ``START_AGREEMENT_RTOL``).
     de_baseline : bool
-        Run scipy's differential evolution on the same objective as a baseline.
+        Run scipy's differential evolution on the same objective as a baseline (True or
+        False: a string is refused).
     de_maxiter : int
+        Its generations, 1 .. ``DE_MAXITER_LIMIT``.
     max_iter : int
-        IPOPT iterations per start.
+        IPOPT iterations per start, 1 .. ``MAX_ITER_LIMIT``.
     seed : int
+        Of the random starts, 0 .. ``2**32 - 1``.
     firmware : str or None
         The flight controller's firmware, ``"family@version"`` (e.g. ``"betaflight@4.5"``,
         ``"px4@1.15"``): the NLP is bounded by its parameter ranges (in physical units), the
@@ -320,8 +280,7 @@ class TuneSpec:
             value = getattr(self, name)
             if value is None and name == "settling_time_s":
                 continue
-            object.__setattr__(self, name, validate_setting(number(value, name), name)
-                               if name in _RANGES else number(value, name))
+            object.__setattr__(self, name, setting(value, name))
         if not isinstance(self.scenarios, (tuple, list)) or isinstance(self.scenarios, str):
             raise InputError(f"expected a tuple of Scenario, got {type(self.scenarios).__name__}",
                              field="scenarios")
@@ -332,31 +291,22 @@ class TuneSpec:
                 raise InputError(f"expected a Scenario, got {type(sc).__name__}{hint}",
                                  field=f"scenarios[{k}]")
         object.__setattr__(self, "scenarios", tuple(self.scenarios))
-        if isinstance(self.variables, str) or not isinstance(self.variables, (tuple, list)):
-            raise InputError(f"expected a tuple of gain names (of {list(TUNABLE_GAINS)}), got "
-                             f"{self.variables!r}", field="variables")
-        object.__setattr__(self, "variables", tuple(self.variables))
-        object.__setattr__(self, "payload_offset_m", _offset_box(self.payload_offset_m))
-        if self.payload_mass_kg is not None:
-            masses = self.payload_mass_kg
-            masses = [masses] if not isinstance(masses, (tuple, list)) else list(masses)
-            masses = [number(m, "payload_mass_kg") for m in masses]
-            if len(masses) == 1:
-                masses = masses * 2
-            if len(masses) != 2 or not 0 <= masses[0] <= masses[1]:
-                raise InputError(f"expected [min, max] with 0 <= min <= max [kg], got "
-                                 f"{self.payload_mass_kg!r}", field="payload_mass_kg")
-            object.__setattr__(self, "payload_mass_kg", tuple(masses))
-        for name in ("multistart", "de_maxiter", "max_iter", "seed"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise InputError(f"expected a whole number >= 0, got {value!r}", field=name)
-        for name in ("step_deg", "axis_weights", "disturbance_nm"):
-            table = getattr(self, name)
-            if not isinstance(table, dict) or set(table) - set(AXES):
-                raise InputError(f"expected a table with some of the keys {list(AXES)}, got {table!r}",
-                                 field=name)
-            object.__setattr__(self, name, {k: number(v, f"{name}.{k}") for k, v in table.items()})
+        object.__setattr__(self, "variables", gain_names(self.variables, TUNABLE_GAINS))
+        object.__setattr__(self, "payload_offset_m", offset_box(self.payload_offset_m))
+        object.__setattr__(self, "payload_mass_kg", payload_masses(self.payload_mass_kg))
+        object.__setattr__(self, "payload_range_kg", payload_range(self.payload_range_kg))
+        for name, lo, hi in (("multistart", 0, MULTISTART_LIMIT), ("de_maxiter", 1, DE_MAXITER_LIMIT),
+                             ("max_iter", 1, MAX_ITER_LIMIT), ("seed", 0, SEED_LIMIT)):
+            object.__setattr__(self, name, whole_number(getattr(self, name), name, lo, hi))
+        for name in ("tie_roll_pitch", "de_baseline"):
+            object.__setattr__(self, name, flag(getattr(self, name), name))
+        object.__setattr__(self, "step_deg", axis_table(self.step_deg, "step_deg", lo=0.0,
+                                                        hi=90.0, unit="deg"))
+        object.__setattr__(self, "axis_weights", axis_table(
+            self.axis_weights, "axis_weights", lo=0.0, hi=AXIS_WEIGHT_MAX, unit="(a factor)",
+            some_positive=True))
+        object.__setattr__(self, "disturbance_nm", axis_table(
+            self.disturbance_nm, "disturbance_nm", lo=0.0, hi=DISTURBANCE_MAX_NM, unit="N m"))
         for axis, step in self.step_deg.items():
             if not 0 < step <= 90:
                 raise InputError(f"expected a step in deg in (0, 90], got {step:g}",
@@ -365,29 +315,18 @@ class TuneSpec:
         if missing:
             raise InputError(f"expected a positive step for every axis, missing or <= 0: {missing}",
                              field="step_deg")
-        bad = [v for v in self.variables if v not in TUNABLE_GAINS]
-        if bad:
-            raise InputError(f"unknown gain(s) {bad}, expected some of {list(TUNABLE_GAINS)}",
-                             field="tune.variables")
-        if self.objective not in ("itae", "ise"):
-            raise InputError(f"expected 'itae' or 'ise', got '{self.objective}'", field="objective")
-        if self.reference not in ("steps", "doublets", "recorded"):
-            raise InputError(f"expected 'steps', 'doublets' or 'recorded', got '{self.reference}'",
-                             field="reference")
+        for name, allowed in (("objective", ("itae", "ise")),
+                              ("reference", ("steps", "doublets", "recorded")),
+                              ("starts", START_RULES), ("aggregate", ("worst", "mean"))):
+            if getattr(self, name) not in allowed:
+                raise InputError(f"expected one of {list(allowed)}, got {getattr(self, name)!r}",
+                                 field=name)
         if self.reference == "doublets" and not 0 < 2 * self.doublet_s < self.duration_s:
             raise InputError(f"a doublet of 2 x {self.doublet_s} s does not fit in duration_s = "
                              f"{self.duration_s} s", field="doublet_s")
-        if self.reference_window_s <= 0 or self.duration_s <= 0:
-            raise InputError("expected positive durations", field="reference_window_s"
-                             if self.reference_window_s <= 0 else "duration_s")
         for name in ("rate_weight", "effort_weight", "disturbance_weight"):
             if getattr(self, name) < 0:
                 raise InputError(f"expected a weight >= 0, got {getattr(self, name)}", field=name)
-        if self.starts not in START_RULES:
-            raise InputError(f"expected one of {list(START_RULES)}, got {self.starts!r}",
-                             field="starts")
-        if self.aggregate not in ("worst", "mean"):
-            raise InputError(f"expected 'worst' or 'mean', got '{self.aggregate}'", field="aggregate")
 
     def to_dict(self) -> dict:
         """JSON-ready, every setting by its field name (tuples as lists, scenarios by
@@ -441,10 +380,9 @@ class TuneSpec:
             The TOML file; its errors name it.
         """
         path = Path(path)
+        text = read_text(path, "a tuning spec TOML file")   # a file, <= 1 MiB, UTF-8
         try:
-            data = tomllib.loads(path.read_text(encoding="utf-8"))
-        except OSError as exc:
-            raise InputError(f"cannot read: {exc.strerror}", path=path) from None
+            data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
             raise InputError(f"not valid TOML: {exc}", path=path) from None
         try:
@@ -504,46 +442,10 @@ class TuneSpec:
                     out.append(payload_scenario(m, self.payload_offset_centre_m))
         if self.payload_range_kg:
             lo, hi, n = self.payload_range_kg
-            for m in np.linspace(lo, hi, int(n)):
+            for m in np.linspace(lo, hi, n):
                 if m > 0:
                     out.append(Scenario(f"payload {m * 1000:g} g", Payload(float(m), self.payload_offset_centre_m)))
         return out
-
-
-def _offset_box(offset) -> tuple:
-    """``payload_offset_m`` normalised: per coordinate a float, or ``(min, max)`` with
-    min < max (an interval of equal ends is its number); InputError naming the field."""
-    form = ("expected 3 entries x, y, z [m], each a number or an interval [min, max] with "
-            "min <= max (e.g. [[-0.02, 0.02], 0.0, 0.05])")
-    if not isinstance(offset, (tuple, list)) or len(offset) != 3:
-        raise InputError(f"{form}, got {offset!r}", field="payload_offset_m")
-    out = []
-    for axis, c in zip("xyz", offset):
-        name = f"payload_offset_m.{axis}"
-        what = (f"expected the {axis} coordinate [m] as a number or an interval [min, max] "
-                f"with min <= max, got {list(c) if isinstance(c, tuple) else c!r}")
-        ends = list(c) if isinstance(c, (tuple, list)) else [c]
-        if len(ends) != (2 if isinstance(c, (tuple, list)) else 1) or not all(
-                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-                for v in ends) or ends[0] > ends[-1]:
-            raise InputError(what, field=name)
-        lo, hi = float(ends[0]), float(ends[-1])
-        c = lo if lo == hi or not isinstance(c, (tuple, list)) else (lo, hi)
-        out.append(c)
-    for corner in _corners(out):  # the model's own plausibility bound on where a payload sits
-        try:
-            Payload(0.0, corner)
-        except InputError as exc:
-            raise InputError(exc.message, field="payload_offset_m") from None
-    return tuple(out)
-
-
-def _corners(box) -> list:
-    """Every corner of a box given per coordinate as a number or ``(min, max)``."""
-    out = [()]
-    for c in box:
-        out = [p + (v,) for p in out for v in (c if isinstance(c, tuple) else (c,))]
-    return out
 
 
 def payload_scenario(mass_kg: float, offset_m, label_offset: bool = False) -> Scenario:

@@ -186,10 +186,19 @@ def read_ulog(path: str | os.PathLike, *, rate_hz: float | None = None) -> Recor
         "vehicle": {"layout": "px4_quad_x"},
         "fc": _fc_meta(parameters, ulog),
     }
+    if "motor_count" in notes:                    # the motors the log commands, for the checks
+        meta["fc"]["motor_count"] = meta["recording"].pop("motor_count")
     gaps = _dropouts(series, grid_us)
     if gaps:
         meta["gaps"] = gaps
-    return validate_recording(Recording(frame, meta, None), allow_gaps=True)
+    try:
+        return validate_recording(Recording(frame, meta, None), allow_gaps=True)
+    except InputError as exc:   # the log's values (a NaN gyro): name the log and its topic
+        topic = used.get({"p": "rates", "q": "rates", "r": "rates"}.get(exc.field, exc.field), "")
+        where = f" in {topic}" if topic else ""
+        if exc.row is not None and 0 < exc.row <= len(frame):     # a grid row is no file row
+            where += f" at t = {frame['t'].iloc[exc.row - 1]:.4g} s of the log"
+        raise InputError(f"{exc.message}{where}", path=path, field=exc.field) from None
 
 
 def import_ulog(path: Path, out_dir: Path, *, overwrite: bool = False) -> list[Path]:
@@ -270,6 +279,9 @@ def _rates(topics, used, missing):
                                            "r": values[:, 2]})
 
 
+_MAX_MOTORS = 12   # actuator_motors.control[0..11] (ActuatorMotors.msg NUM_CONTROLS)
+
+
 def _motors(topics, parameters, used, missing, notes):
     motors = topics.get("actuator_motors")
     names = [f"cmd_{i}" for i in range(1, 5)]
@@ -280,6 +292,9 @@ def _motors(topics, parameters, used, missing, notes):
             notes["motor_nan_as_zero"] = stopped   # PX4 logs NaN for stopped motors
         values = np.clip(np.nan_to_num(values, nan=0.0), 0.0, 1.0)
         used["motors"] = "actuator_motors.control"
+        # outputs that ever carry a command: PX4 logs NaN for the motors the airframe lacks
+        notes["motor_count"] = sum(1 for i in range(_MAX_MOTORS) if f"control[{i}]" in motors
+                                   and np.isfinite(np.asarray(motors[f"control[{i}]"], float)).any())
         return ("motors", motors["timestamp"], dict(zip(names, values.T)))
     missing.append("actuator_motors")
     outputs = topics.get("actuator_outputs")
