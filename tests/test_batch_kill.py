@@ -250,3 +250,41 @@ def test_kill_9_of_the_batch_alone(two_groups, tmp_path):
         assert g.objective_after == pytest.approx(
             next(x for x in again.groups if x.name == g.name).objective_after, rel=1e-9)
         _same_results(out, tmp_path / "clean", g.name)
+
+
+@pytest.mark.slow
+def test_a_running_dask_task_stops_when_its_batch_dies(tmp_path):
+    """Issue 25: a Dask worker (whose process outlives the batch) stops the group it computes
+    once the batch that submitted it no longer holds the output folder's lock, within seconds,
+    not after the minutes the group's work would take; it leaves nothing behind."""
+    distributed = pytest.importorskip("dask.distributed")
+    from quadtune.app.defaults import LOCK_CHECK_PERIOD_S
+
+    src = tmp_path / "in"
+    _copy_recording("paper_pitch_fig16", src / "p", rows=3000)
+    (group,), _ = discover(src)
+    out = tmp_path / "out"
+    out.mkdir()
+    slow = TuneSpec(de_baseline=True, de_maxiter=1000, multistart=0)   # minutes of DE
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster, \
+            distributed.Client(cluster) as client:
+        lock = BatchLock(out)
+        lock.__enter__()
+        task = make_task(group, in_root=src, out_dir=out, spec=slow, payload=None,
+                         settings=settings_text(slow, None), report=False, report_pdf=False,
+                         owner=lock.token)
+        future = client.submit(run_group, task, pure=False)
+        deadline = time.monotonic() + 120
+        while not task.staging_dir.exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert task.staging_dir.exists(), "the worker never started the group"
+        time.sleep(4.0)                                  # well inside the fit and tune
+        assert not future.done()
+        t0 = time.monotonic()
+        lock.__exit__(None, None, None)                  # the batch is gone: its lock is free
+        outcome = future.result(timeout=120)
+        stopped_s = time.monotonic() - t0
+    assert outcome.failed and outcome.retry and "lock" in outcome.reason
+    assert stopped_s < 10 * LOCK_CHECK_PERIOD_S + 5, stopped_s   # a solve in progress ends first
+    assert not task.staging_dir.exists() and not task.final_dir.exists()

@@ -10,7 +10,7 @@ from __future__ import annotations
 __all__ = [
     "BATCH_FORMAT", "LOCK_NAME", "HASH_CHUNK_BYTES", "SHORT_HASH_CHARS", "MAX_NAME_CHARS",
     "NOTE_MAX_CHARS", "DASK_KEY_HASH_CHARS", "TIME_DECIMALS",
-    "WATCHDOG_PERIOD_S", "ORPHAN_EXIT_STATUS", "IGNORED_SHOWN",
+    "WATCHDOG_PERIOD_S", "LOCK_CHECK_PERIOD_S", "ORPHAN_EXIT_STATUS", "IGNORED_SHOWN",
     "SIMULATE_DURATION_S", "DEMO_MANOEUVRE_S", "DEMO_STEP_DEG",
     "DEMO_STEP_S", "LOG_TUNE_DIR", "PAIR_DIR",
 ]
@@ -46,6 +46,12 @@ WATCHDOG_PERIOD_S = 0.5
 """How often a local worker checks that its batch process is alive [s]: an orphan ends well
 within a second (the acceptance asks < 10 s); one ``os.kill`` and one ``/proc`` read per period
 cost nothing next to a fit."""
+
+LOCK_CHECK_PERIOD_S = 1.0
+"""How often a running group task checks that its batch still holds the output folder's lock
+[s] (:func:`quadtune.app.runners.stops_with_its_batch`): a Dask worker of a dead batch stops
+within about a second (plus the compiled solve in progress); one lock-file read a second costs
+nothing next to a fit."""
 
 ORPHAN_EXIT_STATUS = 70
 """Exit status of a worker that ends because its batch died (``EX_SOFTWARE``): tells it apart

@@ -9,12 +9,14 @@ in place (the report names its folder; only while the batch still holds the lock
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import os
 import shutil
 import threading
 import time
 import traceback
+from contextlib import contextmanager
 from pathlib import Path
 
 from quadtune.model import InputError, QuadtuneError
@@ -22,12 +24,12 @@ from quadtune.model import InputError, QuadtuneError
 from quadtune.data.atomic import write_text
 from quadtune.flightlog.defaults import FLIGHT_LOG_SOURCES, RATE_FIT_MIN_COLUMNS
 
-from quadtune.app.defaults import LOG_TUNE_DIR
+from quadtune.app.defaults import LOCK_CHECK_PERIOD_S, LOG_TUNE_DIR
 from quadtune.app.outcome import ALL_DROPPED, DroppedRecording, GroupOutcome
 from quadtune.app.tasks import GroupTask, write_record
 
 __all__ = ["run_group", "commit_group", "discard_staged", "tune_group", "identify_flight_log",
-           "DataLimit"]
+           "DataLimit", "BatchGone", "stops_with_its_batch"]
 
 _PROCESS_LOCK = threading.Lock()   # one group at a time per process (see run_group)
 
@@ -37,6 +39,53 @@ class DataLimit(InputError):
     for the rate fit): the group is refused with the reason, not failed."""
 
 _NO_LOCK = "the batch that started this task no longer holds the output folder's lock"
+
+
+class BatchGone(BaseException):
+    """Raised inside a running group task once its batch no longer holds the output folder's
+    lock (:func:`stops_with_its_batch`): a BaseException, so that no ``except Exception`` of the
+    computation swallows it; the task removes its staging folder and ends."""
+
+
+@contextmanager
+def stops_with_its_batch(task: GroupTask):
+    """Stop the work inside this block when the batch that made ``task`` dies.
+
+    A watchdog thread checks the batch's lock every :data:`~quadtune.app.defaults.
+    LOCK_CHECK_PERIOD_S`; once it is lost, :class:`BatchGone` is raised in the thread running
+    the block (at its next Python instruction: a compiled solve in progress finishes first).
+    For a Dask worker, whose process outlives the batch, this is what stops it; a local worker
+    is also ended with its batch process (:mod:`quadtune.app.workers`). Without an owner (no
+    batch) the block runs unwatched.
+    """
+    if not task.owner:
+        yield
+        return
+    target, done, guard = threading.get_ident(), threading.Event(), threading.Lock()
+    state = {"active": True}
+
+    def watch():
+        while not done.wait(LOCK_CHECK_PERIOD_S):
+            if task.owner_holds_lock():
+                continue
+            with guard:
+                if state["active"]:          # raised once, only while the block runs
+                    ctypes.pythonapi.PyThreadState_SetAsyncExc(ctypes.c_ulong(target),
+                                                               ctypes.py_object(BatchGone))
+                    state["active"] = False
+            return
+
+    watcher = threading.Thread(target=watch, name="quadtune-batch-lock-watch", daemon=True)
+    watcher.start()
+    try:
+        yield
+    finally:
+        done.set()
+        with guard:
+            if state["active"]:
+                state["active"] = False
+            else:                            # raised after the block ended: not delivered
+                ctypes.pythonapi.PyThreadState_SetAsyncExc(ctypes.c_ulong(target), None)
 
 
 def run_group(task: GroupTask) -> GroupOutcome:
@@ -61,8 +110,9 @@ def run_group(task: GroupTask) -> GroupOutcome:
             if final.exists() and not (final / "batch.json").is_file():
                 raise InputError("exists and is not a quadtune batch folder; not replaced",
                                  path=final, field="out_dir")
-            outcome = dataclasses.replace(_compute(task, tmp),
-                                          wall_time_s=time.perf_counter() - t0,
+            with stops_with_its_batch(task):
+                computed = _compute(task, tmp)
+            outcome = dataclasses.replace(computed, wall_time_s=time.perf_counter() - t0,
                                           cpu_time_s=time.process_time() - c0,
                                           input_hash=task.input_hash)
             pending = outcome.status == "tuned" and task.report
@@ -73,6 +123,10 @@ def run_group(task: GroupTask) -> GroupOutcome:
         except InputError as exc:    # the folder name is taken by something else
             shutil.rmtree(tmp, ignore_errors=True)
             return task.failed(str(exc), retry=True, input_hash=task.input_hash,
+                               wall_time_s=time.perf_counter() - t0)
+        except BatchGone:            # stopped where it was: its batch died
+            shutil.rmtree(tmp, ignore_errors=True)
+            return task.failed(_NO_LOCK, retry=True, input_hash=task.input_hash,
                                wall_time_s=time.perf_counter() - t0)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
@@ -121,7 +175,11 @@ def _finish_report(task: GroupTask, final: Path, outcome: GroupOutcome) -> Group
     if not task.owner_holds_lock():
         return task.failed(_NO_LOCK, retry=True, input_hash=task.input_hash)
     t0, c0 = time.perf_counter(), time.process_time()
-    state, notes = _report(final, task.report_pdf)
+    try:
+        with stops_with_its_batch(task):
+            state, notes = _report(final, task.report_pdf)
+    except BatchGone:
+        return task.failed(_NO_LOCK, retry=True, input_hash=task.input_hash)
     outcome = dataclasses.replace(
         outcome, notes=[n for n in outcome.notes if not n.startswith("report ")] + notes,
         wall_time_s=outcome.wall_time_s + time.perf_counter() - t0,

@@ -209,6 +209,9 @@ class ProposalEvidence:
         The proposal's smallest phase [deg], gain [dB] and disk margin over scenarios and axes.
     pm_req, gm_req : float
         The spec's phase [deg] and gain margin [dB].
+    infeasible : str
+        When the current gains violate a constraint and no gains in the box meet every one:
+        what and why (:attr:`quadtune.tuning.feasible.Feasibility.summary`), else "".
     """
 
     improved: bool
@@ -226,6 +229,13 @@ class ProposalEvidence:
     dm_min: float
     pm_req: float
     gm_req: float
+    infeasible: str = ""
+
+    @property
+    def fixes_current(self) -> bool:
+        """The current gains violate a constraint that the proposal holds with every other:
+        safe gains for unsafe ones, whatever the objective."""
+        return bool(self.failing_before) and not self.failing
 
     @property
     def margins_ok(self) -> bool:
@@ -235,8 +245,9 @@ class ProposalEvidence:
     @property
     def ok(self) -> bool:
         """Better, safe, not the current gains, every constraint and margin holding."""
+        better = math.isfinite(self.ratio) and (self.ratio < 1 or self.fixes_current)
         return (self.improved and self.safe and not self.failing and not self.same
-                and self.margins_ok and math.isfinite(self.ratio) and self.ratio < 1)
+                and self.margins_ok and better)
 
 
 def proposal_evidence(tune: TuneResult, checks: list) -> ProposalEvidence:
@@ -268,7 +279,9 @@ def proposal_evidence(tune: TuneResult, checks: list) -> ProposalEvidence:
         pm_min=_min([m.phase_margin_deg for m in margins]),
         gm_min=_min([m.gain_margin_db for m in margins]),
         dm_min=_min([m.disk_margin for m in margins]),
-        pm_req=float(spec.phase_margin_deg), gm_req=float(spec.gain_margin_db))
+        pm_req=float(spec.phase_margin_deg), gm_req=float(spec.gain_margin_db),
+        infeasible=("" if tune.feasibility is None or tune.feasibility.found
+                    else tune.feasibility.summary()))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -306,8 +319,12 @@ def file_evidence(firmware: dict) -> FileEvidence:
 def _headline(p: ProposalEvidence, files: FileEvidence, model_ok: bool, flash: bool) -> str:
     if flash:
         names = ", ".join(f"{i.file} ({i.firmware})" for i in files.good)
-        headline = (f"FLASH {names}: the proposed gains lower the {p.aggregate} {p.measure} by "
-                    f"{100 * (1 - p.ratio):.0f} % (ratio {p.ratio:.3f}) and every constraint "
+        violated = ", ".join(c.replace("_", " ") for c in p.failing_before)
+        gain = (f"the proposed gains lower the {p.aggregate} {p.measure} by "
+                f"{100 * (1 - p.ratio):.0f} % (ratio {p.ratio:.3f})" if p.ratio < 1 else
+                f"the current gains violate {violated}; the proposed gains do not, at a "
+                f"{p.aggregate} {p.measure} {p.ratio:.3f} x the current (safe before fast)")
+        headline = (f"FLASH {names}: {gain}, and every constraint "
                     f"holds in every scenario ({p.scenarios} scenarios, {p.checks} checks), also "
                     f"for the files' rounded values; smallest margins {p.pm_min:.1f} deg phase "
                     f"(>= {fmt(p.pm_req)} required), {fmt(p.gm_min, 3)} dB gain "
@@ -316,6 +333,9 @@ def _headline(p: ProposalEvidence, files: FileEvidence, model_ok: bool, flash: b
             headline += (" Not the other files: " + ", ".join(i.file for i in files.bad)
                          + " (see below).")
         return headline
+    if p.same and p.infeasible:
+        return ("No gains in the tuning's box meet every constraint, and the current gains "
+                "violate them: do not flash, see the reasons below.")
     if p.same:
         return ("No safe improvement was found: the proposal is the current gains, so there is "
                 "nothing to flash.")
@@ -345,8 +365,10 @@ def _proposal_reasons(p: ProposalEvidence) -> list:
                        "required")
     if not math.isfinite(p.ratio):
         reasons.append("the objective ratio is not in result.json")
-    elif p.ratio >= 1:
+    elif p.ratio >= 1 and not p.fixes_current:
         reasons.append(f"the {p.aggregate} objective does not decrease (ratio {p.ratio:.3f})")
+    if p.infeasible:
+        reasons.append(p.infeasible)
     return reasons
 
 

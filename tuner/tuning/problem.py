@@ -144,8 +144,40 @@ class BuiltProblem:
                             "calc_lam_p": False})
         return (tag, solver)
 
+    def feasibility_nlp(self, ns: int, nv: int, m: int, max_iter: int):
+        """An IPOPT solver of the elastic feasibility problem (reused when free), as
+        ``(tag, solver)``: variables the scaled gains and one slack ``s_i >= 0`` per constraint
+        row, objective ``sum(s)``, rows ``g_i(v) + sign_i s_i`` inside the constraints' bounds
+        (``sign`` -1 on rows bounded above, +1 on rows bounded below, the parameter after the
+        data). Its minimum is 0 exactly where some gains meet every constraint."""
+        self.refresh()
+        with self._lock:
+            tag = ("feasibility", max_iter, self._generation)
+            evaluator, evaluator_vj = self.evaluator, self.evaluator_vj
+            for k, (tag_k, _) in enumerate(self._free):
+                if tag_k == tag:
+                    return self._free.pop(k)
+        vx, sl = ca.MX.sym("v", nv), ca.MX.sym("s", m)
+        n_data = sum(r * c for r, c in self.shapes)
+        p = ca.MX.sym("p", n_data + m)
+        pieces, o = [], 0
+        for r, c in self.shapes:
+            pieces.append(ca.reshape(p[o:o + r * c], r, c))
+            o += r * c
+        sign = p[n_data:]
+        x = ca.vertcat(vx, sl)
+        out, jac = evaluator_vj(vx, *pieces)
+        jac_fun = ca.Function("feasibility_jac_g", [x, p],
+                              [out[ns:] + sign * sl, ca.horzcat(jac[ns:, :], ca.diag(sign))],
+                              ["x", "p"], ["g", "jac_g_x"])
+        g = evaluator(vx, *pieces)[ns:] + sign * sl
+        solver = ca.nlpsol("feasibility", "ipopt", {"x": x, "f": ca.sum1(sl), "g": g, "p": p},
+                           {**IPOPT_OPTIONS, "ipopt.max_iter": max_iter, "jac_g": jac_fun,
+                            "calc_lam_p": False})
+        return (tag, solver)
+
     def release(self, item) -> None:
-        """Give a solver of :meth:`nlp` back for reuse."""
+        """Give a solver of :meth:`nlp` or :meth:`feasibility_nlp` back for reuse."""
         with self._lock:
             if item[0][2] == self._generation:  # not built on a replaced evaluator
                 self._free.append(item)
@@ -496,6 +528,44 @@ class Problem:
         v = np.asarray(sol["x"]).ravel()[:len(self.var_index)]
         return SolveOutcome(v=np.clip(v, self.lo, self.hi), status=st["return_status"],
                             success=bool(st["success"]), iterations=int(st["iter_count"]))
+
+    def least_violation(self, v0, tighten: dict | None = None) -> tuple:
+        """The gains closest to meeting every constraint, from ``v0``: IPOPT on the elastic
+        feasibility problem (:meth:`BuiltProblem.feasibility_nlp`) with the bounds tightened
+        by ``tighten`` (:meth:`_bounds`), so that a feasible answer lies inside them.
+
+        Returns
+        -------
+        (SolveOutcome, float)
+            The scaled gains and their violation of the spec's bounds (0: every constraint
+            met on the smooth model).
+        """
+        self.tighten(tighten)
+        try:
+            _, g = self.numeric(v0)
+            bounded_above = np.isfinite(self.ubg)
+            sign = np.where(bounded_above, -1.0, 1.0)
+            s0 = np.maximum(np.where(bounded_above, g - self.ubg, self.lbg - g), 0.0)
+            m, nv = len(g), len(self.var_index)
+            item = self.built.feasibility_nlp(self.n_costs, nv, m, self.spec.max_iter)
+            try:
+                solver = item[1]
+                sol = solver(x0=np.concatenate([v0, s0]),
+                             p=np.concatenate([self.p_value, sign]),
+                             lbx=np.concatenate([self.lo, np.zeros(m)]),
+                             ubx=np.concatenate([self.hi, np.full(m, np.inf)]),
+                             lbg=self.lbg, ubg=self.ubg)
+                st = solver.stats()
+            finally:
+                self.built.release(item)
+            v = np.clip(np.asarray(sol["x"]).ravel()[:nv], self.lo, self.hi)
+        finally:
+            self.tighten(None)
+        _, g = self.numeric(v)            # against the spec's bounds
+        violation = float(np.maximum(np.where(bounded_above, g - self.ubg, self.lbg - g),
+                                     0.0).sum())
+        return (SolveOutcome(v=v, status=st["return_status"], success=bool(st["success"]),
+                             iterations=int(st["iter_count"])), violation)
 
     def penalised(self, v) -> float:
         """Objective plus a penalty on constraint violation (the derivative-free baseline's)."""

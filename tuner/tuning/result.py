@@ -181,6 +181,10 @@ class TuneResult:
         The heaviest payload for which every constraint holds at ``TuneSpec.payload_offset_m``
         (with a box: at each of its corners and its centre, and the offset that limits it),
         with the current and the proposed gains [kg]; None when not computed.
+    feasibility : Feasibility or None
+        When the current gains violate a constraint: the search for gains that meet every
+        constraint (phase one, :mod:`quadtune.tuning.feasible`), what no gains in the box meet
+        and why when it found none; None when the current gains are safe.
     """
 
     before: Gains
@@ -200,6 +204,7 @@ class TuneResult:
     firmware: list = field(default_factory=list)
     payload_range: RangeCheck | None = None
     largest_safe_payload: SafePayload | None = None
+    feasibility: object = None
 
     @property
     def loop_rate_hz(self) -> float:
@@ -240,7 +245,8 @@ class TuneResult:
                 "firmware": [c.to_dict() for c in self.firmware],
                 "payload_range": None if self.payload_range is None else self.payload_range.to_dict(),
                 "largest_safe_payload_kg": (None if self.largest_safe_payload is None
-                                            else self.largest_safe_payload.to_dict())}
+                                            else self.largest_safe_payload.to_dict()),
+                "feasibility": None if self.feasibility is None else self.feasibility.to_dict()}
 
     def to_pandas(self, layout: str = "wide"):
         """Per scenario and axis: the step metrics and margins with the current and the proposed gains.

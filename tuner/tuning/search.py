@@ -1,6 +1,11 @@
 """The search: IPOPT from several starts, the verified outer loop (tighten the bounds where the
 hard-model check fails, then pull candidates back towards the current gains until every check
-passes), and the baselines."""
+passes), and the baselines. When the current gains violate a constraint and no candidate
+both passes every check and beats them, phase one finds gains that meet every constraint
+(:func:`quadtune.tuning.feasible.feasible_point`): they are a start (phase two, the objective
+from inside the constraints), the anchor of the pull-back and a candidate, and any safe gains
+beat the unsafe current ones; when it finds none, the status says which constraint no gains in
+the box meet and why."""
 
 from __future__ import annotations
 
@@ -19,6 +24,7 @@ from quadtune.tuning.defaults import (IMPROVEMENT_TOL, MS_TIGHTEN, PAYLOAD_ROUND
                                       START_AGREEMENT_RTOL,
                                       TIGHTEN_ROUNDS, TIGHTEN_STEP)
 from quadtune.tuning.evaluate import aggregate, evaluate, shortfalls
+from quadtune.tuning.feasible import feasible_point
 from quadtune.tuning.payload_range import check_payload_range, holds_payload_range, remember
 from quadtune.tuning.safe_payload import safe_payloads
 from quadtune.tuning.problem import Problem
@@ -26,6 +32,9 @@ from quadtune.tuning.result import ScenarioResult, SolverRecord, StartRecord, Tu
 from quadtune.tuning.spec import TuneSpec, payload_scenario, scenario_params
 
 __all__ = ["tune", "available_cores", "default_threads", "informed_starts_agree"]
+
+_FEASIBILITY = "feasibility search"
+"""The start record of phase one's gains (the constraint violation minimised)."""
 
 
 def available_cores() -> int:
@@ -101,20 +110,22 @@ def _tighten_rounds(problem: Problem, runs: list, solver_stats: list, names) -> 
 
 
 def _pull_back(problem: Problem, runs, solver_stats, best, checked, names, obj_before,
-               snap=None, accept=None):
-    """Every candidate, best first, pulled back towards the current gains until it passes every
-    check and beats the current gains: (gains, evaluation, how) or (None, None, "").
+               snap=None, accept=None, anchor=None):
+    """Every candidate, best first, pulled back towards ``anchor`` (the current gains, or the
+    feasible point when they are unsafe) until it passes every check and beats
+    ``obj_before``: (gains, evaluation, how) or (None, None, "").
 
     ``snap`` (a target firmware's :func:`~quadtune.tuning.firmware_check.snapper`) turns each
     candidate into the gains its parameter file flies (None: the file cannot hold it); those
     are what is checked and proposed. ``accept(gains) -> bool`` (optional) is one more check a
     candidate must pass (the payload interval's)."""
     spec = problem.spec
+    anchor = problem.v_current if anchor is None else anchor
     order = np.argsort([s.objective_smooth for s in solver_stats])
     order = [best] + [k for k in order if k != best]
     for k in order:
         for alpha in PULL_BACK_STEPS:
-            g = problem.gains_of(problem.v_current + alpha * (runs[k] - problem.v_current))
+            g = problem.gains_of(anchor + alpha * (runs[k] - anchor))
             if snap is not None:
                 g = snap(g)
                 if g is None:
@@ -125,7 +136,10 @@ def _pull_back(problem: Problem, runs, solver_stats, best, checked, names, obj_b
             if (all(e.ok for e in ev) and aggregate(spec, ev) < obj_before * (1 - IMPROVEMENT_TOL)
                     and (accept is None or accept(g))):
                 rounds = solver_stats[k].tightened_rounds
-                how = (f"IPOPT from the {solver_stats[k].start} start"
+                how = ("the feasibility search's gains (the constraint violation minimised)"
+                       if solver_stats[k].start == _FEASIBILITY else
+                       f"IPOPT from the {solver_stats[k].start} start")
+                how = (how
                        + (f", re-solved {rounds}x with the bounds tightened to the hard-model check"
                           if rounds else "")
                        + ("" if alpha == 1.0 else f", pulled back to {alpha:.0%} of its step to "
@@ -292,8 +306,9 @@ def _tune_scenarios(vehicle, params, current, fc, spec, scenarios, references, t
             start_rule = "none asked for (multistart = 0)"
         before_eval, simc_eval = before_future.result(), simc_future.result()
     runs, solver_stats = [d[0] for d in done], [d[1] for d in done]
-    nlp_s = time.perf_counter() - t_nlp
     obj_before = aggregate(spec, before_eval)
+    current_ok = all(e.ok for e in before_eval)
+    nlp_s = time.perf_counter() - t_nlp
 
     def holds(g):   # the range check's answer, stopping at the first failing point
         return holds_payload_range(problem, vehicle, params, g)
@@ -302,23 +317,49 @@ def _tune_scenarios(vehicle, params, current, fc, spec, scenarios, references, t
     best, checked = _tighten_rounds(problem, runs, solver_stats, names)
     t_check = time.perf_counter()
     tighten_s = t_check - t_tighten  # the best candidate's check and any re-solves
+    snap, accept = snapper(vehicle, spec.firmware), holds if range_accept else None
     chosen, chosen_eval, how = _pull_back(problem, runs, solver_stats, best, checked, names,
-                                          obj_before, snapper(vehicle, spec.firmware),
-                                          holds if range_accept else None)
+                                          obj_before, snap, accept)
+    feasibility = None
+    if chosen is None and not current_ok:
+        # phase one: gains that meet every constraint; then the objective from them, and any
+        # safe gains beat the unsafe current ones
+        feasibility = feasible_point(problem, names, before_eval)
+        if feasibility.found:
+            runs.append(feasibility.v)
+            solver_stats.append(StartRecord(
+                start=_FEASIBILITY, status=feasibility.status, success=True,
+                iterations=feasibility.iterations,
+                objective_smooth=problem.aggregate(problem.numeric(feasibility.v)[0]),
+                wall_time_s=feasibility.seconds, threads=problem.parallel))
+            v2, record = run_start(("feasible point", feasibility.v))
+            runs.append(v2)
+            solver_stats.append(record)
+            checked[len(runs) - 2] = feasibility.evaluations
+            chosen, chosen_eval, how = _pull_back(problem, runs, solver_stats, len(runs) - 1,
+                                                  checked, names, np.inf, snap, accept,
+                                                  anchor=feasibility.v)
     if chosen is not None and spec.firmware:
         how += f", as {spec.firmware} stores it"
     if chosen is None:
         chosen, chosen_eval = current, before_eval
-        current_ok = all(e.ok for e in before_eval)
         if current_ok and spec.payload_mass_kg is not None:
             current_ok = holds(current)
         status = ("no safe improvement found: the current gains are proposed"
                   + ("" if current_ok else " (they violate constraints too, see scenarios)"))
+        if feasibility is not None:
+            status = (f"no safe gains found: {feasibility.summary()}; the current gains are "
+                      "proposed, unsafe: do not flash them")
         improved, safe = False, current_ok
     else:
         status = ("improved and every constraint holds in every scenario"
                   + (" and every checked payload of the interval" if range_accept else "")
                   + f" ({how})")
+        if feasibility is not None:
+            status = (f"safe gains found: {feasibility.summary()}; the proposal meets every "
+                      "constraint in every scenario" + (" and every checked payload of the "
+                                                        "interval" if range_accept else "")
+                      + f" ({how})")
         improved, safe = True, True
     obj_after = aggregate(spec, chosen_eval)
     range_check = (None if spec.payload_mass_kg is None
@@ -341,5 +382,5 @@ def _tune_scenarios(vehicle, params, current, fc, spec, scenarios, references, t
         objective_before=obj_before, objective_after=obj_after,
         results=[ScenarioResult(name=b.name, before=b, after=a) for b, a in zip(before_eval, chosen_eval)],
         baselines=baseline, solver=solver, spec=spec, fc=fc, model_options=problem.hard_opts,
-        vehicle=vehicle, firmware=firmware, payload_range=range_check)
+        vehicle=vehicle, firmware=firmware, payload_range=range_check, feasibility=feasibility)
     return result, problem, range_check

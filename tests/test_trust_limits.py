@@ -1,0 +1,142 @@
+"""Bounded resources (issue 25, item 1): every input has a size (and a row and duration) limit
+of the data room's defaults, checked before the file is parsed; past it the command refuses in
+one line naming the file, its size and the limit, within seconds, in bounded memory (each
+command runs in a subprocess whose peak resident memory, ``ru_maxrss`` of ``os.wait4``, is
+measured)."""
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import ROOT, shared_data
+from quadtune.data.defaults import (MAX_LOG_BYTES, MAX_RECORDING_S, MAX_TABLE_BYTES,
+                                    MAX_TABLE_ROWS, MAX_TEXT_BYTES)
+from quadtune.data.importers.betaflight import BLACKBOX_MAGIC
+from quadtune.data.importers.px4 import ULOG_MAGIC
+from quadtune.model import InputError
+
+PEAK_LIMIT_MB = 1024          # the issue's acceptance: peak memory of any command <= 1 GB
+REFUSAL_S = 10.0              # "within seconds"
+HEADER = ("t,roll_sp,pitch_sp,yaw_sp,roll,pitch,yaw,p,q,r,thrust_1,thrust_2,thrust_3,thrust_4,"
+          "cmd_1,cmd_2,cmd_3,cmd_4\n")
+
+
+def run_measured(*argv) -> tuple:
+    """``quadtune ARGV`` in a subprocess reaped with ``os.wait4``: (exit status, stderr,
+    seconds, peak resident memory [MB])."""
+    t0 = time.monotonic()
+    err_path = Path(os.environ.get("TMPDIR", "/tmp")) / f"qt-limits-{os.getpid()}-{t0}.err"
+    with open(err_path, "wb") as err:
+        proc = subprocess.Popen([sys.executable, "-m", "quadtune", *map(str, argv)],
+                                stdout=subprocess.DEVNULL, stderr=err, cwd=ROOT)
+        _, status, usage = os.wait4(proc.pid, 0)
+    seconds = time.monotonic() - t0
+    text = err_path.read_text(errors="replace")
+    err_path.unlink()
+    return os.waitstatus_to_exitcode(status), text, seconds, usage.ru_maxrss / 1024.0
+
+
+def sparse(path: Path, head: bytes, size: int) -> Path:
+    """A file of ``size`` bytes that starts with ``head`` (the rest a hole: no disk, no time)."""
+    with open(path, "wb") as fh:
+        fh.write(head)
+        fh.truncate(size)
+    return path
+
+
+def assert_refused(status, err, seconds, peak_mb, *words):
+    assert status == 2, err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    for w in words:
+        assert w in err, (w, err)
+    assert seconds < REFUSAL_S, seconds
+    assert peak_mb < PEAK_LIMIT_MB, peak_mb
+
+
+def test_a_10_gib_stand_csv_is_refused_by_its_size(tmp_path):
+    huge = sparse(tmp_path / "huge.csv", HEADER.encode(), 10 * 2 ** 30)
+    status, err, seconds, peak = run_measured("fit", huge, "--out", tmp_path / "out")
+    assert_refused(status, err, seconds, peak, str(huge), "10 GiB", "256 MiB limit")
+    assert not (tmp_path / "out").exists()
+
+
+def test_more_rows_than_the_limit_are_refused_before_parsing(tmp_path):
+    """The issue's 10-million-row recording, scaled to what the suite writes quickly: the rows
+    are counted from the line breaks, and the table is never parsed (bounded memory)."""
+    n = MAX_TABLE_ROWS + 1
+    rows = tmp_path / "rows.csv"
+    t = np.arange(n) * 0.002
+    rows.write_text("t,roll\n" + "\n".join(f"{v:.3f},0" for v in t) + "\n")
+    status, err, seconds, peak = run_measured("fit", rows, "--out", tmp_path / "out")
+    assert_refused(status, err, seconds, peak, str(rows), f"{n} rows", f"{MAX_TABLE_ROWS} rows")
+    assert peak < 200, peak                   # the scan holds one block, not the table
+
+
+def test_a_recording_longer_than_an_hour_is_refused_before_parsing(tmp_path):
+    long = tmp_path / "long.csv"
+    long.write_text("t,roll\n0,0\n10000,0\n20000,0\n")
+    status, err, seconds, peak = run_measured("fit", long, "--out", tmp_path / "out")
+    assert_refused(status, err, seconds, peak, str(long), "20000 s",
+                   f"{MAX_RECORDING_S:g} s a recording may last")
+
+
+def test_a_table_at_the_row_limit_loads_in_bounded_memory(tmp_path):
+    """One row below the limit loads; the loader's peak stays far below 1 GB."""
+    n = MAX_TABLE_ROWS - 1
+    ok = tmp_path / "ok.csv"
+    t = np.arange(n) * 0.002
+    ok.write_text("t,roll,pitch,yaw\n" + "\n".join(f"{v:.3f},1,2,3" for v in t) + "\n")
+    code = ("import resource, sys; import quadtune as qt; rec = qt.load_recording(sys.argv[1]); "
+            "print(len(rec.data), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+    out = subprocess.run([sys.executable, "-c", code, str(ok)], capture_output=True, text=True,
+                         check=True, timeout=300).stdout.split()
+    assert int(out[0]) == n
+    assert int(out[1]) / 1024 < PEAK_LIMIT_MB / 2, out
+
+
+@pytest.mark.parametrize("suffix, magic, command", [(".bbl", BLACKBOX_MAGIC, "tune"),
+                                                    (".ulg", ULOG_MAGIC, "import"),
+                                                    (".ulg", ULOG_MAGIC, "fit-rate")])
+def test_a_huge_log_is_refused_by_its_size(tmp_path, suffix, magic, command):
+    huge = sparse(tmp_path / f"huge{suffix}", magic, 4 * 2 ** 30)
+    status, err, seconds, peak = run_measured(command, huge, "--out", tmp_path / "out")
+    assert_refused(status, err, seconds, peak, str(huge), "4.0 GiB",
+                   f"{MAX_LOG_BYTES // 2 ** 20} MiB limit")
+
+
+@pytest.mark.parametrize("what", ["sidecar", "spec", "vehicle"])
+def test_a_huge_toml_is_refused_by_its_size(tmp_path, what):
+    rec = tmp_path / "rec.csv"
+    rec.write_text("t,roll\n0,0\n1,0\n")
+    big = MAX_TEXT_BYTES + 1
+    if what == "sidecar":
+        toml = sparse(tmp_path / "rec.toml", b"# x\n", big)
+        argv = ["fit", rec, "--out", tmp_path / "out"]
+    elif what == "spec":
+        toml = sparse(tmp_path / "spec.toml", b"# x\n", big)
+        argv = ["tune", rec, "--spec", toml, "--out", tmp_path / "out"]
+    else:
+        toml = sparse(tmp_path / "vehicle.toml", b"# x\n", big)
+        argv = ["vehicle", toml]
+    status, err, seconds, peak = run_measured(*argv)
+    assert_refused(status, err, seconds, peak, str(toml))
+    assert "limit" in err or "larger than" in err
+
+
+def test_the_blackbox_frame_limit_refuses_a_session_while_decoding(monkeypatch):
+    """A session with more frames than the limit is refused while it decodes (the frames are
+    decoded into float blocks, so memory stays bounded up to the limit)."""
+    log = shared_data() / "betaflight_blackbox" / "LOG00037.BFL"
+    if not log.is_file():
+        pytest.skip("needs ../shared/data")
+    import quadtune.data.importers.betaflight as bf
+
+    monkeypatch.setattr(bf, "MAX_LOG_FRAMES", 1000)
+    with pytest.raises(InputError, match="holds more than 1000 frames") as err:
+        bf.read_blackbox(log)
+    assert err.value.path == str(log)
