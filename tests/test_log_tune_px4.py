@@ -115,9 +115,9 @@ def bf_as_px4_limits(tmp_path: Path) -> Path:
 
 def px4_twin(tmp_path: Path, rate_scale: int = 1, source: Path = BF_LOG,
              dropout_s: tuple | None = None, extra: dict | None = None,
-             omit: tuple = ()) -> Path:
+             omit: tuple = (), motors_more: int = 0) -> Path:
     """A PX4 v1.15 ULog with the signals and gains of ``source`` (every ``rate_scale``-th row,
-    none inside ``dropout_s``)."""
+    none inside ``dropout_s``; ``motors_more`` commanded motors besides the four)."""
     from quadtune.data.recording import load_recording
     from quadtune.firmware.betaflight import BF_SCALES
     from quadtune.model.geometry import get_layout
@@ -137,13 +137,14 @@ def px4_twin(tmp_path: Path, rate_scale: int = 1, source: Path = BF_LOG,
     torque = pidsum / 1000.0 / np.array([MIX_PX4[a] for a in AXES])
     order = _px4_order()
     motors = df[[f"cmd_{j + 1}" for j in order]].to_numpy(float)
+    motors = np.column_stack([motors] + [motors[:, :1]] * motors_more)
     topics = {
         "vehicle_attitude": ([("q", 4)], t_us, {"q": _attitude(df["t"].to_numpy(), gyro)}),
         "vehicle_angular_velocity": ([("xyz", 3)], t_us, {"xyz": gyro}),
         "vehicle_rates_setpoint": ([("roll", 1), ("pitch", 1), ("yaw", 1)], t_us,
                                    {"roll": sp[:, 0], "pitch": sp[:, 1], "yaw": sp[:, 2]}),
         "vehicle_torque_setpoint": ([("xyz", 3)], t_us, {"xyz": torque}),
-        "actuator_motors": ([("control", 4)], t_us, {"control": motors}),
+        "actuator_motors": ([("control", 4 + motors_more)], t_us, {"control": motors}),
     }
     # torque setpoint per rad/s = PID sum per deg/s / 1000 / m_axis x 180 / pi
     params = {"IMU_DGYRO_CUTOFF": float(native["dterm_lowpass_hz"]),

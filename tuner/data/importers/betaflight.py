@@ -133,10 +133,13 @@ class SkippedSession:
         1-based session number within the file.
     reason : str
         Why it was skipped.
+    craft : str or None
+        The craft, board and firmware its header names (None: the header did not decode).
     """
 
     index: int
     reason: str
+    craft: str | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -185,11 +188,14 @@ class BlackboxImport:
             why = "; ".join(f"session {s.index}: {s.reason}" for s in self.skipped[:3])
             raise InputError(f"no decodable flight session ({self.session_count} found"
                              + (f"; {why}" if why else "") + ")", path=self.path)
-        crafts = {}
+        crafts = {}                   # also of the sessions whose frames do not decode
         for rec in self.recordings:
             crafts.setdefault(_craft(rec.meta["fc"]), []).append(rec.meta["recording"]["session"])
+        for skip in self.skipped:
+            if skip.craft is not None:
+                crafts.setdefault(skip.craft, []).append(skip.index)
         if len(crafts) > 1:
-            seen = "; ".join(f"session(s) {', '.join(map(str, idx))}: {craft}"
+            seen = "; ".join(f"session(s) {', '.join(map(str, sorted(idx)))}: {craft}"
                              for craft, idx in crafts.items())
             raise InputError(f"the file holds logs of {len(crafts)} different craft ({seen}): "
                              "logs of several craft concatenated, and gains of one craft are "
@@ -258,7 +264,7 @@ def read_blackbox(path: str | os.PathLike, *,
             try:
                 rec = _read_session(parser, index, path, count, min_frames)
             except _SessionSkipped as skip:
-                skipped.append(SkippedSession(index=index, reason=str(skip)))
+                skipped.append(SkippedSession(index=index, reason=str(skip), craft=skip.craft))
                 continue
             recordings.append(rec)
     for rec in recordings:
@@ -379,7 +385,10 @@ def _craft(fc: dict) -> str:
 # --------------------------------------------------------------------------------------------
 
 class _SessionSkipped(Exception):
-    """Internal: the session cannot be imported; the message says why."""
+    """Internal: the session cannot be imported; the message says why (``craft``: what its
+    header names, when it decoded)."""
+
+    craft = None
 
 
 def _orangebox_parser():
@@ -414,6 +423,25 @@ def _read_session(parser, index: int, path: Path, count: int, min_frames: int) -
     except Exception as exc:
         raise _SessionSkipped(f"header does not decode ({type(exc).__name__}: {exc})") from None
     headers = parser.headers
+    try:
+        return _decode_session(parser, headers, index, path, count, min_frames)
+    except _SessionSkipped as skip:      # its header still names the craft that logged it
+        skip.craft = _craft(_identity(headers))
+        raise
+
+
+def _identity(headers: dict) -> dict:
+    """``craft_name``, ``board`` and ``firmware_version`` of a session's header (those it
+    has)."""
+    out = {}
+    for key, header in (("craft_name", "Craft name"), ("board", "Board information"),
+                        ("firmware_version", "Firmware revision")):
+        if isinstance(headers.get(header), str) and headers[header].strip():
+            out[key] = headers[header].strip()
+    return out
+
+
+def _decode_session(parser, headers, index, path, count, min_frames) -> Recording:
     names = parser.field_names
     absent = [n for n in _NEEDED if n not in names]
     if absent:
@@ -490,9 +518,7 @@ def _read_session(parser, index: int, path: Path, count: int, min_frames: int) -
     if problems:
         fc["header_problems"] = problems
     fc["motor_count"] = sum(1 for n in names if _MOTOR_FIELD.fullmatch(n))
-    for key, header in (("craft_name", "Craft name"), ("board", "Board information")):
-        if isinstance(headers.get(header), str) and headers[header].strip():
-            fc[key] = headers[header].strip()
+    fc.update({k: v for k, v in _identity(headers).items() if k != "firmware_version"})
     recording = {
         "source": "betaflight_blackbox",
         "origin": f"{path.name}, session {index} of {count}"
