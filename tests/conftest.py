@@ -78,3 +78,43 @@ def _cache_dir(tmp_path_factory):
             folder = tmp_path_factory.mktemp("cache")
         os.environ["QUADTUNE_CACHE"] = str(folder)
     yield
+
+
+FC_FILE_PATTERNS = ("betaflight_cli*.txt", "px4*.params", "px4_param_set*.txt", "ardupilot*.param")
+"""Every flight-controller file quadtune writes, FLASH or DO NOT FLASH."""
+
+
+def assert_fc_files_follow_the_verdict(folder) -> list:
+    """Issue 25's rule on every FC file under ``folder`` (a run folder, a log tune's, a batch's):
+    a DO NOT FLASH file (``*.DO_NOT_FLASH.*``) starts with the banner, holds no line a CLI or
+    ground station would execute (every line a ``#`` comment) and no save; a file that may be
+    flashed exists only where the verdict beside it (``verdict.json`` or ``report.json``) is
+    FLASH, holds no "DO NOT FLASH" and ends in its save (Betaflight ``save``, PX4's script
+    ``param save``). Returns the files checked."""
+    import json
+
+    folder = Path(folder)
+    files = sorted({p for pattern in FC_FILE_PATTERNS for p in folder.rglob(pattern)})
+    for path in files:
+        lines = [ln for ln in path.read_text(encoding="utf-8").splitlines() if ln.strip()]
+        if "DO_NOT_FLASH" in path.name:
+            assert lines[0].startswith("# DO NOT FLASH:"), path
+            assert all(ln.startswith("#") for ln in lines), (path, [ln for ln in lines
+                                                                    if not ln.startswith("#")])
+            assert not any(ln.strip() in ("save", "param save") for ln in lines), path
+            assert any(ln.startswith("# [DO NOT FLASH] ") for ln in lines), path
+            continue
+        here = path.parent
+        if (here / "verdict.json").is_file():
+            verdict = json.loads((here / "verdict.json").read_text())["verdict"]
+            named = "px4.params" if path.name.startswith("px4_param_set") else path.name
+            assert verdict["flash"] and named in verdict["headline"], path   # its script too
+        else:
+            report = json.loads((here / "report.json").read_text())
+            assert report["verdict"] == "FLASH", path
+        assert "DO NOT FLASH" not in path.read_text(encoding="utf-8"), path
+        if path.name.startswith("betaflight"):
+            assert lines[-1] == "save", path
+        if path.name.startswith("px4_param_set"):
+            assert lines[-1] == "param save", path
+    return files

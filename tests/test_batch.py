@@ -156,6 +156,15 @@ def test_bad_arguments(inputs, tmp_path):
 # ---- the first run -------------------------------------------------------------------------
 
 @pytest.mark.slow  # runs whole batches
+def test_every_fc_file_of_the_batch_follows_its_verdict(first):
+    """Issue 25: no file that applies is written under DO NOT FLASH, in any group folder."""
+    from conftest import assert_fc_files_follow_the_verdict
+
+    _, out, _, _ = first
+    assert assert_fc_files_follow_the_verdict(out)
+
+
+@pytest.mark.slow  # runs whole batches
 def test_good_groups_get_run_folders(first):
     summary, out, _, _ = first
     tuned = [g for g in summary.groups if g.status == "tuned"]

@@ -58,6 +58,9 @@ def test_shipped_log_is_tuned_or_refused_with_reasons(tmp_path):
         assert "validation" in data["axes"][axis]
     text = r.files["fc_file"].read_text()          # written either way, as the stand path does
     assert ("DO NOT FLASH" in text) == (r.verdict != "FLASH")
+    from conftest import assert_fc_files_follow_the_verdict
+
+    assert assert_fc_files_follow_the_verdict(tmp_path) == [r.files["fc_file"]]
     if r.verdict != "FLASH":
         assert r.reasons and r.reasons[0] in text
     from quadtune.firmware.betaflight import ADAPTER

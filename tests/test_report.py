@@ -132,6 +132,20 @@ def test_html_has_every_table_and_its_values(report):
 
 
 @pytest.mark.slow
+def test_every_fc_file_of_the_run_follows_its_verdict(run_dir):
+    """Issue 25: only the file the FLASH verdict names may be loaded; the others are DO NOT
+    FLASH (commented out, no save), and firmware.json hashes each as written."""
+    from conftest import assert_fc_files_follow_the_verdict
+
+    files = assert_fc_files_follow_the_verdict(run_dir)
+    firmware = json.loads((run_dir / "firmware.json").read_text())["formats"]
+    assert {i["file"] for i in firmware.values()} <= {p.name for p in files}
+    for info in firmware.values():
+        assert info["sha256"] == hashlib.sha256((run_dir / info["file"]).read_bytes()).hexdigest()
+        assert info["written_flashable"] == ("DO_NOT_FLASH" not in info["file"])
+
+
+@pytest.mark.slow
 def test_verdict_and_constraints_match_result(report):
     res, v = report["result"], report["json"]["verdict"]
     assert v["decision"] == ("flash" if res["safe"] and res["improved"] else "do not flash")

@@ -9,7 +9,7 @@ from quadtune.firmware.defaults import DEFAULT_FIRMWARES as _FIRMWARE_DEFAULTS
 
 __all__ = [
     "TRUST_FACTOR", "RATE_I_MIN_FRACTION", "DE_MAXITER", "DE_POPSIZE", "DE_TOL", "MAX_ITER",
-    "MAX_ITER_LIMIT", "FEASIBILITY_TIGHTEN", "DE_MAXITER_LIMIT", "MULTISTART_LIMIT",
+    "MAX_ITER_LIMIT", "FEASIBILITY_TIGHTEN", "FEASIBILITY_MAX_ITER", "DE_MAXITER_LIMIT", "MULTISTART_LIMIT",
     "SEED_LIMIT", "PAYLOAD_RANGE_MAX_N",
     "AXIS_WEIGHT_MAX", "DISTURBANCE_MAX_NM",
     "TIGHTEN_ROUNDS", "TIGHTEN_STEP", "MS_TIGHTEN", "SCREEN", "RANDOM_START_RANGE",
@@ -53,6 +53,9 @@ FEASIBILITY_TIGHTEN = {"headroom": 0.005, "overshoot": 0.005, "ms": 0.97}
 """The bounds of the feasibility search (phase one from unsafe gains) tightened by this (half a
 percent of command and of overshoot, 3 % of the peak sensitivity): its answer lies inside the
 constraints, where the hard model's check holds too, not on their edge."""
+FEASIBILITY_MAX_ITER = 300
+"""IPOPT iterations of the feasibility search: the elastic problem of the racer from unsafe
+gains converges in 60-90; its own budget, as a spec's max_iter may be set low for speed."""
 PULL_BACK_STEPS = (1.0, 0.8, 0.6, 0.4, 0.2)  # fractions of a candidate's step tried until every check passes
 IMPROVEMENT_TOL = 1e-3      # a proposal must beat the current gains by 0.1 % to count as an improvement
 PENALTY = 100.0             # per unit of constraint violation in the derivative-free objective: dominates the cost

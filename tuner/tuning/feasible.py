@@ -104,8 +104,14 @@ def _failing(evaluations) -> list:
             for k, ok in e.checks.items() if not ok]
 
 
-def feasible_point(problem, names, before) -> Feasibility:
-    """Minimise the constraint violation from the current gains, and judge the answer.
+def feasible_point(problem, names, before, starts=()) -> Feasibility:
+    """Minimise the constraint violation from the current gains (and ``starts``), and judge
+    the answer.
+
+    The violation is not convex: from several starts in turn (the current gains, then
+    ``starts``, then half the current gains: lower gains are what usually restores margins and
+    motor headroom) until one gives gains that pass every check; without one, the answer with
+    the least violation is judged.
 
     Parameters
     ----------
@@ -114,16 +120,27 @@ def feasible_point(problem, names, before) -> Feasibility:
         The scenarios' names.
     before : list of ScenarioEvaluation
         The hard-model checks of the current gains (some failing).
+    starts : sequence of numpy.ndarray
+        More scaled starts (the classical rule's).
 
     Returns
     -------
     Feasibility
     """
     t0 = time.perf_counter()
-    sol, violation = problem.least_violation(problem.v_current, FEASIBILITY_TIGHTEN)
+    v0s = [problem.v_current, *starts, np.clip(0.5 * problem.v_current, problem.lo, problem.hi)]
+    best = None
+    for v0 in v0s:
+        sol, violation = problem.least_violation(np.clip(v0, problem.lo, problem.hi),
+                                                 FEASIBILITY_TIGHTEN)
+        evaluations = evaluate(problem, problem.gains_of(sol.v), names)
+        found = all(e.ok for e in evaluations)
+        if best is None or found or violation < best[1]:
+            best = (sol, violation, evaluations, found)
+        if found:
+            break
+    sol, violation, evaluations, found = best
     gains = problem.gains_of(sol.v)
-    evaluations = evaluate(problem, gains, names)
-    found = all(e.ok for e in evaluations)
     unmet, reasons = [], []
     if not found:
         for e in evaluations:

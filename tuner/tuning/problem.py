@@ -20,9 +20,10 @@ import numpy as np
 from quadtune.model import AXES, GAIN_NAMES, FCConfig, Gains, ModelOptions
 from quadtune.model.c_lanes import LANES
 from quadtune.model.cache import StructureCache
-from quadtune.tuning.defaults import (IPOPT_OPTIONS, NLP_FREQ_MIN_HZ, NLP_FREQUENCIES,
-                                      NLP_NYQUIST_FRACTION, PENALTY, RATE_GAIN_GUESS, RATE_NORM_MIN,
-                                      RATE_P_GUESS, SENS_MIN_BETA, SUBSAMPLE, TYPICAL_GAIN)
+from quadtune.tuning.defaults import (FEASIBILITY_MAX_ITER, IPOPT_OPTIONS, NLP_FREQ_MIN_HZ,
+                                      NLP_FREQUENCIES, NLP_NYQUIST_FRACTION, PENALTY,
+                                      RATE_GAIN_GUESS, RATE_NORM_MIN, RATE_P_GUESS, SENS_MIN_BETA,
+                                      SUBSAMPLE, TYPICAL_GAIN)
 from quadtune.tuning.blocks import (LIMIT_NAMES, ROWS_ANGLE, ROWS_CMD, ROWS_RATE, ROWS_RATE_SP,
                                     ROWS_THRUST, block, clear_blocks, loop_of, n_envelopes,
                                     smooth_max)
@@ -547,7 +548,7 @@ class Problem:
             sign = np.where(bounded_above, -1.0, 1.0)
             s0 = np.maximum(np.where(bounded_above, g - self.ubg, self.lbg - g), 0.0)
             m, nv = len(g), len(self.var_index)
-            item = self.built.feasibility_nlp(self.n_costs, nv, m, self.spec.max_iter)
+            item = self.built.feasibility_nlp(self.n_costs, nv, m, FEASIBILITY_MAX_ITER)
             try:
                 solver = item[1]
                 sol = solver(x0=np.concatenate([v0, s0]),

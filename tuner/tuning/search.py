@@ -324,7 +324,7 @@ def _tune_scenarios(vehicle, params, current, fc, spec, scenarios, references, t
     if chosen is None and not current_ok:
         # phase one: gains that meet every constraint; then the objective from them, and any
         # safe gains beat the unsafe current ones
-        feasibility = feasible_point(problem, names, before_eval)
+        feasibility = feasible_point(problem, names, before_eval, [problem.v_of(simc)])
         if feasibility.found:
             runs.append(feasibility.v)
             solver_stats.append(StartRecord(
