@@ -1,4 +1,6 @@
-"""Mutation fuzzing of every importer and loader: no traceback, no hang, bad input refused.
+"""Fuzzing of every input: no traceback, no hang, bad input refused, nothing impossible taken.
+
+Files: mutation fuzzing of every importer and loader.
 
 Each shipped real log (``datasets/real``, and the raw logs in ``../shared/data`` when present),
 each generated recording and each vehicle file is mutated N times (truncation, byte flips,
@@ -11,10 +13,17 @@ plausibility checks before any tune): ``refused`` there ends a run before a prop
 :class:`~quadtune.model.QuadtuneError`; any other exception is a traceback, a case over the time
 limit a hang.
 
-    python benchmarks/fuzz.py [--mutants 30] [--timeout 20] [--seed 0] [--quick]
+Inputs (:mod:`fuzz_inputs`): the flight-log path (header values; whole tunes of mutated logs,
+where FLASH is a failure), ``compare``, spec files and ``TuneSpec`` (hypothesis), CLI options and
+library calls (hypothesis), each with a catalogue of impossible inputs that must all be refused
+(an accepted one is "silent"). Their work (fits, tunes) is replaced by a stop: they test the
+checks before it.
 
-Prints JSON with the counts per target kind and the first failures; exits 1 on any traceback or
-hang.
+    python benchmarks/fuzz.py [--mutants 30] [--timeout 20] [--seed 0] [--quick]
+                              [--kind KIND ...] [--log-tunes 4]
+
+Prints JSON with the counts per kind, the peak memory and the first failures; exits 1 on any
+traceback, hang, silent acceptance or FLASH on mutated input.
 """
 
 from __future__ import annotations
@@ -35,6 +44,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))   # fuzz_inputs beside it
 
 SHARED = ROOT.parent / "shared" / "data"
 
@@ -226,10 +236,51 @@ def run_case(target: Target, mutation: str, data: bytes, folder: Path, timeout_s
                    message=msg, seconds=time.perf_counter() - t0)
 
 
+def run_input(case, timeout_s: float) -> Outcome:
+    """Read one input of :mod:`fuzz_inputs` (its work replaced by a stop, but for
+    ``log_tune``): ``accepted``, ``refused``, ``traceback``, ``hang``, ``silent`` (an impossible
+    input accepted) or ``flash`` (a mutated input tuned to FLASH)."""
+    from quadtune.model import QuadtuneError
+
+    from fuzz_inputs import FlashOnMutant, Started, no_work
+
+    t0 = time.perf_counter()
+    old = signal.signal(signal.SIGALRM, _alarm)
+    signal.setitimer(signal.ITIMER_REAL, timeout_s)
+    try:
+        with open(os.devnull, "w") as quiet, contextlib.redirect_stdout(quiet), \
+                (contextlib.nullcontext() if case.kind == "log_tune" else no_work()):
+            case.call()
+        status, msg = "accepted", ""
+    except Started:
+        status, msg = "accepted", "the checks pass: the work would start"
+    except QuadtuneError as exc:
+        status, msg = "refused", str(exc).splitlines()[0][:300]
+    except FlashOnMutant as exc:
+        status, msg = "flash", str(exc)
+    except _Timeout:
+        status, msg = "hang", f"no answer within {timeout_s:g} s"
+    except Exception as exc:   # noqa: BLE001 - what the fuzzer looks for
+        status = "traceback"
+        msg = "".join(traceback.format_exception_only(type(exc), exc)).strip()[:500]
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
+    if case.impossible and status == "accepted":
+        status, msg = "silent", f"an impossible input was accepted: {case.name}"
+    return Outcome(kind=case.kind, file=case.name[:120], mutation="catalogue" if case.impossible
+                   else "random", status=status, message=msg,
+                   seconds=time.perf_counter() - t0)
+
+
 def fuzz(n_mutants: int = 30, seed: int = 0, timeout_s: float = 20.0, quick: bool = False,
-         only: tuple = ()) -> list[Outcome]:
-    """Run ``n_mutants`` mutants of every target; returns every outcome."""
+         only: tuple = (), log_tunes: int = 4) -> list[Outcome]:
+    """Run ``n_mutants`` mutants of every file target and ``n_mutants`` random inputs (plus
+    the catalogue) of every input kind (``log_tunes`` whole tunes per part of a log); returns
+    every outcome."""
     import warnings
+
+    from fuzz_inputs import KINDS, input_cases
 
     rng = random.Random(seed)
     out = []
@@ -244,6 +295,13 @@ def fuzz(n_mutants: int = 30, seed: int = 0, timeout_s: float = 20.0, quick: boo
                 folder.mkdir()
                 out.append(run_case(target, mutation, mutant, folder, timeout_s))
                 shutil.rmtree(folder, ignore_errors=True)
+        for kind in KINDS:
+            if (only and kind not in only) or (kind == "log_tune" and not log_tunes):
+                continue
+            n = log_tunes if kind == "log_tune" else n_mutants
+            limit = max(timeout_s, 120.0) if kind == "log_tune" else timeout_s
+            for case in input_cases(kind, Path(tmp) / kind, n, seed):
+                out.append(run_input(case, limit))
     return out
 
 
@@ -253,12 +311,20 @@ def summarise(outcomes: list[Outcome]) -> dict:
     for o in outcomes:
         counts.setdefault(o.kind, {}).setdefault(o.status, 0)
         counts[o.kind][o.status] += 1
-    bad = [dataclasses.asdict(o) for o in outcomes if o.status in ("traceback", "hang")]
+    bad = [dataclasses.asdict(o) for o in outcomes if o.status in FAILURES]
     return {"cases": len(outcomes), "counts": counts,
             "tracebacks": sum(o.status == "traceback" for o in outcomes),
             "hangs": sum(o.status == "hang" for o in outcomes),
+            "silent": sum(o.status == "silent" for o in outcomes),
+            "flash_on_mutated_input": sum(o.status == "flash" for o in outcomes),
+            "catalogue_refused": sum(o.mutation == "catalogue" and o.status == "refused"
+                                     for o in outcomes),
             "slowest_s": max((o.seconds for o in outcomes), default=0.0),
             "failures": bad[:20]}
+
+
+FAILURES = ("traceback", "hang", "silent", "flash")
+"""The statuses that fail the fuzzer."""
 
 
 def main(argv=None) -> int:
@@ -268,13 +334,21 @@ def main(argv=None) -> int:
     ap.add_argument("--timeout", type=float, default=20.0, help="seconds per case (default 20)")
     ap.add_argument("--quick", action="store_true", help="one file per kind")
     ap.add_argument("--kind", action="append", default=[], help="only this target kind")
+    ap.add_argument("--log-tunes", type=int, default=4,
+                    help="whole tunes of mutated logs per part (table, sidecar; default 4)")
     args = ap.parse_args(argv)
+    import resource
+
     t0 = time.perf_counter()
-    outcomes = fuzz(args.mutants, args.seed, args.timeout, args.quick, tuple(args.kind))
+    outcomes = fuzz(args.mutants, args.seed, args.timeout, args.quick, tuple(args.kind),
+                    args.log_tunes)
     result = {"benchmark": "fuzz", "mutants_per_file": args.mutants, "seed": args.seed,
-              "wall_s": time.perf_counter() - t0, **summarise(outcomes)}
+              "wall_s": time.perf_counter() - t0,
+              "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+              **summarise(outcomes)}
     print(json.dumps(result, indent=2))
-    return 1 if result["tracebacks"] or result["hangs"] else 0
+    return 1 if any(result[k] for k in ("tracebacks", "hangs", "silent",
+                                        "flash_on_mutated_input")) else 0
 
 
 if __name__ == "__main__":

@@ -76,9 +76,11 @@ def known_keywords(target):
     names = [n for n, p in signature.parameters.items() if n != "self"
              and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
 
+    open_ended = any(p.kind == p.VAR_KEYWORD for p in signature.parameters.values())
+
     @functools.wraps(func)
     def checked(*args, **kwargs):
-        unknown = sorted(set(kwargs) - set(names))
+        unknown = [] if open_ended else sorted(set(kwargs) - set(names))
         if unknown:
             raise ArgumentError(f"unknown argument(s) {unknown}; {target.__qualname__} takes "
                                 f"{names}", field=unknown[0])

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ArgumentError, InputError
+from .errors import ArgumentError, InputError, known_keywords
 from .geometry import Layout, get_layout, rotor_positions
 from .inertia import Component, MassProperties, combine, paper_inertia
 from .params import GRAVITY, PhysicalParams
@@ -384,6 +384,7 @@ class _Table:
         return v
 
 
+@known_keywords
 def load_vehicle(path) -> Vehicle:
     """Read and validate a vehicle TOML file.
 

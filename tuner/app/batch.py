@@ -32,7 +32,7 @@ import shutil
 import time
 from pathlib import Path
 
-from quadtune.model import InputError
+from quadtune.model import InputError, known_keywords
 
 from quadtune.app.defaults import PAIR_DIR
 from quadtune.app.groups import IgnoredFile, RecordingGroup, discover
@@ -48,6 +48,7 @@ _STALE = re.compile(r"^\.(?P<name>.+)\.(?P<kind>tmp|old)-\d+$")
 _STALE_FILES = re.compile(r"^\.(summary\.csv|summary\.json|index\.html)\..+")
 
 
+@known_keywords
 def batch(in_dir, out_dir, *, jobs: int | None = None, scheduler=None, strict: bool = False,
           spec=None, spec_path=None, payload=None, progress: bool = True,
           force: bool = False, report: bool = True, report_pdf: bool = True) -> BatchSummary:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -108,6 +109,8 @@ def _cmd_replay(args) -> int:
 
 
 def _parse_fixed(items) -> dict:
+    from quadtune.identify.defaults import FREE_PARAMETERS
+
     out = {}
     for item in items or ():
         key, sep, value = item.partition("=")
@@ -115,14 +118,27 @@ def _parse_fixed(items) -> dict:
             out[key.strip()] = float(value)
         except ValueError:
             sep = ""
-        if not sep:
-            raise InputError(f"expected NAME=VALUE (SI units), got '{item}'", field="--fix")
+        if not sep or not math.isfinite(out[key.strip()]):
+            raise InputError(f"expected NAME=VALUE with a finite value (SI units), got '{item}'",
+                             field="--fix")
+        if key.strip() not in FREE_PARAMETERS:
+            raise InputError(f"unknown parameter '{key.strip()}', expected one of "
+                             f"{', '.join(FREE_PARAMETERS)}", field="--fix")
     return out
 
 
 def _parse_free(text):
-    """``--free``: the names, or None for the fit's default."""
-    return None if text is None else [n.strip() for n in text.split(",") if n.strip()]
+    """``--free``: the names (each a parameter the fit knows), or None for the fit's default."""
+    from quadtune.identify.defaults import FREE_PARAMETERS
+
+    if text is None:
+        return None
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    unknown = [n for n in names if n not in FREE_PARAMETERS]
+    if unknown or not names:
+        raise InputError(f"unknown parameter(s) {unknown or [text]}, expected some of "
+                         f"{', '.join(FREE_PARAMETERS)}", field="--free")
+    return names
 
 
 def _cmd_fit(args) -> int:
@@ -481,6 +497,35 @@ def _os_message(exc: OSError, args) -> str:
     return f"{where}: {reason}{told}" if where is not None else reason
 
 
+def _check_numbers(args) -> None:
+    """The number options of every command, checked before any work: finite and in their
+    ranges (the library checks them again; here a bad one costs no import)."""
+    from quadtune.identify.defaults import VALIDATION_FRACTION_MAX
+
+    from quadtune.app.defaults import HORIZON_MAX_S, SIMULATE_MAX_S
+
+    ranges = {"validation": (0.0, VALIDATION_FRACTION_MAX, "a fraction of each recording, "
+                             f"0 <= f < {VALIDATION_FRACTION_MAX:g}"),
+              "horizon": (0.0, HORIZON_MAX_S, f"s, 0 < h <= {HORIZON_MAX_S:g}"),
+              "duration": (0.0, SIMULATE_MAX_S, f"s, 0 < d <= {SIMULATE_MAX_S:g}"),
+              "payload_mass": (0.0, math.inf, "kg, >= 0")}
+    for dest, (lo, hi, allowed) in ranges.items():
+        value = getattr(args, dest, None)
+        if value is None:
+            continue
+        inside = math.isfinite(value) and (lo <= value if dest in ("validation", "payload_mass")
+                                           else lo < value) and value <= hi
+        if dest == "validation":
+            inside = inside and value < hi
+        if not inside:
+            raise InputError(f"expected {allowed}, got {value:g}",
+                             field="--" + dest.replace("_", "-"))
+    jobs = getattr(args, "jobs", None)
+    if jobs is not None and jobs < 1:
+        raise InputError(f"expected a number of worker processes >= 1, got {jobs}",
+                         field="--jobs")
+
+
 def main(argv=None) -> int:
     """Run the ``quadtune`` command; returns the exit status.
 
@@ -495,6 +540,7 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        _check_numbers(args)
         return args.func(args)
     except InputError as exc:
         print(f"quadtune {args.command}: error: {_input_message(exc)}", file=sys.stderr)

@@ -11,7 +11,7 @@ __all__ = [
     "BATCH_FORMAT", "LOCK_NAME", "HASH_CHUNK_BYTES", "SHORT_HASH_CHARS", "MAX_NAME_CHARS",
     "NOTE_MAX_CHARS", "DASK_KEY_HASH_CHARS", "TIME_DECIMALS",
     "WATCHDOG_PERIOD_S", "LOCK_CHECK_PERIOD_S", "ORPHAN_EXIT_STATUS", "IGNORED_SHOWN",
-    "SIMULATE_DURATION_S", "DEMO_MANOEUVRE_S", "DEMO_STEP_DEG",
+    "SIMULATE_DURATION_S", "SIMULATE_MAX_S", "HORIZON_MAX_S", "DEMO_MANOEUVRE_S", "DEMO_STEP_DEG",
     "DEMO_STEP_S", "LOG_TUNE_DIR", "PAIR_DIR",
 ]
 
@@ -70,6 +70,13 @@ TIME_DECIMALS = 3
 """Wall and CPU times in ``summary.csv`` to the millisecond: finer digits are timer noise."""
 
 # ---- CLI: simulation and demo --------------------------------------------------------------
+
+SIMULATE_MAX_S = 600.0
+"""Longest ``quadtune simulate`` [s]: ten minutes of flight at the loop rate, beyond any
+manoeuvre the paper's checks simulate (seconds)."""
+HORIZON_MAX_S = 1.0
+"""Longest prediction horizon of ``quadtune fit-rate --horizon`` [s]: the rate loop settles in
+tens of milliseconds; a second is a typing error (ms for s)."""
 
 SIMULATE_DURATION_S = 4.0
 """``quadtune simulate --duration`` [s]: a step of the paper's gains settles within ~1 s; 4 s

@@ -8,7 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from quadtune.model import AXES, FCConfig, InputError, NumericalError, PhysicalParams, Vehicle
+from quadtune.model import (AXES, FCConfig, InputError, NumericalError, PhysicalParams, Vehicle,
+                           known_keywords)
 
 from quadtune.data.atomic import write_text
 from quadtune.data.jsonio import write_json
@@ -244,6 +245,7 @@ def _with_vehicle_firmware(spec: TuneSpec, vehicle: Vehicle) -> TuneSpec:
         raise InputError(exc.message, path=vehicle.path, field="fc.firmware") from None
 
 
+@known_keywords
 def tune_recordings(recordings, *, vehicle: Vehicle | None = None, spec: TuneSpec = TuneSpec(),
                     payload=None, free=DEFAULT_FREE, fixed=None, do_fit: bool = True,
                     fit_result: FitResult | None = None) -> RunResult:

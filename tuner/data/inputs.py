@@ -5,9 +5,10 @@ UTF-8. Every refusal is one :class:`~quadtune.model.errors.InputError` naming th
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
-from quadtune.model.errors import InputError
+from quadtune.model.errors import ArgumentError, InputError
 
 from quadtune.data.defaults import MAX_TEXT_BYTES
 
@@ -82,6 +83,9 @@ def read_text(path, what: str, *, limit: int = MAX_TEXT_BYTES, errors: str = "st
     InputError
         Not a regular file, larger than ``limit``, unreadable, or not UTF-8 text.
     """
+    if not isinstance(path, (str, os.PathLike)):
+        raise ArgumentError(f"expected the path of {what}, got {type(path).__name__}",
+                            field="path")
     path = Path(path)
     require_file(path, what)
     require_size(path, limit, what)

@@ -42,7 +42,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from quadtune.model.errors import ArgumentError
+from quadtune.model.errors import ArgumentError, known_keywords
 
 from quadtune.data.columns import (ANGLE_COLUMNS, CANONICAL_UNITS, CMD_COLUMNS, FIRMWARES,
                                    GAIN_KEYS, GRAMS_FORCE_TO_N, LOAD_COLUMNS, RATE_COLUMNS,
@@ -63,6 +63,7 @@ __all__ = [
 ]
 
 
+@known_keywords
 def load_recording(path: str | os.PathLike, *, resample_hz: float | None = None,
                    allow_gaps: bool = False, thrust_noise_n: float = THRUST_NOISE_N,
                    check_angle_units: bool = True) -> Recording:

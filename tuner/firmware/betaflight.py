@@ -369,7 +369,8 @@ class BetaflightLog(LogConventions):
         """``p_/i_/d_<axis>`` in 0..PID_GAIN_MAX and ``f_<axis>`` in 0..F_GAIN_MAX of the log's
         version (:meth:`BetaflightAdapter.gain_max`: 200 / 2000 in 4.2, 250 / 1000 after; the
         widest of them when the log's version is not one the adapter writes), the D-term
-        low-pass settings in 0..1000 Hz and the PID-sum limits in 100..1000 (``pid.h``)."""
+        low-pass settings in 0..1000 Hz, their types one of ``filter.h``'s and the PID-sum
+        limits in 100..1000 (``pid.h``)."""
         try:
             version = self.adapter.version_of_log(fc.get("firmware_version", ""))
             pid_max, f_max = self.adapter.gain_max(version)
@@ -385,6 +386,8 @@ class BetaflightLog(LogConventions):
             "dterm_lowpass_dyn_max_hz")})
         out.update({k: (*map(float, _PID_SUM_RANGE), what) for k in ("pidsum_limit",
                                                                      "pidsum_limit_yaw")})
+        out.update({k: (0.0, float(max(_FILTER_KINDS)), what) for k in ("dterm_filter_type",
+                                                                        "dterm_filter2_type")})
         return out
 
     def default_for(self, fc):

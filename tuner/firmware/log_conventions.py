@@ -117,9 +117,10 @@ class LogConventions:
             value = native[key]
             number = isinstance(value, (int, float)) and not isinstance(value, bool)
             if not (number and math.isfinite(value) and lo <= value <= hi):
-                raise InputError(f"the log says {key} = {value!r} flew, outside {what} "
-                                 f"[{lo:g}, {hi:g}]: a header no {self.name} flies, not a "
-                                 "reference to tune from", path=path, field=f"fc.native.{key}")
+                allowed = what if math.isinf(lo) else f"{what} [{lo:g}, {hi:g}]"
+                raise InputError(f"the log says {key} = {value!r} flew, outside {allowed}: a "
+                                 f"header no {self.name} flies, not a reference to tune from",
+                                 path=path, field=f"fc.native.{key}")
         self._check_motors(rec, fc, path)
 
     def _check_motors(self, rec, fc, path) -> None:

@@ -82,8 +82,8 @@ def read_key_value_file(path, pattern) -> dict:
     InputError
         A line is neither a comment nor a match; names the file and the line.
     """
-    path = Path(path)
     text = read_parameter_text(path)
+    path = Path(path)
     out = {}
     for k, line in enumerate(text.splitlines(), start=1):
         s = enabled_line(line)

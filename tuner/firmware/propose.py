@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from quadtune.model import AXES, ArgumentError, Gains, InputError, as_vehicle
+from quadtune.model import AXES, ArgumentError, Gains, InputError, as_vehicle, known_keywords
 
 from quadtune.firmware.base import (
     ControllerStructure, FirmwareFile, Normalisation, PhysicalBounds, parse_firmware,
@@ -60,6 +60,7 @@ def controller_structure(firmware: str, params: dict | None = None, vehicle=None
     return adapter.structure(version, params, norm)
 
 
+@known_keywords
 def propose(vehicle, gains: Gains, firmware: str, params: dict | None = None,
             thrust_curve=None, note: str = "", profile: int = BETAFLIGHT_PROFILE,
             flashable: bool = True) -> FirmwareFile:
@@ -188,6 +189,7 @@ def physical_bounds(vehicle, firmware: str, params: dict | None = None,
     return adapter.ranges(adapter.normalisation(vehicle, version, params, thrust_curve), version)
 
 
+@known_keywords
 def read_params(path, firmware: str) -> dict:
     """``{name: value}`` of a parameter file in ``firmware``'s format (numeric values).
 
@@ -203,6 +205,7 @@ def read_params(path, firmware: str) -> dict:
     return adapter.read(path)
 
 
+@known_keywords
 def write_formats(gains: Gains, vehicle, out_dir, note: str = "",
                   firmwares=DEFAULT_FIRMWARES) -> dict:
     """Write ``gains`` as each firmware's parameter file into ``out_dir`` (each file as

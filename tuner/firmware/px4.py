@@ -53,6 +53,7 @@ _P_RANGE = {"roll": (0.01, 0.5), "pitch": (0.01, 0.6), "yaw": (0.0, 0.6)}
 _D_MAX = {"roll": 0.01, "pitch": None, "yaw": None}
 _ANGLE_MAX = {"roll": 12.0, "pitch": 12.0, "yaw": 5.0}
 _K_RANGE = (0.01, 5.0)
+_MAX_ROTORS = 12         # CA_ROTOR0..11 (control_allocator's NUM_ROTORS_MAX)
 _K_STEP = 0.0005
 _ZERO_ENTRY = 1e-3       # PX4 zeroes |mix| entries below this (normalizeControlAllocationMatrix)
 _DEFAULT_GYRO_CUTOFF_HZ = 40.0   # IMU_GYRO_CUTOFF default (2nd-order Butterworth)
@@ -329,16 +330,21 @@ class Px4Log(LogConventions):
     def flown_ranges(self, fc):
         """``MC_*RATE_P/I/D/FF/K`` in the metadata ranges of ``mc_rate_control_params.c``
         (:meth:`Px4Adapter.specs`: P 0.01..0.5 roll, 0.01..0.6 pitch, 0..0.6 yaw; D <= 0.01
-        on roll; I, FF >= 0; K 0.01..5: a gain scale of 0 flies no rate loop at all) and
-        ``IMU_DGYRO_CUTOFF`` in 0..1000 Hz."""
+        on roll; I, FF, the integrator limits >= 0; K 0.01..5: a gain scale of 0 flies no rate
+        loop at all; the angle P of ``mc_att_control_params.c``), ``IMU_DGYRO_CUTOFF`` in
+        0..1000 Hz, ``THR_MDL_FAC`` in 0..1 and the ``CA_ROTOR*`` geometry finite."""
         what = "PX4's parameter range (mc_rate_control_params.c)"
-        out = {"IMU_DGYRO_CUTOFF": (0.0, 1000.0, what)}
+        out = {"IMU_DGYRO_CUTOFF": (0.0, 1000.0, what), "THR_MDL_FAC": (0.0, 1.0, what),
+               "CA_ROTOR_COUNT": (1.0, float(_MAX_ROTORS), what)}
         for axis in AXES:
             specs = self.adapter.specs(axis)
-            for term in ("rate_p", "rate_i", "rate_d", "rate_ff", "k"):
+            for term in ("rate_p", "rate_i", "rate_d", "rate_ff", "k", "int_lim", "angle_p"):
                 spec = specs[term]
                 out[spec.name] = (spec.minimum or 0.0,
                                   math.inf if spec.maximum is None else spec.maximum, what)
+        for i in range(_MAX_ROTORS):   # the geometry: any finite position and moment ratio
+            out.update({f"CA_ROTOR{i}_{c}": (-math.inf, math.inf, "finite numbers")
+                        for c in ("PX", "PY", "KM")})
         return out
 
     @staticmethod

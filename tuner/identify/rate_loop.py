@@ -102,7 +102,7 @@ import casadi as ca
 import numpy as np
 from scipy.signal import lfilter
 
-from quadtune.model.errors import InputError, NumericalError
+from quadtune.model.errors import InputError, NumericalError, known_keywords
 
 from quadtune.data.recording import Recording
 from quadtune.identify import defaults as D
@@ -122,6 +122,7 @@ __all__ = ["AXES", "GYRO_COLUMNS", "PARAMETERS", "UNITS", "AxisRateFit", "RateFi
 # The fit
 # --------------------------------------------------------------------------------------------
 
+@known_keywords
 def fit_rate_loop(rec: Recording, *, axes: Sequence[str] = AXES,
                   fit_fraction: float = D.RATE_FIT_FRACTION, horizon_s: float = D.RATE_HORIZON_S,
                   max_delay_s: float = D.RATE_MAX_DELAY_S, damping: bool = False,

@@ -27,6 +27,8 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+from quadtune.model import known_keywords
+
 from quadtune.data.atomic import write_bytes, write_text
 
 from quadtune.report.data import load_run
@@ -42,6 +44,7 @@ from quadtune.data.jsonio import write_json
 __all__ = ["write_report", "REPORT_DIR", "write_identification_report", "write_failure_report"]
 
 
+@known_keywords
 def write_report(run_dir, *, pdf: bool = True) -> dict[str, Path]:
     """Write the report of a tuning run folder into ``run_dir/report/``.
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from quadtune.model import PhysicalParams, Plant, Vehicle
+from quadtune.model import PhysicalParams, Plant, Vehicle, known_keywords
 from quadtune.model.controller import AXES
 
 from quadtune.data.atomic import atomic_path, save_figure
@@ -209,6 +209,7 @@ class ReplayResult:
         return paths
 
 
+@known_keywords
 def replay(rec: Recording, vehicle: Vehicle | None = None, *, params: PhysicalParams | None = None,
            rotational: str = "paper", segments: list | None = None) -> ReplayResult:
     """Feed a recording's measured thrusts into the rigid-body model.

@@ -28,6 +28,7 @@ import scipy.linalg
 
 from quadtune.model import (AXES, GAIN_NAMES, OUTPUT_NAMES, PARAM_NAMES, ClosedLoop, FCConfig, Gains,
                             ModelOptions, PhysicalParams)
+from quadtune.model import known_keywords
 from quadtune.model.cache import StructureCache
 from quadtune.model.controller import FC_NAMES
 from quadtune.tuning.defaults import (DISK_MARGIN_STRIDE, MARGIN_FREQUENCIES, NYQUIST_FRACTION,
@@ -233,6 +234,7 @@ def _discrete_responses(a, b, c, d, z) -> np.ndarray:
     return np.einsum("mn,nmz->mz", cu, y) + np.asarray(d)[:, None]
 
 
+@known_keywords
 def hover_loop_margins(params: PhysicalParams, gains: Gains, fc: FCConfig,
                        options: ModelOptions | None = None,
                        n_freq: int = MARGIN_FREQUENCIES) -> dict:

@@ -12,7 +12,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from quadtune.model.errors import InputError
+from quadtune.model.errors import InputError, known_keywords
 
 from quadtune.data.defaults import MAX_LOG_BYTES
 from quadtune.data.inputs import require_file, require_size
@@ -186,6 +186,7 @@ def detect_kind(path: str | os.PathLike) -> str:
     raise InputError(f"unknown log kind: expected {expected}", path=path)
 
 
+@known_keywords
 def import_log(path: str | os.PathLike, out_dir: str | os.PathLike, *, kind: str | None = None,
                overwrite: bool = False) -> list[Path]:
     """Convert a log into canonical CSV + TOML sidecar files in ``out_dir``.
