@@ -48,6 +48,7 @@ _FACE = {
     "ClosedLoop": "quadtune.model",
     "ModelOptions": "quadtune.model",
     "InputError": "quadtune.model",
+    "ArgumentError": "quadtune.model",
     "NumericalError": "quadtune.model",
     "QuadtuneError": "quadtune.model",
     # stand

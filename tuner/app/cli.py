@@ -250,7 +250,11 @@ def _cmd_tune(args) -> int:
     print(f"wrote {args.out} ({len(saved.paths)} files"
           + (f"; report: {report})" if report is not None else "; no report)"))
     if not res.safe or not res.improved:
-        print("quadtune tune: no safe improvement; the current gains are proposed", file=sys.stderr)
+        infeasible = res.feasibility is not None and not res.feasibility.found
+        print("quadtune tune: " + ("no gains in the box meet every constraint (see above); the "
+                                   "current, unsafe gains are proposed: DO NOT FLASH" if infeasible
+                                   else "no safe improvement; the current gains are proposed"),
+              file=sys.stderr)
         return 3
     return 0
 

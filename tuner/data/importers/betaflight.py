@@ -56,6 +56,8 @@ from quadtune.model.errors import InputError
 
 from quadtune.data.defaults import BLACKBOX_MIN_FRAMES, GAP_FACTOR, MAX_LOG_FRAMES
 from quadtune.data.inputs import size_text
+from quadtune.data.importers.betaflight_header import (craft_text, header_problems, identity,
+                                                       native_and_problems, native_gains)
 from quadtune.data.importers.betaflight_rates import rate_settings, setpoint_from_rc
 from quadtune.data.importers.registry import Importer, register, require_magic
 from quadtune.data.table import Recording
@@ -75,53 +77,8 @@ _NEEDED = ["time", "gyroADC[0]", "gyroADC[1]", "gyroADC[2]", "motor[0]", "motor[
 _SETPOINT = ["setpoint[0]", "setpoint[1]", "setpoint[2]"]
 _RC_COMMAND = ["rcCommand[0]", "rcCommand[1]", "rcCommand[2]"]
 _TERMS = {"p": "axisP", "i": "axisI", "d": "axisD", "f": "axisF"}
-_REFERENCE_HEADERS = {f"{a}PID" for a in _AXES} | {
-    "feedforward_weight", "ff_weight", "dterm_lowpass_hz", "dterm_lpf1_static_hz",
-    "dterm_lowpass2_hz", "dterm_lpf2_static_hz", "dterm_filter_type", "dterm_lpf1_type",
-    "dterm_filter2_type", "dterm_lpf2_type", "dterm_lowpass_dyn_hz", "dterm_lpf1_dyn_hz",
-    "pidsum_limit", "pidsum_limit_yaw", "motorOutput"}
-"""Headers that make the loop that flew (gains, D filter, output limit, motor range): one that
-does not hold numbers is a problem, not a silent default."""
 _MOTOR_FIELD = re.compile(r"motor\[\d+\]")
 _FRAME_BLOCK = 65536   # frames decoded into one float block: 65536 x ~25 fields is 13 MB
-
-# [fc.native] key -> header names that hold it (Betaflight renamed some across versions)
-_SCALAR_HEADERS = {
-    "looptime": ["looptime"],
-    "pid_process_denom": ["pid_process_denom"],
-    "gyro_sync_denom": ["gyro_sync_denom"],
-    "d_min_gain": ["d_min_gain"],
-    "d_min_advance": ["d_min_advance"],
-    "ff_boost": ["ff_boost", "feedforward_boost"],
-    "ff_transition": ["feedforward_transition", "ff_transition"],
-    "dterm_lowpass_hz": ["dterm_lowpass_hz", "dterm_lpf1_static_hz"],
-    "dterm_lowpass2_hz": ["dterm_lowpass2_hz", "dterm_lpf2_static_hz"],
-    "dterm_filter_type": ["dterm_filter_type", "dterm_lpf1_type"],
-    "dterm_filter2_type": ["dterm_filter2_type", "dterm_lpf2_type"],
-    "gyro_lowpass_hz": ["gyro_lowpass_hz", "gyro_lpf1_static_hz"],
-    "gyro_lowpass2_hz": ["gyro_lowpass2_hz", "gyro_lpf2_static_hz"],
-    "yaw_lowpass_hz": ["yaw_lowpass_hz"],
-    "iterm_relax_cutoff": ["iterm_relax_cutoff"],
-    "tpa_rate": ["tpa_rate"],
-    "tpa_breakpoint": ["tpa_breakpoint"],
-    "pidsum_limit": ["pidsum_limit"],
-    "pidsum_limit_yaw": ["pidsum_limit_yaw"],
-    "motor_pwm_protocol": ["motor_pwm_protocol"],
-    "rates_type": ["rates_type"],
-}
-_PAIR_HEADERS = {                   # [min, max] lists
-    "dterm_lowpass_dyn": ["dterm_lowpass_dyn_hz", "dterm_lpf1_dyn_hz"],
-    "gyro_lowpass_dyn": ["gyro_lowpass_dyn_hz", "gyro_lpf1_dyn_hz"],
-}
-_AXIS_HEADERS = {                   # per-axis lists [roll, pitch, yaw]
-    "f": ["feedforward_weight", "ff_weight"],
-    "d_min": ["d_min"],
-    "d_max": ["d_max"],
-    "rc_rate": ["rc_rates"],
-    "rate": ["rates"],
-    "rc_expo": ["rc_expo"],
-}
-
 
 @dataclass(frozen=True, kw_only=True)
 class SkippedSession:
@@ -190,7 +147,7 @@ class BlackboxImport:
                              + (f"; {why}" if why else "") + ")", path=self.path)
         crafts = {}                   # also of the sessions whose frames do not decode
         for rec in self.recordings:
-            crafts.setdefault(_craft(rec.meta["fc"]), []).append(rec.meta["recording"]["session"])
+            crafts.setdefault(craft_text(rec.meta["fc"]), []).append(rec.meta["recording"]["session"])
         for skip in self.skipped:
             if skip.craft is not None:
                 crafts.setdefault(skip.craft, []).append(skip.index)
@@ -308,80 +265,6 @@ def import_blackbox(path: Path, out_dir: Path, *, overwrite: bool = False) -> li
                      overwrite=overwrite) for rec in result.recordings]
 
 
-def native_gains(headers: dict) -> dict:
-    """The ``[fc.native]`` table from a blackbox header (Betaflight CLI names).
-
-    ``rollPID = [35, 75, 35]`` becomes ``p_roll = 35, i_roll = 75, d_roll = 35``; per-axis lists
-    (``feedforward_weight``, ``d_min``, rates) become ``<name>_<axis>``; filter cut-offs [Hz],
-    ``looptime`` [us] and ``pid_process_denom`` are copied.
-    """
-    return _native_and_problems(headers)[0]
-
-
-def header_problems(headers: dict) -> list:
-    """The header values :func:`native_gains` leaves out because they are not the numbers they
-    should be (``rollPID:a,b,c``), one line each naming the header and its value."""
-    return _native_and_problems(headers)[1]
-
-
-def _native_and_problems(headers: dict) -> tuple[dict, list]:
-    native: dict[str, float | int] = {}
-    problems = []
-
-    def numbers(name, n=None):
-        """The header's finite numbers (``n`` of them when given), or None; a header the flown
-        loop depends on (:data:`_REFERENCE_HEADERS`) that holds anything else is a problem."""
-        value = headers.get(name)
-        if value is None:
-            return None
-        values = value if isinstance(value, list) else [value]
-        if (n is None or len(values) == n) and values and all(map(_is_number, values)):
-            return values
-        if name in _REFERENCE_HEADERS:
-            problems.append(f"header {name} = {_shown(value)}: expected "
-                            f"{n or 'some'} finite number(s)")
-        return None
-
-    def first(names):
-        return next((n for n in names if n in headers), names[0])
-
-    for axis in _AXES:
-        for term, value in zip(("p", "i", "d"), numbers(f"{axis}PID", 3) or ()):
-            native[f"{term}_{axis}"] = value
-    for key, names in _AXIS_HEADERS.items():
-        for axis, value in zip(_AXES, numbers(first(names)) or ()):
-            native[f"{key}_{axis}"] = value
-    for key, names in _SCALAR_HEADERS.items():
-        value = numbers(first(names), 1)
-        if value:
-            native[key] = value[0]
-    for key, names in _PAIR_HEADERS.items():
-        value = numbers(first(names), 2)
-        if value:
-            native[f"{key}_min_hz"], native[f"{key}_max_hz"] = value
-    output = numbers("motorOutput", 2)
-    if output:
-        native["motor_output_low"], native["motor_output_high"] = output
-    return native, problems
-
-
-def _is_number(value) -> bool:
-    return (isinstance(value, (int, float)) and not isinstance(value, bool)
-            and np.isfinite(value))
-
-
-def _shown(value) -> str:
-    """A header value as the header writes it (``a,b,c``), at most 60 characters."""
-    text = ",".join(map(str, value)) if isinstance(value, list) else str(value)
-    return repr(text if len(text) <= 60 else text[:57] + "...")
-
-
-def _craft(fc: dict) -> str:
-    """What names the craft of a session, in words: craft name, board, firmware."""
-    return (f"craft {fc.get('craft_name', '?')!r}, board {fc.get('board', '?')!r}, "
-            f"{fc.get('firmware_version', 'firmware ?')}")
-
-
 # --------------------------------------------------------------------------------------------
 
 class _SessionSkipped(Exception):
@@ -426,19 +309,8 @@ def _read_session(parser, index: int, path: Path, count: int, min_frames: int) -
     try:
         return _decode_session(parser, headers, index, path, count, min_frames)
     except _SessionSkipped as skip:      # its header still names the craft that logged it
-        skip.craft = _craft(_identity(headers))
+        skip.craft = craft_text(identity(headers))
         raise
-
-
-def _identity(headers: dict) -> dict:
-    """``craft_name``, ``board`` and ``firmware_version`` of a session's header (those it
-    has)."""
-    out = {}
-    for key, header in (("craft_name", "Craft name"), ("board", "Board information"),
-                        ("firmware_version", "Firmware revision")):
-        if isinstance(headers.get(header), str) and headers[header].strip():
-            out[key] = headers[header].strip()
-    return out
 
 
 def _decode_session(parser, headers, index, path, count, min_frames) -> Recording:
@@ -514,11 +386,11 @@ def _decode_session(parser, headers, index, path, count, min_frames) -> Recordin
         fc["loop_rate_hz"] = 1e6 / (looptime * denom)   # gyro period [us] x PID denominator
     if isinstance(headers.get("Firmware revision"), str):
         fc["firmware_version"] = headers["Firmware revision"]
-    fc["native"], problems = _native_and_problems(headers)
+    fc["native"], problems = native_and_problems(headers)
     if problems:
         fc["header_problems"] = problems
     fc["motor_count"] = sum(1 for n in names if _MOTOR_FIELD.fullmatch(n))
-    fc.update({k: v for k, v in _identity(headers).items() if k != "firmware_version"})
+    fc.update({k: v for k, v in identity(headers).items() if k != "firmware_version"})
     recording = {
         "source": "betaflight_blackbox",
         "origin": f"{path.name}, session {index} of {count}"
