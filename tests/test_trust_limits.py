@@ -140,3 +140,25 @@ def test_the_blackbox_frame_limit_refuses_a_session_while_decoding(monkeypatch):
     with pytest.raises(InputError, match="holds more than 1000 frames") as err:
         bf.read_blackbox(log)
     assert err.value.path == str(log)
+
+
+def test_a_fit_of_more_samples_than_its_memory_allows_is_refused(tmp_path):
+    """A table within the data room's limits can still hold more samples than one closed-loop
+    fit holds in memory (its residual Jacobian grows with them): the fit refuses before
+    building it, naming the recording and its samples."""
+    from quadtune.identify.defaults import FIT_MAX_SAMPLES
+    source = ROOT / "datasets" / "generated" / "paper_pitch_fig16"
+    frame = np.loadtxt(source.with_suffix(".csv"), delimiter=",", skiprows=1)
+    header = source.with_suffix(".csv").read_text().split("\n", 1)[0]
+    dt = frame[1, 0] - frame[0, 0]
+    reps = FIT_MAX_SAMPLES // len(frame) + 1
+    tiled = np.tile(frame, (reps, 1))
+    tiled[:, 0] = np.arange(len(tiled)) * dt
+    big = tmp_path / "long_session.csv"
+    np.savetxt(big, tiled, delimiter=",", header=header, comments="", fmt="%.7g")
+    big.with_suffix(".toml").write_text(
+        source.with_suffix(".toml").read_text().replace('"../vehicles/',
+                                                        f'"{ROOT}/datasets/vehicles/'))
+    status, err, seconds, peak = run_measured("fit", big, "--out", tmp_path / "out")
+    assert_refused(status, err, seconds, peak, str(big), f"{len(tiled)} samples",
+                   f"{FIT_MAX_SAMPLES}")

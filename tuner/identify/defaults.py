@@ -23,7 +23,7 @@ __all__ = [
     "TYPICAL_SCALE", "PARAMETER_BOUNDS", "NOMINAL_ZERO", "MAX_ITER", "VALIDATION_FRACTION",
     "SIGMA_DEG", "SIGMA_N", "ROTATIONAL", "CHUNK", "THRUST_START_SAMPLES", "DELAY_START_OFFSET",
     "ON_SAMPLE_TOL",
-    "VALIDATION_FRACTION_MAX",
+    "VALIDATION_FRACTION_MAX", "FIT_MAX_SAMPLES",
     "OPEN_LOOP_FREE", "OPEN_LOOP_RIGID", "OPEN_LOOP_WINDOW_S", "OPEN_LOOP_MIN_WINDOW",
     "OPEN_LOOP_STATE_SCALE",
     # rate loop
@@ -110,6 +110,11 @@ PARAMETER_BOUNDS = {"delay": (0.0, None), "tema_alpha": (0.02, 1.0)}
 """Physical bounds [SI] (None: the scaled default): no negative delay; a TEMA factor in (0, 1]."""
 NOMINAL_ZERO = 1e-12        # |nominal| below this is zero: the parameter is scaled by TYPICAL_SCALE
 MAX_ITER = 40               # the closed-loop fits converge in 4-10 iterations
+FIT_MAX_SAMPLES = 300_000
+"""Most samples of one closed-loop fit, over all its recordings: 10 min at a 500 Hz loop, far
+beyond the stand manoeuvres (seconds to a minute each). The residuals and their Jacobian are
+held whole (7 rows a sample x the free parameters): measured, a fit of 300 000 samples peaks at
+735 MB resident (240 s), one of 1 000 000 passed 1.5 GB; the bound keeps a fit below 1 GB."""
 VALIDATION_FRACTION = 0.25  # last quarter held out: enough to see a wrong model, 3/4 left to fit
 VALIDATION_FRACTION_MAX = 0.9   # above this too little is left to fit
 SIGMA_DEG = 0.1             # angle residual scale [deg]: the stand's encoder noise

@@ -38,7 +38,8 @@ from quadtune.identify import defaults as D
 from quadtune.identify.defaults import CLOSED_LOOP_SE_FACTOR, DEFAULT_FREE, FREE_PARAMETERS
 from quadtune.identify.lsq import (LsqResult, bread, correlation_length, gauss_newton,
                                    newey_west, sandwich, white_covariance)
-from quadtune.identify.parameters import Directions, directions, stand_runs, with_fixed
+from quadtune.identify.parameters import (Directions, check_samples, directions, stand_runs,
+                                         with_fixed)
 from quadtune.identify.result import FitResult, FitTrace, start_state
 from quadtune.identify.summary import identifiability_warning, rms, summarise
 from quadtune.stand.run import StandRun
@@ -264,6 +265,7 @@ def fit(recordings, vehicle=None, free=DEFAULT_FREE, *, mode: str = "closed_loop
     fixed = _check_fixed(fixed, names)
     runs = [with_fixed(run, fixed)
             for run in stand_runs(recordings, vehicle, rotational=rotational)]
+    check_samples(runs)
     dirs = [directions(run, names) for run in runs]
     scales, theta0 = dirs[0].scales, dirs[0].nominal
     theta_start = theta0.copy()

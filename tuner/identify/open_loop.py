@@ -19,7 +19,8 @@ from quadtune.model.cache import StructureCache
 
 from quadtune.identify import defaults as D
 from quadtune.identify.lsq import bread, gauss_newton, sandwich, white_covariance
-from quadtune.identify.parameters import Directions, directions, stand_runs, with_fixed
+from quadtune.identify.parameters import (Directions, check_samples, directions, stand_runs,
+                                         with_fixed)
 from quadtune.identify.result import FitResult, FitTrace
 from quadtune.identify.summary import identifiability_warning, summarise
 from quadtune.stand.run import StandRun
@@ -158,6 +159,7 @@ def fit_open_loop(recordings, vehicle=None, free=D.OPEN_LOOP_FREE, *,
     t_start = time.perf_counter()
     runs = [with_fixed(run, dict(fixed or {}))
             for run in stand_runs(recordings, vehicle, rotational=rotational)]
+    check_samples(runs)
     blocks = [_block(run, names, window_s, validation_fraction) for run in runs]
     weight = 1.0 / np.radians(sigma_deg)
     nf = len(names)

@@ -21,8 +21,8 @@ from quadtune.data.recording import Recording, load_recording
 from quadtune.identify import defaults as D
 from quadtune.stand.run import StandRun, stand_run
 
-__all__ = ["INERTIA_ENTRIES", "Directions", "base_inertia_entries", "directions", "with_fixed",
-           "stand_runs"]
+__all__ = ["INERTIA_ENTRIES", "Directions", "base_inertia_entries", "check_samples", "directions",
+           "stand_runs", "with_fixed"]
 
 INERTIA_ENTRIES = ("ixx", "iyy", "izz", "ixy", "ixz", "iyz")
 """Entries of the inertia tensor [kg m^2] in the parameter vector."""
@@ -163,3 +163,20 @@ def stand_runs(recordings, vehicle: Vehicle | None = None, *,
     if not runs:
         raise InputError("no recordings to fit", field="recordings")
     return runs
+
+
+def check_samples(runs) -> None:
+    """Refuse a fit of more samples than :data:`~quadtune.identify.defaults.FIT_MAX_SAMPLES`
+    (its memory grows with them), naming the recordings and their samples.
+
+    Raises
+    ------
+    InputError
+    """
+    total = sum(run.n for run in runs)
+    if total > D.FIT_MAX_SAMPLES:
+        named = ", ".join(f"{run.recording.name} ({run.n})" for run in runs[:4])
+        raise InputError(f"the fit's recordings hold {total} samples ({named}), more than the "
+                         f"{D.FIT_MAX_SAMPLES} one fit takes (its memory grows with them, about "
+                         "2 kB a sample); fit a part of them, e.g. the manoeuvres, or fewer "
+                         "recordings", path=runs[0].recording.path, field="t")
