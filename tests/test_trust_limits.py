@@ -1,12 +1,13 @@
 """Bounded resources (issue 25, item 1): every input has a size (and a row and duration) limit
 of the data room's defaults, checked before the file is parsed; past it the command refuses in
 one line naming the file, its size and the limit, within seconds, in bounded memory (each
-command runs in a subprocess whose peak resident memory, ``ru_maxrss`` of ``os.wait4``, is
-measured)."""
+command runs in a subprocess whose peak resident memory, the kernel's high-water mark
+``VmHWM`` of its own address space, is measured; ``ru_maxrss`` would count the test process's
+memory that the child shared before its exec)."""
 
-import os
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -26,19 +27,34 @@ HEADER = ("t,roll_sp,pitch_sp,yaw_sp,roll,pitch,yaw,p,q,r,thrust_1,thrust_2,thru
           "cmd_1,cmd_2,cmd_3,cmd_4\n")
 
 
+def peak_mb(pid: int) -> float | None:
+    """The high-water resident memory [MB] of process ``pid``'s address space (``VmHWM``: it
+    starts afresh at exec, unlike ``ru_maxrss``), or None once the process is gone."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError):
+        return None
+    return None
+
+
 def run_measured(*argv) -> tuple:
-    """``quadtune ARGV`` in a subprocess reaped with ``os.wait4``: (exit status, stderr,
-    seconds, peak resident memory [MB])."""
+    """``quadtune ARGV`` in a subprocess: (exit status, stderr, seconds, peak resident memory
+    [MB], the last ``VmHWM`` read while it ran)."""
     t0 = time.monotonic()
-    err_path = Path(os.environ.get("TMPDIR", "/tmp")) / f"qt-limits-{os.getpid()}-{t0}.err"
-    with open(err_path, "wb") as err:
+    with tempfile.TemporaryFile() as err:
         proc = subprocess.Popen([sys.executable, "-m", "quadtune", *map(str, argv)],
                                 stdout=subprocess.DEVNULL, stderr=err, cwd=ROOT)
-        _, status, usage = os.wait4(proc.pid, 0)
-    seconds = time.monotonic() - t0
-    text = err_path.read_text(errors="replace")
-    err_path.unlink()
-    return os.waitstatus_to_exitcode(status), text, seconds, usage.ru_maxrss / 1024.0
+        peak = 0.0
+        while proc.poll() is None:
+            seen = peak_mb(proc.pid)
+            peak = seen if seen is not None and proc.poll() is None else peak
+            time.sleep(0.02)
+        seconds = time.monotonic() - t0
+        err.seek(0)
+        text = err.read().decode(errors="replace")
+    return proc.returncode, text, seconds, peak
 
 
 def sparse(path: Path, head: bytes, size: int) -> Path:
@@ -91,8 +107,10 @@ def test_a_table_at_the_row_limit_loads_in_bounded_memory(tmp_path):
     ok = tmp_path / "ok.csv"
     t = np.arange(n) * 0.002
     ok.write_text("t,roll,pitch,yaw\n" + "\n".join(f"{v:.3f},1,2,3" for v in t) + "\n")
-    code = ("import resource, sys; import quadtune as qt; rec = qt.load_recording(sys.argv[1]); "
-            "print(len(rec.data), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+    code = ("import sys; from pathlib import Path; import quadtune as qt; "
+            "rec = qt.load_recording(sys.argv[1]); "
+            "hwm = [l for l in Path('/proc/self/status').read_text().splitlines() "
+            "if l.startswith('VmHWM:')][0].split()[1]; print(len(rec.data), hwm)")
     out = subprocess.run([sys.executable, "-c", code, str(ok)], capture_output=True, text=True,
                          check=True, timeout=300).stdout.split()
     assert int(out[0]) == n
