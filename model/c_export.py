@@ -27,7 +27,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from .closed_loop import OUTPUT_NAMES, ClosedLoop, ModelOptions
+from .closed_loop import ClosedLoop, ModelOptions
 from .controller import FCConfig, Gains
 from .errors import InputError
 from .params import PhysicalParams

@@ -156,6 +156,15 @@ def test_bad_arguments(inputs, tmp_path):
 # ---- the first run -------------------------------------------------------------------------
 
 @pytest.mark.slow  # runs whole batches
+def test_every_fc_file_of_the_batch_follows_its_verdict(first):
+    """Issue 25: no file that applies is written under DO NOT FLASH, in any group folder."""
+    from conftest import assert_fc_files_follow_the_verdict
+
+    _, out, _, _ = first
+    assert assert_fc_files_follow_the_verdict(out)
+
+
+@pytest.mark.slow  # runs whole batches
 def test_good_groups_get_run_folders(first):
     summary, out, _, _ = first
     tuned = [g for g in summary.groups if g.status == "tuned"]
@@ -163,9 +172,9 @@ def test_good_groups_get_run_folders(first):
     for g in tuned:
         folder = out / g.name
         assert g.run_dir == folder and not g.skipped
-        for name in ("gains.json", "result.json", "steps.csv", "run.json", "px4.params",
+        for name in ("gains.json", "result.json", "steps.csv", "run.json", "px4*.params",
                      "fit/fit.json", "batch.json"):
-            assert (folder / name).is_file(), name
+            assert any(folder.glob(name)), name
         result = json.loads((folder / "result.json").read_text())
         assert result["objective"]["before"] == pytest.approx(g.objective_before)
         assert result["objective"]["after"] == pytest.approx(g.objective_after)

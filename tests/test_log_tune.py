@@ -58,6 +58,9 @@ def test_shipped_log_is_tuned_or_refused_with_reasons(tmp_path):
         assert "validation" in data["axes"][axis]
     text = r.files["fc_file"].read_text()          # written either way, as the stand path does
     assert ("DO NOT FLASH" in text) == (r.verdict != "FLASH")
+    from conftest import assert_fc_files_follow_the_verdict
+
+    assert assert_fc_files_follow_the_verdict(tmp_path) == [r.files["fc_file"]]
     if r.verdict != "FLASH":
         assert r.reasons and r.reasons[0] in text
     from quadtune.firmware.betaflight import ADAPTER
@@ -130,5 +133,6 @@ def test_a_file_tuned_without_a_vehicle_names_the_craft_not_the_nominal_vehicle(
     from quadtune.flightlog.tune import tune_flight_log
 
     r = tune_flight_log("datasets/real/bf_ar8_acro/bf_ar8_acro.csv", tmp_path)
-    first = r.files["fc_file"].read_text().splitlines()[0]
-    assert first.startswith("# quadtune gains for bf_ar8_acro (no vehicle file")
+    lines = r.files["fc_file"].read_text().splitlines()
+    title = lines[1] if r.verdict != "FLASH" else lines[0]     # after the DO NOT FLASH banner
+    assert title.startswith("# quadtune gains for bf_ar8_acro (no vehicle file")

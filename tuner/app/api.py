@@ -12,9 +12,14 @@ reports are degrees; :class:`~quadtune.tuning.spec.TuneSpec` states each field's
 
 from __future__ import annotations
 
+from os import PathLike
+
 import numpy as np
 
-from quadtune.model import InputError, Payload, Vehicle
+from quadtune.model import ArgumentError, InputError, Payload, Vehicle, known_keywords
+
+from quadtune.data.recording import Recording
+from quadtune.stand.run import StandRun
 
 from quadtune.identify.defaults import VALIDATION_FRACTION
 from quadtune.identify.fit import DEFAULT_FREE, FitResult
@@ -30,6 +35,7 @@ which costs about 4 s a call and is a baseline for the report, not part of the a
 (``TuneSpec(de_baseline=True)`` turns it on)."""
 
 
+@known_keywords
 def fit(recordings, *, vehicle: Vehicle | None = None, free=DEFAULT_FREE, fixed: dict | None = None,
         mode: str = "closed_loop", validate=None,
         validation_fraction: float = VALIDATION_FRACTION) -> FitResult:
@@ -39,8 +45,8 @@ def fit(recordings, *, vehicle: Vehicle | None = None, free=DEFAULT_FREE, fixed:
     ----------
     recordings : path, Recording, StandRun, or a sequence of them
         Recordings of one vehicle on the stand, with setpoints and the FC gains they flew.
-    vehicle : Vehicle, optional
-        Overrides the sidecars' vehicle file.
+    vehicle : Vehicle or path-like, optional
+        Overrides the sidecars' vehicle file (a path is loaded).
     free : sequence of str
         Parameters to fit, of :data:`quadtune.identify.fit.FREE_PARAMETERS` (``"ixx"`` [kg m^2],
         ``"tau_motor"`` [s], ``"delay"`` [s], ...).
@@ -66,6 +72,7 @@ def fit(recordings, *, vehicle: Vehicle | None = None, free=DEFAULT_FREE, fixed:
                      validation_fraction=validation_fraction)
 
 
+@known_keywords
 def tune(data, spec: TuneSpec | None = None, *, payload: Payload | None = None,
          vehicle: Vehicle | None = None, free=DEFAULT_FREE, fixed: dict | None = None,
          do_fit: bool = True) -> RunResult:
@@ -83,8 +90,8 @@ def tune(data, spec: TuneSpec | None = None, *, payload: Payload | None = None,
         Mass [kg], offset and size [m]: one scenario ``"payload +<g> g"`` added to the spec's
         scenarios, in place of the recordings' own payload (which is added when this is None).
         The spec's scenarios always stay.
-    vehicle : Vehicle, optional
-        Overrides the sidecars' vehicle file (recordings only).
+    vehicle : Vehicle or path-like, optional
+        Overrides the sidecars' vehicle file (recordings only; a path is loaded).
     free : sequence of str
         The fit's free parameters (recordings only; see :func:`fit`).
     fixed : dict, optional
@@ -106,9 +113,14 @@ def tune(data, spec: TuneSpec | None = None, *, payload: Payload | None = None,
     """
     spec = LIBRARY_SPEC if spec is None else spec
     if not isinstance(spec, TuneSpec):
-        raise InputError(f"expected a TuneSpec, got {type(spec).__name__}", field="spec")
+        raise ArgumentError(f"expected a TuneSpec, got {type(spec).__name__}", field="spec")
     if payload is not None and not isinstance(payload, Payload):
-        raise InputError(f"expected a Payload, got {type(payload).__name__}", field="payload")
+        raise ArgumentError(f"expected a Payload, got {type(payload).__name__}", field="payload")
+    if not isinstance(do_fit, bool):
+        raise ArgumentError(f"expected True or False, got {do_fit!r}", field="do_fit")
+    if not isinstance(data, (FitResult, str, PathLike, list, tuple, Recording, StandRun)):
+        raise ArgumentError(f"expected a FitResult, or a path, Recording or StandRun or a list "
+                            f"of them, got {type(data).__name__}", field="data")
     if isinstance(data, FitResult):
         extra = [name for name, given in (("vehicle", vehicle is not None),
                                           ("free", tuple(free) != tuple(DEFAULT_FREE)),
@@ -125,6 +137,7 @@ def tune(data, spec: TuneSpec | None = None, *, payload: Payload | None = None,
                            fixed=fixed, do_fit=do_fit)
 
 
+@known_keywords
 def plan(vehicle, duration_s: float, *, free=DEFAULT_FREE, fixed: dict | None = None, like=None,
          cmd_range=None, angle_range_deg=None,
          validation_fraction: float = VALIDATION_FRACTION):
@@ -161,6 +174,9 @@ def plan(vehicle, duration_s: float, *, free=DEFAULT_FREE, fixed: dict | None = 
     from quadtune.identify.plan import plan as _plan
     from quadtune.app.commands import load_vehicle_file, stand_limits
 
+    if vehicle is None or not isinstance(vehicle, (Vehicle, str, PathLike)):
+        raise ArgumentError(f"expected a Vehicle or the path of a vehicle TOML file, got "
+                            f"{type(vehicle).__name__}", field="vehicle")
     if not isinstance(vehicle, Vehicle):
         vehicle = load_vehicle_file(vehicle)
     if like is not None and not isinstance(like, Recording):
@@ -170,6 +186,7 @@ def plan(vehicle, duration_s: float, *, free=DEFAULT_FREE, fixed: dict | None = 
                  limits=stand_limits(cmd_range, angles), validation_fraction=validation_fraction)
 
 
+@known_keywords
 def check(recordings, *, vehicle: Vehicle | None = None, free=DEFAULT_FREE,
           fixed: dict | None = None):
     """What a closed-loop fit of these recordings can identify, before the fit.

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -137,6 +138,20 @@ def _cmd_fit_rate(args) -> int:
     return 0
 
 
+def _firmware_arg(args) -> str | None:
+    """``--firmware`` checked before anything is read or imported: ``"family@version"`` of a
+    known firmware (the message lists them), or None."""
+    if getattr(args, "firmware", None) is None:
+        return None
+    from quadtune.firmware.base import parse_firmware
+
+    try:
+        adapter, version = parse_firmware(args.firmware)
+    except InputError as exc:
+        raise InputError(exc.message, field="--firmware") from None
+    return f"{adapter.family}@{version}"
+
+
 def _spec_arg(args):
     """The tuning spec of ``--spec`` (or the defaults), without DE when ``--no-de``."""
     from dataclasses import replace
@@ -144,7 +159,7 @@ def _spec_arg(args):
     from quadtune.tuning.tune import TuneSpec
 
     if args.spec:
-        from quadtune.data.files import require_file
+        from quadtune.data.inputs import require_file
 
         require_file(Path(args.spec), "a tuning spec TOML file")    # a FIFO would block
     spec = TuneSpec.from_toml(args.spec) if args.spec else TuneSpec()
@@ -156,12 +171,16 @@ def _spec_arg(args):
 
 
 def _cmd_tune(args) -> int:
+    args.firmware = _firmware_arg(args)     # refused before any import or fit
     from quadtune.app.commands import is_flight_log, tune_log_to_folder, tune_to_folder
 
     if is_flight_log(args.dataset):   # a pilot's log, no stand: tuned from the log alone
         saved = tune_log_to_folder(args.dataset[0], args.out, firmware=args.firmware,
                                    vehicle_file=args.vehicle)
         res = saved.result
+        session = res.prepared.recording.meta.get("recording", {}).get("session_choice")
+        if session:
+            print(f"{args.dataset[0]}: tuned {session}")
         print(f"{res.verdict}: " + ("the proposed rate gains pass every check"
                                     if not res.reasons else "; ".join(res.reasons)))
         print(f"wrote {args.out} ({', '.join(sorted(p.name for p in saved.paths.values()))})")
@@ -200,7 +219,11 @@ def _cmd_tune(args) -> int:
     print(f"wrote {args.out} ({len(saved.paths)} files"
           + (f"; report: {report})" if report is not None else "; no report)"))
     if not res.safe or not res.improved:
-        print("quadtune tune: no safe improvement; the current gains are proposed", file=sys.stderr)
+        infeasible = res.feasibility is not None and not res.feasibility.found
+        print("quadtune tune: " + ("no gains in the box meet every constraint (see above); the "
+                                   "current, unsafe gains are proposed: DO NOT FLASH" if infeasible
+                                   else "no safe improvement; the current gains are proposed"),
+              file=sys.stderr)
         return 3
     return 0
 
@@ -216,6 +239,7 @@ def _cmd_report(args) -> int:
 
 
 def _cmd_batch(args) -> int:
+    args.firmware = _firmware_arg(args)     # refused before any import or fit
     from quadtune.app.batch import batch
 
     summary = batch(args.in_dir, args.out, jobs=args.jobs, scheduler=args.scheduler,
@@ -444,6 +468,35 @@ def _os_message(exc: OSError, args) -> str:
     return f"{where}: {reason}{told}" if where is not None else reason
 
 
+def _check_numbers(args) -> None:
+    """The number options of every command, checked before any work: finite and in their
+    ranges (the library checks them again; here a bad one costs no import)."""
+    from quadtune.identify.defaults import VALIDATION_FRACTION_MAX
+
+    from quadtune.app.defaults import HORIZON_MAX_S, SIMULATE_MAX_S
+
+    ranges = {"validation": (0.0, VALIDATION_FRACTION_MAX, "a fraction of each recording, "
+                             f"0 <= f < {VALIDATION_FRACTION_MAX:g}"),
+              "horizon": (0.0, HORIZON_MAX_S, f"s, 0 < h <= {HORIZON_MAX_S:g}"),
+              "duration": (0.0, SIMULATE_MAX_S, f"s, 0 < d <= {SIMULATE_MAX_S:g}"),
+              "payload_mass": (0.0, math.inf, "kg, >= 0")}
+    for dest, (lo, hi, allowed) in ranges.items():
+        value = getattr(args, dest, None)
+        if value is None:
+            continue
+        inside = math.isfinite(value) and (lo <= value if dest in ("validation", "payload_mass")
+                                           else lo < value) and value <= hi
+        if dest == "validation":
+            inside = inside and value < hi
+        if not inside:
+            raise InputError(f"expected {allowed}, got {value:g}",
+                             field="--" + dest.replace("_", "-"))
+    jobs = getattr(args, "jobs", None)
+    if jobs is not None and jobs < 1:
+        raise InputError(f"expected a number of worker processes >= 1, got {jobs}",
+                         field="--jobs")
+
+
 def main(argv=None) -> int:
     """Run the ``quadtune`` command; returns the exit status.
 
@@ -458,6 +511,7 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        _check_numbers(args)
         return args.func(args)
     except InputError as exc:
         print(f"quadtune {args.command}: error: {_input_message(exc)}", file=sys.stderr)

@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import math
+
 from quadtune.model import InputError
 
 __all__ = ["FREE_HELP", "add_fit_args", "parse_fixed", "parse_free", "parse_floats"]
@@ -20,22 +22,39 @@ def add_fit_args(p, *, free_help: str, fix_help: str) -> None:
 
 
 def parse_fixed(items) -> dict:
-    """``--fix NAME=VALUE`` (repeatable) as a dict of floats [SI]."""
+    """``--fix NAME=VALUE`` (repeatable) as a dict of finite floats [SI], each a parameter the
+    fit knows."""
+    from quadtune.identify.defaults import FREE_PARAMETERS
+
     out = {}
     for item in items or ():
         key, sep, value = item.partition("=")
+        key = key.strip()
         try:
-            out[key.strip()] = float(value)
+            out[key] = float(value)
         except ValueError:
             sep = ""
-        if not sep:
-            raise InputError(f"expected NAME=VALUE (SI units), got '{item}'", field="--fix")
+        if not sep or not math.isfinite(out[key]):
+            raise InputError(f"expected NAME=VALUE with a finite value (SI units), got '{item}'",
+                             field="--fix")
+        if key not in FREE_PARAMETERS:
+            raise InputError(f"unknown parameter '{key}', expected one of "
+                             f"{', '.join(FREE_PARAMETERS)}", field="--fix")
     return out
 
 
 def parse_free(text):
-    """``--free``: the names, or None for the fit's default."""
-    return None if text is None else [n.strip() for n in text.split(",") if n.strip()]
+    """``--free``: the names (each a parameter the fit knows), or None for the fit's default."""
+    from quadtune.identify.defaults import FREE_PARAMETERS
+
+    if text is None:
+        return None
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    unknown = [n for n in names if n not in FREE_PARAMETERS]
+    if unknown or not names:
+        raise InputError(f"unknown parameter(s) {unknown or [text]}, expected some of "
+                         f"{', '.join(FREE_PARAMETERS)}", field="--free")
+    return names
 
 
 def parse_floats(text, flag: str, count) -> tuple | None:

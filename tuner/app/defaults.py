@@ -10,8 +10,8 @@ from __future__ import annotations
 __all__ = [
     "BATCH_FORMAT", "LOCK_NAME", "HASH_CHUNK_BYTES", "SHORT_HASH_CHARS", "MAX_NAME_CHARS",
     "NOTE_MAX_CHARS", "DASK_KEY_HASH_CHARS", "TIME_DECIMALS",
-    "WATCHDOG_PERIOD_S", "ORPHAN_EXIT_STATUS", "IGNORED_SHOWN",
-    "SIMULATE_DURATION_S", "DEMO_MANOEUVRE_S", "DEMO_STEP_DEG",
+    "WATCHDOG_PERIOD_S", "LOCK_CHECK_PERIOD_S", "ORPHAN_EXIT_STATUS", "IGNORED_SHOWN",
+    "SIMULATE_DURATION_S", "SIMULATE_MAX_S", "HORIZON_MAX_S", "DEMO_MANOEUVRE_S", "DEMO_STEP_DEG",
     "DEMO_STEP_S", "LOG_TUNE_DIR", "PAIR_DIR",
 ]
 
@@ -47,6 +47,12 @@ WATCHDOG_PERIOD_S = 0.5
 within a second (the acceptance asks < 10 s); one ``os.kill`` and one ``/proc`` read per period
 cost nothing next to a fit."""
 
+LOCK_CHECK_PERIOD_S = 1.0
+"""How often a running group task checks that its batch still holds the output folder's lock
+[s] (:func:`quadtune.app.runners.stops_with_its_batch`): a Dask worker of a dead batch stops
+within about a second (plus the compiled solve in progress); one lock-file read a second costs
+nothing next to a fit."""
+
 ORPHAN_EXIT_STATUS = 70
 """Exit status of a worker that ends because its batch died (``EX_SOFTWARE``): tells it apart
 from a crash in the logs."""
@@ -64,6 +70,13 @@ TIME_DECIMALS = 3
 """Wall and CPU times in ``summary.csv`` to the millisecond: finer digits are timer noise."""
 
 # ---- CLI: simulation and demo --------------------------------------------------------------
+
+SIMULATE_MAX_S = 600.0
+"""Longest ``quadtune simulate`` [s]: ten minutes of flight at the loop rate, beyond any
+manoeuvre the paper's checks simulate (seconds)."""
+HORIZON_MAX_S = 1.0
+"""Longest prediction horizon of ``quadtune fit-rate --horizon`` [s]: the rate loop settles in
+tens of milliseconds; a second is a typing error (ms for s)."""
 
 SIMULATE_DURATION_S = 4.0
 """``quadtune simulate --duration`` [s]: a step of the paper's gains settles within ~1 s; 4 s

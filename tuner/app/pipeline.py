@@ -8,7 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from quadtune.model import AXES, FCConfig, InputError, NumericalError, PhysicalParams, Vehicle
+from quadtune.model import (AXES, FCConfig, InputError, NumericalError, PhysicalParams, Vehicle,
+                           known_keywords)
 
 from quadtune.data.atomic import write_text
 from quadtune.data.jsonio import write_json
@@ -98,8 +99,11 @@ class RunResult:
 
         Notes
         -----
-        The run folder (schema :data:`quadtune.report.runfolder.SCHEMA`): fit outputs into
-        ``out_dir/fit``, tuning outputs, FC parameter files, the paper's Tables 6-7 on the steps
+        The verdict is decided first, in memory (:func:`quadtune.app.verdict.decide`), and
+        the FC parameter files are written as it allows: only a file the FLASH verdict names is
+        loadable; every other is DO NOT FLASH (settings commented out, no save, named
+        ``*.DO_NOT_FLASH.*``). The run folder (schema :data:`quadtune.report.runfolder.SCHEMA`):
+        fit outputs into ``out_dir/fit``, tuning outputs, FC parameter files, the paper's Tables 6-7 on the steps
         (``step_metrics.json``), the verdict (``verdict.json``), the FC files' rounding
         (``firmware.json``) and, last, ``run.json``, which
         lists every file written with its sha256.
@@ -111,20 +115,25 @@ class RunResult:
         """
         out = Path(out_dir)
         paths = {}
+        decision = decide(self)   # in memory: the FC files are written as the verdict allows
+        tune = dataclasses.replace(self.tune, firmware=[
+            dataclasses.replace(c, file=decision.files[c.file.firmware]) for c in self.tune.firmware])
         if self.fit is not None:
             paths.update({f"fit_{k}": v for k, v in self.fit.save(out / "fit").items()})
         if self.plan is not None:
             paths.update({f"plan_{k}": v for k, v in self.plan.save(out / rf.FIT_PLAN_DIR).items()})
-        paths.update(self.tune.save(out))
-        for check in self.tune.firmware:   # each firmware's file, as the tuning checked it
-            paths.update({f"fc_{name}": p for name, p in check.file.write(out).items()})
+        paths.update(tune.save(out))
+        firmware = {}
+        for fmt, file in decision.files.items():   # each firmware's file, as the verdict allows
+            paths.update({f"fc_{name}": p for name, p in file.write(out).items()})
+            firmware[fmt] = dataclasses.replace(decision.firmware[fmt],
+                                                sha256=rf.sha256(out / file.file_name))
         paths["params"] = write_json(out / rf.PARAMS_JSON, self.params.to_dict())
         paths["step_metrics"] = write_text(out / rf.STEP_METRICS_JSON,
-                                           rf.step_metrics_file(step_tables(self.tune)))
-        decision = decide(self, out)
+                                           rf.step_metrics_file(step_tables(tune)))
         paths["verdict"] = write_text(out / rf.VERDICT_JSON,
                                       rf.verdict_file(decision.verdict, decision.checks))
-        paths["firmware"] = write_text(out / rf.FIRMWARE_JSON, rf.firmware_file(decision.firmware))
+        paths["firmware"] = write_text(out / rf.FIRMWARE_JSON, rf.firmware_file(firmware))
         files = {Path(p).relative_to(out).as_posix(): rf.sha256(p) for p in paths.values()}
         paths["run"] = write_json(out / rf.RUN_JSON, self.manifest(files=files))
         return paths
@@ -243,6 +252,7 @@ def _with_vehicle_firmware(spec: TuneSpec, vehicle: Vehicle) -> TuneSpec:
         raise InputError(exc.message, path=vehicle.path, field="fc.firmware") from None
 
 
+@known_keywords
 def tune_recordings(recordings, *, vehicle: Vehicle | None = None, spec: TuneSpec = TuneSpec(),
                     payload=None, free=DEFAULT_FREE, fixed=None, do_fit: bool = True,
                     fit_result: FitResult | None = None,

@@ -37,7 +37,6 @@ cutoff with ``dterm_lpf1_dyn_min_hz = 0`` (else the dynamic LPF ignores the stat
 from __future__ import annotations
 
 import re
-from pathlib import Path
 
 import numpy as np
 
@@ -48,7 +47,9 @@ from quadtune.data.revision import firmware_version
 from quadtune.firmware.log_conventions import FlownGains, LogConventions
 from quadtune.firmware.base import (
     DEG_PER_RAD, ControllerStructure, Entry, FilterStage, FirmwareAdapter, GainRange,
-    Normalisation, ParamSpec, PhysicalBounds, Problem, register, shared_cutoff_problems, unique_cutoff)
+    Normalisation, ParamSpec, PhysicalBounds, Problem, register, shared_cutoff_problems,
+    unique_cutoff)
+from quadtune.firmware.paramfile import enabled_line, read_parameter_text, render_lines
 from quadtune.firmware.thrust import hover_thrust_per_motor, linear_span
 
 __all__ = ["BetaflightAdapter", "BetaflightLog", "BF_SCALES", "YAW_I_FACTOR",
@@ -74,6 +75,7 @@ _SET = re.compile(r"^set\s+(\w+)\s*=\s*(-?\d+(?:\.\d+)?)\s*$")
 _FILTER_KINDS = {0: "pt1", 1: "biquad", 2: "pt2", 3: "pt3"}   # filter.h lowpassFilterType_e
 _ANGLE_P_FLOWN = 5.0    # [1/s] angle_level_strength 50, the default (a log does not identify it)
 _PIDSUM_LIMIT = {"roll": 500.0, "pitch": 500.0, "yaw": 400.0}   # pid.h PIDSUM_LIMIT(_YAW), 4.x
+_PID_SUM_RANGE = (100, 1000)   # pid.h PIDSUM_LIMIT_MIN, PIDSUM_LIMIT_MAX: pidsum_limit(_yaw)'s range
 _NAMES_42 = {           # 4.2 CLI name -> the 4.3+ name this module reads internally
     "dterm_lowpass_type": "dterm_lpf1_type", "dterm_lowpass_hz": "dterm_lpf1_static_hz",
     "dyn_lpf_dterm_min_hz": "dterm_lpf1_dyn_min_hz",
@@ -232,21 +234,20 @@ class BetaflightAdapter(FirmwareAdapter):
         return out
 
     # -- files --------------------------------------------------------------------------
-    def render(self, version, rows, header, profile: int = 0):
-        lines = [f"# {h}" for h in header]
-        lines.append(f"# Betaflight {version}: paste into the CLI tab, then the board saves "
-                     "and reboots")
-        lines.append(f"profile {int(profile)}")
-        lines += [f"set {r.name} = {r.written}" for r in rows]
-        lines.append("save")
+    def render(self, version, rows, header, profile: int = 0, flashable: bool = True):
+        how = ("paste into the CLI tab, then the board saves and reboots" if flashable else
+               "do not paste: the settings are commented out, the CLI would ignore them")
+        body = [f"profile {int(profile)}"] + [f"set {r.name} = {r.written}" for r in rows]
+        lines = render_lines(header, [f"Betaflight {version}: {how}"], body, flashable,
+                             closing=["save"])
         return "\n".join(lines) + "\n", {}
 
     def read(self, path):
         """Numeric ``set name = value`` lines (words such as ``OFF`` and other CLI commands
-        are skipped)."""
+        are skipped), also those a DO NOT FLASH file comments out."""
         out = {}
-        for line in Path(path).read_text(encoding="utf-8", errors="replace").splitlines():
-            m = _SET.match(line.strip())
+        for line in read_parameter_text(path).splitlines():
+            m = _SET.match(enabled_line(line))
             if m:
                 out[m.group(1)] = float(m.group(2))
         return out
@@ -303,6 +304,7 @@ class BetaflightLog(LogConventions):
     name = "Betaflight"
     default_firmware = "betaflight@4.3"
     gain_key = "p_roll"
+    layout = "betaflight_quad_x"
     output_name = "PID sum"
 
     def __init__(self, adapter):
@@ -361,6 +363,31 @@ class BetaflightLog(LogConventions):
 
     def angle_p(self, native, axis):
         return _ANGLE_P_FLOWN
+
+    def flown_ranges(self, fc):
+        """``p_/i_/d_<axis>`` in 0..PID_GAIN_MAX and ``f_<axis>`` in 0..F_GAIN_MAX of the log's
+        version (:meth:`BetaflightAdapter.gain_max`: 200 / 2000 in 4.2, 250 / 1000 after; the
+        widest of them when the log's version is not one the adapter writes), the D-term
+        low-pass settings in 0..1000 Hz, their types one of ``filter.h``'s and the PID-sum
+        limits in 100..1000 (``pid.h``)."""
+        try:
+            version = self.adapter.version_of_log(fc.get("firmware_version", ""))
+            pid_max, f_max = self.adapter.gain_max(version)
+            what = f"Betaflight {version}'s range"
+        except InputError:
+            pid_max, f_max = (max(m) for m in zip(*(self.adapter.gain_max(v)
+                                                      for v in self.adapter.versions)))
+            what = "every Betaflight version's range"
+        out = {f"{k}_{a}": (0.0, float(pid_max), what) for k in "pid" for a in AXES}
+        out.update({f"f_{a}": (0.0, float(f_max), what) for a in AXES})
+        out.update({k: (0.0, float(_LPF_MAX), what) for k in (
+            "dterm_lowpass_hz", "dterm_lowpass2_hz", "dterm_lowpass_dyn_min_hz",
+            "dterm_lowpass_dyn_max_hz")})
+        out.update({k: (*map(float, _PID_SUM_RANGE), what) for k in ("pidsum_limit",
+                                                                     "pidsum_limit_yaw")})
+        out.update({k: (0.0, float(max(_FILTER_KINDS)), what) for k in ("dterm_filter_type",
+                                                                        "dterm_filter2_type")})
+        return out
 
     def default_for(self, fc):
         """The log's own version when the adapter writes it (4.2 names for a 4.2 log), else the

@@ -25,6 +25,7 @@ Motor thrust model: ``src/lib/mixer_module/functions/FunctionMotors.hpp`` (``THR
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import replace
 
@@ -38,7 +39,8 @@ from quadtune.data.columns import TORQUE_SETPOINT_COLUMNS
 from quadtune.firmware.log_conventions import FlownGains, LogConventions
 from quadtune.firmware.base import (
     DEG_PER_RAD, ControllerStructure, Entry, FilterStage, FirmwareAdapter, GainRange, Normalisation,
-    ParamSpec, PhysicalBounds, read_key_value_file, integrator_limits, register, shared_cutoff_problems, unique_cutoff)
+    ParamSpec, PhysicalBounds, integrator_limits, register, shared_cutoff_problems, unique_cutoff)
+from quadtune.firmware.paramfile import read_key_value_file, render_lines
 from quadtune.firmware.thrust import ThrustCurve, hover_thrust_per_motor, linear_span
 
 __all__ = ["Px4Adapter", "Px4Log", "px4_normalised_mix", "HIGH_RATE_HINT", "ADAPTER"]
@@ -51,6 +53,7 @@ _P_RANGE = {"roll": (0.01, 0.5), "pitch": (0.01, 0.6), "yaw": (0.0, 0.6)}
 _D_MAX = {"roll": 0.01, "pitch": None, "yaw": None}
 _ANGLE_MAX = {"roll": 12.0, "pitch": 12.0, "yaw": 5.0}
 _K_RANGE = (0.01, 5.0)
+_MAX_ROTORS = 12         # CA_ROTOR0..11 (control_allocator's NUM_ROTORS_MAX)
 _K_STEP = 0.0005
 _ZERO_ENTRY = 1e-3       # PX4 zeroes |mix| entries below this (normalizeControlAllocationMatrix)
 _DEFAULT_GYRO_CUTOFF_HZ = 40.0   # IMU_GYRO_CUTOFF default (2nd-order Butterworth)
@@ -226,20 +229,19 @@ class Px4Adapter(FirmwareAdapter):
         return Entry(spec=_spec("THR_MDL_FAC", 0.0, 1.0, 0.01), exact=curve.quadratic_factor())
 
     # -- files --------------------------------------------------------------------------
-    def render(self, version, rows, header, profile=0):
-        lines = [f"# {h}" for h in header]
-        lines.append("# Onboard parameters for Vehicle 1")
-        lines.append("#")
-        lines.append("# Vehicle-Id Component-Id Name Value Type")
-        script = [f"# {h}" for h in header]
-        script.append("# paste into the MAVLink console (QGroundControl > Analyze > MAVLink "
-                      "Console) or nsh")
+    def render(self, version, rows, header, profile=0, flashable=True):
+        params, sets = [], []
         for r in rows:
             kind = 6 if isinstance(r.written, int) else 9   # MAV_PARAM_TYPE_INT32 / REAL32
             value = f"{r.written:d}" if kind == 6 else f"{r.written:.6g}"
-            lines.append(f"1\t1\t{r.name}\t{value}\t{kind}")
-            script.append(f"param set {r.name} {value}")
-        script.append("param save")
+            params.append(f"1\t1\t{r.name}\t{value}\t{kind}")
+            sets.append(f"param set {r.name} {value}")
+        how = ("paste into the MAVLink console (QGroundControl > Analyze > MAVLink Console) or "
+               "nsh" if flashable else "do not paste: the settings are commented out")
+        lines = render_lines(header, ["Onboard parameters for Vehicle 1", "",
+                                      "Vehicle-Id Component-Id Name Value Type"], params,
+                             flashable)
+        script = render_lines(header, [how], sets, flashable, closing=["param save"])
         return "\n".join(lines) + "\n", {"px4_param_set.txt": "\n".join(script) + "\n"}
 
     def read(self, path):
@@ -308,6 +310,7 @@ class Px4Log(LogConventions):
     name = "PX4"
     default_firmware = "px4@1.15"
     gain_key = "MC_ROLLRATE_P"
+    layout = "px4_quad_x"
     output_name = ("1000 x m_axis x normalised torque setpoint (vehicle_torque_setpoint; m_axis "
                    "the axis command per unit torque of PX4's mix): a PID sum's motor motion")
     tuner_unit = dict(_LOG_UNIT)
@@ -323,6 +326,26 @@ class Px4Log(LogConventions):
     def check(self, rec, path):
         super().check(rec, path)
         self._check_geometry(rec.meta["fc"]["native"], rec.layout, path)
+
+    def flown_ranges(self, fc):
+        """``MC_*RATE_P/I/D/FF/K`` in the metadata ranges of ``mc_rate_control_params.c``
+        (:meth:`Px4Adapter.specs`: P 0.01..0.5 roll, 0.01..0.6 pitch, 0..0.6 yaw; D <= 0.01
+        on roll; I, FF, the integrator limits >= 0; K 0.01..5: a gain scale of 0 flies no rate
+        loop at all; the angle P of ``mc_att_control_params.c``), ``IMU_DGYRO_CUTOFF`` in
+        0..1000 Hz, ``THR_MDL_FAC`` in 0..1 and the ``CA_ROTOR*`` geometry finite."""
+        what = "PX4's parameter range (mc_rate_control_params.c)"
+        out = {"IMU_DGYRO_CUTOFF": (0.0, 1000.0, what), "THR_MDL_FAC": (0.0, 1.0, what),
+               "CA_ROTOR_COUNT": (1.0, float(_MAX_ROTORS), what)}
+        for axis in AXES:
+            specs = self.adapter.specs(axis)
+            for term in ("rate_p", "rate_i", "rate_d", "rate_ff", "k", "int_lim", "angle_p"):
+                spec = specs[term]
+                out[spec.name] = (spec.minimum or 0.0,
+                                  math.inf if spec.maximum is None else spec.maximum, what)
+        for i in range(_MAX_ROTORS):   # the geometry: any finite position and moment ratio
+            out.update({f"CA_ROTOR{i}_{c}": (-math.inf, math.inf, "finite numbers")
+                        for c in ("PX", "PY", "KM")})
+        return out
 
     @staticmethod
     def _check_geometry(native, layout, path):

@@ -15,14 +15,14 @@ from os import PathLike
 
 import numpy as np
 
-from quadtune.model import PARAM_NAMES, InputError, PhysicalParams, Vehicle
+from quadtune.model import PARAM_NAMES, ArgumentError, InputError, PhysicalParams, Vehicle, as_vehicle
 
 from quadtune.data.recording import Recording, load_recording
 from quadtune.identify import defaults as D
 from quadtune.stand.run import StandRun, stand_run
 
-__all__ = ["INERTIA_ENTRIES", "Directions", "base_inertia_entries", "directions", "with_fixed",
-           "stand_runs"]
+__all__ = ["INERTIA_ENTRIES", "Directions", "base_inertia_entries", "check_samples", "directions",
+           "stand_runs", "with_fixed"]
 
 INERTIA_ENTRIES = ("ixx", "iyy", "izz", "ixy", "ixz", "iyz")
 """Entries of the inertia tensor [kg m^2] in the parameter vector."""
@@ -130,7 +130,8 @@ def stand_runs(recordings, vehicle: Vehicle | None = None, *,
     recordings : StandRun, Recording, path, or a sequence of them
         A :class:`~quadtune.stand.run.StandRun` is used as it is (its vehicle and options);
         recordings and paths are interpreted with ``vehicle`` and ``rotational``.
-    vehicle : Vehicle, optional
+    vehicle : Vehicle or path-like, optional
+        A vehicle file is loaded.
     rotational : str
 
     Returns
@@ -142,18 +143,40 @@ def stand_runs(recordings, vehicle: Vehicle | None = None, *,
     InputError
         No recordings, or one that cannot be loaded or interpreted.
     """
+    kinds = "a path, a Recording or a StandRun, or a list of them"
+    vehicle = as_vehicle(vehicle)
     if isinstance(recordings, (StandRun, Recording, str, PathLike)):
         recordings = [recordings]
+    if not isinstance(recordings, (list, tuple)):
+        raise ArgumentError(f"expected {kinds}, got {type(recordings).__name__}",
+                            field="recordings")
     runs = []
     for item in recordings:
         if isinstance(item, StandRun):
             runs.append(item)
             continue
         if not isinstance(item, (Recording, str, PathLike)):
-            raise InputError(f"expected a path, a Recording or a StandRun, got "
-                             f"{type(item).__name__}", field="recordings")
+            raise ArgumentError(f"expected {kinds}, got a list holding "
+                                f"{type(item).__name__}", field="recordings")
         rec = item if isinstance(item, Recording) else load_recording(item)
         runs.append(stand_run(rec, vehicle, rotational=rotational))
     if not runs:
         raise InputError("no recordings to fit", field="recordings")
     return runs
+
+
+def check_samples(runs) -> None:
+    """Refuse a fit of more samples than :data:`~quadtune.identify.defaults.FIT_MAX_SAMPLES`
+    (its memory grows with them), naming the recordings and their samples.
+
+    Raises
+    ------
+    InputError
+    """
+    total = sum(run.n for run in runs)
+    if total > D.FIT_MAX_SAMPLES:
+        named = ", ".join(f"{run.recording.name} ({run.n})" for run in runs[:4])
+        raise InputError(f"the fit's recordings hold {total} samples ({named}), more than the "
+                         f"{D.FIT_MAX_SAMPLES} one fit takes (its memory grows with them, about "
+                         "2 kB a sample); fit a part of them, e.g. the manoeuvres, or fewer "
+                         "recordings", path=runs[0].recording.path, field="t")

@@ -9,6 +9,9 @@ from quadtune.firmware.defaults import DEFAULT_FIRMWARES as _FIRMWARE_DEFAULTS
 
 __all__ = [
     "TRUST_FACTOR", "RATE_I_MIN_FRACTION", "DE_MAXITER", "DE_POPSIZE", "DE_TOL", "MAX_ITER",
+    "MAX_ITER_LIMIT", "FEASIBILITY_TIGHTEN", "FEASIBILITY_MAX_ITER", "DE_MAXITER_LIMIT", "MULTISTART_LIMIT",
+    "SEED_LIMIT", "PAYLOAD_RANGE_MAX_N",
+    "AXIS_WEIGHT_MAX", "DISTURBANCE_MAX_NM",
     "TIGHTEN_ROUNDS", "TIGHTEN_STEP", "MS_TIGHTEN", "SCREEN", "RANDOM_START_RANGE",
     "START_AGREEMENT_RTOL",
     "PULL_BACK_STEPS", "IMPROVEMENT_TOL", "HOLD_S", "CHANGE_DEG", "MOVE_DEG", "REFERENCE_LEAD_S",
@@ -28,6 +31,13 @@ TRUST_FACTOR = 4.0          # gains stay within [current / 4, current x 4]: the 
 RATE_I_MIN_FRACTION = 0.5   # steps do not measure disturbance rejection: keep half the integral action
 DE_MAXITER = 12             # the baseline's generations: enough to show where DE stands in seconds
 MAX_ITER = 150              # IPOPT iterations per start; converged runs take 20-80
+MAX_ITER_LIMIT = 5000       # most a spec may ask for: 30x the default, converged runs take 20-80
+DE_MAXITER_LIMIT = 1000     # most DE generations: ~12 s each 100 on 2 cores, the 0.5 % match takes ~300
+MULTISTART_LIMIT = 32       # most random starts: each is an IPOPT solve, the benchmarks need 0-1
+SEED_LIMIT = 2 ** 32 - 1    # numpy's seed range of one 32-bit word
+PAYLOAD_RANGE_MAX_N = 25    # most samples of payload_range_kg: each is a scenario (cost ~linear in them)
+AXIS_WEIGHT_MAX = 1000.0    # a larger factor between axes is a typing error, not a priority
+DISTURBANCE_MAX_NM = 1000.0  # torque step per axis [N m]: beyond any multirotor's motors
 DE_POPSIZE = 10             # per variable; matched quadtune's objective sooner than scipy's 15 (README)
 DE_TOL = 1e-8               # effectively off: the baseline runs its full maxiter
 
@@ -39,6 +49,13 @@ SCREEN = 32                 # log-uniform samples screened for each random start
 RANDOM_START_RANGE = (0.25, 3.0)  # random starts within these factors of the current gains (inside the bounds)
 START_AGREEMENT_RTOL = 0.005  # the two informed starts converged to within 0.5 % of each other
                               # (DE's match criterion): one optimum, the random starts are not run
+FEASIBILITY_TIGHTEN = {"headroom": 0.005, "overshoot": 0.005, "ms": 0.97}
+"""The bounds of the feasibility search (phase one from unsafe gains) tightened by this (half a
+percent of command and of overshoot, 3 % of the peak sensitivity): its answer lies inside the
+constraints, where the hard model's check holds too, not on their edge."""
+FEASIBILITY_MAX_ITER = 300
+"""IPOPT iterations of the feasibility search: the elastic problem of the racer from unsafe
+gains converges in 60-90; its own budget, as a spec's max_iter may be set low for speed."""
 PULL_BACK_STEPS = (1.0, 0.8, 0.6, 0.4, 0.2)  # fractions of a candidate's step tried until every check passes
 IMPROVEMENT_TOL = 1e-3      # a proposal must beat the current gains by 0.1 % to count as an improvement
 PENALTY = 100.0             # per unit of constraint violation in the derivative-free objective: dominates the cost

@@ -43,6 +43,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import re
 from collections.abc import Iterator
 from dataclasses import dataclass
 from operator import itemgetter
@@ -53,14 +54,17 @@ import pandas as pd
 
 from quadtune.model.errors import InputError
 
-from quadtune.data.defaults import BLACKBOX_MIN_FRAMES, GAP_FACTOR
+from quadtune.data.defaults import BLACKBOX_MIN_FRAMES, GAP_FACTOR, MAX_LOG_FRAMES
+from quadtune.data.inputs import size_text
+from quadtune.data.importers.betaflight_header import (craft_text, header_problems, identity,
+                                                       native_and_problems, native_gains)
 from quadtune.data.importers.betaflight_rates import rate_settings, setpoint_from_rc
 from quadtune.data.importers.registry import Importer, register, require_magic
 from quadtune.data.table import Recording
 from quadtune.data.validate import validate_recording
 
-__all__ = ["BLACKBOX_MAGIC", "IMPORTER", "BlackboxImport", "SkippedSession", "import_blackbox",
-           "native_gains", "read_blackbox"]
+__all__ = ["BLACKBOX_MAGIC", "IMPORTER", "BlackboxImport", "SkippedSession", "header_problems",
+           "import_blackbox", "native_gains", "read_blackbox"]
 
 BLACKBOX_MAGIC = b"H Product:Blackbox flight data recorder"
 """First bytes of every blackbox log session."""
@@ -73,44 +77,8 @@ _NEEDED = ["time", "gyroADC[0]", "gyroADC[1]", "gyroADC[2]", "motor[0]", "motor[
 _SETPOINT = ["setpoint[0]", "setpoint[1]", "setpoint[2]"]
 _RC_COMMAND = ["rcCommand[0]", "rcCommand[1]", "rcCommand[2]"]
 _TERMS = {"p": "axisP", "i": "axisI", "d": "axisD", "f": "axisF"}
-
-# [fc.native] key -> header names that hold it (Betaflight renamed some across versions)
-_SCALAR_HEADERS = {
-    "looptime": ["looptime"],
-    "pid_process_denom": ["pid_process_denom"],
-    "gyro_sync_denom": ["gyro_sync_denom"],
-    "d_min_gain": ["d_min_gain"],
-    "d_min_advance": ["d_min_advance"],
-    "ff_boost": ["ff_boost", "feedforward_boost"],
-    "ff_transition": ["feedforward_transition", "ff_transition"],
-    "dterm_lowpass_hz": ["dterm_lowpass_hz", "dterm_lpf1_static_hz"],
-    "dterm_lowpass2_hz": ["dterm_lowpass2_hz", "dterm_lpf2_static_hz"],
-    "dterm_filter_type": ["dterm_filter_type", "dterm_lpf1_type"],
-    "dterm_filter2_type": ["dterm_filter2_type", "dterm_lpf2_type"],
-    "gyro_lowpass_hz": ["gyro_lowpass_hz", "gyro_lpf1_static_hz"],
-    "gyro_lowpass2_hz": ["gyro_lowpass2_hz", "gyro_lpf2_static_hz"],
-    "yaw_lowpass_hz": ["yaw_lowpass_hz"],
-    "iterm_relax_cutoff": ["iterm_relax_cutoff"],
-    "tpa_rate": ["tpa_rate"],
-    "tpa_breakpoint": ["tpa_breakpoint"],
-    "pidsum_limit": ["pidsum_limit"],
-    "pidsum_limit_yaw": ["pidsum_limit_yaw"],
-    "motor_pwm_protocol": ["motor_pwm_protocol"],
-    "rates_type": ["rates_type"],
-}
-_PAIR_HEADERS = {                   # [min, max] lists
-    "dterm_lowpass_dyn": ["dterm_lowpass_dyn_hz", "dterm_lpf1_dyn_hz"],
-    "gyro_lowpass_dyn": ["gyro_lowpass_dyn_hz", "gyro_lpf1_dyn_hz"],
-}
-_AXIS_HEADERS = {                   # per-axis lists [roll, pitch, yaw]
-    "f": ["feedforward_weight", "ff_weight"],
-    "d_min": ["d_min"],
-    "d_max": ["d_max"],
-    "rc_rate": ["rc_rates"],
-    "rate": ["rates"],
-    "rc_expo": ["rc_expo"],
-}
-
+_MOTOR_FIELD = re.compile(r"motor\[\d+\]")
+_FRAME_BLOCK = 65536   # frames decoded into one float block: 65536 x ~25 fields is 13 MB
 
 @dataclass(frozen=True, kw_only=True)
 class SkippedSession:
@@ -122,10 +90,13 @@ class SkippedSession:
         1-based session number within the file.
     reason : str
         Why it was skipped.
+    craft : str or None
+        The craft, board and firmware its header names (None: the header did not decode).
     """
 
     index: int
     reason: str
+    craft: str | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -159,6 +130,44 @@ class BlackboxImport:
 
     def __getitem__(self, index: int) -> Recording:
         return self.recordings[index]
+
+    def flight_session(self) -> Recording:
+        """The session a tune from this file uses: the longest decoded one, when every decoded
+        session is of one craft; ``meta["recording"]["session_choice"]`` says which and why.
+
+        Raises
+        ------
+        InputError
+            No session decodes (the reasons listed), or the sessions name different craft,
+            boards or firmware (logs of several craft concatenated into one file).
+        """
+        if not self.recordings:
+            why = "; ".join(f"session {s.index}: {s.reason}" for s in self.skipped[:3])
+            raise InputError(f"no decodable flight session ({self.session_count} found"
+                             + (f"; {why}" if why else "") + ")", path=self.path)
+        crafts = {}                   # also of the sessions whose frames do not decode
+        for rec in self.recordings:
+            crafts.setdefault(craft_text(rec.meta["fc"]), []).append(rec.meta["recording"]["session"])
+        for skip in self.skipped:
+            if skip.craft is not None:
+                crafts.setdefault(skip.craft, []).append(skip.index)
+        if len(crafts) > 1:
+            seen = "; ".join(f"session(s) {', '.join(map(str, sorted(idx)))}: {craft}"
+                             for craft, idx in crafts.items())
+            raise InputError(f"the file holds logs of {len(crafts)} different craft ({seen}): "
+                             "logs of several craft concatenated, and gains of one craft are "
+                             "no reference for another's; split them with 'quadtune import' "
+                             "(one recording per session) and tune each", path=self.path,
+                             field="Craft name")
+        best = max(self.recordings, key=lambda r: len(r.data))
+        info = best.meta["recording"]
+        others = [r for r in self.recordings if r is not best]
+        why = "the only decoded session" if not others else (
+            f"the longest of {len(self.recordings)} decoded sessions ({best.duration:.1f} s; "
+            "the others " + ", ".join(f"{r.duration:.1f}" for r in others[:8])
+            + (" ..." if len(others) > 8 else "") + " s)")
+        info["session_choice"] = f"session {info['session']} of {self.session_count}: {why}"
+        return best
 
     def report(self) -> str:
         """One line per session: decoded (duration, rows) or skipped (reason)."""
@@ -212,7 +221,7 @@ def read_blackbox(path: str | os.PathLike, *,
             try:
                 rec = _read_session(parser, index, path, count, min_frames)
             except _SessionSkipped as skip:
-                skipped.append(SkippedSession(index=index, reason=str(skip)))
+                skipped.append(SkippedSession(index=index, reason=str(skip), craft=skip.craft))
                 continue
             recordings.append(rec)
     for rec in recordings:
@@ -256,42 +265,13 @@ def import_blackbox(path: Path, out_dir: Path, *, overwrite: bool = False) -> li
                      overwrite=overwrite) for rec in result.recordings]
 
 
-def native_gains(headers: dict) -> dict:
-    """The ``[fc.native]`` table from a blackbox header (Betaflight CLI names).
-
-    ``rollPID = [35, 75, 35]`` becomes ``p_roll = 35, i_roll = 75, d_roll = 35``; per-axis lists
-    (``feedforward_weight``, ``d_min``, rates) become ``<name>_<axis>``; filter cut-offs [Hz],
-    ``looptime`` [us] and ``pid_process_denom`` are copied.
-    """
-    native: dict[str, float | int] = {}
-    for axis in _AXES:
-        gains = headers.get(f"{axis}PID")
-        if isinstance(gains, list):
-            for term, value in zip(("p", "i", "d"), gains):
-                native[f"{term}_{axis}"] = value
-    for key, names in _AXIS_HEADERS.items():
-        values = _first_header(headers, names)
-        if isinstance(values, list):
-            for axis, value in zip(_AXES, values):
-                native[f"{key}_{axis}"] = value
-    for key, names in _SCALAR_HEADERS.items():
-        value = _first_header(headers, names)
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            native[key] = value
-    for key, names in _PAIR_HEADERS.items():
-        value = _first_header(headers, names)
-        if isinstance(value, list) and len(value) == 2:
-            native[f"{key}_min_hz"], native[f"{key}_max_hz"] = value
-    output = headers.get("motorOutput")
-    if isinstance(output, list) and len(output) == 2:
-        native["motor_output_low"], native["motor_output_high"] = output
-    return native
-
-
 # --------------------------------------------------------------------------------------------
 
 class _SessionSkipped(Exception):
-    """Internal: the session cannot be imported; the message says why."""
+    """Internal: the session cannot be imported; the message says why (``craft``: what its
+    header names, when it decoded)."""
+
+    craft = None
 
 
 def _orangebox_parser():
@@ -326,6 +306,14 @@ def _read_session(parser, index: int, path: Path, count: int, min_frames: int) -
     except Exception as exc:
         raise _SessionSkipped(f"header does not decode ({type(exc).__name__}: {exc})") from None
     headers = parser.headers
+    try:
+        return _decode_session(parser, headers, index, path, count, min_frames)
+    except _SessionSkipped as skip:      # its header still names the craft that logged it
+        skip.craft = craft_text(identity(headers))
+        raise
+
+
+def _decode_session(parser, headers, index, path, count, min_frames) -> Recording:
     names = parser.field_names
     absent = [n for n in _NEEDED if n not in names]
     if absent:
@@ -347,19 +335,11 @@ def _read_session(parser, index: int, path: Path, count: int, min_frames: int) -
                   if f"{field}[{k}]" in names]
     wanted = _NEEDED + source + throttle + term_names
     pick = itemgetter(*[names.index(n) for n in wanted])
-    rows, stop_reason = [], None
-    try:
-        for frame in parser.frames():
-            rows.append(pick(frame.data))
-    except Exception as exc:                             # truncated or corrupt tail
-        stop_reason = f"decoding stopped after {len(rows)} frames ({type(exc).__name__}: {exc})"
-    if len(rows) < min_frames:
-        raise _SessionSkipped(f"{len(rows)} frame(s) decoded, fewer than {min_frames}"
+    table, stop_reason = _frames(parser, pick, len(wanted), path, index, count)
+    decoded = len(table)
+    if decoded < min_frames:
+        raise _SessionSkipped(f"{decoded} frame(s) decoded, fewer than {min_frames}"
                               + (f"; {stop_reason}" if stop_reason else ""))
-    try:
-        table = np.array(rows, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise _SessionSkipped(f"frames hold non-numeric values ({exc})") from None
     column = {name: k for k, name in enumerate(wanted)}
     keep, notes = _regular_run(table[:, column["time"]])
     motors = table[:, [column[f"motor[{k}]"] for k in range(4)]]
@@ -406,7 +386,11 @@ def _read_session(parser, index: int, path: Path, count: int, min_frames: int) -
         fc["loop_rate_hz"] = 1e6 / (looptime * denom)   # gyro period [us] x PID denominator
     if isinstance(headers.get("Firmware revision"), str):
         fc["firmware_version"] = headers["Firmware revision"]
-    fc["native"] = native_gains(headers)
+    fc["native"], problems = native_and_problems(headers)
+    if problems:
+        fc["header_problems"] = problems
+    fc["motor_count"] = sum(1 for n in names if _MOTOR_FIELD.fullmatch(n))
+    fc.update({k: v for k, v in identity(headers).items() if k != "firmware_version"})
     recording = {
         "source": "betaflight_blackbox",
         "origin": f"{path.name}, session {index} of {count}"
@@ -418,7 +402,7 @@ def _read_session(parser, index: int, path: Path, count: int, min_frames: int) -
         "session": index,
         "sessions_in_file": count,
         "log_rate_hz": float(f"{log_rate:.6g}"),
-        "frames_decoded": len(rows),
+        "frames_decoded": decoded,
         "frames_kept": len(table),
         **notes,
     }
@@ -429,6 +413,42 @@ def _read_session(parser, index: int, path: Path, count: int, min_frames: int) -
         return validate_recording(Recording(pd.DataFrame(frame), meta, None), allow_gaps=True)
     except InputError as exc:
         raise _SessionSkipped(f"decoded values fail validation ({exc.message})") from None
+
+
+def _frames(parser, pick, width: int, path: Path, index: int, count: int):
+    """The session's frames as a float table, decoded in blocks of ``_FRAME_BLOCK`` rows (no
+    Python object per value), and why decoding stopped early (None: the end was reached).
+
+    Raises
+    ------
+    InputError
+        More than :data:`~quadtune.data.defaults.MAX_LOG_FRAMES` frames: the memory of a
+        session is bounded.
+    _SessionSkipped
+        A frame holds values that are not numbers.
+    """
+    blocks, block, n, stop_reason = [], np.empty((_FRAME_BLOCK, width)), 0, None
+    try:
+        for frame in parser.frames():
+            if n % _FRAME_BLOCK == 0 and n:
+                blocks.append(block)
+                block = np.empty((_FRAME_BLOCK, width))
+            if n >= MAX_LOG_FRAMES:
+                raise InputError(f"session {index} of {count} holds more than {MAX_LOG_FRAMES} "
+                                 f"frames, the most a log session may have (the file is "
+                                 f"{size_text(path.stat().st_size)}); log at a lower "
+                                 "blackbox_sample_rate or split the flight", path=path)
+            try:
+                block[n % _FRAME_BLOCK] = pick(frame.data)
+            except (TypeError, ValueError) as exc:
+                raise _SessionSkipped(f"frames hold non-numeric values ({exc})") from None
+            n += 1
+    except (InputError, _SessionSkipped):
+        raise
+    except Exception as exc:                             # truncated or corrupt tail
+        stop_reason = f"decoding stopped after {n} frames ({type(exc).__name__}: {exc})"
+    table = np.concatenate(blocks + [block])[:n] if blocks else block[:n]
+    return table, stop_reason
 
 
 def _to_frd(axis: int, values: np.ndarray) -> np.ndarray:
