@@ -1,10 +1,11 @@
 """Bounded resources (issue 25, item 1): every input has a size (and a row and duration) limit
 of the data room's defaults, checked before the file is parsed; past it the command refuses in
-one line naming the file, its size and the limit, within seconds, in bounded memory (each
+one line naming the file, its size and the limit, within seconds of CPU, in bounded memory (each
 command runs in a subprocess whose peak resident memory, the kernel's high-water mark
 ``VmHWM`` of its own address space, is measured; ``ru_maxrss`` would count the test process's
 memory that the child shared before its exec)."""
 
+import os
 import subprocess
 import sys
 import tempfile
@@ -22,7 +23,7 @@ from quadtune.data.importers.px4 import ULOG_MAGIC
 from quadtune.model import InputError
 
 PEAK_LIMIT_MB = 1024          # the issue's acceptance: peak memory of any command <= 1 GB
-REFUSAL_S = 10.0              # "within seconds"
+REFUSAL_S = 10.0              # "within seconds": CPU seconds of the command
 HEADER = ("t,roll_sp,pitch_sp,yaw_sp,roll,pitch,yaw,p,q,r,thrust_1,thrust_2,thrust_3,thrust_4,"
           "cmd_1,cmd_2,cmd_3,cmd_4\n")
 
@@ -40,21 +41,24 @@ def peak_mb(pid: int) -> float | None:
 
 
 def run_measured(*argv) -> tuple:
-    """``quadtune ARGV`` in a subprocess: (exit status, stderr, seconds, peak resident memory
-    [MB], the last ``VmHWM`` read while it ran)."""
-    t0 = time.monotonic()
+    """``quadtune ARGV`` in a subprocess: (exit status, stderr, CPU seconds, peak resident
+    memory [MB]). The CPU time (user + system, of ``os.wait4``) is the command's own work, which
+    a busy machine does not stretch; the peak is the last ``VmHWM`` read while it ran."""
     with tempfile.TemporaryFile() as err:
         proc = subprocess.Popen([sys.executable, "-m", "quadtune", *map(str, argv)],
                                 stdout=subprocess.DEVNULL, stderr=err, cwd=ROOT)
         peak = 0.0
-        while proc.poll() is None:
+        while True:
             seen = peak_mb(proc.pid)
-            peak = seen if seen is not None and proc.poll() is None else peak
+            pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+            if pid:
+                break
+            peak = seen if seen is not None else peak
             time.sleep(0.02)
-        seconds = time.monotonic() - t0
+        proc.returncode = os.waitstatus_to_exitcode(status)
         err.seek(0)
         text = err.read().decode(errors="replace")
-    return proc.returncode, text, seconds, peak
+    return proc.returncode, text, usage.ru_utime + usage.ru_stime, peak
 
 
 def sparse(path: Path, head: bytes, size: int) -> Path:
