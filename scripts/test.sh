@@ -9,4 +9,6 @@ if [ ! -x /usr/bin/chromium ] && command -v apt-get >/dev/null 2>&1 && [ "$(id -
         || echo "note: chromium could not be installed; the browser test will be skipped"
 fi
 . .venv/bin/activate
-python -m pytest -q "$@"
+# one worker per CPU; a module's tests (and the modules that share a session fixture) on one
+# worker, the longest first (tests/conftest.py)
+python -m pytest -q -n logical --dist loadgroup --no-loadscope-reorder "$@"

@@ -83,6 +83,53 @@ def paper_vehicle():
     return load_vehicle(PAPER_X)
 
 
+PAPER_RECORDINGS = (ROOT / "datasets" / "generated" / "paper_pitch_fig16.csv",
+                    ROOT / "datasets" / "generated" / "paper_ident_chirp.csv")
+"""The paper's pitch step (Fig. 16) and identification chirp: the stand recordings of the
+acceptance case."""
+
+
+@pytest.fixture(scope="session")
+def paper_run():
+    """The acceptance case end to end (tests/test_tune.py): the pipeline fits
+    :data:`PAPER_RECORDINGS` and tunes with the CLI's spec for +100 g, 5 cm below the centre.
+    Its fit also serves tests/test_report.py's run (same recordings, same free parameters)."""
+    from quadtune.app.pipeline import tune_recordings
+    from quadtune.model import Payload
+
+    return tune_recordings(list(PAPER_RECORDINGS), payload=Payload(0.1, (0.0, 0.0, 0.05)))
+
+
+# ---- how pytest-xdist shares the suite out (scripts/test.sh: -n logical --dist loadgroup) ----
+
+SHARED_GROUPS = {"test_tune.py": "paper_run", "test_report.py": "paper_run"}
+"""Modules whose tests share a session fixture (:func:`paper_run`), run by one worker; every
+other module is a group of its own, so that its module fixtures are built once."""
+SLOWEST_GROUPS = {
+    "test_plan.py": 315, "test_library.py": 293, "paper_run": 251, "test_batch.py": 240,
+    "test_rate_fit.py": 226, "test_c_templates.py": 193, "test_tune_reference.py": 156,
+    "test_wheel.py": 153, "test_log_tune_px4.py": 146, "test_trust_unsafe.py": 123,
+    "test_log_tune.py": 119, "test_batch_kill.py": 106, "test_log_pair.py": 79,
+    "test_trust_limits.py": 77, "test_fit.py": 72, "test_fuzz.py": 68,
+    "test_firmware_tuning.py": 68, "test_importers.py": 66, "test_emulator.py": 66,
+    "test_payload_box.py": 63, "test_trust_files.py": 59, "test_reference.py": 39,
+    "test_architecture.py": 34, "test_betaflight_rates.py": 30}
+"""Group -> its seconds in one ``-n 2`` run of this 2-core machine while two other jobs ran
+(the ratios matter, not the seconds): the workers take the groups longest first, so that the
+short ones fill the end; unnamed groups follow in file order."""
+
+
+def xdist_group_of(item) -> str:
+    """The xdist group of a test: its module's, or the module's shared one."""
+    return SHARED_GROUPS.get(item.path.name, item.path.name)
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group(xdist_group_of(item)))
+    items.sort(key=lambda item: -SLOWEST_GROUPS.get(xdist_group_of(item), 0.0))   # stable
+
+
 @pytest.fixture(autouse=True, scope="session")
 def _cache_dir(tmp_path_factory):
     # compiled functions go to a per-run folder unless the caller chose one; the workers of a

@@ -129,6 +129,13 @@ def euler_rates_from_body_rates(phi, theta, w):
 # --------------------------------------------------------------------------------------------
 # forces and torques
 # --------------------------------------------------------------------------------------------
+def _cross(a, b) -> np.ndarray:
+    """The cross product a x b of two 3-vectors: ``np.cross``'s arithmetic in the same order
+    (the same bits), without its axis handling, which took 60 % of a simulation."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
+                     a[0] * b[1] - a[1] * b[0]], dtype=float)
+
+
 def wrench(thrust, params_vector):
     """Total thrust [N] and body torques (roll, pitch, yaw) [N m] from the four motor thrusts."""
     p = _as_params(params_vector)
@@ -138,7 +145,7 @@ def wrench(thrust, params_vector):
     tau = np.zeros(3)
     for i in range(N_MOTORS):
         # force (0, 0, -T) applied at (rx, ry, 0): r x F = (-ry T, rx T, 0)
-        tau += np.cross([rx[i], ry[i], 0.0], [0.0, 0.0, -t[i]])
+        tau += _cross([rx[i], ry[i], 0.0], [0.0, 0.0, -t[i]])
         tau[2] += p.c_m * spin[i] * t[i]
     return u, tau
 
@@ -185,7 +192,7 @@ def rigid_body_rhs(x, thrust, params_vector, rotational="paper", translation=Tru
         I = p.inertia()
         w = rates
         h_r = np.array([0.0, 0.0, hz])
-        dw = np.linalg.solve(I, tau - np.cross(w, I @ w) - np.cross(w, h_r))
+        dw = np.linalg.solve(I, tau - _cross(w, I @ w) - _cross(w, h_r))
         dx[ANG] = euler_rates_from_body_rates(phi, theta, w)
         dx[RATE] = dw
     else:

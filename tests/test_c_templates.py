@@ -110,17 +110,24 @@ def _gcc(args, cwd):
 @needs_cc
 @pytest.mark.slow
 def test_every_rendered_source_compiles_without_warnings(problems, tmp_path):
+    """Each distinct source (the steps and the disturbance spec share their step blocks) at -O2
+    with the production flags: -Warray-bounds and -Wstrict-aliasing need -O2's passes (-O1
+    misses both). The checking build (QT_GUARD) differs only in what QT_SLOT and QT_EXTENT
+    expand to, which only the front end sees: -fsyntax-only gives all its warnings (-O0 adds
+    only "defined but not used" of file-scope statics, which those macros cannot change)."""
     sources = _sources(problems)
     assert sum(k.split(":")[1].startswith("tune_block") for k in sources) >= 3
+    distinct = {}
     for label, code in sources.items():
         for tag in ("{{", "{%", "{#"):  # nothing of Jinja left
             assert tag not in code[code.index(OWN_PART):], (label, tag)
+        distinct.setdefault(code, label)
+    for code, label in distinct.items():
         src = tmp_path / f"{label.replace(':', '_')}.c"
         src.write_text(_strict_source(code))
-        # the production flags at -O2 (the optimiser's flow warnings), and the checking build
         _gcc(["-O2", *ROLLOUT_FLAGS[1:], *STRICT, "-c", src.name, "-o", "out.o"], tmp_path)
-        _gcc(["-O0", *ROLLOUT_FLAGS[1:], *STRICT, f"-DQT_GUARD={GUARD}", "-c", src.name,
-              "-o", "out.o"], tmp_path)
+        _gcc(["-fsyntax-only", *ROLLOUT_FLAGS[1:], *STRICT, f"-DQT_GUARD={GUARD}", src.name],
+             tmp_path)
 
 
 def _block_case(pr: Problem):

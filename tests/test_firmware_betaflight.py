@@ -11,6 +11,7 @@ d_min/d - 5 % and 1 (dynamic D), F within 15 % where |setpoint| > 160 deg/s (0.8
 mean |slope| per axis within 3 % of the adapter's (btfl_002) and 6 % (LOG00037: airmode
 compression and yaw saturation)."""
 
+import functools
 import logging
 
 import numpy as np
@@ -56,7 +57,9 @@ def _load(path):
     return p.headers, {key: v[b[k]:b[k + 1]] for key, v in d.items()}, med * 1e-6
 
 
+@functools.cache
 def _log(name):
+    """(name, headers, fields, dt) of a shipped log, decoded once per process."""
     path = FOLDER / name
     if not path.is_file():
         pytest.skip("needs ../shared/data/betaflight_blackbox")
@@ -309,10 +312,7 @@ def test_the_log_header_version_picks_the_adapter_version():
     with pytest.raises(InputError, match="not a Betaflight"):
         ADAPTER.version_of_log("INAV 7.1.0 (abc) MATEKF405")
     for log_name in sorted(LOGS):
-        path = FOLDER / log_name
-        if not path.is_file():
-            pytest.skip("needs ../shared/data/betaflight_blackbox")
-        headers = _load(path)[0]
+        headers = _log(log_name)[1]
         assert ADAPTER.version_of_log(headers["Firmware revision"]) == "4.2"
 
 

@@ -250,18 +250,28 @@ def test_a_px4_log_is_not_written_as_a_betaflight_file(tmp_path):
     assert err.value.field == "firmware"
 
 
-@pytest.mark.slow
-def test_px4_twin_finds_the_betaflight_plant_and_writes_px4_params_in_range(tmp_path):
+@pytest.fixture(scope="module")
+def twin_tune(tmp_path_factory):
+    """``BF_LOG`` with PX4's limits and its PX4 twin (with the torque setpoint), each tuned
+    from the log: (folder, Betaflight result, PX4 result) in ``folder / "bf"``, ``"px4"``."""
     pytest.importorskip("pyulog")
-    from quadtune.firmware.betaflight import ADAPTER as BETAFLIGHT
-    from quadtune.firmware.px4 import ADAPTER
     from quadtune.flightlog.tune import tune_flight_log
 
-    source = bf_as_px4_limits(tmp_path)
-    bf = tune_flight_log(source, tmp_path / "bf")
-    px4 = tune_flight_log(px4_twin(tmp_path, source=source), tmp_path / "px4")
-    rb = json.loads((tmp_path / "bf" / "report.json").read_text())
-    rp = json.loads((tmp_path / "px4" / "report.json").read_text())
+    folder = tmp_path_factory.mktemp("twin")
+    source = bf_as_px4_limits(folder)
+    bf = tune_flight_log(source, folder / "bf")
+    px4 = tune_flight_log(px4_twin(folder, source=source), folder / "px4")
+    return folder, bf, px4
+
+
+@pytest.mark.slow
+def test_px4_twin_finds_the_betaflight_plant_and_writes_px4_params_in_range(twin_tune):
+    from quadtune.firmware.betaflight import ADAPTER as BETAFLIGHT
+    from quadtune.firmware.px4 import ADAPTER
+
+    folder, bf, px4 = twin_tune
+    rb = json.loads((folder / "bf" / "report.json").read_text())
+    rp = json.loads((folder / "px4" / "report.json").read_text())
     assert rp["firmware"] == "px4@1.15" and rp["log_rate_hz"] == pytest.approx(500, rel=1e-3)
     for axis in AXES:
         fb, fp = rb["rate_fit"]["axes"][axis], rp["rate_fit"]["axes"][axis]
@@ -326,16 +336,15 @@ def test_px4_twin_finds_the_betaflight_plant_and_writes_px4_params_in_range(tmp_
 
 
 @pytest.mark.slow
-def test_without_a_torque_setpoint_the_mix_scales_the_gains(tmp_path):
-    """Motor outputs only: the controller units come from PX4's mix (axis command 1 per unit)."""
-    pytest.importorskip("pyulog")
+def test_without_a_torque_setpoint_the_mix_scales_the_gains(twin_tune, tmp_path):
+    """Motor outputs only: the controller units come from PX4's mix (axis command 1 per unit);
+    the twin with the torque setpoint is the one tuned above (``twin_tune``)."""
     from quadtune.flightlog.tune import tune_flight_log
 
-    source = bf_as_px4_limits(tmp_path)
-    with_torque = tune_flight_log(px4_twin(tmp_path, source=source), tmp_path / "a")
-    ulg = px4_twin(tmp_path, source=source, omit=("vehicle_torque_setpoint",))
+    folder, _, with_torque = twin_tune
+    ulg = px4_twin(tmp_path, source=folder / "bf.csv", omit=("vehicle_torque_setpoint",))
     without = tune_flight_log(ulg, tmp_path / "b")
-    ra = json.loads((tmp_path / "a" / "report.json").read_text())
+    ra = json.loads((folder / "px4" / "report.json").read_text())
     rb = json.loads((tmp_path / "b" / "report.json").read_text())
     for axis in AXES:
         assert rb["axes"][axis]["k_mix"] == 1.0

@@ -129,15 +129,17 @@ def test_largest_safe_payload_against_the_reference_model(ranged):
     fc = FCConfig.from_vehicle(vehicle)
     from quadtune.tuning.problem import Problem
     problem = Problem(spec, [base] * 3, fc, current)
-    # just above the answer the hard model fails on a time-domain check (else the margins
-    # bound it, which the reference below does not see)
+    # the loops bound the payload, not the lift: a step's differential thrust on top of the
+    # heavier hover reaches the motors' headroom (about 0.61 kg) long before the hover thrust
+    # alone does (the lift limit, about 1.77 kg)
+    assert sp.after < sp.lift_limit_kg - 2 * sp.tolerance_kg, (sp.after, sp.lift_limit_kg)
+    # so just above the answer the hard model fails on a time-domain check (not on the margins,
+    # which the reference below does not see)
     above = sp.after + 2 * sp.tolerance_kg
     ev = evaluate(problem.for_plants([scenario_params(vehicle, base, Scenario("p", Payload(above, spec.payload_offset_m)))]),
                   res.after, ["p"])[0]
     failed = {k for k, v in ev.checks.items() if not v}
-    if not failed:
-        pytest.skip("the lift bounds the payload, not the loops")
-    assert failed <= {"no_motor_saturation", "overshoot"}, failed
+    assert failed and failed <= {"no_motor_saturation", "overshoot"}, failed
     assert not holds_payload(problem, vehicle, base, res.after, above, spec.payload_offset_m)
     lo, hi = 0.0, sp.lift_limit_kg
     assert _reference_holds(vehicle, res.after, fc, spec, res.model_options, lo)

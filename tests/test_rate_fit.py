@@ -297,8 +297,9 @@ REAL_LOGS = ["btfl_002.bbl", "LOG00037.BFL"]
 
 
 @pytest.fixture(scope="module")
-def real_fits():
-    """Fits of the real logs (roll and pitch), read from shared/data once per test module."""
+def real_logs():
+    """The real logs' first sessions and their fits (roll and pitch), each log read from
+    shared/data and fitted once per test module: ``get(name) -> (recording, fit)``."""
     cache: dict = {}
 
     def get(name):
@@ -312,7 +313,8 @@ def real_fits():
                 pytest.skip("orangebox is needed for Betaflight blackbox logs")
             from quadtune.data.importers import read_blackbox
 
-            cache[name] = fit_rate_loop(read_blackbox(path)[0], axes=("roll", "pitch"))
+            rec = read_blackbox(path)[0]
+            cache[name] = rec, fit_rate_loop(rec, axes=("roll", "pitch"))
         return cache[name]
 
     return get
@@ -320,8 +322,8 @@ def real_fits():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", REAL_LOGS)
-def test_real_log_beats_zero_order_prediction(real_fits, name):
-    result = real_fits(name)
+def test_real_log_beats_zero_order_prediction(real_logs, name):
+    _, result = real_logs(name)
     print(f"\n{name} ({result.log_rate_hz:.0f} Hz, flying {result.flying_s}, held out from "
           f"{result.split_s:.1f} s, {result.wall_time_s:.1f} s):")
     print(result.to_pandas()[["b", "b_stderr", "tau", "d", "lag", "c", "fit_percent",
@@ -334,8 +336,8 @@ def test_real_log_beats_zero_order_prediction(real_fits, name):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", REAL_LOGS)
-def test_real_log_physics(real_fits, name):
-    result = real_fits(name)
+def test_real_log_physics(real_logs, name):
+    _, result = real_logs(name)
     for axis in ("roll", "pitch"):
         fit = result[axis]
         assert fit.b > 0, f"{axis}: a positive command must accelerate the axis positive"
@@ -345,16 +347,14 @@ def test_real_log_physics(real_fits, name):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", REAL_LOGS)
-def test_real_log_motor_lag_in_physical_range_where_credible(real_fits, name):
+def test_real_log_motor_lag_in_physical_range_where_credible(real_logs, name):
     """Where the model beats both baselines (rate_validate), the motor lag is a motor's: off
     its 1 ms bound, the failure of the model without the disturbance observer (tau on the
     bound, the lag in d). An axis the log does not excite (btfl_002 pitch) is refused instead."""
-    from quadtune.data.importers import read_blackbox
     from quadtune.identify.rate_validate import validate_rate_fit
 
-    result = real_fits(name)
-    verdicts = validate_rate_fit(read_blackbox(shared_data() / "betaflight_blackbox" / name)[0],
-                                 result)
+    rec, result = real_logs(name)
+    verdicts = validate_rate_fit(rec, result)
     credible = [axis for axis in ("roll", "pitch") if verdicts[axis].credible]
     assert credible, f"{name}: no credible axis"
     for axis in credible:

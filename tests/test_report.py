@@ -18,9 +18,8 @@ from quadtune.app.pipeline import tune_recordings
 from quadtune.report.report import REPORT_DIR, write_report
 from quadtune.tuning.tune import TuneSpec
 
-from conftest import ROOT
+from conftest import PAPER_RECORDINGS, ROOT
 
-GEN = ROOT / "datasets" / "generated"
 CHROMIUM = Path("/usr/bin/chromium")
 FIGURES = ("steps", "differences", "thrusts", "bode_nominal", "bode_payload_100_g", "fit")
 DATA_URI = re.compile(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"')
@@ -39,10 +38,12 @@ def _copy_run(src: Path, dst: Path) -> Path:
 
 
 @pytest.fixture(scope="module")
-def run():
+def run(paper_run):
+    """The acceptance case without the DE baseline and the screened start, tuned from
+    ``paper_run``'s fit of the same recordings (conftest)."""
     spec = dataclasses.replace(TuneSpec(), de_baseline=False, multistart=0)
-    return tune_recordings([GEN / "paper_pitch_fig16.csv", GEN / "paper_ident_chirp.csv"],
-                           payload=Payload(0.1, (0.0, 0.0, 0.05)), spec=spec)
+    return tune_recordings(list(PAPER_RECORDINGS), payload=Payload(0.1, (0.0, 0.0, 0.05)),
+                           spec=spec, fit_result=paper_run.fit)
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,6 @@ from quadtune.model import (AXES, OUTPUT_NAMES, ClosedLoop, FCConfig, Gains, Inp
                    Payload)
 from quadtune.app.cli import main
 from quadtune.tuning.margins import hover_loop_margins, margins_from_response
-from quadtune.app.pipeline import tune_recordings
 from quadtune.tuning.tune import TuneSpec, scenario_params, simc_gains, tune
 
 from conftest import ROOT
@@ -22,9 +21,9 @@ PAYLOAD = Payload(0.1, (0.0, 0.0, 0.05))
 
 
 @pytest.fixture(scope="module")
-def run():
-    return tune_recordings([GEN / "paper_pitch_fig16.csv", GEN / "paper_ident_chirp.csv"],
-                           payload=PAYLOAD)
+def run(paper_run):
+    """The fig16 and chirp recordings fitted and tuned for :data:`PAYLOAD` (conftest)."""
+    return paper_run
 
 
 @pytest.mark.slow

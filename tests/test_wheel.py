@@ -3,7 +3,9 @@ venv, run from a folder outside the repository.
 
 The wheel goes into the fresh venv without its dependencies; the venv reads them from the test
 environment's site-packages (a ``.pth`` line after its own), which saves installing ~300 MB
-again, and ``pip check`` confirms the wheel's declared requirements are what that provides.
+again, and ``pip check`` confirms the wheel's declared requirements are what that provides. The
+venv has no pip of its own (ensurepip took 9 s): the test environment's pip installs into it
+and checks it (``pip --python``).
 An import the wheel does not declare is caught by
 ``tests/test_architecture.py::test_every_third_party_import_is_a_declared_dependency``."""
 
@@ -51,16 +53,17 @@ def installed(tmp_path_factory):
           str(src)], root)
     (wheel,) = dist.glob("quadtune-*.whl")
     env_dir = root / "venv"
-    venv.EnvBuilder(with_pip=True).create(env_dir)
+    venv.EnvBuilder(with_pip=False).create(env_dir)   # this pip installs into it (--python)
     python = env_dir / "bin" / "python"
+    pip = [sys.executable, "-m", "pip", "--python", str(python)]
     site = _run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
                 root).stdout.strip()
     # the dependencies from the test environment; its editable quadtune is not on that path
     # (a .pth line adds a folder without running the .pth files inside it)
     (Path(site) / "quadtune_test_dependencies.pth").write_text(
         sysconfig.get_paths()["purelib"] + "\n")
-    _run([str(python), "-m", "pip", "install", "--quiet", "--no-deps", str(wheel)], root)
-    check = _run([str(python), "-m", "pip", "check"], root, check=False)
+    _run([*pip, "install", "--quiet", "--no-deps", str(wheel)], root)
+    check = _run([*pip, "check"], root, check=False)
     problems = [ln for ln in check.stdout.splitlines() if ln.startswith("quadtune ")]
     assert not problems, problems          # every declared requirement is there
     work = root / "lab"
@@ -104,10 +107,13 @@ def test_installed_package_imports_outside_the_repo(installed):
 
 
 def test_stand_tune_from_the_wheel(installed):
+    """The stand path from the wheel: fit, tune, FC files and the report (its templates are
+    package data). Without the DE baseline (6 s), which opens no file the wheel could miss
+    and is checked in the repository (tests/test_tune.py)."""
     python, _, work = installed
     out = work / "stand"
     proc = _run([str(python), "-m", "quadtune", "tune",
-                 str(ROOT / "datasets" / "generated" / "paper_pitch_fig16.csv"),
+                 str(ROOT / "datasets" / "generated" / "paper_pitch_fig16.csv"), "--no-de",
                  "--out", str(out)], work, env=_env(python), check=False)
     assert proc.returncode in (0, 3), proc.stderr[-3000:]
     assert "Traceback" not in proc.stderr
