@@ -196,6 +196,25 @@ def _alarm(_signum, _frame):
     raise _Timeout()
 
 
+@contextlib.contextmanager
+def _deadline(timeout_s: float):
+    """Raise :class:`_Timeout` in the block after ``timeout_s`` seconds [s] of wall time."""
+    old = signal.signal(signal.SIGALRM, _alarm)
+    signal.setitimer(signal.ITIMER_REAL, timeout_s)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
+
+
+def _failure(exc: BaseException, timeout_s: float) -> tuple:
+    """(status, message) of an exception that is not a refusal: a hang or a traceback."""
+    if isinstance(exc, _Timeout):
+        return "hang", f"no answer within {timeout_s:g} s"
+    return "traceback", "".join(traceback.format_exception_only(type(exc), exc)).strip()[:500]
+
+
 def run_case(target: Target, mutation: str, data: bytes, folder: Path, timeout_s: float) -> Outcome:
     """Write the mutant (and its companion) into ``folder`` and read it back."""
     from quadtune.model import QuadtuneError
@@ -214,24 +233,17 @@ def run_case(target: Target, mutation: str, data: bytes, folder: Path, timeout_s
     if target.companion is not None:
         shutil.copyfile(target.companion, where / target.companion.name)
     t0 = time.perf_counter()
-    old = signal.signal(signal.SIGALRM, _alarm)
-    signal.setitimer(signal.ITIMER_REAL, timeout_s)
     try:
-        with open(os.devnull, "w") as quiet, contextlib.redirect_stdout(quiet):   # pyulog prints
+        with _deadline(timeout_s), open(os.devnull, "w") as quiet, \
+                contextlib.redirect_stdout(quiet):   # pyulog prints
             read(target.kind, path)
         status, msg = "loaded", ""
     except QuadtuneError as exc:
         status, msg = "refused", str(exc).splitlines()[0][:300]
     except _Warned as exc:
         status, msg = "warned", str(exc)[:300]
-    except _Timeout:
-        status, msg = "hang", f"no answer within {timeout_s:g} s"
     except Exception as exc:   # noqa: BLE001 - what the fuzzer looks for
-        status = "traceback"
-        msg = "".join(traceback.format_exception_only(type(exc), exc)).strip()[:500]
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, old)
+        status, msg = _failure(exc, timeout_s)
     return Outcome(kind=target.kind, file=target.path.name, mutation=mutation, status=status,
                    message=msg, seconds=time.perf_counter() - t0)
 
@@ -245,10 +257,9 @@ def run_input(case, timeout_s: float) -> Outcome:
     from fuzz_inputs import FlashOnMutant, Started, no_work
 
     t0 = time.perf_counter()
-    old = signal.signal(signal.SIGALRM, _alarm)
-    signal.setitimer(signal.ITIMER_REAL, timeout_s)
     try:
-        with open(os.devnull, "w") as quiet, contextlib.redirect_stdout(quiet), \
+        with _deadline(timeout_s), open(os.devnull, "w") as quiet, \
+                contextlib.redirect_stdout(quiet), \
                 (contextlib.nullcontext() if case.kind == "log_tune" else no_work()):
             case.call()
         status, msg = "accepted", ""
@@ -258,14 +269,8 @@ def run_input(case, timeout_s: float) -> Outcome:
         status, msg = "refused", str(exc).splitlines()[0][:300]
     except FlashOnMutant as exc:
         status, msg = "flash", str(exc)
-    except _Timeout:
-        status, msg = "hang", f"no answer within {timeout_s:g} s"
     except Exception as exc:   # noqa: BLE001 - what the fuzzer looks for
-        status = "traceback"
-        msg = "".join(traceback.format_exception_only(type(exc), exc)).strip()[:500]
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, old)
+        status, msg = _failure(exc, timeout_s)
     if case.impossible and status == "accepted":
         status, msg = "silent", f"an impossible input was accepted: {case.name}"
     return Outcome(kind=case.kind, file=case.name[:120], mutation="catalogue" if case.impossible
