@@ -23,11 +23,18 @@ Measured in one run on the emulator's true vehicle:
   (never matched: null), and quadtune's objective against the best DE ever found. A DE match
   is also checked like quadtune's answer (hard model, margins).
 
+- one proposal per firmware family (issue 23): the default tune (no target firmware: each
+  family's file holds the physical optimum where that firmware can store it, else the proposal
+  re-solved inside its box) against the same tune with ``families=False`` (one tune, every
+  file the optimum's), alternated in one process on the default threads, warm; medians and
+  their ratio (target <= 2), and which families were re-solved at what box cost.
+  ``--families`` runs this part alone.
+
 Timed runs share the machine with whatever else runs: the JSON gives medians of one run.
 
 Prints JSON.
 
-    python benchmarks/tune.py [--repeats N] [--quick] [--de-cap S]
+    python benchmarks/tune.py [--repeats N] [--quick] [--de-cap S] [--families]
 """
 
 from __future__ import annotations
@@ -73,12 +80,46 @@ def cpu_ms(fn, *args, n=20) -> float:
     return best * 1e3
 
 
+def families_cost(repeats: int) -> dict:
+    """The default tune (a proposal per firmware family) against one tune (``families=False``)
+    on the benchmark vehicle and spec, warm, alternated; medians [s] and their ratio."""
+    from quadtune.model import Payload
+    from quadtune.tuning import tune as tm
+
+    vehicle, base, current, fc = benchmark_vehicle()
+    spec = replace(tm.TuneSpec(), de_baseline=False).with_payload(Payload(0.1, (0, 0, 0.05)))
+    cores = tm.default_threads()
+    times = {True: [], False: []}
+    res = None
+    for k in range(repeats + 1):       # the first pair warms the caches
+        for families in (False, True):
+            t0 = time.perf_counter()
+            r = tm.tune(vehicle, base, current, fc, spec, threads=cores, families=families)
+            if k:
+                times[families].append(time.perf_counter() - t0)
+            if families:
+                res = r
+    one, three = statistics.median(times[False]), statistics.median(times[True])
+    return {"threads": cores, "repeats": repeats, "one_tune_median_s": one,
+            "with_families_median_s": three, "ratio": three / one, "target_ratio": 2.0,
+            "families": [dict(f.to_dict(), box_cost=c.box_cost, source=c.source,
+                              flashable_file=c.file.representable and c.checks_hold is not False
+                              and not c.reason, reason=c.reason)
+                         for f, c in zip(res.solver.families, res.firmware)],
+            "families_s": res.solver.families_s}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--quick", action="store_true", help="skip the DE runs to a match")
     ap.add_argument("--de-cap", type=float, default=120.0, help="DE's time cap to a match [s]")
+    ap.add_argument("--families", action="store_true",
+                    help="only the cost of one proposal per firmware family")
     args = ap.parse_args(argv)
+    if args.families:
+        print(json.dumps(families_cost(args.repeats), indent=2))
+        return 0
     os.environ["QUADTUNE_CACHE"] = tempfile.mkdtemp(prefix="quadtune_bench_")
     from scipy.optimize import differential_evolution
 

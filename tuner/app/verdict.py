@@ -84,7 +84,9 @@ def decide(run) -> Decision:
         fmt = check.file.firmware
         info = evidence[fmt]
         why = [] if fmt in allowed else (
-            list(info.problems) + [f"its rounded values fail {f}" for f in info.flown_failing]
+            list(info.problems) + ([f"no gains inside its ranges pass: {info.reason}"]
+                                   if info.reason else [])
+            + [f"its rounded values fail {f}" for f in info.flown_failing]
             or ["the run's verdict is DO NOT FLASH: " + "; ".join(first.reasons[:3])
                 if not first.flash else "the verdict names another firmware's file"])
         files[fmt] = with_verdict(check.file, fmt in allowed, why)
@@ -179,7 +181,9 @@ def firmware_rounding(run) -> dict:
             matches_proposal=not problems, mismatched=[p.parameter for p in file.problems],
             firmware=file.label, target=check.target, problems=problems, rounded=check.rounded,
             flown_checks_hold=check.checks_hold, flown_failing=failing,
-            flown_objective=check.objective)
+            flown_objective=check.objective, source=check.source,
+            box_cost=float(check.box_cost) if math.isfinite(check.box_cost) else None,
+            reason=check.reason)
     return out
 
 
@@ -318,7 +322,10 @@ def file_evidence(firmware: dict) -> FileEvidence:
 
 def _headline(p: ProposalEvidence, files: FileEvidence, model_ok: bool, flash: bool) -> str:
     if flash:
-        names = ", ".join(f"{i.file} ({i.firmware})" for i in files.good)
+        names = ", ".join(f"{i.file} ({i.firmware}" + (
+            f"; its own gains inside its ranges, {i.box_cost:.2f} x the unbounded optimum's "
+            "objective" if i.source == "family box" and i.box_cost is not None else "") + ")"
+            for i in files.good)
         violated = ", ".join(c.replace("_", " ") for c in p.failing_before)
         gain = (f"the proposed gains lower the {p.aggregate} {p.measure} by "
                 f"{100 * (1 - p.ratio):.0f} % (ratio {p.ratio:.3f})" if p.ratio < 1 else
@@ -378,7 +385,9 @@ def _file_reasons_and_caveats(firmware: dict) -> tuple[list, list]:
         where = f"{info.file} ({info.firmware})"
         if info.problems:
             reasons.append(f"DO NOT FLASH {where}: " + "; ".join(info.problems))
-        if info.flown_checks_hold is False:
+        if info.reason:
+            reasons.append(f"DO NOT FLASH {where}: no gains inside its ranges pass: {info.reason}")
+        elif info.flown_checks_hold is False:
             reasons.append(f"DO NOT FLASH {where}: its rounded values fail "
                            + ", ".join(info.flown_failing[:4]))
         if info.matches_proposal and info.largest_rounding_pct > ROUNDING_CAVEAT_PCT:

@@ -252,6 +252,9 @@ class ControllerStructure:
         Whether D changes with stick/gyro activity (Betaflight d_min/d_max).
     shared_roll_pitch : tuple of str
         Gains that roll and pitch share in one parameter (Betaflight's angle gain).
+    shared_d_cutoff : bool
+        One D-term cutoff [Hz] for all axes (PX4 ``IMU_DGYRO_CUTOFF``, Betaflight
+        ``dterm_lpf1_static_hz``); False: one per axis (ArduPilot ``ATC_RAT_*_FLTD``).
     notes : tuple of str
         What else differs from quadtune's model, in words.
     """
@@ -266,6 +269,7 @@ class ControllerStructure:
     yaw_angle_loop: bool = True
     dynamic_d: bool = False
     shared_roll_pitch: tuple = ()
+    shared_d_cutoff: bool = False
     notes: tuple = ()
 
 

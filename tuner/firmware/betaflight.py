@@ -181,6 +181,7 @@ class BetaflightAdapter(FirmwareAdapter):
             output_filters={"roll": (), "pitch": (), "yaw": ()},
             feedforward="setpoint_derivative", integrator_limit_nm=limits,
             yaw_angle_loop=False, dynamic_d=dyn_d, shared_roll_pitch=("angle_p",),
+            shared_d_cutoff=True,
             notes=("yaw I uses 2.5 x ITERM_SCALE (included in the conversion)",
                    f"yaw_lowpass_hz ({params.get('yaw_lowpass_hz', _YAW_LOWPASS_HZ):g} Hz) "
                    "low-passes yaw P only (not modelled)",

@@ -8,6 +8,8 @@
   setting commented out, no save, a name that says so);
 * :func:`physical_gains_of` - the gains the written (rounded) file flies;
 * :func:`physical_bounds` - each gain's representable range in physical units (for NLP bounds);
+* :func:`in_box` - gains moved into what one firmware can store (ranges, shared gains, one D
+  cutoff): the start of a tune inside that firmware's box;
 * :func:`controller_structure`, :func:`normalisation` - what runs, and torque per command;
 * :func:`read_params` - a parameter file of any supported firmware;
 * :func:`write_formats` - one file per firmware family for a set of gains.
@@ -29,7 +31,7 @@ from quadtune.firmware.paramfile import not_flashable_name
 from quadtune.firmware.defaults import BETAFLIGHT_PROFILE, DEFAULT_FIRMWARES
 
 __all__ = ["propose", "with_verdict", "physical_gains_of", "physical_bounds", "controller_structure",
-           "normalisation", "read_params", "write_formats"]
+           "normalisation", "read_params", "write_formats", "in_box"]
 
 
 def normalisation(vehicle, firmware: str, params: dict | None = None,
@@ -187,6 +189,46 @@ def physical_bounds(vehicle, firmware: str, params: dict | None = None,
     """
     adapter, version = parse_firmware(firmware)
     return adapter.ranges(adapter.normalisation(vehicle, version, params, thrust_curve), version)
+
+
+def in_box(vehicle, gains: Gains, firmware: str, thrust_curve=None) -> Gains:
+    """``gains`` moved into what ``firmware`` can store on ``vehicle``: each gain clipped into
+    its representable range (:func:`physical_bounds`), the gains roll and pitch share in one
+    parameter set to their mean, and one D cutoff for every axis where the firmware has one
+    (``ControllerStructure.shared_d_cutoff``: that of the first axis with D, clipped).
+
+    Parameters
+    ----------
+    vehicle : Vehicle or path-like
+        As the FC is configured.
+    gains : Gains
+        Physical gains (see :func:`propose`).
+    firmware : str
+        ``"family@version"``.
+    thrust_curve : ThrustCurve, optional
+        Measured motor curve (the slope at hover sets the ranges in physical units).
+
+    Returns
+    -------
+    Gains
+        Inside the box; a tune in that box starts here (rounding is still the file's check).
+    """
+    vehicle = _required_vehicle(vehicle)
+    bounds = physical_bounds(vehicle, firmware, thrust_curve=thrust_curve)
+    structure = controller_structure(firmware)
+    axes = {}
+    for axis in AXES:
+        box, g = bounds.axis(axis), getattr(gains, axis)
+        axes[axis] = {f: min(max(getattr(g, f), box[f].low), box[f].high) if f in box
+                      else getattr(g, f) for f in ("angle_p", "rate_p", "rate_i", "rate_d",
+                                                   "d_cutoff_hz", "rate_ff")}
+    for f in structure.shared_roll_pitch:
+        axes["roll"][f] = axes["pitch"][f] = 0.5 * (axes["roll"][f] + axes["pitch"][f])
+    if structure.shared_d_cutoff:
+        with_d = [a for a in AXES if axes[a]["rate_d"] > 0] or list(AXES)
+        for a in AXES:
+            axes[a]["d_cutoff_hz"] = axes[with_d[0]]["d_cutoff_hz"]
+    return Gains(*(type(getattr(gains, a))(**axes[a]) for a in AXES))
 
 
 @known_keywords

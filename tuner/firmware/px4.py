@@ -159,7 +159,7 @@ class Px4Adapter(FirmwareAdapter):
                                       parameter="IMU_GYRO_CUTOFF"),),
             d_filters=(FilterStage(kind="pt1", cutoff_hz=dgyro, parameter="IMU_DGYRO_CUTOFF"),),
             output_filters=out, feedforward="rate_setpoint", integrator_limit_nm=limits,
-            yaw_angle_loop=True, dynamic_d=False, notes=notes)
+            yaw_angle_loop=True, dynamic_d=False, shared_d_cutoff=True, notes=notes)
 
     @staticmethod
     def _has_yaw_tq(version) -> bool:

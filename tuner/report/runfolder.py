@@ -134,6 +134,13 @@ class FirmwareRounding:
     written_flashable : bool
         The file was written to be loaded (the verdict is FLASH and names it); False: written
         DO NOT FLASH (settings commented out, no save, ``*.DO_NOT_FLASH.*``).
+    source : str
+        Whose gains the file holds: ``"proposal"`` (``gains.json``'s ``after``) or ``"family
+        box"`` (re-solved inside this firmware's box; ``gains.json``'s ``families``).
+    box_cost : float or None
+        The objective of what the file flies over the unbounded optimum's [1] (None: unknown).
+    reason : str
+        The physical reason no gains inside this firmware's box pass, or "".
     """
 
     format: str
@@ -153,11 +160,15 @@ class FirmwareRounding:
     flown_failing: list = field(default_factory=list)
     flown_objective: float | None = None
     written_flashable: bool = False
+    source: str = "proposal"
+    box_cost: float | None = None
+    reason: str = ""
 
     @property
     def flashable(self) -> bool:
-        """The file holds every value and what it flies passes every check."""
-        return self.matches_proposal and self.flown_checks_hold is not False
+        """The file holds every value and what it flies passes every check (and, for a
+        family's own proposal, some gains in its box pass)."""
+        return self.matches_proposal and self.flown_checks_hold is not False and not self.reason
 
     @property
     def label(self) -> str:

@@ -127,6 +127,13 @@ def build_tables(run: RunData) -> list:
             note += ("; actuator effectiveness [N m per unit command] "
                      + ", ".join(f"{a} {fmt(tau[a])}" for a in AXES))
         fw = info.firmware or info.label
+        if info.source == "family box":
+            note = ("gains re-solved inside the firmware's ranges (after (exact): this family's "
+                    "proposal, gains.json 'families')" + (
+                        f", objective {fmt(info.box_cost)} x the unbounded optimum's"
+                        if info.box_cost is not None else "") + "; " + note)
+        if info.reason:
+            note = f"no gains inside {fw}'s ranges pass: {info.reason}; " + note
         if info.written_flashable:
             note = (f"FLASH for {fw}: every value in the firmware's range"
                     + ("; what the rounded values fly passes every check" if info.rounded else "")

@@ -56,6 +56,17 @@ class FirmwareCheck:
         The spec's target firmware: its structure was simulated and its ranges bounded the NLP.
     error : str
         Why the file's values stand for no valid gains (e.g. a cutoff of 0), or "".
+    source : str
+        Whose gains the file holds: ``"proposal"`` (the run's proposal, the physical optimum
+        without a target firmware) or ``"family box"`` (re-solved inside this firmware's box,
+        :mod:`quadtune.tuning.families`).
+    box_cost : float
+        ``objective`` over the unbounded optimum's [1]: what this firmware's box costs (1: none;
+        nan: no gains in the box pass).
+    reason : str
+        The physical reason no gains inside the firmware's box pass, or "".
+    how : str
+        How a family's gains were found (IPOPT start, re-solves, pull-back), or "".
     """
 
     file: FirmwareFile
@@ -65,6 +76,10 @@ class FirmwareCheck:
     objective: float
     target: bool
     error: str = ""
+    source: str = "proposal"
+    box_cost: float = float("nan")
+    reason: str = ""
+    how: str = ""
 
     @property
     def label(self) -> str:
@@ -90,7 +105,9 @@ class FirmwareCheck:
                               "reason": p.reason} for p in self.file.problems],
                 "rounded": self.rounded, "checks_hold": self.checks_hold,
                 "failing": [{"scenario": s, "check": c} for s, c in self.failing],
-                "objective": self.objective, "flown": self.flown.to_dict(), "error": self.error}
+                "objective": self.objective, "flown": self.flown.to_dict(), "error": self.error,
+                "source": self.source, "proposal": self.file.proposal.to_dict(),
+                "box_cost": self.box_cost, "reason": self.reason, "how": self.how}
 
 
 def thrust_curve_of(vehicle: Vehicle):

@@ -118,6 +118,11 @@ class SolverRecord:
         The largest safe payload's searches [s]; None when not computed.
     payload_rounds_s : list of float
         Wall time of each round of a payload interval's scenarios [s].
+    families : list of FamilyRun
+        Without a target firmware: each family's file, kept from the physical optimum or
+        re-solved inside its box (:mod:`quadtune.tuning.families`).
+    families_s : float
+        Wall time of the families' files [s] (0 with a target firmware).
     """
 
     starts: list
@@ -132,11 +137,14 @@ class SolverRecord:
     wall_time_s: float
     largest_safe_payload_s: float | None = None
     payload_rounds_s: list = field(default_factory=list)
+    families: list = field(default_factory=list)
+    families_s: float = 0.0
 
     def to_dict(self) -> dict:
         """result.json's ``solver``."""
-        d = {k: v for k, v in asdict(self).items() if k != "starts"}
-        return {"starts": [s.to_dict() for s in self.starts], **d}
+        d = {k: v for k, v in asdict(self).items() if k not in ("starts", "families")}
+        return {"starts": [s.to_dict() for s in self.starts],
+                "families": [f.to_dict() for f in self.families], **d}
 
 
 @dataclass(kw_only=True)
@@ -227,9 +235,17 @@ class TuneResult:
         return [r.to_dict() for r in self.results]
 
     def gains_dict(self) -> dict:
-        """``gains.json``: ``{"before": G, "after": G, "loop_rate_hz": ...}``."""
+        """``gains.json``: ``{"before": G, "after": G, "loop_rate_hz": ..., "families": ...}``;
+        ``families``: per firmware file, the gains it holds (``source`` "proposal": ``after``;
+        "family box": re-solved inside that firmware's box), their objective, ``box_cost``
+        (that objective over the unbounded optimum's) and the ``reason`` when none pass."""
+        families = {c.file.firmware: {"firmware": c.label, "source": c.source,
+                                      "gains": c.file.proposal.to_dict(),
+                                      "objective": c.objective, "box_cost": c.box_cost,
+                                      "reason": c.reason} for c in self.firmware}
         return {"before": self.before.to_dict(), "after": self.after.to_dict(),
-                "loop_rate_hz": self.loop_rate_hz, "units": dict(GAIN_UNITS)}
+                "loop_rate_hz": self.loop_rate_hz, "units": dict(GAIN_UNITS),
+                "families": families}
 
     def to_dict(self) -> dict:
         """``result.json``."""

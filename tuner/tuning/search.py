@@ -19,12 +19,12 @@ from quadtune.model import FCConfig, Gains, InputError, PhysicalParams, Vehicle
 from quadtune.tuning.firmware_check import (check_files, gain_limits, snapper,
                                             structure_options, target_firmwares, tied_gains)
 from quadtune.tuning.baselines import baseline_of, differential_evolution_baseline, simc_gains
-from quadtune.tuning.defaults import (IMPROVEMENT_TOL, MS_TIGHTEN, PAYLOAD_ROUNDS, PULL_BACK_STEPS,
-                                      RANDOM_START_RANGE, SAFE_PAYLOAD_TOL_KG, SCREEN,
-                                      START_AGREEMENT_RTOL,
-                                      TIGHTEN_ROUNDS, TIGHTEN_STEP)
-from quadtune.tuning.evaluate import aggregate, evaluate, shortfalls
+from quadtune.tuning.defaults import (PAYLOAD_ROUNDS, RANDOM_START_RANGE, SAFE_PAYLOAD_TOL_KG,
+                                      SCREEN, START_AGREEMENT_RTOL)
+from quadtune.tuning.evaluate import aggregate, evaluate
+from quadtune.tuning.families import family_checks
 from quadtune.tuning.feasible import feasible_point
+from quadtune.tuning.outer_loop import FEASIBILITY_START, pull_back, tighten_rounds
 from quadtune.tuning.payload_range import check_payload_range, holds_payload_range, remember
 from quadtune.tuning.safe_payload import safe_payloads
 from quadtune.tuning.problem import Problem
@@ -32,10 +32,6 @@ from quadtune.tuning.result import ScenarioResult, SolverRecord, StartRecord, Tu
 from quadtune.tuning.spec import TuneSpec, payload_scenario, scenario_params
 
 __all__ = ["tune", "available_cores", "default_threads", "informed_starts_agree"]
-
-_FEASIBILITY = "feasibility search"
-"""The start record of phase one's gains (the constraint violation minimised)."""
-
 
 def available_cores() -> int:
     """Processor cores this process may run on."""
@@ -81,76 +77,9 @@ def informed_starts_agree(stats, rtol: float = START_AGREEMENT_RTOL) -> bool:
             and all(np.isfinite(objs)) and abs(objs[0] - objs[1]) <= rtol * min(map(abs, objs)))
 
 
-def _tighten_rounds(problem: Problem, runs: list, solver_stats: list, names) -> tuple:
-    """Check the best candidate on the hard model and the exact margins; where the smooth
-    model was optimistic, tighten those bounds and solve again from it (up to TIGHTEN_ROUNDS).
-    Appends the re-solves to ``runs``/``solver_stats``; returns (best index, {index: evaluation})."""
-    spec = problem.spec
-    best = int(np.argmin([s.objective_smooth for s in solver_stats]))
-    tighten = {"headroom": 0.0, "overshoot": 0.0, "ms": 1.0}
-    checked = {}  # candidate index -> its evaluation at full step
-    for round_ in range(1, TIGHTEN_ROUNDS + 1):
-        checked[best] = evaluate(problem, problem.gains_of(runs[best]), names)
-        short = shortfalls(spec, checked[best])
-        if all(e.ok for e in checked[best]) or not short.any:
-            break
-        tighten["headroom"] += short.headroom + TIGHTEN_STEP * bool(short.headroom)
-        tighten["overshoot"] += short.overshoot + TIGHTEN_STEP * bool(short.overshoot)
-        tighten["ms"] *= MS_TIGHTEN if short.margins else 1.0
-        problem.tighten(tighten)
-        sol = problem.solve(runs[best])
-        runs.append(sol.v)
-        solver_stats.append(StartRecord(
-            start=solver_stats[best].start, status=sol.status, success=sol.success,
-            iterations=sol.iterations, objective_smooth=problem.aggregate(problem.numeric(sol.v)[0]),
-            threads=problem.parallel, tightened_rounds=round_, tightened=dict(tighten)))
-        best = len(runs) - 1
-    problem.tighten(None)
-    return best, checked
-
-
-def _pull_back(problem: Problem, runs, solver_stats, best, checked, names, obj_before,
-               snap=None, accept=None, anchor=None):
-    """Every candidate, best first, pulled back towards ``anchor`` (the current gains, or the
-    feasible point when they are unsafe) until it passes every check and beats
-    ``obj_before``: (gains, evaluation, how) or (None, None, "").
-
-    ``snap`` (a target firmware's :func:`~quadtune.tuning.firmware_check.snapper`) turns each
-    candidate into the gains its parameter file flies (None: the file cannot hold it); those
-    are what is checked and proposed. ``accept(gains) -> bool`` (optional) is one more check a
-    candidate must pass (the payload interval's)."""
-    spec = problem.spec
-    anchor = problem.v_current if anchor is None else anchor
-    order = np.argsort([s.objective_smooth for s in solver_stats])
-    order = [best] + [k for k in order if k != best]
-    for k in order:
-        for alpha in PULL_BACK_STEPS:
-            g = problem.gains_of(anchor + alpha * (runs[k] - anchor))
-            if snap is not None:
-                g = snap(g)
-                if g is None:
-                    continue
-                ev = evaluate(problem, g, names)
-            else:
-                ev = checked[k] if alpha == 1.0 and k in checked else evaluate(problem, g, names)
-            if (all(e.ok for e in ev) and aggregate(spec, ev) < obj_before * (1 - IMPROVEMENT_TOL)
-                    and (accept is None or accept(g))):
-                rounds = solver_stats[k].tightened_rounds
-                how = ("the feasibility search's gains (the constraint violation minimised)"
-                       if solver_stats[k].start == _FEASIBILITY else
-                       f"IPOPT from the {solver_stats[k].start} start")
-                how = (how
-                       + (f", re-solved {rounds}x with the bounds tightened to the hard-model check"
-                          if rounds else "")
-                       + ("" if alpha == 1.0 else f", pulled back to {alpha:.0%} of its step to "
-                          "meet every constraint"))
-                return g, ev, how
-    return None, None, ""
-
-
 def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig | None = None,
          spec: TuneSpec = TuneSpec(), references=(), threads: int | None = None,
-         safe_payload: bool = True) -> TuneResult:
+         safe_payload: bool = True, families: bool = True) -> TuneResult:
     """Propose PID gains for ``params`` (a fitted vehicle) and the spec's scenarios.
 
     With a payload interval (``spec.payload_mass_kg``) the proposal is checked on the hard
@@ -181,6 +110,11 @@ def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig 
         Find the largest safe payload at ``spec.payload_offset_m`` (at every checked offset of
         its box) for the current and the proposed gains (``TuneResult.largest_safe_payload``;
         a bisection on the hard-model check).
+    families : bool
+        Without a target firmware (``spec.firmware`` None) and with an improvement: each
+        default firmware family's file holds the physical optimum where that firmware can
+        store it and pass, else the proposal re-solved inside its box
+        (:func:`quadtune.tuning.families.family_checks`). False: every file holds the optimum.
 
     Returns
     -------
@@ -218,6 +152,13 @@ def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig 
             added += new  # the worst point of each offset where one fails
         else:
             final = True  # already solved for: the last round accepts only what holds them all
+    if families and spec.firmware is None and result.improved:
+        t0 = time.perf_counter()
+        result.firmware, result.solver.families = family_checks(
+            vehicle, params, current, fc, spec, scenarios, references,
+            threads or default_threads(), result,
+            range_accept=spec.payload_mass_kg is not None)
+        result.solver.families_s = time.perf_counter() - t0
     if spec.de_baseline:  # on the same cores as the IPOPT starts
         result.baselines["differential_evolution"] = differential_evolution_baseline(
             problem, [r.name for r in result.results], result.solver.threads)
@@ -314,11 +255,11 @@ def _tune_scenarios(vehicle, params, current, fc, spec, scenarios, references, t
         return holds_payload_range(problem, vehicle, params, g)
 
     t_tighten = time.perf_counter()
-    best, checked = _tighten_rounds(problem, runs, solver_stats, names)
+    best, checked = tighten_rounds(problem, runs, solver_stats, names)
     t_check = time.perf_counter()
     tighten_s = t_check - t_tighten  # the best candidate's check and any re-solves
     snap, accept = snapper(vehicle, spec.firmware), holds if range_accept else None
-    chosen, chosen_eval, how = _pull_back(problem, runs, solver_stats, best, checked, names,
+    chosen, chosen_eval, how = pull_back(problem, runs, solver_stats, best, checked, names,
                                           obj_before, snap, accept)
     feasibility = None
     if chosen is None and not current_ok:
@@ -328,7 +269,7 @@ def _tune_scenarios(vehicle, params, current, fc, spec, scenarios, references, t
         if feasibility.found:
             runs.append(feasibility.v)
             solver_stats.append(StartRecord(
-                start=_FEASIBILITY, status=feasibility.status, success=True,
+                start=FEASIBILITY_START, status=feasibility.status, success=True,
                 iterations=feasibility.iterations,
                 objective_smooth=problem.aggregate(problem.numeric(feasibility.v)[0]),
                 wall_time_s=feasibility.seconds, threads=problem.parallel))
@@ -336,7 +277,7 @@ def _tune_scenarios(vehicle, params, current, fc, spec, scenarios, references, t
             runs.append(v2)
             solver_stats.append(record)
             checked[len(runs) - 2] = feasibility.evaluations
-            chosen, chosen_eval, how = _pull_back(problem, runs, solver_stats, len(runs) - 1,
+            chosen, chosen_eval, how = pull_back(problem, runs, solver_stats, len(runs) - 1,
                                                   checked, names, np.inf, snap, accept,
                                                   anchor=feasibility.v)
     if chosen is not None and spec.firmware:

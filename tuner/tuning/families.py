@@ -1,0 +1,221 @@
+"""One proposal per firmware family when the run names no firmware.
+
+The physical optimum is tuned unbounded; its file for a family is kept when that firmware can
+hold it (every value in range, no term lost to rounding, the rounded values pass every check).
+Otherwise the same solver runs again inside the family's box, as ``--firmware`` tunes
+(:func:`quadtune.tuning.firmware_check.gain_limits`, ``structure_options``, ``tied_gains``,
+the outer loop of :mod:`quadtune.tuning.outer_loop` with the family's ``snapper``), from the
+physical optimum moved into the box (:func:`quadtune.firmware.propose.in_box`) and with the
+current gains as moved into the box as the anchor of the pull-back. Each family then has its
+own proposal and what its box costs against the unbounded optimum, or the physical reason no
+gains in the box pass.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from quadtune.model import AXES, Gains
+
+from quadtune.firmware.propose import in_box, normalisation, physical_bounds, propose
+from quadtune.tuning.evaluate import aggregate, evaluate
+from quadtune.tuning.firmware_check import (FirmwareCheck, gain_limits, snapper,
+                                            structure_options, thrust_curve_of, tied_gains)
+from quadtune.tuning.outer_loop import pull_back, tighten_rounds
+from quadtune.tuning.payload_range import holds_payload_range
+from quadtune.tuning.problem import Problem
+from quadtune.tuning.result import GAIN_UNITS, StartRecord
+from quadtune.tuning.spec import scenario_params
+
+__all__ = ["FamilyRun", "family_checks", "needs_own_box"]
+
+_START = "physical optimum in the box"
+"""The start record of a family's re-solve."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class FamilyRun:
+    """What the family re-solves cost (``SolverRecord.families``).
+
+    Attributes
+    ----------
+    firmware : str
+        ``"family@version"``.
+    resolved : bool
+        The physical optimum did not fit the box, so the NLP was solved inside it.
+    iterations : int
+        IPOPT iterations of the re-solve (with its tightened re-solves).
+    wall_time_s : float
+        Build, solve, checks and file of this family [s].
+    """
+
+    firmware: str
+    resolved: bool
+    iterations: int
+    wall_time_s: float
+
+    def to_dict(self) -> dict:
+        """JSON-ready."""
+        return {"firmware": self.firmware, "resolved": self.resolved,
+                "iterations": self.iterations, "wall_time_s": self.wall_time_s}
+
+
+def needs_own_box(check: FirmwareCheck) -> bool:
+    """The physical optimum's file ``check`` cannot be flashed for what it holds: a value out
+    of range or lost to rounding, values that stand for no gains, or rounded values that fail
+    a check."""
+    return bool(check.error) or not check.file.representable or check.checks_hold is False
+
+
+def family_checks(vehicle, params, current: Gains, fc, spec, scenarios, references, threads,
+                  optimum, range_accept: bool) -> tuple:
+    """Each default firmware family's file: the physical optimum's where it fits, else the
+    proposal re-solved inside the family's box.
+
+    Parameters
+    ----------
+    vehicle : Vehicle
+        The nominal vehicle (the FC's configuration).
+    params : PhysicalParams
+        The fitted plant without payload.
+    current : Gains
+        The FC's current gains.
+    fc : FCConfig
+    spec : TuneSpec
+        The run's spec (no target firmware).
+    scenarios : list of Scenario
+        The scenarios the optimum was solved for (with the payload rounds' points).
+    references : sequence of Reference
+    threads : int
+        Threads of one evaluation.
+    optimum : TuneResult
+        The physical optimum's tune, ``firmware`` its files per family.
+    range_accept : bool
+        A family's proposal must also hold the payload interval's checks.
+
+    Returns
+    -------
+    (list of FirmwareCheck, list of FamilyRun)
+    """
+    def one(check):
+        t0 = time.perf_counter()
+        if not needs_own_box(check):
+            cost = check.objective / optimum.objective_after
+            return (replace(check, box_cost=float(cost) if np.isfinite(cost) else 1.0),
+                    FamilyRun(firmware=check.label, resolved=False, iterations=0,
+                              wall_time_s=time.perf_counter() - t0))
+        family, iterations = _in_box(vehicle, params, current, fc, spec, scenarios, references,
+                                     parallel, optimum, check.label, range_accept)
+        return family, FamilyRun(firmware=check.label, resolved=True, iterations=iterations,
+                                 wall_time_s=time.perf_counter() - t0)
+
+    # one family at a time, each evaluation on every thread (side by side was slower: 5.1 s
+    # against 3.9 s for three families on 2 cores)
+    parallel = threads
+    done = [one(check) for check in optimum.firmware]
+    return [d[0] for d in done], [d[1] for d in done]
+
+
+def _in_box(vehicle, params, current, fc, spec, scenarios, references, threads, optimum,
+            firmware: str, range_accept: bool) -> tuple:
+    """The tune inside ``firmware``'s box: ``(FirmwareCheck, IPOPT iterations)``."""
+    curve = thrust_curve_of(vehicle)
+    names = [s.name for s in scenarios]
+    start = in_box(vehicle, current, firmware, thrust_curve=curve)
+    problem = Problem(spec, [scenario_params(vehicle, params, s) for s in scenarios], fc, start,
+                      references if spec.reference == "recorded" else (),
+                      limits=gain_limits(vehicle, firmware),
+                      structure=structure_options(firmware, vehicle),
+                      tied_roll_pitch=tied_gains(firmware), parallel=threads)
+    # the current gains as this firmware flies them: what its proposal must beat
+    obj_before = aggregate(spec, evaluate(problem, current, names))
+    v0 = np.clip(problem.v_of(in_box(vehicle, optimum.after, firmware, thrust_curve=curve)),
+                 problem.lo, problem.hi)
+    sol = problem.solve(v0)
+    runs = [sol.v]
+    stats = [StartRecord(start=_START, status=sol.status, success=sol.success,
+                         iterations=sol.iterations,
+                         objective_smooth=problem.aggregate(problem.numeric(sol.v)[0]),
+                         threads=problem.parallel)]
+    snap = snapper(vehicle, firmware)
+    best, checked = tighten_rounds(problem, runs, stats, names, snap)
+    accept = ((lambda g: holds_payload_range(problem, vehicle, params, g)) if range_accept
+              else None)
+    # towards the current gains as the firmware stores them, else towards the optimum's start
+    for anchor in (problem.v_current, v0):
+        chosen, chosen_eval, how = pull_back(problem, runs, stats, best, {}, names, obj_before,
+                                             snap, accept, anchor=anchor)
+        if chosen is not None:
+            break
+    iterations = sum(s.iterations for s in stats)
+    if chosen is not None:
+        objective = aggregate(spec, chosen_eval)
+        cost = objective / optimum.objective_after
+        note = (f"status: tuned inside the {firmware} ranges from the physical optimum ({how}, as "
+                f"{firmware} stores it): objective {objective:.4g}, {cost:.3f} x the unbounded "
+                f"optimum's, {objective / obj_before:.3f} x the current gains'")
+        file = propose(vehicle, chosen, firmware, note=note, thrust_curve=curve, flashable=False)
+        return FirmwareCheck(file=file, flown=chosen, rounded=True, evaluations=chosen_eval,
+                             objective=float(objective), target=False, source="family box",
+                             box_cost=float(cost), how=how), iterations
+    # no gains in the box pass: the file holds the box's best candidate, with the reason
+    candidate = problem.gains_of(runs[best])
+    evaluations = checked.get(best) or evaluate(problem, candidate, names)
+    reason = box_reason(vehicle, firmware, spec.variables, optimum.after, evaluations,
+                        aggregate(spec, evaluations), obj_before)
+    file = propose(vehicle, candidate, firmware, thrust_curve=curve, flashable=False,
+                   note=f"status: no gains inside the {firmware} ranges pass: {reason}")
+    return FirmwareCheck(file=file, flown=candidate, rounded=True, evaluations=evaluations,
+                         objective=float("nan"), target=False, source="family box",
+                         reason=reason), iterations
+
+
+def box_reason(vehicle, firmware: str, variables, optimum: Gains, evaluations,
+               objective: float, objective_before: float) -> str:
+    """Why no gains inside ``firmware``'s box pass, in physical terms: each tuned gain of the
+    unbounded optimum the box cannot hold (with the parameter that limits it and the torque a
+    unit command makes on that axis of this vehicle), and what the box's best gains fail.
+
+    Parameters
+    ----------
+    vehicle : Vehicle
+    firmware : str
+        ``"family@version"``.
+    variables : sequence of str
+        The tuned gain fields.
+    optimum : Gains
+        The unbounded optimum (physical units).
+    evaluations : list of ScenarioEvaluation
+        The hard-model checks of the box's best candidate.
+    objective, objective_before : float
+        The candidate's objective and the current gains' (in this firmware's structure).
+    """
+    curve = thrust_curve_of(vehicle)
+    bounds = physical_bounds(vehicle, firmware, thrust_curve=curve)
+    tau = normalisation(vehicle, firmware, thrust_curve=curve).torque_per_command
+    parts = []
+    for axis in AXES:
+        box = bounds.axis(axis)
+        for f in variables:
+            if f not in box:
+                continue
+            value, r = getattr(getattr(optimum, axis), f), box[f]
+            side = "above the most" if value > r.high else "below the least" if value < r.low else ""
+            if side:
+                unit = GAIN_UNITS.get(f, "")
+                parts.append(f"{axis} needs {f} {value:.4g} {unit}, {side} {r.parameter} holds "
+                             f"({(r.high if value > r.high else r.low):.4g} {unit}; its {axis} "
+                             f"torque per unit command is {tau[axis]:.3g} N m)")
+    failing = [(e.name, k) for e in evaluations for k, ok in e.checks.items() if not ok]
+    if failing:
+        parts.append("the best gains inside the box fail " + ", ".join(
+            f"{k.replace('_', ' ')} in scenario '{s}'" for s, k in failing[:4]))
+    elif not objective < objective_before:
+        parts.append(f"the best gains inside the box do not beat the current gains (objective "
+                     f"{objective:.4g} against {objective_before:.4g})")
+    else:
+        parts.append("the box's gains that pass every check are lost in the file's rounding")
+    return "; ".join(parts)
