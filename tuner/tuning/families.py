@@ -21,6 +21,7 @@ import numpy as np
 from quadtune.model import AXES, Gains
 
 from quadtune.firmware.propose import in_box, normalisation, physical_bounds, propose
+from quadtune.tuning.defaults import FAMILY_SCREEN_RTOL
 from quadtune.tuning.evaluate import aggregate, evaluate
 from quadtune.tuning.firmware_check import (FirmwareCheck, gain_limits, snapper,
                                             structure_options, thrust_curve_of, tied_gains)
@@ -144,10 +145,15 @@ def _in_box(vehicle, params, current, fc, spec, scenarios, references, threads, 
     best, checked = tighten_rounds(problem, runs, stats, names, snap)
     accept = ((lambda g: holds_payload_range(problem, vehicle, params, g)) if range_accept
               else None)
+
+    def screen(g):   # the smooth objective of what the file flies, before the hard model
+        return (problem.aggregate(problem.numeric(problem.v_of(g))[0])
+                < obj_before * (1 + FAMILY_SCREEN_RTOL))
+
     # towards the current gains as the firmware stores them, else towards the optimum's start
     for anchor in (problem.v_current, v0):
         chosen, chosen_eval, how = pull_back(problem, runs, stats, best, {}, names, obj_before,
-                                             snap, accept, anchor=anchor)
+                                             snap, accept, anchor=anchor, screen=screen)
         if chosen is not None:
             break
     iterations = sum(s.iterations for s in stats)

@@ -52,7 +52,7 @@ def tighten_rounds(problem: Problem, runs: list, solver_stats: list, names, snap
 
 
 def pull_back(problem: Problem, runs, solver_stats, best, checked, names, obj_before,
-               snap=None, accept=None, anchor=None):
+               snap=None, accept=None, anchor=None, screen=None):
     """Every candidate, best first, pulled back towards ``anchor`` (the current gains, or the
     feasible point when they are unsafe) until it passes every check and beats
     ``obj_before``: (gains, evaluation, how) or (None, None, "").
@@ -60,7 +60,10 @@ def pull_back(problem: Problem, runs, solver_stats, best, checked, names, obj_be
     ``snap`` (a target firmware's :func:`~quadtune.tuning.firmware_check.snapper`) turns each
     candidate into the gains its parameter file flies (None: the file cannot hold it); those
     are what is checked and proposed. ``accept(gains) -> bool`` (optional) is one more check a
-    candidate must pass (the payload interval's)."""
+    candidate must pass (the payload interval's). ``screen(gains) -> bool`` (optional) is a
+    cheap test before the hard-model check: False skips the candidate (a family's re-solve
+    screens by the smooth objective, which costs one evaluation where the check's margins
+    cost 0.15 s a scenario)."""
     spec = problem.spec
     anchor = problem.v_current if anchor is None else anchor
     order = np.argsort([s.objective_smooth for s in solver_stats])
@@ -70,7 +73,7 @@ def pull_back(problem: Problem, runs, solver_stats, best, checked, names, obj_be
             g = problem.gains_of(anchor + alpha * (runs[k] - anchor))
             if snap is not None:
                 g = snap(g)
-                if g is None:
+                if g is None or (screen is not None and not screen(g)):
                     continue
                 ev = evaluate(problem, g, names)
             else:
