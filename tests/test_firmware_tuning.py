@@ -148,3 +148,40 @@ def test_motor_curve_sets_the_slope_at_hover(tmp_path):
         bad = tmp_path / "bad.toml"
         bad.write_text(text.replace("[motor]\n", "[motor]\nthrust_curve = [[0, 1], [0.5, 0.5], [1, 2]]\n", 1))
         load_vehicle(bad)
+
+
+def test_default_run_gives_each_family_its_own_proposal(racer):
+    """Without --firmware (issue 23): the racer's physical optimum fits no file (angle P above
+    PX4's and ArduPilot's 12 1/s, roll and pitch angle P apart where Betaflight stores one), so
+    each family is re-solved inside its box; the files PX4 and Betaflight then hold are in
+    range, pass every check and beat the current gains, and a file that does not say why."""
+    spec = replace(FAST, scenarios=(FAST.with_payload(Payload(0.05, (0, 0, 0.02))).scenarios))
+    res = _tune(racer, spec)
+    assert res.improved and res.safe
+    by_family = {c.file.firmware: c for c in res.firmware}
+    assert set(by_family) == {"px4", "betaflight", "ardupilot"}
+    unbounded = [propose(racer, res.after, c.label) for c in res.firmware]
+    assert all(not f.representable for f in unbounded)    # the case the issue describes
+    flashable = []
+    for c in res.firmware:
+        assert c.source == "family box"
+        if c.reason:       # no gains in the box pass: the file says why, in physical terms
+            assert "torque per unit command" in c.reason or "fail" in c.reason, c.reason
+            assert any(c.reason in line for line in c.file.header)
+            continue
+        assert c.file.representable and c.checks_hold is True, (c.label, c.file.problems)
+        assert c.objective < res.objective_before and c.box_cost >= 1 - 1e-6
+        for (axis, field), (low, high) in gain_limits(racer, c.label).items():
+            v = getattr(getattr(c.file.proposal, axis), field)
+            assert low * (1 - 1e-6) <= v <= high * (1 + 1e-6), (c.label, axis, field, v)
+        assert np.allclose(physical_gains_of(c.file).to_vector(), c.flown.to_vector())
+        flashable.append(c.file.firmware)
+    # --firmware px4 and betaflight find gains on this vehicle (the slow test above): so does this
+    assert {"px4", "betaflight"} <= set(flashable)
+    # gains.json shows each family's proposal and what its box costs
+    fam = res.gains_dict()["families"]
+    assert fam["px4"]["source"] == "family box" and fam["px4"]["box_cost"] >= 1 - 1e-6
+    # families=False: every file holds the optimum, as before
+    plain = tune(racer, racer.physical_params(), Gains.from_dict(racer.fc["gains"]),
+                 FCConfig.from_vehicle(racer), spec, families=False)
+    assert all(c.source == "proposal" and not c.file.representable for c in plain.firmware)
