@@ -23,7 +23,7 @@ __all__ = [
     "SIMC_ANGLE_SEPARATION", "MARGIN_FREQUENCIES", "BODE_FREQUENCIES", "OMEGA_MIN_RAD_S",
     "NYQUIST_FRACTION", "DISK_MARGIN_STRIDE", "STABLE_TOL", "DEFAULT_FIRMWARES", "FLOWN_RTOL",
     "PAYLOAD_GRID", "PAYLOAD_ROUNDS", "PAYLOAD_OBJECTIVE_RTOL", "SAFE_PAYLOAD_TOL_KG",
-    "SAFE_PAYLOAD_MAX_KG", "STEADY_FROM", "FAMILY_SCREEN_RTOL",
+    "SAFE_PAYLOAD_MAX_KG", "STEADY_FROM", "FAMILY_SCREEN_RTOL", "FAMILY_MAX_ITER",
 ]
 
 # -- the spec's defaults --------------------------------------------------------------------
@@ -56,6 +56,9 @@ constraints, where the hard model's check holds too, not on their edge."""
 FEASIBILITY_MAX_ITER = 300
 """IPOPT iterations of the feasibility search: the elastic problem of the racer from unsafe
 gains converges in 60-90; its own budget, as a spec's max_iter may be set low for speed."""
+FAMILY_MAX_ITER = 25        # IPOPT iterations of a family's re-solve from the physical optimum: on the
+                            # racer and paper_x the files' gains and box costs are those of 150
+                            # iterations within 0.1 % (PX4 on the racer: 1.790 against 1.788)
 FAMILY_SCREEN_RTOL = 0.02   # a family's candidate is checked on the hard model only when its smooth
                             # objective is within 2 % of beating the current gains' (the smooth and
                             # hard objectives agree within 0.02 %: CASADI-NOTES)

@@ -21,7 +21,7 @@ import numpy as np
 from quadtune.model import AXES, Gains
 
 from quadtune.firmware.propose import in_box, normalisation, physical_bounds, propose
-from quadtune.tuning.defaults import FAMILY_SCREEN_RTOL
+from quadtune.tuning.defaults import FAMILY_MAX_ITER, FAMILY_SCREEN_RTOL
 from quadtune.tuning.evaluate import aggregate, evaluate
 from quadtune.tuning.firmware_check import (FirmwareCheck, gain_limits, snapper,
                                             structure_options, thrust_curve_of, tied_gains)
@@ -35,6 +35,9 @@ __all__ = ["FamilyRun", "family_checks", "needs_own_box"]
 
 _START = "physical optimum in the box"
 """The start record of a family's re-solve."""
+
+_INFEASIBLE = "Infeasible_Problem_Detected"
+"""IPOPT's status when no point of the box meets the constraints (ArduPilot's box on paper_x)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -126,13 +129,15 @@ def _in_box(vehicle, params, current, fc, spec, scenarios, references, threads, 
     curve = thrust_curve_of(vehicle)
     names = [s.name for s in scenarios]
     start = in_box(vehicle, current, firmware, thrust_curve=curve)
-    problem = Problem(spec, [scenario_params(vehicle, params, s) for s in scenarios], fc, start,
+    problem = Problem(replace(spec, max_iter=min(spec.max_iter, FAMILY_MAX_ITER)),
+                      [scenario_params(vehicle, params, s) for s in scenarios], fc, start,
                       references if spec.reference == "recorded" else (),
                       limits=gain_limits(vehicle, firmware),
                       structure=structure_options(firmware, vehicle),
                       tied_roll_pitch=tied_gains(firmware), parallel=threads)
-    # the current gains as this firmware flies them: what its proposal must beat
-    obj_before = aggregate(spec, evaluate(problem, current, names))
+    # the current gains as this firmware stores and flies them: what its proposal must beat
+    # (the smooth objective: within 0.02 % of the hard model's, without the margins' 0.3 s)
+    obj_before = problem.aggregate(problem.numeric(problem.v_current)[0])
     v0 = np.clip(problem.v_of(in_box(vehicle, optimum.after, firmware, thrust_curve=curve)),
                  problem.lo, problem.hi)
     sol = problem.solve(v0)
@@ -142,7 +147,11 @@ def _in_box(vehicle, params, current, fc, spec, scenarios, references, threads, 
                          objective_smooth=problem.aggregate(problem.numeric(sol.v)[0]),
                          threads=problem.parallel)]
     snap = snapper(vehicle, firmware)
-    best, checked = tighten_rounds(problem, runs, stats, names, snap)
+    if sol.status == _INFEASIBLE:   # no re-solve with tighter bounds can help: check the end
+        g = problem.gains_of(sol.v)
+        best, checked = 0, {0: evaluate(problem, snap(g) or g, names)}
+    else:
+        best, checked = tighten_rounds(problem, runs, stats, names, snap)
     accept = ((lambda g: holds_payload_range(problem, vehicle, params, g)) if range_accept
               else None)
 
@@ -150,10 +159,12 @@ def _in_box(vehicle, params, current, fc, spec, scenarios, references, threads, 
         return (problem.aggregate(problem.numeric(problem.v_of(g))[0])
                 < obj_before * (1 + FAMILY_SCREEN_RTOL))
 
-    # towards the current gains as the firmware stores them, else towards the optimum's start
-    for anchor in (problem.v_current, v0):
-        chosen, chosen_eval, how = pull_back(problem, runs, stats, best, {}, names, obj_before,
-                                             snap, accept, anchor=anchor, screen=screen)
+    # towards the current gains as the firmware stores them, else (when IPOPT found a solution
+    # in the box) towards the optimum's start
+    for anchor in (problem.v_current, v0) if stats[best].success else (problem.v_current,):
+        chosen, chosen_eval, how = pull_back(problem, runs, stats, best, checked, names,
+                                             obj_before, snap, accept, anchor=anchor,
+                                             screen=screen, snapped_checked=True)
         if chosen is not None:
             break
     iterations = sum(s.iterations for s in stats)

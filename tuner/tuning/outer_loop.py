@@ -52,7 +52,7 @@ def tighten_rounds(problem: Problem, runs: list, solver_stats: list, names, snap
 
 
 def pull_back(problem: Problem, runs, solver_stats, best, checked, names, obj_before,
-               snap=None, accept=None, anchor=None, screen=None):
+               snap=None, accept=None, anchor=None, screen=None, snapped_checked=False):
     """Every candidate, best first, pulled back towards ``anchor`` (the current gains, or the
     feasible point when they are unsafe) until it passes every check and beats
     ``obj_before``: (gains, evaluation, how) or (None, None, "").
@@ -63,7 +63,8 @@ def pull_back(problem: Problem, runs, solver_stats, best, checked, names, obj_be
     candidate must pass (the payload interval's). ``screen(gains) -> bool`` (optional) is a
     cheap test before the hard-model check: False skips the candidate (a family's re-solve
     screens by the smooth objective, which costs one evaluation where the check's margins
-    cost 0.15 s a scenario)."""
+    cost 0.15 s a scenario). ``snapped_checked``: ``checked`` holds the checks of the snapped
+    candidates (:func:`tighten_rounds` with ``snap``), reused at the full step."""
     spec = problem.spec
     anchor = problem.v_current if anchor is None else anchor
     order = np.argsort([s.objective_smooth for s in solver_stats])
@@ -75,7 +76,8 @@ def pull_back(problem: Problem, runs, solver_stats, best, checked, names, obj_be
                 g = snap(g)
                 if g is None or (screen is not None and not screen(g)):
                     continue
-                ev = evaluate(problem, g, names)
+                ev = (checked[k] if snapped_checked and alpha == 1.0 and k in checked
+                      else evaluate(problem, g, names))
             else:
                 ev = checked[k] if alpha == 1.0 and k in checked else evaluate(problem, g, names)
             if (all(e.ok for e in ev) and aggregate(spec, ev) < obj_before * (1 - IMPROVEMENT_TOL)
