@@ -323,8 +323,11 @@ def file_evidence(firmware: dict) -> FileEvidence:
 def _headline(p: ProposalEvidence, files: FileEvidence, model_ok: bool, flash: bool) -> str:
     if flash:
         names = ", ".join(f"{i.file} ({i.firmware}" + (
-            f"; its own gains inside its ranges, {i.box_cost:.2f} x the unbounded optimum's "
-            "objective" if i.source == "family box" and i.box_cost is not None else "") + ")"
+            f"; its own gains inside its ranges: {p.measure} {i.box_cost * p.ratio:.2f} x the "
+            f"current gains', {i.box_cost:.2f} x the unbounded optimum's"
+            + (", safe where the current gains as it stores them are not"
+               if i.box_cost * p.ratio >= 1 else "")
+            if i.source == "family box" and i.box_cost is not None else "") + ")"
             for i in files.good)
         violated = ", ".join(c.replace("_", " ") for c in p.failing_before)
         gain = (f"the proposed gains lower the {p.aggregate} {p.measure} by "

@@ -17,7 +17,12 @@ FLTT, the error at FLTE, its derivative at FLTD (first-order each, 0 = off);
 ``libraries/AC_AttitudeControl/AC_AttitudeControl_Multi.cpp`` and ``AC_AttitudeControl.cpp``
 ``var_info`` (Copter 4.5 stored version). ArduPilot does not clamp on ``param set``; the ranges are
 the ground station's. quadtune writes FLTT = 0 and FLTE = 0 (no target or error filter, as its
-model), FLTD = the D cutoff.
+model), FLTD = the D cutoff. Types: every parameter written is an ``AP_Float`` (``AC_PID.h``
+``_kp _ki _kd _kff _kimax _filt_T_hz _filt_E_hz _filt_D_hz``, ``AC_P.h`` ``_kp``,
+``AP_MotorsMulticopter.h`` ``_thrust_curve_expo``). File: ``NAME,VALUE`` lines, loaded by
+Mission Planner and by MAVProxy's ``param load`` (``MAVProxy/modules/lib/mavparm.py``
+``MAVParmDict.load``: ``#`` lines skipped, commas as spaces, exactly two words a line);
+``tests/test_ground_station_files.py``.
 """
 
 from __future__ import annotations

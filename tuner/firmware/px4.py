@@ -21,6 +21,11 @@ imu_gyro_parameters.c``. The D input is the gyro after ``IMU_GYRO_CUTOFF`` (2nd-
 differentiated and low-passed first-order at ``IMU_DGYRO_CUTOFF``. v1.16+ low-passes the yaw
 torque at ``MC_YAW_TQ_CUTOFF`` (default 2 Hz): quadtune writes 0 (off), as its model has none.
 Motor thrust model: ``src/lib/mixer_module/functions/FunctionMotors.hpp`` (``THR_MDL_FAC``).
+File: QGroundControl's ``.params`` (``src/FactSystem/ParameterManager.cc``
+``readParametersFromStream``, commit e7680e08: tab-separated ``Vehicle-Id Component-Id Name
+Value Type``, ``#`` lines skipped), ``Type`` the ``MAV_PARAM_TYPE`` of the parameter's
+declaration: every parameter written here is ``PARAM_DEFINE_FLOAT`` in the files above (9,
+REAL32; an ``int`` spec would be written 6, INT32). ``tests/test_ground_station_files.py``.
 """
 
 from __future__ import annotations
