@@ -85,8 +85,8 @@ def decide(run) -> Decision:
         info = evidence[fmt]
         why = [] if fmt in allowed else (
             list(info.problems) + ([f"no gains inside its ranges pass: {info.reason}"]
-                                   if info.reason else [])
-            + [f"its rounded values fail {f}" for f in info.flown_failing]
+                                   if info.reason else
+                                   [f"its rounded values fail {f}" for f in info.flown_failing])
             or ["the run's verdict is DO NOT FLASH: " + "; ".join(first.reasons[:3])
                 if not first.flash else "the verdict names another firmware's file"])
         files[fmt] = with_verdict(check.file, fmt in allowed, why)

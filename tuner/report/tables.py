@@ -132,14 +132,14 @@ def build_tables(run: RunData) -> list:
                     "proposal, gains.json 'families')" + (
                         f", objective {fmt(info.box_cost)} x the unbounded optimum's"
                         if info.box_cost is not None else "") + "; " + note)
-        if info.reason:
-            note = f"no gains inside {fw}'s ranges pass: {info.reason}; " + note
         if info.written_flashable:
             note = (f"FLASH for {fw}: every value in the firmware's range"
                     + ("; what the rounded values fly passes every check" if info.rounded else "")
                     + ". " + note)
         else:
-            why = (list(info.problems) + [f"the rounded values fail {f}" for f in info.flown_failing]
+            why = (list(info.problems) + ([f"no gains inside its ranges pass: {info.reason}"]
+                                          if info.reason else
+                                          [f"the rounded values fail {f}" for f in info.flown_failing])
                    or ["the run's verdict is DO NOT FLASH (see its reasons)"])
             note = (f"DO NOT FLASH for {fw} (written with every setting commented out, no "
                     "save): " + "; ".join(why) + ". " + note)
