@@ -185,3 +185,29 @@ def test_default_run_gives_each_family_its_own_proposal(racer):
     plain = tune(racer, racer.physical_params(), Gains.from_dict(racer.fc["gains"]),
                  FCConfig.from_vehicle(racer), spec, families=False)
     assert all(c.source == "proposal" and not c.file.representable for c in plain.firmware)
+
+
+@pytest.mark.parametrize("firmware", ["px4@1.16", "betaflight@4.5", "ardupilot@4.5"])
+def test_in_box_moves_gains_into_what_the_firmware_stores(racer, firmware):
+    """The start of a family's re-solve: every gain in its range, shared gains equal, one D
+    cutoff where the firmware has one; then the file holds it (rounding aside)."""
+    from quadtune.firmware.propose import controller_structure, in_box, physical_bounds
+
+    g = Gains.from_dict(racer.fc["gains"])
+    wild = (g.replace_axis("roll", angle_p=30.0, d_cutoff_hz=250.0)
+             .replace_axis("pitch", angle_p=7.0, d_cutoff_hz=80.0)
+             .replace_axis("yaw", rate_p=5.0, d_cutoff_hz=300.0))
+    assert not propose(racer, wild, firmware).representable
+    boxed = in_box(racer, wild, firmware)
+    bounds = physical_bounds(racer, firmware)
+    for axis in ("roll", "pitch", "yaw"):
+        for field, r in bounds.axis(axis).items():
+            v = getattr(getattr(boxed, axis), field)
+            assert r.low - 1e-12 <= v <= r.high + 1e-12, (axis, field, v)
+    structure = controller_structure(firmware)
+    for field in structure.shared_roll_pitch:
+        assert getattr(boxed.roll, field) == getattr(boxed.pitch, field)
+    cutoffs = {getattr(boxed, a).d_cutoff_hz for a in ("roll", "pitch", "yaw")}
+    if structure.shared_d_cutoff:      # PX4 IMU_DGYRO_CUTOFF, Betaflight dterm_lpf1_static_hz
+        assert len(cutoffs) == 1, cutoffs
+    assert propose(racer, boxed, firmware).representable, propose(racer, boxed, firmware).problems
