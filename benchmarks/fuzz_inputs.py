@@ -385,6 +385,9 @@ def library_catalogue() -> list:
         ("plan(bogus=1)", lambda: qt.plan(str(VEHICLE), 10, bogus=1)),
         ("check(42)", lambda: qt.check(42)), ("check(vehicle=3)", lambda: qt.check(rec, vehicle=3)),
         ("check(free=['nope'])", lambda: qt.check(rec, free=["nope"])),
+        ("check(fixed=path)", lambda: qt.check(rec, fixed=rec)),
+        ("plan(fixed={'ixx': nan})", lambda: qt.plan(str(VEHICLE), 10, fixed={"ixx": math.nan})),
+        ("plan(fixed=free)", lambda: qt.plan(str(VEHICLE), 10, fixed={"iyy": 0.01})),
     ]
 
 

@@ -24,7 +24,7 @@ from quadtune.identify import design_defaults as DD
 from quadtune.identify.defaults import DEFAULT_FREE, VALIDATION_FRACTION
 from quadtune.identify.design import Stand, StandLimits
 from quadtune.identify.library import candidates
-from quadtune.identify.fit import check_free
+from quadtune.identify.fit import check_fixed, check_free
 from quadtune.identify.identifiability import Prediction, inseparable, predict
 from quadtune.identify.information import Information, run_information
 from quadtune.identify.parameters import stand_runs, with_fixed
@@ -192,7 +192,7 @@ def check(recordings, *, vehicle=None, free=DEFAULT_FREE, fixed: dict | None = N
     CheckResult
     """
     names = check_free(free)
-    fixed = dict(fixed or {})
+    fixed = check_fixed(fixed, names)
     runs = [with_fixed(r, fixed) for r in stand_runs(recordings, vehicle)]
     every = analysis_names(names, fixed)
     noises = [stand_noise(r.recording) for r in runs]

@@ -45,7 +45,7 @@ from quadtune.identify.summary import identifiability_warning, rms, summarise
 from quadtune.stand.run import StandRun
 
 __all__ = ["FREE_PARAMETERS", "DEFAULT_FREE", "CLOSED_LOOP_SE_FACTOR", "CORRELATION_WARNING",
-           "EXCITATION_SPAN_DEG", "FitResult", "fit", "check_free", "start_theta",
+           "EXCITATION_SPAN_DEG", "FitResult", "fit", "check_fixed", "check_free", "start_theta",
            "correlation_warnings", "fit_outputs", "FitData", "ClosedLoopProblem",
            "closed_loop_data"]
 
@@ -258,7 +258,7 @@ def fit(recordings, vehicle=None, free=DEFAULT_FREE, *, mode: str = "closed_loop
     """
     if mode not in ("closed_loop", "open_loop"):
         raise InputError(f"expected mode 'closed_loop' or 'open_loop', got '{mode}'", field="mode")
-    check_free(free)
+    check_fixed(fixed, check_free(free))
     if mode == "open_loop":
         from quadtune.identify.open_loop import fit_open_loop
 
@@ -273,7 +273,7 @@ def fit(recordings, vehicle=None, free=DEFAULT_FREE, *, mode: str = "closed_loop
                          f"got {validation_fraction}", field="validation_fraction")
     names = check_free(free)
     t_start = time.perf_counter()
-    fixed = _check_fixed(fixed, names)
+    fixed = check_fixed(fixed, names)
     runs = [with_fixed(run, fixed)
             for run in stand_runs(recordings, vehicle, rotational=rotational)]
     check_samples(runs)
@@ -408,8 +408,15 @@ def check_free(free) -> list:
     return names
 
 
-def _check_fixed(fixed, names) -> dict:
-    """``fixed`` as a dict of finite floats [SI], none of them also free."""
+def check_fixed(fixed, names) -> dict:
+    """``fixed`` as a dict of finite floats [SI], each a parameter the fit knows, none of them
+    also free (``names``).
+
+    Raises
+    ------
+    InputError
+        Not a dict, an unknown or free name, a value that is not a finite number.
+    """
     if fixed is None:
         return {}
     if not isinstance(fixed, dict):

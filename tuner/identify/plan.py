@@ -30,7 +30,7 @@ from quadtune.identify import design_defaults as DD
 from quadtune.identify.defaults import DEFAULT_FREE, FREE_PARAMETERS, VALIDATION_FRACTION
 from quadtune.identify.design import AXES, Stand, StandLimits, d_optimal, sequence
 from quadtune.identify.library import candidates
-from quadtune.identify.fit import check_free
+from quadtune.identify.fit import check_fixed, check_free
 from quadtune.identify.identifiability import Prediction, inseparable, predict
 from quadtune.identify.information import Information, run_information
 from quadtune.stand.noise import StandNoise
@@ -353,7 +353,7 @@ def plan(vehicle: Vehicle, duration_s: float, *, free=DEFAULT_FREE, fixed: dict 
     """
     check_plan_duration(duration_s)
     names = check_free(free)
-    fixed = dict(fixed or {})
+    fixed = check_fixed(fixed, names)
     every = analysis_names(names, fixed)
     stand = Stand(vehicle, like=like, noise=noise, fixed={**(values or {}), **fixed})
     dt = stand.dt
