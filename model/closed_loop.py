@@ -16,8 +16,9 @@ import numpy as np
 from . import dynamics as dyn
 from .c_rollout import NumpyFunction, loop_rollout
 from .controller import (CONTROLLER_STATES, D_TERMS, FC_NAMES, GAIN_NAMES, YAW_TORQUE_STATE,
-                         FCConfig, Gains, fc_update)
+                         FCConfig, Gains, fc_update, filter_state_names)
 from .errors import InputError
+from .filters import check_chain
 from .params import N_MOTORS, PARAM_NAMES, PhysicalParams
 
 __all__ = ["ModelOptions", "ClosedLoop", "Plant", "OUTPUT_NAMES", "SETPOINT_NAMES"]
@@ -65,6 +66,13 @@ class ModelOptions:
     yaw_torque_cutoff_hz : float
         First-order low-pass of the FC's yaw torque output [Hz] (PX4 ``MC_YAW_TQ_CUTOFF``);
         0 (the default) for none. A structure, like the loop rate: it adds a controller state.
+    gyro_filters : tuple of stages
+        The firmware's gyro filter chain ``(kind, cutoff_hz[, q])`` (:mod:`model.filters`) on
+        the rates P, I and D see; empty (the default): none. A structure: each stage adds
+        controller states, its cutoff is a constant of the built model.
+    d_filters : tuple of stages
+        Further stages on the D path (after the gyro chain), besides the gains' own PT1 at
+        ``d_cutoff_hz``; empty (the default): none.
     """
 
     rotational: str = "paper"
@@ -77,8 +85,12 @@ class ModelOptions:
     thrust_filter: str = "none"
     d_term: str = "measurement"
     yaw_torque_cutoff_hz: float = 0.0
+    gyro_filters: tuple = ()
+    d_filters: tuple = ()
 
     def __post_init__(self):
+        object.__setattr__(self, "gyro_filters", check_chain(self.gyro_filters, "gyro_filters"))
+        object.__setattr__(self, "d_filters", check_chain(self.d_filters, "d_filters"))
         if self.rotational not in dyn.ROTATIONAL_FORMS:
             raise InputError(f"expected one of {dyn.ROTATIONAL_FORMS}, got {self.rotational!r}",
                              field="rotational")
@@ -229,7 +241,8 @@ class ClosedLoop:
                             + tuple(f"buf_{k}_{i}" for k in range(1, nd + 1) for i in range(1, 5))
                             + tuple(f"tema{j}_{i}" for j in range(1, nf // 4 + 1) for i in range(1, 5))
                             + CONTROLLER_STATES
-                            + ((YAW_TORQUE_STATE,) if o.yaw_torque_cutoff_hz > 0 else ()))
+                            + ((YAW_TORQUE_STATE,) if o.yaw_torque_cutoff_hz > 0 else ())
+                            + filter_state_names(o.gyro_filters, o.d_filters, o.dt))
         self.step = self._build(with_delta=False)
         self._rollouts = {}
         self._loop_break = None
@@ -286,7 +299,8 @@ class ClosedLoop:
         xc_next, thrust_sp, rate_sp, torque = fc_update(
             xc, xp[6:9], xp[9:12], sp, gains, fc, o.dt, o.width,
             torque_offset=delta if with_delta else None, d_term=o.d_term,
-            yaw_torque_cutoff_hz=o.yaw_torque_cutoff_hz, reciprocal=reciprocal)
+            yaw_torque_cutoff_hz=o.yaw_torque_cutoff_hz, reciprocal=reciprocal,
+            gyro_filters=o.gyro_filters, d_filters=o.d_filters)
         t_min_fc, t_max_fc = fc[16], fc[17]
         if reciprocal is None:
             cmd = (thrust_sp - t_min_fc) / (t_max_fc - t_min_fc)

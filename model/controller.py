@@ -26,9 +26,10 @@ import numpy as np
 
 from .dynamics import clip, smooth_max, smooth_min
 from .errors import InputError
+from .filters import apply_sections, chain_sections, n_section_states
 
 __all__ = ["AxisGains", "Gains", "FCConfig", "GAIN_NAMES", "AXES", "CONTROLLER_STATES",
-           "D_TERMS", "FC_NAMES", "YAW_TORQUE_STATE", "fc_update", "mix"]
+           "D_TERMS", "FC_NAMES", "YAW_TORQUE_STATE", "fc_update", "mix", "filter_state_names"]
 
 AXES = ("roll", "pitch", "yaw")
 _AXIS_FIELDS = ("angle_p", "rate_p", "rate_i", "rate_d", "d_cutoff_hz", "rate_ff")
@@ -315,6 +316,34 @@ def mix(mixer, throttle, torque, t_min, t_max, smooth_width=None, reciprocal=Non
     return clip(d + m0 * collective, t_min, t_max, smooth_width)
 
 
+def filter_state_names(gyro_filters=(), d_filters=(), dt: float = 0.002) -> tuple:
+    """Names of the controller's filter states [rad/s]: per axis the gyro chain's, then the D
+    chain's sections (:func:`model.filters.chain_sections` at ``dt`` [s])."""
+    out = []
+    for tag, chain in (("gyro", gyro_filters), ("dflt", d_filters)):
+        n = n_section_states(chain_sections(chain, dt))
+        out += [f"{tag}{k}_{a}" for a in ("p", "q", "r") for k in range(1, n + 1)]
+    return tuple(out)
+
+
+def _filtered_rates(xf, rates, dt, gyro_filters, d_filters):
+    """``(rates P and I see, rates D sees, next filter states)``: each axis through the gyro
+    chain, then the D chain (states ordered as :func:`filter_state_names`)."""
+    g_secs, d_secs = chain_sections(gyro_filters, dt), chain_sections(d_filters, dt)
+    ng, nd = n_section_states(g_secs), n_section_states(d_secs)
+    if not ng + nd:
+        return rates, rates, ca.SX(0, 1)
+    seen, d_seen, g_next, d_next = [], [], [], []
+    for i in range(3):
+        y, sg = apply_sections(g_secs, [xf[i * ng + k] for k in range(ng)], rates[i])
+        yd, sd = apply_sections(d_secs, [xf[3 * ng + i * nd + k] for k in range(nd)], y)
+        seen.append(y)
+        d_seen.append(yd)
+        g_next += sg
+        d_next += sd
+    return ca.vertcat(*seen), ca.vertcat(*d_seen), ca.vertcat(*(g_next + d_next))
+
+
 D_TERMS = ("measurement", "error")
 """Where the rate D term acts: on the measured rate (PX4, Betaflight) or on the rate error
 (ArduPilot's ``AC_PID``)."""
@@ -325,14 +354,14 @@ YAW_TORQUE_STATE = "lpf_torque_yaw"
 
 def fc_update(state, angles, rates, setpoint, gains, fc, dt, smooth_width=None,
               torque_offset=None, d_term="measurement", yaw_torque_cutoff_hz=0.0,
-              reciprocal=None):
+              reciprocal=None, gyro_filters=(), d_filters=()):
     """One FC period of the cascaded loop (symbolic).
 
     Parameters
     ----------
-    state : 6- or 7-vector
+    state : vector
         :data:`CONTROLLER_STATES`, then :data:`YAW_TORQUE_STATE` when
-        ``yaw_torque_cutoff_hz > 0``.
+        ``yaw_torque_cutoff_hz > 0``, then the filter states (:func:`filter_state_names`).
     angles : 3-vector
         Measured roll, pitch, yaw [rad].
     rates : 3-vector
@@ -359,6 +388,11 @@ def fc_update(state, angles, rates, setpoint, gains, fc, dt, smooth_width=None,
         the output); 0 for none.
     reciprocal : callable, optional
         Passed to :func:`mix`.
+    gyro_filters : tuple of stages
+        The firmware's gyro chain ``(kind, cutoff_hz[, q])`` (:mod:`model.filters`) on the
+        measured rates that P, I and D see (not the angles: those come from the estimator).
+    d_filters : tuple of stages
+        Stages on the D path after the gyro chain, besides the gains' own PT1 at ``d_cutoff_hz``.
 
     Returns
     -------
@@ -380,9 +414,11 @@ def fc_update(state, angles, rates, setpoint, gains, fc, dt, smooth_width=None,
     if d_term not in D_TERMS:
         raise InputError(f"expected one of {D_TERMS}, got {d_term!r}", field="d_term")
     integ, lpf = state[:3], state[3:6]
+    n_fixed = 7 if yaw_torque_cutoff_hz > 0 else 6
+    rates, d_rates, filt_next = _filtered_rates(state[n_fixed:], rates, dt, gyro_filters, d_filters)
     omega = 2 * ca.pi * f_c * dt
     alpha = omega / (omega + 1)
-    d_input = rates if d_term == "measurement" else rates - rate_sp
+    d_input = d_rates if d_term == "measurement" else d_rates - rate_sp
     lpf_next = lpf + alpha * (d_input - lpf)
     d_rate = (lpf_next - lpf) * (1.0 / dt)
     rate_err = rate_sp - rates
@@ -394,6 +430,7 @@ def fc_update(state, angles, rates, setpoint, gains, fc, dt, smooth_width=None,
         yaw = state[6] + (w_y / (w_y + 1)) * (torque[2] - state[6])
         torque = ca.vertcat(torque[0], torque[1], yaw)
         state_next = ca.vertcat(state_next, yaw)
+    state_next = ca.vertcat(state_next, filt_next)
     applied = torque if torque_offset is None else torque + torque_offset
     thrust_sp = mix(mixer, setpoint[3], applied, t_min, t_max, smooth_width, reciprocal)
     return state_next, thrust_sp, rate_sp, torque
