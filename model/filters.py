@@ -22,8 +22,8 @@ period ``dt``, run in the controller state (transposed direct form II, one state
   runs it as that PT1 (Betaflight's dynamic notch at its lowest centre, PX4's static notches).
 
 The firmware runs its gyro filters at the gyro rate (1-8 kHz), the model at its loop rate. A
-stage the model's rate cannot hold (cutoff above ``MAX_CUTOFF_FRACTION`` of the model's sample
-rate) runs as the PT1 with the same low-frequency delay (biquad ``sqrt(2) / w_c``, PT-n
+second-order stage the model's rate cannot hold (cutoff above ``MAX_CUTOFF_FRACTION`` of the
+model's sample rate) runs as the PT1 with the same low-frequency delay (biquad ``sqrt(2) / w_c``, PT-n
 ``n / w_n``): at a crossover far below the cutoff the two differ by a fraction of a degree
 (tests/test_filters.py measures it against the firmwares' formulas at their own rates).
 """
@@ -42,9 +42,11 @@ __all__ = ["STAGE_KINDS", "MAX_CUTOFF_FRACTION", "check_chain", "sections", "cha
 STAGE_KINDS = ("pt1", "pt2", "pt3", "biquad", "butterworth2", "notch")
 """Stage kinds of a filter chain."""
 
-MAX_CUTOFF_FRACTION = 0.25
-"""Largest cutoff [share of the model's sample rate] a stage runs at in its own form: above it a
-biquad's prewarping nears Nyquist, and the equal-delay PT1 stands in."""
+MAX_CUTOFF_FRACTION = 0.1
+"""Largest cutoff [share of the model's sample rate] a second-order stage runs at in its own form:
+above it the bilinear transform at the model's rate bends the low-frequency phase (a 100 Hz
+biquad at 500 Hz lags 2.1 deg at 3 Hz where the firmware's at 8 kHz lags 2.4), and the
+equal-delay PT1 (2.4 deg) stands in."""
 
 
 def check_chain(chain, field: str) -> tuple:

@@ -1,45 +1,196 @@
-"""Filter stages (quadtune.analysis.filters) against scipy.signal and Betaflight's notch Q."""
-
-from __future__ import annotations
+"""The firmware's filters in the loop: the phase each default filter costs at the crossover, as the
+model runs it, against the firmware's own formula run at the firmware's own rate (written out
+here sample by sample), and the margins of the loop with the filters against python-control
+margins of an independent transfer-function build of that loop, per firmware."""
 
 import math
 
+import control
 import numpy as np
 import pytest
-from scipy.signal import freqs
 
-from quadtune.analysis.filters import chain_response, notch_q, phase_delay_s, stage_response
-
-
-def test_notch_agrees_with_scipy_and_removes_its_centre():
-    f = np.array([5.0, 50.0, 120.0, 150.0, 400.0])
-    w0, q = 2 * math.pi * 150.0, 3.5
-    _, ref = freqs([1.0, 0.0, w0 * w0], [1.0, w0 / q, w0 * w0], worN=2 * math.pi * f)
-    got = stage_response("notch", 150.0, f, q)
-    assert np.allclose(got, ref, rtol=1e-12)
-    assert abs(got[3]) < 1e-12                       # the centre is removed
-    assert abs(got[0]) == pytest.approx(1.0, abs=1e-3)
+from quadtune.model import AXES, FCConfig, Gains, ModelOptions
+from quadtune.model.filters import phase_at
+from quadtune.tuning.firmware_check import structure_options
+from quadtune.tuning.margins import hover_loop_margins
+from quadtune.tuning.sensitivity import torque_effectiveness
 
 
-def test_notch_q_follows_betaflight():
-    # betaflight/betaflight 4.2 src/main/common/filter.c, filterGetNotchQ: f0 f1 / (f0^2 - f1^2);
-    # btfl_002.bbl's header: gyro_notch_hz = [115, 162], gyro_notch_cutoff = [105, 152]
-    assert notch_q(115.0, 105.0) == pytest.approx(115 * 105 / (115 ** 2 - 105 ** 2))
-    q = notch_q(115.0, 105.0)
-    # the -3 dB points of that notch are the cutoff and f0^2 / f1
-    for edge in (105.0, 115.0 ** 2 / 105.0):
-        assert abs(stage_response("notch", 115.0, [edge], q)[0]) == pytest.approx(
-            1 / math.sqrt(2), rel=1e-9)
-    with pytest.raises(ValueError, match="cutoff"):
-        notch_q(100.0, 120.0)
+# -- the firmwares' formulas, written out (not the package's code) -----------------------------
+
+def _lowpass2p(fc, fs):
+    """PX4 / ArduPilot ``LowPassFilter2p::set_cutoff_frequency`` (``ohm = tan(pi fc / fs)``),
+    as ``(b, a)`` of its direct-form-II update."""
+    ohm = math.tan(math.pi * fc / fs)
+    c = 1 + 2 * math.cos(math.pi / 4) * ohm + ohm * ohm
+    b0 = ohm * ohm / c
+    return [b0, 2 * b0, b0], [1.0, 2 * (ohm * ohm - 1) / c, (1 - 2 * math.cos(math.pi / 4) * ohm + ohm * ohm) / c]
 
 
-def test_chain_mixes_two_and_three_element_stages():
-    stages = [("pt1", 200.0), ("notch", 150.0, 2.0)]
-    f = np.array([10.0, 80.0])
-    expected = stage_response("pt1", 200.0, f) * stage_response("notch", 150.0, f, 2.0)
-    assert np.allclose(chain_response(stages, f), expected)
-    # a PT1's low-frequency delay is 1 / (2 pi fc); a notch below its centre adds a little
-    assert phase_delay_s([("pt1", 200.0)], 1.0) == pytest.approx(1 / (2 * math.pi * 200.0),
-                                                                 rel=1e-3)
-    assert phase_delay_s(stages, 10.0) > phase_delay_s(stages[:1], 10.0)
+def _bf_biquad_lpf(fc, fs):
+    """Betaflight ``biquadFilterInitLPF`` (``filter.c``: the cookbook low-pass, Q = 1/sqrt(2))."""
+    w = 2 * math.pi * fc / fs
+    sn, cs = math.sin(w), math.cos(w)
+    alpha = sn / (2 / math.sqrt(2))
+    a0 = 1 + alpha
+    return [(1 - cs) / 2 / a0, (1 - cs) / a0, (1 - cs) / 2 / a0], [1.0, -2 * cs / a0, (1 - alpha) / a0]
+
+
+def _bf_notch(f0, q, fs):
+    """Betaflight ``biquadFilterInit`` with ``FILTER_NOTCH`` (the cookbook notch)."""
+    w = 2 * math.pi * f0 / fs
+    sn, cs = math.sin(w), math.cos(w)
+    alpha = sn / (2 * q)
+    a0 = 1 + alpha
+    return [1 / a0, -2 * cs / a0, 1 / a0], [1.0, -2 * cs / a0, (1 - alpha) / a0]
+
+
+def _run(x, stage, fs):
+    """``x`` through one stage sample by sample, as the firmware runs it at ``fs`` [Hz]."""
+    kind, fc = stage[0], stage[1]
+    y = np.empty_like(x)
+    if kind == "pt1":   # pt1FilterGain / AlphaFilter / calc_lowpass_alpha_dt
+        k = (1 / fs) / (1 / fs + 1 / (2 * math.pi * fc))
+        s = 0.0
+        for n, v in enumerate(x):
+            s += k * (v - s)
+            y[n] = s
+        return y
+    b, a = {"px4": _lowpass2p, "ardupilot": _lowpass2p, "betaflight": _bf_biquad_lpf}[kind[1]](fc, fs) \
+        if kind[0] == "biquad" else _bf_notch(fc, stage[2], fs)
+    d1 = d2 = 0.0
+    for n, v in enumerate(x):   # direct form II, as LowPassFilter2p::apply
+        d0 = v - d1 * a[1] - d2 * a[2]
+        y[n] = d0 * b[0] + d1 * b[1] + d2 * b[2]
+        d2, d1 = d1, d0
+    return y
+
+
+def _measured_phase(stage, f_hz, fs):
+    """Phase [deg] of a sine at ``f_hz`` after the stage: a lock-in over whole periods after the
+    start-up transient."""
+    n_per = int(round(fs / f_hz))
+    t = np.arange(40 * n_per) / fs
+    y = _run(np.sin(2 * math.pi * f_hz * t), stage, fs)[20 * n_per:]
+    tt = t[20 * n_per:]
+    i, q = np.mean(y * np.sin(2 * math.pi * f_hz * tt)), np.mean(y * np.cos(2 * math.pi * f_hz * tt))
+    return math.degrees(math.atan2(q, i))
+
+
+# Default filters, firmware, the rate the firmware runs them at [Hz], the model's stage.
+# PX4 IMU_GYRO_CUTOFF 40 Hz (LowPassFilter2p at the gyro rate, 1 kHz here), IMU_DGYRO_CUTOFF 20 Hz
+# (AlphaFilter, v1.15+); ArduPilot INS_GYRO_FILTER 20 Hz (LowPassFilter2p at the backend rate,
+# 1 kHz), ATC_RAT_*_FLTD 20 Hz (PT1 at the 400 Hz loop); Betaflight 4.5 gyro_lpf1 250 Hz and
+# gyro_lpf2 500 Hz PT1 at 8 kHz, three dynamic notches at 100 Hz with Q 3, D-term lpf1 75 Hz
+# and lpf2 150 Hz PT1.
+DEFAULTS = [
+    ("px4 IMU_GYRO_CUTOFF", (("biquad", "px4"), 40.0), 1000.0, ("biquad", 40.0)),
+    ("px4 IMU_DGYRO_CUTOFF", ("pt1", 20.0), 1000.0, ("pt1", 20.0)),
+    ("ardupilot INS_GYRO_FILTER", (("biquad", "ardupilot"), 20.0), 1000.0, ("biquad", 20.0)),
+    ("ardupilot ATC_RAT_RLL_FLTD", ("pt1", 20.0), 400.0, ("pt1", 20.0)),
+    ("betaflight gyro_lpf1", ("pt1", 250.0), 8000.0, ("pt1", 250.0)),
+    ("betaflight gyro_lpf2", ("pt1", 500.0), 8000.0, ("pt1", 500.0)),
+    ("betaflight dyn_notch", (("notch", "betaflight"), 100.0, 3.0), 8000.0, ("notch", 100.0, 3.0)),
+    ("betaflight dterm_lpf1", ("pt1", 75.0), 8000.0, ("pt1", 75.0)),
+    ("betaflight dterm_lpf2", ("pt1", 150.0), 8000.0, ("pt1", 150.0)),
+    ("betaflight biquad 100 Hz", (("biquad", "betaflight"), 100.0), 8000.0, ("biquad", 100.0)),
+]
+
+
+@pytest.mark.parametrize("name, firmware_stage, fs, model_stage", DEFAULTS, ids=[d[0] for d in DEFAULTS])
+@pytest.mark.parametrize("model_hz", [500.0, 1000.0])
+def test_phase_at_the_crossover_matches_the_firmware_formula(name, firmware_stage, fs, model_stage,
+                                                             model_hz):
+    """At 3, 5 and 10 Hz the stage as the model runs it (at the model's loop rate) lags as the
+    firmware's own formula at the firmware's rate, within 0.3 deg (5 % for the larger lags)."""
+    for f in (3.0, 5.0, 10.0):
+        measured = _measured_phase(firmware_stage, f, fs)
+        model = phase_at((model_stage,), f, 1.0 / model_hz)
+        assert measured < 0 and model < 0          # a lag
+        assert model == pytest.approx(measured, abs=max(0.3, 0.05 * abs(measured))), (name, f)
+
+
+def test_the_issue_s_headline_lags():
+    """A 20-40 Hz second-order filter costs 6-43 deg at a 3-10 Hz crossover; ArduPilot's 20 Hz
+    default about 20 deg at 5 Hz (measured on LowPassFilter2p)."""
+    ap = _measured_phase((("biquad", "ardupilot"), 20.0), 5.0, 1000.0)
+    assert -22 < ap < -19
+    lags = [-_measured_phase((("biquad", "px4"), fc), f, 1000.0) for fc in (20, 40) for f in (3, 10)]
+    assert 5 < min(lags) and max(lags) < 45
+
+
+# -- margins of the loop with the filters, against an independent python-control build -------
+
+def _filter_tf(stages, dt):
+    """The firmware's filters at the model's rate as python-control transfer functions (the
+    formulas above; a notch as the PT1 at Q f0 the model runs)."""
+    out = control.tf([1.0], [1.0], dt)
+    for st in stages:
+        kind, fc = st[0], st[1]
+        if kind in ("biquad", "butterworth2"):
+            b, a = _lowpass2p(fc, 1 / dt)
+            out = out * control.tf(b, a, dt)
+            continue
+        cut = st[2] * fc if kind == "notch" else fc
+        k = dt / (dt + 1 / (2 * math.pi * cut))
+        out = out * control.tf([k, 0.0], [1.0, k - 1.0], dt)
+    return out
+
+
+def _independent_loop(p, g, fc, axis, gyro_stages, delay_steps):
+    """``L(z)`` of one axis at hover opened at the plant input, built from transfer functions:
+    motor lag (exact for the held command) behind the whole-step delay, torque to rate and rate
+    to angle by the trapezoid (the model's RK4 step on this linear plant to ~1e-4), the gyro
+    through the filters, angle P, rate PI (integrator updated after the output), D on the
+    PT1-filtered measured rate."""
+    dt = fc.dt
+    i = AXES.index(axis)
+    ax = getattr(g, axis)
+    a = math.exp(-dt / p.tau_motor)
+    ss = control.ss    # products of state spaces: no polynomial products to lose precision in
+    motor = ss(control.tf([1 - a], [1.0, -a], dt)) * ss(control.tf([1.0], [1.0] + [0.0] * delay_steps, dt))
+    trap = ss(control.tf([dt / 2, dt / 2], [1.0, -1.0], dt))
+    inertia = p.inertia[i, i]
+    p_rate = torque_effectiveness(p, fc)[i] / inertia * trap * motor
+    p_angle = trap * p_rate
+    gyro = ss(_filter_tf(gyro_stages, dt)) * p_rate
+    pi = ss(control.tf([ax.rate_p, ax.rate_i * dt - ax.rate_p], [1.0, -1.0], dt))
+    alpha = (2 * math.pi * ax.d_cutoff_hz * dt) / (2 * math.pi * ax.d_cutoff_hz * dt + 1)
+    d = ss(control.tf([ax.rate_d * alpha / dt, -ax.rate_d * alpha / dt], [1.0, alpha - 1.0], dt))
+    torque = pi * (-ax.angle_p * p_angle - gyro) + ax.rate_ff * (-ax.angle_p * p_angle) - d * gyro
+    return -torque
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+@pytest.mark.parametrize("firmware", ["px4@1.16", "ardupilot@4.5", "betaflight@4.5", "betaflight@4.2"])
+def test_margins_with_the_firmware_filters_match_python_control(paper_vehicle, firmware):
+    """Per firmware, the verdict's margins (the model's linearisation with the firmware's
+    default filters) are python-control's margins of the independent build within 0.5 deg and
+    1 %; the filters cost phase margin roughly by their lag at the crossover."""
+    steps = 2
+    fc = FCConfig.from_vehicle(paper_vehicle)
+    p = paper_vehicle.physical_params().with_values(delay=steps * fc.dt, tau_motor=0.035)
+    g = Gains.from_dict(paper_vehicle.fc["gains"])
+    so = structure_options(firmware, paper_vehicle)
+    so["d_term"] = "measurement"        # the independent build differentiates the measurement
+    opts = ModelOptions(loop_rate_hz=fc.loop_rate_hz, translation=False, delay_steps=steps, **so)
+    bare = hover_loop_margins(p, g, fc, ModelOptions(loop_rate_hz=fc.loop_rate_hz,
+                                                     translation=False, delay_steps=steps))
+    with_filters = hover_loop_margins(p, g, fc, opts)
+    for axis in ("pitch", "yaw"):
+        lt = _independent_loop(p, g, fc, axis, so["gyro_filters"], steps)
+        # python-control's frequency response on a fine grid; the loops are conditionally
+        # stable, the margin is read at the main (highest) gain crossover
+        w = np.logspace(0, math.log10(0.95 * math.pi / fc.dt), 6000)
+        resp = control.frequency_response(lt, w)
+        mag, lv = np.ravel(resp.magnitude), np.ravel(resp.complex)
+        k = np.nonzero((mag[:-1] >= 1) & (mag[1:] < 1))[0][-1]
+        wgc, pm = w[k], 180.0 - abs(math.degrees(np.angle(lv[k])))
+        m = with_filters[axis]
+        assert m.phase_margin_deg == pytest.approx(pm, abs=0.5)
+        assert m.crossover_hz == pytest.approx(wgc / (2 * math.pi), rel=0.01)
+        assert m.stable
+        lag = -phase_at(so["gyro_filters"], m.crossover_hz, fc.dt)
+        loss = bare[axis].phase_margin_deg - m.phase_margin_deg
+        assert loss > 0
+        assert loss == pytest.approx(lag, abs=0.3 + 0.25 * lag)

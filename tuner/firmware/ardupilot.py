@@ -17,7 +17,10 @@ FLTT, the error at FLTE, its derivative at FLTD (first-order each, 0 = off);
 ``libraries/AC_AttitudeControl/AC_AttitudeControl_Multi.cpp`` and ``AC_AttitudeControl.cpp``
 ``var_info`` (Copter 4.5 stored version). ArduPilot does not clamp on ``param set``; the ranges are
 the ground station's. quadtune writes FLTT = 0 and FLTE = 0 (no target or error filter, as its
-model), FLTD = the D cutoff.
+model), FLTD = the D cutoff, and ``INS_GYRO_FILTER`` as the model assumed it (the gyro's
+second-order low-pass, ``libraries/Filter/LowPassFilter2p.cpp``: the vehicle's ``[fc.params]``
+or Copter's 20 Hz default, ``AP_InertialSensor.cpp`` ``DEFAULT_GYRO_FILTER``). FLTD's default is
+20 Hz on roll and pitch (``AC_ATC_MULTI_RATE_RP_FILT_HZ``, ``AC_AttitudeControl_Multi.h``).
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ from quadtune.model import AXES, AxisGains, Gains
 
 from quadtune.firmware.base import (
     ControllerStructure, Entry, FilterStage, FirmwareAdapter, GainRange, Normalisation,
-    ParamSpec, PhysicalBounds, integrator_limits, register)
+    ParamSpec, PhysicalBounds, filter_entries, firmware_params, integrator_limits, register)
 from quadtune.firmware.paramfile import read_key_value_file, render_lines
 from quadtune.firmware.thrust import hover_thrust_per_motor, linear_span
 
@@ -49,6 +52,11 @@ _RANGES["pitch"] = _RANGES["roll"]
 _STEP = {"P": 0.005, "I": 0.01, "D": 0.001, "FF": 0.001, "IMAX": 0.01,
          "FLTT": 1.0, "FLTE": 1.0, "FLTD": 1.0}
 _ANGLE_RANGE = (3.0, 12.0)          # ATC_ANG_*_P (AC_AttitudeControl.cpp)
+# INS_GYRO_FILTER: LowPassFilter2p on every gyro sample, DEFAULT_GYRO_FILTER 20 Hz for Copter
+# (libraries/AP_InertialSensor/AP_InertialSensor.cpp); an integer, @Range 0 127 in the stored
+# var_info (the range every 4.x accepts)
+_GYRO_FILTER_HZ = 20.0
+_GYRO_FILTER_RANGE = (0.0, 127.0)
 _ANGLE_YAW_MAX_OLD = 6.0            # ATC_ANG_YAW_P upper limit before 4.5
 # NAME,VALUE (Mission Planner), NAME VALUE (MAVProxy), or QGC's 'sys comp NAME VALUE type'
 _LINE = re.compile(r"^(?:\d+\s+\d+\s+)?([A-Za-z_]\w*)\s*(?:,|\s)\s*([-+0-9.eEinfa]+)"
@@ -92,6 +100,14 @@ class ArduPilotAdapter(FirmwareAdapter):
                              command="normalised axis command (set_roll/pitch/yaw) 1.0",
                              source="normalise_rpy_factors on the vehicle geometry")
 
+    @staticmethod
+    def gyro_stages(version, params=None) -> tuple:
+        """The gyro chain: ``INS_GYRO_FILTER``'s second-order Butterworth
+        (``libraries/Filter/LowPassFilter2p.cpp``), the parameter's value or 20 Hz. The
+        harmonic notch (``INS_HNTCH_ENABLE``, off by default) is not modelled."""
+        cutoff = float((params or {}).get("INS_GYRO_FILTER", _GYRO_FILTER_HZ))
+        return (FilterStage(kind="butterworth2", cutoff_hz=cutoff, parameter="INS_GYRO_FILTER"),)
+
     def structure(self, version, params=None, norm=None):
         params = params or {}
         d_filters, out = (), {}
@@ -103,17 +119,17 @@ class ArduPilotAdapter(FirmwareAdapter):
                          FilterStage(kind="pt1", cutoff_hz=flte,
                                      parameter=f"ATC_RAT_{c}_FLTE (error: P, I, D)"))
             d_filters += (FilterStage(kind="pt1", cutoff_hz=params.get(f"ATC_RAT_{c}_FLTD", 0.0),
-                                      parameter=f"ATC_RAT_{c}_FLTD"),)
+                                      parameter=f"ATC_RAT_{c}_FLTD", gain_field="d_cutoff_hz"),)
         limits = tuple(params.get(f"ATC_RAT_{_CODE[a]}_IMAX", 0.5)
                        * (norm.torque_per_command[a] if norm else 1.0) for a in AXES)
         return ControllerStructure(
-            firmware=f"ardupilot@{version}", d_on="error", gyro_filters=(),
+            firmware=f"ardupilot@{version}", d_on="error",
+            gyro_filters=self.gyro_stages(version, params),
             d_filters=d_filters, output_filters=out, feedforward="rate_setpoint",
             integrator_limit_nm=limits, yaw_angle_loop=True, dynamic_d=False,
             notes=("D acts on the error: a setpoint step kicks D (quadtune models D on the "
                    "measurement; equal for disturbances)",
                    "the FLTT/FLTE stages listed per axis filter the target and the error",
-                   "INS_GYRO_FILTER low-passes the gyro before the loop (not modelled)",
                    "SMAX (slew limit) and PDMX (4.5+) can lower P and D; 0 = off",
                    "battery voltage compensation keeps the thrust slope at full-battery value"))
 
@@ -143,6 +159,11 @@ class ArduPilotAdapter(FirmwareAdapter):
                              per_unit=1.0, physical_exact=g.d_cutoff_hz))
             out.append(Entry(spec=s["ANG"], exact=g.angle_p, axis=axis, term="angle_p",
                              per_unit=1.0, physical_exact=g.angle_p))
+        # the gyro low-pass the model assumed (the vehicle's [fc.params] or the default)
+        out += filter_entries([(ParamSpec(name="INS_GYRO_FILTER", kind="int",
+                                          minimum=_GYRO_FILTER_RANGE[0],
+                                          maximum=_GYRO_FILTER_RANGE[1], step=1, unit="Hz"),
+                                _GYRO_FILTER_HZ)], firmware_params(vehicle))
         return out
 
     def thrust_entry(self, curve) -> Entry:

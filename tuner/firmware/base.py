@@ -39,6 +39,7 @@ __all__ = ["ParamSpec", "ParamRow", "Problem", "Entry", "Normalisation", "Filter
            "FirmwareAdapter", "register", "log_conventions", "parse_firmware", "known_firmwares",
            "rows_from_entries", "rounded_values", "unique_cutoff",
            "shared_cutoff_problems", "integrator_limits", "DEFAULT_I_LIMIT_NM",
+           "firmware_params", "filter_entries",
            "DEG_PER_RAD"]
 
 DEG_PER_RAD = 180.0 / math.pi
@@ -216,14 +217,36 @@ class Normalisation:
 
 @dataclass(frozen=True, kw_only=True)
 class FilterStage:
-    """A low-pass stage: ``kind`` (``"pt1"``, ``"pt2"``, ``"pt3"``, ``"biquad"``,
-    ``"butterworth2"``), ``cutoff_hz`` (0 = off), optional dynamic range ``[min, max]`` [Hz],
-    and the parameter that sets it."""
+    """A filter stage in the rate loop.
+
+    Attributes
+    ----------
+    kind : str
+        ``"pt1"``, ``"pt2"``, ``"pt3"``, ``"biquad"``, ``"butterworth2"`` or ``"notch"``.
+    cutoff_hz : float
+        Cutoff (a notch's centre) [Hz]; 0 = off. A dynamic stage gives the value it takes at
+        hover (its lower end).
+    parameter : str
+        The firmware parameter(s) that set it.
+    dynamic_hz : tuple or None
+        ``(min, max)`` [Hz] of a dynamic stage.
+    q : float or None
+        A notch's quality factor (centre / bandwidth).
+    gain_field : str or None
+        The :class:`~quadtune.model.AxisGains` field that carries the cutoff (``"d_cutoff_hz"``
+        for the D-term PT1 quadtune tunes), None for a stage the model takes as structure.
+    """
 
     kind: str
     cutoff_hz: float
     parameter: str
     dynamic_hz: tuple | None = None
+    q: float | None = None
+    gain_field: str | None = None
+
+    def model_stage(self) -> tuple:
+        """``(kind, cutoff_hz[, q])`` for :attr:`quadtune.model.ModelOptions.gyro_filters`."""
+        return (self.kind, float(self.cutoff_hz)) + ((float(self.q),) if self.kind == "notch" else ())
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -560,6 +583,31 @@ def shared_cutoff_problems(gains: Gains, parameter: str) -> list:
                         range="one value", reason="the firmware has one D-term cutoff for all "
                                                   "axes; the proposal asks for several")]
     return []
+
+
+def firmware_params(vehicle) -> dict:
+    """The firmware parameters the vehicle file gives in ``[fc.params]`` (the firmware's own
+    names and units, e.g. ``IMU_GYRO_CUTOFF = 60.0``), or ``{}``."""
+    if vehicle is None:
+        return {}
+    raw = getattr(vehicle, "fc", {}).get("params", {})
+    if not isinstance(raw, dict):
+        raise InputError(f"expected a table of firmware parameters, got {raw!r}",
+                         path=getattr(vehicle, "path", None), field="fc.params")
+    out = {}
+    for k, v in raw.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise InputError(f"expected a finite number, got {v!r}",
+                             path=getattr(vehicle, "path", None), field=f"fc.params.{k}")
+        out[str(k)] = float(v)
+    return out
+
+
+def filter_entries(stages, given: dict) -> list:
+    """:class:`Entry` rows that pin the firmware's gyro filters the model assumed: for each
+    ``(ParamSpec, assumed value)`` of ``stages``, the vehicle's ``[fc.params]`` value when it
+    gives one (``given``), else the assumed default."""
+    return [Entry(spec=spec, exact=given.get(spec.name, value)) for spec, value in stages]
 
 
 DEFAULT_I_LIMIT_NM = (0.3, 0.3, 0.15)

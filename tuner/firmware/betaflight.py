@@ -31,7 +31,9 @@ Written so that the loaded profile is the linear controller quadtune tuned:
 ``simplified_pids_mode = OFF`` and ``simplified_dterm_filter = OFF`` (else the sliders recompute
 the gains), dynamic D off (``d_min_* = 0`` / ``d_max_* = 0``), D-term ``lpf1`` PT1 static at the
 cutoff with ``dterm_lpf1_dyn_min_hz = 0`` (else the dynamic LPF ignores the static value),
-``dterm_lpf2_static_hz = 0``, ``f_* = 0``, ``thrust_linear = 0``.
+``dterm_lpf2_static_hz = 0``, ``f_* = 0``, ``thrust_linear = 0``; the gyro low-passes the model
+assumed (:meth:`BetaflightAdapter.gyro_stages`) static PT1 (``gyro_lpf1_dyn_min_hz = 0``,
+``simplified_gyro_filter = OFF`` from 4.3).
 """
 
 from __future__ import annotations
@@ -47,8 +49,8 @@ from quadtune.data.revision import firmware_version
 from quadtune.firmware.log_conventions import FlownGains, LogConventions
 from quadtune.firmware.base import (
     DEG_PER_RAD, ControllerStructure, Entry, FilterStage, FirmwareAdapter, GainRange,
-    Normalisation, ParamSpec, PhysicalBounds, Problem, register, shared_cutoff_problems,
-    unique_cutoff)
+    Normalisation, ParamSpec, PhysicalBounds, Problem, firmware_params, register,
+    shared_cutoff_problems, unique_cutoff)
 from quadtune.firmware.paramfile import enabled_line, read_parameter_text, render_lines
 from quadtune.firmware.thrust import hover_thrust_per_motor, linear_span
 
@@ -80,7 +82,21 @@ _NAMES_42 = {           # 4.2 CLI name -> the 4.3+ name this module reads intern
     "dterm_lowpass_type": "dterm_lpf1_type", "dterm_lowpass_hz": "dterm_lpf1_static_hz",
     "dyn_lpf_dterm_min_hz": "dterm_lpf1_dyn_min_hz",
     "dyn_lpf_dterm_max_hz": "dterm_lpf1_dyn_max_hz", "dterm_lowpass2_hz": "dterm_lpf2_static_hz",
-    "dterm_lowpass2_type": "dterm_lpf2_type"}
+    "dterm_lowpass2_type": "dterm_lpf2_type",
+    "gyro_lowpass_type": "gyro_lpf1_type", "gyro_lowpass_hz": "gyro_lpf1_static_hz",
+    "dyn_lpf_gyro_min_hz": "gyro_lpf1_dyn_min_hz", "dyn_lpf_gyro_max_hz": "gyro_lpf1_dyn_max_hz",
+    "gyro_lowpass2_type": "gyro_lpf2_type", "gyro_lowpass2_hz": "gyro_lpf2_static_hz"}
+# gyro filter defaults (betaflight-configurator getFilterDefaults, the firmware's own table by
+# MSP API version; sensors/gyro.h GYRO_LPF1_DYN_MIN_HZ_DEFAULT 250, _MAX 500, GYRO_LPF2_HZ_DEFAULT
+# 500 in 4.3+): lpf1 PT1 dynamic (hover: its minimum), lpf2 PT1 static [Hz]
+_GYRO_LPF = {"4.2": (200.0, 250.0)}
+_GYRO_LPF_43 = (250.0, 500.0)
+# dynamic notch (pg/dyn_notch.c PG_RESET_TEMPLATE, 4.3+: dyn_notch_count 3, dyn_notch_q 300 =
+# Q 3.0, dyn_notch_min_hz 100; 150 in 4.3, configurator API 1.44 -> 1.45); 4.2's notch is
+# taken from the header only (its defaults are not checked here)
+_DYN_NOTCH = {"4.3": (3, 3.0, 150.0)}
+_DYN_NOTCH_44 = (3, 3.0, 100.0)
+_HEADER_NAMES = {"gyro_lowpass_dyn_min_hz": "gyro_lpf1_dyn_min_hz"}   # 4.2 blackbox header
 
 
 def _int(name, lo, hi):
@@ -162,20 +178,53 @@ class BetaflightAdapter(FirmwareAdapter):
         return f * factor * per_pid_sum
 
     # -- controller structure -----------------------------------------------------------
+    @staticmethod
+    def gyro_defaults(version) -> tuple:
+        """``(lpf1 at hover, lpf2)`` default cutoffs [Hz] of ``version`` (PT1 both)."""
+        return _GYRO_LPF.get(version, _GYRO_LPF_43)
+
+    def gyro_stages(self, version, params=None) -> tuple:
+        """The gyro chain P, I and D see (``sensors/gyro_filter_impl.c``: RPM notches, lpf1,
+        lpf2, the static notches, the dynamic notch): ``gyro_lpf1`` (dynamic: its lower end,
+        where it sits at hover), ``gyro_lpf2``, and the dynamic notch as ``dyn_notch_count``
+        notches at ``dyn_notch_min_hz`` (a delay at the crossover, :mod:`quadtune.model.filters`).
+        Values from ``params`` (4.2 or 4.3+ names, or a 4.2 blackbox header's) or the defaults;
+        the RPM filter (off without bidirectional DShot) is not modelled."""
+        p = _canonical(params or {})
+        for old, new in _HEADER_NAMES.items():
+            if old in p and new not in p:
+                p[new] = p[old]
+        lpf1, lpf2 = self.gyro_defaults(version)
+        dyn = p.get("gyro_lpf1_dyn_min_hz", 0.0)
+        cut1 = float(dyn) if dyn else float(p.get("gyro_lpf1_static_hz", lpf1))
+        kinds = [_FILTER_KINDS.get(int(p.get(k, 0)), "pt1") for k in ("gyro_lpf1_type", "gyro_lpf2_type")]
+        out = [FilterStage(kind=kinds[0], cutoff_hz=cut1, parameter="gyro_lpf1_static_hz / _dyn_min_hz"),
+               FilterStage(kind=kinds[1], cutoff_hz=float(p.get("gyro_lpf2_static_hz", lpf2)),
+                           parameter="gyro_lpf2_static_hz")]
+        count, q, low = _DYN_NOTCH.get(version, _DYN_NOTCH_44) if version != "4.2" else (0, 1.0, 0.0)
+        count = int(p.get("dyn_notch_count", count))
+        q = float(p.get("dyn_notch_q", q * 100.0)) / 100.0
+        low = float(p.get("dyn_notch_min_hz", low))
+        if q > 0 and low > 0:
+            out += [FilterStage(kind="notch", cutoff_hz=low, q=q, parameter="dyn_notch_min_hz")] * count
+        return tuple(out)
+
     def structure(self, version, params=None, norm=None):
         params = _canonical(params or {})
         dyn_min = params.get("dterm_lpf1_dyn_min_hz", 0.0)
         dyn = (dyn_min, params.get("dterm_lpf1_dyn_max_hz", 2 * dyn_min)) if dyn_min else None
         kind = _FILTER_KINDS.get(int(params.get("dterm_lpf1_type", 0)))
         d_filters = (FilterStage(kind=kind, cutoff_hz=params.get("dterm_lpf1_static_hz", 0.0),
-                                 parameter="dterm_lpf1_static_hz", dynamic_hz=dyn),
+                                 parameter="dterm_lpf1_static_hz", dynamic_hz=dyn,
+                                 gain_field="d_cutoff_hz"),
                      FilterStage(kind="pt1", cutoff_hz=params.get("dterm_lpf2_static_hz", 0.0),
                                  parameter="dterm_lpf2_static_hz"))
         limit = params.get("iterm_limit", _ITERM_LIMIT) / PID_MIXER_SCALING
         limits = tuple(limit * (norm.torque_per_command[a] if norm else 1.0) for a in AXES)
         dyn_d = any(params.get(f"{self.dynamic_d_name(version)}_{a}", 0) > 0 for a in AXES)
         return ControllerStructure(
-            firmware=f"betaflight@{version}", d_on="measurement", gyro_filters=(),
+            firmware=f"betaflight@{version}", d_on="measurement",
+            gyro_filters=self.gyro_stages(version, params),
             d_filters=d_filters,
             # yaw_lowpass_hz filters yaw P alone, not the axis output: a note, not an output filter
             output_filters={"roll": (), "pitch": (), "yaw": ()},
@@ -184,7 +233,8 @@ class BetaflightAdapter(FirmwareAdapter):
             notes=("yaw I uses 2.5 x ITERM_SCALE (included in the conversion)",
                    f"yaw_lowpass_hz ({params.get('yaw_lowpass_hz', _YAW_LOWPASS_HZ):g} Hz) "
                    "low-passes yaw P only (not modelled)",
-                   "gyro_lpf1/2, notches and RPM filter act before P, I and D (not modelled)",
+                   "the RPM filter and the static gyro notches act before P, I and D (not "
+                   "modelled; gyro_lpf1/2 and the dynamic notch are)",
                    "TPA lowers P and D above tpa_breakpoint; gains hold below it",
                    "iterm_relax and anti_gravity change I during stick moves",
                    "angle mode has no yaw angle loop: yaw is rate-controlled"))
@@ -221,7 +271,21 @@ class BetaflightAdapter(FirmwareAdapter):
                 Entry(spec=_int(name["dterm_lpf2_static_hz"], 0, _LPF_MAX), exact=0.0),
                 Entry(spec=_int("thrust_linear", 0, _THRUST_LINEAR_MAX.get(version, 150)),
                       exact=0.0)]
-        return out
+        return out + self._gyro_entries(vehicle, version)
+
+    def _gyro_entries(self, vehicle, version) -> list:
+        """The gyro low-passes the model assumed (the vehicle's ``[fc.params]`` or the
+        defaults), written static PT1 at the value they take at hover, the sliders off."""
+        stages = self.gyro_stages(version, firmware_params(vehicle))
+        name = self.dterm_names(version)
+        out = [] if version == "4.2" else [Entry(spec=_word("simplified_gyro_filter"), exact="OFF")]
+        return out + [Entry(spec=_word(name["gyro_lpf1_type"]), exact="PT1"),
+                      Entry(spec=_int(name["gyro_lpf1_dyn_min_hz"], 0, _LPF_MAX), exact=0.0),
+                      Entry(spec=_int(name["gyro_lpf1_static_hz"], 0, _LPF_MAX),
+                            exact=stages[0].cutoff_hz),
+                      Entry(spec=_word(name["gyro_lpf2_type"]), exact="PT1"),
+                      Entry(spec=_int(name["gyro_lpf2_static_hz"], 0, _LPF_MAX),
+                            exact=stages[1].cutoff_hz)]
 
     def checks(self, gains, rows, version):
         """Roll and pitch share one angle gain and one D cutoff in Betaflight."""

@@ -39,7 +39,8 @@ from quadtune.data.columns import TORQUE_SETPOINT_COLUMNS
 from quadtune.firmware.log_conventions import FlownGains, LogConventions
 from quadtune.firmware.base import (
     DEG_PER_RAD, ControllerStructure, Entry, FilterStage, FirmwareAdapter, GainRange, Normalisation,
-    ParamSpec, PhysicalBounds, integrator_limits, register, shared_cutoff_problems, unique_cutoff)
+    ParamSpec, PhysicalBounds, filter_entries, firmware_params, integrator_limits, register,
+    shared_cutoff_problems, unique_cutoff)
 from quadtune.firmware.paramfile import read_key_value_file, render_lines
 from quadtune.firmware.thrust import ThrustCurve, hover_thrust_per_motor, linear_span
 
@@ -56,7 +57,12 @@ _K_RANGE = (0.01, 5.0)
 _MAX_ROTORS = 12         # CA_ROTOR0..11 (control_allocator's NUM_ROTORS_MAX)
 _K_STEP = 0.0005
 _ZERO_ENTRY = 1e-3       # PX4 zeroes |mix| entries below this (normalizeControlAllocationMatrix)
-_DEFAULT_GYRO_CUTOFF_HZ = 40.0   # IMU_GYRO_CUTOFF default (2nd-order Butterworth)
+_DEFAULT_GYRO_CUTOFF_HZ = 40.0   # IMU_GYRO_CUTOFF default (2nd-order Butterworth), v1.12+
+# IMU_DGYRO_CUTOFF default by release: 30 Hz up to v1.14 (imu_gyro_parameters.c; the shipped
+# ULogs px4_f450_ground, px4_sitl_hover fly 40 / 30), 20 Hz in imu_gyro_parameters.yaml (v1.15+,
+# PX4-Autopilot commit 00623da7)
+_DGYRO_DEFAULT = {"1.12": 30.0, "1.13": 30.0, "1.14": 30.0, "1.15": 20.0, "1.16": 20.0}
+_GYRO_CUTOFF_MAX = 1000.0        # IMU_GYRO_CUTOFF / IMU_DGYRO_CUTOFF @max [Hz]
 _DEFAULT_INT_LIM = 0.30          # MC_*R_INT_LIM default [torque setpoint]
 _DEFAULT_DGYRO_CUTOFF_HZ = 30.0  # IMU_DGYRO_CUTOFF default (imu_gyro_parameters.c, v1.14)
 _ANGLE_DEFAULT = {"roll": 6.5, "pitch": 6.5, "yaw": 2.8}   # mc_att_control_params.c defaults
@@ -139,10 +145,33 @@ class Px4Adapter(FirmwareAdapter):
                              source=source)
 
     # -- controller structure -----------------------------------------------------------
+    @staticmethod
+    def notch_names(version) -> list:
+        """``(frequency, bandwidth)`` names of the static gyro notches: ``IMU_GYRO_NF_FREQ/BW``
+        up to v1.13, ``IMU_GYRO_NF0_FRQ/BW`` and ``NF1`` from v1.14 (imu_gyro_parameters.yaml,
+        two instances); all off (0 Hz) by default."""
+        if tuple(map(int, version.split("."))) < (1, 14):
+            return [("IMU_GYRO_NF_FREQ", "IMU_GYRO_NF_BW")]
+        return [(f"IMU_GYRO_NF{i}_FRQ", f"IMU_GYRO_NF{i}_BW") for i in (0, 1)]
+
+    def gyro_stages(self, version, params=None) -> tuple:
+        """The gyro chain P, I and D see (``VehicleAngularVelocity.cpp``: the static notches,
+        then ``IMU_GYRO_CUTOFF``'s ``LowPassFilter2p``; the D input is differentiated from this
+        filtered rate): :class:`FilterStage` with the parameters' values or their defaults.
+        The dynamic notches (``IMU_GYRO_DNF_EN``, off by default) are not modelled."""
+        params = params or {}
+        out = []
+        for freq, bw in self.notch_names(version):
+            f, b = float(params.get(freq, 0.0)), float(params.get(bw, 20.0))
+            if f > 0 and b > 0:
+                out.append(FilterStage(kind="notch", cutoff_hz=f, q=f / b, parameter=freq))
+        out.append(FilterStage(kind="butterworth2", parameter="IMU_GYRO_CUTOFF",
+                               cutoff_hz=float(params.get("IMU_GYRO_CUTOFF", _DEFAULT_GYRO_CUTOFF_HZ))))
+        return tuple(out)
+
     def structure(self, version, params=None, norm=None):
         params = params or {}
-        gyro = float(params.get("IMU_GYRO_CUTOFF", _DEFAULT_GYRO_CUTOFF_HZ))
-        dgyro = float(params.get("IMU_DGYRO_CUTOFF", 0.0))
+        dgyro = float(params.get("IMU_DGYRO_CUTOFF", _DGYRO_DEFAULT[version]))
         out = {a: () for a in AXES}
         if self._has_yaw_tq(version):
             out["yaw"] = (FilterStage(kind="pt1", cutoff_hz=float(params.get("MC_YAW_TQ_CUTOFF", 0.0)),
@@ -151,13 +180,12 @@ class Px4Adapter(FirmwareAdapter):
                        * (norm.torque_per_command[a] if norm else 1.0) for a in AXES)
         notes = ("integrator gain reduced for large errors: i_factor = 1 - (e / 400 deg/s)^2",
                  "integration stops towards a saturated axis (control_allocator_status)",
-                 "IMU_GYRO_CUTOFF also lags P and I (not in quadtune's model)",
                  "MC_BAT_SCALE_EN = 1 scales the torque setpoint with battery voltage")
         return ControllerStructure(
             firmware=f"px4@{version}", d_on="measurement",
-            gyro_filters=(FilterStage(kind="butterworth2", cutoff_hz=gyro,
-                                      parameter="IMU_GYRO_CUTOFF"),),
-            d_filters=(FilterStage(kind="pt1", cutoff_hz=dgyro, parameter="IMU_DGYRO_CUTOFF"),),
+            gyro_filters=self.gyro_stages(version, params),
+            d_filters=(FilterStage(kind="pt1", cutoff_hz=dgyro, parameter="IMU_DGYRO_CUTOFF",
+                                   gain_field="d_cutoff_hz"),),
             output_filters=out, feedforward="rate_setpoint", integrator_limit_nm=limits,
             yaw_angle_loop=True, dynamic_d=False, notes=notes)
 
@@ -214,8 +242,11 @@ class Px4Adapter(FirmwareAdapter):
             out.append(Entry(spec=s["angle_p"], exact=g.angle_p, axis=axis, term="angle_p",
                              per_unit=1.0, physical_exact=g.angle_p))
         cutoff = unique_cutoff(gains)
-        out.append(Entry(spec=_spec("IMU_DGYRO_CUTOFF", 0.0, 1000.0, 0.1, unit="Hz"), exact=cutoff,
-                         term="d_cutoff_hz", per_unit=1.0, physical_exact=cutoff))
+        out.append(Entry(spec=_spec("IMU_DGYRO_CUTOFF", 0.0, _GYRO_CUTOFF_MAX, 0.1, unit="Hz"),
+                         exact=cutoff, term="d_cutoff_hz", per_unit=1.0, physical_exact=cutoff))
+        # the gyro low-pass the model assumed (the vehicle's [fc.params] or the default)
+        out += filter_entries([(_spec("IMU_GYRO_CUTOFF", 0.0, _GYRO_CUTOFF_MAX, 0.1, unit="Hz"),
+                                _DEFAULT_GYRO_CUTOFF_HZ)], firmware_params(vehicle))
         if self._has_yaw_tq(version):
             out.append(Entry(spec=_spec("MC_YAW_TQ_CUTOFF", 0.0, 10.0, unit="Hz"), exact=0.0))
         return out

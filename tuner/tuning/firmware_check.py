@@ -20,13 +20,13 @@ import numpy as np
 
 from quadtune.model import AXES, Gains, InputError, Vehicle
 
-from quadtune.firmware.base import FirmwareFile
+from quadtune.firmware.base import FirmwareFile, firmware_params
 from quadtune.firmware.thrust import ThrustCurve
 from quadtune.firmware.propose import (controller_structure, physical_bounds, physical_gains_of,
                                        propose)
 from quadtune.tuning.defaults import DEFAULT_FIRMWARES, FLOWN_RTOL
 
-__all__ = ["FirmwareCheck", "target_firmwares", "structure_options", "tied_gains", "snapper",
+__all__ = ["FirmwareCheck", "target_firmwares", "structure_options", "model_filters", "tied_gains", "snapper",
            "gain_limits", "check_files", "thrust_curve_of"]
 
 
@@ -110,13 +110,25 @@ def target_firmwares(spec) -> tuple:
 
 def structure_options(firmware: str | None, vehicle: Vehicle | None = None) -> dict:
     """The :class:`~quadtune.model.ModelOptions` fields of the firmware's controller structure
-    (``d_term``, ``yaw_torque_cutoff_hz``); empty for None (quadtune's generic loop)."""
+    (``d_term``, ``yaw_torque_cutoff_hz``, the gyro and D-path filter chains read from the
+    vehicle's ``[fc.params]`` or the firmware's defaults); empty for None (quadtune's generic
+    loop, no filters: the paper's stand FC)."""
     if not firmware:
         return {}
-    s = controller_structure(firmware, vehicle=vehicle)
+    s = controller_structure(firmware, params=firmware_params(vehicle), vehicle=vehicle)
     # the output filters low-pass the whole axis output (PX4 MC_YAW_TQ_CUTOFF)
     yaw = [f.cutoff_hz for f in s.output_filters.get("yaw", ()) if f.cutoff_hz > 0]
-    return {"d_term": s.d_on, "yaw_torque_cutoff_hz": float(yaw[0]) if yaw else 0.0}
+    return {"d_term": s.d_on, "yaw_torque_cutoff_hz": float(yaw[0]) if yaw else 0.0,
+            **model_filters(s)}
+
+
+def model_filters(structure) -> dict:
+    """The :class:`~quadtune.model.ModelOptions` filter chains of a controller structure: its
+    gyro chain, and the D-path stages that no gain carries (the D-term PT1 at ``d_cutoff_hz``
+    is the gains' own)."""
+    return {"gyro_filters": tuple(f.model_stage() for f in structure.gyro_filters if f.cutoff_hz > 0),
+            "d_filters": tuple(f.model_stage() for f in structure.d_filters
+                               if f.cutoff_hz > 0 and f.gain_field is None)}
 
 
 def tied_gains(firmware: str | None) -> tuple:

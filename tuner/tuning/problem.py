@@ -392,7 +392,8 @@ class Problem:
 
         ms = []
         for k in range(ns):
-            sens = axis_sensitivity(ps[:, k], gains, kappa[:, k], zc, zs, self.fc.dt)
+            sens = axis_sensitivity(ps[:, k], gains, kappa[:, k], zc, zs, self.fc.dt,
+                                    self.smooth_opts.gyro_filters, self.smooth_opts.d_filters)
             for i in range(3):  # smallest |1 + L|^2 of each loop (a smooth minimum)
                 ms.append(-smooth_max(-sens[i * n_freq:(i + 1) * n_freq], SENS_MIN_BETA))
         ms = ca.vertcat(*ms)
