@@ -264,8 +264,13 @@ SETTINGS_42 = {
     "dterm_lowpass_hz": (0, 4000), "dterm_lowpass2_hz": (0, 4000),
     "dyn_lpf_dterm_min_hz": (0, 1000), "dyn_lpf_dterm_max_hz": (0, 1000),
     "thrust_linear": (0, 100), "iterm_limit": (0, 500), "yaw_lowpass_hz": (0, 500),
+    # PG_GYRO_CONFIG (master values): the gyro low-passes and the dynamic gyro LPF
+    "gyro_lowpass_type": None, "gyro_lowpass2_type": None,
+    "gyro_lowpass_hz": (0, 4000), "gyro_lowpass2_hz": (0, 4000),
+    "dyn_lpf_gyro_min_hz": (0, 1000), "dyn_lpf_gyro_max_hz": (0, 1000),
 }
-LOOKUP_42 = {"dterm_lowpass_type": ("PT1", "BIQUAD"), "dterm_lowpass2_type": ("PT1", "BIQUAD")}
+LOOKUP_42 = {k: ("PT1", "BIQUAD") for k in ("dterm_lowpass_type", "dterm_lowpass2_type",
+                                            "gyro_lowpass_type", "gyro_lowpass2_type")}
 
 
 @pytest.mark.parametrize("name", ["paper_x", "racer_5in"])

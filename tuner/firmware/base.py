@@ -224,17 +224,14 @@ class FilterStage:
     kind : str
         ``"pt1"``, ``"pt2"``, ``"pt3"``, ``"biquad"``, ``"butterworth2"`` or ``"notch"``.
     cutoff_hz : float
-        Cutoff (a notch's centre) [Hz]; 0 = off. A dynamic stage gives the value it takes at
-        hover (its lower end).
+        Cutoff (a notch's centre) [Hz], 0 = off; a dynamic stage's value at hover (its minimum).
     parameter : str
         The firmware parameter(s) that set it.
-    dynamic_hz : tuple or None
-        ``(min, max)`` [Hz] of a dynamic stage.
-    q : float or None
-        A notch's quality factor (centre / bandwidth).
+    dynamic_hz, q : tuple or None, float or None
+        ``(min, max)`` [Hz] of a dynamic stage; a notch's quality factor (centre / bandwidth).
     gain_field : str or None
-        The :class:`~quadtune.model.AxisGains` field that carries the cutoff (``"d_cutoff_hz"``
-        for the D-term PT1 quadtune tunes), None for a stage the model takes as structure.
+        The :class:`~quadtune.model.AxisGains` field that carries the cutoff (``"d_cutoff_hz"``:
+        the D-term PT1 quadtune tunes), None for a stage the model takes as structure.
     """
 
     kind: str
