@@ -194,3 +194,30 @@ def test_margins_with_the_firmware_filters_match_python_control(paper_vehicle, f
         loss = bare[axis].phase_margin_deg - m.phase_margin_deg
         assert loss > 0
         assert loss == pytest.approx(lag, abs=0.3 + 0.25 * lag)
+
+
+@pytest.mark.parametrize("firmware", ["px4@1.16", "betaflight@4.5"])
+def test_the_nlp_s_per_axis_loop_carries_the_filters(paper_vehicle, firmware):
+    """The NLP's sensitivity bound sees the firmware's filters: its |1 + L| matches the exact
+    linearisation with them (2e-3), and differs from the loop without them."""
+    import casadi as ca
+
+    from quadtune.tuning.margins import loop_response, loop_transfer
+    from quadtune.tuning.sensitivity import axis_sensitivity
+
+    fc = FCConfig.from_vehicle(paper_vehicle)
+    p = paper_vehicle.physical_params().with_values(delay=0.0046, tau_motor=0.035)
+    g = Gains.from_dict(paper_vehicle.fc["gains"])
+    so = structure_options(firmware, paper_vehicle)
+    dt = fc.dt
+    w = np.logspace(math.log10(2 * math.pi * 0.3), math.log10(0.95 * math.pi / dt), 120)
+    approx = np.sqrt(np.asarray(ca.evalf(axis_sensitivity(
+        ca.DM(p.to_vector()), ca.DM(g.to_vector()), ca.DM(torque_effectiveness(p, fc)),
+        ca.DM(np.cos(w * dt)), ca.DM(np.sin(w * dt)), dt, so["gyro_filters"]))).ravel())
+    for i, axis in enumerate(("roll", "pitch")):
+        opts = ModelOptions(translation=False, delay_steps=3, gyro_filters=so["gyro_filters"])
+        exact = np.abs(1 + loop_response(loop_transfer(p, g, fc, axis, opts), w))
+        bare = np.abs(1 + loop_response(loop_transfer(p, g, fc, axis, ModelOptions(
+            translation=False, delay_steps=3)), w))
+        assert np.max(np.abs(approx[i * 120:(i + 1) * 120] / exact - 1)) < 2e-3
+        assert np.max(np.abs(bare / exact - 1)) > 1e-2
