@@ -221,3 +221,25 @@ def test_the_nlp_s_per_axis_loop_carries_the_filters(paper_vehicle, firmware):
             translation=False, delay_steps=3)), w))
         assert np.max(np.abs(approx[i * 120:(i + 1) * 120] / exact - 1)) < 2e-3
         assert np.max(np.abs(bare / exact - 1)) > 1e-2
+
+
+def test_a_log_s_gyro_filters_are_written_as_flown(paper_vehicle):
+    """The file pins the gyro filter the model assumed: the firmware's default without more, a
+    log's flown value (PX4, Betaflight logs), the vehicle's ``[fc.params]`` (ArduPilot)."""
+    from dataclasses import replace
+
+    from quadtune.firmware.base import parse_firmware
+    from quadtune.firmware.propose import propose
+
+    g = Gains.from_dict(paper_vehicle.fc["gains"])
+    for firmware, name, default, flown in (("px4@1.15", "IMU_GYRO_CUTOFF", 40.0, 80.0),
+                                           ("betaflight@4.5", "gyro_lpf2_static_hz", 500, 300),
+                                           ("ardupilot@4.5", "INS_GYRO_FILTER", 20, 40)):
+        adapter, _ = parse_firmware(firmware)
+        assert propose(paper_vehicle, g, firmware).values()[name] == default
+        if adapter.log is not None:
+            given = adapter.log.vehicle_for_file(paper_vehicle, {name: flown, "p_roll": 40}, None)
+        else:
+            given = replace(paper_vehicle, fc={**paper_vehicle.fc, "params": {name: flown}})
+        assert propose(given, g, firmware).values()[name] == flown
+        assert flown in [st[1] for st in structure_options(firmware, given)["gyro_filters"]]

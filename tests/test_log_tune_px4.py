@@ -312,7 +312,8 @@ def test_px4_twin_finds_the_betaflight_plant_and_writes_px4_params_in_range(tmp_
     for name, value in values.items():
         spec = specs.get(name)
         if spec is None:
-            assert name == "IMU_DGYRO_CUTOFF" and 0 < value <= 1000
+            # imu_gyro_parameters: both cutoffs 0..1000 Hz; the gyro cutoff pins the one flown
+            assert name in ("IMU_DGYRO_CUTOFF", "IMU_GYRO_CUTOFF") and 0 < value <= 1000
             continue
         assert spec.minimum is None or value >= spec.minimum - 1e-9, name
         assert spec.maximum is None or value <= spec.maximum + 1e-9, name

@@ -83,6 +83,8 @@ class ArduPilotAdapter(FirmwareAdapter):
     family = "ardupilot"
     versions = ("4.3", "4.4", "4.5", "4.6")
     file_name = "ardupilot.param"
+    filter_parameters = ("INS_GYRO_FILTER",)
+    """The gyro chain's parameters (:meth:`gyro_stages`)."""
 
     def normalisation(self, vehicle, version, params=None, thrust_curve=None):
         params = params or {}

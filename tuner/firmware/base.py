@@ -404,6 +404,7 @@ class FirmwareAdapter(ABC):
     versions: tuple = ()
     file_name: str = ""
     log = None
+    filter_parameters: tuple = ()   # the gyro chain's parameters, kept from a log
 
     def version(self, version: str | None) -> str:
         """The supported version matching ``version`` (``"4.5.1"`` -> ``"4.5"``; None: newest)."""

@@ -113,6 +113,13 @@ class BetaflightAdapter(FirmwareAdapter):
     family = "betaflight"
     versions = ("4.2", "4.3", "4.4", "4.5", "2025.12")
     file_name = "betaflight_cli.txt"
+    filter_parameters = ("gyro_lpf1_type", "gyro_lpf1_static_hz", "gyro_lpf1_dyn_min_hz",
+                         "gyro_lpf2_type", "gyro_lpf2_static_hz", "gyro_lowpass_type",
+                         "gyro_lowpass_hz", "dyn_lpf_gyro_min_hz", "gyro_lowpass_dyn_min_hz",
+                         "gyro_lowpass2_type", "gyro_lowpass2_hz", "dyn_notch_count",
+                         "dyn_notch_q", "dyn_notch_min_hz")
+    """The gyro chain's settings (:meth:`gyro_stages`; 4.3+ and 4.2 CLI names, and the 4.2
+    blackbox header's), kept from a log."""
 
     def __init__(self):
         self.log = BetaflightLog(self)

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from quadtune.model import InputError
 from quadtune.model.geometry import get_layout
@@ -201,8 +201,19 @@ class LogConventions:
 
     def vehicle_for_file(self, vehicle, native: dict, norm):
         """The vehicle handed to :func:`~quadtune.firmware.propose.propose`: its FC settings
-        replaced by the log's where the file would otherwise take them from the vehicle."""
-        return vehicle
+        replaced by the log's where the file would otherwise take them from the vehicle (the
+        flown gyro filters, :meth:`with_flown_filters`)."""
+        return self.with_flown_filters(vehicle, native)
+
+    def with_flown_filters(self, vehicle, native: dict):
+        """``vehicle`` with the log's gyro filter settings (the adapter's
+        ``filter_parameters`` found in ``native``) in its ``[fc.params]``: the file then pins
+        the filters that flew, not the firmware's defaults."""
+        names = getattr(getattr(self, "adapter", None), "filter_parameters", ())
+        flown = {k: float(native[k]) for k in names if k in native}
+        if not flown:
+            return vehicle
+        return replace(vehicle, fc={**vehicle.fc, "params": {**vehicle.fc.get("params", {}), **flown}})
 
     def version_problem(self, fc: dict, firmware: str):
         """A reason not to flash when the log's firmware differs from the file's, or None."""

@@ -113,6 +113,9 @@ class Px4Adapter(FirmwareAdapter):
     family = "px4"
     versions = ("1.12", "1.13", "1.14", "1.15", "1.16")
     file_name = "px4.params"
+    filter_parameters = ("IMU_GYRO_CUTOFF", "IMU_GYRO_NF_FREQ", "IMU_GYRO_NF_BW", "IMU_GYRO_NF0_FRQ",
+                         "IMU_GYRO_NF0_BW", "IMU_GYRO_NF1_FRQ", "IMU_GYRO_NF1_BW")
+    """The gyro chain's parameters (:meth:`gyro_stages`), kept from a log."""
 
     def __init__(self):
         self.log = Px4Log(self)
@@ -474,7 +477,8 @@ class Px4Log(LogConventions):
 
     def vehicle_for_file(self, vehicle, native, norm):
         """The log's ``MC_*R_INT_LIM`` [torque setpoint] kept (the file writes the vehicle's
-        ``[fc] i_limit_nm`` over the torque per unit setpoint)."""
+        ``[fc] i_limit_nm`` over the torque per unit setpoint), and its gyro filters."""
+        vehicle = self.with_flown_filters(vehicle, native)
         limits = [native.get(_INT_LIM[a]) for a in AXES]
         if any(v is None for v in limits):
             return vehicle
