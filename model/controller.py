@@ -2,6 +2,8 @@
 
 Per axis (roll, pitch, yaw), at the FC loop rate ``dt``:
 
+0. the measured rates through the firmware's gyro filter chain, when the model has one
+   (:mod:`model.filters`; P, I and D see the filtered rate, the angles are the estimator's);
 1. angle P: ``w_sp = clip(K_angle * e_angle, -w_max, w_max)`` (yaw error wrapped to +-pi);
 2. rate PID with D on the measurement through a first-order low-pass (cutoff ``f_c``, the
    discrete PT1 ``y += a (x - y)`` with ``a = w / (w + 1)``, ``w = 2 pi f_c dt``, as Betaflight):
