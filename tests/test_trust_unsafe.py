@@ -26,7 +26,11 @@ FITTED = {"inertia": np.diag([0.0011033, 0.0017061, 0.0020808]), "tau_motor": 0.
 
 
 def racer_tune(**spec_settings):
+    # IMU_GYRO_CUTOFF = 0 (PX4: filter off): the loop of the issue's case. With PX4's 40 Hz
+    # default in the loop the racer's 25 Hz rate loop has no phase margin at all
+    # (tests/test_filters.py, README "The firmware's filters in the loop")
     vehicle = qt.load_vehicle(RACER)
+    vehicle = dataclasses.replace(vehicle, fc={**vehicle.fc, "params": {"IMU_GYRO_CUTOFF": 0.0}})
     params = vehicle.physical_params().replace(**FITTED)
     spec = qt.TuneSpec(firmware="px4@1.16", de_baseline=False, multistart=0, max_iter=40,
                        **spec_settings).with_payload(qt.Payload(0.1, (0.0, 0.0, 0.05)))
