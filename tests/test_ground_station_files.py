@@ -18,7 +18,11 @@ Declared types, from the firmware's own source: PX4 ``PARAM_DEFINE_FLOAT`` in
 imu_gyro_parameters.c`` (``IMU_DGYRO_CUTOFF``, ``@min 0 @max 1000``), ``THR_MDL_FAC``: all
 REAL32. ArduPilot: ``AC_PID``'s ``_kp _ki _kd _kff _kimax _filt_T_hz _filt_E_hz _filt_D_hz``
 and ``AC_P``'s ``_kp`` are ``AP_Float`` (``libraries/AC_PID/AC_PID.h``, ``AC_P.h``), as is
-``MOT_THST_EXPO`` (``AP_MotorsMulticopter.h`` ``_thrust_curve_expo``): every value a float.
+``MOT_THST_EXPO`` (``AP_MotorsMulticopter.h`` ``_thrust_curve_expo``). The gyro filters the
+model assumed: PX4 ``IMU_GYRO_CUTOFF`` and the static notches ``IMU_GYRO_NF0/1_FRQ/BW``
+(``imu_gyro_parameters.c``, ``PARAM_DEFINE_FLOAT``, REAL32; ``@reboot_required true``);
+ArduPilot ``INS_GYRO_FILTER`` is ``AP_Int16 _gyro_filter_cutoff`` (``AP_InertialSensor.h``):
+a whole number of Hz.
 """
 
 import math
@@ -36,10 +40,13 @@ VEHICLES = ("paper_x", "racer_5in")
 # the types PX4 declares for what px4.params writes (see the module docstring)
 PX4_REAL32 = {f"MC_{a}RATE_{t}" for a in ("ROLL", "PITCH", "YAW") for t in ("P", "I", "D", "K", "FF")}
 PX4_REAL32 |= {"MC_RR_INT_LIM", "MC_PR_INT_LIM", "MC_YR_INT_LIM", "MC_ROLL_P", "MC_PITCH_P",
-               "MC_YAW_P", "IMU_DGYRO_CUTOFF", "MC_YAW_TQ_CUTOFF", "THR_MDL_FAC"}
+               "MC_YAW_P", "IMU_DGYRO_CUTOFF", "MC_YAW_TQ_CUTOFF", "THR_MDL_FAC",
+               "IMU_GYRO_CUTOFF", "IMU_GYRO_NF_FREQ", "IMU_GYRO_NF_BW"}
+PX4_REAL32 |= {f"IMU_GYRO_NF{i}_{t}" for i in (0, 1) for t in ("FRQ", "BW")}
 AP_FLOAT = {f"ATC_RAT_{c}_{t}" for c in ("RLL", "PIT", "YAW")
             for t in ("P", "I", "D", "FF", "IMAX", "FLTT", "FLTE", "FLTD")}
 AP_FLOAT |= {"ATC_ANG_RLL_P", "ATC_ANG_PIT_P", "ATC_ANG_YAW_P", "MOT_THST_EXPO"}
+AP_INT16 = {"INS_GYRO_FILTER"}
 
 
 def qgc_load(text: str, vehicle_id: int = 1) -> dict:
@@ -93,6 +100,9 @@ def test_px4_params_load_in_qgroundcontrol_with_declared_types(name, curve):
         assert kind == MAV_PARAM_TYPE_REAL32, (pname, kind)
         assert math.isclose(value, float(rows[pname].written), rel_tol=1e-6, abs_tol=1e-9)
     assert ("THR_MDL_FAC" in loaded) == (curve is not None)
+    if "IMU_GYRO_CUTOFF" in loaded:       # read at boot only: the file says to reboot
+        assert any(ln.startswith("# reboot after loading") and "IMU_GYRO_CUTOFF" in ln
+                   for ln in _flashable_text(file).splitlines())
     # lines QGC would drop silently: none but comments and blanks
     for line in _flashable_text(file).splitlines():
         assert not line or line.startswith("#") or len(line.split("\t")) == 5, line
@@ -116,7 +126,9 @@ def test_ardupilot_param_loads_in_mavproxy_with_declared_types(name):
     rows = {r.name: r for r in file.parameters}
     assert set(loaded) == set(rows)
     for pname, value in loaded.items():
-        assert pname in AP_FLOAT, f"{pname}: no declared type in the test's table"
+        assert pname in AP_FLOAT | AP_INT16, f"{pname}: no declared type in the test's table"
+        if pname in AP_INT16:              # AP_Int16: a whole number in its range
+            assert value == int(value) and -2 ** 15 <= value < 2 ** 15, (pname, value)
         assert math.isclose(value, float(rows[pname].written), rel_tol=1e-6, abs_tol=1e-9)
     # Mission Planner's NAME,VALUE: two fields per setting line
     for line in text.splitlines():
