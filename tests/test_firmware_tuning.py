@@ -153,8 +153,8 @@ def test_motor_curve_sets_the_slope_at_hover(tmp_path):
 def test_default_run_gives_each_family_its_own_proposal(racer):
     """Without --firmware (issue 23): the racer's physical optimum fits no file (angle P above
     PX4's and ArduPilot's 12 1/s, roll and pitch angle P apart where Betaflight stores one), so
-    each family is re-solved inside its box; the files PX4 and Betaflight then hold are in
-    range, pass every check and beat the current gains, and a file that does not say why."""
+    each family is re-solved inside its box; the file Betaflight then holds is in range, passes
+    every check and beats the current gains, and a file that does not says why."""
     spec = replace(FAST, scenarios=(FAST.with_payload(Payload(0.05, (0, 0, 0.02))).scenarios))
     res = _tune(racer, spec)
     assert res.improved and res.safe
@@ -176,11 +176,15 @@ def test_default_run_gives_each_family_its_own_proposal(racer):
             assert low * (1 - 1e-6) <= v <= high * (1 + 1e-6), (c.label, axis, field, v)
         assert np.allclose(physical_gains_of(c.file).to_vector(), c.flown.to_vector())
         flashable.append(c.file.firmware)
-    # --firmware px4 and betaflight find gains on this vehicle (the slow test above): so does this
-    assert {"px4", "betaflight"} <= set(flashable)
+    # --firmware betaflight finds gains on this vehicle: so does this. PX4's default 40 Hz
+    # IMU_GYRO_CUTOFF leaves this 28 Hz rate loop no phase margin: --firmware px4 finds no safe
+    # gains either (issue 23 item 2), and the family's file says why
+    assert "betaflight" in flashable
+    assert "px4" not in flashable and by_family["px4"].reason
     # gains.json shows each family's proposal and what its box costs
     fam = res.gains_dict()["families"]
-    assert fam["px4"]["source"] == "family box" and fam["px4"]["box_cost"] >= 1 - 1e-6
+    assert fam["betaflight"]["source"] == "family box"
+    assert fam["betaflight"]["box_cost"] >= 1 - 1e-6
     # families=False: every file holds the optimum, as before
     plain = tune(racer, racer.physical_params(), Gains.from_dict(racer.fc["gains"]),
                  FCConfig.from_vehicle(racer), spec, families=False)

@@ -38,7 +38,8 @@ from quadtune.model import AXES, AxisGains, Gains
 
 from quadtune.firmware.base import (
     ControllerStructure, Entry, FilterStage, FirmwareAdapter, GainRange, Normalisation,
-    ParamSpec, PhysicalBounds, filter_entries, firmware_params, integrator_limits, register)
+    ParamSpec, PhysicalBounds, integrator_limits, register)
+from quadtune.firmware.filters import filter_entries, firmware_params
 from quadtune.firmware.paramfile import read_key_value_file, render_lines
 from quadtune.firmware.thrust import hover_thrust_per_motor, linear_span
 

@@ -39,7 +39,6 @@ __all__ = ["ParamSpec", "ParamRow", "Problem", "Entry", "Normalisation", "Filter
            "FirmwareAdapter", "register", "log_conventions", "parse_firmware", "known_firmwares",
            "rows_from_entries", "rounded_values", "unique_cutoff",
            "shared_cutoff_problems", "integrator_limits", "DEFAULT_I_LIMIT_NM",
-           "firmware_params", "filter_entries",
            "DEG_PER_RAD"]
 
 DEG_PER_RAD = 180.0 / math.pi
@@ -585,31 +584,6 @@ def shared_cutoff_problems(gains: Gains, parameter: str) -> list:
                         range="one value", reason="the firmware has one D-term cutoff for all "
                                                   "axes; the proposal asks for several")]
     return []
-
-
-def firmware_params(vehicle) -> dict:
-    """The firmware parameters the vehicle file gives in ``[fc.params]`` (the firmware's own
-    names and units, e.g. ``IMU_GYRO_CUTOFF = 60.0``), or ``{}``."""
-    if vehicle is None:
-        return {}
-    raw = getattr(vehicle, "fc", {}).get("params", {})
-    if not isinstance(raw, dict):
-        raise InputError(f"expected a table of firmware parameters, got {raw!r}",
-                         path=getattr(vehicle, "path", None), field="fc.params")
-    out = {}
-    for k, v in raw.items():
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise InputError(f"expected a finite number, got {v!r}",
-                             path=getattr(vehicle, "path", None), field=f"fc.params.{k}")
-        out[str(k)] = float(v)
-    return out
-
-
-def filter_entries(stages, given: dict) -> list:
-    """:class:`Entry` rows that pin the firmware's gyro filters the model assumed: for each
-    ``(ParamSpec, assumed value)`` of ``stages``, the vehicle's ``[fc.params]`` value when it
-    gives one (``given``), else the assumed default."""
-    return [Entry(spec=spec, exact=given.get(spec.name, value)) for spec, value in stages]
 
 
 DEFAULT_I_LIMIT_NM = (0.3, 0.3, 0.15)

@@ -49,8 +49,9 @@ from quadtune.data.revision import firmware_version
 from quadtune.firmware.log_conventions import FlownGains, LogConventions
 from quadtune.firmware.base import (
     DEG_PER_RAD, ControllerStructure, Entry, FilterStage, FirmwareAdapter, GainRange,
-    Normalisation, ParamSpec, PhysicalBounds, Problem, firmware_params, register,
+    Normalisation, ParamSpec, PhysicalBounds, Problem, register,
     shared_cutoff_problems, unique_cutoff)
+from quadtune.firmware.filters import firmware_params
 from quadtune.firmware.paramfile import enabled_line, read_parameter_text, render_lines
 from quadtune.firmware.thrust import hover_thrust_per_motor, linear_span
 

@@ -44,8 +44,9 @@ from quadtune.data.columns import TORQUE_SETPOINT_COLUMNS
 from quadtune.firmware.log_conventions import FlownGains, LogConventions
 from quadtune.firmware.base import (
     DEG_PER_RAD, ControllerStructure, Entry, FilterStage, FirmwareAdapter, GainRange, Normalisation,
-    ParamSpec, PhysicalBounds, filter_entries, firmware_params, integrator_limits, register,
+    ParamSpec, PhysicalBounds, integrator_limits, register,
     shared_cutoff_problems, unique_cutoff)
+from quadtune.firmware.filters import filter_entries, firmware_params
 from quadtune.firmware.paramfile import read_key_value_file, render_lines
 from quadtune.firmware.thrust import ThrustCurve, hover_thrust_per_motor, linear_span
 

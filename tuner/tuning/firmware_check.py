@@ -20,7 +20,8 @@ import numpy as np
 
 from quadtune.model import AXES, Gains, InputError, Vehicle
 
-from quadtune.firmware.base import FirmwareFile, firmware_params
+from quadtune.firmware.base import FirmwareFile
+from quadtune.firmware.filters import firmware_params
 from quadtune.firmware.thrust import ThrustCurve
 from quadtune.firmware.propose import (controller_structure, physical_bounds, physical_gains_of,
                                        propose)
