@@ -8,7 +8,7 @@ import tempfile
 from pathlib import Path
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from conftest import ROOT
@@ -24,6 +24,7 @@ PER_CASE_S = 20.0
                                   for k in sorted(TARGETS)])   # decoding a blackbox log takes ~0.5 s
 @settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(mutator=st.sampled_from(fuzz.MUTATORS), seed=st.integers(0, 2**32 - 1))
+@example(mutator=fuzz.flip_bytes, seed=5763)   # f450 ULog: a parameter's value bytes, not a number
 def test_mutant_loads_or_is_refused(kind, mutator, seed):
     target = TARGETS[kind]
     data = mutator(target.path.read_bytes(), random.Random(seed))

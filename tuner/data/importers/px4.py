@@ -148,7 +148,7 @@ def read_ulog(path: str | os.PathLike, *, rate_hz: float | None = None) -> Recor
     else:
         missing.append("vehicle_torque_setpoint")
 
-    parameters = dict(ulog.initial_parameters)
+    parameters = _numeric_parameters(ulog.initial_parameters, path)
     notes: dict[str, object] = {}
     motors = _motors(topics, parameters, used, missing, notes)
     if motors is not None:
@@ -384,6 +384,17 @@ def _common_grid(series, rate_hz, path):
                 resampled = (resampled + 180.0) % 360.0 - 180.0
             frame[column] = resampled
     return grid, pd.DataFrame(frame), dropped
+
+
+def _numeric_parameters(parameters: dict, path: Path) -> dict:
+    """The log's parameters, each an int or a float (ULog stores INT32 and FLOAT); anything
+    else is a damaged log, refused naming the parameter."""
+    for name, value in parameters.items():
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise InputError(f"parameter {name} holds {value!r:.40}, not a number (ULog stores "
+                             "INT32 and FLOAT parameters): the log is damaged",
+                             path=path, field=f"parameters.{name}")
+    return dict(parameters)
 
 
 def _fc_meta(parameters, ulog) -> dict:
