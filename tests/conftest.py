@@ -106,17 +106,15 @@ SHARED_GROUPS = {"test_tune.py": "paper_run", "test_report.py": "paper_run"}
 """Modules whose tests share a session fixture (:func:`paper_run`), run by one worker; every
 other module is a group of its own, so that its module fixtures are built once."""
 SLOWEST_GROUPS = {
-    "test_plan.py": 315, "test_library.py": 293, "paper_run": 251, "test_batch.py": 240,
-    "test_rate_fit.py": 226, "test_c_templates.py": 193, "test_tune_reference.py": 156,
-    "test_wheel.py": 153, "test_log_tune_px4.py": 146, "test_trust_unsafe.py": 123,
-    "test_log_tune.py": 119, "test_batch_kill.py": 106, "test_log_pair.py": 79,
-    "test_trust_limits.py": 77, "test_fit.py": 72, "test_fuzz.py": 68,
-    "test_firmware_tuning.py": 68, "test_importers.py": 66, "test_emulator.py": 66,
-    "test_payload_box.py": 63, "test_trust_files.py": 59, "test_reference.py": 39,
-    "test_architecture.py": 34, "test_betaflight_rates.py": 30}
-"""Group -> its seconds in one ``-n 2`` run of this 2-core machine while two other jobs ran
-(the ratios matter, not the seconds): the workers take the groups longest first, so that the
-short ones fill the end; unnamed groups follow in file order."""
+    "test_tune_reference.py": 133, "test_plan.py": 105, "paper_run": 103, "test_batch.py": 91,
+    "test_library.py": 78, "test_wheel.py": 74, "test_firmware_tuning.py": 72,
+    "test_c_templates.py": 50, "test_batch_kill.py": 50, "test_log_tune_px4.py": 46,
+    "test_rate_fit.py": 44, "test_log_pair.py": 38, "test_trust_unsafe.py": 36,
+    "test_log_tune.py": 36, "test_fit.py": 35, "test_trust_limits.py": 27, "test_fuzz.py": 25,
+    "test_importers.py": 23, "test_emulator.py": 16}
+"""Group -> its seconds in a ``-n 2`` run of the suite on this quiet 2-core machine: the
+workers take the groups longest first, so that the short ones fill the end; unnamed groups
+follow in file order (the run's test time summed to 1214 s over 622 s of wall time)."""
 
 
 def xdist_group_of(item) -> str:
