@@ -22,7 +22,8 @@ PER_CASE_S = 20.0
 
 @pytest.mark.parametrize("kind", [pytest.param(k, marks=pytest.mark.slow) if k == "blackbox" else k
                                   for k in sorted(TARGETS)])   # decoding a blackbox log takes ~0.5 s
-@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=8, deadline=None, derandomize=True,   # the same sample in every run
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(mutator=st.sampled_from(fuzz.MUTATORS), seed=st.integers(0, 2**32 - 1))
 @example(mutator=fuzz.flip_bytes, seed=5763)   # f450 ULog: a parameter's value bytes, not a number
 def test_mutant_loads_or_is_refused(kind, mutator, seed):

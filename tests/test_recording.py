@@ -574,7 +574,8 @@ _SIDECARS = st.one_of(
 )
 
 
-@settings(max_examples=250, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=250, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow])
 @given(table=malformed_tables(), sidecar=_SIDECARS, suffix=st.sampled_from([".csv", ".CSV"]),
        resample=st.sampled_from([None, 37.0]), gaps=st.booleans())
 def test_malformed_input_raises_only_input_error(table, sidecar, suffix, resample, gaps):
