@@ -112,13 +112,12 @@ def family_checks(vehicle, params, current: Gains, fc, spec, scenarios, referenc
                     FamilyRun(firmware=check.label, resolved=False, iterations=0,
                               wall_time_s=time.perf_counter() - t0))
         family, iterations = _in_box(vehicle, params, current, fc, spec, scenarios, references,
-                                     parallel, optimum, check.label, range_accept)
+                                     threads, optimum, check.label, range_accept)
         return family, FamilyRun(firmware=check.label, resolved=True, iterations=iterations,
                                  wall_time_s=time.perf_counter() - t0)
 
     # one family at a time, each evaluation on every thread (side by side was slower: 5.1 s
     # against 3.9 s for three families on 2 cores)
-    parallel = threads
     done = [one(check) for check in optimum.firmware]
     return [d[0] for d in done], [d[1] for d in done]
 
@@ -137,14 +136,14 @@ def _in_box(vehicle, params, current, fc, spec, scenarios, references, threads, 
                       tied_roll_pitch=tied_gains(firmware), parallel=threads)
     # the current gains as this firmware stores and flies them: what its proposal must beat
     # (the smooth objective: within 0.02 % of the hard model's, without the margins' 0.3 s)
-    obj_before = problem.aggregate(problem.numeric(problem.v_current)[0])
+    obj_before = problem.smooth_objective(problem.v_current)
     v0 = np.clip(problem.v_of(in_box(vehicle, optimum.after, firmware, thrust_curve=curve)),
                  problem.lo, problem.hi)
     sol = problem.solve(v0)
     runs = [sol.v]
     stats = [StartRecord(start=_START, status=sol.status, success=sol.success,
                          iterations=sol.iterations,
-                         objective_smooth=problem.aggregate(problem.numeric(sol.v)[0]),
+                         objective_smooth=problem.smooth_objective(sol.v),
                          threads=problem.parallel)]
     snap = snapper(vehicle, firmware)
     if sol.status == _INFEASIBLE:   # no re-solve with tighter bounds can help: check the end
@@ -156,7 +155,7 @@ def _in_box(vehicle, params, current, fc, spec, scenarios, references, threads, 
               else None)
 
     def screen(g):   # the smooth objective of what the file flies, before the hard model
-        return (problem.aggregate(problem.numeric(problem.v_of(g))[0])
+        return (problem.smooth_objective(problem.v_of(g))
                 < obj_before * (1 + FAMILY_SCREEN_RTOL))
 
     # towards the current gains as the firmware stores them, else (when IPOPT found a solution

@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from quadtune.tuning.defaults import IMPROVEMENT_TOL, MS_TIGHTEN, PULL_BACK_STEPS, TIGHTEN_ROUNDS, TIGHTEN_STEP
+from quadtune.tuning.defaults import (IMPROVEMENT_TOL, MS_TIGHTEN, PULL_BACK_STEPS,
+                                     TIGHTEN_ROUNDS, TIGHTEN_STEP)
 from quadtune.tuning.evaluate import aggregate, evaluate, shortfalls
 from quadtune.tuning.problem import Problem
 from quadtune.tuning.result import StartRecord
@@ -44,7 +45,7 @@ def tighten_rounds(problem: Problem, runs: list, solver_stats: list, names, snap
         runs.append(sol.v)
         solver_stats.append(StartRecord(
             start=solver_stats[best].start, status=sol.status, success=sol.success,
-            iterations=sol.iterations, objective_smooth=problem.aggregate(problem.numeric(sol.v)[0]),
+            iterations=sol.iterations, objective_smooth=problem.smooth_objective(sol.v),
             threads=problem.parallel, tightened_rounds=round_, tightened=dict(tighten)))
         best = len(runs) - 1
     problem.tighten(None)

@@ -569,6 +569,10 @@ class Problem:
         return (SolveOutcome(v=v, status=st["return_status"], success=bool(st["success"]),
                              iterations=int(st["iter_count"])), violation)
 
+    def smooth_objective(self, v) -> float:
+        """The smooth model's objective at gains ``v`` (the NLP's, without its constraints)."""
+        return self.aggregate(self.numeric(v)[0])
+
     def penalised(self, v) -> float:
         """Objective plus a penalty on constraint violation (the derivative-free baseline's)."""
         costs, g = self.numeric(v)

@@ -203,7 +203,7 @@ def _tune_scenarios(vehicle, params, current, fc, spec, scenarios, references, t
         sol = problem.solve(np.clip(v0, problem.lo, problem.hi))
         return sol.v, StartRecord(
             start=label, status=sol.status, success=sol.success, iterations=sol.iterations,
-            objective_smooth=problem.aggregate(problem.numeric(sol.v)[0]),
+            objective_smooth=problem.smooth_objective(sol.v),
             wall_time_s=time.perf_counter() - t0, threads=problem.parallel,
             # this thread's CPU time: the start's own when it runs on one thread
             cpu_time_s=time.thread_time() - c0 if problem.parallel == 1 else None)
@@ -271,7 +271,7 @@ def _tune_scenarios(vehicle, params, current, fc, spec, scenarios, references, t
             solver_stats.append(StartRecord(
                 start=FEASIBILITY_START, status=feasibility.status, success=True,
                 iterations=feasibility.iterations,
-                objective_smooth=problem.aggregate(problem.numeric(feasibility.v)[0]),
+                objective_smooth=problem.smooth_objective(feasibility.v),
                 wall_time_s=feasibility.seconds, threads=problem.parallel))
             v2, record = run_start(("feasible point", feasibility.v))
             runs.append(v2)
