@@ -74,6 +74,29 @@ def test_shipped_log_is_tuned_or_refused_with_reasons(tmp_path):
     assert len(gains) >= 9
     for name, value in gains.items():
         assert 0 <= value <= (f_max if name.startswith("f_") else pid_max), name
+    # the D cutoff was tuned against the log's gyro noise: one for every axis (Betaflight's
+    # dterm_lpf1 is one setting), in its range, the file's, and the D noise within its limit
+    from quadtune.flightlog.tune import d_cutoff_range
+
+    cut = {a: data["axes"][a]["tune"]["d_filter"][0][1] for a in ("roll", "pitch", "yaw")}
+    assert len(set(cut.values())) == 1
+    low, high = d_cutoff_range(r.prepared, _bounds(r), "roll")
+    assert low <= cut["roll"] <= high
+    name = ADAPTER.dterm_names(version)["dterm_lpf1_static_hz"]
+    assert values[name] == cut["roll"] and values[ADAPTER.dterm_names(version)[
+        "dterm_lpf2_static_hz"]] == 0
+    for axis in ("roll", "pitch"):
+        tune = data["axes"][axis]["tune"]
+        assert tune["d_noise"] <= 1.2 * tune["d_noise_flown"] * (1 + 1e-6) or not tune["ok"]
+
+
+def _bounds(result):
+    from quadtune.firmware.propose import physical_bounds
+    from quadtune.flightlog.tune import _vehicle_for
+
+    vehicle = _vehicle_for(None, result.prepared)
+    return physical_bounds(vehicle, result.firmware,
+                           result.prepared.conventions.params(result.prepared.native))
 
 
 def _emulated_log(tmp_path, seconds=20.0, rate=1000.0):

@@ -315,10 +315,15 @@ def test_px4_twin_finds_the_betaflight_plant_and_writes_px4_params_in_range(twin
     values = rp["file_values"]
     assert values and {f"{r}_{t}" for r in ("MC_ROLLRATE", "MC_PITCHRATE", "MC_YAWRATE")
                        for t in ("P", "I", "D", "K")} <= set(values)
-    # what the log cannot identify is kept from the log: angle P, integrator limits, D cutoff
+    # what the log cannot identify is kept from the log: angle P, integrator limits
     for name, flown in (("MC_ROLL_P", 6.5), ("MC_YAW_P", 2.8), ("MC_RR_INT_LIM", 0.3),
-                        ("MC_YR_INT_LIM", 0.25), ("IMU_DGYRO_CUTOFF", 100.0)):
+                        ("MC_YR_INT_LIM", 0.25)):
         assert values[name] == pytest.approx(flown, rel=1e-5), name
+    # the D cutoff is tuned against the same gyro noise: PX4's one IMU_DGYRO_CUTOFF is the
+    # cutoff of every axis' proposal, as Betaflight's one dterm_lpf1 is the twin's
+    cut = {a: rp["axes"][a]["tune"]["d_filter"][0][1] for a in tuned}
+    assert len(set(cut.values())) == 1 and values["IMU_DGYRO_CUTOFF"] == cut["roll"]
+    assert cut["roll"] == pytest.approx(rb["axes"]["roll"]["tune"]["d_filter"][0][1], rel=0.02)
     for name, value in values.items():
         spec = specs.get(name)
         if spec is None:

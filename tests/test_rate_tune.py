@@ -54,3 +54,51 @@ def test_spin_up_torque_matches_a_zero_order_hold_of_the_continuous_plant():
     _, y0, _ = closed_loop_step(RateAxisPlant(b=b, tau=tau, d=0.0, k=k), PidGains(kp=kp, ki=0.0, kd=0.0),
                                 duration_s=n / fs, rate_hz=fs)
     assert y[20] > y0[20]
+
+
+# ---- the D-term cutoff as a variable (issue 23 item 3): phase against noise ----
+
+_PLANTS = [RateAxisPlant(b=100000.0, tau=tau, d=0.004, k=1.0) for tau in (0.015, 0.025)]
+_SCALES = {"p": 0.01, "i": 0.05, "d": 0.0005}
+_FLOWN = PidGains(kp=60 * 0.01, ki=150 * 0.05, kd=40 * 0.0005, d_filter=(("pt1", 30.0),))
+_F = np.linspace(1.0, 500.0, 500)
+
+
+def _tune_cutoff(psd, cutoff_range, growth=0.2):
+    return tune_rate_axis("roll", _PLANTS, _FLOWN, scales=_SCALES,
+                          high={"p": 250.0, "i": 250.0, "d": 250.0}, d_filter=(("pt1", 30.0),),
+                          pid_sum_limit=1000.0, f_hz=_F, gyro_psd=psd,
+                          max_d_noise_growth=growth, d_cutoff_hz=cutoff_range)
+
+
+def test_the_cutoff_follows_the_noise_spectrum():
+    """A D term flown at 30 Hz costs the loop phase. Gyro noise below 60 Hz only: the cutoff
+    rises for phase (the D noise hardly changes); the same noise plus a strong band above
+    60 Hz: it rises only as far as the D-noise limit (+20 %) allows."""
+    quiet = np.where(_F < 60.0, 1e-2, 1e-6)
+    loud = np.where(_F < 60.0, 1e-2, 3.0)
+    fixed = _tune_cutoff(quiet, (30.0, 30.0))
+    free_quiet = _tune_cutoff(quiet, (15.0, 400.0))
+    free_loud = _tune_cutoff(loud, (15.0, 400.0))
+    cut = {name: r.pid.d_filter[0][1] for name, r in
+           (("fixed", fixed), ("quiet", free_quiet), ("loud", free_loud))}
+    assert cut["fixed"] == 30.0
+    assert 30.0 < cut["loud"] < cut["quiet"] <= 400.0
+    # at twice the loud choice, the D noise of its gains would break the limit
+    from quadtune.tuning.rate_tune import d_noise
+
+    over = d_noise(free_loud.pid.kd, (("pt1", 2 * cut["loud"]),), _F, loud)
+    assert over > 1.2 * free_loud.d_noise_flown
+    for r in (fixed, free_quiet, free_loud):
+        assert r.d_noise <= 1.2 * r.d_noise_flown * (1 + 1e-6) and r.checks["d_noise"]
+        assert float(r.pid.d_filter[0][1]).is_integer()       # whole hertz, as the files hold
+    # the free cutoff is a larger search space: never a worse tune than the fixed one
+    assert free_quiet.itae_worst < 0.9 * fixed.itae_worst
+    assert free_loud.itae_worst < fixed.itae_worst
+    assert free_quiet.phase_margin_deg >= 45.0 - 1e-6 and free_quiet.ok
+
+
+def test_no_noise_growth_allowed_keeps_the_d_noise_of_the_flown_gains():
+    loud = np.where(_F < 60.0, 1e-2, 3.0)
+    r = _tune_cutoff(loud, (15.0, 400.0), growth=0.0)
+    assert r.checks["d_noise"] and r.d_noise <= r.d_noise_flown * (1 + 1e-6)

@@ -176,7 +176,8 @@ def _cmd_tune(args) -> int:
 
     if is_flight_log(args.dataset):   # a pilot's log, no stand: tuned from the log alone
         saved = tune_log_to_folder(args.dataset[0], args.out, firmware=args.firmware,
-                                   vehicle_file=args.vehicle)
+                                   vehicle_file=args.vehicle,
+                                   tune_filters=not args.keep_d_filter)
         res = saved.result
         session = res.prepared.recording.meta.get("recording", {}).get("session_choice")
         if session:
@@ -392,6 +393,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_tuning_args(p)
     add_fit_args(p, free_help=FREE_HELP, fix_help="the fit's fixed values")
     p.add_argument("--no-fit", action="store_true", help="tune the vehicle file as it is")
+    p.add_argument("--keep-d-filter", action="store_true",
+                   help="flight log: keep the flown D-term cutoff (default: tuned against the "
+                        "log's gyro noise, within the firmware's range)")
     p.add_argument("--plan", type=float, metavar="S",
                    help="also write fit/plan/ (linked from the report): the S-second stand "
                         "programme that would tighten the fit most")

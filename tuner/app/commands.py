@@ -246,7 +246,7 @@ def is_flight_log(datasets) -> bool:
 
 
 def tune_log_to_folder(log, out_dir, *, firmware=None, vehicle_file=None, prepared=None,
-                       report: bool = True) -> Saved:
+                       report: bool = True, tune_filters: bool = True) -> Saved:
     """Tune the rate gains from a flight log alone
     (:func:`quadtune.flightlog.tune.tune_flight_log`) into ``out_dir``, and render its report
     (:func:`quadtune.report.log_report.write_log_report`)."""
@@ -254,7 +254,7 @@ def tune_log_to_folder(log, out_dir, *, firmware=None, vehicle_file=None, prepar
 
     _out_folder(out_dir)
     result = tune_flight_log(log, out_dir, firmware=firmware, vehicle=_vehicle(vehicle_file),
-                             prepared=prepared)
+                             prepared=prepared, tune_filters=tune_filters)
     if report:
         import dataclasses
         import time

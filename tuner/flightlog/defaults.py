@@ -5,7 +5,7 @@ from __future__ import annotations
 __all__ = ["FIT_MAX_HZ", "B_FLOOR", "STEP_AGREEMENT_SPREADS", "DIVERGED", "CURVE_EVERY",
            "PAIR_CURVE_EVERY", "PAIR_SCORE_HORIZON_S", "PAIR_BLOCKS", "PAIR_SIGMAS",
            "FLIGHT_LOG_SUFFIXES", "FLIGHT_LOG_SOURCES", "RATE_FIT_MIN_COLUMNS",
-           "DEFAULT_FIRMWARE"]
+           "DEFAULT_FIRMWARE", "D_CUTOFF_FLOOR_HZ", "D_CUTOFF_BAND_SHARE"]
 
 FIT_MAX_HZ = 1000.0
 """[Hz] faster logs are resampled to this before the rate fit and the analysis (one rate for
@@ -57,3 +57,12 @@ RATE_FIT_MIN_COLUMNS = ("p", "q", "r", "cmd_1")
 DEFAULT_FIRMWARE = "betaflight@4.3"
 """The oldest Betaflight the adapter writes with the 4.3+ names (scales unchanged since 4.0);
 a log's own version is preferred (see the firmware's log conventions)."""
+
+D_CUTOFF_FLOOR_HZ = 20.0
+"""[Hz] lowest D-term cutoff the log tune proposes: below it the D term's own lag reaches the
+rate loop's crossover (10-30 Hz on the shipped crafts) and D stops adding phase."""
+
+D_CUTOFF_BAND_SHARE = 0.4
+"""Highest D-term cutoff the log tune proposes, as a share of the log's rate (0.8 of its
+Nyquist frequency): above it the noise the cutoff lets through lies beyond the measured
+gyro spectrum, and the D-noise check could not see it."""

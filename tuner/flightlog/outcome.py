@@ -100,7 +100,9 @@ class AxisOutcome:
         out["step_predicted_flown"] = _curve(self.predicted_flown)
         out["step_agreement"] = None if self.agreement is None else self.agreement.to_dict()
         if self.tune is not None:
-            out["tune"] = {**self.tune.to_dict(), "native": self.tuned_native}
+            out["tune"] = {**self.tune.to_dict(), "native": self.tuned_native,
+                           "d_filter_flown": [[kind, cutoff] for kind, cutoff
+                                              in self.log.flown.d_filter]}
             out["step_predicted_proposed"] = _curve(self.predicted_proposed)
             out["crossover_hz"] = self.crossover_hz
             if self.filter_delay_s is not None:

@@ -62,6 +62,9 @@ class AxisReport:
     proposed_native: dict
     replay_error_pct: dict
     replay_factor: dict
+    d_filter_flown: tuple = ()
+    d_filter_proposed: tuple = ()
+    d_noise_ratio: float | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -95,6 +98,8 @@ def read_log_tune(folder) -> LogTuneReport:
 def _axis_report(axis: str, a: dict) -> AxisReport:
     v = a["validation"]
     replay = (a.get("controller_replay") or {}).get("terms") or {}
+    tune = a.get("tune") or {}
+    noise, noise_flown = tune.get("d_noise"), tune.get("d_noise_flown")
     return AxisReport(axis=axis, model_percent=v["model_percent"],
                       zero_order_percent=v["zero_order_percent"], arx_percent=v["arx_percent"],
                       credible=bool(v["credible"]), separable=bool(v["interval"]["separable"]),
@@ -106,7 +111,16 @@ def _axis_report(axis: str, a: dict) -> AxisReport:
                       flown_native=dict(a.get("flown_native") or {}),
                       proposed_native=dict((a.get("tune") or {}).get("native") or {}),
                       replay_error_pct={k: t["error_pct"] for k, t in replay.items()},
-                      replay_factor={k: t["factor"] for k, t in replay.items()})
+                      replay_factor={k: t["factor"] for k, t in replay.items()},
+                      d_filter_flown=_stages(tune.get("d_filter_flown")),
+                      d_filter_proposed=_stages(tune.get("d_filter")),
+                      d_noise_ratio=(noise / noise_flown if noise is not None and noise_flown
+                                     else None))
+
+
+def _stages(d) -> tuple:
+    """``((kind, cutoff_hz), ...)`` of a stored filter chain."""
+    return tuple((str(kind), float(cutoff)) for kind, cutoff in (d or ()))
 
 
 def _step_curve(d) -> StepCurve | None:

@@ -44,7 +44,10 @@ from quadtune.identify.rate_validate import snap_advice
 from quadtune.tuning.rate_tune import (MAX_D_NOISE_GROWTH, MIN_GAIN_MARGIN_DB,
                                        MIN_PHASE_MARGIN_DEG, STEP_DEG_S, closed_loop_step,
                                        corners, rate_loop_margins, tune_rate_axis)
-from quadtune.flightlog.defaults import B_FLOOR, DIVERGED, STEP_AGREEMENT_SPREADS
+from quadtune.flightlog.defaults import (B_FLOOR, D_CUTOFF_BAND_SHARE, D_CUTOFF_FLOOR_HZ,
+                                        DIVERGED, STEP_AGREEMENT_SPREADS)
+from quadtune.firmware.propose import controller_structure
+from quadtune.tuning.defaults import TRUST_FACTOR
 from quadtune.flightlog.outcome import REPORT_JSON, AxisOutcome, LogTuneResult, StepAgreement
 from quadtune.flightlog.prepare import OpenedLog, PreparedLog, open_log, prepare_log
 
@@ -77,6 +80,7 @@ def file_firmware(firmware: str | None, opened: OpenedLog) -> str:
 
 def tune_flight_log(log, out_dir, firmware: str | None = None, vehicle=None, *,
                     max_d_noise_growth: float = MAX_D_NOISE_GROWTH,
+                    tune_filters: bool = True,
                     prepared: PreparedLog | None = None) -> LogTuneResult:
     """Tune the rate gains of a Betaflight or PX4 flight log; write ``report.json`` and the FC
     file into ``out_dir`` (the report is rendered from them by
@@ -98,6 +102,9 @@ def tune_flight_log(log, out_dir, firmware: str | None = None, vehicle=None, *,
         For the physical units of the proposal (default :data:`NOMINAL_VEHICLE`).
     max_d_noise_growth : float
         Allowed growth of the D-term noise at the motors (0.2 = +20 %).
+    tune_filters : bool
+        Whether the D-term cutoff is tuned against the log's gyro noise (default) or kept as
+        flown.
     prepared : PreparedLog, optional
         The log already prepared (the batch prepares it once).
 
@@ -122,7 +129,8 @@ def tune_flight_log(log, out_dir, firmware: str | None = None, vehicle=None, *,
         firmware = file_firmware(firmware, OpenedLog(path=prepared.path,
                                                      recording=prepared.recording,
                                                      conventions=prepared.conventions))
-    result = tune_prepared(prepared, firmware, vehicle, max_d_noise_growth=max_d_noise_growth)
+    result = tune_prepared(prepared, firmware, vehicle, max_d_noise_growth=max_d_noise_growth,
+                           tune_filters=tune_filters)
     return write_log_tune(result, out_dir)
 
 
@@ -185,8 +193,23 @@ def _agreement_reasons(axis, log, predicted, agreement) -> list:
     return []
 
 
+def d_cutoff_range(prep: PreparedLog, bounds, axis: str) -> tuple:
+    """``(low, high)`` [Hz] of the D-term cutoff the log tune may propose on ``axis``: the
+    file firmware's range (``bounds``), within ``TRUST_FACTOR`` of the flown cutoff, at least
+    :data:`~quadtune.flightlog.defaults.D_CUTOFF_FLOOR_HZ` and at most
+    :data:`~quadtune.flightlog.defaults.D_CUTOFF_BAND_SHARE` of the log's rate (where its gyro
+    spectrum holds the noise the cutoff lets through); whole hertz."""
+    flown = prep.conventions.proposed_filter(prep.native)[0][1]
+    box = bounds.axis(axis).get("d_cutoff_hz")
+    low, high = (box.low, box.high) if box is not None else (0.0, math.inf)
+    lo = math.ceil(max(low, flown / TRUST_FACTOR, D_CUTOFF_FLOOR_HZ))
+    hi = math.floor(min(high, flown * TRUST_FACTOR, D_CUTOFF_BAND_SHARE * prep.rate_hz))
+    return (float(lo), float(max(hi, lo)))
+
+
 def tune_axis(prep: PreparedLog, axis: str, *, norm, bounds,
-              max_d_noise_growth: float = MAX_D_NOISE_GROWTH) -> AxisOutcome:
+              max_d_noise_growth: float = MAX_D_NOISE_GROWTH,
+              d_cutoff_hz: tuple | None = None) -> AxisOutcome:
     """Check the model of one axis against the log and tune it robustly over the plants of
     its identified interval.
 
@@ -200,6 +223,9 @@ def tune_axis(prep: PreparedLog, axis: str, *, norm, bounds,
         The firmware's ranges in physical units.
     max_d_noise_growth : float
         Allowed growth of the D-term noise at the motors.
+    d_cutoff_hz : (float, float), optional
+        Range of the D-term cutoff the tune chooses (:func:`d_cutoff_range`; equal bounds fix
+        it); None: the flown cutoff.
     """
     log, conv, native, rate = prep.axes[axis], prep.conventions, prep.native, prep.rate_hz
     nominal = log.plant
@@ -233,14 +259,14 @@ def tune_axis(prep: PreparedLog, axis: str, *, norm, bounds,
                           d_filter=proposed_filter, pid_sum_limit=limit,
                           f_hz=log.gyro_psd.f_hz, gyro_psd=log.gyro_psd.psd,
                           firmware_pid_sum_limit=fw_limit,
-                          max_d_noise_growth=max_d_noise_growth)
+                          max_d_noise_growth=max_d_noise_growth, d_cutoff_hz=d_cutoff_hz)
     m = rate_loop_margins(nominal, tune.pid)
     # the file keeps the flown feed-forward: the proposal flies with it
     proposed = _model_step(nominal, replace(tune.pid, kf=log.flown.kf), rate, axis)
     delay = None
     if math.isfinite(m.crossover_hz):
         delay = {"d_term_flown": phase_delay_s(conv.d_filter(native), m.crossover_hz),
-                 "d_term_proposed": phase_delay_s(proposed_filter, m.crossover_hz)}
+                 "d_term_proposed": phase_delay_s(tune.pid.d_filter, m.crossover_hz)}
     if not v.credible:
         reasons.append(f"{v.reason}. To fix: {v.manoeuvre}")
     failed = [k for k, ok in tune.checks.items() if not ok]
@@ -258,18 +284,22 @@ def tune_axis(prep: PreparedLog, axis: str, *, norm, bounds,
                        reasons=tuple(reasons))
 
 
-def proposed_file(prep: PreparedLog, gains: dict, firmware: str, vehicle, norm, reasons: list):
-    """The FC file of the tuned gains (``gains``: per axis in the firmware's units); marked DO
-    NOT FLASH with the reasons when there are any (its own problems and a firmware version
-    mismatch are added to ``reasons``)."""
+def proposed_file(prep: PreparedLog, gains: dict, firmware: str, vehicle, norm, reasons: list,
+                  cutoffs: dict | None = None):
+    """The FC file of the tuned gains (``gains``: per axis in the firmware's units; ``cutoffs``:
+    per axis the D-term cutoff [Hz], default the flown one); marked DO NOT FLASH with the
+    reasons when there are any (its own problems and a firmware version mismatch are added to
+    ``reasons``)."""
     conv, native = prep.conventions, prep.native
     params = conv.params(native)
-    cutoff = conv.proposed_filter(native)[0][1]
+    flown_cutoff = conv.proposed_filter(native)[0][1]
+    cutoffs = cutoffs or {}
     phys = Gains(*[AxisGains(angle_p=conv.angle_p(native, a),
                              rate_p=gains[a]["p"] * conv.physical_scale(a, "p", norm),
                              rate_i=gains[a]["i"] * conv.physical_scale(a, "i", norm),
                              rate_d=gains[a].get("d", 0.0) * conv.physical_scale(a, "d", norm),
-                             d_cutoff_hz=cutoff, rate_ff=conv.rate_ff(native, a, norm))
+                             d_cutoff_hz=cutoffs.get(a, flown_cutoff),
+                             rate_ff=conv.rate_ff(native, a, norm))
                    for a in AXES])
     for_file = conv.vehicle_for_file(vehicle, native, norm)
     name = prep.path.name
@@ -295,7 +325,8 @@ def _vehicle_for(vehicle, prep: PreparedLog):
 
 
 def tune_prepared(prep: PreparedLog, firmware: str, vehicle=None, *,
-                  max_d_noise_growth: float = MAX_D_NOISE_GROWTH) -> LogTuneResult:
+                  max_d_noise_growth: float = MAX_D_NOISE_GROWTH,
+                  tune_filters: bool = True) -> LogTuneResult:
     """Tune every axis of a prepared log and make its FC file (nothing written).
 
     Parameters
@@ -307,20 +338,44 @@ def tune_prepared(prep: PreparedLog, firmware: str, vehicle=None, *,
         For the physical units (default :data:`NOMINAL_VEHICLE`, named after the craft).
     max_d_noise_growth : float
         Allowed growth of the D-term noise at the motors.
+    tune_filters : bool
+        Whether the D-term cutoff is tuned (in :func:`d_cutoff_range`, one for every axis where
+        the file's firmware has one) against the log's gyro noise; False: the flown cutoff.
     """
     t0 = time.perf_counter()
     vehicle = _vehicle_for(vehicle, prep)
     params = prep.conventions.params(prep.native)
     norm = normalisation(vehicle, firmware, params)
     bounds = physical_bounds(vehicle, firmware, params)
+    ranges = ({axis: d_cutoff_range(prep, bounds, axis) for axis in AXES} if tune_filters
+              else dict.fromkeys(AXES))
     axes = {axis: tune_axis(prep, axis, norm=norm, bounds=bounds,
-                            max_d_noise_growth=max_d_noise_growth) for axis in AXES}
+                            max_d_noise_growth=max_d_noise_growth, d_cutoff_hz=ranges[axis])
+            for axis in AXES}
+    cutoffs = {a: o.tune.pid.d_filter[0][1] for a, o in axes.items()
+               if o.tune is not None and o.tune.pid.d_filter}
+    with_d = {a: cutoffs[a] for a, o in axes.items() if a in cutoffs and o.tune.pid.kd > 0}
+    if tune_filters and controller_structure(firmware).shared_d_cutoff and with_d:
+        # one D cutoff for every axis: the lowest asked for (it lowers every axis' D noise),
+        # the others tuned again around it
+        shared = min(with_d.values())
+        for a, o in axes.items():
+            if a in with_d and with_d[a] != shared:
+                axes[a] = tune_axis(prep, a, norm=norm, bounds=bounds,
+                                    max_d_noise_growth=max_d_noise_growth,
+                                    d_cutoff_hz=(shared, shared))
+            elif a not in with_d and o.tune is not None and o.tune.pid.d_filter:
+                # no D on this axis: the filter it would carry is the shared one
+                stages = ((o.tune.pid.d_filter[0][0], shared),) + o.tune.pid.d_filter[1:]
+                axes[a] = replace(o, tune=replace(o.tune, pid=replace(o.tune.pid,
+                                                                      d_filter=stages)))
+        cutoffs = dict.fromkeys(AXES, shared)
     reasons = [r for a in axes.values() for r in a.reasons]
     gains = {axis: a.tuned_native for axis, a in axes.items() if a.tune is not None}
     t1 = time.perf_counter()
     fw_file = None
     if len(gains) == len(AXES):
-        fw_file = proposed_file(prep, gains, firmware, vehicle, norm, reasons)
+        fw_file = proposed_file(prep, gains, firmware, vehicle, norm, reasons, cutoffs)
     stage = {**prep.stage_s, "tuning": t1 - t0, "files": time.perf_counter() - t1}
     return LogTuneResult(verdict="FLASH" if not reasons else "DO NOT FLASH",
                          reasons=tuple(reasons), gains=gains, stage_s=stage, firmware=firmware,

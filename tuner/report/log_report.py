@@ -22,7 +22,8 @@ __all__ = ["write_log_report", "write_pair_report"]
 
 _COLUMNS = ["axis", "model %", "zero-order %", "ARX %", "credible", "tau-d separable",
             "rise meas. [ms]", "rise pred. [ms]", "overshoot meas. [%]", "overshoot pred. [%]",
-            "P/I/D flown", "P/I/D proposed", "replay error P/I/D/F [%] (effective factor)"]
+            "P/I/D flown", "P/I/D proposed", "D filter flown", "D filter proposed",
+            "D noise proposed / flown", "replay error P/I/D/F [%] (effective factor)"]
 
 
 def write_log_report(folder) -> dict[str, Path]:
@@ -71,6 +72,8 @@ def write_log_report(folder) -> dict[str, Path]:
                      fmt(pred.overshoot_pct if pred else None),
                      "/".join(str(a.flown_native.get(k, "-")) for k in "pid"),
                      "/".join(fmt(tuned.get(k)) for k in "pid") if tuned else "-",
+                     _chain(a.d_filter_flown), _chain(a.d_filter_proposed) if tuned else "-",
+                     fmt(a.d_noise_ratio, 2),
                      " ".join(f"{k.upper()} {fmt(a.replay_error_pct[k], 2)} "
                               f"(x{fmt(a.replay_factor[k], 2)})"
                               for k in "pidf" if k in a.replay_error_pct) or "-"])
@@ -103,6 +106,11 @@ def write_log_report(folder) -> dict[str, Path]:
                   png=out["step_png"].read_bytes(), noise_png=out["noise_png"].read_bytes())
     out["report_html"] = write_text(folder / "report.html", page)
     return out
+
+
+def _chain(stages) -> str:
+    """A D filter chain as the report shows it: ``"PT1 199 Hz + PT1 180 Hz"``."""
+    return " + ".join(f"{kind.upper()} {fmt(cutoff)} Hz" for kind, cutoff in stages) or "none"
 
 
 def _ms(v):

@@ -58,6 +58,9 @@ MAX_D_NOISE_GROWTH = 0.20       # spec default: D noise at the motors may grow b
 GAIN_FLOOR = 1.0                # [firmware units] P and I below 1 are not a working loop
 MARGIN_POINTS = 200             # log-spaced frequencies of the margin reading
 NM_MAX_ITER = 120               # Nelder-Mead iterations per axis (3 variables)
+NM_WARM_ITER = 60               # from a neighbouring cutoff's gains: half as many
+NM_WARM_STEP = 0.15             # and a simplex of +-15 % around them
+CUTOFF_GAIN = 0.01              # a cutoff octave is taken when it lowers the cost by 1 %
 SOFTER_STARTS = (1.0, 0.5, 0.25)  # start scales of the flown gains tried while infeasible
 PM_CUSHION_DEG = 1.0            # the optimiser aims this far inside: rounding keeps the margin
 PEAK_CUSHION = 0.02             # and this share below the PID-sum limit
@@ -321,7 +324,20 @@ class RateAxisTune:
                 "itae_flown": self.itae_flown, "phase_margin_deg": self.phase_margin_deg,
                 "gain_margin_db": self.gain_margin_db, "peak_pid_sum": self.peak_pid_sum,
                 "pid_sum_limit": self.pid_sum_limit, "d_noise": self.d_noise,
-                "d_noise_flown": self.d_noise_flown, "checks": dict(self.checks), "ok": self.ok}
+                "d_noise_flown": self.d_noise_flown,
+                "d_filter": [[kind, cutoff] for kind, cutoff in self.pid.d_filter],
+                "checks": dict(self.checks), "ok": self.ok}
+
+
+def _simplex(x: np.ndarray, step: float) -> np.ndarray:
+    """A Nelder-Mead start simplex: ``x`` and ``x`` moved by ``step`` (log units) along each
+    coordinate."""
+    return np.vstack([x, x + step * np.eye(x.size)])
+
+
+def _with_cutoff(stages: tuple, cutoff_hz: float) -> tuple:
+    """``stages`` with the first one's cutoff replaced."""
+    return ((stages[0][0], cutoff_hz),) + tuple(stages[1:])
 
 
 def _itae(t, y):
@@ -334,8 +350,10 @@ def tune_rate_axis(axis: str, plants: list[RateAxisPlant], flown: PidGains, *,
                    firmware_pid_sum_limit: float = 1000.0,
                    max_d_noise_growth: float = MAX_D_NOISE_GROWTH,
                    min_phase_margin_deg: float = MIN_PHASE_MARGIN_DEG,
-                   min_gain_margin_db: float = MIN_GAIN_MARGIN_DB) -> RateAxisTune:
-    """Tune P, I, D of one axis robustly over ``plants``.
+                   min_gain_margin_db: float = MIN_GAIN_MARGIN_DB,
+                   d_cutoff_hz: tuple | None = None) -> RateAxisTune:
+    """Tune P, I, D of one axis robustly over ``plants`` (and the D low-pass cutoff, when
+    ``d_cutoff_hz`` gives its range).
 
     Parameters
     ----------
@@ -359,6 +377,11 @@ def tune_rate_axis(axis: str, plants: list[RateAxisPlant], flown: PidGains, *,
         The firmware's ``pidsum_limit`` [PID-sum units].
     max_d_noise_growth, min_phase_margin_deg, min_gain_margin_db : float
         Spec limits.
+    d_cutoff_hz : (float, float), optional
+        ``(low, high)`` [Hz]: the cutoff of ``d_filter``'s first stage is a variable in this
+        range (the same bounds give a fixed cutoff), traded by the search between the phase
+        it costs the loop and the D-term noise it lets through (the ``d_noise`` limit). None:
+        ``d_filter`` as given.
 
     Returns
     -------
@@ -367,6 +390,10 @@ def tune_rate_axis(axis: str, plants: list[RateAxisPlant], flown: PidGains, *,
     noise_flown = d_noise(flown.kd, flown.d_filter, f_hz, gyro_psd)
     use_d = flown.kd > 0 and high["d"] > 0
     names = ("p", "i", "d") if use_d else ("p", "i")
+    cut_lo, cut_hi = d_cutoff_hz if d_cutoff_hz and d_filter else (None, None)
+    free_cut = use_d and cut_lo is not None and cut_hi > cut_lo
+    if cut_lo is not None:
+        start_cut = float(min(max(round(d_filter[0][1]), cut_lo), cut_hi))   # whole hertz
     start_native = {"p": flown.kp / scales["p"], "i": flown.ki / scales["i"],
                     "d": flown.kd / scales["d"] if scales["d"] else 0.0}
     # the trust region of the stand path: the identification is trusted within TRUST_FACTOR
@@ -378,11 +405,12 @@ def tune_rate_axis(axis: str, plants: list[RateAxisPlant], flown: PidGains, *,
                 else high[n]) for n in high}
     high = {n: max(high[n], lo.get(n, 0.0)) for n in high}
 
-    def pid_of(x):
+    def pid_of(x, cutoff):
         g = {n: float(np.clip(math.exp(v), lo[n], high[n])) for n, v in zip(names, x)}
         g.setdefault("d", 0.0)
+        stages = _with_cutoff(d_filter, cutoff) if cutoff is not None else d_filter
         return g, PidGains(kp=g["p"] * scales["p"], ki=g["i"] * scales["i"],
-                           kd=g["d"] * scales["d"], d_filter=d_filter)
+                           kd=g["d"] * scales["d"], d_filter=stages)
 
     def evaluate(pid):
         worst = dict(itae=0.0, pm=math.inf, gm=math.inf, peak=0.0, reach=math.inf)
@@ -407,8 +435,8 @@ def tune_rate_axis(axis: str, plants: list[RateAxisPlant], flown: PidGains, *,
     # the motors may be asked for what the flown gains ask, or the headroom if that is more
     pid_sum_limit = max(pid_sum_limit, min(flown_eval["peak"], firmware_pid_sum_limit))
 
-    def cost(x):
-        _, pid = pid_of(x)
+    def cost(x, cutoff):
+        _, pid = pid_of(x, cutoff)
         w = evaluate(pid)
         if not math.isfinite(w["itae"]):
             return 1e9
@@ -418,19 +446,45 @@ def tune_rate_axis(axis: str, plants: list[RateAxisPlant], flown: PidGains, *,
                 + (max(0.0, w["noise"] / noise_cap - 1.0) if noise_cap > 0 else 0.0))
         return w["itae"] + PENALTY * viol
 
-    x0 = np.log([max(start_native[n], lo[n]) for n in names])
-    best = None
-    for scale in SOFTER_STARTS:         # from the flown gains, then softer while infeasible
-        res = minimize(cost, x0 + math.log(scale), method="Nelder-Mead",
-                       options={"maxiter": NM_MAX_ITER, "xatol": 1e-3, "fatol": 1e-6})
-        if best is None or res.fun < best.fun:
-            best = res
-        if best.fun < 1.0:              # no penalty paid (the ITAE alone stays far below 1)
-            break
-    native, pid = pid_of(best.x)
+    def search(cutoff, x_start=None):
+        """The best gains at one D cutoff: from the flown gains (softer while infeasible), or
+        from ``x_start`` (the best of a neighbouring cutoff)."""
+        if x_start is not None:
+            return minimize(cost, x_start, args=(cutoff,), method="Nelder-Mead",
+                            options={"maxiter": NM_WARM_ITER, "xatol": 1e-3, "fatol": 1e-6,
+                                     "initial_simplex": _simplex(x_start, NM_WARM_STEP)})
+        x0 = np.log([max(start_native[n], lo[n]) for n in names])
+        best = None
+        for scale in SOFTER_STARTS:
+            res = minimize(cost, x0 + math.log(scale), args=(cutoff,), method="Nelder-Mead",
+                           options={"maxiter": NM_MAX_ITER, "xatol": 1e-3, "fatol": 1e-6})
+            if best is None or res.fun < best.fun:
+                best = res
+            if best.fun < 1.0:          # no penalty paid (the ITAE alone stays far below 1)
+                break
+        return best
+
+    cutoff = start_cut if cut_lo is not None else None
+    best = search(cutoff)
+    if free_cut:
+        # the cutoff by octaves from the flown one, up (phase) then down (noise), the gains
+        # re-tuned at each from the best so far, while the cost falls
+        for factor in (2.0, 0.5):
+            moved = False
+            while True:
+                nxt = float(min(max(round(cutoff * factor), cut_lo), cut_hi))
+                if nxt == cutoff:
+                    break
+                res = search(nxt, best.x)
+                if res.fun >= best.fun * (1 - CUTOFF_GAIN):
+                    break
+                best, cutoff, moved = res, nxt, True
+            if moved:
+                break
+    native, pid = pid_of(best.x, cutoff)
     native = {n: float(round(v)) for n, v in native.items()}   # what the file will hold
     pid = PidGains(kp=native["p"] * scales["p"], ki=native["i"] * scales["i"],
-                   kd=native["d"] * scales["d"], d_filter=d_filter)
+                   kd=native["d"] * scales["d"], d_filter=pid.d_filter)
     w = evaluate(pid)
     itae_flown = flown_eval["itae"]
     checks = {"phase_margin": w["pm"] >= min_phase_margin_deg - 1e-6,
