@@ -24,6 +24,7 @@ __all__ = [
     "NYQUIST_FRACTION", "DISK_MARGIN_STRIDE", "STABLE_TOL", "DEFAULT_FIRMWARES", "FLOWN_RTOL",
     "PAYLOAD_GRID", "PAYLOAD_ROUNDS", "PAYLOAD_OBJECTIVE_RTOL", "SAFE_PAYLOAD_TOL_KG",
     "SAFE_PAYLOAD_MAX_KG", "STEADY_FROM", "FAMILY_SCREEN_RTOL", "FAMILY_MAX_ITER",
+    "FAMILY_INFEASIBLE_TOL",
 ]
 
 # -- the spec's defaults --------------------------------------------------------------------
@@ -59,6 +60,10 @@ gains converges in 60-90; its own budget, as a spec's max_iter may be set low fo
 FAMILY_MAX_ITER = 25        # IPOPT iterations of a family's re-solve from the physical optimum: on the
                             # racer and paper_x the files' gains and box costs are those of 150
                             # iterations within 0.1 % (PX4 on the racer: 1.790 against 1.788)
+FAMILY_INFEASIBLE_TOL = 1e-2  # a family's capped re-solve ending further outside a smooth constraint
+                            # (IPOPT's acceptable_constr_viol_tol) found no point of the box that meets
+                            # them: no re-solve with tightened bounds, which move the target further
+                            # away (on the racer the violation grew 4-10x in three rounds)
 FAMILY_SCREEN_RTOL = 0.02   # a family's candidate is checked on the hard model only when its smooth
                             # objective is within 2 % of beating the current gains' (the smooth and
                             # hard objectives agree within 0.02 %: CASADI-NOTES)

@@ -21,7 +21,8 @@ import numpy as np
 from quadtune.model import AXES, Gains
 
 from quadtune.firmware.propose import in_box, normalisation, physical_bounds, propose
-from quadtune.tuning.defaults import FAMILY_MAX_ITER, FAMILY_SCREEN_RTOL
+from quadtune.tuning.defaults import (FAMILY_INFEASIBLE_TOL, FAMILY_MAX_ITER,
+                                      FAMILY_SCREEN_RTOL)
 from quadtune.tuning.evaluate import aggregate, evaluate
 from quadtune.tuning.firmware_check import (FirmwareCheck, gain_limits, snapper,
                                             structure_options, thrust_curve_of, tied_gains)
@@ -146,7 +147,11 @@ def _in_box(vehicle, params, current, fc, spec, scenarios, references, threads, 
                          objective_smooth=problem.smooth_objective(sol.v),
                          threads=problem.parallel)]
     snap = snapper(vehicle, firmware)
-    if sol.status == _INFEASIBLE:   # no re-solve with tighter bounds can help: check the end
+    if sol.status == _INFEASIBLE or problem.constraint_violation(sol.v) > FAMILY_INFEASIBLE_TOL:
+        # IPOPT found no point of the box that meets the smooth constraints (it says so, or it
+        # stopped at FAMILY_MAX_ITER outside them): the tightening rounds answer a hard-model
+        # check that a met smooth model does not, and tighter bounds only move this one's
+        # target further away; check where it stopped
         g = problem.gains_of(sol.v)
         best, checked = 0, {0: evaluate(problem, snap(g) or g, names)}
     else:

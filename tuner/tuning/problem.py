@@ -569,6 +569,12 @@ class Problem:
         return (SolveOutcome(v=v, status=st["return_status"], success=bool(st["success"]),
                              iterations=int(st["iter_count"])), violation)
 
+    def constraint_violation(self, v) -> float:
+        """The largest violation of the smooth constraints at gains ``v`` (0: every one met),
+        IPOPT's measure of a point's infeasibility (the max-norm, in each row's unit)."""
+        _, g = self.numeric(v)
+        return float(np.max(np.maximum(np.maximum(g - self.ubg, self.lbg - g), 0.0), initial=0.0))
+
     def smooth_objective(self, v) -> float:
         """The smooth model's objective at gains ``v`` (the NLP's, without its constraints)."""
         return self.aggregate(self.numeric(v)[0])
