@@ -14,6 +14,7 @@ gains in the box pass.
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -95,7 +96,8 @@ def family_checks(vehicle, params, current: Gains, fc, spec, scenarios, referenc
         The scenarios the optimum was solved for (with the payload rounds' points).
     references : sequence of Reference
     threads : int
-        Threads of one evaluation.
+        Threads the re-solves share: as many side by side as there are threads (each
+        evaluation of one on its share of them).
     optimum : TuneResult
         The physical optimum's tune, ``firmware`` its files per family.
     range_accept : bool
@@ -105,6 +107,10 @@ def family_checks(vehicle, params, current: Gains, fc, spec, scenarios, referenc
     -------
     (list of FirmwareCheck, list of FamilyRun)
     """
+    boxes = [check for check in optimum.firmware if needs_own_box(check)]
+    side_by_side = max(1, min(threads, len(boxes)))
+    per_family = max(1, threads // side_by_side)
+
     def one(check):
         t0 = time.perf_counter()
         if not needs_own_box(check):
@@ -113,13 +119,16 @@ def family_checks(vehicle, params, current: Gains, fc, spec, scenarios, referenc
                     FamilyRun(firmware=check.label, resolved=False, iterations=0,
                               wall_time_s=time.perf_counter() - t0))
         family, iterations = _in_box(vehicle, params, current, fc, spec, scenarios, references,
-                                     threads, optimum, check.label, range_accept)
+                                     per_family, optimum, check.label, range_accept)
         return family, FamilyRun(firmware=check.label, resolved=True, iterations=iterations,
                                  wall_time_s=time.perf_counter() - t0)
 
-    # one family at a time, each evaluation on every thread (side by side was slower: 5.1 s
-    # against 3.9 s for three families on 2 cores)
-    done = [one(check) for check in optimum.firmware]
+    # the re-solves side by side, each evaluation on its share of the threads: one IPOPT
+    # iteration of a family's NLP costs about as much on one thread as on two (15 against
+    # 18 ms on 2 cores), so two at once take 0.77 s where one after the other took 1.01 s
+    # (the benchmark's Betaflight and ArduPilot, medians of 5)
+    with ThreadPoolExecutor(side_by_side) as pool:
+        done = list(pool.map(one, optimum.firmware))
     return [d[0] for d in done], [d[1] for d in done]
 
 
