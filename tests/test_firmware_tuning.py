@@ -11,6 +11,7 @@ from conftest import ROOT, good_result
 from quadtune.firmware.base import parse_firmware
 from quadtune.firmware.propose import physical_gains_of, propose
 from quadtune.model import FCConfig, Gains, InputError, Payload, load_vehicle
+from quadtune.tuning.defaults import FAMILY_MAX_ITER
 from quadtune.tuning.firmware_check import gain_limits, structure_options
 from quadtune.tuning.tune import TuneSpec, tune
 
@@ -181,6 +182,11 @@ def test_default_run_gives_each_family_its_own_proposal(racer):
     # gains either (issue 23 item 2), and the family's file says why
     assert "betaflight" in flashable
     assert "px4" not in flashable and by_family["px4"].reason
+    # a capped re-solve that ends outside the smooth constraints gets no tightened re-solves
+    # (they cannot reach what it did not): one solve, and the file holds where it stopped
+    runs = {r.firmware: r for r in res.solver.families}
+    for label in ("px4@1.16", "ardupilot@4.5"):
+        assert runs[label].resolved and runs[label].iterations <= FAMILY_MAX_ITER, runs[label]
     # gains.json shows each family's proposal and what its box costs
     fam = res.gains_dict()["families"]
     assert fam["betaflight"]["source"] == "family box"

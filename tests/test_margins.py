@@ -185,3 +185,21 @@ def test_loop_margins_read_their_response_with_the_one_reader(setup):
         pytest.approx((r.phase_margin_deg, r.gain_margin_db, r.crossover_hz, r.phase_crossover_hz),
                       rel=1e-9))
     assert 0 < m.crossover_hz < m.phase_crossover_hz < fc.loop_rate_hz / 2
+
+
+def test_discrete_responses_solve_each_frequency_exactly():
+    """The column-by-column back substitution through the Schur form equals a dense solve of
+    (z I - A) x = b at every point, for each input/output pair, on a non-normal system."""
+    from quadtune.tuning.margins import _discrete_responses
+
+    rng = np.random.default_rng(3)
+    n = 12
+    a = 0.9 * np.diag(rng.uniform(-1, 1, n)) + np.triu(rng.normal(0, 0.5, (n, n)), 1)
+    a = (q := np.linalg.qr(rng.normal(size=(n, n)))[0]) @ a @ q.T   # not triangular any more
+    b, c, d = rng.normal(size=(n, 3)), rng.normal(size=(3, n)), rng.normal(size=3)
+    z = np.exp(1j * np.linspace(0.01, np.pi, 200))
+    got = _discrete_responses(a, b, c, d, z)
+    want = np.array([[c[i] @ np.linalg.solve(zk * np.eye(n) - a, b[:, i]) + d[i] for zk in z]
+                     for i in range(3)])
+    assert got.shape == (3, z.size)
+    assert np.allclose(got, want, rtol=1e-10, atol=1e-12 * np.abs(want).max())
