@@ -24,7 +24,7 @@ __all__ = [
     "NYQUIST_FRACTION", "DISK_MARGIN_STRIDE", "STABLE_TOL", "DEFAULT_FIRMWARES", "FLOWN_RTOL",
     "PAYLOAD_GRID", "PAYLOAD_ROUNDS", "PAYLOAD_OBJECTIVE_RTOL", "SAFE_PAYLOAD_TOL_KG",
     "SAFE_PAYLOAD_MAX_KG", "STEADY_FROM", "FAMILY_SCREEN_RTOL", "FAMILY_MAX_ITER",
-    "FAMILY_INFEASIBLE_TOL",
+    "FAMILY_INFEASIBLE_TOL", "FAMILY_GIVE_UP_ITER",
 ]
 
 # -- the spec's defaults --------------------------------------------------------------------
@@ -64,6 +64,11 @@ FAMILY_INFEASIBLE_TOL = 1e-2  # a family's capped re-solve ending further outsid
                             # (IPOPT's acceptable_constr_viol_tol) found no point of the box that meets
                             # them: no re-solve with tightened bounds, which move the target further
                             # away (on the racer the violation grew 4-10x in three rounds)
+FAMILY_GIVE_UP_ITER = 3     # a family's re-solve stops once IPOPT's objective has stayed above what its
+                            # file must beat (the screen's) for 3 iterations in a row outside the smooth
+                            # constraints: ArduPilot's box on paper_x and the benchmark after 6 of 25
+                            # iterations (its capped end is 1.6x the current gains'); no iterate of a
+                            # family's solve that passed (paper_x, benchmark, racer) ever did so
 FAMILY_SCREEN_RTOL = 0.02   # a family's candidate is checked on the hard model only when its smooth
                             # objective is within 2 % of beating the current gains' (the smooth and
                             # hard objectives agree within 0.02 %: CASADI-NOTES)

@@ -29,7 +29,7 @@ from quadtune.tuning.firmware_check import (FirmwareCheck, gain_limits, snapper,
                                             structure_options, thrust_curve_of, tied_gains)
 from quadtune.tuning.outer_loop import pull_back, tighten_rounds
 from quadtune.tuning.payload_range import holds_payload_range
-from quadtune.tuning.problem import Problem
+from quadtune.tuning.problem import GAVE_UP, Problem
 from quadtune.tuning.result import GAIN_UNITS, StartRecord
 from quadtune.tuning.spec import scenario_params
 
@@ -149,18 +149,23 @@ def _in_box(vehicle, params, current, fc, spec, scenarios, references, threads, 
     obj_before = problem.smooth_objective(problem.v_current)
     v0 = np.clip(problem.v_of(in_box(vehicle, optimum.after, firmware, thrust_curve=curve)),
                  problem.lo, problem.hi)
-    sol = problem.solve(v0)
+    # what the file must beat, as its screen asks: beyond it, a solve still outside the
+    # constraints gives up (FAMILY_GIVE_UP_ITER)
+    give_up_above = obj_before * (1 + FAMILY_SCREEN_RTOL)
+    sol = problem.solve(v0, give_up_above=give_up_above)
     runs = [sol.v]
     stats = [StartRecord(start=_START, status=sol.status, success=sol.success,
                          iterations=sol.iterations,
                          objective_smooth=problem.smooth_objective(sol.v),
                          threads=problem.parallel)]
     snap = snapper(vehicle, firmware)
-    if sol.status == _INFEASIBLE or problem.constraint_violation(sol.v) > FAMILY_INFEASIBLE_TOL:
-        # IPOPT found no point of the box that meets the smooth constraints (it says so, or it
-        # stopped at FAMILY_MAX_ITER outside them): the tightening rounds answer a hard-model
-        # check that a met smooth model does not, and tighter bounds only move this one's
-        # target further away; check where it stopped
+    if (sol.status in (_INFEASIBLE, GAVE_UP)
+            or problem.constraint_violation(sol.v) > FAMILY_INFEASIBLE_TOL):
+        # IPOPT found no point of the box that meets the smooth constraints (it says so, it
+        # gave up above what the file must beat, or it stopped at FAMILY_MAX_ITER outside
+        # them): the tightening rounds answer a hard-model check that a met smooth model does
+        # not, and tighter bounds only move this one's target further away; check where it
+        # stopped
         g = problem.gains_of(sol.v)
         best, checked = 0, {0: evaluate(problem, snap(g) or g, names)}
     else:
@@ -196,6 +201,9 @@ def _in_box(vehicle, params, current, fc, spec, scenarios, references, threads, 
     evaluations = checked.get(best) or evaluate(problem, candidate, names)
     reason = box_reason(vehicle, firmware, spec.variables, optimum.after, evaluations,
                         aggregate(spec, evaluations), obj_before)
+    if sol.status == GAVE_UP:
+        reason += (f" (IPOPT stopped after {sol.iterations} iterations: outside the constraints,"
+                   f" its objective had stayed above the current gains' {obj_before:.4g})")
     file = propose(vehicle, candidate, firmware, thrust_curve=curve, flashable=False,
                    note=f"status: no gains inside the {firmware} ranges pass: {reason}")
     return FirmwareCheck(file=file, flown=candidate, rounded=True, evaluations=evaluations,

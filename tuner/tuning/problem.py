@@ -20,7 +20,8 @@ import numpy as np
 from quadtune.model import AXES, GAIN_NAMES, FCConfig, Gains, ModelOptions
 from quadtune.model.c_lanes import LANES
 from quadtune.model.cache import StructureCache
-from quadtune.tuning.defaults import (FEASIBILITY_MAX_ITER, IPOPT_OPTIONS, NLP_FREQ_MIN_HZ,
+from quadtune.tuning.defaults import (FAMILY_GIVE_UP_ITER, FAMILY_INFEASIBLE_TOL,
+                                      FEASIBILITY_MAX_ITER, IPOPT_OPTIONS, NLP_FREQ_MIN_HZ,
                                       NLP_FREQUENCIES, NLP_NYQUIST_FRACTION, PENALTY,
                                       RATE_GAIN_GUESS, RATE_NORM_MIN, RATE_P_GUESS, SENS_MIN_BETA,
                                       SUBSAMPLE, TYPICAL_GAIN)
@@ -32,7 +33,7 @@ from quadtune.tuning.reference import trajectories
 from quadtune.tuning.sensitivity import axis_sensitivity, torque_effectiveness
 from quadtune.tuning.spec import TuneSpec
 
-__all__ = ["Problem", "BuiltProblem", "SolveOutcome", "loop_of", "clear_structures", "ROWS_ANGLE", "ROWS_RATE",
+__all__ = ["Problem", "BuiltProblem", "SolveOutcome", "GAVE_UP", "loop_of", "clear_structures", "ROWS_ANGLE", "ROWS_RATE",
            "ROWS_RATE_SP", "ROWS_CMD", "ROWS_THRUST", "LIMIT_NAMES"]
 
 _STRUCTURES = StructureCache("tuning NLP structures")
@@ -54,6 +55,10 @@ class _Evaluators:
     with_jacobian: ca.Function
 
 
+GAVE_UP = "Gave_Up_Above_Objective"
+"""The status of a solve stopped by ``give_up_above`` (:meth:`Problem.solve`)."""
+
+
 @dataclass(frozen=True)
 class SolveOutcome:
     """IPOPT's answer from one start: the scaled gains ``v`` (clipped into the bounds), its
@@ -63,6 +68,57 @@ class SolveOutcome:
     status: str
     success: bool
     iterations: int
+
+
+class _GiveUp(ca.Callback):
+    """IPOPT's iteration callback of a solve that must end below an objective to be of use (a
+    family's re-solve, whose file must beat the current gains): it stops the solve once IPOPT's
+    objective has stayed above :attr:`threshold` for ``FAMILY_GIVE_UP_ITER`` iterations in a
+    row with the iterate outside the smooth constraints by more than ``FAMILY_INFEASIBLE_TOL``
+    (each row's violation as :meth:`Problem.constraint_violation` measures it). Its state is set
+    per solve (:meth:`reset`); one solver, so one callback, serves one thread at a time."""
+
+    def __init__(self, nx: int, ng: int, n_agg: int):
+        ca.Callback.__init__(self)
+        self.nx, self.ng, self.n_agg = nx, ng, n_agg
+        self.reset(np.inf, np.full(ng - n_agg, -np.inf), np.full(ng - n_agg, np.inf))
+        self.construct("give_up", {})
+
+    def reset(self, threshold: float, lbg, ubg) -> None:
+        """A new solve: give up above ``threshold``, the constraint rows' bounds ``lbg``/``ubg``."""
+        self.threshold, self.lbg, self.ubg = float(threshold), np.asarray(lbg), np.asarray(ubg)
+        self.above = 0
+        self.gave_up = False
+
+    def get_n_in(self):
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self):
+        return 1
+
+    def get_name_in(self, i):
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i):
+        return "stop"
+
+    def get_sparsity_in(self, i):
+        name = ca.nlpsol_out(i)
+        if name == "f":
+            return ca.Sparsity.scalar()
+        if name in ("x", "lam_x"):
+            return ca.Sparsity.dense(self.nx)
+        if name in ("g", "lam_g"):
+            return ca.Sparsity.dense(self.ng)
+        return ca.Sparsity(0, 0)
+
+    def eval(self, arg):
+        g = np.asarray(arg[2]).ravel()[self.n_agg:]   # after the aggregate's rows
+        violation = np.max(np.maximum(np.maximum(g - self.ubg, self.lbg - g), 0.0), initial=0.0)
+        out = float(arg[1]) > self.threshold and violation > FAMILY_INFEASIBLE_TOL
+        self.above = self.above + 1 if out else 0
+        self.gave_up = self.above >= FAMILY_GIVE_UP_ITER
+        return [1.0 if self.gave_up else 0.0]
 
 
 class BuiltProblem:
@@ -105,8 +161,9 @@ class BuiltProblem:
         use (``blocks``: the :class:`~quadtune.model.compile.Progressive` builds it calls)."""
         return _STRUCTURES.get(key, lambda: cls(key, build))
 
-    def nlp(self, ns: int, nv: int, aggregate: str, max_iter: int):
-        """An IPOPT solver ``(x0, p, bounds) -> x`` (reused when free), as ``(tag, solver)``.
+    def nlp(self, ns: int, nv: int, aggregate: str, max_iter: int, give_up: bool = False):
+        """An IPOPT solver ``(x0, p, bounds) -> x`` (reused when free), as ``(tag, solver,
+        callback)``: ``callback`` a :class:`_GiveUp` with ``give_up``, else None.
 
         Its variables are the scaled gains and an epigraph variable ``z``, its objective ``z``:
         the aggregate of the costs (each scenario's for ``"worst"``, their mean for ``"mean"``)
@@ -114,9 +171,9 @@ class BuiltProblem:
         constraints, and their Jacobian comes with their values from one pass of the blocks."""
         self.refresh()
         with self._lock:
-            tag = (aggregate, max_iter, self._generation)
+            tag = (aggregate, max_iter, self._generation, give_up)
             evaluator, evaluator_vj = self.evaluator, self.evaluator_vj
-            for k, (tag_k, _) in enumerate(self._free):
+            for k, (tag_k, _, _) in enumerate(self._free):
                 if tag_k == tag:
                     return self._free.pop(k)
         vx, z = ca.MX.sym("v", nv), ca.MX.sym("z")
@@ -140,14 +197,16 @@ class BuiltProblem:
                                                      ca.horzcat(constraints(jac), d_z)],
                               ["x", "p"], ["g", "jac_g_x"])
         g = constraints(evaluator(vx, *pieces)) + d_z * z
+        callback = _GiveUp(nv + 1, g.numel(), n_agg) if give_up else None
         solver = ca.nlpsol("tune", "ipopt", {"x": x, "f": z, "g": g, "p": p},
                            {**IPOPT_OPTIONS, "ipopt.max_iter": max_iter, "jac_g": jac_fun,
-                            "calc_lam_p": False})
-        return (tag, solver)
+                            "calc_lam_p": False,
+                            **({"iteration_callback": callback} if give_up else {})})
+        return (tag, solver, callback)
 
     def feasibility_nlp(self, ns: int, nv: int, m: int, max_iter: int):
         """An IPOPT solver of the elastic feasibility problem (reused when free), as
-        ``(tag, solver)``: variables the scaled gains and one slack ``s_i >= 0`` per constraint
+        ``(tag, solver, None)``: variables the scaled gains and one slack ``s_i >= 0`` per constraint
         row, objective ``sum(s)``, rows ``g_i(v) + sign_i s_i`` inside the constraints' bounds
         (``sign`` -1 on rows bounded above, +1 on rows bounded below, the parameter after the
         data). Its minimum is 0 exactly where some gains meet every constraint."""
@@ -155,7 +214,7 @@ class BuiltProblem:
         with self._lock:
             tag = ("feasibility", max_iter, self._generation)
             evaluator, evaluator_vj = self.evaluator, self.evaluator_vj
-            for k, (tag_k, _) in enumerate(self._free):
+            for k, (tag_k, _, _) in enumerate(self._free):
                 if tag_k == tag:
                     return self._free.pop(k)
         vx, sl = ca.MX.sym("v", nv), ca.MX.sym("s", m)
@@ -175,7 +234,7 @@ class BuiltProblem:
         solver = ca.nlpsol("feasibility", "ipopt", {"x": x, "f": ca.sum1(sl), "g": g, "p": p},
                            {**IPOPT_OPTIONS, "ipopt.max_iter": max_iter, "jac_g": jac_fun,
                             "calc_lam_p": False})
-        return (tag, solver)
+        return (tag, solver, None)
 
     def release(self, item) -> None:
         """Give a solver of :meth:`nlp` or :meth:`feasibility_nlp` back for reuse."""
@@ -513,22 +572,31 @@ class Problem:
         costs = np.asarray(costs, float).ravel()
         return float(costs.max() if self.spec.aggregate == "worst" else costs.mean())
 
-    def solve(self, v0) -> "SolveOutcome":
-        """IPOPT from ``v0``. Safe to call from several threads."""
+    def solve(self, v0, give_up_above: float | None = None) -> "SolveOutcome":
+        """IPOPT from ``v0``. Safe to call from several threads.
+
+        ``give_up_above`` (optional): an answer is of use only below this objective; IPOPT
+        stops (status :data:`GAVE_UP`) once its objective has stayed above it for
+        ``FAMILY_GIVE_UP_ITER`` iterations in a row outside the smooth constraints
+        (:class:`_GiveUp`)."""
         costs0 = self.numeric(v0)[0]
         x0 = np.concatenate([v0, [self.aggregate(costs0)]])
         lbx = np.concatenate([self.lo, [-np.inf]])
         ubx = np.concatenate([self.hi, [np.inf]])
         item = self.built.nlp(self.n_costs, len(self.var_index), self.spec.aggregate,
-                              self.spec.max_iter)
+                              self.spec.max_iter, give_up=give_up_above is not None)
         try:
-            solver = item[1]
+            _, solver, callback = item
+            if callback is not None:
+                callback.reset(give_up_above, self.lbg, self.ubg)
             sol = solver(x0=x0, p=self.p_value, lbx=lbx, ubx=ubx, lbg=self.lbg_nlp, ubg=self.ubg_nlp)
             st = solver.stats()
+            gave_up = callback is not None and callback.gave_up
         finally:
             self.built.release(item)
         v = np.asarray(sol["x"]).ravel()[:len(self.var_index)]
-        return SolveOutcome(v=np.clip(v, self.lo, self.hi), status=st["return_status"],
+        return SolveOutcome(v=np.clip(v, self.lo, self.hi),
+                            status=GAVE_UP if gave_up else st["return_status"],
                             success=bool(st["success"]), iterations=int(st["iter_count"]))
 
     def least_violation(self, v0, tighten: dict | None = None) -> tuple:
