@@ -221,3 +221,30 @@ def test_in_box_moves_gains_into_what_the_firmware_stores(racer, firmware):
     if structure.shared_d_cutoff:      # PX4 IMU_DGYRO_CUTOFF, Betaflight dterm_lpf1_static_hz
         assert len(cutoffs) == 1, cutoffs
     assert propose(racer, boxed, firmware).representable, propose(racer, boxed, firmware).problems
+
+
+def test_a_family_re_solve_gives_up_only_by_stopping(racer):
+    """A family's re-solve gives up once IPOPT's objective stays above what its file must beat
+    while the iterate is outside the smooth constraints: the callback stops IPOPT there (the
+    racer's current gains, with ArduPilot's D on the error, saturate the motors), and without a
+    threshold it changes nothing: the same iterates, the same answer."""
+    from quadtune.tuning.defaults import FAMILY_GIVE_UP_ITER, FAMILY_INFEASIBLE_TOL
+    from quadtune.tuning.problem import GAVE_UP, Problem
+    from quadtune.tuning.spec import scenario_params
+
+    fw = "ardupilot@4.5"
+    spec = replace(FAST, max_iter=FAMILY_MAX_ITER,
+                   scenarios=(FAST.with_payload(Payload(0.05, (0, 0, 0.02))).scenarios))
+    problem = Problem(spec, [scenario_params(racer, racer.physical_params(), s)
+                             for s in spec.all_scenarios()], FCConfig.from_vehicle(racer),
+                      Gains.from_dict(racer.fc["gains"]), limits=gain_limits(racer, fw),
+                      structure=structure_options(fw, racer), parallel=1)
+    v0 = problem.v_current
+    assert problem.constraint_violation(v0) > FAMILY_INFEASIBLE_TOL
+    stopped = problem.solve(v0, give_up_above=0.0)     # every objective is above 0
+    assert stopped.status == GAVE_UP and not stopped.success
+    assert stopped.iterations < FAMILY_GIVE_UP_ITER <= FAMILY_MAX_ITER
+    assert problem.constraint_violation(stopped.v) > FAMILY_INFEASIBLE_TOL
+    plain, never = problem.solve(v0), problem.solve(v0, give_up_above=np.inf)
+    assert never.status == plain.status != GAVE_UP
+    assert never.iterations == plain.iterations and np.array_equal(never.v, plain.v)
