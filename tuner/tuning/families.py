@@ -8,7 +8,9 @@ the outer loop of :mod:`quadtune.tuning.outer_loop` with the family's ``snapper`
 physical optimum moved into the box (:func:`quadtune.firmware.propose.in_box`) and with the
 current gains as moved into the box as the anchor of the pull-back. Each family then has its
 own proposal and what its box costs against the unbounded optimum, or the physical reason no
-gains in the box pass.
+gains in the box pass. The re-solves run side by side; one gives up once IPOPT's objective has
+stayed above what the file must beat outside the smooth constraints (``FAMILY_GIVE_UP_ITER``),
+and one that ends outside them gets no re-solves with tightened bounds.
 """
 
 from __future__ import annotations
@@ -125,8 +127,8 @@ def family_checks(vehicle, params, current: Gains, fc, spec, scenarios, referenc
 
     # the re-solves side by side, each evaluation on its share of the threads: one IPOPT
     # iteration of a family's NLP costs about as much on one thread as on two (15 against
-    # 18 ms on 2 cores), so two at once take 0.77 s where one after the other took 1.01 s
-    # (the benchmark's Betaflight and ArduPilot, medians of 5)
+    # 18 ms on 2 cores), so two at once took 0.77 s where one after the other took 1.01 s
+    # (the benchmark's Betaflight and ArduPilot, medians of 5, single-threaded BLAS)
     with ThreadPoolExecutor(side_by_side) as pool:
         done = list(pool.map(one, optimum.firmware))
     return [d[0] for d in done], [d[1] for d in done]

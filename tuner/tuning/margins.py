@@ -224,8 +224,8 @@ def _discrete_responses(a, b, c, d, z) -> np.ndarray:
     for every pair and every ``z`` at once (backward stable, as python-control's Hessenberg
     solves one frequency at a time). Column by column: each solved row's part is taken off the
     rows above it elementwise, so no BLAS call sees the 3 x 1200 right-hand sides (a threaded
-    matrix-vector product per row took 60-300 ms where this takes 5-10 ms when another job
-    holds one of the cores)."""
+    matrix-vector product per row took 43-300 ms for a firmware's 34 states where this takes
+    9-14 ms when another job holds one of the cores; 11 against 8 ms on a quiet machine)."""
     t, u = scipy.linalg.schur(a.astype(complex), output="complex")
     y = np.repeat((u.conj().T @ b.astype(complex))[:, :, None], z.size, axis=2)  # n x pairs x z
     cu = c.astype(complex) @ u                                                   # pairs x n

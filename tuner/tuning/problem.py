@@ -20,8 +20,7 @@ import numpy as np
 from quadtune.model import AXES, GAIN_NAMES, FCConfig, Gains, ModelOptions
 from quadtune.model.c_lanes import LANES
 from quadtune.model.cache import StructureCache
-from quadtune.tuning.defaults import (FAMILY_GIVE_UP_ITER, FAMILY_INFEASIBLE_TOL,
-                                      FEASIBILITY_MAX_ITER, IPOPT_OPTIONS, NLP_FREQ_MIN_HZ,
+from quadtune.tuning.defaults import (FEASIBILITY_MAX_ITER, IPOPT_OPTIONS, NLP_FREQ_MIN_HZ,
                                       NLP_FREQUENCIES, NLP_NYQUIST_FRACTION, PENALTY,
                                       RATE_GAIN_GUESS, RATE_NORM_MIN, RATE_P_GUESS, SENS_MIN_BETA,
                                       SUBSAMPLE, TYPICAL_GAIN)
@@ -29,12 +28,13 @@ from quadtune.tuning.blocks import (LIMIT_NAMES, ROWS_ANGLE, ROWS_CMD, ROWS_RATE
                                     ROWS_THRUST, block, clear_blocks, loop_of, n_envelopes,
                                     smooth_max)
 from quadtune.tuning.constraints import envelope_bounds, peak_sensitivity_bound
+from quadtune.tuning.give_up import GiveUp
 from quadtune.tuning.reference import trajectories
 from quadtune.tuning.sensitivity import axis_sensitivity, torque_effectiveness
 from quadtune.tuning.spec import TuneSpec
 
-__all__ = ["Problem", "BuiltProblem", "SolveOutcome", "GAVE_UP", "loop_of", "clear_structures", "ROWS_ANGLE", "ROWS_RATE",
-           "ROWS_RATE_SP", "ROWS_CMD", "ROWS_THRUST", "LIMIT_NAMES"]
+__all__ = ["Problem", "BuiltProblem", "SolveOutcome", "GAVE_UP", "loop_of", "clear_structures",
+           "ROWS_ANGLE", "ROWS_RATE", "ROWS_RATE_SP", "ROWS_CMD", "ROWS_THRUST", "LIMIT_NAMES"]
 
 _STRUCTURES = StructureCache("tuning NLP structures")
 
@@ -68,57 +68,6 @@ class SolveOutcome:
     status: str
     success: bool
     iterations: int
-
-
-class _GiveUp(ca.Callback):
-    """IPOPT's iteration callback of a solve that must end below an objective to be of use (a
-    family's re-solve, whose file must beat the current gains): it stops the solve once IPOPT's
-    objective has stayed above :attr:`threshold` for ``FAMILY_GIVE_UP_ITER`` iterations in a
-    row with the iterate outside the smooth constraints by more than ``FAMILY_INFEASIBLE_TOL``
-    (each row's violation as :meth:`Problem.constraint_violation` measures it). Its state is set
-    per solve (:meth:`reset`); one solver, so one callback, serves one thread at a time."""
-
-    def __init__(self, nx: int, ng: int, n_agg: int):
-        ca.Callback.__init__(self)
-        self.nx, self.ng, self.n_agg = nx, ng, n_agg
-        self.reset(np.inf, np.full(ng - n_agg, -np.inf), np.full(ng - n_agg, np.inf))
-        self.construct("give_up", {})
-
-    def reset(self, threshold: float, lbg, ubg) -> None:
-        """A new solve: give up above ``threshold``, the constraint rows' bounds ``lbg``/``ubg``."""
-        self.threshold, self.lbg, self.ubg = float(threshold), np.asarray(lbg), np.asarray(ubg)
-        self.above = 0
-        self.gave_up = False
-
-    def get_n_in(self):
-        return ca.nlpsol_n_out()
-
-    def get_n_out(self):
-        return 1
-
-    def get_name_in(self, i):
-        return ca.nlpsol_out(i)
-
-    def get_name_out(self, i):
-        return "stop"
-
-    def get_sparsity_in(self, i):
-        name = ca.nlpsol_out(i)
-        if name == "f":
-            return ca.Sparsity.scalar()
-        if name in ("x", "lam_x"):
-            return ca.Sparsity.dense(self.nx)
-        if name in ("g", "lam_g"):
-            return ca.Sparsity.dense(self.ng)
-        return ca.Sparsity(0, 0)
-
-    def eval(self, arg):
-        g = np.asarray(arg[2]).ravel()[self.n_agg:]   # after the aggregate's rows
-        violation = np.max(np.maximum(np.maximum(g - self.ubg, self.lbg - g), 0.0), initial=0.0)
-        out = float(arg[1]) > self.threshold and violation > FAMILY_INFEASIBLE_TOL
-        self.above = self.above + 1 if out else 0
-        self.gave_up = self.above >= FAMILY_GIVE_UP_ITER
-        return [1.0 if self.gave_up else 0.0]
 
 
 class BuiltProblem:
@@ -163,7 +112,8 @@ class BuiltProblem:
 
     def nlp(self, ns: int, nv: int, aggregate: str, max_iter: int, give_up: bool = False):
         """An IPOPT solver ``(x0, p, bounds) -> x`` (reused when free), as ``(tag, solver,
-        callback)``: ``callback`` a :class:`_GiveUp` with ``give_up``, else None.
+        callback)``: ``callback`` a :class:`~quadtune.tuning.give_up.GiveUp` with ``give_up``,
+        else None.
 
         Its variables are the scaled gains and an epigraph variable ``z``, its objective ``z``:
         the aggregate of the costs (each scenario's for ``"worst"``, their mean for ``"mean"``)
@@ -197,7 +147,7 @@ class BuiltProblem:
                                                      ca.horzcat(constraints(jac), d_z)],
                               ["x", "p"], ["g", "jac_g_x"])
         g = constraints(evaluator(vx, *pieces)) + d_z * z
-        callback = _GiveUp(nv + 1, g.numel(), n_agg) if give_up else None
+        callback = GiveUp(nv + 1, g.numel(), n_agg) if give_up else None
         solver = ca.nlpsol("tune", "ipopt", {"x": x, "f": z, "g": g, "p": p},
                            {**IPOPT_OPTIONS, "ipopt.max_iter": max_iter, "jac_g": jac_fun,
                             "calc_lam_p": False,
@@ -578,7 +528,7 @@ class Problem:
         ``give_up_above`` (optional): an answer is of use only below this objective; IPOPT
         stops (status :data:`GAVE_UP`) once its objective has stayed above it for
         ``FAMILY_GIVE_UP_ITER`` iterations in a row outside the smooth constraints
-        (:class:`_GiveUp`)."""
+        (:class:`~quadtune.tuning.give_up.GiveUp`)."""
         costs0 = self.numeric(v0)[0]
         x0 = np.concatenate([v0, [self.aggregate(costs0)]])
         lbx = np.concatenate([self.lo, [-np.inf]])
