@@ -17,6 +17,10 @@ predicted for the flown gains by:
 * ``closed``: the same plant fitted so that the closed loop with the controller matches
   ``T = S_ry / S_rr`` (setpoint -> gyro), 1.5-30 Hz;
 * ``joint``: both at once;
+* ``closed_identified``: the controller as the log flew it, identified from its own logged
+  terms, and the plant fitted so that the closed loop with it matches ``T = S_ry / S_rr``
+  (:mod:`quadtune.identify.rate_closed`); its step is that loop's, by inverse FFT, band-limited
+  as the measured one (so are the ``T_step`` rows: the measured ``T`` itself the same way);
 
 The measured step is also given without the windows whose setpoint exceeds 500 deg/s (flips
 and rolls: motors and the PID sum saturate there; PID-Analyzer splits its response at the same
@@ -55,10 +59,10 @@ T50, T90, PEAK = 0.15, 0.15, 0.08                # issue 22's agreement
 SNAP_LIMIT_DEG_S = 500.0  # [deg/s] PID-Analyzer's split of the response by input strength
 
 
-def _spectra(r, x, spans, fs):
+def _spectra(r, x, spans, fs, segment_s=SEGMENT_S):
     """Welch cross spectrum of r and x averaged over the flying spans, weighted by length."""
     acc, n, f = 0.0, 0, None
-    nper = int(fs * SEGMENT_S)
+    nper = int(fs * segment_s)
     for a, b in spans:
         if b - a < nper:
             continue
@@ -99,15 +103,22 @@ def _fit(parts, f, data, coh, spin, pid, k, fs):
 
     m = (f >= BANDS["G"][0]) & (f <= min(BANDS["G"][1], fs / 4))
     b0 = float(np.median(np.abs(data["G"][m] * 2j * np.pi * f[m])))
+    return _multistart(residual, [b0], (0.008, 0.02, 0.04), (0.001, 0.004, 0.01), spin)
+
+
+def _multistart(residual, b_starts, tau_starts, d_starts, spin):
+    """``(b, tau, d, b_spin)``: the best bounded least-squares fit of the plant over a grid of
+    starts (``b_spin`` starts at 0.2 ``b``; 0 when not ``spin``)."""
     best = None
-    for tau0 in (0.008, 0.02, 0.04):
-        for d0 in (0.001, 0.004, 0.01):
-            x0 = [b0, tau0, d0] + ([0.2 * b0] if spin else [])
-            lo = [1.0, 1e-3, 0.0] + ([0.0] if spin else [])
-            hi = [1e7, 0.2, 0.05] + ([1e7] if spin else [])
-            r = least_squares(residual, x0, bounds=(lo, hi))
-            if best is None or r.cost < best.cost:
-                best = r
+    for b0 in b_starts:
+        for tau0 in tau_starts:
+            for d0 in d_starts:
+                x0 = [b0, tau0, d0] + ([0.2 * b0] if spin else [])
+                lo = [1.0, 1e-3, 0.0] + ([0.0] if spin else [])
+                hi = [1e7, 0.2, 0.05] + ([1e7] if spin else [])
+                r = least_squares(residual, x0, bounds=(lo, hi))
+                if best is None or r.cost < best.cost:
+                    best = r
     return tuple(float(v) for v in best.x) + (() if spin else (0.0,))
 
 
@@ -175,6 +186,10 @@ def _unsaturated(spans, sp_all, fs):
 
 def analyse(log, label, linear_fit=False):
     """Per axis: the measured step and each method's prediction (a JSON-ready dict)."""
+    from quadtune.analysis.defaults import STEP_CUTOFF_HZ
+    from quadtune.identify.rate_closed import SEGMENT_S as SEGMENT_S_CLOSED
+    from quadtune.identify.rate_closed import (closed_loop_response, fit_closed_loop_plant,
+                                               flown_controller, step_from_response)
     from quadtune.identify.rate_inputs import axis_commands, flying_spans
     from quadtune.flightlog.prepare import prepare_log
     from quadtune.tuning.rate_tune import RateAxisPlant
@@ -212,6 +227,29 @@ def analyse(log, label, linear_fit=False):
         spin = axis == "yaw"
         for name, parts in (("iv", ("G",)), ("closed", ("T",)), ("joint", ("G", "T"))):
             plants[name] = _fit(parts, f, data, coh, spin, effective, a.k_mix, fs)
+        as_flown = flown_controller(
+            g, sp, {k: np.asarray(v, float) for k, v in prep.conventions.terms(rec, axis).items()},
+            spans, fs, a.flown.ki * (rp.factor("i") if rp is not None and rp.factor("i") else 1.0))
+        if as_flown is not None:
+            closed = fit_closed_loop_plant(as_flown, g, sp, spans, k=a.k_mix, spin=axis == "yaw",
+                                           b_start=abs(o.b) if o.b else 5e4)
+            p = (closed.b, closed.tau, closed.d, closed.b_spin)
+            pred = _times(a.measured.t, step_from_response(
+                as_flown.f_hz, closed_loop_response(as_flown, closed), fs, a.measured.t,
+                smooth_hz=STEP_CUTOFF_HZ))
+            s_rr = _spectra(sp, sp, spans, fs, SEGMENT_S_CLOSED)[1]
+            t_meas = _spectra(sp, g, spans, fs, SEGMENT_S_CLOSED)[1] / s_rr
+            t_meas[0] = 1.0
+            t_step = _times(a.measured.t, step_from_response(as_flown.f_hz, t_meas, fs,
+                                                             a.measured.t,
+                                                             smooth_hz=STEP_CUTOFF_HZ))
+            rows["T_step"] = dict(zip(("t50_s", "t90_s", "peak"), t_step))
+            rows["closed_identified"] = {
+                "b": p[0], "tau_s": p[1], "d_s": p[2], "b_spin": p[3],
+                "identified": {"t50_s": pred[0], "t90_s": pred[1], "peak": pred[2],
+                               "agrees": _agrees(measured, pred),
+                               "agrees_linear": _agrees(linear or measured, pred),
+                               "agrees_T_step": _agrees(t_step, pred)}}
         for name, p in plants.items():
             plant = RateAxisPlant(b=p[0], tau=p[1], d=p[2], k=a.k_mix, b_spin=p[3])
             row = {"b": p[0], "tau_s": p[1], "d_s": p[2], "b_spin": p[3]}
@@ -267,6 +305,10 @@ def main(argv=None) -> int:
                                             .get("agrees" + suffix))
                                        for r in results for ax in r.get("axes", {}))
                for suffix in ("", "_linear") for m in methods for c in ("nominal", "effective")}
+    for suffix in ("", "_linear", "_T_step"):
+        summary[f"closed_identified/identified{suffix}"] = sum(
+            bool(r.get("axes", {}).get(ax, {}).get("closed_identified", {}).get("identified", {})
+                 .get("agrees" + suffix)) for r in results for ax in r.get("axes", {}))
     summary["axes"] = sum(1 for r in results for ax, v in r.get("axes", {}).items()
                           if v.get("measured"))
     doc = {"results": results, "agreeing_axes": summary, "wall_s": time.perf_counter() - t0}
@@ -283,8 +325,10 @@ def main(argv=None) -> int:
             cells = [f"{r['log']:22s} {ax:5s} meas {1e3 * m['t50_s']:5.1f} {1e3 * m['t90_s']:5.1f}"
                      f" {m['peak']:.2f} (<500: {1e3 * lin['t50_s']:5.1f} {1e3 * lin['t90_s']:5.1f}"
                      f" {lin['peak']:.2f})"]
-            for name in methods:
-                e = v[name]["effective"]
+            for name in methods + ("closed_identified",):
+                if name not in v:
+                    continue
+                e = v[name]["identified" if name == "closed_identified" else "effective"]
                 cells.append(f"{name} b {v[name]['b']:7.0f} lag {1e3 * (v[name]['tau_s'] + v[name]['d_s']):4.1f}"
                              f" -> {1e3 * e['t50_s']:5.1f} {1e3 * e['t90_s']:5.1f} {e['peak']:.2f}"
                              f" {'ok' if e['agrees'] else '--'}{'/ok' if e['agrees_linear'] else '/--'}")

@@ -88,6 +88,18 @@ def test_shipped_log_is_tuned_or_refused_with_reasons(tmp_path):
     for axis in ("roll", "pitch"):
         tune = data["axes"][axis]["tune"]
         assert tune["d_noise"] <= 1.2 * tune["d_noise_flown"] * (1 + 1e-6) or not tune["ok"]
+    # and the gyro low-pass: one for every axis, from the flown one (4.2 header's
+    # gyro_lowpass_hz = 300), in its range, written static (its dynamic low end 0)
+    from quadtune.flightlog.tune import gyro_cutoff_range
+
+    change = {a: data["axes"][a]["tune"]["gyro_change"] for a in ("roll", "pitch", "yaw")}
+    gyro = {c[0][3] for c in change.values()}
+    assert len(gyro) == 1 and all(c[0][:2] == ["pt1", 300.0] for c in change.values())
+    low, high = gyro_cutoff_range(r.prepared)
+    assert low <= min(gyro) <= high and high == 300.0      # a 500 Hz log shows no noise above
+    names = ADAPTER.dterm_names(version)
+    assert values[names["gyro_lpf1_static_hz"]] == min(gyro)
+    assert values[names["gyro_lpf1_dyn_min_hz"]] == 0
 
 
 def _bounds(result):

@@ -1,6 +1,7 @@
 """Rate-loop tuning from a log keeps the stand path's trust region."""
 
 import numpy as np
+import pytest
 
 from quadtune.tuning.defaults import RATE_I_MIN_FRACTION, TRUST_FACTOR
 from quadtune.tuning.rate_tune import PidGains, RateAxisPlant, tune_rate_axis
@@ -102,3 +103,48 @@ def test_no_noise_growth_allowed_keeps_the_d_noise_of_the_flown_gains():
     loud = np.where(_F < 60.0, 1e-2, 3.0)
     r = _tune_cutoff(loud, (15.0, 400.0), growth=0.0)
     assert r.checks["d_noise"] and r.d_noise <= r.d_noise_flown * (1 + 1e-6)
+
+
+# ---- the gyro low-pass as a variable: the ratio of the proposed to the flown stage ----
+
+def test_an_unchanged_gyro_stage_leaves_the_loop_as_it_is_and_a_higher_one_adds_phase():
+    from quadtune.tuning.rate_tune import closed_loop_step, rate_loop_margins
+
+    pid = PidGains(kp=0.6, ki=7.5, kd=0.02, d_filter=(("pt1", 100.0),))
+    same = PidGains(kp=0.6, ki=7.5, kd=0.02, d_filter=(("pt1", 100.0),),
+                    gyro_change=(("pt1", 80.0, "pt1", 80.0),))
+    plant = _PLANTS[1]
+    assert np.allclose(closed_loop_step(plant, pid)[1], closed_loop_step(plant, same)[1],
+                       atol=1e-9)
+    pm = {c: rate_loop_margins(plant, PidGains(kp=0.6, ki=7.5, kd=0.02,
+                                               d_filter=(("pt1", 100.0),),
+                                               gyro_change=(("pt1", 80.0, "pt1", c),))).phase_margin_deg
+          for c in (40.0, 80.0, 160.0)}
+    base = rate_loop_margins(plant, pid)
+    assert pm[80.0] == pytest.approx(base.phase_margin_deg, abs=1e-6)
+    assert pm[40.0] < pm[80.0] < pm[160.0]
+    # the change is the phase of the two PT1s at the crossover (the gain moves it little)
+    f = base.crossover_hz
+    lead = np.degrees(np.arctan(f / 80.0) - np.arctan(f / 160.0))
+    assert pm[160.0] - pm[80.0] == pytest.approx(lead, rel=0.25)
+
+
+def test_the_gyro_cutoff_follows_the_noise_spectrum():
+    """Flown gyro low-pass at 60 Hz: with quiet high frequencies the tuner raises it (phase);
+    with a loud band above 60 Hz the D noise it would let through holds it lower."""
+    quiet = np.where(_F < 60.0, 1e-2, 1e-6)
+    loud = np.where(_F < 60.0, 1e-2, 3.0)
+
+    def tune(psd):
+        return tune_rate_axis("roll", _PLANTS, _FLOWN, scales=_SCALES,
+                              high={"p": 250.0, "i": 250.0, "d": 250.0},
+                              d_filter=(("pt1", 30.0),), pid_sum_limit=1000.0, f_hz=_F,
+                              gyro_psd=psd, gyro_filter=("pt1", 60.0, "pt1"),
+                              gyro_cutoff_hz=(30.0, 240.0))
+
+    q, l = tune(quiet), tune(loud)
+    gq, gl = q.pid.gyro_change[0][3], l.pid.gyro_change[0][3]
+    assert q.pid.gyro_change[0][:3] == ("pt1", 60.0, "pt1")
+    assert gq > 60.0 and gl < gq
+    assert q.checks["d_noise"] and l.checks["d_noise"]
+    assert q.to_dict()["gyro_change"] == [["pt1", 60.0, "pt1", gq]]

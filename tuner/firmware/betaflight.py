@@ -46,7 +46,7 @@ from quadtune.model import AXES, AxisGains, Gains, InputError
 
 from quadtune.data.revision import firmware_version
 
-from quadtune.firmware.log_conventions import FlownGains, LogConventions
+from quadtune.firmware.log_conventions import FlownGains, LogConventions, with_fc_params
 from quadtune.firmware.base import (
     DEG_PER_RAD, ControllerStructure, Entry, FilterStage, FirmwareAdapter, GainRange,
     Normalisation, ParamSpec, PhysicalBounds, Problem, register,
@@ -421,6 +421,22 @@ class BetaflightLog(LogConventions):
         k1 = _FILTER_KINDS.get(int(native.get("dterm_filter_type", 0)), "pt1")
         k2 = _FILTER_KINDS.get(int(native.get("dterm_filter2_type", 0)), "pt1")
         return tuple(s for s in ((k1, float(lpf1)), (k2, float(lpf2))) if s[1] > 0)
+
+    def gyro_lowpass(self, native):
+        """``gyro_lpf1`` as flown (the dynamic one's lower end, where it sits at hover; 4.2
+        header names ``gyro_lowpass_*``), written as a static PT1 (:meth:`BetaflightAdapter.
+        _gyro_entries`) in 0..1000 Hz."""
+        dyn = float(native.get("gyro_lowpass_dyn_min_hz", native.get("gyro_lpf1_dyn_min_hz", 0))
+                    or 0)
+        cut = dyn or float(native.get("gyro_lowpass_hz", native.get("gyro_lpf1_static_hz", 0))
+                           or 0)
+        kind = _FILTER_KINDS.get(int(native.get("gyro_lowpass_type",
+                                                native.get("gyro_lpf1_type", 0))), "pt1")
+        return (kind, cut, "pt1", float(_LPF_MAX)) if cut > 0 else None
+
+    def with_gyro_lowpass(self, vehicle, cutoff_hz):
+        return with_fc_params(vehicle, {"gyro_lpf1_static_hz": float(cutoff_hz),
+                                      "gyro_lpf1_dyn_min_hz": 0.0})
 
     def output_limit(self, native, axis):
         """``pidsum_limit`` / ``pidsum_limit_yaw`` of the header, else their 4.x defaults

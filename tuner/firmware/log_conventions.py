@@ -20,7 +20,7 @@ from dataclasses import dataclass, replace
 from quadtune.model import InputError
 from quadtune.model.geometry import get_layout
 
-__all__ = ["FlownGains", "LogConventions", "TERMS"]
+__all__ = ["FlownGains", "LogConventions", "TERMS", "with_fc_params"]
 
 TERMS = ("p", "i", "d")
 """The tuned terms of a rate loop, as the tuner names them."""
@@ -174,6 +174,16 @@ class LogConventions:
         flown = self.d_filter(native)
         return (("pt1", flown[0][1] if flown else 100.0),)
 
+    def gyro_lowpass(self, native: dict) -> tuple | None:
+        """The flown gyro low-pass the proposal may move, ``(kind, cutoff_hz, written kind,
+        highest cutoff the firmware takes)``; None when the log's firmware has none on."""
+        return None
+
+    def with_gyro_lowpass(self, vehicle, cutoff_hz: float):
+        """``vehicle`` with its ``[fc.params]`` setting the gyro low-pass of
+        :meth:`gyro_lowpass` to ``cutoff_hz`` (static), for the file."""
+        return vehicle
+
     def output_limit(self, native: dict, axis: str) -> float:
         """The firmware's limit of the controller output [controller units]."""
         raise NotImplementedError
@@ -213,7 +223,7 @@ class LogConventions:
         flown = {k: float(native[k]) for k in names if k in native}
         if not flown:
             return vehicle
-        return replace(vehicle, fc={**vehicle.fc, "params": {**vehicle.fc.get("params", {}), **flown}})
+        return with_fc_params(vehicle, flown)
 
     def version_problem(self, fc: dict, firmware: str):
         """A reason not to flash when the log's firmware differs from the file's, or None."""
@@ -231,3 +241,8 @@ class LogConventions:
     def slow_log_hint(self) -> str | None:
         """What a pilot does about a log too slow for the rate fit, or None."""
         return None
+
+
+def with_fc_params(vehicle, params: dict):
+    """``vehicle`` with ``params`` added to its ``[fc.params]``."""
+    return replace(vehicle, fc={**vehicle.fc, "params": {**vehicle.fc.get("params", {}), **params}})

@@ -41,7 +41,7 @@ from quadtune.model.geometry import allocation_matrix, get_layout, rotor_positio
 
 from quadtune.data.columns import TORQUE_SETPOINT_COLUMNS
 
-from quadtune.firmware.log_conventions import FlownGains, LogConventions
+from quadtune.firmware.log_conventions import FlownGains, LogConventions, with_fc_params
 from quadtune.firmware.base import (
     DEG_PER_RAD, ControllerStructure, Entry, FilterStage, FirmwareAdapter, GainRange, Normalisation,
     ParamSpec, PhysicalBounds, integrator_limits, register,
@@ -470,6 +470,14 @@ class Px4Log(LogConventions):
 
     def proposed_filter(self, native):
         return self.d_filter(native) or (("pt1", _DEFAULT_DGYRO_CUTOFF_HZ),)
+
+    def gyro_lowpass(self, native):
+        """``IMU_GYRO_CUTOFF`` as flown (default 40 Hz), 2nd-order, 0..1000 Hz."""
+        cut = float(native.get("IMU_GYRO_CUTOFF", _DEFAULT_GYRO_CUTOFF_HZ))
+        return ("butterworth2", cut, "butterworth2", _GYRO_CUTOFF_MAX) if cut > 0 else None
+
+    def with_gyro_lowpass(self, vehicle, cutoff_hz):
+        return with_fc_params(vehicle, {"IMU_GYRO_CUTOFF": float(cutoff_hz)})
 
     def output_limit(self, native, axis):
         return _OUTPUT_LIMIT * self.motor_share(native)[axis]

@@ -65,6 +65,7 @@ class AxisReport:
     d_filter_flown: tuple = ()
     d_filter_proposed: tuple = ()
     d_noise_ratio: float | None = None
+    gyro_change: tuple = ()
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -115,7 +116,9 @@ def _axis_report(axis: str, a: dict) -> AxisReport:
                       d_filter_flown=_stages(tune.get("d_filter_flown")),
                       d_filter_proposed=_stages(tune.get("d_filter")),
                       d_noise_ratio=(noise / noise_flown if noise is not None and noise_flown
-                                     else None))
+                                     else None),
+                      gyro_change=tuple((str(a), float(b), str(c), float(d))
+                                        for a, b, c, d in tune.get("gyro_change") or ()))
 
 
 def _stages(d) -> tuple:

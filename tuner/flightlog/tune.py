@@ -202,14 +202,31 @@ def d_cutoff_range(prep: PreparedLog, bounds, axis: str) -> tuple:
     flown = prep.conventions.proposed_filter(prep.native)[0][1]
     box = bounds.axis(axis).get("d_cutoff_hz")
     low, high = (box.low, box.high) if box is not None else (0.0, math.inf)
+    return _cutoff_range(flown, low, high, prep.rate_hz)
+
+
+def gyro_cutoff_range(prep: PreparedLog) -> tuple | None:
+    """``(low, high)`` [Hz] of the gyro low-pass cutoff the log tune may propose (one for
+    every axis), by the rule of :func:`d_cutoff_range` (the firmware's range from its log
+    conventions, :meth:`~quadtune.firmware.log_conventions.LogConventions.gyro_lowpass`);
+    None when the log's firmware flew none."""
+    flown = prep.conventions.gyro_lowpass(prep.native)
+    return None if flown is None else _cutoff_range(flown[1], 0.0, flown[3], prep.rate_hz)
+
+
+def _cutoff_range(flown: float, low: float, high: float, rate_hz: float) -> tuple:
+    """Within the firmware's ``[low, high]``, ``TRUST_FACTOR`` of ``flown``, the floor and the
+    log's band; never without the flown value itself; whole hertz."""
     lo = math.ceil(max(low, flown / TRUST_FACTOR, D_CUTOFF_FLOOR_HZ))
-    hi = math.floor(min(high, flown * TRUST_FACTOR, D_CUTOFF_BAND_SHARE * prep.rate_hz))
-    return (float(lo), float(max(hi, lo)))
+    hi = math.floor(min(high, flown * TRUST_FACTOR, D_CUTOFF_BAND_SHARE * rate_hz))
+    return (float(min(lo, round(flown))), float(max(hi, lo, round(flown))))
 
 
 def tune_axis(prep: PreparedLog, axis: str, *, norm, bounds,
               max_d_noise_growth: float = MAX_D_NOISE_GROWTH,
-              d_cutoff_hz: tuple | None = None) -> AxisOutcome:
+              d_cutoff_hz: tuple | None = None,
+              gyro_cutoff_hz: tuple | None = None,
+              warm_native: dict | None = None) -> AxisOutcome:
     """Check the model of one axis against the log and tune it robustly over the plants of
     its identified interval.
 
@@ -226,6 +243,10 @@ def tune_axis(prep: PreparedLog, axis: str, *, norm, bounds,
     d_cutoff_hz : (float, float), optional
         Range of the D-term cutoff the tune chooses (:func:`d_cutoff_range`; equal bounds fix
         it); None: the flown cutoff.
+    gyro_cutoff_hz : (float, float), optional
+        The same for the gyro low-pass (:func:`gyro_cutoff_range`); None: as flown.
+    warm_native : dict, optional
+        Start of the gain search (another tune of this axis), in the tuner's units.
     """
     log, conv, native, rate = prep.axes[axis], prep.conventions, prep.native, prep.rate_hz
     nominal = log.plant
@@ -259,7 +280,9 @@ def tune_axis(prep: PreparedLog, axis: str, *, norm, bounds,
                           d_filter=proposed_filter, pid_sum_limit=limit,
                           f_hz=log.gyro_psd.f_hz, gyro_psd=log.gyro_psd.psd,
                           firmware_pid_sum_limit=fw_limit,
-                          max_d_noise_growth=max_d_noise_growth, d_cutoff_hz=d_cutoff_hz)
+                          max_d_noise_growth=max_d_noise_growth, d_cutoff_hz=d_cutoff_hz,
+                          gyro_filter=conv.gyro_lowpass(native)[:3] if gyro_cutoff_hz else (),
+                          gyro_cutoff_hz=gyro_cutoff_hz, warm_native=warm_native)
     m = rate_loop_margins(nominal, tune.pid)
     # the file keeps the flown feed-forward: the proposal flies with it
     proposed = _model_step(nominal, replace(tune.pid, kf=log.flown.kf), rate, axis)
@@ -285,11 +308,11 @@ def tune_axis(prep: PreparedLog, axis: str, *, norm, bounds,
 
 
 def proposed_file(prep: PreparedLog, gains: dict, firmware: str, vehicle, norm, reasons: list,
-                  cutoffs: dict | None = None):
+                  cutoffs: dict | None = None, gyro_hz: float | None = None):
     """The FC file of the tuned gains (``gains``: per axis in the firmware's units; ``cutoffs``:
-    per axis the D-term cutoff [Hz], default the flown one); marked DO NOT FLASH with the
-    reasons when there are any (its own problems and a firmware version mismatch are added to
-    ``reasons``)."""
+    per axis the D-term cutoff [Hz], default the flown one; ``gyro_hz``: the gyro low-pass,
+    default as flown); marked DO NOT FLASH with the reasons when there are any (its own
+    problems and a firmware version mismatch are added to ``reasons``)."""
     conv, native = prep.conventions, prep.native
     params = conv.params(native)
     flown_cutoff = conv.proposed_filter(native)[0][1]
@@ -302,6 +325,8 @@ def proposed_file(prep: PreparedLog, gains: dict, firmware: str, vehicle, norm, 
                              rate_ff=conv.rate_ff(native, a, norm))
                    for a in AXES])
     for_file = conv.vehicle_for_file(vehicle, native, norm)
+    if gyro_hz is not None:
+        for_file = conv.with_gyro_lowpass(for_file, gyro_hz)
     name = prep.path.name
     fw_file = propose(for_file, phys, firmware, params, note="from flight log " + name)
     reasons += [f"{p.parameter} = {p.value} {p.range}: {p.reason}" for p in fw_file.problems]
@@ -312,6 +337,43 @@ def proposed_file(prep: PreparedLog, gains: dict, firmware: str, vehicle, norm, 
         fw_file = propose(for_file, phys, firmware, params, flashable=False,
                           note=f"from flight log {name}. DO NOT FLASH: " + "; ".join(reasons))
     return fw_file
+
+
+def _one_filter_setting(axes: dict, firmware: str, tune_filters: bool, ranges: dict,
+                        gyro_range, tune) -> tuple:
+    """One gyro low-pass for every axis, and one D cutoff where the firmware has one: the
+    lowest the axes asked for (it lowers every axis' noise), the axes that asked for another
+    tuned again at it (``tune(axis, d_range, gyro_range)``). Returns ``(axes, D cutoff per
+    axis, gyro cutoff or None)``."""
+    tuned = {a: o.tune for a, o in axes.items() if o.tune is not None}
+    cutoffs = {a: t.pid.d_filter[0][1] for a, t in tuned.items() if t.pid.d_filter}
+    if not tune_filters:
+        return axes, cutoffs, None
+    with_d = {a: cutoffs[a] for a, t in tuned.items() if a in cutoffs and t.pid.kd > 0}
+    shared_d = (min(with_d.values()) if with_d and controller_structure(firmware).shared_d_cutoff
+                else None)
+    gyros = [t.pid.gyro_change[0][3] for t in tuned.values() if t.pid.gyro_change]
+    gyro = min(gyros) if gyro_range is not None and gyros else None
+    for a, t in tuned.items():
+        d_to = shared_d if a in with_d and shared_d is not None else None
+        moved_d = d_to is not None and with_d[a] != d_to
+        moved_g = gyro is not None and t.pid.gyro_change and t.pid.gyro_change[0][3] != gyro
+        if moved_d or moved_g:
+            d_range = (d_to, d_to) if d_to is not None else (
+                (cutoffs[a], cutoffs[a]) if a in with_d else ranges[a])
+            axes[a] = tune(a, d_range, (gyro, gyro) if gyro is not None else gyro_range,
+                           t.native)
+        t = axes[a].tune
+        if a not in with_d and shared_d is not None and t.pid.d_filter:
+            # no D on this axis: the filter it would carry is the shared one
+            stages = ((t.pid.d_filter[0][0], shared_d),) + t.pid.d_filter[1:]
+            axes[a] = replace(axes[a], tune=replace(t, pid=replace(t.pid, d_filter=stages)))
+    if shared_d is not None:
+        cutoffs = dict.fromkeys(AXES, shared_d)
+    else:
+        cutoffs = {a: o.tune.pid.d_filter[0][1] for a, o in axes.items()
+                   if o.tune is not None and o.tune.pid.d_filter}
+    return axes, cutoffs, gyro
 
 
 def _vehicle_for(vehicle, prep: PreparedLog):
@@ -339,8 +401,9 @@ def tune_prepared(prep: PreparedLog, firmware: str, vehicle=None, *,
     max_d_noise_growth : float
         Allowed growth of the D-term noise at the motors.
     tune_filters : bool
-        Whether the D-term cutoff is tuned (in :func:`d_cutoff_range`, one for every axis where
-        the file's firmware has one) against the log's gyro noise; False: the flown cutoff.
+        Whether the D-term cutoff (in :func:`d_cutoff_range`, one for every axis where the
+        file's firmware has one) and the gyro low-pass (:func:`gyro_cutoff_range`, one for
+        every axis) are tuned against the log's gyro noise; False: as flown.
     """
     t0 = time.perf_counter()
     vehicle = _vehicle_for(vehicle, prep)
@@ -349,33 +412,23 @@ def tune_prepared(prep: PreparedLog, firmware: str, vehicle=None, *,
     bounds = physical_bounds(vehicle, firmware, params)
     ranges = ({axis: d_cutoff_range(prep, bounds, axis) for axis in AXES} if tune_filters
               else dict.fromkeys(AXES))
-    axes = {axis: tune_axis(prep, axis, norm=norm, bounds=bounds,
-                            max_d_noise_growth=max_d_noise_growth, d_cutoff_hz=ranges[axis])
-            for axis in AXES}
-    cutoffs = {a: o.tune.pid.d_filter[0][1] for a, o in axes.items()
-               if o.tune is not None and o.tune.pid.d_filter}
-    with_d = {a: cutoffs[a] for a, o in axes.items() if a in cutoffs and o.tune.pid.kd > 0}
-    if tune_filters and controller_structure(firmware).shared_d_cutoff and with_d:
-        # one D cutoff for every axis: the lowest asked for (it lowers every axis' D noise),
-        # the others tuned again around it
-        shared = min(with_d.values())
-        for a, o in axes.items():
-            if a in with_d and with_d[a] != shared:
-                axes[a] = tune_axis(prep, a, norm=norm, bounds=bounds,
-                                    max_d_noise_growth=max_d_noise_growth,
-                                    d_cutoff_hz=(shared, shared))
-            elif a not in with_d and o.tune is not None and o.tune.pid.d_filter:
-                # no D on this axis: the filter it would carry is the shared one
-                stages = ((o.tune.pid.d_filter[0][0], shared),) + o.tune.pid.d_filter[1:]
-                axes[a] = replace(o, tune=replace(o.tune, pid=replace(o.tune.pid,
-                                                                      d_filter=stages)))
-        cutoffs = dict.fromkeys(AXES, shared)
+    gyro_range = gyro_cutoff_range(prep) if tune_filters else None
+
+    def tune(axis, d_range, g_range, warm=None):
+        return tune_axis(prep, axis, norm=norm, bounds=bounds,
+                         max_d_noise_growth=max_d_noise_growth, d_cutoff_hz=d_range,
+                         gyro_cutoff_hz=g_range, warm_native=warm)
+
+    axes = {axis: tune(axis, ranges[axis], gyro_range) for axis in AXES}
+    axes, cutoffs, gyro_hz = _one_filter_setting(axes, firmware, tune_filters, ranges,
+                                                 gyro_range, tune)
     reasons = [r for a in axes.values() for r in a.reasons]
     gains = {axis: a.tuned_native for axis, a in axes.items() if a.tune is not None}
     t1 = time.perf_counter()
     fw_file = None
     if len(gains) == len(AXES):
-        fw_file = proposed_file(prep, gains, firmware, vehicle, norm, reasons, cutoffs)
+        fw_file = proposed_file(prep, gains, firmware, vehicle, norm, reasons, cutoffs,
+                                gyro_hz)
     stage = {**prep.stage_s, "tuning": t1 - t0, "files": time.perf_counter() - t1}
     return LogTuneResult(verdict="FLASH" if not reasons else "DO NOT FLASH",
                          reasons=tuple(reasons), gains=gains, stage_s=stage, firmware=firmware,

@@ -23,7 +23,8 @@ __all__ = ["write_log_report", "write_pair_report"]
 _COLUMNS = ["axis", "model %", "zero-order %", "ARX %", "credible", "tau-d separable",
             "rise meas. [ms]", "rise pred. [ms]", "overshoot meas. [%]", "overshoot pred. [%]",
             "P/I/D flown", "P/I/D proposed", "D filter flown", "D filter proposed",
-            "D noise proposed / flown", "replay error P/I/D/F [%] (effective factor)"]
+            "gyro low-pass flown -> proposed", "D noise proposed / flown",
+            "replay error P/I/D/F [%] (effective factor)"]
 
 
 def write_log_report(folder) -> dict[str, Path]:
@@ -73,6 +74,7 @@ def write_log_report(folder) -> dict[str, Path]:
                      "/".join(str(a.flown_native.get(k, "-")) for k in "pid"),
                      "/".join(fmt(tuned.get(k)) for k in "pid") if tuned else "-",
                      _chain(a.d_filter_flown), _chain(a.d_filter_proposed) if tuned else "-",
+                     _gyro_text(a.gyro_change),
                      fmt(a.d_noise_ratio, 2),
                      " ".join(f"{k.upper()} {fmt(a.replay_error_pct[k], 2)} "
                               f"(x{fmt(a.replay_factor[k], 2)})"
@@ -111,6 +113,14 @@ def write_log_report(folder) -> dict[str, Path]:
 def _chain(stages) -> str:
     """A D filter chain as the report shows it: ``"PT1 199 Hz + PT1 180 Hz"``."""
     return " + ".join(f"{kind.upper()} {fmt(cutoff)} Hz" for kind, cutoff in stages) or "none"
+
+
+def _gyro_text(change) -> str:
+    """The gyro low-pass change as the report shows it: ``"PT1 300 Hz -> PT1 200 Hz"``."""
+    if not change:
+        return "as flown"
+    flown_kind, flown_hz, kind, hz = change[0]
+    return f"{_chain([(flown_kind, flown_hz)])} -> {_chain([(kind, hz)])}"
 
 
 def _ms(v):

@@ -117,6 +117,11 @@ class PidGains:
         Per setpoint derivative [1 per deg/s^2].
     d_filter : tuple of (str, float)
         D low-pass stages ``(kind, cutoff_hz)``.
+    gyro_change : tuple of (str, float, str, float)
+        Gyro low-pass stages ``(flown kind, flown_hz, proposed kind, proposed_hz)`` changed
+        from the flown ones: the identified plant holds the flown gyro chain (the log's gyro
+        is recorded after it), so the loop's feedback passes the ratio of the proposed to the
+        flown stage.
     """
 
     kp: float
@@ -124,6 +129,7 @@ class PidGains:
     kd: float
     kf: float = 0.0
     d_filter: tuple = ()
+    gyro_change: tuple = ()
 
 
 def corners(b: tuple, tau: tuple, d: tuple, lag: tuple, k: float = 1.0,
@@ -155,12 +161,31 @@ def _filter_poly(stages, ts):
     for kind, cutoff in stages:
         if not cutoff or cutoff <= 0:
             continue
-        n_stage = {"pt2": 2, "biquad": 2, "pt3": 3}.get(kind, 1)
+        n_stage = {"pt2": 2, "biquad": 2, "butterworth2": 2, "pt3": 3}.get(kind, 1)
         wc = cutoff / math.sqrt(2 ** (1 / n_stage) - 1) if n_stage > 1 else cutoff
         for _ in range(n_stage):
             b, a = _pt1(wc, ts)
             num, den = np.convolve(num, b), np.convolve(den, a)
     return num, den
+
+
+def _gyro_ratio(pid: PidGains, ts: float):
+    """``(num, den)`` in z^-1 of the proposed over the flown gyro stages (1 without a
+    change)."""
+    if not pid.gyro_change:
+        return np.array([1.0]), np.array([1.0])
+    nn, nd = _filter_poly([(k, c) for _, _, k, c in pid.gyro_change], ts)
+    fn, fd = _filter_poly([(k, c) for k, c, _, _ in pid.gyro_change], ts)
+    return np.convolve(nn, fd), np.convolve(nd, fn)
+
+
+def _gyro_ratio_gain(pid: PidGains, f_hz: np.ndarray) -> np.ndarray:
+    """``|proposed / flown|`` of the gyro stages at ``f_hz``."""
+    if not pid.gyro_change:
+        return np.ones_like(f_hz, dtype=float)
+    new = chain_response([(k, c) for _, _, k, c in pid.gyro_change], f_hz)
+    old = chain_response([(k, c) for k, c, _, _ in pid.gyro_change], f_hz)
+    return np.abs(new) / np.abs(old)
 
 
 def _polys(plant: RateAxisPlant, pid: PidGains, ts: float):
@@ -186,19 +211,29 @@ def _polys(plant: RateAxisPlant, pid: PidGains, ts: float):
 
 
 def _add(*polys):
-    n = max(p.size for p in polys)
-    return sum(np.pad(p, (0, n - p.size)) for p in polys)
+    out = np.zeros(max(p.size for p in polys))
+    for p in polys:
+        out[:p.size] += p
+    return out
 
 
 def _closed_loop(plant: RateAxisPlant, pid: PidGains, ts: float):
     """``(gyro num, effort num, disturbance num, den)`` in z^-1: setpoint -> gyro, setpoint ->
     PID sum, plant-input disturbance -> gyro, over the one characteristic polynomial."""
-    bp, ap, bc, ac, bd, ad, bf = _polys(plant, pid, ts)
+    return _closed_from(_polys(plant, pid, ts), _gyro_ratio(pid, ts))
+
+
+def _closed_from(polys, ratio):
+    """:func:`_closed_loop` of :func:`_polys` and :func:`_gyro_ratio`."""
+    bp, ap, bc, ac, bd, ad, bf = polys
+    rn, rd = ratio                                                # on the feedback only
     ref_num = _add(bc, np.convolve(bf, ac))                       # (C_pi + C_f) Ac
-    den = _add(np.convolve(np.convolve(ap, ac), ad), np.convolve(np.convolve(bp, bc), ad),
-               np.convolve(np.convolve(bp, bd), ac))
-    return (np.convolve(np.convolve(bp, ref_num), ad), np.convolve(np.convolve(ref_num, ad), ap),
-            np.convolve(np.convolve(bp, ac), ad), den)
+    den = _add(np.convolve(np.convolve(np.convolve(ap, ac), ad), rd),
+               np.convolve(np.convolve(np.convolve(bp, bc), ad), rn),
+               np.convolve(np.convolve(np.convolve(bp, bd), ac), rn))
+    return (np.convolve(np.convolve(np.convolve(bp, ref_num), ad), rd),
+            np.convolve(np.convolve(np.convolve(ref_num, ad), ap), rd),
+            np.convolve(np.convolve(np.convolve(bp, ac), ad), rd), den)
 
 
 def closed_loop_step(plant: RateAxisPlant, pid: PidGains, *, duration_s: float = STEP_S,
@@ -253,21 +288,31 @@ def rate_loop_margins(plant: RateAxisPlant, pid: PidGains,
     ResponseMargins
     """
     ts = 1.0 / rate_hz
-    bp, ap, bc, ac, bd, ad, _ = _polys(plant, pid, ts)
+    return _margins_from(_polys(plant, pid, ts), _gyro_ratio(pid, ts), rate_hz)
+
+
+def _margins_from(polys, ratio, rate_hz: float) -> ResponseMargins:
+    """:func:`rate_loop_margins` of :func:`_polys` and :func:`_gyro_ratio`."""
+    ts = 1.0 / rate_hz
+    bp, ap, bc, ac, bd, ad, _ = polys
+    rn, rd = ratio
     omega = np.logspace(0, math.log10(math.pi * rate_hz * 0.99), MARGIN_POINTS)
     zi = np.exp(-1j * omega * ts)
 
     def ev(p):
         return np.polyval(p[::-1], zi)
 
-    loop = ev(bp) * (ev(bc) * ev(ad) + ev(bd) * ev(ac)) / (ev(ap) * ev(ac) * ev(ad))
+    loop = (ev(bp) * (ev(bc) * ev(ad) + ev(bd) * ev(ac)) * ev(rn)
+            / (ev(ap) * ev(ac) * ev(ad) * ev(rd)))
     return margins_from_response(omega, loop)
 
 
 
-def d_noise(kd: float, stages, f_hz: np.ndarray, gyro_psd: np.ndarray) -> float:
-    """RMS D term [PID-sum units] from a gyro PSD [(deg/s)^2/Hz] through ``kd s F(s)``."""
-    h = kd * 2 * math.pi * f_hz * np.abs(chain_response(stages, f_hz))
+def d_noise(kd: float, stages, f_hz: np.ndarray, gyro_psd: np.ndarray,
+            gyro_gain: np.ndarray | float = 1.0) -> float:
+    """RMS D term [PID-sum units] from a gyro PSD [(deg/s)^2/Hz] through ``kd s F(s)``
+    (``gyro_gain``: the gain of a gyro filter change on the logged gyro, per frequency)."""
+    h = kd * 2 * math.pi * f_hz * np.abs(chain_response(stages, f_hz)) * gyro_gain
     return band_rms(f_hz, h ** 2 * gyro_psd)
 
 
@@ -326,6 +371,7 @@ class RateAxisTune:
                 "pid_sum_limit": self.pid_sum_limit, "d_noise": self.d_noise,
                 "d_noise_flown": self.d_noise_flown,
                 "d_filter": [[kind, cutoff] for kind, cutoff in self.pid.d_filter],
+                "gyro_change": [list(c) for c in self.pid.gyro_change],
                 "checks": dict(self.checks), "ok": self.ok}
 
 
@@ -351,9 +397,11 @@ def tune_rate_axis(axis: str, plants: list[RateAxisPlant], flown: PidGains, *,
                    max_d_noise_growth: float = MAX_D_NOISE_GROWTH,
                    min_phase_margin_deg: float = MIN_PHASE_MARGIN_DEG,
                    min_gain_margin_db: float = MIN_GAIN_MARGIN_DB,
-                   d_cutoff_hz: tuple | None = None) -> RateAxisTune:
-    """Tune P, I, D of one axis robustly over ``plants`` (and the D low-pass cutoff, when
-    ``d_cutoff_hz`` gives its range).
+                   d_cutoff_hz: tuple | None = None, gyro_filter: tuple = (),
+                   gyro_cutoff_hz: tuple | None = None,
+                   warm_native: dict | None = None) -> RateAxisTune:
+    """Tune P, I, D of one axis robustly over ``plants`` (and the D and gyro low-pass
+    cutoffs, when ``d_cutoff_hz`` and ``gyro_cutoff_hz`` give their ranges).
 
     Parameters
     ----------
@@ -382,6 +430,16 @@ def tune_rate_axis(axis: str, plants: list[RateAxisPlant], flown: PidGains, *,
         range (the same bounds give a fixed cutoff), traded by the search between the phase
         it costs the loop and the D-term noise it lets through (the ``d_noise`` limit). None:
         ``d_filter`` as given.
+    gyro_filter : (str, float, str)
+        The flown gyro low-pass ``(kind, cutoff_hz)`` (its lag is inside ``plants``) and the
+        kind the proposal writes.
+    gyro_cutoff_hz : (float, float), optional
+        ``(low, high)`` [Hz]: the gyro low-pass cutoff is a variable in this range, traded the
+        same way (the loop sees the ratio of the proposed to the flown stage,
+        :attr:`PidGains.gyro_change`, and so does the gyro noise); None: as flown.
+    warm_native : dict, optional
+        Gains (firmware units) a neighbouring tune of this axis found: the search starts there
+        (a short one) instead of from the flown gains.
 
     Returns
     -------
@@ -394,6 +452,10 @@ def tune_rate_axis(axis: str, plants: list[RateAxisPlant], flown: PidGains, *,
     free_cut = use_d and cut_lo is not None and cut_hi > cut_lo
     if cut_lo is not None:
         start_cut = float(min(max(round(d_filter[0][1]), cut_lo), cut_hi))   # whole hertz
+    gyro_lo, gyro_hi = gyro_cutoff_hz if gyro_cutoff_hz and gyro_filter else (None, None)
+    free_gyro = gyro_lo is not None and gyro_hi > gyro_lo
+    if gyro_lo is not None:
+        start_gyro = float(min(max(round(gyro_filter[1]), gyro_lo), gyro_hi))
     start_native = {"p": flown.kp / scales["p"], "i": flown.ki / scales["i"],
                     "d": flown.kd / scales["d"] if scales["d"] else 0.0}
     # the trust region of the stand path: the identification is trusted within TRUST_FACTOR
@@ -405,28 +467,39 @@ def tune_rate_axis(axis: str, plants: list[RateAxisPlant], flown: PidGains, *,
                 else high[n]) for n in high}
     high = {n: max(high[n], lo.get(n, 0.0)) for n in high}
 
-    def pid_of(x, cutoff):
+    def pid_of(x, setting):
         g = {n: float(np.clip(math.exp(v), lo[n], high[n])) for n, v in zip(names, x)}
         g.setdefault("d", 0.0)
+        cutoff, gyro = setting
         stages = _with_cutoff(d_filter, cutoff) if cutoff is not None else d_filter
+        change = ((*gyro_filter[:2], gyro_filter[2], gyro),) if gyro is not None else ()
         return g, PidGains(kp=g["p"] * scales["p"], ki=g["i"] * scales["i"],
-                           kd=g["d"] * scales["d"], d_filter=stages)
+                           kd=g["d"] * scales["d"], d_filter=stages, gyro_change=change)
+
+    ts = 1.0 / SIM_HZ
+    t = np.arange(int(round(STEP_S * SIM_HZ))) * ts
+    step = lfilter(*band_limit_coefficients(STEP_SMOOTH_HZ, SIM_HZ), np.ones(t.size))
+    push = np.full(t.size, DIST_PID_SUM)
 
     def evaluate(pid):
+        # per corner, as closed_loop_step, disturbance_step and rate_loop_margins (one build)
         worst = dict(itae=0.0, pm=math.inf, gm=math.inf, peak=0.0, reach=math.inf)
+        ratio = _gyro_ratio(pid, ts)
         for plant in plants:
-            t, y, u = closed_loop_step(plant, pid, smooth_hz=STEP_SMOOTH_HZ)
-            td, yd = disturbance_step(plant, pid)
-            itae = (_itae(t, y) + _itae(td, 1.0 - yd / STEP_DEG_S)
+            polys = _polys(plant, pid, ts)
+            num, effort, dist, den = _closed_from(polys, ratio)
+            y, u, yd = lfilter(num, den, step), lfilter(effort, den, step), lfilter(dist, den, push)
+            itae = (_itae(t, y) + _itae(t, 1.0 - yd / STEP_DEG_S)
                     if np.all(np.isfinite(y)) and np.all(np.isfinite(yd)) else math.inf)
-            m = rate_loop_margins(plant, pid)
+            m = _margins_from(polys, ratio, SIM_HZ)
             worst["itae"] = max(worst["itae"], itae)
             worst["reach"] = min(worst["reach"], float(np.max(y)) if y.size else 0.0)
             worst["pm"] = min(worst["pm"], m.phase_margin_deg)
             worst["gm"] = min(worst["gm"], m.gain_margin_db)
             peak = float(np.max(np.abs(u))) * STEP_DEG_S if np.all(np.isfinite(u)) else math.inf
             worst["peak"] = max(worst["peak"], peak)
-        worst["noise"] = d_noise(pid.kd, pid.d_filter, f_hz, gyro_psd)
+        worst["noise"] = d_noise(pid.kd, pid.d_filter, f_hz, gyro_psd,
+                                 _gyro_ratio_gain(pid, f_hz))
         return worst
 
     noise_cap = (1 + max_d_noise_growth) * noise_flown
@@ -435,8 +508,8 @@ def tune_rate_axis(axis: str, plants: list[RateAxisPlant], flown: PidGains, *,
     # the motors may be asked for what the flown gains ask, or the headroom if that is more
     pid_sum_limit = max(pid_sum_limit, min(flown_eval["peak"], firmware_pid_sum_limit))
 
-    def cost(x, cutoff):
-        _, pid = pid_of(x, cutoff)
+    def cost(x, setting):
+        _, pid = pid_of(x, setting)
         w = evaluate(pid)
         if not math.isfinite(w["itae"]):
             return 1e9
@@ -446,17 +519,17 @@ def tune_rate_axis(axis: str, plants: list[RateAxisPlant], flown: PidGains, *,
                 + (max(0.0, w["noise"] / noise_cap - 1.0) if noise_cap > 0 else 0.0))
         return w["itae"] + PENALTY * viol
 
-    def search(cutoff, x_start=None):
-        """The best gains at one D cutoff: from the flown gains (softer while infeasible), or
-        from ``x_start`` (the best of a neighbouring cutoff)."""
+    def search(setting, x_start=None):
+        """The best gains at one filter setting ``(D cutoff, gyro cutoff)``: from the flown
+        gains (softer while infeasible), or from ``x_start`` (a neighbouring setting's best)."""
         if x_start is not None:
-            return minimize(cost, x_start, args=(cutoff,), method="Nelder-Mead",
+            return minimize(cost, x_start, args=(setting,), method="Nelder-Mead",
                             options={"maxiter": NM_WARM_ITER, "xatol": 1e-3, "fatol": 1e-6,
                                      "initial_simplex": _simplex(x_start, NM_WARM_STEP)})
         x0 = np.log([max(start_native[n], lo[n]) for n in names])
         best = None
         for scale in SOFTER_STARTS:
-            res = minimize(cost, x0 + math.log(scale), args=(cutoff,), method="Nelder-Mead",
+            res = minimize(cost, x0 + math.log(scale), args=(setting,), method="Nelder-Mead",
                            options={"maxiter": NM_MAX_ITER, "xatol": 1e-3, "fatol": 1e-6})
             if best is None or res.fun < best.fun:
                 best = res
@@ -464,27 +537,36 @@ def tune_rate_axis(axis: str, plants: list[RateAxisPlant], flown: PidGains, *,
                 break
         return best
 
-    cutoff = start_cut if cut_lo is not None else None
-    best = search(cutoff)
-    if free_cut:
-        # the cutoff by octaves from the flown one, up (phase) then down (noise), the gains
-        # re-tuned at each from the best so far, while the cost falls
+    setting = (start_cut if cut_lo is not None else None,
+               start_gyro if gyro_lo is not None else None)
+    if warm_native is not None:
+        best = search(setting, np.log([min(max(warm_native.get(n, lo[n]), lo[n]), high[n])
+                                       for n in names]))
+    else:
+        best = search(setting)
+    # each free cutoff by octaves from the flown one, up (phase) then down (noise), the gains
+    # re-tuned at each from the best so far, while the cost falls: the D cutoff, then the gyro's
+    for k, free, low, top in ((0, free_cut, cut_lo, cut_hi), (1, free_gyro, gyro_lo, gyro_hi)):
+        if not free:
+            continue
         for factor in (2.0, 0.5):
             moved = False
             while True:
-                nxt = float(min(max(round(cutoff * factor), cut_lo), cut_hi))
-                if nxt == cutoff:
+                nxt = float(min(max(round(setting[k] * factor), low), top))
+                if nxt == setting[k]:
                     break
-                res = search(nxt, best.x)
+                trial = (nxt, setting[1]) if k == 0 else (setting[0], nxt)
+                res = search(trial, best.x)
                 if res.fun >= best.fun * (1 - CUTOFF_GAIN):
                     break
-                best, cutoff, moved = res, nxt, True
+                best, setting, moved = res, trial, True
             if moved:
                 break
-    native, pid = pid_of(best.x, cutoff)
+    native, pid = pid_of(best.x, setting)
     native = {n: float(round(v)) for n, v in native.items()}   # what the file will hold
     pid = PidGains(kp=native["p"] * scales["p"], ki=native["i"] * scales["i"],
-                   kd=native["d"] * scales["d"], d_filter=pid.d_filter)
+                   kd=native["d"] * scales["d"], d_filter=pid.d_filter,
+                   gyro_change=pid.gyro_change)
     w = evaluate(pid)
     itae_flown = flown_eval["itae"]
     checks = {"phase_margin": w["pm"] >= min_phase_margin_deg - 1e-6,
