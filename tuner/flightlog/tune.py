@@ -2,8 +2,9 @@
 
 :func:`tune_flight_log` runs the stages: :func:`~quadtune.flightlog.prepare.open_log` and
 :func:`~quadtune.flightlog.prepare.prepare_log` (or a :class:`PreparedLog` given), then
-:func:`tune_prepared` (per axis :func:`tune_axis`, then :func:`proposed_file`), then
-:func:`write_log_tune`. A Betaflight or PX4 log needs no stand and no vehicle file: the rate model
+:func:`tune_prepared` (per axis :func:`tune_axis` with the D and gyro low-pass cutoffs in
+:func:`d_cutoff_range` and :func:`gyro_cutoff_range`, then one setting of each filter the
+firmware stores once, then :func:`proposed_file`), then :func:`write_log_tune`. A Betaflight or PX4 log needs no stand and no vehicle file: the rate model
 is fitted in the log's own units (motor commands, and the controller output: Betaflight's PID
 sum, PX4's torque setpoint), the gains are tuned in the firmware's units, and the vehicle only
 carries the conversion to physical units for :func:`quadtune.firmware.propose.propose` (it

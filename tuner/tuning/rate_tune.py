@@ -21,7 +21,11 @@ every corner to phase margin >= ``MIN_PHASE_MARGIN_DEG``, gain margin >= ``MIN_G
 inside the logged motor headroom, and the D-term noise at the motors (the measured gyro PSD
 through ``kd s F``) at most ``1 + max_d_noise_growth`` times that of the gains that flew.
 Nelder-Mead on the log of the gains with exact penalties, from the flown gains; the result is
-re-checked without penalties (:attr:`RateAxisTune.checks`). The stand path's trust region holds
+re-checked without penalties (:attr:`RateAxisTune.checks`). Given their ranges, the D low-pass
+cutoff and the gyro low-pass cutoff are searched too, by octaves from the flown ones with the
+gains re-tuned at each (:func:`tune_rate_axis`): the phase they cost against the D noise they
+let through. The identified plant holds the flown gyro filter, so a proposed gyro low-pass
+enters the loop as the ratio of the proposed to the flown stage (:attr:`PidGains.gyro_change`). The stand path's trust region holds
 here too: each gain stays within ``TRUST_FACTOR`` of the flown one, and I keeps at least
 ``RATE_I_MIN_FRACTION`` of it (a step measures little of the disturbance rejection I is for).
 """
