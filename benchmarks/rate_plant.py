@@ -187,6 +187,7 @@ def _unsaturated(spans, sp_all, fs):
 def analyse(log, label, linear_fit=False):
     """Per axis: the measured step and each method's prediction (a JSON-ready dict)."""
     from quadtune.analysis.defaults import STEP_CUTOFF_HZ
+    from quadtune.analysis.step_response import band_limit_coefficients
     from quadtune.identify.rate_closed import SEGMENT_S as SEGMENT_S_CLOSED
     from quadtune.identify.rate_closed import (closed_loop_response, fit_closed_loop_plant,
                                                flown_controller, step_from_response)
@@ -231,18 +232,19 @@ def analyse(log, label, linear_fit=False):
             g, sp, {k: np.asarray(v, float) for k, v in prep.conventions.terms(rec, axis).items()},
             spans, fs, a.flown.ki * (rp.factor("i") if rp is not None and rp.factor("i") else 1.0))
         if as_flown is not None:
+            band = band_limit_coefficients(STEP_CUTOFF_HZ, fs)
             closed = fit_closed_loop_plant(as_flown, g, sp, spans, k=a.k_mix, spin=axis == "yaw",
                                            b_start=abs(o.b) if o.b else 5e4)
             p = (closed.b, closed.tau, closed.d, closed.b_spin)
             pred = _times(a.measured.t, step_from_response(
                 as_flown.f_hz, closed_loop_response(as_flown, closed), fs, a.measured.t,
-                smooth_hz=STEP_CUTOFF_HZ))
+                band=band))
             s_rr = _spectra(sp, sp, spans, fs, SEGMENT_S_CLOSED)[1]
             t_meas = _spectra(sp, g, spans, fs, SEGMENT_S_CLOSED)[1] / s_rr
             t_meas[0] = 1.0
             t_step = _times(a.measured.t, step_from_response(as_flown.f_hz, t_meas, fs,
                                                              a.measured.t,
-                                                             smooth_hz=STEP_CUTOFF_HZ))
+                                                             band=band))
             rows["T_step"] = dict(zip(("t50_s", "t90_s", "peak"), t_step))
             rows["closed_identified"] = {
                 "b": p[0], "tau_s": p[1], "d_s": p[2], "b_spin": p[3],

@@ -236,15 +236,12 @@ def fit_closed_loop_plant(ctl: FlownController, gyro, setpoint, spans, *, k: flo
 
 
 def step_from_response(f_hz: np.ndarray, response: np.ndarray, rate_hz: float,
-                       t_s: np.ndarray, smooth_hz: float | None = None) -> np.ndarray:
+                       t_s: np.ndarray, band: tuple | None = None) -> np.ndarray:
     """The unit step response of a loop given on a uniform grid ``f_hz`` (0 to Nyquist), read
-    at ``t_s`` [s]: the inverse FFT of ``response`` (through the measured step's band limit at
-    ``smooth_hz`` when given), summed."""
+    at ``t_s`` [s]: the inverse FFT of ``response`` (through the discrete filter ``band =
+    (b, a)`` when given, e.g. the measured step's band limit), summed."""
     resp = np.array(response, dtype=complex)
-    if smooth_hz:
-        from quadtune.analysis.step_response import band_limit_coefficients
-
-        b, a = band_limit_coefficients(smooth_hz, rate_hz)
-        resp = resp * freqz(b, a, worN=f_hz, fs=rate_hz)[1]
+    if band is not None:
+        resp = resp * freqz(*band, worN=f_hz, fs=rate_hz)[1]
     y = np.cumsum(np.fft.irfft(resp, n=2 * (f_hz.size - 1)))
     return np.interp(t_s, np.arange(y.size) / rate_hz, y)
