@@ -59,10 +59,10 @@ T50, T90, PEAK = 0.15, 0.15, 0.08                # issue 22's agreement
 SNAP_LIMIT_DEG_S = 500.0  # [deg/s] PID-Analyzer's split of the response by input strength
 
 
-def _spectra(r, x, spans, fs, segment_s=SEGMENT_S):
+def _spectra(r, x, spans, fs):
     """Welch cross spectrum of r and x averaged over the flying spans, weighted by length."""
     acc, n, f = 0.0, 0, None
-    nper = int(fs * segment_s)
+    nper = int(fs * SEGMENT_S)
     for a, b in spans:
         if b - a < nper:
             continue
@@ -188,9 +188,9 @@ def analyse(log, label, linear_fit=False):
     """Per axis: the measured step and each method's prediction (a JSON-ready dict)."""
     from quadtune.analysis.defaults import STEP_CUTOFF_HZ
     from quadtune.analysis.step_response import band_limit_coefficients
-    from quadtune.identify.rate_closed import SEGMENT_S as SEGMENT_S_CLOSED
     from quadtune.identify.rate_closed import (closed_loop_response, fit_closed_loop_plant,
-                                               flown_controller, step_from_response)
+                                               flown_controller, measured_closed_loop,
+                                               step_from_response)
     from quadtune.identify.rate_inputs import axis_commands, flying_spans
     from quadtune.flightlog.prepare import prepare_log
     from quadtune.tuning.rate_tune import RateAxisPlant
@@ -239,9 +239,7 @@ def analyse(log, label, linear_fit=False):
             pred = _times(a.measured.t, step_from_response(
                 as_flown.f_hz, closed_loop_response(as_flown, closed), fs, a.measured.t,
                 band=band))
-            s_rr = _spectra(sp, sp, spans, fs, SEGMENT_S_CLOSED)[1]
-            t_meas = _spectra(sp, g, spans, fs, SEGMENT_S_CLOSED)[1] / s_rr
-            t_meas[0] = 1.0
+            t_meas = measured_closed_loop(g, sp, spans, fs)[1]
             t_step = _times(a.measured.t, step_from_response(as_flown.f_hz, t_meas, fs,
                                                              a.measured.t,
                                                              band=band))

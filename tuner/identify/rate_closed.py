@@ -32,7 +32,8 @@ from scipy.optimize import least_squares
 from scipy.signal import csd, freqz
 
 __all__ = ["FlownController", "ClosedLoopPlant", "flown_controller", "fit_closed_loop_plant",
-           "closed_loop_response", "step_from_response", "BAND_HZ", "SEGMENT_S"]
+           "measured_closed_loop", "closed_loop_response", "step_from_response", "BAND_HZ",
+           "SEGMENT_S"]
 
 BAND_HZ = (1.5, 30.0)
 """[Hz] the band of the fit: above the pilot's own corrections (< 1 Hz) and the 1 Hz resolution
@@ -183,6 +184,18 @@ def closed_loop_response(ctl: FlownController, plant: ClosedLoopPlant) -> np.nda
     return out
 
 
+def measured_closed_loop(gyro, setpoint, spans, rate_hz: float) -> tuple:
+    """``(f_hz, T, coherence)``: the log's setpoint -> gyro response ``T = S_ry / S_rr`` and
+    its coherence on the grid of :class:`FlownController` (``T`` = 1 at 0 Hz)."""
+    y, r = np.asarray(gyro, float), np.asarray(setpoint, float)
+    f, s_ry = _welch(r, y, spans, rate_hz)
+    s_rr, s_yy = _welch(r, r, spans, rate_hz)[1], _welch(y, y, spans, rate_hz)[1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_meas, coherence = s_ry / s_rr, np.abs(s_ry) ** 2 / np.abs(s_rr * s_yy)
+    t_meas[f == 0] = 1.0
+    return f, t_meas, np.nan_to_num(coherence)
+
+
 def fit_closed_loop_plant(ctl: FlownController, gyro, setpoint, spans, *, k: float,
                           spin: bool = False, b_start: float = 5e4) -> ClosedLoopPlant:
     """The plant whose closed loop with ``ctl`` matches the log's ``T = S_ry / S_rr``.
@@ -204,12 +217,9 @@ def fit_closed_loop_plant(ctl: FlownController, gyro, setpoint, spans, *, k: flo
     -------
     ClosedLoopPlant
     """
-    y, r = np.asarray(gyro, float), np.asarray(setpoint, float)
     fs = ctl.rate_hz
-    f, s_ry = _welch(r, y, spans, fs)
-    s_rr, s_yy = _welch(r, r, spans, fs)[1], _welch(y, y, spans, fs)[1]
-    t_meas = s_ry / s_rr
-    weight = np.sqrt(np.clip(np.abs(s_ry) ** 2 / np.abs(s_rr * s_yy), 0.0, 1.0))
+    f, t_meas, coherence = measured_closed_loop(gyro, setpoint, spans, fs)
+    weight = np.sqrt(np.clip(coherence, 0.0, 1.0))
     m = (f >= BAND_HZ[0]) & (f <= min(BAND_HZ[1], fs / 4))
     c_ref, c_fb = ctl.c_ref[m], ctl.c_fb[m]
 
