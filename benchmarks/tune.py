@@ -102,7 +102,8 @@ def families_cost(repeats: int) -> dict:
     one, three = statistics.median(times[False]), statistics.median(times[True])
     return {"threads": cores, "repeats": repeats, "one_tune_median_s": one,
             "with_families_median_s": three, "ratio": three / one, "target_ratio": 2.0,
-            "families": [dict(f.to_dict(), box_cost=c.box_cost, source=c.source,
+            "families": [dict(f.to_dict(), box_cost=c.box_cost if np.isfinite(c.box_cost) else None,
+                              source=c.source,
                               flashable_file=c.file.representable and c.checks_hold is not False
                               and not c.reason, reason=c.reason)
                          for f, c in zip(res.solver.families, res.firmware)],
