@@ -228,6 +228,54 @@ def test_blackbox_artefacts_are_dropped_and_counted(btfl_002):
     assert info["frames_negative_motor"] == 0                       # none left after that
 
 
+def test_unsigned_wraps_read_back_as_the_value(btfl_002, monkeypatch):
+    """Betaflight logs ``rcCommand[3]`` and the motors unsigned against a predictor; a value
+    below it is written as its 32-bit wrap, which orangebox decodes as 2**32 + value (as on
+    3.1.5 logs at low stick). Here the wrap is put on the real btfl_002 frames the way the
+    firmware's encoding gives it (every motor value below a predictor of 600), and the import
+    must equal the plain one."""
+    import orangebox
+
+    from quadtune.data.importers import betaflight
+
+    predictor, seen = 600, {"wrapped": 0}
+
+    class Frame:
+        def __init__(self, data):
+            self.data = data
+
+    class WrappingParser:
+        def __init__(self, inner):
+            self._inner = inner
+            self._motors = [k for k, n in enumerate(inner.field_names) if n.startswith("motor[")]
+
+        def __getattr__(self, name):
+            return getattr(self._inner, name)
+
+        def frames(self):
+            for frame in self._inner.frames():
+                data = list(frame.data)
+                for k in self._motors:
+                    if data[k] is not None and 0 <= data[k] < predictor:
+                        data[k] += 2 ** 32
+                        seen["wrapped"] += 1
+                yield Frame(data)
+
+    class Loader:
+        @staticmethod
+        def load(path, *args):
+            return WrappingParser(orangebox.Parser.load(path, *args))
+
+    monkeypatch.setattr(betaflight, "_orangebox_parser", lambda: Loader)
+    wrapped = read_blackbox(shared("betaflight_blackbox", "btfl_002.bbl"))
+    plain, got = btfl_002.recordings[0], wrapped.recordings[0]
+    assert seen["wrapped"] > 1000
+    assert got.meta["recording"]["values_unsigned_wrap"] == seen["wrapped"]
+    assert plain.meta["recording"]["values_unsigned_wrap"] == 0
+    pd.testing.assert_frame_equal(got.data, plain.data)
+    assert got.data[[f"cmd_{k}" for k in range(1, 5)]].to_numpy().max() < 1.0   # not full throttle
+
+
 @pytest.mark.slow
 def test_import_blackbox_writes_one_file_per_session(tmp_path, caplog):
     needs_orangebox()

@@ -36,6 +36,10 @@ the missing fields named.
 Decoder artefacts (frames with negative motor values or desynchronised time, as orangebox
 produces around frame errors) are dropped: each session keeps its longest run of frames with a
 regular time step, minus frames with negative motor values; the counts go into the sidecar.
+Values of the fields the firmware logs unsigned against a predictor (``rcCommand[3]`` against
+``minthrottle``, ``motor[*]`` against the lowest motor output) that orangebox decodes as
+``2**32 + value`` (the firmware's 32-bit wrap of a value below the predictor, summed in Python's
+unbounded integers) are read back as the value (count: ``values_unsigned_wrap``).
 """
 
 from __future__ import annotations
@@ -77,6 +81,14 @@ _NEEDED = ["time", "gyroADC[0]", "gyroADC[1]", "gyroADC[2]", "motor[0]", "motor[
 _SETPOINT = ["setpoint[0]", "setpoint[1]", "setpoint[2]"]
 _RC_COMMAND = ["rcCommand[0]", "rcCommand[1]", "rcCommand[2]"]
 _TERMS = {"p": "axisP", "i": "axisI", "d": "axisD", "f": "axisF"}
+_UNSIGNED_PREDICTED = ("rcCommand[3]",) + tuple(f"motor[{k}]" for k in range(8))
+"""Fields held as ``int16`` and logged UNSIGNED against a predictor (``blackbox.c``
+``blackboxMainFields``: ``rcCommand[3]`` I-frame ``PREDICT(MINTHROTTLE)`` with
+``blackboxWriteUnsignedVB(rcCommand[THROTTLE] - minthrottle)`` in the 3.x line, ``motor[0]``
+``PREDICT(MINMOTOR)``, the other motors predicted from it; P frames add signed deltas to the
+previous value). Below its predictor a value is written as its unsigned 32-bit wrap, which
+orangebox decodes as ``2**32 + value`` (reported on Betaflight 3.1.5 logs at low stick, 1.6-14 %
+of the frames; none of the shipped 4.2 logs holds one)."""
 _MOTOR_FIELD = re.compile(r"motor\[\d+\]")
 _FRAME_BLOCK = 65536   # frames decoded into one float block: 65536 x ~25 fields is 13 MB
 
@@ -336,6 +348,7 @@ def _decode_session(parser, headers, index, path, count, min_frames) -> Recordin
     wanted = _NEEDED + source + throttle + term_names
     pick = itemgetter(*[names.index(n) for n in wanted])
     table, stop_reason = _frames(parser, pick, len(wanted), path, index, count)
+    wrapped = _unwrap_unsigned(table, wanted)
     decoded = len(table)
     if decoded < min_frames:
         raise _SessionSkipped(f"{decoded} frame(s) decoded, fewer than {min_frames}"
@@ -346,6 +359,7 @@ def _decode_session(parser, headers, index, path, count, min_frames) -> Recordin
     negative = (motors < 0).any(axis=1) & keep
     keep &= ~negative
     notes["frames_negative_motor"] = int(negative.sum())
+    notes["values_unsigned_wrap"] = wrapped
     table = table[keep]
     if len(table) < min_frames:
         raise _SessionSkipped(f"only {len(table)} usable frame(s) after dropping decoder "
@@ -449,6 +463,19 @@ def _frames(parser, pick, width: int, path: Path, index: int, count: int):
         stop_reason = f"decoding stopped after {n} frames ({type(exc).__name__}: {exc})"
     table = np.concatenate(blocks + [block])[:n] if blocks else block[:n]
     return table, stop_reason
+
+
+def _unwrap_unsigned(table: np.ndarray, names) -> int:
+    """Read the 32-bit wraps of :data:`_UNSIGNED_PREDICTED` back as the values (in place):
+    ``2**32 + v`` -> ``v``, the signed 32-bit sum the firmware's ``int16`` value gives. Returns
+    how many values were wrapped."""
+    cols = [k for k, name in enumerate(names) if name in _UNSIGNED_PREDICTED]
+    if not cols or not len(table):
+        return 0
+    part = table[:, cols]
+    wrapped = part >= 2.0 ** 31
+    table[:, cols] = np.where(wrapped, part - 2.0 ** 32, part)
+    return int(wrapped.sum())
 
 
 def _to_frd(axis: int, values: np.ndarray) -> np.ndarray:
