@@ -47,8 +47,6 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from scipy.optimize import least_squares
-from scipy.signal import csd
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data" / "betaflight_blackbox"
@@ -61,21 +59,18 @@ SNAP_LIMIT_DEG_S = 500.0  # [deg/s] PID-Analyzer's split of the response by inpu
 
 def _spectra(r, x, spans, fs):
     """Welch cross spectrum of r and x averaged over the flying spans, weighted by length."""
-    acc, n, f = 0.0, 0, None
-    nper = int(fs * SEGMENT_S)
-    for a, b in spans:
-        if b - a < nper:
-            continue
-        f, p = csd(r[a:b], x[a:b], fs=fs, nperseg=nper, detrend="linear")
-        acc, n = acc + p * (b - a), n + (b - a)
-    return f, (acc / n if n else None)
+    from quadtune.identify.rate_closed import cross_spectrum
+
+    # whole samples by truncation, as the README's table was computed (the logs' rates are a
+    # hair below 500 / 1000 Hz: 249 / 499 samples)
+    return cross_spectrum(r, x, spans, fs, segment_s=int(fs * SEGMENT_S) / fs)
 
 
 def _plant_response(f, p, spin):
-    s = 2j * np.pi * f
-    b, tau, d = p[:3]
-    bs = p[3] if spin else 0.0
-    return (b + bs * tau * s) * np.exp(-s * d) / (s * (tau * s + 1))
+    from quadtune.identify.rate_plant import RateAxisPlant
+
+    return RateAxisPlant(b=p[0], tau=p[1], d=p[2], k=1000.0,
+                         b_spin=p[3] if spin else 0.0).response(f)
 
 
 def _closed_response(f, p, spin, pid, k):
@@ -107,18 +102,11 @@ def _fit(parts, f, data, coh, spin, pid, k, fs):
 
 
 def _multistart(residual, b_starts, tau_starts, d_starts, spin):
-    """``(b, tau, d, b_spin)``: the best bounded least-squares fit of the plant over a grid of
-    starts (``b_spin`` starts at 0.2 ``b``; 0 when not ``spin``)."""
-    best = None
-    for b0 in b_starts:
-        for tau0 in tau_starts:
-            for d0 in d_starts:
-                x0 = [b0, tau0, d0] + ([0.2 * b0] if spin else [])
-                lo = [1.0, 1e-3, 0.0] + ([0.0] if spin else [])
-                hi = [1e7, 0.2, 0.05] + ([1e7] if spin else [])
-                r = least_squares(residual, x0, bounds=(lo, hi))
-                if best is None or r.cost < best.cost:
-                    best = r
+    """``(b, tau, d, b_spin)``: :func:`~quadtune.identify.rate_closed.fit_plant`'s best fit
+    (``b_spin`` 0 when not ``spin``)."""
+    from quadtune.identify.rate_closed import fit_plant
+
+    best = fit_plant(residual, b_starts, tau_starts, d_starts, spin)
     return tuple(float(v) for v in best.x) + (() if spin else (0.0,))
 
 
@@ -235,9 +223,9 @@ def analyse(log, label, linear_fit=False):
             band = band_limit_coefficients(STEP_CUTOFF_HZ, fs)
             closed = fit_closed_loop_plant(as_flown, g, sp, spans, k=a.k_mix, spin=axis == "yaw",
                                            b_start=abs(o.b) if o.b else 5e4)
-            p = (closed.b, closed.tau, closed.d, closed.b_spin)
+            p = (closed.plant.b, closed.plant.tau, closed.plant.d, closed.plant.b_spin)
             pred = _times(a.measured.t, step_from_response(
-                as_flown.f_hz, closed_loop_response(as_flown, closed), fs, a.measured.t,
+                as_flown.f_hz, closed_loop_response(as_flown, closed.plant), fs, a.measured.t,
                 band=band))
             t_meas = measured_closed_loop(g, sp, spans, fs)[1]
             t_step = _times(a.measured.t, step_from_response(as_flown.f_hz, t_meas, fs,

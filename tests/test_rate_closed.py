@@ -97,15 +97,14 @@ def test_the_flown_controller_is_read_from_its_logged_terms(flown):
 def test_the_plant_fitted_through_the_flown_controller_is_the_true_one(flown):
     log, fs, spans, ctl = flown
     plant = fit_closed_loop_plant(ctl, log["gyro"], log["setpoint"], spans, k=K_MIX,
-                                  b_start=20000.0)
+                                  b_start=20000.0).plant
     assert plant.b == pytest.approx(TRUTH["b"], rel=0.1)
     assert plant.tau + plant.d == pytest.approx(TRUTH["tau"] + TRUTH["d"], rel=0.15)
     # its closed loop is the log's: the step from the fitted T against the step of the loop
     # simulated with the true plant, around the same flown controller
-    from quadtune.identify.rate_closed import ClosedLoopPlant
+    from quadtune.identify.rate_plant import RateAxisPlant
 
-    true = ClosedLoopPlant(b=TRUTH["b"], tau=TRUTH["tau"], d=TRUTH["d"], b_spin=0.0, k=K_MIX,
-                           rms_residual=0.0)
+    true = RateAxisPlant(b=TRUTH["b"], tau=TRUTH["tau"], d=TRUTH["d"], k=K_MIX)
     t = np.arange(200) / fs
     y_fit = step_from_response(ctl.f_hz, closed_loop_response(ctl, plant), fs, t)
     y_true = step_from_response(ctl.f_hz, closed_loop_response(ctl, true), fs, t)
@@ -127,7 +126,8 @@ def test_the_header_controller_biases_the_plant(flown):
                                  b_start=20000.0)
     lag = TRUTH["tau"] + TRUTH["d"]
 
-    def error(p):
+    def error(fitted):
+        p = fitted.plant
         return max(abs(p.b / TRUTH["b"] - 1), abs((p.tau + p.d) / lag - 1))
 
     assert error(biased) > 2 * error(good) and error(biased) > 0.15

@@ -335,7 +335,7 @@ def flown_pid_gains(conventions: LogConventions, native: dict, axis: str) -> Pid
 
 def command_per_pid_sum(command: np.ndarray, pid_sum: np.ndarray) -> float:
     """The logged axis command per ``pidSum / 1000`` [1]: least-squares slope through the
-    origin, means removed (``k`` of :class:`~quadtune.tuning.rate_tune.RateAxisPlant`).
+    origin, means removed (``k`` of :class:`~quadtune.identify.rate_plant.RateAxisPlant`).
 
     Parameters
     ----------

@@ -13,8 +13,7 @@ in the log) is in these responses as flown, averaged over the flight. The loop i
 
     u = C_ref r - C_fb y,    C_ref = H_P + ki/s + H_F,    C_fb = H_P + ki/s - H_D,
 
-and the plant ``G(s) = k (b + b_spin tau s) exp(-d s) / (1000 s (tau s + 1))`` (controller units,
-as :class:`~quadtune.tuning.rate_tune.RateAxisPlant`) is fitted so that the closed loop
+and the plant ``G`` of :class:`~quadtune.identify.rate_plant.RateAxisPlant` is fitted so that the closed loop
 ``C_ref G / (1 + C_fb G)`` matches the measured ``T = S_ry / S_rr``: log-magnitude and phase
 residuals, coherence-weighted, over :data:`BAND_HZ`. The setpoint is the loop's input, so a
 disturbance the pilot does not answer does not bias ``T``; the plant cannot absorb what the
@@ -31,9 +30,11 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.signal import csd, freqz
 
-__all__ = ["FlownController", "ClosedLoopPlant", "flown_controller", "fit_closed_loop_plant",
-           "measured_closed_loop", "closed_loop_response", "step_from_response", "BAND_HZ",
-           "SEGMENT_S"]
+from quadtune.identify.rate_plant import RateAxisPlant
+
+__all__ = ["FlownController", "ClosedLoopFit", "flown_controller", "fit_closed_loop_plant",
+           "measured_closed_loop", "closed_loop_response", "step_from_response",
+           "cross_spectrum", "fit_plant", "BAND_HZ", "SEGMENT_S", "PLANT_BOUNDS"]
 
 BAND_HZ = (1.5, 30.0)
 """[Hz] the band of the fit: above the pilot's own corrections (< 1 Hz) and the 1 Hz resolution
@@ -42,7 +43,8 @@ of the spectra, below where the shipped logs' coherence falls (measured on the r
 plant on a bound)."""
 SEGMENT_S = 1.0
 """[s] Welch segments: 1 Hz resolution (a stick snap and its return fit in one)."""
-_BOUNDS = ((1.0, 1e-3, 0.0), (1e7, 0.2, 0.05))    # b [deg/s^2], tau [s], d [s]
+PLANT_BOUNDS = ((1.0, 1e-3, 0.0), (1e7, 0.2, 0.05))
+"""``(lower, upper)`` of ``(b [deg/s^2], tau [s], d [s])`` in a plant fit (``b_spin``: 0 .. 1e7)."""
 _TAU_STARTS = (0.008, 0.02, 0.04)
 _D_STARTS = (0.001, 0.005)
 _B_SCALES = (0.3, 1.0, 3.0)
@@ -87,47 +89,27 @@ class FlownController:
 
 
 @dataclass(frozen=True, kw_only=True)
-class ClosedLoopPlant:
+class ClosedLoopFit:
     """A rate plant fitted through the flown controller.
 
     Attributes
     ----------
-    b : float
-        Angular acceleration per unit axis command [deg/s^2].
-    tau, d : float
-        Motor lag and delay [s].
-    b_spin : float
-        Share of ``b`` without the motor lag (yaw) [deg/s^2].
-    k : float
-        Axis command per ``output / 1000`` [1].
+    plant : RateAxisPlant
+        The plant (``k`` the one given to the fit).
     rms_residual : float
         Rms of the weighted log residuals over the band [1].
     """
 
-    b: float
-    tau: float
-    d: float
-    b_spin: float
-    k: float
+    plant: RateAxisPlant
     rms_residual: float
 
-    def response(self, f_hz: np.ndarray) -> np.ndarray:
-        """Gyro [deg/s] per controller unit at ``f_hz`` [Hz]."""
-        return _plant(f_hz, (self.b, self.tau, self.d, self.b_spin), self.k)
 
-
-def _plant(f_hz, p, k):
-    s = 2j * np.pi * np.asarray(f_hz, float)
-    b, tau, d, b_spin = p
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return k / 1000.0 * (b + b_spin * tau * s) * np.exp(-s * d) / (s * (tau * s + 1))
-
-
-def _welch(x, y, spans, rate_hz):
-    """Cross spectrum of ``x`` and ``y`` averaged over the spans, weighted by their length;
+def cross_spectrum(x, y, spans, rate_hz: float, segment_s: float = SEGMENT_S) -> tuple:
+    """``(f_hz, S_xy)``: the Welch cross spectrum of ``x`` and ``y`` (segments of ``segment_s``
+    [s], linear detrend) averaged over the index ranges ``spans``, weighted by their length;
     ``(f, None)`` when no span holds a segment."""
     acc, n, f = 0.0, 0, None
-    nper = int(round(SEGMENT_S * rate_hz))
+    nper = int(round(segment_s * rate_hz))
     for a, b in spans:
         if b - a >= nper:
             f, p = csd(x[a:b], y[a:b], fs=rate_hz, nperseg=nper, detrend="linear")
@@ -160,7 +142,7 @@ def flown_controller(gyro, setpoint, terms: dict, spans, rate_hz: float,
     if terms.get("p") is None:
         return None
     e = r - y
-    f, s_ee = _welch(e, e, spans, rate_hz)
+    f, s_ee = cross_spectrum(e, e, spans, rate_hz)
     if s_ee is None:
         return None
 
@@ -168,13 +150,13 @@ def flown_controller(gyro, setpoint, terms: dict, spans, rate_hz: float,
         t = terms.get(name)
         if t is None:
             return np.zeros(f.size, complex)
-        return _welch(x, np.asarray(t, float), spans, rate_hz)[1] / _welch(x, x, spans, rate_hz)[1]
+        return cross_spectrum(x, np.asarray(t, float), spans, rate_hz)[1] / cross_spectrum(x, x, spans, rate_hz)[1]
 
     return FlownController(f_hz=f, h_p=term("p", e), h_d=term("d", y), h_f=term("f", r),
                            ki=float(ki), rate_hz=float(rate_hz))
 
 
-def closed_loop_response(ctl: FlownController, plant: ClosedLoopPlant) -> np.ndarray:
+def closed_loop_response(ctl: FlownController, plant: RateAxisPlant) -> np.ndarray:
     """Setpoint -> gyro of the flown controller around ``plant``, on ``ctl.f_hz`` (1 at 0 Hz:
     the integrator leaves no error)."""
     g = plant.response(ctl.f_hz)
@@ -188,8 +170,8 @@ def measured_closed_loop(gyro, setpoint, spans, rate_hz: float) -> tuple:
     """``(f_hz, T, coherence)``: the log's setpoint -> gyro response ``T = S_ry / S_rr`` and
     its coherence on the grid of :class:`FlownController` (``T`` = 1 at 0 Hz)."""
     y, r = np.asarray(gyro, float), np.asarray(setpoint, float)
-    f, s_ry = _welch(r, y, spans, rate_hz)
-    s_rr, s_yy = _welch(r, r, spans, rate_hz)[1], _welch(y, y, spans, rate_hz)[1]
+    f, s_ry = cross_spectrum(r, y, spans, rate_hz)
+    s_rr, s_yy = cross_spectrum(r, r, spans, rate_hz)[1], cross_spectrum(y, y, spans, rate_hz)[1]
     with np.errstate(divide="ignore", invalid="ignore"):
         t_meas, coherence = s_ry / s_rr, np.abs(s_ry) ** 2 / np.abs(s_rr * s_yy)
     t_meas[f == 0] = 1.0
@@ -197,7 +179,7 @@ def measured_closed_loop(gyro, setpoint, spans, rate_hz: float) -> tuple:
 
 
 def fit_closed_loop_plant(ctl: FlownController, gyro, setpoint, spans, *, k: float,
-                          spin: bool = False, b_start: float = 5e4) -> ClosedLoopPlant:
+                          spin: bool = False, b_start: float = 5e4) -> ClosedLoopFit:
     """The plant whose closed loop with ``ctl`` matches the log's ``T = S_ry / S_rr``.
 
     Parameters
@@ -215,7 +197,7 @@ def fit_closed_loop_plant(ctl: FlownController, gyro, setpoint, spans, *, k: flo
 
     Returns
     -------
-    ClosedLoopPlant
+    ClosedLoopFit
     """
     fs = ctl.rate_hz
     f, t_meas, coherence = measured_closed_loop(gyro, setpoint, spans, fs)
@@ -224,25 +206,35 @@ def fit_closed_loop_plant(ctl: FlownController, gyro, setpoint, spans, *, k: flo
     c_ref, c_fb = ctl.c_ref[m], ctl.c_fb[m]
 
     def residual(x):
-        p = (x[0], x[1], x[2], x[3] if spin else 0.0)
-        g = _plant(f[m], p, k)
+        g = RateAxisPlant(b=x[0], tau=x[1], d=x[2], k=k, b_spin=x[3] if spin else 0.0
+                          ).response(f[m])
         e = np.log(c_ref * g / (1 + c_fb * g) / t_meas[m]) * weight[m]
         return np.r_[e.real, e.imag]
 
-    lo, hi = list(_BOUNDS[0]) + ([0.0] if spin else []), list(_BOUNDS[1]) + ([1e7] if spin else [])
+    b_starts = [float(np.clip(abs(b_start) * scale, PLANT_BOUNDS[0][0], PLANT_BOUNDS[1][0]))
+                for scale in _B_SCALES]
+    res = fit_plant(residual, b_starts, _TAU_STARTS, _D_STARTS, spin)
+    x = res.x
+    return ClosedLoopFit(plant=RateAxisPlant(b=float(x[0]), tau=float(x[1]), d=float(x[2]),
+                                             k=float(k), b_spin=float(x[3]) if spin else 0.0),
+                         rms_residual=math.sqrt(2 * res.cost / max(res.fun.size, 1)))
+
+
+def fit_plant(residual, b_starts, tau_starts, d_starts, spin: bool):
+    """The best bounded least-squares fit (:data:`PLANT_BOUNDS`) of a plant's ``(b, tau, d[,
+    b_spin])`` over the grid of starts (``b_spin`` from ``0.2 b``, only when ``spin``), as
+    :func:`scipy.optimize.least_squares` returns it; ``residual(x)`` the residual vector."""
+    lo = list(PLANT_BOUNDS[0]) + ([0.0] if spin else [])
+    hi = list(PLANT_BOUNDS[1]) + ([1e7] if spin else [])
     best = None
-    for scale in _B_SCALES:
-        for tau0 in _TAU_STARTS:
-            for d0 in _D_STARTS:
-                b0 = float(np.clip(abs(b_start) * scale, lo[0], hi[0]))
-                x0 = [b0, tau0, d0] + ([0.2 * b0] if spin else [])
-                res = least_squares(residual, x0, bounds=(lo, hi))
+    for b0 in b_starts:
+        for tau0 in tau_starts:
+            for d0 in d_starts:
+                res = least_squares(residual, [b0, tau0, d0] + ([0.2 * b0] if spin else []),
+                                    bounds=(lo, hi))
                 if best is None or res.cost < best.cost:
                     best = res
-    x = best.x
-    return ClosedLoopPlant(b=float(x[0]), tau=float(x[1]), d=float(x[2]),
-                           b_spin=float(x[3]) if spin else 0.0, k=float(k),
-                           rms_residual=math.sqrt(2 * best.cost / max(best.fun.size, 1)))
+    return best
 
 
 def step_from_response(f_hz: np.ndarray, response: np.ndarray, rate_hz: float,

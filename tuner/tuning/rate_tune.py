@@ -43,6 +43,7 @@ from quadtune.analysis.filters import chain_response
 from quadtune.analysis.defaults import STEP_CUTOFF_HZ
 from quadtune.analysis.noise import band_rms
 from quadtune.analysis.step_response import band_limit_coefficients
+from quadtune.identify.rate_plant import RateAxisPlant
 from quadtune.tuning.defaults import RATE_I_MIN_FRACTION, TRUST_FACTOR
 from quadtune.tuning.margins import ResponseMargins, margins_from_response
 
@@ -71,38 +72,6 @@ PEAK_CUSHION = 0.02             # and this share below the PID-sum limit
 GM_CUSHION_DB = 0.3             # the same for the gain margin
 MIN_REACH = 0.9                 # the step must reach 90 % within STEP_S on every corner
 PENALTY = 1e3                   # ITAE units per unit of constraint violation
-
-
-@dataclass(frozen=True, kw_only=True)
-class RateAxisPlant:
-    """One corner of the rate plant of an axis.
-
-    Attributes
-    ----------
-    b : float
-        Angular acceleration per unit axis command [deg/s^2].
-    tau : float
-        Motor lag [s].
-    d : float
-        Delay [s].
-    k : float
-        Axis command per ``pidSum / 1000`` [1] (logged).
-    b_spin : float
-        The share of ``b`` that follows the delayed command without the motor lag [deg/s^2]
-        (yaw: the rotors' spin-up reaction torque; 0 on roll and pitch): the rate sees
-        ``(b - b_spin) m + b_spin u(t - d)`` with ``m`` the lagged command.
-    """
-
-    b: float
-    tau: float
-    d: float
-    k: float = 1.0
-    b_spin: float = 0.0
-
-    @property
-    def gain(self) -> float:
-        """Angular acceleration per PID-sum unit [deg/s^2]."""
-        return self.k * self.b / 1000.0
 
 
 @dataclass(frozen=True, kw_only=True)
