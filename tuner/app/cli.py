@@ -394,8 +394,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_fit_args(p, free_help=FREE_HELP, fix_help="the fit's fixed values")
     p.add_argument("--no-fit", action="store_true", help="tune the vehicle file as it is")
     p.add_argument("--keep-d-filter", action="store_true",
-                   help="flight log: keep the flown D-term cutoff (default: tuned against the "
-                        "log's gyro noise, within the firmware's range)")
+                   help="flight log: keep the flown D-term and gyro low-pass cutoffs "
+                        "(default: tuned against the log's gyro noise, within the firmware's "
+                        "ranges)")
     p.add_argument("--plan", type=float, metavar="S",
                    help="also write fit/plan/ (linked from the report): the S-second stand "
                         "programme that would tighten the fit most")

@@ -110,7 +110,7 @@ def _axis_report(axis: str, a: dict) -> AxisReport:
                       gyro_psd=_spectrum(a.get("gyro_psd")),
                       dterm_psd=_spectrum(a.get("dterm_psd")),
                       flown_native=dict(a.get("flown_native") or {}),
-                      proposed_native=dict((a.get("tune") or {}).get("native") or {}),
+                      proposed_native=dict(tune.get("native") or {}),
                       replay_error_pct={k: t["error_pct"] for k, t in replay.items()},
                       replay_factor={k: t["factor"] for k, t in replay.items()},
                       d_filter_flown=_stages(tune.get("d_filter_flown")),

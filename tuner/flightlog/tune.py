@@ -104,8 +104,8 @@ def tune_flight_log(log, out_dir, firmware: str | None = None, vehicle=None, *,
     max_d_noise_growth : float
         Allowed growth of the D-term noise at the motors (0.2 = +20 %).
     tune_filters : bool
-        Whether the D-term cutoff is tuned against the log's gyro noise (default) or kept as
-        flown.
+        Whether the D-term and gyro low-pass cutoffs are tuned against the log's gyro noise
+        (default) or kept as flown (:func:`tune_prepared`).
     prepared : PreparedLog, optional
         The log already prepared (the batch prepares it once).
 

@@ -13,8 +13,8 @@ in the log) is in these responses as flown, averaged over the flight. The loop i
 
     u = C_ref r - C_fb y,    C_ref = H_P + ki/s + H_F,    C_fb = H_P + ki/s - H_D,
 
-and the plant ``G`` of :class:`~quadtune.identify.rate_plant.RateAxisPlant` is fitted so that the closed loop
-``C_ref G / (1 + C_fb G)`` matches the measured ``T = S_ry / S_rr``: log-magnitude and phase
+and the plant ``G`` of :class:`~quadtune.identify.rate_plant.RateAxisPlant` is fitted so that
+the closed loop ``C_ref G / (1 + C_fb G)`` matches the measured ``T = S_ry / S_rr``: log-magnitude and phase
 residuals, coherence-weighted, over :data:`BAND_HZ`. The setpoint is the loop's input, so a
 disturbance the pilot does not answer does not bias ``T``; the plant cannot absorb what the
 controller did (the controller is the log's, not a model of it). ``benchmarks/rate_plant.py``
@@ -150,7 +150,8 @@ def flown_controller(gyro, setpoint, terms: dict, spans, rate_hz: float,
         t = terms.get(name)
         if t is None:
             return np.zeros(f.size, complex)
-        return cross_spectrum(x, np.asarray(t, float), spans, rate_hz)[1] / cross_spectrum(x, x, spans, rate_hz)[1]
+        return (cross_spectrum(x, np.asarray(t, float), spans, rate_hz)[1]
+                / cross_spectrum(x, x, spans, rate_hz)[1])
 
     return FlownController(f_hz=f, h_p=term("p", e), h_d=term("d", y), h_f=term("f", r),
                            ki=float(ki), rate_hz=float(rate_hz))

@@ -25,7 +25,7 @@ from quadtune.model import AXES
 from quadtune.tuning.defaults import CMD_TOL, OVERSHOOT_TOL_PCT, SETTLE_BAND
 from quadtune.tuning.spec import TuneSpec
 
-__all__ = ["Smooth", "Constraint", "CONSTRAINTS", "constraint", "hard_checks",
+__all__ = ["Smooth", "Constraint", "CONSTRAINTS", "constraint", "hard_checks", "max_violation",
            "envelope_bounds", "peak_sensitivity_bound", "ENVELOPE", "SENSITIVITY"]
 
 ENVELOPE = "envelope"
@@ -248,3 +248,10 @@ def peak_sensitivity_bound(spec: TuneSpec) -> float:
     """
     bounds = [c.smooth.bounds(spec, {}) for c in CONSTRAINTS if c.smooth.kind == SENSITIVITY]
     return min(b["ms"] for b in bounds if "ms" in b)
+
+
+def max_violation(g, lbg, ubg) -> float:
+    """The largest violation of constraint rows ``g`` against their bounds ``lbg <= g <= ubg``
+    (0: every row met): IPOPT's max-norm of a point's infeasibility, in each row's unit."""
+    g = np.asarray(g, float)
+    return float(np.max(np.maximum(np.maximum(g - ubg, lbg - g), 0.0), initial=0.0))

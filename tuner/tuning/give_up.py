@@ -9,6 +9,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
+from quadtune.tuning.constraints import max_violation
 from quadtune.tuning.defaults import FAMILY_GIVE_UP_ITER, FAMILY_INFEASIBLE_TOL
 
 __all__ = ["GiveUp"]
@@ -59,8 +60,8 @@ class GiveUp(ca.Callback):
 
     def eval(self, arg):
         g = np.asarray(arg[2]).ravel()[self.n_agg:]   # after the aggregate's rows
-        violation = np.max(np.maximum(np.maximum(g - self.ubg, self.lbg - g), 0.0), initial=0.0)
-        out = float(arg[1]) > self.threshold and violation > FAMILY_INFEASIBLE_TOL
+        out = (float(arg[1]) > self.threshold
+               and max_violation(g, self.lbg, self.ubg) > FAMILY_INFEASIBLE_TOL)
         self.above = self.above + 1 if out else 0
         self.gave_up = self.above >= FAMILY_GIVE_UP_ITER
         return [1.0 if self.gave_up else 0.0]

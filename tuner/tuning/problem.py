@@ -27,7 +27,7 @@ from quadtune.tuning.defaults import (FEASIBILITY_MAX_ITER, IPOPT_OPTIONS, NLP_F
 from quadtune.tuning.blocks import (LIMIT_NAMES, ROWS_ANGLE, ROWS_CMD, ROWS_RATE, ROWS_RATE_SP,
                                     ROWS_THRUST, block, clear_blocks, loop_of, n_envelopes,
                                     smooth_max)
-from quadtune.tuning.constraints import envelope_bounds, peak_sensitivity_bound
+from quadtune.tuning.constraints import envelope_bounds, max_violation, peak_sensitivity_bound
 from quadtune.tuning.give_up import GiveUp
 from quadtune.tuning.reference import trajectories
 from quadtune.tuning.sensitivity import axis_sensitivity, torque_effectiveness
@@ -591,7 +591,7 @@ class Problem:
         """The largest violation of the smooth constraints at gains ``v`` (0: every one met),
         IPOPT's measure of a point's infeasibility (the max-norm, in each row's unit)."""
         _, g = self.numeric(v)
-        return float(np.max(np.maximum(np.maximum(g - self.ubg, self.lbg - g), 0.0), initial=0.0))
+        return max_violation(g, self.lbg, self.ubg)
 
     def smooth_objective(self, v) -> float:
         """The smooth model's objective at gains ``v`` (the NLP's, without its constraints)."""
