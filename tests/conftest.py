@@ -38,7 +38,8 @@ def good_result(before, after, spec=None):
         return ScenarioEvaluation(name="nominal", params=vehicle.physical_params(), axes=axes,
                                   references={}, objective=objective, peak_thrust_n=1.0,
                                   min_thrust_n=1.0,
-                                  checks={c.name: True for c in CONSTRAINTS if c.applies(spec)})
+                                  checks={c.name: True for c in CONSTRAINTS
+                                          if c.applies(spec, axes)})
 
     solver = SolverRecord(starts=[], start_rule="", threads=1, variables=[], build_s=0.0,
                           nlp_s=0.0, tighten_s=0.0, check_s=0.0, firmware_files_s=0.0,

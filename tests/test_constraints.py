@@ -11,7 +11,7 @@ from conftest import ROOT, good_result
 from quadtune.model import AXES, FCConfig, Gains, load_vehicle
 from quadtune.report.values import fmt
 from quadtune.tuning.blocks import ENVELOPES, LIMIT_NAMES
-from quadtune.tuning.constraints import (CONSTRAINTS, ENVELOPE, SENSITIVITY, constraint,
+from quadtune.tuning.constraints import (CONSTRAINTS, D_NOISE, ENVELOPE, SENSITIVITY, constraint,
                                          envelope_bounds, hard_checks, peak_sensitivity_bound)
 from quadtune.tuning.defaults import CMD_TOL, OVERSHOOT_TOL_PCT
 from quadtune.tuning.evaluate import evaluate
@@ -32,7 +32,8 @@ def problem():
 
 def test_every_check_evaluate_makes_is_a_row_of_the_table(problem):
     ev = evaluate(problem, problem.current, ["nominal"])[0]
-    assert list(ev.checks) == [c.name for c in CONSTRAINTS]   # settling asked for: all of them
+    # settling asked for: all of them but the D noise, which needs a measured gyro spectrum
+    assert list(ev.checks) == [c.name for c in CONSTRAINTS if c.smooth.kind != D_NOISE]
     without = dataclasses.replace(problem.spec, settling_time_s=None)
     assert "settling_time" not in hard_checks(without, ev.axes, (0.5, 0.5))
 
@@ -44,7 +45,7 @@ def test_each_constraint_has_a_requirement_and_a_smooth_counterpart(c):
     assert text and "{" not in text
     for value in c.limits(spec):
         assert fmt(value) in text
-    assert c.smooth.kind in (ENVELOPE, SENSITIVITY)
+    assert c.smooth.kind in (ENVELOPE, SENSITIVITY, D_NOISE)
     if c.smooth.kind == ENVELOPE:   # one envelope group of the rollout blocks, bounded here
         assert c.smooth.limits in {tuple(g) for g in ENVELOPES}
         bounds = c.smooth.bounds(spec, {"headroom": 0.0, "overshoot": 0.0})
@@ -116,8 +117,8 @@ def test_the_verdict_rows_come_from_the_table():
 
     g0 = Gains.from_dict(load_vehicle(VEHICLE).fc["gains"])
     tune = good_result(g0, g0, TuneSpec(settling_time_s=0.5))
-    rows = constraint_checks(tune)
-    assert [r.constraint for r in rows] == [c.name for c in CONSTRAINTS]
+    rows = constraint_checks(tune)   # no gyro spectrum: no D-noise row
+    assert [r.constraint for r in rows] == [c.name for c in CONSTRAINTS if c.smooth.kind != D_NOISE]
     by = {r.constraint: r for r in rows}
     assert by["phase_margin"].requirement == "phase margin >= 45 deg on every loop"
     assert by["phase_margin"].unit == "deg" and by["phase_margin"].after_value == 50.0

@@ -6,7 +6,7 @@ __all__ = ["STEP_WINDOW_S", "STEP_OVERLAP", "STEP_LENGTH_S", "STEP_CUTOFF_HZ",
            "STEP_MIN_SETPOINT_SPAN", "STEP_MIN_WINDOWS", "STEP_PRIOR_GAIN",
            "STEP_NOISE_SMOOTH_HZ", "STEP_POWER_FLOOR", "STEP_GAIN_BAND_HZ",
            "STEP_MIN_DATA_SHARE", "STEP_LEAD_S", "STEP_MIN_FINAL", "SETTLE_BAND", "FINAL_FROM_S",
-           "WELCH_SEGMENT_S", "THROTTLE_BINS", "SPECTRUM_MAX_HZ"]
+           "WELCH_SEGMENT_S", "THROTTLE_BINS", "SPECTRUM_MAX_HZ", "QUIET_AFTER_S"]
 
 STEP_WINDOW_S = 1.0            # [s] deconvolution window: PID-Analyzer's frame length
 STEP_OVERLAP = 0.5             # share of a window overlapping the next (PID-Analyzer: half)
@@ -28,4 +28,6 @@ SETTLE_BAND = 0.05             # settling: within 5 % of the final value from th
 FINAL_FROM_S = 0.2             # [s] final value = mean of the response after this time
 WELCH_SEGMENT_S = 0.25         # [s] Welch segment: 4 Hz resolution, many averages per log
 THROTTLE_BINS = 5              # throttle classes of the spectrum over throttle (quantiles)
+QUIET_AFTER_S = 0.75           # [s] a stand loop settles within this after a setpoint step (paper
+#                                steps: within 2 % in < 0.5 s); later samples are its noise
 SPECTRUM_MAX_HZ = 1000.0       # [Hz] highest frequency stored (motor noise sits below)

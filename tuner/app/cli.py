@@ -167,6 +167,8 @@ def _spec_arg(args):
         spec = replace(spec, reference=args.reference)
     if getattr(args, "firmware", None):
         spec = replace(spec, firmware=args.firmware)
+    if getattr(args, "keep_d_filter", False):
+        spec = replace(spec, d_filter="keep")
     return replace(spec, de_baseline=False) if args.no_de else spec
 
 
@@ -394,9 +396,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_fit_args(p, free_help=FREE_HELP, fix_help="the fit's fixed values")
     p.add_argument("--no-fit", action="store_true", help="tune the vehicle file as it is")
     p.add_argument("--keep-d-filter", action="store_true",
-                   help="flight log: keep the flown D-term and gyro low-pass cutoffs "
-                        "(default: tuned against the log's gyro noise, within the firmware's "
-                        "ranges)")
+                   help="keep the D-term cutoffs (a flight log: and the gyro low-pass) as "
+                        "flown; default: tuned against the gyro noise of the log or of the "
+                        "stand recordings' p, q, r, within the firmware's ranges (the spec's "
+                        "d_filter = \"keep\")")
     p.add_argument("--plan", type=float, metavar="S",
                    help="also write fit/plan/ (linked from the report): the S-second stand "
                         "programme that would tighten the fit most")

@@ -17,6 +17,7 @@ from quadtune.identify.fit import DEFAULT_FREE, FitResult, fit
 from quadtune.identify.parameters import stand_runs
 from quadtune.identify.plan import PlanResult, check_plan_duration, plan_for_fit
 from quadtune.identify.summary import NO_FIT, FitQuality, fit_quality
+from quadtune.analysis.noise import gyro_noise
 from quadtune.stand.run import StandRun
 from quadtune.tuning.paper_tables import step_tables
 from quadtune.tuning.tune import Reference, TuneResult, TuneSpec, tune
@@ -314,7 +315,11 @@ def tune_recordings(recordings, *, vehicle: Vehicle | None = None, spec: TuneSpe
                              path=vehicle.path, field="payload")
     references = (recorded_references(runs, spec.reference_window_s)
                   if spec.reference == "recorded" else [])
-    result = tune(vehicle, params, current, run.fc, spec, references=references)
+    noise = gyro_noise(runs)
+    if noise is not None and spec.d_filter == "auto" and "d_cutoff_hz" not in spec.variables:
+        spec = dataclasses.replace(spec, variables=spec.variables + ("d_cutoff_hz",))
+    result = tune(vehicle, params, current, run.fc, spec, references=references,
+                  gyro_noise=noise)
     planned = (plan_for_fit(fit_result, plan_s)
                if plan_s is not None and fit_result is not None else None)
     return RunResult(fit_result, result, params, vehicle, quality, planned)

@@ -22,11 +22,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from quadtune.model import AXES
-from quadtune.tuning.defaults import CMD_TOL, OVERSHOOT_TOL_PCT, SETTLE_BAND
+from quadtune.tuning.defaults import CMD_TOL, D_NOISE_TOL, OVERSHOOT_TOL_PCT, SETTLE_BAND
 from quadtune.tuning.spec import TuneSpec
 
 __all__ = ["Smooth", "Constraint", "CONSTRAINTS", "constraint", "hard_checks", "max_violation",
-           "envelope_bounds", "peak_sensitivity_bound", "ENVELOPE", "SENSITIVITY"]
+           "envelope_bounds", "peak_sensitivity_bound", "ENVELOPE", "SENSITIVITY", "D_NOISE"]
 
 ENVELOPE = "envelope"
 """A smooth counterpart that is a rollout block's time-domain envelope
@@ -34,6 +34,9 @@ ENVELOPE = "envelope"
 SENSITIVITY = "sensitivity"
 """A smooth counterpart that is the NLP's sensitivity bound ``|1 + L|^2 >= 1 / Ms^2`` on every
 loop at hover (:func:`quadtune.tuning.sensitivity.axis_sensitivity`)."""
+D_NOISE = "d_noise"
+"""A smooth counterpart that is the D-term noise at the motors per axis, the same sum as its
+check (:class:`quadtune.tuning.d_noise.DNoise`): each axis' variance over its limit's <= 1."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -43,7 +46,7 @@ class Smooth:
     Attributes
     ----------
     kind : str
-        :data:`ENVELOPE` or :data:`SENSITIVITY`.
+        :data:`ENVELOPE`, :data:`SENSITIVITY` or :data:`D_NOISE`.
     limits : tuple of str
         The entries of :data:`quadtune.tuning.blocks.LIMIT_NAMES` an envelope is bounded by
         (one group of :data:`~quadtune.tuning.blocks.ENVELOPES`); empty for the sensitivity
@@ -52,7 +55,8 @@ class Smooth:
         ``(spec, tighten) -> dict``: an envelope's bound of each of its ``limits`` (fractions;
         ``tighten``: the search's ``headroom``, ``overshoot`` shortfalls, see
         :meth:`quadtune.tuning.problem.Problem.tighten`); for the sensitivity bound ``{"ms":
-        the largest peak sensitivity that guarantees the requirement}`` (``{}``: none of its own).
+        the largest peak sensitivity that guarantees the requirement}`` (``{}``: none of its own);
+        for the D noise ``{}`` (its limits are the problem's, :class:`~quadtune.tuning.d_noise.DNoise`).
     """
 
     kind: str
@@ -82,7 +86,8 @@ class Constraint:
     smooth : Smooth
         Its counterpart in the NLP.
     applies : callable
-        ``spec -> bool``: whether the spec asks for it.
+        ``(spec, axes) -> bool``: whether the spec (and the evaluation: a measured noise) asks
+        for it.
     """
 
     name: str
@@ -92,7 +97,7 @@ class Constraint:
     holds: Callable
     worst: Callable | None
     smooth: Smooth
-    applies: Callable = lambda spec: True
+    applies: Callable = lambda spec, axes: True
 
     def requirement_text(self, spec: TuneSpec, fmt: Callable = str) -> str:
         """The requirement with the spec's values.
@@ -184,7 +189,19 @@ CONSTRAINTS = (
         worst=lambda axes: float(np.nanmax(_per_axis(axes, lambda m: m.metrics.settling_time_s))),
         smooth=Smooth(kind=ENVELOPE, limits=("settle_band",),
                       bounds=lambda spec, t: {"settle_band": SETTLE_BAND}),
-        applies=lambda spec: spec.settling_time_s is not None),
+        applies=lambda spec, axes: spec.settling_time_s is not None),
+    Constraint(
+        name="d_noise",
+        requirement="D-term noise at the motors <= {} x the current gains' or {} % (rms) on "
+                    "every axis",
+        unit="%", limits=lambda spec: (1 + spec.d_noise_growth_max, spec.d_noise_floor_pct),
+        holds=lambda spec, axes, commands: all(
+            m.d_noise_pct <= m.d_noise_limit_pct * (1 + D_NOISE_TOL) for m in axes.values()
+            if m.d_noise_pct is not None),
+        worst=lambda axes: max((m.d_noise_pct for m in axes.values() if m.d_noise_pct is not None),
+                               default=float("nan")),
+        smooth=Smooth(kind=D_NOISE, bounds=lambda spec, t: {}),
+        applies=lambda spec, axes: any(m.d_noise_pct is not None for m in axes.values())),
 )
 """Every constraint, in the order of the checks and of the verdict's rows."""
 
@@ -217,7 +234,8 @@ def hard_checks(spec: TuneSpec, axes, commands) -> dict:
     dict of str -> bool
         Constraint name -> whether it holds, in the order of :data:`CONSTRAINTS`.
     """
-    return {c.name: bool(c.holds(spec, axes, commands)) for c in CONSTRAINTS if c.applies(spec)}
+    return {c.name: bool(c.holds(spec, axes, commands)) for c in CONSTRAINTS
+            if c.applies(spec, axes)}
 
 
 def envelope_bounds(spec: TuneSpec, tighten: dict) -> dict:

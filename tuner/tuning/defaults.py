@@ -24,8 +24,19 @@ __all__ = [
     "NYQUIST_FRACTION", "DISK_MARGIN_STRIDE", "STABLE_TOL", "DEFAULT_FIRMWARES", "FLOWN_RTOL",
     "PAYLOAD_GRID", "PAYLOAD_ROUNDS", "PAYLOAD_OBJECTIVE_RTOL", "SAFE_PAYLOAD_TOL_KG",
     "SAFE_PAYLOAD_MAX_KG", "STEADY_FROM", "FAMILY_SCREEN_RTOL", "FAMILY_MAX_ITER",
-    "FAMILY_INFEASIBLE_TOL", "FAMILY_GIVE_UP_ITER",
+    "FAMILY_INFEASIBLE_TOL", "FAMILY_GIVE_UP_ITER", "MAX_D_NOISE_GROWTH", "D_NOISE_FLOOR_PCT",
+    "D_NOISE_BANDS", "D_NOISE_CROSSOVER_FACTOR", "D_NOISE_TOL",
 ]
+
+# -- the D-term noise (stand: tuning/d_noise.py; flight log: tuning/rate_tune.py) ------------
+MAX_D_NOISE_GROWTH = 0.20       # D noise at the motors may grow by 20 % over the current gains'
+D_NOISE_FLOOR_PCT = 1.0         # [% of the command range, rms] always allowed: a motor moved by
+#                                 less than 1 % rms is not heated or heard (a 5" racer's motors
+#                                 carry several % from vibration), so D's lag is not worth keeping
+D_NOISE_BANDS = 32              # frequency bands of the NLP's noise sum (the PT1 per band centre)
+D_NOISE_CROSSOVER_FACTOR = 2.0  # the noise counts above twice the fastest loop crossover: below,
+#                                 the gyro follows the loop's own settling, which D acts on by design
+D_NOISE_TOL = 1e-6              # the check's relative tolerance: the NLP's row is the same sum
 
 # -- the spec's defaults --------------------------------------------------------------------
 TRUST_FACTOR = 4.0          # gains stay within [current / 4, current x 4]: the fitted model is trusted that far

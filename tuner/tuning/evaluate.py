@@ -64,6 +64,10 @@ class AxisEvaluation:
         Motor thrusts [N].
     cmd : numpy.ndarray (4, n)
         Motor commands (0..1).
+    d_noise_pct, d_noise_limit_pct : float or None
+        The D term's noise at the motors from the recordings' gyro noise, and its limit [% of
+        the command range, rms] (:mod:`quadtune.tuning.d_noise`); None without a spectrum or a
+        D term on the axis.
     """
 
     metrics: StepMetrics
@@ -75,11 +79,16 @@ class AxisEvaluation:
     angle_deg: np.ndarray = field(repr=False)
     thrust_n: np.ndarray = field(repr=False)
     cmd: np.ndarray = field(repr=False)
+    d_noise_pct: float | None = None
+    d_noise_limit_pct: float | None = None
 
     def to_dict(self) -> dict:
-        """result.json's entry: step metrics, thrust and command extremes, margins."""
+        """result.json's entry: step metrics, thrust and command extremes, margins (and the D
+        noise, when measured)."""
         m, s = self.margins, self.metrics
-        return {"itae": self.itae, "ise": self.ise, "overshoot_pct": s.overshoot_pct,
+        noise = ({} if self.d_noise_pct is None else
+                 {"d_noise_pct": self.d_noise_pct, "d_noise_limit_pct": self.d_noise_limit_pct})
+        return {**noise, "itae": self.itae, "ise": self.ise, "overshoot_pct": s.overshoot_pct,
                 "rise_time_s": s.rise_time_s, "settling_time_s": s.settling_time_s,
                 "peak_thrust_n": float(self.thrust_n.max()), "min_thrust_n": float(self.thrust_n.min()),
                 "max_cmd": float(self.cmd.max()), "min_cmd": float(self.cmd.min()),
@@ -205,9 +214,14 @@ def evaluate(problem: Problem, gains: Gains, scen_names) -> list:
                     angle_deg=np.degrees(y[ROWS_ANGLE]), max_cmd=float(cmd.max()),
                     min_cmd=float(cmd.min()))
         margins = hover_loop_margins(p, gains, problem.fc, problem.hard_opts)
-        axes = {axis: AxisEvaluation(metrics=m, itae=itae, ise=ise, margins=margins[axis],
-                                     t=problem.t, desired_deg=spec.step_deg[axis], angle_deg=ang,
-                                     thrust_n=thrust, cmd=cmd)
+        noise = problem.d_noise.rms(gains) if problem.d_noise is not None else {}
+        limit = ({a: problem.d_noise.limit[i] for i, a in enumerate(AXES)}
+                 if problem.d_noise is not None else {})
+        axes = {axis: AxisEvaluation(
+                    metrics=m, itae=itae, ise=ise, margins=margins[axis], t=problem.t,
+                    desired_deg=spec.step_deg[axis], angle_deg=ang, thrust_n=thrust, cmd=cmd,
+                    d_noise_pct=None if noise.get(axis) is None else 100 * noise[axis],
+                    d_noise_limit_pct=None if noise.get(axis) is None else 100 * limit[axis])
                 for axis, (m, (itae, ise), ang, thrust, cmd) in steps.items()}
         checks = hard_checks(spec, axes, (cmd_low, cmd_high))
         out.append(ScenarioEvaluation(name=name, params=p, axes=axes, references=refs,

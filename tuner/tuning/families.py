@@ -28,7 +28,8 @@ from quadtune.tuning.defaults import (FAMILY_INFEASIBLE_TOL, FAMILY_MAX_ITER,
                                       FAMILY_SCREEN_RTOL)
 from quadtune.tuning.evaluate import aggregate, evaluate
 from quadtune.tuning.firmware_check import (FirmwareCheck, gain_limits, snapper,
-                                            structure_options, thrust_curve_of, tied_gains)
+                                            structure_options, thrust_curve_of, tied_axes,
+                                            tied_gains)
 from quadtune.tuning.outer_loop import pull_back, tighten_rounds
 from quadtune.tuning.payload_range import holds_payload_range
 from quadtune.tuning.problem import GAVE_UP, Problem
@@ -79,7 +80,7 @@ def needs_own_box(check: FirmwareCheck) -> bool:
 
 
 def family_checks(vehicle, params, current: Gains, fc, spec, scenarios, references, threads,
-                  optimum, range_accept: bool) -> tuple:
+                  optimum, range_accept: bool, gyro_noise=None) -> tuple:
     """Each default firmware family's file: the physical optimum's where it fits, else the
     proposal re-solved inside the family's box.
 
@@ -104,6 +105,8 @@ def family_checks(vehicle, params, current: Gains, fc, spec, scenarios, referenc
         The physical optimum's tune, ``firmware`` its files per family.
     range_accept : bool
         A family's proposal must also hold the payload interval's checks.
+    gyro_noise : GyroNoise, optional
+        The recordings' gyro noise: the D-term noise limit holds in each box too.
 
     Returns
     -------
@@ -121,7 +124,7 @@ def family_checks(vehicle, params, current: Gains, fc, spec, scenarios, referenc
                     FamilyRun(firmware=check.label, resolved=False, iterations=0,
                               wall_time_s=time.perf_counter() - t0))
         family, iterations = _in_box(vehicle, params, current, fc, spec, scenarios, references,
-                                     per_family, optimum, check.label, range_accept)
+                                     per_family, optimum, check.label, range_accept, gyro_noise)
         return family, FamilyRun(firmware=check.label, resolved=True, iterations=iterations,
                                  wall_time_s=time.perf_counter() - t0)
 
@@ -135,7 +138,7 @@ def family_checks(vehicle, params, current: Gains, fc, spec, scenarios, referenc
 
 
 def _in_box(vehicle, params, current, fc, spec, scenarios, references, threads, optimum,
-            firmware: str, range_accept: bool) -> tuple:
+            firmware: str, range_accept: bool, gyro_noise=None) -> tuple:
     """The tune inside ``firmware``'s box: ``(FirmwareCheck, IPOPT iterations)``."""
     curve = thrust_curve_of(vehicle)
     names = [s.name for s in scenarios]
@@ -145,7 +148,8 @@ def _in_box(vehicle, params, current, fc, spec, scenarios, references, threads, 
                       references if spec.reference == "recorded" else (),
                       limits=gain_limits(vehicle, firmware),
                       structure=structure_options(firmware, vehicle),
-                      tied_roll_pitch=tied_gains(firmware), parallel=threads)
+                      tied_roll_pitch=tied_gains(firmware), tied_axes=tied_axes(firmware),
+                      gyro_noise=gyro_noise, parallel=threads)
     # the current gains as this firmware stores and flies them: what its proposal must beat
     # (the smooth objective: within 0.02 % of the hard model's, without the margins' 0.3 s)
     obj_before = problem.smooth_objective(problem.v_current)

@@ -27,7 +27,7 @@ from quadtune.firmware.propose import (controller_structure, physical_bounds, ph
                                        propose)
 from quadtune.tuning.defaults import DEFAULT_FIRMWARES, FLOWN_RTOL
 
-__all__ = ["FirmwareCheck", "target_firmwares", "structure_options", "model_filters", "tied_gains", "snapper",
+__all__ = ["FirmwareCheck", "target_firmwares", "structure_options", "model_filters", "tied_gains", "tied_axes", "snapper",
            "gain_limits", "check_files", "thrust_curve_of"]
 
 
@@ -152,6 +152,12 @@ def model_filters(structure) -> dict:
 def tied_gains(firmware: str | None) -> tuple:
     """The gains roll and pitch share in one of the firmware's parameters (empty for None)."""
     return controller_structure(firmware).shared_roll_pitch if firmware else ()
+
+
+def tied_axes(firmware: str | None) -> tuple:
+    """The gains all three axes share in one parameter (``d_cutoff_hz`` where the firmware
+    stores one D-term cutoff; empty for None)."""
+    return ("d_cutoff_hz",) if firmware and controller_structure(firmware).shared_d_cutoff else ()
 
 
 def snapper(vehicle: Vehicle, firmware: str | None):

@@ -28,6 +28,7 @@ from quadtune.tuning.blocks import (LIMIT_NAMES, ROWS_ANGLE, ROWS_CMD, ROWS_RATE
                                     ROWS_THRUST, block, clear_blocks, loop_of, n_envelopes,
                                     smooth_max)
 from quadtune.tuning.constraints import envelope_bounds, max_violation, peak_sensitivity_bound
+from quadtune.tuning.d_noise import loop_d_noise
 from quadtune.tuning.give_up import GiveUp
 from quadtune.tuning.reference import trajectories
 from quadtune.tuning.sensitivity import axis_sensitivity, torque_effectiveness
@@ -217,6 +218,10 @@ class Problem:
         (``d_term``, ``yaw_torque_cutoff_hz``).
     tied_roll_pitch : tuple of str
         Gains that roll and pitch share (one firmware parameter), tuned as one variable.
+    tied_axes : tuple of str
+        Gains that all three axes share (PX4's and Betaflight's one D-term cutoff).
+    gyro_noise : GyroNoise, optional
+        The recordings' gyro noise: each axis' D noise is bounded (:attr:`d_noise`).
     parallel : int
         Threads of one evaluation: its rollout blocks run side by side (for one IPOPT start
         at a time; concurrent starts each take 1).
@@ -227,7 +232,8 @@ class Problem:
 
     def __init__(self, spec: TuneSpec, scen_params: list, fc: FCConfig, current: Gains,
                  references=(), limits: dict | None = None, structure: dict | None = None,
-                 tied_roll_pitch: tuple = (), parallel: int = 1):
+                 tied_roll_pitch: tuple = (), tied_axes: tuple = (), gyro_noise=None,
+                 parallel: int = 1):
         self.spec, self.fc, self.current = spec, fc, current
         self.parallel = max(1, int(parallel))
         self.scen_params = scen_params
@@ -241,18 +247,16 @@ class Problem:
         self.t = np.arange(self.n) * dt
         # decision variables
         g0 = current.to_vector()
-        self.var_index = []  # list of lists of gain-vector indices per variable
-        self.var_names = []
+        self.var_index, self.var_names = [], []  # gain-vector indices of each variable, names
         tied = set(spec.variables) if spec.tie_roll_pitch else set(tied_roll_pitch)
         for axis in AXES:
             for f in spec.variables:
-                if axis == "pitch" and f in tied:
+                if (axis == "pitch" and f in tied) or (axis != "roll" and f in tied_axes):
                     continue
-                idx = [GAIN_NAMES.index(f"{axis}.{f}")]
-                if axis == "roll" and f in tied:
-                    idx.append(GAIN_NAMES.index(f"pitch.{f}"))
-                self.var_index.append(idx)
-                self.var_names.append(f"{'roll+pitch' if len(idx) > 1 else axis}.{f}")
+                together = (AXES if f in tied_axes else ("roll", "pitch")
+                            if axis == "roll" and f in tied else (axis,))
+                self.var_index.append([GAIN_NAMES.index(f"{a}.{f}") for a in together])
+                self.var_names.append(f"{'+'.join(together)}.{f}")
         nv = len(self.var_index)
         self.scale = np.empty(nv)
         self.lo, self.hi = np.empty(nv), np.empty(nv)
@@ -285,11 +289,14 @@ class Problem:
         self.ms_max = peak_sensitivity_bound(spec)
         self.settle_k = (None if spec.settling_time_s is None
                          else int(round(spec.settling_time_s / dt)))
+        self.d_noise = gyro_noise and loop_d_noise(gyro_noise, scen_params[0], current, fc,
+                                                   self.hard_opts, spec)
         structure = (len(scen_params), nv, tuple((tr.n, tr.step_axis, tr.is_cost,
                                                   tr.disturbance is not None)
                                                  for tr in self.trajectories),
                      spec.objective, spec.effort_weight > 0, spec.rate_weight > 0, self.settle_k,
-                     self.smooth_opts, self.N_FREQ, self.SUBSAMPLE, self.parallel)
+                     self.smooth_opts, self.N_FREQ, self.SUBSAMPLE, self.parallel,
+                     self.d_noise is not None)
         # the hard model's compiled rollouts (for the checks) build alongside the NLP's blocks
         hard = threading.Thread(target=self._hard_rollouts, name="hard rollouts")
         hard.start()
@@ -345,6 +352,9 @@ class Problem:
         zc, zs, kappa = arg("zc", n_freq), arg("zs", n_freq), arg("kappa", 3, ns)
         effort, rate_weight, rate_norm = arg("effort_weight", 1), arg("rate_weight", 1), arg("rate_norm", 3)
         limits = arg("limits", len(LIMIT_NAMES))
+        if self.d_noise is not None:   # its weights and band frequencies: the data
+            nb = self.d_noise.weight.shape[1]
+            noise = (arg("noise_weight", 3, nb), arg("noise_cos", nb))
         traj = [(arg(f"ref{j}", 3, tr.n), arg(f"tw{j}", 1, tr.n), arg(f"w{j}", 3), arg(f"s{j}", 3),
                  arg(f"d{j}", 3) if tr.disturbance is not None else None)
                 for j, tr in enumerate(self.trajectories)]
@@ -405,6 +415,8 @@ class Problem:
                                     self.smooth_opts.gyro_filters, self.smooth_opts.d_filters)
             for i in range(3):  # smallest |1 + L|^2 of each loop (a smooth minimum)
                 ms.append(-smooth_max(-sens[i * n_freq:(i + 1) * n_freq], SENS_MIN_BETA))
+        if self.d_noise is not None:   # the D-term noise per axis over its limit's (<= 1)
+            ms += self.d_noise.rows(gains, *noise)
         ms = ca.vertcat(*ms)
         out = ca.vertcat(stacked(value_of), ms)
         names = list(sym)
@@ -432,6 +444,8 @@ class Problem:
                          for tr in self.trajectories)  # each <= 0
         lb = [-np.inf] * n_env + [1.0 / (self.ms_max * t["ms"]) ** 2] * (3 * ns)  # |1 + L|^2 >= 1 / Ms^2
         ub = [0.0] * n_env + [np.inf] * (3 * ns)
+        if self.d_noise is not None:   # variance over the limit's <= 1 on the bounded axes
+            lb, ub = lb + [-np.inf] * 3, ub + [1.0 if a else np.inf for a in self.d_noise.active]
         self.lbg, self.ubg = np.array(lb), np.array(ub)
         n_agg = ns if spec.aggregate == "worst" else 1  # the aggregate's rows: cost - z <= 0
         self.lbg_nlp = np.concatenate([np.full(n_agg, -np.inf), self.lbg])
@@ -462,6 +476,8 @@ class Problem:
                 np.array([spec.effort_weight]), np.array([spec.rate_weight]), self.rate_norm]
         self._limits_at = len(data)
         data.append(self.limits)
+        if self.d_noise is not None:
+            data += [self.d_noise.weight, self.d_noise.cos_theta]
         for tr in self.trajectories:
             data += [tr.angles, tr.time_weights(spec.objective, dt).reshape(1, -1), tr.weights,
                      tr.scale]

@@ -44,7 +44,7 @@ from quadtune.analysis.defaults import STEP_CUTOFF_HZ
 from quadtune.analysis.noise import band_rms
 from quadtune.analysis.step_response import band_limit_coefficients
 from quadtune.identify.rate_plant import RateAxisPlant
-from quadtune.tuning.defaults import RATE_I_MIN_FRACTION, TRUST_FACTOR
+from quadtune.tuning.defaults import MAX_D_NOISE_GROWTH, RATE_I_MIN_FRACTION, TRUST_FACTOR
 from quadtune.tuning.margins import ResponseMargins, margins_from_response
 
 __all__ = ["RateAxisPlant", "PidGains", "RateAxisTune", "corners", "closed_loop_step",
@@ -59,7 +59,6 @@ STEP_DEG_S = 300.0              # [deg/s] design step for the motor headroom (a 
 DIST_PID_SUM = 100.0            # [PID sum] step torque disturbance (prop wash, trim): I's job
 MIN_PHASE_MARGIN_DEG = 45.0     # spec default: robust to unmodelled lag
 MIN_GAIN_MARGIN_DB = 6.0        # spec default: robust to a doubled gain
-MAX_D_NOISE_GROWTH = 0.20       # spec default: D noise at the motors may grow by 20 %
 GAIN_FLOOR = 1.0                # [firmware units] P and I below 1 are not a working loop
 MARGIN_POINTS = 200             # log-spaced frequencies of the margin reading
 NM_MAX_ITER = 120               # Nelder-Mead iterations per axis (3 variables)

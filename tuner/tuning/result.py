@@ -193,6 +193,9 @@ class TuneResult:
         When the current gains violate a constraint: the search for gains that meet every
         constraint (phase one, :mod:`quadtune.tuning.feasible`), what no gains in the box meet
         and why when it found none; None when the current gains are safe.
+    d_noise : DNoise or None
+        The D-term noise limit the NLP and the checks held (the recordings' gyro noise, its
+        band and each axis' limit, :mod:`quadtune.tuning.d_noise`); None without a spectrum.
     """
 
     before: Gains
@@ -213,6 +216,7 @@ class TuneResult:
     payload_range: RangeCheck | None = None
     largest_safe_payload: SafePayload | None = None
     feasibility: object = None
+    d_noise: object = None
 
     @property
     def loop_rate_hz(self) -> float:
@@ -262,7 +266,8 @@ class TuneResult:
                 "payload_range": None if self.payload_range is None else self.payload_range.to_dict(),
                 "largest_safe_payload_kg": (None if self.largest_safe_payload is None
                                             else self.largest_safe_payload.to_dict()),
-                "feasibility": None if self.feasibility is None else self.feasibility.to_dict()}
+                "feasibility": None if self.feasibility is None else self.feasibility.to_dict(),
+                "d_noise": None if self.d_noise is None else self.d_noise.to_dict()}
 
     def to_pandas(self, layout: str = "wide"):
         """Per scenario and axis: the step metrics and margins with the current and the proposed gains.

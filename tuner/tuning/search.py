@@ -17,7 +17,8 @@ import numpy as np
 
 from quadtune.model import FCConfig, Gains, InputError, PhysicalParams, Vehicle
 from quadtune.tuning.firmware_check import (check_files, gain_limits, snapper,
-                                            structure_options, target_firmwares, tied_gains)
+                                            structure_options, target_firmwares, tied_axes,
+                                            tied_gains)
 from quadtune.tuning.baselines import baseline_of, differential_evolution_baseline, simc_gains
 from quadtune.tuning.defaults import (PAYLOAD_ROUNDS, RANDOM_START_RANGE, SAFE_PAYLOAD_TOL_KG,
                                       SCREEN, START_AGREEMENT_RTOL)
@@ -79,7 +80,7 @@ def informed_starts_agree(stats, rtol: float = START_AGREEMENT_RTOL) -> bool:
 
 def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig | None = None,
          spec: TuneSpec = TuneSpec(), references=(), threads: int | None = None,
-         safe_payload: bool = True, families: bool = True) -> TuneResult:
+         safe_payload: bool = True, families: bool = True, gyro_noise=None) -> TuneResult:
     """Propose PID gains for ``params`` (a fitted vehicle) and the spec's scenarios.
 
     With a payload interval (``spec.payload_mass_kg``) the proposal is checked on the hard
@@ -115,6 +116,9 @@ def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig 
         default firmware family's file holds the physical optimum where that firmware can
         store it and pass, else the proposal re-solved inside its box
         (:func:`quadtune.tuning.families.family_checks`). False: every file holds the optimum.
+    gyro_noise : GyroNoise, optional
+        The recordings' gyro noise (:func:`quadtune.analysis.noise.gyro_noise`): each axis' D-term
+        noise at the motors is a constraint (:mod:`quadtune.tuning.d_noise`).
 
     Returns
     -------
@@ -139,7 +143,8 @@ def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig 
         scenarios = spec.all_scenarios() + [payload_scenario(m, o, label) for m, o in added]
         result, problem, range_check = _tune_scenarios(
             vehicle, params, current, fc, spec, scenarios, references, threads,
-            range_accept=final and spec.payload_mass_kg is not None, added=added)
+            range_accept=final and spec.payload_mass_kg is not None, added=added,
+            gyro_noise=gyro_noise)
         rounds.append(result.solver.wall_time_s)
         if final:
             break
@@ -157,7 +162,7 @@ def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig 
         result.firmware, result.solver.families = family_checks(
             vehicle, params, current, fc, spec, scenarios, references,
             threads or default_threads(), result,
-            range_accept=spec.payload_mass_kg is not None)
+            range_accept=spec.payload_mass_kg is not None, gyro_noise=gyro_noise)
         result.solver.families_s = time.perf_counter() - t0
     if spec.de_baseline:  # on the same cores as the IPOPT starts
         result.baselines["differential_evolution"] = differential_evolution_baseline(
@@ -176,7 +181,7 @@ def tune(vehicle: Vehicle, params: PhysicalParams, current: Gains, fc: FCConfig 
 
 
 def _tune_scenarios(vehicle, params, current, fc, spec, scenarios, references, threads,
-                    range_accept: bool, added) -> tuple:
+                    range_accept: bool, added, gyro_noise=None) -> tuple:
     """One solve over ``scenarios``: ``(TuneResult, Problem, RangeCheck or None)``.
     ``range_accept``: a proposal must also hold the payload interval's checks."""
     t_start = time.perf_counter()
@@ -189,6 +194,7 @@ def _tune_scenarios(vehicle, params, current, fc, spec, scenarios, references, t
                       limits=gain_limits(vehicle, spec.firmware),
                       structure=structure_options(spec.firmware, vehicle),
                       tied_roll_pitch=tied_gains(spec.firmware),
+                      tied_axes=tied_axes(spec.firmware), gyro_noise=gyro_noise,
                       parallel=n_threads if spec.starts == "screened" else 1)
     build_s = time.perf_counter() - t_start
 
@@ -323,5 +329,6 @@ def _tune_scenarios(vehicle, params, current, fc, spec, scenarios, references, t
         objective_before=obj_before, objective_after=obj_after,
         results=[ScenarioResult(name=b.name, before=b, after=a) for b, a in zip(before_eval, chosen_eval)],
         baselines=baseline, solver=solver, spec=spec, fc=fc, model_options=problem.hard_opts,
-        vehicle=vehicle, firmware=firmware, payload_range=range_check, feasibility=feasibility)
+        vehicle=vehicle, firmware=firmware, payload_range=range_check, feasibility=feasibility,
+        d_noise=problem.d_noise)
     return result, problem, range_check

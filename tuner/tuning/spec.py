@@ -16,25 +16,30 @@ import numpy as np
 from quadtune.model import AXES, InputError, Payload, PhysicalParams, Vehicle, known_keywords
 from quadtune.data.inputs import read_text
 from quadtune.firmware.base import parse_firmware
-from quadtune.tuning.defaults import (AXIS_WEIGHT_MAX, DE_MAXITER, DE_MAXITER_LIMIT,
-                                      DISTURBANCE_MAX_NM, MAX_ITER, MAX_ITER_LIMIT,
+from quadtune.tuning.defaults import (AXIS_WEIGHT_MAX, D_NOISE_FLOOR_PCT, DE_MAXITER,
+                                      DE_MAXITER_LIMIT, DISTURBANCE_MAX_NM, MAX_D_NOISE_GROWTH,
+                                      MAX_ITER, MAX_ITER_LIMIT,
                                       MULTISTART_LIMIT, RATE_I_MIN_FRACTION, SEED_LIMIT,
                                       TRUST_FACTOR)
 from quadtune.tuning.spec_checks import (axis_table, flag, gain_names, number, offset_box,
                                          payload_masses, payload_range, setting, whole_number)
 
-__all__ = ["Scenario", "TuneSpec", "TUNABLE_GAINS", "START_RULES", "scenario_params",
-           "payload_scenario"]
+__all__ = ["Scenario", "TuneSpec", "TUNABLE_GAINS", "START_RULES", "D_FILTER_RULES",
+           "scenario_params", "payload_scenario"]
 
 START_RULES = ("screened", "informed")
 """Which IPOPT starts a tune runs (:attr:`TuneSpec.starts`)."""
+
+D_FILTER_RULES = ("auto", "keep")
+"""Whether a stand tune moves the D-term cutoff (:attr:`TuneSpec.d_filter`)."""
 
 TUNABLE_GAINS = ("angle_p", "rate_p", "rate_i", "rate_d", "d_cutoff_hz", "rate_ff")
 """The per-axis gains a spec may tune (``TuneSpec.variables``)."""
 
 _FLOAT_FIELDS = ("duration_s", "doublet_s", "reference_window_s", "rate_weight", "effort_weight",
                  "disturbance_weight", "headroom", "overshoot_max", "settling_time_s",
-                 "phase_margin_deg", "gain_margin_db", "trust_factor", "rate_i_min_fraction")
+                 "phase_margin_deg", "gain_margin_db", "trust_factor", "rate_i_min_fraction",
+                 "d_noise_growth_max", "d_noise_floor_pct")
 _TUPLE_FIELDS = ("payload_range_kg", "payload_offset_m", "variables")
 
 @known_keywords
@@ -209,6 +214,17 @@ class TuneSpec:
     variables : tuple of str
         Tuned gains per axis (of ``angle_p, rate_p, rate_i, rate_d, d_cutoff_hz, rate_ff``),
         at least one, each once.
+    d_filter : {"auto", "keep"}
+        ``"auto"``: when the recordings hold body rates ``p, q, r`` (a gyro noise spectrum,
+        :func:`quadtune.analysis.noise.gyro_noise`), ``d_cutoff_hz`` joins ``variables``, traded
+        against the D-term noise limit. ``"keep"``: the cutoffs stay as the vehicle file has
+        them (the noise limit still bounds the D gains).
+    d_noise_growth_max : float
+        With a gyro noise spectrum, the D-term noise at the motors (rms, per axis) may grow by
+        this fraction over the current gains' (0.2 = 20 %; 0..10) ...
+    d_noise_floor_pct : float
+        ... or reach this much [% of the motor command range, rms; 0..100], whichever is larger
+        (:mod:`quadtune.tuning.d_noise`).
     tie_roll_pitch : bool
         Roll and pitch share their gains (True or False: a string is refused).
     multistart : int
@@ -260,6 +276,9 @@ class TuneSpec:
     trust_factor: float = TRUST_FACTOR
     rate_i_min_fraction: float = RATE_I_MIN_FRACTION
     variables: tuple = ("angle_p", "rate_p", "rate_i", "rate_d")
+    d_filter: str = "auto"
+    d_noise_growth_max: float = MAX_D_NOISE_GROWTH
+    d_noise_floor_pct: float = D_NOISE_FLOOR_PCT
     tie_roll_pitch: bool = False
     multistart: int = 1
     starts: str = "screened"
@@ -317,7 +336,8 @@ class TuneSpec:
                              field="step_deg")
         for name, allowed in (("objective", ("itae", "ise")),
                               ("reference", ("steps", "doublets", "recorded")),
-                              ("starts", START_RULES), ("aggregate", ("worst", "mean"))):
+                              ("starts", START_RULES), ("aggregate", ("worst", "mean")),
+                              ("d_filter", D_FILTER_RULES)):
             if getattr(self, name) not in allowed:
                 raise InputError(f"expected one of {list(allowed)}, got {getattr(self, name)!r}",
                                  field=name)

@@ -33,6 +33,8 @@ _RANGES = {
     "doublet_s": (0.0, 30.0, "s", (False, True)),
     "reference_window_s": (0.0, 600.0, "s", (False, True)),
     "settling_time_s": (0.0, 60.0, "s", (False, True)),
+    "d_noise_growth_max": (0.0, 10.0, "(a fraction of the current D noise: 0.2 = 20 %)", True),
+    "d_noise_floor_pct": (0.0, 100.0, "% of the motor command range (rms)", True),
 }
 
 
