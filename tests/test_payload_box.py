@@ -160,7 +160,7 @@ def boxed():
     base = vehicle.physical_params()
     current = Gains.from_dict(vehicle.fc["gains"])
     spec = TuneSpec(payload_mass_kg=(0.0, 0.2), payload_offset_m=BOX, de_baseline=False)
-    return vehicle, base, current, spec, tune(vehicle, base, current, spec=spec)
+    return vehicle, base, current, spec, tune(vehicle, base, current, spec=spec, families=False)
 
 
 @pytest.mark.slow

@@ -75,7 +75,7 @@ def ranged():
     # model below checks those)
     spec = TuneSpec(payload_mass_kg=(0.0, 0.2), de_baseline=False, phase_margin_deg=30.0,
                     gain_margin_db=3.0)
-    return vehicle, base, current, spec, tune(vehicle, base, current, spec=spec)
+    return vehicle, base, current, spec, tune(vehicle, base, current, spec=spec, families=False)
 
 
 @pytest.mark.slow

@@ -187,7 +187,7 @@ def _paper_x_tune(spec, params=None, current=None):
     vehicle = load_vehicle(ROOT / "datasets" / "vehicles" / "paper_x.toml")
     return tune(vehicle, params or vehicle.physical_params(),
                 current or Gains.from_dict(vehicle.fc["gains"]), FCConfig.from_vehicle(vehicle),
-                spec, threads=1, safe_payload=False)
+                spec, threads=1, safe_payload=False, families=False)   # the starts are the subject
 
 
 @pytest.mark.slow

@@ -18,6 +18,7 @@ from conftest import ROOT
 GEN = ROOT / "datasets" / "generated"
 PAYLOAD = Payload(0.1, (0.0, 0.0, 0.05))
 QUICK = dict(de_baseline=False, multistart=0)
+ONE = dict(families=False)   # the references, not the firmware families, are these tests' subject
 
 
 @pytest.fixture(scope="module")
@@ -76,7 +77,7 @@ def test_time_weights_restart_at_each_change():
 def test_doublets_lower_their_cost_and_match_a_direct_simulation(paper_vehicle, plant):
     base, current, fc = plant
     spec = TuneSpec(reference="doublets", **QUICK).with_payload(PAYLOAD)
-    res = tune(paper_vehicle, base, current, fc, spec)
+    res = tune(paper_vehicle, base, current, fc, spec, **ONE)
     assert res.improved and res.safe, res.status
     assert res.objective_after < 0.9 * res.objective_before
     # the objective is the ITAE of the doublets, recomputed here from a plain simulation
@@ -127,7 +128,7 @@ def test_recorded_reference_window_and_outputs(paper_vehicle, plant, tmp_path):
     yawed = Reference.from_run(dc_replace(run, setpoints=sp), window_s=3.0)
     assert np.allclose(np.degrees(yawed.angles[:, 2]), np.where(np.arange(1500) > 125, 3.0, 0.0))
     spec = TuneSpec(reference="recorded", reference_window_s=3.0, **QUICK).with_payload(PAYLOAD)
-    res = tune(paper_vehicle, base, current, fc, spec, references=[ref])
+    res = tune(paper_vehicle, base, current, fc, spec, references=[ref], **ONE)
     assert res.improved and res.safe, res.status
     assert res.objective_after < res.objective_before
     paths = res.save(tmp_path)
@@ -146,8 +147,8 @@ def test_recorded_reference_window_and_outputs(paper_vehicle, plant, tmp_path):
 def test_parallel_starts_give_the_serial_answer(paper_vehicle, plant, starts):
     base, current, fc = plant
     spec = TuneSpec(de_baseline=False, multistart=1, starts=starts).with_payload(PAYLOAD)
-    one = tune(paper_vehicle, base, current, fc, spec, threads=1)
-    two = tune(paper_vehicle, base, current, fc, spec, threads=2)
+    one = tune(paper_vehicle, base, current, fc, spec, threads=1, **ONE)
+    two = tune(paper_vehicle, base, current, fc, spec, threads=2, **ONE)
     assert two.solver.threads == 2 and one.solver.threads == 1
     labels = [s.start for s in one.solver.starts]
     if starts == "informed":  # both informed starts side by side; the random one only when
@@ -223,9 +224,9 @@ def test_disturbance_rollout_holds_attitude_against_a_torque_step(paper_vehicle,
 def test_disturbance_objective_keeps_the_integral_action(paper_vehicle, plant):
     base, current, fc = plant
     free = TuneSpec(rate_i_min_fraction=0.0, **QUICK)
-    steps_only = tune(paper_vehicle, base, current, fc, free)
+    steps_only = tune(paper_vehicle, base, current, fc, free, **ONE)
     with_dist = tune(paper_vehicle, base, current, fc,
-                     TuneSpec(rate_i_min_fraction=0.0, disturbance_weight=5.0, **QUICK))
+                     TuneSpec(rate_i_min_fraction=0.0, disturbance_weight=5.0, **QUICK), **ONE)
     assert steps_only.improved and with_dist.improved and with_dist.safe
     for axis in ("roll", "pitch"):
         assert getattr(with_dist.after, axis).rate_i > 1.5 * getattr(steps_only.after, axis).rate_i
@@ -259,7 +260,7 @@ def test_pipeline_counts_a_repeated_manoeuvre_once():
 
     spec = TuneSpec(reference="recorded", reference_window_s=1.5, **QUICK)
     run = tune_recordings([GEN / "paper_pitch_fig16.csv", GEN / "paper_pitch_fig17_payload100g.csv"],
-                          spec=spec, do_fit=False)
+                          spec=spec, do_fit=False, **ONE)
     assert [s["name"] for s in run.tune.scenarios] == ["nominal", "payload +100 g"]
     assert list(run.tune.results[0].before.references) == ["recorded: paper_pitch_fig16.csv"]
     assert run.tune.to_dict()["objective"]["reference"] == "recorded"

@@ -257,7 +257,7 @@ def _with_vehicle_firmware(spec: TuneSpec, vehicle: Vehicle) -> TuneSpec:
 def tune_recordings(recordings, *, vehicle: Vehicle | None = None, spec: TuneSpec = TuneSpec(),
                     payload=None, free=DEFAULT_FREE, fixed=None, do_fit: bool = True,
                     fit_result: FitResult | None = None,
-                    plan_s: float | None = None) -> RunResult:
+                    plan_s: float | None = None, families: bool = True) -> RunResult:
     """Fit the vehicle to its recordings, then tune its gains for the spec's scenarios.
 
     Parameters
@@ -278,6 +278,10 @@ def tune_recordings(recordings, *, vehicle: Vehicle | None = None, spec: TuneSpe
     plan_s : float, optional
         Also design the stand programme of this length [s] that would tighten the fit
         (:attr:`RunResult.plan`).
+    families : bool
+        Without a target firmware: re-solve inside each firmware family's box where that
+        family cannot hold the physical optimum (:func:`quadtune.tuning.tune`'s ``families``);
+        False: every file holds the optimum (a faster run, files that may be DO NOT FLASH).
 
     Raises
     ------
@@ -319,7 +323,7 @@ def tune_recordings(recordings, *, vehicle: Vehicle | None = None, spec: TuneSpe
     if noise is not None and spec.d_filter == "auto" and "d_cutoff_hz" not in spec.variables:
         spec = dataclasses.replace(spec, variables=spec.variables + ("d_cutoff_hz",))
     result = tune(vehicle, params, current, run.fc, spec, references=references,
-                  gyro_noise=noise)
+                  gyro_noise=noise, families=families)
     planned = (plan_for_fit(fit_result, plan_s)
                if plan_s is not None and fit_result is not None else None)
     return RunResult(fit_result, result, params, vehicle, quality, planned)
