@@ -145,6 +145,17 @@ def fitted(flight):
 # Recovery and physics on synthetic data
 # --------------------------------------------------------------------------------------------
 
+def test_the_axes_fitted_side_by_side_give_the_one_thread_answer(flight, fitted, monkeypatch):
+    """The axes run on threads (default: the cores, $QUADTUNE_THREADS): each fit is its own,
+    bit for bit the one of a single thread."""
+    monkeypatch.setenv("QUADTUNE_THREADS", "1")
+    alone = fit_rate_loop(flight, observer=False, spin_up=False)
+    for axis in AXES:
+        assert alone[axis].values == fitted[axis].values
+        assert alone[axis].rms == fitted[axis].rms
+        assert np.array_equal(alone.traces[axis].y, fitted.traces[axis].y, equal_nan=True)
+
+
 @pytest.mark.parametrize("axis", AXES)
 def test_recovers_known_parameters(fitted, axis):
     b, tau, d, c = TRUTH[axis]

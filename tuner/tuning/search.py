@@ -9,13 +9,13 @@ the box meet and why."""
 
 from __future__ import annotations
 
-import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
 from quadtune.model import FCConfig, Gains, InputError, PhysicalParams, Vehicle
+from quadtune.model.threads import available_cores, default_threads
 from quadtune.tuning.firmware_check import (check_files, gain_limits, snapper,
                                             structure_options, target_firmwares, tied_axes,
                                             tied_gains)
@@ -33,21 +33,6 @@ from quadtune.tuning.result import ScenarioResult, SolverRecord, StartRecord, Tu
 from quadtune.tuning.spec import TuneSpec, payload_scenario, scenario_params
 
 __all__ = ["tune", "available_cores", "default_threads", "informed_starts_agree"]
-
-def available_cores() -> int:
-    """Processor cores this process may run on."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
-
-
-def default_threads() -> int:
-    """Threads of the IPOPT starts: ``$QUADTUNE_THREADS`` if set, else :func:`available_cores`."""
-    env = os.environ.get("QUADTUNE_THREADS")
-    if env:
-        return max(1, int(env))
-    return available_cores()
 
 
 def _random_starts(problem: Problem, rng) -> list:
