@@ -11,6 +11,7 @@ the optimiser).
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import shlex
@@ -23,6 +24,11 @@ import warnings
 from pathlib import Path
 
 import casadi as ca
+
+try:
+    import fcntl
+except ImportError:  # not on POSIX: builds are not serialised (a race costs a second build)
+    fcntl = None
 
 __all__ = ["compiled", "compiled_progressive", "progressive_source", "Progressive", "wait_for_builds",
            "remove_stale_builds", "cache_dir",
@@ -296,6 +302,30 @@ def shared_library(name: str, src: Path, flags, cc: str, build: bool = True,
     if lib.exists() or not build:
         return lib
     out_dir.mkdir(parents=True, exist_ok=True)
+    with _build_lock(out_dir / f".{lib.name}.lock"):
+        if lib.exists():    # built by the process or thread that held the lock
+            return lib
+        return _build(name, src, lib, flags, cc, link_flags)
+
+
+@contextlib.contextmanager
+def _build_lock(path: Path):
+    """One build of a library at a time, across threads and processes (an advisory lock on
+    ``path``, released when its holder ends, however it ends); none without ``fcntl``."""
+    if fcntl is None:
+        yield
+        return
+    with open(path, "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def _build(name: str, src: Path, lib: Path, flags, cc: str, link_flags) -> Path | None:
+    """Compile and link ``src`` into ``lib`` (written atomically); None when compiling fails."""
+    out_dir = lib.parent
     tag = f"{os.getpid()}.{threading.get_ident()}"
     obj, tmp_lib = src.with_suffix(f".{tag}.o"), src.with_suffix(f".{tag}.so")
     proc = subprocess.run([cc, *flags, "-c", str(src), "-o", str(obj)],

@@ -53,6 +53,32 @@ def test_progressive_build_quick_then_optimised(tmp_path, monkeypatch):
     assert compiled_progressive(f, with_jacobian=True, companions=[vj]).optimised  # from the cache
 
 
+@needs_cc
+def test_one_library_is_compiled_once_by_processes_asking_at_once(tmp_path):
+    """Two processes that need the same library at the same moment (two test workers, two
+    batch workers) compile it once: the second waits for the first's build and loads it."""
+    import os
+    import subprocess
+    import sys
+
+    calls = tmp_path / "calls"
+    cc = tmp_path / "cc"
+    cc.write_text(f'#!/bin/sh\ncase "$*" in *" -c "*) echo x >> {calls}; sleep 1;; esac\n'
+                  'exec gcc "$@"\n')
+    cc.chmod(0o755)
+    code = ("import casadi as ca, numpy as np; from quadtune.model.compile import compiled; "
+            "x = ca.SX.sym('x', 2); f = ca.Function('lock_probe', [x], [ca.sin(x) * x[1]]); "
+            f"g = compiled(f, cc={str(cc)!r}); print(float(g([0.3, 2.0])[0]))")
+    env = dict(os.environ, QUADTUNE_CACHE=str(tmp_path / "cache"))
+    procs = [subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE,
+                              text=True) for _ in range(2)]
+    outs = [p.communicate(timeout=120)[0] for p in procs]
+    assert all(p.returncode == 0 for p in procs)
+    assert [float(o) for o in outs] == [pytest.approx(np.sin(0.3) * 2.0)] * 2
+    assert calls.read_text().count("x") == 1
+    assert len(list((tmp_path / "cache").glob("lock_probe_*.so"))) == 1
+
+
 def test_stale_build_folders_are_removed(tmp_path):
     import os
     import time
