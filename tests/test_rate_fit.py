@@ -277,6 +277,32 @@ def test_discretisation_agrees_with_an_ode_solver():
         assert np.max(np.abs(y - ref)) < 1e-6 * np.max(np.abs(ref)) + 1e-4
 
 
+def test_the_fitted_columns_of_the_jacobian_are_the_full_ones_and_finite_differences():
+    """The Gauss-Newton step asks only the free parameters' columns (fewer forward directions):
+    the same numbers as the full Jacobian's, and central differences of the residual."""
+    rng = np.random.default_rng(2)
+    dt, n, n_buf = 0.002, 400, 9
+    u = np.cumsum(rng.normal(size=n + 5)) * 0.01
+    g = np.cumsum(rng.normal(size=n + 1))
+    reset = (np.arange(n) % 50 == 0).astype(float)
+    problem = RateProblem(n, n_buf)
+    data = problem.data(command_history(u, 0, n, n_buf), g, reset, np.ones(n), dt)
+    theta = np.array([2e4, 0.02, 0.005, 1.0, 10.0, 0.03, 500.0])
+    scale, x0 = np.ones(len(PARAMETERS)), [g[0], u[0], 0.0, 0.0]
+    r_all, jac_all = problem.residual_jacobian(theta, scale, x0, data)
+    cols = [PARAMETERS.index(p) for p in ("t_obs", "b", "d")]
+    r_sel, jac_sel = problem.residual_jacobian(theta, scale, x0, data, columns=cols)
+    np.testing.assert_array_equal(r_sel, r_all)
+    np.testing.assert_allclose(jac_sel, jac_all[:, cols], rtol=1e-12, atol=1e-12 * np.abs(jac_all).max())
+    for j, i in enumerate(cols):
+        h = 1e-6 * abs(theta[i])
+        up, down = theta.copy(), theta.copy()
+        up[i] += h
+        down[i] -= h
+        fd = (problem.residual(up, scale, x0, data) - problem.residual(down, scale, x0, data)) / (2 * h)
+        np.testing.assert_allclose(jac_sel[:, j], fd, rtol=1e-4, atol=1e-6 * np.abs(fd).max())
+
+
 def test_result_object(fitted, tmp_path):
     summary = fitted.to_dict()
     json.dumps(summary)                                   # JSON-ready

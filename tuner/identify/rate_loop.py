@@ -429,8 +429,7 @@ def _fit_axis(axis: str, problem: RateProblem, data: _AxisData, bounds, free, fi
         return problem.residual(full(theta_free), scale_dm, x0, inputs)
 
     def residual_jacobian(theta_free):
-        r, jac = problem.residual_jacobian(full(theta_free), scale_dm, x0, inputs)
-        return r, jac[:, idx]
+        return problem.residual_jacobian(full(theta_free), scale_dm, x0, inputs, columns=idx)
 
     if "t_obs" in free:
         theta_all = _observer_start(theta_all, scale, bounds, residual_of=lambda th: (

@@ -5,6 +5,7 @@ See :mod:`quadtune.identify.rate_loop` for the model and the fit.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import casadi as ca
@@ -172,6 +173,21 @@ class RateProblem:
         self.residual_fn = ca.Function("rate_residual", ins, [r], names, ["r"])
         self.residual_jacobian_fn = ca.Function("rate_residual_jacobian", ins,
                                                 [r, ca.jacobian(r, theta)], names, ["r", "J"])
+        self._graph = (ins, names, r, theta)
+        self._selected: dict = {}
+        self._lock = threading.Lock()
+
+    def _selected_jacobian(self, k: int) -> ca.Function:
+        """``(inputs..., sel) -> (r, J sel)`` for a ``len(PARAMETERS)`` x ``k`` selection:
+        forward mode in ``k`` directions only (the fitted parameters)."""
+        with self._lock:
+            if k not in self._selected:
+                ins, names, r, theta = self._graph
+                sel = ca.MX.sym("sel", len(PARAMETERS), k)
+                self._selected[k] = ca.Function(f"rate_residual_jacobian_{k}", ins + [sel],
+                                                [r, ca.jtimes(r, theta, sel)], names + ["sel"],
+                                                ["r", "J"])
+            return self._selected[k]
 
     def data(self, u_hist, g, reset, weight, dt, obs: bool = True) -> "RateData":
         """The data inputs as CasADi matrices, padded to the block.
@@ -200,9 +216,16 @@ class RateProblem:
         """Weighted prediction errors [deg/s] of the ``n`` periods."""
         return self.residual_fn(theta, scale, x0, *data.inputs()).full().ravel()[:self.n]
 
-    def residual_jacobian(self, theta, scale, x0, data: "RateData"):
-        """Residuals (n,) and their Jacobian (n, len(PARAMETERS)) with respect to ``theta``."""
-        r, jac = self.residual_jacobian_fn(theta, scale, x0, *data.inputs())
+    def residual_jacobian(self, theta, scale, x0, data: "RateData", columns=None):
+        """Residuals (n,) and their Jacobian (n, len(PARAMETERS)) with respect to ``theta``;
+        with ``columns`` (indices into :data:`PARAMETERS`) only those columns, in that order,
+        at the cost of as many forward directions (the same numbers, bit for bit)."""
+        if columns is None:
+            r, jac = self.residual_jacobian_fn(theta, scale, x0, *data.inputs())
+        else:
+            sel = np.zeros((len(PARAMETERS), len(columns)))
+            sel[list(columns), np.arange(len(columns))] = 1.0
+            r, jac = self._selected_jacobian(len(columns))(theta, scale, x0, *data.inputs(), sel)
         return r.full().ravel()[:self.n], jac.full()[:self.n]
 
 
