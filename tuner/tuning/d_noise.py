@@ -6,7 +6,7 @@ The D term of axis ``i`` turns the gyro noise ``S_i(f)`` into motor-command nois
     sigma_i^2 = (m_i k_d,i / (T_max - T_min))^2  sum_b  S_i(f_b) |F(f_b)|^2 |H_D(f_b; f_c,i)|^2 df_b
 
 with ``H_D`` the controller's D path (its PT1 at ``d_cutoff_hz`` and the backward difference,
-:func:`quadtune.model.controller.fc_step`), ``F`` the firmware's fixed gyro and D-path stages,
+:func:`quadtune.model.controller.fc_update`), ``F`` the firmware's fixed gyro and D-path stages,
 and ``m_i`` the largest motor thrust per unit torque of the mixer. Only the bands above
 ``D_NOISE_CROSSOVER_FACTOR`` times the fastest loop crossover of the current gains count: below
 it the gyro follows the loop's own settling, which D acts on by design.
@@ -50,8 +50,10 @@ class DNoise:
     cos_theta : numpy.ndarray (nb,)
         ``cos(2 pi f_b dt)`` of each band's frequency.
     weight : numpy.ndarray (3, nb)
-        ``(m_i / range)^2 S_i(f_b) |F(f_b)|^2 df_b / limit_i^2``: so that
-        ``k_d^2 sum_b weight |H_D|^2`` is the axis' command variance over its limit's (<= 1).
+        ``(m_i / (range limit_i))^2`` times band ``b``'s gyro power through ``F`` and the
+        difference, over the difference's gain at the band's centre: so that ``k_d^2 sum_b
+        weight |H_D(f_b)|^2`` is the axis' command variance over its limit's (<= 1), the PT1
+        taken at the band's centre.
     limit : numpy.ndarray (3,)
         The allowed rms command noise per axis (fraction of the range; inf: not bounded).
     current : numpy.ndarray (3,)
