@@ -167,3 +167,20 @@ def test_a_quiet_stand_frees_the_d_term_and_a_loud_one_holds_it(loud):
     assert quiet.roll.d_cutoff_hz > problem.current.roll.d_cutoff_hz
     assert problem.d_noise.rows(quiet.to_vector())[0] > 1.0
     assert problem.d_noise.rows(problem.gains_of(sol.v).to_vector())[0] <= 1.0 + 1e-5
+
+
+def test_recordings_with_body_rates_tune_the_d_cutoff_unless_kept():
+    """The pipeline's rule: recordings with p, q, r add d_cutoff_hz to the variables and bound
+    the D noise; d_filter = "keep" keeps the cutoffs, the noise limit still bounds the D gains."""
+    from quadtune.app.pipeline import tune_recordings
+
+    recs = [GENERATED / "paper_roll_fig16.csv"]
+    spec = TuneSpec(de_baseline=False, multistart=0)
+    auto = tune_recordings(recs, spec=spec, do_fit=False, families=False).tune
+    assert "d_cutoff_hz" in auto.spec.variables and auto.d_noise is not None
+    assert all("d_noise" in r.after.checks for r in auto.results)
+    kept = tune_recordings(recs, spec=dataclasses.replace(spec, d_filter="keep"), do_fit=False,
+                           families=False).tune
+    assert "d_cutoff_hz" not in kept.spec.variables and kept.d_noise is not None
+    for axis in AXES:
+        assert getattr(kept.after, axis).d_cutoff_hz == getattr(kept.before, axis).d_cutoff_hz
