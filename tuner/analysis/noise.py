@@ -70,11 +70,6 @@ class GyroNoise:
     quiet_s: tuple
     source: str
 
-    def to_dict(self) -> dict:
-        """JSON-ready."""
-        return {"source": self.source, "quiet_s": list(self.quiet_s),
-                "spectra": [None if s is None else s.to_dict() for s in self.spectra]}
-
 
 @dataclass(frozen=True, kw_only=True)
 class ThrottleSpectrum:
@@ -137,7 +132,7 @@ def quiet_spans(setpoints: np.ndarray, rate_hz: float,
     n, wait = sp.shape[0], int(round(after_s * rate_hz))
     moved = np.flatnonzero(np.any(np.abs(np.diff(sp, axis=0)) > 0, axis=1)) + 1
     quiet = np.ones(n, bool)
-    quiet[:min(wait, n)] = False              # the recording's start: settled from before?
+    quiet[:min(wait, n)] = False     # the start too: the recording may begin mid-response
     for k in moved:
         quiet[k:k + wait] = False
     edges = np.flatnonzero(np.diff(np.r_[0, quiet.astype(np.int8), 0]))

@@ -171,8 +171,6 @@ class RateProblem:
         names = ["theta", "scale", "x0", "u_hist", "g", "reset", "weight", "dt", "obs"]
         self.predict_fn = ca.Function("rate_predict", ins, [y], names, ["y"])
         self.residual_fn = ca.Function("rate_residual", ins, [r], names, ["r"])
-        self.residual_jacobian_fn = ca.Function("rate_residual_jacobian", ins,
-                                                [r, ca.jacobian(r, theta)], names, ["r", "J"])
         self._graph = (ins, names, r, theta)
         self._selected: dict = {}
         self._lock = threading.Lock()
@@ -219,13 +217,11 @@ class RateProblem:
     def residual_jacobian(self, theta, scale, x0, data: "RateData", columns=None):
         """Residuals (n,) and their Jacobian (n, len(PARAMETERS)) with respect to ``theta``;
         with ``columns`` (indices into :data:`PARAMETERS`) only those columns, in that order,
-        at the cost of as many forward directions (the same numbers, bit for bit)."""
-        if columns is None:
-            r, jac = self.residual_jacobian_fn(theta, scale, x0, *data.inputs())
-        else:
-            sel = np.zeros((len(PARAMETERS), len(columns)))
-            sel[list(columns), np.arange(len(columns))] = 1.0
-            r, jac = self._selected_jacobian(len(columns))(theta, scale, x0, *data.inputs(), sel)
+        at the cost of as many forward directions (the same numbers up to round-off)."""
+        columns = range(len(PARAMETERS)) if columns is None else columns
+        sel = np.zeros((len(PARAMETERS), len(columns)))
+        sel[list(columns), np.arange(len(columns))] = 1.0
+        r, jac = self._selected_jacobian(len(columns))(theta, scale, x0, *data.inputs(), sel)
         return r.full().ravel()[:self.n], jac.full()[:self.n]
 
 

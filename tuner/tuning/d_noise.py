@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import casadi as ca
 import numpy as np
 
 from quadtune.model import AXES, GAIN_NAMES, Gains
@@ -109,8 +110,6 @@ def _dot(row, column):
     """``row @ column`` for numpy arrays or a CasADi row and column."""
     if isinstance(row, np.ndarray):
         return float(np.dot(row, column))
-    import casadi as ca
-
     return ca.mtimes(row, column)
 
 
@@ -179,7 +178,7 @@ def d_noise_of(noise, current: Gains, mixer: np.ndarray, thrust_range_n: float, 
             limit[i] = allowed
     if not np.isfinite(limit).any():
         return None
-    scale = np.where(np.isfinite(limit), (m / np.where(np.isfinite(limit), limit, 1.0)) ** 2, 0.0)
+    scale = (m / limit) ** 2            # 0 on the unbounded axes (limit inf)
     return DNoise(cos_theta=cos_theta, weight=weight * scale[:, None], limit=limit, current=cur,
                   band_min_hz=float(band_min), dt=dt, source=noise.source)
 

@@ -215,13 +215,12 @@ def evaluate(problem: Problem, gains: Gains, scen_names) -> list:
                     min_cmd=float(cmd.min()))
         margins = hover_loop_margins(p, gains, problem.fc, problem.hard_opts)
         noise = problem.d_noise.rms(gains) if problem.d_noise is not None else {}
-        limit = ({a: problem.d_noise.limit[i] for i, a in enumerate(AXES)}
-                 if problem.d_noise is not None else {})
         axes = {axis: AxisEvaluation(
                     metrics=m, itae=itae, ise=ise, margins=margins[axis], t=problem.t,
                     desired_deg=spec.step_deg[axis], angle_deg=ang, thrust_n=thrust, cmd=cmd,
                     d_noise_pct=None if noise.get(axis) is None else 100 * noise[axis],
-                    d_noise_limit_pct=None if noise.get(axis) is None else 100 * limit[axis])
+                    d_noise_limit_pct=None if noise.get(axis) is None
+                    else 100 * problem.d_noise.limit[AXES.index(axis)])
                 for axis, (m, (itae, ise), ang, thrust, cmd) in steps.items()}
         checks = hard_checks(spec, axes, (cmd_low, cmd_high))
         out.append(ScenarioEvaluation(name=name, params=p, axes=axes, references=refs,

@@ -289,8 +289,8 @@ class Problem:
         self.ms_max = peak_sensitivity_bound(spec)
         self.settle_k = (None if spec.settling_time_s is None
                          else int(round(spec.settling_time_s / dt)))
-        self.d_noise = gyro_noise and loop_d_noise(gyro_noise, scen_params[0], current, fc,
-                                                   self.hard_opts, spec)
+        self.d_noise = None if gyro_noise is None else loop_d_noise(
+            gyro_noise, scen_params[0], current, fc, self.hard_opts, spec)
         structure = (len(scen_params), nv, tuple((tr.n, tr.step_axis, tr.is_cost,
                                                   tr.disturbance is not None)
                                                  for tr in self.trajectories),
