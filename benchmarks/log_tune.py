@@ -6,7 +6,8 @@ per axis the plant ``b / (s (tau s + 1))`` behind a delay ``d``, driven by a Bet
 units, the mixer of ``betaflight_quad_x`` moving the motors by ``pidSum / 1000``, stick snaps of
 100-300 deg/s as setpoints, coloured torque disturbances and gyro noise. The log is written as a
 recording (CSV + sidecar with the PID header), then :func:`quadtune.app.commands.tune_log_to_folder`
-runs; its stages' wall times are printed as JSON with the total (target < 30 s).
+runs; its stages' wall times are printed as JSON with the total (target < 30 s) and the rate
+fit's Gauss-Newton iterations per axis.
 
     python benchmarks/log_tune.py [--seconds 60] [--rate 2000] [--out DIR]
 """
@@ -124,6 +125,8 @@ def main(argv=None) -> int:
         total = time.perf_counter() - t0
     print(json.dumps({"seconds": args.seconds, "rate_hz": args.rate, "synthesis_s": synth,
                       "stages_s": result.stage_s, "total_s": total,
+                      "rate_fit_iterations": {a: f.iterations
+                                              for a, f in result.prepared.fit.axes.items()},
                       "under_30_s": total < 30.0, "verdict": result.verdict,
                       "reasons": list(result.reasons), "gains": result.gains}, indent=1))
     return 0

@@ -67,6 +67,8 @@ def test_a_firmware_without_version_is_not_the_newest():
     (b"[axis_weights]\nroll = 0.0\npitch = 0.0\nyaw = 0.0\n", "axis_weights", "at least one"),
     (b"[disturbance_nm]\nroll = -0.1\n", "disturbance_nm.roll", "N m"),
     (b"unknown_setting = 1\n", "unknown_setting", "expected one of"),
+    (b"d_filter = \"tuned\"\n", "d_filter", "expected one of ['auto', 'keep']"),
+    (b"d_noise_floor_pct = 150\n", "d_noise_floor_pct", "[0, 100] % of the motor command range"),
 ])
 def test_a_bad_spec_file_is_one_line_before_any_fit(tmp_path, capsys, text, field, words):
     spec = tmp_path / "spec.toml"
@@ -98,6 +100,9 @@ def test_a_bad_spec_file_is_one_line_before_any_fit(tmp_path, capsys, text, fiel
     ({"payload_range_kg": (0.0, 0.2, 10 ** 7)}, "payload_range_kg"),
     ({"payload_range_kg": (0.2, 0.1, 3)}, "payload_range_kg"),
     ({"de_baseline": "no"}, "de_baseline"), ({"tie_roll_pitch": 1}, "tie_roll_pitch"),
+    ({"d_filter": "tuned"}, "d_filter"), ({"d_noise_growth_max": -0.1}, "d_noise_growth_max"),
+    ({"d_noise_floor_pct": 120.0}, "d_noise_floor_pct"),
+    ({"d_noise_floor_pct": float("nan")}, "d_noise_floor_pct"),
 ])
 def test_tunespec_refuses_and_names_the_setting(kwargs, field):
     with pytest.raises(qt.InputError) as err:
