@@ -17,6 +17,10 @@ predicted for the flown gains by:
 * ``closed``: the same plant fitted so that the closed loop with the controller matches
   ``T = S_ry / S_rr`` (setpoint -> gyro), 1.5-30 Hz;
 * ``joint``: both at once;
+* ``flown_loop``: the product's plant (:mod:`quadtune.flightlog.loop_fit`): fitted so that the
+  controller as flown (the replay's effective P, I, D; the logged feed-forward as input),
+  flown on the log's own setpoint, reproduces the logged gyro (output error); its credential
+  is the simulated flight's step measured by the same deconvolution as the log's;
 * ``closed_identified``: the controller as the log flew it, identified from its own logged
   terms, and the plant fitted so that the closed loop with it matches ``T = S_ry / S_rr``
   (:mod:`quadtune.identify.rate_closed`); its step is that loop's, by inverse FFT, band-limited
@@ -211,6 +215,16 @@ def analyse(log, label, linear_fit=False):
         rows = {"measured": dict(zip(("t50_s", "t90_s", "peak"), measured)),
                 "measured_linear": None if linear is None else dict(
                     zip(("t50_s", "t90_s", "peak"), linear))}
+        if a.loop is not None:          # the product's plant: flown in closed loop on the log
+            lp, ag, one = a.loop.plant, a.loop.agreement, a.loop.one_plant
+            rows["flown_loop"] = {
+                "b": lp.b, "tau_s": lp.tau, "d_s": lp.d, "b_spin": lp.b_spin,
+                "damping_per_s": lp.damping, "fit_pct": a.loop.fit_pct,
+                "halves": [{"b": h.b, "lag_s": h.tau + h.d} for h in a.loop.halves],
+                "one_plant": None if one is None else one.to_dict(),
+                "flown": None if ag is None else {
+                    "log": ag.measured.to_dict(), "simulated": ag.simulated.to_dict(),
+                    "agrees": ag.agrees}}
         o = a.plant
         plants = {"observer": (o.b, o.tau, o.d, o.b_spin)}
         spin = axis == "yaw"
@@ -297,6 +311,13 @@ def main(argv=None) -> int:
         summary[f"closed_identified/identified{suffix}"] = sum(
             bool(r.get("axes", {}).get(ax, {}).get("closed_identified", {}).get("identified", {})
                  .get("agrees" + suffix)) for r in results for ax in r.get("axes", {}))
+    summary["flown_loop/flown"] = sum(
+        bool((r.get("axes", {}).get(ax, {}).get("flown_loop") or {}).get("flown", {})
+             and r["axes"][ax]["flown_loop"]["flown"]["agrees"])
+        for r in results for ax in r.get("axes", {}))
+    summary["flown_loop/one_plant"] = sum(
+        bool(((r.get("axes", {}).get(ax, {}).get("flown_loop") or {}).get("one_plant") or {})
+             .get("holds")) for r in results for ax in r.get("axes", {}))
     summary["axes"] = sum(1 for r in results for ax, v in r.get("axes", {}).items()
                           if v.get("measured"))
     doc = {"results": results, "agreeing_axes": summary, "wall_s": time.perf_counter() - t0}
@@ -313,6 +334,14 @@ def main(argv=None) -> int:
             cells = [f"{r['log']:22s} {ax:5s} meas {1e3 * m['t50_s']:5.1f} {1e3 * m['t90_s']:5.1f}"
                      f" {m['peak']:.2f} (<500: {1e3 * lin['t50_s']:5.1f} {1e3 * lin['t90_s']:5.1f}"
                      f" {lin['peak']:.2f})"]
+            fl = v.get("flown_loop")
+            if fl and fl["flown"]:
+                e, lg = fl["flown"]["simulated"], fl["flown"]["log"]
+                cells.append(f"flown_loop b {fl['b']:7.0f} lag {1e3 * (fl['tau_s'] + fl['d_s']):4.1f}"
+                             f" a {fl['damping_per_s']:4.2f} fit {fl['fit_pct']:4.1f}% -> log"
+                             f" {1e3 * lg['t50_s']:5.1f} {1e3 * lg['t90_s']:5.1f} {lg['peak']:.2f}"
+                             f" sim {1e3 * e['t50_s']:5.1f} {1e3 * e['t90_s']:5.1f} {e['peak']:.2f}"
+                             f" {'ok' if fl['flown']['agrees'] else '--'}")
             for name in methods + ("closed_identified",):
                 if name not in v:
                     continue

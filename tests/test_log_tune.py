@@ -74,6 +74,28 @@ def test_shipped_log_is_tuned_or_refused_with_reasons(tmp_path):
     assert len(gains) >= 9
     for name, value in gains.items():
         assert 0 <= value <= (f_max if name.startswith("f_") else pid_max), name
+    kept = data["kept_as_flown"]
+    names = ADAPTER.dterm_names(version)
+    if kept:
+        # an axis kept as flown keeps the filters, and with them every other axis: the file
+        # holds the flown D cutoff and gyro low-pass, the kept axes' flown gains and F, and
+        # the tuned axes were tuned at those filters
+        assert r.verdict == "FLASH" and len(kept) < 3 and len(r.notes) == len(kept)
+        flown_cut = r.prepared.conventions.proposed_filter(r.prepared.native)[0][1]
+        assert values[names["dterm_lpf1_static_hz"]] == round(flown_cut)
+        assert values[names["gyro_lpf1_static_hz"]] == 300                # 4.2 header, flown
+        for axis in ("roll", "pitch", "yaw"):
+            native = r.prepared.native
+            assert values[f"f_{axis}"] == native[f"f_{axis}"]           # the feed-forward flown
+            if axis in kept:
+                assert [values[f"{k}_{axis}"] for k in "pid"] == [native[f"{k}_{axis}"]
+                                                                 for k in "pid"]
+                assert any(n.startswith(f"{axis} kept as flown: ") for n in r.notes)
+            else:
+                assert data["axes"][axis]["tune"]["d_filter"][0][1] == round(flown_cut)
+                assert data["axes"][axis]["tune"]["ok"]
+                assert data["axes"][axis]["step_agreement"]["agrees"]
+        return
     # the D cutoff was tuned against the log's gyro noise: one for every axis (Betaflight's
     # dterm_lpf1 is one setting), in its range, the file's, and the D noise within its limit
     from quadtune.flightlog.tune import d_cutoff_range
@@ -82,9 +104,8 @@ def test_shipped_log_is_tuned_or_refused_with_reasons(tmp_path):
     assert len(set(cut.values())) == 1
     low, high = d_cutoff_range(r.prepared, _bounds(r), "roll")
     assert low <= cut["roll"] <= high
-    name = ADAPTER.dterm_names(version)["dterm_lpf1_static_hz"]
-    assert values[name] == cut["roll"] and values[ADAPTER.dterm_names(version)[
-        "dterm_lpf2_static_hz"]] == 0
+    name = names["dterm_lpf1_static_hz"]
+    assert values[name] == cut["roll"] and values[names["dterm_lpf2_static_hz"]] == 0
     for axis in ("roll", "pitch"):
         tune = data["axes"][axis]["tune"]
         assert tune["d_noise"] <= 1.2 * tune["d_noise_flown"] * (1 + 1e-6) or not tune["ok"]
@@ -97,7 +118,6 @@ def test_shipped_log_is_tuned_or_refused_with_reasons(tmp_path):
     assert len(gyro) == 1 and all(c[0][:2] == ["pt1", 300.0] for c in change.values())
     low, high = gyro_cutoff_range(r.prepared)
     assert low <= min(gyro) <= high and high == 300.0      # a 500 Hz log shows no noise above
-    names = ADAPTER.dterm_names(version)
     assert values[names["gyro_lpf1_static_hz"]] == min(gyro)
     assert values[names["gyro_lpf1_dyn_min_hz"]] == 0
 

@@ -257,10 +257,16 @@ def twin_tune(tmp_path_factory):
     pytest.importorskip("pyulog")
     from quadtune.flightlog.tune import tune_flight_log
 
+    from quadtune.flightlog.prepare import prepare_log
+
     folder = tmp_path_factory.mktemp("twin")
     source = bf_as_px4_limits(folder)
-    bf = tune_flight_log(source, folder / "bf")
-    px4 = tune_flight_log(px4_twin(folder, source=source), folder / "px4")
+    # one problem in two sets of units: both on the prediction-error fit's plant (the loop
+    # fit's controller differs by design: Betaflight's as its logged terms flew it, PX4's as
+    # its parameters say, no terms being logged)
+    bf = tune_flight_log(source, folder / "bf", prepared=prepare_log(source, loop_fit=False))
+    twin = px4_twin(folder, source=source)
+    px4 = tune_flight_log(twin, folder / "px4", prepared=prepare_log(twin, loop_fit=False))
     return folder, bf, px4
 
 

@@ -140,7 +140,7 @@ def test_the_cli_prints_the_session_it_tuned(tmp_path, capsys, monkeypatch):
 
     meta = {"recording": {"session_choice": "session 4 of 44: the longest of 7 decoded "
                                             "sessions (145.5 s; the others 0.4 s)"}}
-    result = SimpleNamespace(verdict="DO NOT FLASH", reasons=("x",),
+    result = SimpleNamespace(verdict="DO NOT FLASH", reasons=("x",), notes=(),
                              prepared=SimpleNamespace(recording=SimpleNamespace(meta=meta)))
     monkeypatch.setattr(commands, "tune_log_to_folder",
                         lambda *a, **k: commands.Saved(result=result, paths={}))

@@ -54,8 +54,8 @@ from scipy.ndimage import gaussian_filter1d
 
 from quadtune.analysis import defaults as D
 
-__all__ = ["StepMetrics", "StepResponse", "StepDifference", "step_metrics",
-           "measured_step_response", "step_difference", "band_limit_coefficients",
+__all__ = ["StepMetrics", "StepResponse", "StepDifference", "StepTimes", "step_metrics",
+           "step_times", "measured_step_response", "step_difference", "band_limit_coefficients",
            "band_limit_response"]
 
 
@@ -227,6 +227,51 @@ def band_limit_response(f_hz: np.ndarray, cutoff_hz: float, rate_hz: float) -> n
     num, den = band_limit_coefficients(cutoff_hz, rate_hz)
     zi = np.exp(-2j * math.pi * np.asarray(f_hz, float) / rate_hz)
     return np.polyval(num[::-1], zi) / np.polyval(den[::-1], zi)
+
+
+@dataclass(frozen=True, kw_only=True)
+class StepTimes:
+    """When a step response reaches half and 90 % of its final value, and its peak.
+
+    Attributes
+    ----------
+    t50_s, t90_s : float
+        First crossing of 50 % and 90 % of the final value, interpolated between samples [s]
+        (NaN when not reached).
+    peak : float
+        Largest value over the final value [1].
+    """
+
+    t50_s: float
+    t90_s: float
+    peak: float
+
+    def to_dict(self) -> dict:
+        """By field name, JSON-ready (NaN as None)."""
+        return {"t50_s": _json(self.t50_s), "t90_s": _json(self.t90_s), "peak": _json(self.peak)}
+
+
+def step_times(t: np.ndarray, y: np.ndarray, final: float | None = None) -> StepTimes:
+    """:class:`StepTimes` of ``y`` over ``t`` [s], relative to ``final`` (default: as
+    :func:`step_metrics`, the mean after ``FINAL_FROM_S``); NaN when the final value is not
+    above ``STEP_MIN_FINAL``."""
+    t, y = np.asarray(t, float), np.asarray(y, float)
+    if final is None:
+        tail = y[t >= D.FINAL_FROM_S]
+        final = float(tail.mean()) if tail.size else float(y[-1])
+    if not (math.isfinite(final) and final > D.STEP_MIN_FINAL):
+        return StepTimes(t50_s=math.nan, t90_s=math.nan, peak=math.nan)
+
+    def crossing(level):
+        k = np.flatnonzero(y >= level * final)
+        if not k.size:
+            return math.nan
+        j = int(k[0])
+        if j == 0:
+            return float(t[0])
+        return float(t[j - 1] + (level * final - y[j - 1]) / (y[j] - y[j - 1]) * (t[j] - t[j - 1]))
+
+    return StepTimes(t50_s=crossing(0.5), t90_s=crossing(0.9), peak=float(y.max() / final))
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -186,6 +186,8 @@ def _cmd_tune(args) -> int:
             print(f"{args.dataset[0]}: tuned {session}")
         print(f"{res.verdict}: " + ("the proposed rate gains pass every check"
                                     if not res.reasons else "; ".join(res.reasons)))
+        for note in res.notes:
+            print(note)
         print(f"wrote {args.out} ({', '.join(sorted(p.name for p in saved.paths.values()))})")
         return 0 if res.verdict == "FLASH" else 3
 

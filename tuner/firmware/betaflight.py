@@ -251,6 +251,7 @@ class BetaflightAdapter(FirmwareAdapter):
     # -- parameters ---------------------------------------------------------------------
     def entries(self, gains, vehicle, norm, version):
         pid_max, f_max = self.gain_max(version)
+        kept = firmware_params(vehicle)       # settings the vehicle pins (a log's, as flown)
         out = [] if version == "4.2" else [   # the sliders arrived in 4.3
             Entry(spec=_word("simplified_pids_mode"), exact="OFF"),
             Entry(spec=_word("simplified_dterm_filter"), exact="OFF")]
@@ -261,13 +262,15 @@ class BetaflightAdapter(FirmwareAdapter):
                 out.append(Entry(spec=_int(f"{key}_{axis}", 0, pid_max),
                                  exact=getattr(g, term) / unit, axis=axis, term=term,
                                  per_unit=unit, physical_exact=getattr(g, term)))
-            out.append(Entry(spec=_int(f"f_{axis}", 0, f_max), exact=0.0, axis=axis,
+            out.append(Entry(spec=_int(f"f_{axis}", 0, f_max),
+                             exact=float(kept.get(f"f_{axis}", 0.0)), axis=axis,
                              term="rate_ff", per_unit=0.0, physical_exact=g.rate_ff,
                              lost_reason="a feed-forward on the rate setpoint has no Betaflight "
                                          "equivalent (f_* acts on the setpoint's derivative)"))
         dyn = self.dynamic_d_name(version)
         dyn_max = 100 if version == "4.2" else pid_max      # 4.2 d_min_* { 0, 100 }
-        out += [Entry(spec=_int(f"{dyn}_{a}", 0, dyn_max), exact=0.0) for a in AXES]
+        out += [Entry(spec=_int(f"{dyn}_{a}", 0, dyn_max), exact=float(kept.get(f"{dyn}_{a}", 0.0)))
+                for a in AXES]
         angle = 5.0 * (gains.roll.angle_p + gains.pitch.angle_p)
         out.append(Entry(spec=_int(self.angle_name(version), 0, _ANGLE_MAX), exact=angle,
                          term="angle_p", per_unit=0.1, physical_exact=angle / 10.0))
@@ -437,6 +440,26 @@ class BetaflightLog(LogConventions):
     def with_gyro_lowpass(self, vehicle, cutoff_hz):
         return with_fc_params(vehicle, {"gyro_lpf1_static_hz": float(cutoff_hz),
                                       "gyro_lpf1_dyn_min_hz": 0.0})
+
+    def as_flown(self, native, gains, firmware):
+        """The feed-forward ``f_<axis>`` as flown and the dynamic D ``d_min_<axis>`` scaled by
+        the proposal's ``d`` over the flown one (so that D flies at the same share of ``d``
+        as in the log, the share the controller replay measured), for the file's
+        ``[fc.params]``; ``(settings, problem)``, the problem (or None) when the file's version
+        cannot carry the flown dynamic D (2025.12's ``d_max_*`` count from ``d`` upwards)."""
+        version = firmware.partition("@")[2]
+        out = {f"f_{a}": float(native.get(f"f_{a}", 0) or 0) for a in AXES}
+        dyn = {a: float(native.get(f"d_min_{a}", 0) or 0) for a in AXES}
+        if not any(dyn.values()):
+            return out, None
+        if self.adapter.dynamic_d_name(version) != "d_min":
+            return out, (f"the log flew dynamic D (d_min_* {', '.join(f'{v:g}' for v in dyn.values())}), "
+                         f"which Betaflight {version}'s d_max_* cannot carry as flown: write the "
+                         f"log's own version (--firmware betaflight@4.x)")
+        for a in AXES:
+            d_flown, d_new = float(native.get(f"d_{a}", 0) or 0), float(gains[a].get("d", 0))
+            out[f"d_min_{a}"] = float(round(dyn[a] * d_new / d_flown)) if d_flown > 0 else 0.0
+        return out, None
 
     def output_limit(self, native, axis):
         """``pidsum_limit`` / ``pidsum_limit_yaw`` of the header, else their 4.x defaults

@@ -209,6 +209,12 @@ class LogConventions:
         """The log's parameters for the normalisation and the file (None: the geometry's)."""
         return None
 
+    def as_flown(self, native: dict, gains: dict, firmware: str):
+        """Settings of the file that keep what the log flew beside the tuned gains (``gains``:
+        per axis in the firmware's units), for its ``[fc.params]``: ``(settings, problem)``,
+        ``problem`` (or None) saying what the file's version cannot keep. None here."""
+        return {}, None
+
     def vehicle_for_file(self, vehicle, native: dict, norm):
         """The vehicle handed to :func:`~quadtune.firmware.propose.propose`: its FC settings
         replaced by the log's where the file would otherwise take them from the vehicle (the

@@ -15,6 +15,7 @@ from quadtune.data.jsonio import jsonable
 from quadtune.analysis.step_response import StepResponse
 from quadtune.tuning.rate_tune import RateAxisTune
 from quadtune.flightlog.defaults import CURVE_EVERY
+from quadtune.flightlog.loop_fit import LoopAgreement
 from quadtune.flightlog.prepare import AxisLog, PreparedLog
 
 __all__ = ["SCHEMA", "REPORT_JSON", "StepAgreement", "AxisOutcome", "LogTuneResult"]
@@ -37,16 +38,23 @@ class StepAgreement:
     rms_spread : float
         RMS of the measurement's spread there [1].
     agrees : bool
-        The difference stays within the spread (times ``STEP_AGREEMENT_SPREADS``).
+        The credential holds: with ``flown_loop``, its bar (t50, t90, peak); else the
+        difference stays within the spread (times ``STEP_AGREEMENT_SPREADS``).
+    flown_loop : LoopAgreement or None
+        The loop fit's flight against the log (:mod:`quadtune.flightlog.loop_fit`), when the
+        model is that fit.
     """
 
     rms_error: float
     rms_spread: float
     agrees: bool
+    flown_loop: LoopAgreement | None = None
 
     def to_dict(self) -> dict:
         """JSON-ready."""
-        return {"rms_error": self.rms_error, "rms_spread": self.rms_spread, "agrees": self.agrees}
+        return {"rms_error": self.rms_error, "rms_spread": self.rms_spread, "agrees": self.agrees,
+                "method": "flown loop" if self.flown_loop is not None else "model step",
+                "flown_loop": None if self.flown_loop is None else self.flown_loop.to_dict()}
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -58,8 +66,9 @@ class AxisOutcome:
     log : AxisLog
         What the axis flew (validation, spectra, measured step, flown gains).
     predicted_flown : StepResponse or None
-        The model's step for the flown gains, band-limited as the measured one (None: no
-        positive plant gain, or the model loop diverges).
+        The model's step for the flown gains: of the loop fit's flight on the log's setpoint,
+        measured as the log's (else of the model loop, band-limited as the measured one);
+        None: no positive plant gain, or the model loop diverges.
     agreement : StepAgreement or None
         Of the predicted and the measured step (None when either is missing).
     tune : RateAxisTune or None
@@ -67,7 +76,7 @@ class AxisOutcome:
     tuned_native : dict or None
         The proposal in the firmware's units.
     predicted_proposed : StepResponse or None
-        The model's step for the proposal (with the flown feed-forward).
+        The model's step for the proposal (with the flown feed-forward), the same way.
     crossover_hz : float or None
         Of the nominal plant's loop with the proposal [Hz].
     filter_delay_s : dict or None
@@ -96,6 +105,7 @@ class AxisOutcome:
         if a.gyro_psd_over_throttle is not None:
             out["gyro_psd_over_throttle"] = a.gyro_psd_over_throttle.to_dict()
         out["controller_replay"] = None if a.replay is None else a.replay.to_dict()
+        out["loop_fit"] = None if a.loop is None else a.loop.to_dict()
         out["step_measured"] = _curve(a.measured)
         out["step_predicted_flown"] = _curve(self.predicted_flown)
         out["step_agreement"] = None if self.agreement is None else self.agreement.to_dict()
@@ -142,6 +152,11 @@ class LogTuneResult:
         The parameter file (None unless every axis was tuned).
     max_d_noise_growth : float
         The allowed growth of the D-term noise at the motors.
+    kept_as_flown : tuple of str
+        Axes the FLASH file keeps as flown (the log does not support tuning them, ``notes``
+        say why and what to fly) while the others are tuned.
+    notes : tuple of str
+        Per kept axis, why and what to fly.
     """
 
     verdict: str
@@ -154,6 +169,8 @@ class LogTuneResult:
     axes: dict = field(default_factory=dict, repr=False)
     fc_file: object = field(default=None, repr=False)
     max_d_noise_growth: float = math.nan
+    kept_as_flown: tuple = ()
+    notes: tuple = ()
 
     def with_files(self, **files) -> "LogTuneResult":
         """This result with more written files (and the stage times it was given)."""
@@ -168,7 +185,8 @@ class LogTuneResult:
             "firmware": self.firmware, "firmware_in_log": prep.fc.get("firmware_version"),
             "controller_units": prep.conventions.output_name,
             "model_notes": prep.conventions.notes(prep.native), "verdict": self.verdict,
-            "reasons": list(self.reasons), "log_rate_hz": prep.rate_hz,
+            "reasons": list(self.reasons), "kept_as_flown": list(self.kept_as_flown),
+            "notes": list(self.notes), "log_rate_hz": prep.rate_hz,
             "flying_s": prep.fit.flying_s, "motor_headroom": prep.headroom,
             "max_d_noise_growth": self.max_d_noise_growth, "rate_fit": prep.fit.to_dict(),
             "proposed_native": self.gains, "file_values": rows,

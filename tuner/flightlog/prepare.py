@@ -33,6 +33,7 @@ from quadtune.identify.rate_result import RateFitResult
 from quadtune.identify.rate_validate import AxisValidation, validate_rate_fit
 from quadtune.tuning.rate_tune import PidGains, RateAxisPlant
 from quadtune.flightlog.defaults import FIT_MAX_HZ
+from quadtune.flightlog.loop_fit import FlownLoopFit, fit_flown_loop, flown_controller_gains
 from quadtune.flightlog.replay import ControllerReplay, replay_controller
 from quadtune.flightlog.source import read_flight_log
 
@@ -99,6 +100,10 @@ class AxisLog:
         The rate model against the baselines on held-out windows.
     replay : ControllerReplay or None
         The flown gains' controller against the logged terms (None without a setpoint).
+    loop : FlownLoopFit or None
+        The plant fitted so that the controller as flown flies like the log
+        (:mod:`quadtune.flightlog.loop_fit`); None without a setpoint, without logged
+        controller terms or with too short a flight.
     """
 
     axis: str
@@ -115,6 +120,7 @@ class AxisLog:
     gyro_psd_over_throttle: ThrottleSpectrum | None
     validation: AxisValidation
     replay: ControllerReplay | None = None
+    loop: FlownLoopFit | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -214,7 +220,8 @@ def open_log(log) -> OpenedLog:
                      seconds=time.perf_counter() - t0)
 
 
-def prepare_log(log, *, rate_fit: RateFitResult | None = None) -> PreparedLog:
+def prepare_log(log, *, rate_fit: RateFitResult | None = None,
+                loop_fit: bool = True) -> PreparedLog:
     """Read, check, fit and measure a flight log (see the module docstring).
 
     Parameters
@@ -224,6 +231,10 @@ def prepare_log(log, *, rate_fit: RateFitResult | None = None) -> PreparedLog:
         such a recording already loaded, or a log :func:`open_log` opened.
     rate_fit : RateFitResult, optional
         A rate fit of this log already made; used when :func:`reusable_fit`, else fitted again.
+    loop_fit : bool
+        Fit the plant that flies like the log (:mod:`quadtune.flightlog.loop_fit`) where the
+        log holds the controller's terms (default); False: the prediction-error fit's plant
+        alone (as for a log without logged terms).
 
     Returns
     -------
@@ -262,7 +273,7 @@ def prepare_log(log, *, rate_fit: RateFitResult | None = None) -> PreparedLog:
     throttle = rec_u.data["rc_throttle"].to_numpy(float) if "rc_throttle" in rec_u.data else None
     native = fc.get("native", {})
     axes = {axis: _axis(axis, rec_u, fit, validation[axis], conventions, native, commands, fly,
-                        throttle) for axis in AXES}
+                        throttle, loop_fit) for axis in AXES}
     lap("analysis")
     return PreparedLog(path=path, recording=rec, conventions=conventions, fc=fc, fit=fit,
                        rate_hz=rate, headroom=headroom, axes=axes, stage_s=stage)
@@ -284,7 +295,8 @@ def _conventions(rec: Recording, fc: dict, path: Path) -> LogConventions:
     return conventions
 
 
-def _axis(axis, rec, fit, validation, conventions, native, commands, fly, throttle) -> AxisLog:
+def _axis(axis, rec, fit, validation, conventions, native, commands, fly, throttle,
+          loop_fit) -> AxisLog:
     rate = fit.log_rate_hz
     output = conventions.output(rec, axis)
     if output is None:                       # no controller output logged: the mix's
@@ -301,6 +313,14 @@ def _axis(axis, rec, fit, validation, conventions, native, commands, fly, thrott
         axis, gyro=g, setpoint=sp, terms={k: v[fly] for k, v in terms.items()}, flown=flown,
         native=native, rate_hz=rate, loop_hz=rec.meta.get("fc", {}).get("loop_rate_hz"))
     a = fit[axis]
+    loop = None
+    if replay is not None and loop_fit:
+        controller = flown_controller_gains(flown, {t: replay.factor(t) for t in "pid"},
+                                            "f" in terms)
+        loop = fit_flown_loop(rec.data[GYRO_COLUMNS[axis]].to_numpy(float),
+                              rec.data[sp_col].to_numpy(float), fly, controller=controller,
+                              k=k_mix, rate_hz=rate, spin=axis == "yaw", b_start=abs(a.b),
+                              feedforward=terms.get("f"))
     return AxisLog(
         axis=axis, gyro=g, setpoint=sp, output_logged=output is not None, k_mix=k_mix,
         plant=RateAxisPlant(b=a.b, tau=a.tau, d=a.d, k=k_mix,
@@ -313,7 +333,7 @@ def _axis(axis, rec, fit, validation, conventions, native, commands, fly, thrott
                                                  unit="PID sum"),
         gyro_psd_over_throttle=None if throttle is None else psd_over_throttle(
             g, throttle[fly], rate, name=f"gyro {axis}", unit="deg/s"),
-        validation=validation, replay=replay)
+        validation=validation, replay=replay, loop=loop)
 
 
 def flown_pid_gains(conventions: LogConventions, native: dict, axis: str) -> PidGains:

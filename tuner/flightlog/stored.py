@@ -66,6 +66,7 @@ class AxisReport:
     d_filter_proposed: tuple = ()
     d_noise_ratio: float | None = None
     gyro_change: tuple = ()
+    loop_fit: dict | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -76,6 +77,7 @@ class LogTuneReport:
     verdict: str
     reasons: tuple
     axes: dict
+    notes: tuple = ()
 
 
 def read_log_tune(folder) -> LogTuneReport:
@@ -90,7 +92,8 @@ def read_log_tune(folder) -> LogTuneReport:
     try:
         axes = {axis: _axis_report(axis, a) for axis, a in doc["axes"].items()}
         return LogTuneReport(source=str(doc["source"]), verdict=str(doc["verdict"]),
-                             reasons=tuple(doc["reasons"]), axes=axes)
+                             reasons=tuple(doc["reasons"]), axes=axes,
+                             notes=tuple(doc.get("notes") or ()))
     except (KeyError, TypeError, ValueError) as exc:
         raise InputError(f"report.json is damaged ({type(exc).__name__}: {exc})",
                          path=src) from None
@@ -118,7 +121,8 @@ def _axis_report(axis: str, a: dict) -> AxisReport:
                       d_noise_ratio=(noise / noise_flown if noise is not None and noise_flown
                                      else None),
                       gyro_change=tuple((str(a), float(b), str(c), float(d))
-                                        for a, b, c, d in tune.get("gyro_change") or ()))
+                                        for a, b, c, d in tune.get("gyro_change") or ()),
+                      loop_fit=a.get("loop_fit"))
 
 
 def _stages(d) -> tuple:

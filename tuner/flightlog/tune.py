@@ -46,8 +46,10 @@ from quadtune.tuning.rate_tune import (MAX_D_NOISE_GROWTH, MIN_GAIN_MARGIN_DB,
                                        MIN_PHASE_MARGIN_DEG, STEP_DEG_S, closed_loop_step,
                                        corners, rate_loop_margins, tune_rate_axis)
 from quadtune.flightlog.defaults import (B_FLOOR, D_CUTOFF_BAND_SHARE, D_CUTOFF_FLOOR_HZ,
-                                        DIVERGED, STEP_AGREEMENT_SPREADS)
+                                        DIVERGED, LOOP_PEAK_TOLERANCE, LOOP_TIME_TOLERANCE,
+                                        STEP_AGREEMENT_SPREADS)
 from quadtune.firmware.propose import controller_structure
+from quadtune.firmware.log_conventions import with_fc_params
 from quadtune.tuning.defaults import TRUST_FACTOR
 from quadtune.flightlog.outcome import REPORT_JSON, AxisOutcome, LogTuneResult, StepAgreement
 from quadtune.flightlog.prepare import OpenedLog, PreparedLog, open_log, prepare_log
@@ -194,6 +196,35 @@ def _agreement_reasons(axis, log, predicted, agreement) -> list:
     return []
 
 
+def _ratio(effective: float, flown: float) -> float:
+    """Effective over flown gain (1 where the flown one is 0)."""
+    return effective / flown if flown else 1.0
+
+
+def _loop_agreement(measured: StepResponse | None, loop) -> StepAgreement | None:
+    """The credential of the loop fit: its flight's step against the log's, by issue 22's bar
+    (:class:`~quadtune.flightlog.loop_fit.LoopAgreement`), with their rms difference."""
+    if measured is None or loop.flown_step is None or loop.agreement is None:
+        return None
+    diff = step_difference(measured, loop.flown_step)
+    return StepAgreement(rms_error=diff.rms_error, rms_spread=diff.rms_spread,
+                         agrees=loop.agreement.agrees, flown_loop=loop.agreement)
+
+
+def _loop_reasons(axis, log, loop) -> list:
+    if loop.agreement is not None and not loop.agreement.agrees:
+        return [f"{axis}: the model, flown with the controller as flown on the log's own "
+                f"setpoint, does not fly like the log: its step response (measured as the "
+                f"log's) has {'; '.join(loop.agreement.misses())} (the bar: t50 and t90 within "
+                f"{100 * LOOP_TIME_TOLERANCE:.0f} %, the peak within {LOOP_PEAK_TOLERANCE:g}), "
+                f"so this axis is not tuned from this log. To fix: {_advice(axis, log)}"]
+    if log.measured is not None and loop.flown_step is None:
+        return [f"{axis}: the model's loop with the flown gains diverges on the log's "
+                f"setpoint, while the craft flew them: the model does not reproduce this axis. "
+                f"To fix: {_advice(axis, log)}"]
+    return []
+
+
 def d_cutoff_range(prep: PreparedLog, bounds, axis: str) -> tuple:
     """``(low, high)`` [Hz] of the D-term cutoff the log tune may propose on ``axis``: the
     file firmware's range (``bounds``), within ``TRUST_FACTOR`` of the flown cutoff, at least
@@ -250,34 +281,48 @@ def tune_axis(prep: PreparedLog, axis: str, *, norm, bounds,
         Start of the gain search (another tune of this axis), in the tuner's units.
     """
     log, conv, native, rate = prep.axes[axis], prep.conventions, prep.native, prep.rate_hz
-    nominal = log.plant
-    predicted = _model_step(nominal, log.flown, rate, axis) if nominal.gain > 0 else None
-    agreement = step_agreement(log.measured, predicted)
-    reasons = _agreement_reasons(axis, log, predicted, agreement)
-    a, v = prep.fit[axis], log.validation
+    loop, a, v = log.loop, prep.fit[axis], log.validation
+    scales = conv.scales(native, axis)
+    if loop is not None:                  # the plant that flies like the log, and its loop
+        nominal, flown = loop.plant, replace(loop.controller, kf=log.flown.kf)
+        scales = {t: scales[t] * _ratio(getattr(flown, "k" + t), getattr(log.flown, "k" + t))
+                  for t in scales}
+        predicted = loop.flown_step
+        agreement = _loop_agreement(log.measured, loop)
+        reasons = _loop_reasons(axis, log, loop)
+    else:
+        nominal, flown = log.plant, log.flown
+        predicted = _model_step(nominal, flown, rate, axis) if nominal.gain > 0 else None
+        agreement = step_agreement(log.measured, predicted)
+        reasons = _agreement_reasons(axis, log, predicted, agreement)
     if nominal.gain <= 0:
         reasons.append(f"{axis}: the identified plant gain is not positive (b = {a.b:.4g}, "
                        f"command per PID sum {log.k_mix:.3g}): check motor order / "
                        "yaw_motors_reversed")
         return AxisOutcome(log=log, predicted_flown=predicted, agreement=agreement,
                            reasons=tuple(reasons))
-    iv = v.interval
-    b_iv = sorted(abs(x) for x in iv.b) if a.b < 0 else list(iv.b)
-    if iv.b[0] * iv.b[1] <= 0:
-        advice = "the same snaps (above)" if reasons else _advice(axis, log)
-        reasons.append(f"{axis}: the gain b ({a.b:.4g} deg/s^2) is not determined (its "
-                       f"interval includes 0). To fix: {advice}")
-    b_iv = (max(b_iv[0], B_FLOOR * abs(a.b)), max(b_iv[1], abs(a.b)))
-    # |b| on the corners, so k carries b's sign too: the loop gain k b is positive here
-    plants = corners(b_iv, iv.tau, iv.d, iv.lag, k=log.k_mix * math.copysign(1.0, a.b),
-                     b_spin=nominal.b_spin * math.copysign(1.0, a.b))
+    if loop is not None:
+        iv = loop.interval
+        plants = corners(iv.b, iv.tau, iv.d, iv.lag, k=log.k_mix, b_spin=nominal.b_spin,
+                         damping=nominal.damping)
+    else:
+        iv = v.interval
+        b_iv = sorted(abs(x) for x in iv.b) if a.b < 0 else list(iv.b)
+        if iv.b[0] * iv.b[1] <= 0:
+            advice = "the same snaps (above)" if reasons else _advice(axis, log)
+            reasons.append(f"{axis}: the gain b ({a.b:.4g} deg/s^2) is not determined (its "
+                           f"interval includes 0). To fix: {advice}")
+        b_iv = (max(b_iv[0], B_FLOOR * abs(a.b)), max(b_iv[1], abs(a.b)))
+        # |b| on the corners, so k carries b's sign too: the loop gain k b is positive here
+        plants = corners(b_iv, iv.tau, iv.d, iv.lag, k=log.k_mix * math.copysign(1.0, a.b),
+                         b_spin=nominal.b_spin * math.copysign(1.0, a.b))
     box = getattr(bounds, axis)
     high = {k: box[f"rate_{k}"].high / (conv.physical_scale(axis, k, norm) * conv.tuner_unit[k])
             for k in "pid"}
     fw_limit = conv.output_limit(native, axis)
     limit = min(prep.headroom * 1000.0 / abs(log.k_mix) if log.k_mix else math.inf, fw_limit)
     proposed_filter = conv.proposed_filter(native)
-    tune = tune_rate_axis(axis, plants, log.flown, scales=conv.scales(native, axis), high=high,
+    tune = tune_rate_axis(axis, plants, flown, scales=scales, high=high,
                           d_filter=proposed_filter, pid_sum_limit=limit,
                           f_hz=log.gyro_psd.f_hz, gyro_psd=log.gyro_psd.psd,
                           firmware_pid_sum_limit=fw_limit,
@@ -286,7 +331,10 @@ def tune_axis(prep: PreparedLog, axis: str, *, norm, bounds,
                           gyro_cutoff_hz=gyro_cutoff_hz, warm_native=warm_native)
     m = rate_loop_margins(nominal, tune.pid)
     # the file keeps the flown feed-forward: the proposal flies with it
-    proposed = _model_step(nominal, replace(tune.pid, kf=log.flown.kf), rate, axis)
+    if loop is not None:
+        proposed = loop.fly(replace(tune.pid, kf=loop.controller.kf))
+    else:
+        proposed = _model_step(nominal, replace(tune.pid, kf=log.flown.kf), rate, axis)
     delay = None
     if math.isfinite(m.crossover_hz):
         delay = {"d_term_flown": phase_delay_s(conv.d_filter(native), m.crossover_hz),
@@ -309,10 +357,12 @@ def tune_axis(prep: PreparedLog, axis: str, *, norm, bounds,
 
 
 def proposed_file(prep: PreparedLog, gains: dict, firmware: str, vehicle, norm, reasons: list,
-                  cutoffs: dict | None = None, gyro_hz: float | None = None):
+                  cutoffs: dict | None = None, gyro_hz: float | None = None,
+                  kept: tuple = ()):
     """The FC file of the tuned gains (``gains``: per axis in the firmware's units; ``cutoffs``:
     per axis the D-term cutoff [Hz], default the flown one; ``gyro_hz``: the gyro low-pass,
-    default as flown); marked DO NOT FLASH with the reasons when there are any (its own
+    default as flown; ``kept``: the axes whose ``gains`` are the flown ones, named in the
+    file's note); marked DO NOT FLASH with the reasons when there are any (its own
     problems and a firmware version mismatch are added to ``reasons``)."""
     conv, native = prep.conventions, prep.native
     params = conv.params(native)
@@ -326,10 +376,17 @@ def proposed_file(prep: PreparedLog, gains: dict, firmware: str, vehicle, norm, 
                              rate_ff=conv.rate_ff(native, a, norm))
                    for a in AXES])
     for_file = conv.vehicle_for_file(vehicle, native, norm)
+    flown_settings, kept_problem = conv.as_flown(native, gains, firmware)
+    if flown_settings:
+        for_file = with_fc_params(for_file, flown_settings)
+    if kept_problem:
+        reasons.append(kept_problem)
     if gyro_hz is not None:
         for_file = conv.with_gyro_lowpass(for_file, gyro_hz)
     name = prep.path.name
-    fw_file = propose(for_file, phys, firmware, params, note="from flight log " + name)
+    note = "from flight log " + name + (f"; {', '.join(kept)} kept as flown (the log does not "
+                                        "support tuning them, see report.md)" if kept else "")
+    fw_file = propose(for_file, phys, firmware, params, note=note)
     reasons += [f"{p.parameter} = {p.value} {p.range}: {p.reason}" for p in fw_file.problems]
     problem = conv.version_problem(prep.fc, firmware)
     if problem:
@@ -421,20 +478,57 @@ def tune_prepared(prep: PreparedLog, firmware: str, vehicle=None, *,
                          gyro_cutoff_hz=g_range, warm_native=warm)
 
     axes = {axis: tune(axis, ranges[axis], gyro_range) for axis in AXES}
-    axes, cutoffs, gyro_hz = _one_filter_setting(axes, firmware, tune_filters, ranges,
-                                                 gyro_range, tune)
+    kept = tuple(a for a in AXES if axes[a].reasons)
+    if kept and len(kept) < len(AXES) and tune_filters:
+        # an axis kept as flown keeps its filters: so does every shared one, and the tuned
+        # axes are tuned again at the flown cutoffs
+        cut = _flown_d_cutoff(prep)
+        axes = {a: o if a in kept else tune(a, (cut, cut), _flown_gyro(prep),
+                                            o.tune.native if o.tune is not None else None)
+                for a, o in axes.items()}
+        kept = tuple(a for a in AXES if axes[a].reasons)
+        cutoffs, gyro_hz = dict.fromkeys(AXES, cut), None
+    else:
+        axes, cutoffs, gyro_hz = _one_filter_setting(axes, firmware, tune_filters, ranges,
+                                                     gyro_range, tune)
+    tuned = [a for a in AXES if a not in kept]
     reasons = [r for a in axes.values() for r in a.reasons]
+    notes = ()
+    if tuned and kept:                     # the axes the model flies like the log are tuned
+        notes = tuple(f"{a} kept as flown: " + " ".join(axes[a].reasons) for a in kept)
+        reasons = []
     gains = {axis: a.tuned_native for axis, a in axes.items() if a.tune is not None}
+    file_gains = {**gains, **{a: _flown_native_gains(prep, a) for a in kept}} if notes else gains
     t1 = time.perf_counter()
     fw_file = None
-    if len(gains) == len(AXES):
-        fw_file = proposed_file(prep, gains, firmware, vehicle, norm, reasons, cutoffs,
-                                gyro_hz)
+    if len(file_gains) == len(AXES):
+        fw_file = proposed_file(prep, file_gains, firmware, vehicle, norm, reasons, cutoffs,
+                                gyro_hz, kept=kept if notes else ())
     stage = {**prep.stage_s, "tuning": t1 - t0, "files": time.perf_counter() - t1}
     return LogTuneResult(verdict="FLASH" if not reasons else "DO NOT FLASH",
                          reasons=tuple(reasons), gains=gains, stage_s=stage, firmware=firmware,
                          prepared=prep, axes=axes, fc_file=fw_file,
-                         max_d_noise_growth=max_d_noise_growth)
+                         max_d_noise_growth=max_d_noise_growth,
+                         kept_as_flown=kept if notes else (), notes=notes)
+
+
+def _flown_d_cutoff(prep: PreparedLog) -> float:
+    """The flown D-term cutoff [Hz] of the proposal's first stage (whole hertz)."""
+    return float(round(prep.conventions.proposed_filter(prep.native)[0][1]))
+
+
+def _flown_gyro(prep: PreparedLog):
+    """The gyro low-pass range that holds it as flown (None when the log flew none)."""
+    flown = prep.conventions.gyro_lowpass(prep.native)
+    return None if flown is None else (float(round(flown[1])),) * 2
+
+
+def _flown_native_gains(prep: PreparedLog, axis: str) -> dict:
+    """The flown gains of ``axis`` in the units of :attr:`LogTuneResult.gains`."""
+    conv, log = prep.conventions, prep.axes[axis]
+    scales = conv.scales(prep.native, axis)
+    return conv.to_native({"p": log.flown.kp / scales["p"], "i": log.flown.ki / scales["i"],
+                           "d": log.flown.kd / scales["d"] if scales["d"] else 0.0})
 
 
 def write_log_tune(result: LogTuneResult, out_dir) -> LogTuneResult:

@@ -3,9 +3,11 @@
 
 From the axis command ``u`` (``k`` times the PID sum / 1000) to the gyro rate, a lagged and
 delayed integrator whose lag a share ``b_spin`` of the gain bypasses (yaw: the rotors' spin-up
-reaction torque acts at once, their drag follows the lagged speed):
+reaction torque acts at once, their drag follows the lagged speed), damped by the air at the rate
+``damping`` (0: a pure integrator):
 
-    G(s) = k (b + b_spin tau s) exp(-d s) / (1000 s (tau s + 1))   [deg/s per PID-sum unit].
+    G(s) = k (b + b_spin tau s) exp(-d s) / (1000 (s + damping) (tau s + 1))
+    [deg/s per PID-sum unit].
 """
 
 from __future__ import annotations
@@ -35,6 +37,9 @@ class RateAxisPlant:
         The share of ``b`` that follows the delayed command without the motor lag [deg/s^2]
         (yaw: the rotors' spin-up reaction torque; 0 on roll and pitch): the rate sees
         ``(b - b_spin) m + b_spin u(t - d)`` with ``m`` the lagged command.
+    damping : float
+        Rate damping [1/s]: the body's rate decays as ``exp(-damping t)`` without a command
+        (aerodynamic damping of the rotors and the frame; 0: none).
     """
 
     b: float
@@ -42,6 +47,7 @@ class RateAxisPlant:
     d: float
     k: float = 1.0
     b_spin: float = 0.0
+    damping: float = 0.0
 
     @property
     def gain(self) -> float:
@@ -49,8 +55,9 @@ class RateAxisPlant:
         return self.k * self.b / 1000.0
 
     def response(self, f_hz) -> np.ndarray:
-        """``G`` at ``f_hz`` [Hz]: gyro [deg/s] per PID-sum unit (infinite at 0 Hz)."""
+        """``G`` at ``f_hz`` [Hz]: gyro [deg/s] per PID-sum unit (infinite at 0 Hz without
+        damping)."""
         s = 2j * np.pi * np.asarray(f_hz, float)
         with np.errstate(divide="ignore", invalid="ignore"):
             return (self.k / 1000.0 * (self.b + self.b_spin * self.tau * s) * np.exp(-s * self.d)
-                    / (s * (self.tau * s + 1)))
+                    / ((s + self.damping) * (self.tau * s + 1)))

@@ -24,7 +24,8 @@ _COLUMNS = ["axis", "model %", "zero-order %", "ARX %", "credible", "tau-d separ
             "rise meas. [ms]", "rise pred. [ms]", "overshoot meas. [%]", "overshoot pred. [%]",
             "P/I/D flown", "P/I/D proposed", "D filter flown", "D filter proposed",
             "gyro low-pass flown -> proposed", "D noise proposed / flown",
-            "replay error P/I/D/F [%] (effective factor)"]
+            "replay error P/I/D/F [%] (effective factor)",
+            "flies like the log: t50/t90 [ms], peak, log -> model (fit)", "halves: one plant"]
 
 
 def write_log_report(folder) -> dict[str, Path]:
@@ -57,9 +58,10 @@ def write_log_report(folder) -> dict[str, Path]:
                        label=f"measured ({meas.windows} windows)")
         if pred:
             panel.plot(pred.t_s, pred.mean, "C0", lw=1.2,
-                       label="model, flown gains (band-limited as measured)")
+                       label="model flying the log, flown gains (measured as the log)")
         if prop:
-            panel.plot(prop.t_s, prop.mean, "C2--", lw=1.2, label="model, proposal (flown FF kept)")
+            panel.plot(prop.t_s, prop.mean, "C2--", lw=1.2,
+                       label="model flying the log, proposal (flown FF kept)")
         panel.set_xlim(0, 0.5)
         panel.set_ylabel(f"{axis} [1]")
         panel.legend(fontsize=7, loc="lower right")
@@ -78,7 +80,8 @@ def write_log_report(folder) -> dict[str, Path]:
                      fmt(a.d_noise_ratio, 2),
                      " ".join(f"{k.upper()} {fmt(a.replay_error_pct[k], 2)} "
                               f"(x{fmt(a.replay_factor[k], 2)})"
-                              for k in "pidf" if k in a.replay_error_pct) or "-"])
+                              for k in "pidf" if k in a.replay_error_pct) or "-",
+                     _loop_text(a.loop_fit), _halves_text(a.loop_fit)])
     panels[-1].set_xlabel("time after the step [s]")
     fig.tight_layout()
     out = {"step_png": _save(fig, folder / "step_response.png")}
@@ -99,15 +102,38 @@ def write_log_report(folder) -> dict[str, Path]:
     heading = f"quadtune: rate tuning from {name}"
     md = [f"# Rate tuning from {name}", "", f"**{data.verdict}**", ""]
     md += [f"- {r}" for r in data.reasons]
+    md += [f"- {n}" for n in data.notes]
     md += ["", "| " + " | ".join(_COLUMNS) + " |", "|" + "---|" * len(_COLUMNS)]
     md += ["| " + " | ".join(r) + " |" for r in rows]
     md += ["", "![step response](step_response.png)", "", "![noise](noise.png)", ""]
     out["report_md"] = write_text(folder / "report.md", "\n".join(md))
     page = render("log_tune.html", title=heading, heading=heading, verdict=data.verdict,
-                  reasons=list(data.reasons), columns=_COLUMNS, rows=rows,
+                  reasons=list(data.reasons) + list(data.notes), columns=_COLUMNS, rows=rows,
                   png=out["step_png"].read_bytes(), noise_png=out["noise_png"].read_bytes())
     out["report_html"] = write_text(folder / "report.html", page)
     return out
+
+
+def _loop_text(fit) -> str:
+    """The loop fit's credential as the report shows it."""
+    g = (fit or {}).get("agreement")
+    if not g:
+        return "-"
+
+    def times(x):
+        return f"{fmt(_ms(x['t50_s']))}/{fmt(_ms(x['t90_s']))}, {fmt(x['peak'], 2)}"
+
+    return (f"{times(g['measured'])} -> {times(g['simulated'])} ({fmt(fit['fit_pct'])} %): "
+            + ("yes" if g["agrees"] else "no"))
+
+
+def _halves_text(fit) -> str:
+    """Whether the two halves of the flight gave one plant."""
+    one = (fit or {}).get("one_plant")
+    if not one:
+        return "-"
+    return (f"b {fmt(100 * one['b_difference'])} %, lag {fmt(100 * one['lag_difference'])} %: "
+            + ("yes" if one["holds"] else "no"))
 
 
 def _chain(stages) -> str:

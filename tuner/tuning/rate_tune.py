@@ -3,9 +3,9 @@
 Per axis the plant from the PID sum (Betaflight's units: the mixer moves the motors by
 ``pidSum / 1000``) to the gyro [deg/s] is
 
-    G(s) = k (b + b_spin tau s) exp(-d s) / (s (tau s + 1))
+    G(s) = k (b + b_spin tau s) exp(-d s) / ((s + damping) (tau s + 1))
 
-with ``b``, ``tau``, ``d``, ``b_spin`` from the rate fit (:mod:`quadtune.identify.rate_loop`) and ``k`` the
+with ``b``, ``tau``, ``d``, ``b_spin``, ``damping`` from the rate fit (:mod:`quadtune.identify.rate_loop`) and ``k`` the
 logged ratio of the axis command to ``pidSum / 1000`` (:class:`RateAxisPlant`). The controller is
 the firmware's: ``P = kp e``, ``I = ki int e``, ``D = -kd F(s) s gyro`` on the measurement through
 the D low-pass ``F``, and, for the gains that flew, the feed-forward ``kf s setpoint``. Loop,
@@ -47,8 +47,8 @@ from quadtune.identify.rate_plant import RateAxisPlant
 from quadtune.tuning.defaults import MAX_D_NOISE_GROWTH, RATE_I_MIN_FRACTION, TRUST_FACTOR
 from quadtune.tuning.margins import ResponseMargins, margins_from_response
 
-__all__ = ["RateAxisPlant", "PidGains", "RateAxisTune", "corners", "closed_loop_step",
-           "closed_loop_filter", "disturbance_step", "rate_loop_margins", "d_noise",
+__all__ = ["RateAxisPlant", "PidGains", "RateAxisTune", "LoopFilters", "corners",
+           "closed_loop_step", "closed_loop_filter", "loop_filters", "disturbance_step", "rate_loop_margins", "d_noise",
            "tune_rate_axis", "SIM_HZ", "MAX_D_NOISE_GROWTH"]
 
 # named defaults (one reason each); to move to tuning/defaults.py
@@ -69,8 +69,10 @@ SOFTER_STARTS = (1.0, 0.5, 0.25)  # start scales of the flown gains tried while 
 PM_CUSHION_DEG = 1.0            # the optimiser aims this far inside: rounding keeps the margin
 PEAK_CUSHION = 0.02             # and this share below the PID-sum limit
 GM_CUSHION_DB = 0.3             # the same for the gain margin
+NOISE_CUSHION = 0.03            # and this share below the D-noise cap (whole units move D ~1 %)
 MIN_REACH = 0.9                 # the step must reach 90 % within STEP_S on every corner
 PENALTY = 1e3                   # ITAE units per unit of constraint violation
+DAMPING_NEGLIGIBLE = 1e-7       # damping x sample time below which the plant is an integrator
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -105,7 +107,7 @@ class PidGains:
 
 
 def corners(b: tuple, tau: tuple, d: tuple, lag: tuple, k: float = 1.0,
-            b_spin: float = 0.0) -> list[RateAxisPlant]:
+            b_spin: float = 0.0, damping: float = 0.0) -> list[RateAxisPlant]:
     """Corners of an identification interval: ``b`` low/high times the total lag ``tau + d``
     low/high, each split as far towards ``tau`` and as far towards ``d`` as their intervals
     allow. The lag is what a log determines best; the ``tau``/``d`` box corners (a long lag
@@ -119,7 +121,7 @@ def corners(b: tuple, tau: tuple, d: tuple, lag: tuple, k: float = 1.0,
         splits += [(t_hi, max(total - t_hi, 0.0)), (t_lo, max(total - t_lo, 0.0))]
     for bb in b:
         for t, dd in splits:
-            out.append(RateAxisPlant(b=bb, tau=t, d=dd, k=k, b_spin=b_spin))
+            out.append(RateAxisPlant(b=bb, tau=t, d=dd, k=k, b_spin=b_spin, damping=damping))
     return out
 
 
@@ -160,19 +162,41 @@ def _gyro_ratio_gain(pid: PidGains, f_hz: np.ndarray) -> np.ndarray:
     return np.abs(new) / np.abs(old)
 
 
+def _damped_plant(plant: RateAxisPlant, ts: float):
+    """Zero-order hold of the damped plant (without its delay), ``(num, den)`` in z^-1, from
+    its states over one sample: the lagged command ``m' = p (u - m)`` (``p = 1 / tau``) and the
+    rate ``w' = c m + k/1000 b_spin u - damping w`` (``c = k/1000 (b - b_spin)``); ``num[0]`` is
+    0 (the hold's one sample)."""
+    kk, p, a = plant.k / 1000.0, 1.0 / plant.tau, plant.damping
+    if abs(p - a) < 1e-4 * p:            # (near) a double pole: 1e-4 off it, against round-off
+        a = p * (1 - 1e-4)
+    c = kk * (plant.b - plant.b_spin)
+    ep, ea = math.exp(-p * ts), math.exp(-a * ts)
+    int_p, int_a = -math.expm1(-p * ts) / p, -math.expm1(-a * ts) / a   # integrals of ep, ea
+    phi = c * (ep - ea) / (a - p)                    # m -> w over a sample
+    gamma_m = 1.0 - ep                               # u -> m
+    gamma_w = p * c * (int_p - int_a) / (a - p) + kk * plant.b_spin * int_a   # u -> w
+    return (np.array([0.0, gamma_w, phi * gamma_m - gamma_w * ep]),
+            np.array([1.0, -(ea + ep), ea * ep]))
+
+
 def _polys(plant: RateAxisPlant, pid: PidGains, ts: float):
     """Discrete polynomials (in z^-1) of plant, PI, D branch and FF."""
-    # zero-order hold of g / (s (tau s + 1)), then the delay in whole samples
-    e = math.exp(-ts / plant.tau)
-    g = plant.gain
     nd = int(round(plant.d / ts))
-    bp = np.r_[np.zeros(nd + 1), g * (ts - plant.tau * (1 - e)),
-               g * (plant.tau * (1 - e) - ts * e)]
-    if plant.b_spin:
-        # zero-order hold of k b_spin tau / (tau s + 1) over the same denominator
-        c = plant.k * plant.b_spin / 1000.0 * plant.tau * (1 - e)
-        bp = _add(bp, np.r_[np.zeros(nd + 1), c, -c])
-    ap = np.array([1.0, -(1.0 + e), e])
+    if plant.damping * ts > DAMPING_NEGLIGIBLE:
+        num, ap = _damped_plant(plant, ts)
+        bp = np.r_[np.zeros(nd), num]               # num[0] = 0: the hold's one sample
+    else:
+        # zero-order hold of g / (s (tau s + 1)), then the delay in whole samples
+        e = math.exp(-ts / plant.tau)
+        g = plant.gain
+        bp = np.r_[np.zeros(nd + 1), g * (ts - plant.tau * (1 - e)),
+                   g * (plant.tau * (1 - e) - ts * e)]
+        if plant.b_spin:
+            # zero-order hold of k b_spin tau / (tau s + 1) over the same denominator
+            c = plant.k * plant.b_spin / 1000.0 * plant.tau * (1 - e)
+            bp = _add(bp, np.r_[np.zeros(nd + 1), c, -c])
+        ap = np.array([1.0, -(1.0 + e), e])
     bc = np.array([pid.kp + pid.ki * ts, -pid.kp])
     ac = np.array([1.0, -1.0])
     fn, fd = _filter_poly(pid.d_filter, ts)
@@ -238,6 +262,32 @@ def closed_loop_filter(plant: RateAxisPlant, pid: PidGains, rate_hz: float):
     through the model)."""
     num, _, _, den = _closed_loop(plant, pid, 1.0 / rate_hz)
     return num, den
+
+
+@dataclass(frozen=True)
+class LoopFilters:
+    """The closed rate loop as discrete filters (``lfilter(num, den, x)``), in z^-1.
+
+    Attributes
+    ----------
+    setpoint : numpy.ndarray
+        Numerator of setpoint [deg/s] -> gyro [deg/s] (with ``pid.kf``'s feed-forward).
+    plant_input : numpy.ndarray
+        Numerator of a signal added to the PID sum [PID-sum units] -> gyro [deg/s] (a logged
+        feed-forward, a disturbance torque).
+    den : numpy.ndarray
+        Their one denominator.
+    """
+
+    setpoint: np.ndarray
+    plant_input: np.ndarray
+    den: np.ndarray
+
+
+def loop_filters(plant: RateAxisPlant, pid: PidGains, rate_hz: float) -> LoopFilters:
+    """The loop of ``plant`` and ``pid`` at ``rate_hz`` [Hz] as :class:`LoopFilters`."""
+    num, _, dist, den = _closed_loop(plant, pid, 1.0 / rate_hz)
+    return LoopFilters(setpoint=num, plant_input=dist, den=den)
 
 
 def rate_loop_margins(plant: RateAxisPlant, pid: PidGains,
@@ -488,7 +538,8 @@ def tune_rate_axis(axis: str, plants: list[RateAxisPlant], flown: PidGains, *,
         viol = (max(0.0, min_phase_margin_deg + PM_CUSHION_DEG - w["pm"]) / 10.0
                 + max(0.0, min_gain_margin_db + GM_CUSHION_DB - w["gm"]) / 2.0
                 + max(0.0, w["peak"] / (pid_sum_limit * (1 - PEAK_CUSHION)) - 1.0)
-                + (max(0.0, w["noise"] / noise_cap - 1.0) if noise_cap > 0 else 0.0))
+                + (max(0.0, w["noise"] / (noise_cap * (1 - NOISE_CUSHION)) - 1.0)
+                   if noise_cap > 0 else 0.0))
         return w["itae"] + PENALTY * viol
 
     def search(setting, x_start=None):
