@@ -115,18 +115,12 @@ def _multistart(residual, b_starts, tau_starts, d_starts, spin):
 
 
 def _times(t, y):
-    """t50, t90 [s] (interpolated) and peak of a step response relative to its final value."""
-    final = float(np.mean(y[(t > 0.3) & (t < 0.5)]))
-    out = []
-    for q in (0.5, 0.9):
-        i = np.flatnonzero(y >= q * final)
-        if not i.size:
-            out.append(math.nan)
-            continue
-        j = int(i[0])
-        out.append(float(t[j]) if j == 0 else float(
-            t[j - 1] + (q * final - y[j - 1]) / (y[j] - y[j - 1]) * (t[j] - t[j - 1])))
-    return out[0], out[1], float(np.max(y))
+    """t50, t90 [s] and peak of a step response relative to its final value, as the product
+    reads them (:func:`quadtune.analysis.step_response.step_times`)."""
+    from quadtune.analysis.step_response import step_times
+
+    st = step_times(t, y)
+    return st.t50_s, st.t90_s, st.peak
 
 
 def _predict(plant, pid, t_log, rate_hz):
@@ -222,6 +216,7 @@ def analyse(log, label, linear_fit=False):
                 "damping_per_s": lp.damping, "fit_pct": a.loop.fit_pct,
                 "halves": [{"b": h.b, "lag_s": h.tau + h.d} for h in a.loop.halves],
                 "one_plant": None if one is None else one.to_dict(),
+                "on_bound": list(a.loop.on_bound),
                 "flown": None if ag is None else {
                     "log": ag.measured.to_dict(), "simulated": ag.simulated.to_dict(),
                     "agrees": ag.agrees}}
@@ -314,6 +309,11 @@ def main(argv=None) -> int:
     summary["flown_loop/flown"] = sum(
         bool((r.get("axes", {}).get(ax, {}).get("flown_loop") or {}).get("flown", {})
              and r["axes"][ax]["flown_loop"]["flown"]["agrees"])
+        for r in results for ax in r.get("axes", {}))
+    summary["flown_loop/flown_off_bounds"] = sum(
+        bool((r.get("axes", {}).get(ax, {}).get("flown_loop") or {}).get("flown", {})
+             and r["axes"][ax]["flown_loop"]["flown"]["agrees"]
+             and not r["axes"][ax]["flown_loop"]["on_bound"])
         for r in results for ax in r.get("axes", {}))
     summary["flown_loop/one_plant"] = sum(
         bool(((r.get("axes", {}).get(ax, {}).get("flown_loop") or {}).get("one_plant") or {})

@@ -8,7 +8,7 @@ __all__ = ["FIT_MAX_HZ", "B_FLOOR", "STEP_AGREEMENT_SPREADS", "DIVERGED", "CURVE
            "DEFAULT_FIRMWARE", "D_CUTOFF_FLOOR_HZ", "D_CUTOFF_BAND_SHARE",
            "LOOP_TIME_TOLERANCE", "LOOP_PEAK_TOLERANCE", "ONE_PLANT_B", "ONE_PLANT_LAG",
            "LOOP_DELAY_MAX_S", "LOOP_B_BOUNDS", "LOOP_TAU_BOUNDS", "LOOP_DAMPING_MAX",
-           "LOOP_B_STARTS", "LOOP_TAU_START", "LOOP_DELAY_START_S", "LOOP_TOLERANCE", "LOOP_MIN_FLYING_S", "LOOP_DIVERGED"]
+           "LOOP_B_STARTS", "LOOP_TAU_START", "LOOP_DELAY_START_S", "LOOP_TOLERANCE", "LOOP_MIN_FLYING_S", "LOOP_DIVERGED", "LOOP_BOUND_SHARE"]
 
 FIT_MAX_HZ = 1000.0
 """[Hz] faster logs are resampled to this before the rate fit and the analysis (one rate for
@@ -120,3 +120,7 @@ overlapping)."""
 
 LOOP_DIVERGED = 1e5
 """[deg/s] a simulated gyro beyond this has diverged (the residual is capped there)."""
+
+LOOP_BOUND_SHARE = 0.02
+"""A fitted parameter within 2 % of a bound of the loop fit sits on it: the log does not
+determine it (a 1 ms motor lag is no propeller's), and the axis is not tuned on it."""

@@ -171,6 +171,20 @@ class FlownLoopFit:
                         holds=bool(db <= D.ONE_PLANT_B and dl <= D.ONE_PLANT_LAG))
 
     @property
+    def on_bound(self) -> tuple:
+        """The parameters at a bound of the fit in the whole flight's plant or a half's
+        (``"tau"``, ``"b"``, ``"damping"``): not determined by the log."""
+        out = []
+        for p in (self.plant,) + tuple(self.halves):
+            for name, value, (lo, hi) in (("tau", p.tau, D.LOOP_TAU_BOUNDS),
+                                          ("b", p.b, D.LOOP_B_BOUNDS),
+                                          ("damping", p.damping, (-math.inf, D.LOOP_DAMPING_MAX))):
+                if name not in out and not lo * (1 + D.LOOP_BOUND_SHARE) < value < hi * (
+                        1 - D.LOOP_BOUND_SHARE):
+                    out.append(name)
+        return tuple(out)
+
+    @property
     def interval(self) -> RateInterval:
         """The identification interval: the span of the whole flight's and its halves' plants
         (the tune is robust over its corners)."""
@@ -197,6 +211,7 @@ class FlownLoopFit:
                 "fit_pct": self.fit_pct, "rms_error_deg_s": self.rms_error,
                 "interval": self.interval.to_dict(),
                 "one_plant": None if one is None else one.to_dict(),
+                "on_bound": list(self.on_bound),
                 "agreement": None if self.agreement is None else self.agreement.to_dict()}
 
 

@@ -212,6 +212,12 @@ def _loop_agreement(measured: StepResponse | None, loop) -> StepAgreement | None
 
 
 def _loop_reasons(axis, log, loop) -> list:
+    if loop.on_bound:
+        return [f"{axis}: the loop fit leaves {', '.join(loop.on_bound)} on the bound of its "
+                f"range (in the whole flight or a half: b {loop.plant.b:.4g} deg/s^2, tau "
+                f"{1e3 * loop.plant.tau:.1f} ms, damping {loop.plant.damping:.2f} /s): the log "
+                f"does not determine the plant, so this axis is not tuned from it. To fix: "
+                f"{_advice(axis, log)}"]
     if loop.agreement is not None and not loop.agreement.agrees:
         return [f"{axis}: the model, flown with the controller as flown on the log's own "
                 f"setpoint, does not fly like the log: its step response (measured as the "
