@@ -12,12 +12,14 @@ cancels in the written values; :data:`NOMINAL_VEHICLE` when none is given). What
 between the firmwares is in each firmware's log conventions
 (:mod:`quadtune.firmware.log_conventions`).
 
-The verdict is FLASH only when the rate model beats the zero-order and ARX baselines on every
-axis (:func:`quadtune.identify.rate_validate.validate_rate_fit`), the model's step for the flown
-gains reproduces the measured one, every axis's checks hold
-(:func:`quadtune.tuning.rate_tune.tune_rate_axis`) and the file has no problems. Otherwise the
-file (written when every axis was tuned) is marked DO NOT FLASH with the reasons, which say what
-to fly.
+An axis is tuned when the rate model beats the zero-order and ARX baselines on it
+(:func:`quadtune.identify.rate_validate.validate_rate_fit`), the model flies like the log (the
+loop fit's credential, :mod:`quadtune.flightlog.loop_fit`, or without logged terms the model
+step's), and the proposal's checks hold (:func:`quadtune.tuning.rate_tune.tune_rate_axis`).
+The verdict is FLASH when at least one axis is tuned and the file has no problems: the other
+axes are kept as flown (their gains and every filter), each with its reason and what to fly
+(:attr:`LogTuneResult.notes`). Otherwise the file (written when every axis was tuned) is marked
+DO NOT FLASH with the reasons, which say what to fly.
 """
 
 from __future__ import annotations
@@ -46,7 +48,8 @@ from quadtune.tuning.rate_tune import (MAX_D_NOISE_GROWTH, MIN_GAIN_MARGIN_DB,
                                        MIN_PHASE_MARGIN_DEG, STEP_DEG_S, closed_loop_step,
                                        corners, rate_loop_margins, tune_rate_axis)
 from quadtune.flightlog.defaults import (B_FLOOR, D_CUTOFF_BAND_SHARE, D_CUTOFF_FLOOR_HZ,
-                                        DIVERGED, LOOP_PEAK_TOLERANCE, LOOP_TIME_TOLERANCE,
+                                        DIVERGED, LOOP_MIN_FLYING_S, LOOP_PEAK_TOLERANCE,
+                                        LOOP_TIME_TOLERANCE,
                                         STEP_AGREEMENT_SPREADS)
 from quadtune.firmware.propose import controller_structure
 from quadtune.firmware.log_conventions import with_fc_params
@@ -212,6 +215,11 @@ def _loop_agreement(measured: StepResponse | None, loop) -> StepAgreement | None
 
 
 def _loop_reasons(axis, log, loop) -> list:
+    if len(loop.halves) != 2:
+        return [f"{axis}: the flight is too short for the loop fit's two halves of "
+                f"{LOOP_MIN_FLYING_S:g} s each, so the spread of the plant is not measured and "
+                f"there is no interval to tune over robustly. To fix: a longer log; "
+                f"{_advice(axis, log)}"]
     if loop.on_bound:
         return [f"{axis}: the loop fit leaves {', '.join(loop.on_bound)} on the bound of its "
                 f"range (in the whole flight or a half: b {loop.plant.b:.4g} deg/s^2, tau "
