@@ -6,7 +6,9 @@ a hash of the generated source and the compiler flags, so a changed model recomp
 unchanged one loads in milliseconds. Without a working compiler it warns once and returns ``f``.
 ``compiled_progressive(f)`` returns a quick -O1 build at once and swaps in the -O3 build when a
 low-priority background process has compiled it into the cache (first calls need not wait for
-the optimiser).
+the optimiser). ``$QUADTUNE_BUILD`` (:func:`build_mode`) trades that first call's latency for
+CPU time: ``once`` compiles each library once, optimised, before its first call; ``quick`` only
+with the quick flags.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ except ImportError:  # not on POSIX: builds are not serialised (a race costs a s
     fcntl = None
 
 __all__ = ["compiled", "compiled_progressive", "progressive_source", "Progressive", "wait_for_builds",
-           "remove_stale_builds", "cache_dir",
+           "remove_stale_builds", "cache_dir", "build_mode", "BUILD_ENV",
            "compiler_available", "shared_library", "warn_once", "DEFAULT_FLAGS", "QUICK_FLAGS",
            "LINK_FLAGS", "BUILD_TIMEOUT_S"]
 
@@ -55,6 +57,8 @@ QUICK_FLAGS = ("-O1",) + DEFAULT_FLAGS[1:]
 than -O3 for the tuning blocks, about 1.5-2x slower code (measured on 2 cores, gcc 12)."""
 BUILD_TIMEOUT_S = 600.0
 """A background build older than this [s] is taken for dead (its marker is removed)."""
+BUILD_ENV = "QUADTUNE_BUILD"
+"""The environment variable of :func:`build_mode`."""
 _warned = set()
 _PENDING: list = []
 _PENDING_LOCK = threading.Lock()
@@ -64,6 +68,31 @@ def cache_dir() -> Path:
     """Folder of the compiled functions."""
     root = os.environ.get("QUADTUNE_CACHE")
     return Path(root) if root else Path.home() / ".cache" / "quadtune"
+
+
+def build_mode() -> str:
+    """How libraries are compiled, from ``$QUADTUNE_BUILD``:
+
+    - ``""`` (unset, the default): :func:`compiled` with its flags; :func:`compiled_progressive`
+      a quick build now and the optimised one in the background (short first-call latency, two
+      compiles per library on a cold cache);
+    - ``"once"``: :func:`compiled_progressive` compiles the optimised build alone, before
+      returning (one compile per library: the least CPU time when the code runs long enough
+      to repay the optimiser, as in the test suite, tests/conftest.py);
+    - ``"quick"``: every library with the quick flags only (:data:`QUICK_FLAGS`' optimisation
+      level in place of the optimised one), no optimised build (the least compile time).
+
+    Every level computes the same bits (:data:`DEFAULT_FLAGS`): the mode changes speed only.
+    """
+    mode = os.environ.get(BUILD_ENV, "")
+    if mode not in ("", "once", "quick"):
+        raise ValueError(f"${BUILD_ENV} = {mode!r}: expected 'once', 'quick' or nothing")
+    return mode
+
+
+def _quick(flags) -> tuple:
+    """``flags`` with :data:`QUICK_FLAGS`' optimisation level in place of theirs."""
+    return tuple(QUICK_FLAGS[0] if f.startswith("-O") else f for f in flags)
 
 
 def compiler_available(cc: str | None = None) -> bool:
@@ -95,6 +124,8 @@ def compiled(f: ca.Function, flags=DEFAULT_FLAGS, cc: str | None = None,
     if not compiler_available(cc):
         warn_once(f"no C compiler '{cc}' found; using the uncompiled CasADi function")
         return f
+    if build_mode() == "quick":
+        flags = _quick(flags)
     with tempfile.TemporaryDirectory(prefix="quadtune_cg_") as tmp:
         src = _source(f, with_jacobian, Path(tmp))
         lib = shared_library(f.name(), src, flags, cc)
@@ -187,10 +218,22 @@ def progressive_source(f: ca.Function, write_source, companions=(), flags=DEFAUL
         shutil.rmtree(tmp, ignore_errors=True)
         out._load(lib, True)
         return out
+    mode = build_mode()
+    if mode == "once":   # the optimised build, now
+        built = shared_library(name, src, flags, cc, link_flags=link_flags)
+        shutil.rmtree(tmp, ignore_errors=True)
+        if built is not None:
+            out._load(built, True)
+        return out
+    if mode == "quick" and quick_flags is None:
+        quick_flags = _quick(flags)
     quick = (None if quick_flags is None
              else shared_library(name, src, quick_flags, cc, link_flags=link_flags))
     if quick is not None:
         out._load(quick, False)
+    if mode == "quick":   # and no optimised build
+        shutil.rmtree(tmp, ignore_errors=True)
+        return out
     # the optimised build runs in its own session: a process that ends first leaves it to
     # finish into the cache for the next one
     obj, part = tmp / "f.o", tmp / "f.so"

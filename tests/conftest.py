@@ -6,6 +6,14 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_X = ROOT / "datasets" / "vehicles" / "paper_x.toml"
 
+# every library compiled once, optimised, before its first call (model/compile.py build_mode):
+# on the suite's 2 saturated cores a quick build first and the optimised one in the background
+# cost more CPU (two compiles; the slower code meanwhile) than the first call's wait; an
+# all-quick suite (QUADTUNE_BUILD=quick) measured 110 s more CPU in slower tunes than it saved in
+# compiling. The tests of the progressive build itself unset it (test_tune_speed.py,
+# test_gradient_loop.py).
+os.environ.setdefault("QUADTUNE_BUILD", "once")
+
 
 def good_result(before, after, spec=None):
     """A :class:`~quadtune.tuning.result.TuneResult` from ``before`` to ``after`` (Gains) that is
@@ -121,6 +129,11 @@ follow in file order (the run's test time summed to 1214 s over 622 s of wall ti
 def xdist_group_of(item) -> str:
     """The xdist group of a test: its module's, or the module's shared one."""
     return SHARED_GROUPS.get(item.path.name, item.path.name)
+
+
+def pytest_configure(config):
+    # pytest-xdist declares the marker; without it (-p no:xdist) --strict-markers would refuse it
+    config.addinivalue_line("markers", "xdist_group(name): the tests one xdist worker runs")
 
 
 def pytest_collection_modifyitems(config, items):

@@ -51,6 +51,7 @@ def _toy():
 @needs_cc
 def test_gradient_loop_matches_casadi_reverse_mode(tmp_path, monkeypatch):
     monkeypatch.setenv("QUADTUNE_CACHE", str(tmp_path))
+    monkeypatch.delenv("QUADTUNE_BUILD", raising=False)  # the optimised build is the subject
     pieces, ref, names = _toy()
     fun = ca.Function("toy_block", [ca.MX.sym(n, ref.sparsity_in(i)) for i, n in enumerate(names)],
                       [ca.MX.zeros(2)])  # the uncompiled stand-in is not used here

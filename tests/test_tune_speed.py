@@ -31,6 +31,7 @@ def _problem(payloads=(0.1,)):
 @needs_cc
 def test_progressive_build_quick_then_optimised(tmp_path, monkeypatch):
     monkeypatch.setenv("QUADTUNE_CACHE", str(tmp_path))
+    monkeypatch.delenv("QUADTUNE_BUILD", raising=False)  # the optimised build is the subject
     x = ca.SX.sym("x", 3)
     f = ca.Function("speed_probe", [x], [ca.vertcat(ca.sin(x[0]) * x[1] ** 2, ca.exp(x[2]) * x[0])])
     vj = ca.Function("speed_probe_vj", [x], [f(x), ca.jacobian(f(x), x)])
@@ -162,6 +163,7 @@ def test_quick_build_is_swapped_for_the_optimised_one(tmp_path, monkeypatch):
 
     monkeypatch.setenv("QUADTUNE_CACHE", str(tmp_path))
     clear_structures()
+    monkeypatch.delenv("QUADTUNE_BUILD", raising=False)  # the optimised build is the subject
     try:
         pr = _problem()
         assert not pr.built.optimised  # an empty cache: the -O1 blocks first
@@ -178,3 +180,30 @@ def test_quick_build_is_swapped_for_the_optimised_one(tmp_path, monkeypatch):
         assert quick_run.success and quick_run.iterations == full_run.iterations
     finally:
         clear_structures()  # other tests use the shared cache's builds
+
+
+@needs_cc
+@pytest.mark.parametrize("mode", ["once", "quick"])
+def test_build_modes_compile_each_library_once(tmp_path, monkeypatch, mode):
+    """``QUADTUNE_BUILD`` (``once``: the suite's setting, tests/conftest.py): one build of each
+    library, none in the background; ``once`` the optimised one, ``quick`` the quick one (and
+    :func:`compiled` at the quick level too)."""
+    from quadtune.model.compile import build_mode, compiled
+
+    monkeypatch.setenv("QUADTUNE_CACHE", str(tmp_path))
+    monkeypatch.setenv("QUADTUNE_BUILD", mode)
+    assert build_mode() == mode
+    x = ca.SX.sym("x", 2)
+    f = ca.Function(f"mode_probe_{mode}", [x], [ca.sin(x) * x[1]])
+    p = compiled_progressive(f)
+    assert p.optimised == (mode == "once") and p.wait(0) == (mode == "once")
+    assert p.function.name() == f.name() and "external" in str(p.function.class_name()).lower()
+    assert np.allclose(np.asarray(p.function([0.3, 2.0])).ravel(), np.sin([0.3, 2.0]) * 2.0)
+    assert len(list(tmp_path.glob(f"mode_probe_{mode}_*.so"))) == 1     # nothing else built
+    assert not list(tmp_path.glob(".*building")) and not list(tmp_path.glob(".build_*"))
+    assert compiled_progressive(f).optimised == (mode == "once")        # the same library
+    g = compiled(ca.Function(f"mode_probe2_{mode}", [x], [x * 2]))
+    assert float(g([1.0, 2.0])[1]) == 4.0
+    monkeypatch.setenv("QUADTUNE_BUILD", "fast")
+    with pytest.raises(ValueError, match="QUADTUNE_BUILD"):
+        build_mode()
