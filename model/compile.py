@@ -7,8 +7,8 @@ unchanged one loads in milliseconds. Without a working compiler it warns once an
 ``compiled_progressive(f)`` returns a quick -O1 build at once and swaps in the -O3 build when a
 low-priority background process has compiled it into the cache (first calls need not wait for
 the optimiser). ``$QUADTUNE_BUILD`` (:func:`build_mode`) trades that first call's latency for
-CPU time: ``once`` compiles each library once, optimised, before its first call; ``quick`` only
-with the quick flags.
+CPU time: ``once`` compiles each library once, before its first call; ``quick`` only with the
+quick flags.
 """
 
 from __future__ import annotations
@@ -76,9 +76,11 @@ def build_mode() -> str:
     - ``""`` (unset, the default): :func:`compiled` with its flags; :func:`compiled_progressive`
       a quick build now and the optimised one in the background (short first-call latency, two
       compiles per library on a cold cache);
-    - ``"once"``: :func:`compiled_progressive` compiles the optimised build alone, before
-      returning (one compile per library: the least CPU time when the code runs long enough
-      to repay the optimiser, as in the test suite, tests/conftest.py);
+    - ``"once"``: every library compiled once, before its first call: those of
+      :func:`compiled_progressive` (the tuning blocks, called thousands of times a tune) with
+      their optimised flags, those of :func:`compiled` (the fit's chunks, called a few hundred
+      times a fit) with the quick ones: the least CPU time on a cold cache (the test suite,
+      tests/conftest.py);
     - ``"quick"``: every library with the quick flags only (:data:`QUICK_FLAGS`' optimisation
       level in place of the optimised one), no optimised build (the least compile time).
 
@@ -124,7 +126,7 @@ def compiled(f: ca.Function, flags=DEFAULT_FLAGS, cc: str | None = None,
     if not compiler_available(cc):
         warn_once(f"no C compiler '{cc}' found; using the uncompiled CasADi function")
         return f
-    if build_mode() == "quick":
+    if build_mode():   # "once" or "quick": the quick level
         flags = _quick(flags)
     with tempfile.TemporaryDirectory(prefix="quadtune_cg_") as tmp:
         src = _source(f, with_jacobian, Path(tmp))

@@ -6,12 +6,13 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_X = ROOT / "datasets" / "vehicles" / "paper_x.toml"
 
-# every library compiled once, optimised, before its first call (model/compile.py build_mode):
-# on the suite's 2 saturated cores a quick build first and the optimised one in the background
-# cost more CPU (two compiles; the slower code meanwhile) than the first call's wait; an
-# all-quick suite (QUADTUNE_BUILD=quick) measured 110 s more CPU in slower tunes than it saved in
-# compiling. The tests of the progressive build itself unset it (test_tune_speed.py,
-# test_gradient_loop.py).
+# every library compiled once, before its first call (model/compile.py build_mode): on the
+# suite's 2 saturated cores a quick build first and the optimised one in the background cost
+# more CPU (two compiles; the slower code meanwhile) than the first call's wait. Measured on a
+# cold cache: the default 908 s CPU (220 s of it gcc); all quick (QUADTUNE_BUILD=quick) 890 s
+# (-128 s gcc, +110 s in slower tunes); optimised tuning blocks alone 804 s; the fit's chunks at
+# -O1 took test_plan.py and test_fit.py from 141 to 121 s CPU. The tests of the progressive
+# build itself unset it (test_tune_speed.py, test_gradient_loop.py).
 os.environ.setdefault("QUADTUNE_BUILD", "once")
 
 

@@ -186,8 +186,8 @@ def test_quick_build_is_swapped_for_the_optimised_one(tmp_path, monkeypatch):
 @pytest.mark.parametrize("mode", ["once", "quick"])
 def test_build_modes_compile_each_library_once(tmp_path, monkeypatch, mode):
     """``QUADTUNE_BUILD`` (``once``: the suite's setting, tests/conftest.py): one build of each
-    library, none in the background; ``once`` the optimised one, ``quick`` the quick one (and
-    :func:`compiled` at the quick level too)."""
+    library, none in the background; ``once`` the optimised one, ``quick`` the quick one
+    (:func:`compiled` at the quick level in both)."""
     from quadtune.model.compile import build_mode, compiled
 
     monkeypatch.setenv("QUADTUNE_CACHE", str(tmp_path))
@@ -204,6 +204,18 @@ def test_build_modes_compile_each_library_once(tmp_path, monkeypatch, mode):
     assert compiled_progressive(f).optimised == (mode == "once")        # the same library
     g = compiled(ca.Function(f"mode_probe2_{mode}", [x], [x * 2]))
     assert float(g([1.0, 2.0])[1]) == 4.0
+    # the library's key holds the flags: -O1's, not the default -O3's
+    from quadtune.model.compile import DEFAULT_FLAGS, QUICK_FLAGS, shared_library
+
+    src = tmp_path / f"mode_probe2_{mode}.c"     # as compiled() generates it
+    cg = ca.CodeGenerator(src.name, {"with_header": False})
+    cg.add(ca.Function(f"mode_probe2_{mode}", [x], [x * 2]))
+    cg.generate(str(tmp_path) + "/")
+    built = {p.name for p in tmp_path.glob(f"mode_probe2_{mode}_*.so")}
+    assert built == {shared_library(f"mode_probe2_{mode}", src, QUICK_FLAGS, "gcc",
+                                    build=False).name}
+    assert shared_library(f"mode_probe2_{mode}", src, DEFAULT_FLAGS, "gcc",
+                          build=False).name not in built
     monkeypatch.setenv("QUADTUNE_BUILD", "fast")
     with pytest.raises(ValueError, match="QUADTUNE_BUILD"):
         build_mode()
