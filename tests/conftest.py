@@ -6,6 +6,15 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_X = ROOT / "datasets" / "vehicles" / "paper_x.toml"
 
+# every library compiled once, before its first call (model/compile.py build_mode): on the
+# suite's 2 saturated cores a quick build first and the optimised one in the background cost
+# more CPU (two compiles; the slower code meanwhile) than the first call's wait. Measured on a
+# cold cache: the default 908 s CPU (220 s of it gcc); all quick (QUADTUNE_BUILD=quick) 890 s
+# (-128 s gcc, +110 s in slower tunes); optimised tuning blocks alone 804 s; the fit's chunks at
+# -O1 took test_plan.py and test_fit.py from 141 to 121 s CPU. The tests of the progressive
+# build itself unset it (test_tune_speed.py, test_gradient_loop.py).
+os.environ.setdefault("QUADTUNE_BUILD", "once")
+
 
 def good_result(before, after, spec=None):
     """A :class:`~quadtune.tuning.result.TuneResult` from ``before`` to ``after`` (Gains) that is
@@ -121,6 +130,11 @@ follow in file order (the run's test time summed to 1214 s over 622 s of wall ti
 def xdist_group_of(item) -> str:
     """The xdist group of a test: its module's, or the module's shared one."""
     return SHARED_GROUPS.get(item.path.name, item.path.name)
+
+
+def pytest_configure(config):
+    # pytest-xdist declares the marker; without it (-p no:xdist) --strict-markers would refuse it
+    config.addinivalue_line("markers", "xdist_group(name): the tests one xdist worker runs")
 
 
 def pytest_collection_modifyitems(config, items):
