@@ -149,6 +149,12 @@ def test_a_real_log_ends_in_gains_where_its_model_flies_like_it(tmp_path):
     for axis in ("roll", "pitch", "yaw"):
         assert values[f"f_{axis}"] == native[f"f_{axis}"]
     assert [values[f"{k}_yaw"] for k in "pid"] == [native[f"{k}_yaw"] for k in "pid"]
+    # roll could not be kept beside tuned axes: the file's one static PT1 D filter is not its
+    # flown chain (PT1 84 Hz + PT1 180 Hz); yaw flies no D
+    from quadtune.flightlog.tune import _kept_d_chain_problem
+
+    assert _kept_d_chain_problem(r.prepared, ("yaw",)) is None
+    assert "roll cannot be kept as flown" in _kept_d_chain_problem(r.prepared, ("roll", "yaw"))
     # a file version that cannot carry the flown dynamic D is refused, saying why
     r2 = tune_flight_log(AR8, tmp_path / "b", firmware="betaflight@2025.12")
     assert r2.verdict == "DO NOT FLASH"

@@ -8,7 +8,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from quadtune.model import InputError
@@ -67,6 +67,7 @@ class AxisReport:
     d_noise_ratio: float | None = None
     gyro_change: tuple = ()
     loop_fit: dict | None = None
+    kept_as_flown: bool = False
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -90,7 +91,9 @@ def read_log_tune(folder) -> LogTuneReport:
     """
     doc, src = _document(folder, REPORT_JSON, "log_tune", SCHEMA)
     try:
-        axes = {axis: _axis_report(axis, a) for axis, a in doc["axes"].items()}
+        kept = set(doc.get("kept_as_flown") or ())
+        axes = {axis: replace(_axis_report(axis, a), kept_as_flown=axis in kept)
+                for axis, a in doc["axes"].items()}
         return LogTuneReport(source=str(doc["source"]), verdict=str(doc["verdict"]),
                              reasons=tuple(doc["reasons"]), axes=axes,
                              notes=tuple(doc.get("notes") or ()))

@@ -509,8 +509,12 @@ def tune_prepared(prep: PreparedLog, firmware: str, vehicle=None, *,
     reasons = [r for a in axes.values() for r in a.reasons]
     notes = ()
     if tuned and kept:                     # the axes the model flies like the log are tuned
-        notes = tuple(f"{a} kept as flown: " + " ".join(axes[a].reasons) for a in kept)
-        reasons = []
+        d_chain = _kept_d_chain_problem(prep, kept)
+        if d_chain:
+            reasons.append(d_chain)
+        else:
+            notes = tuple(f"{a} kept as flown: " + " ".join(axes[a].reasons) for a in kept)
+            reasons = []
     gains = {axis: a.tuned_native for axis, a in axes.items() if a.tune is not None}
     file_gains = {**gains, **{a: _flown_native_gains(prep, a) for a in kept}} if notes else gains
     t1 = time.perf_counter()
@@ -524,6 +528,20 @@ def tune_prepared(prep: PreparedLog, firmware: str, vehicle=None, *,
                          prepared=prep, axes=axes, fc_file=fw_file,
                          max_d_noise_growth=max_d_noise_growth,
                          kept_as_flown=kept if notes else (), notes=notes)
+
+
+def _kept_d_chain_problem(prep: PreparedLog, kept: tuple) -> str | None:
+    """Why the axes ``kept`` cannot be kept as flown beside tuned ones (None when they can):
+    the file writes one D-term filter for every axis, the proposal's first stage as a static
+    PT1, so a kept axis with D would fly another D filter than the log's."""
+    conv, native = prep.conventions, prep.native
+    flown, written = conv.d_filter(native), conv.proposed_filter(native)
+    with_d = [a for a in kept if prep.axes[a].flown.kd > 0]
+    if not with_d or tuple(flown) == tuple(written):
+        return None
+    return (f"{', '.join(with_d)} cannot be kept as flown beside the tuned axes: the file's one "
+            f"D-term filter ({' + '.join(f'{k.upper()} {c:g} Hz' for k, c in written)}) is not "
+            f"the flown one ({' + '.join(f'{k.upper()} {c:g} Hz' for k, c in flown)})")
 
 
 def _flown_d_cutoff(prep: PreparedLog) -> float:

@@ -74,9 +74,12 @@ def write_log_report(folder) -> dict[str, Path]:
                      fmt(meas.overshoot_pct if meas else None),
                      fmt(pred.overshoot_pct if pred else None),
                      "/".join(str(a.flown_native.get(k, "-")) for k in "pid"),
-                     "/".join(fmt(tuned.get(k)) for k in "pid") if tuned else "-",
-                     _chain(a.d_filter_flown), _chain(a.d_filter_proposed) if tuned else "-",
-                     _gyro_text(a.gyro_change),
+                     ("kept as flown" if a.kept_as_flown else
+                      "/".join(fmt(tuned.get(k)) for k in "pid") if tuned else "-"),
+                     _chain(a.d_filter_flown),
+                     "as flown" if a.kept_as_flown else (
+                         _chain(a.d_filter_proposed) if tuned else "-"),
+                     "as flown" if a.kept_as_flown else _gyro_text(a.gyro_change),
                      fmt(a.d_noise_ratio, 2),
                      " ".join(f"{k.upper()} {fmt(a.replay_error_pct[k], 2)} "
                               f"(x{fmt(a.replay_factor[k], 2)})"
