@@ -443,9 +443,12 @@ class BetaflightLog(LogConventions):
 
     def as_flown(self, native, gains, firmware):
         """The feed-forward ``f_<axis>`` as flown and the dynamic D ``d_min_<axis>`` scaled by
-        the proposal's ``d`` over the flown one (so that D flies at the same share of ``d``
-        as in the log, the share the controller replay measured), for the file's
-        ``[fc.params]``; ``(settings, problem)``, the problem (or None) when the file's version
+        the proposal's ``d`` over the flown one, for the file's ``[fc.params]``. Betaflight flies
+        ``D x (p + (1 - p) boost)`` with ``p = d_min / d`` when ``0 < d_min < d``, else ``p = 0``
+        and no dynamic D (``pid_init.c`` ``dMinPercent``, ``pid.c`` ``dMinFactor``; 4.2-4.5),
+        so scaling ``d_min`` with ``d`` keeps ``p`` and D flies at the share of ``d`` the
+        controller replay measured (``d_min`` kept below ``d``). Returns ``(settings,
+        problem)``, the problem (or None) when the file's version
         cannot carry the flown dynamic D (2025.12's ``d_max_*`` count from ``d`` upwards)."""
         version = firmware.partition("@")[2]
         out = {f"f_{a}": float(native.get(f"f_{a}", 0) or 0) for a in AXES}
@@ -458,7 +461,10 @@ class BetaflightLog(LogConventions):
                          f"log's own version (--firmware betaflight@4.x)")
         for a in AXES:
             d_flown, d_new = float(native.get(f"d_{a}", 0) or 0), float(gains[a].get("d", 0))
-            out[f"d_min_{a}"] = float(round(dyn[a] * d_new / d_flown)) if d_flown > 0 else 0.0
+            scaled = float(round(dyn[a] * d_new / d_flown)) if d_flown > 0 else 0.0
+            if 0 < dyn[a] < d_flown:          # dynamic D flew: it must stay on (d_min < d)
+                scaled = min(scaled, d_new - 1)
+            out[f"d_min_{a}"] = max(scaled, 0.0)
         return out, None
 
     def output_limit(self, native, axis):
