@@ -139,7 +139,8 @@ class LogTuneResult:
         FLASH with the reasons unless the verdict is FLASH; the report's files when it was
         rendered).
     gains : dict
-        Proposed gains per axis in the firmware's units (also when not flashable): Betaflight
+        Proposed gains per axis in the firmware's units (also when not flashable; an axis in
+        ``kept_as_flown`` has its own tune's here, the file its flown gains): Betaflight
         ``p``, ``i``, ``d``; PX4 ``K x P``, ``K x I``, ``K x D`` (the file splits off ``K``).
     stage_s : dict of str -> float
         Wall time per stage [s].
