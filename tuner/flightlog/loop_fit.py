@@ -300,7 +300,8 @@ def _fit(setpoint, gyro, feedforward, runs, controller, k, rate_hz, spin, starts
 
 def fit_flown_loop(gyro, setpoint, flying, *, controller: PidGains, k: float, rate_hz: float,
                    spin: bool = False, b_start: float = 5e4,
-                   feedforward=None) -> FlownLoopFit | None:
+                   feedforward=None, measured: StepResponse | None = None
+                   ) -> FlownLoopFit | None:
     """Fit the plant whose closed loop with ``controller`` flies like the log (module
     docstring), with its halves and its credential.
 
@@ -323,6 +324,9 @@ def fit_flown_loop(gyro, setpoint, flying, *, controller: PidGains, k: float, ra
         Scale of the starts of ``b`` [deg/s^2] (another fit's).
     feedforward : numpy.ndarray, optional
         The logged feed-forward term [controller units], every sample.
+    measured : StepResponse, optional
+        The log's step response on the flying samples, when already measured (else measured
+        here).
 
     Returns
     -------
@@ -356,7 +360,8 @@ def fit_flown_loop(gyro, setpoint, flying, *, controller: PidGains, k: float, ra
     fit = FlownLoopFit(plant=plant, controller=controller, fit_pct=fit_pct, rms_error=rms,
                        halves=tuple(halves), rate_hz=float(rate_hz), runs=runs, setpoint=sp,
                        gyro=g, feedforward=ff, simulated=y)
-    measured = measured_step_response(sp, g, rate_hz)
+    if measured is None:
+        measured = measured_step_response(sp, g, rate_hz)
     flown = fit.fly(controller)
     if measured is None or flown is None:
         return fit

@@ -322,7 +322,8 @@ def compare_flight_logs(log_a, log_b, out_dir, *, prepared=(None, None),
     """
     opened = [_opened(log, prep) for log, prep in zip((log_a, log_b), prepared)]
     notes = _check_pair(*opened)
-    preps = [prep if prep is not None else prepare_log(o, rate_fit=fit)
+    # the pair predicts with the prediction-error plant: no loop fit for it to wait on
+    preps = [prep if prep is not None else prepare_log(o, rate_fit=fit, loop_fit=False)
              for o, prep, fit in zip(opened, prepared, rate_fits)]
     return compare_prepared(*preps, out_dir, notes=notes)
 

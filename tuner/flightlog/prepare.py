@@ -313,6 +313,7 @@ def _axis(axis, rec, fit, validation, conventions, native, commands, fly, thrott
         axis, gyro=g, setpoint=sp, terms={k: v[fly] for k, v in terms.items()}, flown=flown,
         native=native, rate_hz=rate, loop_hz=rec.meta.get("fc", {}).get("loop_rate_hz"))
     a = fit[axis]
+    measured = measured_step_response(sp, g, rate, axis=axis) if sp is not None else None
     loop = None
     if replay is not None and loop_fit:
         controller = flown_controller_gains(flown, {t: replay.factor(t) for t in "pid"},
@@ -320,14 +321,14 @@ def _axis(axis, rec, fit, validation, conventions, native, commands, fly, thrott
         loop = fit_flown_loop(rec.data[GYRO_COLUMNS[axis]].to_numpy(float),
                               rec.data[sp_col].to_numpy(float), fly, controller=controller,
                               k=k_mix, rate_hz=rate, spin=axis == "yaw", b_start=abs(a.b),
-                              feedforward=terms.get("f"))
+                              feedforward=terms.get("f"), measured=measured)
     return AxisLog(
         axis=axis, gyro=g, setpoint=sp, output_logged=output is not None, k_mix=k_mix,
         plant=RateAxisPlant(b=a.b, tau=a.tau, d=a.d, k=k_mix,
                             b_spin=float(a.values.get("b_spin", 0.0))),
         flown=flown,
         flown_native=conventions.flown_native(native, axis),
-        measured=measured_step_response(sp, g, rate, axis=axis) if sp is not None else None,
+        measured=measured,
         gyro_psd=psd(g, rate, name=f"gyro {axis}", unit="deg/s"),
         dterm_psd=None if dterm is None else psd(dterm[fly], rate, name=f"D term {axis}",
                                                  unit="PID sum"),
